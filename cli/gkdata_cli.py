@@ -1,0 +1,265 @@
+"""The ``gkdata`` command: thin click wrappers over the gkdata library.
+
+Exit codes (all commands): 0 success; 1 the data failed a check (``--strict`` problem, ``validate``
+found errors); 2 usage error; 3 an input or output could not be used (missing source, existing
+output, unreadable store, interrupted job that does not match).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any
+
+import click
+
+EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"gkdata: error: {message}", err=True)
+    sys.exit(code)
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1024 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return str(n)
+
+
+def _print_json(obj: Any) -> None:
+    click.echo(json.dumps(obj, indent=2, sort_keys=False))
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(package_name="gkdata-gknet", prog_name="gkdata")
+def cli() -> None:
+    """gkdata: grasp datasets (Cornell, Jacquard) in one HDF5 store, and tools to inspect them.
+
+    Exit codes: 0 success; 1 data failed a check (--strict, validate); 2 usage error;
+    3 an input or output could not be used.
+    """
+
+
+@cli.command()
+@click.argument("fmt", metavar="cornell|jacquard", type=click.Choice(["cornell", "jacquard"]))
+@click.argument("src", type=click.Path(exists=True, path_type=str))
+@click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=str),
+              help="Store file to write (HDF5). Written as OUT.tmp and renamed when complete.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
+              help="Worker processes that read, decode and compress samples (1 = in this process).")
+@click.option("--resume", is_flag=True, help="Continue an interrupted ingest of the same job from OUT.partial/ "
+              "(kept after a crash or kill); committed shards are kept, the rest redone.")
+@click.option("--strict", is_flag=True, help="Any problem (a dropped rectangle, a missing file...) is fatal: "
+              "exit 1 and write nothing. Default: record problems, skip bad samples, go on.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing store at OUT (default: refuse).")
+@click.option("--codec", default="gzip", show_default=True,
+              type=click.Choice(["gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd"]),
+              help="Store compression. gzip = deflate level 1 (+shuffle on floats), readable by plain h5py; "
+              "lz4 / zstd need the hdf5plugin package to write and read ('.[codecs]' extra); png keeps "
+              "RGB/mask as PNG bytes (needs OpenCV to read). See BENCHMARKS.md.")
+@click.option("--object-map", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
+              help="Cornell only: file mapping image -> object id, one '<image> <object>' per line "
+              "(image as 100, 0100 or pcd0100; whitespace, comma or ';'). Default: no object ids.")
+@click.option("--shard-size", default=32, show_default=True, type=click.IntRange(1, 100000),
+              help="Samples per shard, the unit of work that a crash can lose and --resume redoes.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object instead of a table.")
+def ingest(fmt: str, src: str, out: str, workers: int, resume: bool, strict: bool, overwrite: bool, codec: str,
+           object_map: str | None, shard_size: int, as_json: bool) -> None:
+    """Read a Cornell or Jacquard dataset from SRC into one HDF5 store.
+
+    SRC is the dataset folder as downloaded, a zip archive of it, or a folder of zip archives
+    (Jacquard's parts are read straight from the zips). Bad samples are skipped and every problem
+    is recorded with its file, line and value; the summary counts them by kind.
+    """
+    from gkdata.ingest import IngestError, IngestOptions, StrictError
+    from gkdata.ingest import ingest as run_ingest
+
+    opts = IngestOptions(fmt=fmt, src=src, out=out, workers=workers, resume=resume, strict=strict,
+                         overwrite=overwrite, codec=codec, object_map=object_map, shard_size=shard_size)
+    try:
+        report = _with_progress(lambda cb: run_ingest(opts, progress=cb), quiet=as_json)
+    except StrictError as exc:
+        _fail(str(exc), EXIT_CHECK)
+    except IngestError as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        _print_json(report)
+    else:
+        _print_ingest_table(report)
+
+
+def _with_progress(fn: Any, *, quiet: bool) -> Any:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    disable = quiet or not console.is_terminal
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=console, disable=disable) as bar:
+        tasks: dict[str, Any] = {}
+
+        def cb(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task({"read": "reading", "assemble": "assembling"}.get(stage, stage), total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        return fn(cb)
+
+
+def _print_ingest_table(r: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"ingest {r['format']} -> {r['output']}", show_header=False)
+    rows = [
+        ("samples ingested", f"{r['samples']} of {r['found']} found"),
+        ("samples skipped", str(r["skipped"])),
+        ("positive grasps", str(r["grasps"])),
+        ("negative grasps", str(r["neg_grasps"])),
+        ("dropped rectangles / lines", str(r["dropped_grasps"])),
+        ("problems", f"{r['problems']} ({r['errors']} errors, {r['warnings']} warnings)"),
+    ]
+    rows += [(f"  {k}", str(v)) for k, v in r["problems_by_kind"].items()]
+    if r.get("backgrounds"):
+        rows.append(("background frames", str(r["backgrounds"])))
+    rows += [
+        ("bytes in / out", f"{_human_bytes(r['bytes_in'])} / {_human_bytes(r['bytes_out'])}"),
+        ("codec, workers", f"{r['codec']}, {r['workers']}"),
+        ("time", f"{r['seconds']:.1f} s"),
+    ]
+    if r.get("resumed_shards"):
+        rows.append(("resumed shards", str(r["resumed_shards"])))
+    if r.get("note"):
+        rows.append(("note", r["note"]))
+    for a, b in rows:
+        t.add_row(a, b)
+    Console().print(t)
+
+
+def _open(path: str) -> Any:
+    from gkdata.store import StoreError, open_store
+
+    try:
+        return open_store(path)
+    except StoreError as exc:
+        _fail(str(exc), EXIT_IO)
+
+
+def store_info(store: Any) -> dict[str, Any]:
+    import numpy as np
+
+    rep = store.ingest_report
+    n_grasps = [len(store.h5["samples"][k]["grasps"]) for k in store.keys]
+    sizes = sorted({tuple(store.h5["samples"][k]["rgb"].attrs.get("shape", store.h5["samples"][k]["rgb"].shape))[:2]
+                    for k in store.keys})
+    objects = {store.h5["samples"][k].attrs.get("object_id") for k in store.keys} - {None}
+    return {
+        "path": str(store.path),
+        "format_version": store.format_version,
+        "source": store.source,
+        "codec": str(store.h5.attrs.get("codec", "")),
+        "created": str(store.h5.attrs.get("created", "")),
+        "samples": len(store),
+        "objects": len(objects),
+        "grasps": int(sum(n_grasps)),
+        "grasps_per_sample": {"min": int(min(n_grasps, default=0)), "mean": float(np.mean(n_grasps)) if n_grasps else 0.0,
+                              "max": int(max(n_grasps, default=0))},
+        "image_sizes": [{"height": int(h), "width": int(w)} for h, w in sizes],
+        "backgrounds": len(store.background_names),
+        "problems": len(store.problems),
+        "problems_by_kind": rep.get("problems_by_kind", {}),
+        "bytes": store.path.stat().st_size,
+        "ingest": {k: rep.get(k) for k in ("source_path", "found", "skipped", "dropped_grasps", "finished")},
+    }
+
+
+@cli.command()
+@click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+def info(store: str, as_json: bool) -> None:
+    """Summarise a store: samples, objects, grasps, image sizes, problems recorded at ingest."""
+    d = store_info(_open(store))
+    if as_json:
+        _print_json(d)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=d["path"], show_header=False)
+    gps = d["grasps_per_sample"]
+    for a, b in [
+        ("source", d["source"]), ("format version", d["format_version"]), ("codec", d["codec"]),
+        ("samples", str(d["samples"])), ("objects", str(d["objects"])), ("grasps", str(d["grasps"])),
+        ("grasps per sample", f"min {gps['min']}, mean {gps['mean']:.1f}, max {gps['max']}"),
+        ("image sizes", ", ".join(f"{s['width']}x{s['height']}" for s in d["image_sizes"])),
+        ("background frames", str(d["backgrounds"])),
+        ("problems at ingest", str(d["problems"])),
+        *[(f"  {k}", str(v)) for k, v in d["problems_by_kind"].items()],
+        ("size", _human_bytes(d["bytes"])), ("created", d["created"]),
+    ]:
+        t.add_row(a, b)
+    Console().print(t)
+
+
+@cli.command()
+@click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--json", "as_json", is_flag=True, help="Print {valid, errors} as JSON.")
+def validate(store: str, as_json: bool) -> None:
+    """Check a store against schemas/store.schema.json and its data invariants (exit 1 if invalid)."""
+    from gkdata.store import StoreError, validate_store
+
+    try:
+        errors = validate_store(store)
+    except StoreError as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        _print_json({"store": store, "valid": not errors, "errors": errors})
+    else:
+        for e in errors:
+            click.echo(e)
+        click.echo(f"{store}: {'valid' if not errors else f'INVALID ({len(errors)} errors)'}")
+    sys.exit(EXIT_CHECK if errors else EXIT_OK)
+
+
+@cli.command()
+@click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--key", default=None, help="Sample key to show (default: the first sample).")
+@click.option("--index", "index", default=None, type=int, help="Sample index to show (default: 0).")
+@click.option("--save", "save", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="Write a .rrd recording to open later with 'rerun FILE' (no display needed).")
+@click.option("--web", is_flag=True, help="Serve the rerun web viewer on 127.0.0.1 only and wait for Ctrl-C.")
+@click.option("--spawn", is_flag=True, help="Start a native rerun viewer (needs a display).")
+@click.option("--port", default=9090, show_default=True, type=int, help="Web viewer port with --web.")
+def show(store: str, key: str | None, index: int | None, save: str | None, web: bool, spawn: bool, port: int) -> None:
+    """Show one sample in rerun: RGB, depth, mask, grasp rectangles and lm / rm / ct keypoints.
+
+    Exactly one of --save, --web or --spawn; default --save STORE-KEY.rrd when none is given.
+    """
+    if sum(bool(x) for x in (save, web, spawn)) > 1:
+        _fail("give only one of --save, --web, --spawn", EXIT_USAGE)
+    if key is not None and index is not None:
+        _fail("give --key or --index, not both", EXIT_USAGE)
+    s = _open(store)
+    try:
+        sample = s[key] if key is not None else s[index or 0]
+    except (KeyError, IndexError) as exc:
+        _fail(str(exc).strip('"'), EXIT_IO)
+    from gkdata import viz
+
+    if not (save or web or spawn):
+        save = f"{s.path.stem}-{sample.key}.rrd"
+    mode = "save" if save else "web" if web else "spawn"
+    viz.show_sample(sample, store_name=s.path.stem, mode=mode, path=save, web_port=port)
+    if save:
+        click.echo(f"wrote {save} (open it with: rerun {save})")
+
+
+def main() -> None:
+    cli(prog_name="gkdata")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,322 @@
+"""Ingest a dataset tree into a store: discover -> read (in worker processes) -> shards -> store.
+
+Crash safety: samples are written in fixed shards (``shard_size`` samples in discovery order) to
+``<out>.partial/shard-NNNNNN.h5``; a shard is renamed into place only when complete and fsync'd.
+The store is assembled from the shards into ``<out>.tmp`` and renamed to ``<out>`` at the very end.
+After a crash (``kill -9`` included) ``resume=True`` keeps every committed shard, redoes the rest
+and assembles the same content an uninterrupted run writes. ``out`` never holds a half-written file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from gkdata.readers import SampleError, SampleRef, make_reader
+from gkdata.sample import Problem
+
+__all__ = ["IngestOptions", "IngestError", "StrictError", "ingest", "DROP_KINDS"]
+
+JOB_VERSION = 1
+#: problem kinds that mean one rectangle / grasp line was dropped
+DROP_KINDS = ("nan_corner", "malformed_line", "incomplete_rectangle", "degenerate_rectangle", "non_finite")
+
+
+class IngestError(Exception):
+    """An ingest that cannot start or go on (bad source, existing output, mismatched resume)."""
+
+
+class StrictError(IngestError):
+    """A problem was found and ``strict`` was set; nothing was written at the output path."""
+
+    def __init__(self, problem: Problem):
+        super().__init__(f"--strict: {problem}")
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    """What to ingest and how.
+
+    Args:
+        fmt: ``cornell`` or ``jacquard``.
+        src: dataset root: a folder, a zip file, or a folder of zip files.
+        out: store path to write.
+        workers: worker processes reading and writing samples (1: in this process).
+        resume: continue an interrupted ingest of the same job.
+        strict: any problem is fatal.
+        overwrite: replace an existing store at ``out``.
+        codec: store codec (see gkdata.store).
+        object_map: Cornell object map file (image -> object id).
+        shard_size: samples per shard (the unit of resumable work).
+    """
+
+    fmt: str
+    src: str
+    out: str
+    workers: int = 1
+    resume: bool = False
+    strict: bool = False
+    overwrite: bool = False
+    codec: str = "gzip"
+    object_map: str | None = None
+    shard_size: int = 32
+
+    def job(self, keys: list[str]) -> dict[str, Any]:
+        """What must match for a resume to continue a previous run."""
+        return {
+            "job_version": JOB_VERSION,
+            "format": self.fmt,
+            "src": str(Path(self.src).resolve()),
+            "codec": self.codec,
+            "object_map": None if self.object_map is None else str(Path(self.object_map).resolve()),
+            "shard_size": self.shard_size,
+            "samples": len(keys),
+            "keys_sha256": hashlib.sha256("\n".join(keys).encode()).hexdigest(),
+        }
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+# -- worker side -----------------------------------------------------------------------------
+
+_progress_queue: Any = None
+
+
+def _init_worker(queue: Any) -> None:
+    global _progress_queue
+    _progress_queue = queue
+
+
+def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: str,
+               tick: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Read ``refs`` and commit them as shard ``index``; returns the shard's summary."""
+    from gkdata.store import ShardWriter
+
+    reader = make_reader(opts.fmt, opts.src, object_map=None)
+    path = Path(workdir) / f"shard-{index:06d}.h5"
+    writer = ShardWriter(path, codec=opts.codec)
+    results: list[dict[str, Any]] = []
+    try:
+        for ref in refs:
+            try:
+                sample = reader.read(ref)
+                sample.object_id = ref.extra.get("object_id", sample.object_id)
+                sample.background = ref.extra.get("background", sample.background)
+            except SampleError as exc:
+                results.append({"key": ref.key, "status": "skipped", "problems": [exc.problem.to_dict()], "bytes_in": 0,
+                                "grasps": 0, "neg_grasps": 0})
+            else:
+                if opts.strict and sample.problems:
+                    raise StrictError(sample.problems[0])
+                writer.write(sample)
+                results.append({
+                    "key": sample.key,
+                    "status": "ok",
+                    "problems": [p.to_dict() for p in sample.problems],
+                    "bytes_in": sum(f.bytes for f in sample.files),
+                    "grasps": 0 if sample.grasps is None else int(len(sample.grasps)),
+                    "neg_grasps": 0 if sample.neg_grasps is None else int(len(sample.neg_grasps)),
+                })
+            if opts.strict and results[-1]["status"] != "ok":
+                raise StrictError(Problem.from_dict(results[-1]["problems"][0]))
+            if tick is not None:
+                tick()
+            elif _progress_queue is not None:
+                _progress_queue.put(1)
+        writer.commit(results)
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        reader.tree.close()
+    return {"index": index, "results": results}
+
+
+# -- driver ----------------------------------------------------------------------------------
+
+def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool]:
+    out = Path(opts.out)
+    work = out.with_name(out.name + ".partial")
+    if not out.parent.exists():
+        raise IngestError(f"{out.parent}: output folder does not exist")
+    if out.exists() and not opts.overwrite and not opts.resume:
+        raise IngestError(f"{out}: already exists (use --overwrite to replace it)")
+    job_file = work / "job.json"
+    if work.exists():
+        if not opts.resume:
+            raise IngestError(f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder")
+        try:
+            old = json.loads(job_file.read_text())
+        except (OSError, ValueError):
+            old = None
+        if old != job:
+            diff = [k for k in job if old is None or old.get(k) != job[k]]
+            raise IngestError(f"{work}: holds a different ingest job (differs in {', '.join(diff)}); remove it to start again")
+        return work, True
+    if out.exists() and opts.resume and not opts.overwrite:
+        return work, False  # finished before: caller reports
+    work.mkdir()
+    tmp = job_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(job, indent=1))
+    os.replace(tmp, job_file)
+    return work, False
+
+
+def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """Run an ingest; returns the report (schemas/ingest-report.schema.json).
+
+    ``progress(stage, done, total)`` is called as samples are read (stage ``read``) and copied
+    into the store (stage ``assemble``). Raises IngestError / StrictError.
+    """
+    from gkdata.store import merge_shards, open_store, read_shard_results
+
+    t0 = time.perf_counter()
+    if opts.workers < 1:
+        raise IngestError(f"--workers must be at least 1, got {opts.workers}")
+    if opts.shard_size < 1:
+        raise IngestError(f"shard size must be at least 1, got {opts.shard_size}")
+    from gkdata.store import CODECS, _filter_kwargs, StoreError
+    import numpy as np
+
+    if opts.codec not in CODECS:
+        raise IngestError(f"unknown codec {opts.codec!r}; expected one of {', '.join(CODECS)}")
+    try:
+        _filter_kwargs(opts.codec, np.dtype(np.uint8))
+    except StoreError as exc:
+        raise IngestError(str(exc)) from None
+    try:
+        reader = make_reader(opts.fmt, opts.src, object_map=opts.object_map)
+        refs, discovery_problems = reader.discover()
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        raise IngestError(str(exc)) from None
+    if not refs:
+        raise IngestError(f"{opts.src}: no {opts.fmt} samples found")
+    if opts.strict and discovery_problems:
+        raise StrictError(discovery_problems[0])
+    keys = [r.key for r in refs]
+    job = opts.job(keys)
+    work, resumed = _prepare_output(opts, job)
+    out = Path(opts.out)
+    if opts.resume and out.exists() and not work.exists():
+        report = open_store(out).ingest_report
+        report = dict(report, note="already complete; nothing to do")
+        return report
+
+    shards = [refs[i : i + opts.shard_size] for i in range(0, len(refs), opts.shard_size)]
+    shard_paths = [work / f"shard-{i:06d}.h5" for i in range(len(shards))]
+    for p in work.glob("shard-*.h5.tmp"):
+        p.unlink()
+    done = {i for i, p in enumerate(shard_paths) if p.exists()}
+    pending = [i for i in range(len(shards)) if i not in done]
+    total = len(refs)
+    count = sum(len(shards[i]) for i in done)
+    if progress:
+        progress("read", count, total)
+
+    def tick() -> None:
+        nonlocal count
+        count += 1
+        if progress:
+            progress("read", count, total)
+
+    try:
+        if opts.workers == 1 or len(pending) <= 1:
+            for i in pending:
+                _run_shard(opts, i, shards[i], str(work), tick)
+        else:
+            _run_parallel(opts, shards, pending, work, tick)
+    except StrictError:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+
+    results: list[dict[str, Any]] = []
+    for p in shard_paths:
+        results.extend(read_shard_results(p))
+    problems = list(discovery_problems) + [Problem.from_dict(d) for r in results for d in r["problems"]]
+    ok = [r for r in results if r["status"] == "ok"]
+    backgrounds = []
+    if opts.fmt == "cornell":
+        for name, path in reader.background_refs():
+            try:
+                backgrounds.append((name, reader.read_background(path)))
+            except SampleError as exc:
+                problems.append(exc.problem)
+    kinds = Counter(p.kind for p in problems)
+    report: dict[str, Any] = {
+        "format": opts.fmt,
+        "source_path": str(Path(opts.src).resolve()),
+        "output": str(out.resolve()),
+        "codec": opts.codec,
+        "workers": opts.workers,
+        "found": total,
+        "samples": len(ok),
+        "skipped": total - len(ok),
+        "grasps": sum(r["grasps"] for r in ok),
+        "neg_grasps": sum(r["neg_grasps"] for r in ok),
+        "dropped_grasps": sum(kinds[k] for k in DROP_KINDS),
+        "backgrounds": len(backgrounds),
+        "problems": len(problems),
+        "errors": sum(1 for p in problems if p.severity == "error"),
+        "warnings": sum(1 for p in problems if p.severity == "warning"),
+        "problems_by_kind": dict(sorted(kinds.items())),
+        "bytes_in": sum(r["bytes_in"] for r in ok),
+        "bytes_out": 0,
+        "resumed_shards": len(done) if resumed else 0,
+        "seconds": 0.0,
+        "finished": _now(),
+    }
+    assembled = 0
+
+    def on_sample() -> None:
+        nonlocal assembled
+        assembled += 1
+        if progress:
+            progress("assemble", assembled, len(ok))
+
+    merge_shards(shard_paths, out, source=opts.fmt, codec=opts.codec, report=report, problems=problems,
+                 backgrounds=backgrounds, on_sample=on_sample)
+    shutil.rmtree(work, ignore_errors=True)
+    report["bytes_out"] = out.stat().st_size
+    report["seconds"] = round(time.perf_counter() - t0, 3)
+    return report
+
+
+def _run_parallel(opts: IngestOptions, shards: list[list[SampleRef]], pending: list[int], work: Path,
+                  tick: Callable[[], None]) -> None:
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    with ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
+        futures = {pool.submit(_run_shard, opts, i, shards[i], str(work)) for i in pending}
+        try:
+            while futures:
+                finished, futures = wait(futures, timeout=0.1, return_when=FIRST_COMPLETED)
+                while not queue.empty():
+                    queue.get_nowait()
+                    tick()
+                for f in finished:
+                    f.result()  # re-raises StrictError or a crash
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+        while not queue.empty():
+            queue.get_nowait()
+            tick()
+
+
+def options_dict(opts: IngestOptions) -> dict[str, Any]:
+    return asdict(opts)

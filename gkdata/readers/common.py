@@ -1,0 +1,317 @@
+"""What the dataset readers share: a file tree that may be a folder or zip archives, safe image
+decoding, and the error type that aborts one sample.
+
+Nothing here knows a dataset format; the Cornell and Jacquard readers build on it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import posixpath
+import re
+import struct
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gkdata.sample import Problem, SourceFile
+
+__all__ = [
+    "MAX_PIXELS",
+    "SampleError",
+    "SourceTree",
+    "SampleRef",
+    "image_header_size",
+    "decode_image",
+    "decode_text",
+    "file_record",
+]
+
+#: images whose header announces more pixels than this are refused before decoding
+MAX_PIXELS = 50_000_000
+
+ZIP_SEP = "!"
+
+
+class SampleError(Exception):
+    """Raised inside a reader when one sample cannot be ingested; carries the Problem."""
+
+    def __init__(self, problem: Problem):
+        super().__init__(str(problem))
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class SampleRef:
+    """Where one sample's files are: ``files`` maps a role (``rgb``, ``grasps``...) to a tree path."""
+
+    key: str
+    files: dict[str, str]
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+def _unsafe_member(name: str) -> bool:
+    if name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name):
+        return True
+    parts = re.split(r"[\\/]+", name)
+    return any(p == ".." for p in parts)
+
+
+class SourceTree:
+    """A read-only view of a dataset root: a folder, a zip file, or a folder holding zip files.
+
+    Paths are POSIX strings relative to the root; a zip member is named ``<archive>!<member>``
+    where ``<archive>`` is the zip's path relative to the root (or its file name when the root is
+    the zip itself). Zip members that are absolute or climb out with ``..`` are refused and
+    reported in :attr:`problems`. Opening is cheap; zip handles are opened lazily per process, so
+    a tree can be pickled to worker processes.
+    """
+
+    def __init__(self, root: str | os.PathLike[str]):
+        self.root = Path(root)
+        if not self.root.exists():
+            raise FileNotFoundError(f"{self.root}: no such file or folder")
+        self._paths: list[str] | None = None
+        self._zips: dict[str, zipfile.ZipFile] = {}
+        self.problems: list[Problem] = []
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_zips"] = {}
+        return state
+
+    def _zip_path(self, archive: str) -> Path:
+        return self.root if self.root.is_file() else self.root / archive
+
+    def _zip(self, archive: str) -> zipfile.ZipFile:
+        z = self._zips.get(archive)
+        if z is None:
+            z = zipfile.ZipFile(self._zip_path(archive))
+            self._zips[archive] = z
+        return z
+
+    def _scan_zip(self, archive: str, out: list[str]) -> None:
+        try:
+            z = self._zip(archive)
+            infos = z.infolist()
+        except (zipfile.BadZipFile, OSError, ValueError) as exc:
+            self.problems.append(
+                Problem("unreadable_archive", archive, f"cannot open zip archive: {exc}", "error")
+            )
+            return
+        for info in infos:
+            if info.is_dir():
+                continue
+            if _unsafe_member(info.filename):
+                self.problems.append(
+                    Problem(
+                        "unsafe_member",
+                        archive,
+                        "zip member name is absolute or climbs out of the archive; refused",
+                        "error",
+                        value=info.filename,
+                    )
+                )
+                continue
+            out.append(f"{archive}{ZIP_SEP}{info.filename}")
+
+    def paths(self) -> list[str]:
+        """All file paths in the tree, sorted (deterministic)."""
+        if self._paths is not None:
+            return self._paths
+        out: list[str] = []
+        if self.root.is_file():
+            if zipfile.is_zipfile(self.root):
+                self._scan_zip(self.root.name, out)
+            else:
+                raise ValueError(f"{self.root}: not a folder or a zip archive")
+        else:
+            for dirpath, dirnames, filenames in os.walk(self.root):
+                dirnames.sort()
+                for fn in sorted(filenames):
+                    rel = Path(dirpath, fn).relative_to(self.root).as_posix()
+                    if fn.lower().endswith(".zip"):
+                        self._scan_zip(rel, out)
+                    else:
+                        out.append(rel)
+        out.sort()
+        self._paths = out
+        return out
+
+    def read_bytes(self, path: str) -> bytes:
+        """The bytes of one file; raises OSError (or zipfile errors) when it cannot be read."""
+        if ZIP_SEP in path and not (self.root / path).exists():
+            archive, member = path.split(ZIP_SEP, 1)
+            return self._zip(archive).read(member)
+        return (self.root / path).read_bytes()
+
+    def describe(self) -> str:
+        return str(self.root)
+
+    def close(self) -> None:
+        for z in self._zips.values():
+            z.close()
+        self._zips.clear()
+
+
+def basename(path: str) -> str:
+    """File name of a tree path (zip members included)."""
+    return posixpath.basename(path.split(ZIP_SEP)[-1])
+
+
+def dirname(path: str) -> str:
+    """Folder of a tree path, inside its archive for zip members."""
+    return posixpath.dirname(path.split(ZIP_SEP)[-1])
+
+
+def file_record(role: str, path: str, data: bytes) -> SourceFile:
+    return SourceFile(role=role, path=path, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+
+
+def image_header_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) announced by a PNG or TIFF header, without decoding; None if unknown.
+
+    Raises ValueError for a header that is clearly truncated.
+    """
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise ValueError("truncated PNG header")
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if data[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return _tiff_size(data)
+    return None
+
+
+def _tiff_size(data: bytes) -> tuple[int, int]:
+    end = "<" if data[:2] == b"II" else ">"
+    big = data[2:4] in (b"+\x00", b"\x00+")
+    try:
+        if big:
+            (ifd,) = struct.unpack(end + "Q", data[8:16])
+            (n,) = struct.unpack(end + "Q", data[ifd : ifd + 8])
+            entry, base, size = 20, ifd + 8, "Q"
+        else:
+            (ifd,) = struct.unpack(end + "I", data[4:8])
+            (n,) = struct.unpack(end + "H", data[ifd : ifd + 2])
+            entry, base, size = 12, ifd + 2, "I"
+        width = height = None
+        for i in range(min(n, 4096)):
+            off = base + i * entry
+            tag, typ = struct.unpack(end + "HH", data[off : off + 4])
+            if tag not in (256, 257):
+                continue
+            voff = off + (12 if big else 8)
+            if typ == 3:
+                (val,) = struct.unpack(end + "H", data[voff : voff + 2])
+            elif typ == 4:
+                (val,) = struct.unpack(end + "I", data[voff : voff + 4])
+            elif typ == 16 and big:
+                (val,) = struct.unpack(end + "Q", data[voff : voff + 8])
+            else:
+                raise ValueError(f"TIFF size tag {tag} has unexpected type {typ}")
+            if tag == 256:
+                width = val
+            else:
+                height = val
+    except struct.error as exc:
+        raise ValueError(f"truncated TIFF header ({exc})") from None
+    if width is None or height is None:
+        raise ValueError("TIFF header has no ImageWidth / ImageLength")
+    del size
+    return int(width), int(height)
+
+
+def decode_image(data: bytes, *, file: str, key: str, mode: str) -> np.ndarray:
+    """Decode PNG or TIFF bytes; raise SampleError with a Problem on any failure.
+
+    ``mode``: ``"rgb"`` -> (H, W, 3) uint8 in RGB order; ``"gray"`` -> (H, W) uint8 (the maximum
+    over channels if the file has several); ``"float"`` -> (H, W) float32 as stored.
+    Images whose header announces more than MAX_PIXELS pixels are refused before decoding.
+    """
+    if len(data) == 0:
+        raise SampleError(Problem("empty_file", file, "image file is empty", "error", key=key))
+    try:
+        size = image_header_size(data)
+    except ValueError as exc:
+        raise SampleError(Problem("unreadable_image", file, str(exc), "error", key=key)) from None
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise SampleError(
+            Problem(
+                "image_too_large",
+                file,
+                f"header announces {size[0]}x{size[1]} pixels, more than the {MAX_PIXELS:,} allowed; refused before decoding",
+                "error",
+                value=f"{size[0]}x{size[1]}",
+                key=key,
+            )
+        )
+    buf = np.frombuffer(data, np.uint8)
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        img = None
+        detail = str(exc).strip().splitlines()[-1] if str(exc).strip() else "decoder error"
+    else:
+        detail = "decoder returned nothing (truncated or not an image)"
+    if img is None:
+        raise SampleError(Problem("unreadable_image", file, f"cannot decode image: {detail}", "error", key=key))
+    if size is not None and (img.shape[1], img.shape[0]) != size:
+        raise SampleError(
+            Problem(
+                "unreadable_image",
+                file,
+                f"decoded size {img.shape[1]}x{img.shape[0]} differs from the header's {size[0]}x{size[1]} (truncated?)",
+                "error",
+                key=key,
+            )
+        )
+    if mode == "rgb":
+        if img.dtype != np.uint8:
+            raise SampleError(
+                Problem("bad_image_type", file, f"expected 8-bit colour, got {img.dtype}", "error", value=str(img.dtype), key=key)
+            )
+        if img.ndim == 2:
+            img = np.repeat(img[:, :, None], 3, axis=2)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+        else:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return np.ascontiguousarray(img)
+    if mode == "gray":
+        if img.ndim == 3:
+            img = img.max(axis=2)
+        if img.dtype != np.uint8:
+            img = (img > 0).astype(np.uint8) * 255
+        return np.ascontiguousarray(img)
+    if mode == "float":
+        if img.ndim == 3:
+            raise SampleError(
+                Problem("bad_image_type", file, f"expected a single-channel depth image, got {img.shape[2]} channels", "error", key=key)
+            )
+        return img.astype(np.float32, copy=False)
+    raise ValueError(f"unknown mode {mode!r}")
+
+
+def decode_text(data: bytes, *, file: str, key: str | None, problems: list[Problem]) -> str:
+    """UTF-8 text; non-UTF-8 bytes are reported and decoded as Latin-1 so that the numbers survive."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        problems.append(
+            Problem(
+                "non_utf8",
+                file,
+                "file is not valid UTF-8; read as Latin-1",
+                "warning",
+                line=line,
+                value=repr(data[exc.start : exc.start + 8]),
+                key=key,
+            )
+        )
+        return data.decode("latin-1")

@@ -1,0 +1,453 @@
+"""The HDF5 store: one file per dataset, readable with plain h5py + numpy.
+
+The only module of gkdata that imports h5py. Layout (``schemas/store.schema.json`` is the
+normative description, checked by :func:`validate_store`)::
+
+    /                       attrs: format="gkdata-store", format_version, source, created, creator, codec
+    /index/keys             (N,) utf-8 strings: sample keys in store order
+    /samples/<key>/         attrs: key, source, object_id?, background?, files (JSON), problems (JSON)
+        rgb                 (H, W, 3) uint8, RGB order             one chunk per image
+        depth               (H, W) float32 metres, NaN invalid      (Jacquard: the perfect depth)
+        stereo_depth        (H, W) float32 metres, NaN invalid      (Jacquard only)
+        mask                (H, W) uint8, 1 = object                (Jacquard only)
+        grasps              (N, 5) float32 (cx, cy, w, h, theta)    CONVENTIONS.md
+        neg_grasps          (M, 5) float32                          (Cornell only)
+    /backgrounds/<name>/rgb (H, W, 3) uint8                         (Cornell, when present)
+    /ingest                 attrs: report (JSON); dataset problems (K,) JSON strings
+
+Images are stored one chunk per image so a random sample costs one read per array. Codecs (see
+BENCHMARKS.md for the measurements behind the default): ``gzip`` (deflate level 1, byte shuffle on
+float arrays; no plugin needed, the default), ``gzip-4``, ``gzip-9``, ``png`` (RGB and mask kept as
+PNG-encoded bytes, depth as ``gzip``; needs OpenCV to decode), ``lz4`` and ``zstd`` (need the
+``hdf5plugin`` package to write and to read: ``pip install .[codecs]``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from gkdata.sample import Problem, Sample, SourceFile
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "CODECS",
+    "Store",
+    "StoreError",
+    "ShardWriter",
+    "open_store",
+    "merge_shards",
+    "describe_store",
+    "validate_store",
+]
+
+FORMAT = "gkdata-store"
+FORMAT_VERSION = "1.0"
+CODECS = ("gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd")
+IMAGE_ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
+GRASP_ARRAYS = ("grasps", "neg_grasps")
+_STR = h5py.string_dtype("utf-8")
+
+
+class StoreError(Exception):
+    """A store file that cannot be used: missing, not a store, too new, or malformed."""
+
+
+def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
+    floaty = dtype.itemsize > 1
+    if codec in ("gzip", "png"):
+        return {"compression": "gzip", "compression_opts": 1, "shuffle": floaty}
+    if codec.startswith("gzip-"):
+        return {"compression": "gzip", "compression_opts": int(codec[5:]), "shuffle": floaty}
+    if codec in ("lz4", "zstd"):
+        try:
+            import hdf5plugin
+        except ImportError:
+            raise StoreError(f"codec {codec!r} needs the hdf5plugin package: pip install 'gkdata-gknet[codecs]'") from None
+        if codec == "lz4":
+            return dict(hdf5plugin.Blosc(cname="lz4", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE))
+        return dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE))
+    raise StoreError(f"unknown codec {codec!r}; expected one of {', '.join(CODECS)}")
+
+
+def _encode_png(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
+    ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise StoreError("PNG encoding failed")
+    return buf.reshape(-1)
+
+
+def _decode_png(buf: np.ndarray) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
+
+
+def _write_array(group: h5py.Group, name: str, arr: np.ndarray, codec: str) -> None:
+    if codec == "png" and name in ("rgb", "mask"):
+        ds = group.create_dataset(name, data=_encode_png(arr))
+        ds.attrs["encoding"] = "png"
+        ds.attrs["shape"] = np.asarray(arr.shape, np.int64)
+        return
+    group.create_dataset(name, data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
+
+
+def _read_array(ds: h5py.Dataset) -> np.ndarray:
+    if ds.attrs.get("encoding") == "png":
+        return _decode_png(ds[()])
+    return ds[()]
+
+
+def _sample_to_group(group: h5py.Group, sample: Sample, codec: str) -> None:
+    group.attrs["key"] = sample.key
+    group.attrs["source"] = sample.source
+    if sample.object_id is not None:
+        group.attrs["object_id"] = sample.object_id
+    if sample.background is not None:
+        group.attrs["background"] = sample.background
+    group.attrs["files"] = json.dumps([f.__dict__ for f in sample.files])
+    group.attrs["problems"] = json.dumps([p.to_dict() for p in sample.problems])
+    for name in IMAGE_ARRAYS:
+        arr = getattr(sample, name)
+        if arr is not None:
+            _write_array(group, name, np.ascontiguousarray(arr), codec)
+    for name in GRASP_ARRAYS:
+        arr = getattr(sample, name)
+        if arr is not None:
+            group.create_dataset(name, data=np.asarray(arr, np.float32).reshape(-1, 5))
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class ShardWriter:
+    """Writes samples into one shard file, atomically: data goes to ``<path>.tmp`` and is renamed
+    to ``path`` only by :meth:`commit`, after an fsync. A shard either exists whole or not at all,
+    which is what makes an interrupted ingest resumable."""
+
+    def __init__(self, path: str | os.PathLike[str], *, codec: str = "gzip"):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(self.path.name + ".tmp")
+        self.codec = codec
+        _filter_kwargs(codec, np.dtype(np.uint8))  # fail early on an unusable codec
+        self._h5 = h5py.File(self.tmp, "w")
+        self._samples = self._h5.create_group("samples")
+
+    def write(self, sample: Sample) -> None:
+        _sample_to_group(self._samples.create_group(sample.key), sample, self.codec)
+
+    def commit(self, results: list[dict[str, Any]]) -> None:
+        self._h5.attrs["results"] = json.dumps(results)
+        self._h5.close()
+        _fsync_path(self.tmp)
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        try:
+            self._h5.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+
+
+def read_shard_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    with h5py.File(path, "r") as h:
+        return json.loads(h.attrs["results"])
+
+
+def merge_shards(
+    shards: Sequence[str | os.PathLike[str]],
+    out: str | os.PathLike[str],
+    *,
+    source: str,
+    codec: str,
+    report: dict[str, Any],
+    problems: Sequence[Problem],
+    backgrounds: Sequence[tuple[str, np.ndarray]] = (),
+    creator: str = "gkdata",
+    on_sample: Any = None,
+) -> None:
+    """Assemble committed shards into the store at ``out``, atomically.
+
+    Samples are copied chunk-for-chunk (no recompression) in shard order; the file is written as
+    ``<out>.tmp``, fsync'd and renamed, so ``out`` never holds a half-written store.
+    """
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    keys: list[str] = []
+    try:
+        with h5py.File(tmp, "w") as h:
+            h.attrs["format"] = FORMAT
+            h.attrs["format_version"] = FORMAT_VERSION
+            h.attrs["source"] = source
+            h.attrs["codec"] = codec
+            h.attrs["creator"] = creator
+            h.attrs["created"] = report.get("finished", "")
+            samples = h.create_group("samples")
+            for shard in shards:
+                with h5py.File(shard, "r") as s:
+                    src = s["samples"]
+                    results = json.loads(s.attrs["results"])
+                    for r in results:
+                        if r["status"] != "ok":
+                            continue
+                        h.copy(src[r["key"]], samples, name=r["key"])
+                        keys.append(r["key"])
+                        if on_sample is not None:
+                            on_sample()
+            h.create_group("index").create_dataset("keys", data=np.asarray(keys, dtype=object), dtype=_STR)
+            if backgrounds:
+                bg = h.create_group("backgrounds")
+                for name, img in backgrounds:
+                    _write_array(bg.create_group(name), "rgb", img, codec)
+            ing = h.create_group("ingest")
+            ing.attrs["report"] = json.dumps(report)
+            ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR)
+        _fsync_path(tmp)
+        os.replace(tmp, out)
+        _fsync_path(out.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class _Handle:
+    pid: int
+    file: h5py.File
+
+
+class Store:
+    """Read access to a store file. Cheap and lazy: nothing is read until used, and each process
+    (a DataLoader worker, say) opens its own HDF5 handle on first access.
+
+    ``store[i]`` or ``store["pcd0100"]`` -> :class:`~gkdata.sample.Sample`; ``len(store)``;
+    ``store.keys`` (list of str, store order); ``store.source``.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise StoreError(f"{self.path}: no such store file")
+        self._handle: _Handle | None = None
+        self._keys: list[str] | None = None
+        self._index: dict[str, int] | None = None
+        self._check_header()
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path, "_handle": None, "_keys": self._keys, "_index": self._index}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
+    @property
+    def h5(self) -> h5py.File:
+        """The process's own open h5py.File (reopened after a fork)."""
+        if self._handle is None or self._handle.pid != os.getpid():
+            try:
+                f = h5py.File(self.path, "r")
+            except OSError as exc:
+                raise StoreError(f"{self.path}: not a readable HDF5 file ({exc})") from None
+            self._handle = _Handle(os.getpid(), f)
+        return self._handle.file
+
+    def _check_header(self) -> None:
+        attrs = self.h5.attrs
+        if attrs.get("format") != FORMAT:
+            raise StoreError(f"{self.path}: not a gkdata store (root attribute format={attrs.get('format')!r})")
+        version = str(attrs.get("format_version", "0"))
+        major = int(version.split(".")[0])
+        if major > int(FORMAT_VERSION.split(".")[0]):
+            raise StoreError(f"{self.path}: store format {version} is newer than this gkdata reads ({FORMAT_VERSION}); upgrade gkdata")
+
+    @property
+    def source(self) -> str:
+        return str(self.h5.attrs["source"])
+
+    @property
+    def format_version(self) -> str:
+        return str(self.h5.attrs["format_version"])
+
+    @property
+    def keys(self) -> list[str]:
+        if self._keys is None:
+            self._keys = [k.decode() if isinstance(k, bytes) else str(k) for k in self.h5["index/keys"][()]]
+            self._index = {k: i for i, k in enumerate(self._keys)}
+        return self._keys
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __contains__(self, key: object) -> bool:
+        self.keys
+        assert self._index is not None
+        return key in self._index
+
+    def __iter__(self) -> Iterator[Sample]:
+        for k in self.keys:
+            yield self[k]
+
+    def _key_of(self, item: int | str) -> str:
+        if isinstance(item, (int, np.integer)):
+            n = len(self)
+            i = int(item)
+            if not -n <= i < n:
+                raise IndexError(f"sample index {i} out of range for a store of {n} samples")
+            return self.keys[i]
+        if item not in self:
+            raise KeyError(f"{item!r}: no such sample in {self.path}")
+        return str(item)
+
+    def __getitem__(self, item: int | str) -> Sample:
+        key = self._key_of(item)
+        g = self.h5["samples"][key]
+        arrays = {name: _read_array(g[name]) if name in g else None for name in IMAGE_ARRAYS + GRASP_ARRAYS}
+        a = g.attrs
+        return Sample(
+            key=key,
+            source=str(a["source"]),
+            object_id=str(a["object_id"]) if "object_id" in a else None,
+            background=str(a["background"]) if "background" in a else None,
+            files=[SourceFile(**f) for f in json.loads(a["files"])],
+            problems=[Problem.from_dict(p) for p in json.loads(a["problems"])],
+            **arrays,
+        )
+
+    def background(self, name: str) -> np.ndarray:
+        """The background frame ``name`` (Cornell), (H, W, 3) uint8."""
+        return _read_array(self.h5["backgrounds"][name]["rgb"])
+
+    @property
+    def background_names(self) -> list[str]:
+        return sorted(self.h5["backgrounds"].keys()) if "backgrounds" in self.h5 else []
+
+    @property
+    def ingest_report(self) -> dict[str, Any]:
+        return json.loads(self.h5["ingest"].attrs["report"]) if "ingest" in self.h5 else {}
+
+    @property
+    def problems(self) -> list[Problem]:
+        if "ingest" not in self.h5:
+            return []
+        return [Problem.from_dict(json.loads(s)) for s in self.h5["ingest/problems"].asstr()[()]]
+
+    def close(self) -> None:
+        if self._handle is not None and self._handle.pid == os.getpid():
+            self._handle.file.close()
+        self._handle = None
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.path)!r}, source={self.source!r}, samples={len(self)})"
+
+
+def open_store(path: str | os.PathLike[str]) -> Store:
+    """Open a store for reading (cheap; arrays are read on access)."""
+    return Store(path)
+
+
+def describe_store(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A JSON-like description of the file's layout (groups, datasets with dtype and shape,
+    attributes), the document that :func:`validate_store` checks against the schema."""
+
+    def attrs_of(obj: h5py.HLObject) -> dict[str, Any]:
+        out = {}
+        for k, v in obj.attrs.items():
+            if isinstance(v, bytes):
+                v = v.decode()
+            elif isinstance(v, np.ndarray):
+                v = v.tolist()
+            elif isinstance(v, np.generic):
+                v = v.item()
+            out[k] = v
+        return out
+
+    def ds_of(ds: h5py.Dataset) -> dict[str, Any]:
+        dt = ds.dtype
+        kind = "string" if h5py.check_string_dtype(dt) is not None else dt.str.lstrip("<>|=")
+        return {"dtype": kind, "shape": list(ds.shape), "attrs": attrs_of(ds)}
+
+    def group_of(g: h5py.Group) -> dict[str, Any]:
+        d: dict[str, Any] = {"attrs": attrs_of(g), "groups": {}, "datasets": {}}
+        for name, obj in g.items():
+            if isinstance(obj, h5py.Group):
+                d["groups"][name] = group_of(obj)
+            else:
+                d["datasets"][name] = ds_of(obj)
+        return d
+
+    try:
+        with h5py.File(path, "r") as h:
+            return group_of(h)
+    except OSError as exc:
+        raise StoreError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> list[str]:
+    """Errors found in a store file (empty list: valid).
+
+    Checks the layout against ``schemas/store.schema.json`` and, with ``check_data``, what a
+    schema cannot say: the index matches the sample groups, image arrays of one sample agree in
+    size, grasp arrays are finite with positive sizes and normalised angles, and the JSON
+    attributes parse.
+    """
+    from gkdata.schemas import load_schema, validate
+
+    doc = describe_store(path)
+    errors = [f"{path}: {e}" for e in validate(doc, load_schema("store"))]
+    if errors or not check_data:
+        return errors
+    with h5py.File(path, "r") as h:
+        keys = [k for k in h["index/keys"].asstr()[()]]
+        groups = set(h["samples"].keys())
+        if len(set(keys)) != len(keys):
+            errors.append(f"{path}: /index/keys holds duplicate keys")
+        if set(keys) != groups:
+            errors.append(f"{path}: /index/keys and /samples disagree ({len(set(keys) ^ groups)} keys differ)")
+        for key in keys:
+            if key not in groups:
+                continue
+            g = h["samples"][key]
+            where = f"{path}: /samples/{key}"
+            shapes = {}
+            for name in IMAGE_ARRAYS:
+                if name in g:
+                    ds = g[name]
+                    shape = tuple(ds.attrs["shape"]) if ds.attrs.get("encoding") == "png" else ds.shape
+                    shapes[name] = tuple(shape[:2])
+            if len(set(shapes.values())) > 1:
+                errors.append(f"{where}: image arrays differ in size {shapes}")
+            for name in GRASP_ARRAYS:
+                if name in g:
+                    arr = g[name][()]
+                    if not np.isfinite(arr).all():
+                        errors.append(f"{where}/{name}: non-finite values")
+                    elif len(arr) and ((arr[:, 2:4] <= 0).any() or (arr[:, 4] < -np.pi / 2 - 1e-6).any() or (arr[:, 4] >= np.pi / 2 + 1e-6).any()):
+                        errors.append(f"{where}/{name}: sizes must be positive and theta in [-pi/2, pi/2)")
+            for attr in ("files", "problems"):
+                try:
+                    json.loads(g.attrs[attr])
+                except (KeyError, ValueError) as exc:
+                    errors.append(f"{where}: attribute {attr!r} is not JSON ({exc})")
+    return errors
