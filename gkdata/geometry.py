@@ -103,7 +103,7 @@ def _wrap64(theta: np.ndarray) -> np.ndarray:
 
 
 def _cast_angle(theta64: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """Cast folded float64 angles to ``dtype``, mapping a value rounded up onto ``+pi/2`` to ``-pi/2``."""
+    """Cast folded float64 angles to ``dtype``; one rounded up onto ``+pi/2`` becomes ``-pi/2``."""
     out = np.asarray(theta64).astype(dtype)
     hi = dtype.type(_HALF_PI)
     return np.where(out >= hi, -hi, out).astype(dtype)

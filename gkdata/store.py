@@ -416,9 +416,11 @@ def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> 
 
     doc = describe_store(path)
     errors = [f"{path}: {e}" for e in validate(doc, load_schema("store"))]
-    if errors or not check_data:
+    if not check_data or any("/groups/index" in e or "/groups/samples:" in e for e in errors):
         return errors
     with h5py.File(path, "r") as h:
+        if "index" not in h or "keys" not in h["index"] or "samples" not in h:
+            return errors
         keys = [k for k in h["index/keys"].asstr()[()]]
         groups = set(h["samples"].keys())
         if len(set(keys)) != len(keys):

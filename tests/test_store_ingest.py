@@ -1,0 +1,239 @@
+"""Ingest into the store and read back: content, layout, validation, workers, strict, resume."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import pickle
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from factories import write_cornell, write_jacquard
+
+import gkdata
+from gkdata.ingest import IngestError, IngestOptions, StrictError, ingest
+from gkdata.schemas import load_schema, validate
+from gkdata.store import StoreError, describe_store, validate_store
+
+
+def _store_content(path: Path) -> dict:
+    """Everything a store holds except timing and paths: for equality between runs."""
+    s = gkdata.open_store(path)
+    out = {"keys": s.keys, "source": s.source, "backgrounds": {n: s.background(n).tobytes() for n in s.background_names}}
+    for smp in s:
+        d = {}
+        for name in ("rgb", "depth", "stereo_depth", "mask", "grasps", "neg_grasps"):
+            a = getattr(smp, name)
+            d[name] = None if a is None else (a.dtype.str, a.shape, np.nan_to_num(a, nan=-7).tobytes())
+        d["meta"] = (smp.object_id, smp.background, [f.__dict__ for f in smp.files], [p.to_dict() for p in smp.problems])
+        out[smp.key] = d
+    rep = dict(s.ingest_report)
+    for k in ("seconds", "finished", "output", "workers", "bytes_out", "resumed_shards"):
+        rep.pop(k, None)
+    out["report"] = rep
+    out["problems"] = [p.to_dict() for p in s.problems]
+    return out
+
+
+@pytest.fixture()
+def jac(tmp_path: Path):
+    src = tmp_path / "jac"
+    return src, write_jacquard(src, 3, 3, seed=11)
+
+
+def test_ingest_jacquard_content_matches_truth(jac, tmp_path: Path) -> None:
+    src, truth = jac
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
+    assert rep["samples"] == rep["found"] == 9 and rep["skipped"] == 0 and rep["problems"] == 0
+    assert rep["grasps"] == sum(len(g) for g in truth.grasps.values())
+    assert validate(rep, load_schema("ingest-report")) == []
+    s = gkdata.open_store(tmp_path / "j.h5")
+    assert len(s) == 9 and s.keys == truth.keys and s.source == "jacquard"
+    for i, key in enumerate(truth.keys):
+        smp = s[key]
+        assert s[i].key == key
+        assert np.array_equal(smp.rgb, truth.rgb[key]) and np.array_equal(smp.mask, truth.mask[key])
+        assert np.array_equal(smp.depth, truth.depth[key])
+        assert np.array_equal(smp.stereo_depth, truth.stereo_depth[key], equal_nan=True)
+        assert smp.grasps.dtype == np.float32 and smp.grasps.shape == truth.grasps[key].shape
+        assert smp.object_id == truth.object_id[key] and smp.neg_grasps is None
+    assert validate_store(tmp_path / "j.h5") == []
+    assert not (tmp_path / "j.h5.partial").exists() and not (tmp_path / "j.h5.tmp").exists()
+
+
+def test_store_is_plain_hdf5(jac, tmp_path: Path) -> None:
+    """Readable with h5py + numpy alone: layout, dtypes and the default codec need no plugin."""
+    src, truth = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    key = truth.keys[0]
+    with h5py.File(tmp_path / "j.h5", "r") as h:
+        assert h.attrs["format"] == "gkdata-store" and h.attrs["format_version"] == "1.0"
+        assert list(h["index/keys"].asstr()[()]) == truth.keys
+        g = h["samples"][key]
+        assert g["rgb"].dtype == np.uint8 and g["rgb"].compression == "gzip" and g["rgb"].chunks == g["rgb"].shape
+        assert g["depth"].dtype == np.float32 and g["depth"].shuffle
+        assert np.array_equal(g["rgb"][()], truth.rgb[key])
+        files = json.loads(g.attrs["files"])
+        assert {f["role"] for f in files} == {"rgb", "mask", "depth", "stereo_depth", "grasps"}
+
+
+def test_ingest_cornell_with_object_map_and_backgrounds(tmp_path: Path) -> None:
+    src = tmp_path / "cor"
+    truth = write_cornell(src, 3, seed=12)
+    import cv2
+
+    cv2.imwrite(str(src / "pcdb0001r.png"), np.full((480, 640, 3), 9, np.uint8))
+    (src / "backgroundMapping.txt").write_text("pcd0100r.png pcdb0001r.png\r\npcd0101r.png pcdb0001r.png\r\n")
+    omap = tmp_path / "objects.txt"
+    omap.write_text("100 mug\n101 mug\n102 shoe\n")
+    rep = ingest(IngestOptions("cornell", str(src), str(tmp_path / "c.h5"), object_map=str(omap)))
+    assert rep["samples"] == 3 and rep["backgrounds"] == 1
+    s = gkdata.open_store(tmp_path / "c.h5")
+    assert [x.object_id for x in s] == ["mug", "mug", "shoe"]
+    assert [x.background for x in s] == ["pcdb0001", "pcdb0001", None]
+    assert s.background_names == ["pcdb0001"] and int(s.background("pcdb0001")[0, 0, 0]) == 9
+    for key in truth.keys:
+        d = s[key].depth
+        assert np.array_equal(np.isnan(d), np.isnan(truth.depth[key]))
+        assert s[key].neg_grasps.shape == truth.neg_grasps[key].shape
+    assert validate_store(tmp_path / "c.h5") == []
+
+
+def test_workers_give_the_same_store(jac, tmp_path: Path) -> None:
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "a.h5"), shard_size=2))
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "b.h5"), shard_size=2, workers=2))
+    assert _store_content(tmp_path / "a.h5") == _store_content(tmp_path / "b.h5")
+
+
+def test_bad_sample_recorded_and_strict_fails(jac, tmp_path: Path) -> None:
+    src, truth = jac
+    key = truth.keys[4]
+    (src / truth.object_id[key] / f"{key}_RGB.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    assert rep["samples"] == 8 and rep["skipped"] == 1 and rep["errors"] == 1
+    assert rep["problems_by_kind"] == {"unreadable_image": 1}
+    s = gkdata.open_store(tmp_path / "j.h5")
+    assert key not in s and [p.key for p in s.problems] == [key]
+    with pytest.raises(StrictError, match="unreadable"):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "strict.h5"), strict=True, workers=2))
+    assert not (tmp_path / "strict.h5").exists() and not (tmp_path / "strict.h5.partial").exists()
+
+
+def test_existing_output_and_mismatched_resume(jac, tmp_path: Path) -> None:
+    src, _ = jac
+    out = tmp_path / "j.h5"
+    ingest(IngestOptions("jacquard", str(src), str(out)))
+    with pytest.raises(IngestError, match="already exists"):
+        ingest(IngestOptions("jacquard", str(src), str(out)))
+    rep = ingest(IngestOptions("jacquard", str(src), str(out), overwrite=True, codec="gzip-4"))
+    assert rep["codec"] == "gzip-4" and gkdata.open_store(out).h5.attrs["codec"] == "gzip-4"
+    (tmp_path / "k.h5.partial").mkdir()
+    (tmp_path / "k.h5.partial" / "job.json").write_text("{}")
+    with pytest.raises(IngestError, match="interrupted ingest"):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5")))
+    with pytest.raises(IngestError, match="different ingest job"):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5"), resume=True))
+    with pytest.raises(IngestError, match="no jacquard samples"):
+        ingest(IngestOptions("jacquard", str(tmp_path / "k.h5.partial"), str(tmp_path / "z.h5")))
+
+
+def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None:
+    """A crash after some shards: resume redoes only the rest and gives the same content."""
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
+    import gkdata.ingest as ing
+
+    real = ing._run_shard
+    calls = []
+
+    def crash_on_third(opts, index, refs, workdir, tick=None):
+        calls.append(index)
+        if len(calls) == 3:
+            raise KeyboardInterrupt("simulated crash")
+        return real(opts, index, refs, workdir, tick)
+
+    monkeypatch.setattr(ing, "_run_shard", crash_on_third)
+    opts = IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2)
+    with pytest.raises(KeyboardInterrupt):
+        ingest(opts)
+    assert not (tmp_path / "j.h5").exists()
+    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*")) == ["shard-000000.h5", "shard-000001.h5"]
+    monkeypatch.setattr(ing, "_run_shard", real)
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
+    assert rep["resumed_shards"] == 2
+    assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
+    again = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
+    assert again["note"].startswith("already complete")
+
+
+def test_store_open_errors(tmp_path: Path, jac) -> None:
+    with pytest.raises(StoreError, match="no such store"):
+        gkdata.open_store(tmp_path / "none.h5")
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    with pytest.raises(StoreError, match="not a readable HDF5"):
+        gkdata.open_store(tmp_path / "junk.h5")
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    with h5py.File(tmp_path / "j.h5", "a") as h:
+        h.attrs["format_version"] = "2.0"
+    with pytest.raises(StoreError, match="newer than this gkdata reads"):
+        gkdata.open_store(tmp_path / "j.h5")
+    assert any("format_version" in e for e in validate_store(tmp_path / "j.h5"))
+
+
+def test_validate_catches_broken_store(jac, tmp_path: Path) -> None:
+    src, truth = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    with h5py.File(tmp_path / "j.h5", "a") as h:
+        g = h["samples"][truth.keys[0]]
+        del g["grasps"]
+        g["grasps"] = np.array([[1, 2, 3, 4, 9.0]], np.float32)  # theta out of range
+        del h["samples"][truth.keys[1]]["rgb"]
+    errors = validate_store(tmp_path / "j.h5")
+    assert any("theta" in e for e in errors) and any("rgb" in e for e in errors)
+    doc = describe_store(tmp_path / "j.h5")
+    assert doc["attrs"]["format"] == "gkdata-store"
+
+
+def _read_in_child(store, key, q):
+    q.put((key, int(store[key].grasps.shape[0])))
+
+
+def test_store_handle_works_across_processes(jac, tmp_path: Path) -> None:
+    """A pickled store (as a DataLoader worker gets it) opens its own file in the child."""
+    src, truth = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    s = gkdata.open_store(tmp_path / "j.h5")
+    assert len(s) == 9  # the parent has an open handle
+    s2 = pickle.loads(pickle.dumps(s))
+    assert s2[truth.keys[0]].key == truth.keys[0]
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_read_in_child, args=(s, k, q)) for k in truth.keys[:3]]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(30)
+    got = dict(q.get(timeout=5) for _ in procs)
+    assert got == {k: len(truth.grasps[k]) for k in truth.keys[:3]}
+
+
+def test_gkdata_imports_without_torch() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'torch' or name.startswith('torch.'):\n"
+        "            raise ImportError('torch is blocked')\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "import gkdata, gkdata.store, gkdata.ingest, gkdata.readers, gkdata.geometry, gkdata.viz, gkdata.schemas, cli.gkdata_cli\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
