@@ -148,7 +148,22 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
 
 # -- driver ----------------------------------------------------------------------------------
 
-def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool]:
+def _lock(work: Path) -> Any:
+    """Hold an exclusive lock on the job folder for this process's life (released even by kill -9)."""
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks; concurrent ingests to one output are not detected
+        return None
+    fh = open(work / "lock", "a")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise IngestError(f"{work}: another gkdata ingest is writing this output right now") from None
+    return fh
+
+
+def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool, Any]:
     out = Path(opts.out)
     work = out.with_name(out.name + ".partial")
     if not out.parent.exists():
@@ -156,7 +171,12 @@ def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, boo
     if out.exists() and not opts.overwrite and not opts.resume:
         raise IngestError(f"{out}: already exists (use --overwrite to replace it)")
     job_file = work / "job.json"
+    for trash in out.parent.glob(out.name + ".partial.done-*"):
+        shutil.rmtree(trash, ignore_errors=True)  # left by a kill while cleaning up a finished run
+    if work.exists() and not job_file.exists() and not any(work.glob("shard-*.h5")):
+        shutil.rmtree(work)  # killed before the job was recorded: nothing to keep
     if work.exists():
+        lock = _lock(work)
         if not opts.resume:
             raise IngestError(f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder")
         try:
@@ -166,14 +186,15 @@ def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, boo
         if old != job:
             diff = [k for k in job if old is None or old.get(k) != job[k]]
             raise IngestError(f"{work}: holds a different ingest job (differs in {', '.join(diff)}); remove it to start again")
-        return work, True
+        return work, True, lock
     if out.exists() and opts.resume and not opts.overwrite:
-        return work, False  # finished before: caller reports
+        return work, False, None  # finished before: caller reports
     work.mkdir()
+    lock = _lock(work)
     tmp = job_file.with_suffix(".tmp")
     tmp.write_text(json.dumps(job, indent=1))
     os.replace(tmp, job_file)
-    return work, False
+    return work, False, lock
 
 
 def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
@@ -209,7 +230,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         raise StrictError(discovery_problems[0])
     keys = [r.key for r in refs]
     job = opts.job(keys)
-    work, resumed = _prepare_output(opts, job)
+    work, resumed, lock = _prepare_output(opts, job)
     out = Path(opts.out)
     if opts.resume and out.exists() and not work.exists():
         report = open_store(out).ingest_report
@@ -218,8 +239,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     shards = [refs[i : i + opts.shard_size] for i in range(0, len(refs), opts.shard_size)]
     shard_paths = [work / f"shard-{i:06d}.h5" for i in range(len(shards))]
-    for p in work.glob("shard-*.h5.tmp"):
-        p.unlink()
+    for p in work.glob("shard-*.h5.tmp-*"):
+        p.unlink(missing_ok=True)
     done = {i for i, p in enumerate(shard_paths) if p.exists()}
     pending = [i for i in range(len(shards)) if i not in done]
     total = len(refs)
@@ -289,7 +310,11 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     merge_shards(shard_paths, out, source=opts.fmt, codec=opts.codec, report=report, problems=problems,
                  backgrounds=backgrounds, on_sample=on_sample)
-    shutil.rmtree(work, ignore_errors=True)
+    trash = work.with_name(f"{work.name}.done-{os.getpid()}")
+    os.replace(work, trash)  # one atomic step: a later --resume never sees a half-deleted job
+    shutil.rmtree(trash, ignore_errors=True)
+    if lock is not None:
+        lock.close()
     report["bytes_out"] = out.stat().st_size
     report["seconds"] = round(time.perf_counter() - t0, 3)
     return report

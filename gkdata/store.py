@@ -144,7 +144,8 @@ class ShardWriter:
 
     def __init__(self, path: str | os.PathLike[str], *, codec: str = "gzip"):
         self.path = Path(path)
-        self.tmp = self.path.with_name(self.path.name + ".tmp")
+        # unique per process: an orphaned worker of a killed run can never write into our file
+        self.tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
         self.codec = codec
         _filter_kwargs(codec, np.dtype(np.uint8))  # fail early on an unusable codec
         self._h5 = h5py.File(self.tmp, "w")

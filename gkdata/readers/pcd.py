@@ -20,6 +20,8 @@ __all__ = ["parse_pcd_depth", "CORNELL_SHAPE"]
 CORNELL_SHAPE = (480, 640)
 
 _REQUIRED = ("x", "y", "z", "index")
+#: a point farther than this from the sensor is not a depth measurement (overflowing or corrupt row)
+MAX_RANGE_M = 1e4
 
 
 def _header(lines: list[str], file: str, key: str | None) -> tuple[dict[str, list[str]], int]:
@@ -85,9 +87,14 @@ def parse_pcd_depth(
         if len(rows) > 20:
             problems.append(Problem("bad_pcd_row", file, f"{len(rows) - 20} more rows with a bad index", "warning", key=key))
     finite = np.isfinite(xyz).all(axis=1) & valid_idx
+    with np.errstate(over="ignore", invalid="ignore"):
+        rng = np.linalg.norm(xyz[finite], axis=1) / 1000.0
+    absurd = ~(rng < MAX_RANGE_M)
+    if absurd.any():
+        problems.append(Problem("bad_pcd_row", file, f"{int(absurd.sum())} points farther than {MAX_RANGE_M:g} m skipped", "warning", key=key))
     depth = np.full(h * w, np.nan, np.float32)
     idx = index[finite].astype(np.int64)
-    depth[idx] = (np.sqrt((xyz[finite] ** 2).sum(axis=1)) / 1000.0).astype(np.float32)
+    depth[idx[~absurd]] = rng[~absurd].astype(np.float32)
     return depth.reshape(h, w), problems
 
 

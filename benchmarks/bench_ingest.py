@@ -1,0 +1,169 @@
+"""Ingest and store benchmark: (a) ingest throughput against the decode-only limit, 1 and 2
+workers; (b) per codec: store size against source size, ingest time, and the time to read one
+random sample from the store against decoding it from its source files.
+
+Same files, one run. Data: the real Jacquard samples (10 images, 1024 px) hard-linked under new
+object ids to ``--copies`` images, and the real Cornell frames (15, depth from TIFF where present),
+read from $GKDATA_SAMPLES or ../shared/data.
+
+    .venv/bin/python benchmarks/bench_ingest.py [--copies 60] [--reads 40] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from gkdata.ingest import IngestOptions, ingest  # noqa: E402
+from gkdata.readers import make_reader  # noqa: E402
+from gkdata.store import open_store  # noqa: E402
+
+
+def samples_root() -> Path:
+    env = os.environ.get("GKDATA_SAMPLES")
+    p = Path(env) if env else REPO.parent / "shared" / "data"
+    if not (p / "jacquard").is_dir():
+        sys.exit(f"real samples not found at {p}: set GKDATA_SAMPLES")
+    return p
+
+
+def replicate_jacquard(src: Path, dst: Path, copies: int) -> None:
+    images = sorted(src.rglob("*_RGB.png"))
+    for n in range(copies):
+        rgb = images[n % len(images)]
+        key = rgb.name[: -len("_RGB.png")]
+        _, obj = key.split("_", 1)
+        new_obj = f"{n:08x}{obj[8:]}"
+        (dst / new_obj).mkdir(parents=True, exist_ok=True)
+        for f in rgb.parent.glob(f"{key}_*"):
+            os.link(f, dst / new_obj / f.name.replace(obj, new_obj))
+
+
+def decode_only(fmt: str, src: Path) -> tuple[float, int]:
+    """Seconds to read every sample with the same readers and decoders, discarding the result."""
+    reader = make_reader(fmt, str(src))
+    t = time.perf_counter()
+    refs, _ = reader.discover()
+    for ref in refs:
+        reader.read(ref)
+    return time.perf_counter() - t, len(refs)
+
+
+def source_bytes(src: Path) -> int:
+    return sum(p.stat().st_size for p in src.rglob("*") if p.is_file())
+
+
+def timed_ingest(fmt: str, src: Path, out: Path, **kw) -> dict:
+    if out.exists():
+        out.unlink()
+    t = time.perf_counter()
+    rep = ingest(IngestOptions(fmt, str(src), str(out), **kw))
+    rep["wall"] = time.perf_counter() - t
+    return rep
+
+
+def random_reads(fmt: str, src: Path, store_path: Path, n: int, seed: int = 0) -> tuple[float, float]:
+    """Mean ms to read one random sample from the store, and to decode the same from source."""
+    store = open_store(store_path)
+    keys = random.Random(seed).choices(store.keys, k=n)
+    t = time.perf_counter()
+    for k in keys:
+        store[k]
+    t_store = (time.perf_counter() - t) / n
+    reader = make_reader(fmt, str(src))
+    refs = {r.key: r for r in reader.discover()[0]}
+    t = time.perf_counter()
+    for k in keys:
+        reader.read(refs[k])
+    t_src = (time.perf_counter() - t) / n
+    return t_store * 1e3, t_src * 1e3
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--copies", type=int, default=60, help="Jacquard images to ingest (default 60)")
+    ap.add_argument("--reads", type=int, default=40, help="random sample reads per codec (default 40)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    args = ap.parse_args()
+    try:
+        import hdf5plugin  # noqa: F401
+
+        codecs = ["gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd"]
+    except ImportError:
+        codecs = ["gzip", "gzip-4", "gzip-9", "png"]
+    root = samples_root()
+    work = Path(tempfile.mkdtemp(prefix="gkbench-"))
+    results: dict = {"machine": machine(), "throughput": [], "codecs": []}
+    try:
+        jac = work / "jacquard"
+        replicate_jacquard(root / "jacquard", jac, args.copies)
+        datasets = [("jacquard", jac), ("cornell", root / "cornell")]
+        for fmt, src in datasets:
+            decode_only(fmt, src)  # warm the page cache
+            t_dec, n = decode_only(fmt, src)
+            row = {"format": fmt, "samples": n, "decode_only_per_s": n / t_dec}
+            for w in (1, 2):
+                rep = timed_ingest(fmt, src, work / f"{fmt}-w{w}.h5", workers=w, shard_size=8)
+                row[f"ingest_w{w}_per_s"] = n / rep["wall"]
+            row["ratio_w1"] = row["ingest_w1_per_s"] / row["decode_only_per_s"]
+            row["ratio_w2"] = row["ingest_w2_per_s"] / row["decode_only_per_s"]
+            results["throughput"].append(row)
+            print(json.dumps(row), flush=True)
+            src_bytes = source_bytes(src)
+            for codec in codecs:
+                out = work / f"{fmt}-{codec}.h5"
+                rep = timed_ingest(fmt, src, out, codec=codec, shard_size=8)
+                ms_store, ms_src = random_reads(fmt, src, out, args.reads)
+                crow = {"format": fmt, "codec": codec, "source_mb": src_bytes / 2**20, "store_mb": out.stat().st_size / 2**20,
+                        "size_ratio": out.stat().st_size / src_bytes, "ingest_per_s": n / rep["wall"],
+                        "read_ms": ms_store, "source_decode_ms": ms_src, "read_speedup": ms_src / ms_store}
+                results["codecs"].append(crow)
+                print(json.dumps(crow), flush=True)
+        results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print()
+    print(f"Machine: {results['machine']}")
+    print()
+    print("| format | samples | decode-only /s | ingest 1 worker /s | ratio | ingest 2 workers /s | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for r in results["throughput"]:
+        print(f"| {r['format']} | {r['samples']} | {r['decode_only_per_s']:.1f} | {r['ingest_w1_per_s']:.1f} | {r['ratio_w1']:.2f} | "
+              f"{r['ingest_w2_per_s']:.1f} | {r['ratio_w2']:.2f} |")
+    print()
+    print("| format | codec | source MB | store MB | store/source | ingest /s (1 worker) | read one sample ms | decode from source ms | speed-up |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in results["codecs"]:
+        print(f"| {r['format']} | {r['codec']} | {r['source_mb']:.1f} | {r['store_mb']:.1f} | {r['size_ratio']:.2f} | {r['ingest_per_s']:.1f} | "
+              f"{r['read_ms']:.1f} | {r['source_decode_ms']:.1f} | {r['read_speedup']:.2f}x |")
+    print(f"\npeak RSS of the benchmark process: {results['peak_rss_mb']:.0f} MiB")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
