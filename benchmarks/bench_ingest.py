@@ -3,8 +3,10 @@ workers; (b) per codec: store size against source size, ingest time, and the tim
 random sample from the store against decoding it from its source files.
 
 Same files, one run. Data: the real Jacquard samples (10 images, 1024 px) hard-linked under new
-object ids to ``--copies`` images, and the real Cornell frames (15, depth from TIFF where present),
-read from $GKDATA_SAMPLES or ../shared/data.
+object ids to ``--copies`` images; the real Cornell frames (15, depth from TIFF where present)
+hard-linked to 5x that many frames; and the six Cornell frames that have a depth TIFF with a PCD
+point cloud written from it (the original format), so that the PCD parser is measured too. Read
+from $GKDATA_SAMPLES or ../shared/data. Default settings (shard size 32) throughout.
 
     .venv/bin/python benchmarks/bench_ingest.py [--copies 60] [--reads 40] [--json FILE]
 """
@@ -49,6 +51,40 @@ def replicate_jacquard(src: Path, dst: Path, copies: int) -> None:
         (dst / new_obj).mkdir(parents=True, exist_ok=True)
         for f in rgb.parent.glob(f"{key}_*"):
             os.link(f, dst / new_obj / f.name.replace(obj, new_obj))
+
+
+def replicate_cornell(src: Path, dst: Path, copies: int, *, pcd: bool) -> None:
+    """Real Cornell frames hard-linked under new ids (``copies`` frames). With ``pcd``, only the
+    frames that have a depth TIFF are used and each gets a PCD v0.7 ASCII point cloud written from
+    it (the format of the original pcdNNNN.txt), so that depth comes from the point-cloud parser."""
+    import numpy as np
+    import cv2
+
+    frames = sorted(p.name[3:7] for p in src.rglob("pcd????r.png"))
+    if pcd:
+        frames = [f for f in frames if (src / "01" / f"pcd{f}d.tiff").exists()]
+    clouds: dict[str, Path] = {}
+    out = dst / "01"
+    out.mkdir(parents=True, exist_ok=True)
+    for n in range(copies):
+        f = frames[n % len(frames)]
+        new = f"{1000 + n:04d}"
+        for suffix in ("r.png", "cpos.txt", "cneg.txt"):
+            os.link(src / "01" / f"pcd{f}{suffix}", out / f"pcd{new}{suffix}")
+        if pcd:
+            if f not in clouds:
+                depth = cv2.imread(str(src / "01" / f"pcd{f}d.tiff"), cv2.IMREAD_UNCHANGED)
+                idx = np.flatnonzero(np.isfinite(depth.reshape(-1)))
+                r = depth.reshape(-1)[idx].astype(np.float64) * 1000
+                rows = "\n".join(f"{0.6 * v:.4f} {0.0:.4f} {0.8 * v:.4f} 4.808e+06 {i}" for v, i in zip(r, idx))
+                head = (f"# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\n"
+                        f"TYPE F F F F U\nCOUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+                        f"POINTS {len(idx)}\nDATA ascii\n")
+                clouds[f] = work_cloud = dst / f"cloud-{f}.pcd"
+                work_cloud.write_text(head + rows + "\n")
+            os.link(clouds[f], out / f"pcd{new}.txt")
+        elif (src / "01" / f"pcd{f}d.tiff").exists():
+            os.link(src / "01" / f"pcd{f}d.tiff", out / f"pcd{new}d.tiff")
 
 
 def decode_only(fmt: str, src: Path) -> tuple[float, int]:
@@ -117,28 +153,36 @@ def main() -> None:
         codecs = ["gzip", "gzip-4", "gzip-9", "png"]
     root = samples_root()
     work = Path(tempfile.mkdtemp(prefix="gkbench-"))
-    results: dict = {"machine": machine(), "throughput": [], "codecs": []}
+    from gkdata import deflate
+
+    results: dict = {"machine": machine(), "deflate_backend": deflate.BACKEND, "throughput": [], "codecs": []}
     try:
         jac = work / "jacquard"
         replicate_jacquard(root / "jacquard", jac, args.copies)
-        datasets = [("jacquard", jac), ("cornell", root / "cornell")]
-        for fmt, src in datasets:
+        cor, corpcd = work / "cornell", work / "cornell-pcd"
+        replicate_cornell(root / "cornell", cor, 5 * args.copies, pcd=False)
+        replicate_cornell(root / "cornell", corpcd, args.copies, pcd=True)
+        datasets = [("jacquard", jac, "jacquard"), ("cornell", cor, "cornell (png + tiff depth)"),
+                    ("cornell", corpcd, "cornell (png + PCD depth)")]
+        for fmt, src, label in datasets:
             decode_only(fmt, src)  # warm the page cache
             t_dec, n = decode_only(fmt, src)
-            row = {"format": fmt, "samples": n, "decode_only_per_s": n / t_dec}
+            row = {"format": label, "samples": n, "decode_only_per_s": n / t_dec}
             for w in (1, 2):
-                rep = timed_ingest(fmt, src, work / f"{fmt}-w{w}.h5", workers=w, shard_size=8)
+                rep = timed_ingest(fmt, src, work / f"{fmt}-w{w}.h5", workers=w)
                 row[f"ingest_w{w}_per_s"] = n / rep["wall"]
             row["ratio_w1"] = row["ingest_w1_per_s"] / row["decode_only_per_s"]
             row["ratio_w2"] = row["ingest_w2_per_s"] / row["decode_only_per_s"]
             results["throughput"].append(row)
             print(json.dumps(row), flush=True)
-            src_bytes = source_bytes(src)
+            src_bytes = source_bytes(src) - sum(p.stat().st_size for p in src.glob("cloud-*.pcd"))
+            if "PCD" in label:
+                continue  # the codec comparison uses the Jacquard and Cornell (tiff) stores
             for codec in codecs:
                 out = work / f"{fmt}-{codec}.h5"
-                rep = timed_ingest(fmt, src, out, codec=codec, shard_size=8)
+                rep = timed_ingest(fmt, src, out, codec=codec)
                 ms_store, ms_src = random_reads(fmt, src, out, args.reads)
-                crow = {"format": fmt, "codec": codec, "source_mb": src_bytes / 2**20, "store_mb": out.stat().st_size / 2**20,
+                crow = {"format": label, "codec": codec, "source_mb": src_bytes / 2**20, "store_mb": out.stat().st_size / 2**20,
                         "size_ratio": out.stat().st_size / src_bytes, "ingest_per_s": n / rep["wall"],
                         "read_ms": ms_store, "source_decode_ms": ms_src, "read_speedup": ms_src / ms_store}
                 results["codecs"].append(crow)
@@ -147,7 +191,7 @@ def main() -> None:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print()
-    print(f"Machine: {results['machine']}")
+    print(f"Machine: {results['machine']}; deflate backend: {results['deflate_backend']}")
     print()
     print("| format | samples | decode-only /s | ingest 1 worker /s | ratio | ingest 2 workers /s | ratio |")
     print("|---|---|---|---|---|---|---|")

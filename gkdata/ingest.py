@@ -17,7 +17,7 @@ import shutil
 import time
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -110,6 +110,10 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
     path = Path(workdir) / f"shard-{index:06d}.h5"
     writer = ShardWriter(path, codec=opts.codec)
     results: list[dict[str, Any]] = []
+    # one writer thread: sample i is compressed and written while sample i+1 is read and decoded
+    # (OpenCV, hashlib and ISA-L release the GIL); at most two samples are in memory
+    pool = ThreadPoolExecutor(max_workers=1)
+    writing: Future[None] | None = None
     try:
         for ref in refs:
             try:
@@ -122,7 +126,9 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
             else:
                 if opts.strict and sample.problems:
                     raise StrictError(sample.problems[0])
-                writer.write(sample)
+                if writing is not None:
+                    writing.result()
+                writing = pool.submit(writer.write, sample)
                 results.append({
                     "key": sample.key,
                     "status": "ok",
@@ -137,11 +143,15 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
                 tick()
             elif _progress_queue is not None:
                 _progress_queue.put(1)
+        if writing is not None:
+            writing.result()
         writer.commit(results)
     except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
         writer.abort()
         raise
     finally:
+        pool.shutdown(wait=True)
         reader.tree.close()
     return {"index": index, "results": results}
 

@@ -34,6 +34,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from gkdata import deflate
 from gkdata.sample import Problem, Sample, SourceFile
 
 __all__ = [
@@ -101,12 +102,31 @@ def _write_array(group: h5py.Group, name: str, arr: np.ndarray, codec: str) -> N
         ds.attrs["encoding"] = "png"
         ds.attrs["shape"] = np.asarray(arr.shape, np.int64)
         return
-    group.create_dataset(name, data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
+    kw = _filter_kwargs(codec, arr.dtype)
+    if kw.get("compression") == "gzip" and arr.size:
+        # the standard shuffle + deflate pipeline, one chunk, compressed here (fast, and outside
+        # h5py's lock); any HDF5 reader decodes it with its built-in filters
+        ds = group.create_dataset(name, shape=arr.shape, dtype=arr.dtype, chunks=arr.shape, **kw)
+        data = deflate.shuffle(arr) if kw["shuffle"] else np.ascontiguousarray(arr).tobytes()
+        ds.id.write_direct_chunk((0,) * arr.ndim, deflate.compress(data, kw["compression_opts"]), 0)
+        return
+    group.create_dataset(name, data=arr, chunks=arr.shape, **kw)
 
 
 def _read_array(ds: h5py.Dataset) -> np.ndarray:
     if ds.attrs.get("encoding") == "png":
         return _decode_png(ds[()])
+    if ds.compression == "gzip" and ds.chunks == ds.shape and ds.size:
+        plist = ds.id.get_create_plist()
+        filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+        expected = [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE] if ds.shuffle else [h5py.h5z.FILTER_DEFLATE]
+        if filters == expected:
+            mask, chunk = ds.id.read_direct_chunk((0,) * ds.ndim)
+            if mask == 0:
+                raw = deflate.decompress(chunk)
+                if ds.shuffle:
+                    return deflate.unshuffle(raw, ds.dtype, ds.shape)
+                return np.frombuffer(raw, ds.dtype).reshape(ds.shape).copy()
     return ds[()]
 
 

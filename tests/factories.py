@@ -108,21 +108,30 @@ def write_cornell(root: Path, n: int = 4, *, seed: int = 0, pcd: bool = True, st
     return truth
 
 
-def write_jacquard(root: Path, objects: int = 2, views: int = 2, *, size: int = 128, seed: int = 0) -> Truth:
-    """Jacquard images <n>_<id>_* in root/<id>/: RGB, mask, both depths, grasps with jaw repeats."""
+def write_jacquard(root: Path, objects: int = 2, views: int = 2, *, size: int = 128, seed: int = 0,
+                   smooth: bool = False) -> Truth:
+    """Jacquard images <n>_<id>_* in root/<id>/: RGB, mask, both depths, grasps with jaw repeats.
+
+    ``smooth``: gradient images that compress like real ones (default: noise, the worst case).
+    """
     rng = np.random.default_rng(seed)
     truth = Truth()
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
     for o in range(objects):
         obj = f"{rng.integers(0, 2**62):016x}{o:016x}"[:32]
         folder = root / obj
         folder.mkdir(parents=True, exist_ok=True)
         for v in range(views):
             key = f"{v}_{obj}"
-            rgb = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
             mask = np.zeros((size, size), np.uint8)
             mask[size // 4 : 3 * size // 4, size // 3 : 2 * size // 3] = 1
-            depth = rng.uniform(1.4, 1.6, (size, size)).astype(np.float32)
-            stereo = depth + rng.normal(0, 0.002, depth.shape).astype(np.float32)
+            if smooth:
+                rgb = np.stack([xx * 200, yy * 200, mask * 150.0 + 50], axis=2).astype(np.uint8)
+                depth = (1.5 - 0.05 * mask - 0.01 * yy).astype(np.float32)
+            else:
+                rgb = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+                depth = rng.uniform(1.4, 1.6, (size, size)).astype(np.float32)
+            stereo = depth.copy() if smooth else depth + rng.normal(0, 0.002, depth.shape).astype(np.float32)
             stereo[rng.random(depth.shape) < 0.05] = -1.0
             base = random_grasps(rng, int(rng.integers(2, 6)), size, size)
             lines, gs = [], []

@@ -78,7 +78,7 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
 
 def test_peak_memory_5000_images_under_1gb(tmp_path: Path) -> None:
     seed_dir = tmp_path / "seed"
-    write_jacquard(seed_dir, 10, 5, size=512, seed=32)
+    write_jacquard(seed_dir, 10, 5, size=512, seed=32, smooth=True)
     src = tmp_path / "src"
     assert _replicate(seed_dir, src, 5000) == 5000
     out = tmp_path / "big.h5"
@@ -89,7 +89,7 @@ def test_peak_memory_5000_images_under_1gb(tmp_path: Path) -> None:
     import json
 
     rep = json.loads(r.stdout)
-    assert rep["samples"] == 5000
+    assert rep["samples"] == 5000 and rep["grasps"] > 5000
     assert peak_kb >= before
     print(f"peak RSS {peak_kb / 1024:.0f} MiB for 5000 images of 512x512 in {rep['seconds']:.0f} s")
     assert peak_kb < 1024 * 1024, f"peak RSS {peak_kb / 1024:.0f} MiB"

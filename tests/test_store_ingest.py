@@ -237,3 +237,46 @@ def test_gkdata_imports_without_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_fast_deflate_path_is_standard_hdf5(jac, tmp_path: Path, monkeypatch) -> None:
+    """Chunks written by our shuffle + deflate path decode with HDF5's own filters, and the
+    zlib fallback (no isal) writes stores with the same content."""
+    from gkdata import deflate
+
+    src, truth = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "fast.h5")))
+    monkeypatch.setattr(deflate, "_isal", None)
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "zlib.h5")))
+    key = truth.keys[2]
+    for name in ("fast.h5", "zlib.h5"):
+        with h5py.File(tmp_path / name, "r") as h:
+            g = h["samples"][key]
+            assert np.array_equal(g["depth"][()], truth.depth[key])  # HDF5's filters, not ours
+            assert np.array_equal(g["stereo_depth"][()], truth.stereo_depth[key], equal_nan=True)
+            assert np.array_equal(g["mask"][()], truth.mask[key])
+    assert _store_content(tmp_path / "fast.h5") == _store_content(tmp_path / "zlib.h5")
+
+
+def test_shuffle_round_trip() -> None:
+    from gkdata.deflate import shuffle, unshuffle
+
+    a = np.arange(24, dtype=np.float32).reshape(4, 6) * 1.5
+    b = shuffle(a)
+    assert b[:6] == a.reshape(-1).view(np.uint8)[0::4][:6].tobytes()  # byte 0 of each element first
+    assert np.array_equal(unshuffle(b, a.dtype, a.shape), a)
+    m = np.array([[0, 1], [1, 0]], np.uint8)
+    assert shuffle(m) == m.tobytes() and np.array_equal(unshuffle(shuffle(m), m.dtype, m.shape), m)
+
+
+@pytest.mark.parametrize("codec", ["gzip-4", "png", "lz4", "zstd"])
+def test_codecs_round_trip(jac, tmp_path: Path, codec: str) -> None:
+    if codec in ("lz4", "zstd"):
+        pytest.importorskip("hdf5plugin", reason="the opt-in codecs need hdf5plugin ('.[codecs]' extra)")
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5")))
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / f"{codec}.h5"), codec=codec))
+    assert validate_store(tmp_path / f"{codec}.h5") == []
+    a, b = _store_content(tmp_path / "ref.h5"), _store_content(tmp_path / f"{codec}.h5")
+    a.pop("report"), b.pop("report")
+    assert a == b

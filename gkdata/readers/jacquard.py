@@ -72,8 +72,10 @@ def parse_jacquard_grasps(text: str, *, file: str, key: str | None = None) -> tu
     if not rows:
         return np.zeros((0, 5), np.float32), problems
     g = np.asarray(rows, np.float64)
-    g[:, 4] = normalize_angle(np.radians(g[:, 4]))
-    return g.astype(np.float32), problems
+    g[:, 4] = np.radians(g[:, 4])
+    g = g.astype(np.float32)
+    g[:, 4] = normalize_angle(g[:, 4])  # folded in float32, so the float32 value lies in range
+    return g, problems
 
 
 class JacquardReader:
