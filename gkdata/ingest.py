@@ -123,6 +123,12 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
             except SampleError as exc:
                 results.append({"key": ref.key, "status": "skipped", "problems": [exc.problem.to_dict()], "bytes_in": 0,
                                 "grasps": 0, "neg_grasps": 0})
+            except Exception as exc:  # a reader bug must not sink a run of thousands: record it, go on
+                first = next(iter(ref.files.values()))
+                problem = Problem("internal_error", first, f"unexpected {type(exc).__name__} while reading: {exc}"
+                                  " (please report this)", "error", key=ref.key)
+                results.append({"key": ref.key, "status": "skipped", "problems": [problem.to_dict()], "bytes_in": 0,
+                                "grasps": 0, "neg_grasps": 0})
             else:
                 if opts.strict and sample.problems:
                     raise StrictError(sample.problems[0])

@@ -86,3 +86,21 @@ def test_help_lists_every_option_with_defaults() -> None:
     assert "default: 1" in res.output and "default: gzip" in res.output
     top = CliRunner().invoke(cli, ["--help"])
     assert "Exit codes" in top.output and all(c in top.output for c in ("ingest", "info", "validate", "show"))
+
+
+def test_show_save_writes_recording(tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    truth = write_jacquard(tmp_path / "src", 1, 2, seed=24)
+    runner = CliRunner()
+    with _inside(tmp_path):
+        assert runner.invoke(cli, ["ingest", "jacquard", str(tmp_path / "src"), "-o", "j.h5"]).exit_code == 0
+        key = truth.keys[1]
+        res = runner.invoke(cli, ["show", "j.h5", "--key", key, "--save", "one.rrd"])
+        assert res.exit_code == 0, res.output
+        paths = {str(c.entity_path) for c in RrdReader("one.rrd").stream()}
+        assert any(p.endswith(f"{key}/grasps") for p in paths) and any(p.endswith(f"{key}/keypoints/lm") for p in paths)
+        res = runner.invoke(cli, ["show", "j.h5", "--index", "7"])
+        assert res.exit_code == 3 and "out of range" in res.stderr
+        res = runner.invoke(cli, ["show", "j.h5", "--web", "--spawn"])
+        assert res.exit_code == 2

@@ -280,3 +280,22 @@ def test_codecs_round_trip(jac, tmp_path: Path, codec: str) -> None:
     a, b = _store_content(tmp_path / "ref.h5"), _store_content(tmp_path / f"{codec}.h5")
     a.pop("report"), b.pop("report")
     assert a == b
+
+
+def test_unexpected_reader_error_is_recorded_not_fatal(jac, tmp_path: Path, monkeypatch) -> None:
+    from gkdata.readers.jacquard import JacquardReader
+
+    src, truth = jac
+    real = JacquardReader.read
+    bad = truth.keys[1]
+
+    def flaky(self, ref):
+        if ref.key == bad:
+            raise ZeroDivisionError("boom")
+        return real(self, ref)
+
+    monkeypatch.setattr(JacquardReader, "read", flaky)
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    assert rep["samples"] == 8 and rep["problems_by_kind"] == {"internal_error": 1}
+    p = gkdata.open_store(tmp_path / "j.h5").problems[0]
+    assert p.key == bad and "ZeroDivisionError while reading: boom" in p.message and p.file.endswith("_RGB.png")
