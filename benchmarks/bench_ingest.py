@@ -127,6 +127,26 @@ def random_reads(fmt: str, src: Path, store_path: Path, n: int, seed: int = 0) -
     return t_store * 1e3, t_src * 1e3
 
 
+def memory_run(work: Path, images: int) -> dict:
+    """Peak RSS of ``gkdata ingest`` (default settings) over ``images`` generated 512 px Jacquard
+    images, measured in a fresh wrapper process; and for a tenth as many, to show it is flat."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from factories import write_jacquard
+    from test_slow_ingest import _ingest_peak_rss, _replicate
+
+    seed = work / "mem-seed"
+    write_jacquard(seed, 10, 5, size=512, seed=32, smooth=True)
+    out = {}
+    for n in (images // 10, images):
+        src = work / f"mem-{n}"
+        _replicate(seed, src, n)
+        rep, kb = _ingest_peak_rss(src, work / f"mem-{n}.h5")
+        out[n] = {"peak_rss_mb": kb / 1024, "seconds": rep["seconds"], "store_mb": (work / f"mem-{n}.h5").stat().st_size / 2**20}
+        shutil.rmtree(src)
+        (work / f"mem-{n}.h5").unlink()
+    return out
+
+
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -143,6 +163,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--copies", type=int, default=60, help="Jacquard images to ingest (default 60)")
     ap.add_argument("--reads", type=int, default=40, help="random sample reads per codec (default 40)")
+    ap.add_argument("--memory-images", type=int, default=5000, help="images for the peak-RSS run (default 5000; 0 skips it)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     args = ap.parse_args()
     try:
@@ -188,6 +209,8 @@ def main() -> None:
                 results["codecs"].append(crow)
                 print(json.dumps(crow), flush=True)
         results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        if args.memory_images:
+            results["memory"] = memory_run(work, args.memory_images)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print()
@@ -205,6 +228,9 @@ def main() -> None:
         print(f"| {r['format']} | {r['codec']} | {r['source_mb']:.1f} | {r['store_mb']:.1f} | {r['size_ratio']:.2f} | {r['ingest_per_s']:.1f} | "
               f"{r['read_ms']:.1f} | {r['source_decode_ms']:.1f} | {r['read_speedup']:.2f}x |")
     print(f"\npeak RSS of the benchmark process: {results['peak_rss_mb']:.0f} MiB")
+    for n, m in results.get("memory", {}).items():
+        print(f"ingest of {n} generated 512 px Jacquard images: peak RSS {m['peak_rss_mb']:.0f} MiB, {m['seconds']:.0f} s, "
+              f"store {m['store_mb']:.0f} MB")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import resource
 import signal
 import subprocess
 import sys
@@ -82,14 +81,26 @@ def test_peak_memory_5000_images_under_1gb(tmp_path: Path) -> None:
     src = tmp_path / "src"
     assert _replicate(seed_dir, src, 5000) == 5000
     out = tmp_path / "big.h5"
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    r = subprocess.run(_cmd(src, out), cwd=REPO, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    import json
-
-    rep = json.loads(r.stdout)
+    rep, peak_kb = _ingest_peak_rss(src, out)
     assert rep["samples"] == 5000 and rep["grasps"] > 5000
-    assert peak_kb >= before
     print(f"peak RSS {peak_kb / 1024:.0f} MiB for 5000 images of 512x512 in {rep['seconds']:.0f} s")
     assert peak_kb < 1024 * 1024, f"peak RSS {peak_kb / 1024:.0f} MiB"
+    # flat, not merely small: a tenth of the images needs about the same
+    small = tmp_path / "small"
+    _replicate(seed_dir, small, 500)
+    _, small_kb = _ingest_peak_rss(small, tmp_path / "small.h5")
+    assert peak_kb < small_kb + 64 * 1024, f"{small_kb / 1024:.0f} MiB for 500 images, {peak_kb / 1024:.0f} MiB for 5000"
+
+
+def _ingest_peak_rss(src: Path, out: Path) -> tuple[dict, int]:
+    """Run one ingest in a fresh wrapper process and return its report and peak RSS in KiB."""
+    import json
+
+    wrapper = ("import json, resource, subprocess, sys\n"
+               "r = subprocess.run(sys.argv[1:], capture_output=True, text=True)\n"
+               "print(json.dumps({'rc': r.returncode, 'out': r.stdout, 'err': r.stderr,\n"
+               "                  'rss': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))\n")
+    r = subprocess.run([sys.executable, "-c", wrapper, *_cmd(src, out)], cwd=REPO, capture_output=True, text=True, check=True)
+    res = json.loads(r.stdout)
+    assert res["rc"] == 0, res["err"]
+    return json.loads(res["out"]), int(res["rss"])
