@@ -24,11 +24,15 @@ def _independent_rects(path: Path) -> list[np.ndarray | None]:
     return out
 
 
+def _load(reader):
+    """(reader, refs, discovery problems, {key: Sample}) for every sample of a reader."""
+    refs, problems = reader.discover()
+    return reader, refs, problems, {ref.key: reader.read(ref) for ref in refs}
+
+
 @pytest.fixture(scope="module")
 def cornell(samples: Path):
-    r = CornellReader(str(samples / "cornell"))
-    refs, problems = r.discover()
-    return r, refs, problems, {ref.key: r.read(ref) for ref in refs}
+    return _load(CornellReader(str(samples / "cornell")))
 
 
 def test_cornell_counts_and_keys(cornell, samples: Path) -> None:
@@ -110,9 +114,7 @@ def _jacquard_lines(path: Path) -> list[list[float]]:
 
 @pytest.fixture(scope="module")
 def jacquard(samples: Path):
-    r = JacquardReader(str(samples / "jacquard"))
-    refs, problems = r.discover()
-    return r, refs, problems, {ref.key: r.read(ref) for ref in refs}
+    return _load(JacquardReader(str(samples / "jacquard")))
 
 
 def test_jacquard_keys_and_objects(jacquard, samples: Path) -> None:

@@ -29,6 +29,7 @@ __all__ = [
     "decode_image",
     "decode_text",
     "file_record",
+    "read_source",
 ]
 
 #: images whose header announces more pixels than this are refused before decoding
@@ -156,6 +157,14 @@ class SourceTree:
         for z in self._zips.values():
             z.close()
         self._zips.clear()
+
+
+def read_source(tree: SourceTree, path: str, key: str) -> bytes:
+    """The bytes of one of a sample's files; any failure becomes a SampleError for that sample."""
+    try:
+        return tree.read_bytes(path)
+    except Exception as exc:  # OSError, zip errors, CRC mismatch
+        raise SampleError(Problem("unreadable_file", path, f"cannot read: {exc}", "error", key=key)) from None
 
 
 def basename(path: str) -> str:

@@ -26,6 +26,7 @@ from gkdata.readers.common import (
     decode_image,
     decode_text,
     file_record,
+    read_source,
 )
 from gkdata.readers.pcd import CORNELL_SHAPE, parse_pcd_depth
 from gkdata.sample import Problem, Sample
@@ -281,10 +282,7 @@ class CornellReader:
         )
 
     def _read(self, path: str, key: str) -> bytes:
-        try:
-            return self.tree.read_bytes(path)
-        except Exception as exc:  # OSError, zip errors, CRC mismatch
-            raise SampleError(Problem("unreadable_file", path, f"cannot read: {exc}", "error", key=key)) from None
+        return read_source(self.tree, path, key)
 
     def __iter__(self) -> Iterator[Sample]:
         refs, _ = self.discover()

@@ -25,6 +25,7 @@ from gkdata.readers.common import (
     decode_text,
     dirname,
     file_record,
+    read_source,
 )
 from gkdata.sample import Problem, Sample
 
@@ -169,10 +170,7 @@ class JacquardReader:
         )
 
     def _read(self, path: str, key: str) -> bytes:
-        try:
-            return self.tree.read_bytes(path)
-        except Exception as exc:  # OSError, zip errors, CRC mismatch
-            raise SampleError(Problem("unreadable_file", path, f"cannot read: {exc}", "error", key=key)) from None
+        return read_source(self.tree, path, key)
 
     def __iter__(self) -> Iterator[Sample]:
         refs, _ = self.discover()
