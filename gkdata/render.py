@@ -1,0 +1,332 @@
+"""Keypoint ground truth for GKNet: grasps -> heatmaps, offsets and indices (numpy only).
+
+Follows ``../shared/CONVENTIONS.md`` ("Keypoint ground truth") and the paper's "Network loss
+functions" and "Jacquard Dataset" sections:
+
+* Output stride ``R``: an input point ``p`` maps to ``p / R``; its heatmap pixel is ``floor(p / R)``,
+  its offset target ``p / R - floor(p / R)`` in ``[0, 1)``.
+* Left-middle and right-middle keypoints ``lm = c - w/2 u``, ``rm = c + w/2 u`` go to the heatmap
+  channel of the grasp's orientation class ``round((theta + pi/2) C / pi) mod C``; the centre
+  ``ct = c`` to the single centre channel.
+* Collision-free mapping (the paper's "first grasp processed wins"): grasps are taken in stored
+  order; one whose integer ``lm`` pixel is already used by a kept grasp's ``lm``, or whose ``rm``
+  pixel is used by a kept grasp's ``rm`` (whatever the class), is left out and counted. A grasp
+  whose keypoints fall outside the heatmap is left out and counted separately.
+* Peaks are Gaussians of diameter ``2r + 1``, sigma = diameter / 6, merged by element-wise maximum
+  and clipped at the border. The radius ``r``:
+    - ``corrected`` (default): CornerNet's corrected Gaussian radius for min overlap 0.7 of the
+      rectangle ``(w / R, h / R)`` in heatmap pixels;
+    - ``legacy``: what GKNet's released code draws: CenterNet's uncorrected formula fed
+      ``w = |lm - rm|`` on the output map and a height fixed at 20 input pixels (radius ~2 in
+      practice, ~2.8x the corrected one);
+    - ``fixed:N``: radius N for every grasp.
+  The same radius is used on lm, rm and ct.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gkdata.geometry import angle_to_class, as_grasps, grasps_to_keypoints
+
+__all__ = [
+    "RenderSettings",
+    "Targets",
+    "gaussian_radius",
+    "gaussian_radius_legacy",
+    "render_targets",
+    "render_targets_loop",
+    "pad_targets",
+]
+
+LEGACY_HEIGHT = 20.0  # input pixels; the released GKNet sampler's fixed rectangle height
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How ground truth is drawn.
+
+    Args:
+        input_size: (width, height) of the network input, pixels.
+        num_classes: orientation classes C (18 Cornell, 36 Jacquard / AJD).
+        stride: output stride R.
+        radius: ``corrected``, ``legacy`` or ``fixed:N``.
+        min_overlap: the Gaussian radius formula's minimum IoU.
+    """
+
+    input_size: tuple[int, int] = (512, 512)
+    num_classes: int = 36
+    stride: int = 4
+    radius: str = "corrected"
+    min_overlap: float = 0.7
+
+    def __post_init__(self) -> None:
+        if self.num_classes < 1:
+            raise ValueError(f"num_classes must be >= 1, got {self.num_classes}")
+        if self.stride < 1:
+            raise ValueError(f"stride must be >= 1, got {self.stride}")
+        w, h = self.input_size
+        if w % self.stride or h % self.stride or w <= 0 or h <= 0:
+            raise ValueError(f"input size {w}x{h} must be positive multiples of the stride {self.stride}")
+        if not (self.radius in ("corrected", "legacy") or _fixed_radius(self.radius) is not None):
+            raise ValueError(f"radius must be 'corrected', 'legacy' or 'fixed:N' (N >= 0), got {self.radius!r}")
+
+    @property
+    def output_size(self) -> tuple[int, int]:
+        """(width, height) of the heatmaps."""
+        return self.input_size[0] // self.stride, self.input_size[1] // self.stride
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["input_size"] = list(self.input_size)
+        return d
+
+
+def _fixed_radius(spec: str) -> int | None:
+    if not spec.startswith("fixed:"):
+        return None
+    try:
+        n = int(spec[6:])
+    except ValueError:
+        return None
+    return n if n >= 0 else None
+
+
+@dataclass
+class Targets:
+    """Ground truth of one image. K = number of kept grasps, N = number of input grasps.
+
+    Heatmaps ``lm``, ``rm``: (C, H/R, W/R) float32 in [0, 1]; ``ct``: (1, H/R, W/R).
+    ``lm_offset`` / ``rm_offset`` / ``ct_offset``: (K, 2) float32, (x, y) in [0, 1).
+    ``lm_index`` / ``rm_index`` / ``ct_index``: (K,) int64 flat spatial index ``y * (W/R) + x``.
+    ``classes``: (K,) int64 orientation class; ``radius``: (K,) int64; ``grasp_index``: (K,) int64,
+    which input grasp each kept one is. ``kept``: (N,) bool.
+    """
+
+    lm: np.ndarray
+    rm: np.ndarray
+    ct: np.ndarray
+    lm_offset: np.ndarray
+    rm_offset: np.ndarray
+    ct_offset: np.ndarray
+    lm_index: np.ndarray
+    rm_index: np.ndarray
+    ct_index: np.ndarray
+    classes: np.ndarray
+    radius: np.ndarray
+    grasp_index: np.ndarray
+    kept: np.ndarray
+    dropped_collision: int = 0
+    dropped_outside: int = 0
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_kept(self) -> int:
+        return int(len(self.grasp_index))
+
+
+def _radius_formula(height: np.ndarray, width: np.ndarray, min_overlap: float, *, corrected: bool) -> np.ndarray:
+    h = np.asarray(height, np.float64)
+    w = np.asarray(width, np.float64)
+    a1, b1, c1 = 1.0, h + w, w * h * (1 - min_overlap) / (1 + min_overlap)
+    a2, b2, c2 = 4.0, 2 * (h + w), (1 - min_overlap) * w * h
+    a3, b3, c3 = 4 * min_overlap, -2 * min_overlap * (h + w), (min_overlap - 1) * w * h
+    sq1 = np.sqrt(np.maximum(b1**2 - 4 * a1 * c1, 0))
+    sq2 = np.sqrt(np.maximum(b2**2 - 4 * a2 * c2, 0))
+    sq3 = np.sqrt(np.maximum(b3**2 - 4 * a3 * c3, 0))
+    if corrected:
+        r1, r2, r3 = (b1 - sq1) / (2 * a1), (b2 - sq2) / (2 * a2), (b3 + sq3) / (2 * a3)
+    else:  # CenterNet's gaussian_radius as released: no division by 2a, the other root twice
+        r1, r2, r3 = (b1 + sq1) / 2, (b2 + sq2) / 2, (b3 + sq3) / 2
+    return np.minimum(np.minimum(r1, r2), r3)
+
+
+def gaussian_radius(height: np.ndarray, width: np.ndarray, min_overlap: float = 0.7) -> np.ndarray:
+    """CornerNet's corrected radius (float) such that a box shifted by it keeps IoU >= min_overlap."""
+    return _radius_formula(height, width, min_overlap, corrected=True)
+
+
+def gaussian_radius_legacy(height: np.ndarray, width: np.ndarray, min_overlap: float = 0.7) -> np.ndarray:
+    """CenterNet's uncorrected formula, as GKNet's released code calls it."""
+    return _radius_formula(height, width, min_overlap, corrected=False)
+
+
+def _radii(g: np.ndarray, lm: np.ndarray, rm: np.ndarray, s: RenderSettings) -> np.ndarray:
+    fixed = _fixed_radius(s.radius)
+    if fixed is not None:
+        return np.full(len(g), fixed, np.int64)
+    if s.radius == "legacy":
+        w = np.linalg.norm((rm - lm) / s.stride, axis=1)
+        r = gaussian_radius_legacy(np.full(len(g), LEGACY_HEIGHT / s.stride), w, s.min_overlap)
+    else:
+        r = gaussian_radius(g[:, 3] / s.stride, g[:, 2] / s.stride, s.min_overlap)
+    return np.maximum(0, np.floor(r)).astype(np.int64)
+
+
+def _collision_free(lm_pix: np.ndarray, rm_pix: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """Stored order, first wins: a grasp is kept unless its lm pixel is a kept lm's or its rm pixel
+    a kept rm's. (Sequential by definition; O(N) with hash sets.)"""
+    kept = np.zeros(len(lm_pix), bool)
+    used_l: set[int] = set()
+    used_r: set[int] = set()
+    for i in np.flatnonzero(inside):
+        a, b = int(lm_pix[i]), int(rm_pix[i])
+        if a in used_l or b in used_r:
+            continue
+        used_l.add(a)
+        used_r.add(b)
+        kept[i] = True
+    return kept
+
+
+def _draw(heat: np.ndarray, channel: np.ndarray, px: np.ndarray, py: np.ndarray, radius: np.ndarray) -> None:
+    """Gaussians for all peaks at once, merged into ``heat`` (C, H, W) by element-wise maximum."""
+    if len(px) == 0:
+        return
+    _, H, W = heat.shape
+    rmax = int(radius.max())
+    d = np.arange(-rmax, rmax + 1)
+    dy, dx = np.meshgrid(d, d, indexing="ij")  # (D, D)
+    sigma = (2 * radius + 1) / 6.0  # (K,)
+    val = np.exp(-(dx[None] ** 2 + dy[None] ** 2) / (2 * sigma[:, None, None] ** 2))  # (K, D, D)
+    inside = (np.abs(dx)[None] <= radius[:, None, None]) & (np.abs(dy)[None] <= radius[:, None, None])
+    x = px[:, None, None] + dx[None]
+    y = py[:, None, None] + dy[None]
+    inside &= (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    val = np.where(val < np.finfo(np.float32).eps * val.max(axis=(1, 2), keepdims=True), 0, val)
+    flat = (channel[:, None, None] * H + y) * W + x
+    np.maximum.at(heat.reshape(-1), flat[inside], val[inside].astype(np.float32))
+
+
+def render_targets(grasps: np.ndarray, settings: RenderSettings) -> Targets:
+    """Ground truth for one image's grasps (N, 5) in input-image coordinates (vectorised)."""
+    g = as_grasps(grasps)
+    s = settings
+    C, R = s.num_classes, s.stride
+    Wo, Ho = s.output_size
+    lm, rm, ct = (k.astype(np.float64) for k in grasps_to_keypoints(g))
+    lq, rq, cq = lm / R, rm / R, ct / R
+    lpix, rpix, cpix = np.floor(lq).astype(np.int64), np.floor(rq).astype(np.int64), np.floor(cq).astype(np.int64)
+
+    def on_map(p: np.ndarray) -> np.ndarray:
+        return (p[:, 0] >= 0) & (p[:, 0] < Wo) & (p[:, 1] >= 0) & (p[:, 1] < Ho)
+
+    inside = on_map(lpix) & on_map(rpix) & on_map(cpix) & np.isfinite(g).all(axis=1)
+    lflat = lpix[:, 1] * Wo + lpix[:, 0]
+    rflat = rpix[:, 1] * Wo + rpix[:, 0]
+    kept = _collision_free(lflat, rflat, inside)
+    idx = np.flatnonzero(kept)
+    classes = angle_to_class(g[idx, 4], C).astype(np.int64)
+    radius = _radii(g[idx], lm[idx], rm[idx], s)
+    heat_l = np.zeros((C, Ho, Wo), np.float32)
+    heat_r = np.zeros((C, Ho, Wo), np.float32)
+    heat_c = np.zeros((1, Ho, Wo), np.float32)
+    _draw(heat_l, classes, lpix[idx, 0], lpix[idx, 1], radius)
+    _draw(heat_r, classes, rpix[idx, 0], rpix[idx, 1], radius)
+    _draw(heat_c, np.zeros_like(classes), cpix[idx, 0], cpix[idx, 1], radius)
+    return Targets(
+        lm=heat_l,
+        rm=heat_r,
+        ct=heat_c,
+        lm_offset=(lq[idx] - lpix[idx]).astype(np.float32),
+        rm_offset=(rq[idx] - rpix[idx]).astype(np.float32),
+        ct_offset=(cq[idx] - cpix[idx]).astype(np.float32),
+        lm_index=lflat[idx],
+        rm_index=rflat[idx],
+        ct_index=(cpix[idx, 1] * Wo + cpix[idx, 0]).astype(np.int64),
+        classes=classes,
+        radius=radius,
+        grasp_index=idx.astype(np.int64),
+        kept=kept,
+        dropped_collision=int(inside.sum() - kept.sum()),
+        dropped_outside=int((~inside).sum()),
+        settings=s.to_dict(),
+    )
+
+
+def _draw_one(heat: np.ndarray, cx: int, cy: int, r: int) -> None:
+    d = 2 * r + 1
+    sigma = d / 6.0
+    yy, xx = np.ogrid[-r : r + 1, -r : r + 1]
+    gauss = np.exp(-(xx * xx + yy * yy) / (2 * sigma * sigma))
+    gauss[gauss < np.finfo(gauss.dtype).eps * gauss.max()] = 0
+    H, W = heat.shape
+    left, right = min(cx, r), min(W - cx, r + 1)
+    top, bottom = min(cy, r), min(H - cy, r + 1)
+    patch = heat[cy - top : cy + bottom, cx - left : cx + right]
+    g = gauss[r - top : r + bottom, r - left : r + right]
+    np.maximum(patch, g.astype(np.float32), out=patch)
+
+
+def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets:
+    """The straightforward per-grasp loop (CenterNet-style drawing), same output as
+    :func:`render_targets`; kept as the reference for tests and the benchmark."""
+    g = as_grasps(grasps)
+    s = settings
+    C, R = s.num_classes, s.stride
+    Wo, Ho = s.output_size
+    heat_l = np.zeros((C, Ho, Wo), np.float32)
+    heat_r = np.zeros((C, Ho, Wo), np.float32)
+    heat_c = np.zeros((1, Ho, Wo), np.float32)
+    lo, ro, co, li, ri, ci, cls, rad, gi = [], [], [], [], [], [], [], [], []
+    used_l: set[int] = set()
+    used_r: set[int] = set()
+    kept = np.zeros(len(g), bool)
+    outside = collide = 0
+    for i, (cx, cy, w, h, t) in enumerate(g.astype(np.float64)):
+        kp = grasps_to_keypoints(g[i : i + 1])
+        pts = [k[0].astype(np.float64) / R for k in kp]
+        pix = [np.floor(p).astype(np.int64) for p in pts]
+        if not all(0 <= p[0] < Wo and 0 <= p[1] < Ho for p in pix) or not np.isfinite([cx, cy, w, h, t]).all():
+            outside += 1
+            continue
+        a, b = int(pix[0][1] * Wo + pix[0][0]), int(pix[1][1] * Wo + pix[1][0])
+        if a in used_l or b in used_r:
+            collide += 1
+            continue
+        used_l.add(a)
+        used_r.add(b)
+        kept[i] = True
+        c = int(angle_to_class(np.float32(t), C))
+        if s.radius == "legacy":
+            r = int(max(0, math.floor(float(gaussian_radius_legacy(LEGACY_HEIGHT / R, float(np.linalg.norm(pts[1] - pts[0])), s.min_overlap)))))
+        elif _fixed_radius(s.radius) is not None:
+            r = int(_fixed_radius(s.radius))
+        else:
+            r = int(max(0, math.floor(float(gaussian_radius(h / R, w / R, s.min_overlap)))))
+        _draw_one(heat_l[c], int(pix[0][0]), int(pix[0][1]), r)
+        _draw_one(heat_r[c], int(pix[1][0]), int(pix[1][1]), r)
+        _draw_one(heat_c[0], int(pix[2][0]), int(pix[2][1]), r)
+        lo.append(pts[0] - pix[0]); ro.append(pts[1] - pix[1]); co.append(pts[2] - pix[2])  # noqa: E702
+        li.append(a); ri.append(b); ci.append(int(pix[2][1] * Wo + pix[2][0]))  # noqa: E702
+        cls.append(c); rad.append(r); gi.append(i)  # noqa: E702
+
+    def arr(x: list, dt: Any, shape: tuple[int, ...]) -> np.ndarray:
+        return np.asarray(x, dt).reshape(shape)
+
+    k = len(gi)
+    return Targets(heat_l, heat_r, heat_c, arr(lo, np.float32, (k, 2)), arr(ro, np.float32, (k, 2)), arr(co, np.float32, (k, 2)),
+                   arr(li, np.int64, (k,)), arr(ri, np.int64, (k,)), arr(ci, np.int64, (k,)), arr(cls, np.int64, (k,)),
+                   arr(rad, np.int64, (k,)), arr(gi, np.int64, (k,)), kept, collide, outside, s.to_dict())
+
+
+def pad_targets(t: Targets, max_grasps: int) -> dict[str, np.ndarray]:
+    """Fixed-size arrays for batching: the first ``max_grasps`` kept grasps, a validity mask."""
+    k = min(t.num_kept, max_grasps)
+    out: dict[str, np.ndarray] = {"lm": t.lm, "rm": t.rm, "ct": t.ct}
+    for name in ("lm_offset", "rm_offset", "ct_offset"):
+        a = np.zeros((max_grasps, 2), np.float32)
+        a[:k] = getattr(t, name)[:k]
+        out[name] = a
+    for name in ("lm_index", "rm_index", "ct_index", "classes"):
+        a = np.zeros(max_grasps, np.int64)
+        a[:k] = getattr(t, name)[:k]
+        out[name] = a
+    mask = np.zeros(max_grasps, bool)
+    mask[:k] = True
+    out["mask"] = mask
+    return out

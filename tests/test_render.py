@@ -1,0 +1,114 @@
+"""Keypoint ground truth: hand-computed cases, collisions, radii, vectorised == loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gkdata.render import (
+    RenderSettings,
+    gaussian_radius,
+    gaussian_radius_legacy,
+    pad_targets,
+    render_targets,
+    render_targets_loop,
+)
+
+S = RenderSettings(input_size=(64, 48), num_classes=18, stride=4)
+
+
+def test_single_grasp_by_hand() -> None:
+    # horizontal grasp: lm = (21, 26), rm = (41, 26), ct = (31, 26); class of theta 0 with C=18 is 9
+    t = render_targets(np.array([[31, 26, 20, 8, 0.0]], np.float32), S)
+    assert t.lm.shape == (18, 12, 16) and t.ct.shape == (1, 12, 16)
+    assert t.classes.tolist() == [9] and t.kept.tolist() == [True]
+    assert t.lm[9, 6, 5] == 1.0 and t.rm[9, 6, 10] == 1.0 and t.ct[0, 6, 7] == 1.0  # floor(p / 4)
+    assert t.lm_index.tolist() == [6 * 16 + 5] and t.rm_index.tolist() == [6 * 16 + 10] and t.ct_index.tolist() == [6 * 16 + 7]
+    assert np.allclose(t.lm_offset, [[0.25, 0.5]]) and np.allclose(t.rm_offset, [[0.25, 0.5]]) and np.allclose(t.ct_offset, [[0.75, 0.5]])
+    assert t.lm[[c for c in range(18) if c != 9]].max() == 0  # nothing in other classes
+
+
+def test_collision_first_wins_whatever_the_class() -> None:
+    g = np.array([
+        [31, 26, 20, 8, 0.0],        # kept
+        [31.5, 26.5, 20, 8, 0.0],    # same lm and rm pixels: dropped
+        [31, 27, 21, 8, 0.05],       # lm pixel (5, 6) again, other rm: dropped (lm collision)
+        [20, 10, 12, 8, math.pi / 3],  # elsewhere, other class: kept
+        [62, 10, 12, 8, 0.0],        # rm beyond the right edge: outside
+    ], np.float32)
+    t = render_targets(g, S)
+    assert t.kept.tolist() == [True, False, False, True, False]
+    assert t.dropped_collision == 2 and t.dropped_outside == 1 and t.num_kept == 2
+    assert t.grasp_index.tolist() == [0, 3]
+
+
+def test_gaussian_radius_hand_values() -> None:
+    # w = h = 10, overlap 0.7: corrected roots (b - sqrt(d)) / 2a ... -> min 0.8167; CenterNet's -> 2.7332
+    assert gaussian_radius(10.0, 10.0) == pytest.approx((40 - math.sqrt(1600 - 480)) / 8, abs=1e-9)
+    assert gaussian_radius(10.0, 10.0) == pytest.approx(0.8167, abs=1e-4)
+    assert gaussian_radius_legacy(10.0, 10.0) == pytest.approx(2.7332, abs=1e-4)
+
+
+@pytest.mark.parametrize("radius,expected", [("fixed:0", 0), ("fixed:3", 3), ("legacy", None), ("corrected", None)])
+def test_radius_modes(radius: str, expected: int | None) -> None:
+    g = np.array([[128, 128, 100, 40, 0.3]], np.float32)
+    t = render_targets(g, RenderSettings((256, 256), 18, 4, radius))
+    if expected is not None:
+        assert t.radius.tolist() == [expected]
+    elif radius == "legacy":
+        # CenterNet's formula on w = |lm - rm| / 4 = 25 and h = 20 / 4 = 5
+        assert t.radius.tolist() == [int(gaussian_radius_legacy(5.0, 25.0))]
+    else:
+        assert t.radius.tolist() == [int(gaussian_radius(10.0, 25.0))]
+    r = int(t.radius[0])
+    c = int(t.classes[0])
+    y, x = divmod(int(t.lm_index[0]), 64)
+    patch = t.lm[c, y - r - 1 : y + r + 2, x - r - 1 : x + r + 2]
+    assert patch.max() == 1.0 and (patch > 0).sum() == (2 * r + 1) ** 2  # disc of diameter 2r+1, clipped square
+    if r:
+        sigma = (2 * r + 1) / 6
+        assert t.lm[c, y, x + 1] == pytest.approx(math.exp(-1 / (2 * sigma**2)), rel=1e-6)
+
+
+def test_bad_settings() -> None:
+    with pytest.raises(ValueError, match="multiples of the stride"):
+        RenderSettings((30, 32), 18, 4)
+    with pytest.raises(ValueError, match="radius"):
+        RenderSettings((32, 32), 18, 4, "huge")
+
+
+def test_pad_targets() -> None:
+    t = render_targets(np.array([[31, 26, 20, 8, 0.0], [20, 10, 12, 8, 1.0]], np.float32), S)
+    p = pad_targets(t, 5)
+    assert p["mask"].tolist() == [True, True, False, False, False]
+    assert p["lm_index"][:2].tolist() == t.lm_index.tolist() and p["lm_offset"].shape == (5, 2)
+    assert pad_targets(t, 1)["mask"].tolist() == [True]
+
+
+@st.composite
+def grasp_sets(draw):
+    n = draw(st.integers(0, 40))
+    rows = [draw(st.tuples(st.floats(-10, 140), st.floats(-10, 140), st.floats(1, 60), st.floats(1, 40),
+                           st.floats(-math.pi, math.pi))) for _ in range(n)]
+    return np.asarray(rows, np.float32).reshape(-1, 5)
+
+
+@settings(derandomize=True, max_examples=120, deadline=None, database=None)
+@given(grasp_sets(), st.sampled_from(["corrected", "legacy", "fixed:0", "fixed:2"]))
+def test_vectorised_equals_loop(g: np.ndarray, radius: str) -> None:
+    s = RenderSettings((128, 128), 36, 4, radius)
+    a, b = render_targets(g, s), render_targets_loop(g, s)
+    for name in ("lm", "rm", "ct", "lm_offset", "rm_offset", "ct_offset"):
+        assert np.allclose(getattr(a, name), getattr(b, name), atol=1e-6), name
+    for name in ("lm_index", "rm_index", "ct_index", "classes", "radius", "grasp_index", "kept"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert (a.dropped_collision, a.dropped_outside) == (b.dropped_collision, b.dropped_outside)
+    # invariants: offsets in [0, 1), kept lm / rm pixels unique, peaks equal 1
+    assert ((a.lm_offset >= 0) & (a.lm_offset < 1)).all()
+    assert len(set(a.lm_index.tolist())) == a.num_kept == len(set(a.rm_index.tolist()))
+    if a.num_kept:
+        assert a.lm.reshape(36, -1)[a.classes, a.lm_index].min() == 1.0
