@@ -52,6 +52,7 @@ __all__ = [
     "grasp_correct",
     "topk_accuracy",
     "top1_accuracy",
+    "grasps_correct",
 ]
 
 _HALF_PI = math.pi / 2.0
@@ -571,10 +572,19 @@ def grasp_correct(
     if h is not None:
         p = p.copy()
         p[3] = _check_positive(h, "h")
-    close = np.asarray(angle_diff(p[4], g[:, 4].astype(np.float64))) < angle_threshold
+    g64 = g.astype(np.float64)
+    close = np.asarray(angle_diff(p[4], g64[:, 4])) < angle_threshold
+    # exact shortcuts that never change the answer: rectangles whose circumscribed circles are
+    # apart do not intersect (IoU 0), and IoU <= min(area) / max(area)
+    dist = np.hypot(g64[:, 0] - p[0], g64[:, 1] - p[1])
+    reach = 0.5 * (np.hypot(p[2], p[3]) + np.hypot(g64[:, 2], g64[:, 3]))
+    area_p = abs(p[2] * p[3])
+    area_g = np.abs(g64[:, 2] * g64[:, 3])
+    bound = np.minimum(area_p, area_g) / np.maximum(np.maximum(area_p, area_g), 1e-300)
+    close &= (dist < reach) & (bound > iou_threshold)
     if not close.any():
         return False
-    iou = np.asarray(rectangle_iou(p, g[close].astype(np.float64)))
+    iou = np.asarray(rectangle_iou(p, g64[close]))
     return bool(np.any(iou > iou_threshold))
 
 
@@ -613,18 +623,54 @@ def topk_accuracy(
         raise ValueError("accuracy of zero images is undefined; preds_list is empty")
     if h is not None:
         h = _check_positive(h, "h")
-    n_correct = 0
-    for i, (preds, gts) in enumerate(zip(preds_list, gts_list)):
-        p = as_grasps(preds, name=f"preds_list[{i}]")
-        g = as_grasps(gts, name=f"gts_list[{i}]")
-        if any(
-            grasp_correct(
-                row, g, h=h, iou_threshold=iou_threshold, angle_threshold=angle_threshold
-            )
-            for row in p[:k]
-        ):
-            n_correct += 1
-    return n_correct / len(preds_list)
+    preds = [as_grasps(p, name=f"preds_list[{i}]")[:k] for i, p in enumerate(preds_list)]
+    gts = [as_grasps(g, name=f"gts_list[{i}]") for i, g in enumerate(gts_list)]
+    image = np.concatenate([np.full(len(p), i) for i, p in enumerate(preds)]).astype(np.int64)
+    flat = np.concatenate(preds) if image.size else np.zeros((0, 5), np.float32)
+    ok = grasps_correct(flat, [gts[i] for i in image], h=h, iou_threshold=iou_threshold,
+                        angle_threshold=angle_threshold)
+    hit = np.zeros(len(preds), bool)
+    hit[image[ok]] = True
+    return float(hit.mean())
+
+
+def grasps_correct(
+    preds: npt.ArrayLike,
+    gts_list: Sequence[npt.ArrayLike],
+    *,
+    h: float | None = None,
+    iou_threshold: float = _IOU_THRESHOLD,
+    angle_threshold: float = _ANGLE_THRESHOLD,
+) -> np.ndarray:
+    """:func:`grasp_correct` for many predictions at once: ``preds`` (P, 5), ``gts_list`` one
+    (M_i, 5) array per prediction; returns (P,) bool. All candidate pairs of all predictions go
+    through one vectorised shapely call, after exact shortcuts that never change an answer (the
+    angle test; circumscribed circles apart means IoU 0; IoU <= min(area) / max(area))."""
+    p = as_grasps(preds, name="preds").astype(np.float64)
+    if len(gts_list) != len(p):
+        raise ValueError(f"need one ground-truth array per prediction; got {len(p)} and {len(gts_list)}")
+    if h is not None:
+        p[:, 3] = _check_positive(h, "h")
+    out = np.zeros(len(p), bool)
+    if len(p) == 0:
+        return out
+    g_arrs = [as_grasps(g, name=f"gts_list[{i}]").astype(np.float64) for i, g in enumerate(gts_list)]
+    owner = np.concatenate([np.full(len(g), i) for i, g in enumerate(g_arrs)]).astype(np.int64)
+    if owner.size == 0:
+        return out
+    g = np.concatenate(g_arrs)
+    q = p[owner]
+    close = np.asarray(angle_diff(q[:, 4], g[:, 4])) < angle_threshold
+    dist = np.hypot(g[:, 0] - q[:, 0], g[:, 1] - q[:, 1])
+    reach = 0.5 * (np.hypot(q[:, 2], q[:, 3]) + np.hypot(g[:, 2], g[:, 3]))
+    area_q = np.abs(q[:, 2] * q[:, 3])
+    area_g = np.abs(g[:, 2] * g[:, 3])
+    bound = np.minimum(area_q, area_g) / np.maximum(np.maximum(area_q, area_g), 1e-300)
+    close &= (dist < reach) & (bound > iou_threshold)
+    if close.any():
+        iou = np.asarray(rectangle_iou(q[close], g[close]))
+        out[owner[close][iou > iou_threshold]] = True
+    return out
 
 
 def top1_accuracy(

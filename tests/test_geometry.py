@@ -531,3 +531,24 @@ def test_top1_and_topk_accuracy() -> None:
         topk_accuracy(preds, gts, k=0)
     with pytest.raises(ValueError, match="zero images"):
         top1_accuracy([], [])
+
+
+@settings(derandomize=True, max_examples=60, deadline=None, database=None)
+@given(st.integers(0, 2**31 - 1))
+def test_grasps_correct_matches_grasp_correct(seed: int) -> None:
+    """The batched metric (with its exact shortcuts) decides exactly as the one-by-one metric."""
+    from gkdata.geometry import grasp_correct, grasps_correct
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 12))
+
+    def rand(m: int) -> np.ndarray:
+        return np.c_[rng.uniform(0, 100, (m, 2)), rng.uniform(2, 40, m), rng.uniform(2, 30, m),
+                     rng.uniform(-np.pi / 2, np.pi / 2, m)].astype(np.float32)
+
+    preds = rand(n)
+    gts = [rand(int(rng.integers(0, 8))) for _ in range(n)]
+    h = None if rng.random() < 0.5 else float(rng.uniform(2, 30))
+    got = grasps_correct(preds, gts, h=h)
+    want = [grasp_correct(p, g, h=h) for p, g in zip(preds, gts)]
+    assert got.tolist() == want
