@@ -103,7 +103,8 @@ def _with_progress(fn: Any, *, quiet: bool) -> Any:
 
         def cb(stage: str, done: int, total: int) -> None:
             if stage not in tasks:
-                tasks[stage] = bar.add_task({"read": "reading", "assemble": "assembling"}.get(stage, stage), total=total)
+                tasks[stage] = bar.add_task({"read": "reading", "assemble": "assembling", "render": "rendering"}.get(stage, stage),
+                                            total=total)
             bar.update(tasks[stage], completed=done, total=total)
 
         return fn(cb)
@@ -224,6 +225,60 @@ def validate(store: str, as_json: bool) -> None:
     sys.exit(EXIT_CHECK if errors else EXIT_OK)
 
 
+@cli.command("render-gt")
+@click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--classes", default=36, show_default=True, type=click.IntRange(1, 360),
+              help="Orientation classes C (18 for Cornell, 36 for Jacquard / AJD).")
+@click.option("--stride", default=4, show_default=True, type=click.IntRange(1, 64), help="Output stride R of the heatmaps.")
+@click.option("--input-size", default=512, show_default=True, type=click.IntRange(16, 4096),
+              help="Square network input; each image is letterboxed to it through one affine (stored per sample).")
+@click.option("--radius", default="corrected", show_default=True,
+              help="Gaussian radius: corrected (CornerNet's fixed formula, min overlap 0.7, on the rectangle in heatmap "
+              "pixels), legacy (GKNet's released code: CenterNet's formula, height fixed at 20 px), or fixed:N.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+def render_gt(store: str, classes: int, stride: int, input_size: int, radius: str, as_json: bool) -> None:
+    """Render keypoint ground truth for every sample into STORE (/derived/targets).
+
+    Collision-free mapping (first grasp in stored order wins, CONVENTIONS.md); the targets are
+    kept in compact form (kept grasps' classes, peak indices, offsets, radii) with the settings
+    that made them; heatmaps are re-drawn from them on demand. The store is rewritten atomically.
+    """
+    from gkdata.render import RenderSettings, render_store
+    from gkdata.store import write_derived
+
+    try:
+        settings = RenderSettings((input_size, input_size), classes, stride, radius)
+    except ValueError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    s = _open(store)
+    import time
+
+    t0 = time.perf_counter()
+    arrays, attrs = _with_progress(lambda cb: render_store(s, settings, progress=lambda d, n: cb("render", d, n)), quiet=as_json)
+    s.close()
+    write_derived(store, "targets", arrays, attrs)
+    summary = dict(attrs["summary"], settings=attrs["settings"], seconds=round(time.perf_counter() - t0, 3), store=store)
+    if as_json:
+        _print_json(summary)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"render-gt {store}", show_header=False)
+    kp = summary["kept_per_image"]
+    for a, b in [
+        ("samples", str(summary["samples"])),
+        ("grasps / kept", f"{summary['grasps']} / {summary['kept']}"),
+        ("dropped by collisions", f"{summary['dropped_collision']} ({100 * summary['collision_drop_rate']:.1f} %)"),
+        ("dropped outside the map", str(summary["dropped_outside"])),
+        ("kept per image", f"min {kp['min']}, mean {kp['mean']:.1f}, max {kp['max']}"),
+        ("settings", f"{classes} classes, stride {stride}, input {input_size}, radius {radius}"),
+        ("time", f"{summary['seconds']:.1f} s"),
+    ]:
+        t.add_row(a, b)
+    Console().print(t)
+
+
 @cli.command()
 @click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
 @click.option("--key", default=None, help="Sample key to show (default: the first sample).")
@@ -233,7 +288,8 @@ def validate(store: str, as_json: bool) -> None:
 @click.option("--web", is_flag=True, help="Serve the rerun web viewer on 127.0.0.1 only and wait for Ctrl-C.")
 @click.option("--spawn", is_flag=True, help="Start a native rerun viewer (needs a display).")
 @click.option("--port", default=9090, show_default=True, type=int, help="Web viewer port with --web.")
-def show(store: str, key: str | None, index: int | None, save: str | None, web: bool, spawn: bool, port: int) -> None:
+@click.option("--gt", is_flag=True, help="Overlay the ground truth rendered by 'gkdata render-gt' (heatmaps, kept grasps).")
+def show(store: str, key: str | None, index: int | None, save: str | None, web: bool, spawn: bool, port: int, gt: bool) -> None:
     """Show one sample in rerun: RGB, depth, mask, grasp rectangles and lm / rm / ct keypoints.
 
     Exactly one of --save, --web or --spawn; default --save STORE-KEY.rrd when none is given.
@@ -249,10 +305,23 @@ def show(store: str, key: str | None, index: int | None, save: str | None, web: 
         _fail(str(exc).strip('"'), EXIT_IO)
     from gkdata import viz
 
+    overlay = None
+    if gt:
+        from gkdata.render import targets_from_compact
+        from gkdata.store import read_derived
+
+        derived = read_derived(s, "targets")
+        if derived is None:
+            _fail(f"{store}: no rendered ground truth; run 'gkdata render-gt {store}' first", EXIT_IO)
+        arrays, attrs = derived
+        keys = list(arrays["keys"])
+        if sample.key not in keys:
+            _fail(f"{store}: the ground truth is stale (no targets for {sample.key}); run render-gt again", EXIT_IO)
+        overlay = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
     if not (save or web or spawn):
         save = f"{s.path.stem}-{sample.key}.rrd"
     mode = "save" if save else "web" if web else "spawn"
-    viz.show_sample(sample, store_name=s.path.stem, mode=mode, path=save, web_port=port)
+    viz.show_sample(sample, store_name=s.path.stem, mode=mode, path=save, web_port=port, gt=overlay)
     if save:
         click.echo(f"wrote {save} (open it with: rerun {save})")
 

@@ -330,3 +330,88 @@ def pad_targets(t: Targets, max_grasps: int) -> dict[str, np.ndarray]:
     mask[:k] = True
     out["mask"] = mask
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# whole stores: `gkdata render-gt`
+# --------------------------------------------------------------------------------------------
+
+#: what /derived/targets holds per kept grasp (concatenated over samples, ``offsets`` slices them)
+COMPACT_FIELDS = ("grasp_index", "classes", "radius", "lm_index", "rm_index", "ct_index", "lm_offset", "rm_offset", "ct_offset")
+
+
+def render_store(store: Any, settings: RenderSettings, *, progress: Any = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Targets for every sample of a store, in compact form (the heatmaps are re-drawn from it on
+    demand by :func:`targets_from_compact`, ~1 ms, instead of storing ~5 MB of mostly-zero maps
+    per image). Each image is letterboxed to ``settings.input_size`` through one affine, stored
+    per sample as ``matrix``. Returns the arrays and the attributes for ``/derived/targets``."""
+    from gkdata.geometry import affine_grasps, letterbox_matrix
+
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in COMPACT_FIELDS}
+    counts, coll, outside, mats, keys = [], [], [], [], []
+    for i, key in enumerate(store.keys):
+        s = store[key]
+        h, w = s.rgb.shape[:2]
+        m = letterbox_matrix((w, h), settings.input_size)
+        t = render_targets(affine_grasps(s.grasps, m), settings)
+        for k in COMPACT_FIELDS:
+            parts[k].append(getattr(t, k))
+        counts.append(t.num_kept)
+        coll.append(t.dropped_collision)
+        outside.append(t.dropped_outside)
+        mats.append(m)
+        keys.append(key)
+        if progress:
+            progress(i + 1, len(store))
+    arrays: dict[str, np.ndarray] = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in parts.items()}
+    for k in ("lm_offset", "rm_offset", "ct_offset"):
+        arrays[k] = arrays[k].reshape(-1, 2).astype(np.float32)
+    arrays["keys"] = np.asarray(keys, dtype=object)
+    arrays["offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    arrays["dropped_collision"] = np.asarray(coll, np.int32)
+    arrays["dropped_outside"] = np.asarray(outside, np.int32)
+    arrays["num_grasps"] = np.asarray([len(store.h5["samples"][k]["grasps"]) for k in keys], np.int64)
+    arrays["matrix"] = np.asarray(mats, np.float64).reshape(-1, 2, 3)
+    total = int(arrays["num_grasps"].sum())
+    summary = {
+        "samples": len(keys),
+        "grasps": total,
+        "kept": int(sum(counts)),
+        "dropped_collision": int(sum(coll)),
+        "dropped_outside": int(sum(outside)),
+        "collision_drop_rate": float(sum(coll) / max(1, total)),
+        "kept_per_image": {"min": int(min(counts, default=0)), "mean": float(np.mean(counts)) if counts else 0.0,
+                           "max": int(max(counts, default=0))},
+        "collisions_per_image": {"mean": float(np.mean(coll)) if coll else 0.0, "max": int(max(coll, default=0))},
+    }
+    return arrays, {"settings": settings.to_dict(), "summary": summary}
+
+
+def targets_from_compact(arrays: dict[str, np.ndarray], attrs: dict[str, Any], key: str) -> Targets:
+    """The full :class:`Targets` (heatmaps drawn) of one sample from ``/derived/targets``."""
+    cfg = dict(attrs["settings"])
+    cfg["input_size"] = tuple(cfg["input_size"])
+    s = RenderSettings(**cfg)
+    keys = list(arrays["keys"])
+    i = keys.index(key)
+    a, b = int(arrays["offsets"][i]), int(arrays["offsets"][i + 1])
+    part = {k: arrays[k][a:b] for k in COMPACT_FIELDS}
+    C = s.num_classes
+    Wo, Ho = s.output_size
+    heat = {n: np.zeros((C if n != "ct" else 1, Ho, Wo), np.float32) for n in ("lm", "rm", "ct")}
+    for n in ("lm", "rm", "ct"):
+        y, x = np.divmod(part[f"{n}_index"], Wo)
+        channel = part["classes"] if n != "ct" else np.zeros_like(part["classes"])
+        _draw(heat[n], channel.astype(np.int64), x.astype(np.int64), y.astype(np.int64), part["radius"].astype(np.int64))
+    return Targets(
+        lm=heat["lm"], rm=heat["rm"], ct=heat["ct"],
+        lm_offset=part["lm_offset"], rm_offset=part["rm_offset"], ct_offset=part["ct_offset"],
+        lm_index=part["lm_index"].astype(np.int64), rm_index=part["rm_index"].astype(np.int64),
+        ct_index=part["ct_index"].astype(np.int64), classes=part["classes"].astype(np.int64),
+        radius=part["radius"].astype(np.int64), grasp_index=part["grasp_index"].astype(np.int64),
+        kept=np.isin(np.arange(int(arrays["num_grasps"][i])), part["grasp_index"]), dropped_collision=int(arrays["dropped_collision"][i]),
+        dropped_outside=int(arrays["dropped_outside"][i]), settings=s.to_dict(),
+    )
+
+
+__all__ += ["render_store", "targets_from_compact", "COMPACT_FIELDS"]

@@ -14,6 +14,8 @@ normative description, checked by :func:`validate_store`)::
         neg_grasps          (M, 5) float32                          (Cornell only)
     /backgrounds/<name>/rgb (H, W, 3) uint8                         (Cornell, when present)
     /ingest                 attrs: report (JSON); dataset problems (K,) JSON strings
+    /derived/<name>/        derived data with the parameters that made it (attrs, JSON), e.g.
+                            /derived/targets (gkdata render-gt)
 
 Images are stored one chunk per image so a random sample costs one read per array. Codecs (see
 BENCHMARKS.md for the measurements behind the default): ``gzip`` (deflate level 1, byte shuffle on
@@ -48,6 +50,8 @@ __all__ = [
     "merge_shards",
     "describe_store",
     "validate_store",
+    "write_derived",
+    "read_derived",
 ]
 
 FORMAT = "gkdata-store"
@@ -246,6 +250,66 @@ def merge_shards(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_derived(
+    path: str | os.PathLike[str],
+    name: str,
+    arrays: dict[str, np.ndarray],
+    attrs: dict[str, Any],
+) -> None:
+    """Store derived data (rendered targets, curation ratios...) as ``/derived/<name>``, replacing
+    an older one, without ever leaving a half-written store: the store is rewritten to
+    ``<path>.tmp`` (sample chunks copied as they are, no recompression), the derived group added,
+    fsync'd and renamed over ``path``. ``attrs`` values are stored as JSON strings; ``arrays`` as
+    datasets (gzip level 1 when larger than 4 KiB). Costs one sequential copy of the file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+            for k, v in src.attrs.items():
+                dst.attrs[k] = v
+            for top in src:
+                if top == "derived":
+                    continue
+                src.copy(src[top], dst, name=top)
+            der = dst.create_group("derived")
+            if "derived" in src:
+                for other in src["derived"]:
+                    if other != name:
+                        src.copy(src["derived"][other], der, name=other)
+            g = der.create_group(name)
+            for k, v in attrs.items():
+                g.attrs[k] = json.dumps(v)
+            for k, arr in arrays.items():
+                arr = np.asarray(arr)
+                if arr.dtype.kind in "OU":
+                    g.create_dataset(k, data=np.asarray(arr, dtype=object), dtype=_STR)
+                elif arr.nbytes > 4096:
+                    g.create_dataset(k, data=arr, compression="gzip", compression_opts=1, shuffle=arr.dtype.itemsize > 1)
+                else:
+                    g.create_dataset(k, data=arr)
+        _fsync_path(tmp)
+        os.replace(tmp, path)
+        _fsync_path(path.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_derived(path_or_store: "str | os.PathLike[str] | Store", name: str) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+    """(arrays, attrs) of ``/derived/<name>``, or None when the store has none."""
+    h = path_or_store.h5 if isinstance(path_or_store, Store) else h5py.File(path_or_store, "r")
+    try:
+        if "derived" not in h or name not in h["derived"]:
+            return None
+        g = h["derived"][name]
+        arrays = {k: (g[k].asstr()[()] if h5py.check_string_dtype(g[k].dtype) else g[k][()]) for k in g}
+        attrs = {k: json.loads(v) for k, v in g.attrs.items()}
+        return arrays, attrs
+    finally:
+        if not isinstance(path_or_store, Store):
+            h.close()
 
 
 @dataclass

@@ -156,6 +156,14 @@ def layout_paths(store_name: str, key: str) -> dict[str, str]:
     }
 
 
+def gt_paths(store_name: str, key: str) -> dict[str, str]:
+    """Entity paths of the rendered ground truth of one sample (``gkdata show --gt``):
+    ``gt_heatmaps`` (RGBA overlay in store pixels) and ``gt_kept`` (the grasps the collision-free
+    mapping kept), under ``{store_name}/{key}/gt/``."""
+    root = f"{_path_part(store_name, 'store_name')}/{_path_part(key, 'key')}"
+    return {"gt_heatmaps": f"{root}/gt/heatmaps", "gt_kept": f"{root}/gt/kept_grasps"}
+
+
 def context_path(store_name: str) -> str:
     """Entity path of the static AnnotationContext shared by all samples of ``store_name``."""
     return _path_part(store_name, "store_name")
@@ -225,7 +233,8 @@ def sample_info_markdown(sample: Sample) -> str:
     return "\n".join(lines) + "\n"
 
 
-def log_sample(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, index: int = 0) -> dict[str, str]:
+def log_sample(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, index: int = 0,
+               gt: "tuple[Any, np.ndarray] | None" = None) -> dict[str, str]:
     """Log one sample to ``rec`` under the fixed layout of :func:`layout_paths`.
 
     The static AnnotationContext is (re)logged at ``{store_name}``; everything else is logged at
@@ -283,7 +292,38 @@ def log_sample(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, in
         put(name, rr.Points2D(pts, class_ids=cid, radii=dots, draw_order=20.0, show_labels=False))
 
     put("info", rr.TextDocument(sample_info_markdown(sample), media_type=rr.MediaType.MARKDOWN))
+    if gt is not None and sample.rgb is not None:
+        targets, matrix = gt
+        paths.update(gt_paths(store_name, sample.key))
+        put("gt_heatmaps", rr.Image(gt_overlay(sample.rgb.shape[:2], targets, matrix), color_model="RGBA", draw_order=5.0))
+        kept = grasps[targets.grasp_index] if len(grasps) else grasps
+        put("gt_kept", rr.LineStrips2D(_closed_strips(kept), colors=[255, 255, 255], radii=lines, draw_order=11.0))
     return logged
+
+
+def gt_overlay(shape: tuple[int, int], targets: Any, matrix: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA picture of rendered ground truth in store pixels: the lm heatmap
+    (max over classes) in blue, rm in red, ct in yellow, alpha = the strongest of them.
+    ``matrix`` maps store pixels to network-input pixels (the heatmaps are at 1 / stride)."""
+    import cv2
+
+    from gkdata.geometry import invert_affine
+
+    h, w = shape
+    stride = int(targets.settings.get("stride", 4))
+    inv = invert_affine(matrix)
+
+    def back(heat: np.ndarray) -> np.ndarray:
+        up = np.kron(heat, np.ones((stride, stride), np.float32))  # heatmap pixel j covers input [jR, (j+1)R)
+        return cv2.warpAffine(up, inv, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
+
+    lm, rm, ct = back(targets.lm.max(axis=0)), back(targets.rm.max(axis=0)), back(targets.ct[0])
+    rgba = np.zeros((h, w, 4), np.float32)
+    rgba[..., 0] = np.maximum(rm, ct)
+    rgba[..., 1] = ct * 220 / 255
+    rgba[..., 2] = lm
+    rgba[..., 3] = np.maximum(np.maximum(lm, rm), ct) * 0.8
+    return (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -299,7 +339,8 @@ def _blueprint(paths: dict[str, str]) -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(name="rgb", origin="/", contents=[paths["rgb"], paths["mask"], *marks]),
-            rrb.Spatial2DView(name="depth", origin="/", contents=[paths["depth"], *marks]),
+            rrb.Spatial2DView(name="depth / ground truth", origin="/",
+                              contents=[paths["depth"], paths["rgb"].rsplit("/", 1)[0] + "/gt/**", *marks]),
             rrb.TextDocumentView(name="info", origin=paths["info"]),
             column_shares=[2, 2, 1],
         ),
@@ -326,7 +367,7 @@ def _rerun_executable() -> str:
 
 
 def _serve_web(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, blueprint: Any,
-               web_port: int, grpc_port: int) -> None:
+               web_port: int, grpc_port: int, gt: Any = None) -> None:
     """Serve the web viewer and its data on 127.0.0.1 only, blocking until Ctrl-C.
 
     * Data: ``rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)`` attached with
@@ -342,7 +383,7 @@ def _serve_web(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, bl
         _check_port_free(int(port), what)
     sink = rr.GrpcServerSink(bind_ip=LOCALHOST, port=int(grpc_port))
     rec.set_sinks(sink, default_blueprint=blueprint)
-    log_sample(rec, sample, store_name=store_name)
+    log_sample(rec, sample, store_name=store_name, gt=gt)
     try:
         rec.flush()
     except RuntimeError as exc:
@@ -396,6 +437,7 @@ def show_sample(
     path: str | os.PathLike[str] | None = None,
     web_port: int = 9090,
     grpc_port: int = DEFAULT_GRPC_PORT,
+    gt: Any = None,
 ) -> None:
     """Show one sample in rerun, with the layout of :func:`layout_paths` and a default blueprint.
 
@@ -409,6 +451,8 @@ def show_sample(
         path: the .rrd file to write, required with ``mode="save"`` (overwritten).
         web_port: HTTP port of the web viewer with ``mode="web"``.
         grpc_port: port of the gRPC data server behind the web viewer with ``mode="web"``.
+        gt: optional ``(Targets, matrix)``: rendered ground truth to overlay (``gkdata show --gt``),
+            logged at ``gt_heatmaps`` and ``gt_kept`` of :func:`layout_paths`.
 
     Raises:
         ValueError: unknown ``mode``, or ``mode="save"`` without ``path``.
@@ -432,16 +476,16 @@ def show_sample(
     if mode == "save":
         rec.save(str(out), default_blueprint=blueprint)
         try:
-            log_sample(rec, sample, store_name=store_name)
+            log_sample(rec, sample, store_name=store_name, gt=gt)
             rec.flush()
         finally:
             rec.disconnect()  # closes the file and writes its footer
     elif mode == "spawn":
         rec.spawn(default_blueprint=blueprint)
         try:
-            log_sample(rec, sample, store_name=store_name)
+            log_sample(rec, sample, store_name=store_name, gt=gt)
             rec.flush()
         finally:
             rec.disconnect()
     else:
-        _serve_web(rec, sample, store_name=store_name, blueprint=blueprint, web_port=web_port, grpc_port=grpc_port)
+        _serve_web(rec, sample, store_name=store_name, blueprint=blueprint, web_port=web_port, grpc_port=grpc_port, gt=gt)

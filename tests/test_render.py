@@ -112,3 +112,74 @@ def test_vectorised_equals_loop(g: np.ndarray, radius: str) -> None:
     assert len(set(a.lm_index.tolist())) == a.num_kept == len(set(a.rm_index.tolist()))
     if a.num_kept:
         assert a.lm.reshape(36, -1)[a.classes, a.lm_index].min() == 1.0
+
+
+def test_render_gt_writes_compact_targets_into_the_store(tmp_path) -> None:
+    import json
+
+    from click.testing import CliRunner
+    from factories import write_jacquard
+    from test_store_ingest import _store_content
+
+    import gkdata
+    from cli.gkdata_cli import cli
+    from gkdata.geometry import affine_grasps, letterbox_matrix
+    from gkdata.ingest import IngestOptions, ingest
+    from gkdata.render import targets_from_compact
+    from gkdata.store import read_derived, validate_store
+
+    write_jacquard(tmp_path / "src", 2, 2, size=200, seed=51)
+    store = tmp_path / "j.h5"
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(store)))
+    before = _store_content(store)
+    r = CliRunner().invoke(cli, ["render-gt", str(store), "--input-size", "128", "--classes", "18", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    assert summary["samples"] == 4 and summary["kept"] + summary["dropped_collision"] + summary["dropped_outside"] == summary["grasps"]
+    assert validate_store(store) == [] and _store_content(store) == before  # samples untouched
+    arrays, attrs = read_derived(store, "targets")
+    assert attrs["settings"]["input_size"] == [128, 128] and attrs["settings"]["num_classes"] == 18
+    s = gkdata.open_store(store)
+    settings = RenderSettings((128, 128), 18, 4)
+    for key in s.keys:
+        smp = s[key]
+        want = render_targets(affine_grasps(smp.grasps, letterbox_matrix((200, 200), (128, 128))), settings)
+        got = targets_from_compact(arrays, attrs, key)
+        for name in ("lm", "rm", "ct", "lm_offset", "rm_offset", "ct_offset"):
+            assert np.allclose(getattr(got, name), getattr(want, name), atol=1e-6), name
+        for name in ("lm_index", "classes", "grasp_index", "kept"):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), name
+    # again with other settings: replaced, not duplicated
+    assert CliRunner().invoke(cli, ["render-gt", str(store), "--radius", "fixed:2"]).exit_code == 0
+    _, attrs2 = read_derived(store, "targets")
+    assert attrs2["settings"]["radius"] == "fixed:2" and attrs2["settings"]["input_size"] == [512, 512]
+    r = CliRunner().invoke(cli, ["render-gt", str(store), "--radius", "nope"])
+    assert r.exit_code == 2 and "radius" in r.stderr
+
+
+def test_show_gt_overlays_rendered_targets(tmp_path) -> None:
+    from click.testing import CliRunner
+    from factories import write_jacquard
+    from rerun.chunk import RrdReader
+
+    from cli.gkdata_cli import cli
+    from gkdata.ingest import IngestOptions, ingest
+    from gkdata.viz import gt_overlay
+
+    write_jacquard(tmp_path / "src", 1, 1, size=128, seed=52)
+    store = tmp_path / "j.h5"
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(store)))
+    r = CliRunner().invoke(cli, ["show", str(store), "--gt", "--save", str(tmp_path / "a.rrd")])
+    assert r.exit_code == 3 and "render-gt" in r.stderr  # nothing rendered yet: says what to run
+    assert CliRunner().invoke(cli, ["render-gt", str(store), "--input-size", "64"]).exit_code == 0
+    r = CliRunner().invoke(cli, ["show", str(store), "--gt", "--save", str(tmp_path / "a.rrd")])
+    assert r.exit_code == 0, r.output
+    paths = {str(c.entity_path) for c in RrdReader(str(tmp_path / "a.rrd")).stream()}
+    assert any(p.endswith("/gt/heatmaps") for p in paths) and any(p.endswith("/gt/kept_grasps") for p in paths)
+    # the overlay puts the lm peak (blue) where the keypoint is, in store pixels
+    g = np.array([[64, 64, 40, 10, 0.0]], np.float32)  # store 128 px -> input 64: scale 0.5
+    m = np.array([[0.5, 0, 0], [0, 0.5, 0]])
+    t = render_targets(g * np.array([0.5, 0.5, 0.5, 0.5, 1], np.float32), RenderSettings((64, 64), 18, 4))
+    ov = gt_overlay((128, 128), t, m)
+    assert ov[64, 44, 2] == 255 and ov[64, 84, 0] == 255 and ov[64, 64, 1] > 0  # lm (44, 64), rm (84, 64), ct
+    assert ov[10, 10, 3] == 0
