@@ -70,6 +70,8 @@ def main() -> None:
         gts = rand(args.gts)
         pred = gts[rng.integers(len(gts))] + np.concatenate([rng.normal(0, 8, 2), rng.normal(0, 6, 2), rng.normal(0, 0.3, 1)]).astype(np.float32)
         images.append((pred, gts))
+    top1_accuracy([p[None] for p, _ in images[:10]], [g for _, g in images[:10]])  # warm-up (imports, caches)
+    raster_correct(*images[0])
     t = time.perf_counter()
     acc = top1_accuracy([p[None] for p, _ in images], [g for _, g in images])
     t_batch = (time.perf_counter() - t) / len(images) * 1e3
