@@ -26,6 +26,7 @@ PNG-encoded bytes, depth as ``gzip``; needs OpenCV to decode), ``lz4`` and ``zst
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -161,6 +162,21 @@ def _fsync_path(path: Path) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def _atomic_file(path: Path) -> Iterator[Path]:
+    """Yield ``<path>.tmp`` to write; on success fsync it, rename it over ``path`` and fsync the
+    folder; on any failure remove it. ``path`` is never half-written."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        yield tmp
+        _fsync_path(tmp)
+        os.replace(tmp, path)
+        _fsync_path(path.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 class ShardWriter:
     """Writes samples into one shard file, atomically: data goes to ``<path>.tmp`` and is renamed
     to ``path`` only by :meth:`commit`, after an fsync. A shard either exists whole or not at all,
@@ -214,9 +230,8 @@ def merge_shards(
     ``<out>.tmp``, fsync'd and renamed, so ``out`` never holds a half-written store.
     """
     out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
     keys: list[str] = []
-    try:
+    with _atomic_file(out) as tmp:
         with h5py.File(tmp, "w") as h:
             h.attrs["format"] = FORMAT
             h.attrs["format_version"] = FORMAT_VERSION
@@ -244,12 +259,6 @@ def merge_shards(
             ing = h.create_group("ingest")
             ing.attrs["report"] = json.dumps(report)
             ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR)
-        _fsync_path(tmp)
-        os.replace(tmp, out)
-        _fsync_path(out.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def write_derived(
@@ -264,8 +273,7 @@ def write_derived(
     fsync'd and renamed over ``path``. ``attrs`` values are stored as JSON strings; ``arrays`` as
     datasets (gzip level 1 when larger than 4 KiB). Costs one sequential copy of the file."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    with _atomic_file(path) as tmp:
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
             for k, v in src.attrs.items():
                 dst.attrs[k] = v
@@ -289,12 +297,6 @@ def write_derived(
                     g.create_dataset(k, data=arr, compression="gzip", compression_opts=1, shuffle=arr.dtype.itemsize > 1)
                 else:
                     g.create_dataset(k, data=arr)
-        _fsync_path(tmp)
-        os.replace(tmp, path)
-        _fsync_path(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def read_derived(path_or_store: "str | os.PathLike[str] | Store", name: str) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
