@@ -53,6 +53,7 @@ __all__ = [
     "validate_store",
     "write_derived",
     "read_derived",
+    "StoreBuilder",
 ]
 
 FORMAT = "gkdata-store"
@@ -286,17 +287,108 @@ def write_derived(
                 for other in src["derived"]:
                     if other != name:
                         src.copy(src["derived"][other], der, name=other)
-            g = der.create_group(name)
-            for k, v in attrs.items():
-                g.attrs[k] = json.dumps(v)
-            for k, arr in arrays.items():
-                arr = np.asarray(arr)
-                if arr.dtype.kind in "OU":
-                    g.create_dataset(k, data=np.asarray(arr, dtype=object), dtype=_STR)
-                elif arr.nbytes > 4096:
-                    g.create_dataset(k, data=arr, compression="gzip", compression_opts=1, shuffle=arr.dtype.itemsize > 1)
-                else:
-                    g.create_dataset(k, data=arr)
+            _derived_group(dst, name, arrays, attrs)
+
+
+class StoreBuilder:
+    """Build a new store file sample by sample, atomically (``<out>.tmp``, fsync, rename at
+    :meth:`close`; nothing at ``out`` on failure). For derived stores (the AJD, say)::
+
+        with StoreBuilder(out, source="ajd", codec="gzip") as b:
+            b.copy_sample(old_store, key)                 # chunks copied as they are, no recompression
+            b.add_sample(sample, extra={"ratio": 0.91})   # extra: JSON attribute ``extra`` of the sample
+            b.set_derived("curation", arrays, attrs)
+            b.set_report(report)
+
+    Samples are written in the order they are added; keys must be unique.
+    """
+
+    def __init__(self, out: str | os.PathLike[str], *, source: str, codec: str = "gzip", creator: str = "gkdata"):
+        self.out = Path(out)
+        _filter_kwargs(codec, np.dtype(np.uint8))
+        self.codec = codec
+        self._ctx = _atomic_file(self.out)
+        self._tmp = self._ctx.__enter__()
+        self._h = h5py.File(self._tmp, "w")
+        a = self._h.attrs
+        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = FORMAT, FORMAT_VERSION, source, codec, creator
+        a["created"] = ""
+        self._samples = self._h.create_group("samples")
+        self._keys: list[str] = []
+        self._report: dict[str, Any] = {}
+        self._problems: list[Problem] = []
+
+    def _check_key(self, key: str) -> None:
+        if key in self._samples:
+            raise StoreError(f"{self.out}: sample {key!r} added twice")
+
+    def add_sample(self, sample: Sample, *, extra: dict[str, Any] | None = None) -> None:
+        self._check_key(sample.key)
+        g = self._samples.create_group(sample.key)
+        _sample_to_group(g, sample, self.codec)
+        if extra is not None:
+            g.attrs["extra"] = json.dumps(extra)
+        self._keys.append(sample.key)
+
+    def copy_sample(self, store: "Store", key: str, *, extra: dict[str, Any] | None = None) -> None:
+        """Copy a sample of another store as it is stored (its codec is kept)."""
+        self._check_key(key)
+        self._h.copy(store.h5["samples"][key], self._samples, name=key)
+        if extra is not None:
+            self._samples[key].attrs["extra"] = json.dumps(extra)
+        self._keys.append(key)
+
+    def set_derived(self, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        _derived_group(self._h, name, arrays, attrs)
+
+    def set_report(self, report: dict[str, Any], problems: Sequence[Problem] = ()) -> None:
+        self._report = report
+        self._problems = list(problems)
+
+    def close(self) -> None:
+        h = self._h
+        h.attrs["created"] = self._report.get("finished", "")
+        h.create_group("index").create_dataset("keys", data=np.asarray(self._keys, dtype=object), dtype=_STR)
+        ing = h.create_group("ingest")
+        ing.attrs["report"] = json.dumps(self._report)
+        ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in self._problems], dtype=object), dtype=_STR)
+        h.close()
+        self._ctx.__exit__(None, None, None)
+
+    def abort(self, exc: BaseException) -> None:
+        try:
+            self._h.close()
+        finally:
+            try:
+                self._ctx.__exit__(type(exc), exc, exc.__traceback__)
+            except BaseException:
+                pass
+
+    def __enter__(self) -> "StoreBuilder":
+        return self
+
+    def __exit__(self, typ: Any, exc: BaseException | None, tb: Any) -> None:
+        if exc is None:
+            self.close()
+        else:
+            self.abort(exc)
+
+
+def _derived_group(h: h5py.File, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+    der = h.require_group("derived")
+    if name in der:
+        del der[name]
+    g = der.create_group(name)
+    for k, v in attrs.items():
+        g.attrs[k] = json.dumps(v)
+    for k, arr in arrays.items():
+        arr = np.asarray(arr)
+        if arr.dtype.kind in "OU":
+            g.create_dataset(k, data=np.asarray(arr, dtype=object), dtype=_STR)
+        elif arr.nbytes > 4096:
+            g.create_dataset(k, data=arr, compression="gzip", compression_opts=1, shuffle=arr.dtype.itemsize > 1)
+        else:
+            g.create_dataset(k, data=arr)
 
 
 def read_derived(path_or_store: "str | os.PathLike[str] | Store", name: str) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
@@ -415,6 +507,11 @@ class Store:
             problems=[Problem.from_dict(p) for p in json.loads(a["problems"])],
             **arrays,
         )
+
+    def extra(self, item: int | str) -> dict[str, Any]:
+        """The ``extra`` JSON attribute of a sample (derived stores: ratio, decision...), or {}."""
+        a = self.h5["samples"][self._key_of(item)].attrs
+        return json.loads(a["extra"]) if "extra" in a else {}
 
     def background(self, name: str) -> np.ndarray:
         """The background frame ``name`` (Cornell), (H, W, 3) uint8."""

@@ -299,3 +299,33 @@ def test_unexpected_reader_error_is_recorded_not_fatal(jac, tmp_path: Path, monk
     assert rep["samples"] == 8 and rep["problems_by_kind"] == {"internal_error": 1}
     p = gkdata.open_store(tmp_path / "j.h5").problems[0]
     assert p.key == bad and "ZeroDivisionError while reading: boom" in p.message and p.file.endswith("_RGB.png")
+
+
+def test_store_builder_copies_adds_and_is_atomic(jac, tmp_path: Path) -> None:
+    from gkdata.store import StoreBuilder, read_derived
+
+    src, truth = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
+    s = gkdata.open_store(tmp_path / "j.h5")
+    k0, k1 = truth.keys[:2]
+    with StoreBuilder(tmp_path / "b.h5", source="ajd") as b:
+        b.copy_sample(s, k0, extra={"ratio": 0.9, "decision": "keep"})
+        smp = s[k1]
+        for name in ("rgb", "depth", "stereo_depth", "mask"):
+            setattr(smp, name, getattr(smp, name)[::2, ::2].copy())
+        b.add_sample(smp, extra={"ratio": 0.5})
+        b.set_derived("curation", {"ratio": np.array([0.9, 0.5])}, {"params": {"keep_above": 0.8}})
+        with pytest.raises(StoreError, match="added twice"):
+            b.add_sample(smp)
+        b.set_report({"finished": "2026-12-13T00:00:00+00:00"})
+    t = gkdata.open_store(tmp_path / "b.h5")
+    assert t.keys == [k0, k1] and t.source == "ajd"
+    assert np.array_equal(t[k0].rgb, truth.rgb[k0]) and t[k1].rgb.shape == (64, 64, 3)
+    assert t.extra(k0) == {"ratio": 0.9, "decision": "keep"} and t.extra(k1) == {"ratio": 0.5}
+    assert read_derived(t, "curation")[1] == {"params": {"keep_above": 0.8}}
+    assert validate_store(tmp_path / "b.h5") == []
+    with pytest.raises(RuntimeError):
+        with StoreBuilder(tmp_path / "c.h5", source="ajd") as b:
+            b.copy_sample(s, k0)
+            raise RuntimeError("crash while building")
+    assert not (tmp_path / "c.h5").exists() and not (tmp_path / "c.h5.tmp").exists()
