@@ -103,7 +103,7 @@ def _with_progress(fn: Any, *, quiet: bool) -> Any:
 
         def cb(stage: str, done: int, total: int) -> None:
             if stage not in tasks:
-                tasks[stage] = bar.add_task({"read": "reading", "assemble": "assembling", "render": "rendering"}.get(stage, stage),
+                tasks[stage] = bar.add_task({"read": "reading", "assemble": "assembling", "render": "rendering", "synth": "generating"}.get(stage, stage),
                                             total=total)
             bar.update(tasks[stage], completed=done, total=total)
 
@@ -223,6 +223,51 @@ def validate(store: str, as_json: bool) -> None:
             click.echo(e)
         click.echo(f"{store}: {'valid' if not errors else f'INVALID ({len(errors)} errors)'}")
     sys.exit(EXIT_CHECK if errors else EXIT_OK)
+
+
+@cli.command()
+@click.option("--format", "fmt", required=True, type=click.Choice(["cornell", "jacquard"]), help="On-disk format to write.")
+@click.option("-n", "n", default=20, show_default=True, type=click.IntRange(1, 10**7), help="Number of images.")
+@click.option("-o", "--out", "out", required=True, type=click.Path(file_okay=False, path_type=str),
+              help="Output folder (created; must be empty or absent).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed: the same seed writes the same files.")
+@click.option("--size", default=1024, show_default=True, type=click.IntRange(64, 4096),
+              help="Jacquard image size in pixels (Cornell is always 640x480, its format's size).")
+@click.option("--views", default=5, show_default=True, type=click.IntRange(1, 1000), help="Views (poses) per object.")
+@click.option("--defects", "defect_fraction", default=0.3, show_default=True, type=click.FloatRange(0, 1),
+              help="Jacquard: share of images planted with one of the paper's four annotation failures "
+              "(one_sided, implausible, sparse, orientation_dependent), recorded in manifest.json.")
+@click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object.")
+def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_fraction: float, as_json: bool) -> None:
+    """Write a synthetic dataset in the real on-disk format, with its ground truth in manifest.json.
+
+    Procedural objects (boxes, cylinders, L and T shapes, mugs, thin tools) on a table, seen from
+    above, with depth, mask and shading consistent with each other and analytic antipodal grasps.
+    Every quirk of the real files is reproduced (CRLF, corner winding, NaN rectangles, empty cneg,
+    PCD point clouds, stereo holes, jaw-size repeats, 31-character object ids).
+    """
+    import time
+
+    from gkdata.synth import SynthOptions, synth_dataset
+
+    t0 = time.perf_counter()
+    try:
+        manifest = _with_progress(lambda cb: synth_dataset(
+            SynthOptions(fmt, n, out, seed=seed, size=size, views=views, defect_fraction=defect_fraction),
+            progress=lambda d, t: cb("synth", d, t)), quiet=as_json)
+    except (FileExistsError, ValueError) as exc:
+        _fail(str(exc), EXIT_IO)
+    from collections import Counter
+
+    imgs = manifest["images"]
+    summary = {"format": fmt, "out": out, "images": len(imgs), "objects": len({i["object_id"] for i in imgs}),
+               "grasps": sum(i["grasps"] for i in imgs), "defects": dict(Counter(i["defect"] for i in imgs if i["defect"])),
+               "seconds": round(time.perf_counter() - t0, 3)}
+    if as_json:
+        _print_json(summary)
+    else:
+        click.echo(f"wrote {summary['images']} {fmt} images of {summary['objects']} objects ({summary['grasps']} grasp lines) "
+                   f"to {out} in {summary['seconds']:.1f} s; defects planted: {summary['defects'] or 'none'}")
 
 
 @cli.command("render-gt")

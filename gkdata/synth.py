@@ -1,0 +1,477 @@
+"""Synthetic grasp datasets written in the real on-disk formats (Cornell, Jacquard).
+
+Scenes are procedural objects seen from above on a table plane: boxes, cylinders, L and T shapes,
+mugs with handles and thin tools, several views (poses) per object. Each scene has a height map
+(metres above the table) from which the depth (camera height minus height), the mask and the
+shading of the RGB image all follow, so they agree with each other.
+
+Grasps are analytic and physically meaningful. A candidate (centre, angle) is kept when:
+- the line through it along the opening axis crosses the object in one contiguous segment;
+- the surface normals at both contact points lie within a friction cone around that axis
+  (antipodal);
+- both jaw rectangles, just outside the contacts, are free of the object;
+- the opening (the segment plus a clearance on each side) is within the gripper's maximum.
+Jacquard images carry many grasps, with jaw-size repeats like the real files; Cornell frames a
+few positives and negatives (candidates that fail a test).
+
+A chosen fraction of Jacquard images is deliberately defective in the paper's four ways (section
+"Jacquard Dataset"): one-sided, implausible, sparse, orientation-dependent. Each is recorded in
+``manifest.json``, so the AJD filter and the review queue have real work and a known answer.
+
+Everything is deterministic for a seed. This module never imports the readers; the round-trip
+tests do.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from gkdata.geometry import grasps_to_corners, normalize_angle
+
+__all__ = ["SynthOptions", "SynthImage", "make_scene", "synth_dataset", "DEFECTS", "OBJECT_KINDS"]
+
+DEFECTS = ("one_sided", "implausible", "sparse", "orientation_dependent")
+OBJECT_KINDS = ("box", "cylinder", "l_shape", "t_shape", "mug", "tool")
+MANIFEST_VERSION = "1.0"
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What to generate.
+
+    Args:
+        fmt: ``cornell`` or ``jacquard``.
+        n: number of images.
+        out: output folder (created; must be empty or absent).
+        seed: random seed; the same seed gives the same files.
+        size: Jacquard image size in pixels (Cornell is always 640 x 480, the format's size).
+        views: views (poses) per object.
+        defect_fraction: Jacquard share of images planted with one of the four defects.
+        max_opening: gripper's maximum opening, as a fraction of the image width.
+    """
+
+    fmt: str
+    n: int
+    out: str
+    seed: int = 0
+    size: int = 1024
+    views: int = 5
+    defect_fraction: float = 0.3
+    max_opening: float = 0.2
+
+
+@dataclass
+class SynthImage:
+    """One generated image and its ground truth (what the readers must give back)."""
+
+    key: str
+    object_id: str
+    kind: str
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    grasps: np.ndarray
+    neg_grasps: np.ndarray
+    defect: str | None = None
+    stereo_depth: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+# -- shapes --------------------------------------------------------------------------------------
+
+def _poly(points: list[tuple[float, float]], cx: float, cy: float, angle: float, scale: float) -> np.ndarray:
+    p = np.asarray(points, np.float64) * scale
+    c, s = math.cos(angle), math.sin(angle)
+    rot = p @ np.array([[c, s], [-s, c]])
+    return rot + [cx, cy]
+
+
+def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(mask uint8 0/1, height map float32 metres) of one object at a random pose."""
+    cx = rng.uniform(0.38, 0.62) * w
+    cy = rng.uniform(0.38, 0.62) * h
+    angle = rng.uniform(-math.pi, math.pi)
+    mask = np.zeros((h, w), np.uint8)
+    height = np.zeros((h, w), np.float32)
+    top = float(rng.uniform(0.03, 0.12))
+    shift = 4  # sub-pixel vertices (1/16 px)
+
+    def fill(poly: np.ndarray, value: int = 1) -> None:
+        cv2.fillPoly(mask, [np.round(poly * (1 << shift)).astype(np.int32)], value, lineType=cv2.LINE_8, shift=shift)
+
+    if kind == "box":
+        a, b = rng.uniform(0.6, 1.0), rng.uniform(0.3, 0.6)
+        fill(_poly([(-a, -b), (a, -b), (a, b), (-a, b)], cx, cy, angle, scale))
+        height[mask > 0] = top
+    elif kind == "cylinder":
+        r = rng.uniform(0.3, 0.45) * scale
+        cv2.circle(mask, (int(round(cx * 16)), int(round(cy * 16))), int(round(r * 16)), 1, -1, shift=4)
+        height[mask > 0] = top
+    elif kind == "l_shape":
+        t = rng.uniform(0.25, 0.4)
+        fill(_poly([(-0.8, -0.8), (0.8, -0.8), (0.8, -0.8 + t * 2), (-0.8 + t * 2, -0.8 + t * 2), (-0.8 + t * 2, 0.8),
+                    (-0.8, 0.8)], cx, cy, angle, scale))
+        height[mask > 0] = top
+    elif kind == "t_shape":
+        t = rng.uniform(0.2, 0.35)
+        fill(_poly([(-0.9, -0.8), (0.9, -0.8), (0.9, -0.8 + 2 * t), (t, -0.8 + 2 * t), (t, 0.9), (-t, 0.9), (-t, -0.8 + 2 * t),
+                    (-0.9, -0.8 + 2 * t)], cx, cy, angle, scale))
+        height[mask > 0] = top
+    elif kind == "mug":
+        r = rng.uniform(0.3, 0.42) * scale
+        hx = cx + math.cos(angle) * r * 1.15
+        hy = cy + math.sin(angle) * r * 1.15
+        cv2.ellipse(mask, (int(round(hx * 16)), int(round(hy * 16))), (int(r * 0.45 * 16), int(r * 0.28 * 16)),
+                    math.degrees(angle), 0, 360, 1, max(2, int(r * 0.12)) * 16 // 16, shift=4)
+        handle = mask.copy()
+        cv2.circle(mask, (int(round(cx * 16)), int(round(cy * 16))), int(round(r * 16)), 1, -1, shift=4)
+        body = (mask > 0) & ~(handle > 0)
+        height[mask > 0] = top * 0.8
+        height[body] = top
+    elif kind == "tool":
+        a, b = rng.uniform(0.8, 1.1), rng.uniform(0.06, 0.12)
+        fill(_poly([(-a, -b), (a * 0.3, -b), (a * 0.3, -b * 2.2), (a, -b * 2.2), (a, b * 2.2), (a * 0.3, b * 2.2), (a * 0.3, b),
+                    (-a, b)], cx, cy, angle, scale))
+        height[mask > 0] = min(top, 0.03)
+    else:
+        raise ValueError(f"unknown object kind {kind!r}")
+    return mask, height
+
+
+# -- grasps --------------------------------------------------------------------------------------
+
+def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, max_opening: float, jaw: float,
+                   clearance: float, friction_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+    """Antipodal grasps on ``mask`` (vectorised over candidates); returns (good (N, 5), bad (M, 5)),
+    ``bad`` being candidates that fail one test (negatives for Cornell)."""
+    h, w = mask.shape
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return np.zeros((0, 5), np.float32), np.zeros((0, 5), np.float32)
+    m = count * 6
+    pick = rng.integers(0, len(xs), m)
+    c = np.stack([xs[pick], ys[pick]], 1).astype(np.float64) + rng.uniform(-0.4, 0.4, (m, 2))
+    theta = rng.uniform(-math.pi / 2, math.pi / 2, m)
+    u = np.stack([np.cos(theta), np.sin(theta)], 1)
+    v = np.stack([-np.sin(theta), np.cos(theta)], 1)
+    half = max_opening / 2 + jaw
+    steps = np.arange(-half, half + 0.5, 0.5)  # (S,)
+    pts = c[:, None, :] + steps[None, :, None] * u[:, None, :]  # (m, S, 2)
+    px = np.clip(np.round(pts[..., 0]).astype(np.int64), 0, w - 1)
+    py = np.clip(np.round(pts[..., 1]).astype(np.int64), 0, h - 1)
+    outside_img = (pts[..., 0] < 0) | (pts[..., 0] > w - 1) | (pts[..., 1] < 0) | (pts[..., 1] > h - 1)
+    on = (mask[py, px] > 0) & ~outside_img  # (m, S)
+    mid = len(steps) // 2
+    # contiguous run through the centre sample
+    left_off = np.cumprod(on[:, mid::-1], axis=1).sum(axis=1)  # samples on the object going left (incl. centre)
+    right_off = np.cumprod(on[:, mid:], axis=1).sum(axis=1)
+    dl = (left_off - 0.5) * 0.5  # distance from centre to the left contact, px
+    dr = (right_off - 0.5) * 0.5
+    seg = dl + dr
+    # the rest of the line within the opening must be off the object (one segment only)
+    idx = np.arange(len(steps))[None, :]
+    lo = mid - left_off[:, None]
+    hi = mid + right_off[:, None]
+    reach = (seg / 2 + clearance + jaw)[:, None] / 0.5
+    centre_shift = ((dr - dl) / 2)[:, None] / 0.5
+    window = (np.abs(idx - mid - centre_shift) <= reach)
+    extra = (on & window & ((idx < lo) | (idx > hi))).any(axis=1)
+    opening = seg + 2 * clearance
+    gc = c + ((dr - dl) / 2)[:, None] * u
+    # antipodal: normals at the contacts (gradient of the blurred mask) within the friction cone
+    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 1.5)
+    gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
+    cos_ok = math.cos(math.radians(friction_deg))
+    ok_normals = np.ones(m, bool)
+    for sign, d in ((-1, dl), (1, dr)):
+        p = c + (sign * d)[:, None] * u  # the contact point on this side
+        qx = np.clip(np.round(p[:, 0]).astype(np.int64), 0, w - 1)
+        qy = np.clip(np.round(p[:, 1]).astype(np.int64), 0, h - 1)
+        n = np.stack([gx[qy, qx], gy[qy, qx]], 1).astype(np.float64)
+        norm = np.linalg.norm(n, axis=1)
+        outward = -n / np.maximum(norm, 1e-9)[:, None]  # the mask gradient points inward
+        ok_normals &= (norm > 1e-6) & ((outward * u).sum(axis=1) * sign > cos_ok)
+    # jaw rectangles (jaw x 2 px thick, just outside the contacts) must be free
+    jaw_free = np.ones(m, bool)
+    for sign in (-1, 1):
+        centre = gc + (sign * (opening / 2))[:, None] * u
+        for a in np.linspace(-jaw / 2, jaw / 2, 5):
+            for b in (-1.0, 0.0, 1.0):
+                q = centre + a * v + b * u
+                qx = np.clip(np.round(q[:, 0]).astype(np.int64), 0, w - 1)
+                qy = np.clip(np.round(q[:, 1]).astype(np.int64), 0, h - 1)
+                jaw_free &= mask[qy, qx] == 0
+    inside = (gc[:, 0] > jaw) & (gc[:, 0] < w - 1 - jaw) & (gc[:, 1] > jaw) & (gc[:, 1] < h - 1 - jaw)
+    fits = (opening <= max_opening) & (seg > 2)
+    good = fits & ~extra & ok_normals & jaw_free & inside
+    g = np.stack([gc[:, 0], gc[:, 1], opening, np.full(m, jaw), theta], 1).astype(np.float32)
+    g[:, 4] = normalize_angle(g[:, 4])
+    bad = ~good & inside & (seg > 2)
+    return g[good][:count], g[bad][: max(1, count // 2)]
+
+
+# -- one scene -----------------------------------------------------------------------------------
+
+def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    h, w = mask.shape
+    table = np.array(rng.uniform(150, 215, 3), np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    grain = 6 * np.sin(xx * rng.uniform(0.02, 0.05) + yy * rng.uniform(0.01, 0.03))
+    img = np.broadcast_to(table, (h, w, 3)) + grain[..., None]
+    colour = np.array(rng.uniform(20, 235, 3), np.float32)
+    # light from the upper left: shade by the height map's slope
+    soft = cv2.GaussianBlur(height, (0, 0), 1.2)
+    gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
+    light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
+    obj = colour[None, None, :] * light[..., None]
+    m = mask[..., None] > 0
+    img = np.where(m, obj, img)
+    # a soft shadow beside the object
+    shadow = cv2.GaussianBlur(np.roll(np.roll(mask.astype(np.float32), 6, 0), 6, 1), (0, 0), 4)
+    img = img * (1 - 0.25 * shadow[..., None] * (~m))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, camera_height: float,
+               grasp_count: int, max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb (H, W, 3) uint8, depth (H, W) float32 m, mask (H, W) uint8 0/1, grasps (N, 5), negatives (M, 5))."""
+    w, h = size
+    scale = min(w, h) * rng.uniform(0.12, 0.2)
+    mask, height = _draw_shape(kind, h, w, rng, scale)
+    depth = (camera_height - height).astype(np.float32)
+    rgb = _shade(mask, height, rng)
+    jaw = max(4.0, min(w, h) * 0.02)
+    good, bad = _sample_grasps(mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw,
+                               clearance=max(2.0, 0.006 * w))
+    return rgb, depth, mask, good, bad
+
+
+def _defect(kind: str, g: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Apply one of the paper's four annotation failures to grasps ``g``."""
+    if len(g) == 0:
+        return g
+    ys, xs = np.nonzero(mask)
+    centroid = np.array([xs.mean(), ys.mean()])
+    if kind == "one_sided":  # dense on one side, missing on the other
+        a = rng.uniform(-math.pi, math.pi)
+        side = (g[:, :2] - centroid) @ np.array([math.cos(a), math.sin(a)])
+        return g[side > 0]
+    if kind == "sparse":  # a few grasps on an object with continuous grasp regions
+        return g[rng.permutation(len(g))[: max(1, min(3, len(g) // 8))]]
+    if kind == "orientation_dependent":  # only one narrow band of orientations
+        t0 = float(g[rng.integers(len(g)), 4])
+        keep = np.abs(((g[:, 4] - t0 + math.pi / 2) % math.pi) - math.pi / 2) < math.radians(12)
+        return g[keep]
+    if kind == "implausible":  # physically implausible grasps mixed in: across empty table, jaws on the object
+        n = max(3, len(g) // 3)
+        bad = g[rng.integers(len(g), size=n)].copy()
+        bad[:, 0:2] += rng.normal(0, 1, (n, 2)) * g[:, 2:3].mean() * 1.5
+        bad[:, 2] *= rng.uniform(0.2, 0.5, n)
+        return np.concatenate([g, bad.astype(np.float32)])
+    raise ValueError(kind)
+
+
+def _object_id(rng: np.random.Generator, short: bool) -> str:
+    h = "".join(f"{b:02x}" for b in rng.integers(0, 256, 16))
+    return h[:31] if short else h
+
+
+# -- writers --------------------------------------------------------------------------------------
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
+    if not cv2.imwrite(str(path), arr, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise OSError(f"{path}: could not write PNG")
+
+
+def _write_tiff(path: Path, depth: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), depth.astype(np.float32), [cv2.IMWRITE_TIFF_COMPRESSION, 5]):  # LZW, as Jacquard
+        raise OSError(f"{path}: could not write TIFF")
+
+
+def _jacquard_lines(g: np.ndarray, rng: np.random.Generator) -> tuple[list[str], np.ndarray]:
+    """Grasp lines with jaw-size repeats, and the grasps exactly as the text says."""
+    lines, rows = [], []
+    for x, y, w, jaw, t in g.astype(np.float64):
+        deg = f"{math.degrees(t):.4f}"
+        base = f"{x:.5f};{y:.5f};{deg};{w:.1f}"
+        for j in sorted(set(np.round(jaw * rng.choice([0.5, 1.0, 1.5], int(rng.integers(1, 4)), replace=False), 4))):
+            lines.append(f"{base};{j:.4f}")
+            rows.append((float(f"{x:.5f}"), float(f"{y:.5f}"), float(f"{w:.1f}"), float(f"{j:.4f}"), math.radians(float(deg))))
+    arr = np.asarray(rows, np.float64).reshape(-1, 5)
+    out = arr.astype(np.float32)
+    out[:, 4] = normalize_angle(out[:, 4])
+    return lines, out
+
+
+def _cornell_text(g: np.ndarray, rng: np.random.Generator, *, nan_rect: bool) -> tuple[str, np.ndarray]:
+    """4 corner lines per rectangle, random winding (p0->p1 stays the opening edge), CRLF with
+    some LF, trailing spaces; optionally one rectangle with NaN corners (not in the truth)."""
+    lines = []
+    corners = grasps_to_corners(g).astype(np.float64)
+    truth_rows = []
+    for c in corners:
+        if rng.random() < 0.5:
+            c = c[[1, 0, 3, 2]]
+        c = np.round(c, 3)
+        for j, (x, y) in enumerate(c):
+            lines.append(f"{x:g} {y:g}" + (" " if j < 3 else ""))
+        truth_rows.append(c)
+    if nan_rect:
+        at = int(rng.integers(0, len(lines) // 4 + 1)) * 4
+        lines[at:at] = ["NaN NaN ", "300 305 ", "321 305 ", "NaN NaN"]
+    text = ""
+    for i, ln in enumerate(lines):
+        text += ln + ("\n" if (rng.random() < 0.1) else "\r\n")
+    from gkdata.geometry import corners_to_grasps
+
+    truth = corners_to_grasps(np.asarray(truth_rows, np.float32).reshape(-1, 4, 2)) if truth_rows else np.zeros((0, 5), np.float32)
+    return text, truth
+
+
+_ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a rotation: robot-base-like axes
+
+
+def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> str:
+    """PCD v0.7 ASCII: one point per valid pixel, mm, rotated into a base-like frame (a rotation
+    keeps the Euclidean range, which is what readers take as depth)."""
+    h, w = depth_m.shape
+    idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
+    v, u = np.divmod(idx, w)
+    ray = np.stack([(u - w / 2) / 580.0, (v - h / 2) / 580.0, np.ones_like(u, dtype=np.float64)], 1)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    pts = ray * (depth_m.reshape(-1)[idx].astype(np.float64) * 1000.0)[:, None]
+    pts = pts @ _ROT.T
+    rgbf = rng.uniform(4.0e6, 1.6e7, len(idx))
+    rows = np.column_stack([pts, rgbf]).tolist()  # python floats: %-formatting lists is ~2x faster than f-strings of numpy scalars
+    body = "\n".join(["%.6f %.6f %.6f %.4e %d" % (x, y, z, c, i) for (x, y, z, c), i in zip(rows, idx.tolist())])
+    head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
+            f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
+    return head + body + "\n"
+
+
+def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | None = None,
+                  keep: bool = False) -> dict[str, Any]:
+    """Write the dataset; returns the manifest (also written as ``manifest.json``). With ``keep``,
+    the manifest's ``images`` entries also carry the SynthImage (for tests; memory grows with n)."""
+    if opts.fmt not in ("cornell", "jacquard"):
+        raise ValueError(f"unknown format {opts.fmt!r}; expected cornell or jacquard")
+    if opts.n < 1:
+        raise ValueError(f"-n must be at least 1, got {opts.n}")
+    out = Path(opts.out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: exists and is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(opts.seed)
+    images: list[dict[str, Any]] = []
+    kept: list[SynthImage] = []
+    n_objects = math.ceil(opts.n / max(1, opts.views))
+    objects = []
+    for o in range(n_objects):
+        kind = OBJECT_KINDS[o % len(OBJECT_KINDS)] if o < len(OBJECT_KINDS) else OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
+        objects.append((kind, _object_id(rng, short=rng.random() < 0.1), int(rng.integers(0, 2**31))))
+    for i in range(opts.n):
+        kind, obj, oseed = objects[i // max(1, opts.views)]
+        view = i % max(1, opts.views)
+        srng = np.random.default_rng([oseed, view])
+        if opts.fmt == "jacquard":
+            size = (opts.size, opts.size)
+            rgb, depth, mask, good, bad = make_scene(kind, size=size, rng=srng, camera_height=1.5, grasp_count=40,
+                                                     max_opening=opts.max_opening)
+            defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
+            g = _defect(defect, good, mask, srng) if defect else good
+            img = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng)
+            img.kind, img.defect = kind, defect
+        else:
+            rgb, depth, mask, good, bad = make_scene(kind, size=(640, 480), rng=srng, camera_height=0.7, grasp_count=6,
+                                                     max_opening=opts.max_opening * 1.6)
+            img = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng)
+            img.kind = kind
+        entry = {"key": img.key, "object_id": img.object_id, "kind": img.kind, "view": view, "defect": img.defect,
+                 "grasps": int(len(img.grasps)), "neg_grasps": int(len(img.neg_grasps)), **img.meta}
+        images.append(entry)
+        if keep:
+            kept.append(img)
+        if progress:
+            progress(i + 1, opts.n)
+    if opts.fmt == "cornell":
+        _write_cornell_extras(out, images, rng)
+    manifest = {
+        "format": "gkdata-synth-manifest", "format_version": MANIFEST_VERSION, "dataset": opts.fmt, "seed": opts.seed,
+        "size": [640, 480] if opts.fmt == "cornell" else [opts.size, opts.size], "views": opts.views,
+        "defect_fraction": opts.defect_fraction if opts.fmt == "jacquard" else 0.0, "images": images,
+    }
+    tmp = out / "manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, out / "manifest.json")
+    if keep:
+        manifest["truth"] = kept
+    return manifest
+
+
+def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, g: np.ndarray,
+                    rng: np.random.Generator) -> SynthImage:
+    folder = out / obj
+    folder.mkdir(exist_ok=True)
+    key = f"{view}_{obj}"
+    stereo = depth + rng.normal(0, 0.002, depth.shape).astype(np.float32)
+    holes = cv2.dilate((rng.random(depth.shape) < 0.002).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    stereo[holes] = -1.0
+    stereo[rng.random(depth.shape) < 0.0005] = 4.2  # outliers, as the real stereo depth has
+    lines, truth = _jacquard_lines(g, rng)
+    p = folder / key
+    _write_png(Path(f"{p}_RGB.png"), rgb)
+    _write_png(Path(f"{p}_mask.png"), mask * 255)
+    _write_tiff(Path(f"{p}_perfect_depth.tiff"), depth)
+    _write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo)
+    Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
+    st = stereo.copy()
+    st[st <= 0] = np.nan
+    return SynthImage(key, obj, "", rgb, depth, mask, truth, np.zeros((0, 5), np.float32), stereo_depth=st,
+                      meta={"lines": len(lines)})
+
+
+def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
+                   bad: np.ndarray, rng: np.random.Generator) -> SynthImage:
+    folder = out / f"{num // 100:02d}"
+    folder.mkdir(exist_ok=True)
+    key = f"pcd{num:04d}"
+    d = depth.astype(np.float32).copy()
+    d[rng.random(d.shape) < 0.02] = np.nan  # pixels without a point
+    d[cv2.morphologyEx(mask, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0] = np.nan  # object edges
+    nan_rect = rng.random() < 0.15
+    pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
+    empty_neg = rng.random() < 0.15
+    neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
+    _write_png(folder / f"{key}r.png", rgb)
+    (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
+    (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
+    (folder / f"{key}.txt").write_text(_pcd_text(d, rng))
+    return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg})
+
+
+def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random.Generator) -> None:
+    bg_dir = out / "backgrounds"
+    bg_dir.mkdir(exist_ok=True)
+    names = []
+    for b in range(2):
+        img = _shade(np.zeros((480, 640), np.uint8), np.zeros((480, 640), np.float32), np.random.default_rng([b, 7]))
+        name = f"pcdb{b + 1:04d}r.png"
+        _write_png(bg_dir / name, img)
+        names.append(name)
+    mapping = "".join(f"{im['key']}r.png {names[i % 2]}\r\n" for i, im in enumerate(images))
+    (out / "backgroundMapping.txt").write_text(mapping)
+    (out / "object_map.txt").write_text("".join(f"{im['key']} {im['object_id']}\n" for im in images))
+    for i, im in enumerate(images):
+        im["background"] = names[i % 2][:8]

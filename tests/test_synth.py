@@ -1,0 +1,148 @@
+"""Synthetic datasets: the real readers ingest them unchanged and give back the generator's truth."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import gkdata
+from cli.gkdata_cli import cli
+from gkdata.geometry import angle_diff, grasps_to_keypoints
+from gkdata.ingest import IngestOptions, ingest
+from gkdata.synth import DEFECTS, SynthOptions, synth_dataset
+
+
+def _tree_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(root).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _same_grasps(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    return a.shape == b.shape and np.allclose(a[:, :4], b[:, :4], atol=tol) and bool((angle_diff(a[:, 4], b[:, 4]) < 1e-4).all())
+
+
+@pytest.fixture(scope="module")
+def jac(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synj")
+    m = synth_dataset(SynthOptions("jacquard", 24, str(root / "src"), seed=3, size=256, defect_fraction=0.5), keep=True)
+    ingest(IngestOptions("jacquard", str(root / "src"), str(root / "j.h5")))
+    return root, m
+
+
+@pytest.fixture(scope="module")
+def cor(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sync")
+    m = synth_dataset(SynthOptions("cornell", 6, str(root / "src"), seed=4), keep=True)
+    ingest(IngestOptions("cornell", str(root / "src"), str(root / "c.h5"), object_map=str(root / "src" / "object_map.txt")))
+    return root, m
+
+
+def test_jacquard_round_trip_equals_generator_truth(jac) -> None:
+    root, m = jac
+    s = gkdata.open_store(root / "j.h5")
+    truth = {t.key: t for t in m["truth"]}
+    assert sorted(s.keys) == sorted(truth) and len(s) == 24
+    assert s.ingest_report["problems"] == sum(1 for t in truth.values() if len(t.grasps) == 0)  # only 'no_grasps'
+    for key, t in truth.items():
+        smp = s[key]
+        assert smp.object_id == t.object_id
+        assert np.array_equal(smp.rgb, t.rgb) and np.array_equal(smp.mask, t.mask)
+        assert np.array_equal(smp.depth, t.depth)
+        assert np.array_equal(smp.stereo_depth, t.stereo_depth, equal_nan=True)
+        assert _same_grasps(smp.grasps, t.grasps, 1e-4)
+
+
+def test_cornell_round_trip_equals_generator_truth(cor) -> None:
+    root, m = cor
+    s = gkdata.open_store(root / "c.h5")
+    truth = {t.key: t for t in m["truth"]}
+    assert sorted(s.keys) == sorted(truth)
+    nan_frames = {i["key"] for i in m["images"] if i["nan_rectangle"]}
+    dropped = {p.key for p in s.problems if p.kind == "nan_corner"}
+    assert dropped == nan_frames  # every planted NaN rectangle is dropped and reported, nothing else
+    assert s.background_names == ["pcdb0001", "pcdb0002"]
+    for key, t in truth.items():
+        smp = s[key]
+        assert smp.object_id == t.object_id and smp.background is not None
+        assert np.array_equal(smp.rgb, t.rgb)
+        assert _same_grasps(smp.grasps, t.grasps, 2e-3) and _same_grasps(smp.neg_grasps, t.neg_grasps, 2e-3)
+        assert np.array_equal(np.isnan(smp.depth), np.isnan(t.depth))  # missing points stay missing
+        ok = ~np.isnan(t.depth)
+        assert np.allclose(smp.depth[ok], t.depth[ok], atol=1e-6)  # Euclidean range / 1000 of the PCD rows
+
+
+def test_deterministic_for_a_seed(tmp_path: Path) -> None:
+    for fmt in ("jacquard", "cornell"):
+        a = synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}a"), seed=9, size=128))
+        b = synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}b"), seed=9, size=128))
+        assert a == b and _tree_digest(tmp_path / f"{fmt}a") == _tree_digest(tmp_path / f"{fmt}b")
+        c = synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}c"), seed=10, size=128))
+        assert _tree_digest(tmp_path / f"{fmt}a") != _tree_digest(tmp_path / f"{fmt}c")
+
+
+def test_real_quirks_are_reproduced(jac, cor) -> None:
+    jroot, jm = jac
+    raw = next((jroot / "src").rglob("*_grasps.txt")).read_bytes()
+    assert b"\r\n" in raw
+    lines = [ln.split(";") for ln in raw.decode().splitlines() if ln]
+    firsts = [tuple(ln[:4]) for ln in lines]
+    assert len(set(firsts)) < len(firsts)  # jaw-size repeats
+    t = jm["truth"][0]
+    assert np.isnan(t.stereo_depth).any() and np.nanmax(t.stereo_depth) > 4.0  # -1 holes and outliers
+    ids = {i["object_id"] for i in jm["images"]}
+    assert all(len(i) in (31, 32) for i in ids)
+    croot, cm = cor
+    texts = [p.read_bytes() for p in (croot / "src").rglob("*cpos.txt")]
+    assert all(b"\r\n" in x for x in texts) and any(b"\n" in x.replace(b"\r\n", b"") for x in texts)  # mixed endings
+    assert any(i["empty_cneg"] for i in cm["images"]) or all(len(x) > 0 for x in texts)
+    pcd = next((croot / "src").rglob("pcd????.txt")).read_text().splitlines()
+    assert pcd[2] == "FIELDS x y z rgb index" and pcd[10] == "DATA ascii"
+
+
+def test_grasps_are_physically_meaningful(jac) -> None:
+    """Clean images: both jaw ends off the object, the centre on it, opening within the gripper."""
+    _, m = jac
+    clean = [t for t, i in zip(m["truth"], m["images"]) if i["defect"] is None and len(t.grasps)]
+    assert clean
+    for t in clean:
+        h, w = t.mask.shape
+        lm, rm, ct = grasps_to_keypoints(t.grasps)
+        for p in (lm, rm):
+            x = np.clip(np.round(p[:, 0]).astype(int), 0, w - 1)
+            y = np.clip(np.round(p[:, 1]).astype(int), 0, h - 1)
+            assert (t.mask[y, x] == 0).all()
+        x = np.clip(np.round(ct[:, 0]).astype(int), 0, w - 1)
+        y = np.clip(np.round(ct[:, 1]).astype(int), 0, h - 1)
+        assert (t.mask[y, x] == 1).mean() > 0.95
+        assert (t.grasps[:, 2] <= 0.2 * w + 1).all()
+
+
+def test_defects_recorded_and_shaped(jac) -> None:
+    _, m = jac
+    kinds = {i["defect"] for i in m["images"]} - {None}
+    assert kinds and kinds <= set(DEFECTS)
+    for t, i in zip(m["truth"], m["images"]):
+        if i["defect"] == "sparse":
+            assert len(np.unique(t.grasps[:, :3], axis=0)) <= 3
+        if i["defect"] == "orientation_dependent" and len(t.grasps) > 1:
+            spread = angle_diff(t.grasps[:, 4], t.grasps[0, 4]).max()
+            assert spread < np.radians(25)
+
+
+def test_synth_cli(tmp_path: Path) -> None:
+    r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s"), "--size", "128", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    man = json.loads((tmp_path / "s" / "manifest.json").read_text())
+    assert summary["images"] == 4 == len(man["images"]) and man["format"] == "gkdata-synth-manifest"
+    r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s")])
+    assert r.exit_code == 3 and "not empty" in r.stderr
