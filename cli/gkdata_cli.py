@@ -270,6 +270,49 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
                    f"to {out} in {summary['seconds']:.1f} s; defects planted: {summary['defects'] or 'none'}")
 
 
+@cli.command()
+@click.option("--out", default="gkdata-demo", show_default=True, type=click.Path(file_okay=False, path_type=str),
+              help="Working folder for every step's output (created; must be empty or absent).")
+@click.option("--format", "fmt", default="jacquard", show_default=True, type=click.Choice(["jacquard", "cornell"]),
+              help="Dataset format to generate and run through the pipeline.")
+@click.option("-n", "n", default=40, show_default=True, type=click.IntRange(5, 100000), help="Images to generate.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the generated dataset.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+def demo(out: str, fmt: str, n: int, seed: int, as_json: bool) -> None:
+    """Run the whole pipeline on a generated dataset: synth, ingest, build-ajd (the review queue
+    answered from the generator's manifest), render-gt, gknet eval --oracle; then a summary and
+    OUT/demo.rrd to open with `rerun OUT/demo.rrd`. About a minute on 2 cores with the defaults."""
+    from gknet.demo import DemoOptions, run_demo
+
+    try:
+        summary = run_demo(DemoOptions(out=out, fmt=fmt, n=n, seed=seed), say=(lambda m: None) if as_json else click.echo)
+    except FileExistsError as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        _print_json(summary)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"gkdata demo ({fmt}, {n} images) in {summary['seconds']:.0f} s")
+    t.add_column("step")
+    t.add_column("result")
+    t.add_column("s", justify="right")
+    st = summary["steps"]
+    t.add_row("synth", f"{st['synth']['images']} images, {st['synth']['defects']} with planted defects", f"{st['synth']['seconds']}")
+    t.add_row("ingest", f"{st['ingest']['samples']} samples, {st['ingest']['grasps']} grasps, {st['ingest']['dropped_grasps']} dropped",
+              f"{st['ingest']['seconds']}")
+    b = st["build_ajd"]
+    t.add_row("build-ajd", b.get("skipped") or f"kept {b['kept']}, dropped {b['dropped']}; precision {b['precision']:.2f}, "
+              f"recall {b['recall']:.2f} vs the planted defects", f"{b['seconds']}")
+    r = st["render_gt"]
+    t.add_row("render-gt", f"{r['kept']} of {r['grasps']} grasps kept ({100 * r['collision_drop_rate']:.1f} % collisions)", f"{r['seconds']}")
+    e = st["eval_oracle"]
+    t.add_row("eval --oracle", f"top-1 {100 * e['top1_accuracy']:.1f} %, top-5 {100 * e['top5_accuracy']:.1f} %", f"{e['seconds']}")
+    Console().print(t)
+    click.echo(f"open the recording with: rerun {summary['recording']}")
+
+
 @cli.command("render-gt")
 @click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
 @click.option("--classes", default=36, show_default=True, type=click.IntRange(1, 360),

@@ -140,3 +140,18 @@ def test_render_oracle_decode_recovers_kept_grasps(g: np.ndarray, preset: str) -
         close = ((np.linalg.norm(pred[:, :2] - k[:2], axis=1) <= p.stride) & (np.abs(pred[:, 2] - k[2]) <= 2 * p.stride)
                  & (angle_diff(pred[:, 4], k[4]) < 0.05))
         assert close.any(), k
+
+
+def test_same_results_on_cpu_and_cuda() -> None:
+    import pytest
+
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device here: the CPU/CUDA comparison runs where one is")
+    g = np.array([[60, 60, 40, 10, 0.3], [150, 120, 30, 8, -1.0], [100, 200, 50, 12, 1.2]], np.float32)
+    t = render_targets(g, RenderSettings((256, 256), 36, 4))
+    out = oracle_outputs([t, t])
+    p = PRESETS["ajd"]
+    a = decode(out, p, h=20.0)
+    b = decode({k: v.cuda() for k, v in out.items()}, p, h=20.0)
+    assert torch.equal(a.valid, b.valid.cpu())
+    assert torch.allclose(a.grasps[a.valid], b.grasps.cpu()[a.valid], atol=1e-4)

@@ -1,0 +1,136 @@
+"""`gkdata demo`: the whole pipeline on a generated dataset, in about a minute on 2 cores.
+
+synth -> ingest -> build-ajd (the review queue answered from the manifest, as a reviewer would)
+-> render-gt -> gknet eval --oracle -> a summary and an .rrd to open in rerun. Every step reports
+what it did; the summary's numbers are checked by the test suite.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DemoOptions", "run_demo"]
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """Args: out: working folder (created); fmt: jacquard or cornell; n: images; seed; size:
+    Jacquard image size."""
+
+    out: str = "gkdata-demo"
+    fmt: str = "jacquard"
+    n: int = 40
+    seed: int = 0
+    size: int = 512
+
+
+def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run every step; returns the summary (also written to ``<out>/summary.json``)."""
+    from gkdata.ingest import IngestOptions, ingest
+    from gkdata.render import RenderSettings, render_store
+    from gkdata.store import open_store, write_derived
+    from gkdata.synth import SynthOptions, synth_dataset
+    from gknet.evaluate import evaluate_oracle
+
+    out = Path(opts.out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: exists and is not empty (choose another --out or remove it)")
+    out.mkdir(parents=True, exist_ok=True)
+    steps: dict[str, Any] = {}
+    t0 = time.perf_counter()
+
+    t = time.perf_counter()
+    manifest = synth_dataset(SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size))
+    defects = sum(1 for i in manifest["images"] if i["defect"])
+    steps["synth"] = {"images": len(manifest["images"]), "defects": defects, "seconds": round(time.perf_counter() - t, 2)}
+    say(f"[1/5] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)")
+
+    t = time.perf_counter()
+    store_path = out / f"{opts.fmt}.h5"
+    omap = out / "synth" / "object_map.txt"
+    rep = ingest(IngestOptions(opts.fmt, str(out / "synth"), str(store_path),
+                               object_map=str(omap) if opts.fmt == "cornell" else None))
+    steps["ingest"] = {k: rep[k] for k in ("samples", "skipped", "grasps", "dropped_grasps", "problems")}
+    steps["ingest"]["seconds"] = round(time.perf_counter() - t, 2)
+    say(f"[2/5] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
+        f"and reported, into {store_path}")
+
+    eval_path = store_path
+    t = time.perf_counter()
+    if opts.fmt == "jacquard":
+        eval_path, steps["build_ajd"] = _build_ajd(store_path, out, manifest, opts.size)
+        b = steps["build_ajd"]
+        say(f"[3/5] build-ajd: kept {b['kept']}, dropped {b['dropped']} (rules: {b['rule_pending']} pending, answered "
+            f"from the manifest); filter vs planted defects: precision {b['precision']:.2f}, recall {b['recall']:.2f}")
+    else:
+        steps["build_ajd"] = {"skipped": "the AJD filter applies to Jacquard"}
+        say("[3/5] build-ajd: skipped (the AJD filter applies to Jacquard)")
+    steps["build_ajd"]["seconds"] = round(time.perf_counter() - t, 2)
+
+    t = time.perf_counter()
+    preset = "cornell" if opts.fmt == "cornell" else "ajd"
+    settings = RenderSettings((256, 256) if preset == "cornell" else (512, 512), 18 if preset == "cornell" else 36, 4)
+    store = open_store(eval_path)
+    arrays, attrs = render_store(store, settings)
+    store.close()
+    write_derived(eval_path, "targets", arrays, attrs)
+    steps["render_gt"] = dict(attrs["summary"], seconds=round(time.perf_counter() - t, 2))
+    say(f"[4/5] render-gt: {attrs['summary']['kept']} of {attrs['summary']['grasps']} grasps kept after the collision-free "
+        f"mapping ({100 * attrs['summary']['collision_drop_rate']:.1f} % dropped)")
+
+    t = time.perf_counter()
+    ev = evaluate_oracle(open_store(eval_path), preset=preset)
+    steps["eval_oracle"] = {k: ev[k] for k in ("samples", "top1_accuracy", "top5_accuracy", "height")}
+    steps["eval_oracle"]["seconds"] = round(time.perf_counter() - t, 2)
+    say(f"[5/5] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
+        f"on {ev['samples']} images")
+
+    rrd = out / "demo.rrd"
+    _save_recording(eval_path, rrd)
+    summary = {"out": str(out), "format": opts.fmt, "steps": steps, "recording": str(rrd),
+               "seconds": round(time.perf_counter() - t0, 2)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int) -> tuple[Path, dict[str, Any]]:
+    """Rule decisions, then the pending queue answered from the manifest (a defect -> reject with
+    its kind as the reason, a clean image -> keep), then the AJD store."""
+    from gkdata import curate
+
+    ajd = out / "ajd.h5"
+    defect = {i["key"]: i["defect"] for i in manifest["images"]}
+    plan = curate.plan(store_path)
+    pending = [k for k, d in plan.items() if d["decision"] == "pending"]
+    decisions = [{"key": k, "decision": "reject" if defect.get(k) else "keep", "reason": defect.get(k) or "",
+                  "reviewer": "manifest"} for k in pending]
+    curate.apply_decisions(store_path, decisions)
+    report = curate.build_ajd(store_path, ajd, size=size)
+    rule = {k: d["decision"] for k, d in plan.items()}
+    flagged = {k for k, d in rule.items() if d != "keep"}  # rules that did not keep: dropped or sent to review
+    bad = {k for k, d in defect.items() if d}
+    tp = len(flagged & bad)
+    return ajd, {
+        "kept": report["kept"], "dropped": report["dropped"], "rule_keep": sum(d == "keep" for d in rule.values()),
+        "rule_drop": sum(d == "drop" for d in rule.values()), "rule_pending": len(pending),
+        "precision": tp / len(flagged) if flagged else 1.0, "recall": tp / len(bad) if bad else 1.0,
+    }
+
+
+def _save_recording(store_path: Path, rrd: Path) -> None:
+    """The first sample of the evaluated store, with its ground truth, as an .rrd."""
+    from gkdata import viz
+    from gkdata.render import targets_from_compact
+    from gkdata.store import open_store, read_derived
+
+    s = open_store(store_path)
+    sample = s[0]
+    arrays, attrs = read_derived(s, "targets")
+    keys = list(arrays["keys"])
+    gt = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
+    viz.show_sample(sample, store_name=store_path.stem, mode="save", path=str(rrd), gt=gt)
