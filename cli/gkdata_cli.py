@@ -414,6 +414,12 @@ def show(store: str, key: str | None, index: int | None, save: str | None, web: 
         click.echo(f"wrote {save} (open it with: rerun {save})")
 
 
+from cli.curate_cli import COMMANDS as _CURATE_COMMANDS  # noqa: E402  (build-ajd, review)
+
+for _command in _CURATE_COMMANDS:
+    cli.add_command(_command)
+
+
 def main() -> None:
     cli(prog_name="gkdata")
 

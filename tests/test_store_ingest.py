@@ -314,7 +314,7 @@ def test_store_builder_copies_adds_and_is_atomic(jac, tmp_path: Path) -> None:
         for name in ("rgb", "depth", "stereo_depth", "mask"):
             setattr(smp, name, getattr(smp, name)[::2, ::2].copy())
         b.add_sample(smp, extra={"ratio": 0.5})
-        b.set_derived("curation", {"ratio": np.array([0.9, 0.5])}, {"params": {"keep_above": 0.8}})
+        b.set_derived("example", {"ratio": np.array([0.9, 0.5])}, {"params": {"keep_above": 0.8}})
         with pytest.raises(StoreError, match="added twice"):
             b.add_sample(smp)
         b.set_report({"finished": "2026-12-13T00:00:00+00:00"})
@@ -322,7 +322,7 @@ def test_store_builder_copies_adds_and_is_atomic(jac, tmp_path: Path) -> None:
     assert t.keys == [k0, k1] and t.source == "ajd"
     assert np.array_equal(t[k0].rgb, truth.rgb[k0]) and t[k1].rgb.shape == (64, 64, 3)
     assert t.extra(k0) == {"ratio": 0.9, "decision": "keep"} and t.extra(k1) == {"ratio": 0.5}
-    assert read_derived(t, "curation")[1] == {"params": {"keep_above": 0.8}}
+    assert read_derived(t, "example")[1] == {"params": {"keep_above": 0.8}}
     assert validate_store(tmp_path / "b.h5") == []
     with pytest.raises(RuntimeError):
         with StoreBuilder(tmp_path / "c.h5", source="ajd") as b:

@@ -1,0 +1,441 @@
+"""``gkdata build-ajd`` and ``gkdata review``: curation of Jacquard into the AJD (gkdata.curate).
+
+The commands are click command objects, registered on the ``gkdata`` group by
+``cli.add_command`` for each of :data:`COMMANDS`. Until then (and for tests that run a real
+process) :func:`main` runs them as a group of their own::
+
+    python -c "from cli.curate_cli import main; main()" review STORE --viewer save --rrd r.rrd
+
+Exit codes as ``gkdata``: 0 success; 1 data failed a check (``review --apply`` with bad lines);
+2 usage error; 3 an input or output could not be used (unreadable store or journal, somebody else
+reviewing the store, an output that is not an AJD store).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+import click
+
+EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
+
+__all__ = ["build_ajd", "review", "COMMANDS", "main"]
+
+_REASON_MENU = ("one_sided", "implausible", "sparse", "orientation_dependent")
+_ACTIONS = {"k": "keep", "keep": "keep", "r": "reject", "reject": "reject", "s": "skip", "skip": "skip",
+            "u": "undo", "undo": "undo", "q": "quit", "quit": "quit"}
+
+
+def _fail(message: str, code: int) -> NoReturn:
+    click.echo(f"gkdata: error: {message}", err=True)
+    sys.exit(code)
+
+
+def _print_json(obj: Any) -> None:
+    from gkdata.curate import report_json
+
+    click.echo(report_json(obj))
+
+
+def _progress(fn: Any, *, quiet: bool) -> Any:
+    """Run ``fn(callback)`` under the house progress bars (rich, on stderr, only on a terminal)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=console, disable=quiet or not console.is_terminal) as bar:
+        tasks: dict[str, Any] = {}
+
+        def cb(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                label = {"ratios": "computing ratios", "build": "writing the AJD store"}.get(stage, stage)
+                tasks[stage] = bar.add_task(label, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        return fn(cb)
+
+
+def _histogram_lines(hist: dict[str, list[Any]], width: int = 40) -> list[str]:
+    counts = hist["counts"]
+    edges = hist["edges"]
+    top = max(counts, default=0) or 1
+    out = []
+    for i, c in enumerate(counts):
+        bar = "#" * int(round(width * c / top))
+        close = "]" if i == len(counts) - 1 else ")"
+        out.append(f"[{edges[i]:.1f}, {edges[i + 1]:.1f}{close} {c:6d} {bar}")
+    return out
+
+
+def _print_build_report(r: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    g = r["grasps"]
+    pi = g["per_image_in_output"]
+    t = Table(title=f"build-ajd {r['source']} -> {r['output']}", show_header=False)
+    rows = [
+        ("images", str(r["samples"])),
+        ("kept", str(r["kept"])),
+        ("dropped", str(r["dropped"])),
+        *[(f"  {k}", str(v)) for k, v in r["dropped_by_reason"].items()],
+        ("pending", f"{r['pending']} ({'included' if r['params']['pending'] == 'include' else 'excluded'})"),
+        ("images in the AJD store", f"{r['in_output']} ({r['resized']} resized, {r['copied']} copied)"),
+        ("decided by", ", ".join(f"{k} {v}" for k, v in r["decided_by"].items())),
+        ("grasps in the AJD store", f"{g['in_output']} of {g['total']} ({100 * g['share_in_output']:.1f} %)"),
+        ("grasps per image (AJD)", f"min {pi['min']}, mean {pi['mean']:.1f}, max {pi['max']}"),
+        ("ratios", "from the cache" if r["ratios"]["cached"] else f"computed in {r['ratios']['seconds']:.1f} s and cached"),
+        ("thresholds", f"keep > {r['params']['keep_above']}, drop < {r['params']['drop_below']}; size {r['params']['size']}"),
+        ("written", "yes" if r["written"] else "no, already up to date"),
+        ("time", f"{r['seconds']:.1f} s"),
+    ]
+    if r["journal"]["truncated"]:
+        rows.append(("journal", r["journal"]["truncated"]))
+    for a, b in rows:
+        t.add_row(a, b)
+    console = Console()
+    console.print(t)
+    console.print("ratio histogram (images with a ratio):", markup=False)
+    for line in _histogram_lines(r["ratio_histogram"]):
+        console.print("  " + line, markup=False, highlight=False)
+
+
+@click.command("build-ajd")
+@click.argument("jacquard_store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=str),
+              help="AJD store to write (HDF5). An existing AJD store there is brought up to date: unchanged "
+              "samples are copied, only new ones resized. Written as OUT.tmp and renamed when complete.")
+@click.option("--keep-above", default=0.8, show_default=True, type=click.FloatRange(0, 1),
+              help="Rule: keep an image whose ratio (union of grasp rectangles AND mask / mask) is larger.")
+@click.option("--drop-below", default=0.2, show_default=True, type=click.FloatRange(0, 1),
+              help="Rule: drop an image whose ratio is smaller. Between the two: pending (for review).")
+@click.option("--size", default=512, show_default=True, type=click.IntRange(16, 8192),
+              help="Side of the square AJD images; image, depths, mask and grasps go through one letterbox affine.")
+@click.option("--pending", default="exclude", show_default=True, type=click.Choice(["exclude", "include"]),
+              help="Leave images still pending review out of the AJD store, or put them in.")
+@click.option("--report", "report_csv", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="Also write a CSV: key,ratio,grasps,decision,origin (decision keep/drop/pending; origin rule or a reviewer).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (schemas/ajd-report.schema.json).")
+def build_ajd(jacquard_store: str, out: str, keep_above: float, drop_below: float, size: int, pending: str,
+              report_csv: str | None, as_json: bool) -> None:
+    """Build the Abridged Jacquard Dataset from JACQUARD_STORE, as in the GKNet paper.
+
+    The ratio of each image (covered share of the object mask) is computed once and cached in
+    JACQUARD_STORE (/derived/curation_ratios). Rules: keep above --keep-above, drop below
+    --drop-below, pending between; reviewers' decisions (gkdata review, in
+    JACQUARD_STORE.review.jsonl) override the rules. Images without a mask or grasps are dropped.
+    """
+    from gkdata.curate import CurationError, CurationParams, decisions_csv
+    from gkdata.curate import build_ajd as run_build
+
+    try:
+        params = CurationParams(keep_above=keep_above, drop_below=drop_below, size=size, pending=pending)
+    except ValueError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    if report_csv is not None and not Path(report_csv).resolve().parent.is_dir():
+        _fail(f"{report_csv}: folder {Path(report_csv).resolve().parent} does not exist", EXIT_IO)
+    try:
+        report, decisions = _progress(lambda cb: run_build(jacquard_store, out, params, progress=cb), quiet=as_json)
+    except CurationError as exc:
+        _fail(str(exc), EXIT_IO)
+    if report_csv is not None:
+        try:
+            Path(report_csv).write_text(decisions_csv(decisions))
+        except OSError as exc:
+            _fail(f"{report_csv}: cannot write the report ({exc.strerror or exc})", EXIT_IO)
+    if as_json:
+        _print_json(report)
+    else:
+        _print_build_report(report)
+
+
+# --------------------------------------------------------------------------------------------
+# review
+# --------------------------------------------------------------------------------------------
+
+
+def _default_reviewer() -> str:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except Exception:
+        return "reviewer"
+
+
+def _decisions(store: str, order: str, keep_above: float, drop_below: float) -> tuple[list[Any], list[Any], Any]:
+    """(all decisions, review queue, journal state) for the rule band drop_below .. keep_above."""
+    from gkdata.curate import CurationError, CurationParams, decide, ratios_for_store, review_queue
+    from gkdata.journal import JournalError, journal_path, read_journal
+    from gkdata.store import StoreError
+
+    try:
+        params = CurationParams(keep_above=keep_above, drop_below=drop_below)
+    except ValueError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    try:
+        table, _ = ratios_for_store(store)
+        state = read_journal(journal_path(store))
+    except (StoreError, JournalError, CurationError) as exc:
+        _fail(str(exc), EXIT_IO)
+    decisions = decide(table, params, state.effective)
+    return decisions, review_queue(decisions, order=order), state
+
+
+def _parse_reason(text: str) -> str:
+    t = text.strip()
+    if t.isdigit() and 1 <= int(t) <= len(_REASON_MENU):
+        return _REASON_MENU[int(t) - 1]
+    return t
+
+
+def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[int, list[str]]:
+    """Record the decisions of a CSV ``key,decision,reason,reviewer``; returns (recorded, bad lines)."""
+    from gkdata.journal import JournalWriter, check_reviewer
+
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        _fail(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
+    rows = list(csv.reader(text.splitlines()))
+    if not rows or [c.strip() for c in rows[0]] != ["key", "decision", "reason", "reviewer"]:
+        got = ",".join(rows[0]) if rows else "an empty file"
+        _fail(f"{path}:1: expected the header key,decision,reason,reviewer; got {got!r}", EXIT_USAGE)
+    good: list[tuple[str, str, str | None, str]] = []
+    bad: list[str] = []
+    for n, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        where = f"{path}:{n}"
+        if len(row) != 4:
+            bad.append(f"{where}: expected 4 columns key,decision,reason,reviewer; got {len(row)} (value {','.join(row)!r})")
+            continue
+        key, decision, reason, who = (c.strip() for c in row)
+        if key not in known:
+            bad.append(f"{where}: no sample {key!r} in {store}")
+            continue
+        if decision not in ("keep", "reject"):
+            bad.append(f"{where}: decision must be keep or reject (value {decision!r})")
+            continue
+        if decision == "reject" and not reason:
+            bad.append(f"{where}: a reject needs a reason: {', '.join(_REASON_MENU)} or free text")
+            continue
+        try:
+            who = check_reviewer(who or reviewer)
+        except ValueError as exc:
+            bad.append(f"{where}: {exc}")
+            continue
+        good.append((key, decision, reason or None, who))
+    from gkdata.journal import JournalError
+
+    try:
+        with JournalWriter(store, reviewer=reviewer) as w:
+            for key, decision, reason, who in good:
+                w.record(key, decision, reason=reason, reviewer=who)
+    except JournalError as exc:
+        _fail(str(exc), EXIT_IO)
+    return len(good), bad
+
+
+def _list_queue(queue: list[Any], as_json: bool, store: str) -> None:
+    if as_json:
+        _print_json({"store": store, "pending": len(queue),
+                     "queue": [{"position": i + 1, "key": d.key, "ratio": d.ratio, "grasps": d.grasps,
+                                "skipped": d.reviewed == "skip"} for i, d in enumerate(queue)]})
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"pending review: {store} ({len(queue)})")
+    for col in ("#", "key", "ratio", "grasps", "status"):
+        t.add_column(col)
+    for i, d in enumerate(queue):
+        t.add_row(str(i + 1), d.key, f"{d.ratio:.3f}", str(d.grasps), "skipped" if d.reviewed == "skip" else "new")
+    Console().print(t)
+
+
+def _prompt_action() -> str:
+    while True:
+        raw = click.prompt("[k]eep, [r]eject, [s]kip, [u]ndo, [q]uit", default="", show_default=False)
+        action = _ACTIONS.get(raw.strip().lower())
+        if action is not None:
+            return action
+        click.echo(f"  {raw!r}? type k, r, s, u or q")
+
+
+def _prompt_reason() -> str:
+    menu = ", ".join(f"{i + 1} {r}" for i, r in enumerate(_REASON_MENU))
+    while True:
+        raw = click.prompt(f"  reason ({menu}, or free text)", default="", show_default=False)
+        reason = _parse_reason(raw)
+        if reason:
+            return reason
+        click.echo("  a reject needs a reason")
+
+
+@click.command("review")
+@click.argument("jacquard_store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--viewer", default="spawn", show_default=True, type=click.Choice(["spawn", "web", "save"]),
+              help="Where the images go: a native rerun viewer (needs a display), the web viewer served on "
+              "127.0.0.1 only, or save to an .rrd file (headless; see --rrd).")
+@click.option("--rrd", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="The .rrd file of --viewer save (default: JACQUARD_STORE.review.rrd).")
+@click.option("--web-port", default=9090, show_default=True, type=click.IntRange(1, 65535), help="Web viewer port (--viewer web).")
+@click.option("--grpc-port", default=9876, show_default=True, type=click.IntRange(1, 65535),
+              help="Port of the data server behind the web viewer (--viewer web).")
+@click.option("--order", default="ratio", show_default=True, type=click.Choice(["ratio", "key"]),
+              help="Queue order: lowest ratio first, or by key. Skipped images come after the rest.")
+@click.option("--reviewer", default=None, help="Your name in the journal (default: the login name).")
+@click.option("--keep-above", default=0.8, show_default=True, type=click.FloatRange(0, 1),
+              help="The rule band to review is drop-below .. keep-above (use build-ajd's values).")
+@click.option("--drop-below", default=0.2, show_default=True, type=click.FloatRange(0, 1), help="See --keep-above.")
+@click.option("--apply", "apply_csv", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
+              help="Record the decisions of a CSV (header key,decision,reason,reviewer; decision keep or reject) "
+              "without any UI. Bad lines are reported with their line number and skipped (exit 1).")
+@click.option("--list", "list_queue", is_flag=True, help="Print the pending queue and exit.")
+@click.option("--json", "as_json", is_flag=True, help="With --list or --apply: print JSON.")
+def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grpc_port: int, order: str,
+           reviewer: str | None, keep_above: float, drop_below: float, apply_csv: str | None, list_queue: bool,
+           as_json: bool) -> None:
+    """Review the images whose ratio is between the thresholds (0.2 .. 0.8 by default), one at a time.
+
+    Each pending image goes to rerun (RGB, mask, grasp rectangles, covered / uncovered parts of
+    the object, a text panel) under review/<key>/; then type keep, reject (and a reason: one_sided,
+    implausible, sparse, orientation_dependent or free text), skip, undo or quit. Every decision is
+    written to JACQUARD_STORE.review.jsonl at once (fsync'd), so a later review continues where
+    this one stopped, and 'gkdata build-ajd' applies them. One reviewer at a time per store.
+    """
+    from gkdata.journal import JournalError, JournalWriter, check_reviewer
+
+    if apply_csv and list_queue:
+        _fail("give --apply or --list, not both", EXIT_USAGE)
+    try:
+        name = check_reviewer(reviewer if reviewer is not None else _default_reviewer())
+    except ValueError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    decisions, queue, state = _decisions(jacquard_store, order, keep_above, drop_below)
+    if state.truncated:
+        click.echo(f"gkdata: warning: {state.truncated}", err=True)
+    if list_queue:
+        _list_queue(queue, as_json, jacquard_store)
+        return
+    if apply_csv:
+        recorded, bad = _apply_csv(jacquard_store, apply_csv, name, {d.key for d in decisions})
+        for line in bad:
+            click.echo(f"gkdata: {line}", err=True)
+        if as_json:
+            _print_json({"store": jacquard_store, "csv": apply_csv, "recorded": recorded, "bad_lines": bad})
+        else:
+            click.echo(f"{apply_csv}: {recorded} decisions recorded" + (f", {len(bad)} bad lines skipped" if bad else ""))
+        sys.exit(EXIT_CHECK if bad else EXIT_OK)
+
+    if not queue:
+        click.echo(f"{jacquard_store}: nothing pending review")
+        return
+    try:
+        writer = JournalWriter(jacquard_store, reviewer=name)
+    except JournalError as exc:
+        _fail(str(exc), EXIT_IO)
+    try:
+        _review_loop(jacquard_store, writer, queue, viewer=viewer, rrd=rrd, web_port=web_port, grpc_port=grpc_port)
+    finally:
+        writer.close()
+
+
+def _review_loop(store_path: str, writer: Any, queue: list[Any], *, viewer: str, rrd: str | None, web_port: int,
+                 grpc_port: int) -> None:
+    from gkdata.curate import log_review_item, open_review_viewer
+    from gkdata.store import StoreError, open_store
+
+    try:
+        store = open_store(store_path)
+    except StoreError as exc:
+        _fail(str(exc), EXIT_IO)
+    if viewer == "save" and rrd is None:
+        rrd = f"{store_path}.review.rrd"
+    try:
+        v = open_review_viewer(viewer, path=rrd, web_port=web_port, grpc_port=grpc_port,
+                               recording_id=f"review/{Path(store_path).name}")
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        _fail(f"cannot start the viewer: {exc}", EXIT_IO)
+    if v.url:
+        click.echo(f"rerun web viewer (this machine only): {v.url}", err=True)
+    total = len(queue)
+    by_key = {d.key: d for d in queue}
+    todo = [d.key for d in queue]  # what is left, in order
+    decided = undone = 0
+    pos = 0
+    try:
+        while pos < len(todo):
+            key = todo[pos]
+            d = by_key[key]
+            log_review_item(v.rec, store[key], d, position=pos + 1, total=total)
+            v.rec.flush()
+            ratio = "none" if d.ratio is None else f"{d.ratio:.3f}"
+            click.echo(f"[{pos + 1} of {total}] {key}  ratio {ratio}  {d.grasps} grasps")
+            try:
+                action = _prompt_action()
+                reason = _prompt_reason() if action == "reject" else None
+            except click.Abort:
+                click.echo("")
+                action, reason = "quit", None
+            if action == "quit":
+                break
+            if action == "undo":
+                history = writer.state.history.get(writer.reviewer, [])
+                if not history:
+                    click.echo("  nothing to undo")
+                    continue
+                last = history[-1]
+                writer.record(last, "undo")
+                undone += 1
+                if last in by_key:
+                    idx = todo.index(last)
+                    if idx < pos:
+                        todo.pop(idx)
+                        pos -= 1
+                        todo.insert(pos, last)
+                    else:
+                        todo.insert(pos, todo.pop(idx))
+                else:
+                    click.echo(f"  {last} was decided in an earlier session; it is pending again for the next review")
+                click.echo(f"  undone: {last}")
+                continue
+            writer.record(key, action, reason=reason)
+            decided += 1
+            pos += 1
+        left = len(todo) - pos
+        click.echo(f"{decided} decisions" + (f" and {undone} undos" if undone else "") + f" recorded in {writer.path}; "
+                   f"{left} of {total} left"
+                   + ("; run review again to continue" if left else ""))
+    finally:
+        v.close()
+        store.close()
+        if v.path is not None:
+            click.echo(f"wrote {v.path} (open it with: rerun {v.path})", err=True)
+
+
+COMMANDS = [build_ajd, review]
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+def _group() -> None:
+    """Curation commands of gkdata (build-ajd, review), runnable on their own."""
+
+
+for _c in COMMANDS:
+    _group.add_command(_c)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run ``build-ajd`` / ``review`` as a group of their own (``gkdata`` registers them itself)."""
+    _group(args=argv, prog_name="gkdata")
+
+
+if __name__ == "__main__":
+    main()
