@@ -101,24 +101,36 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
 def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int) -> tuple[Path, dict[str, Any]]:
     """Rule decisions, then the pending queue answered from the manifest (a defect -> reject with
     its kind as the reason, a clean image -> keep), then the AJD store."""
-    from gkdata import curate
+    from gkdata.curate import CurationParams, build_ajd, decide, ratios_for_store, review_queue
+    from gkdata.journal import JournalWriter
 
     ajd = out / "ajd.h5"
+    params = CurationParams(size=size)
     defect = {i["key"]: i["defect"] for i in manifest["images"]}
-    plan = curate.plan(store_path)
-    pending = [k for k, d in plan.items() if d["decision"] == "pending"]
-    decisions = [{"key": k, "decision": "reject" if defect.get(k) else "keep", "reason": defect.get(k) or "",
-                  "reviewer": "manifest"} for k in pending]
-    curate.apply_decisions(store_path, decisions)
-    report = curate.build_ajd(store_path, ajd, size=size)
-    rule = {k: d["decision"] for k, d in plan.items()}
-    flagged = {k for k, d in rule.items() if d != "keep"}  # rules that did not keep: dropped or sent to review
+    table, _ = ratios_for_store(store_path)
+    rules = decide(table, params)
+    queue = review_queue(rules)
+    with JournalWriter(store_path, reviewer="manifest") as w:
+        for d in queue:
+            kind = defect.get(d.key)
+            w.record(d.key, "reject" if kind else "keep", reason=kind)
+    report, final = build_ajd(store_path, ajd, params)
+    flagged = {d.key for d in rules if d.decision != "keep"}  # rules that did not keep: dropped or sent to review
     bad = {k for k, d in defect.items() if d}
     tp = len(flagged & bad)
+    kept_bad = sorted(d.key for d in final if d.decision == "keep" and d.key in bad)
+    by_kind: dict[str, dict[str, int]] = {}
+    for k in bad:
+        e = by_kind.setdefault(str(defect[k]), {"planted": 0, "kept": 0})
+        e["planted"] += 1
+        e["kept"] += k in kept_bad
     return ajd, {
-        "kept": report["kept"], "dropped": report["dropped"], "rule_keep": sum(d == "keep" for d in rule.values()),
-        "rule_drop": sum(d == "drop" for d in rule.values()), "rule_pending": len(pending),
+        "kept": report["kept"], "dropped": report["dropped"], "pending": report["pending"],
+        "rule_keep": sum(d.decision == "keep" for d in rules), "rule_drop": sum(d.decision == "drop" for d in rules),
+        "rule_pending": len(queue), "planted_defects": len(bad), "defects_kept": len(kept_bad),
+        "defects_by_kind": dict(sorted(by_kind.items())),
         "precision": tp / len(flagged) if flagged else 1.0, "recall": tp / len(bad) if bad else 1.0,
+        "ratio_histogram": report["ratio_histogram"]["counts"],
     }
 
 
