@@ -1,7 +1,7 @@
 """The ``gknet`` command: thin click wrappers over gknet.
 
 Exit codes: 0 success; 2 usage error; 3 an input could not be used (missing or unreadable store,
-empty split).
+checkpoint or image, empty split); 4 training stopped (NaN / inf loss).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 
 import click
 
-EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
+EXIT_OK, EXIT_USAGE, EXIT_IO, EXIT_TRAIN = 0, 2, 3, 4
 
 
 def _fail(message: str, code: int) -> None:
@@ -24,19 +24,22 @@ def _fail(message: str, code: int) -> None:
 def cli() -> None:
     """gknet: train, evaluate and run GKNet, the grasp keypoint network (Xu, Chu and Vela).
 
-    Available now: `gknet eval --oracle` (the representation's ceiling). Training, checkpoint
-    evaluation and prediction land with the network.
-    Exit codes: 0 success; 2 usage error; 3 an input could not be used.
+    `gknet train` trains on a gkdata store (AJD or Cornell), `gknet eval` scores a checkpoint (or,
+    with --oracle, the ground truth itself) on a split, `gknet predict` runs a checkpoint on an image.
+    Exit codes: 0 success; 2 usage error; 3 an input could not be used; 4 training stopped (NaN loss).
     """
 
 
 @cli.command("eval")
+@click.option("--checkpoint", "checkpoint", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
+              help="Checkpoint to evaluate (gknet train's best.pt / last.pt).")
 @click.option("--oracle", is_flag=True, help="Evaluate the ground truth itself through the real decoder and metric "
-              "(required for now: checkpoint evaluation lands with the network).")
+              "instead of a checkpoint: the ceiling the representation allows.")
 @click.option("--store", "store_path", required=True, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="Store to evaluate (gkdata ingest / build-ajd output).")
-@click.option("--split", default="all", show_default=True, type=click.Choice(["all", "train", "val", "test"]),
-              help="Samples to evaluate: object-wise hash split (image-wise without object ids), or all.")
+@click.option("--split", default=None, type=click.Choice(["all", "train", "val", "test"]),
+              help="Samples to evaluate: object-wise hash split (image-wise without object ids), or all. "
+              "Default: test with --checkpoint, all with --oracle.")
 @click.option("--preset", default=None, type=click.Choice(["cornell", "ajd"]),
               help="Decoder thresholds and class count from the paper. Default: cornell for Cornell stores, else ajd.")
 @click.option("--input-size", default=None, type=click.IntRange(16, 4096),
@@ -46,12 +49,28 @@ def cli() -> None:
 @click.option("--radius", default="corrected", show_default=True,
               help="Gaussian radius of the ground truth: corrected, legacy or fixed:N.")
 @click.option("--no-orientation-filter", is_flag=True, help="Switch the orientation filter off (the paper's ablation).")
+@click.option("--device", default="auto", show_default=True, help="auto (CUDA when available), cpu or cuda (--checkpoint).")
+@click.option("--per-sample", "per_sample", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="Write per-sample results as JSON lines (--checkpoint; default: CHECKPOINT_DIR/eval-SPLIT.jsonl).")
+@click.option("--speed-runs", default=20, show_default=True, type=click.IntRange(0, 10000),
+              help="Batch-1 forward + decode runs timed after 3 warm-up runs (--checkpoint; 0 = no timing).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (per-sample rows included).")
-def eval_cmd(oracle: bool, store_path: str, split: str, preset: str | None, input_size: int | None, height: float | None,
-             radius: str, no_orientation_filter: bool, as_json: bool) -> None:
-    """Rectangle-metric accuracy (top-1 and any-of-top-5) of a store split."""
-    if not oracle:
-        _fail("only --oracle is available until the network lands (no checkpoint evaluation yet)", EXIT_USAGE)
+def eval_cmd(checkpoint: str | None, oracle: bool, store_path: str, split: str | None, preset: str | None,
+             input_size: int | None, height: float | None, radius: str, no_orientation_filter: bool, device: str,
+             per_sample: str | None, speed_runs: int, as_json: bool) -> None:
+    """Rectangle-metric accuracy (top-1 and any-of-top-5) of a checkpoint, or of the oracle, on a store split.
+
+    With --checkpoint: both of the paper's accuracy columns (with and without the orientation
+    filter), the speed of forward + decode at batch 1 on the device (named), and per-sample
+    results as JSON lines. The fixed prediction height is the checkpoint's (mean h of its training
+    split) unless --height is given.
+    """
+    if (checkpoint is None) == (not oracle):
+        _fail("give either --checkpoint CKPT or --oracle", EXIT_USAGE)
+    if checkpoint is not None:
+        _eval_checkpoint(checkpoint, store_path, split or "test", height, device, per_sample, speed_runs, as_json)
+        return
+    split = split or "all"
     from gkdata.store import StoreError, open_store
     from gknet.evaluate import evaluate_oracle
 
@@ -84,6 +103,227 @@ def eval_cmd(oracle: bool, store_path: str, split: str, preset: str | None, inpu
     ]:
         t.add_row(a, b)
     Console().print(t)
+
+
+def _device(name: str) -> "torch.device":  # noqa: F821
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        _fail("--device cuda asked for, but torch sees no CUDA device", EXIT_USAGE)
+    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
+        _fail(f"--device must be auto, cpu or cuda (value {name!r})", EXIT_USAGE)
+    return torch.device(name)
+
+
+def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float | None, device_name: str,
+                     per_sample: str | None, speed_runs: int, as_json: bool) -> None:
+    from pathlib import Path
+
+    from gkdata.store import StoreError
+    from gknet.checkpoint import CheckpointError
+    from gknet.data import GraspDataset, Normalization
+    from gknet.evaluate import evaluate_model
+    from gknet.predict import _params, load_model, time_inference
+
+    dev = _device(device_name)
+    try:
+        model, ck = load_model(checkpoint, dev)
+        cfg = ck.get("config", {})
+        ds = GraspDataset(store_path, split=None if split == "all" else split, input_size=int(ck["input_size"]),
+                          num_classes=int(ck["num_classes"]), norm=Normalization.from_dict(ck["normalization"]),
+                          max_grasps=int(cfg.get("max_grasps") or 128), depth_array=str(cfg.get("depth_array", "depth")))
+    except (CheckpointError, StoreError, ValueError, KeyError) as exc:
+        _fail(str(exc).strip("'\""), EXIT_IO)
+    h = float(ck["height"]) if height is None else float(height)
+    rep = evaluate_model(model, ds, params=_params(ck, True), height=h, device=dev)
+    rep.update({"mode": "checkpoint", "checkpoint": checkpoint, "store": store_path, "split": split,
+                "arch": ck["arch"], "epoch": ck.get("epoch"), "height_source": "given" if height is not None else
+                "checkpoint (mean h of its training split)"})
+    if speed_runs:
+        xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
+        rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
+    out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
+    with open(out, "w") as f:
+        for row in rep["per_sample"]:
+            f.write(json.dumps(row) + "\n")
+    rep["per_sample_file"] = str(out)
+    if as_json:
+        click.echo(json.dumps(rep, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{checkpoint} on {store_path} ({split})", show_header=False)
+    rows = [
+        ("samples", str(rep["samples"])),
+        ("top-1 accuracy", f"{100 * rep['top1_accuracy']:.2f} % (without the orientation filter "
+                           f"{100 * rep['top1_accuracy_no_filter']:.2f} %)"),
+        ("any-of-top-5 accuracy", f"{100 * rep['top5_accuracy']:.2f} % (without the filter {100 * rep['top5_accuracy_no_filter']:.2f} %)"),
+        ("fixed height h", f"{h:.2f} px ({rep['height_source']})"),
+    ]
+    if "speed" in rep:
+        sp = rep["speed"]
+        rows.append(("speed, batch 1", f"{sp['total_ms']:.1f} ms = {sp['fps']:.1f} fps (forward {sp['forward_ms']:.1f} ms, "
+                                       f"decode {sp['decode_ms']:.1f} ms) at {sp['input_size']} px on {sp['device']}"))
+    rows.append(("per-sample results", str(out)))
+    for a, b in rows:
+        t.add_row(a, b)
+    Console().print(t)
+
+
+@cli.command("train")
+@click.option("--store", "store_path", required=True, type=click.Path(exists=True, dir_okay=False, path_type=str),
+              help="Training store: an AJD store (gkdata build-ajd) or a Cornell store. Splits are object-wise.")
+@click.option("--config", "config_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
+              help="JSON or TOML file of settings (the names of gknet.train.TrainConfig); options given here override it.")
+@click.option("--arch", default=None, help="Backbone: dla34 (the paper's), resnet18, resnet50, vgg16, alexnet, or the "
+              "small CPU variants dla34-tiny, resnet18-tiny.  [default: dla34]")
+@click.option("--width", default=None, type=float, help="Channel multiplier of the backbone (default: the arch's).")
+@click.option("--epochs", default=None, type=click.IntRange(1, 100000), help="Epochs.  [default: 30]")
+@click.option("--lr", default=None, type=float, help="Adam learning rate.  [default: 1.25e-4]")
+@click.option("--lr-steps", default=None, help="Epochs after which the lr drops 10x, comma-separated.  [default: 20,25]")
+@click.option("--batch-size", default=None, type=click.IntRange(1, 4096), help="Batch size (per process).  [default: 8]")
+@click.option("--input-size", default=None, type=click.IntRange(32, 4096),
+              help="Square input size, multiple of 32.  [default: 512 AJD, 256 Cornell]")
+@click.option("--device", default=None, help="auto, cpu or cuda.  [default: auto]")
+@click.option("--amp", is_flag=True, default=None, help="Mixed precision (bf16 on CPU, fp16 + grad scaling on CUDA).")
+@click.option("--workers", default=None, type=click.IntRange(0, 256), help="DataLoader worker processes.  [default: 0]")
+@click.option("--seed", default=None, type=int, help="Seed of data order and augmentation.  [default: 0]")
+@click.option("--no-augment", is_flag=True, default=False, help="Train without the random affine augmentation.")
+@click.option("--init", "init", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
+              help="Initial weights from a local file (CenterNet / GKNet checkpoint keys mapped where shapes match). "
+              "Nothing is ever downloaded.")
+@click.option("--save-every", default=None, type=click.IntRange(0, 10**9),
+              help="Also checkpoint every N optimizer steps (0: at each epoch's end only).  [default: 0]")
+@click.option("--out", default=None, type=click.Path(file_okay=False, path_type=str), help="Run folder.  [default: runs/gknet]")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt (model, optimizer, scheduler, "
+              "RNG and data order), e.g. after a crash or kill -9. Only --epochs, --workers, --device and --save-every may change.")
+@click.option("--json", "as_json", is_flag=True, help="Print the final summary as one JSON object.")
+def train_cmd(store_path: str, config_path: str | None, arch: str | None, width: float | None, epochs: int | None,
+              lr: float | None, lr_steps: str | None, batch_size: int | None, input_size: int | None, device: str | None,
+              amp: bool | None, workers: int | None, seed: int | None, no_augment: bool, init: str | None,
+              save_every: int | None, out: str | None, resume: bool, as_json: bool) -> None:
+    """Train GKNet (Adam, step lr, the paper's losses) with per-step and per-epoch metrics to CSV and
+    rerun, atomic checkpoints (last.pt, and best.pt selected on the val split, never on test).
+
+    Multi-process / multi-GPU: torchrun --nproc_per_node N -m cli.gknet_cli train ...
+    """
+    from dataclasses import fields
+
+    from gknet.checkpoint import CheckpointError
+    from gknet.train import TrainConfig, TrainingError, load_config, train
+
+    settings: dict = {}
+    if config_path:
+        try:
+            settings.update(load_config(config_path))
+        except ValueError as exc:
+            _fail(str(exc), EXIT_USAGE)
+    given = {"arch": arch, "width": width, "epochs": epochs, "lr": lr, "batch_size": batch_size, "input_size": input_size,
+             "device": device, "amp": amp, "workers": workers, "seed": seed, "init": init, "save_every": save_every, "out": out}
+    settings.update({k: v for k, v in given.items() if v is not None})
+    if lr_steps is not None:
+        try:
+            settings["lr_steps"] = [int(x) for x in lr_steps.split(",") if x.strip()]
+        except ValueError:
+            _fail(f"--lr-steps must be comma-separated epochs (value {lr_steps!r})", EXIT_USAGE)
+    if no_augment:
+        settings["augment"] = False
+    settings["store"] = store_path
+    known = {f.name for f in fields(TrainConfig)}
+    try:
+        cfg = TrainConfig(**{k: v for k, v in settings.items() if k in known})
+        cfg.check()
+        summary = train(cfg, resume=resume, say=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
+    except ValueError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    except CheckpointError as exc:
+        _fail(str(exc), EXIT_IO)
+    except TrainingError as exc:
+        _fail(str(exc), EXIT_TRAIN if "non-finite" in str(exc) else EXIT_IO)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        b = summary["best"]
+        best = f"best val top-1 {100 * b['value']:.1f} % at epoch {b['epoch']}" if b.get("value") is not None else "no val split"
+        click.echo(f"done: {summary['epochs']} epochs, {summary['steps']} steps in {summary['seconds']:.0f} s; {best}; "
+                   f"checkpoints in {summary['out']}")
+
+
+@cli.command("predict")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False, path_type=str), help="Checkpoint to run.")
+@click.argument("image", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--depth", "depth_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
+              help="Depth of the image: float TIFF in metres, 16-bit PNG in mm, or .npy in metres. Without it the "
+              "depth channel is blank and the network (trained on RG-D) does worse.")
+@click.option("--top", default=5, show_default=True, type=click.IntRange(1, 100), help="Grasps to report, best first.")
+@click.option("--no-orientation-filter", is_flag=True, help="Switch the orientation filter off.")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option("--save", "save", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="Also write a rerun recording (.rrd) of the image with the predicted grasps and keypoints.")
+@click.option("--json", "as_json", is_flag=True, help="Print the grasps as JSON (schemas/prediction.schema.json).")
+def predict_cmd(checkpoint: str, image: str, depth_path: str | None, top: int, no_orientation_filter: bool, device: str,
+                save: str | None, as_json: bool) -> None:
+    """Grasps for IMAGE from a checkpoint, in the image's pixels: (cx, cy, w, h, theta) with h the
+    checkpoint's evaluation height, score, and the left / right keypoints behind each."""
+    from gknet.checkpoint import CheckpointError
+    from gknet.predict import PREDICTION_FORMAT, load_model, predict, read_depth, read_image
+
+    dev = _device(device)
+    try:
+        model, ck = load_model(checkpoint, dev)
+        rgb = read_image(image)
+        depth = read_depth(depth_path, rgb.shape[:2]) if depth_path else None
+    except (CheckpointError, ValueError) as exc:
+        _fail(str(exc), EXIT_IO)
+    if depth is None:
+        click.echo("gknet: warning: no --depth; the depth channel is blank (the network was trained on RG-D)", err=True)
+    res = predict(model, ck, rgb, depth, top=top, orientation_filter=not no_orientation_filter, device=dev)
+    doc = {"format": PREDICTION_FORMAT, "format_version": "1.0", "image": image, "depth": depth_path,
+           "checkpoint": checkpoint, "image_size": [int(rgb.shape[1]), int(rgb.shape[0])], **res}
+    if save:
+        _save_prediction(save, rgb, depth, res)
+        doc["recording"] = save
+    if as_json:
+        click.echo(json.dumps(doc, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{image}: {len(res['grasps'])} grasps ({res['seconds'] * 1e3:.0f} ms)")
+    for c in ("#", "cx", "cy", "w", "h", "theta (deg)", "score"):
+        t.add_column(c, justify="right")
+    import math
+
+    for i, (g, sc) in enumerate(zip(res["grasps"], res["scores"])):
+        t.add_row(str(i + 1), f"{g[0]:.1f}", f"{g[1]:.1f}", f"{g[2]:.1f}", f"{g[3]:.1f}", f"{math.degrees(g[4]):.1f}", f"{sc:.3f}")
+    Console().print(t)
+    if save:
+        click.echo(f"wrote {save} (open it with: rerun {save})")
+
+
+def _save_prediction(path: str, rgb: "np.ndarray", depth: "np.ndarray | None", res: dict) -> None:  # noqa: F821
+    import numpy as np
+    import rerun as rr
+
+    from gkdata.geometry import grasps_to_corners
+
+    rec = rr.RecordingStream("gknet-predict", recording_id=f"predict/{path}")
+    rec.save(path)
+    rec.log("predict/rgb", rr.Image(rgb, color_model="RGB"), static=True)
+    if depth is not None:
+        rec.log("predict/depth", rr.DepthImage(np.nan_to_num(depth, nan=0.0), meter=1.0), static=True)
+    g = np.asarray(res["grasps"], np.float32).reshape(-1, 5)
+    c = grasps_to_corners(g)
+    strips = np.concatenate([c, c[:, :1]], axis=1)
+    rec.log("predict/grasps", rr.LineStrips2D(strips, labels=[f"{i + 1}: {s:.2f}" for i, s in enumerate(res["scores"])],
+                                              colors=[(255, 220, 0)] * len(g)), static=True)
+    rec.log("predict/keypoints/lm", rr.Points2D(np.asarray(res["lm"]).reshape(-1, 2), colors=(255, 0, 0), radii=3.0), static=True)
+    rec.log("predict/keypoints/rm", rr.Points2D(np.asarray(res["rm"]).reshape(-1, 2), colors=(0, 0, 255), radii=3.0), static=True)
+    rec.flush()
+    rec.disconnect()
 
 
 def main() -> None:

@@ -1,7 +1,13 @@
 """Evaluation: the rectangle metric over a store split (``gknet eval``).
 
-For now the oracle evaluation (``gknet eval --oracle``): ground truth -> network-shaped outputs
--> the real decoder -> the real metric. Checkpoint evaluation lands with the network.
+Two evaluations share the metric and the decoder:
+
+- :func:`evaluate_oracle` (``gknet eval --oracle``): ground truth -> network-shaped outputs -> the
+  real decoder -> the real metric; the ceiling of the representation.
+- :func:`evaluate_model` (``gknet eval --checkpoint``, and validation during training): the
+  network's outputs on the letterboxed RG-D input -> the decoder, with and without the orientation
+  filter -> predictions mapped back to store pixels -> the metric against every stored grasp, with
+  the prediction's height replaced by the fixed evaluation height (mean h of the train split).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from gkdata.splits import split_of
 from gknet.decode import PRESETS, decode
 from gknet.oracle import oracle_outputs
 
-__all__ = ["evaluate_oracle", "mean_height"]
+__all__ = ["evaluate_oracle", "evaluate_model", "mean_height", "score_predictions"]
 
 DEFAULT_INPUT = {"cornell": 256, "ajd": 512}
 
@@ -113,5 +119,98 @@ def evaluate_oracle(
         "decode": {**asdict(params), "preset": preset},
         "failures": [r["key"] for r in rows if not r["top1"]],
         "seconds": round(time.perf_counter() - t0, 3),
+        "per_sample": rows,
+    }
+
+
+def score_predictions(pred_store: np.ndarray, gts: np.ndarray, height: float) -> tuple[bool, bool]:
+    """(top-1 correct, any of the top 5 correct) of predictions (K, 5) in store pixels, best first."""
+    if len(pred_store) == 0:
+        return False, False
+    top1 = grasp_correct(pred_store[0], gts, h=height)
+    top5 = top1 or any(grasp_correct(p, gts, h=height) for p in pred_store[1:5])
+    return bool(top1), bool(top5)
+
+
+def evaluate_model(
+    model: torch.nn.Module,
+    dataset: Any,
+    *,
+    params: Any,
+    height: float,
+    device: torch.device | str = "cpu",
+    batch_size: int = 4,
+    amp_dtype: torch.dtype | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    keep_predictions: int = 0,
+) -> dict[str, Any]:
+    """Top-1 / any-of-top-5 accuracy of ``model`` over ``dataset`` (a non-augmented
+    :class:`gknet.data.GraspDataset`), with and without the orientation filter.
+
+    Args:
+        params: decoder parameters (:data:`gknet.decode.PRESETS` entry); its
+            ``orientation_filter`` is ignored, both settings are scored.
+        height: the evaluation height in store pixels (``mean_height`` of the train split).
+        keep_predictions: also return the best ``keep_predictions`` grasps (store pixels) per sample.
+
+    Returns:
+        ``{"samples", "top1_accuracy", "top5_accuracy", "top1_accuracy_no_filter",
+        "top5_accuracy_no_filter", "per_sample": [...]}``.
+    """
+    from gkdata.store import open_store
+
+    device = torch.device(device)
+    was_training = model.training
+    model.eval()
+    store = open_store(dataset.store_path)
+    p_on = replace(params, orientation_filter=True)
+    p_off = replace(params, orientation_filter=False)
+    rows: list[dict[str, Any]] = []
+    try:
+        n = len(dataset)
+        for start in range(0, n, batch_size):
+            items = [dataset[i] for i in range(start, min(n, start + batch_size))]
+            x = torch.stack([it["input"] for it in items]).to(device)
+            with torch.no_grad():
+                if amp_dtype is not None:
+                    with torch.autocast(device.type, dtype=amp_dtype):
+                        out = model(x)
+                else:
+                    out = model(x)
+                out = {k: v.float() for k, v in out.items()}
+                scale = float(items[0]["matrix"][0, 0])
+                dec = {"filter": decode(out, p_on, h=height * scale), "no_filter": decode(out, p_off, h=height * scale)}
+            for i, it in enumerate(items):
+                gts = store.h5["samples"][it["key"]]["grasps"][()]
+                inv = invert_affine(it["matrix"].numpy())
+                row: dict[str, Any] = {"key": it["key"], "grasps": int(len(gts))}
+                for name, d in dec.items():
+                    valid = d.valid[i].cpu().numpy()
+                    pin = d.grasps[i].cpu().numpy()[valid]
+                    pred = affine_grasps(pin, inv) if len(pin) else np.zeros((0, 5), np.float32)
+                    t1, t5 = score_predictions(pred, gts, height)
+                    suffix = "" if name == "filter" else "_no_filter"
+                    row[f"top1{suffix}"], row[f"top5{suffix}"] = t1, t5
+                    row[f"predictions{suffix}"] = int(valid.sum())
+                    if name == "filter":
+                        row["score"] = float(d.scores[i, 0]) if valid.any() else None
+                        if keep_predictions:
+                            pk = pred[:keep_predictions].copy()
+                            pk[:, 3] = height
+                            row["best"] = [[round(float(v), 3) for v in g] for g in pk]
+                rows.append(row)
+            if progress:
+                progress(len(rows), n)
+    finally:
+        store.close()
+        model.train(was_training)
+    m = max(1, len(rows))
+    return {
+        "samples": len(rows),
+        "top1_accuracy": sum(r["top1"] for r in rows) / m,
+        "top5_accuracy": sum(r["top5"] for r in rows) / m,
+        "top1_accuracy_no_filter": sum(r["top1_no_filter"] for r in rows) / m,
+        "top5_accuracy_no_filter": sum(r["top5_no_filter"] for r in rows) / m,
+        "height": height,
         "per_sample": rows,
     }

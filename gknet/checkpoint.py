@@ -1,0 +1,93 @@
+"""GKNet checkpoints: one file per save, written atomically, loadable with ``weights_only=True``.
+
+A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts (nothing pickled that
+``torch.load(weights_only=True)`` refuses)::
+
+    format            "gknet-checkpoint"
+    format_version    "MAJOR.MINOR"; a reader refuses a newer MAJOR
+    model             the model's state_dict
+    arch              {"arch", "num_classes", "width", "head_conv", "non_local", "ct_offset"}: build_model's arguments
+    config            the resolved training configuration (JSON-able dict)
+    normalization     {"mean": [3], "std": [3]}: RG-D whitening computed on the training split
+    input_size, num_classes, stride, preset, height   what evaluation and prediction need
+    epoch, step       epochs finished, optimizer steps taken
+    optimizer, scheduler   their state_dicts (absent in a weights-only export)
+    rng               {"torch": ByteTensor, "cuda": [ByteTensor...]}: the global RNG states
+    metrics           the last epoch's metrics; best: {"metric", "value", "epoch"}
+
+Written to ``PATH.tmp`` in the same folder, fsync'd, then renamed over ``PATH`` (and the folder
+fsync'd): a crash leaves the previous checkpoint or the new one, never a torn file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint"]
+
+CHECKPOINT_FORMAT = "gknet-checkpoint"
+CHECKPOINT_VERSION = "1.0"
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be read or used (missing, torn, foreign, or from a newer gknet)."""
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
+    """Write ``payload`` (with format and version added) atomically to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **payload}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(data, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint with ``torch.load(weights_only=True)`` and check its format and version.
+
+    Raises:
+        CheckpointError: missing or unreadable file, not a gknet checkpoint, or a newer major
+            format version than this gknet reads.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torn file, pickle refused by weights_only, not a torch file
+        raise CheckpointError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a gknet checkpoint (no format {CHECKPOINT_FORMAT!r})")
+    version = str(data.get("format_version", ""))
+    try:
+        major = int(version.split(".")[0])
+    except ValueError:
+        raise CheckpointError(f"{path}: bad format_version {version!r}") from None
+    if major > int(CHECKPOINT_VERSION.split(".")[0]):
+        raise CheckpointError(f"{path}: checkpoint format {version} is newer than this gknet reads ({CHECKPOINT_VERSION}); "
+                              "upgrade gknet to use it")
+    for k in ("model", "arch", "normalization", "input_size", "num_classes"):
+        if k not in data:
+            raise CheckpointError(f"{path}: checkpoint lacks {k!r}")
+    return data

@@ -1,0 +1,172 @@
+"""Running a trained GKNet: checkpoint -> model, image (+ depth) -> grasps (``gknet predict``).
+
+The input goes through exactly the evaluation pipeline of training (RG-D, letterbox to the
+checkpoint's input size, the checkpoint's normalisation); the decoded grasps are mapped back to
+the image's pixels through the inverse of the letterbox, in the grasp layout of CONVENTIONS.md,
+with ``h`` the checkpoint's evaluation height (mean h of its training split).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = ["load_model", "read_image", "read_depth", "predict", "device_name", "time_inference", "PREDICTION_FORMAT"]
+
+PREDICTION_FORMAT = "gknet-prediction"
+
+
+def load_model(checkpoint: str | os.PathLike[str], device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The model of a checkpoint in eval mode on ``device``, and the checkpoint dict."""
+    from gknet.checkpoint import CheckpointError, load_checkpoint
+    from gknet.model import build_model
+
+    ck = load_checkpoint(checkpoint)
+    a = ck["arch"]
+    try:
+        model = build_model(a["arch"], int(a["num_classes"]), width=a.get("width"), non_local=bool(a.get("non_local", True)))
+        model.load_state_dict(ck["model"])
+    except (ValueError, RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"{checkpoint}: the weights do not fit the model {a}: {str(exc).splitlines()[0][:300]}") from None
+    return model.to(device).eval(), ck
+
+
+def read_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB; raises ValueError naming the file."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth(path: str | os.PathLike[str], shape: tuple[int, int]) -> np.ndarray:
+    """A depth file as float32 metres, NaN invalid: a float TIFF / EXR in metres (Jacquard,
+    GG-CNN's Cornell ``d.tiff``), a 16-bit PNG in millimetres, or a ``.npy`` in metres.
+    Non-positive values become NaN. Raises ValueError naming the file, or when its size is not
+    the image's."""
+    p = Path(path)
+    if p.suffix == ".npy":
+        try:
+            d = np.load(p).astype(np.float32)
+        except Exception as exc:
+            raise ValueError(f"{p}: not a readable .npy depth ({exc})") from None
+    else:
+        raw = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise ValueError(f"{p}: not a readable depth image")
+        d = raw.astype(np.float32) / (1000.0 if raw.dtype == np.uint16 else 1.0)
+    if d.ndim != 2:
+        raise ValueError(f"{p}: depth must be one channel, got shape {d.shape}")
+    if d.shape != tuple(shape):
+        raise ValueError(f"{p}: depth is {d.shape[1]}x{d.shape[0]}, the image {shape[1]}x{shape[0]}")
+    d = d.copy()
+    d[~np.isfinite(d) | (d <= 0)] = np.nan
+    return d
+
+
+def _transform(ck: dict[str, Any]) -> Any:
+    from gknet.data import GraspTransform, Normalization
+
+    return GraspTransform(input_size=int(ck["input_size"]), num_classes=int(ck["num_classes"]),
+                          norm=Normalization.from_dict(ck["normalization"]), max_grasps=1)
+
+
+def _params(ck: dict[str, Any], orientation_filter: bool) -> Any:
+    from gknet.decode import PRESETS
+
+    preset = str(ck.get("preset") or "ajd")
+    return replace(PRESETS[preset], num_classes=int(ck["num_classes"]), orientation_filter=orientation_filter)
+
+
+def predict(model: torch.nn.Module, ck: dict[str, Any], rgb: np.ndarray, depth: np.ndarray | None, *, top: int = 5,
+            orientation_filter: bool = True, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Grasps for one image, best first: ``{"grasps": [[cx, cy, w, h, theta]...], "scores",
+    "lm", "rm", "classes", "input_size", "height", "seconds"}`` in the image's pixels.
+
+    Without depth the blue channel is the fill value (the network was trained with depth: expect
+    worse grasps; ``gknet predict`` says so)."""
+    from gkdata.geometry import affine_grasps, invert_affine
+    from gknet.decode import decode
+
+    t0 = time.perf_counter()
+    tf = _transform(ck)
+    h, w = rgb.shape[:2]
+    if depth is None:
+        depth = np.full((h, w), np.nan, np.float32)
+    m = tf.matrix((w, h), None)
+    x = torch.from_numpy(tf.whiten(tf.rgd_input(rgb, depth, m)))[None].to(device)
+    height = float(ck["height"])
+    with torch.no_grad():
+        out = model(x)
+        d = decode({k: v.float() for k, v in out.items()}, _params(ck, orientation_filter), h=height * float(m[0, 0]))
+    valid = d.valid[0].cpu().numpy()
+    n = min(int(top), int(valid.sum()))
+    inv = invert_affine(m)
+    g = d.grasps[0].cpu().numpy()[valid][:n]
+    grasps = affine_grasps(g, inv) if n else np.zeros((0, 5), np.float32)
+    grasps[:, 3] = height if n else grasps[:, 3]
+
+    def pts(p: torch.Tensor) -> np.ndarray:
+        q = p[0].cpu().numpy()[valid][:n].astype(np.float64)
+        return q @ inv[:, :2].T + inv[:, 2] if n else np.zeros((0, 2))
+
+    return {"grasps": grasps.tolist(), "scores": d.scores[0].cpu().numpy()[valid][:n].tolist(),
+            "lm": pts(d.lm).tolist(), "rm": pts(d.rm).tolist(), "classes": d.classes[0].cpu().numpy()[valid][:n].tolist(),
+            "input_size": int(ck["input_size"]), "height": height, "orientation_filter": orientation_filter,
+            "seconds": round(time.perf_counter() - t0, 4)}
+
+
+def device_name(device: torch.device) -> str:
+    """A human name of the device: the GPU's name, or the CPU model and thread count."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name} ({torch.get_num_threads()} threads)"
+
+
+def time_inference(model: torch.nn.Module, ck: dict[str, Any], inputs: list[torch.Tensor], *, device: torch.device,
+                   warmup: int = 3, orientation_filter: bool = True) -> dict[str, Any]:
+    """Batch-1 forward + decode time over ``inputs`` (each (3, S, S)), after ``warmup`` runs:
+    median milliseconds of forward, decode and both, and frames per second."""
+    from gknet.decode import decode
+
+    params = _params(ck, orientation_filter)
+    fwd, dec = [], []
+
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    with torch.no_grad():
+        for i in range(warmup + len(inputs)):
+            x = inputs[i % len(inputs)][None].to(device)
+            sync()
+            t0 = time.perf_counter()
+            out = model(x)
+            sync()
+            t1 = time.perf_counter()
+            decode(out, params, h=20.0)
+            sync()
+            t2 = time.perf_counter()
+            if i >= warmup:
+                fwd.append(t1 - t0)
+                dec.append(t2 - t1)
+    f, d_ = float(np.median(fwd)) * 1e3, float(np.median(dec)) * 1e3
+    return {"device": device_name(device), "runs": len(fwd), "forward_ms": round(f, 3), "decode_ms": round(d_, 3),
+            "total_ms": round(f + d_, 3), "fps": round(1e3 / (f + d_), 2), "decode_share": round(d_ / (f + d_), 4),
+            "input_size": int(ck["input_size"])}
