@@ -277,15 +277,18 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
               help="Dataset format to generate and run through the pipeline.")
 @click.option("-n", "n", default=40, show_default=True, type=click.IntRange(5, 100000), help="Images to generate.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the generated dataset.")
+@click.option("--train-epochs", default=8, show_default=True, type=click.IntRange(0, 1000),
+              help="Epochs of the short GKNet training (dla34-tiny at 128 px) and its evaluation on held-out objects; 0 skips both.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
-def demo(out: str, fmt: str, n: int, seed: int, as_json: bool) -> None:
+def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool) -> None:
     """Run the whole pipeline on a generated dataset: synth, ingest, build-ajd (the review queue
-    answered from the generator's manifest), render-gt, gknet eval --oracle; then a summary and
-    OUT/demo.rrd to open with `rerun OUT/demo.rrd`. About a minute on 2 cores with the defaults."""
+    answered from the generator's manifest), render-gt, gknet eval --oracle, a short gknet train
+    and gknet eval of its best checkpoint on held-out objects; then a summary and OUT/demo.rrd to
+    open with `rerun OUT/demo.rrd`. About a minute on 2 cores with the defaults."""
     from gknet.demo import DemoOptions, run_demo
 
     try:
-        summary = run_demo(DemoOptions(out=out, fmt=fmt, n=n, seed=seed), say=(lambda m: None) if as_json else click.echo)
+        summary = run_demo(DemoOptions(out=out, fmt=fmt, n=n, seed=seed, train_epochs=train_epochs), say=(lambda m: None) if as_json else click.echo)
     except FileExistsError as exc:
         _fail(str(exc), EXIT_IO)
     if as_json:
@@ -309,6 +312,12 @@ def demo(out: str, fmt: str, n: int, seed: int, as_json: bool) -> None:
     t.add_row("render-gt", f"{r['kept']} of {r['grasps']} grasps kept ({100 * r['collision_drop_rate']:.1f} % collisions)", f"{r['seconds']}")
     e = st["eval_oracle"]
     t.add_row("eval --oracle", f"top-1 {100 * e['top1_accuracy']:.1f} %, top-5 {100 * e['top5_accuracy']:.1f} %", f"{e['seconds']}")
+    if "train" in st:
+        tr, ev = st["train"], st["eval"]
+        t.add_row("train", f"dla34-tiny, {tr['epochs']} epochs on {tr['train_samples']} images; best val top-1 "
+                  f"{100 * (tr['best_val_top1'] or 0):.1f} % (epoch {tr['best_epoch']})", f"{tr['seconds']}")
+        t.add_row("eval", f"{ev['split']} ({ev['samples']} images, unseen objects): top-1 {100 * ev['top1_accuracy']:.1f} % "
+                  f"(no filter {100 * ev['top1_accuracy_no_filter']:.1f} %), top-5 {100 * ev['top5_accuracy']:.1f} %", f"{ev['seconds']}")
     Console().print(t)
     click.echo(f"open the recording with: rerun {summary['recording']}")
 

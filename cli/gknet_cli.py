@@ -131,7 +131,15 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
     try:
         model, ck = load_model(checkpoint, dev)
         cfg = ck.get("config", {})
-        ds = GraspDataset(store_path, split=None if split == "all" else split, input_size=int(ck["input_size"]),
+        keys = None
+        if cfg.get("folds") and split in ("train", "val", "test"):  # the checkpoint's k-fold split
+            from gknet.train import fold_keys
+
+            keys, split_arg = fold_keys({**cfg, "store": store_path}, split), None
+            split = f"{split} (fold {cfg['fold']} of {cfg['folds']}, {cfg['fold_mode']}-wise)"
+        else:
+            split_arg = None if split == "all" else split
+        ds = GraspDataset(store_path, keys, split=split_arg, input_size=int(ck["input_size"]),
                           num_classes=int(ck["num_classes"]), norm=Normalization.from_dict(ck["normalization"]),
                           max_grasps=int(cfg.get("max_grasps") or 128), depth_array=str(cfg.get("depth_array", "depth")))
     except (CheckpointError, StoreError, ValueError, KeyError) as exc:
@@ -144,7 +152,7 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
     if speed_runs:
         xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
         rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
-    out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
+    out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split.split()[0]}.jsonl"
     with open(out, "w") as f:
         for row in rep["per_sample"]:
             f.write(json.dumps(row) + "\n")
@@ -195,6 +203,12 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
 @click.option("--init", "init", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="Initial weights from a local file (CenterNet / GKNet checkpoint keys mapped where shapes match). "
               "Nothing is ever downloaded.")
+@click.option("--folds", default=None, type=click.IntRange(0, 100),
+              help="k-fold cross-validation (Cornell): train on the other folds, val a hashed 10 % of them, "
+              "fold --fold is the test fold (gknet eval --split test uses it). 0: the train/val/test split.  [default: 0]")
+@click.option("--fold", default=None, type=click.IntRange(0, 99), help="Which fold is held out.  [default: 0]")
+@click.option("--fold-mode", default=None, type=click.Choice(["image", "object"]),
+              help="Image-wise or object-wise folds (object-wise needs object ids: an object map for Cornell).  [default: image]")
 @click.option("--save-every", default=None, type=click.IntRange(0, 10**9),
               help="Also checkpoint every N optimizer steps (0: at each epoch's end only).  [default: 0]")
 @click.option("--out", default=None, type=click.Path(file_okay=False, path_type=str), help="Run folder.  [default: runs/gknet]")
@@ -204,7 +218,8 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
 def train_cmd(store_path: str, config_path: str | None, arch: str | None, width: float | None, epochs: int | None,
               lr: float | None, lr_steps: str | None, batch_size: int | None, input_size: int | None, device: str | None,
               amp: bool | None, workers: int | None, seed: int | None, no_augment: bool, init: str | None,
-              save_every: int | None, out: str | None, resume: bool, as_json: bool) -> None:
+              folds: int | None, fold: int | None, fold_mode: str | None, save_every: int | None, out: str | None,
+              resume: bool, as_json: bool) -> None:
     """Train GKNet (Adam, step lr, the paper's losses) with per-step and per-epoch metrics to CSV and
     rerun, atomic checkpoints (last.pt, and best.pt selected on the val split, never on test).
 
@@ -222,7 +237,8 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
         except ValueError as exc:
             _fail(str(exc), EXIT_USAGE)
     given = {"arch": arch, "width": width, "epochs": epochs, "lr": lr, "batch_size": batch_size, "input_size": input_size,
-             "device": device, "amp": amp, "workers": workers, "seed": seed, "init": init, "save_every": save_every, "out": out}
+             "device": device, "amp": amp, "workers": workers, "seed": seed, "init": init, "save_every": save_every, "out": out,
+             "folds": folds, "fold": fold, "fold_mode": fold_mode}
     settings.update({k: v for k, v in given.items() if v is not None})
     if lr_steps is not None:
         try:
@@ -324,6 +340,12 @@ def _save_prediction(path: str, rgb: "np.ndarray", depth: "np.ndarray | None", r
     rec.log("predict/keypoints/rm", rr.Points2D(np.asarray(res["rm"]).reshape(-1, 2), colors=(0, 0, 255), radii=3.0), static=True)
     rec.flush()
     rec.disconnect()
+
+
+from cli.pick_cli import COMMANDS as _PICK_COMMANDS  # noqa: E402  (pick)
+
+for _command in _PICK_COMMANDS:
+    cli.add_command(_command)
 
 
 def main() -> None:

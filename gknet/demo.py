@@ -20,13 +20,16 @@ __all__ = ["DemoOptions", "run_demo"]
 @dataclass(frozen=True)
 class DemoOptions:
     """Args: out: working folder (created); fmt: jacquard or cornell; n: images; seed; size:
-    Jacquard image size."""
+    Jacquard image size; train_epochs: epochs of the short GKNet training (0: no training);
+    train_input: its network input size."""
 
     out: str = "gkdata-demo"
     fmt: str = "jacquard"
     n: int = 40
     seed: int = 0
     size: int = 512
+    train_epochs: int = 8
+    train_input: int = 128
 
 
 def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[str, Any]:
@@ -43,12 +46,13 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     out.mkdir(parents=True, exist_ok=True)
     steps: dict[str, Any] = {}
     t0 = time.perf_counter()
+    N = 7 if opts.train_epochs > 0 else 5
 
     t = time.perf_counter()
     manifest = synth_dataset(SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size))
     defects = sum(1 for i in manifest["images"] if i["defect"])
     steps["synth"] = {"images": len(manifest["images"]), "defects": defects, "seconds": round(time.perf_counter() - t, 2)}
-    say(f"[1/5] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)")
+    say(f"[1/{N}] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)")
 
     t = time.perf_counter()
     store_path = out / f"{opts.fmt}.h5"
@@ -57,7 +61,7 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
                                object_map=str(omap) if opts.fmt == "cornell" else None))
     steps["ingest"] = {k: rep[k] for k in ("samples", "skipped", "grasps", "dropped_grasps", "problems")}
     steps["ingest"]["seconds"] = round(time.perf_counter() - t, 2)
-    say(f"[2/5] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
+    say(f"[2/{N}] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
         f"and reported, into {store_path}")
 
     eval_path = store_path
@@ -65,11 +69,11 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     if opts.fmt == "jacquard":
         eval_path, steps["build_ajd"] = _build_ajd(store_path, out, manifest, opts.size)
         b = steps["build_ajd"]
-        say(f"[3/5] build-ajd: kept {b['kept']}, dropped {b['dropped']} (rules: {b['rule_pending']} pending, answered "
+        say(f"[3/{N}] build-ajd: kept {b['kept']}, dropped {b['dropped']} (rules: {b['rule_pending']} pending, answered "
             f"from the manifest); filter vs planted defects: precision {b['precision']:.2f}, recall {b['recall']:.2f}")
     else:
         steps["build_ajd"] = {"skipped": "the AJD filter applies to Jacquard"}
-        say("[3/5] build-ajd: skipped (the AJD filter applies to Jacquard)")
+        say(f"[3/{N}] build-ajd: skipped (the AJD filter applies to Jacquard)")
     steps["build_ajd"]["seconds"] = round(time.perf_counter() - t, 2)
 
     t = time.perf_counter()
@@ -80,15 +84,18 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     store.close()
     write_derived(eval_path, "targets", arrays, attrs)
     steps["render_gt"] = dict(attrs["summary"], seconds=round(time.perf_counter() - t, 2))
-    say(f"[4/5] render-gt: {attrs['summary']['kept']} of {attrs['summary']['grasps']} grasps kept after the collision-free "
+    say(f"[4/{N}] render-gt: {attrs['summary']['kept']} of {attrs['summary']['grasps']} grasps kept after the collision-free "
         f"mapping ({100 * attrs['summary']['collision_drop_rate']:.1f} % dropped)")
 
     t = time.perf_counter()
     ev = evaluate_oracle(open_store(eval_path), preset=preset)
     steps["eval_oracle"] = {k: ev[k] for k in ("samples", "top1_accuracy", "top5_accuracy", "height")}
     steps["eval_oracle"]["seconds"] = round(time.perf_counter() - t, 2)
-    say(f"[5/5] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
+    say(f"[5/{N}] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
         f"on {ev['samples']} images")
+
+    if opts.train_epochs > 0:
+        steps["train"], steps["eval"] = _train_and_eval(eval_path, out, opts, preset, say, N)
 
     rrd = out / "demo.rrd"
     _save_recording(eval_path, rrd)
@@ -96,6 +103,44 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
                "seconds": round(time.perf_counter() - t0, 2)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _train_and_eval(store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None],
+                    n_steps: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A short GKNet training (dla34-tiny, small input) and its evaluation on held-out objects."""
+    from gknet.data import GraspDataset, Normalization
+    from gknet.evaluate import evaluate_model
+    from gknet.predict import _params, load_model
+    from gknet.train import TrainConfig, train
+
+    t = time.perf_counter()
+    cfg = TrainConfig(store=str(store_path), out=str(out / "run"), arch="dla34-tiny", input_size=opts.train_input,
+                      epochs=opts.train_epochs, lr=1e-3, lr_steps=[max(1, int(0.8 * opts.train_epochs))], batch_size=8,
+                      seed=opts.seed, aug_scale=[0.8, 1.2], aug_shift=0.1,
+                      image_wise_split=preset == "cornell")
+    s = train(cfg, say=lambda m: None, progress=False)
+    tr = {"epochs": s["epochs"], "steps": s["steps"], "train_samples": s["train_samples"], "val_samples": s["val_samples"],
+          "best_epoch": s["best"]["epoch"], "best_val_top1": s["best"]["value"], "parameters": s["parameters"],
+          "seconds": round(time.perf_counter() - t, 2), "checkpoint": str(out / "run" / "best.pt")}
+    say(f"[6/{n_steps}] gknet train: dla34-tiny, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} images, "
+        f"best val top-1 {100 * (s['best']['value'] or 0):.1f} % at epoch {s['best']['epoch']} -> {out / 'run' / 'best.pt'}")
+    t = time.perf_counter()
+    model, ck = load_model(out / "run" / "best.pt")
+    split = "test"
+    try:
+        ds = GraspDataset(store_path, split="test", input_size=opts.train_input, num_classes=int(ck["num_classes"]),
+                          norm=Normalization.from_dict(ck["normalization"]), image_wise_split=preset == "cornell")
+    except ValueError:  # so few objects that the test split is empty
+        split = "val"
+        ds = GraspDataset(store_path, split="val", input_size=opts.train_input, num_classes=int(ck["num_classes"]),
+                          norm=Normalization.from_dict(ck["normalization"]), image_wise_split=preset == "cornell")
+    ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
+    e = {"split": split, "samples": ev["samples"], "top1_accuracy": ev["top1_accuracy"], "top5_accuracy": ev["top5_accuracy"],
+         "top1_accuracy_no_filter": ev["top1_accuracy_no_filter"], "seconds": round(time.perf_counter() - t, 2)}
+    say(f"[7/{n_steps}] gknet eval: top-1 {100 * e['top1_accuracy']:.1f} % (without the orientation filter "
+        f"{100 * e['top1_accuracy_no_filter']:.1f} %), top-5 {100 * e['top5_accuracy']:.1f} % on the {ev['samples']} "
+        f"{split} images (objects never seen in training)")
+    return tr, e
 
 
 def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int) -> tuple[Path, dict[str, Any]]:

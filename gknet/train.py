@@ -97,6 +97,9 @@ class TrainConfig:
     train_split: str = "train"
     val_split: str = "val"
     image_wise_split: bool = False
+    folds: int = 0
+    fold: int = 0
+    fold_mode: str = "image"
 
     def resolved(self, source: str) -> "TrainConfig":
         """A copy with the preset and its defaults filled in from the store's ``source``."""
@@ -119,10 +122,29 @@ class TrainConfig:
         for name in ("train_split", "val_split"):
             if getattr(self, name) not in ("train", "val", "test", "all"):
                 raise ValueError(f"{name} must be train, val, test or all, got {getattr(self, name)!r}")
+        if self.folds and (self.folds < 2 or not 0 <= self.fold < self.folds or self.fold_mode not in ("image", "object")):
+            raise ValueError(f"k-fold needs folds >= 2, 0 <= fold < folds and fold_mode image or object "
+                             f"(got {self.folds}, {self.fold}, {self.fold_mode!r})")
         if self.val_split == "test":
             raise ValueError("val_split 'test' would select checkpoints on the test split; use val (or all for overfit checks)")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+
+def fold_keys(cfg: "TrainConfig | dict[str, Any]", part: str) -> list[str]:
+    """The keys of ``part`` (train / val / test) of the k-fold split a config asks for
+    (:func:`gkdata.splits.kfold_split`; Cornell's image-wise or object-wise protocol)."""
+    from gkdata.splits import kfold_keys
+    from gkdata.store import open_store
+
+    c = asdict(cfg) if isinstance(cfg, TrainConfig) else cfg
+    s = open_store(c["store"])
+    try:
+        objs = [(k, s.h5["samples"][k].attrs.get("object_id")) for k in s.keys]
+    finally:
+        s.close()
+    objs = [(k, None if o is None else str(o)) for k, o in objs]
+    return kfold_keys(objs, int(c["folds"]), int(c["fold"]), object_wise=c["fold_mode"] == "object")[part]
 
 
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -365,7 +387,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                   depth_array=cfg.depth_array, image_wise_split=cfg.image_wise_split)
     train_split = None if cfg.train_split == "all" else cfg.train_split
     val_split = None if cfg.val_split == "all" else cfg.val_split
-    probe = GraspDataset(cfg.store, split=train_split, **common)
+    train_keys = val_keys = None
+    if cfg.folds:
+        train_keys, val_keys = fold_keys(cfg, "train"), fold_keys(cfg, "val")
+        train_split = val_split = None
+    probe = GraspDataset(cfg.store, train_keys, split=train_split, **common)
     if ck is not None:
         norm = Normalization.from_dict(ck["normalization"])
         height = float(ck["height"])
@@ -375,12 +401,13 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         s = open_store(cfg.store)
         height = mean_height(s, probe.keys)
         s.close()
-    train_ds = GraspDataset(cfg.store, split=train_split, augment=cfg.augment, aug=aug, norm=norm, seed=cfg.seed, **common)
+    train_ds = GraspDataset(cfg.store, train_keys, split=train_split, augment=cfg.augment, aug=aug, norm=norm, seed=cfg.seed, **common)
     try:
-        val_ds: GraspDataset | None = GraspDataset(cfg.store, split=val_split, norm=norm, **common)
+        val_ds: GraspDataset | None = GraspDataset(cfg.store, val_keys, split=val_split, norm=norm, **common) if val_keys != [] else None
     except ValueError:
         val_ds = None  # an empty val split: no model selection possible, last == best
     arch = {"arch": cfg.arch, "num_classes": cfg.num_classes, "width": cfg.width, "non_local": cfg.non_local}
+    torch.manual_seed(cfg.seed)  # the initial weights are a function of the seed (same on every rank)
     model = build_model(cfg.arch, cfg.num_classes, width=cfg.width, non_local=cfg.non_local).to(device)
     if cfg.init and ck is None:
         rep = load_init_weights(model, cfg.init)

@@ -18,7 +18,7 @@ from gkdata.store import open_store, read_derived, validate_store
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("demo") / "run"
-    res = CliRunner().invoke(cli, ["demo", "--out", str(out), "-n", "30", "--json"])
+    res = CliRunner().invoke(cli, ["demo", "--out", str(out), "-n", "30", "--train-epochs", "3", "--json"])
     assert res.exit_code == 0, res.output
     return out, json.loads(res.stdout)
 
@@ -92,6 +92,27 @@ def test_recording_holds_a_sample_with_ground_truth(demo: tuple[Path, dict]) -> 
     first = open_store(out / "ajd.h5").keys[0]
     for part in ("rgb", "grasps", "gt/heatmaps", "gt/kept_grasps", "keypoints/lm"):
         assert f"/ajd/{first}/{part}" in paths
+
+
+def test_train_and_eval_numbers(demo: tuple[Path, dict]) -> None:
+    from gknet.checkpoint import load_checkpoint
+    from gknet.data import GraspDataset, Normalization
+    from gknet.evaluate import evaluate_model
+    from gknet.predict import _params, load_model
+
+    out, summary = demo
+    tr, ev = summary["steps"]["train"], summary["steps"]["eval"]
+    ck = load_checkpoint(tr["checkpoint"])
+    assert tr["epochs"] == 3 and ck["epoch"] == tr["best_epoch"] and ck["arch"]["arch"] == "dla34-tiny"
+    ajd = out / "ajd.h5"
+    train_keys = GraspDataset(ajd, split="train", input_size=128).keys
+    assert tr["train_samples"] == len(train_keys) and tr["steps"] == 3 * -(-len(train_keys) // 8)
+    model, ck = load_model(tr["checkpoint"])
+    ds = GraspDataset(ajd, split=ev["split"], input_size=128, norm=Normalization.from_dict(ck["normalization"]))
+    assert not set(ds.keys) & set(train_keys)  # evaluated on objects never trained on
+    again = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
+    assert ev["samples"] == again["samples"] == len(ds)
+    assert ev["top1_accuracy"] == again["top1_accuracy"] and ev["top5_accuracy"] == again["top5_accuracy"]
 
 
 def test_refuses_a_non_empty_folder(tmp_path: Path) -> None:

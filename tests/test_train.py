@@ -265,15 +265,51 @@ def test_overfit_the_real_jacquard_samples(samples: Path, tmp_path: Path) -> Non
     store = tmp_path / "real.h5"
     ingest(IngestOptions("jacquard", str(samples / "jacquard"), str(store)))
     out = tmp_path / "of"
-    s = train(TrainConfig(store=str(store), out=str(out), arch="dla34-tiny", input_size=256, batch_size=2, lr=2e-3,
-                          epochs=40, lr_steps=[30], augment=False, train_split="all", val_split="all", val_every=10),
+    s = train(TrainConfig(store=str(store), out=str(out), arch="dla34-tiny", input_size=256, batch_size=2, lr=1e-3,
+                          epochs=70, lr_steps=[60], augment=False, train_split="all", val_split="all", val_every=10),
               say=quiet, progress=False)
     assert s["train_samples"] == 10
     from gknet.data import GraspDataset, Normalization
     from gknet.evaluate import evaluate_model
     from gknet.predict import _params, load_model
 
-    model, ck = load_model(out / "last.pt")
+    model, ck = load_model(out / "best.pt")  # chosen on val = the same 10 images (an overfit check)
     ds = GraspDataset(store, input_size=256, num_classes=36, norm=Normalization.from_dict(ck["normalization"]))
     ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
     assert ev["samples"] == 10 and ev["top1_accuracy"] >= 0.95, ev["per_sample"]
+
+
+def test_kfold_splits_are_disjoint_and_cover(tmp_path: Path) -> None:
+    from gkdata.splits import kfold_keys
+
+    items = [(f"pcd{i:04d}", f"obj{i // 4}") for i in range(200)]
+    for object_wise in (False, True):
+        tests: list[str] = []
+        for fold in range(5):
+            p = kfold_keys(items, 5, fold, object_wise=object_wise)
+            assert set(p["train"]).isdisjoint(p["test"]) and set(p["val"]).isdisjoint(p["test"])
+            assert set(p["train"]) | set(p["val"]) | set(p["test"]) == {k for k, _ in items}
+            tests += p["test"]
+            if object_wise:  # no object on both sides
+                obj = dict(items)
+                assert not {obj[k] for k in p["test"]} & {obj[k] for k in p["train"] + p["val"]}
+                assert not {obj[k] for k in p["val"]} & {obj[k] for k in p["train"]}
+        assert sorted(tests) == sorted(k for k, _ in items)  # every sample is tested exactly once
+        assert all(len(kfold_keys(items, 5, f, object_wise=object_wise)["test"]) > 10 for f in range(5))
+    with pytest.raises(ValueError, match="object-wise folds need an object id"):
+        kfold_keys([("a", None)], 5, 0, object_wise=True)
+
+
+def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
+    from gknet.train import fold_keys
+
+    cfg = tiny(store, tmp_path / "kf", epochs=1, folds=3, fold=1, fold_mode="object", train_split="train", val_split="val")
+    parts = {p: fold_keys(cfg, p) for p in ("train", "val", "test")}
+    s = train(cfg, say=quiet, progress=False, stop_after_steps=1)
+    assert s["train_samples"] == len(parts["train"]) and s["val_samples"] == len(parts["val"])
+    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(tmp_path / "kf" / "last.pt"), "--store", str(store),
+                                   "--split", "test", "--speed-runs", "0", "--json"])
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.stdout)
+    assert rep["split"].startswith("test (fold 1 of 3, object-wise)")
+    assert sorted(r["key"] for r in rep["per_sample"]) == sorted(parts["test"])

@@ -1,0 +1,390 @@
+"""Bin-picking simulation: does the paper's grasp score (gknet/scoring.py) choose executable grasps
+in clutter better than the detector's own top-1?
+
+Scenes (generated, deterministic for --seed): a top-down camera over a slightly tilted table
+(depth 1 m +- up to 3 cm across the image, so the support plane has to be fitted), N objects of
+gkdata.synth's procedural kinds (boxes, cylinders, L and T shapes, mugs, thin tools; drawn with its
+own shape code at random poses), about a third of them dropped beside or onto an earlier one, so
+some touch and some are stacked (an object rests flat on the highest point under its footprint).
+Depth = table - heights + 1 mm Gaussian noise, 0.3 % random holes, and dropouts on 30 % of the
+object-edge pixels (NaN), as real sensors have.
+
+Candidates come from a STAND-IN DETECTOR, not GKNet (no trained network is involved), built to
+look like a single-object grasp network run on clutter:
+- object grasps: gkdata.synth's antipodal sampler on each object's *visible* silhouette alone
+  (good grasps for that object in isolation; in clutter a finger may land on a neighbour, and an
+  occluded object's "edge" may be the object on top of it);
+- straddling grasps: one grasp across each pair of near objects, opening spanning both;
+- table grasps: random grasps on bare table next to objects (empty gripper);
+- part grasps: random centres on objects with random angles and openings (mostly not antipodal).
+Each gets a noisy "network score" that does NOT see the clutter: object grasps U(0.45, 0.95),
+straddling U(0.5, 0.95), part U(0.3, 0.8), table U(0.2, 0.7). The 100 best by that score are the
+candidates (GKNet's top-100 in the paper's Algorithm "Bin Picking Experiment").
+
+Outcome of a chosen grasp, judged on the scene's ground truth (noise-free heights, object labels,
+exact rasterised rectangles; the gripper's fingers are 6 px x 12 px, maximum opening 80 px):
+- collision-free: every pixel of both finger rectangles is inside the image and lower than the
+  grasp height z_g, the middle of the grasped object's side (halfway between its top at the centre
+  and the surface it rests on) -- where the fingers must reach to close on it;
+- on an object: the centre is on an object, and every pixel between the fingers at or above z_g
+  belongs to that object (the opening spans that single object);
+- success: both.
+
+Strategies: network top-1; s_g top-1 (the paper); s_c + s_o (the paper's score without the
+height term, an ablation); s_g + network score; a random valid candidate (floor); oracle = some
+candidate succeeds (ceiling). Ties go to the better network score (candidates are in that order). Also: score_grasps on 100 candidates against a
+per-candidate Python loop that rasterises each rectangle (exact pixel shares), and the support-plane
+fit's error.
+
+    .venv/bin/python benchmarks/bench_binpick.py [--scenes 200] [--objects 5 10] [--seed 0] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gkdata.geometry import normalize_angle  # noqa: E402
+from gkdata.synth import OBJECT_KINDS, _draw_shape, _sample_grasps  # noqa: E402
+from gknet.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
+
+SIZE = 320
+FINGER_W, FINGER_D, MAX_OPEN = 6.0, 12.0, 80.0
+GRIPPER = GripperModel(finger_width=FINGER_W, finger_depth=FINGER_D, max_opening=MAX_OPEN)
+KINDS = ("object", "straddle", "part", "table")
+
+
+# --------------------------------------------------------------------------------------------
+# scenes
+# --------------------------------------------------------------------------------------------
+
+
+def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
+    h = w = SIZE
+    height = np.zeros((h, w), np.float64)
+    labels = np.zeros((h, w), np.int32)
+    base = [0.0]  # per object label: the height of the surface it rests on (label 0: the table)
+    centres: list[tuple[float, float]] = []
+    for k in range(1, n_objects + 1):
+        kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
+        scale = SIZE * rng.uniform(0.07, 0.11)
+        tile = int(math.ceil(3.4 * scale))
+        mask_t, height_t = _draw_shape(kind, tile, tile, rng, scale)
+        if centres and rng.random() < 0.35:  # beside or onto an earlier object
+            px, py = centres[int(rng.integers(len(centres)))]
+            a, r = rng.uniform(-math.pi, math.pi), scale * rng.uniform(0.4, 1.6)
+            cx, cy = px + r * math.cos(a), py + r * math.sin(a)
+        else:
+            cx, cy = rng.uniform(0.15, 0.85) * w, rng.uniform(0.15, 0.85) * h
+        ox, oy = int(round(cx - tile / 2)), int(round(cy - tile / 2))
+        ys, xs = np.nonzero(mask_t)
+        X, Y = xs + ox, ys + oy
+        keep = (X >= 0) & (X < w) & (Y >= 0) & (Y < h)
+        X, Y, top = X[keep], Y[keep], height_t[ys[keep], xs[keep]]
+        if len(X) < 30:
+            base.append(0.0)
+            continue
+        b = float(height[Y, X].max())  # rests flat on the highest point below it
+        height[Y, X] = b + top
+        labels[Y, X] = k
+        base.append(b)
+        centres.append((float(X.mean()), float(Y.mean())))
+    yy, xx = np.mgrid[0:h, 0:w]
+    ta, tb = rng.uniform(-1e-4, 1e-4, 2)
+    table = 1.0 + ta * (xx - w / 2) + tb * (yy - h / 2)
+    depth = table - height + rng.normal(0, 0.001, (h, w))
+    depth[rng.random((h, w)) < 0.003] = np.nan
+    edges = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    depth[edges & (rng.random((h, w)) < 0.3)] = np.nan
+    return {"depth": depth.astype(np.float32), "height": height, "labels": labels, "base": np.asarray(base), "table": (ta, tb),
+            "table_c": 1.0 - ta * w / 2 - tb * h / 2}
+
+
+def stand_in_candidates(sc: dict[str, Any], rng: np.random.Generator, top: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(grasps (M, 5), network scores (M,), kind index (M,)), best score first, M <= top."""
+    labels, h, w = sc["labels"], SIZE, SIZE
+    rows: list[np.ndarray] = []
+    score: list[np.ndarray] = []
+    kind: list[np.ndarray] = []
+    ids = [k for k in np.unique(labels) if k > 0]
+    cents = {}
+    for k in ids:
+        m = (labels == k).astype(np.uint8)
+        if m.sum() < 40:
+            continue
+        ys, xs = np.nonzero(m)
+        cents[k] = (xs.mean(), ys.mean(), m)
+        good, _ = _sample_grasps(m, rng, count=8, max_opening=MAX_OPEN, jaw=FINGER_D, clearance=3.0)
+        if len(good):
+            rows.append(good)
+            score.append(rng.uniform(0.45, 0.95, len(good)))
+            kind.append(np.zeros(len(good), int))
+        # part grasps: random centres on the object, random angles and openings
+        n = 3
+        pick = rng.integers(0, len(xs), n)
+        part = np.stack([xs[pick], ys[pick], rng.uniform(15, 60, n), np.full(n, FINGER_D), rng.uniform(-math.pi / 2, math.pi / 2, n)], 1)
+        rows.append(part)
+        score.append(rng.uniform(0.3, 0.8, n))
+        kind.append(np.full(n, 2))
+    keys = list(cents)
+    for i in range(len(keys)):
+        for j in range(i + 1, len(keys)):
+            (xa, ya, ma), (xb, yb, mb) = cents[keys[i]], cents[keys[j]]
+            dist = math.hypot(xb - xa, yb - ya)
+            if dist > 1.3 * MAX_OPEN:
+                continue
+            t = math.atan2(yb - ya, xb - xa)
+            u = np.array([math.cos(t), math.sin(t)])
+            c = np.array([(xa + xb) / 2, (ya + yb) / 2])
+            pts = np.concatenate([np.argwhere(ma)[:, ::-1], np.argwhere(mb)[:, ::-1]]) - c
+            s = pts @ u
+            opening = min(float(s.max() - s.min()) + 6.0, MAX_OPEN * 0.98)
+            rows.append(np.array([[c[0], c[1], opening, FINGER_D, t]]))
+            score.append(rng.uniform(0.5, 0.95, 1))
+            kind.append(np.full(1, 1))
+    free = np.argwhere((labels == 0) & (cv2.dilate((labels > 0).astype(np.uint8), np.ones((41, 41), np.uint8)) > 0))
+    if len(free):
+        n = 10
+        pick = free[rng.integers(0, len(free), n)]
+        tab = np.stack([pick[:, 1], pick[:, 0], rng.uniform(20, 60, n), np.full(n, FINGER_D), rng.uniform(-math.pi / 2, math.pi / 2, n)], 1)
+        rows.append(tab)
+        score.append(rng.uniform(0.2, 0.7, n))
+        kind.append(np.full(n, 3))
+    g = np.concatenate(rows).astype(np.float32)
+    g[:, 4] = normalize_angle(g[:, 4])
+    s = np.concatenate(score)
+    kd = np.concatenate(kind)
+    order = np.argsort(-s, kind="stable")[:top]
+    return g[order], s[order], kd[order]
+
+
+# --------------------------------------------------------------------------------------------
+# ground truth
+# --------------------------------------------------------------------------------------------
+
+
+def _fill(shape: tuple[int, int], poly: np.ndarray) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    cv2.fillPoly(m, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    return m > 0
+
+
+def outcome(sc: dict[str, Any], g: np.ndarray) -> tuple[bool, bool]:
+    """(collision_free, on_object) of one grasp on the scene's ground truth (module docstring)."""
+    height, labels = sc["height"], sc["labels"]
+    h, w = labels.shape
+    ix, iy = int(round(float(g[0]))), int(round(float(g[1])))
+    if not (0 <= ix < w and 0 <= iy < h):
+        return False, False
+    k = int(labels[iy, ix])
+    top = float(height[iy, ix])
+    z_g = 0.5 * (top + float(sc["base"][k])) if k else 0.0
+    left, right, inner = gripper_regions(g[None], FINGER_W, FINGER_D)
+    corners = np.concatenate([left[0], right[0]])
+    inside = bool((corners[:, 0] >= -0.5).all() and (corners[:, 0] < w - 0.5).all() and (corners[:, 1] >= -0.5).all()
+                  and (corners[:, 1] < h - 0.5).all())
+    fingers = _fill((h, w), left[0]) | _fill((h, w), right[0])
+    free = inside and bool((height[fingers] < z_g).all()) if k else inside and bool((height[fingers] <= 0).all())
+    if not k:
+        return free, False
+    interior = _fill((h, w), inner[0])
+    high = interior & (height >= z_g)
+    single = bool((labels[high] == k).all())
+    return free, single
+
+
+# --------------------------------------------------------------------------------------------
+# timing reference
+# --------------------------------------------------------------------------------------------
+
+
+def loop_reference(depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
+    """s_c and s_o one candidate at a time: rasterise each rectangle in its bounding box (exact pixel
+    shares), the same centre-depth rule and support as score_grasps."""
+    h, w = depth.shape
+    sc = np.full(len(grasps), np.nan)
+    so = np.full(len(grasps), np.nan)
+    for i, g in enumerate(grasps):
+        ix, iy = int(round(float(g[0]))), int(round(float(g[1])))
+        if not (0 <= ix < w and 0 <= iy < h):
+            continue
+        dc = depth[iy, ix]
+        if not np.isfinite(dc):
+            patch = depth[max(iy - 1, 0) : iy + 2, max(ix - 1, 0) : ix + 2]
+            if not np.isfinite(patch).any():
+                continue
+            dc = np.nanmedian(patch)
+        left, right, inner = gripper_regions(g[None], FINGER_W, FINGER_D)
+        allc = np.concatenate([left[0], right[0], inner[0]])
+        x0, y0 = np.floor(allc.min(0)).astype(int) - 1
+        x1, y1 = np.ceil(allc.max(0)).astype(int) + 2
+        bw, bh = x1 - x0, y1 - y0
+        crop = np.full((bh, bw), np.nan)
+        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        crop[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = depth[cy0:cy1, cx0:cx1]
+        off = np.array([x0, y0], np.float32)
+        fm = np.zeros((bh, bw), np.uint8)
+        for poly in (left[0], right[0]):
+            cv2.fillPoly(fm, [np.round((poly - off) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+        im = np.zeros((bh, bw), np.uint8)
+        cv2.fillPoly(im, [np.round((inner[0] - off) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+        yy, xx = np.nonzero(im)
+        sup = table.depth_at(xx + x0, yy + y0)
+        with np.errstate(invalid="ignore"):
+            sc[i] = float(np.mean(crop[fm > 0] > dc)) if fm.any() else 0.0
+            so[i] = float(np.mean(crop[yy, xx] < sup - tol)) if len(yy) else 0.0
+    return sc, so
+
+
+# --------------------------------------------------------------------------------------------
+# run
+# --------------------------------------------------------------------------------------------
+
+
+def run_config(n_objects: int, scenes: int, seed: int) -> dict[str, Any]:
+    strategies = ("network top-1", "s_g top-1 (paper)", "s_c + s_o (no s_h)", "s_g + network", "random valid", "oracle (any candidate)")
+    res = {s: {"collision_free": 0, "on_object": 0, "success": 0} for s in strategies}
+    chosen_kind = {s: np.zeros(len(KINDS), int) for s in strategies[:-1]}
+    plane_err, cand_counts, cand_success = [], [], []
+    for i in range(scenes):
+        rng = np.random.default_rng([seed, n_objects, i])
+        sc = make_bin_scene(n_objects, rng)
+        g, net, kd = stand_in_candidates(sc, rng)
+        plane = fit_support_plane(sc["depth"])
+        plane_err.append(abs(plane.c - sc["table_c"]) * 1e3)
+        r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
+        outs = [outcome(sc, x) for x in g]
+        ok = np.array([a and b for a, b in outs])
+        cand_counts.append(len(g))
+        cand_success.append(ok.mean())
+        valid = np.flatnonzero(r.valid)
+        combo = np.where(r.valid, np.nan_to_num(r.total, nan=-np.inf) + net, -np.inf)
+        no_h = np.where(r.valid, np.nan_to_num(r.collision + r.occupancy, nan=-np.inf), -np.inf)
+        picks = {
+            "network top-1": 0,
+            "s_g top-1 (paper)": r.best,
+            "s_c + s_o (no s_h)": int(np.argmax(no_h)) if len(valid) else None,
+            "s_g + network": int(np.argmax(combo)) if len(valid) else None,
+            "random valid": int(rng.choice(valid)) if len(valid) else None,
+        }
+        for s, j in picks.items():
+            if j is None:
+                continue
+            free, on = outs[j]
+            res[s]["collision_free"] += free
+            res[s]["on_object"] += on
+            res[s]["success"] += free and on
+            chosen_kind[s][kd[j]] += 1
+        any_ok = bool(ok.any())
+        res["oracle (any candidate)"]["success"] += any_ok
+        res["oracle (any candidate)"]["collision_free"] += any(a for a, _ in outs)
+        res["oracle (any candidate)"]["on_object"] += any(b for _, b in outs)
+    rows = {}
+    for s, v in res.items():
+        rows[s] = {k: round(100 * c / scenes, 1) for k, c in v.items()}
+        p = v["success"] / scenes
+        rows[s]["success_ci95"] = round(100 * 1.96 * math.sqrt(p * (1 - p) / scenes), 1)
+        if s in chosen_kind:
+            rows[s]["chosen_kind"] = {KINDS[t]: int(chosen_kind[s][t]) for t in range(len(KINDS))}
+    return {"objects": n_objects, "scenes": scenes, "strategies": rows, "candidates_per_scene": float(np.mean(cand_counts)),
+            "successful_candidate_share": round(100 * float(np.mean(cand_success)), 1),
+            "plane_fit_error_mm": {"median": round(float(np.median(plane_err)), 3), "max": round(float(np.max(plane_err)), 3)}}
+
+
+def timing(seed: int, repeats: int) -> dict[str, Any]:
+    rng = np.random.default_rng([seed, 99])
+    sc = make_bin_scene(10, rng)
+    g, _, _ = stand_in_candidates(sc, rng)
+    while len(g) < 100:
+        g = np.concatenate([g, g])[:100]
+    g = g[:100]
+    plane = fit_support_plane(sc["depth"])
+
+    def best_of(fn: Any) -> float:
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts)) * 1e3
+
+    vec = best_of(lambda: score_grasps(sc["depth"], g, GRIPPER, support=plane))
+    loop = best_of(lambda: loop_reference(sc["depth"], g, plane))
+    fit = best_of(lambda: fit_support_plane(sc["depth"]))
+    big = np.full((480, 640), 0.7, np.float32) + np.random.default_rng(1).normal(0, 0.001, (480, 640)).astype(np.float32)
+    fit_vga = best_of(lambda: fit_support_plane(big))
+    r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
+    ref_c, ref_o = loop_reference(sc["depth"], g, plane)
+    both = np.isfinite(ref_c) & np.isfinite(r.collision)
+    return {"candidates": int(len(g)), "image": f"{SIZE}x{SIZE}", "score_grasps_ms": round(vec, 3), "loop_reference_ms": round(loop, 2),
+            "speedup": round(loop / vec, 1), "fit_support_plane_ms": round(fit, 2), "fit_support_plane_640x480_ms": round(fit_vga, 2),
+            "mean_abs_diff_s_c": round(float(np.mean(np.abs(r.collision[both] - ref_c[both]))), 4),
+            "mean_abs_diff_s_o": round(float(np.mean(np.abs(r.occupancy[both] - ref_o[both]))), 4),
+            "same_best_as_loop": bool(r.best == int(np.nanargmax(np.where(r.valid, ref_c + ref_o + r.height, np.nan))))}
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, OpenCV {cv2.__version__}, "
+            f"{platform.system()}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=200, help="scenes per object count (default 200)")
+    ap.add_argument("--objects", type=int, nargs="+", default=[5, 10], help="objects per scene (default 5 10, as the paper)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=20, help="timing repeats, median (default 20)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    load_before = os.getloadavg()
+    configs = [run_config(n, args.scenes, args.seed) for n in args.objects]
+    tm = timing(args.seed, args.repeats)
+    out = {"machine": machine(), "load_average": [round(load_before[0], 2), round(os.getloadavg()[0], 2)], "seed": args.seed,
+           "configs": configs, "timing": tm, "seconds": round(time.perf_counter() - t0, 1)}
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return
+    print(f"Machine: {out['machine']}; 1-minute load average {out['load_average'][0]:.2f} before, "
+          f"{out['load_average'][1]:.2f} after (other processes slow the timings alike)\n")
+    print("| objects | strategy | collision-free % | on an object % | success % (both) | chosen: object / straddle / part / table |")
+    print("|---|---|---|---|---|---|")
+    for c in configs:
+        for s, v in c["strategies"].items():
+            kinds = " / ".join(str(v["chosen_kind"][k]) for k in KINDS) if "chosen_kind" in v else "-"
+            print(f"| {c['objects']} | {s} | {v['collision_free']:.1f} | {v['on_object']:.1f} | "
+                  f"{v['success']:.1f} ± {v['success_ci95']:.1f} | {kinds} |")
+    print()
+    for c in configs:
+        print(f"- {c['objects']} objects: {c['scenes']} scenes, {c['candidates_per_scene']:.0f} candidates per scene, "
+              f"{c['successful_candidate_share']:.1f} % of candidates succeed; support plane error (c) median "
+              f"{c['plane_fit_error_mm']['median']:.2f} mm, max {c['plane_fit_error_mm']['max']:.2f} mm")
+    print(f"\nscore_grasps, {tm['candidates']} candidates on {tm['image']}: {tm['score_grasps_ms']:.2f} ms; per-candidate loop "
+          f"(exact rasterisation): {tm['loop_reference_ms']:.1f} ms ({tm['speedup']:.0f}x); mean |diff| s_c {tm['mean_abs_diff_s_c']:.3f}, "
+          f"s_o {tm['mean_abs_diff_s_o']:.3f}; same best: {tm['same_best_as_loop']}")
+    print(f"fit_support_plane: {tm['fit_support_plane_ms']:.1f} ms at {tm['image']}, {tm['fit_support_plane_640x480_ms']:.1f} ms at 640x480")
+    print(f"\n({out['seconds']:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
