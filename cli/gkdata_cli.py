@@ -275,9 +275,9 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
               help="Working folder for every step's output (created; must be empty or absent).")
 @click.option("--format", "fmt", default="jacquard", show_default=True, type=click.Choice(["jacquard", "cornell"]),
               help="Dataset format to generate and run through the pipeline.")
-@click.option("-n", "n", default=40, show_default=True, type=click.IntRange(5, 100000), help="Images to generate.")
+@click.option("-n", "n", default=120, show_default=True, type=click.IntRange(5, 100000), help="Images to generate.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the generated dataset.")
-@click.option("--train-epochs", default=8, show_default=True, type=click.IntRange(0, 1000),
+@click.option("--train-epochs", default=16, show_default=True, type=click.IntRange(0, 1000),
               help="Epochs of the short GKNet training (dla34-tiny at 128 px) and its evaluation on held-out objects; 0 skips both.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool) -> None:
@@ -314,10 +314,14 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
     t.add_row("eval --oracle", f"top-1 {100 * e['top1_accuracy']:.1f} %, top-5 {100 * e['top5_accuracy']:.1f} %", f"{e['seconds']}")
     if "train" in st:
         tr, ev = st["train"], st["eval"]
-        t.add_row("train", f"dla34-tiny, {tr['epochs']} epochs on {tr['train_samples']} images; best val top-1 "
-                  f"{100 * (tr['best_val_top1'] or 0):.1f} % (epoch {tr['best_epoch']})", f"{tr['seconds']}")
-        t.add_row("eval", f"{ev['split']} ({ev['samples']} images, unseen objects): top-1 {100 * ev['top1_accuracy']:.1f} % "
-                  f"(no filter {100 * ev['top1_accuracy_no_filter']:.1f} %), top-5 {100 * ev['top5_accuracy']:.1f} %", f"{ev['seconds']}")
+        best = ("no val split" if tr["best_val_top1"] is None
+                else f"best val top-1 {100 * tr['best_val_top1']:.1f} % (epoch {tr['best_epoch']})")
+        t.add_row("train", f"dla34-tiny, {tr['epochs']} epochs on {tr['train_samples']} images; {best}", f"{tr['seconds']}")
+        if ev["split"] is None:
+            t.add_row("eval", "skipped: no held-out objects (use a larger -n)", "0")
+        else:
+            t.add_row("eval", f"{ev['split']} ({ev['samples']} images, unseen objects): top-1 {100 * ev['top1_accuracy']:.1f} % "
+                      f"(no filter {100 * ev['top1_accuracy_no_filter']:.1f} %), top-5 {100 * ev['top5_accuracy']:.1f} %", f"{ev['seconds']}")
     Console().print(t)
     click.echo(f"open the recording with: rerun {summary['recording']}")
 

@@ -25,10 +25,10 @@ class DemoOptions:
 
     out: str = "gkdata-demo"
     fmt: str = "jacquard"
-    n: int = 40
+    n: int = 120
     seed: int = 0
     size: int = 512
-    train_epochs: int = 8
+    train_epochs: int = 16
     train_input: int = 128
 
 
@@ -115,25 +115,31 @@ def _train_and_eval(store_path: Path, out: Path, opts: DemoOptions, preset: str,
 
     t = time.perf_counter()
     cfg = TrainConfig(store=str(store_path), out=str(out / "run"), arch="dla34-tiny", input_size=opts.train_input,
-                      epochs=opts.train_epochs, lr=1e-3, lr_steps=[max(1, int(0.8 * opts.train_epochs))], batch_size=8,
+                      epochs=opts.train_epochs, lr=1e-3, lr_steps=[max(1, opts.train_epochs - 2)], batch_size=8,
                       seed=opts.seed, aug_scale=[0.8, 1.2], aug_shift=0.1,
                       image_wise_split=preset == "cornell")
     s = train(cfg, say=lambda m: None, progress=False)
     tr = {"epochs": s["epochs"], "steps": s["steps"], "train_samples": s["train_samples"], "val_samples": s["val_samples"],
           "best_epoch": s["best"]["epoch"], "best_val_top1": s["best"]["value"], "parameters": s["parameters"],
           "seconds": round(time.perf_counter() - t, 2), "checkpoint": str(out / "run" / "best.pt")}
+    best = ("no val split" if s["best"]["value"] is None
+            else f"best val top-1 {100 * s['best']['value']:.1f} % at epoch {s['best']['epoch']}")
     say(f"[6/{n_steps}] gknet train: dla34-tiny, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} images, "
-        f"best val top-1 {100 * (s['best']['value'] or 0):.1f} % at epoch {s['best']['epoch']} -> {out / 'run' / 'best.pt'}")
+        f"{best} -> {out / 'run' / 'best.pt'}")
     t = time.perf_counter()
     model, ck = load_model(out / "run" / "best.pt")
-    split = "test"
-    try:
-        ds = GraspDataset(store_path, split="test", input_size=opts.train_input, num_classes=int(ck["num_classes"]),
-                          norm=Normalization.from_dict(ck["normalization"]), image_wise_split=preset == "cornell")
-    except ValueError:  # so few objects that the test split is empty
-        split = "val"
-        ds = GraspDataset(store_path, split="val", input_size=opts.train_input, num_classes=int(ck["num_classes"]),
-                          norm=Normalization.from_dict(ck["normalization"]), image_wise_split=preset == "cornell")
+    ds = None
+    for split in ("test", "val"):  # with very few objects the test split can be empty
+        try:
+            ds = GraspDataset(store_path, split=split, input_size=opts.train_input, num_classes=int(ck["num_classes"]),
+                              norm=Normalization.from_dict(ck["normalization"]), image_wise_split=preset == "cornell")
+            break
+        except ValueError:
+            continue
+    if ds is None:
+        say(f"[7/{n_steps}] gknet eval: skipped: no held-out objects (too few images; use a larger -n)")
+        return tr, {"split": None, "samples": 0, "top1_accuracy": None, "top5_accuracy": None,
+                    "top1_accuracy_no_filter": None, "seconds": 0.0}
     ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
     e = {"split": split, "samples": ev["samples"], "top1_accuracy": ev["top1_accuracy"], "top5_accuracy": ev["top5_accuracy"],
          "top1_accuracy_no_filter": ev["top1_accuracy_no_filter"], "seconds": round(time.perf_counter() - t, 2)}
