@@ -313,3 +313,12 @@ def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
     rep = json.loads(res.stdout)
     assert rep["split"].startswith("test (fold 1 of 3, object-wise)")
     assert sorted(r["key"] for r in rep["per_sample"]) == sorted(parts["test"])
+
+
+def test_amp_bf16_on_cpu_trains_with_finite_losses(store: Path, tmp_path: Path) -> None:
+    s = train(tiny(store, tmp_path / "amp", epochs=1, amp=True), say=quiet, progress=False, stop_after_steps=2)
+    assert s["steps"] == 2
+    totals = [float(r["total"]) for r in rows(tmp_path / "amp" / "steps.csv")]
+    assert len(totals) == 2 and all(np.isfinite(totals))
+    ck = load_checkpoint(tmp_path / "amp" / "last.pt")
+    assert ck["config"]["amp"] is True and all(v.dtype != torch.bfloat16 for v in ck["model"].values())  # fp32 weights
