@@ -13,11 +13,23 @@ keypoint targets (36 classes, stride 4, at most 128 grasps), whitening, and ``co
 batches of ``--batch``. They differ only in where the arrays come from:
 
 * ``gknet.data``, AJD store: :class:`gknet.data.GraspDataset` on the 512 px AJD-like store (what
-  training reads);
+  training reads), steady state: :meth:`gkdata.store.Store.read` knows each array's place in the
+  file after its first read and reads it with one ``pread``, without HDF5's object lookups;
+* the same, first reads: the store is reopened at every epoch, so every read goes through HDF5 (what
+  the first epoch of a training run costs);
 * ``gknet.data``, Jacquard store: the same on the 1024 px Jacquard store (letterboxed on the fly);
 * GG-CNN-style: every sample re-reads ``_RGB.png`` and ``_perfect_depth.tiff`` with OpenCV and
   re-parses ``_grasps.txt`` line by line. This is generous to the baseline: GG-CNN itself reads
-  with imageio / skimage and resamples with skimage, which is slower than OpenCV.
+  with imageio / skimage and resamples with skimage, which is slower than OpenCV;
+* (reference, not the baseline) the GG-CNN-style reads with gknet.data's batch path: what the
+  baseline would cost if it also wrote its examples into batch tensors, which separates what the
+  store saves from what the batch path saves.
+
+Batches are fetched as a DataLoader fetches them: through the dataset's ``__getitems__`` where it
+has one (:class:`GraspDataset`: each example's input and heatmaps are written into slots of the
+batch tensors, which ``collate`` then returns without stacking), else one ``__getitem__`` per item
+(the GG-CNN-style dataset, a plain map-style dataset like GG-CNN's: its examples are stacked by
+``collate``). The transform itself (``GraspTransform``) is the same code for every row.
 
 Single process, one OpenCV and one torch thread: samples per second = per core. Files and stores
 are in the page cache (just written, plus a warm-up pass), so disk speed is not measured. An
@@ -167,24 +179,51 @@ class SourceFileDataset(torch.utils.data.Dataset):
         return out
 
 
+class SourceFileBatchDataset(SourceFileDataset):
+    """The GG-CNN-style reads with gknet.data's batch path (examples written into batch tensors,
+    no stacking): not the baseline, a reference row that separates what the store saves from
+    what the batch path saves."""
+
+    def __getitems__(self, items: list[tuple[int, int]]) -> list[dict[str, Any]]:
+        from gknet.data import _batch_buffers, _BatchExample
+
+        bufs = _batch_buffers(len(items), self.transform)
+        out = []
+        for j, (epoch, i) in enumerate(items):
+            rgb, depth, g = self.read(self.items[i])
+            ex = self.transform(rgb, depth, g, rng=sample_rng(self.seed, epoch, i), out={k: v[j] for k, v in bufs.items()},
+                                clear=False)
+            ex["key"] = Path(self.items[i]).name
+            ex["index"] = i
+            out.append(_BatchExample(ex, bufs, j))
+        return out
+
+
 # --------------------------------------------------------------------------------------------
 # measuring
 # --------------------------------------------------------------------------------------------
 
 
-def run_feed(ds: Any, samples: int, batch: int) -> float:
-    """Seconds for ``samples`` samples: (epoch, index) items in shuffled order, collated in batches."""
+def run_feed(ds: Any, samples: int, batch: int, *, reopen: bool = False) -> float:
+    """Seconds for ``samples`` samples: (epoch, index) items in shuffled order, collated in batches.
+    ``reopen``: close the dataset's store at the start of every epoch (so that every read is a
+    first read: the chunk locations :meth:`Store.read` learns are forgotten)."""
     sampler = EpochSampler(ds, shuffle=True, seed=0)
     done, epoch = 0, 0
     t0 = time.perf_counter()
     while done < samples:
+        if reopen:
+            ds.close()
         sampler.set_epoch(epoch)
         items = list(sampler)
         for start in range(0, len(items), batch):
             chunk = items[start : start + batch][: samples - done]
             if not chunk:
                 break
-            collate([ds[it] for it in chunk])
+            # what a DataLoader's fetcher does: the dataset's __getitems__ when it has one
+            # (GraspDataset: writes into batch tensors), else one __getitem__ per item
+            getitems = getattr(ds, "__getitems__", None)
+            collate(getitems(chunk) if getitems else [ds[it] for it in chunk])
             done += len(chunk)
             if done >= samples:
                 break
@@ -200,35 +239,46 @@ def time_reads(fn: Any, n: int, count: int) -> float:
 
 
 def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float]:
-    """Milliseconds per sample of each stage of the gknet.data feed, timed one by one."""
+    """Milliseconds per sample of each stage of the gknet.data feed, timed one by one, as
+    ``GraspDataset.__getitems__`` + ``collate`` run them (batch tensors allocated once per batch,
+    the input and heatmaps written into their slots)."""
     from gkdata.geometry import affine_grasps
     from gkdata.render import pad_targets, render_targets
-    from gknet.data import _warp, rgd_image
+    from gknet.data import _batch_buffers, _BatchExample, _rgd_scratch, _warp
 
     tf = ds.transform
+    sc = tf._scratch
     store = ds.open()
     n = len(ds)
     t = {k: 0.0 for k in ("read (store)", "RG-D (depth scaling)", "affine warp", "targets (render + pad)", "whitening",
-                          "collate")}
-    examples = []
+                          "batch tensors (allocate, zero heatmaps)", "collate")}
+    examples: list[Any] = []
+    bufs: dict[str, torch.Tensor] = {}
     for c in range(count):
         i = c % n
+        j = c % batch
+        if j == 0:
+            t0 = time.perf_counter()
+            bufs = _batch_buffers(min(batch, count - c), tf)
+            t["batch tensors (allocate, zero heatmaps)"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        rgb, depth, g = _read_arrays(store, ds.keys[i], "depth")
+        rgb, depth, g = _read_arrays(store, ds.keys[i], "depth", writeable=False)
         t1 = time.perf_counter()
-        rgd = rgd_image(rgb, depth, tf.depth)
+        rgd = _rgd_scratch(rgb, depth, tf.depth, sc)
         t2 = time.perf_counter()
         m = tf.matrix((rgb.shape[1], rgb.shape[0]), sample_rng(0, 0, i))
-        img = _warp(rgd, m, (tf.input_size, tf.input_size), (0, 0, tf.depth.fill), tf.antialias)
+        img = _warp(rgd, m, (tf.input_size, tf.input_size), (0, 0, tf.depth.fill), tf.antialias, sc)
         t3 = time.perf_counter()
-        targets = pad_targets(render_targets(affine_grasps(g, m), tf.settings), tf.max_grasps)
+        heat = tuple(bufs[k][j].numpy() for k in ("lm", "rm", "ct"))
+        targets = pad_targets(render_targets(affine_grasps(g, m), tf.settings, out=heat, clear=False), tf.max_grasps)
         t4 = time.perf_counter()
-        x = tf.whiten(img)
+        tf.whiten(img, out=bufs["input"][j].numpy())
         t5 = time.perf_counter()
         for k, a in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
             t[k] += a
-        examples.append({"input": torch.from_numpy(x), **{k: torch.from_numpy(v) for k, v in targets.items()}})
-        if len(examples) == batch or c == count - 1:
+        ex = {"input": bufs["input"][j], **{k: (bufs[k][j] if k in bufs else torch.from_numpy(v)) for k, v in targets.items()}}
+        examples.append(_BatchExample(ex, bufs, j))
+        if len(examples) == len(bufs["input"]):
             t6 = time.perf_counter()
             collate(examples)
             t["collate"] += time.perf_counter() - t6
@@ -286,40 +336,52 @@ def main() -> None:
         setup_s = time.perf_counter() - t
 
         common = dict(input_size=INPUT, num_classes=CLASSES, augment=True, aug=AUG, norm="paper-ajd", max_grasps=128)
-        feeds: list[tuple[str, Any, Any]] = []
+        feeds: list[tuple[str, Any, Any, bool]] = []
         ds_ajd = GraspDataset(ajd, **common)
+        ds_cold = GraspDataset(ajd, **common)
         ds_jac = GraspDataset(jac, **common)
         ds_src = SourceFileDataset(src, GraspTransform(**common))
+        ds_src_b = SourceFileBatchDataset(src, GraspTransform(**common))
         store_a, store_j = ds_ajd.open(), ds_jac.open()
+
+        def read_cold(i: int) -> Any:
+            if i == 0:  # a new pass over the keys: forget the chunk locations, as a new epoch-1 would
+                ds_cold.close()
+            return _read_arrays(ds_cold.open(), ds_cold.keys[i], "depth", writeable=False)
+
         feeds.append(("gknet.data, AJD-like store (512 px)", ds_ajd,
-                      lambda i: _read_arrays(store_a, ds_ajd.keys[i], "depth")))
+                      lambda i: _read_arrays(store_a, ds_ajd.keys[i], "depth", writeable=False), False))
+        feeds.append(("gknet.data, AJD-like store, first reads (store reopened every epoch)", ds_cold, read_cold, True))
         feeds.append(("gknet.data, Jacquard store (1024 px, letterboxed online)", ds_jac,
-                      lambda i: _read_arrays(store_j, ds_jac.keys[i], "depth")))
+                      lambda i: _read_arrays(store_j, ds_jac.keys[i], "depth", writeable=False), False))
+        feeds.append(("(reference) GG-CNN-style reads + gknet.data's batch path", ds_src_b,
+                      lambda i: SourceFileDataset.read(ds_src_b.items[i]), False))
         feeds.append(("GG-CNN-style: source PNG + TIFF + grasps.txt per sample", ds_src,
-                      lambda i: SourceFileDataset.read(ds_src.items[i])))
+                      lambda i: SourceFileDataset.read(ds_src.items[i]), False))
 
         grasps = [len(store_j.h5["samples"][k]["grasps"]) for k in store_j.keys]
         load_before = os.getloadavg()
-        for _, ds, _ in feeds:
+        for _, ds, _, _ in feeds:
             run_feed(ds, min(len(ds), 2 * args.batch), args.batch)  # warm-up (page cache, lazy imports)
         best: dict[str, dict[str, float]] = {}
         for _ in range(args.rounds):  # interleaved rounds, best of each: robust to other load on the machine
-            for name, ds, reader in feeds:
-                dt = run_feed(ds, args.samples, args.batch)
+            for name, ds, reader, reopen in feeds:
+                dt = run_feed(ds, args.samples, args.batch, reopen=reopen)
                 read_s = time_reads(reader, len(ds), min(args.samples, 4 * len(ds)))
                 b = best.setdefault(name, {"seconds": math.inf, "read_s": math.inf})
                 b["seconds"] = min(b["seconds"], dt)
                 b["read_s"] = min(b["read_s"], read_s)
         rows = []
-        for name, _, _ in feeds:
+        for name, _, _, _ in feeds:
             dt, read_s = best[name]["seconds"], best[name]["read_s"]
             rows.append({"feed": name, "samples": args.samples, "seconds": dt, "samples_per_s": args.samples / dt,
                          "ms_per_sample": dt / args.samples * 1e3, "read_ms": read_s * 1e3,
                          "rest_ms": dt / args.samples * 1e3 - read_s * 1e3})
         stages = min((stage_breakdown(ds_ajd, args.samples, args.batch) for _ in range(args.rounds)), key=lambda d: sum(d.values()))
-        base = rows[-1]["samples_per_s"]
+        base, base_b = rows[-1]["samples_per_s"], rows[-2]["samples_per_s"]
         for r in rows:
             r["vs_ggcnn"] = r["samples_per_s"] / base
+            r["vs_ggcnn_batch_path"] = r["samples_per_s"] / base_b
             r["read_vs_ggcnn"] = rows[-1]["read_ms"] / r["read_ms"]
         loader_row = None
         if args.loader_workers > 0:
@@ -327,6 +389,7 @@ def main() -> None:
             loader_row = {"feed": f"gknet.data, AJD-like store, make_loader({args.loader_workers} workers)", "samples": args.samples,
                           "seconds": dt, "samples_per_s": args.samples / dt, "ms_per_sample": dt / args.samples * 1e3}
         ds_ajd.close()
+        ds_cold.close()
         ds_jac.close()
     finally:
         if not args.workdir:
@@ -340,14 +403,15 @@ def main() -> None:
           f"max 128), whitening, collate (batch {args.batch}). One process, 1 OpenCV / 1 torch thread.\n")
     print(f"Best of {args.rounds} interleaved rounds of {args.samples} samples; load average before timing "
           f"{load_before[0]:.2f} (other processes on the machine slow every row alike).\n")
-    print("| feed | samples/s per core | ms / sample | of which reading ms | rest ms | vs GG-CNN-style | reading vs GG-CNN-style |")
-    print("|---|---|---|---|---|---|---|")
+    print("| feed | samples/s per core | ms / sample | of which reading ms | rest ms | vs GG-CNN-style | "
+          "vs GG-CNN-style + batch path | reading vs GG-CNN-style |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['feed']} | {r['samples_per_s']:.1f} | {r['ms_per_sample']:.2f} | {r['read_ms']:.2f} | {r['rest_ms']:.2f} | "
-              f"{r['vs_ggcnn']:.2f}x | {r['read_vs_ggcnn']:.2f}x |")
+              f"{r['vs_ggcnn']:.2f}x | {r['vs_ggcnn_batch_path']:.2f}x | {r['read_vs_ggcnn']:.2f}x |")
     if loader_row:
         print(f"| {loader_row['feed']} (whole machine, not per core) | {loader_row['samples_per_s']:.1f} | "
-              f"{loader_row['ms_per_sample']:.2f} | | | | |")
+              f"{loader_row['ms_per_sample']:.2f} | | | | | |")
     print(f"\nWhere the time goes (gknet.data, AJD-like store; each stage timed on its own, best of {args.rounds}):\n")
     print("| stage | ms / sample |")
     print("|---|---|")

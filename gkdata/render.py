@@ -26,7 +26,7 @@ functions" and "Jacquard Dataset" sections:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -81,9 +81,10 @@ class RenderSettings:
         return self.input_size[0] // self.stride, self.input_size[1] // self.stride
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["input_size"] = list(self.input_size)
-        return d
+        # what dataclasses.asdict gives (every field a plain value), without its deep copies:
+        # this runs once per rendered image
+        return {"input_size": list(self.input_size), "num_classes": self.num_classes, "stride": self.stride,
+                "radius": self.radius, "min_overlap": self.min_overlap}
 
 
 def _fixed_radius(spec: str) -> int | None:
@@ -173,37 +174,82 @@ def _collision_free(lm_pix: np.ndarray, rm_pix: np.ndarray, inside: np.ndarray) 
     kept = np.zeros(len(lm_pix), bool)
     used_l: set[int] = set()
     used_r: set[int] = set()
-    for i in np.flatnonzero(inside):
-        a, b = int(lm_pix[i]), int(rm_pix[i])
+    ls, rs = lm_pix.tolist(), rm_pix.tolist()  # Python ints: no numpy scalar per element
+    keep = []
+    for i in np.flatnonzero(inside).tolist():
+        a, b = ls[i], rs[i]
         if a in used_l or b in used_r:
             continue
         used_l.add(a)
         used_r.add(b)
-        kept[i] = True
+        keep.append(i)
+    kept[keep] = True
     return kept
 
 
-def _draw(heat: np.ndarray, channel: np.ndarray, px: np.ndarray, py: np.ndarray, radius: np.ndarray) -> None:
-    """Gaussians for all peaks at once, merged into ``heat`` (C, H, W) by element-wise maximum."""
-    if len(px) == 0:
-        return
-    _, H, W = heat.shape
+def _stencil(radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The Gaussians of radii ``radius`` (K,) on a common ``(2 rmax + 1)^2`` grid: offsets
+    ``dx``, ``dy`` (D, D), values (K, D, D) float32 (tails below float32 eps of the peak cut to
+    0) and which grid cells lie within each radius (K, D, D)."""
     rmax = int(radius.max())
     d = np.arange(-rmax, rmax + 1)
     dy, dx = np.meshgrid(d, d, indexing="ij")  # (D, D)
     sigma = (2 * radius + 1) / 6.0  # (K,)
     val = np.exp(-(dx[None] ** 2 + dy[None] ** 2) / (2 * sigma[:, None, None] ** 2))  # (K, D, D)
-    inside = (np.abs(dx)[None] <= radius[:, None, None]) & (np.abs(dy)[None] <= radius[:, None, None])
+    within = (np.abs(dx)[None] <= radius[:, None, None]) & (np.abs(dy)[None] <= radius[:, None, None])
+    val = np.where(val < np.finfo(np.float32).eps * val.max(axis=(1, 2), keepdims=True), 0, val)
+    return dx, dy, val.astype(np.float32), within
+
+
+def _draw(heat: np.ndarray, channel: np.ndarray, px: np.ndarray, py: np.ndarray, radius: np.ndarray,
+          stencil: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+    """Gaussians for all peaks at once, merged into ``heat`` (C, H, W; C-contiguous) by
+    element-wise maximum. ``stencil``: :func:`_stencil` of ``radius`` when the caller has it
+    already (lm, rm and ct share their radii)."""
+    if len(px) == 0:
+        return
+    _, H, W = heat.shape
+    if not heat.flags.c_contiguous:
+        raise ValueError("heatmaps must be C-contiguous")
+    flat_heat = heat.reshape(-1)  # a view
+    if int(radius.max()) == 0:  # every peak one pixel of value exp(0) = 1 (the usual case at stride 4)
+        on = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+        flat = ((channel * H + py) * W + px)[on]
+        flat_heat[flat] = np.maximum(flat_heat[flat], np.float32(1.0))  # repeated pixels all write the same value
+        return
+    dx, dy, val, within = stencil if stencil is not None else _stencil(radius)
     x = px[:, None, None] + dx[None]
     y = py[:, None, None] + dy[None]
-    inside &= (x >= 0) & (x < W) & (y >= 0) & (y < H)
-    val = np.where(val < np.finfo(np.float32).eps * val.max(axis=(1, 2), keepdims=True), 0, val)
+    inside = within & (x >= 0) & (x < W) & (y >= 0) & (y < H)
     flat = (channel[:, None, None] * H + y) * W + x
-    np.maximum.at(heat.reshape(-1), flat[inside], val[inside].astype(np.float32))
+    np.maximum.at(flat_heat, flat[inside], val[inside])
 
 
-def render_targets(grasps: np.ndarray, settings: RenderSettings) -> Targets:
-    """Ground truth for one image's grasps (N, 5) in input-image coordinates (vectorised)."""
+def _heat_buffers(out: Any, C: int, Ho: int, Wo: int, clear: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(lm, rm, ct)`` heatmaps to draw into: new zero arrays, or the caller's ``out``."""
+    if out is None:
+        return np.zeros((C, Ho, Wo), np.float32), np.zeros((C, Ho, Wo), np.float32), np.zeros((1, Ho, Wo), np.float32)
+    bufs = (out["lm"], out["rm"], out["ct"]) if isinstance(out, dict) else tuple(out)
+    if len(bufs) != 3:
+        raise ValueError("out must be the (lm, rm, ct) heatmap arrays")
+    for name, b, shape in zip(("lm", "rm", "ct"), bufs, ((C, Ho, Wo), (C, Ho, Wo), (1, Ho, Wo))):
+        if not (isinstance(b, np.ndarray) and b.shape == shape and b.dtype == np.float32 and b.flags.c_contiguous and b.flags.writeable):
+            got = f"{b.dtype} {b.shape}" if isinstance(b, np.ndarray) else type(b).__name__
+            raise ValueError(f"out {name}: expected a writable C-contiguous float32 array of shape {shape}, got {got}")
+        if clear:
+            b.fill(0)
+    return bufs  # type: ignore[return-value]
+
+
+def render_targets(grasps: np.ndarray, settings: RenderSettings, *, out: Any = None, clear: bool = True) -> Targets:
+    """Ground truth for one image's grasps (N, 5) in input-image coordinates (vectorised).
+
+    ``out``: ``(lm, rm, ct)`` (or a dict with those keys) float32 C-contiguous arrays of shapes
+    (C, H/R, W/R), (C, H/R, W/R), (1, H/R, W/R) to draw the heatmaps into (slots of a batch
+    tensor, say) instead of new arrays; the returned :class:`Targets` holds them. They are zeroed
+    first unless ``clear=False``, for buffers the caller knows to be all zero (a fresh
+    ``np.zeros`` / ``torch.zeros``): every value is then the maximum of what is there and the
+    peaks, as in new arrays."""
     g = as_grasps(grasps)
     s = settings
     C, R = s.num_classes, s.stride
@@ -222,12 +268,11 @@ def render_targets(grasps: np.ndarray, settings: RenderSettings) -> Targets:
     idx = np.flatnonzero(kept)
     classes = angle_to_class(g[idx, 4], C).astype(np.int64)
     radius = _radii(g[idx], lm[idx], rm[idx], s)
-    heat_l = np.zeros((C, Ho, Wo), np.float32)
-    heat_r = np.zeros((C, Ho, Wo), np.float32)
-    heat_c = np.zeros((1, Ho, Wo), np.float32)
-    _draw(heat_l, classes, lpix[idx, 0], lpix[idx, 1], radius)
-    _draw(heat_r, classes, rpix[idx, 0], rpix[idx, 1], radius)
-    _draw(heat_c, np.zeros_like(classes), cpix[idx, 0], cpix[idx, 1], radius)
+    heat_l, heat_r, heat_c = _heat_buffers(out, C, Ho, Wo, clear)
+    stencil = _stencil(radius) if len(idx) and int(radius.max()) > 0 else None  # shared by lm, rm and ct
+    _draw(heat_l, classes, lpix[idx, 0], lpix[idx, 1], radius, stencil)
+    _draw(heat_r, classes, rpix[idx, 0], rpix[idx, 1], radius, stencil)
+    _draw(heat_c, np.zeros_like(classes), cpix[idx, 0], cpix[idx, 1], radius, stencil)
     return Targets(
         lm=heat_l,
         rm=heat_r,

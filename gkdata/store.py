@@ -28,11 +28,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import h5py
 import numpy as np
@@ -61,6 +62,7 @@ FORMAT_VERSION = "1.0"
 CODECS = ("gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd")
 IMAGE_ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
 GRASP_ARRAYS = ("grasps", "neg_grasps")
+ARRAYS = IMAGE_ARRAYS + GRASP_ARRAYS  #: every array a sample may hold (Store.read)
 _STR = h5py.string_dtype("utf-8")
 
 
@@ -119,21 +121,151 @@ def _write_array(group: h5py.Group, name: str, arr: np.ndarray, codec: str) -> N
     group.create_dataset(name, data=arr, chunks=arr.shape, **kw)
 
 
-def _read_array(ds: h5py.Dataset) -> np.ndarray:
-    if ds.attrs.get("encoding") == "png":
-        return _decode_png(ds[()])
-    if ds.compression == "gzip" and ds.chunks == ds.shape and ds.size:
-        plist = ds.id.get_create_plist()
-        filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
-        expected = [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE] if ds.shuffle else [h5py.h5z.FILTER_DEFLATE]
-        if filters == expected:
-            mask, chunk = ds.id.read_direct_chunk((0,) * ds.ndim)
-            if mask == 0:
-                raw = deflate.decompress(chunk)
-                if ds.shuffle:
-                    return deflate.unshuffle(raw, ds.dtype, ds.shape)
-                return np.frombuffer(raw, ds.dtype).reshape(ds.shape).copy()
-    return ds[()]
+#: filter pipelines decoded by hand (value: byte shuffle first), see _read_id
+_DEFLATE_PIPELINES = {(h5py.h5z.FILTER_DEFLATE,): False, (h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE): True}
+
+
+def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
+    """One stored array, decoded, from its low-level id (h5py's high-level properties cost more
+    than decoding a small array). Single-chunk deflate datasets, byte-shuffled or not (what this
+    module writes), are inflated here, not by HDF5's filter pipeline: ISA-L, an output buffer of
+    the known size, and the byte unshuffle of :func:`gkdata.deflate.unshuffle`. Everything else
+    (PNG-encoded arrays, other codecs, other layouts) goes through h5py. ``writeable=False`` lets an
+    unshuffled array stay a read-only view of the inflated bytes (one copy less)."""
+    if h5py.h5a.exists(did, b"encoding"):
+        ds = h5py.Dataset(did)
+        if ds.attrs["encoding"] == "png":
+            return _decode_png(ds[()])
+        return ds[()]
+    shape = did.shape
+    dtype = did.dtype
+    if shape and all(shape) and dtype.kind in "iuf" and dtype.fields is None:
+        plist = did.get_create_plist()
+        layout = plist.get_layout()
+        if layout == h5py.h5d.CHUNKED and plist.get_chunk() == shape:
+            shuffled = _DEFLATE_PIPELINES.get(tuple(plist.get_filter(i)[0] for i in range(plist.get_nfilters())))
+            if shuffled is not None:
+                mask, chunk = did.read_direct_chunk((0,) * len(shape))
+                if mask == 0:
+                    nbytes = math.prod(shape) * dtype.itemsize
+                    raw = deflate.decompress(chunk, nbytes)
+                    if len(raw) != nbytes:
+                        name = h5py.h5i.get_name(did).decode(errors="replace")
+                        raise StoreError(f"{name}: its chunk inflates to {len(raw)} bytes, expected {nbytes}")
+                    if shuffled:
+                        return deflate.unshuffle(raw, dtype, shape)
+                    arr = np.frombuffer(raw, dtype).reshape(shape)
+                    return arr.copy() if writeable else arr
+        elif layout in (h5py.h5d.CONTIGUOUS, h5py.h5d.COMPACT) and plist.get_nfilters() == 0:
+            arr = np.empty(shape, dtype)
+            did.read(h5py.h5s.ALL, h5py.h5s.ALL, arr)
+            return arr
+    return h5py.Dataset(did)[()]
+
+
+def _read_array(ds: h5py.Dataset, *, writeable: bool = True) -> np.ndarray:
+    """One stored array, decoded (see :func:`_read_id`)."""
+    return _read_id(ds.id, writeable=writeable)
+
+
+class _Loc(NamedTuple):
+    """Where one array's bytes lie in the file and how they are coded (see :meth:`Store.read`)."""
+
+    offset: int
+    size: int
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    coding: int  # 0: raw (contiguous, unfiltered), 1: deflate, 2: byte shuffle + deflate
+
+
+def _location(did: h5py.h5d.DatasetID) -> _Loc | None:
+    """The :class:`_Loc` of a dataset whose bytes can be read without HDF5 (what this module
+    writes: one unfiltered contiguous block, or one deflate chunk, byte-shuffled or not, with no
+    filter skipped), None for anything else (PNG-encoded arrays, other codecs, empty arrays, an
+    h5py without chunk queries)."""
+    try:
+        return _location_of(did)
+    except (AttributeError, NotImplementedError, RuntimeError):  # pragma: no cover - old h5py / HDF5
+        return None
+
+
+def _location_of(did: h5py.h5d.DatasetID) -> _Loc | None:
+    if h5py.h5a.exists(did, b"encoding"):
+        return None
+    shape = did.shape
+    dtype = did.dtype
+    if not (shape and all(shape) and dtype.kind in "iuf" and dtype.fields is None):
+        return None
+    plist = did.get_create_plist()
+    layout = plist.get_layout()
+    if layout == h5py.h5d.CHUNKED and plist.get_chunk() == shape:
+        shuffled = _DEFLATE_PIPELINES.get(tuple(plist.get_filter(i)[0] for i in range(plist.get_nfilters())))
+        if shuffled is None or did.get_num_chunks() != 1:
+            return None
+        info = did.get_chunk_info(0)
+        if info.filter_mask != 0 or info.byte_offset is None:
+            return None
+        return _Loc(int(info.byte_offset), int(info.size), shape, dtype, 2 if shuffled else 1)
+    if layout == h5py.h5d.CONTIGUOUS and plist.get_nfilters() == 0:
+        offset = did.get_offset()
+        nbytes = math.prod(shape) * dtype.itemsize
+        if offset is None or did.get_storage_size() != nbytes:
+            return None
+        return _Loc(int(offset), nbytes, shape, dtype, 0)
+    return None
+
+
+def _read_loc(fd: int, loc: _Loc, writeable: bool) -> np.ndarray:
+    """The array at ``loc``: one ``pread`` and the decoding :func:`_read_id` would do."""
+    data = os.pread(fd, loc.size, loc.offset)
+    if len(data) != loc.size:
+        raise StoreError(f"short read: {len(data)} of {loc.size} bytes at offset {loc.offset}")
+    nbytes = math.prod(loc.shape) * loc.dtype.itemsize
+    if loc.coding:
+        data = deflate.decompress(data, nbytes)
+        if len(data) != nbytes:
+            raise StoreError(f"a chunk at offset {loc.offset} inflates to {len(data)} bytes, expected {nbytes}")
+        if loc.coding == 2:
+            return deflate.unshuffle(data, loc.dtype, loc.shape)
+    arr = np.frombuffer(data, loc.dtype).reshape(loc.shape)
+    return arr.copy() if writeable else arr
+
+
+_SLOT = {name: j for j, name in enumerate(ARRAYS)}
+_UNKNOWN, _ABSENT, _VIA_HDF5 = -1, -2, -3  # table states other than a byte offset
+
+
+class _Locations:
+    """Where each array of each sample lies in the file, learnt on its first read, so that later
+    reads skip HDF5's object lookups (~0.1 ms per array, a third of a 512 px AJD sample's read).
+    One int64 (offset, size) pair per sample and array (~100 bytes per sample) and a code into a
+    short list of distinct (shape, dtype, coding); an offset of -1 = not seen yet, -2 = no such
+    array, -3 = read through HDF5 every time (PNG-encoded, other codecs)."""
+
+    def __init__(self, n: int):
+        self.table = np.full((n, len(ARRAYS), 2), _UNKNOWN, np.int64)
+        self.kind = np.zeros((n, len(ARRAYS)), np.int32)
+        self.types: list[tuple[tuple[int, ...], np.dtype, int]] = []
+        self._codes: dict[tuple[tuple[int, ...], str, int], int] = {}
+
+    def get(self, i: int, j: int) -> "_Loc | int":
+        offset, size = self.table[i, j].tolist()
+        if offset < 0:
+            return offset
+        shape, dtype, coding = self.types[self.kind[i, j]]
+        return _Loc(offset, size, shape, dtype, coding)
+
+    def set(self, i: int, j: int, loc: "_Loc | int") -> None:
+        if isinstance(loc, int):
+            self.table[i, j] = (loc, 0)
+            return
+        t = (loc.shape, loc.dtype.str, loc.coding)
+        code = self._codes.get(t)
+        if code is None:
+            code = self._codes[t] = len(self.types)
+            self.types.append((loc.shape, loc.dtype, loc.coding))
+        self.kind[i, j] = code
+        self.table[i, j] = (loc.offset, loc.size)
 
 
 def _sample_to_group(group: h5py.Group, sample: Sample, codec: str) -> None:
@@ -410,14 +542,27 @@ def read_derived(path_or_store: "str | os.PathLike[str] | Store", name: str) -> 
 class _Handle:
     pid: int
     file: h5py.File
+    #: the file descriptor of h5py's (sec2) driver, for reads that bypass HDF5; None otherwise
+    fd: int | None = None
+    #: where the arrays read so far lie in the file, filled by Store.read
+    locations: "_Locations | None" = None
 
 
 class Store:
     """Read access to a store file. Cheap and lazy: nothing is read until used, and each process
     (a DataLoader worker, say) opens its own HDF5 handle on first access.
 
-    ``store[i]`` or ``store["pcd0100"]`` -> :class:`~gkdata.sample.Sample`; ``len(store)``;
-    ``store.keys`` (list of str, store order); ``store.source``.
+    ``store[i]`` or ``store["pcd0100"]`` -> :class:`~gkdata.sample.Sample` (every array
+    decoded); ``store.read(key, arrays=("rgb", "depth"))`` -> only those arrays, as a dict
+    (what a training feed wants: a Jacquard sample's stereo depth and mask are half of its
+    decoding time); ``len(store)``; ``store.keys`` (list of str, store order); ``store.source``.
+
+    Reads remember where each array they decoded lies in the file (per process and open handle,
+    ~120 bytes per sample of the store, allocated on the first read): from the second read of an
+    array on (the second epoch of a training run), it is one ``pread`` of its chunk plus the
+    inflate, without HDF5's object lookups (about 0.1 ms per array). Arrays that are not plain
+    single-chunk deflate or unfiltered contiguous data (PNG-encoded, other codecs) are read
+    through HDF5 every time.
     """
 
     def __init__(self, path: str | os.PathLike[str]):
@@ -443,7 +588,13 @@ class Store:
                 f = h5py.File(self.path, "r")
             except OSError as exc:
                 raise StoreError(f"{self.path}: not a readable HDF5 file ({exc})") from None
-            self._handle = _Handle(os.getpid(), f)
+            fd = None
+            if f.driver == "sec2":
+                try:
+                    fd = int(f.id.get_vfd_handle())
+                except (AttributeError, TypeError, ValueError, RuntimeError):  # pragma: no cover - h5py without it
+                    fd = None
+            self._handle = _Handle(os.getpid(), f, fd)
         return self._handle.file
 
     def _check_header(self) -> None:
@@ -496,7 +647,7 @@ class Store:
     def __getitem__(self, item: int | str) -> Sample:
         key = self._key_of(item)
         g = self.h5["samples"][key]
-        arrays = {name: _read_array(g[name]) if name in g else None for name in IMAGE_ARRAYS + GRASP_ARRAYS}
+        arrays = self.read(key, ARRAYS)
         a = g.attrs
         return Sample(
             key=key,
@@ -507,6 +658,67 @@ class Store:
             problems=[Problem.from_dict(p) for p in json.loads(a["problems"])],
             **arrays,
         )
+
+    def read(self, item: int | str, arrays: str | Sequence[str] = ("rgb", "depth", "grasps"), *,
+             writeable: bool = True) -> dict[str, np.ndarray | None]:
+        """Some arrays of one sample, decoding only those: ``{name: array}`` in the order of
+        ``arrays``, None for an array the sample does not have (as the :class:`Sample` field
+        would be). Each array is exactly what ``store[item].<name>`` holds. Repeated reads of an
+        array bypass HDF5 (see the class docstring).
+
+        Args:
+            item: sample key or index.
+            arrays: names among ``rgb``, ``depth``, ``stereo_depth``, ``mask``, ``grasps``,
+                ``neg_grasps`` (or one name).
+            writeable: False allows read-only arrays where that saves a copy (``rgb`` and
+                ``mask``, which are stored without byte shuffle, stay views of the inflated
+                bytes); True (default) always gives writable arrays.
+
+        Raises:
+            KeyError / IndexError: no such sample; ValueError: an unknown array name.
+        """
+        names = (arrays,) if isinstance(arrays, str) else tuple(arrays)
+        unknown = [n for n in names if n not in ARRAYS]
+        if unknown:
+            raise ValueError(f"unknown sample arrays {unknown}; expected some of {', '.join(ARRAYS)}")
+        key = self._key_of(item)
+        h5 = self.h5
+        handle = self._handle
+        assert handle is not None and self._index is not None
+        fd = handle.fd
+        if handle.locations is None:
+            handle.locations = _Locations(len(self.keys))
+        locs, i = handle.locations, self._index[key]
+        out: dict[str, np.ndarray | None] = {}
+        gid = None
+        for name in names:
+            j = _SLOT[name]
+            loc = locs.get(i, j)
+            if isinstance(loc, _Loc) and fd is not None:  # seen before: one pread, no HDF5 call
+                out[name] = _read_loc(fd, loc, writeable)
+                continue
+            if loc == _ABSENT:
+                out[name] = None
+                continue
+            if gid is None:
+                try:
+                    gid = h5py.h5g.open(h5.id, f"samples/{key}".encode())
+                except (KeyError, ValueError):
+                    raise KeyError(f"{key!r}: listed in the index of {self.path} but its sample group is missing") from None
+            try:
+                did = h5py.h5d.open(gid, name.encode())
+            except KeyError:  # the sample has no such array
+                locs.set(i, j, _ABSENT)
+                out[name] = None
+                continue
+            found = _location(did) if fd is not None and loc == _UNKNOWN else None
+            if found is None:
+                locs.set(i, j, _VIA_HDF5)
+                out[name] = _read_id(did, writeable=writeable)
+            else:
+                locs.set(i, j, found)
+                out[name] = _read_loc(fd, found, writeable)  # type: ignore[arg-type]
+        return out
 
     def extra(self, item: int | str) -> dict[str, Any]:
         """The ``extra`` JSON attribute of a sample (derived stores: ratio, decision...), or {}."""

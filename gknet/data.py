@@ -2,8 +2,9 @@
 
 Per sample (``GraspDataset[i]``):
 
-1. **Read** the RGB image, the depth map and the grasps of one store sample. Only those three
-   arrays are decoded (not the stereo depth or the mask, which a full ``store[key]`` also inflates).
+1. **Read** the RGB image, the depth map and the grasps of one store sample with
+   :meth:`gkdata.store.Store.read`: only those three arrays are decoded (not the stereo depth or
+   the mask, which a full ``store[key]`` also inflates).
 2. **RG-D** (paper, "Cornell Dataset": the depth channel replaces blue, scaled to the range of the
    colour data, [0, 255]). Depth is scaled per image by robust min-max over its valid pixels:
    ``lo`` / ``hi`` = the ``clip`` and ``1 - clip`` quantiles (0.5 % / 99.5 % by default) of the
@@ -29,6 +30,13 @@ Per sample (``GraspDataset[i]``):
    :func:`gkdata.render.pad_targets` (first ``max_grasps`` kept grasps, a validity ``mask``).
 5. **Whitening**: ``input = (v / 255 - mean) / std`` per channel (a 256-entry lookup table).
 
+Batches: a DataLoader fetches a batch through :meth:`GraspDataset.__getitems__`, which allocates
+the batch tensors of the large fields (``input``, ``lm``, ``rm``, ``ct``; in shared memory inside
+a worker) and has each example written straight into its slot; :func:`collate` recognises them
+and returns those tensors instead of stacking copies. The result is the same as collating
+``[dataset[i] for i in items]``. The intermediate images of a sample (RG-D, prefilters, warp) are
+per-thread work arrays reused from sample to sample.
+
 Randomness: the augmentation of sample ``i`` in epoch ``e`` uses
 ``numpy.random.default_rng([seed, e, i])``; nothing uses a global RNG, so a sample is the same
 whatever the number of workers or the order in which they fetch. The epoch travels with each
@@ -47,6 +55,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 import os
+import threading
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -61,11 +70,6 @@ from gkdata.geometry import affine_grasps, letterbox_matrix
 from gkdata.render import RenderSettings, pad_targets, render_targets
 from gkdata.splits import DEFAULT_FRACTIONS, SPLITS, split_of
 from gkdata.store import Store, StoreError, open_store
-
-try:  # decode single arrays of a sample without inflating all of them (see _read_arrays)
-    from gkdata.store import _read_array
-except ImportError:  # pragma: no cover - fall back to whole-sample reads
-    _read_array = None
 
 __all__ = [
     "AugmentOptions",
@@ -225,6 +229,72 @@ PAPER_NORMALIZATION: dict[str, Normalization] = {
 # --------------------------------------------------------------------------------------------
 
 
+class _Scratch(threading.local):
+    """Work arrays of one thread, reused from sample to sample and never handed out: the
+    intermediate images of the transform (fresh multi-megabyte arrays cost page faults on every
+    sample, which on some machines take longer than the arithmetic done in them)."""
+
+    def __init__(self) -> None:
+        self.bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: Any = np.uint8) -> np.ndarray:
+        a = self.bufs.get(name)
+        if a is None or a.shape != tuple(shape) or a.dtype != dtype:
+            a = self.bufs[name] = np.empty(shape, dtype)
+        return a
+
+
+def _depth_range(d: np.ndarray, opts: DepthOptions, all_finite: bool = False) -> tuple[float, float] | None:
+    """``(lo, hi)`` of the depth scaling (module docstring); None when no pixel is valid.
+    ``all_finite``: the caller knows every pixel to be valid."""
+    if opts.fixed_range is not None:
+        return float(opts.fixed_range[0]), float(opts.fixed_range[1])
+    step = max(1, int(math.sqrt(d.size / opts.sample_pixels)))
+    sub = d[::step, ::step]
+    v = sub.flatten() if all_finite else sub[np.isfinite(sub)]  # a copy: partitioned in place below
+    if v.size == 0:
+        return None
+    if opts.clip <= 0:
+        return float(v.min()), float(v.max())
+    k1 = int(opts.clip * (v.size - 1))
+    k2 = int(math.ceil((1 - opts.clip) * (v.size - 1)))
+    # the k2-th smallest, then the k1-th among the k2 below it: the same order statistics as
+    # np.partition(v, (k1, k2)), in half its time
+    v.partition(k2)
+    hi = float(v[k2])
+    if k1 >= k2:
+        return hi, hi
+    low = v[:k2]
+    low.partition(k1)
+    return float(low[k1]), hi
+
+
+def _depth_u8(d: np.ndarray, opts: DepthOptions, out: np.ndarray | None = None, tmp: np.ndarray | None = None) -> np.ndarray:
+    """:func:`depth_to_uint8` of a float32 (H, W) map into ``out`` (uint8, or new), with ``tmp``
+    (float32 (H, W)) as work space when given."""
+    all_finite = bool(np.isfinite(d).all())  # the usual case: no invalid pixel, one fast pass to know it
+    r = _depth_range(d, opts, all_finite)
+    if out is None:
+        out = np.empty(d.shape, np.uint8)
+    if r is None:
+        out.fill(opts.fill)
+        return out
+    lo, hi = r
+    if hi > lo:
+        a = 255.0 / (hi - lo)
+        # max(d, lo) then |a d - a lo| saturated to [0, 255] (NaN comes out 0; overwritten below)
+        if d.size == 1:  # OpenCV takes a 1 x 1 array for a scalar (and returns 4 x 1)
+            m = np.maximum(d, np.float32(lo))
+        else:
+            m = cv2.max(d, lo) if tmp is None else cv2.max(d, lo, dst=tmp)
+        out = cv2.convertScaleAbs(m, dst=out, alpha=a, beta=-lo * a)
+    else:
+        out.fill(0)
+    if not all_finite:
+        np.copyto(out, np.uint8(opts.fill), where=~np.isfinite(d))
+    return out
+
+
 def depth_to_uint8(depth: np.ndarray, opts: DepthOptions = DepthOptions()) -> np.ndarray:
     """Depth ``(H, W)`` float metres (NaN invalid) -> ``(H, W)`` uint8, near dark, far bright.
 
@@ -234,42 +304,34 @@ def depth_to_uint8(depth: np.ndarray, opts: DepthOptions = DepthOptions()) -> np
     d = np.asarray(depth, np.float32)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {d.shape}")
-    invalid = ~np.isfinite(d)
-    if opts.fixed_range is not None:
-        lo, hi = float(opts.fixed_range[0]), float(opts.fixed_range[1])
-    else:
-        step = max(1, int(math.sqrt(d.size / opts.sample_pixels)))
-        sub = d[::step, ::step]
-        v = sub[np.isfinite(sub)]
-        if v.size == 0:
-            return np.full(d.shape, opts.fill, np.uint8)
-        if opts.clip > 0:
-            k1 = int(opts.clip * (v.size - 1))
-            k2 = int(math.ceil((1 - opts.clip) * (v.size - 1)))
-            p = np.partition(v, (k1, k2))
-            lo, hi = float(p[k1]), float(p[k2])
-        else:
-            lo, hi = float(v.min()), float(v.max())
-    if hi > lo:
-        a = 255.0 / (hi - lo)
-        # max(d, lo) then |a d - a lo| saturated to [0, 255] (NaN comes out 0; overwritten below)
-        out = cv2.convertScaleAbs(cv2.max(d, lo), alpha=a, beta=-lo * a)
-    else:
-        out = np.zeros(d.shape, np.uint8)
-    if invalid.any():
-        np.copyto(out, np.uint8(opts.fill), where=invalid)
-    return out
+    return _depth_u8(d, opts)
+
+
+def _check_rgbd(rgb: np.ndarray, depth: np.ndarray) -> None:
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:2]:
+        raise ValueError(f"depth {depth.shape} and rgb {rgb.shape[:2]} differ in size")
 
 
 def rgd_image(rgb: np.ndarray, depth: np.ndarray, opts: DepthOptions = DepthOptions()) -> np.ndarray:
     """``(H, W, 3)`` uint8 RG-D at source resolution: R and G of ``rgb``, scaled depth as blue."""
     rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
-    if depth.shape != rgb.shape[:2]:
-        raise ValueError(f"depth {depth.shape} and rgb {rgb.shape[:2]} differ in size")
+    _check_rgbd(rgb, depth)
     out = rgb.copy()
     out[:, :, 2] = depth_to_uint8(depth, opts)
+    return out
+
+
+def _rgd_scratch(rgb: np.ndarray, depth: np.ndarray, opts: DepthOptions, scratch: _Scratch) -> np.ndarray:
+    """:func:`rgd_image` into this thread's work arrays (valid until the next call)."""
+    rgb = np.asarray(rgb)
+    _check_rgbd(rgb, depth)
+    d = np.asarray(depth, np.float32)
+    blue = _depth_u8(d, opts, scratch.get("blue", d.shape), scratch.get("depth_max", d.shape, np.float32))
+    out = scratch.get("rgd", rgb.shape)
+    np.copyto(out, rgb)
+    out[:, :, 2] = blue
     return out
 
 
@@ -311,27 +373,34 @@ def augment_matrix(rng: np.random.Generator, opts: AugmentOptions, input_size: t
     return m
 
 
-def _warp(img: np.ndarray, matrix: np.ndarray, size: tuple[int, int], border: tuple[int, int, int], antialias: bool) -> np.ndarray:
+def _warp(img: np.ndarray, matrix: np.ndarray, size: tuple[int, int], border: tuple[int, int, int], antialias: bool,
+          scratch: _Scratch | None = None) -> np.ndarray:
     """``cv2.warpAffine`` of a uint8 image by ``matrix`` (source -> output pixels), anti-aliased
     for downscales: an integer ``INTER_AREA`` reduction by ``k = floor(1 / s)`` (its own pixel
-    grid folded into the matrix), then a Gaussian of sigma ``(1 / s' - 1) / 2`` for what is left."""
+    grid folded into the matrix), then a Gaussian of sigma ``(1 / s' - 1) / 2`` for what is left.
+    With ``scratch``, every image (the result too) is one of its work arrays."""
     m = np.asarray(matrix, np.float64)
+
+    def buf(name: str, hw: tuple[int, int]) -> np.ndarray | None:
+        return None if scratch is None else scratch.get(name, hw + img.shape[2:], img.dtype)
+
     if antialias:
         s = math.sqrt(abs(float(np.linalg.det(m[:, :2]))))
         h, w = img.shape[:2]
         k = int(1.0 / s + 1e-9) if s > 0 else 1
         if k >= 2 and w // k >= 1 and h // k >= 1:
             w2, h2 = w // k, h // k
-            img = cv2.resize(img, (w2, h2), interpolation=cv2.INTER_AREA)
+            img = cv2.resize(img, (w2, h2), dst=buf("warp_area", (h2, w2)), interpolation=cv2.INTER_AREA)
             fx, fy = w / w2, h / h2  # cv2.resize: src = (dst + 0.5) * f - 0.5
             to_src = np.array([[fx, 0.0, 0.5 * fx - 0.5], [0.0, fy, 0.5 * fy - 0.5]])
             m = compose_affine(m, to_src)
             s = math.sqrt(abs(float(np.linalg.det(m[:, :2]))))
         if s < 1.0 - 1e-6:
             sigma = (1.0 / s - 1.0) / 2.0
-            img = cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
-    return cv2.warpAffine(img, m, (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+            img = cv2.GaussianBlur(img, (0, 0), dst=buf("warp_blur", img.shape[:2]), sigmaX=sigma, sigmaY=sigma,
+                                   borderType=cv2.BORDER_REFLECT)
+    return cv2.warpAffine(img, m, (int(size[0]), int(size[1])), dst=buf("warp_out", (int(size[1]), int(size[0]))),
+                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
 
 
 # --------------------------------------------------------------------------------------------
@@ -381,6 +450,24 @@ class GraspTransform:
         self.depth = depth
         self.antialias = bool(antialias)
         self._lut = self.norm.lut()
+        self._scratch = _Scratch()
+
+    # -- pickling (DataLoader workers): the per-thread work arrays stay behind --
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_scratch", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._scratch = _Scratch()
+
+    @property
+    def heatmap_shapes(self) -> dict[str, tuple[int, int, int]]:
+        """Shapes of the ``lm``, ``rm`` and ``ct`` heatmaps of one example."""
+        wo, ho = self.settings.output_size
+        c = self.settings.num_classes
+        return {"lm": (c, ho, wo), "rm": (c, ho, wo), "ct": (1, ho, wo)}
 
     def matrix(self, src_size: tuple[int, int], rng: np.random.Generator | None) -> np.ndarray:
         """Source ``(width, height)`` -> input pixels: the letterbox, then the augmentation."""
@@ -397,15 +484,29 @@ class GraspTransform:
         fill = int(self.depth.fill)
         return _warp(rgd_image(rgb, depth, self.depth), matrix, (self.input_size, self.input_size), (0, 0, fill), self.antialias)
 
-    def whiten(self, img: np.ndarray) -> np.ndarray:
-        """``(S, S, 3)`` uint8 -> ``(3, S, S)`` float32 ``(v / 255 - mean) / std``."""
+    def _rgd_input_scratch(self, rgb: np.ndarray, depth: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+        """:meth:`rgd_input` in this thread's work arrays (valid until the next call)."""
+        sc = self._scratch
+        fill = int(self.depth.fill)
+        return _warp(_rgd_scratch(rgb, depth, self.depth, sc), matrix, (self.input_size, self.input_size), (0, 0, fill),
+                     self.antialias, sc)
+
+    def whiten(self, img: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``(S, S, 3)`` uint8 -> ``(3, S, S)`` float32 ``(v / 255 - mean) / std`` (a lookup table
+        per channel), into ``out`` (a C-contiguous float32 (3, S, S) array) when given."""
         h, w = img.shape[:2]
-        out = np.empty((3, h, w), np.float32)
-        for c, ch in enumerate(cv2.split(img)):
-            cv2.LUT(ch, self._lut[c].reshape(1, 256), dst=out[c])
+        if out is None:
+            out = np.empty((3, h, w), np.float32)
+        elif out.shape != (3, h, w) or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"whiten: out must be a C-contiguous float32 array of shape {(3, h, w)}, got {out.dtype} {out.shape}")
+        sc = self._scratch
+        planes = cv2.split(img, [sc.get(f"plane{c}", (h, w)) for c in range(3)])
+        for c in range(3):
+            cv2.LUT(planes[c], self._lut[c].reshape(1, 256), dst=out[c])
         return out
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, grasps: np.ndarray, *, rng: np.random.Generator | None = None) -> dict[str, Any]:
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, grasps: np.ndarray, *, rng: np.random.Generator | None = None,
+                 out: dict[str, Any] | None = None, clear: bool = True) -> dict[str, Any]:
         """The example. Shapes (S = input size, C classes, Ho = S / R, M = ``max_grasps``, N grasps):
 
         ``input`` (3, S, S) float32; ``lm``, ``rm`` (C, Ho, Ho) and ``ct`` (1, Ho, Ho) float32
@@ -414,21 +515,35 @@ class GraspTransform:
         which of the M grasp slots are real; ``matrix`` (2, 3) float64, source -> input pixels;
         ``grasps`` (N, 5) float32, every grasp in input pixels (for evaluation); ``num_kept``,
         ``dropped_collision``, ``dropped_outside`` ints.
+
+        ``out``: ``{"input", "lm", "rm", "ct"}`` C-contiguous float32 tensors (or arrays) of those
+        shapes (slots of batch tensors, say) to write the input and heatmaps into; the example
+        then holds them (as tensors). The heatmaps are zeroed first unless ``clear=False``, for
+        buffers known to be all zero.
         """
         h, w = rgb.shape[:2]
         m = self.matrix((w, h), rng)
-        img = self.rgd_input(rgb, depth, m)
+        img = self._rgd_input_scratch(rgb, depth, m)
         g = affine_grasps(np.asarray(grasps, np.float32).reshape(-1, 5), m)
-        t = render_targets(g, self.settings)
-        out: dict[str, Any] = {"input": torch.from_numpy(self.whiten(img))}
+        if out is None:
+            t = render_targets(g, self.settings)
+            x = torch.from_numpy(self.whiten(img))
+            heat = {"lm": torch.from_numpy(t.lm), "rm": torch.from_numpy(t.rm), "ct": torch.from_numpy(t.ct)}
+        else:
+            bufs = {k: out[k] if isinstance(out[k], torch.Tensor) else torch.from_numpy(out[k]) for k in ("input", "lm", "rm", "ct")}
+            t = render_targets(g, self.settings, out=tuple(bufs[k].numpy() for k in ("lm", "rm", "ct")), clear=clear)
+            self.whiten(img, out=bufs["input"].numpy())
+            x = bufs["input"]
+            heat = {k: bufs[k] for k in ("lm", "rm", "ct")}
+        res: dict[str, Any] = {"input": x}
         for k, v in pad_targets(t, self.max_grasps).items():
-            out[k] = torch.from_numpy(v)
-        out["matrix"] = torch.from_numpy(m)
-        out["grasps"] = torch.from_numpy(g)
-        out["num_kept"] = t.num_kept
-        out["dropped_collision"] = t.dropped_collision
-        out["dropped_outside"] = t.dropped_outside
-        return out
+            res[k] = heat[k] if k in heat else torch.from_numpy(v)
+        res["matrix"] = torch.from_numpy(m)
+        res["grasps"] = torch.from_numpy(g)
+        res["num_kept"] = t.num_kept
+        res["dropped_collision"] = t.dropped_collision
+        res["dropped_outside"] = t.dropped_outside
+        return res
 
 
 # --------------------------------------------------------------------------------------------
@@ -478,26 +593,12 @@ def split_keys(
     return [k for k in all_keys if split_of(k, objects[k], fractions) == split]
 
 
-def _read_arrays(store: Store, key: str, depth_array: str) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-    """(rgb, depth, grasps) of one sample, decoding only those arrays.
-
-    ``Store.__getitem__`` inflates every array of the sample (for Jacquard also the stereo depth
-    and the mask: ~29 ms against ~8 ms at 1024 px); until the Store offers a public partial read,
-    this uses its per-array reader."""
-    if _read_array is None:
-        s = store[key]
-        return s.rgb, getattr(s, depth_array), s.grasps
-    g = store.h5[f"samples/{key}"]
-
-    def get(name: str) -> Any:
-        try:
-            return g[name]
-        except KeyError:
-            return None
-
-    rgb, depth, grasps = get("rgb"), get(depth_array), get("grasps")
-    return (None if rgb is None else _read_array(rgb), None if depth is None else _read_array(depth),
-            None if grasps is None else grasps[()])
+def _read_arrays(store: Store, key: str, depth_array: str, *, writeable: bool = True
+                 ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """(rgb, depth, grasps) of one sample, decoding only those arrays (:meth:`Store.read`;
+    ``store[key]`` also inflates a Jacquard sample's stereo depth and mask, ~2x the work)."""
+    a = store.read(key, ("rgb", depth_array, "grasps"), writeable=writeable)
+    return a["rgb"], a[depth_array], a["grasps"]
 
 
 class GraspDataset(Dataset):
@@ -516,7 +617,8 @@ class GraspDataset(Dataset):
         max_skips: consecutive bad samples tolerated before :class:`SampleError` is raised.
 
     Items: ``dataset[i]`` or ``dataset[(epoch, i)]`` -> the :class:`GraspTransform` dict plus
-    ``key`` (str) and ``index`` (int, the dataset index actually used).
+    ``key`` (str) and ``index`` (int, the dataset index actually used). A DataLoader fetches whole
+    batches with :meth:`__getitems__` (the same examples, written into batch tensors).
 
     The store is opened lazily in each process (DataLoader workers open their own handle);
     ``__init__`` opens it only to list keys and object ids, then closes it.
@@ -594,10 +696,13 @@ class GraspDataset(Dataset):
     def __len__(self) -> int:
         return len(self.keys)
 
-    def load(self, index: int, *, epoch: int | None = None, attempt: int = 0, rng_index: int | None = None) -> dict[str, Any]:
-        """The example of dataset index ``index`` (no bad-sample handling: errors propagate)."""
+    def load(self, index: int, *, epoch: int | None = None, attempt: int = 0, rng_index: int | None = None,
+             out: dict[str, Any] | None = None, clear: bool = True) -> dict[str, Any]:
+        """The example of dataset index ``index`` (no bad-sample handling: errors propagate).
+        ``out`` / ``clear``: buffers to write the input and heatmaps into (:class:`GraspTransform`)."""
         key = self.keys[index]
-        rgb, depth, grasps = _read_arrays(self.open(), key, self.depth_array)
+        # read-only arrays where that saves a copy: the transform copies rgb into the RG-D image anyway
+        rgb, depth, grasps = _read_arrays(self.open(), key, self.depth_array, writeable=False)
         if rgb is None:
             raise SampleError(f"{self.store_path}: sample {key!r} has no rgb image")
         if depth is None:
@@ -608,12 +713,25 @@ class GraspDataset(Dataset):
             raise SampleError(f"{self.store_path}: sample {key!r}: depth {depth.shape} and rgb {rgb.shape[:2]} differ in size")
         e = self.epoch if epoch is None else int(epoch)
         rng = sample_rng(self.seed, e, index if rng_index is None else rng_index, attempt) if self.transform.augment else None
-        out = self.transform(rgb, depth, grasps, rng=rng)
-        out["key"] = key
-        out["index"] = int(index)
-        return out
+        ex = self.transform(rgb, depth, grasps, rng=rng, out=out, clear=clear)
+        ex["key"] = key
+        ex["index"] = int(index)
+        return ex
 
     def __getitem__(self, item: int | tuple[int, int]) -> dict[str, Any]:
+        return self._fetch(item)
+
+    def __getitems__(self, items: Sequence[int | tuple[int, int]]) -> list[dict[str, Any]]:
+        """The examples of ``items`` at once (what a DataLoader calls for each batch): the same
+        examples as ``[self[i] for i in items]``, but their ``input``, ``lm``, ``rm`` and ``ct``
+        are written straight into slots of batch tensors, which :func:`collate` then hands out
+        without stacking (a copy of ~8 MB per 512 px example saved). Inside a DataLoader worker
+        those tensors live in shared memory, as ``default_collate`` allocates its batches."""
+        bufs = _batch_buffers(len(items), self.transform)
+        return [_BatchExample(self._fetch(item, {k: v[j] for k, v in bufs.items()}), bufs, j) for j, item in enumerate(items)]
+
+    def _fetch(self, item: int | tuple[int, int], out: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
+        """One example with bad-sample replacement (module docstring); ``out``: zeroed buffers."""
         if isinstance(item, tuple):
             epoch, index = int(item[0]), int(item[1])
         else:
@@ -626,13 +744,14 @@ class GraspDataset(Dataset):
         for attempt in range(self.max_skips + 1):
             j = (index + attempt) % n
             try:
-                return self.load(j, epoch=epoch, attempt=attempt, rng_index=index)
+                # a failed attempt may have drawn into the buffers: later ones clear them
+                return self.load(j, epoch=epoch, attempt=attempt, rng_index=index, out=out, clear=attempt > 0)
             except (SampleError, StoreError, OSError, KeyError, ValueError, cv2.error) as exc:
                 last = exc
                 key = self.keys[j]
                 self.bad_samples[key] = f"{type(exc).__name__}: {exc}"
                 warnings.warn(f"skipping bad sample {key!r} ({type(exc).__name__}: {exc}); using the next index "
-                              f"({len(self.bad_samples)} bad so far in this process)", BadSampleWarning, stacklevel=2)
+                              f"({len(self.bad_samples)} bad so far in this process)", BadSampleWarning, stacklevel=3)
         raise SampleError(f"{self.store_path}: {self.max_skips + 1} consecutive bad samples from index {index}; last: {last}") from last
 
 
@@ -712,17 +831,82 @@ def compute_normalization(
 VARIABLE_FIELDS = ("grasps",)
 
 
+#: fields that :meth:`GraspDataset.__getitems__` writes into batch tensors (the large ones)
+BATCH_FIELDS = ("input", "lm", "rm", "ct")
+
+
+def _batch_tensor(shape: tuple[int, ...], zero: bool) -> torch.Tensor:
+    """A float32 batch tensor, zeroed or not: in shared memory inside a DataLoader worker (as
+    ``default_collate`` allocates its batches, so that sending it to the main process copies
+    nothing), ordinary memory otherwise."""
+    if get_worker_info() is not None:
+        try:
+            storage = torch.empty(0, dtype=torch.float32)._typed_storage()._new_shared(math.prod(shape), device="cpu")
+            t = torch.empty(0, dtype=torch.float32).new(storage).view(shape)
+        except (AttributeError, RuntimeError, TypeError):  # pragma: no cover - private torch API moved: sent by copy then
+            pass
+        else:
+            if zero:
+                t.numpy().fill(0)
+            return t
+    return torch.from_numpy(np.zeros(shape, np.float32) if zero else np.empty(shape, np.float32))
+
+
+def _batch_buffers(n: int, tf: "GraspTransform") -> dict[str, torch.Tensor]:
+    """Batch tensors for ``n`` examples of ``tf``: ``input`` (uninitialised: fully written) and
+    the zeroed heatmaps."""
+    s = tf.input_size
+    shapes = {"input": (3, s, s), **tf.heatmap_shapes}
+    return {k: _batch_tensor((n, *shapes[k]), zero=k != "input") for k in BATCH_FIELDS}
+
+
+class _BatchExample(dict):
+    """An example from :meth:`GraspDataset.__getitems__`: an ordinary dict whose
+    :data:`BATCH_FIELDS` are slot ``slot`` of the batch tensors ``batch_buffers``."""
+
+    def __init__(self, example: dict[str, Any], batch_buffers: dict[str, torch.Tensor], slot: int):
+        super().__init__(example)
+        self.batch_buffers = batch_buffers
+        self.slot = slot
+
+
+def _shared_fields(batch: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    """The batch tensors :func:`collate` can hand out as they are: those of a whole
+    :meth:`GraspDataset.__getitems__` result, in order, whose examples still hold their slots
+    (stacking them would copy the tensor into an equal one)."""
+    bufs = getattr(batch[0], "batch_buffers", None)
+    if bufs is None:
+        return {}
+    for j, b in enumerate(batch):
+        if getattr(b, "batch_buffers", None) is not bufs or getattr(b, "slot", None) != j:
+            return {}
+    out = {}
+    for name, t in bufs.items():
+        if t.shape[0] != len(batch):
+            return {}
+        if all(isinstance(b.get(name), torch.Tensor) and b[name].data_ptr() == t[j].data_ptr() and b[name].shape == t.shape[1:]
+               and b[name].dtype == t.dtype and b[name].is_contiguous() for j, b in enumerate(batch)):
+            out[name] = t
+    return out
+
+
 def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """A list of examples -> one batch: same-shape tensors stacked (leading batch axis), numbers
-    as a tensor, ``grasps`` (variable N) and strings (``key``) as lists.
+    as a tensor, ``grasps`` (variable N) and strings (``key``) as lists. Examples from
+    :meth:`GraspDataset.__getitems__` already hold their large tensors in batch tensors, which
+    are returned as they are (the same values as stacking, without the copy).
 
     Raises:
         ValueError: a fixed-size field whose shapes differ across the batch.
     """
     if not batch:
         raise ValueError("collate: empty batch")
+    shared = _shared_fields(batch)
     out: dict[str, Any] = {}
     for name in batch[0]:
+        if name in shared:
+            out[name] = shared[name]
+            continue
         vals = [b[name] for b in batch]
         v0 = vals[0]
         if name in VARIABLE_FIELDS or isinstance(v0, str):
