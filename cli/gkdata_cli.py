@@ -38,6 +38,10 @@ def _print_json(obj: Any) -> None:
 def cli() -> None:
     """gkdata: grasp datasets (Cornell, Jacquard) in one HDF5 store, and tools to inspect them.
 
+    ingest / info / validate / show the store; build-ajd and review curate Jacquard into the AJD;
+    render-gt draws GKNet's keypoint ground truth; synth writes synthetic datasets in the real
+    formats; demo runs the whole pipeline on one (the README's main job).
+
     Exit codes: 0 success; 1 data failed a check (--strict, validate); 2 usage error;
     3 an input or output could not be used.
     """
