@@ -223,23 +223,38 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
 # -- one scene -----------------------------------------------------------------------------------
 
 def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """RGB of a scene: a grained table colour, the object in its colour lit from the upper left by
+    the slope of its height map, and a soft shadow beside it. The per-pixel work beyond the table
+    is done in the object's bounding box (plus the blur and shadow margins)."""
     h, w = mask.shape
     table = np.array(rng.uniform(150, 215, 3), np.float32)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    grain = 6 * np.sin(xx * rng.uniform(0.02, 0.05) + yy * rng.uniform(0.01, 0.03))
-    img = np.broadcast_to(table, (h, w, 3)) + grain[..., None]
+    fx, fy = rng.uniform(0.02, 0.05), rng.uniform(0.01, 0.03)
+    xx = np.arange(w, dtype=np.float32) * np.float32(fx)
+    yy = np.arange(h, dtype=np.float32) * np.float32(fy)
+    # 6 sin(fx x + fy y), separably: sin(a + b) = sin a cos b + cos a sin b
+    grain = 6 * (np.outer(np.cos(yy), np.sin(xx)) + np.outer(np.sin(yy), np.cos(xx)))
+    img = grain[..., None] + table  # (h, w, 3) float32
     colour = np.array(rng.uniform(20, 235, 3), np.float32)
-    # light from the upper left: shade by the height map's slope
-    soft = cv2.GaussianBlur(height, (0, 0), 1.2)
-    gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
-    light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
-    obj = colour[None, None, :] * light[..., None]
-    m = mask[..., None] > 0
-    img = np.where(m, obj, img)
-    # a soft shadow beside the object
-    shadow = cv2.GaussianBlur(np.roll(np.roll(mask.astype(np.float32), 6, 0), 6, 1), (0, 0), 4)
-    img = img * (1 - 0.25 * shadow[..., None] * (~m))
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows):
+        cols = np.flatnonzero(mask.any(axis=0))
+        pad = 20  # > 3 sigma of the shadow blur, + its 6 px offset
+        y0, y1 = max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)
+        x0, x1 = max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)
+        m2 = mask[y0:y1, x0:x1] > 0
+        # light from the upper left: shade by the height map's slope
+        soft = cv2.GaussianBlur(np.ascontiguousarray(height[y0:y1, x0:x1], np.float32), (0, 0), 1.2)
+        gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
+        light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
+        sub = img[y0:y1, x0:x1]
+        sub[m2] = colour[None, :] * light[m2][:, None]
+        # a soft shadow beside the object (the mask shifted 6 px down-right, blurred)
+        shifted = np.zeros(m2.shape, np.float32)
+        shifted[6:, 6:] = m2[:-6, :-6]
+        shadow = cv2.GaussianBlur(shifted, (0, 0), 4)
+        shadow[m2] = 0.0
+        sub *= (1 - 0.25 * shadow)[..., None]
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
