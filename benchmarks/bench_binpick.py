@@ -9,7 +9,7 @@ some touch and some are stacked (an object rests flat on the highest point under
 Depth = table - heights + 1 mm Gaussian noise, 0.3 % random holes, and dropouts on 30 % of the
 object-edge pixels (NaN), as real sensors have.
 
-Candidates come from a STAND-IN DETECTOR, not GKNet (no trained network is involved), built to
+By default (``--detector standin``) candidates come from a STAND-IN DETECTOR, not GKNet (no trained network is involved), built to
 look like a single-object grasp network run on clutter:
 - object grasps: gkdata.synth's antipodal sampler on each object's *visible* silhouette alone
   (good grasps for that object in isolation; in clutter a finger may land on a neighbour, and an
@@ -21,10 +21,23 @@ Each gets a noisy "network score" that does NOT see the clutter: object grasps U
 straddling U(0.5, 0.95), part U(0.3, 0.8), table U(0.2, 0.7). The 100 best by that score are the
 candidates (GKNet's top-100 in the paper's Algorithm "Bin Picking Experiment").
 
+``--detector gknet`` (or ``both``: the same scenes, both tables) takes the candidates and their
+network scores from a REAL trained GKNet instead: ``--checkpoint`` or, by default, one trained here
+(gkdata.synth Jacquard format, 600 single-object images at 256 px -> ingest -> AJD -> gknet.train,
+dla34-tiny, input 128, 14 epochs; a few minutes on a CPU). The scenes then get an RGB image
+consistent with the depth (render_rgb: gkdata.synth's shading -- table colour + grain, one colour
+per object lit by the height map's slope, soft shadows -- composited in the depth's z-order). The
+network never saw clutter. Scale: synth objects have a size parameter of 0.12-0.2 of the image side,
+these scenes 0.07-0.11 of 320 px; so by default GKNet runs on a 2 x 2 grid of 200 px crops (0.11-0.18
+of the crop, as in training; ``--tiles 1``: the whole scene, objects ~0.6x the trained relative
+size), grasps whose fingers touch an inner crop edge are dropped, the rest merged (near-duplicates
+removed) and the ``--top`` (50) best by network score kept. ``--widen PX`` adds PX to every predicted
+opening (training labels leave only ~2 px of clearance, narrower than a real gripper's error).
+
 Outcome of a chosen grasp, judged on the scene's ground truth (noise-free heights, object labels,
 exact rasterised rectangles; the gripper's fingers are 6 px x 12 px, maximum opening 80 px):
-- collision-free: every pixel of both finger rectangles is inside the image and lower than the
-  grasp height z_g, the middle of the grasped object's side (halfway between its top at the centre
+- collision-free: the opening is at most the maximum, and every pixel of both finger rectangles
+  is inside the image and lower than the grasp height z_g, the middle of the grasped object's side (halfway between its top at the centre
   and the surface it rests on) -- where the fingers must reach to close on it;
 - on an object: the centre is on an object, and every pixel between the fingers at or above z_g
   belongs to that object (the opening spans that single object);
@@ -37,6 +50,7 @@ per-candidate Python loop that rasterises each rectangle (exact pixel shares), a
 fit's error.
 
     .venv/bin/python benchmarks/bench_binpick.py [--scenes 200] [--objects 5 10] [--seed 0] [--json]
+        [--detector standin|gknet|both] [--checkpoint best.pt] [--top 50] [--tiles 2] [--widen 0 4]
 """
 
 from __future__ import annotations
@@ -77,6 +91,7 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
     labels = np.zeros((h, w), np.int32)
     base = [0.0]  # per object label: the height of the surface it rests on (label 0: the table)
     centres: list[tuple[float, float]] = []
+    objects: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # (label, X, Y, base) in placement (= z) order
     for k in range(1, n_objects + 1):
         kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         scale = SIZE * rng.uniform(0.07, 0.11)
@@ -100,6 +115,7 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
         height[Y, X] = b + top
         labels[Y, X] = k
         base.append(b)
+        objects.append((k, X, Y, b))
         centres.append((float(X.mean()), float(Y.mean())))
     yy, xx = np.mgrid[0:h, 0:w]
     ta, tb = rng.uniform(-1e-4, 1e-4, 2)
@@ -109,7 +125,36 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
     edges = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
     depth[edges & (rng.random((h, w)) < 0.3)] = np.nan
     return {"depth": depth.astype(np.float32), "height": height, "labels": labels, "base": np.asarray(base), "table": (ta, tb),
-            "table_c": 1.0 - ta * w / 2 - tb * h / 2}
+            "table_c": 1.0 - ta * w / 2 - tb * h / 2, "objects": objects}
+
+
+def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a bin scene, shaded as gkdata.synth._shade shades one object: table
+    colour + grain, one colour per object lit by the (composite) height map's slope, and a soft
+    shadow of each object (its whole footprint shifted 6 px down-right, blurred) on whatever is
+    lower than it (the table, or an object it rests on); visible colour by the label map, i.e. in
+    the depth's z-order (later objects rest on earlier ones, so they are on top)."""
+    height, labels = sc["height"].astype(np.float32), sc["labels"]
+    h, w = labels.shape
+    table = np.array(rng.uniform(150, 215, 3), np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    grain = 6 * np.sin(xx * rng.uniform(0.02, 0.05) + yy * rng.uniform(0.01, 0.03))
+    img = np.broadcast_to(table, (h, w, 3)) + grain[..., None]
+    soft = cv2.GaussianBlur(height, (0, 0), 1.2)
+    gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
+    light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
+    colours = np.zeros((int(labels.max()) + 1, 3), np.float32)
+    for k, _, _, _ in sc["objects"]:
+        colours[k] = rng.uniform(20, 235, 3)
+    img = np.where(labels[..., None] > 0, colours[labels] * light[..., None], img)
+    for k, X, Y, b in sc["objects"]:
+        m = np.zeros((h, w), np.float32)
+        m[Y, X] = 1.0
+        shadow = cv2.GaussianBlur(np.roll(np.roll(m, 6, 0), 6, 1), (0, 0), 4)
+        lower = (labels != k) & (height < b + float(height[Y, X].min()) - 1e-6)
+        img = img * (1 - 0.25 * shadow[..., None] * lower[..., None])
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def stand_in_candidates(sc: dict[str, Any], rng: np.random.Generator, top: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -171,6 +216,138 @@ def stand_in_candidates(sc: dict[str, Any], rng: np.random.Generator, top: int =
 
 
 # --------------------------------------------------------------------------------------------
+# a real detector: GKNet trained on gkdata.synth's single objects
+# --------------------------------------------------------------------------------------------
+
+
+def train_checkpoint(root: Path, images: int, epochs: int, say: Any = None) -> dict[str, Any]:
+    """synth (Jacquard format, 256 px, single objects) -> ingest -> AJD -> gknet.train (dla34-tiny,
+    input 128); returns {"checkpoint": best.pt, "seconds", "val_top1", ...}."""
+    from gkdata.curate import CurationParams, build_ajd
+    from gkdata.ingest import IngestOptions, ingest
+    from gkdata.synth import SynthOptions, synth_dataset
+    from gknet.train import TrainConfig, train
+
+    say = say or (lambda m: print(m, file=sys.stderr))
+    root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    synth_dataset(SynthOptions("jacquard", images, str(root / "src"), seed=11, size=256))
+    ingest(IngestOptions("jacquard", str(root / "src"), str(root / "j.h5")))
+    rep, _ = build_ajd(root / "j.h5", root / "ajd.h5", CurationParams(size=256))
+    prep = time.perf_counter() - t0
+    cfg = TrainConfig(store=str(root / "ajd.h5"), out=str(root / "run"), arch="dla34-tiny", input_size=128, batch_size=8, lr=1e-3,
+                      epochs=epochs, lr_steps=[int(0.8 * epochs)], aug_scale=[0.8, 1.2], aug_shift=0.1, seed=0)
+    t1 = time.perf_counter()
+    summary = train(cfg, progress=False, say=say)
+    return {"checkpoint": str(root / "run" / "best.pt"), "images": images, "epochs": epochs, "ajd_kept": rep["kept"],
+            "prep_seconds": round(prep, 1), "train_seconds": round(time.perf_counter() - t1, 1),
+            "train_samples": summary.get("train_samples"), "val_samples": summary.get("val_samples"),
+            "best": summary.get("best")}
+
+
+def tile_origins(size: int, tiles: int, tile: int) -> list[tuple[int, int]]:
+    """Top-left corners of a tiles x tiles grid of (tile x tile) crops covering a size x size image."""
+    if tiles <= 1:
+        return [(0, 0)]
+    starts = [int(round(i * (size - tile) / (tiles - 1))) for i in range(tiles)]
+    return [(x, y) for y in starts for x in starts]
+
+
+def gknet_candidates(model: Any, ck: dict[str, Any], sc: dict[str, Any], rgb: np.ndarray, *, top: int, tiles: int, tile: int,
+                     widen: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(grasps (M, 5), network scores (M,), kind index (M,)) from GKNet, best score first, M <= top.
+
+    tiles = 1: the whole scene, letterboxed by predict to the checkpoint's input size. tiles > 1:
+    predict on each (tile x tile) crop of a grid (objects are then as large relative to the network
+    input as in training), keep a crop's grasps whose fingers lie inside it and >= 4 px from an edge
+    that is not the scene's border (no grasps on objects cut by the crop), merge, drop near-duplicates
+    (centre within 4 px and angle within 10 deg of a better one), keep the ``top`` best. The network
+    sees depth with the table at gkdata.synth's Jacquard camera height (1.5 m; RG-D scales depth per
+    image anyway). ``widen``: pixels added to every predicted opening (open the gripper wider than
+    the network says; 0 = as predicted). Kind (for the report): where the grasp lands on the truth -- table centre ->
+    "table", an opening over more than one object -> "straddle", else "object"."""
+    from gknet.predict import predict
+
+    h, w = sc["labels"].shape
+    depth = sc["depth"] + np.float32(0.5)
+    rows, scores = [], []
+    for ox, oy in tile_origins(w, tiles, tile) if tiles > 1 else [(0, 0)]:
+        tw = tile if tiles > 1 else w
+        p = predict(model, ck, np.ascontiguousarray(rgb[oy:oy + tw, ox:ox + tw]), np.ascontiguousarray(depth[oy:oy + tw, ox:ox + tw]),
+                    top=top)
+        g = np.asarray(p["grasps"], np.float32).reshape(-1, 5)
+        sg = np.asarray(p["scores"], np.float64)
+        if not len(g):
+            continue
+        if tiles > 1:
+            left, right, _ = gripper_regions(g, FINGER_W, FINGER_D)
+            c = np.concatenate([left, right], 1)  # (N, 8, 2)
+            lo_x, hi_x = (-1e9 if ox == 0 else 4.0), (1e9 if ox + tw >= w else tw - 4.0)
+            lo_y, hi_y = (-1e9 if oy == 0 else 4.0), (1e9 if oy + tw >= h else tw - 4.0)
+            keep = ((c[..., 0] >= lo_x) & (c[..., 0] <= hi_x) & (c[..., 1] >= lo_y) & (c[..., 1] <= hi_y)).all(1)
+            g, sg = g[keep], sg[keep]
+        g[:, 0] += ox
+        g[:, 1] += oy
+        rows.append(g)
+        scores.append(sg)
+    if not rows:
+        return np.zeros((0, 5), np.float32), np.zeros(0), np.zeros(0, int)
+    g = np.concatenate(rows)
+    s = np.concatenate(scores)
+    order = np.argsort(-s, kind="stable")
+    g, s = g[order], s[order]
+    kept: list[int] = []
+    for i in range(len(g)):
+        if len(kept) >= top:
+            break
+        if kept:
+            k = np.asarray(kept)
+            near = np.hypot(g[k, 0] - g[i, 0], g[k, 1] - g[i, 1]) < 4.0
+            dt = np.abs(((g[k, 4] - g[i, 4]) + math.pi / 2) % math.pi - math.pi / 2) < math.radians(10)
+            if (near & dt).any():
+                continue
+        kept.append(i)
+    g, s = g[kept], s[kept]
+    g[:, 2] += widen
+    kd = np.array([_landing_kind(sc, x) for x in g], int)
+    return g, s, kd
+
+
+def _landing_kind(sc: dict[str, Any], g: np.ndarray) -> int:
+    labels = sc["labels"]
+    h, w = labels.shape
+    ix, iy = int(round(float(g[0]))), int(round(float(g[1])))
+    if not (0 <= ix < w and 0 <= iy < h) or labels[iy, ix] == 0:
+        return KINDS.index("table")
+    return KINDS.index("object") if outcome(sc, g)[1] else KINDS.index("straddle")
+
+
+def collision_cause(sc: dict[str, Any], g: np.ndarray) -> str:
+    """Why a grasp is not collision-free: "too wide" (opening > maximum), "outside" (a finger leaves
+    the image), "own object" (a finger lands on the grasped object itself, i.e. the opening is too
+    narrow or off-centre), "other object" (only on a neighbour above z_g), "table grasp" (centre on
+    the table and a finger on an object)."""
+    height, labels = sc["height"], sc["labels"]
+    h, w = labels.shape
+    if float(g[2]) > MAX_OPEN:
+        return "too wide"
+    ix, iy = int(round(float(g[0]))), int(round(float(g[1])))
+    if not (0 <= ix < w and 0 <= iy < h):
+        return "outside"
+    left, right, _ = gripper_regions(g[None], FINGER_W, FINGER_D)
+    corners = np.concatenate([left[0], right[0]])
+    if not ((corners >= -0.5).all() and (corners[:, 0] < w - 0.5).all() and (corners[:, 1] < h - 0.5).all()):
+        return "outside"
+    k = int(labels[iy, ix])
+    if not k:
+        return "table grasp"
+    z_g = 0.5 * (float(height[iy, ix]) + float(sc["base"][k]))
+    fingers = _fill((h, w), left[0]) | _fill((h, w), right[0])
+    hit = fingers & (height >= z_g)
+    return "own object" if (labels[hit] == k).any() else "other object"
+
+
+# --------------------------------------------------------------------------------------------
 # ground truth
 # --------------------------------------------------------------------------------------------
 
@@ -195,6 +372,7 @@ def outcome(sc: dict[str, Any], g: np.ndarray) -> tuple[bool, bool]:
     corners = np.concatenate([left[0], right[0]])
     inside = bool((corners[:, 0] >= -0.5).all() and (corners[:, 0] < w - 0.5).all() and (corners[:, 1] >= -0.5).all()
                   and (corners[:, 1] < h - 0.5).all())
+    inside = inside and float(g[2]) <= MAX_OPEN  # the gripper cannot open wider
     fingers = _fill((h, w), left[0]) | _fill((h, w), right[0])
     free = inside and bool((height[fingers] < z_g).all()) if k else inside and bool((height[fingers] <= 0).all())
     if not k:
@@ -253,15 +431,22 @@ def loop_reference(depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float
 # --------------------------------------------------------------------------------------------
 
 
-def run_config(n_objects: int, scenes: int, seed: int) -> dict[str, Any]:
+def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None) -> dict[str, Any]:
+    """detector: None (the stand-in) or a callable (scene, rgb) -> (grasps, network scores, kinds)."""
     strategies = ("network top-1", "s_g top-1 (paper)", "s_c + s_o (no s_h)", "s_g + network", "random valid", "oracle (any candidate)")
     res = {s: {"collision_free": 0, "on_object": 0, "success": 0} for s in strategies}
     chosen_kind = {s: np.zeros(len(KINDS), int) for s in strategies[:-1]}
+    causes: dict[str, dict[str, int]] = {s: {} for s in strategies[:-1]}
     plane_err, cand_counts, cand_success = [], [], []
     for i in range(scenes):
         rng = np.random.default_rng([seed, n_objects, i])
         sc = make_bin_scene(n_objects, rng)
-        g, net, kd = stand_in_candidates(sc, rng)
+        if detector is None:
+            g, net, kd = stand_in_candidates(sc, rng)
+        else:  # the same scenes; the RGB from its own generator, so the stand-in's draws are unchanged
+            g, net, kd = detector(sc, render_rgb(sc, np.random.default_rng([seed, n_objects, i, 7])))
+        if not len(g):
+            g, net, kd = np.zeros((1, 5), np.float32) + [0, 0, 10, FINGER_D, 0], np.zeros(1), np.full(1, KINDS.index("table"))
         plane = fit_support_plane(sc["depth"])
         plane_err.append(abs(plane.c - sc["table_c"]) * 1e3)
         r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
@@ -287,6 +472,9 @@ def run_config(n_objects: int, scenes: int, seed: int) -> dict[str, Any]:
             res[s]["on_object"] += on
             res[s]["success"] += free and on
             chosen_kind[s][kd[j]] += 1
+            if not free:
+                cause = collision_cause(sc, g[j])
+                causes[s][cause] = causes[s].get(cause, 0) + 1
         any_ok = bool(ok.any())
         res["oracle (any candidate)"]["success"] += any_ok
         res["oracle (any candidate)"]["collision_free"] += any(a for a, _ in outs)
@@ -298,6 +486,7 @@ def run_config(n_objects: int, scenes: int, seed: int) -> dict[str, Any]:
         rows[s]["success_ci95"] = round(100 * 1.96 * math.sqrt(p * (1 - p) / scenes), 1)
         if s in chosen_kind:
             rows[s]["chosen_kind"] = {KINDS[t]: int(chosen_kind[s][t]) for t in range(len(KINDS))}
+            rows[s]["collision_causes"] = dict(sorted(causes[s].items()))
     return {"objects": n_objects, "scenes": scenes, "strategies": rows, "candidates_per_scene": float(np.mean(cand_counts)),
             "successful_candidate_share": round(100 * float(np.mean(cand_success)), 1),
             "plane_fit_error_mm": {"median": round(float(np.median(plane_err)), 3), "max": round(float(np.max(plane_err)), 3)}}
@@ -348,25 +537,8 @@ def machine() -> str:
             f"{platform.system()}")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=int, default=200, help="scenes per object count (default 200)")
-    ap.add_argument("--objects", type=int, nargs="+", default=[5, 10], help="objects per scene (default 5 10, as the paper)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--repeats", type=int, default=20, help="timing repeats, median (default 20)")
-    ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")
-    args = ap.parse_args()
-    t0 = time.perf_counter()
-    load_before = os.getloadavg()
-    configs = [run_config(n, args.scenes, args.seed) for n in args.objects]
-    tm = timing(args.seed, args.repeats)
-    out = {"machine": machine(), "load_average": [round(load_before[0], 2), round(os.getloadavg()[0], 2)], "seed": args.seed,
-           "configs": configs, "timing": tm, "seconds": round(time.perf_counter() - t0, 1)}
-    if args.json:
-        print(json.dumps(out, indent=2))
-        return
-    print(f"Machine: {out['machine']}; 1-minute load average {out['load_average'][0]:.2f} before, "
-          f"{out['load_average'][1]:.2f} after (other processes slow the timings alike)\n")
+def _print_table(configs: list[dict[str, Any]], detector: str) -> None:
+    print(f"**Detector: {detector}**\n")
     print("| objects | strategy | collision-free % | on an object % | success % (both) | chosen: object / straddle / part / table |")
     print("|---|---|---|---|---|---|")
     for c in configs:
@@ -378,8 +550,106 @@ def main() -> None:
     for c in configs:
         print(f"- {c['objects']} objects: {c['scenes']} scenes, {c['candidates_per_scene']:.0f} candidates per scene, "
               f"{c['successful_candidate_share']:.1f} % of candidates succeed; support plane error (c) median "
-              f"{c['plane_fit_error_mm']['median']:.2f} mm, max {c['plane_fit_error_mm']['max']:.2f} mm")
-    print(f"\nscore_grasps, {tm['candidates']} candidates on {tm['image']}: {tm['score_grasps_ms']:.2f} ms; per-candidate loop "
+              f"{c['plane_fit_error_mm']['median']:.2f} mm, max {c['plane_fit_error_mm']['max']:.2f} mm"
+              + (f"; {c['seconds']:.0f} s" if "seconds" in c else ""))
+    for c in configs:
+        for s in ("network top-1", "s_g top-1 (paper)"):
+            cc = c["strategies"][s].get("collision_causes") or {}
+            if cc:
+                print(f"- {c['objects']} objects, {s}: collisions by cause: " + ", ".join(f"{k} {v}" for k, v in cc.items()))
+    print()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=200, help="scenes per object count (default 200)")
+    ap.add_argument("--objects", type=int, nargs="+", default=[5, 10], help="objects per scene (default 5 10, as the paper)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=20, help="timing repeats, median (default 20)")
+    ap.add_argument("--detector", choices=("standin", "gknet", "both"), default="standin",
+                    help="candidates from the stand-in detector (default), a trained GKNet, or both (same scenes)")
+    ap.add_argument("--checkpoint", default=None, help="GKNet checkpoint (default: train one here, see --train-*)")
+    ap.add_argument("--train-images", type=int, default=600, help="synthetic single-object images to train on (default 600)")
+    ap.add_argument("--train-epochs", type=int, default=14, help="training epochs (default 14)")
+    ap.add_argument("--workdir", default=None, help="keep the training data and run here (default: a temporary folder)")
+    ap.add_argument("--top", type=int, default=50, help="GKNet candidates per scene, best first (default 50)")
+    ap.add_argument("--tiles", type=int, default=2, help="GKNet on a tiles x tiles grid of crops (default 2; 1 = whole scene)")
+    ap.add_argument("--tile", type=int, default=200, help="crop side in pixels with --tiles > 1 (default 200)")
+    ap.add_argument("--widen", type=float, nargs="+", default=[0.0],
+                    help="pixels added to GKNet's predicted openings; several values: one GKNet table each (default 0)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")
+    ap.add_argument("--json-out", default=None, help="also write that JSON object to this file")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    load_before = os.getloadavg()
+    out: dict[str, Any] = {"machine": machine(), "seed": args.seed}
+    if args.detector in ("standin", "both"):
+        t = time.perf_counter()
+        out["configs"] = [run_config(n, args.scenes, args.seed) for n in args.objects]
+        out["standin_seconds"] = round(time.perf_counter() - t, 1)
+    if args.detector in ("gknet", "both"):
+        import tempfile
+
+        import torch
+
+        from gknet.predict import load_model
+
+        g: dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(), "top": args.top, "tiles": args.tiles,
+                             "tile": args.tile if args.tiles > 1 else SIZE}
+        tmp = None
+        if args.checkpoint:
+            g["checkpoint"] = args.checkpoint
+        else:
+            tmp = tempfile.TemporaryDirectory() if not args.workdir else None
+            root = Path(args.workdir or tmp.name)  # type: ignore[union-attr]
+            tr = train_checkpoint(root, args.train_images, args.train_epochs)
+            g["training"] = tr
+            g["checkpoint"] = tr["checkpoint"]
+        model, ck = load_model(g["checkpoint"])
+        g["checkpoint_info"] = {"arch": ck["arch"].get("arch"), "input_size": int(ck["input_size"]), "best": ck.get("best"),
+                                "height": float(ck["height"])}
+        g["runs"] = []
+        for wd in args.widen:
+            det = (lambda sc, rgb, wd=wd: gknet_candidates(model, ck, sc, rgb, top=args.top, tiles=args.tiles, tile=args.tile, widen=wd))
+            cfgs = []
+            for n in args.objects:
+                t = time.perf_counter()
+                c = run_config(n, args.scenes, args.seed, detector=det)
+                c["seconds"] = round(time.perf_counter() - t, 1)
+                cfgs.append(c)
+            g["runs"].append({"widen": wd, "configs": cfgs})
+        out["gknet"] = g
+        if tmp is not None:
+            tmp.cleanup()
+    out["timing"] = timing(args.seed, args.repeats)
+    out["load_average"] = [round(load_before[0], 2), round(os.getloadavg()[0], 2)]
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(out, indent=2, default=float))
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+        return
+    tm = out["timing"]
+    print(f"Machine: {out['machine']}; 1-minute load average {out['load_average'][0]:.2f} before, "
+          f"{out['load_average'][1]:.2f} after (other processes slow the timings alike)\n")
+    if "configs" in out:
+        _print_table(out["configs"], "stand-in (antipodal + distractor grasps, random network scores)")
+    if "gknet" in out:
+        g = out["gknet"]
+        ci = g["checkpoint_info"]
+        best = ci.get("best") or {}
+        head = (f"GKNet {ci['arch']} (input {ci['input_size']}), {g['checkpoint']}, best val top-1 "
+                f"{100 * float(best.get('value') or float('nan')):.1f} % (epoch {best.get('epoch')})")
+        if "training" in g:
+            tr = g["training"]
+            head += (f"; trained here on {tr['images']} synthetic single-object images ({tr['train_samples']} train / "
+                     f"{tr['val_samples']} val after AJD), {tr['epochs']} epochs: data {tr['prep_seconds']:.0f} s + training "
+                     f"{tr['train_seconds']:.0f} s")
+        grid = f"{g['tiles']}x{g['tiles']} crops of {g['tile']} px" if g["tiles"] > 1 else f"the whole {SIZE} px scene"
+        for run in g["runs"]:
+            wtxt = f", openings widened by {run['widen']:g} px" if run["widen"] else ", openings as predicted"
+            _print_table(run["configs"], f"{head}; top {g['top']} grasps per scene from {grid}{wtxt}")
+    print(f"score_grasps, {tm['candidates']} candidates on {tm['image']}: {tm['score_grasps_ms']:.2f} ms; per-candidate loop "
           f"(exact rasterisation): {tm['loop_reference_ms']:.1f} ms ({tm['speedup']:.0f}x); mean |diff| s_c {tm['mean_abs_diff_s_c']:.3f}, "
           f"s_o {tm['mean_abs_diff_s_o']:.3f}; same best: {tm['same_best_as_loop']}")
     print(f"fit_support_plane: {tm['fit_support_plane_ms']:.1f} ms at {tm['image']}, {tm['fit_support_plane_640x480_ms']:.1f} ms at 640x480")

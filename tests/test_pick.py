@@ -232,3 +232,37 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
     np.save(mismatch, np.ones((10, 10), np.float32))
     res = run(["--checkpoint", tmp_path / "run" / "last.pt", "--rgb", rgb_path, "--depth", mismatch])
     assert res.exit_code == 3 and "depth is 10x10" in res.stderr
+
+
+def _bench_binpick():  # type: ignore[no-untyped-def]
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_binpick.py"
+    spec = importlib.util.spec_from_file_location("bench_binpick", path)
+    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
+
+
+def test_bench_binpick_rgb_follows_the_depth_z_order_and_tiles_cover() -> None:
+    b = _bench_binpick()
+    rng = np.random.default_rng([0, 10, 3])
+    sc = b.make_bin_scene(10, rng)
+    rgb = b.render_rgb(sc, np.random.default_rng(1))
+    labels = sc["labels"]
+    assert rgb.shape == labels.shape + (3,) and rgb.dtype == np.uint8
+    # every visible object pixel has its own object's hue: pixels of one label share a colour direction
+    for k in np.unique(labels[labels > 0]):
+        px = rgb[labels == k].astype(float)
+        d = px / np.maximum(np.linalg.norm(px, axis=1, keepdims=True), 1e-9)
+        assert np.median(np.linalg.norm(d - np.median(d, 0), axis=1)) < 0.1
+    # an object stacked on another is visible where it lies over it (the label map is the z-order)
+    for k, X, Y, base in sc["objects"]:
+        if base > 0:
+            assert (labels[Y, X] == k).mean() > 0.5
+    for tiles in (1, 2, 3):
+        cover = np.zeros((b.SIZE, b.SIZE), bool)
+        tile = b.SIZE if tiles == 1 else 200
+        for ox, oy in b.tile_origins(b.SIZE, tiles, tile):
+            cover[oy:oy + tile, ox:ox + tile] = True
+        assert cover.all()
