@@ -9,7 +9,6 @@ with ``h`` the checkpoint's evaluation height (mean h of its training split).
 from __future__ import annotations
 
 import os
-import platform
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -128,15 +127,9 @@ def device_name(device: torch.device) -> str:
     """A human name of the device: the GPU's name, or the CPU model and thread count."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name} ({torch.get_num_threads()} threads)"
+    from gkdata.sysinfo import cpu_name
+
+    return f"{cpu_name()} ({torch.get_num_threads()} threads)"
 
 
 def time_inference(model: torch.nn.Module, ck: dict[str, Any], inputs: list[torch.Tensor], *, device: torch.device,
