@@ -99,15 +99,11 @@ def make_real(root: Path, images: int) -> Path:
     rgbs = sorted((base / "jacquard").rglob("*_RGB.png"))
     if not rgbs:
         sys.exit(f"real Jacquard samples not found under {base}: set GKDATA_SAMPLES")
+    from bench_ingest import replicate_jacquard  # the same hard-linked copies under new object ids
+
     src = root / "src"
-    for n in range(images):
-        rgb = rgbs[n % len(rgbs)]
-        key = rgb.name[: -len("_RGB.png")]
-        _, obj = key.split("_", 1)
-        new_obj = f"{n:08x}{obj[8:]}"
-        (src / new_obj).mkdir(parents=True, exist_ok=True)
-        for f in rgb.parent.glob(f"{key}_*"):
-            os.link(f, src / new_obj / f.name.replace(obj, new_obj))
+    src.mkdir(parents=True, exist_ok=True)
+    replicate_jacquard(base / "jacquard", src, images)
     return src
 
 
