@@ -49,21 +49,28 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
     ref = tmp_path / "ref.h5"
     subprocess.run(_cmd(src, ref, "--shard-size", "2"), cwd=REPO, check=True, capture_output=True)
     want = _store_content(ref)
-    t_full = float(__import__("json").loads(subprocess.run(
-        _cmd(src, tmp_path / "t.h5", "--shard-size", "2"), cwd=REPO, check=True, capture_output=True, text=True).stdout)["seconds"])
-    # kill at several moments across the run: during reading, around assembly, near the end
+    n_shards = 15  # 30 images in shards of 2
+    # kill at several moments across the run, chosen by the progress seen on disk (not by a clock,
+    # which on a loaded 2-core CI machine lands before start-up or after the end): after the first
+    # shard, in the middle, near the end of reading, and once every shard is written (assembly)
     interrupted = 0
-    for frac in (0.15, 0.4, 0.7, 0.9, 0.97):
-        out = tmp_path / f"k{frac}.h5"
+    for target in (1, 5, 10, 14, n_shards):
+        out = tmp_path / f"k{target}.h5"
         for workers in ("1", "2"):
             if out.exists():
                 out.unlink()
+            work = Path(str(out) + ".partial")
             p = subprocess.Popen(_cmd(src, out, "--shard-size", "2", "--workers", workers), cwd=REPO,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-            time.sleep(max(0.05, frac * t_full + (0.8 if workers == "2" else 0.3)))
-            os.killpg(p.pid, signal.SIGKILL)  # the driver and its worker processes
+            deadline = time.monotonic() + 300
+            while p.poll() is None and time.monotonic() < deadline:
+                if work.is_dir() and len(list(work.glob("shard-*.h5"))) >= target:
+                    break
+                time.sleep(0.002)
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)  # the driver and its worker processes
             p.wait()
-            interrupted += Path(str(out) + ".partial").exists()
+            interrupted += work.exists()
             # never a half-written store at the output path
             if out.exists():
                 assert validate_store(out) == []
@@ -72,7 +79,8 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
             assert validate_store(out) == []
             assert _store_content(out) == want
             assert not Path(str(out) + ".partial").exists() and not Path(str(out) + ".tmp").exists()
-    assert interrupted >= 5, f"only {interrupted} of 10 kills landed mid-ingest"
+    # the kills while reading (targets 1-14) cannot miss; the one at assembly may find the run done
+    assert interrupted >= 8, f"only {interrupted} of 10 kills landed mid-ingest"
 
 
 def test_peak_memory_5000_images_under_1gb(tmp_path: Path) -> None:
