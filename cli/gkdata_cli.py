@@ -241,8 +241,14 @@ def validate(store: str, as_json: bool) -> None:
 @click.option("--defects", "defect_fraction", default=0.3, show_default=True, type=click.FloatRange(0, 1),
               help="Jacquard: share of images planted with one of the paper's four annotation failures "
               "(one_sided, implausible, sparse, orientation_dependent), recorded in manifest.json.")
+@click.option("--compression", default="format", show_default=True, type=click.Choice(["format", "none"]),
+              help="format: PNGs deflated and depth TIFFs LZW-compressed, as the real files; none: stored PNGs and "
+              "uncompressed TIFFs (valid files of the same formats; Jacquard: ~15x the disk, half the CPU to write).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
+              help="Processes generating images; the files are the same for any number.")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object.")
-def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_fraction: float, as_json: bool) -> None:
+def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_fraction: float, compression: str,
+          workers: int, as_json: bool) -> None:
     """Write a synthetic dataset in the real on-disk format, with its ground truth in manifest.json.
 
     Procedural objects (boxes, cylinders, L and T shapes, mugs, thin tools) on a table, seen from
@@ -257,8 +263,9 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
     t0 = time.perf_counter()
     try:
         manifest = _with_progress(lambda cb: synth_dataset(
-            SynthOptions(fmt, n, out, seed=seed, size=size, views=views, defect_fraction=defect_fraction),
-            progress=lambda d, t: cb("synth", d, t)), quiet=as_json)
+            SynthOptions(fmt, n, out, seed=seed, size=size, views=views, defect_fraction=defect_fraction,
+                         compression=compression),
+            progress=lambda d, t: cb("synth", d, t), workers=workers), quiet=as_json)
     except (FileExistsError, ValueError) as exc:
         _fail(str(exc), EXIT_IO)
     from collections import Counter

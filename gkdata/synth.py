@@ -37,7 +37,7 @@ import numpy as np
 
 from gkdata.geometry import grasps_to_corners, normalize_angle
 
-__all__ = ["SynthOptions", "SynthImage", "make_scene", "synth_dataset", "DEFECTS", "OBJECT_KINDS"]
+__all__ = ["SynthOptions", "SynthImage", "make_scene", "synth_dataset", "DEFECTS", "OBJECT_KINDS", "COMPRESSIONS"]
 
 DEFECTS = ("one_sided", "implausible", "sparse", "orientation_dependent")
 OBJECT_KINDS = ("box", "cylinder", "l_shape", "t_shape", "mug", "tool")
@@ -57,6 +57,9 @@ class SynthOptions:
         views: views (poses) per object.
         defect_fraction: Jacquard share of images planted with one of the four defects.
         max_opening: gripper's maximum opening, as a fraction of the image width.
+        compression: ``format`` writes PNGs deflated and depth TIFFs LZW-compressed, as the real
+            files are; ``none`` writes stored PNGs and uncompressed TIFFs (valid files of the same
+            formats, the readers take them unchanged; ~15x the disk, half the CPU to write).
     """
 
     fmt: str
@@ -67,6 +70,7 @@ class SynthOptions:
     views: int = 5
     defect_fraction: float = 0.3
     max_opening: float = 0.2
+    compression: str = "format"
 
 
 @dataclass
@@ -149,14 +153,24 @@ def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: floa
 
 # -- grasps --------------------------------------------------------------------------------------
 
+def _pixel(coord: np.ndarray, size: int) -> np.ndarray:
+    """Nearest pixel index of ``coord``, clamped into [0, size - 1] (np.clip costs ~40 us a call)."""
+    i = np.rint(coord).astype(np.int64)
+    np.maximum(i, 0, out=i)
+    np.minimum(i, size - 1, out=i)
+    return i
+
+
 def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, max_opening: float, jaw: float,
                    clearance: float, friction_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
     """Antipodal grasps on ``mask`` (vectorised over candidates); returns (good (N, 5), bad (M, 5)),
     ``bad`` being candidates that fail one test (negatives for Cornell)."""
     h, w = mask.shape
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    nz = cv2.findNonZero(mask)  # row-major like np.nonzero, ~5x faster
+    if nz is None:
         return np.zeros((0, 5), np.float32), np.zeros((0, 5), np.float32)
+    nz = nz.reshape(-1, 2)
+    xs, ys = nz[:, 0], nz[:, 1]
     m = count * 6
     pick = rng.integers(0, len(xs), m)
     c = np.stack([xs[pick], ys[pick]], 1).astype(np.float64) + rng.uniform(-0.4, 0.4, (m, 2))
@@ -166,8 +180,7 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
     half = max_opening / 2 + jaw
     steps = np.arange(-half, half + 0.5, 0.5)  # (S,)
     pts = c[:, None, :] + steps[None, :, None] * u[:, None, :]  # (m, S, 2)
-    px = np.clip(np.round(pts[..., 0]).astype(np.int64), 0, w - 1)
-    py = np.clip(np.round(pts[..., 1]).astype(np.int64), 0, h - 1)
+    px, py = _pixel(pts[..., 0], w), _pixel(pts[..., 1], h)
     outside_img = (pts[..., 0] < 0) | (pts[..., 0] > w - 1) | (pts[..., 1] < 0) | (pts[..., 1] > h - 1)
     on = (mask[py, px] > 0) & ~outside_img  # (m, S)
     mid = len(steps) // 2
@@ -187,30 +200,31 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
     extra = (on & window & ((idx < lo) | (idx > hi))).any(axis=1)
     opening = seg + 2 * clearance
     gc = c + ((dr - dl) / 2)[:, None] * u
-    # antipodal: normals at the contacts (gradient of the blurred mask) within the friction cone
-    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 1.5)
+    # antipodal: normals at the contacts (gradient of the blurred mask) within the friction cone;
+    # the gradient is computed in the object's bounding box (it is zero farther out)
+    pad = 8
+    y0, y1 = max(0, int(ys.min()) - pad), min(h, int(ys.max()) + pad + 1)
+    x0, x1 = max(0, int(xs.min()) - pad), min(w, int(xs.max()) + pad + 1)
+    soft = cv2.GaussianBlur(mask[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.5)
     gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
     cos_ok = math.cos(math.radians(friction_deg))
     ok_normals = np.ones(m, bool)
     for sign, d in ((-1, dl), (1, dr)):
         p = c + (sign * d)[:, None] * u  # the contact point on this side
-        qx = np.clip(np.round(p[:, 0]).astype(np.int64), 0, w - 1)
-        qy = np.clip(np.round(p[:, 1]).astype(np.int64), 0, h - 1)
+        qx, qy = _pixel(p[:, 0] - x0, x1 - x0), _pixel(p[:, 1] - y0, y1 - y0)
         n = np.stack([gx[qy, qx], gy[qy, qx]], 1).astype(np.float64)
         norm = np.linalg.norm(n, axis=1)
         outward = -n / np.maximum(norm, 1e-9)[:, None]  # the mask gradient points inward
         ok_normals &= (norm > 1e-6) & ((outward * u).sum(axis=1) * sign > cos_ok)
-    # jaw rectangles (jaw x 2 px thick, just outside the contacts) must be free
+    # jaw rectangles (jaw x 2 px thick, just outside the contacts) must be free: 2 x 5 x 3 samples each
+    a, b = np.meshgrid(np.linspace(-jaw / 2, jaw / 2, 5), np.array([-1.0, 0.0, 1.0]), indexing="ij")
+    a, b = a.reshape(-1), b.reshape(-1)
     jaw_free = np.ones(m, bool)
     for sign in (-1, 1):
-        centre = gc + (sign * (opening / 2))[:, None] * u
-        for a in np.linspace(-jaw / 2, jaw / 2, 5):
-            for b in (-1.0, 0.0, 1.0):
-                q = centre + a * v + b * u
-                qx = np.clip(np.round(q[:, 0]).astype(np.int64), 0, w - 1)
-                qy = np.clip(np.round(q[:, 1]).astype(np.int64), 0, h - 1)
-                jaw_free &= mask[qy, qx] == 0
+        centre = gc + (sign * (opening / 2))[:, None] * u  # (m, 2)
+        q = centre[:, None, :] + a[None, :, None] * v[:, None, :] + b[None, :, None] * u[:, None, :]  # (m, 15, 2)
+        jaw_free &= ~(mask[_pixel(q[..., 1], h), _pixel(q[..., 0], w)] > 0).any(axis=1)
     inside = (gc[:, 0] > jaw) & (gc[:, 0] < w - 1 - jaw) & (gc[:, 1] > jaw) & (gc[:, 1] < h - 1 - jaw)
     fits = (opening <= max_opening) & (seg > 2)
     good = fits & ~extra & ok_normals & jaw_free & inside
@@ -228,12 +242,12 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np
     is done in the object's bounding box (plus the blur and shadow margins)."""
     h, w = mask.shape
     table = np.array(rng.uniform(150, 215, 3), np.float32)
-    fx, fy = rng.uniform(0.02, 0.05), rng.uniform(0.01, 0.03)
-    xx = np.arange(w, dtype=np.float32) * np.float32(fx)
-    yy = np.arange(h, dtype=np.float32) * np.float32(fy)
-    # 6 sin(fx x + fy y), separably: sin(a + b) = sin a cos b + cos a sin b
-    grain = 6 * (np.outer(np.cos(yy), np.sin(xx)) + np.outer(np.sin(yy), np.cos(xx)))
-    img = grain[..., None] + table  # (h, w, 3) float32
+    # wood-like stripes 6 sin(f (x + s y)) with an integer slope s (0: vertical, 1: 45 degrees, 2):
+    # one row of colours, repeated with a shift of s px per row by a strided view (no per-pixel maths)
+    f, slope = rng.uniform(0.02, 0.05), int(rng.integers(0, 3))
+    t = np.arange(w + slope * (h - 1), dtype=np.float32)
+    row = np.ascontiguousarray(np.clip(np.rint(6 * np.sin(np.float32(f) * t)[:, None] + table), 0, 255).astype(np.uint8))
+    img = np.lib.stride_tricks.as_strided(row, shape=(h, w, 3), strides=(slope * 3, 3, 1)).copy()
     colour = np.array(rng.uniform(20, 235, 3), np.float32)
     rows = np.flatnonzero(mask.any(axis=1))
     if len(rows):
@@ -242,12 +256,12 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np
         y0, y1 = max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)
         x0, x1 = max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)
         m2 = mask[y0:y1, x0:x1] > 0
+        sub = img[y0:y1, x0:x1].astype(np.float32)
         # light from the upper left: shade by the height map's slope
         soft = cv2.GaussianBlur(np.ascontiguousarray(height[y0:y1, x0:x1], np.float32), (0, 0), 1.2)
         gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
         light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
-        sub = img[y0:y1, x0:x1]
         sub[m2] = colour[None, :] * light[m2][:, None]
         # a soft shadow beside the object (the mask shifted 6 px down-right, blurred)
         shifted = np.zeros(m2.shape, np.float32)
@@ -255,7 +269,8 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np
         shadow = cv2.GaussianBlur(shifted, (0, 0), 4)
         shadow[m2] = 0.0
         sub *= (1 - 0.25 * shadow)[..., None]
-    return np.clip(img, 0, 255).astype(np.uint8)
+        img[y0:y1, x0:x1] = cv2.convertScaleAbs(sub)  # round and saturate; sub >= 0
+    return img
 
 
 def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, camera_height: float,
@@ -304,14 +319,24 @@ def _object_id(rng: np.random.Generator, short: bool) -> str:
 
 # -- writers --------------------------------------------------------------------------------------
 
-def _write_png(path: Path, img: np.ndarray) -> None:
+COMPRESSIONS = ("format", "none")
+# PNG without row filters: on these scenes (flat colours, a smooth grain) it is ~3x faster to write
+# than libpng's adaptive filtering and the files come out smaller
+_PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
+               "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
+# LZW, as the real Jacquard depth files; "none" writes uncompressed TIFFs (any TIFF reader takes both)
+_TIFF_PARAMS = {"format": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW],
+                "none": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_NONE]}
+
+
+def _write_png(path: Path, img: np.ndarray, compression: str = "format") -> None:
     arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
-    if not cv2.imwrite(str(path), arr, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+    if not cv2.imwrite(str(path), arr, _PNG_PARAMS[compression]):
         raise OSError(f"{path}: could not write PNG")
 
 
-def _write_tiff(path: Path, depth: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), depth.astype(np.float32), [cv2.IMWRITE_TIFF_COMPRESSION, 5]):  # LZW, as Jacquard
+def _write_tiff(path: Path, depth: np.ndarray, compression: str = "format") -> None:
+    if not cv2.imwrite(str(path), np.ascontiguousarray(depth, np.float32), _TIFF_PARAMS[compression]):
         raise OSError(f"{path}: could not write TIFF")
 
 
@@ -358,9 +383,11 @@ def _cornell_text(g: np.ndarray, rng: np.random.Generator, *, nan_rect: bool) ->
 _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a rotation: robot-base-like axes
 
 
-def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> str:
+def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
     """PCD v0.7 ASCII: one point per valid pixel, mm, rotated into a base-like frame (a rotation
-    keeps the Euclidean range, which is what readers take as depth)."""
+    keeps the Euclidean range, which is what readers take as depth). Rows are
+    ``"%.6f %.6f %.6f %.4e %d"``, formatted by array arithmetic (format_rows), ~10x faster than
+    Python's %-formatting of 300k rows."""
     h, w = depth_m.shape
     idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
     v, u = np.divmod(idx, w)
@@ -369,87 +396,231 @@ def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> str:
     pts = ray * (depth_m.reshape(-1)[idx].astype(np.float64) * 1000.0)[:, None]
     pts = pts @ _ROT.T
     rgbf = rng.uniform(4.0e6, 1.6e7, len(idx))
-    rows = np.column_stack([pts, rgbf]).tolist()  # python floats: %-formatting lists is ~2x faster than f-strings of numpy scalars
-    body = "\n".join(["%.6f %.6f %.6f %.4e %d" % (x, y, z, c, i) for (x, y, z, c), i in zip(rows, idx.tolist())])
+    body = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
     head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
             f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
-    return head + body + "\n"
+    return head.encode() + body
+
+
+def _digit_tables() -> dict[tuple[int, str], np.ndarray]:
+    """Lookup tables of ``S{w}`` digit strings for 0 .. 10**w - 1 (w = 1, 2, 3): ``full`` with
+    leading zeros; ``lead`` (the number's first chunk) and ``inner`` (after zero chunks) with the
+    leading zeros as NUL bytes, ``inner`` being all NUL for 0 and ``last`` keeping the final 0."""
+    t = {}
+    for w in (1, 2, 3):
+        full = [f"{i:0{w}d}".encode() for i in range(10**w)]
+        t[(w, "full")] = np.array(full, f"S{w}")
+        t[(w, "last")] = np.array([f"{i:{w}d}".replace(" ", "\0").encode() for i in range(10**w)], f"S{w}")
+        t[(w, "inner")] = np.array([b"\0" * w] + [f"{i:{w}d}".replace(" ", "\0").encode() for i in range(1, 10**w)], f"S{w}")
+    return t
+
+
+_DIGITS = _digit_tables()
+_POW10 = 10.0 ** np.arange(-300, 301)  # exact powers of ten where a float has them (pow() per element is slow)
+
+
+def _int_segments(n: np.ndarray, width: int, *, pad: bool) -> list[np.ndarray]:
+    """``S`` columns with the decimal digits of the non-negative int64 ``n`` (< 10**width), three
+    per table lookup (integer division is the slow part). With ``pad`` the leading zeros are NUL
+    bytes, which format_rows removes; the last digit is always shown."""
+    k = -(-width // 3)
+    top = width - 3 * (k - 1)
+    chunks = []
+    rest = n
+    for _ in range(k - 1):
+        rest, low = np.divmod(rest, 1000)
+        chunks.append(low)
+    chunks.append(rest)
+    chunks.reverse()
+    widths = [top] + [3] * (k - 1)
+    if not pad:
+        return [_DIGITS[(w, "full")][c] for w, c in zip(widths, chunks)]
+    out = []
+    zero_so_far = None
+    for j, (w, c) in enumerate(zip(widths, chunks)):
+        padded = _DIGITS[(w, "last" if j == k - 1 else "inner")][c]
+        out.append(padded if zero_so_far is None else np.where(zero_so_far, padded, _DIGITS[(w, "full")][c]))
+        zero_so_far = (c == 0) if zero_so_far is None else (zero_so_far & (c == 0))
+    return out
+
+
+def _const(text: bytes, n: int) -> np.ndarray:
+    return np.broadcast_to(np.array(text, f"S{len(text)}"), (n,))
+
+
+def format_rows(fields: list[tuple[str, np.ndarray, int]], sep: bytes = b" ", end: bytes = b"\n") -> bytes:
+    """Text rows from columns, by array arithmetic: ``("f", v, d)`` is ``%.{d}f``, ``("e", v, d)``
+    is ``%.{d}e`` (v > 0, exponent below 100), ``("d", v, 0)`` is ``%d`` (v >= 0). Matches
+    Python's %-formatting except where the decimal rounding of a float sits within an ulp of a tie.
+    Each row is a record of fixed-width byte fields; the padding NULs are dropped at the end."""
+    n = len(fields[0][1])
+    segs: list[np.ndarray] = []
+    for j, (kind, v, d) in enumerate(fields):
+        if j:
+            segs.append(_const(sep, n))
+        if kind == "f":
+            v = np.asarray(v, np.float64)
+            scaled = np.rint(np.abs(v) * 10.0**d).astype(np.int64)
+            ip, fp = np.divmod(scaled, 10**d)
+            segs.append((np.signbit(v).astype(np.uint8) * np.uint8(ord("-"))).view("S1"))
+            segs += _int_segments(ip, len(str(int(ip.max()))) if n else 1, pad=True)
+            if d:
+                segs.append(_const(b".", n))
+                segs += _int_segments(fp, d, pad=False)
+        elif kind == "e":
+            v = np.asarray(v, np.float64)
+            e = np.floor(np.log10(v)).astype(np.int64)
+            for _ in range(2):  # log10 may be one off at a power of ten, and rounding may carry to 10.0
+                m = np.rint(v / _POW10[e - d + 300]).astype(np.int64)
+                e = e + (m >= 10 ** (d + 1)) - (m < 10**d)
+            lead, rest = np.divmod(np.rint(v / _POW10[e - d + 300]).astype(np.int64), 10**d)
+            segs += _int_segments(lead, 1, pad=False)
+            if d:
+                segs.append(_const(b".", n))
+                segs += _int_segments(rest, d, pad=False)
+            segs.append(_const(b"e", n))
+            segs.append(np.where(e < 0, b"-", b"+").astype("S1"))
+            segs += _int_segments(np.abs(e), 2, pad=False)
+        elif kind == "d":
+            iv = np.asarray(v, np.int64)
+            segs += _int_segments(iv, len(str(int(iv.max()))) if n else 1, pad=True)
+        else:
+            raise ValueError(f"unknown field kind {kind!r}")
+    segs.append(_const(end, n))
+    rec = np.empty(n, np.dtype([(f"f{j}", a.dtype) for j, a in enumerate(segs)]))
+    for j, a in enumerate(segs):
+        rec[f"f{j}"] = a
+    flat = rec.view(np.uint8)
+    return flat[flat != 0].tobytes()
 
 
 def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | None = None,
-                  keep: bool = False) -> dict[str, Any]:
+                  keep: bool = False, workers: int = 1) -> dict[str, Any]:
     """Write the dataset; returns the manifest (also written as ``manifest.json``). With ``keep``,
-    the manifest's ``images`` entries also carry the SynthImage (for tests; memory grows with n)."""
+    the manifest's ``images`` entries also carry the SynthImage (for tests; memory grows with n).
+
+    ``workers`` > 1 generates images in that many processes. Every image draws from its own
+    random generator (seeded by its object and view), so the files are the same for any number of
+    workers.
+    """
     if opts.fmt not in ("cornell", "jacquard"):
         raise ValueError(f"unknown format {opts.fmt!r}; expected cornell or jacquard")
     if opts.n < 1:
         raise ValueError(f"-n must be at least 1, got {opts.n}")
+    if opts.compression not in COMPRESSIONS:
+        raise ValueError(f"unknown compression {opts.compression!r}; expected one of {', '.join(COMPRESSIONS)}")
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
     out = Path(opts.out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty")
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(opts.seed)
-    images: list[dict[str, Any]] = []
-    kept: list[SynthImage] = []
     n_objects = math.ceil(opts.n / max(1, opts.views))
     objects = []
     for o in range(n_objects):
         kind = OBJECT_KINDS[o % len(OBJECT_KINDS)] if o < len(OBJECT_KINDS) else OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         objects.append((kind, _object_id(rng, short=rng.random() < 0.1), int(rng.integers(0, 2**31))))
-    for i in range(opts.n):
-        kind, obj, oseed = objects[i // max(1, opts.views)]
-        view = i % max(1, opts.views)
-        srng = np.random.default_rng([oseed, view])
-        if opts.fmt == "jacquard":
-            size = (opts.size, opts.size)
-            rgb, depth, mask, good, bad = make_scene(kind, size=size, rng=srng, camera_height=1.5, grasp_count=40,
-                                                     max_opening=opts.max_opening)
-            defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
-            g = _defect(defect, good, mask, srng) if defect else good
-            img = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng)
-            img.kind, img.defect = kind, defect
-        else:
-            rgb, depth, mask, good, bad = make_scene(kind, size=(640, 480), rng=srng, camera_height=0.7, grasp_count=6,
-                                                     max_opening=opts.max_opening * 1.6)
-            img = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng)
-            img.kind = kind
-        entry = {"key": img.key, "object_id": img.object_id, "kind": img.kind, "view": view, "defect": img.defect,
-                 "grasps": int(len(img.grasps)), "neg_grasps": int(len(img.neg_grasps)), **img.meta}
-        images.append(entry)
-        if keep:
-            kept.append(img)
-        if progress:
-            progress(i + 1, opts.n)
+    jobs = [(opts, i, *objects[i // max(1, opts.views)], keep) for i in range(opts.n)]
+    results: list[tuple[dict[str, Any], SynthImage | None]] = []
+    if workers == 1 or opts.n < 2:
+        for k, job in enumerate(jobs):
+            results.append(_one_image(*job))
+            if progress:
+                progress(k + 1, opts.n)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn: forked children of a process that has used OpenCV's threads can deadlock in cv2
+        with ProcessPoolExecutor(min(workers, opts.n), mp_context=mp.get_context("spawn")) as pool:
+            chunk = max(1, min(16, opts.n // (workers * 8)))
+            for k, res in enumerate(pool.map(_one_image_job, jobs, chunksize=chunk)):
+                results.append(res)
+                if progress:
+                    progress(k + 1, opts.n)
+    images = [entry for entry, _ in results]
     if opts.fmt == "cornell":
         _write_cornell_extras(out, images, rng)
     manifest = {
         "format": "gkdata-synth-manifest", "format_version": MANIFEST_VERSION, "dataset": opts.fmt, "seed": opts.seed,
         "size": [640, 480] if opts.fmt == "cornell" else [opts.size, opts.size], "views": opts.views,
-        "defect_fraction": opts.defect_fraction if opts.fmt == "jacquard" else 0.0, "images": images,
+        "defect_fraction": opts.defect_fraction if opts.fmt == "jacquard" else 0.0, "compression": opts.compression,
+        "images": images,
     }
     tmp = out / "manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, out / "manifest.json")
     if keep:
-        manifest["truth"] = kept
+        manifest["truth"] = [img for _, img in results]
     return manifest
 
 
-def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, g: np.ndarray,
-                    rng: np.random.Generator) -> SynthImage:
-    folder = out / obj
-    folder.mkdir(exist_ok=True)
-    key = f"{view}_{obj}"
-    stereo = depth + rng.normal(0, 0.002, depth.shape).astype(np.float32)
-    holes = cv2.dilate((rng.random(depth.shape) < 0.002).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+def _one_image_job(job: tuple[Any, ...]) -> tuple[dict[str, Any], SynthImage | None]:
+    return _one_image(*job)
+
+
+def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep: bool) -> tuple[dict[str, Any], SynthImage | None]:
+    """Generate and write image ``i`` (of object ``obj``); returns its manifest entry (and the
+    SynthImage with ``keep``)."""
+    out = Path(opts.out)
+    view = i % max(1, opts.views)
+    srng = np.random.default_rng([oseed, view])
+    if opts.fmt == "jacquard":
+        size = (opts.size, opts.size)
+        rgb, depth, mask, good, bad = make_scene(kind, size=size, rng=srng, camera_height=1.5, grasp_count=40,
+                                                 max_opening=opts.max_opening)
+        defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
+        g = _defect(defect, good, mask, srng) if defect else good
+        img = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
+        img.kind, img.defect = kind, defect
+    else:
+        rgb, depth, mask, good, bad = make_scene(kind, size=(640, 480), rng=srng, camera_height=0.7, grasp_count=6,
+                                                 max_opening=opts.max_opening * 1.6)
+        img = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng, opts.compression)
+        img.kind = kind
+    entry = {"key": img.key, "object_id": img.object_id, "kind": img.kind, "view": view, "defect": img.defect,
+             "grasps": int(len(img.grasps)), "neg_grasps": int(len(img.neg_grasps)), **img.meta}
+    return entry, (img if keep else None)
+
+
+# The real stereo depth is quantised: 161-216 distinct values in each of the 10 real 1024 px
+# samples, the inverse depths spaced in multiples of 4.0875e-4 per metre (the smallest gap between
+# two distinct values, the same to 0.05 % in every sample: tests/test_synth.py checks it)
+STEREO_STEP = 4.0875e-4
+
+
+def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Stereo depth as the real files have it: inverse depth quantised in STEREO_STEP levels with
+    +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5 blobs at ~0.2 % of
+    the pixels) and outliers at 4.2 m. Hole and outlier positions are drawn as indices, not as a
+    full-image random field."""
+    h, w = depth.shape
+    # block matching errs in patches, not per pixel: the noise is drawn on a 4 x 4 px grid
+    noise = rng.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
+    noise = cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[:h, :w]
+    level = np.floor(np.float32(1.0 / STEREO_STEP) / depth + noise)
+    stereo = (np.float32(1.0 / STEREO_STEP) / np.maximum(level, 1)).astype(np.float32)
+    seeds = np.zeros(h * w, np.uint8)
+    seeds[rng.integers(0, h * w, int(rng.poisson(0.002 * h * w)))] = 1
+    holes = cv2.dilate(seeds.reshape(h, w), np.ones((5, 5), np.uint8)) > 0
     stereo[holes] = -1.0
-    stereo[rng.random(depth.shape) < 0.0005] = 4.2  # outliers, as the real stereo depth has
+    stereo.reshape(-1)[rng.integers(0, h * w, int(rng.poisson(0.0005 * h * w)))] = 4.2  # outliers, as the real stereo depth has
+    return stereo
+
+
+def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, g: np.ndarray,
+                    rng: np.random.Generator, compression: str = "format") -> SynthImage:
+    folder = out / obj
+    folder.mkdir(exist_ok=True)  # several workers may race to create it: exist_ok
+    key = f"{view}_{obj}"
+    stereo = _stereo_depth(depth, rng)
     lines, truth = _jacquard_lines(g, rng)
     p = folder / key
-    _write_png(Path(f"{p}_RGB.png"), rgb)
-    _write_png(Path(f"{p}_mask.png"), mask * 255)
-    _write_tiff(Path(f"{p}_perfect_depth.tiff"), depth)
-    _write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo)
+    _write_png(Path(f"{p}_RGB.png"), rgb, compression)
+    _write_png(Path(f"{p}_mask.png"), mask * 255, compression)
+    _write_tiff(Path(f"{p}_perfect_depth.tiff"), depth, compression)
+    _write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
     Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
     st = stereo.copy()
     st[st <= 0] = np.nan
@@ -458,7 +629,7 @@ def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.n
 
 
 def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
-                   bad: np.ndarray, rng: np.random.Generator) -> SynthImage:
+                   bad: np.ndarray, rng: np.random.Generator, compression: str = "format") -> SynthImage:
     folder = out / f"{num // 100:02d}"
     folder.mkdir(exist_ok=True)
     key = f"pcd{num:04d}"
@@ -469,10 +640,10 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.nda
     pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
     empty_neg = rng.random() < 0.15
     neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
-    _write_png(folder / f"{key}r.png", rgb)
+    _write_png(folder / f"{key}r.png", rgb, compression)
     (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
     (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
-    (folder / f"{key}.txt").write_text(_pcd_text(d, rng))
+    (folder / f"{key}.txt").write_bytes(_pcd_text(d, rng))
     return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg})
 
 

@@ -146,3 +146,83 @@ def test_synth_cli(tmp_path: Path) -> None:
     assert summary["images"] == 4 == len(man["images"]) and man["format"] == "gkdata-synth-manifest"
     r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s")])
     assert r.exit_code == 3 and "not empty" in r.stderr
+
+
+def test_workers_write_the_same_files(tmp_path: Path) -> None:
+    """Each image draws from its own generator: 2 processes write byte-identical trees."""
+    for fmt, n in (("jacquard", 7), ("cornell", 3)):
+        a = synth_dataset(SynthOptions(fmt, n, str(tmp_path / f"{fmt}1"), seed=5, size=128, views=2))
+        b = synth_dataset(SynthOptions(fmt, n, str(tmp_path / f"{fmt}2"), seed=5, size=128, views=2), workers=2)
+        assert a == b
+        assert _tree_digest(tmp_path / f"{fmt}1") == _tree_digest(tmp_path / f"{fmt}2")
+    with pytest.raises(ValueError, match="workers"):
+        synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "w0")), workers=0)
+
+
+def test_uncompressed_files_ingest_to_the_same_truth(tmp_path: Path) -> None:
+    """--compression none changes the encoding, never the content: same truth, same store arrays."""
+    opts = dict(seed=6, size=192, views=2)
+    ma = synth_dataset(SynthOptions("jacquard", 4, str(tmp_path / "a"), **opts), keep=True)
+    mb = synth_dataset(SynthOptions("jacquard", 4, str(tmp_path / "b"), compression="none", **opts), keep=True)
+    for p, q in zip(sorted((tmp_path / "a").rglob("*.tiff")), sorted((tmp_path / "b").rglob("*.tiff"))):
+        assert p.read_bytes()[:2] == b"II" and q.stat().st_size > p.stat().st_size  # LZW vs raw
+    ingest(IngestOptions("jacquard", str(tmp_path / "b"), str(tmp_path / "b.h5")))
+    s = gkdata.open_store(tmp_path / "b.h5")
+    for ta, tb in zip(ma["truth"], mb["truth"]):
+        assert ta.key == tb.key and np.array_equal(ta.rgb, tb.rgb) and np.array_equal(ta.depth, tb.depth)
+        smp = s[tb.key]
+        assert np.array_equal(smp.rgb, ta.rgb) and np.array_equal(smp.mask, ta.mask) and np.array_equal(smp.depth, ta.depth)
+        assert np.array_equal(smp.stereo_depth, ta.stereo_depth, equal_nan=True)
+    with pytest.raises(ValueError, match="compression"):
+        synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "c"), compression="zip"))
+
+
+def _smallest_inverse_gap(stereo: np.ndarray) -> tuple[float, int]:
+    v = np.unique(stereo[np.isfinite(stereo) & (stereo > 0) & (stereo < 4.0)]).astype(np.float64)
+    gaps = np.diff(np.sort(1.0 / v))
+    return float(gaps[gaps > 1e-7].min()), len(v)
+
+
+def test_stereo_depth_is_quantised_like_the_real_files(jac, samples: Path) -> None:
+    """The real stereo depth has ~200 distinct values per image, inverse depths STEREO_STEP apart;
+    the synthetic one is built on the same grid."""
+    import cv2
+
+    from gkdata.synth import STEREO_STEP
+
+    real = sorted((samples / "jacquard").rglob("*_stereo_depth.tiff"))
+    assert len(real) == 10
+    for f in real:
+        gap, distinct = _smallest_inverse_gap(cv2.imread(str(f), cv2.IMREAD_UNCHANGED))
+        assert gap == pytest.approx(STEREO_STEP, rel=5e-4), f
+        assert 100 < distinct < 300, f
+    _, m = jac
+    for t in m["truth"][:6]:
+        gap, distinct = _smallest_inverse_gap(t.stereo_depth)
+        assert gap == pytest.approx(STEREO_STEP, rel=5e-4) and distinct < 300
+
+
+def test_format_rows_matches_percent_formatting() -> None:
+    from gkdata.synth import format_rows
+
+    rng = np.random.default_rng(0)
+    n = 20000
+    x = rng.normal(0, 300, n) * rng.choice([1e-4, 1.0, 1e3], n)
+    x[:6] = [0.0, -0.0, 0.5e-6, -999.9999996, 1e6 - 1e-7, 123.0]
+    c = rng.uniform(1e-3, 9e9, n)
+    c[:6] = [1e7, 9.99995e6, 1.0, 0.000123, 99999.5, 4.0e6]
+    i = rng.integers(0, 10**7, n)
+    i[:2] = [0, 10]
+    got = format_rows([("f", x, 6), ("f", x, 3), ("e", c, 4), ("d", i, 0)]).decode().split("\n")
+    want = ["%.6f %.3f %.4e %d" % r for r in zip(x.tolist(), x.tolist(), c.tolist(), i.tolist())]
+    assert got[-1] == "" and len(got) == n + 1
+    diff = [(g, w) for g, w in zip(got, want) if g != w]
+    # only ties within an ulp may round the other way; the numbers still agree to the last digit
+    assert len(diff) <= n // 1000, diff[:5]
+    for g, w in diff:
+        for a, b, last in zip(g.split(), w.split(), (1e-6, 1e-3, None, None)):
+            if a != b:  # one unit in the last place
+                unit = last if last is not None else 10.0 ** (int(b.split("e")[1]) - 4)
+                assert abs(float(a) - float(b)) == pytest.approx(unit, rel=1e-3), (a, b)
+    assert got[:6] == want[:6]
+    assert format_rows([("d", np.array([7, 123456]), 0)], sep=b";", end=b"\r\n") == b"7\r\n123456\r\n"
