@@ -592,8 +592,9 @@ STEREO_STEP = 4.0875e-4
 
 def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Stereo depth as the real files have it: inverse depth quantised in STEREO_STEP levels with
-    +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5 blobs at ~0.2 % of
-    the pixels) and outliers at 4.2 m. Hole and outlier positions are drawn as indices, not as a
+    +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5 blobs
+    covering ~1 % of the image; the real samples have 0.02-1.2 %) and rare outliers at 4.2 m (as
+    shared/data/README.md describes; none of its 10 samples has one). Hole and outlier positions are drawn as indices, not as a
     full-image random field."""
     h, w = depth.shape
     # block matching errs in patches, not per pixel: the noise is drawn on a 4 x 4 px grid
@@ -602,7 +603,7 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     level = np.floor(np.float32(1.0 / STEREO_STEP) / depth + noise)
     stereo = (np.float32(1.0 / STEREO_STEP) / np.maximum(level, 1)).astype(np.float32)
     seeds = np.zeros(h * w, np.uint8)
-    seeds[rng.integers(0, h * w, int(rng.poisson(0.002 * h * w)))] = 1
+    seeds[rng.integers(0, h * w, int(rng.poisson(0.0004 * h * w)))] = 1  # ~1 % of the pixels after the 5 x 5 dilation
     holes = cv2.dilate(seeds.reshape(h, w), np.ones((5, 5), np.uint8)) > 0
     stereo[holes] = -1.0
     stereo.reshape(-1)[rng.integers(0, h * w, int(rng.poisson(0.0005 * h * w)))] = 4.2  # outliers, as the real stereo depth has

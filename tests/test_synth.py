@@ -193,13 +193,16 @@ def test_stereo_depth_is_quantised_like_the_real_files(jac, samples: Path) -> No
     real = sorted((samples / "jacquard").rglob("*_stereo_depth.tiff"))
     assert len(real) == 10
     for f in real:
-        gap, distinct = _smallest_inverse_gap(cv2.imread(str(f), cv2.IMREAD_UNCHANGED))
+        d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        gap, distinct = _smallest_inverse_gap(d)
         assert gap == pytest.approx(STEREO_STEP, rel=5e-4), f
         assert 100 < distinct < 300, f
+        assert 1e-4 < (d == -1).mean() < 0.02, f  # -1 holes: 0.02-1.2 % of the pixels
     _, m = jac
     for t in m["truth"][:6]:
         gap, distinct = _smallest_inverse_gap(t.stereo_depth)
         assert gap == pytest.approx(STEREO_STEP, rel=5e-4) and distinct < 300
+        assert 1e-4 < np.isnan(t.stereo_depth).mean() < 0.02
 
 
 def test_format_rows_matches_percent_formatting() -> None:
