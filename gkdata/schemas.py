@@ -2,8 +2,8 @@
 
 Supported keywords: type, enum, const, properties, required, additionalProperties (bool or
 schema), patternProperties, propertyNames (pattern), items, minItems, maxItems, minimum, maximum,
-pattern, minLength, anyOf, $ref (local ``#/$defs/...``). Written here so that validating our own
-files needs no extra dependency.
+exclusiveMinimum, exclusiveMaximum, pattern, minLength, anyOf, $ref (local ``#/$defs/...``).
+Written here so that validating our own files needs no extra dependency.
 """
 
 from __future__ import annotations
@@ -82,6 +82,10 @@ def validate(doc: Any, schema: dict[str, Any], *, root: dict[str, Any] | None = 
             errors.append(f"{where}: {doc} < minimum {schema['minimum']}")
         if "maximum" in schema and doc > schema["maximum"]:
             errors.append(f"{where}: {doc} > maximum {schema['maximum']}")
+        if "exclusiveMinimum" in schema and doc <= schema["exclusiveMinimum"]:
+            errors.append(f"{where}: {doc} <= exclusive minimum {schema['exclusiveMinimum']}")
+        if "exclusiveMaximum" in schema and doc >= schema["exclusiveMaximum"]:
+            errors.append(f"{where}: {doc} >= exclusive maximum {schema['exclusiveMaximum']}")
     if isinstance(doc, (list, tuple)):
         if len(doc) < schema.get("minItems", 0):
             errors.append(f"{where}: fewer than {schema['minItems']} items")

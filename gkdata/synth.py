@@ -511,17 +511,25 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
         raise ValueError(f"unknown compression {opts.compression!r}; expected one of {', '.join(COMPRESSIONS)}")
     if workers < 1:
         raise ValueError(f"--workers must be at least 1, got {workers}")
+    if opts.views < 1:
+        raise ValueError(f"--views must be at least 1, got {opts.views}")
+    if opts.fmt == "jacquard" and not 64 <= opts.size <= 4096:
+        raise ValueError(f"--size must be within 64..4096 px, got {opts.size}")
+    if not 0.0 <= opts.defect_fraction <= 1.0:
+        raise ValueError(f"--defects must be a share within 0..1, got {opts.defect_fraction}")
+    if not 0.0 < opts.max_opening <= 1.0:
+        raise ValueError(f"max_opening must be a share of the image width within (0, 1], got {opts.max_opening}")
     out = Path(opts.out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty")
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(opts.seed)
-    n_objects = math.ceil(opts.n / max(1, opts.views))
+    n_objects = math.ceil(opts.n / opts.views)
     objects = []
     for o in range(n_objects):
         kind = OBJECT_KINDS[o % len(OBJECT_KINDS)] if o < len(OBJECT_KINDS) else OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         objects.append((kind, _object_id(rng, short=rng.random() < 0.1), int(rng.integers(0, 2**31))))
-    jobs = [(opts, i, *objects[i // max(1, opts.views)], keep) for i in range(opts.n)]
+    jobs = [(opts, i, *objects[i // opts.views], keep) for i in range(opts.n)]
     results: list[tuple[dict[str, Any], SynthImage | None]] = []
     if workers == 1 or opts.n < 2:
         for k, job in enumerate(jobs):
@@ -564,7 +572,7 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     """Generate and write image ``i`` (of object ``obj``); returns its manifest entry (and the
     SynthImage with ``keep``)."""
     out = Path(opts.out)
-    view = i % max(1, opts.views)
+    view = i % opts.views
     srng = np.random.default_rng([oseed, view])
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)

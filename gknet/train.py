@@ -129,6 +129,43 @@ class TrainConfig:
             raise ValueError("val_split 'test' would select checkpoints on the test split; use val (or all for overfit checks)")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        for name, low in (("val_every", 1), ("val_batch_size", 1), ("save_every", 0), ("workers", 0), ("seed", 0)):
+            if getattr(self, name) < low:
+                raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
+        if len(self.aug_scale) != 2 or not 0 < self.aug_scale[0] <= self.aug_scale[1]:
+            raise ValueError(f"aug_scale must be [low, high] with 0 < low <= high, got {self.aug_scale}")
+        if not (self.aug_shift >= 0 and 0 <= self.aug_flip <= 1 and self.aug_rotate >= 0):
+            raise ValueError(f"aug_shift and aug_rotate must be >= 0 and aug_flip in [0, 1] "
+                             f"(got {self.aug_shift}, {self.aug_rotate}, {self.aug_flip})")
+        if self.depth_array not in ("depth", "stereo_depth"):
+            raise ValueError(f"depth_array must be depth or stereo_depth, got {self.depth_array!r}")
+        from gkdata.render import RenderSettings
+        from gknet.model import ARCHS
+
+        if self.arch not in ARCHS:
+            raise ValueError(f"unknown arch {self.arch!r}; known: {', '.join(ARCHS)}")
+        RenderSettings((32, 32), 1, 4, self.radius)  # raises ValueError naming a bad radius rule
+
+
+# the types a config file may give each TrainConfig field (ints are accepted where floats are)
+_FIELD_TYPES: dict[str, tuple[type, ...]] = {
+    "str": (str,), "int": (int,), "float": (int, float), "bool": (bool,), "float | None": (int, float, type(None)),
+    "int | None": (int, type(None)), "str | None": (str, type(None)), "list[int]": (list,), "list[float]": (list,),
+}
+
+
+def _check_types(data: dict[str, Any], where: str) -> None:
+    for f in fields(TrainConfig):
+        if f.name not in data:
+            continue
+        v = data[f.name]
+        want = _FIELD_TYPES[str(f.type)]
+        ok = isinstance(v, want) and not (isinstance(v, bool) and bool not in want)
+        if ok and str(f.type).startswith("list["):
+            elem = (int,) if f.type == "list[int]" else (int, float)
+            ok = all(isinstance(x, elem) and not isinstance(x, bool) for x in v)
+        if not ok:
+            raise ValueError(f"{where}: setting {f.name!r} must be {f.type}, got {type(v).__name__} {v!r}")
 
 
 def fold_keys(cfg: "TrainConfig | dict[str, Any]", part: str) -> list[str]:
@@ -171,6 +208,7 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     for k in data:
         if k not in names:
             raise ValueError(f"{p}: unknown setting {k!r}; known: {', '.join(sorted(names))}")
+    _check_types(data, str(p))
     return data
 
 

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from click.testing import CliRunner
 
-from gkdata.schemas import load_schema, validate
+from gkdata.schemas import SCHEMA_DIR, load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
 
 NEW_SCHEMAS = ("synth-manifest", "demo-summary", "train-config", "train-summary", "eval-row")
@@ -53,7 +53,8 @@ def assert_rejected(doc: Any, name: str, *changes: tuple[Any, ...]) -> None:
 
 #: what gkdata.schemas.validate checks (its docstring), and the annotations it ignores
 KEYWORDS = {"type", "enum", "const", "properties", "required", "additionalProperties", "patternProperties", "propertyNames",
-            "items", "minItems", "maxItems", "minimum", "maximum", "pattern", "minLength", "anyOf", "$ref"}
+            "items", "minItems", "maxItems", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "pattern",
+            "minLength", "anyOf", "$ref"}
 ANNOTATIONS = {"$schema", "$id", "title", "description", "$defs"}
 
 
@@ -78,6 +79,29 @@ def test_new_schemas_use_only_checked_keywords_and_describe_every_property() -> 
         s = load_schema(name)
         assert s["$schema"].endswith("2020-12/schema") and s["$id"].endswith(f"/{name}.schema.json") and s["description"]
         walk(s, name, False)
+
+
+def test_every_schema_uses_only_keywords_the_validator_checks() -> None:
+    """Across schemas/: an unknown keyword would be ignored silently (prediction.schema.json's
+    exclusiveMinimum was, until the validator learnt it)."""
+    def walk(node: Any, where: str) -> None:
+        if isinstance(node, dict):
+            if "type" in node or "properties" in node or "anyOf" in node or "$ref" in node or "enum" in node:
+                unknown = set(node) - KEYWORDS - ANNOTATIONS
+                assert not unknown, f"{where}: keywords the validator ignores: {sorted(unknown)}"
+            for k, v in node.items():
+                if k not in ("enum", "const", "required"):
+                    walk(v, f"{where}/{k}")
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                walk(v, f"{where}/{i}")
+
+    names = sorted(p.name[: -len(".schema.json")] for p in SCHEMA_DIR.glob("*.schema.json"))
+    assert len(names) >= 12
+    for name in names:
+        walk(load_schema(name), name)
+    assert validate(0, {"type": "number", "exclusiveMinimum": 0}) and not validate(0.5, {"type": "number", "exclusiveMinimum": 0})
+    assert validate(1, {"type": "number", "exclusiveMaximum": 1}) and not validate(0.5, {"type": "number", "exclusiveMaximum": 1})
 
 
 # -- gkdata synth: manifest.json --------------------------------------------------------------------

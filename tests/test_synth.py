@@ -157,6 +157,11 @@ def test_workers_write_the_same_files(tmp_path: Path) -> None:
         assert _tree_digest(tmp_path / f"{fmt}1") == _tree_digest(tmp_path / f"{fmt}2")
     with pytest.raises(ValueError, match="workers"):
         synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "w0")), workers=0)
+    for bad, match in (({"views": 0}, "--views"), ({"size": 32}, "--size"), ({"defect_fraction": 1.5}, "--defects"),
+                       ({"max_opening": 0.0}, "max_opening")):
+        with pytest.raises(ValueError, match=match):
+            synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "bad"), **bad))
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
 def test_uncompressed_files_ingest_to_the_same_truth(tmp_path: Path) -> None:

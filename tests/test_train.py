@@ -322,3 +322,26 @@ def test_amp_bf16_on_cpu_trains_with_finite_losses(store: Path, tmp_path: Path) 
     assert len(totals) == 2 and all(np.isfinite(totals))
     ck = load_checkpoint(tmp_path / "amp" / "last.pt")
     assert ck["config"]["amp"] is True and all(v.dtype != torch.bfloat16 for v in ck["model"].values())  # fp32 weights
+
+
+@pytest.mark.parametrize("setting, message", [
+    ({"epochs": "3"}, "'epochs' must be int, got str '3'"),
+    ({"lr_steps": [1, 2.5]}, "'lr_steps' must be list[int]"),
+    ({"augment": 1}, "'augment' must be bool"),
+    ({"val_every": 0}, "val_every must be >= 1, got 0"),
+    ({"seed": -1}, "seed must be >= 0"),
+    ({"aug_scale": [1.2]}, "aug_scale must be [low, high]"),
+    ({"aug_flip": 1.5}, "aug_flip in [0, 1]"),
+    ({"arch": "dla35"}, "unknown arch 'dla35'"),
+    ({"radius": "wide"}, "radius must be"),
+    ({"depth_array": "ir"}, "depth_array must be depth or stereo_depth"),
+    ({"no_such": 1}, "unknown setting 'no_such'"),
+])
+def test_bad_config_values_exit_2_before_anything_is_written(store: Path, tmp_path: Path, setting: dict, message: str) -> None:
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps(setting))
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["train", "--store", str(store), "--out", str(out), "--config", str(cfg)])
+    assert res.exit_code == 2, res.output
+    assert message in res.output
+    assert not out.exists()  # no config.json of a run that never started
