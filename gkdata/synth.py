@@ -444,13 +444,20 @@ def _int_segments(n: np.ndarray, width: int, *, pad: bool) -> list[np.ndarray]:
     return out
 
 
+def _scale10(v: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``v * 10**k`` for int arrays k within the float range's span (two table factors, each a
+    power of ten that float64 holds: |k| up to ~640)."""
+    a = np.clip(k, -300, 300)
+    return v * _POW10[a + 300] * _POW10[np.clip(k - a, -300, 300) + 300]
+
+
 def _const(text: bytes, n: int) -> np.ndarray:
     return np.broadcast_to(np.array(text, f"S{len(text)}"), (n,))
 
 
 def format_rows(fields: list[tuple[str, np.ndarray, int]], sep: bytes = b" ", end: bytes = b"\n") -> bytes:
     """Text rows from columns, by array arithmetic: ``("f", v, d)`` is ``%.{d}f``, ``("e", v, d)``
-    is ``%.{d}e`` (v > 0, exponent below 100), ``("d", v, 0)`` is ``%d`` (v >= 0). Matches
+    is ``%.{d}e`` (v > 0), ``("d", v, 0)`` is ``%d`` (v >= 0); all values finite. Matches
     Python's %-formatting except where the decimal rounding of a float sits within an ulp of a tie.
     Each row is a record of fixed-width byte fields; the padding NULs are dropped at the end."""
     n = len(fields[0][1])
@@ -471,16 +478,18 @@ def format_rows(fields: list[tuple[str, np.ndarray, int]], sep: bytes = b" ", en
             v = np.asarray(v, np.float64)
             e = np.floor(np.log10(v)).astype(np.int64)
             for _ in range(2):  # log10 may be one off at a power of ten, and rounding may carry to 10.0
-                m = np.rint(v / _POW10[e - d + 300]).astype(np.int64)
+                m = np.rint(_scale10(v, d - e)).astype(np.int64)
                 e = e + (m >= 10 ** (d + 1)) - (m < 10**d)
-            lead, rest = np.divmod(np.rint(v / _POW10[e - d + 300]).astype(np.int64), 10**d)
+            lead, rest = np.divmod(np.rint(_scale10(v, d - e)).astype(np.int64), 10**d)
             segs += _int_segments(lead, 1, pad=False)
             if d:
                 segs.append(_const(b".", n))
                 segs += _int_segments(rest, d, pad=False)
             segs.append(_const(b"e", n))
             segs.append(np.where(e < 0, b"-", b"+").astype("S1"))
-            segs += _int_segments(np.abs(e), 2, pad=False)
+            hundreds, tens = np.divmod(np.abs(e), 100)  # at least two exponent digits, a third when needed
+            segs.append(_DIGITS[(1, "inner")][hundreds])
+            segs += _int_segments(tens, 2, pad=False)
         elif kind == "d":
             iv = np.asarray(v, np.int64)
             segs += _int_segments(iv, len(str(int(iv.max()))) if n else 1, pad=True)

@@ -234,3 +234,6 @@ def test_format_rows_matches_percent_formatting() -> None:
                 assert abs(float(a) - float(b)) == pytest.approx(unit, rel=1e-3), (a, b)
     assert got[:6] == want[:6]
     assert format_rows([("d", np.array([7, 123456]), 0)], sep=b";", end=b"\r\n") == b"7\r\n123456\r\n"
+    big = np.array([1e99, 1e100, 5e-100, 1.7e308, 4.9e-300])
+    assert format_rows([("e", big, 4)]).decode().split("\n")[:-1] == ["%.4e" % v for v in big.tolist()]
+    assert format_rows([("f", np.zeros(0), 6), ("d", np.zeros(0, np.int64), 0)]) == b""
