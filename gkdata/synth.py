@@ -510,7 +510,8 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
 
     ``workers`` > 1 generates images in that many processes. Every image draws from its own
     random generator (seeded by its object and view), so the files are the same for any number of
-    workers.
+    workers. The workers are spawned processes: a script that calls this with ``workers`` > 1
+    must do so under ``if __name__ == "__main__":`` (Python's rule for spawned processes).
     """
     if opts.fmt not in ("cornell", "jacquard"):
         raise ValueError(f"unknown format {opts.fmt!r}; expected cornell or jacquard")
