@@ -8,7 +8,8 @@ hard-linked to 5x that many frames; and the six Cornell frames that have a depth
 point cloud written from it (the original format), so that the PCD parser is measured too. Read
 from $GKDATA_SAMPLES or ../shared/data. Default settings (shard size 32) throughout.
 
-    .venv/bin/python benchmarks/bench_ingest.py [--copies 60] [--reads 40] [--json FILE]
+    .venv/bin/python benchmarks/bench_ingest.py [--copies 60] [--reads 40] [--rounds 3] [--skip-codecs]
+        [--memory-images 5000] [--json FILE]
 """
 
 from __future__ import annotations
@@ -159,6 +160,8 @@ def main() -> None:
     ap.add_argument("--copies", type=int, default=60, help="Jacquard images to ingest (default 60)")
     ap.add_argument("--reads", type=int, default=40, help="random sample reads per codec (default 40)")
     ap.add_argument("--memory-images", type=int, default=5000, help="images for the peak-RSS run (default 5000; 0 skips it)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the throughput table; best of each (default 3)")
+    ap.add_argument("--skip-codecs", action="store_true", help="only the throughput table (and memory, unless --memory-images 0)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     args = ap.parse_args()
     try:
@@ -182,17 +185,31 @@ def main() -> None:
                     ("cornell", corpcd, "cornell (png + PCD depth)")]
         for fmt, src, label in datasets:
             decode_only(fmt, src)  # warm the page cache
-            t_dec, n = decode_only(fmt, src)
-            row = {"format": label, "samples": n, "decode_only_per_s": n / t_dec}
-            for w in (1, 2):
-                rep = timed_ingest(fmt, src, work / f"{fmt}-w{w}.h5", workers=w)
-                row[f"ingest_w{w}_per_s"] = n / rep["wall"]
+            # interleaved rounds, the best of each: this VM's timings wander by 20-50 % between runs
+            # (page-cache writeback of the previous run, neighbours); os.sync() before each timing so
+            # that no run pays for the dirty pages of the one before
+            best = {"dec": float("inf"), 1: float("inf"), 2: float("inf")}
+            rounds = []
+            for _ in range(args.rounds):
+                os.sync()
+                t_dec, n = decode_only(fmt, src)
+                best["dec"] = min(best["dec"], t_dec)
+                r = {"decode_only_s": t_dec}
+                for w in (1, 2):
+                    os.sync()
+                    rep = timed_ingest(fmt, src, work / f"{fmt}-w{w}.h5", workers=w)
+                    best[w] = min(best[w], rep["wall"])
+                    r[f"ingest_w{w}_s"] = rep["wall"]
+                rounds.append(r)
+            row = {"format": label, "samples": n, "rounds": rounds, "decode_only_per_s": n / best["dec"],
+                   "ingest_w1_per_s": n / best[1], "ingest_w2_per_s": n / best[2]}
             row["ratio_w1"] = row["ingest_w1_per_s"] / row["decode_only_per_s"]
             row["ratio_w2"] = row["ingest_w2_per_s"] / row["decode_only_per_s"]
+            row["ratio_w1_per_round"] = [r["decode_only_s"] / r["ingest_w1_s"] for r in rounds]
             results["throughput"].append(row)
             print(json.dumps(row), flush=True)
             src_bytes = source_bytes(src) - sum(p.stat().st_size for p in src.glob("cloud-*.pcd"))
-            if "PCD" in label:
+            if "PCD" in label or args.skip_codecs:
                 continue  # the codec comparison uses the Jacquard and Cornell (tiff) stores
             for codec in codecs:
                 out = work / f"{fmt}-{codec}.h5"
@@ -216,6 +233,10 @@ def main() -> None:
     for r in results["throughput"]:
         print(f"| {r['format']} | {r['samples']} | {r['decode_only_per_s']:.1f} | {r['ingest_w1_per_s']:.1f} | {r['ratio_w1']:.2f} | "
               f"{r['ingest_w2_per_s']:.1f} | {r['ratio_w2']:.2f} |")
+    print()
+    for r in results["throughput"]:
+        print(f"{r['format']}: 1-worker ratio per round (decode-only / ingest of the same round): "
+              + ", ".join(f"{x:.2f}" for x in r["ratio_w1_per_round"]))
     print()
     print("| format | codec | source MB | store MB | store/source | ingest /s (1 worker) | read one sample ms | decode from source ms | speed-up |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -2,7 +2,9 @@
 
 Crash safety: samples are written in fixed shards (``shard_size`` samples in discovery order) to
 ``<out>.partial/shard-NNNNNN.h5``; a shard is renamed into place only when complete and fsync'd.
-The store is assembled from the shards into ``<out>.tmp`` and renamed to ``<out>`` at the very end.
+The store is assembled from the shards into ``<out>.tmp`` (or, for jobs of ASSEMBLE_AHEAD_SHARDS
+shards or more, into ``<out>.tmp-<pid>`` by a second process that copies each shard as soon as it
+is committed, while the next ones are read) and renamed to ``<out>`` at the very end.
 After a crash (``kill -9`` included) ``resume=True`` keeps every committed shard, redoes the rest
 and assembles the same content an uninterrupted run writes. ``out`` never holds a half-written file.
 """
@@ -162,6 +164,69 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
     return {"index": index, "results": results}
 
 
+# -- the store assembled ahead, in a second process -------------------------------------------
+
+#: jobs of at least this many shards assemble the store in a second process while shards are
+#: still being written (fewer: the shards are merged at the end, in this process)
+ASSEMBLE_AHEAD_SHARDS = 4
+
+
+class _AheadAssembler:
+    """Driver side of the assembler process (``python -m gkdata._assembler``, an interpreter of
+    its own: no main-module re-import, so scripts need no ``__main__`` guard for it). It copies
+    shard i into ``<out>.tmp-<pid>`` as soon as the shard is committed, in shard order; at
+    :meth:`finish` it gets the report, writes the index, fsyncs and exits; the driver renames."""
+
+    def __init__(self, out: Path, work: Path, n_shards: int, source: str, codec: str):
+        import subprocess
+        import sys
+
+        self.tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+        self._log = work / f"assembler-{os.getpid()}.log"  # a file, not a pipe nobody reads until the end
+        with self._log.open("wb") as err:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "gkdata._assembler", str(self.tmp), str(work), str(n_shards), source, codec,
+                 str(os.getpid())], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err)
+        self._done = False
+
+    def finish(self, report: dict[str, Any], problems: list[Problem], backgrounds: list[Any],
+               on_progress: Callable[[int], None]) -> None:
+        import pickle
+
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        try:
+            pickle.dump(("finish", report, [p.to_dict() for p in problems], backgrounds), self._proc.stdin, protocol=5)
+            self._proc.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass  # it died: reported below
+        for line in self._proc.stdout:
+            word, _, value = line.decode().strip().partition(" ")
+            if word == "assembled":
+                on_progress(int(value))
+            elif word == "done":
+                self._done = True
+        code = self._proc.wait()
+        if not self._done or code != 0:
+            try:
+                err = self._log.read_text(errors="replace").strip()
+            except OSError:
+                err = ""
+            raise IngestError(f"{self.tmp}: assembling the store failed (exit code {code}): "
+                              f"{err.splitlines()[-1] if err else 'no message'}")
+
+    def close(self) -> None:
+        """Stop the process if it still runs and remove an unfinished file."""
+        if self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait()
+        for f in (self._proc.stdin, self._proc.stdout):
+            if f is not None and not f.closed:
+                f.close()
+        self._log.unlink(missing_ok=True)
+        if not self._done:
+            self.tmp.unlink(missing_ok=True)
+
+
 # -- driver ----------------------------------------------------------------------------------
 
 def _lock(work: Path) -> Any:
@@ -219,7 +284,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     ``progress(stage, done, total)`` is called as samples are read (stage ``read``) and copied
     into the store (stage ``assemble``). Raises IngestError / StrictError.
     """
-    from gkdata.store import merge_shards, open_store, read_shard_results
+    from gkdata.store import open_store
 
     t0 = time.perf_counter()
     if opts.workers < 1:
@@ -257,6 +322,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     shard_paths = [work / f"shard-{i:06d}.h5" for i in range(len(shards))]
     for p in work.glob("shard-*.h5.tmp-*"):
         p.unlink(missing_ok=True)
+    for p in out.parent.glob(out.name + ".tmp-*"):
+        p.unlink(missing_ok=True)  # an assembler's file of a killed run (we hold the job's lock)
     done = {i for i, p in enumerate(shard_paths) if p.exists()}
     pending = [i for i in range(len(shards)) if i not in done]
     total = len(refs)
@@ -270,6 +337,25 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         if progress:
             progress("read", count, total)
 
+    ahead = None
+    if len(shard_paths) >= ASSEMBLE_AHEAD_SHARDS and os.name == "posix":
+        ahead = _AheadAssembler(out, work, len(shard_paths), opts.fmt, opts.codec)
+    try:
+        return _finish_job(opts, reader, shards, shard_paths, pending, done, work, out, lock, resumed,
+                           discovery_problems, total, tick, progress, ahead, t0)
+    finally:
+        if ahead is not None:
+            ahead.close()
+
+
+def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]], shard_paths: list[Path],
+                pending: list[int], done: set[int], work: Path, out: Path, lock: Any, resumed: bool,
+                discovery_problems: list[Problem], total: int, tick: Callable[[], None],
+                progress: Callable[[str, int, int], None] | None, ahead: "_AheadAssembler | None",
+                t0: float) -> dict[str, Any]:
+    """Read the pending shards, then assemble (or let ``ahead`` finish) and rename the store."""
+    from gkdata.store import _fsync_path, merge_shards, read_shard_results
+
     try:
         if opts.workers == 1 or len(pending) <= 1:
             for i in pending:
@@ -277,6 +363,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         else:
             _run_parallel(opts, shards, pending, work, tick)
     except StrictError:
+        if ahead is not None:
+            ahead.close()
         shutil.rmtree(work, ignore_errors=True)
         raise
 
@@ -324,8 +412,13 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         if progress:
             progress("assemble", assembled, len(ok))
 
-    merge_shards(shard_paths, out, source=opts.fmt, codec=opts.codec, report=report, problems=problems,
-                 backgrounds=backgrounds, on_sample=on_sample)
+    if ahead is not None:
+        ahead.finish(report, problems, backgrounds, lambda n: progress("assemble", n, len(ok)) if progress else None)
+        os.replace(ahead.tmp, out)  # fsync'd by the assembler
+        _fsync_path(out.parent)
+    else:
+        merge_shards(shard_paths, out, source=opts.fmt, codec=opts.codec, report=report, problems=problems,
+                     backgrounds=backgrounds, on_sample=on_sample)
     trash = work.with_name(f"{work.name}.done-{os.getpid()}")
     os.replace(work, trash)  # one atomic step: a later --resume never sees a half-deleted job
     shutil.rmtree(trash, ignore_errors=True)

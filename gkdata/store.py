@@ -50,6 +50,7 @@ __all__ = [
     "ShardWriter",
     "open_store",
     "merge_shards",
+    "ShardAssembler",
     "describe_store",
     "validate_store",
     "write_derived",
@@ -345,6 +346,61 @@ def read_shard_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
         return json.loads(h.attrs["results"])
 
 
+class ShardAssembler:
+    """Assembles committed shards into a new store file, shard by shard, in the order they are
+    given (samples copied chunk-for-chunk, no recompression). It writes ``tmp`` and never renames
+    it: :meth:`finish` closes and fsyncs it, the caller moves it into place. ``gkdata ingest`` runs
+    one in a second process while the shards are still being written (see gkdata.ingest)."""
+
+    def __init__(self, tmp: str | os.PathLike[str], *, source: str, codec: str, creator: str = "gkdata"):
+        self.tmp = Path(tmp)
+        self.keys: list[str] = []
+        self._h = h5py.File(self.tmp, "w")
+        a = self._h.attrs
+        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = FORMAT, FORMAT_VERSION, source, codec, creator
+        a["created"] = ""
+        self._samples = self._h.create_group("samples")
+
+    def add_shard(self, shard: str | os.PathLike[str], on_sample: Any = None) -> int:
+        """Copy the ok samples of one committed shard; returns how many."""
+        n = 0
+        with h5py.File(shard, "r") as s:
+            src = s["samples"]
+            for r in json.loads(s.attrs["results"]):
+                if r["status"] != "ok":
+                    continue
+                self._h.copy(src[r["key"]], self._samples, name=r["key"])
+                self.keys.append(r["key"])
+                n += 1
+                if on_sample is not None:
+                    on_sample()
+        return n
+
+    def finish(self, *, report: dict[str, Any], problems: Sequence[Problem],
+               backgrounds: Sequence[tuple[str, np.ndarray]] = ()) -> None:
+        """Write the index, backgrounds and ingest report; close and fsync ``tmp``."""
+        h = self._h
+        h.attrs["created"] = report.get("finished", "")
+        h.create_group("index").create_dataset("keys", data=np.asarray(self.keys, dtype=object), dtype=_STR)
+        if backgrounds:
+            bg = h.create_group("backgrounds")
+            for name, img in backgrounds:
+                _write_array(bg.create_group(name), "rgb", img, h.attrs["codec"])
+        ing = h.create_group("ingest")
+        ing.attrs["report"] = json.dumps(report)
+        ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR)
+        h.close()
+        _fsync_path(self.tmp)
+
+    def abort(self) -> None:
+        """Close and remove ``tmp``."""
+        try:
+            if self._h.id.valid:
+                self._h.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+
+
 def merge_shards(
     shards: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
@@ -357,41 +413,18 @@ def merge_shards(
     creator: str = "gkdata",
     on_sample: Any = None,
 ) -> None:
-    """Assemble committed shards into the store at ``out``, atomically.
-
-    Samples are copied chunk-for-chunk (no recompression) in shard order; the file is written as
-    ``<out>.tmp``, fsync'd and renamed, so ``out`` never holds a half-written store.
-    """
-    out = Path(out)
-    keys: list[str] = []
-    with _atomic_file(out) as tmp:
-        with h5py.File(tmp, "w") as h:
-            h.attrs["format"] = FORMAT
-            h.attrs["format_version"] = FORMAT_VERSION
-            h.attrs["source"] = source
-            h.attrs["codec"] = codec
-            h.attrs["creator"] = creator
-            h.attrs["created"] = report.get("finished", "")
-            samples = h.create_group("samples")
+    """Assemble committed shards into the store at ``out``, atomically (:class:`ShardAssembler`
+    writing ``<out>.tmp``, then fsync and rename), so ``out`` never holds a half-written store.
+    Samples are copied chunk-for-chunk (no recompression) in shard order."""
+    with _atomic_file(Path(out)) as tmp:
+        asm = ShardAssembler(tmp, source=source, codec=codec, creator=creator)
+        try:
             for shard in shards:
-                with h5py.File(shard, "r") as s:
-                    src = s["samples"]
-                    results = json.loads(s.attrs["results"])
-                    for r in results:
-                        if r["status"] != "ok":
-                            continue
-                        h.copy(src[r["key"]], samples, name=r["key"])
-                        keys.append(r["key"])
-                        if on_sample is not None:
-                            on_sample()
-            h.create_group("index").create_dataset("keys", data=np.asarray(keys, dtype=object), dtype=_STR)
-            if backgrounds:
-                bg = h.create_group("backgrounds")
-                for name, img in backgrounds:
-                    _write_array(bg.create_group(name), "rgb", img, codec)
-            ing = h.create_group("ingest")
-            ing.attrs["report"] = json.dumps(report)
-            ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR)
+                asm.add_shard(shard, on_sample)
+            asm.finish(report=report, problems=problems, backgrounds=backgrounds)
+        except BaseException:
+            asm.abort()
+            raise
 
 
 def write_derived(

@@ -329,3 +329,44 @@ def test_store_builder_copies_adds_and_is_atomic(jac, tmp_path: Path) -> None:
             b.copy_sample(s, k0)
             raise RuntimeError("crash while building")
     assert not (tmp_path / "c.h5").exists() and not (tmp_path / "c.h5.tmp").exists()
+
+
+def test_store_assembled_ahead_equals_the_merge_at_the_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Jobs of ASSEMBLE_AHEAD_SHARDS shards or more assemble in a second process while reading;
+    the store is the same as the in-process merge writes, for a Cornell tree with backgrounds and
+    problems too, and no temporary file is left beside it."""
+    import gkdata.ingest as gi
+    from gkdata.synth import SynthOptions, synth_dataset
+
+    src = tmp_path / "cor"
+    synth_dataset(SynthOptions("cornell", 5, str(src), seed=5))  # backgrounds, a NaN rectangle, an empty cneg file
+    stores = {}
+    for mode, threshold in (("ahead", 1), ("merge", 10**9)):
+        monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", threshold)
+        out = tmp_path / f"{mode}.h5"
+        seen: list[tuple[str, int, int]] = []
+        rep = ingest(IngestOptions("cornell", str(src), str(out), shard_size=1), progress=lambda *a: seen.append(a))
+        assert validate_store(out) == [] and rep["samples"] == 5
+        assert ("assemble", 5, 5) in seen  # the progress bar ends full either way
+        stores[mode] = _store_content(out)
+        assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(mode)) == [f"{mode}.h5"]
+    assert stores["ahead"] == stores["merge"]
+    assert len(stores["ahead"]["backgrounds"]) == 2 and stores["ahead"]["problems"]
+
+
+def test_assembler_process_gives_up_when_its_driver_is_gone(tmp_path: Path) -> None:
+    """An assembler orphaned by a killed driver (or whose stdin closes before the finish message)
+    removes its file and exits 3; it never renames anything."""
+    import subprocess
+    import sys
+
+    (tmp_path / "work").mkdir()
+    for parent, stdin in ((1, subprocess.PIPE), (None, subprocess.PIPE)):
+        tmp = tmp_path / "s.h5.tmp-1"
+        cmd = [sys.executable, "-m", "gkdata._assembler", str(tmp), str(tmp_path / "work"), "3", "jacquard", "gzip",
+               str(parent if parent is not None else __import__("os").getpid())]
+        p = subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        if parent is None:
+            p.stdin.close()  # the driver's end of the pipe goes away before any finish message
+        assert p.wait(timeout=60) == 3
+        assert not tmp.exists() and list((tmp_path / "work").iterdir()) == []
