@@ -78,7 +78,7 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
             assert r.returncode == 0, r.stderr
             assert validate_store(out) == []
             assert _store_content(out) == want
-            assert not Path(str(out) + ".partial").exists() and not Path(str(out) + ".tmp").exists()
+            assert sorted(q.name for q in tmp_path.glob(out.name + "*")) == [out.name]  # no .partial, .tmp or .tmp-PID
     # the kills while reading (targets 1-14) cannot miss; the one at assembly may find the run done
     assert interrupted >= 8, f"only {interrupted} of 10 kills landed mid-ingest"
 
@@ -100,15 +100,41 @@ def test_peak_memory_5000_images_under_1gb(tmp_path: Path) -> None:
     assert peak_kb < small_kb + 64 * 1024, f"{small_kb / 1024:.0f} MiB for 500 images, {peak_kb / 1024:.0f} MiB for 5000"
 
 
+def _tree_rss_kb(root: int) -> int:
+    """Resident memory of a process and all its descendants, KiB (Linux /proc)."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            parents[int(stat.parent.name)] = int(fields[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    tree, frontier = {root}, [root]
+    while frontier:
+        kids = [c for c, pp in parents.items() if pp in frontier and c not in tree]
+        tree.update(kids)
+        frontier = kids
+    total = 0
+    for pid in tree:
+        try:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        except OSError:
+            pass
+    return total
+
+
 def _ingest_peak_rss(src: Path, out: Path) -> tuple[dict, int]:
-    """Run one ingest in a fresh wrapper process and return its report and peak RSS in KiB."""
+    """Run one ingest and return its report and the peak RSS of its whole process tree (the
+    driver and the store assembler process together), KiB, sampled every 20 ms."""
     import json
 
-    wrapper = ("import json, resource, subprocess, sys\n"
-               "r = subprocess.run(sys.argv[1:], capture_output=True, text=True)\n"
-               "print(json.dumps({'rc': r.returncode, 'out': r.stdout, 'err': r.stderr,\n"
-               "                  'rss': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))\n")
-    r = subprocess.run([sys.executable, "-c", wrapper, *_cmd(src, out)], cwd=REPO, capture_output=True, text=True, check=True)
-    res = json.loads(r.stdout)
-    assert res["rc"] == 0, res["err"]
-    return json.loads(res["out"]), int(res["rss"])
+    proc = subprocess.Popen(_cmd(src, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak = 0
+    while proc.poll() is None:
+        peak = max(peak, _tree_rss_kb(proc.pid))
+        time.sleep(0.02)
+    stdout, stderr = proc.communicate()
+    assert proc.returncode == 0, stderr
+    return json.loads(stdout), peak
