@@ -45,6 +45,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
@@ -391,14 +392,19 @@ def _serve_web(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, bl
         raise RuntimeError(f"could not serve the data on {LOCALHOST}:{grpc_port}: {exc}") from exc
     uri = str(sink.uri)
     cmd = [_rerun_executable(), "--serve-web", "--bind", LOCALHOST, "--web-viewer-port", str(int(web_port)), uri]
+    # Ctrl-C must reach Python as KeyboardInterrupt: re-install Python's handler with sigaction in
+    # case a native library (rerun's server threads) took SIGINT over; restored below
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, signal.getsignal(signal.SIGINT) or signal.default_int_handler)
     proc = subprocess.Popen(cmd)
-    print(
-        f"rerun web viewer (this machine only): http://{LOCALHOST}:{int(web_port)}/?url={quote(uri, safe='')}"
-        " - press Ctrl-C to stop",
-        file=sys.stderr,
-        flush=True,
-    )
-    try:
+    try:  # from here on a Ctrl-C, wherever it lands, stops the viewer process too
+        print(
+            f"rerun web viewer (this machine only): http://{LOCALHOST}:{int(web_port)}/?url={quote(uri, safe='')}"
+            " - press Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
         rc = proc.wait()
     except KeyboardInterrupt:
         rc = None
@@ -411,6 +417,8 @@ def _serve_web(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, bl
                 proc.kill()
                 proc.wait()
         rec.disconnect()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     # 0, or stopped by the same Ctrl-C (SIGINT: -2 as a signal, 130 as a shell-style code)
     if rc not in (None, 0, -signal.SIGINT, 128 + signal.SIGINT):
         how = f"was stopped by signal {-rc}" if rc < 0 else f"exited with code {rc}"

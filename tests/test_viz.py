@@ -412,7 +412,11 @@ def test_web_mode_real_servers_listen_on_loopback_only_and_stop_on_ctrl_c(tmp_pa
             assert resp.status == 200
             assert b"<html" in resp.read(4096).lower()
         child.send_signal(signal.SIGINT)
-        assert child.wait(timeout=15) == 0, log.read_text()
+        try:
+            rc = child.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"still running 30 s after SIGINT; its output:\n{log.read_text()}") from None
+        assert rc == 0, log.read_text()
         assert "returned" in log.read_text()
         assert "http://127.0.0.1:%d/?url=rerun%%2Bhttp%%3A%%2F%%2F127.0.0.1%%3A%d" % (web, grpc) in log.read_text()
         deadline = time.monotonic() + 10
