@@ -117,9 +117,11 @@ def test_bad_sample_recorded_and_strict_fails(jac, tmp_path: Path) -> None:
     assert rep["problems_by_kind"] == {"unreadable_image": 1}
     s = gkdata.open_store(tmp_path / "j.h5")
     assert key not in s and [p.key for p in s.problems] == [key]
-    with pytest.raises(StrictError, match="unreadable"):
-        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "strict.h5"), strict=True, workers=2))
-    assert not (tmp_path / "strict.h5").exists() and not (tmp_path / "strict.h5.partial").exists()
+    for shard_size in (32, 1):  # one shard: merged at the end; nine: assembled ahead by a second process
+        with pytest.raises(StrictError, match="unreadable"):
+            ingest(IngestOptions("jacquard", str(src), str(tmp_path / "strict.h5"), strict=True, workers=2,
+                                 shard_size=shard_size))
+        assert not list(tmp_path.glob("strict.h5*"))  # no store, .partial, .tmp or .tmp-PID
 
 
 def test_existing_output_and_mismatched_resume(jac, tmp_path: Path) -> None:
