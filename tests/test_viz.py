@@ -388,7 +388,10 @@ def test_web_mode_real_servers_listen_on_loopback_only_and_stop_on_ctrl_c(tmp_pa
     web, grpc = free_port(), free_port()
     script = textwrap.dedent(
         f"""
-        import sys
+        import signal, sys
+        # as in a terminal: a run started in the background by a non-interactive shell (nohup,
+        # `cmd &`) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.path.insert(0, {str(REPO / 'tests')!r})
         from test_viz import make_sample
         from gkdata import viz
