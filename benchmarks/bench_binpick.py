@@ -138,7 +138,8 @@ def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
     h, w = labels.shape
     table = np.array(rng.uniform(150, 215, 3), np.float32)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    grain = 6 * np.sin(xx * rng.uniform(0.02, 0.05) + yy * rng.uniform(0.01, 0.03))
+    f, slope = rng.uniform(0.02, 0.05), int(rng.integers(0, 3))
+    grain = 6 * np.sin(np.float32(f) * (xx + slope * yy))  # the stripes of gkdata.synth._shade
     img = np.broadcast_to(table, (h, w, 3)) + grain[..., None]
     soft = cv2.GaussianBlur(height, (0, 0), 1.2)
     gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
