@@ -7,6 +7,7 @@ checkpoint or image, empty split); 4 training stopped (NaN / inf loss).
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import click
@@ -259,6 +260,8 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
         _fail(str(exc), EXIT_IO)
     except TrainingError as exc:
         _fail(str(exc), EXIT_TRAIN if "non-finite" in str(exc) else EXIT_IO)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return  # under torchrun rank 0 reports; the other ranks' summaries know no validation
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     else:

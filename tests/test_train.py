@@ -250,6 +250,7 @@ def test_two_process_gloo_training_splits_the_data_and_rank0_writes(store: Path,
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
     assert summary["world_size"] == 2
+    assert json.loads(res.stdout) == summary  # one report on stdout, rank 0's (the file's)
     # 10 samples over 2 ranks: 5 each, batch 2 -> 3 steps per epoch on every rank
     assert summary["steps"] == 3
     assert [int(r["step"]) for r in rows(tmp_path / "ddp" / "steps.csv")] == [1, 2, 3]  # rank 0 alone wrote
