@@ -320,7 +320,7 @@ def _object_id(rng: np.random.Generator, short: bool) -> str:
 # -- writers --------------------------------------------------------------------------------------
 
 COMPRESSIONS = ("format", "none")
-# PNG without row filters: on these scenes (flat colours, a smooth grain) it is ~3x faster to write
+# PNG without row filters: on these scenes (flat colours, table stripes) it is ~3x faster to write
 # than libpng's adaptive filtering and the files come out smaller
 _PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
                "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
@@ -386,8 +386,8 @@ _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a ro
 def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
     """PCD v0.7 ASCII: one point per valid pixel, mm, rotated into a base-like frame (a rotation
     keeps the Euclidean range, which is what readers take as depth). Rows are
-    ``"%.6f %.6f %.6f %.4e %d"``, formatted by array arithmetic (format_rows), ~10x faster than
-    Python's %-formatting of 300k rows."""
+    ``"%.6f %.6f %.6f %.4e %d"``, formatted by array arithmetic (format_rows), ~4.5x faster than
+    Python's %-formatting of 300k rows (benchmarks/bench_synth.py)."""
     h, w = depth_m.shape
     idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
     v, u = np.divmod(idx, w)
@@ -404,8 +404,8 @@ def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
 
 def _digit_tables() -> dict[tuple[int, str], np.ndarray]:
     """Lookup tables of ``S{w}`` digit strings for 0 .. 10**w - 1 (w = 1, 2, 3): ``full`` with
-    leading zeros; ``lead`` (the number's first chunk) and ``inner`` (after zero chunks) with the
-    leading zeros as NUL bytes, ``inner`` being all NUL for 0 and ``last`` keeping the final 0."""
+    leading zeros; ``last`` (a number's last chunk) and ``inner`` (any other chunk) with the
+    leading zeros as NUL bytes, ``inner`` all NUL for 0 and ``last`` keeping the final 0."""
     t = {}
     for w in (1, 2, 3):
         full = [f"{i:0{w}d}".encode() for i in range(10**w)]
@@ -467,6 +467,8 @@ def format_rows(fields: list[tuple[str, np.ndarray, int]], sep: bytes = b" ", en
             segs.append(_const(sep, n))
         if kind == "f":
             v = np.asarray(v, np.float64)
+            if n and not np.abs(v).max() * 10.0**d < 2.0**62:
+                raise ValueError(f"format_rows: %.{d}f of {np.abs(v).max():g} does not fit the int64 digit arithmetic")
             scaled = np.rint(np.abs(v) * 10.0**d).astype(np.int64)
             ip, fp = np.divmod(scaled, 10**d)
             segs.append((np.signbit(v).astype(np.uint8) * np.uint8(ord("-"))).view("S1"))

@@ -237,3 +237,5 @@ def test_format_rows_matches_percent_formatting() -> None:
     big = np.array([1e99, 1e100, 5e-100, 1.7e308, 4.9e-300])
     assert format_rows([("e", big, 4)]).decode().split("\n")[:-1] == ["%.4e" % v for v in big.tolist()]
     assert format_rows([("f", np.zeros(0), 6), ("d", np.zeros(0, np.int64), 0)]) == b""
+    with pytest.raises(ValueError, match="int64"):
+        format_rows([("f", np.array([1e15]), 6)])
