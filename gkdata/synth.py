@@ -320,9 +320,11 @@ def _object_id(rng: np.random.Generator, short: bool) -> str:
 # -- writers --------------------------------------------------------------------------------------
 
 COMPRESSIONS = ("format", "none")
-# PNG without row filters: on these scenes (flat colours, table stripes) it is ~3x faster to write
-# than libpng's adaptive filtering and the files come out smaller
-_PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
+# "format": libpng's default adaptive row filters, as the real files have them. Writing without
+# filters is ~3x faster on these scenes, but the files then also decode ~1.5x faster than real
+# ones, which flatters any loader that re-decodes them (bench_feed's GG-CNN-style baseline went
+# from 45 to 70 samples/s): so only "none" (stored) skips them
+_PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1],
                "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
 # LZW, as the real Jacquard depth files; "none" writes uncompressed TIFFs (any TIFF reader takes both)
 _TIFF_PARAMS = {"format": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW],
