@@ -79,17 +79,12 @@ def encoder_floor(base: Path, n: int, size: int, compression: str) -> float:
 
 def pcd_formatting(frames: int) -> tuple[float, float, int]:
     """(format_rows s/frame, %-formatting s/frame, rows/frame) on Cornell-sized point clouds."""
-    from gkdata.synth import _ROT
+    from gkdata.synth import _pcd_points
 
     rng = np.random.default_rng(0)
     depth = np.full((480, 640), 0.7, np.float32) + rng.uniform(-0.05, 0.0, (480, 640)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.02] = np.nan
-    idx = np.flatnonzero(np.isfinite(depth.reshape(-1)))
-    v, u = np.divmod(idx, 640)
-    ray = np.stack([(u - 320) / 580.0, (v - 240) / 580.0, np.ones_like(u, dtype=np.float64)], 1)
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    pts = (ray * (depth.reshape(-1)[idx].astype(np.float64) * 1000.0)[:, None]) @ _ROT.T
-    rgbf = rng.uniform(4.0e6, 1.6e7, len(idx))
+    pts, rgbf, idx = _pcd_points(depth, rng)
     t0 = time.perf_counter()
     for _ in range(frames):
         ours = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])

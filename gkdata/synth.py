@@ -385,19 +385,24 @@ def _cornell_text(g: np.ndarray, rng: np.random.Generator, *, nan_rect: bool) ->
 _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a rotation: robot-base-like axes
 
 
-def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
-    """PCD v0.7 ASCII: one point per valid pixel, mm, rotated into a base-like frame (a rotation
-    keeps the Euclidean range, which is what readers take as depth). Rows are
-    ``"%.6f %.6f %.6f %.4e %d"``, formatted by array arithmetic (format_rows), ~4.5x faster than
-    Python's %-formatting of 300k rows (benchmarks/bench_synth.py)."""
+def _pcd_points(depth_m: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The PCD rows of a depth map: (points (N, 3) mm in a robot-base-like frame, rgb floats (N,),
+    pixel indices (N,)), one per valid pixel. A rotation keeps the Euclidean range, which is what
+    readers take as depth."""
     h, w = depth_m.shape
     idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
     v, u = np.divmod(idx, w)
     ray = np.stack([(u - w / 2) / 580.0, (v - h / 2) / 580.0, np.ones_like(u, dtype=np.float64)], 1)
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     pts = ray * (depth_m.reshape(-1)[idx].astype(np.float64) * 1000.0)[:, None]
-    pts = pts @ _ROT.T
-    rgbf = rng.uniform(4.0e6, 1.6e7, len(idx))
+    return pts @ _ROT.T, rng.uniform(4.0e6, 1.6e7, len(idx)), idx
+
+
+def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
+    """PCD v0.7 ASCII of :func:`_pcd_points`. Rows are ``"%.6f %.6f %.6f %.4e %d"``, formatted by
+    array arithmetic (format_rows), ~4.5x faster than Python's %-formatting of 300k rows
+    (benchmarks/bench_synth.py)."""
+    pts, rgbf, idx = _pcd_points(depth_m, rng)
     body = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
     head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
             f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
