@@ -179,10 +179,13 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
     v = np.stack([-np.sin(theta), np.cos(theta)], 1)
     half = max_opening / 2 + jaw
     steps = np.arange(-half, half + 0.5, 0.5)  # (S,)
-    pts = c[:, None, :] + steps[None, :, None] * u[:, None, :]  # (m, S, 2)
-    px, py = _pixel(pts[..., 0], w), _pixel(pts[..., 1], h)
-    outside_img = (pts[..., 0] < 0) | (pts[..., 0] > w - 1) | (pts[..., 1] < 0) | (pts[..., 1] > h - 1)
-    on = (mask[py, px] > 0) & ~outside_img  # (m, S)
+    # x and y as separate (m, S) arrays: numpy's inner loops then run over S, not over a trailing
+    # axis of 2 (the (m, S, 2) form took 3x as long for the same values)
+    ptx = c[:, 0:1] + steps[None, :] * u[:, 0:1]
+    pty = c[:, 1:2] + steps[None, :] * u[:, 1:2]
+    flat = mask.reshape(-1)
+    outside_img = (ptx < 0) | (ptx > w - 1) | (pty < 0) | (pty > h - 1)
+    on = (flat[_pixel(pty, h) * w + _pixel(ptx, w)] > 0) & ~outside_img  # (m, S)
     mid = len(steps) // 2
     # contiguous run through the centre sample
     left_off = np.cumprod(on[:, mid::-1], axis=1).sum(axis=1)  # samples on the object going left (incl. centre)
@@ -211,20 +214,23 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
     cos_ok = math.cos(math.radians(friction_deg))
     ok_normals = np.ones(m, bool)
     for sign, d in ((-1, dl), (1, dr)):
-        p = c + (sign * d)[:, None] * u  # the contact point on this side
-        qx, qy = _pixel(p[:, 0] - x0, x1 - x0), _pixel(p[:, 1] - y0, y1 - y0)
-        n = np.stack([gx[qy, qx], gy[qy, qx]], 1).astype(np.float64)
-        norm = np.linalg.norm(n, axis=1)
-        outward = -n / np.maximum(norm, 1e-9)[:, None]  # the mask gradient points inward
-        ok_normals &= (norm > 1e-6) & ((outward * u).sum(axis=1) * sign > cos_ok)
+        sd = sign * d
+        qx = _pixel(c[:, 0] + sd * u[:, 0] - x0, x1 - x0)  # the contact point on this side
+        qy = _pixel(c[:, 1] + sd * u[:, 1] - y0, y1 - y0)
+        nx, ny = gx[qy, qx].astype(np.float64), gy[qy, qx].astype(np.float64)
+        norm = np.sqrt(nx * nx + ny * ny)
+        scale = np.maximum(norm, 1e-9)
+        # outward normal = -gradient / |gradient| (the mask gradient points inward), dotted with u
+        ok_normals &= (norm > 1e-6) & (((-nx / scale) * u[:, 0] + (-ny / scale) * u[:, 1]) * sign > cos_ok)
     # jaw rectangles (jaw x 2 px thick, just outside the contacts) must be free: 2 x 5 x 3 samples each
     a, b = np.meshgrid(np.linspace(-jaw / 2, jaw / 2, 5), np.array([-1.0, 0.0, 1.0]), indexing="ij")
     a, b = a.reshape(-1), b.reshape(-1)
     jaw_free = np.ones(m, bool)
     for sign in (-1, 1):
         centre = gc + (sign * (opening / 2))[:, None] * u  # (m, 2)
-        q = centre[:, None, :] + a[None, :, None] * v[:, None, :] + b[None, :, None] * u[:, None, :]  # (m, 15, 2)
-        jaw_free &= ~(mask[_pixel(q[..., 1], h), _pixel(q[..., 0], w)] > 0).any(axis=1)
+        qx = centre[:, 0:1] + a[None, :] * v[:, 0:1] + b[None, :] * u[:, 0:1]  # (m, 15)
+        qy = centre[:, 1:2] + a[None, :] * v[:, 1:2] + b[None, :] * u[:, 1:2]
+        jaw_free &= ~(flat[_pixel(qy, h) * w + _pixel(qx, w)] > 0).any(axis=1)
     inside = (gc[:, 0] > jaw) & (gc[:, 0] < w - 1 - jaw) & (gc[:, 1] > jaw) & (gc[:, 1] < h - 1 - jaw)
     fits = (opening <= max_opening) & (seg > 2)
     good = fits & ~extra & ok_normals & jaw_free & inside
@@ -345,12 +351,23 @@ def _write_tiff(path: Path, depth: np.ndarray, compression: str = "format") -> N
 def _jacquard_lines(g: np.ndarray, rng: np.random.Generator) -> tuple[list[str], np.ndarray]:
     """Grasp lines with jaw-size repeats, and the grasps exactly as the text says."""
     lines, rows = [], []
-    for x, y, w, jaw, t in g.astype(np.float64):
+    g64 = g.astype(np.float64)
+    # the random draws one grasp after the other (the stream stays that of the per-grasp loop this
+    # was); the rounding of all jaw sizes in one call; Python floats for the text from then on
+    factors = [rng.choice([0.5, 1.0, 1.5], int(rng.integers(1, 4)), replace=False) for _ in range(len(g64))]
+    jaws = np.round(np.concatenate(factors) * np.repeat(g64[:, 3], [len(f) for f in factors]), 4).tolist() if factors else []
+    k = 0
+    for (x, y, w, _, t), f in zip(g64.tolist(), factors):
         deg = f"{math.degrees(t):.4f}"
-        base = f"{x:.5f};{y:.5f};{deg};{w:.1f}"
-        for j in sorted(set(np.round(jaw * rng.choice([0.5, 1.0, 1.5], int(rng.integers(1, 4)), replace=False), 4))):
-            lines.append(f"{base};{j:.4f}")
-            rows.append((float(f"{x:.5f}"), float(f"{y:.5f}"), float(f"{w:.1f}"), float(f"{j:.4f}"), math.radians(float(deg))))
+        xs, ys, ws = f"{x:.5f}", f"{y:.5f}", f"{w:.1f}"
+        base = f"{xs};{ys};{deg};{ws}"
+        head = (float(xs), float(ys), float(ws))
+        rad = math.radians(float(deg))
+        for j in sorted(set(jaws[k : k + len(f)])):
+            js = f"{j:.4f}"
+            lines.append(f"{base};{js}")
+            rows.append((*head, float(js), rad))
+        k += len(f)
     arr = np.asarray(rows, np.float64).reshape(-1, 5)
     out = arr.astype(np.float32)
     out[:, 4] = normalize_angle(out[:, 4])
@@ -627,12 +644,22 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     # block matching errs in patches, not per pixel: the noise is drawn on a 4 x 4 px grid
     noise = rng.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
     noise = cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[:h, :w]
-    level = np.floor(np.float32(1.0 / STEREO_STEP) / depth + noise)
-    stereo = (np.float32(1.0 / STEREO_STEP) / np.maximum(level, 1)).astype(np.float32)
-    seeds = np.zeros(h * w, np.uint8)
-    seeds[rng.integers(0, h * w, int(rng.poisson(0.0004 * h * w)))] = 1  # ~1 % of the pixels after the 5 x 5 dilation
-    holes = cv2.dilate(seeds.reshape(h, w), np.ones((5, 5), np.uint8)) > 0
-    stereo[holes] = -1.0
+    # in one float32 buffer (each temporary of the plain expression is a fresh 1 MB page-faulted
+    # allocation at 512 px: 2.3 -> 0.7 ms with the holes below; the same values bit for bit)
+    k = np.float32(1.0 / STEREO_STEP)
+    stereo = np.divide(k, depth, dtype=np.float32)
+    stereo += noise
+    np.floor(stereo, out=stereo)  # the level
+    np.maximum(stereo, 1, out=stereo)
+    np.divide(k, stereo, out=stereo)
+    # holes: the 5 x 5 squares around ~0.0004 h w seed pixels (~1 % of the image), set by index
+    # (the same pixels as a 5 x 5 dilation of the seed image, without two full-image passes)
+    r, c = np.divmod(rng.integers(0, h * w, int(rng.poisson(0.0004 * h * w))), w)
+    d = np.arange(-2, 3)
+    rr = np.repeat(r[:, None, None] + d[None, :, None], 5, axis=2).reshape(-1)
+    cc = np.repeat(c[:, None, None] + d[None, None, :], 5, axis=1).reshape(-1)
+    inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+    stereo[rr[inside], cc[inside]] = -1.0
     stereo.reshape(-1)[rng.integers(0, h * w, int(rng.poisson(0.0005 * h * w)))] = 4.2  # outliers, as the real stereo depth has
     return stereo
 

@@ -210,6 +210,38 @@ def test_stereo_depth_is_quantised_like_the_real_files(jac, samples: Path) -> No
         assert 1e-4 < np.isnan(t.stereo_depth).mean() < 0.02
 
 
+def test_stereo_depth_holes_and_levels_replayed() -> None:
+    """_stereo_depth against its definition, replaying its random draws: levels floor(K / d + noise)
+    with the noise constant on 4 x 4 px patches, -1 holes = the 5 x 5 dilation of the seed pixels
+    (seeds on the image border included), then the 4.2 m outliers."""
+    import cv2
+
+    from gkdata.synth import STEREO_STEP, _stereo_depth
+
+    h, w = 203, 257  # not multiples of 4
+    depth = np.full((h, w), 1.3, np.float32)
+    depth[50:120, 60:200] = np.linspace(1.1, 1.2, 140, dtype=np.float32)[None, :]
+    near_border = 0
+    for seed in range(12):
+        out = _stereo_depth(depth, np.random.default_rng(seed))
+        r = np.random.default_rng(seed)
+        noise = r.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
+        noise = np.repeat(np.repeat(noise, 4, 0), 4, 1)[:h, :w]
+        k = np.float32(1.0 / STEREO_STEP)
+        want = (k / np.maximum(np.floor(k / depth + noise), 1)).astype(np.float32)
+        seeds = np.zeros(h * w, np.uint8)
+        idx = r.integers(0, h * w, int(r.poisson(0.0004 * h * w)))
+        seeds[idx] = 1
+        ys, xs = np.divmod(idx, w)
+        near_border += int(((ys < 2) | (ys > h - 3) | (xs < 2) | (xs > w - 3)).sum())
+        holes = cv2.dilate(seeds.reshape(h, w), np.ones((5, 5), np.uint8)) > 0
+        want[holes] = -1.0
+        want.reshape(-1)[r.integers(0, h * w, int(r.poisson(0.0005 * h * w)))] = 4.2
+        assert np.array_equal(out, want), seed
+        assert (out == -1).any()
+    assert near_border >= 1  # a hole clipped by the image border was among them
+
+
 def test_format_rows_matches_percent_formatting() -> None:
     from gkdata.synth import format_rows
 
