@@ -103,9 +103,35 @@ def _init_worker(queue: Any) -> None:
     _progress_queue = queue
 
 
+class _Committer:
+    """Publishes finished shards (fsync + rename, :meth:`gkdata.store.ShardWriter.publish`) in a
+    thread of its own, so that the reading of the next shard goes on during the fsync (measured:
+    the fsyncs of 300 Cornell frames took 0.14-0.33 s of the reading thread). Used by the
+    in-process path; :meth:`drain` waits for every publish and re-raises the first failure."""
+
+    def __init__(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gkdata-commit")
+        self._pending: list[Future[None]] = []
+
+    def submit(self, writer: Any) -> None:
+        self._pending.append(self._pool.submit(writer.publish))
+
+    def drain(self) -> None:
+        try:
+            for f in self._pending:
+                f.result()
+        finally:
+            self._pending.clear()
+
+    def close(self) -> None:
+        """Let what was submitted finish (a shard that was read whole is kept), then stop."""
+        self._pool.shutdown(wait=True)
+
+
 def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: str,
-               tick: Callable[[], None] | None = None) -> dict[str, Any]:
-    """Read ``refs`` and commit them as shard ``index``; returns the shard's summary."""
+               tick: Callable[[], None] | None = None, committer: _Committer | None = None) -> dict[str, Any]:
+    """Read ``refs`` and commit them as shard ``index`` (with ``committer``: hand the fsync and
+    rename to it and return before they are done); returns the shard's summary."""
     from gkdata.store import ShardWriter
 
     reader = make_reader(opts.fmt, opts.src, object_map=None)
@@ -153,7 +179,11 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
                 _progress_queue.put(1)
         if writing is not None:
             writing.result()
-        writer.commit(results)
+        if committer is None:
+            writer.commit(results)
+        else:
+            writer.close(results)
+            committer.submit(writer)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         writer.abort()
@@ -358,8 +388,13 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
 
     try:
         if opts.workers == 1 or len(pending) <= 1:
-            for i in pending:
-                _run_shard(opts, i, shards[i], str(work), tick)
+            committer = _Committer()
+            try:
+                for i in pending:
+                    _run_shard(opts, i, shards[i], str(work), tick, committer)
+                committer.drain()
+            finally:
+                committer.close()
         else:
             _run_parallel(opts, shards, pending, work, tick)
     except StrictError:

@@ -329,8 +329,18 @@ class ShardWriter:
         _sample_to_group(self._samples.create_group(sample.key), sample, self.codec)
 
     def commit(self, results: list[dict[str, Any]]) -> None:
+        """:meth:`close` then :meth:`publish`."""
+        self.close(results)
+        self.publish()
+
+    def close(self, results: list[dict[str, Any]]) -> None:
+        """Record the shard's per-sample results and close the file (still under its tmp name)."""
         self._h5.attrs["results"] = json.dumps(results)
         self._h5.close()
+
+    def publish(self) -> None:
+        """fsync the closed file and rename it into place: from now on the shard is committed.
+        Needs no h5py (it may run in another thread while h5py is busy)."""
         _fsync_path(self.tmp)
         os.replace(self.tmp, self.path)
 

@@ -151,11 +151,11 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
     real = ing._run_shard
     calls = []
 
-    def crash_on_third(opts, index, refs, workdir, tick=None):
+    def crash_on_third(opts, index, refs, workdir, tick=None, committer=None):
         calls.append(index)
         if len(calls) == 3:
             raise KeyboardInterrupt("simulated crash")
-        return real(opts, index, refs, workdir, tick)
+        return real(opts, index, refs, workdir, tick, committer)
 
     monkeypatch.setattr(ing, "_run_shard", crash_on_third)
     opts = IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2)
@@ -169,6 +169,38 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
     assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
     again = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
     assert again["note"].startswith("already complete")
+
+
+def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkeypatch) -> None:
+    """In-process ingest: each shard's fsync + rename runs in the commit thread while the next
+    shard is read; every shard is published before the store is assembled; a failing publish
+    fails the ingest and leaves no store."""
+    import threading
+
+    from gkdata.store import ShardWriter
+
+    src, _ = jac
+    real = ShardWriter.publish
+    seen = []
+
+    def publish(self):
+        seen.append((threading.current_thread().name, self.path.name))
+        real(self)
+
+    monkeypatch.setattr(ShardWriter, "publish", publish)
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
+    assert sorted(n for _, n in seen) == [f"shard-{i:06d}.h5" for i in range(5)]
+    assert all(t.startswith("gkdata-commit") for t, _ in seen)
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2, workers=2))
+    assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
+
+    def broken(self):
+        raise OSError(28, "No space left on device", str(self.tmp))
+
+    monkeypatch.setattr(ShardWriter, "publish", broken)
+    with pytest.raises(OSError, match="No space left"):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5"), shard_size=2))
+    assert not (tmp_path / "k.h5").exists()
 
 
 def test_store_open_errors(tmp_path: Path, jac) -> None:
