@@ -114,6 +114,12 @@ class _Committer:
         self._pending: list[Future[None]] = []
 
     def submit(self, writer: Any) -> None:
+        """Queue ``writer``'s publish; first re-raise the failure of an earlier one (a full disk
+        stops the ingest at the next shard, not after reading everything)."""
+        done = [f for f in self._pending if f.done()]
+        self._pending = [f for f in self._pending if not f.done()]
+        for f in done:
+            f.result()
         self._pending.append(self._pool.submit(writer.publish))
 
     def drain(self) -> None:

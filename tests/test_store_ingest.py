@@ -197,10 +197,23 @@ def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkey
     def broken(self):
         raise OSError(28, "No space left on device", str(self.tmp))
 
+    import time
+
+    import gkdata.ingest as ing
+
+    real_run, calls = ing._run_shard, []
+
+    def slow_run(*a, **kw):  # give the commit thread time to fail before the next shard ends
+        calls.append(a[1])
+        time.sleep(0.3)
+        return real_run(*a, **kw)
+
     monkeypatch.setattr(ShardWriter, "publish", broken)
+    monkeypatch.setattr(ing, "_run_shard", slow_run)
     with pytest.raises(OSError, match="No space left"):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5"), shard_size=2))
     assert not (tmp_path / "k.h5").exists()
+    assert len(calls) <= 3  # stopped at the next shard or the one after, not after all 5
 
 
 def test_store_open_errors(tmp_path: Path, jac) -> None:
