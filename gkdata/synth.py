@@ -644,8 +644,8 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     # block matching errs in patches, not per pixel: the noise is drawn on a 4 x 4 px grid
     noise = rng.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
     noise = cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[:h, :w]
-    # in one float32 buffer (each temporary of the plain expression is a fresh 1 MB page-faulted
-    # allocation at 512 px: 2.3 -> 0.7 ms with the holes below; the same values bit for bit)
+    # in one float32 buffer instead of a temporary per operation (2.3 -> 0.7 ms at 512 px with the
+    # holes below; the same values bit for bit for the float32 depth maps make_scene gives)
     k = np.float32(1.0 / STEREO_STEP)
     stereo = np.divide(k, depth, dtype=np.float32)
     stereo += noise
