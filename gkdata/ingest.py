@@ -1,12 +1,23 @@
-"""Ingest a dataset tree into a store: discover -> read (in worker processes) -> shards -> store.
+"""Ingest a dataset tree into a store: discover -> read -> shards -> store.
 
 Crash safety: samples are written in fixed shards (``shard_size`` samples in discovery order) to
-``<out>.partial/shard-NNNNNN.h5``; a shard is renamed into place only when complete and fsync'd.
-The store is assembled from the shards into ``<out>.tmp`` (or, for jobs of ASSEMBLE_AHEAD_SHARDS
-shards or more, into ``<out>.tmp-<pid>`` by a second process that copies each shard as soon as it
-is committed, while the next ones are read) and renamed to ``<out>`` at the very end.
-After a crash (``kill -9`` included) ``resume=True`` keeps every committed shard, redoes the rest
-and assembles the same content an uninterrupted run writes. ``out`` never holds a half-written file.
+``<out>.partial/shard-NNNNNN.shard`` (flat files of compressed chunks, :mod:`gkdata.shard`); a
+shard is renamed into place only when complete and fsync'd. Who writes what:
+
+- jobs of ASSEMBLE_AHEAD_SHARDS shards or more, one reading process (``workers=1``): this process
+  only reads and decodes; it hands every sample (image arrays through shared memory) to a second
+  process (``python -m gkdata._assembler``), which compresses it, appends it to its shard, stores
+  it in ``<out>.tmp-<pid>`` and commits each shard this process closes. Measured: the reading
+  slowed by 13 % when a thread of the same process compressed beside it, by 4 % when another
+  process did (a GIL shared with the compressing and h5py-calling thread; BENCHMARKS.md);
+- ``workers >= 2``: worker processes read and write whole shards; the second process stores each
+  committed shard in ``<out>.tmp-<pid>`` as soon as it appears;
+- smaller jobs: this process reads, a thread of it writes the shards, and they are merged into
+  ``<out>.tmp`` at the end (no second interpreter to start).
+
+The store file is renamed to ``<out>`` at the very end. After a crash (``kill -9`` included)
+``resume=True`` keeps every committed shard, redoes the rest and assembles the same content an
+uninterrupted run writes. ``out`` never holds a half-written file.
 """
 
 from __future__ import annotations
@@ -27,10 +38,11 @@ from typing import Any
 
 from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
+from gkdata.shard import SUFFIX
 
 __all__ = ["IngestOptions", "IngestError", "StrictError", "ingest", "DROP_KINDS"]
 
-JOB_VERSION = 1
+JOB_VERSION = 2  # 2: flat shard files (gkdata.shard) instead of HDF5 shards
 #: problem kinds that mean one rectangle / grasp line was dropped
 DROP_KINDS = ("nan_corner", "malformed_line", "incomplete_rectangle", "degenerate_rectangle", "non_finite")
 
@@ -104,7 +116,7 @@ def _init_worker(queue: Any) -> None:
 
 
 class _Committer:
-    """Publishes finished shards (fsync + rename, :meth:`gkdata.store.ShardWriter.publish`) in a
+    """Publishes finished shards (fsync + rename, :meth:`gkdata.shard.ShardWriter.publish`) in a
     thread of its own, so that the reading of the next shard goes on during the fsync (measured:
     the fsyncs of 300 Cornell frames took 0.14-0.33 s of the reading thread). Used by the
     in-process path; :meth:`drain` waits for every publish and re-raises the first failure."""
@@ -135,14 +147,16 @@ class _Committer:
 
 
 def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: str,
-               tick: Callable[[], None] | None = None, committer: _Committer | None = None) -> dict[str, Any]:
-    """Read ``refs`` and commit them as shard ``index`` (with ``committer``: hand the fsync and
-    rename to it and return before they are done); returns the shard's summary."""
-    from gkdata.store import ShardWriter
+               tick: Callable[[], None] | None = None, committer: _Committer | None = None,
+               sink: "_AheadAssembler | None" = None) -> dict[str, Any]:
+    """Read ``refs`` as shard ``index``; returns the shard's summary. The samples go to ``sink``
+    (the assembler process, which writes and commits the shard) when given; else this process
+    writes the shard and commits it (with ``committer``: hands the fsync and rename to it and
+    returns before they are done)."""
+    from gkdata.shard import ShardWriter
 
     reader = make_reader(opts.fmt, opts.src, object_map=None)
-    path = Path(workdir) / f"shard-{index:06d}.h5"
-    writer = ShardWriter(path, codec=opts.codec)
+    writer = None if sink is not None else ShardWriter(Path(workdir) / f"shard-{index:06d}{SUFFIX}", codec=opts.codec)
     results: list[dict[str, Any]] = []
     # one writer thread: sample i is compressed and written while sample i+1 is read and decoded
     # (OpenCV, hashlib and ISA-L release the GIL); at most two samples are in memory
@@ -166,9 +180,13 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
             else:
                 if opts.strict and sample.problems:
                     raise StrictError(sample.problems[0])
-                if writing is not None:
-                    writing.result()
-                writing = pool.submit(writer.write, sample)
+                if sink is not None:
+                    sink.send_sample(index, sample)
+                else:
+                    assert writer is not None
+                    if writing is not None:
+                        writing.result()
+                    writing = pool.submit(writer.write, sample)
                 results.append({
                     "key": sample.key,
                     "status": "ok",
@@ -185,14 +203,17 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
                 _progress_queue.put(1)
         if writing is not None:
             writing.result()
-        if committer is None:
+        if sink is not None:
+            sink.close_shard(index, results)
+        elif committer is None:
             writer.commit(results)
         else:
             writer.close(results)
             committer.submit(writer)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
-        writer.abort()
+        if writer is not None:
+            writer.abort()
         raise
     finally:
         pool.shutdown(wait=True)
@@ -207,23 +228,117 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
 ASSEMBLE_AHEAD_SHARDS = 4
 
 
+#: shared-memory slots for the samples sent to the assembler process (one being compressed there,
+#: one being filled here, one spare)
+FEED_SLOTS = 3
+
+
 class _AheadAssembler:
     """Driver side of the assembler process (``python -m gkdata._assembler``, an interpreter of
-    its own: no main-module re-import, so scripts need no ``__main__`` guard for it). It copies
-    shard i into ``<out>.tmp-<pid>`` as soon as the shard is committed, in shard order; at
-    :meth:`finish` it gets the report, writes the index, fsyncs and exits; the driver renames."""
+    its own: no main-module re-import, so scripts need no ``__main__`` guard for it). It builds
+    ``<out>.tmp-<pid>`` in shard order while the shards are still being read; at :meth:`finish`
+    it gets the report, writes the index, fsyncs and exits; the driver renames.
 
-    def __init__(self, out: Path, work: Path, n_shards: int, source: str, codec: str):
+    With ``feed`` (one reading process) the samples are sent to it (:meth:`send_sample`,
+    :meth:`close_shard`) and it writes the shards too: the reading process neither compresses
+    nor calls h5py. The image arrays travel through shared memory (``os.memfd_create``; where
+    that is missing, inside the pickled message). Without ``feed`` it stores each shard once a
+    worker process has committed it."""
+
+    def __init__(self, out: Path, work: Path, n_shards: int, source: str, codec: str, *, feed: bool = False):
         import subprocess
         import sys
 
         self.tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
         self._log = work / f"assembler-{os.getpid()}.log"  # a file, not a pipe nobody reads until the end
+        self._fds: list[int] = []
+        self._maps: list[Any] = []
+        self._free: list[int] = []
+        self.feed = feed
+        argv = [sys.executable, "-m", "gkdata._assembler", str(self.tmp), str(work), str(n_shards), source, codec,
+                str(os.getpid())]
+        if feed:
+            if hasattr(os, "memfd_create"):
+                self._fds = [os.memfd_create(f"gkdata-slot-{k}") for k in range(FEED_SLOTS)]  # close-on-exec; pass_fds hands them on
+                self._maps = [None] * FEED_SLOTS
+                self._free = list(range(FEED_SLOTS))
+                argv.append("memfd:" + ",".join(map(str, self._fds)))
+            else:
+                argv.append("inline")
         with self._log.open("wb") as err:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "gkdata._assembler", str(self.tmp), str(work), str(n_shards), source, codec,
-                 str(os.getpid())], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err)
+            self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
+                                          pass_fds=self._fds)
         self._done = False
+
+    def _failed(self) -> IngestError:
+        code = self._proc.wait()
+        try:
+            err = self._log.read_text(errors="replace").strip()
+        except OSError:
+            err = ""
+        return IngestError(f"{self.tmp}: assembling the store failed (exit code {code}): "
+                           f"{err.splitlines()[-1] if err else 'no message'}")
+
+    def _send(self, msg: tuple) -> None:
+        import pickle
+
+        assert self._proc.stdin is not None
+        try:
+            pickle.dump(msg, self._proc.stdin, protocol=5)
+            self._proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise self._failed() from None
+
+    def _slot(self) -> int:
+        """A free slot: one not handed over, or the next one the assembler gives back."""
+        if self._free:
+            return self._free.pop()
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
+            word, _, value = line.decode().strip().partition(" ")
+            if word == "free":
+                return int(value)
+        raise self._failed()
+
+    def send_sample(self, index: int, sample: Any) -> None:
+        """Hand ``sample`` of shard ``index`` over (waits for a free slot)."""
+        import mmap
+
+        import numpy as np
+
+        from gkdata.shard import GRASP_ARRAYS, record_attrs, sample_arrays
+
+        arrays = sample_arrays(sample)
+        specs: list[tuple] = []
+        slot = -1
+        images = {n: np.ascontiguousarray(a) for n, a in arrays.items() if n not in GRASP_ARRAYS}
+        if self._fds and images:
+            slot = self._slot()
+            offsets, end = [], 0
+            for a in images.values():
+                offsets.append(end)
+                end += -(-a.nbytes // 64) * 64
+            m = self._maps[slot]
+            if m is None or len(m) < end:
+                if m is not None:
+                    m.close()
+                size = max(end, 2 * len(m) if m is not None else end, 4096)
+                os.ftruncate(self._fds[slot], size)
+                m = self._maps[slot] = mmap.mmap(self._fds[slot], size)
+            for (name, a), off in zip(images.items(), offsets):
+                np.frombuffer(m, np.uint8, a.nbytes, off)[:] = a.reshape(-1).view(np.uint8)
+                specs.append((name, a.dtype.str, a.shape, off, a.nbytes))
+        else:
+            specs.extend((name, a.dtype.str, a.shape, None, a.tobytes()) for name, a in images.items())
+        for name in GRASP_ARRAYS:
+            if name in arrays:
+                g = np.ascontiguousarray(np.asarray(arrays[name], np.float32).reshape(-1, 5))
+                specs.append((name, g.dtype.str, g.shape, None, g.tobytes()))
+        self._send(("sample", index, slot, record_attrs(sample), specs))
+
+    def close_shard(self, index: int, results: list[dict[str, Any]]) -> None:
+        """Shard ``index`` is read whole: the assembler records ``results`` and commits it."""
+        self._send(("close", index, results))
 
     def finish(self, report: dict[str, Any], problems: list[Problem], backgrounds: list[Any],
                on_progress: Callable[[int], None]) -> None:
@@ -243,21 +358,35 @@ class _AheadAssembler:
                 self._done = True
         code = self._proc.wait()
         if not self._done or code != 0:
-            try:
-                err = self._log.read_text(errors="replace").strip()
-            except OSError:
-                err = ""
-            raise IngestError(f"{self.tmp}: assembling the store failed (exit code {code}): "
-                              f"{err.splitlines()[-1] if err else 'no message'}")
+            raise self._failed()
 
     def close(self) -> None:
-        """Stop the process if it still runs and remove an unfinished file."""
+        """Stop the process if it still runs and remove an unfinished file. A feeding driver
+        that stops early (an exception, Ctrl-C) closes the pipe instead of killing: the process
+        then commits the shards it was handed whole, drops the one in progress, and exits."""
+        import subprocess
+
+        if self._proc.poll() is None and self.feed and not self._done and self._proc.stdin is not None:
+            try:
+                self._proc.stdin.close()
+                self._proc.wait(timeout=120)
+            except (OSError, subprocess.TimeoutExpired):
+                pass
         if self._proc.poll() is None:
             self._proc.kill()
             self._proc.wait()
         for f in (self._proc.stdin, self._proc.stdout):
             if f is not None and not f.closed:
-                f.close()
+                try:
+                    f.close()
+                except OSError:
+                    pass
+        for m in self._maps:
+            if m is not None:
+                m.close()
+        for fd in self._fds:
+            os.close(fd)
+        self._maps, self._fds = [], []
         self._log.unlink(missing_ok=True)
         if not self._done:
             self.tmp.unlink(missing_ok=True)
@@ -290,7 +419,7 @@ def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, boo
     job_file = work / "job.json"
     for trash in out.parent.glob(out.name + ".partial.done-*"):
         shutil.rmtree(trash, ignore_errors=True)  # left by a kill while cleaning up a finished run
-    if work.exists() and not job_file.exists() and not any(work.glob("shard-*.h5")):
+    if work.exists() and not job_file.exists() and not any(work.glob("shard-*" + SUFFIX)):
         shutil.rmtree(work)  # killed before the job was recorded: nothing to keep
     if work.exists():
         lock = _lock(work)
@@ -355,8 +484,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         return report
 
     shards = [refs[i : i + opts.shard_size] for i in range(0, len(refs), opts.shard_size)]
-    shard_paths = [work / f"shard-{i:06d}.h5" for i in range(len(shards))]
-    for p in work.glob("shard-*.h5.tmp-*"):
+    shard_paths = [work / f"shard-{i:06d}{SUFFIX}" for i in range(len(shards))]
+    for p in work.glob(f"shard-*{SUFFIX}.tmp-*"):
         p.unlink(missing_ok=True)
     for p in out.parent.glob(out.name + ".tmp-*"):
         p.unlink(missing_ok=True)  # an assembler's file of a killed run (we hold the job's lock)
@@ -375,7 +504,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     ahead = None
     if len(shard_paths) >= ASSEMBLE_AHEAD_SHARDS and os.name == "posix":
-        ahead = _AheadAssembler(out, work, len(shard_paths), opts.fmt, opts.codec)
+        ahead = _AheadAssembler(out, work, len(shard_paths), opts.fmt, opts.codec,
+                                feed=opts.workers == 1 or len(pending) <= 1)
     try:
         return _finish_job(opts, reader, shards, shard_paths, pending, done, work, out, lock, resumed,
                            discovery_problems, total, tick, progress, ahead, t0)
@@ -390,19 +520,24 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
                 progress: Callable[[str, int, int], None] | None, ahead: "_AheadAssembler | None",
                 t0: float) -> dict[str, Any]:
     """Read the pending shards, then assemble (or let ``ahead`` finish) and rename the store."""
-    from gkdata.store import _fsync_path, merge_shards, read_shard_results
+    from gkdata.shard import read_shard_results
+    from gkdata.store import _fsync_path, merge_shards
 
+    ran: dict[int, list[dict[str, Any]]] = {}  # shard -> per-sample results, for the shards read now
     try:
-        if opts.workers == 1 or len(pending) <= 1:
+        if ahead is not None and ahead.feed:
+            for i in pending:
+                ran[i] = _run_shard(opts, i, shards[i], str(work), tick, sink=ahead)["results"]
+        elif opts.workers == 1 or len(pending) <= 1:
             committer = _Committer()
             try:
                 for i in pending:
-                    _run_shard(opts, i, shards[i], str(work), tick, committer)
+                    ran[i] = _run_shard(opts, i, shards[i], str(work), tick, committer)["results"]
                 committer.drain()
             finally:
                 committer.close()
         else:
-            _run_parallel(opts, shards, pending, work, tick)
+            ran = _run_parallel(opts, shards, pending, work, tick)
     except StrictError:
         if ahead is not None:
             ahead.close()
@@ -410,8 +545,8 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
         raise
 
     results: list[dict[str, Any]] = []
-    for p in shard_paths:
-        results.extend(read_shard_results(p))
+    for i, p in enumerate(shard_paths):
+        results.extend(ran[i] if i in ran else read_shard_results(p))
     problems = list(discovery_problems) + [Problem.from_dict(d) for r in results for d in r["problems"]]
     ok = [r for r in results if r["status"] == "ok"]
     backgrounds = []
@@ -471,9 +606,12 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
 
 
 def _run_parallel(opts: IngestOptions, shards: list[list[SampleRef]], pending: list[int], work: Path,
-                  tick: Callable[[], None]) -> None:
+                  tick: Callable[[], None]) -> dict[int, list[dict[str, Any]]]:
+    """Read the pending shards in worker processes (each writes and commits its shards); returns
+    each shard's per-sample results."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
+    ran: dict[int, list[dict[str, Any]]] = {}
     with ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
         futures = {pool.submit(_run_shard, opts, i, shards[i], str(work)) for i in pending}
         try:
@@ -483,7 +621,8 @@ def _run_parallel(opts: IngestOptions, shards: list[list[SampleRef]], pending: l
                     queue.get_nowait()
                     tick()
                 for f in finished:
-                    f.result()  # re-raises StrictError or a crash
+                    r = f.result()  # re-raises StrictError or a crash
+                    ran[r["index"]] = r["results"]
         except BaseException:
             for f in futures:
                 f.cancel()
@@ -491,6 +630,7 @@ def _run_parallel(opts: IngestOptions, shards: list[list[SampleRef]], pending: l
         while not queue.empty():
             queue.get_nowait()
             tick()
+    return ran
 
 
 def options_dict(opts: IngestOptions) -> dict[str, Any]:

@@ -38,7 +38,7 @@ from typing import Any, NamedTuple
 import h5py
 import numpy as np
 
-from gkdata import deflate
+from gkdata import deflate, shard
 from gkdata.sample import Problem, Sample, SourceFile
 
 __all__ = [
@@ -47,7 +47,6 @@ __all__ = [
     "CODECS",
     "Store",
     "StoreError",
-    "ShardWriter",
     "open_store",
     "merge_shards",
     "ShardAssembler",
@@ -88,16 +87,6 @@ def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
     raise StoreError(f"unknown codec {codec!r}; expected one of {', '.join(CODECS)}")
 
 
-def _encode_png(img: np.ndarray) -> np.ndarray:
-    import cv2
-
-    arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
-    ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise StoreError("PNG encoding failed")
-    return buf.reshape(-1)
-
-
 def _decode_png(buf: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -105,21 +94,39 @@ def _decode_png(buf: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
 
 
-def _write_array(group: h5py.Group, name: str, arr: np.ndarray, codec: str) -> None:
-    if codec == "png" and name in ("rgb", "mask"):
-        ds = group.create_dataset(name, data=_encode_png(arr))
+def _put_array(group: h5py.Group, a: shard.Array, codec: str) -> None:
+    """Store one prepared array (:func:`gkdata.shard.prepare_array`) as dataset ``a.name``."""
+    if a.kind == "png":
+        ds = group.create_dataset(a.name, data=np.frombuffer(a.data, np.uint8))
         ds.attrs["encoding"] = "png"
-        ds.attrs["shape"] = np.asarray(arr.shape, np.int64)
-        return
-    kw = _filter_kwargs(codec, arr.dtype)
-    if kw.get("compression") == "gzip" and arr.size:
-        # the standard shuffle + deflate pipeline, one chunk, compressed here (fast, and outside
-        # h5py's lock); any HDF5 reader decodes it with its built-in filters
-        ds = group.create_dataset(name, shape=arr.shape, dtype=arr.dtype, chunks=arr.shape, **kw)
-        data = deflate.shuffle(arr) if kw["shuffle"] else np.ascontiguousarray(arr).tobytes()
-        ds.id.write_direct_chunk((0,) * arr.ndim, deflate.compress(data, kw["compression_opts"]), 0)
-        return
-    group.create_dataset(name, data=arr, chunks=arr.shape, **kw)
+        ds.attrs["shape"] = np.asarray(a.shape, np.int64)
+    elif a.kind == "chunk":
+        # the standard shuffle + deflate pipeline, one chunk, compressed beforehand (fast, with
+        # ISA-L, and outside h5py's lock); any HDF5 reader decodes it with its built-in filters
+        ds = group.create_dataset(a.name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=a.shape, compression="gzip",
+                                  compression_opts=a.level, shuffle=a.shuffle)
+        ds.id.write_direct_chunk((0,) * len(a.shape), a.data, 0)
+    elif a.kind == "raw":
+        arr = a.array()
+        group.create_dataset(a.name, data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
+    elif a.kind == "plain":
+        group.create_dataset(a.name, data=a.array())
+    else:
+        raise StoreError(f"unknown array kind {a.kind!r} of {a.name!r}")
+
+
+def _write_array(group: h5py.Group, name: str, arr: np.ndarray, codec: str) -> None:
+    _put_array(group, shard.prepare_array(name, arr, codec), codec)
+
+
+def _put_record(samples: h5py.Group, rec: shard.Record, codec: str) -> h5py.Group:
+    """Create ``samples/<key>`` from a prepared record (:func:`gkdata.shard.prepare_sample`)."""
+    group = samples.create_group(rec.key)
+    for k, v in rec.attrs.items():
+        group.attrs[k] = v
+    for a in rec.arrays:
+        _put_array(group, a, codec)
+    return group
 
 
 #: filter pipelines decoded by hand (value: byte shuffle first), see _read_id
@@ -269,25 +276,6 @@ class _Locations:
         self.table[i, j] = (loc.offset, loc.size)
 
 
-def _sample_to_group(group: h5py.Group, sample: Sample, codec: str) -> None:
-    group.attrs["key"] = sample.key
-    group.attrs["source"] = sample.source
-    if sample.object_id is not None:
-        group.attrs["object_id"] = sample.object_id
-    if sample.background is not None:
-        group.attrs["background"] = sample.background
-    group.attrs["files"] = json.dumps([f.__dict__ for f in sample.files])
-    group.attrs["problems"] = json.dumps([p.to_dict() for p in sample.problems])
-    for name in IMAGE_ARRAYS:
-        arr = getattr(sample, name)
-        if arr is not None:
-            _write_array(group, name, np.ascontiguousarray(arr), codec)
-    for name in GRASP_ARRAYS:
-        arr = getattr(sample, name)
-        if arr is not None:
-            group.create_dataset(name, data=np.asarray(arr, np.float32).reshape(-1, 5))
-
-
 def _fsync_path(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -311,54 +299,9 @@ def _atomic_file(path: Path) -> Iterator[Path]:
         raise
 
 
-class ShardWriter:
-    """Writes samples into one shard file, atomically: data goes to ``<path>.tmp`` and is renamed
-    to ``path`` only by :meth:`commit`, after an fsync. A shard either exists whole or not at all,
-    which is what makes an interrupted ingest resumable."""
-
-    def __init__(self, path: str | os.PathLike[str], *, codec: str = "gzip"):
-        self.path = Path(path)
-        # unique per process: an orphaned worker of a killed run can never write into our file
-        self.tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
-        self.codec = codec
-        _filter_kwargs(codec, np.dtype(np.uint8))  # fail early on an unusable codec
-        self._h5 = h5py.File(self.tmp, "w")
-        self._samples = self._h5.create_group("samples")
-
-    def write(self, sample: Sample) -> None:
-        _sample_to_group(self._samples.create_group(sample.key), sample, self.codec)
-
-    def commit(self, results: list[dict[str, Any]]) -> None:
-        """:meth:`close` then :meth:`publish`."""
-        self.close(results)
-        self.publish()
-
-    def close(self, results: list[dict[str, Any]]) -> None:
-        """Record the shard's per-sample results and close the file (still under its tmp name)."""
-        self._h5.attrs["results"] = json.dumps(results)
-        self._h5.close()
-
-    def publish(self) -> None:
-        """fsync the closed file and rename it into place: from now on the shard is committed.
-        Needs no h5py (it may run in another thread while h5py is busy)."""
-        _fsync_path(self.tmp)
-        os.replace(self.tmp, self.path)
-
-    def abort(self) -> None:
-        try:
-            self._h5.close()
-        finally:
-            self.tmp.unlink(missing_ok=True)
-
-
-def read_shard_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    with h5py.File(path, "r") as h:
-        return json.loads(h.attrs["results"])
-
-
 class ShardAssembler:
-    """Assembles committed shards into a new store file, shard by shard, in the order they are
-    given (samples copied chunk-for-chunk, no recompression). It writes ``tmp`` and never renames
+    """Assembles committed shards (:mod:`gkdata.shard`) into a new store file, shard by shard, in
+    the order they are given (chunks stored as the shards hold them, no recompression). It writes ``tmp`` and never renames
     it: :meth:`finish` closes and fsyncs it, the caller moves it into place. ``gkdata ingest`` runs
     one in a second process while the shards are still being written (see gkdata.ingest)."""
 
@@ -371,20 +314,26 @@ class ShardAssembler:
         a["created"] = ""
         self._samples = self._h.create_group("samples")
 
-    def add_shard(self, shard: str | os.PathLike[str], on_sample: Any = None) -> int:
-        """Copy the ok samples of one committed shard; returns how many."""
+    def add_shard(self, path: str | os.PathLike[str], on_sample: Any = None) -> int:
+        """Store the ok samples of one committed shard (:mod:`gkdata.shard`); returns how many."""
+        ok = [r["key"] for r in shard.read_shard_results(path) if r["status"] == "ok"]
         n = 0
-        with h5py.File(shard, "r") as s:
-            src = s["samples"]
-            for r in json.loads(s.attrs["results"]):
-                if r["status"] != "ok":
-                    continue
-                self._h.copy(src[r["key"]], self._samples, name=r["key"])
-                self.keys.append(r["key"])
-                n += 1
-                if on_sample is not None:
-                    on_sample()
+        for rec in shard.read_shard(path):
+            if n >= len(ok) or rec.key != ok[n]:
+                raise StoreError(f"{path}: shard holds sample {rec.key!r} where its results list "
+                                 f"{ok[n] if n < len(ok) else 'no more samples'!r}")
+            self.add_record(rec)
+            n += 1
+            if on_sample is not None:
+                on_sample()
+        if n != len(ok):
+            raise StoreError(f"{path}: shard holds {n} samples, its results list {len(ok)}")
         return n
+
+    def add_record(self, rec: shard.Record) -> None:
+        """Store one prepared sample (:func:`gkdata.shard.prepare_sample`) after those added so far."""
+        _put_record(self._samples, rec, str(self._h.attrs["codec"]))
+        self.keys.append(rec.key)
 
     def finish(self, *, report: dict[str, Any], problems: Sequence[Problem],
                backgrounds: Sequence[tuple[str, np.ndarray]] = ()) -> None:
@@ -425,7 +374,7 @@ def merge_shards(
 ) -> None:
     """Assemble committed shards into the store at ``out``, atomically (:class:`ShardAssembler`
     writing ``<out>.tmp``, then fsync and rename), so ``out`` never holds a half-written store.
-    Samples are copied chunk-for-chunk (no recompression) in shard order."""
+    Chunks are stored as the shards hold them (no recompression), in shard order."""
     with _atomic_file(Path(out)) as tmp:
         asm = ShardAssembler(tmp, source=source, codec=codec, creator=creator)
         try:
@@ -499,8 +448,7 @@ class StoreBuilder:
 
     def add_sample(self, sample: Sample, *, extra: dict[str, Any] | None = None) -> None:
         self._check_key(sample.key)
-        g = self._samples.create_group(sample.key)
-        _sample_to_group(g, sample, self.codec)
+        g = _put_record(self._samples, shard.prepare_sample(sample, self.codec), self.codec)
         if extra is not None:
             g.attrs["extra"] = json.dumps(extra)
         self._keys.append(sample.key)

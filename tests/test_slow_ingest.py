@@ -64,7 +64,7 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
             deadline = time.monotonic() + 300
             while p.poll() is None and time.monotonic() < deadline:
-                if work.is_dir() and len(list(work.glob("shard-*.h5"))) >= target:
+                if work.is_dir() and len(list(work.glob("shard-*.shard"))) >= target:
                     break
                 time.sleep(0.002)
             if p.poll() is None:

@@ -151,18 +151,18 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
     real = ing._run_shard
     calls = []
 
-    def crash_on_third(opts, index, refs, workdir, tick=None, committer=None):
+    def crash_on_third(opts, index, refs, workdir, tick=None, committer=None, sink=None):
         calls.append(index)
         if len(calls) == 3:
             raise KeyboardInterrupt("simulated crash")
-        return real(opts, index, refs, workdir, tick, committer)
+        return real(opts, index, refs, workdir, tick, committer, sink)
 
     monkeypatch.setattr(ing, "_run_shard", crash_on_third)
     opts = IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2)
     with pytest.raises(KeyboardInterrupt):
         ingest(opts)
     assert not (tmp_path / "j.h5").exists()
-    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*")) == ["shard-000000.h5", "shard-000001.h5"]
+    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*")) == ["shard-000000.shard", "shard-000001.shard"]
     monkeypatch.setattr(ing, "_run_shard", real)
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
     assert rep["resumed_shards"] == 2
@@ -172,13 +172,15 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
 
 
 def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkeypatch) -> None:
-    """In-process ingest: each shard's fsync + rename runs in the commit thread while the next
-    shard is read; every shard is published before the store is assembled; a failing publish
-    fails the ingest and leaves no store."""
+    """In-process ingest (jobs too small for the assembler process): each shard's fsync + rename
+    runs in the commit thread while the next shard is read; every shard is published before the
+    store is assembled; a failing publish fails the ingest and leaves no store."""
     import threading
 
-    from gkdata.store import ShardWriter
+    import gkdata.ingest as gi
+    from gkdata.shard import ShardWriter
 
+    monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", 10**9)
     src, _ = jac
     real = ShardWriter.publish
     seen = []
@@ -189,7 +191,7 @@ def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkey
 
     monkeypatch.setattr(ShardWriter, "publish", publish)
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
-    assert sorted(n for _, n in seen) == [f"shard-{i:06d}.h5" for i in range(5)]
+    assert sorted(n for _, n in seen) == [f"shard-{i:06d}.shard" for i in range(5)]
     assert all(t.startswith("gkdata-commit") for t, _ in seen)
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2, workers=2))
     assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
@@ -378,27 +380,120 @@ def test_store_builder_copies_adds_and_is_atomic(jac, tmp_path: Path) -> None:
     assert not (tmp_path / "c.h5").exists() and not (tmp_path / "c.h5.tmp").exists()
 
 
+def _layout(path: Path) -> dict:
+    """Every sample dataset's storage (dtype, shape, chunks, filters, attributes) and group attributes."""
+    out = {}
+    with h5py.File(path, "r") as h:
+        for key, g in h["samples"].items():
+            out[key] = {"attrs": dict(g.attrs), **{n: (d.dtype.str, d.shape, d.chunks, d.compression, d.compression_opts,
+                                                        d.shuffle, dict(d.attrs).get("encoding")) for n, d in g.items()}}
+    return out
+
+
 def test_store_assembled_ahead_equals_the_merge_at_the_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Jobs of ASSEMBLE_AHEAD_SHARDS shards or more assemble in a second process while reading;
-    the store is the same as the in-process merge writes, for a Cornell tree with backgrounds and
-    problems too, and no temporary file is left beside it."""
+    """Jobs of ASSEMBLE_AHEAD_SHARDS shards or more build the store in a second process while
+    reading: fed by the one reading process (through shared memory, or inside the messages where
+    there is no memfd), or storing the shards that worker processes commit. Each way gives the
+    same store, layout included, as the in-process merge at the end, for a Cornell tree with
+    backgrounds and problems too, and leaves no temporary file. Fed, the reading process neither
+    compresses nor opens an HDF5 file."""
+    import os
+
     import gkdata.ingest as gi
+    import gkdata.shard as gs
     from gkdata.synth import SynthOptions, synth_dataset
 
     src = tmp_path / "cor"
     synth_dataset(SynthOptions("cornell", 5, str(src), seed=5))  # backgrounds, a NaN rectangle, an empty cneg file
-    stores = {}
-    for mode, threshold in (("ahead", 1), ("merge", 10**9)):
-        monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", threshold)
-        out = tmp_path / f"{mode}.h5"
-        seen: list[tuple[str, int, int]] = []
-        rep = ingest(IngestOptions("cornell", str(src), str(out), shard_size=1), progress=lambda *a: seen.append(a))
+    stores, layouts = {}, {}
+    for mode, threshold, workers in (("fed", 1, 1), ("inline", 1, 1), ("polled", 1, 2), ("merge", 10**9, 1)):
+        with monkeypatch.context() as m:
+            m.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", threshold)
+            if mode == "inline" and hasattr(os, "memfd_create"):
+                m.delattr(os, "memfd_create")
+            if mode in ("fed", "inline"):
+                def forbidden(*a, **kw):
+                    raise AssertionError("the reading process compressed or opened an HDF5 file")
+                m.setattr(gs, "prepare_array", forbidden)
+                m.setattr(h5py, "File", forbidden)
+            out = tmp_path / f"{mode}.h5"
+            seen: list[tuple[str, int, int]] = []
+            rep = ingest(IngestOptions("cornell", str(src), str(out), shard_size=1, workers=workers),
+                         progress=lambda *a: seen.append(a))
         assert validate_store(out) == [] and rep["samples"] == 5
         assert ("assemble", 5, 5) in seen  # the progress bar ends full either way
-        stores[mode] = _store_content(out)
+        stores[mode], layouts[mode] = _store_content(out), _layout(out)
         assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(mode)) == [f"{mode}.h5"]
-    assert stores["ahead"] == stores["merge"]
-    assert len(stores["ahead"]["backgrounds"]) == 2 and stores["ahead"]["problems"]
+    for mode in ("fed", "inline", "polled"):
+        assert stores[mode] == stores["merge"], mode
+        assert layouts[mode] == layouts["merge"], mode
+    assert len(stores["fed"]["backgrounds"]) == 2 and stores["fed"]["problems"]
+    assert layouts["fed"]["pcd0100"]["rgb"][3:6] == ("gzip", 1, False)
+    assert layouts["fed"]["pcd0100"]["depth"][3:6] == ("gzip", 1, True)
+
+
+def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The assembler process dies mid-run (the OOM killer, say): the ingest stops with a clear
+    error and no store; --resume keeps the shards it had committed and gives the same store."""
+    import os
+    import signal
+    import time
+
+    import gkdata.ingest as gi
+
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
+    real, sent = gi._AheadAssembler.send_sample, []
+
+    def send(self, index, sample):
+        sent.append(index)
+        if len(sent) == 7:  # three shards handed over and closed: wait for their commit, then kill
+            deadline = time.monotonic() + 30
+            while len(list((tmp_path / "j.h5.partial").glob("shard-*.shard"))) < 3 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            os.kill(self._proc.pid, signal.SIGKILL)
+            self._proc.wait()
+        return real(self, index, sample)
+
+    monkeypatch.setattr(gi._AheadAssembler, "send_sample", send)
+    with pytest.raises(IngestError, match=r"assembling the store failed \(exit code -9\)"):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
+    assert not (tmp_path / "j.h5").exists()
+    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*.shard")) == [f"shard-{i:06d}.shard" for i in range(3)]
+    monkeypatch.setattr(gi._AheadAssembler, "send_sample", real)
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
+    assert rep["resumed_shards"] == 3
+    assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
+    assert not list(tmp_path.glob("j.h5.tmp-*"))
+
+
+def test_resume_with_a_hole_stores_the_shards_in_order(jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Committed shards before, between and after the ones read again (as a killed 2-worker run
+    leaves them): the fed assembler stores them from their files in shard order."""
+    import shutil
+
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
+    import gkdata.ingest as ing
+
+    real = ing._run_shard
+
+    def crash_on_fifth(opts, index, refs, workdir, tick=None, committer=None, sink=None):
+        if index == 4:
+            raise KeyboardInterrupt("simulated crash")
+        return real(opts, index, refs, workdir, tick, committer, sink)
+
+    monkeypatch.setattr(ing, "_run_shard", crash_on_fifth)
+    with pytest.raises(KeyboardInterrupt):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
+    work = tmp_path / "j.h5.partial"
+    assert sorted(p.name for p in work.glob("shard-*")) == [f"shard-{i:06d}.shard" for i in range(4)]
+    (work / "shard-000001.shard").unlink()
+    monkeypatch.setattr(ing, "_run_shard", real)
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
+    assert rep["resumed_shards"] == 3 and rep["samples"] == 9
+    assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
+    shutil.rmtree(tmp_path / "j.h5", ignore_errors=True)
 
 
 def test_assembler_process_gives_up_when_its_driver_is_gone(tmp_path: Path) -> None:
