@@ -2,8 +2,8 @@
 
 No h5py here. A sample is turned into a *record* (:func:`prepare_sample`): its group attributes and
 its arrays, each already in the bytes the store will hold (a deflate chunk of HDF5's standard
-shuffle + deflate pipeline, PNG bytes, or raw array bytes for the store's HDF5 filters to
-compress). :func:`gkdata.store._put_record` turns a record into a store group; every sample the
+shuffle + deflate pipeline, made with ISA-L; PNG bytes; or, for the opt-in plugin codecs, the
+chunk HDF5's own filter wrote, in memory, through gkdata.store). :func:`gkdata.store._put_record` turns a record into a store group; every sample the
 store holds goes through the two, whether it comes from an ingest or from
 :class:`gkdata.store.StoreBuilder`.
 
@@ -17,7 +17,7 @@ Shard file (little-endian; internal to an ingest, in ``STORE.partial/``, never a
 
     b"GKSHARD1"
     per sample:  u64 n, n bytes of header JSON {"attrs": {...}, "arrays": [[name, kind, dtype,
-                 shape, nbytes, level, shuffle], ...]}, then the arrays' bytes in that order
+                 shape, nbytes, level, shuffle, mask], ...]}, then the arrays' bytes in that order
     trailer:     results JSON (the per-sample ingest results), then u64 offset of the results,
                  u64 their length, b"GKSHEND1"
 
@@ -62,8 +62,9 @@ class Array(NamedTuple):
 
     ``kind``: ``"chunk"`` (``data`` is the one compressed chunk of HDF5's deflate pipeline, byte
     shuffle first when ``shuffle``, at ``level``), ``"png"`` (PNG bytes; ``shape`` is the image's),
-    ``"raw"`` (the array's C-order bytes: the store's HDF5 filters of the codec compress them) or
-    ``"plain"`` (raw bytes, stored without filters: grasp arrays)."""
+    ``"filtered"`` (the one chunk as the codec's HDF5 filter pipeline wrote it: lz4 / zstd through
+    hdf5plugin), ``"raw"`` (the array's C-order bytes: empty arrays) or ``"plain"`` (raw bytes,
+    stored without filters: grasp arrays)."""
 
     name: str
     kind: str
@@ -72,6 +73,7 @@ class Array(NamedTuple):
     data: bytes
     level: int = 0
     shuffle: bool = False
+    mask: int = 0  #: ``"filtered"``: HDF5's filter mask of the chunk (0: every filter applied)
 
     def array(self) -> np.ndarray:
         """The raw / plain bytes as an array (read-only view)."""
@@ -116,6 +118,12 @@ def prepare_array(name: str, arr: np.ndarray, codec: str) -> Array:
         shuffle = arr.dtype.itemsize > 1
         data = deflate.shuffle(arr) if shuffle else arr.tobytes()
         return Array(name, "chunk", arr.dtype.str, shape, deflate.compress(data, level), level, shuffle)
+    if level is None and arr.size:
+        # a plugin codec (lz4, zstd): HDF5 itself runs the filter, in memory (gkdata.store owns h5py)
+        from gkdata.store import _filter_chunk
+
+        data, mask = _filter_chunk(arr, codec)
+        return Array(name, "filtered", arr.dtype.str, shape, data, mask=mask)
     return Array(name, "raw", arr.dtype.str, shape, arr.tobytes())
 
 
@@ -186,7 +194,7 @@ class ShardWriter:
     def write_record(self, rec: Record) -> None:
         """Append a prepared record."""
         head = json.dumps({"attrs": rec.attrs, "arrays": [[a.name, a.kind, a.dtype, list(a.shape), len(a.data), a.level,
-                                                           a.shuffle] for a in rec.arrays]}).encode()
+                                                           a.shuffle, a.mask] for a in rec.arrays]}).encode()
         f = self._f
         f.write(_LEN.pack(len(head)))
         f.write(head)
@@ -254,11 +262,11 @@ def read_shard(path: str | os.PathLike[str]) -> Iterator[Record]:
             (n,) = _LEN.unpack(f.read(_LEN.size))
             head = json.loads(f.read(n))
             arrays = []
-            for name, kind, dtype, shape, nbytes, level, shuffle in head["arrays"]:
+            for name, kind, dtype, shape, nbytes, level, shuffle, mask in head["arrays"]:
                 data = f.read(nbytes)
                 if len(data) != nbytes:
                     raise ShardError(f"{path}: record {head['attrs'].get('key')!r} cut short")
-                arrays.append(Array(name, kind, dtype, tuple(shape), data, level, shuffle))
+                arrays.append(Array(name, kind, dtype, tuple(shape), data, level, shuffle, mask))
             yield Record(head["attrs"]["key"], head["attrs"], arrays)
             pos = f.tell()
         if pos != end:

@@ -64,6 +64,7 @@ IMAGE_ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
 GRASP_ARRAYS = ("grasps", "neg_grasps")
 ARRAYS = IMAGE_ARRAYS + GRASP_ARRAYS  #: every array a sample may hold (Store.read)
 _STR = h5py.string_dtype("utf-8")
+_FILTER_NAMES = __import__("itertools").count()
 
 
 class StoreError(Exception):
@@ -106,6 +107,10 @@ def _put_array(group: h5py.Group, a: shard.Array, codec: str) -> None:
         ds = group.create_dataset(a.name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=a.shape, compression="gzip",
                                   compression_opts=a.level, shuffle=a.shuffle)
         ds.id.write_direct_chunk((0,) * len(a.shape), a.data, 0)
+    elif a.kind == "filtered":
+        ds = group.create_dataset(a.name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=a.shape,
+                                  **_filter_kwargs(codec, np.dtype(a.dtype)))
+        ds.id.write_direct_chunk((0,) * len(a.shape), a.data, a.mask)
     elif a.kind == "raw":
         arr = a.array()
         group.create_dataset(a.name, data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
@@ -113,6 +118,25 @@ def _put_array(group: h5py.Group, a: shard.Array, codec: str) -> None:
         group.create_dataset(a.name, data=a.array())
     else:
         raise StoreError(f"unknown array kind {a.kind!r} of {a.name!r}")
+
+
+_FILTER_FILE: list[Any] = []  # [in-memory h5py.File, datasets made in it]
+
+
+def _filter_chunk(arr: np.ndarray, codec: str) -> tuple[bytes, int]:
+    """``arr`` as one chunk through ``codec``'s HDF5 filters (the plugin codecs): the bytes and
+    filter mask that HDF5 stores, made in an in-memory file (renewed every 256 arrays)."""
+    if not _FILTER_FILE or _FILTER_FILE[1] >= 256:
+        if _FILTER_FILE:
+            _FILTER_FILE[0].close()
+        name = f"gkdata-filter-{os.getpid()}-{next(_FILTER_NAMES)}"
+        _FILTER_FILE[:] = [h5py.File(name, "w", driver="core", backing_store=False), 0]
+    h, n = _FILTER_FILE
+    _FILTER_FILE[1] = n + 1
+    ds = h.create_dataset(f"a{n}", data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
+    mask, data = ds.id.read_direct_chunk((0,) * arr.ndim)
+    del h[f"a{n}"]
+    return bytes(data), int(mask)
 
 
 def _write_array(group: h5py.Group, name: str, arr: np.ndarray, codec: str) -> None:

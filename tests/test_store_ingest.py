@@ -329,6 +329,17 @@ def test_codecs_round_trip(jac, tmp_path: Path, codec: str) -> None:
     a, b = _store_content(tmp_path / "ref.h5"), _store_content(tmp_path / f"{codec}.h5")
     a.pop("report"), b.pop("report")
     assert a == b
+    # five shards: the assembler process compresses and stores; the same store, layout included
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / f"{codec}-fed.h5"), codec=codec, shard_size=2))
+    c = _store_content(tmp_path / f"{codec}-fed.h5")
+    c.pop("report")
+    assert c == b and _layout(tmp_path / f"{codec}-fed.h5") == _layout(tmp_path / f"{codec}.h5")
+    from gkdata.shard import prepare_array
+
+    depth = gkdata.open_store(tmp_path / "ref.h5")[0].depth
+    prepared = prepare_array("depth", depth, codec)  # what a shard holds: compressed, as the store
+    assert prepared.kind == {"gzip-4": "chunk", "png": "chunk", "lz4": "filtered", "zstd": "filtered"}[codec]
+    assert len(prepared.data) < depth.nbytes
 
 
 def test_unexpected_reader_error_is_recorded_not_fatal(jac, tmp_path: Path, monkeypatch) -> None:
