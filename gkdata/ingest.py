@@ -319,10 +319,10 @@ class _AheadAssembler:
                 offsets.append(end)
                 end += -(-a.nbytes // 64) * 64
             m = self._maps[slot]
-            if m is None or len(m) < end:
+            if m is None or len(m) < end:  # first use, or a bigger sample than this slot held so far
+                size = max(end, 2 * len(m) if m is not None else 0, 4096)
                 if m is not None:
                     m.close()
-                size = max(end, 2 * len(m) if m is not None else end, 4096)
                 os.ftruncate(self._fds[slot], size)
                 m = self._maps[slot] = mmap.mmap(self._fds[slot], size)
             for (name, a), off in zip(images.items(), offsets):

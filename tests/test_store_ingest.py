@@ -443,6 +443,25 @@ def test_store_assembled_ahead_equals_the_merge_at_the_end(tmp_path: Path, monke
     assert layouts["fed"]["pcd0100"]["depth"][3:6] == ("gzip", 1, True)
 
 
+def test_fed_samples_of_growing_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Images of different sizes through one shared-memory slot: it grows when a sample needs
+    more than it held so far, and the store equals the in-process merge."""
+    import gkdata.ingest as gi
+
+    src = tmp_path / "jac"
+    write_jacquard(src, 2, 2, size=48, seed=3)
+    write_jacquard(src, 2, 2, size=96, seed=4)
+    write_jacquard(src, 1, 2, size=160, seed=5)
+    monkeypatch.setattr(gi, "FEED_SLOTS", 1)
+    monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", 1)
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "fed.h5"), shard_size=2))
+    monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", 10**9)
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "merge.h5"), shard_size=2))
+    sizes = [smp.rgb.shape[0] for smp in gkdata.open_store(tmp_path / "fed.h5")]
+    assert any(b > a for a, b in zip(sizes, sizes[1:])) and sorted(set(sizes)) == [48, 96, 160]
+    assert _store_content(tmp_path / "fed.h5") == _store_content(tmp_path / "merge.h5")
+
+
 def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The assembler process dies mid-run (the OOM killer, say): the ingest stops with a clear
     error and no store; --resume keeps the shards it had committed and gives the same store."""
