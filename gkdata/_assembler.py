@@ -154,17 +154,19 @@ def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
                 _, index, slot, attrs, specs = msg
                 if writer is None:
                     writer = start(index)
-                arrays, buf = {}, None
+                arrays, view = {}, None
+                if slot >= 0:  # map the slot once per sample, as far as its last array ends
+                    assert slots is not None
+                    view = slots.view(slot, max(off + n for _, _, _, off, n in specs if off is not None))
                 for name, dtype, shape, offset, data in specs:
-                    if offset is None:
+                    if offset is None:  # inline: data is the bytes
                         arrays[name] = np.frombuffer(data, np.dtype(dtype)).reshape(shape)
-                    else:
-                        assert slots is not None
-                        buf = slots.view(slot, offset + data)[offset:offset + data]
-                        arrays[name] = np.frombuffer(buf, np.dtype(dtype)).reshape(shape)
+                    else:  # in the slot: data is the byte count
+                        assert view is not None
+                        arrays[name] = np.frombuffer(view[offset:offset + data], np.dtype(dtype)).reshape(shape)
                 rec = Record(attrs["key"], attrs, prepare_arrays(arrays, codec))
                 arrays.clear()
-                buf = None  # the slot's memory is no longer used: the driver may fill it again
+                view = None  # the slot's memory is no longer used: the driver may fill it again
                 if slot >= 0:
                     out.write(f"free {slot}\n")
                     out.flush()

@@ -462,6 +462,39 @@ def test_fed_samples_of_growing_size(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert _store_content(tmp_path / "fed.h5") == _store_content(tmp_path / "merge.h5")
 
 
+def test_fed_slot_grows_within_a_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One slot: a small sample (RGB only), then one whose RGB still fits the old slot but whose
+    depth does not (Cornell frames with and without depth): both sides remap, the store holds
+    the arrays sent."""
+    import gkdata.ingest as gi
+    from gkdata.sample import Sample
+
+    monkeypatch.setattr(gi, "FEED_SLOTS", 1)
+    work = tmp_path / "work"
+    work.mkdir()
+    rng = np.random.default_rng(0)
+    small = Sample("a", "cornell", rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), grasps=np.ones((2, 5), np.float32))
+    big = Sample("b", "cornell", rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+                 depth=rng.random((64, 64), dtype=np.float32), grasps=np.zeros((0, 5), np.float32))
+    asm = gi._AheadAssembler(tmp_path / "s.h5", work, 1, "cornell", "gzip", feed=True)
+    try:
+        results = []
+        for smp in (small, big):
+            asm.send_sample(0, smp)
+            results.append({"key": smp.key, "status": "ok", "problems": [], "bytes_in": 0, "grasps": 0, "neg_grasps": 0})
+        asm.close_shard(0, results)
+        asm.finish({"finished": ""}, [], [], lambda n: None)
+        store = gkdata.open_store(asm.tmp)
+        assert store.keys == ["a", "b"] and store["a"].depth is None
+        for smp in (small, big):
+            got = store[smp.key]
+            assert np.array_equal(got.rgb, smp.rgb) and np.array_equal(got.grasps, smp.grasps)
+        assert np.array_equal(store["b"].depth, big.depth)
+        assert (work / "shard-000000.shard").exists()
+    finally:
+        asm.close()
+
+
 def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The assembler process dies mid-run (the OOM killer, say): the ingest stops with a clear
     error and no store; --resume keeps the shards it had committed and gives the same store."""
