@@ -121,6 +121,13 @@ class _Slots:
         return memoryview(m)
 
 
+def _commit(writer: Any, asm: Any) -> None:
+    """Publish a closed shard (fsync + rename), then start the store's writeback: without it the
+    final fsync wrote the whole store at the end (0.11 s of a 3.2 s Cornell run, measured)."""
+    writer.publish()
+    asm.start_writeback()
+
+
 def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
     import numpy as np
 
@@ -184,7 +191,7 @@ def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
                 for f in [f for f in publishing if f.done()]:
                     f.result()  # a failed publish (a full disk) stops the ingest here
                     publishing.remove(f)
-                publishing.append(publisher.submit(writer.publish))
+                publishing.append(publisher.submit(_commit, writer, asm))
                 writer, i = None, index + 1
             elif msg[0] == "finish":
                 for f in publishing:

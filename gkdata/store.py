@@ -337,6 +337,10 @@ class ShardAssembler:
         a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = FORMAT, FORMAT_VERSION, source, codec, creator
         a["created"] = ""
         self._samples = self._h.create_group("samples")
+        try:
+            self._fd: int | None = int(self._h.id.get_vfd_handle()) if hasattr(os, "fdatasync") else None
+        except (TypeError, ValueError, RuntimeError):
+            self._fd = None
 
     def add_shard(self, path: str | os.PathLike[str], on_sample: Any = None) -> int:
         """Store the ok samples of one committed shard (:mod:`gkdata.shard`); returns how many."""
@@ -353,6 +357,12 @@ class ShardAssembler:
         if n != len(ok):
             raise StoreError(f"{path}: shard holds {n} samples, its results list {len(ok)}")
         return n
+
+    def start_writeback(self) -> None:
+        """Ask the OS to write what is stored so far to disk (``fdatasync``; may run in another
+        thread while samples are added): the final fsync in :meth:`finish` then has less left."""
+        if self._fd is not None:
+            os.fdatasync(self._fd)
 
     def add_record(self, rec: shard.Record) -> None:
         """Store one prepared sample (:func:`gkdata.shard.prepare_sample`) after those added so far."""
