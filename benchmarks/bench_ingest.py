@@ -21,6 +21,7 @@ import platform
 import random
 import resource
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -112,20 +113,21 @@ def timed_ingest(fmt: str, src: Path, out: Path, **kw) -> dict:
 
 
 def random_reads(fmt: str, src: Path, store_path: Path, n: int, seed: int = 0) -> tuple[float, float]:
-    """Mean ms to read one random sample from the store, and to decode the same from source."""
+    """Mean ms to read one random sample from the store, and to decode the same from source.
+    Interleaved, key by key (store, then source), so that this VM's bursts of slowness hit both."""
     store = open_store(store_path)
     keys = random.Random(seed).choices(store.keys, k=n)
-    t = time.perf_counter()
-    for k in keys:
-        store[k]
-    t_store = (time.perf_counter() - t) / n
     reader = make_reader(fmt, str(src))
     refs = {r.key: r for r in reader.discover()[0]}
-    t = time.perf_counter()
+    t_store = t_src = 0.0
     for k in keys:
+        t0 = time.perf_counter()
+        store[k]
+        t1 = time.perf_counter()
         reader.read(refs[k])
-    t_src = (time.perf_counter() - t) / n
-    return t_store * 1e3, t_src * 1e3
+        t_src += time.perf_counter() - t1
+        t_store += t1 - t0
+    return t_store / n * 1e3, t_src / n * 1e3
 
 
 def memory_run(work: Path, images: int) -> dict:
@@ -185,7 +187,8 @@ def main() -> None:
                     ("cornell", corpcd, "cornell (png + PCD depth)")]
         for fmt, src, label in datasets:
             decode_only(fmt, src)  # warm the page cache
-            # interleaved rounds, the best of each: this VM's timings wander by 20-50 % between runs
+            # interleaved rounds; the table gives the best of each and the median of the per-round
+            # ratios (paired: decode-only and ingest minutes apart at most): this VM's timings wander by 20-50 % between runs
             # (page-cache writeback of the previous run, neighbours); os.sync() before each timing so
             # that no run pays for the dirty pages of the one before
             best = {"dec": float("inf"), 1: float("inf"), 2: float("inf")}
@@ -206,6 +209,9 @@ def main() -> None:
             row["ratio_w1"] = row["ingest_w1_per_s"] / row["decode_only_per_s"]
             row["ratio_w2"] = row["ingest_w2_per_s"] / row["decode_only_per_s"]
             row["ratio_w1_per_round"] = [r["decode_only_s"] / r["ingest_w1_s"] for r in rounds]
+            row["ratio_w2_per_round"] = [r["decode_only_s"] / r["ingest_w2_s"] for r in rounds]
+            row["ratio_w1_median"] = statistics.median(row["ratio_w1_per_round"])
+            row["ratio_w2_median"] = statistics.median(row["ratio_w2_per_round"])
             results["throughput"].append(row)
             print(json.dumps(row), flush=True)
             src_bytes = source_bytes(src) - sum(p.stat().st_size for p in src.glob("cloud-*.pcd"))
@@ -228,15 +234,17 @@ def main() -> None:
     print()
     print(f"Machine: {results['machine']}; deflate backend: {results['deflate_backend']}")
     print()
-    print("| format | samples | decode-only /s | ingest 1 worker /s | ratio | ingest 2 workers /s | ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| format | samples | decode-only /s | ingest 1 worker /s | ratio | median of rounds | "
+          "ingest 2 workers /s | ratio | median of rounds |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in results["throughput"]:
         print(f"| {r['format']} | {r['samples']} | {r['decode_only_per_s']:.1f} | {r['ingest_w1_per_s']:.1f} | {r['ratio_w1']:.2f} | "
-              f"{r['ingest_w2_per_s']:.1f} | {r['ratio_w2']:.2f} |")
+              f"{r['ratio_w1_median']:.2f} | {r['ingest_w2_per_s']:.1f} | {r['ratio_w2']:.2f} | {r['ratio_w2_median']:.2f} |")
     print()
     for r in results["throughput"]:
-        print(f"{r['format']}: 1-worker ratio per round (decode-only / ingest of the same round): "
-              + ", ".join(f"{x:.2f}" for x in r["ratio_w1_per_round"]))
+        for w in (1, 2):
+            print(f"{r['format']}: {w}-worker ratio per round (decode-only / ingest of the same round): "
+                  + ", ".join(f"{x:.2f}" for x in r[f"ratio_w{w}_per_round"]))
     print()
     print("| format | codec | source MB | store MB | store/source | ingest /s (1 worker) | read one sample ms | decode from source ms | speed-up |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -53,7 +53,10 @@ def cli() -> None:
 @click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=str),
               help="Store file to write (HDF5). Written as OUT.tmp and renamed when complete.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
-              help="Worker processes that read, decode and compress samples (1 = in this process).")
+              help="Processes that read and decode samples. 1: this process reads and decodes, and a second "
+              "process compresses, writes the shards and builds the store beside it (jobs under 4 shards: a thread "
+              "writes, the store is built at the end). N > 1: N worker processes read, decode, compress and write "
+              "shards; a second process builds the store.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted ingest of the same job from OUT.partial/ "
               "(kept after a crash or kill); committed shards are kept, the rest redone.")
 @click.option("--strict", is_flag=True, help="Any problem (a dropped rectangle, a missing file...) is fatal: "
