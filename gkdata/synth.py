@@ -568,21 +568,25 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     jobs = [(opts, i, *objects[i // opts.views], keep) for i in range(opts.n)]
     results: list[tuple[dict[str, Any], SynthImage | None]] = []
     if workers == 1 or opts.n < 2:
-        for k, job in enumerate(jobs):
-            results.append(_one_image(*job))
+        def on_image(r: tuple[dict[str, Any], SynthImage | None]) -> None:
+            results.append(r)
             if progress:
-                progress(k + 1, opts.n)
+                progress(len(results), opts.n)
+
+        _generate(jobs, on_image)
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
         # spawn: forked children of a process that has used OpenCV's threads can deadlock in cv2
+        # (no writer thread in the workers: with 2 processes on 2 cores it gained nothing, measured:
+        # 15.1 against 15.4 ms per 512 px image with --compression format, 6.2 against 5.5 with none)
         with ProcessPoolExecutor(min(workers, opts.n), mp_context=mp.get_context("spawn")) as pool:
             chunk = max(1, min(16, opts.n // (workers * 8)))
-            for k, res in enumerate(pool.map(_one_image_job, jobs, chunksize=chunk)):
+            for res in pool.map(_one_image_job, jobs, chunksize=chunk):
                 results.append(res)
                 if progress:
-                    progress(k + 1, opts.n)
+                    progress(len(results), opts.n)
     images = [entry for entry, _ in results]
     if opts.fmt == "cornell":
         _write_cornell_extras(out, images, rng)
@@ -600,13 +604,36 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     return manifest
 
 
+def _generate(jobs: list[tuple[Any, ...]], on_image: Callable[[tuple[dict[str, Any], SynthImage | None]], Any]) -> None:
+    """Generate the images of ``jobs`` in order; image i's files are encoded and written by a
+    thread while image i + 1 is generated (OpenCV's encoders and file writes release the GIL; at
+    most one image's files in flight). Returns when every file is written; a failed write (a full
+    disk) is re-raised at the next image."""
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gkdata-synth-write") as writer:
+        pending: Future[None] | None = None
+        for job in jobs:
+            entry, img, write = _one_image(*job, write_now=False)
+            if pending is not None:
+                pending.result()
+            pending = writer.submit(write)
+            on_image((entry, img))
+        if pending is not None:
+            pending.result()
+
+
 def _one_image_job(job: tuple[Any, ...]) -> tuple[dict[str, Any], SynthImage | None]:
-    return _one_image(*job)
+    entry, img, _ = _one_image(*job)  # files written before it returns
+    return entry, img
 
 
-def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep: bool) -> tuple[dict[str, Any], SynthImage | None]:
-    """Generate and write image ``i`` (of object ``obj``); returns its manifest entry (and the
-    SynthImage with ``keep``)."""
+def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep: bool, *,
+               write_now: bool = True) -> tuple[dict[str, Any], SynthImage | None, Callable[[], None]]:
+    """Generate image ``i`` (of object ``obj``) and write its files; returns its manifest entry,
+    the SynthImage (with ``keep``) and the function that writes the files. With ``write_now``
+    false the files are not written yet: the caller runs that function (every random draw is
+    made before it, so the files do not depend on when it runs)."""
     out = Path(opts.out)
     view = i % opts.views
     srng = np.random.default_rng([oseed, view])
@@ -616,16 +643,18 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
                                                  max_opening=opts.max_opening)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
-        img = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
+        img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
         img.kind, img.defect = kind, defect
     else:
         rgb, depth, mask, good, bad = make_scene(kind, size=(640, 480), rng=srng, camera_height=0.7, grasp_count=6,
                                                  max_opening=opts.max_opening * 1.6)
-        img = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng, opts.compression)
+        img, write = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng, opts.compression)
         img.kind = kind
+    if write_now:
+        write()
     entry = {"key": img.key, "object_id": img.object_id, "kind": img.kind, "view": view, "defect": img.defect,
              "grasps": int(len(img.grasps)), "neg_grasps": int(len(img.neg_grasps)), **img.meta}
-    return entry, (img if keep else None)
+    return entry, (img if keep else None), write
 
 
 # The real stereo depth is quantised: 161-216 distinct values in each of the 10 real 1024 px
@@ -665,22 +694,28 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, g: np.ndarray,
-                    rng: np.random.Generator, compression: str = "format") -> SynthImage:
+                    rng: np.random.Generator, compression: str = "format") -> tuple[SynthImage, Callable[[], None]]:
+    """The image's stereo depth and grasp lines (drawn from ``rng`` now) and the function that
+    writes its five files."""
     folder = out / obj
     folder.mkdir(exist_ok=True)  # several workers may race to create it: exist_ok
     key = f"{view}_{obj}"
     stereo = _stereo_depth(depth, rng)
     lines, truth = _jacquard_lines(g, rng)
     p = folder / key
-    _write_png(Path(f"{p}_RGB.png"), rgb, compression)
-    _write_png(Path(f"{p}_mask.png"), mask * 255, compression)
-    _write_tiff(Path(f"{p}_perfect_depth.tiff"), depth, compression)
-    _write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
-    Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
+    mask255 = mask * 255
+
+    def write() -> None:
+        _write_png(Path(f"{p}_RGB.png"), rgb, compression)
+        _write_png(Path(f"{p}_mask.png"), mask255, compression)
+        _write_tiff(Path(f"{p}_perfect_depth.tiff"), depth, compression)
+        _write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
+        Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
+
     st = stereo.copy()
     st[st <= 0] = np.nan
     return SynthImage(key, obj, "", rgb, depth, mask, truth, np.zeros((0, 5), np.float32), stereo_depth=st,
-                      meta={"lines": len(lines)})
+                      meta={"lines": len(lines)}), write
 
 
 def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
@@ -695,11 +730,15 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.nda
     pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
     empty_neg = rng.random() < 0.15
     neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
-    _write_png(folder / f"{key}r.png", rgb, compression)
-    (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
-    (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
-    (folder / f"{key}.txt").write_bytes(_pcd_text(d, rng))
-    return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg})
+    pcd = _pcd_text(d, rng)
+
+    def write() -> None:
+        _write_png(folder / f"{key}r.png", rgb, compression)
+        (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
+        (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
+        (folder / f"{key}.txt").write_bytes(pcd)
+
+    return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg}), write
 
 
 def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random.Generator) -> None:

@@ -164,6 +164,40 @@ def test_workers_write_the_same_files(tmp_path: Path) -> None:
     assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
+def test_files_written_by_the_writer_thread_and_failures_surface(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One process: image i's files are written by a thread while image i + 1 is generated; the
+    files are those that writing each image at once gives (the 2-process path), and a failed
+    write (a full disk) stops the run with its error, before any manifest is written."""
+    import threading
+
+    import gkdata.synth as gs
+
+    real, seen = gs._write_png, set()
+
+    def spy(*a, **kw):
+        seen.add(threading.current_thread().name)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(gs, "_write_png", spy)
+    synth_dataset(SynthOptions("jacquard", 5, str(tmp_path / "t"), seed=8, size=96))
+    assert all(n.startswith("gkdata-synth-write") for n in seen)
+    monkeypatch.setattr(gs, "_write_png", real)
+    synth_dataset(SynthOptions("jacquard", 5, str(tmp_path / "p"), seed=8, size=96), workers=2)
+    assert _tree_digest(tmp_path / "t") == _tree_digest(tmp_path / "p")
+    calls = []
+
+    def full(*a, **kw):
+        calls.append(1)
+        if len(calls) == 5:
+            raise OSError(28, "No space left on device")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(gs, "_write_png", full)
+    with pytest.raises(OSError, match="No space left"):
+        synth_dataset(SynthOptions("jacquard", 6, str(tmp_path / "f"), seed=8, size=96))
+    assert not (tmp_path / "f" / "manifest.json").exists() and len(calls) <= 7
+
+
 def test_uncompressed_files_ingest_to_the_same_truth(tmp_path: Path) -> None:
     """--compression none changes the encoding, never the content: same truth, same store arrays."""
     opts = dict(seed=6, size=192, views=2)
