@@ -59,7 +59,7 @@ class SynthOptions:
         max_opening: gripper's maximum opening, as a fraction of the image width.
         compression: ``format`` writes PNGs deflated and depth TIFFs LZW-compressed, as the real
             files are; ``none`` writes stored PNGs and uncompressed TIFFs (valid files of the same
-            formats, the readers take them unchanged; ~15x the disk, a third of the time to write).
+            formats, the readers take them unchanged; ~14x the disk, a quarter of the time to write).
     """
 
     fmt: str
