@@ -56,7 +56,8 @@ def cli() -> None:
               help="Processes that read and decode samples. 1: this process reads and decodes, and a second "
               "process compresses, writes the shards and builds the store beside it (jobs under 4 shards: a thread "
               "writes, the store is built at the end). N > 1: N worker processes read, decode, compress and write "
-              "shards; a second process builds the store.")
+              "shards; a second process builds the store. On 2 cores 1 is the faster choice unless decoding dominates "
+              "(Cornell PCD point clouds: ~1.8x with 2); see BENCHMARKS.md.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted ingest of the same job from OUT.partial/ "
               "(kept after a crash or kill); committed shards are kept, the rest redone.")
 @click.option("--strict", is_flag=True, help="Any problem (a dropped rectangle, a missing file...) is fatal: "
