@@ -166,7 +166,8 @@ def prepare_sample(sample: Sample, codec: str) -> Record:
     return Record(sample.key, record_attrs(sample), prepare_arrays(sample_arrays(sample), codec))
 
 
-def _fsync_path(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """fsync a file or a folder by path."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -217,7 +218,7 @@ class ShardWriter:
 
     def publish(self) -> None:
         """fsync the closed file and rename it into place: from now on the shard is committed."""
-        _fsync_path(self.tmp)
+        fsync_path(self.tmp)
         os.replace(self.tmp, self.path)
 
     def abort(self) -> None:

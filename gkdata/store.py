@@ -300,12 +300,7 @@ class _Locations:
         self.table[i, j] = (loc.offset, loc.size)
 
 
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+_fsync_path = shard.fsync_path
 
 
 @contextlib.contextmanager
