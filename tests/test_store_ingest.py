@@ -495,6 +495,27 @@ def test_fed_slot_grows_within_a_sample(tmp_path: Path, monkeypatch: pytest.Monk
         asm.close()
 
 
+def test_fed_assembler_error_is_reported(tmp_path: Path) -> None:
+    """The assembler cannot write a shard (here its file name is taken by a folder; a full disk
+    takes the same path): it exits 1, and the driver raises an IngestError that names the error;
+    nothing is left at the store's temporary path."""
+    import gkdata.ingest as gi
+    from gkdata.sample import Sample
+
+    work = tmp_path / "work"
+    work.mkdir()
+    smp = Sample("a", "cornell", rgb=np.zeros((32, 32, 3), np.uint8), grasps=np.ones((1, 5), np.float32))
+    asm = gi._AheadAssembler(tmp_path / "s.h5", work, 1, "cornell", "gzip", feed=True)
+    (work / f"shard-000000.shard.tmp-{asm._proc.pid}").mkdir()
+    try:
+        with pytest.raises(IngestError, match=r"exit code 1\): IsADirectoryError"):
+            for _ in range(20):  # the first sample kills it; a later send or the wait for a slot reports it
+                asm.send_sample(0, smp)
+        assert not asm.tmp.exists()
+    finally:
+        asm.close()
+
+
 def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The assembler process dies mid-run (the OOM killer, say): the ingest stops with a clear
     error and no store; --resume keeps the shards it had committed and gives the same store."""
