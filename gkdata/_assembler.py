@@ -67,16 +67,23 @@ def main(argv: list[str]) -> int:
             asm.abort()
 
 
-def _finish(asm: Any, shards: list[Path], i: int, fin: tuple) -> int:
-    from gkdata.sample import Problem
-
-    print(f"assembled {len(asm.keys)}", flush=True)
-    while i < len(shards):
+def _store_shards(asm: Any, shards: list[Path], i: int, end: int, report: bool = False) -> int:
+    """Store committed shards i .. end - 1 from their files, in order (each must exist); returns end."""
+    while i < end:
         if not shards[i].exists():
             raise FileNotFoundError(f"{shards[i]}: shard missing at assembly")
         asm.add_shard(shards[i])
         i += 1
-        print(f"assembled {len(asm.keys)}", flush=True)
+        if report:
+            print(f"assembled {len(asm.keys)}", flush=True)
+    return i
+
+
+def _finish(asm: Any, shards: list[Path], i: int, fin: tuple) -> int:
+    from gkdata.sample import Problem
+
+    print(f"assembled {len(asm.keys)}", flush=True)
+    _store_shards(asm, shards, i, len(shards), report=True)
     asm.finish(report=fin[1], problems=[Problem.from_dict(d) for d in fin[2]], backgrounds=fin[3])
     print("done", flush=True)
     return 0
@@ -143,11 +150,7 @@ def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
 
     def start(index: int) -> ShardWriter:
         nonlocal i, keys
-        while i < index:  # committed by an earlier run: stored from their files, in order
-            if not shards[i].exists():
-                raise FileNotFoundError(f"{shards[i]}: shard missing at assembly")
-            asm.add_shard(shards[i])
-            i += 1
+        i = _store_shards(asm, shards, i, index)  # committed by an earlier run
         keys = []
         return ShardWriter(shards[index], codec=codec)
 

@@ -27,6 +27,7 @@ PNG-encoded bytes, depth as ``gzip``; needs OpenCV to decode), ``lz4`` and ``zst
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -60,11 +61,10 @@ __all__ = [
 FORMAT = "gkdata-store"
 FORMAT_VERSION = "1.0"
 CODECS = ("gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd")
-IMAGE_ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
-GRASP_ARRAYS = ("grasps", "neg_grasps")
+IMAGE_ARRAYS, GRASP_ARRAYS = shard.IMAGE_ARRAYS, shard.GRASP_ARRAYS
 ARRAYS = IMAGE_ARRAYS + GRASP_ARRAYS  #: every array a sample may hold (Store.read)
 _STR = h5py.string_dtype("utf-8")
-_FILTER_NAMES = __import__("itertools").count()
+_FILTER_NAMES = itertools.count()
 
 
 class StoreError(Exception):
@@ -332,6 +332,7 @@ class ShardAssembler:
         a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = FORMAT, FORMAT_VERSION, source, codec, creator
         a["created"] = ""
         self._samples = self._h.create_group("samples")
+        self._codec = codec
         try:
             self._fd: int | None = int(self._h.id.get_vfd_handle()) if hasattr(os, "fdatasync") else None
         except (TypeError, ValueError, RuntimeError):
@@ -361,7 +362,7 @@ class ShardAssembler:
 
     def add_record(self, rec: shard.Record) -> None:
         """Store one prepared sample (:func:`gkdata.shard.prepare_sample`) after those added so far."""
-        _put_record(self._samples, rec, str(self._h.attrs["codec"]))
+        _put_record(self._samples, rec, self._codec)
         self.keys.append(rec.key)
 
     def finish(self, *, report: dict[str, Any], problems: Sequence[Problem],
@@ -373,7 +374,7 @@ class ShardAssembler:
         if backgrounds:
             bg = h.create_group("backgrounds")
             for name, img in backgrounds:
-                _write_array(bg.create_group(name), "rgb", img, h.attrs["codec"])
+                _write_array(bg.create_group(name), "rgb", img, self._codec)
         ing = h.create_group("ingest")
         ing.attrs["report"] = json.dumps(report)
         ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR)
