@@ -326,20 +326,29 @@ def _object_id(rng: np.random.Generator, short: bool) -> str:
 # -- writers --------------------------------------------------------------------------------------
 
 COMPRESSIONS = ("format", "none")
-# "format": libpng's default adaptive row filters, as the real files have them. Writing without
-# filters is ~3x faster on these scenes, but the files then also decode ~1.5x faster than real
-# ones, which flatters any loader that re-decodes them (bench_feed's GG-CNN-style baseline went
-# from 45 to 70 samples/s): so only "none" (stored) skips them
+# "format" writes what the real files hold (their headers read with tests/test_synth.py's checks):
+# - Jacquard PNGs: libpng's adaptive row filters, as the real files have them. Writing without
+#   filters is ~3x faster on these scenes, but the files then also decode ~1.5x faster than real
+#   ones, which flatters any loader that re-decodes them (bench_feed's GG-CNN-style baseline went
+#   from 45 to 70 samples/s): so only "none" (stored) skips them. The real files are deflated at
+#   zlib's maximum level; level 1 gives the same pixels and filters, bigger, ~10x faster to write.
+# - Cornell PNGs: the Sub filter on every row, at the fastest level, as every real Cornell frame
+#   and background.
+# - Jacquard depth TIFFs: LZW without a predictor, as the real files (OpenCV's default for float
+#   LZW is the floating-point predictor: other bytes, and 1.3x the time to write).
+# "none" writes stored PNGs and uncompressed TIFFs (any reader takes both).
 _PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1],
                "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
-# LZW, as the real Jacquard depth files; "none" writes uncompressed TIFFs (any TIFF reader takes both)
-_TIFF_PARAMS = {"format": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW],
+_CORNELL_PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
+                       "none": _PNG_PARAMS["none"]}
+_TIFF_PARAMS = {"format": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW,
+                           cv2.IMWRITE_TIFF_PREDICTOR, cv2.IMWRITE_TIFF_PREDICTOR_NONE],
                 "none": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_NONE]}
 
 
-def _write_png(path: Path, img: np.ndarray, compression: str = "format") -> None:
+def _write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:
     arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
-    if not cv2.imwrite(str(path), arr, _PNG_PARAMS[compression]):
+    if not cv2.imwrite(str(path), arr, (_CORNELL_PNG_PARAMS if cornell else _PNG_PARAMS)[compression]):
         raise OSError(f"{path}: could not write PNG")
 
 
@@ -733,7 +742,7 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.nda
     pcd = _pcd_text(d, rng)
 
     def write() -> None:
-        _write_png(folder / f"{key}r.png", rgb, compression)
+        _write_png(folder / f"{key}r.png", rgb, compression, cornell=True)
         (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
         (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
         (folder / f"{key}.txt").write_bytes(pcd)
@@ -748,7 +757,7 @@ def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.rando
     for b in range(2):
         img = _shade(np.zeros((480, 640), np.uint8), np.zeros((480, 640), np.float32), np.random.default_rng([b, 7]))
         name = f"pcdb{b + 1:04d}r.png"
-        _write_png(bg_dir / name, img)
+        _write_png(bg_dir / name, img, cornell=True)
         names.append(name)
     mapping = "".join(f"{im['key']}r.png {names[i % 2]}\r\n" for i, im in enumerate(images))
     (out / "backgroundMapping.txt").write_text(mapping)

@@ -305,3 +305,65 @@ def test_format_rows_matches_percent_formatting() -> None:
     assert format_rows([("f", np.zeros(0), 6), ("d", np.zeros(0, np.int64), 0)]) == b""
     with pytest.raises(ValueError, match="int64"):
         format_rows([("f", np.array([1e15]), 6)])
+
+
+def _tiff_tags(path: Path) -> dict[int, int]:
+    """The first IFD's single-valued tags of a little- or big-endian TIFF (count > 1: -1)."""
+    import struct
+
+    b = path.read_bytes()
+    e = "<" if b[:2] == b"II" else ">"
+    off = struct.unpack(e + "I", b[4:8])[0]
+    tags = {}
+    for i in range(struct.unpack(e + "H", b[off:off + 2])[0]):
+        entry = b[off + 2 + 12 * i:off + 14 + 12 * i]
+        tag, typ, count = struct.unpack(e + "HHI", entry[:8])
+        value = struct.unpack(e + ("H" if typ == 3 else "I"), entry[8:10] if typ == 3 else entry[8:12])[0]
+        tags[tag] = value if count == 1 else -1
+    return tags
+
+
+def _png_row_filters(path: Path) -> set[int]:
+    """The filter type byte of every row of an 8-bit, non-interlaced PNG."""
+    import struct
+    import zlib
+
+    b = path.read_bytes()
+    i, idat = 8, b""
+    while i < len(b):
+        n, kind = struct.unpack(">I", b[i:i + 4])[0], b[i + 4:i + 8]
+        if kind == b"IHDR":
+            w, h, depth, colour = struct.unpack(">IIBB", b[i + 8:i + 18])
+        elif kind == b"IDAT":
+            idat += b[i + 8:i + 8 + n]
+        i += 12 + n
+    assert depth == 8
+    stride = w * {0: 1, 2: 3, 4: 2, 6: 4}[colour] + 1
+    raw = zlib.decompress(idat)
+    return {raw[r * stride] for r in range(h)}
+
+
+def _encoding(tiffs: list[Path], cornell_pngs: list[Path], jacquard_pngs: list[Path]) -> dict[str, object]:
+    tags = [_tiff_tags(p) for p in tiffs]
+    return {
+        # TIFF: compression (259), predictor (317, 1 when absent), sample format (339)
+        "tiff": {(t[259], t.get(317, 1), t[339]) for t in tags},
+        "cornell_png_filters": set().union(*(_png_row_filters(p) for p in cornell_pngs)),
+        "jacquard_png_adaptive": all(len(_png_row_filters(p)) >= 2 for p in jacquard_pngs),
+    }
+
+
+def test_files_are_encoded_like_the_real_ones(jac, cor, samples: Path) -> None:
+    """Same TIFF compression, predictor and sample format as the real Jacquard depth files (LZW,
+    no predictor, float), the real Cornell PNGs' row filter (Sub on every row, frames and
+    backgrounds) and the real Jacquard PNGs' adaptive row filters: a loader timed on synthetic files
+    decodes what it would decode on real ones."""
+    real = _encoding(sorted((samples / "jacquard").rglob("*_depth.tiff")),
+                     sorted((samples / "cornell").rglob("*r.png")),
+                     sorted((samples / "jacquard").rglob("*.png")))
+    assert real == {"tiff": {(5, 1, 3)}, "cornell_png_filters": {1}, "jacquard_png_adaptive": True}
+    (jroot, _), (croot, _) = jac, cor
+    synthetic = _encoding(sorted((jroot / "src").rglob("*_depth.tiff")),
+                          sorted((croot / "src").rglob("*r.png")),
+                          sorted((jroot / "src").rglob("*_RGB.png")))
+    assert synthetic == real
