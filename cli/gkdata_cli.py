@@ -54,8 +54,8 @@ def cli() -> None:
               help="Store file to write (HDF5). Written as OUT.tmp and renamed when complete.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
               help="Processes that read and decode samples. 1: this process reads and decodes, and a second "
-              "process compresses, writes the shards and builds the store beside it (jobs under 4 shards: a thread "
-              "writes, the store is built at the end). N > 1: N worker processes read, decode, compress and write "
+              "process compresses, writes the shards and builds the store beside it (jobs of one shard, --shard-size samples or fewer: a "
+              "thread writes, the store is built at the end). N > 1: N worker processes read, decode, compress and write "
               "shards; a second process builds the store. On 2 cores 1 is the faster choice unless decoding dominates "
               "(Cornell PCD point clouds: ~1.8x with 2); see BENCHMARKS.md.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted ingest of the same job from OUT.partial/ "

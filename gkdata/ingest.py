@@ -224,8 +224,11 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
 # -- the store assembled ahead, in a second process -------------------------------------------
 
 #: jobs of at least this many shards assemble the store in a second process while shards are
-#: still being written (fewer: the shards are merged at the end, in this process)
-ASSEMBLE_AHEAD_SHARDS = 4
+#: still being written (fewer: the shards are merged at the end, in this process). 2, measured:
+#: 60 Jacquard images (2 shards) fed to the assembler against merged at the end, paired rounds,
+#: median ratio to decode-only 0.88 / 0.85 against 0.80 / 0.76 (16 of 16 rounds better); one
+#: shard (20 images): 0.73 against 0.75, the same within noise, so one-shard jobs stay in-process
+ASSEMBLE_AHEAD_SHARDS = 2
 
 
 #: shared-memory slots for the samples sent to the assembler process (one being compressed there,
