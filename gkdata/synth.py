@@ -613,23 +613,32 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     return manifest
 
 
+#: threads that encode and write the files of the one-process path (each takes one image's files)
+WRITE_THREADS = 2
+
+
 def _generate(jobs: list[tuple[Any, ...]], on_image: Callable[[tuple[dict[str, Any], SynthImage | None]], Any]) -> None:
-    """Generate the images of ``jobs`` in order; image i's files are encoded and written by a
-    thread while image i + 1 is generated (OpenCV's encoders and file writes release the GIL; at
-    most one image's files in flight). Returns when every file is written; a failed write (a full
-    disk) is re-raised at the next image."""
+    """Generate the images of ``jobs`` in order; the files of the last WRITE_THREADS images are
+    encoded and written by threads while the next image is generated (OpenCV's encoders and file
+    writes release the GIL). Returns when every file is written; a failed write (a full disk) is
+    re-raised within the next WRITE_THREADS images."""
+    from collections import deque
     from concurrent.futures import Future, ThreadPoolExecutor
 
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gkdata-synth-write") as writer:
-        pending: Future[None] | None = None
-        for job in jobs:
-            entry, img, write = _one_image(*job, write_now=False)
-            if pending is not None:
-                pending.result()
-            pending = writer.submit(write)
-            on_image((entry, img))
-        if pending is not None:
-            pending.result()
+    with ThreadPoolExecutor(max_workers=WRITE_THREADS, thread_name_prefix="gkdata-synth-write") as writer:
+        pending: deque[Future[None]] = deque()
+        try:
+            for job in jobs:
+                entry, img, write = _one_image(*job, write_now=False)
+                while len(pending) >= WRITE_THREADS:
+                    pending.popleft().result()
+                pending.append(writer.submit(write))
+                on_image((entry, img))
+            while pending:
+                pending.popleft().result()
+        finally:
+            for f in pending:
+                f.cancel()
 
 
 def _one_image_job(job: tuple[Any, ...]) -> tuple[dict[str, Any], SynthImage | None]:

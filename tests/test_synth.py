@@ -165,8 +165,8 @@ def test_workers_write_the_same_files(tmp_path: Path) -> None:
 
 
 def test_files_written_by_the_writer_thread_and_failures_surface(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """One process: image i's files are written by a thread while image i + 1 is generated; the
-    files are those that writing each image at once gives (the 2-process path), and a failed
+    """One process: the files of the last images are written by threads while the next image is
+    generated; the files are those that writing each image at once gives (the 2-process path), and a failed
     write (a full disk) stops the run with its error, before any manifest is written."""
     import threading
 
