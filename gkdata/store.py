@@ -61,6 +61,7 @@ __all__ = [
 FORMAT = "gkdata-store"
 FORMAT_VERSION = "1.0"
 CODECS = ("gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd")
+PLUGIN_CODECS = ("lz4", "zstd")  #: codecs whose HDF5 filter comes from hdf5plugin (to write and to read)
 IMAGE_ARRAYS, GRASP_ARRAYS = shard.IMAGE_ARRAYS, shard.GRASP_ARRAYS
 ARRAYS = IMAGE_ARRAYS + GRASP_ARRAYS  #: every array a sample may hold (Store.read)
 _STR = h5py.string_dtype("utf-8")
@@ -77,7 +78,7 @@ def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
         return {"compression": "gzip", "compression_opts": 1, "shuffle": floaty}
     if codec.startswith("gzip-"):
         return {"compression": "gzip", "compression_opts": int(codec[5:]), "shuffle": floaty}
-    if codec in ("lz4", "zstd"):
+    if codec in PLUGIN_CODECS:
         try:
             import hdf5plugin
         except ImportError:
@@ -188,10 +189,12 @@ def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
                         return deflate.unshuffle(raw, dtype, shape)
                     arr = np.frombuffer(raw, dtype).reshape(shape)
                     return arr.copy() if writeable else arr
-        elif layout in (h5py.h5d.CONTIGUOUS, h5py.h5d.COMPACT) and plist.get_nfilters() == 0:
-            arr = np.empty(shape, dtype)
-            did.read(h5py.h5s.ALL, h5py.h5s.ALL, arr)
-            return arr
+        # anything else numeric (unfiltered, other codecs' filters, other chunkings): HDF5 decodes it
+        # straight into a new array, without h5py's high-level selection (``ds[()]``): 8.4-10.3
+        # against 10.0-13.5 ms for a 1024 px Jacquard sample stored with lz4
+        arr = np.empty(shape, dtype)
+        did.read(h5py.h5s.ALL, h5py.h5s.ALL, arr)
+        return arr
     return h5py.Dataset(did)[()]
 
 
@@ -616,6 +619,14 @@ class Store:
                 except (AttributeError, TypeError, ValueError, RuntimeError):  # pragma: no cover - h5py without it
                     fd = None
             self._handle = _Handle(os.getpid(), f, fd)
+            # here, not only at open_store: a spawned DataLoader worker gets the Store unpickled
+            codec = str(f.attrs.get("codec", "gzip"))
+            if codec in PLUGIN_CODECS:  # HDF5 finds the Blosc filter only once hdf5plugin has registered it
+                try:
+                    import hdf5plugin  # noqa: F401
+                except ImportError:
+                    raise StoreError(f"{self.path}: its arrays are compressed with the {codec!r} codec, which needs "
+                                     "the hdf5plugin package to read: pip install 'gkdata-gknet[codecs]'") from None
         return self._handle.file
 
     def _check_header(self) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import multiprocessing as mp
 import pickle
 from pathlib import Path
@@ -340,6 +341,41 @@ def test_codecs_round_trip(jac, tmp_path: Path, codec: str) -> None:
     prepared = prepare_array("depth", depth, codec)  # what a shard holds: compressed, as the store
     assert prepared.kind == {"gzip-4": "chunk", "png": "chunk", "lz4": "filtered", "zstd": "filtered"}[codec]
     assert len(prepared.data) < depth.nbytes
+
+
+@pytest.mark.parametrize("codec", ["lz4", "zstd"])
+def test_plugin_codec_store_opens_with_gkdata_alone(jac, tmp_path: Path, codec: str) -> None:
+    """A fresh process that imports only gkdata reads an lz4 / zstd store (open_store registers
+    hdf5plugin's filters); without hdf5plugin it gets a StoreError naming the file and the fix,
+    not HDF5's "can't open directory /usr/local/lib/plugin"."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("hdf5plugin", reason="the opt-in codecs need hdf5plugin ('.[codecs]' extra)")
+    src, _ = jac
+    path = tmp_path / f"{codec}.h5"
+    ingest(IngestOptions("jacquard", str(src), str(path), codec=codec))
+    ref = gkdata.open_store(path)[1]
+    code = ("import sys, json, gkdata\n"
+            "s = gkdata.open_store(sys.argv[1])[1]\n"
+            "print(json.dumps([float(s.rgb.astype('f8').sum()), float(s.mask.sum()), float(s.depth.sum())]))")
+    env = {k: v for k, v in os.environ.items() if k != "HDF5_PLUGIN_PATH"}
+    run = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout) == [float(ref.rgb.astype("f8").sum()), float(ref.mask.sum()), float(ref.depth.sum())]
+    # a pickled Store, as a spawned DataLoader worker receives it (no open_store in that process)
+    spawned = ("import sys, json, pickle\n"
+               "s = pickle.loads(bytes.fromhex(sys.argv[2]))[1]\n"
+               "print(json.dumps([float(s.rgb.astype('f8').sum()), float(s.mask.sum()), float(s.depth.sum())]))")
+    run = subprocess.run([sys.executable, "-c", spawned, str(path), pickle.dumps(gkdata.open_store(path)).hex()],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout) == [float(ref.rgb.astype("f8").sum()), float(ref.mask.sum()), float(ref.depth.sum())]
+    blocked = "import sys; sys.modules['hdf5plugin'] = None\n" + code
+    run = subprocess.run([sys.executable, "-c", blocked, str(path)], capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 1
+    assert f"gkdata.store.StoreError: {path}: its arrays are compressed with the {codec!r} codec" in run.stderr
+    assert "pip install 'gkdata-gknet[codecs]'" in run.stderr
 
 
 def test_unexpected_reader_error_is_recorded_not_fatal(jac, tmp_path: Path, monkeypatch) -> None:
