@@ -51,7 +51,8 @@ def cli() -> None:
 @click.argument("fmt", metavar="cornell|jacquard", type=click.Choice(["cornell", "jacquard"]))
 @click.argument("src", type=click.Path(exists=True, path_type=str))
 @click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=str),
-              help="Store file to write (HDF5). Written as OUT.tmp and renamed when complete.")
+              help="Store file to write (HDF5). Written as OUT.tmp (one-shard jobs) or OUT.tmp-PID and renamed when "
+              "complete; OUT.partial/ holds the committed shards until then.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
               help="Processes that read and decode samples. 1: this process reads and decodes, and a second "
               "process compresses, writes the shards and builds the store beside it (jobs of one shard, --shard-size samples or fewer: a "
@@ -360,7 +361,7 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     that made them; heatmaps are re-drawn from them on demand. The store is rewritten atomically.
     """
     from gkdata.render import RenderSettings, render_store
-    from gkdata.store import write_derived
+    from gkdata.store import StoreError, write_derived
 
     try:
         settings = RenderSettings((input_size, input_size), classes, stride, radius)
@@ -372,7 +373,10 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     t0 = time.perf_counter()
     arrays, attrs = _with_progress(lambda cb: render_store(s, settings, progress=lambda d, n: cb("render", d, n)), quiet=as_json)
     s.close()
-    write_derived(store, "targets", arrays, attrs)
+    try:
+        write_derived(store, "targets", arrays, attrs)
+    except (OSError, StoreError) as exc:  # a full disk, a read-only folder: the store is left as it was
+        _fail(f"{store}: could not write the targets: {exc}", EXIT_IO)
     summary = dict(attrs["summary"], settings=attrs["settings"], seconds=round(time.perf_counter() - t0, 3), store=store)
     if as_json:
         _print_json(summary)
@@ -400,7 +404,8 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
 @click.option("--key", default=None, help="Sample key to show (default: the first sample).")
 @click.option("--index", "index", default=None, type=int, help="Sample index to show (default: 0).")
 @click.option("--save", "save", default=None, type=click.Path(dir_okay=False, path_type=str),
-              help="Write a .rrd recording to open later with 'rerun FILE' (no display needed).")
+              help="Write a .rrd recording to open later with 'rerun FILE' (no display needed). Default, when no "
+              "viewer option is given: STORE-KEY.rrd (the store's file name without .h5) in the current folder.")
 @click.option("--web", is_flag=True, help="Serve the rerun web viewer on 127.0.0.1 only and wait for Ctrl-C.")
 @click.option("--spawn", is_flag=True, help="Start a native rerun viewer (needs a display).")
 @click.option("--port", default=9090, show_default=True, type=int, help="Web viewer port with --web.")

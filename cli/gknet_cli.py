@@ -42,14 +42,17 @@ def cli() -> None:
               help="Samples to evaluate: object-wise hash split (image-wise without object ids), or all. "
               "Default: test with --checkpoint, all with --oracle.")
 @click.option("--preset", default=None, type=click.Choice(["cornell", "ajd"]),
-              help="Decoder thresholds and class count from the paper. Default: cornell for Cornell stores, else ajd.")
+              help="Decoder thresholds and class count from the paper (--oracle only: a checkpoint carries its own). "
+              "Default: cornell for Cornell stores, else ajd.")
 @click.option("--input-size", default=None, type=click.IntRange(16, 4096),
-              help="Square network input size; images are letterboxed to it. Default: 256 cornell, 512 ajd.")
+              help="Square network input size; images are letterboxed to it (--oracle only: a checkpoint carries its own). "
+              "Default: 256 cornell, 512 ajd.")
 @click.option("--height", default=None, type=float,
               help="Fixed height h of predicted rectangles, store pixels. Default: mean h of the train split.")
 @click.option("--radius", default="corrected", show_default=True,
-              help="Gaussian radius of the ground truth: corrected, legacy or fixed:N.")
-@click.option("--no-orientation-filter", is_flag=True, help="Switch the orientation filter off (the paper's ablation).")
+              help="Gaussian radius of the ground truth: corrected, legacy or fixed:N (--oracle only).")
+@click.option("--no-orientation-filter", is_flag=True, help="Switch the orientation filter off (the paper's ablation; --oracle only: --checkpoint reports "
+              "top-1 with and without it).")
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA when available), cpu or cuda (--checkpoint).")
 @click.option("--per-sample", "per_sample", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="Write per-sample results as JSON lines (--checkpoint; default: CHECKPOINT_DIR/eval-SPLIT.jsonl).")
@@ -154,9 +157,12 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
         xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
         rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
     out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split.split()[0]}.jsonl"
-    with open(out, "w") as f:
-        for row in rep["per_sample"]:
-            f.write(json.dumps(row) + "\n")
+    try:
+        with open(out, "w") as f:
+            for row in rep["per_sample"]:
+                f.write(json.dumps(row) + "\n")
+    except OSError as exc:
+        _fail(f"{out}: could not write the per-sample results: {exc}", EXIT_IO)
     rep["per_sample_file"] = str(out)
     if as_json:
         click.echo(json.dumps(rep, indent=2))
@@ -229,6 +235,7 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
     from dataclasses import fields
 
     from gknet.checkpoint import CheckpointError
+    from gkdata.store import StoreError
     from gknet.train import TrainConfig, TrainingError, load_config, train
 
     settings: dict = {}
@@ -253,11 +260,14 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
     try:
         cfg = TrainConfig(**{k: v for k, v in settings.items() if k in known})
         cfg.check()
-        summary = train(cfg, resume=resume, say=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
-    except ValueError as exc:
+    except (TypeError, ValueError) as exc:  # a bad option value or config file entry
         _fail(str(exc), EXIT_USAGE)
-    except CheckpointError as exc:
-        _fail(str(exc), EXIT_IO)
+    if cfg.device.startswith("cuda"):
+        _device(cfg.device)  # no CUDA: a usage error, as in eval / predict / pick
+    try:
+        summary = train(cfg, resume=resume, say=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
+    except (CheckpointError, StoreError, OSError, ValueError) as exc:  # the store, a split, a checkpoint, the disk
+        _fail(str(exc).strip("'\""), EXIT_IO)
     except TrainingError as exc:
         _fail(str(exc), EXIT_TRAIN if "non-finite" in str(exc) else EXIT_IO)
     if int(os.environ.get("RANK", "0")) != 0:

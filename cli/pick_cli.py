@@ -281,7 +281,8 @@ Give all lengths in _px, or all in _m with fx. Without --gripper: 10 px fingers 
 
 \b
 Exit codes: 0 success (chosen is null when no candidate is valid); 2 usage error (options, the
-gripper file); 3 an input could not be used (checkpoint, image, depth, candidates file).
+gripper file); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
+depth for the support plane).
 """
 
 

@@ -415,9 +415,6 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     cfg = cfg.resolved(source)
     assert cfg.num_classes and cfg.input_size and cfg.max_grasps and cfg.preset
     params = replace(PRESETS[cfg.preset], num_classes=cfg.num_classes)
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
 
     aug = AugmentOptions(scale=(float(cfg.aug_scale[0]), float(cfg.aug_scale[1])), shift=cfg.aug_shift,
                          rotation=(-float(cfg.aug_rotate), float(cfg.aug_rotate)), flip=cfg.aug_flip)
@@ -470,6 +467,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     amp_dtype = (torch.bfloat16 if device.type == "cpu" else torch.float16) if cfg.amp else None
     scaler = torch.amp.GradScaler("cuda") if (cfg.amp and device.type == "cuda") else None
 
+    if d.main:  # only once the data and the weights are known to be usable: a run that cannot start leaves nothing
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     loader = _loader(train_ds, cfg, d)
     n_params = count_parameters(model)
     steps_csv = epochs_csv = scalars = None

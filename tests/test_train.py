@@ -19,6 +19,7 @@ import torch
 from click.testing import CliRunner
 
 from cli.gknet_cli import cli
+import gkdata
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
@@ -346,3 +347,38 @@ def test_bad_config_values_exit_2_before_anything_is_written(store: Path, tmp_pa
     assert res.exit_code == 2, res.output
     assert message in res.output
     assert not out.exists()  # no config.json of a run that never started
+
+
+def test_unusable_inputs_exit_3_and_leave_no_run(tmp_path: Path) -> None:
+    """A file that is not a store, or a split with no samples, is an input that cannot be used
+    (exit 3, as the --help says), reported without a traceback and before the run folder exists."""
+    from gkdata.splits import split_of
+
+    synth_dataset(SynthOptions("jacquard", 1, str(tmp_path / "src"), seed=2, size=64, views=1))
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(tmp_path / "one.h5")))
+    s = gkdata.open_store(tmp_path / "one.h5")
+    held = split_of(s.keys[0], s[0].object_id)  # one object: the other two splits are empty
+    empty = next(x for x in ("test", "val", "train") if x != held)
+    (tmp_path / "c.json").write_text(json.dumps({"train_split": empty}))
+    bad = tmp_path / "x.h5"
+    bad.write_text("not a store")
+    cases = [(["--store", str(bad)], f"{bad}: not a readable HDF5 file"),
+             (["--store", str(tmp_path / "one.h5"), "--config", str(tmp_path / "c.json")],
+              f"split {empty!r} holds no samples")]
+    for n, (args, message) in enumerate(cases):
+        out = tmp_path / f"run{n}"
+        res = CliRunner().invoke(cli, ["train", *args, *TINY, "--epochs", "1", "--out", str(out)])
+        assert res.exit_code == 3, res.output
+        assert message in res.output and "Traceback" not in res.output
+        assert not out.exists()
+
+
+def test_cuda_without_cuda_is_a_usage_error(store: Path, tmp_path: Path) -> None:
+    """Exit 2, as eval / predict / pick give for the same option."""
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    res = CliRunner().invoke(cli, ["train", "--store", str(store), *TINY, "--device", "cuda", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "torch sees no CUDA device" in res.output, res.output
+    assert not (tmp_path / "r").exists()
