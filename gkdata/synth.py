@@ -59,7 +59,7 @@ class SynthOptions:
         max_opening: gripper's maximum opening, as a fraction of the image width.
         compression: ``format`` writes PNGs deflated and depth TIFFs LZW-compressed, as the real
             files are; ``none`` writes stored PNGs and uncompressed TIFFs (valid files of the same
-            formats, the readers take them unchanged; ~14x the disk, a quarter of the time to write).
+            formats, the readers take them unchanged; ~15x the disk, about half the time to write).
     """
 
     fmt: str
@@ -331,7 +331,8 @@ COMPRESSIONS = ("format", "none")
 #   filters is ~3x faster on these scenes, but the files then also decode ~1.5x faster than real
 #   ones, which flatters any loader that re-decodes them (bench_feed's GG-CNN-style baseline went
 #   from 45 to 70 samples/s): so only "none" (stored) skips them. The real files are deflated at
-#   zlib's maximum level; level 1 gives the same pixels and filters, bigger, ~10x faster to write.
+#   a high zlib level (header FLEVEL 3); level 1 gives the same pixels and filter choice, files
+#   ~1.8x bigger, 3x faster to write (5.2 against 15.4 ms for a 512 px image at level 9).
 # - Cornell PNGs: the Sub filter on every row, at the fastest level, as every real Cornell frame
 #   and background.
 # - Jacquard depth TIFFs: LZW without a predictor, as the real files (OpenCV's default for float
