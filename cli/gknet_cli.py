@@ -234,8 +234,8 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
     """
     from dataclasses import fields
 
-    from gknet.checkpoint import CheckpointError
     from gkdata.store import StoreError
+    from gknet.checkpoint import CheckpointError
     from gknet.train import TrainConfig, TrainingError, load_config, train
 
     settings: dict = {}
@@ -267,7 +267,7 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
     try:
         summary = train(cfg, resume=resume, say=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
     except (CheckpointError, StoreError, OSError, ValueError) as exc:  # the store, a split, a checkpoint, the disk
-        _fail(str(exc).strip("'\""), EXIT_IO)
+        _fail(str(exc), EXIT_IO)
     except TrainingError as exc:
         _fail(str(exc), EXIT_TRAIN if "non-finite" in str(exc) else EXIT_IO)
     if int(os.environ.get("RANK", "0")) != 0:

@@ -190,8 +190,8 @@ def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
                     arr = np.frombuffer(raw, dtype).reshape(shape)
                     return arr.copy() if writeable else arr
         # anything else numeric (unfiltered, other codecs' filters, other chunkings): HDF5 decodes it
-        # straight into a new array, without h5py's high-level selection (``ds[()]``): 8.4-10.3
-        # against 10.0-13.5 ms for a 1024 px Jacquard sample stored with lz4
+        # straight into a new array, without h5py's high-level selection (``ds[()]``): a 1024 px
+        # Jacquard sample stored with lz4 reads in 15.3 against 17.3 ms (paired median of 8 runs)
         arr = np.empty(shape, dtype)
         did.read(h5py.h5s.ALL, h5py.h5s.ALL, arr)
         return arr
