@@ -240,6 +240,24 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
     return g[good][:count], g[bad][: max(1, count // 2)]
 
 
+# -- camera noise (Cornell) ----------------------------------------------------------------------
+
+# The real Cornell frames come from a camera: the high-frequency residual (image minus a 5 x 5,
+# sigma 1.5 Gaussian blur) in their flat areas has a standard deviation of about 1.5 / 1.9 / 3.0
+# grey levels in R / G / B (tests/test_synth.py measures it on the real samples). Without it the
+# synthetic frames' PNGs were 17 KB against ~390 KB and decoded 5x faster than the real ones.
+CAMERA_NOISE_RGB = (1.6, 2.0, 3.2)  #: sigma of the added white noise per channel, grey levels
+
+
+def _camera_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``rgb`` with the sensor noise of the real Cornell frames (a new uint8 array)."""
+    noisy = rng.standard_normal(rgb.shape, dtype=np.float32)
+    noisy *= np.asarray(CAMERA_NOISE_RGB, np.float32)
+    noisy += rgb
+    np.clip(noisy, 0, 255, out=noisy)
+    return np.rint(noisy, out=noisy).astype(np.uint8)
+
+
 # -- one scene -----------------------------------------------------------------------------------
 
 def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -667,6 +685,7 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     else:
         rgb, depth, mask, good, bad = make_scene(kind, size=(640, 480), rng=srng, camera_height=0.7, grasp_count=6,
                                                  max_opening=opts.max_opening * 1.6)
+        rgb = _camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
         img, write = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng, opts.compression)
         img.kind = kind
     if write_now:
@@ -766,6 +785,7 @@ def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.rando
     names = []
     for b in range(2):
         img = _shade(np.zeros((480, 640), np.uint8), np.zeros((480, 640), np.float32), np.random.default_rng([b, 7]))
+        img = _camera_noise(img, np.random.default_rng([b, 8]))
         name = f"pcdb{b + 1:04d}r.png"
         _write_png(bg_dir / name, img, cornell=True)
         names.append(name)

@@ -367,3 +367,31 @@ def test_files_are_encoded_like_the_real_ones(jac, cor, samples: Path) -> None:
                           sorted((croot / "src").rglob("*r.png")),
                           sorted((jroot / "src").rglob("*_RGB.png")))
     assert synthetic == real
+
+
+def _flat_residual_std(path: Path) -> np.ndarray:
+    """Per-channel (B, G, R) std of image minus its 5 x 5 Gaussian blur, over the flattest 30 % of
+    the pixels: the sensor noise, mostly free of edges and texture."""
+    import cv2
+
+    im = cv2.imread(str(path)).astype(np.float32)
+    smooth = cv2.GaussianBlur(im, (5, 5), 1.5)
+    grad = np.abs(cv2.Sobel(smooth.mean(2), cv2.CV_32F, 1, 1))
+    flat = grad < np.percentile(grad, 30)
+    return (im - smooth)[flat].std(0)
+
+
+def test_cornell_frames_have_the_real_camera_noise(cor, samples: Path) -> None:
+    """The synthetic Cornell frames and backgrounds carry the real frames' per-channel sensor
+    noise, so their PNGs are about as big (and as slow to decode) as real ones."""
+    real = sorted((samples / "cornell").rglob("*r.png"))
+    assert len(real) >= 15
+    real_noise = np.median([_flat_residual_std(p) for p in real], axis=0)
+    assert np.allclose(real_noise, [3.0, 1.9, 1.5], atol=0.3)  # B, G, R: blue noisiest, as the camera's
+    croot, _ = cor
+    synthetic = sorted((croot / "src").rglob("*r.png"))
+    assert len(synthetic) == 8  # 6 frames + 2 backgrounds
+    noise = np.median([_flat_residual_std(p) for p in synthetic], axis=0)
+    assert np.allclose(noise, real_noise, rtol=0.25), (noise, real_noise)
+    size = np.mean([p.stat().st_size for p in synthetic]) / np.mean([p.stat().st_size for p in real])
+    assert 0.7 < size < 1.6, size
