@@ -353,20 +353,29 @@ def _encoding(tiffs: list[Path], cornell_pngs: list[Path], jacquard_pngs: list[P
     }
 
 
-def test_files_are_encoded_like_the_real_ones(jac, cor, samples: Path) -> None:
+#: how the real files are encoded (read from ../shared/data by the test below): TIFF (compression,
+#: predictor, sample format) = (LZW, none, float); the Sub filter on every row of a Cornell PNG;
+#: several row filters in each Jacquard PNG (libpng's adaptive choice)
+REAL_ENCODING = {"tiff": {(5, 1, 3)}, "cornell_png_filters": {1}, "jacquard_png_adaptive": True}
+
+
+def test_real_files_are_encoded_as_recorded(samples: Path) -> None:
+    real = _encoding(sorted((samples / "jacquard").rglob("*_depth.tiff")),
+                     sorted((samples / "cornell").rglob("*r.png")),
+                     sorted((samples / "jacquard").rglob("*.png")))
+    assert real == REAL_ENCODING
+
+
+def test_files_are_encoded_like_the_real_ones(jac, cor) -> None:
     """Same TIFF compression, predictor and sample format as the real Jacquard depth files (LZW,
     no predictor, float), the real Cornell PNGs' row filter (Sub on every row, frames and
     backgrounds) and the real Jacquard PNGs' adaptive row filters: a loader timed on synthetic files
     decodes what it would decode on real ones."""
-    real = _encoding(sorted((samples / "jacquard").rglob("*_depth.tiff")),
-                     sorted((samples / "cornell").rglob("*r.png")),
-                     sorted((samples / "jacquard").rglob("*.png")))
-    assert real == {"tiff": {(5, 1, 3)}, "cornell_png_filters": {1}, "jacquard_png_adaptive": True}
     (jroot, _), (croot, _) = jac, cor
     synthetic = _encoding(sorted((jroot / "src").rglob("*_depth.tiff")),
                           sorted((croot / "src").rglob("*r.png")),
                           sorted((jroot / "src").rglob("*_RGB.png")))
-    assert synthetic == real
+    assert synthetic == REAL_ENCODING
 
 
 def _flat_residual_std(path: Path) -> np.ndarray:
