@@ -72,6 +72,16 @@ class StoreError(Exception):
     """A store file that cannot be used: missing, not a store, too new, or malformed."""
 
 
+def _hdf5plugin(why: str) -> Any:
+    """The hdf5plugin module (importing it registers the Blosc filter with HDF5), or a StoreError:
+    ``why`` and how to install it."""
+    try:
+        import hdf5plugin
+    except ImportError:
+        raise StoreError(f"{why}: pip install 'gkdata-gknet[codecs]'") from None
+    return hdf5plugin
+
+
 def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
     floaty = dtype.itemsize > 1
     if codec in ("gzip", "png"):
@@ -79,10 +89,7 @@ def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
     if codec.startswith("gzip-"):
         return {"compression": "gzip", "compression_opts": int(codec[5:]), "shuffle": floaty}
     if codec in PLUGIN_CODECS:
-        try:
-            import hdf5plugin
-        except ImportError:
-            raise StoreError(f"codec {codec!r} needs the hdf5plugin package: pip install 'gkdata-gknet[codecs]'") from None
+        hdf5plugin = _hdf5plugin(f"codec {codec!r} needs the hdf5plugin package")
         if codec == "lz4":
             return dict(hdf5plugin.Blosc(cname="lz4", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE))
         return dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE))
@@ -618,15 +625,16 @@ class Store:
                     fd = int(f.id.get_vfd_handle())
                 except (AttributeError, TypeError, ValueError, RuntimeError):  # pragma: no cover - h5py without it
                     fd = None
-            self._handle = _Handle(os.getpid(), f, fd)
             # here, not only at open_store: a spawned DataLoader worker gets the Store unpickled
             codec = str(f.attrs.get("codec", "gzip"))
-            if codec in PLUGIN_CODECS:  # HDF5 finds the Blosc filter only once hdf5plugin has registered it
+            if codec in PLUGIN_CODECS:
                 try:
-                    import hdf5plugin  # noqa: F401
-                except ImportError:
-                    raise StoreError(f"{self.path}: its arrays are compressed with the {codec!r} codec, which needs "
-                                     "the hdf5plugin package to read: pip install 'gkdata-gknet[codecs]'") from None
+                    _hdf5plugin(f"{self.path}: its arrays are compressed with the {codec!r} codec, which needs "
+                                "the hdf5plugin package to read")
+                except StoreError:
+                    f.close()
+                    raise
+            self._handle = _Handle(os.getpid(), f, fd)
         return self._handle.file
 
     def _check_header(self) -> None:
