@@ -2,8 +2,9 @@
 
 Scenes are procedural objects seen from above on a table plane: boxes, cylinders, L and T shapes,
 mugs with handles and thin tools, several views (poses) per object. Each scene has a height map
-(metres above the table) from which the depth (camera height minus height), the mask and the
-shading of the RGB image all follow, so they agree with each other.
+(metres above the table) from which the depth, the mask and the shading of the RGB image all
+follow, so they agree with each other. The depth is the table and object seen through each
+dataset's real camera, tilted as in every real sample (``jacquard_depth``, ``cornell_points``).
 
 Grasps are analytic and physically meaningful. A candidate (centre, angle) is kept when:
 - the line through it along the opening axis crosses the object in one contiguous segment;
@@ -37,7 +38,7 @@ import numpy as np
 
 from gkdata.geometry import grasps_to_corners, normalize_angle
 
-__all__ = ["SynthOptions", "SynthImage", "make_scene", "synth_dataset", "DEFECTS", "OBJECT_KINDS", "COMPRESSIONS"]
+__all__ = ["SynthOptions", "SynthImage", "make_scene", "jacquard_depth", "cornell_points", "synth_dataset", "DEFECTS", "OBJECT_KINDS", "COMPRESSIONS"]
 
 DEFECTS = ("one_sided", "implausible", "sparse", "orientation_dependent")
 OBJECT_KINDS = ("box", "cylinder", "l_shape", "t_shape", "mug", "tool")
@@ -297,17 +298,74 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np
     return img
 
 
-def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, camera_height: float,
-               grasp_count: int, max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(rgb (H, W, 3) uint8, depth (H, W) float32 m, mask (H, W) uint8 0/1, grasps (N, 5), negatives (M, 5))."""
+# -- cameras --------------------------------------------------------------------------------------
+# Both datasets see the table obliquely, the same way in every real sample (tests/test_synth.py
+# measures these constants on them and skips without them).
+#
+# Jacquard: the perfect depth is the z depth of a table tilted about the image x axis. It is
+# constant along each row, and its inverse is linear in the row: 1 / z = A + B (v + 0.5) / H, with
+# A, B below the same to 1e-6 in all 10 real samples (top row 1.5743 m, bottom row 1.4324 m; the
+# fit's largest error is 0.2 mm). A point h above the table on a pixel's ray has z = z_table (1 - h / D),
+# D the camera's distance to the table (1.5 m: the fit gives 1.5000 m at the image centre).
+JACQUARD_TABLE_INV_DEPTH = (0.635190, 0.062996)
+JACQUARD_CAMERA_DISTANCE = 1.5
+# Cornell: the depth readers take is the Euclidean range of each PCD point, in the robot-base frame
+# the points are written in, not from the camera. A pinhole camera (f = 580 px, centre (320, 240))
+# whose table plane has the normal n = (sin roll, sin tilt cos roll, cos tilt cos roll) at
+# distance D, and a base origin at ``base`` (camera coordinates, metres), reproduces the real
+# GG-CNN range images over the white board to a median of 0.6 mm (fitted by least squares on
+# pcd0100d.tiff's 159k board pixels; range 0.80 m at the bottom to 1.55 m at the top, against a
+# flat 0.7 m before this model).
+CORNELL_CAMERA = {"f": 580.0, "tilt": 0.6715, "roll": 0.1031, "distance": 0.7806, "base": (-0.2262, 0.7331, 0.1598)}
+
+
+def jacquard_depth(height: np.ndarray) -> np.ndarray:
+    """Jacquard perfect depth (float32 metres) of a height map (metres above the table)."""
+    a, b = JACQUARD_TABLE_INV_DEPTH
+    h = height.shape[0]
+    table = 1.0 / (a + b * (np.arange(h, dtype=np.float64) + 0.5) / h)
+    return (table[:, None] * (1.0 - height.astype(np.float64) / JACQUARD_CAMERA_DISTANCE)).astype(np.float32)
+
+
+def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(camera-frame points (H, W, 3) metres, range from the robot base (H, W) float32 metres) of a
+    640 x 480 Cornell height map under CORNELL_CAMERA."""
+    c = CORNELL_CAMERA
+    h, w = height.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    ray = np.stack([(u - w / 2) / c["f"], (v - h / 2) / c["f"], np.ones_like(u)], -1)
+    t, r = c["tilt"], c["roll"]
+    normal = np.array([math.sin(r), math.sin(t) * math.cos(r), math.cos(t) * math.cos(r)])
+    z = (c["distance"] - height.astype(np.float64)) / (ray @ normal)
+    xyz = ray * z[..., None]
+    rng_m = np.linalg.norm(xyz - np.asarray(c["base"]), axis=-1)
+    return xyz, rng_m.astype(np.float32)
+
+
+def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, grasp_count: int,
+           max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb (H, W, 3) uint8, height (H, W) float32 m above the table, mask (H, W) uint8 0/1,
+    grasps (N, 5), negatives (M, 5))."""
     w, h = size
     scale = min(w, h) * rng.uniform(0.12, 0.2)
     mask, height = _draw_shape(kind, h, w, rng, scale)
-    depth = (camera_height - height).astype(np.float32)
     rgb = _shade(mask, height, rng)
     jaw = max(4.0, min(w, h) * 0.02)
     good, bad = _sample_grasps(mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw,
                                clearance=max(2.0, 0.006 * w))
+    return rgb, height, mask, good, bad
+
+
+def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, camera: str = "jacquard",
+               grasp_count: int, max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb (H, W, 3) uint8, depth (H, W) float32 m, mask (H, W) uint8 0/1, grasps (N, 5), negatives (M, 5)).
+
+    ``camera``: ``jacquard`` (z depth, :func:`jacquard_depth`) or ``cornell`` (range from the robot
+    base, :func:`cornell_points`; needs ``size`` (640, 480))."""
+    if camera not in ("jacquard", "cornell"):
+        raise ValueError(f"camera must be jacquard or cornell, got {camera!r}")
+    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, grasp_count=grasp_count, max_opening=max_opening)
+    depth = jacquard_depth(height) if camera == "jacquard" else cornell_points(height)[1]
     return rgb, depth, mask, good, bad
 
 
@@ -430,24 +488,22 @@ def _cornell_text(g: np.ndarray, rng: np.random.Generator, *, nan_rect: bool) ->
 _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a rotation: robot-base-like axes
 
 
-def _pcd_points(depth_m: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The PCD rows of a depth map: (points (N, 3) mm in a robot-base-like frame, rgb floats (N,),
-    pixel indices (N,)), one per valid pixel. A rotation keeps the Euclidean range, which is what
-    readers take as depth."""
+def _pcd_points(xyz: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The PCD rows of a frame: (points (N, 3) mm in a robot-base-like frame, rgb floats (N,),
+    pixel indices (N,)), one per pixel where ``depth_m`` is finite. ``xyz``: camera-frame points
+    (H, W, 3) metres (:func:`cornell_points`). The points are moved to CORNELL_CAMERA's base origin
+    and rotated, so their Euclidean range, which readers take as depth, is the range from the base."""
     h, w = depth_m.shape
     idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
-    v, u = np.divmod(idx, w)
-    ray = np.stack([(u - w / 2) / 580.0, (v - h / 2) / 580.0, np.ones_like(u, dtype=np.float64)], 1)
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    pts = ray * (depth_m.reshape(-1)[idx].astype(np.float64) * 1000.0)[:, None]
+    pts = (xyz.reshape(-1, 3)[idx] - np.asarray(CORNELL_CAMERA["base"])) * 1000.0
     return pts @ _ROT.T, rng.uniform(4.0e6, 1.6e7, len(idx)), idx
 
 
-def _pcd_text(depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
+def _pcd_text(xyz: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
     """PCD v0.7 ASCII of :func:`_pcd_points`. Rows are ``"%.6f %.6f %.6f %.4e %d"``, formatted by
     array arithmetic (format_rows), ~4.5x faster than Python's %-formatting of 300k rows
     (benchmarks/bench_synth.py)."""
-    pts, rgbf, idx = _pcd_points(depth_m, rng)
+    pts, rgbf, idx = _pcd_points(xyz, depth_m, rng)
     body = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
     head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
             f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
@@ -676,17 +732,17 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     srng = np.random.default_rng([oseed, view])
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)
-        rgb, depth, mask, good, bad = make_scene(kind, size=size, rng=srng, camera_height=1.5, grasp_count=40,
-                                                 max_opening=opts.max_opening)
+        rgb, height, mask, good, bad = _scene(kind, size=size, rng=srng, grasp_count=40, max_opening=opts.max_opening)
+        depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
         img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
         img.kind, img.defect = kind, defect
     else:
-        rgb, depth, mask, good, bad = make_scene(kind, size=(640, 480), rng=srng, camera_height=0.7, grasp_count=6,
-                                                 max_opening=opts.max_opening * 1.6)
+        rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, grasp_count=6, max_opening=opts.max_opening * 1.6)
         rgb = _camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
-        img, write = _write_cornell(out, 100 + i, obj, rgb, depth, mask, good[:6], bad[:4], srng, opts.compression)
+        xyz, depth = cornell_points(height)
+        img, write = _write_cornell(out, 100 + i, obj, rgb, xyz, depth, mask, good[:6], bad[:4], srng, opts.compression)
         img.kind = kind
     if write_now:
         write()
@@ -756,7 +812,7 @@ def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.n
                       meta={"lines": len(lines)}), write
 
 
-def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
+def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, xyz: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
                    bad: np.ndarray, rng: np.random.Generator, compression: str = "format") -> SynthImage:
     folder = out / f"{num // 100:02d}"
     folder.mkdir(exist_ok=True)
@@ -768,7 +824,7 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, depth: np.nda
     pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
     empty_neg = rng.random() < 0.15
     neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
-    pcd = _pcd_text(d, rng)
+    pcd = _pcd_text(xyz, d, rng)
 
     def write() -> None:
         _write_png(folder / f"{key}r.png", rgb, compression, cornell=True)

@@ -227,7 +227,14 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
     assert doc["source"]["checkpoint"].endswith("last.pt") and doc["rgb"] == str(rgb_path)
     assert len(doc["candidates"]) <= 7 and all(c["network_score"] is not None for c in doc["candidates"])
     assert (doc["chosen"] is None) == (doc["valid"] == 0)
-    assert doc["support"]["kind"] == "plane" and doc["support"]["c"] == pytest.approx(1.5, abs=0.01)  # synth camera height
+    from gkdata.synth import jacquard_depth
+    from gknet.scoring import SupportPlane
+
+    sup = doc["support"]
+    assert sup["kind"] == "plane" and sup["inlier_share"] > 0.8
+    plane = SupportPlane(sup["a"], sup["b"], sup["c"]).depth_map(depth.shape)
+    table = jacquard_depth(np.zeros(depth.shape, np.float32))  # the synthetic table, tilted as the real one
+    assert np.abs(plane - table).max() < 3e-3 and sup["b"] < 0  # within the linear fit's 2.3 mm; nearer at the bottom
     mismatch = tmp_path / "small.npy"
     np.save(mismatch, np.ones((10, 10), np.float32))
     res = run(["--checkpoint", tmp_path / "run" / "last.pt", "--rgb", rgb_path, "--depth", mismatch])

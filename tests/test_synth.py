@@ -235,13 +235,73 @@ def test_stereo_depth_is_quantised_like_the_real_files(jac, samples: Path) -> No
         d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         gap, distinct = _smallest_inverse_gap(d)
         assert gap == pytest.approx(STEREO_STEP, rel=5e-4), f
-        assert 100 < distinct < 300, f
+        assert REAL_STEREO_LEVELS[0] <= distinct <= REAL_STEREO_LEVELS[1], f
         assert 1e-4 < (d == -1).mean() < 0.02, f  # -1 holes: 0.02-1.2 % of the pixels
+
+
+# distinct stereo depths per real image (161-216 in the 10 samples), with a margin
+REAL_STEREO_LEVELS = (150, 230)
+
+
+def test_synthetic_stereo_depth_has_the_real_levels(jac) -> None:
+    """The synthetic stereo depth lies on STEREO_STEP's grid and, seen through the tilted camera,
+    takes as many distinct values as a real image (a fronto-parallel table gave 8)."""
+    from gkdata.synth import STEREO_STEP
+
     _, m = jac
-    for t in m["truth"][:6]:
+    for t in m["truth"][:8]:
         gap, distinct = _smallest_inverse_gap(t.stereo_depth)
-        assert gap == pytest.approx(STEREO_STEP, rel=5e-4) and distinct < 300
+        assert gap == pytest.approx(STEREO_STEP, rel=5e-4), t.key
+        assert REAL_STEREO_LEVELS[0] <= distinct <= REAL_STEREO_LEVELS[1], (t.key, distinct)
         assert 1e-4 < np.isnan(t.stereo_depth).mean() < 0.02
+
+
+def test_real_depth_is_the_recorded_camera(samples: Path) -> None:
+    """The camera constants in gkdata.synth, measured on the real samples: the Jacquard table's
+    z depth per row (all 10 images), and the Cornell range over the white board (6 GG-CNN depth
+    TIFFs; pixels of the object and the board's marks are the few over 4 mm)."""
+    import cv2
+
+    from gkdata.synth import cornell_points, jacquard_depth
+
+    table = jacquard_depth(np.zeros((1024, 1024), np.float32))[:, 0]
+    for f in sorted((samples / "jacquard").rglob("*_perfect_depth.tiff")):
+        d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        mask = cv2.imread(str(f).replace("_perfect_depth.tiff", "_mask.png"), cv2.IMREAD_GRAYSCALE)
+        rows = np.nanmedian(np.where(mask == 0, d, np.nan), axis=1)
+        assert np.abs(rows - table).max() < 2e-4, f  # 0.2 mm on every row, 1.43-1.57 m
+    _, model = cornell_points(np.zeros((480, 640), np.float32))
+    board = np.zeros((480, 640), bool)
+    board[140:470, 40:540] = True
+    tiffs = sorted((samples / "cornell").rglob("pcd*d.tiff"))
+    assert len(tiffs) == 6
+    for f in tiffs:
+        d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        err = np.abs(d - model)[board & np.isfinite(d)]
+        assert np.median(err) < 1e-3 and (err < 4e-3).mean() > 0.9, (f, float(np.median(err)))
+
+
+def test_synthetic_depth_follows_the_camera(jac, cor) -> None:
+    """Generated depth is the real cameras' view of the table plus the object: Jacquard's table
+    pixels are jacquard_depth's rows exactly and the object is nearer; Cornell's table pixels are
+    cornell_points' range (0.79 m near the bottom, 1.36 m near the top of the board), the object
+    nearer too. No real samples needed: test_real_depth_is_the_recorded_camera checks the model."""
+    from gkdata.synth import cornell_points, jacquard_depth
+
+    _, m = jac
+    for t in m["truth"]:
+        model = jacquard_depth(np.zeros(t.depth.shape, np.float32))
+        table, obj = t.mask == 0, t.mask > 0
+        assert np.array_equal(t.depth[table], model[table]), t.key
+        assert ((model[obj] - t.depth[obj]) > 0.01).all() and ((model[obj] - t.depth[obj]) < 0.13).all(), t.key
+    _, model = cornell_points(np.zeros((480, 640), np.float32))
+    assert model[460, 320] == pytest.approx(0.786, abs=0.003) and model[150, 320] == pytest.approx(1.358, abs=0.003)  # real pcd0100
+    _, c = cor
+    for t in c["truth"]:
+        table = (t.mask == 0) & np.isfinite(t.depth)
+        obj = (t.mask > 0) & np.isfinite(t.depth)
+        assert np.allclose(t.depth[table], model[table], atol=1e-6), t.key
+        assert (t.depth[obj] < model[obj] - 0.005).all(), t.key
 
 
 def test_stereo_depth_holes_and_levels_replayed() -> None:
