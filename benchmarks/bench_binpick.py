@@ -25,7 +25,7 @@ candidates (GKNet's top-100 in the paper's Algorithm "Bin Picking Experiment").
 network scores from a REAL trained GKNet instead: ``--checkpoint`` or, by default, one trained here
 (gkdata.synth Jacquard format, 600 single-object images at 256 px -> ingest -> AJD -> gknet.train,
 dla34-tiny, input 128, 14 epochs; a few minutes on a CPU). The scenes then get an RGB image
-consistent with the depth (render_rgb: gkdata.synth's shading -- table colour + grain, one colour
+consistent with the depth (render_rgb: gkdata.synth's shading -- its grey Jacquard floor, one colour
 per object lit by the height map's slope, soft shadows -- composited in the depth's z-order). The
 network never saw clutter. Scale: synth objects have a size parameter of 0.12-0.2 of the image side,
 these scenes 0.07-0.11 of 320 px; so by default GKNet runs on a 2 x 2 grid of 200 px crops (0.11-0.18
@@ -129,18 +129,17 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
 
 
 def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of a bin scene, shaded as gkdata.synth._shade shades one object: table
-    colour + grain, one colour per object lit by the (composite) height map's slope, and a soft
-    shadow of each object (its whole footprint shifted 6 px down-right, blurred) on whatever is
-    lower than it (the table, or an object it rests on); visible colour by the label map, i.e. in
-    the depth's z-order (later objects rest on earlier ones, so they are on top)."""
+    """(H, W, 3) uint8 RGB of a bin scene, shaded as gkdata.synth._shade shades one object: the
+    synthetic Jacquard floor (a view of gkdata.synth's floor texture under its light), one colour
+    per object lit by the (composite) height map's slope, and a soft shadow of each object (its
+    whole footprint shifted 6 px down-right, blurred) on whatever is lower than it (the table, or
+    an object it rests on); visible colour by the label map, i.e. in the depth's z-order (later
+    objects rest on earlier ones, so they are on top)."""
+    from gkdata.synth import _floor_view
+
     height, labels = sc["height"].astype(np.float32), sc["labels"]
     h, w = labels.shape
-    table = np.array(rng.uniform(150, 215, 3), np.float32)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    f, slope = rng.uniform(0.02, 0.05), int(rng.integers(0, 3))
-    grain = 6 * np.sin(np.float32(f) * (xx + slope * yy))  # the stripes of gkdata.synth._shade
-    img = np.broadcast_to(table, (h, w, 3)) + grain[..., None]
+    img = _floor_view(0, w, rng)[:h].astype(np.float32)
     soft = cv2.GaussianBlur(height, (0, 0), 1.2)
     gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)

@@ -261,18 +261,91 @@ def _camera_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 # -- one scene -----------------------------------------------------------------------------------
 
-def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """RGB of a scene: a grained table colour, the object in its colour lit from the upper left by
-    the slope of its height map, and a soft shadow beside it. The per-pixel work beyond the table
-    is done in the object's bounding box (plus the blur and shadow margins)."""
+# The tables, as the real samples show them (tests/test_synth.py measures both):
+# - Jacquard: the same grey concrete floor in every real image, RGB ~(183.5, 183.5, 183.0),
+#   achromatic, under the same light: a sigma-24 px blur of a 1024 px image is a smooth field,
+#   ~175 + 22 x + 6 y - 9 y^2 - 8 x y (x, y in [0, 1]; std 5.8-6.6 levels), around which the
+#   floor is mottled (std ~2 at that scale), finely textured (the band between sigma 3 and 24:
+#   0.85-1.2) and grainy (the residual of a sigma-1 blur: 0.70-0.79). One floor texture per
+#   dataset (seed and size), twice the image size; each image shows a part of it at a random
+#   offset, under the fixed light.
+# - Cornell: the white board under the lab's lights, median RGB 220-236, 206-222, 204-223 over
+#   the 17 real frames, brighter to the right and to the bottom (the row and column means rise by
+#   ~15 and ~20 levels over the board). One board per background frame; each frame shows its
+#   mapped background's board with the object on it, as the real frames and backgrounds do
+#   (backgroundMapping.txt), and its own camera noise.
+JACQUARD_LIGHT = (174.9, 21.7, 6.5, -0.6, -9.1, -8.1)  #: 1, x, y, x^2, y^2, x y (fitted, mean of the samples)
+_FLOORS: dict[tuple[int, int], np.ndarray] = {}
+_LIGHTS: dict[int, np.ndarray] = {}
+_BOARDS: dict[int, np.ndarray] = {}
+
+
+def _noise_field(rng: np.random.Generator, cells: tuple[int, int], size: tuple[int, int], std: float) -> np.ndarray:
+    """A smooth random field: ``cells`` (rows, cols) of white noise, cubic-upsampled to ``size``
+    (h, w), scaled to ``std``."""
+    f = cv2.resize(rng.standard_normal(cells, dtype=np.float32), (size[1], size[0]), interpolation=cv2.INTER_CUBIC)
+    f *= np.float32(std / max(float(f.std()), 1e-6))
+    return f
+
+
+def _floor(seed: int, size: int) -> np.ndarray:
+    """The dataset's Jacquard floor texture: (2 size, 2 size) float32 grey levels around 0, built
+    once per process."""
+    key = (seed, size)
+    if key not in _FLOORS:
+        rng = np.random.default_rng([seed, 0xF1])
+        n = 2 * size
+        g = _noise_field(rng, (max(4, n * 10 // 1024),) * 2, (n, n), 2.6)
+        g += _noise_field(rng, (max(8, n * 96 // 1024),) * 2, (n, n), 0.8)
+        g += rng.standard_normal((n, n), dtype=np.float32) * np.float32(0.78)
+        _FLOORS.clear()  # one dataset at a time: keep one floor
+        _FLOORS[key] = g
+    return _FLOORS[key]
+
+
+def _light(size: int) -> np.ndarray:
+    """JACQUARD_LIGHT over a (size, size) image, float32."""
+    if size not in _LIGHTS:
+        t = (np.arange(size, dtype=np.float32) + 0.5) / size
+        x, y = t[None, :], t[:, None]
+        c = JACQUARD_LIGHT
+        _LIGHTS.clear()
+        _LIGHTS[size] = (c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * y * y + c[5] * x * y).astype(np.float32)
+    return _LIGHTS[size]
+
+
+def _floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """A (size, size, 3) uint8 RGB view of the dataset's floor at an offset drawn from ``rng``,
+    under the fixed light."""
+    y, x = rng.integers(0, size + 1, 2)
+    g = _floor(seed, size)[y:y + size, x:x + size] + _light(size)
+    out = np.empty((size, size, 3), np.uint8)
+    out[..., 0] = np.clip(np.rint(g), 0, 255)
+    out[..., 1] = out[..., 0]
+    g -= np.float32(0.4)  # blue a shade lower, as the real floor's
+    out[..., 2] = np.clip(np.rint(g), 0, 255)
+    return out
+
+
+def _board(b: int) -> np.ndarray:
+    """Cornell background ``b``'s white board, (480, 640, 3) uint8 without camera noise."""
+    if b not in _BOARDS:
+        rng = np.random.default_rng([b, 7])
+        h, w = 480, 640
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        light = (u / w - 0.5) * np.float32(rng.uniform(35, 50)) + (v / h - 0.5) * np.float32(rng.uniform(15, 30))
+        light += _noise_field(rng, (6, 8), (h, w), 3.0)
+        base = np.array([221.5, 208.5, 207.0], np.float32) + rng.normal(0, 1.5, 3).astype(np.float32)  # RGB
+        _BOARDS[b] = np.clip(np.rint(base + light[..., None]), 0, 255).astype(np.uint8)
+    return _BOARDS[b]
+
+
+def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table: np.ndarray) -> np.ndarray:
+    """RGB of a scene: the ``table`` image (not modified), the object in its colour lit from the
+    upper left by the slope of its height map, and a soft shadow beside it. The per-pixel work
+    beyond the table is done in the object's bounding box (plus the blur and shadow margins)."""
     h, w = mask.shape
-    table = np.array(rng.uniform(150, 215, 3), np.float32)
-    # wood-like stripes 6 sin(f (x + s y)) with an integer slope s (0: vertical, 1: 45 degrees, 2):
-    # one row of colours, repeated with a shift of s px per row by a strided view (no per-pixel maths)
-    f, slope = rng.uniform(0.02, 0.05), int(rng.integers(0, 3))
-    t = np.arange(w + slope * (h - 1), dtype=np.float32)
-    row = np.ascontiguousarray(np.clip(np.rint(6 * np.sin(np.float32(f) * t)[:, None] + table), 0, 255).astype(np.uint8))
-    img = np.lib.stride_tricks.as_strided(row, shape=(h, w, 3), strides=(slope * 3, 3, 1)).copy()
+    img = table.copy()
     colour = np.array(rng.uniform(20, 235, 3), np.float32)
     rows = np.flatnonzero(mask.any(axis=1))
     if len(rows):
@@ -342,14 +415,14 @@ def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rng_m.astype(np.float32)
 
 
-def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, grasp_count: int,
+def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, table: np.ndarray, grasp_count: int,
            max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, height (H, W) float32 m above the table, mask (H, W) uint8 0/1,
-    grasps (N, 5), negatives (M, 5))."""
+    grasps (N, 5), negatives (M, 5)). ``table``: the (H, W, 3) uint8 image the object lies on."""
     w, h = size
     scale = min(w, h) * rng.uniform(0.12, 0.2)
     mask, height = _draw_shape(kind, h, w, rng, scale)
-    rgb = _shade(mask, height, rng)
+    rgb = _shade(mask, height, rng, table)
     jaw = max(4.0, min(w, h) * 0.02)
     good, bad = _sample_grasps(mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw,
                                clearance=max(2.0, 0.006 * w))
@@ -360,11 +433,20 @@ def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, ca
                grasp_count: int, max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, depth (H, W) float32 m, mask (H, W) uint8 0/1, grasps (N, 5), negatives (M, 5)).
 
-    ``camera``: ``jacquard`` (z depth, :func:`jacquard_depth`) or ``cornell`` (range from the robot
-    base, :func:`cornell_points`; needs ``size`` (640, 480))."""
-    if camera not in ("jacquard", "cornell"):
+    ``camera``: ``jacquard`` (z depth, :func:`jacquard_depth`, on seed 0's floor; ``size`` square)
+    or ``cornell`` (range from the robot base, :func:`cornell_points`, on background 0's board;
+    ``size`` (640, 480))."""
+    if camera == "jacquard":
+        if size[0] != size[1]:
+            raise ValueError(f"jacquard scenes are square, got size {size}")
+        table = _floor_view(0, size[0], rng)
+    elif camera == "cornell":
+        if tuple(size) != (640, 480):
+            raise ValueError(f"cornell scenes are 640 x 480, got size {size}")
+        table = _board(0)
+    else:
         raise ValueError(f"camera must be jacquard or cornell, got {camera!r}")
-    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, grasp_count=grasp_count, max_opening=max_opening)
+    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening)
     depth = jacquard_depth(height) if camera == "jacquard" else cornell_points(height)[1]
     return rgb, depth, mask, good, bad
 
@@ -732,14 +814,16 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     srng = np.random.default_rng([oseed, view])
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)
-        rgb, height, mask, good, bad = _scene(kind, size=size, rng=srng, grasp_count=40, max_opening=opts.max_opening)
+        rgb, height, mask, good, bad = _scene(kind, size=size, rng=srng, table=_floor_view(opts.seed, opts.size, srng),
+                                              grasp_count=40, max_opening=opts.max_opening)
         depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
         img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
         img.kind, img.defect = kind, defect
     else:
-        rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, grasp_count=6, max_opening=opts.max_opening * 1.6)
+        rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, table=_board(_background_of(i)), grasp_count=6,
+                                              max_opening=opts.max_opening * 1.6)
         rgb = _camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
         xyz, depth = cornell_points(height)
         img, write = _write_cornell(out, 100 + i, obj, rgb, xyz, depth, mask, good[:6], bad[:4], srng, opts.compression)
@@ -835,18 +919,25 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, xyz: np.ndarr
     return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg}), write
 
 
+CORNELL_BACKGROUNDS = 2
+
+
+def _background_of(i: int) -> int:
+    """The background frame of Cornell image ``i``: its board is the frame's table."""
+    return i % CORNELL_BACKGROUNDS
+
+
 def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random.Generator) -> None:
     bg_dir = out / "backgrounds"
     bg_dir.mkdir(exist_ok=True)
     names = []
-    for b in range(2):
-        img = _shade(np.zeros((480, 640), np.uint8), np.zeros((480, 640), np.float32), np.random.default_rng([b, 7]))
-        img = _camera_noise(img, np.random.default_rng([b, 8]))
+    for b in range(CORNELL_BACKGROUNDS):
+        img = _camera_noise(_board(b), np.random.default_rng([b, 8]))
         name = f"pcdb{b + 1:04d}r.png"
         _write_png(bg_dir / name, img, cornell=True)
         names.append(name)
-    mapping = "".join(f"{im['key']}r.png {names[i % 2]}\r\n" for i, im in enumerate(images))
+    mapping = "".join(f"{im['key']}r.png {names[_background_of(i)]}\r\n" for i, im in enumerate(images))
     (out / "backgroundMapping.txt").write_text(mapping)
     (out / "object_map.txt").write_text("".join(f"{im['key']} {im['object_id']}\n" for im in images))
     for i, im in enumerate(images):
-        im["background"] = names[i % 2][:8]
+        im["background"] = names[_background_of(i)][:8]

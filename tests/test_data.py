@@ -312,10 +312,14 @@ def test_normalization_matches_direct_numpy(synth_store: Path) -> None:
     assert all(0 < s < 1 for s in std)
     train = dataset(synth_store, split="train").keys
     assert compute_normalization(synth_store, None, input_size=SIZE) == compute_normalization(synth_store, train, input_size=SIZE)
-    # whitening with those statistics gives ~zero mean, unit std
-    w = dataset(synth_store, norm=norm)
+    # on every pixel the statistics are exact, and whitening with them gives zero mean, unit std
+    # (the default grid of ~4096 pixels is within 0.01 above, but on a grey floor the R and G
+    # std is carried by the few object pixels, so its relative error is ~7 % for 12 images)
+    full = compute_normalization(synth_store, keys, input_size=SIZE, pixels_per_image=SIZE * SIZE)
+    assert np.allclose(full.mean, allpix.mean(1), atol=1e-4) and np.allclose(full.std, allpix.std(1), atol=1e-4)
+    w = dataset(synth_store, norm=full)
     z = np.concatenate([w[i]["input"].numpy().reshape(3, -1) for i in range(len(w))], axis=1)
-    assert np.allclose(z.mean(1), 0, atol=0.05) and np.allclose(z.std(1), 1, atol=0.05)
+    assert np.allclose(z.mean(1), 0, atol=0.01) and np.allclose(z.std(1), 1, atol=0.01)
     assert Normalization.from_dict(norm.to_dict()) == norm
 
 

@@ -464,3 +464,72 @@ def test_cornell_frames_have_the_real_camera_noise(cor, samples: Path) -> None:
     assert np.allclose(noise, real_noise, rtol=0.25), (noise, real_noise)
     size = np.mean([p.stat().st_size for p in synthetic]) / np.mean([p.stat().st_size for p in real])
     assert 0.7 < size < 1.6, size
+
+
+def _floor_stats(rgb_path: Path) -> tuple[np.ndarray, float, float]:
+    """A Jacquard image's floor, away from the object (the mask dilated by 6 % of the width):
+    (mean RGB, std of its sigma-24-px-per-1024 blur: the light and the mottling, std of the
+    residual of a sigma-1 blur: the grain)."""
+    import cv2
+
+    im = cv2.cvtColor(cv2.imread(str(rgb_path)), cv2.COLOR_BGR2RGB).astype(np.float32)
+    mask = cv2.imread(str(rgb_path).replace("_RGB.png", "_mask.png"), cv2.IMREAD_GRAYSCALE)
+    k = int(61 * im.shape[0] / 1024) | 1
+    floor = cv2.dilate(mask, np.ones((k, k), np.uint8)) == 0
+    lo = cv2.GaussianBlur(im[..., 1], (0, 0), 24 * im.shape[0] / 1024)
+    grain = im[..., 1] - cv2.GaussianBlur(im[..., 1], (0, 0), 1.0)
+    return im[floor].mean(0), float(lo[floor].std()), float(grain[floor].std())
+
+
+# what the real samples show (test_real_tables_are_as_recorded), with margins: the Jacquard floor's
+# mean RGB 183.2-183.5 (blue 0.3 lower), light and mottling std 5.8-6.6, grain 0.75-0.77; the
+# Cornell board's median RGB over rows 200-460, columns 60-520: (220-236, 206-222, 204-223)
+REAL_FLOOR = {"mean": (181.5, 185.5), "blue_below": (0.1, 0.8), "light": (5.0, 7.5), "grain": (0.65, 0.85)}
+REAL_BOARD = ((217, 239), (203, 225), (201, 226))
+
+
+def _board_median(png: Path) -> np.ndarray:
+    import cv2
+
+    return np.median(cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)[200:460, 60:520].reshape(-1, 3), axis=0)
+
+
+def _check_tables(jacquard_rgbs: list[Path], cornell_pngs: list[Path]) -> None:
+    for p in jacquard_rgbs:
+        mean, light, grain = _floor_stats(p)
+        lo, hi = REAL_FLOOR["mean"]
+        assert lo < mean[1] < hi and REAL_FLOOR["blue_below"][0] < mean[1] - mean[2] < REAL_FLOOR["blue_below"][1], (p, mean)
+        assert abs(mean[0] - mean[1]) < 0.3, (p, mean)  # achromatic
+        assert REAL_FLOOR["light"][0] < light < REAL_FLOOR["light"][1] and REAL_FLOOR["grain"][0] < grain < REAL_FLOOR["grain"][1], (p, light, grain)
+    for p in cornell_pngs:
+        m = _board_median(p)
+        assert all(lo <= v <= hi for v, (lo, hi) in zip(m, REAL_BOARD)), (p, m)
+
+
+def test_real_tables_are_as_recorded(samples: Path) -> None:
+    """REAL_FLOOR and REAL_BOARD hold on the real samples (all 10 Jacquard images, the 15 Cornell
+    frames and both backgrounds)."""
+    jac = sorted((samples / "jacquard").rglob("*_RGB.png"))
+    cor = sorted((samples / "cornell").rglob("pcd*r.png"))
+    assert len(jac) == 10 and len(cor) == 17
+    _check_tables(jac, cor)
+
+
+def test_synthetic_tables_look_like_the_real_ones(jac, cor) -> None:
+    """The generated Jacquard floor and Cornell board have the real ones' colour, light and grain
+    (REAL_FLOOR, REAL_BOARD; without the real samples). Each Cornell frame is its mapped
+    background's board plus the object: on the board they differ by the camera noise alone, and
+    the frame is farther from the other background."""
+    import cv2
+
+    jroot, _ = jac
+    croot, _ = cor
+    _check_tables(sorted((jroot / "src").rglob("*_RGB.png"))[:8], sorted((croot / "src").rglob("*r.png")))
+    mapping = dict(line.split() for line in (croot / "src" / "backgroundMapping.txt").read_text().splitlines())
+    backgrounds = {p.name: cv2.imread(str(p)).astype(np.float32) for p in (croot / "src" / "backgrounds").glob("*.png")}
+    assert len(backgrounds) == 2 and set(mapping.values()) == set(backgrounds)
+    for frame in sorted((croot / "src").glob("0*/pcd*r.png")):
+        im = cv2.imread(str(frame)).astype(np.float32)
+        far = max(float(np.median(np.abs(im - b)[20:120, 20:620])) for name, b in backgrounds.items() if name != mapping[frame.name])
+        near = float(np.median(np.abs(im - backgrounds[mapping[frame.name]])[20:120, 20:620]))
+        assert near <= 3.0 and far > near, (frame, near, far)
