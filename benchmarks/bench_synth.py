@@ -82,9 +82,9 @@ def pcd_formatting(frames: int) -> tuple[float, float, int]:
     from gkdata.synth import _pcd_points, cornell_points
 
     rng = np.random.default_rng(0)
-    xyz, depth = cornell_points(rng.uniform(0.0, 0.05, (480, 640)).astype(np.float32))
+    z, depth = cornell_points(rng.uniform(0.0, 0.05, (480, 640)).astype(np.float32))
     depth[rng.random(depth.shape) < 0.02] = np.nan
-    pts, rgbf, idx = _pcd_points(xyz, depth, rng)
+    pts, rgbf, idx = _pcd_points(z, depth, rng)
     t0 = time.perf_counter()
     for _ in range(frames):
         ours = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])

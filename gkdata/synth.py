@@ -400,19 +400,39 @@ def jacquard_depth(height: np.ndarray) -> np.ndarray:
     return (table[:, None] * (1.0 - height.astype(np.float64) / JACQUARD_CAMERA_DISTANCE)).astype(np.float32)
 
 
+_CORNELL_RAYS: dict[str, np.ndarray] = {}
+
+
+def _cornell_rays() -> dict[str, np.ndarray]:
+    """CORNELL_CAMERA's per-pixel constants, computed once: the rays (H W, 3) with z = 1 in the
+    PCD frame's axes (rotated by _ROT), 1 / (n . ray), |ray|^2 and ray . base (H, W), float64."""
+    if not _CORNELL_RAYS:
+        c = CORNELL_CAMERA
+        h, w = 480, 640
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        ray = np.stack([(u - w / 2) / c["f"], (v - h / 2) / c["f"], np.ones_like(u)], -1)
+        t, r = c["tilt"], c["roll"]
+        normal = np.array([math.sin(r), math.sin(t) * math.cos(r), math.cos(t) * math.cos(r)])
+        base = np.asarray(c["base"], np.float64)
+        _CORNELL_RAYS.update(inv_ndr=1.0 / (ray @ normal), rr=(ray * ray).sum(-1), ro=ray @ base,
+                             oo=np.array(base @ base), ray_pcd=(ray @ _ROT.T).reshape(-1, 3), base_pcd=base @ _ROT.T)
+    return _CORNELL_RAYS
+
+
 def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(camera-frame points (H, W, 3) metres, range from the robot base (H, W) float32 metres) of a
-    640 x 480 Cornell height map under CORNELL_CAMERA."""
-    c = CORNELL_CAMERA
-    h, w = height.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    ray = np.stack([(u - w / 2) / c["f"], (v - h / 2) / c["f"], np.ones_like(u)], -1)
-    t, r = c["tilt"], c["roll"]
-    normal = np.array([math.sin(r), math.sin(t) * math.cos(r), math.cos(t) * math.cos(r)])
-    z = (c["distance"] - height.astype(np.float64)) / (ray @ normal)
-    xyz = ray * z[..., None]
-    rng_m = np.linalg.norm(xyz - np.asarray(c["base"]), axis=-1)
-    return xyz, rng_m.astype(np.float32)
+    """(camera z (H, W) float64 metres, range from the robot base (H, W) float32 metres) of a
+    640 x 480 Cornell height map under CORNELL_CAMERA: the point of pixel (u, v) is z times its
+    ray ((u - 320) / f, (v - 240) / f, 1), on the table plane lifted by the height."""
+    k = _cornell_rays()
+    if height.shape != k["rr"].shape:
+        raise ValueError(f"cornell height maps are 480 x 640, got {height.shape}")
+    z = (CORNELL_CAMERA["distance"] - height.astype(np.float64)) * k["inv_ndr"]
+    # |z ray - base|^2 = z (z |ray|^2 - 2 ray . base) + |base|^2, without the (H, W, 3) points
+    sq = z * k["rr"]
+    sq -= 2.0 * k["ro"]
+    sq *= z
+    sq += k["oo"]
+    return z, np.sqrt(sq).astype(np.float32)
 
 
 def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, table: np.ndarray, grasp_count: int,
@@ -570,22 +590,25 @@ def _cornell_text(g: np.ndarray, rng: np.random.Generator, *, nan_rect: bool) ->
 _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a rotation: robot-base-like axes
 
 
-def _pcd_points(xyz: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pcd_points(z: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The PCD rows of a frame: (points (N, 3) mm in a robot-base-like frame, rgb floats (N,),
-    pixel indices (N,)), one per pixel where ``depth_m`` is finite. ``xyz``: camera-frame points
-    (H, W, 3) metres (:func:`cornell_points`). The points are moved to CORNELL_CAMERA's base origin
-    and rotated, so their Euclidean range, which readers take as depth, is the range from the base."""
-    h, w = depth_m.shape
+    pixel indices (N,)), one per pixel where ``depth_m`` is finite. ``z``: the camera z of each
+    pixel (:func:`cornell_points`). The points are moved to CORNELL_CAMERA's base origin and
+    rotated by _ROT, so their Euclidean range, which readers take as depth, is the range from
+    the base."""
     idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
-    pts = (xyz.reshape(-1, 3)[idx] - np.asarray(CORNELL_CAMERA["base"])) * 1000.0
-    return pts @ _ROT.T, rng.uniform(4.0e6, 1.6e7, len(idx)), idx
+    k = _cornell_rays()
+    pts = k["ray_pcd"][idx] * z.reshape(-1)[idx, None]
+    pts -= k["base_pcd"]
+    pts *= 1000.0
+    return pts, rng.uniform(4.0e6, 1.6e7, len(idx)), idx
 
 
-def _pcd_text(xyz: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
+def _pcd_text(z: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
     """PCD v0.7 ASCII of :func:`_pcd_points`. Rows are ``"%.6f %.6f %.6f %.4e %d"``, formatted by
     array arithmetic (format_rows), ~4.5x faster than Python's %-formatting of 300k rows
     (benchmarks/bench_synth.py)."""
-    pts, rgbf, idx = _pcd_points(xyz, depth_m, rng)
+    pts, rgbf, idx = _pcd_points(z, depth_m, rng)
     body = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
     head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
             f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
@@ -825,8 +848,8 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
         rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, table=_board(_background_of(i)), grasp_count=6,
                                               max_opening=opts.max_opening * 1.6)
         rgb = _camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
-        xyz, depth = cornell_points(height)
-        img, write = _write_cornell(out, 100 + i, obj, rgb, xyz, depth, mask, good[:6], bad[:4], srng, opts.compression)
+        z, depth = cornell_points(height)
+        img, write = _write_cornell(out, 100 + i, obj, rgb, z, depth, mask, good[:6], bad[:4], srng, opts.compression)
         img.kind = kind
     if write_now:
         write()
@@ -896,7 +919,7 @@ def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.n
                       meta={"lines": len(lines)}), write
 
 
-def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, xyz: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
+def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, z: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
                    bad: np.ndarray, rng: np.random.Generator, compression: str = "format") -> SynthImage:
     folder = out / f"{num // 100:02d}"
     folder.mkdir(exist_ok=True)
@@ -908,7 +931,7 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, xyz: np.ndarr
     pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
     empty_neg = rng.random() < 0.15
     neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
-    pcd = _pcd_text(xyz, d, rng)
+    pcd = _pcd_text(z, d, rng)
 
     def write() -> None:
         _write_png(folder / f"{key}r.png", rgb, compression, cornell=True)
