@@ -318,13 +318,10 @@ def _floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """A (size, size, 3) uint8 RGB view of the dataset's floor at an offset drawn from ``rng``,
     under the fixed light."""
     y, x = rng.integers(0, size + 1, 2)
-    g = _floor(seed, size)[y:y + size, x:x + size] + _light(size)
-    out = np.empty((size, size, 3), np.uint8)
-    out[..., 0] = np.clip(np.rint(g), 0, 255)
-    out[..., 1] = out[..., 0]
-    g -= np.float32(0.4)  # blue a shade lower, as the real floor's
-    out[..., 2] = np.clip(np.rint(g), 0, 255)
-    return out
+    g = cv2.add(_floor(seed, size)[y:y + size, x:x + size], _light(size))
+    grey = cv2.convertScaleAbs(g)  # rounded and saturated to uint8 (the floor is > 0)
+    blue = cv2.convertScaleAbs(g, beta=-0.4)  # blue a shade lower, as the real floor's
+    return cv2.merge([grey, grey, blue])
 
 
 def _board(b: int) -> np.ndarray:
@@ -396,8 +393,11 @@ def jacquard_depth(height: np.ndarray) -> np.ndarray:
     """Jacquard perfect depth (float32 metres) of a height map (metres above the table)."""
     a, b = JACQUARD_TABLE_INV_DEPTH
     h = height.shape[0]
-    table = 1.0 / (a + b * (np.arange(h, dtype=np.float64) + 0.5) / h)
-    return (table[:, None] * (1.0 - height.astype(np.float64) / JACQUARD_CAMERA_DISTANCE)).astype(np.float32)
+    table = (1.0 / (a + b * (np.arange(h, dtype=np.float64) + 0.5) / h)).astype(np.float32)[:, None]
+    # table (1 - height / D) as height (-table / D) + table, in float32 (the table rows exact)
+    depth = np.multiply(height, -table / np.float32(JACQUARD_CAMERA_DISTANCE), dtype=np.float32)
+    depth += table
+    return depth
 
 
 _CORNELL_RAYS: dict[str, np.ndarray] = {}
