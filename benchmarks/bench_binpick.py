@@ -1,8 +1,10 @@
 """Bin-picking simulation: does the paper's grasp score (gknet/scoring.py) choose executable grasps
 in clutter better than the detector's own top-1?
 
-Scenes (generated, deterministic for --seed): a top-down camera over a slightly tilted table
-(depth 1 m +- up to 3 cm across the image, so the support plane has to be fitted), N objects of
+Scenes (generated, deterministic for --seed): gkdata.synth's Jacquard camera over a tilted table
+(its depth 1.07 m at the top row to 0.93 m at the bottom, 1/z linear in the row as the real
+Jacquard camera sees it, 0.5 m nearer, plus a random tilt of up to 1.6 cm per axis across the image; so the
+support plane has to be fitted, and a plane is its first-order approximation), N objects of
 gkdata.synth's procedural kinds (boxes, cylinders, L and T shapes, mugs, thin tools; drawn with its
 own shape code at random poses), about a third of them dropped beside or onto an earlier one, so
 some touch and some are stacked (an object rests flat on the highest point under its footprint).
@@ -71,7 +73,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gkdata.geometry import normalize_angle  # noqa: E402
-from gkdata.synth import OBJECT_KINDS, _draw_shape, _sample_grasps  # noqa: E402
+from gkdata.synth import OBJECT_KINDS, _draw_shape, _sample_grasps, jacquard_depth  # noqa: E402
 from gknet.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
 
 SIZE = 320
@@ -119,13 +121,15 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
         centres.append((float(X.mean()), float(Y.mean())))
     yy, xx = np.mgrid[0:h, 0:w]
     ta, tb = rng.uniform(-1e-4, 1e-4, 2)
-    table = 1.0 + ta * (xx - w / 2) + tb * (yy - h / 2)
+    # the table as gkdata.synth's Jacquard camera sees it (the networks train on that view: 1.57 m
+    # at the top row to 1.43 m at the bottom, 1/z linear), 0.5 m nearer, plus a small random tilt
+    table = jacquard_depth(np.zeros((h, w), np.float32)).astype(np.float64) - 0.5 + ta * (xx - w / 2) + tb * (yy - h / 2)
     depth = table - height + rng.normal(0, 0.001, (h, w))
     depth[rng.random((h, w)) < 0.003] = np.nan
     edges = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
     depth[edges & (rng.random((h, w)) < 0.3)] = np.nan
     return {"depth": depth.astype(np.float32), "height": height, "labels": labels, "base": np.asarray(base), "table": (ta, tb),
-            "table_c": 1.0 - ta * w / 2 - tb * h / 2, "objects": objects}
+            "table_depth": table, "objects": objects}
 
 
 def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
@@ -262,8 +266,8 @@ def gknet_candidates(model: Any, ck: dict[str, Any], sc: dict[str, Any], rgb: np
     input as in training), keep a crop's grasps whose fingers lie inside it and >= 4 px from an edge
     that is not the scene's border (no grasps on objects cut by the crop), merge, drop near-duplicates
     (centre within 4 px and angle within 10 deg of a better one), keep the ``top`` best. The network
-    sees depth with the table at gkdata.synth's Jacquard camera height (1.5 m; RG-D scales depth per
-    image anyway). ``widen``: pixels added to every predicted opening (open the gripper wider than
+    sees depth 0.5 m farther, at gkdata.synth's Jacquard camera distance (1.43-1.57 m; RG-D scales
+    depth per image anyway). ``widen``: pixels added to every predicted opening (open the gripper wider than
     the network says; 0 = as predicted). Kind (for the report): where the grasp lands on the truth -- table centre ->
     "table", an opening over more than one object -> "straddle", else "object"."""
     from gknet.predict import predict
@@ -448,7 +452,7 @@ def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None) -> 
         if not len(g):
             g, net, kd = np.zeros((1, 5), np.float32) + [0, 0, 10, FINGER_D, 0], np.zeros(1), np.full(1, KINDS.index("table"))
         plane = fit_support_plane(sc["depth"])
-        plane_err.append(abs(plane.c - sc["table_c"]) * 1e3)
+        plane_err.append(float(np.abs(plane.depth_map(sc["depth"].shape) - sc["table_depth"]).max()) * 1e3)
         r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
         outs = [outcome(sc, x) for x in g]
         ok = np.array([a and b for a, b in outs])
@@ -544,7 +548,7 @@ def _print_table(configs: list[dict[str, Any]], detector: str) -> None:
     print()
     for c in configs:
         print(f"- {c['objects']} objects: {c['scenes']} scenes, {c['candidates_per_scene']:.0f} candidates per scene, "
-              f"{c['successful_candidate_share']:.1f} % of candidates succeed; support plane error (c) median "
+              f"{c['successful_candidate_share']:.1f} % of candidates succeed; support plane error (max |plane - table| over the image) median "
               f"{c['plane_fit_error_mm']['median']:.2f} mm, max {c['plane_fit_error_mm']['max']:.2f} mm"
               + (f"; {c['seconds']:.0f} s" if "seconds" in c else ""))
     for c in configs:

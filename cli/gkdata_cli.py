@@ -248,7 +248,7 @@ def validate(store: str, as_json: bool) -> None:
               "(one_sided, implausible, sparse, orientation_dependent), recorded in manifest.json.")
 @click.option("--compression", default="format", show_default=True, type=click.Choice(["format", "none"]),
               help="format: PNGs deflated and depth TIFFs LZW-compressed, as the real files; none: stored PNGs and "
-              "uncompressed TIFFs (valid files of the same formats; Jacquard: ~15x the disk, about half the time to write).")
+              "uncompressed TIFFs (valid files of the same formats; Jacquard: ~7x the disk, under half the time to write).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
               help="Processes generating images; the files are the same for any number.")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object.")

@@ -60,7 +60,7 @@ class SynthOptions:
         max_opening: gripper's maximum opening, as a fraction of the image width.
         compression: ``format`` writes PNGs deflated and depth TIFFs LZW-compressed, as the real
             files are; ``none`` writes stored PNGs and uncompressed TIFFs (valid files of the same
-            formats, the readers take them unchanged; ~15x the disk, about half the time to write).
+            formats, the readers take them unchanged; Jacquard: ~7x the disk, under half the time to write).
     """
 
     fmt: str
@@ -267,8 +267,8 @@ def _camera_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 #   ~175 + 22 x + 6 y - 9 y^2 - 8 x y (x, y in [0, 1]; std 5.8-6.6 levels), around which the
 #   floor is mottled (std ~2 at that scale), finely textured (the band between sigma 3 and 24:
 #   0.85-1.2) and grainy (the residual of a sigma-1 blur: 0.70-0.79). One floor texture per
-#   dataset (seed and size), twice the image size; each image shows a part of it at a random
-#   offset, under the fixed light.
+#   dataset (seed and size), 1.5 times the image size (9 MB at 1024 px); each image shows a part
+#   of it at a random offset, under the fixed light.
 # - Cornell: the white board under the lab's lights, median RGB 220-236, 206-222, 204-223 over
 #   the 17 real frames, brighter to the right and to the bottom (the row and column means rise by
 #   ~15 and ~20 levels over the board). One board per background frame; each frame shows its
@@ -289,14 +289,15 @@ def _noise_field(rng: np.random.Generator, cells: tuple[int, int], size: tuple[i
 
 
 def _floor(seed: int, size: int) -> np.ndarray:
-    """The dataset's Jacquard floor texture: (2 size, 2 size) float32 grey levels around 0, built
-    once per process."""
+    """The dataset's Jacquard floor texture: (1.5 size, 1.5 size) float32 grey levels around 0,
+    built once per process."""
     key = (seed, size)
     if key not in _FLOORS:
         rng = np.random.default_rng([seed, 0xF1])
-        n = 2 * size
-        g = _noise_field(rng, (max(4, n * 10 // 1024),) * 2, (n, n), 2.6)
-        g += _noise_field(rng, (max(8, n * 96 // 1024),) * 2, (n, n), 0.8)
+        n = size + size // 2
+        # mottling and texture: 10 and 48 cells per image side (~100 and ~21 px at 1024 px)
+        g = _noise_field(rng, (max(4, n * 10 // size),) * 2, (n, n), 2.6)
+        g += _noise_field(rng, (max(8, n * 48 // size),) * 2, (n, n), 0.8)
         g += rng.standard_normal((n, n), dtype=np.float32) * np.float32(0.78)
         _FLOORS.clear()  # one dataset at a time: keep one floor
         _FLOORS[key] = g
@@ -317,7 +318,7 @@ def _light(size: int) -> np.ndarray:
 def _floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """A (size, size, 3) uint8 RGB view of the dataset's floor at an offset drawn from ``rng``,
     under the fixed light."""
-    y, x = rng.integers(0, size + 1, 2)
+    y, x = rng.integers(0, size // 2 + 1, 2)
     g = cv2.add(_floor(seed, size)[y:y + size, x:x + size], _light(size))
     grey = cv2.convertScaleAbs(g)  # rounded and saturated to uint8 (the floor is > 0)
     blue = cv2.convertScaleAbs(g, beta=-0.4)  # blue a shade lower, as the real floor's
