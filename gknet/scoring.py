@@ -166,7 +166,9 @@ class SupportPlane:
     """The support surface as a plane in depth-image space: ``d_S(x, y) = a x + b y + c`` metres,
     ``x``, ``y`` pixels. A level table under a top-down camera has constant depth (``a = b = 0``);
     a tilted 3D plane is linear in *inverse* depth, so for a tilted table this is its first-order
-    approximation (good for the few degrees of a real setup).
+    approximation: under the real Jacquard camera (the table 1.57 m away at the top row, 1.43 m at
+    the bottom) the best plane is off by up to 2.3 mm (benchmarks/bench_binpick.py), within the
+    fit's default 4 mm threshold.
 
     ``inlier_share``: share of the valid depth pixels within the fit's threshold (1 for a given
     plane); ``residual``: median absolute residual of those inliers, metres.

@@ -533,3 +533,13 @@ def test_synthetic_tables_look_like_the_real_ones(jac, cor) -> None:
         far = max(float(np.median(np.abs(im - b)[20:120, 20:620])) for name, b in backgrounds.items() if name != mapping[frame.name])
         near = float(np.median(np.abs(im - backgrounds[mapping[frame.name]])[20:120, 20:620]))
         assert near <= 3.0 and far > near, (frame, near, far)
+
+
+@pytest.mark.parametrize("size", [512, 1024])
+def test_floor_statistics_hold_at_other_sizes(tmp_path: Path, size: int) -> None:
+    """The floor's mottling scales with the image side, so the real statistics hold at any --size
+    (the module fixture checks 256 px)."""
+    synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "src"), seed=9, size=size, views=2))
+    rgbs = sorted((tmp_path / "src").rglob("*_RGB.png"))
+    assert len(rgbs) == 2
+    _check_tables(rgbs, [])
