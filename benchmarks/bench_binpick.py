@@ -73,7 +73,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gkdata.geometry import normalize_angle  # noqa: E402
-from gkdata.synth import OBJECT_KINDS, _draw_shape, _sample_grasps, jacquard_depth  # noqa: E402
+from gkdata.synth import OBJECT_KINDS, _draw_shape, _floor_view, _sample_grasps, jacquard_depth  # noqa: E402
 from gknet.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
 
 SIZE = 320
@@ -139,8 +139,6 @@ def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
     whole footprint shifted 6 px down-right, blurred) on whatever is lower than it (the table, or
     an object it rests on); visible colour by the label map, i.e. in the depth's z-order (later
     objects rest on earlier ones, so they are on top)."""
-    from gkdata.synth import _floor_view
-
     height, labels = sc["height"].astype(np.float32), sc["labels"]
     h, w = labels.shape
     img = _floor_view(0, w, rng)[:h].astype(np.float32)
