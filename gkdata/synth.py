@@ -865,12 +865,22 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
 STEREO_STEP = 4.0875e-4
 
 
-def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+# Where the real stereo depth has its -1 holes (tests/test_synth.py measures them): on the object
+# and beside it (where one camera of the pair is occluded) far more than on the open table. In
+# the 10 samples, 0-17 % of the object's pixels and 0-13 % of a 7 px ring around it (at 1024 px)
+# are holes, against 0.02-0.28 % of the table 30 px or more away; 29-81 % of all holes lie on the
+# object or its ring, except in the 3 views of one object that has none there.
+STEREO_HOLE_SEEDS_TABLE = 0.00008  #: hole seeds per pixel anywhere (5 x 5 blobs: ~0.2 % of the image)
+STEREO_HOLES_NEAR = (0.0, 0.15)  #: share of the object and its ring in holes, drawn per image
+
+
+def _stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray | None = None) -> np.ndarray:
     """Stereo depth as the real files have it: inverse depth quantised in STEREO_STEP levels with
-    +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5 blobs
-    covering ~1 % of the image; the real samples have 0.02-1.2 %) and rare outliers at 4.2 m (as
-    shared/data/README.md describes; none of its 10 samples has one). Hole and outlier positions are drawn as indices, not as a
-    full-image random field."""
+    +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5
+    blobs: a few on the open table, and on the object ``mask`` and a ring around it a share drawn
+    from STEREO_HOLES_NEAR) and rare outliers at 4.2 m (as shared/data/README.md describes; none of
+    its 10 samples has one). Hole and outlier positions are drawn as indices, not as a full-image
+    random field."""
     h, w = depth.shape
     # block matching errs in patches, not per pixel: the noise is drawn on a 4 x 4 px grid
     noise = rng.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
@@ -883,9 +893,17 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     np.floor(stereo, out=stereo)  # the level
     np.maximum(stereo, 1, out=stereo)
     np.divide(k, stereo, out=stereo)
-    # holes: the 5 x 5 squares around ~0.0004 h w seed pixels (~1 % of the image), set by index
-    # (the same pixels as a 5 x 5 dilation of the seed image, without two full-image passes)
-    r, c = np.divmod(rng.integers(0, h * w, int(rng.poisson(0.0004 * h * w))), w)
+    # holes: the 5 x 5 squares around seed pixels, set by index (the same pixels as a 5 x 5
+    # dilation of the seed image, without two full-image passes)
+    seeds = rng.integers(0, h * w, int(rng.poisson(STEREO_HOLE_SEEDS_TABLE * h * w)))
+    if mask is not None and mask.any():
+        ring = max(3, round(15 * w / 1024)) | 1  # the object and 7 px around it, at 1024 px
+        near = np.flatnonzero(cv2.dilate(mask.astype(np.uint8), np.ones((ring, ring), np.uint8)).reshape(-1))
+        cover = rng.uniform(*STEREO_HOLES_NEAR)
+        # seeds of 5 x 5 blobs at density p cover 1 - exp(-25 p) of the area
+        n = int(rng.poisson(-math.log1p(-cover) / 25.0 * len(near)))
+        seeds = np.concatenate([seeds, near[rng.integers(0, len(near), n)]])
+    r, c = np.divmod(seeds, w)
     d = np.arange(-2, 3)
     rr = np.repeat(r[:, None, None] + d[None, :, None], 5, axis=2).reshape(-1)
     cc = np.repeat(c[:, None, None] + d[None, None, :], 5, axis=1).reshape(-1)
@@ -902,7 +920,7 @@ def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.n
     folder = out / obj
     folder.mkdir(exist_ok=True)  # several workers may race to create it: exist_ok
     key = f"{view}_{obj}"
-    stereo = _stereo_depth(depth, rng)
+    stereo = _stereo_depth(depth, rng, mask)
     lines, truth = _jacquard_lines(g, rng)
     p = folder / key
     mask255 = mask * 255

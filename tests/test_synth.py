@@ -307,24 +307,32 @@ def test_synthetic_depth_follows_the_camera(jac, cor) -> None:
 def test_stereo_depth_holes_and_levels_replayed() -> None:
     """_stereo_depth against its definition, replaying its random draws: levels floor(K / d + noise)
     with the noise constant on 4 x 4 px patches, -1 holes = the 5 x 5 dilation of the seed pixels
-    (seeds on the image border included), then the 4.2 m outliers."""
+    (seeds anywhere, then seeds on the object and its ring; seeds on the image border included),
+    then the 4.2 m outliers."""
     import cv2
 
-    from gkdata.synth import STEREO_STEP, _stereo_depth
+    from gkdata.synth import STEREO_HOLE_SEEDS_TABLE, STEREO_HOLES_NEAR, STEREO_STEP, _stereo_depth
 
     h, w = 203, 257  # not multiples of 4
     depth = np.full((h, w), 1.3, np.float32)
     depth[50:120, 60:200] = np.linspace(1.1, 1.2, 140, dtype=np.float32)[None, :]
     near_border = 0
+    mask = np.zeros((h, w), np.uint8)
+    mask[50:120, 60:200] = 1
     for seed in range(12):
-        out = _stereo_depth(depth, np.random.default_rng(seed))
+        out = _stereo_depth(depth, np.random.default_rng(seed), mask)
         r = np.random.default_rng(seed)
         noise = r.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
         noise = np.repeat(np.repeat(noise, 4, 0), 4, 1)[:h, :w]
         k = np.float32(1.0 / STEREO_STEP)
         want = (k / np.maximum(np.floor(k / depth + noise), 1)).astype(np.float32)
         seeds = np.zeros(h * w, np.uint8)
-        idx = r.integers(0, h * w, int(r.poisson(0.0004 * h * w)))
+        idx = r.integers(0, h * w, int(r.poisson(STEREO_HOLE_SEEDS_TABLE * h * w)))
+        near = np.zeros((h, w), bool)
+        near[50 - 2:120 + 2, 60 - 2:200 + 2] = True  # the mask and a 2 px ring (a 5 x 5 dilation at 257 px)
+        cover = r.uniform(*STEREO_HOLES_NEAR)
+        n = int(r.poisson(-np.log(1 - cover) / 25 * near.sum()))
+        idx = np.concatenate([idx, np.flatnonzero(near)[r.integers(0, near.sum(), n)]])
         seeds[idx] = 1
         ys, xs = np.divmod(idx, w)
         near_border += int(((ys < 2) | (ys > h - 3) | (xs < 2) | (xs > w - 3)).sum())
@@ -543,3 +551,47 @@ def test_floor_statistics_hold_at_other_sizes(tmp_path: Path, size: int) -> None
     rgbs = sorted((tmp_path / "src").rglob("*_RGB.png"))
     assert len(rgbs) == 2
     _check_tables(rgbs, [])
+
+
+def _hole_places(stereo: np.ndarray, mask: np.ndarray) -> tuple[float, float, float]:
+    """(hole share of the object, of the table 30 px or more from it (at 1024 px), share of all
+    holes on the object or within 7 px of it) of a stereo depth map (-1 or NaN holes)."""
+    import cv2
+
+    holes = (stereo == -1) | np.isnan(stereo)
+    obj = mask > 0
+    scale = mask.shape[1] / 1024
+    ring = cv2.dilate(obj.astype(np.uint8), np.ones((int(15 * scale) | 1,) * 2, np.uint8)) > 0
+    far = cv2.dilate(obj.astype(np.uint8), np.ones((int(61 * scale) | 1,) * 2, np.uint8)) == 0
+    return float(holes[obj].mean()), float(holes[far].mean()), float(holes[ring].sum() / max(1, holes.sum()))
+
+
+# the real stereo holes (test_real_stereo_holes_are_as_recorded), with margins: the object 0-17 %,
+# the far table 0.02-0.28 %, the object and its ring 29-81 % of all holes in 7 of the 10 images
+REAL_STEREO_HOLES = {"object": (0.0, 0.2), "far": (1e-4, 0.006), "near_share": 0.25, "images_near": 0.5}
+
+
+def _check_holes(places: list[tuple[float, float, float]]) -> None:
+    for obj, far, _ in places:
+        assert REAL_STEREO_HOLES["object"][0] <= obj <= REAL_STEREO_HOLES["object"][1], places
+        assert REAL_STEREO_HOLES["far"][0] <= far <= REAL_STEREO_HOLES["far"][1], places
+    near = np.mean([share >= REAL_STEREO_HOLES["near_share"] for _, _, share in places])
+    assert near >= REAL_STEREO_HOLES["images_near"], places
+
+
+def test_real_stereo_holes_are_as_recorded(samples: Path) -> None:
+    """The real stereo holes lie mostly on the object and beside it, rarely on the open table."""
+    import cv2
+
+    files = sorted((samples / "jacquard").rglob("*_stereo_depth.tiff"))
+    assert len(files) == 10
+    _check_holes([_hole_places(cv2.imread(str(f), cv2.IMREAD_UNCHANGED),
+                               cv2.imread(str(f).replace("_stereo_depth.tiff", "_mask.png"), cv2.IMREAD_GRAYSCALE)) for f in files])
+
+
+@pytest.mark.parametrize("size", [256, 1024])
+def test_synthetic_stereo_holes_are_placed_like_the_real_ones(tmp_path: Path, size: int) -> None:
+    """Without the real samples: the generated holes hold REAL_STEREO_HOLES (they were 1 % of every
+    pixel alike: 10x the real open-table rate, and on the object only as often as anywhere)."""
+    m = synth_dataset(SynthOptions("jacquard", 10, str(tmp_path / "src"), seed=12, size=size, views=5), keep=True)
+    _check_holes([_hole_places(t.stereo_depth, t.mask) for t in m["truth"]])
