@@ -25,6 +25,7 @@ tests do.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -162,6 +163,51 @@ def _pixel(coord: np.ndarray, size: int) -> np.ndarray:
     return i
 
 
+def _run_length(on: np.ndarray) -> np.ndarray:
+    """Per row, the number of leading True values (the whole row's length if all are)."""
+    n = np.argmin(on, axis=1)
+    n[on.all(axis=1)] = on.shape[1]
+    return n
+
+
+def _any_on_outside(on: np.ndarray, mid: int, shift: np.ndarray, reach: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> np.ndarray:
+    """Per row of ``on`` (m, S): is any sample k with |k - mid - shift| <= reach, k < lo or k > hi,
+    True? The window is an interval: its ends are found from the rounded bounds and checked with
+    the same float comparison, then the True samples are counted by prefix sums (the same answer
+    as testing every sample, without the (m, S) window arrays)."""
+    m, n = on.shape
+
+    def within(k: np.ndarray) -> np.ndarray:
+        return np.abs((k - mid).astype(np.float64) - shift) <= reach
+
+    k0 = np.ceil(mid + shift - reach).astype(np.int64)  # off by at most one from rounding
+    k0 = np.where(within(k0 - 1), k0 - 1, k0)
+    k0 = np.where(within(k0), k0, k0 + 1)
+    k1 = np.floor(mid + shift + reach).astype(np.int64)
+    k1 = np.where(within(k1 + 1), k1 + 1, k1)
+    k1 = np.where(within(k1), k1, k1 - 1)
+    k0, k1 = np.maximum(k0, 0), np.minimum(k1, n - 1)
+    prefix = np.zeros((m, n + 1), np.int32)
+    np.cumsum(on, axis=1, out=prefix[:, 1:])
+    rows = np.arange(m)
+
+    def count(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # True samples in [a, b] (0 if b < a)
+        a_, b_ = np.clip(a, 0, n), np.clip(b + 1, 0, n)
+        return np.where(b >= a, prefix[rows, b_] - prefix[rows, a_], 0)
+
+    return (count(k0, np.minimum(lo - 1, k1)) > 0) | (count(np.maximum(hi + 1, k0), k1) > 0)
+
+
+@functools.lru_cache(maxsize=8)
+def _jaw_samples(jaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """The 5 x 3 sample offsets of a jaw rectangle (along the jaw, across it), flattened; read-only."""
+    a, b = np.meshgrid(np.linspace(-jaw / 2, jaw / 2, 5), np.array([-1.0, 0.0, 1.0]), indexing="ij")
+    a, b = a.reshape(-1), b.reshape(-1)
+    a.flags.writeable = b.flags.writeable = False
+    return a, b
+
+
 def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, max_opening: float, jaw: float,
                    clearance: float, friction_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
     """Antipodal grasps on ``mask`` (vectorised over candidates); returns (good (N, 5), bad (M, 5)),
@@ -185,23 +231,28 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
     ptx = c[:, 0:1] + steps[None, :] * u[:, 0:1]
     pty = c[:, 1:2] + steps[None, :] * u[:, 1:2]
     flat = mask.reshape(-1)
-    outside_img = (ptx < 0) | (ptx > w - 1) | (pty < 0) | (pty > h - 1)
-    on = (flat[_pixel(pty, h) * w + _pixel(ptx, w)] > 0) & ~outside_img  # (m, S)
+    inside_img = (ptx >= 0) & (ptx <= w - 1) & (pty >= 0) & (pty <= h - 1)
+    # the samples' flat pixel indices, rounded in float64 (exact): inside the image no clamp is
+    # needed, and the samples outside it are not looked up (index 0, then masked off)
+    fidx = np.rint(pty)
+    fidx *= w
+    fidx += np.rint(ptx)
+    fidx *= inside_img
+    on = flat[fidx.astype(np.intp)] > 0
+    on &= inside_img  # (m, S)
     mid = len(steps) // 2
-    # contiguous run through the centre sample
-    left_off = np.cumprod(on[:, mid::-1], axis=1).sum(axis=1)  # samples on the object going left (incl. centre)
-    right_off = np.cumprod(on[:, mid:], axis=1).sum(axis=1)
+    # contiguous run through the centre sample: samples on the object going left (incl. centre)
+    # and going right, up to the first one off it
+    left_off, right_off = _run_length(on[:, mid::-1]), _run_length(on[:, mid:])
     dl = (left_off - 0.5) * 0.5  # distance from centre to the left contact, px
     dr = (right_off - 0.5) * 0.5
     seg = dl + dr
-    # the rest of the line within the opening must be off the object (one segment only)
-    idx = np.arange(len(steps))[None, :]
-    lo = mid - left_off[:, None]
-    hi = mid + right_off[:, None]
-    reach = (seg / 2 + clearance + jaw)[:, None] / 0.5
-    centre_shift = ((dr - dl) / 2)[:, None] / 0.5
-    window = (np.abs(idx - mid - centre_shift) <= reach)
-    extra = (on & window & ((idx < lo) | (idx > hi))).any(axis=1)
+    # the rest of the line within the opening must be off the object (one segment only): no
+    # sample on it in the window |k - mid - shift| <= reach, left of the run's first off sample
+    # (lo) or right of its last (hi)
+    lo = mid - left_off
+    hi = mid + right_off
+    extra = _any_on_outside(on, mid, ((dr - dl) / 2) / 0.5, (seg / 2 + clearance + jaw) / 0.5, lo, hi)
     opening = seg + 2 * clearance
     gc = c + ((dr - dl) / 2)[:, None] * u
     # antipodal: normals at the contacts (gradient of the blurred mask) within the friction cone;
@@ -224,8 +275,7 @@ def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, ma
         # outward normal = -gradient / |gradient| (the mask gradient points inward), dotted with u
         ok_normals &= (norm > 1e-6) & (((-nx / scale) * u[:, 0] + (-ny / scale) * u[:, 1]) * sign > cos_ok)
     # jaw rectangles (jaw x 2 px thick, just outside the contacts) must be free: 2 x 5 x 3 samples each
-    a, b = np.meshgrid(np.linspace(-jaw / 2, jaw / 2, 5), np.array([-1.0, 0.0, 1.0]), indexing="ij")
-    a, b = a.reshape(-1), b.reshape(-1)
+    a, b = _jaw_samples(jaw)
     jaw_free = np.ones(m, bool)
     for sign in (-1, 1):
         centre = gc + (sign * (opening / 2))[:, None] * u  # (m, 2)
@@ -338,12 +388,14 @@ def _board(b: int) -> np.ndarray:
     return _BOARDS[b]
 
 
-def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table: np.ndarray) -> np.ndarray:
-    """RGB of a scene: the ``table`` image (not modified), the object in its colour lit from the
-    upper left by the slope of its height map, and a soft shadow beside it. The per-pixel work
-    beyond the table is done in the object's bounding box (plus the blur and shadow margins)."""
+def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table: np.ndarray, *,
+           owned: bool = False) -> np.ndarray:
+    """RGB of a scene: the ``table`` image (not modified, unless ``owned``: then it is drawn on and
+    returned), the object in its colour lit from the upper left by the slope of its height map,
+    and a soft shadow beside it. The per-pixel work beyond the table is done in the object's
+    bounding box (plus the blur and shadow margins)."""
     h, w = mask.shape
-    img = table.copy()
+    img = table if owned else table.copy()
     colour = np.array(rng.uniform(20, 235, 3), np.float32)
     rows = np.flatnonzero(mask.any(axis=1))
     if len(rows):
@@ -353,18 +405,22 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table
         x0, x1 = max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)
         m2 = mask[y0:y1, x0:x1] > 0
         sub = img[y0:y1, x0:x1].astype(np.float32)
+        bh, bw = m2.shape
+        # numpy broadcasts over a trailing axis of 3 ~20x slower than over rows: the per-pixel
+        # products are made per channel and merged, the per-pixel factor repeated along the rows
         # light from the upper left: shade by the height map's slope
         soft = cv2.GaussianBlur(np.ascontiguousarray(height[y0:y1, x0:x1], np.float32), (0, 0), 1.2)
         gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
         light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
-        sub[m2] = colour[None, :] * light[m2][:, None]
+        lit = cv2.merge([light * c for c in colour])  # colour x light, (bh, bw, 3)
+        cv2.copyTo(lit, m2.view(np.uint8), sub)  # on the object's pixels
         # a soft shadow beside the object (the mask shifted 6 px down-right, blurred)
         shifted = np.zeros(m2.shape, np.float32)
         shifted[6:, 6:] = m2[:-6, :-6]
         shadow = cv2.GaussianBlur(shifted, (0, 0), 4)
         shadow[m2] = 0.0
-        sub *= (1 - 0.25 * shadow)[..., None]
+        sub.reshape(bh, bw * 3)[...] *= np.repeat(1 - 0.25 * shadow, 3, axis=1)
         img[y0:y1, x0:x1] = cv2.convertScaleAbs(sub)  # round and saturate; sub >= 0
     return img
 
@@ -437,13 +493,14 @@ def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, table: np.ndarray, grasp_count: int,
-           max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+           max_opening: float, table_owned: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, height (H, W) float32 m above the table, mask (H, W) uint8 0/1,
-    grasps (N, 5), negatives (M, 5)). ``table``: the (H, W, 3) uint8 image the object lies on."""
+    grasps (N, 5), negatives (M, 5)). ``table``: the (H, W, 3) uint8 image the object lies on
+    (drawn on in place with ``table_owned``, a fresh array the caller gives away; else copied)."""
     w, h = size
     scale = min(w, h) * rng.uniform(0.12, 0.2)
     mask, height = _draw_shape(kind, h, w, rng, scale)
-    rgb = _shade(mask, height, rng, table)
+    rgb = _shade(mask, height, rng, table, owned=table_owned)
     jaw = max(4.0, min(w, h) * 0.02)
     good, bad = _sample_grasps(mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw,
                                clearance=max(2.0, 0.006 * w))
@@ -467,7 +524,8 @@ def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, ca
         table = _board(0)
     else:
         raise ValueError(f"camera must be jacquard or cornell, got {camera!r}")
-    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening)
+    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening,
+                                          table_owned=camera == "jacquard")  # a fresh floor view; the board is shared
     depth = jacquard_depth(height) if camera == "jacquard" else cornell_points(height)[1]
     return rgb, depth, mask, good, bad
 
@@ -476,8 +534,8 @@ def _defect(kind: str, g: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     """Apply one of the paper's four annotation failures to grasps ``g``."""
     if len(g) == 0:
         return g
-    ys, xs = np.nonzero(mask)
-    centroid = np.array([xs.mean(), ys.mean()])
+    mo = cv2.moments(mask, binaryImage=True)  # integer sums: the exact mean of the pixels' x and y
+    centroid = np.array([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]])
     if kind == "one_sided":  # dense on one side, missing on the other
         a = rng.uniform(-math.pi, math.pi)
         side = (g[:, :2] - centroid) @ np.array([math.cos(a), math.sin(a)])
@@ -839,7 +897,7 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)
         rgb, height, mask, good, bad = _scene(kind, size=size, rng=srng, table=_floor_view(opts.seed, opts.size, srng),
-                                              grasp_count=40, max_opening=opts.max_opening)
+                                              grasp_count=40, max_opening=opts.max_opening, table_owned=True)
         depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
@@ -854,6 +912,10 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
         img.kind = kind
     if write_now:
         write()
+    if keep and img.stereo_depth is not None:  # the readers' stereo depth: holes (-1) as NaN
+        st = img.stereo_depth.copy()
+        st[st <= 0] = np.nan
+        img.stereo_depth = st
     entry = {"key": img.key, "object_id": img.object_id, "kind": img.kind, "view": view, "defect": img.defect,
              "grasps": int(len(img.grasps)), "neg_grasps": int(len(img.neg_grasps)), **img.meta}
     return entry, (img if keep else None), write
@@ -874,6 +936,22 @@ STEREO_HOLE_SEEDS_TABLE = 0.00008  #: hole seeds per pixel anywhere (5 x 5 blobs
 STEREO_HOLES_NEAR = (0.0, 0.15)  #: share of the object and its ring in holes, drawn per image
 
 
+def _near_pixels(mask: np.ndarray, ring: int) -> np.ndarray:
+    """Flat indices (ascending) of the pixels of a ``ring`` x ``ring`` dilation of ``mask``,
+    dilated in the object's bounding box plus the ring (the same pixels as a full-image dilation)."""
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    r = ring // 2
+    y0, y1 = max(0, rows[0] - r), min(h, rows[-1] + r + 1)
+    x0, x1 = max(0, cols[0] - r), min(w, cols[-1] + r + 1)
+    box = np.ascontiguousarray(mask[y0:y1, x0:x1], np.uint8)
+    # border of zeros: the dilation must not see OpenCV's replicated edge where the box meets the image edge
+    grown = cv2.dilate(box, np.ones((ring, ring), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    yy, xx = np.nonzero(grown)
+    return (yy + y0) * w + (xx + x0)
+
+
 def _stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray | None = None) -> np.ndarray:
     """Stereo depth as the real files have it: inverse depth quantised in STEREO_STEP levels with
     +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5
@@ -884,21 +962,24 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray 
     h, w = depth.shape
     # block matching errs in patches, not per pixel: the noise is drawn on a 4 x 4 px grid
     noise = rng.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
-    noise = cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[:h, :w]
     # in one float32 buffer instead of a temporary per operation (2.3 -> 0.7 ms at 512 px with the
     # holes below; the same values bit for bit for the float32 depth maps make_scene gives)
     k = np.float32(1.0 / STEREO_STEP)
     stereo = np.divide(k, depth, dtype=np.float32)
-    stereo += noise
+    if h % 4 == 0 and w % 4 == 0:  # each 4 x 4 block plus its noise value, without a full-size noise image
+        rows = stereo.reshape(h // 4, 4, w)
+        rows += np.repeat(noise, 4, axis=1)[:, None, :]  # contiguous rows: numpy's fast inner loop
+    else:
+        stereo += cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[:h, :w]
     np.floor(stereo, out=stereo)  # the level
-    np.maximum(stereo, 1, out=stereo)
+    cv2.max(stereo, 1.0, dst=stereo)  # at least level 1 (numpy's maximum is ~5x slower here)
     np.divide(k, stereo, out=stereo)
     # holes: the 5 x 5 squares around seed pixels, set by index (the same pixels as a 5 x 5
     # dilation of the seed image, without two full-image passes)
     seeds = rng.integers(0, h * w, int(rng.poisson(STEREO_HOLE_SEEDS_TABLE * h * w)))
     if mask is not None and mask.any():
         ring = max(3, round(15 * w / 1024)) | 1  # the object and 7 px around it, at 1024 px
-        near = np.flatnonzero(cv2.dilate(mask.astype(np.uint8), np.ones((ring, ring), np.uint8)).reshape(-1))
+        near = _near_pixels(mask, ring)
         cover = rng.uniform(*STEREO_HOLES_NEAR)
         # seeds of 5 x 5 blobs at density p cover 1 - exp(-25 p) of the area
         n = int(rng.poisson(-math.log1p(-cover) / 25.0 * len(near)))
@@ -932,9 +1013,9 @@ def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.n
         _write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
         Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
 
-    st = stereo.copy()
-    st[st <= 0] = np.nan
-    return SynthImage(key, obj, "", rgb, depth, mask, truth, np.zeros((0, 5), np.float32), stereo_depth=st,
+    # stereo_depth holds the file's values here; _one_image turns them into the readers' (holes NaN)
+    # only for the images it keeps
+    return SynthImage(key, obj, "", rgb, depth, mask, truth, np.zeros((0, 5), np.float32), stereo_depth=stereo,
                       meta={"lines": len(lines)}), write
 
 

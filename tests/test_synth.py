@@ -304,7 +304,8 @@ def test_synthetic_depth_follows_the_camera(jac, cor) -> None:
         assert (t.depth[obj] < model[obj] - 0.005).all(), t.key
 
 
-def test_stereo_depth_holes_and_levels_replayed() -> None:
+@pytest.mark.parametrize("h, w", [(203, 257), (200, 256)])  # not multiples of 4, and multiples (the 4 x 4 block path)
+def test_stereo_depth_holes_and_levels_replayed(h: int, w: int) -> None:
     """_stereo_depth against its definition, replaying its random draws: levels floor(K / d + noise)
     with the noise constant on 4 x 4 px patches, -1 holes = the 5 x 5 dilation of the seed pixels
     (seeds anywhere, then seeds on the object and its ring; seeds on the image border included),
@@ -313,7 +314,6 @@ def test_stereo_depth_holes_and_levels_replayed() -> None:
 
     from gkdata.synth import STEREO_HOLE_SEEDS_TABLE, STEREO_HOLES_NEAR, STEREO_STEP, _stereo_depth
 
-    h, w = 203, 257  # not multiples of 4
     depth = np.full((h, w), 1.3, np.float32)
     depth[50:120, 60:200] = np.linspace(1.1, 1.2, 140, dtype=np.float32)[None, :]
     near_border = 0
@@ -342,6 +342,55 @@ def test_stereo_depth_holes_and_levels_replayed() -> None:
         assert np.array_equal(out, want), seed
         assert (out == -1).any()
     assert near_border >= 1  # a hole clipped by the image border was among them
+
+
+def test_near_pixels_are_a_full_image_dilation() -> None:
+    """_near_pixels dilates in the object's box: the same pixels, in the same order, as a dilation
+    of the whole image, for objects inside the image and touching each of its edges."""
+    import cv2
+
+    from gkdata.synth import _near_pixels
+
+    rng = np.random.default_rng(3)
+    for t in range(40):
+        h, w = int(rng.integers(40, 300)), int(rng.integers(40, 300))
+        mask = np.zeros((h, w), np.uint8)
+        cx, cy = [(0, 0), (w - 1, h - 1), (int(rng.integers(w)), 0), (0, int(rng.integers(h)))][t % 4] if t < 8 else \
+            (int(rng.integers(w)), int(rng.integers(h)))
+        cv2.ellipse(mask, (cx, cy), (int(rng.integers(2, 40)), int(rng.integers(2, 40))), float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        mask[rng.random((h, w)) < 0.001] = 1  # stray pixels anywhere: the box is the whole mask's
+        ring = int(rng.choice([3, 5, 7, 15]))
+        want = np.flatnonzero(cv2.dilate(mask, np.ones((ring, ring), np.uint8)).reshape(-1))
+        assert np.array_equal(_near_pixels(mask, ring), want), t
+
+
+def test_grasp_window_test_is_its_definition() -> None:
+    """_sample_grasps' run lengths and 'another part of the object within the opening' test (by
+    the window's ends and prefix sums) give what testing every sample of the (m, S) grid gives."""
+    from gkdata.synth import _any_on_outside, _run_length
+
+    rng = np.random.default_rng(5)
+    for t in range(600):
+        s = int(rng.integers(5, 300)) | 1
+        mid = s // 2
+        on = rng.random((40, s)) < rng.uniform(0.2, 1.0)
+        if t % 2:  # one run per row, with a few stray samples: what lines across objects give
+            on[:] = False
+            a, b = np.sort(rng.integers(0, s, (2, 40)), axis=0)
+            for i in range(40):
+                on[i, a[i]:b[i]] = True
+            on |= rng.random(on.shape) < 0.02
+        left = np.cumprod(on[:, mid::-1], axis=1).sum(axis=1)
+        right = np.cumprod(on[:, mid:], axis=1).sum(axis=1)
+        assert np.array_equal(_run_length(on[:, mid::-1]), left) and np.array_equal(_run_length(on[:, mid:]), right)
+        dl, dr = (left - 0.5) * 0.5, (right - 0.5) * 0.5
+        clearance, jaw = (2.0, 4.0) if t % 5 == 0 else (rng.uniform(0, 8), rng.uniform(0, 15))
+        shift, reach = (dr - dl) / 2 / 0.5, ((dl + dr) / 2 + clearance + jaw) / 0.5
+        k = np.arange(s)[None, :]
+        lo, hi = mid - left, mid + right
+        window = np.abs(k - mid - shift[:, None]) <= reach[:, None]
+        want = (on & window & ((k < lo[:, None]) | (k > hi[:, None]))).any(axis=1)
+        assert np.array_equal(_any_on_outside(on, mid, shift, reach, lo, hi), want), t
 
 
 def test_format_rows_matches_percent_formatting() -> None:
