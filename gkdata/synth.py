@@ -406,13 +406,13 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table
         m2 = mask[y0:y1, x0:x1] > 0
         sub = img[y0:y1, x0:x1].astype(np.float32)
         bh, bw = m2.shape
-        # numpy broadcasts over a trailing axis of 3 ~20x slower than over rows: the per-pixel
-        # products are made per channel and merged, the per-pixel factor repeated along the rows
         # light from the upper left: shade by the height map's slope
         soft = cv2.GaussianBlur(np.ascontiguousarray(height[y0:y1, x0:x1], np.float32), (0, 0), 1.2)
         gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
         light = np.clip(1.0 - 25.0 * (gx + gy), 0.6, 1.3)
+        # numpy broadcasts over a trailing axis of 3 ~20x slower than over rows: the per-pixel
+        # products are made per channel and merged, the shadow factor repeated along the rows
         lit = cv2.merge([light * c for c in colour])  # colour x light, (bh, bw, 3)
         cv2.copyTo(lit, m2.view(np.uint8), sub)  # on the object's pixels
         # a soft shadow beside the object (the mask shifted 6 px down-right, blurred)
@@ -937,8 +937,9 @@ STEREO_HOLES_NEAR = (0.0, 0.15)  #: share of the object and its ring in holes, d
 
 
 def _near_pixels(mask: np.ndarray, ring: int) -> np.ndarray:
-    """Flat indices (ascending) of the pixels of a ``ring`` x ``ring`` dilation of ``mask``,
-    dilated in the object's bounding box plus the ring (the same pixels as a full-image dilation)."""
+    """Flat indices (ascending) of the pixels of a ``ring`` x ``ring`` dilation of ``mask`` (not
+    empty), dilated in the object's bounding box plus the ring (the same pixels as a full-image
+    dilation)."""
     h, w = mask.shape
     rows = np.flatnonzero(mask.any(axis=1))
     cols = np.flatnonzero(mask.any(axis=0))
