@@ -256,10 +256,12 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
           workers: int, as_json: bool) -> None:
     """Write a synthetic dataset in the real on-disk format, with its ground truth in manifest.json.
 
-    Procedural objects (boxes, cylinders, L and T shapes, mugs, thin tools) on a table, seen from
-    above, with depth, mask and shading consistent with each other and analytic antipodal grasps.
-    Every quirk of the real files is reproduced (CRLF, corner winding, NaN rectangles, empty cneg,
-    PCD point clouds, stereo holes, jaw-size repeats, 31-character object ids).
+    Procedural objects (boxes, cylinders, L and T shapes, mugs, thin tools) on a table, seen
+    through the real datasets' cameras (tilted tables), with depth, mask and shading consistent
+    with each other and analytic antipodal grasps. Every quirk of the real files is reproduced
+    (CRLF, corner winding, NaN rectangles, empty cneg, PCD point clouds, stereo holes, jaw-size
+    repeats, 31-character object ids). A new -o folder appears only when complete (it is written
+    as a hidden .NAME.partial-* sibling and renamed); a failed or interrupted run leaves no files.
     """
     import time
 
@@ -271,7 +273,7 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
             SynthOptions(fmt, n, out, seed=seed, size=size, views=views, defect_fraction=defect_fraction,
                          compression=compression),
             progress=lambda d, t: cb("synth", d, t), workers=workers), quiet=as_json)
-    except (FileExistsError, ValueError) as exc:
+    except (OSError, ValueError) as exc:  # a full disk or an unwritable folder too: nothing is left half-written
         _fail(str(exc), EXIT_IO)
     from collections import Counter
 

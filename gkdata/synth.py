@@ -29,8 +29,10 @@ import functools
 import json
 import math
 import os
+import secrets
+import shutil
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -782,6 +784,11 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     """Write the dataset; returns the manifest (also written as ``manifest.json``). With ``keep``,
     the manifest's ``images`` entries also carry the SynthImage (for tests; memory grows with n).
 
+    ``opts.out`` must be absent or an empty folder. A new folder appears only when its tree is
+    complete: the tree is written into a hidden sibling (``.NAME.partial-PID-XXXX``) and renamed at
+    the end. A run that fails or is interrupted (an exception, Ctrl-C) leaves no files: it removes
+    the sibling, or empties the folder it was given. A killed process leaves the sibling.
+
     ``workers`` > 1 generates images in that many processes. Every image draws from its own
     random generator (seeded by its object and view), so the files are the same for any number of
     workers. The workers are spawned processes: a script that calls this with ``workers`` > 1
@@ -804,9 +811,40 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     if not 0.0 < opts.max_opening <= 1.0:
         raise ValueError(f"max_opening must be a share of the image width within (0, 1], got {opts.max_opening}")
     out = Path(opts.out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty")
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        # an empty folder the caller made (perhaps the working directory): written in place; a
+        # failed or interrupted run empties it again
+        try:
+            return _synth_tree(opts, progress, keep, workers)
+        except BaseException:
+            for child in list(out.iterdir()):
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child, ignore_errors=True)
+                else:
+                    child.unlink(missing_ok=True)
+            raise
+    # a new folder: the tree is written into a hidden sibling and renamed to ``out`` once
+    # complete, so a failed or interrupted run leaves no tree that looks whole (a killed one
+    # leaves the sibling, named as partial)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = out.parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+    stage.mkdir()  # the permissions of a plain mkdir (tempfile.mkdtemp's would be 0700)
+    try:
+        manifest = _synth_tree(replace(opts, out=str(stage)), progress, keep, workers)
+        os.rename(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _synth_tree(opts: SynthOptions, progress: Callable[[int, int], None] | None, keep: bool, workers: int) -> dict[str, Any]:
+    """synth_dataset's work, into the (new, empty) folder ``opts.out``."""
+    out = Path(opts.out)
     rng = np.random.default_rng(opts.seed)
     n_objects = math.ceil(opts.n / opts.views)
     objects = []

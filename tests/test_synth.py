@@ -146,6 +146,65 @@ def test_synth_cli(tmp_path: Path) -> None:
     assert summary["images"] == 4 == len(man["images"]) and man["format"] == "gkdata-synth-manifest"
     r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s")])
     assert r.exit_code == 3 and "not empty" in r.stderr
+    (tmp_path / "file").write_text("x")  # a folder that cannot be made: a clear error, not a traceback
+    r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "file" / "s")])
+    assert r.exit_code == 3 and r.stderr.startswith("gkdata: error: ") and "file" in r.stderr, r.output
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_a_failed_run_leaves_no_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool) -> None:
+    """A write that fails on the 4th image (a full disk, raised in a writer thread) fails the run
+    and leaves no tree: a new folder never appears (its hidden .partial sibling is removed), a
+    given empty folder is empty again. A run that succeeds leaves no sibling, and its folder has
+    a plain mkdir's permissions."""
+    import gkdata.synth as S
+
+    out = tmp_path / "ds"
+    if existing:
+        out.mkdir()
+    real_png, calls = S._write_png, []
+
+    def full_disk(path: Path, *a: object, **k: object) -> None:
+        calls.append(path)
+        if len(calls) > 6:  # 2 PNGs per image: the 4th image's RGB
+            raise OSError(28, "No space left on device", str(path))
+        real_png(path, *a, **k)
+
+    monkeypatch.setattr(S, "_write_png", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        synth_dataset(SynthOptions("jacquard", 6, str(out), size=64, views=2))
+    assert len(calls) >= 7 and any(".partial-" in str(p) for p in calls) != existing
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["ds"] if existing else [])
+    if existing:
+        assert list(out.iterdir()) == []
+    monkeypatch.undo()
+    synth_dataset(SynthOptions("jacquard", 3, str(tmp_path / "ok"), size=64))
+    (tmp_path / "plain").mkdir()
+    assert (tmp_path / "ok" / "manifest.json").is_file()
+    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+    assert (tmp_path / "ok").stat().st_mode == (tmp_path / "plain").stat().st_mode
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_an_interrupted_run_leaves_no_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool) -> None:
+    """Ctrl-C (KeyboardInterrupt) after some files are written: they are removed, and the
+    interrupt goes on to the caller."""
+    import gkdata.synth as S
+
+    out = tmp_path / "ds"
+    if existing:
+        out.mkdir()
+
+    def interrupted(opts: SynthOptions, *a: object) -> dict:
+        (Path(opts.out) / "obj").mkdir()
+        (Path(opts.out) / "obj" / "0_obj_RGB.png").write_bytes(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(S, "_synth_tree", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        synth_dataset(SynthOptions("jacquard", 6, str(out), size=64))
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["ds"] if existing else [])
+    assert not existing or list(out.iterdir()) == []
 
 
 def test_workers_write_the_same_files(tmp_path: Path) -> None:
