@@ -2,9 +2,10 @@
 in clutter better than the detector's own top-1?
 
 Scenes (generated, deterministic for --seed): gkdata.synth's Jacquard camera over a tilted table
-(its depth 1.07 m at the top row to 0.93 m at the bottom, 1/z linear in the row as the real
-Jacquard camera sees it, 0.5 m nearer, plus a random tilt of up to 1.6 cm per axis across the image; so the
-support plane has to be fitted, and a plane is its first-order approximation), N objects of
+(its depth 1.07 m at the top row to 0.93 m at the bottom, as the real Jacquard camera sees its
+table 0.5 m nearer, plus a random tilt of up to 1.6 cm per axis across the image; a true plane:
+1/z affine in the pixel. So the support plane has to be fitted; ``--support-model depth`` fits its
+first-order form, a plane in depth), N objects of
 gkdata.synth's procedural kinds (boxes, cylinders, L and T shapes, mugs, thin tools; drawn with its
 own shape code at random poses), about a third of them dropped beside or onto an earlier one, so
 some touch and some are stacked (an object rests flat on the highest point under its footprint).
@@ -121,9 +122,14 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
         centres.append((float(X.mean()), float(Y.mean())))
     yy, xx = np.mgrid[0:h, 0:w]
     ta, tb = rng.uniform(-1e-4, 1e-4, 2)
-    # the table as gkdata.synth's Jacquard camera sees it (the networks train on that view: 1.57 m
-    # at the top row to 1.43 m at the bottom, 1/z linear), 0.5 m nearer, plus a small random tilt
-    table = jacquard_depth(np.zeros((h, w), np.float32)).astype(np.float64) - 0.5 + ta * (xx - w / 2) + tb * (yy - h / 2)
+    # the table tilted as gkdata.synth's Jacquard camera sees it (the networks train on that view:
+    # 1.57 m at the top row to 1.43 m at the bottom), 0.5 m nearer (1.07 to 0.93 m), plus a small
+    # random tilt of up to ~1e-4 m per px; all of it a true plane seen by the pinhole camera: its
+    # inverse depth is affine in the pixel
+    rows = jacquard_depth(np.zeros((h, 1), np.float32))[:, 0].astype(np.float64) - 0.5
+    inv_top, inv_bottom = 1.0 / rows[0], 1.0 / rows[-1]
+    inv = inv_top + (inv_bottom - inv_top) * yy / max(h - 1, 1) - (ta * (xx - w / 2) + tb * (yy - h / 2))  # d(1/z) = -dz / z^2, z ~ 1 m
+    table = 1.0 / inv
     depth = table - height + rng.normal(0, 0.001, (h, w))
     depth[rng.random((h, w)) < 0.003] = np.nan
     edges = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
@@ -433,8 +439,9 @@ def loop_reference(depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float
 # --------------------------------------------------------------------------------------------
 
 
-def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None) -> dict[str, Any]:
-    """detector: None (the stand-in) or a callable (scene, rgb) -> (grasps, network scores, kinds)."""
+def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None, support_model: str = "inverse_depth") -> dict[str, Any]:
+    """detector: None (the stand-in) or a callable (scene, rgb) -> (grasps, network scores, kinds);
+    support_model: the fitted support plane's form (gknet.scoring.SUPPORT_MODELS)."""
     strategies = ("network top-1", "s_g top-1 (paper)", "s_c + s_o (no s_h)", "s_g + network", "random valid", "oracle (any candidate)")
     res = {s: {"collision_free": 0, "on_object": 0, "success": 0} for s in strategies}
     chosen_kind = {s: np.zeros(len(KINDS), int) for s in strategies[:-1]}
@@ -449,7 +456,7 @@ def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None) -> 
             g, net, kd = detector(sc, render_rgb(sc, np.random.default_rng([seed, n_objects, i, 7])))
         if not len(g):
             g, net, kd = np.zeros((1, 5), np.float32) + [0, 0, 10, FINGER_D, 0], np.zeros(1), np.full(1, KINDS.index("table"))
-        plane = fit_support_plane(sc["depth"])
+        plane = fit_support_plane(sc["depth"], model=support_model)
         plane_err.append(float(np.abs(plane.depth_map(sc["depth"].shape) - sc["table_depth"]).max()) * 1e3)
         r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
         outs = [outcome(sc, x) for x in g]
@@ -574,15 +581,18 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=200, help="crop side in pixels with --tiles > 1 (default 200)")
     ap.add_argument("--widen", type=float, nargs="+", default=[0.0],
                     help="pixels added to GKNet's predicted openings; several values: one GKNet table each (default 0)")
+    ap.add_argument("--support-model", choices=("inverse_depth", "depth"), default="inverse_depth",
+                    help="form of the fitted support plane (gknet.scoring.fit_support_plane; default inverse_depth, exact for "
+                    "these tables; depth: the first-order form)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")
     ap.add_argument("--json-out", default=None, help="also write that JSON object to this file")
     args = ap.parse_args()
     t0 = time.perf_counter()
     load_before = os.getloadavg()
-    out: dict[str, Any] = {"machine": machine(), "seed": args.seed}
+    out: dict[str, Any] = {"machine": machine(), "seed": args.seed, "support_model": args.support_model}
     if args.detector in ("standin", "both"):
         t = time.perf_counter()
-        out["configs"] = [run_config(n, args.scenes, args.seed) for n in args.objects]
+        out["configs"] = [run_config(n, args.scenes, args.seed, support_model=args.support_model) for n in args.objects]
         out["standin_seconds"] = round(time.perf_counter() - t, 1)
     if args.detector in ("gknet", "both"):
         import tempfile
@@ -611,7 +621,7 @@ def main() -> None:
             cfgs = []
             for n in args.objects:
                 t = time.perf_counter()
-                c = run_config(n, args.scenes, args.seed, detector=det)
+                c = run_config(n, args.scenes, args.seed, detector=det, support_model=args.support_model)
                 c["seconds"] = round(time.perf_counter() - t, 1)
                 cfgs.append(c)
             g["runs"].append({"widen": wd, "configs": cfgs})

@@ -27,7 +27,7 @@ import click
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
 PICK_FORMAT = "gknet-pick"
-PICK_FORMAT_VERSION = "1.0"
+PICK_FORMAT_VERSION = "1.1"  # 1.1: the plane support says its model
 
 __all__ = ["pick", "COMMANDS", "GripperFileError", "CandidatesError", "GRIPPER_KEYS", "read_gripper", "parse_gripper_text",
            "read_candidates", "main"]
@@ -299,6 +299,10 @@ depth for the support plane).
 @click.option("--table-depth", default=None, type=click.FloatRange(min=0, min_open=True),
               help="Depth of the support surface (table, bin floor) in metres. Default: a plane fitted robustly (RANSAC) "
               "to the depth image.")
+@click.option("--support-model", default="inverse_depth", show_default=True, type=click.Choice(["inverse_depth", "depth"]),
+              help="Form of the fitted support plane: inverse_depth (1/d affine in the pixel: exact for a table seen by a "
+              "pinhole camera, tilted or not) or depth (d affine in the pixel: exact only for a table facing the camera; "
+              "off by up to 2.3 mm under Jacquard's tilted camera).")
 @click.option("--gripper", "gripper_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="Gripper model, flat YAML (keys above). Default: 10 px fingers, grasp's h, 200 px opening.")
 @click.option("--weights", default="1,1,1", show_default=True, help="Weights of s_c, s_o, s_h in s_g.")
@@ -312,7 +316,8 @@ depth for the support plane).
               "rectangles and free / colliding pixels, and per-candidate score maps.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object (schemas/pick.schema.json).")
 def pick(checkpoint: str | None, candidates_path: str | None, rgb_path: str | None, depth_path: str, table_depth: float | None,
-         gripper_path: str | None, weights: str, top: int, device: str, show_rows: int, save: str | None, as_json: bool) -> None:
+         support_model: str, gripper_path: str | None, weights: str, top: int, device: str, show_rows: int, save: str | None,
+         as_json: bool) -> None:
     import time
 
     import numpy as np
@@ -369,7 +374,7 @@ def pick(checkpoint: str | None, candidates_path: str | None, rgb_path: str | No
         support_doc: dict[str, Any] = {"kind": "table", "depth": float(table_depth)}
     else:
         try:
-            support = fit_support_plane(depth)
+            support = fit_support_plane(depth, model=support_model)
         except ValueError as exc:
             _fail(f"{depth_path}: {exc}", EXIT_IO)
         support_doc = {"kind": "plane", **support.as_dict()}
@@ -432,7 +437,8 @@ def _print(doc: dict[str, Any], show_rows: int) -> None:
     con.print(t)
     s = doc["support"]
     sup = (f"table at {s['depth']:.4f} m" if s["kind"] == "table" else
-           f"plane d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} m ({100 * s['inlier_share']:.0f} % inliers)")
+           (f"plane 1/d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} /m" if s["model"] == "inverse_depth" else
+            f"plane d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} m") + f" ({100 * s['inlier_share']:.0f} % inliers)")
     con.print(f"support: {sup}", highlight=False)
     c = doc["chosen"]
     if c is None:

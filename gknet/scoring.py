@@ -12,8 +12,8 @@ Inputs and units:
   ``../shared/CONVENTIONS.md``: ``u = (cos theta, sin theta)`` the opening axis,
   ``v = (-sin theta, cos theta)`` the jaw axis, keypoints ``lm = c - w/2 u`` and ``rm = c + w/2 u``.
 * the support surface (table or bin floor): a :class:`SupportPlane` fitted to the depth image by
-  :func:`fit_support_plane` (the default), a constant table depth in metres, or a ``(H, W)``
-  support depth map.
+  :func:`fit_support_plane` (the default; affine in inverse depth, the exact form of a plane seen
+  by a pinhole camera), a constant table depth in metres, or a ``(H, W)`` support depth map.
 * a :class:`GripperModel`: finger width and depth and maximum opening, in pixels, or in metres
   with the camera's focal length ``fx`` (pixels), converted at each grasp's centre depth.
 
@@ -64,7 +64,7 @@ pixels of its 3x3 neighbourhood; when all nine are NaN the candidate is rejected
 Rejected candidates (``valid`` False) keep whatever parts could be computed, and get a ``reason``:
 ``not_finite`` (a NaN / inf value in the grasp), ``outside_image`` (the centre is not in the
 image), ``no_depth_at_centre``, ``no_support_at_centre`` (a support depth map with no valid value
-there), ``opening_exceeds_gripper`` (``w`` larger than the gripper's
+there, or an inverse-depth plane beyond its horizon), ``opening_exceeds_gripper`` (``w`` larger than the gripper's
 maximum opening at the grasp's depth). The ranking puts valid candidates first, by ``s_g``
 descending, ties in input order (so a detector's best-first order breaks them), then the rejected.
 """
@@ -88,6 +88,7 @@ __all__ = [
     "GraspScores",
     "REASONS",
     "SUPPORT_TOLERANCE",
+    "SUPPORT_MODELS",
     "fit_support_plane",
     "support_depth_at",
     "gripper_regions",
@@ -161,17 +162,25 @@ class GripperModel:
                 "max_opening": float(self.max_opening), "fx": None if self.fx is None else float(self.fx), "unit": self.unit}
 
 
+#: the support plane's forms: ``inverse_depth`` (1 / d = a x + b y + c: exact for any plane seen
+#: by a pinhole camera, whose z depth is the reciprocal of an affine function of the pixel) and
+#: ``depth`` (d = a x + b y + c: exact only for a plane facing the camera)
+SUPPORT_MODELS = ("inverse_depth", "depth")
+
+
 @dataclass(frozen=True)
 class SupportPlane:
-    """The support surface as a plane in depth-image space: ``d_S(x, y) = a x + b y + c`` metres,
-    ``x``, ``y`` pixels. A level table under a top-down camera has constant depth (``a = b = 0``);
-    a tilted 3D plane is linear in *inverse* depth, so for a tilted table this is its first-order
-    approximation: under the real Jacquard camera (the table 1.57 m away at the top row, 1.43 m at
-    the bottom) the best plane is off by up to 2.3 mm (benchmarks/bench_binpick.py), within the
-    fit's default 4 mm threshold.
+    """The support surface as a plane in depth-image space, ``x``, ``y`` pixels:
+    ``1 / d_S(x, y) = a x + b y + c`` (``model="inverse_depth"``, 1/metres) or ``d_S(x, y) = a x + b
+    y + c`` (``model="depth"``, metres). A 3D plane seen by a pinhole camera has an inverse z
+    depth that is affine in the pixel, so ``inverse_depth`` is exact for a tilted table; ``depth``
+    is its first-order approximation (under the real Jacquard camera, the table 1.57 m away at the
+    top row and 1.43 m at the bottom, the best such plane is off by up to 2.3 mm:
+    benchmarks/bench_binpick.py). Where ``a x + b y + c <= 0`` an inverse-depth plane has no
+    depth (the horizon and beyond): NaN.
 
     ``inlier_share``: share of the valid depth pixels within the fit's threshold (1 for a given
-    plane); ``residual``: median absolute residual of those inliers, metres.
+    plane); ``residual``: median absolute depth residual of those inliers, metres.
     """
 
     a: float
@@ -179,19 +188,29 @@ class SupportPlane:
     c: float
     inlier_share: float = 1.0
     residual: float = 0.0
+    model: str = "depth"
+
+    def __post_init__(self) -> None:
+        if self.model not in SUPPORT_MODELS:
+            raise ValueError(f"support plane model must be one of {', '.join(SUPPORT_MODELS)}; got {self.model!r}")
 
     def depth_at(self, x: npt.ArrayLike, y: npt.ArrayLike) -> np.ndarray:
         """Support depth (metres, float64) at pixel coordinates ``x``, ``y`` (broadcast)."""
-        return self.a * np.asarray(x, np.float64) + self.b * np.asarray(y, np.float64) + self.c
+        v = self.a * np.asarray(x, np.float64) + self.b * np.asarray(y, np.float64) + self.c
+        if self.model == "depth":
+            return v
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(v > 0, 1.0 / v, np.nan)
 
     def depth_map(self, shape: tuple[int, int]) -> np.ndarray:
         """``(H, W)`` float32 support depth over an image of ``shape = (H, W)``."""
         yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
         return self.depth_at(xx, yy).astype(np.float32)
 
-    def as_dict(self) -> dict[str, float | None]:
+    def as_dict(self) -> dict[str, float | str | None]:
         """JSON-able; a NaN residual (no inliers) is None."""
-        return {"a": float(self.a), "b": float(self.b), "c": float(self.c), "inlier_share": float(self.inlier_share),
+        return {"model": self.model, "a": float(self.a), "b": float(self.b), "c": float(self.c),
+                "inlier_share": float(self.inlier_share),
                 "residual": float(self.residual) if math.isfinite(self.residual) else None}
 
 
@@ -199,69 +218,95 @@ Support = Union[SupportPlane, float, np.ndarray]
 
 
 def fit_support_plane(depth: npt.ArrayLike, *, threshold: float = 0.004, iterations: int = 256, max_points: int = 5000,
-                      refine: int = 3, seed: int = 0) -> SupportPlane:
-    """Fit the support plane ``d = a x + b y + c`` to a top-down depth image, robustly (RANSAC).
+                      refine: int = 3, seed: int = 0, model: str = "inverse_depth") -> SupportPlane:
+    """Fit the support plane to a depth image, robustly (RANSAC): ``1 / d = a x + b y + c`` with
+    the default ``model="inverse_depth"`` (exact for a table seen by a pinhole camera, tilted or
+    not), or ``d = a x + b y + c`` with ``model="depth"`` (see :class:`SupportPlane`).
 
     ``iterations`` three-point hypotheses are drawn (all at once, from a ``numpy.random.Generator``
     seeded with ``seed``: the result is deterministic) on at most ``max_points`` valid pixels; the
-    one with most pixels within ``threshold`` metres wins (first on ties); it is then refined
-    ``refine`` times by least squares on its inliers among *all* valid pixels. Objects standing on
-    the table, NaN pixels and outliers do not move it, as long as the table is the largest visible
-    plane (the paper's top-down view of a table or bin floor).
+    one with most pixels within ``threshold`` metres of depth wins (first on ties); it is then
+    refined ``refine`` times by least squares on its inliers among *all* valid pixels (in inverse
+    depth weighted by d^2, so that the residuals minimised are the depth errors, to first order).
+    Objects standing on the table, NaN pixels and outliers do not move it, as long as the table is
+    the largest visible plane (the paper's view of a table or bin floor).
 
     Args:
-        depth: ``(H, W)`` metres, NaN invalid.
+        depth: ``(H, W)`` metres, NaN invalid (and, for ``inverse_depth``, depths <= 0).
         threshold: inlier distance, metres (a few times the sensor noise).
 
     Returns:
-        The plane, with its inlier share and median inlier residual.
+        The plane, with its inlier share and median inlier residual (metres of depth).
 
     Raises:
-        ValueError: not a 2-D array, or fewer than 3 valid pixels.
+        ValueError: not a 2-D array, an unknown model, or fewer than 3 valid pixels.
     """
     d = np.asarray(depth, np.float64)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W); got shape {d.shape}")
+    if model not in SUPPORT_MODELS:
+        raise ValueError(f"fit_support_plane: model must be one of {', '.join(SUPPORT_MODELS)}; got {model!r}")
     if not (threshold > 0 and iterations >= 1 and max_points >= 3 and refine >= 0):
         raise ValueError(f"fit_support_plane: threshold > 0, iterations >= 1, max_points >= 3, refine >= 0 "
                          f"(got {threshold}, {iterations}, {max_points}, {refine})")
     h, w = d.shape
-    ok = np.isfinite(d)
+    inverse = model == "inverse_depth"
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(d) & (d > 0) if inverse else np.isfinite(d)
     ys, xs = np.nonzero(ok)
     if len(xs) < 3:
         raise ValueError(f"fit_support_plane: {len(xs)} valid depth pixels, need at least 3")
     vals = d[ys, xs]
+    target = 1.0 / vals if inverse else vals  # what the plane is affine in
+
+    def error(pred: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """|depth error| (metres) of plane values ``pred`` at pixels of depth ``v`` (broadcast)."""
+        if not inverse:
+            return np.abs(pred - v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(pred > 0, np.abs(1.0 / pred - v), np.inf)
+
     # normalised coordinates keep the 3x3 and least-squares systems well conditioned
     sx, sy = max(w - 1, 1), max(h - 1, 1)
     X = np.stack([xs / sx, ys / sy, np.ones(len(xs))], 1)
     rng = np.random.default_rng(seed)
     sub = rng.choice(len(xs), size=min(max_points, len(xs)), replace=False) if len(xs) > max_points else np.arange(len(xs))
-    Xs, vs = X[sub], vals[sub]
+    Xs, ts, vs = X[sub], target[sub], vals[sub]
     tri = rng.integers(0, len(sub), size=(iterations, 3))
     A = Xs[tri]  # (I, 3, 3)
     det = np.linalg.det(A)
     good = np.abs(det) > 1e-12
     params = np.zeros((iterations, 3))
     if good.any():
-        params[good] = np.linalg.solve(A[good], vs[tri[good]][..., None])[..., 0]
+        params[good] = np.linalg.solve(A[good], ts[tri[good]][..., None])[..., 0]
     counts = np.full(iterations, -1, np.int64)
     for lo in range(0, iterations, 64):  # (64, M) residuals at a time
         hi = min(lo + 64, iterations)
-        res = np.abs(Xs @ params[lo:hi].T - vs[:, None])  # (M, k)
-        counts[lo:hi] = np.where(good[lo:hi], (res < threshold).sum(axis=0), -1)
+        pred = Xs @ params[lo:hi].T  # (M, k)
+        if inverse:  # |1 / pred - v| < threshold, pred > 0, without the divisions
+            within = np.abs(1.0 - pred * vs[:, None]) < threshold * pred
+        else:
+            within = np.abs(pred - vs[:, None]) < threshold
+        counts[lo:hi] = np.where(good[lo:hi], within.sum(axis=0), -1)
+    # least squares on a subset; in inverse depth each row weighted by d^2 (d(1/d) = -dd / d^2)
+    wt = vals * vals if inverse else np.ones_like(vals)
+
+    def lstsq(sel: np.ndarray) -> np.ndarray:
+        return np.linalg.lstsq(X[sel] * wt[sel, None], target[sel] * wt[sel], rcond=None)[0]
+
     if counts.max() < 3:  # degenerate (e.g. all valid pixels on a line): plain least squares
-        p = np.linalg.lstsq(X, vals, rcond=None)[0]
+        p = lstsq(np.ones(len(vals), bool))
     else:
         p = params[int(np.argmax(counts))]
-    inl = np.abs(X @ p - vals) < threshold
+    inl = error(X @ p, vals) < threshold
     for _ in range(refine):
         if inl.sum() < 3:
             break
-        p = np.linalg.lstsq(X[inl], vals[inl], rcond=None)[0]
-        inl = np.abs(X @ p - vals) < threshold
-    res = np.abs(X @ p - vals)
+        p = lstsq(inl)
+        inl = error(X @ p, vals) < threshold
+    res = error(X @ p, vals)
     return SupportPlane(a=float(p[0] / sx), b=float(p[1] / sy), c=float(p[2]), inlier_share=float(inl.mean()),
-                        residual=float(np.median(res[inl])) if inl.any() else float("nan"))
+                        residual=float(np.median(res[inl])) if inl.any() else float("nan"), model=model)
 
 
 def support_depth_at(support: Support, x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

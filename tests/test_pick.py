@@ -56,7 +56,12 @@ def test_pick_with_predict_output_chooses_the_collision_free_grasp(files: dict[s
     assert by_index[3]["reason"] == "opening_exceeds_gripper" and doc["candidates"][-1]["index"] == 3
     assert doc["rejected"] == {"opening_exceeds_gripper": 1} and doc["valid"] == 3
     assert [c["rank"] for c in doc["candidates"]] == [1, 2, 3, 4]
-    assert doc["support"]["kind"] == "plane" and doc["support"]["c"] == pytest.approx(1.0, abs=1e-6)
+    assert doc["support"]["kind"] == "plane" and doc["support"]["c"] == pytest.approx(1.0, abs=1e-6)  # 1 / (1 m)
+    assert doc["support"]["model"] == "inverse_depth"
+    lin = run(["--candidates", files["pred"], "--depth", files["depth"], "--gripper", files["gripper"], "--support-model", "depth", "--json"])
+    lin_doc = json.loads(lin.stdout)
+    assert validate(lin_doc, load_schema("pick")) == [] and lin_doc["support"]["model"] == "depth"
+    assert lin_doc["support"]["c"] == pytest.approx(1.0, abs=1e-6) and lin_doc["chosen"]["index"] == 1  # a level table: the same
     assert doc["gripper"] == {"finger_width": 6.0, "finger_depth": 10.0, "max_opening": 100.0, "fx": None, "unit": "px"}
     left = np.asarray(doc["chosen"]["fingers"]["left"])  # vertical grasp: the left finger lies below (lm side)
     assert left[:, 1].min() == pytest.approx(64.5) and left[:, 1].max() == pytest.approx(70.5)
@@ -186,8 +191,8 @@ def test_help_explains_every_option_and_the_gripper_keys() -> None:
     res = run(["--help"])
     assert res.exit_code == 0
     flat = " ".join(res.output.split())
-    for opt in ("--checkpoint", "--candidates", "--rgb", "--depth", "--table-depth", "--gripper", "--weights", "--top", "--device",
-                "--show", "--save", "--json"):
+    for opt in ("--checkpoint", "--candidates", "--rgb", "--depth", "--table-depth", "--support-model", "--gripper", "--weights",
+                "--top", "--device", "--show", "--save", "--json"):
         assert opt in flat
     assert "default: 100" in flat and "default: 1,1,1" in flat and "Exit codes" in flat
     assert all(k in flat for k in GRIPPER_KEYS)
@@ -232,9 +237,11 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
 
     sup = doc["support"]
     assert sup["kind"] == "plane" and sup["inlier_share"] > 0.8
-    plane = SupportPlane(sup["a"], sup["b"], sup["c"]).depth_map(depth.shape)
+    assert sup["model"] == "inverse_depth" and doc["format_version"] == "1.1"
+    plane = SupportPlane(sup["a"], sup["b"], sup["c"], model=sup["model"]).depth_map(depth.shape)
     table = jacquard_depth(np.zeros(depth.shape, np.float32))  # the synthetic table, tilted as the real one
-    assert np.abs(plane - table).max() < 3e-3 and sup["b"] < 0  # within the linear fit's 2.3 mm; nearer at the bottom
+    # exact up to the depth noise (a plane in depth was off by up to 2.3 mm); nearer at the bottom: 1/d grows
+    assert np.abs(plane - table).max() < 2e-4 and sup["b"] > 0
     mismatch = tmp_path / "small.npy"
     np.save(mismatch, np.ones((10, 10), np.float32))
     res = run(["--checkpoint", tmp_path / "run" / "last.pt", "--rgb", rgb_path, "--depth", mismatch])

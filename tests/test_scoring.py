@@ -191,15 +191,68 @@ def test_plane_fit_recovers_a_tilted_plane_through_objects_outliers_and_holes() 
     out = rng.random(d.shape) < 0.05
     d[out] = rng.uniform(0.3, 2.0, out.sum())  # 5 % wild outliers
     d[rng.random(d.shape) < 0.05] = np.nan  # 5 % holes
-    p = fit_support_plane(d.astype(np.float32), seed=1)
+    p = fit_support_plane(d.astype(np.float32), seed=1, model="depth")  # a plane linear in depth
     assert p.a == pytest.approx(a, abs=2e-6) and p.b == pytest.approx(b, abs=2e-6) and p.c == pytest.approx(c, abs=3e-4)
     assert 0.6 < p.inlier_share < 0.8 and p.residual < 0.001
-    assert fit_support_plane(d.astype(np.float32), seed=1) == p  # deterministic
+    assert fit_support_plane(d.astype(np.float32), seed=1, model="depth") == p  # deterministic
     # a point on the table predicts its depth
     assert float(p.depth_at(10, 100)) == pytest.approx(a * 10 + b * 100 + c, abs=3e-4)
     assert isinstance(p, SupportPlane) and p.depth_map((h, w)).shape == (h, w)
     with pytest.raises(ValueError, match="valid depth pixels"):
         fit_support_plane(np.full((5, 5), np.nan, np.float32))
+
+
+def test_inverse_depth_plane_is_exact_for_a_tilted_table_seen_by_a_pinhole_camera() -> None:
+    """A tilted table's z depth through a pinhole camera (here the synthetic Jacquard camera's:
+    1.57 m at the top row, 1.43 m at the bottom) is 1 / (affine in the pixel): the inverse-depth
+    fit recovers it to the noise through objects, outliers and holes, where the depth-linear fit
+    is off by millimetres; both report depth residuals in metres."""
+    from gkdata.synth import jacquard_depth
+
+    rng = np.random.default_rng(4)
+    h = w = 256
+    table = jacquard_depth(np.zeros((h, w), np.float32)).astype(np.float64)
+    d = table + rng.normal(0, 0.0003, table.shape)
+    d[40:110, 60:160] *= 0.95  # objects
+    d[150:220, 20:90] *= 0.9
+    out = rng.random(d.shape) < 0.05
+    d[out] = rng.uniform(0.3, 2.0, out.sum())
+    d[rng.random(d.shape) < 0.05] = np.nan
+    d[0, :5] = 0.0  # not a depth: ignored by the inverse fit
+    inv = fit_support_plane(d.astype(np.float32), seed=2)
+    lin = fit_support_plane(d.astype(np.float32), seed=2, model="depth")
+    assert inv.model == "inverse_depth" and lin.model == "depth"
+    err_inv = np.abs(inv.depth_map((h, w)) - table).max()
+    err_lin = np.abs(lin.depth_map((h, w)) - table).max()
+    assert err_inv < 1e-4 and err_lin > 1.5e-3, (err_inv, err_lin)
+    assert 0.6 < inv.inlier_share < 0.8 and inv.residual < 0.0005
+    assert inv.as_dict()["model"] == "inverse_depth" and set(inv.as_dict()) == set(lin.as_dict())
+    assert fit_support_plane(d.astype(np.float32), seed=2) == inv  # deterministic
+    # beyond an inverse-depth plane's horizon there is no support: NaN, and candidates there are rejected
+    edge = SupportPlane(a=-0.01, b=0.0, c=1.0, model="inverse_depth")
+    assert float(edge.depth_at(50, 0)) == pytest.approx(2.0) and np.isnan(edge.depth_at(100, 0)) and np.isnan(edge.depth_at(150, 0))
+    flat = np.full((40, 160), 1.0, np.float32)
+    r = score_grasps(flat, np.array([[120.0, 20.0, 10.0, 5.0, 0.0]], np.float32), GripperModel(finger_width=2, max_opening=50), support=edge)
+    assert not r.valid[0] and r.reason[0] == "no_support_at_centre"
+    with pytest.raises(ValueError, match="model"):
+        fit_support_plane(d, model="disparity")
+    with pytest.raises(ValueError, match="model"):
+        SupportPlane(1.0, 0.0, 0.0, model="z")
+
+
+def test_inverse_depth_plane_fits_the_real_jacquard_tables(samples) -> None:  # type: ignore[no-untyped-def]
+    """On the 10 real Jacquard perfect depths the table (every pixel 4 px or more from the
+    object) is within 0.1 mm of the fitted inverse-depth plane (measured 0.076-0.080 mm at most at
+    full size); the plane in depth is off by 2.3 mm (measured 2.30-2.32 mm). Every 4th row and
+    column (still a pinhole view), to keep the test fast."""
+    files = sorted((samples / "jacquard").rglob("*_perfect_depth.tiff"))
+    assert len(files) == 10
+    for f in files:
+        d = np.ascontiguousarray(cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.float32)[::4, ::4])
+        mask = cv2.imread(str(f).replace("_perfect_depth.tiff", "_mask.png"), cv2.IMREAD_UNCHANGED)[::4, ::4] > 0
+        table = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0
+        worst = {m: float(np.abs(fit_support_plane(d, model=m).depth_map(d.shape) - d)[table].max()) for m in ("inverse_depth", "depth")}
+        assert worst["inverse_depth"] < 1e-4 and worst["depth"] > 2e-3, (f.name, worst)
 
 
 def test_input_checks() -> None:
