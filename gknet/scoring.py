@@ -176,8 +176,8 @@ class SupportPlane:
     depth that is affine in the pixel, so ``inverse_depth`` is exact for a tilted table; ``depth``
     is its first-order approximation (under the real Jacquard camera, the table 1.57 m away at the
     top row and 1.43 m at the bottom, the best such plane is off by up to 2.3 mm on the real
-    samples, where ``inverse_depth`` is within 0.08 mm: tests/test_scoring.py). Where ``a x + b y + c <= 0`` an inverse-depth plane has no
-    depth (the horizon and beyond): NaN.
+    samples, where ``inverse_depth`` is within 0.08 mm: tests/test_scoring.py). Where
+    ``a x + b y + c <= 0`` an inverse-depth plane has no depth (the horizon and beyond): NaN.
 
     ``inlier_share``: share of the valid depth pixels within the fit's threshold (1 for a given
     plane); ``residual``: median absolute depth residual of those inliers, metres.
