@@ -250,9 +250,9 @@ def validate(store: str, as_json: bool) -> None:
               help="format: PNGs deflated and depth TIFFs LZW-compressed, as the real files; none: stored PNGs and "
               "uncompressed TIFFs (valid files of the same formats; Jacquard: ~7x the disk, under half the time to write).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
-              help="Processes generating images; the files are the same for any number. 1 already writes files on 2 "
-              "threads beside the generator; more processes each start an interpreter (0.3-0.4 s) and pay off on 2 cores for Cornell "
-              "(195 against 246-288 ms per frame, BENCHMARKS.md), not for Jacquard.")
+              help="Processes generating images; the files are the same for any number. 1 already encodes and writes "
+              "files on 2 threads beside the generator; more processes each start an interpreter (0.3-0.4 s), and on 2 "
+              "cores gained nothing measurable (BENCHMARKS.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object.")
 def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_fraction: float, compression: str,
           workers: int, as_json: bool) -> None:

@@ -665,11 +665,11 @@ def _pcd_points(z: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) ->
     return pts, rng.uniform(4.0e6, 1.6e7, len(idx)), idx
 
 
-def _pcd_text(z: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> bytes:
-    """PCD v0.7 ASCII of :func:`_pcd_points`. Rows are ``"%.6f %.6f %.6f %.4e %d"``, formatted by
-    array arithmetic (format_rows), ~4.5x faster than Python's %-formatting of 300k rows
+def _pcd_format(pts: np.ndarray, rgbf: np.ndarray, idx: np.ndarray) -> bytes:
+    """PCD v0.7 ASCII of :func:`_pcd_points`' points, packed colours and pixel indices (no random
+    draws: the writer threads run it). Rows are ``"%.6f %.6f %.6f %.4e %d"``, formatted by array
+    arithmetic (format_rows), ~4.5x faster than Python's %-formatting of 300k rows
     (benchmarks/bench_synth.py)."""
-    pts, rgbf, idx = _pcd_points(z, depth_m, rng)
     body = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
     head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
             f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
@@ -1070,13 +1070,13 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, z: np.ndarray
     pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
     empty_neg = rng.random() < 0.15
     neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
-    pcd = _pcd_text(z, d, rng)
+    points = _pcd_points(z, d, rng)  # the draws now; the text (~3/4 of a frame's time) in the writer
 
     def write() -> None:
         _write_png(folder / f"{key}r.png", rgb, compression, cornell=True)
         (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
         (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
-        (folder / f"{key}.txt").write_bytes(pcd)
+        (folder / f"{key}.txt").write_bytes(_pcd_format(*points))
 
     return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg}), write
 
