@@ -251,8 +251,8 @@ def validate(store: str, as_json: bool) -> None:
               "uncompressed TIFFs (valid files of the same formats; Jacquard: ~7x the disk, under half the time to write).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256),
               help="Processes generating images; the files are the same for any number. 1 already encodes and writes "
-              "files on 2 threads beside the generator; more processes each start an interpreter (0.3-0.4 s), and on 2 "
-              "cores gained nothing measurable (BENCHMARKS.md).")
+              "files on 2 threads beside the generator; more processes each start an interpreter (0.3-0.4 s): on 2 cores "
+              "they gain ~10 % for Cornell and nothing for Jacquard (BENCHMARKS.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object.")
 def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_fraction: float, compression: str,
           workers: int, as_json: bool) -> None:
