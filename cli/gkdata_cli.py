@@ -304,7 +304,7 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
     """Run the whole pipeline on a generated dataset: synth, ingest, build-ajd (the review queue
     answered from the generator's manifest), render-gt, gknet eval --oracle, a short gknet train
     and gknet eval of its best checkpoint on held-out objects; then a summary and OUT/demo.rrd to
-    open with `rerun OUT/demo.rrd`. About a minute on 2 cores with the defaults."""
+    open with `rerun OUT/demo.rrd`. About a minute on 2 cores with the defaults (52-70 s measured)."""
     from gknet.demo import DemoOptions, run_demo
 
     try:
