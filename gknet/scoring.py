@@ -64,8 +64,8 @@ pixels of its 3x3 neighbourhood; when all nine are NaN the candidate is rejected
 Rejected candidates (``valid`` False) keep whatever parts could be computed, and get a ``reason``:
 ``not_finite`` (a NaN / inf value in the grasp), ``outside_image`` (the centre is not in the
 image), ``no_depth_at_centre``, ``no_support_at_centre`` (a support depth map with no valid value
-there, or an inverse-depth plane beyond its horizon), ``opening_exceeds_gripper`` (``w`` larger than the gripper's
-maximum opening at the grasp's depth). The ranking puts valid candidates first, by ``s_g``
+there, or an inverse-depth plane beyond its horizon), ``opening_exceeds_gripper`` (``w`` larger
+than the gripper's maximum opening at the grasp's depth). The ranking puts valid candidates first, by ``s_g``
 descending, ties in input order (so a detector's best-first order breaks them), then the rejected.
 """
 
