@@ -390,14 +390,13 @@ def _board(b: int) -> np.ndarray:
     return _BOARDS[b]
 
 
-def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table: np.ndarray, *,
-           owned: bool = False) -> np.ndarray:
-    """RGB of a scene: the ``table`` image (not modified, unless ``owned``: then it is drawn on and
-    returned), the object in its colour lit from the upper left by the slope of its height map,
-    and a soft shadow beside it. The per-pixel work beyond the table is done in the object's
+def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table: np.ndarray) -> np.ndarray:
+    """RGB of a scene, drawn on the ``table`` image (the caller's own array; returned): the object
+    in its colour lit from the upper left by the slope of its height map, and a soft shadow beside
+    it. The per-pixel work beyond the table is done in the object's
     bounding box (plus the blur and shadow margins)."""
     h, w = mask.shape
-    img = table if owned else table.copy()
+    img = table
     colour = np.array(rng.uniform(20, 235, 3), np.float32)
     rows = np.flatnonzero(mask.any(axis=1))
     if len(rows):
@@ -495,14 +494,14 @@ def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, table: np.ndarray, grasp_count: int,
-           max_opening: float, table_owned: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+           max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, height (H, W) float32 m above the table, mask (H, W) uint8 0/1,
-    grasps (N, 5), negatives (M, 5)). ``table``: the (H, W, 3) uint8 image the object lies on
-    (drawn on in place with ``table_owned``, a fresh array the caller gives away; else copied)."""
+    grasps (N, 5), negatives (M, 5)). ``table``: the (H, W, 3) uint8 image the object lies on, drawn
+    on in place (a fresh array: the cached Cornell boards are passed as copies)."""
     w, h = size
     scale = min(w, h) * rng.uniform(0.12, 0.2)
     mask, height = _draw_shape(kind, h, w, rng, scale)
-    rgb = _shade(mask, height, rng, table, owned=table_owned)
+    rgb = _shade(mask, height, rng, table)
     jaw = max(4.0, min(w, h) * 0.02)
     good, bad = _sample_grasps(mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw,
                                clearance=max(2.0, 0.006 * w))
@@ -523,11 +522,10 @@ def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, ca
     elif camera == "cornell":
         if tuple(size) != (640, 480):
             raise ValueError(f"cornell scenes are 640 x 480, got size {size}")
-        table = _board(0)
+        table = _board(0).copy()  # the cached board stays clean
     else:
         raise ValueError(f"camera must be jacquard or cornell, got {camera!r}")
-    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening,
-                                          table_owned=camera == "jacquard")  # a fresh floor view; the board is shared
+    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening)
     depth = jacquard_depth(height) if camera == "jacquard" else cornell_points(height)[1]
     return rgb, depth, mask, good, bad
 
@@ -935,14 +933,14 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)
         rgb, height, mask, good, bad = _scene(kind, size=size, rng=srng, table=_floor_view(opts.seed, opts.size, srng),
-                                              grasp_count=40, max_opening=opts.max_opening, table_owned=True)
+                                              grasp_count=40, max_opening=opts.max_opening)
         depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
         img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
         img.kind, img.defect = kind, defect
     else:
-        rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, table=_board(_background_of(i)), grasp_count=6,
+        rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, table=_board(_background_of(i)).copy(), grasp_count=6,
                                               max_opening=opts.max_opening * 1.6)
         rgb = _camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
         z, depth = cornell_points(height)
