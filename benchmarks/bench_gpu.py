@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gknet.decode import PRESETS, decode  # noqa: E402
-from gknet.model import build_model  # noqa: E402
+from gknet.models import build_model  # noqa: E402
 
 
 WARMUP = 10

@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gknet.decode import PRESETS, decode  # noqa: E402
-from gknet.model import ARCHS, PAPER_BACKBONE_PARAMS, build_model, parameter_breakdown  # noqa: E402
+from gknet.models import ARCHS, PAPER_BACKBONE_PARAMS, build_model, parameter_breakdown  # noqa: E402
 
 CASES = ((256, "cornell", 23.33), (512, "ajd", 20.0))  # input side, decode preset, evaluation h
 

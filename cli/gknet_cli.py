@@ -193,8 +193,10 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
               help="Training store: an AJD store (gkdata build-ajd) or a Cornell store. Splits are object-wise.")
 @click.option("--config", "config_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="JSON or TOML file of settings (the names of gknet.train.TrainConfig); options given here override it.")
-@click.option("--arch", default=None, help="Backbone: dla34 (the paper's), resnet18, resnet50, vgg16, alexnet, or the "
-              "small CPU variants dla34-tiny, resnet18-tiny.  [default: dla34]")
+@click.option("--arch", default=None, help="Network: dla34 (the paper's GKNet, deformable nodes), resnet18, resnet50, "
+              "vgg16, alexnet, hg52, hg104 (the paper's other backbones, as the release builds them), dla34-plain "
+              "(plain-conv nodes, faster on a CPU) and the other *-plain networks, or the small CPU variants "
+              "dla34-tiny, resnet18-tiny; `gknet archs` lists them with their sizes.  [default: dla34]")
 @click.option("--width", default=None, type=float, help="Channel multiplier of the backbone (default: the arch's).")
 @click.option("--epochs", default=None, type=click.IntRange(1, 100000), help="Epochs.  [default: 30]")
 @click.option("--lr", default=None, type=float, help="Adam learning rate.  [default: 1.25e-4]")
@@ -353,6 +355,28 @@ def _save_prediction(path: str, rgb: "np.ndarray", depth: "np.ndarray | None", r
     rec.log("predict/keypoints/rm", rr.Points2D(np.asarray(res["rm"]).reshape(-1, 2), colors=(0, 0, 255), radii=3.0), static=True)
     rec.flush()
     rec.disconnect()
+
+
+@cli.command("archs")
+@click.option("--json", "as_json", is_flag=True, help="Print the table as a JSON list of objects.")
+def archs_cmd(as_json: bool) -> None:
+    """List the networks --arch accepts, with their parameter counts.
+
+    Per network: the whole network for AJD (36 classes) and Cornell (18), and the backbone as the
+    paper's backbone table counts it (the ImageNet classifier network: 15.74M for DLA-34), beside
+    the paper's figure where it gives one. Takes a few seconds: every network is built.
+    """
+    from gknet.models import arch_table
+
+    rows = arch_table()
+    if as_json:
+        click.echo(json.dumps(rows, indent=1))
+        return
+    click.echo(f"{'arch':<15} {'release':<7} {'total AJD':>12} {'total Cornell':>14} {'backbone':>12} {'paper':>7}  description")
+    for r in rows:
+        paper = f"{r['paper_backbone'] / 1e6:.2f}M" if r["paper_backbone"] else "-"
+        click.echo(f"{r['arch']:<15} {'yes' if r['release'] else 'no':<7} {r['total_ajd']:>12,} {r['total_cornell']:>14,} "
+                   f"{r['backbone']:>12,} {paper:>7}  {r['description']}")
 
 
 from cli.pick_cli import COMMANDS as _PICK_COMMANDS  # noqa: E402  (pick)

@@ -7,6 +7,9 @@ A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts (noth
     format_version    "MAJOR.MINOR"; a reader refuses a newer MAJOR
     model             the model's state_dict
     arch              {"arch", "num_classes", "width", "head_conv", "non_local", "ct_offset"}: build_model's arguments
+                      (format 1.1: the names of ``gknet.models.ARCHS``; in 1.0, ``dla34``, ``resnet18``,
+                      ``resnet50``, ``vgg16`` and ``alexnet`` named the plain networks, today's
+                      ``dla34-plain`` ...: :func:`load_checkpoint` reads a 1.0 file with today's names)
     config            the resolved training configuration (JSON-able dict)
     normalization     {"mean": [3], "std": [3]}: RG-D whitening computed on the training split
     input_size, num_classes, stride, preset, height   what evaluation and prediction need
@@ -27,10 +30,13 @@ from typing import Any
 
 import torch
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint"]
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
+           "upgrade_checkpoint"]
 
 CHECKPOINT_FORMAT = "gknet-checkpoint"
-CHECKPOINT_VERSION = "1.0"
+#: 1.1: arch names are those of gknet.models (``dla34`` is the deformable network; 1.0's ``dla34`` is
+#: ``dla34-plain``, see :func:`upgrade_checkpoint`).
+CHECKPOINT_VERSION = "1.1"
 
 
 class CheckpointError(Exception):
@@ -90,4 +96,19 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
     for k in ("model", "arch", "normalization", "input_size", "num_classes"):
         if k not in data:
             raise CheckpointError(f"{path}: checkpoint lacks {k!r}")
+    return upgrade_checkpoint(data)
+
+
+def upgrade_checkpoint(data: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint dict in today's terms (in place; returned). Format 1.0 named the plain networks
+    ``dla34``, ``resnet18``, ``resnet50``, ``vgg16``, ``alexnet``: their ``arch`` (and the
+    ``arch`` of the stored training config, which ``--resume`` uses) become ``dla34-plain`` ...;
+    the weights keep their keys (the plain networks' layout did not change)."""
+    version = str(data.get("format_version", ""))
+    if version == "1.0":
+        from gknet.models.registry import ARCH_RENAMES_1_0
+
+        for holder in (data.get("arch"), data.get("config")):
+            if isinstance(holder, dict) and holder.get("arch") in ARCH_RENAMES_1_0:
+                holder["arch"] = ARCH_RENAMES_1_0[holder["arch"]]
     return data

@@ -4,7 +4,7 @@
 
 Inputs
 ------
-``outputs``: the network's dict (:mod:`gknet.model`): ``lm``, ``rm`` (B, C, H, W) and ``ct``
+``outputs``: the network's dict (:mod:`gknet.models`): ``lm``, ``rm`` (B, C, H, W) and ``ct``
 (B, 1, H, W) logits; ``lm_tag``, ``rm_tag`` (B, 1, H, W); ``lm_reg``, ``rm_reg`` (B, 2, H, W)
 offsets, channel 0 = x, 1 = y (heatmap pixels). An optional ``ct_reg`` (B, 2, H, W) adds a centre
 offset term (GKNet's release trains one; the decoder never reads it).
@@ -154,13 +154,16 @@ def _check(outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tens
             raise ValueError(f"gknet_loss: target {k!r} has shape {tuple(targets[k].shape)}, expected {(b, kk)}")
 
 
-def gknet_loss(outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor], *,
+def gknet_loss(outputs: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch.Tensor]],
+               targets: Mapping[str, torch.Tensor], *,
                weights: LossWeights = LossWeights(), embedding_reduction: str = "mean",
                ) -> tuple[torch.Tensor, dict[str, float]]:
     """The total training loss and its components.
 
     Args:
-        outputs: the network's maps (module docstring).
+        outputs: the network's maps (module docstring), or a list of them, one per stack of a
+            stacked hourglass in training mode: then every term is the mean over the stacks (the
+            release's ``loss / num_stacks`` summed over stacks).
         targets: stacked :func:`gkdata.render.pad_targets` arrays as tensors (:func:`stack_targets`),
             on the outputs' device.
         weights: term weights (all 1, the paper's).
@@ -170,6 +173,13 @@ def gknet_loss(outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.
         ``focal_lm``, ``focal_rm``, ``focal_ct``, ``pull``, ``push``, ``offset_lm``, ``offset_rm``
         (``offset_ct`` when ``outputs`` has ``ct_reg``) and ``total``.
     """
+    if not isinstance(outputs, Mapping):
+        per_stack = [gknet_loss(o, targets, weights=weights, embedding_reduction=embedding_reduction) for o in outputs]
+        if not per_stack:
+            raise ValueError("gknet_loss: an empty list of stack outputs")
+        n = len(per_stack)
+        return (sum(t for t, _ in per_stack) / n,  # type: ignore[return-value]
+                {k: sum(p[k] for _, p in per_stack) / n for k in per_stack[0][1]})
     _check(outputs, targets)
     mask = targets["mask"].bool()
     parts: dict[str, torch.Tensor] = {

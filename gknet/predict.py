@@ -26,7 +26,7 @@ PREDICTION_FORMAT = "gknet-prediction"
 def load_model(checkpoint: str | os.PathLike[str], device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict[str, Any]]:
     """The model of a checkpoint in eval mode on ``device``, and the checkpoint dict."""
     from gknet.checkpoint import CheckpointError, load_checkpoint
-    from gknet.model import build_model
+    from gknet.models import build_model
 
     ck = load_checkpoint(checkpoint)
     a = ck["arch"]

@@ -140,7 +140,7 @@ class TrainConfig:
         if self.depth_array not in ("depth", "stereo_depth"):
             raise ValueError(f"depth_array must be depth or stereo_depth, got {self.depth_array!r}")
         from gkdata.render import RenderSettings
-        from gknet.model import ARCHS
+        from gknet.models import ARCHS
 
         if self.arch not in ARCHS:
             raise ValueError(f"unknown arch {self.arch!r}; known: {', '.join(ARCHS)}")
@@ -393,7 +393,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     from gknet.decode import PRESETS
     from gknet.evaluate import evaluate_model, mean_height
     from gknet.losses import gknet_loss
-    from gknet.model import build_model, count_parameters, load_init_weights
+    from gknet.models import build_model, count_parameters, load_init_weights
 
     t_start = time.perf_counter()
     out = Path(cfg.out)
@@ -523,7 +523,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                     if amp_dtype is not None:
                         with torch.autocast(device.type, dtype=amp_dtype):
                             outputs = ddp_model(x)
-                        outputs = {k: v.float() for k, v in outputs.items()}
+                        outputs = ({k: v.float() for k, v in outputs.items()} if isinstance(outputs, dict)
+                                   else [{k: v.float() for k, v in o.items()} for o in outputs])  # hg104: per stack
                     else:
                         outputs = ddp_model(x)
                     loss, parts = gknet_loss(outputs, targets)

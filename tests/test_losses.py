@@ -11,7 +11,7 @@ import torch
 
 from gkdata.render import RenderSettings, pad_targets, render_targets
 from gknet.losses import embedding_losses, focal_loss, gknet_loss, offset_loss, stack_targets
-from gknet.model import build_model
+from gknet.models import build_model
 from gknet.oracle import oracle_outputs
 
 C = 18

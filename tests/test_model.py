@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from gknet.decode import PRESETS, decode
-from gknet.model import (
+from gknet.models import (
     ARCHS,
     HEATMAP_BIAS,
     PAPER_BACKBONE_PARAMS,
@@ -30,7 +30,7 @@ def _small(arch: str) -> torch.nn.Module:
     return build_model(arch, C).eval()
 
 
-@pytest.mark.parametrize("arch", list(ARCHS))
+@pytest.mark.parametrize("arch", [a for a in ARCHS if not ARCHS[a].release])  # release archs: test_release_archs.py
 def test_output_keys_and_shapes(arch: str) -> None:
     model = _small(arch)
     x = torch.randn(2, 3, 64, 96)  # non-square: catches an H / W swap
