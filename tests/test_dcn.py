@@ -367,3 +367,16 @@ def test_output_keeps_the_input_memory_format(with_grad):
     got = deform_conv2d(channels_last, offset, mask, weight, bias)
     assert got.is_contiguous(memory_format=torch.channels_last) and not got.is_contiguous()
     torch.testing.assert_close(got, plain, rtol=0, atol=1e-12)
+
+
+def test_dcn_module_under_cpu_autocast():
+    torch.manual_seed(3)
+    layer = DCN(8, 6)
+    with torch.no_grad():
+        layer.conv_offset_mask.weight.normal_(0, 0.1)
+    x = torch.randn(1, 8, 10, 9)
+    expected = layer(x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = layer(x)
+    assert got.dtype == torch.bfloat16
+    assert (got.float() - expected.detach()).abs().max() <= 3e-2 * expected.abs().max()

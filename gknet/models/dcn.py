@@ -30,7 +30,8 @@ inside-the-image x mask). Two evaluations share that plan:
   ``embedding_bag`` (a fused gather and weighted sum of four rows of C channels) and multiplied by
   the weight as (K * C, O), in chunks of output pixels sized to stay in cache on a CPU. At
   DLA-34's 16 node shapes (batch 1, 512 input) the layer, its offset branch included, costs about
-  2 x a plain 3 x 3 convolution of the same shape on a CPU (``benchmarks/bench_dcn.py``);
+  2.1 x (channels_last input) to 2.4 x (contiguous input) a plain 3 x 3 convolution of the same
+  shape on a CPU; the product alone is about 1.3 x the convolution (``benchmarks/bench_dcn.py``);
 - with gradients, the weight is applied first, ``Y = input @ weight`` as (pixels, K * O), and one
   ``embedding_bag`` with 4K rows per output pixel sums the sampled rows of ``Y``; autograd then
   gives every gradient through standard operations (on a CPU about half the backward time of the
