@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gknet.decode import PRESETS, decode  # noqa: E402
-from gknet.models import ARCHS, PAPER_BACKBONE_PARAMS, build_model, parameter_breakdown  # noqa: E402
+from gknet.models import ARCHS, build_model, parameter_breakdown  # noqa: E402
 
 CASES = ((256, "cornell", 23.33), (512, "ajd", 20.0))  # input side, decode preset, evaluation h
 
@@ -58,9 +58,9 @@ def time_arch(arch: str, size: int, preset: str, h: float, *, repeats: int, warm
 def param_rows() -> list[dict[str, object]]:
     rows = []
     for arch, spec in ARCHS.items():
-        parts = parameter_breakdown(build_model(arch, 18))
-        family = arch.removesuffix("-tiny")
-        paper = PAPER_BACKBONE_PARAMS.get(family) if spec.width == 1.0 else None
+        with torch.device("meta"):  # counts only
+            parts = parameter_breakdown(build_model(arch, 18))
+        paper = spec.paper_params
         rows.append({"arch": arch, "width": spec.width, "base": parts["base"], "base_imagenet": parts["base_imagenet"],
                      "paper": paper, "neck": parts["neck"], "total": parts["total"]})
     return rows
@@ -70,7 +70,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--archs", nargs="+", default=["dla34", "dla34-tiny"], choices=list(ARCHS))
+    ap.add_argument("--archs", nargs="+", default=["dla34", "dla34-tiny"], choices=list(ARCHS),
+                    help="architectures to time (dla34: the deformable network; benchmarks/bench_archs.py compares it "
+                         "with dla34-plain)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of Markdown")
     args = ap.parse_args()
