@@ -82,7 +82,11 @@ def test_render_and_oracle_numbers(demo: tuple[Path, dict]) -> None:
     r, e = summary["steps"]["render_gt"], summary["steps"]["eval_oracle"]
     arrays, attrs = read_derived(out / "ajd.h5", "targets")
     assert r["samples"] == len(arrays["keys"]) == summary["steps"]["build_ajd"]["kept"]
-    assert r["grasps"] == int(arrays["num_grasps"].sum()) and r["kept"] == int(arrays["offsets"][-1]) and r["kept"] + r["dropped_collision"] + r["dropped_outside"] == r["grasps"]
+    assert r["grasps"] == int(arrays["num_grasps"].sum()) and r["kept"] == int(arrays["offsets"][-1])
+    assert r["kept"] + r["dropped_collision"] + r["duplicate_keypoints"] + r["dropped_outside"] == r["grasps"]
+    assert r["duplicate_keypoints"] == int(arrays["duplicate_keypoints"].sum()) and r["dropped_collision"] == int(arrays["dropped_collision"].sum())
+    assert r["distinct_grasps"] == r["kept"] + r["dropped_collision"]
+    assert r["collision_drop_rate"] == pytest.approx(r["dropped_collision"] / max(1, r["distinct_grasps"]))
     assert e["samples"] == r["samples"] and e["top1_accuracy"] >= 0.99 and e["top5_accuracy"] >= 0.99
 
 

@@ -35,15 +35,42 @@ def test_single_grasp_by_hand() -> None:
 def test_collision_first_wins_whatever_the_class() -> None:
     g = np.array([
         [31, 26, 20, 8, 0.0],        # kept
-        [31.5, 26.5, 20, 8, 0.0],    # same lm and rm pixels: dropped
-        [31, 27, 21, 8, 0.05],       # lm pixel (5, 6) again, other rm: dropped (lm collision)
+        [31.5, 26.5, 20, 8, 0.0],    # same lm and rm pixels and class: a duplicate, dropped
+        [33, 26, 24, 8, 0.0],        # lm (21, 26) -> pixel (5, 6) again, rm (45, 26) -> (11, 6): lm collision
         [20, 10, 12, 8, math.pi / 3],  # elsewhere, other class: kept
         [62, 10, 12, 8, 0.0],        # rm beyond the right edge: outside
     ], np.float32)
     t = render_targets(g, S)
     assert t.kept.tolist() == [True, False, False, True, False]
-    assert t.dropped_collision == 2 and t.dropped_outside == 1 and t.num_kept == 2
+    assert t.dropped_collision == 1 and t.duplicate_keypoints == 1 and t.dropped_outside == 1 and t.num_kept == 2
+    assert t.distinct_grasps == 3
     assert t.grasp_index.tolist() == [0, 3]
+
+
+def test_duplicates_counted_apart_from_collisions() -> None:
+    # C = 18 (bins of 10 degrees), R = 4. Keypoints by hand, (x, y) input pixels -> pixel floor(p / 4):
+    w = math.hypot(20, 3)
+    t8 = math.atan2(3, 20)  # 8.53 degrees: class round((8.53 + 90) / 10) = 10; -8.53 degrees: class 8
+    g = np.array([
+        [31, 26, 20, 8, 0.0],       # 0 lm (21, 26) -> (5, 6), rm (41, 26) -> (10, 6), class 9: kept
+        [31, 26, 20, 14, 0.0],      # 1 its jaw-size variant: same cells, same class -> duplicate
+        [33, 26, 24, 8, 0.0],       # 2 lm (21, 26) -> (5, 6), rm (45, 26) -> (11, 6): collision (lm)
+        [33, 26, 24, 12, 0.0],      # 3 jaw variant of the collided grasp 2 -> duplicate, not a second collision
+        [30.5, 26, w, 8, t8],       # 4 lm (20.5, 24.5) -> (5, 6), rm (40.5, 27.5) -> (10, 6), class 10: collision
+        [30.5, 26, w, 8, -t8],      # 5 lm (20.5, 27.5) -> (5, 6), rm (40.5, 24.5) -> (10, 6), class 8: same
+                                    #   cells as 4 but another class -> a collision, not a duplicate
+        [30.5, 26, w, 10, -t8],     # 6 jaw variant of 5 -> duplicate
+        [20, 10, 12, 8, math.pi / 3],  # 7 elsewhere: kept
+        [62, 10, 12, 8, 0.0],       # 8 rm beyond the right edge: outside
+        [62, 10, 12, 9, 0.0],       # 9 its jaw variant: also outside (duplicates are counted on the map only)
+    ], np.float32)
+    assert render_targets(g[[4, 5]], S).classes.tolist() == [10]  # (4 kept alone; 5 collides with it)
+    t = render_targets(g, S)
+    assert t.kept.tolist() == [True, False, False, False, False, False, False, True, False, False]
+    assert (t.num_kept, t.dropped_collision, t.duplicate_keypoints, t.dropped_outside) == (2, 3, 3, 2)
+    assert t.distinct_grasps == 5 and t.num_kept + t.dropped_collision + t.duplicate_keypoints + t.dropped_outside == len(g)
+    ref = render_targets_loop(g, S)
+    assert (ref.dropped_collision, ref.duplicate_keypoints, ref.dropped_outside) == (3, 3, 2)
 
 
 def test_gaussian_radius_hand_values() -> None:
@@ -106,7 +133,8 @@ def test_vectorised_equals_loop(g: np.ndarray, radius: str) -> None:
         assert np.allclose(getattr(a, name), getattr(b, name), atol=1e-6), name
     for name in ("lm_index", "rm_index", "ct_index", "classes", "radius", "grasp_index", "kept"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    assert (a.dropped_collision, a.dropped_outside) == (b.dropped_collision, b.dropped_outside)
+    assert (a.dropped_collision, a.duplicate_keypoints, a.dropped_outside) == (b.dropped_collision, b.duplicate_keypoints, b.dropped_outside)
+    assert a.num_kept + a.dropped_collision + a.duplicate_keypoints + a.dropped_outside == len(g)
     # invariants: offsets in [0, 1), kept lm / rm pixels unique, peaks equal 1
     assert ((a.lm_offset >= 0) & (a.lm_offset < 1)).all()
     assert len(set(a.lm_index.tolist())) == a.num_kept == len(set(a.rm_index.tolist()))
@@ -135,7 +163,10 @@ def test_render_gt_writes_compact_targets_into_the_store(tmp_path) -> None:
     r = CliRunner().invoke(cli, ["render-gt", str(store), "--input-size", "128", "--classes", "18", "--json"])
     assert r.exit_code == 0, r.output
     summary = json.loads(r.stdout)
-    assert summary["samples"] == 4 and summary["kept"] + summary["dropped_collision"] + summary["dropped_outside"] == summary["grasps"]
+    assert summary["samples"] == 4 and summary["kept"] + summary["dropped_collision"] + summary["duplicate_keypoints"] + \
+        summary["dropped_outside"] == summary["grasps"]
+    assert summary["distinct_grasps"] == summary["kept"] + summary["dropped_collision"]
+    assert summary["collision_drop_rate"] == pytest.approx(summary["dropped_collision"] / max(1, summary["distinct_grasps"]))
     assert validate_store(store) == [] and _store_content(store) == before  # samples untouched
     arrays, attrs = read_derived(store, "targets")
     assert attrs["settings"]["input_size"] == [128, 128] and attrs["settings"]["num_classes"] == 18
@@ -149,6 +180,7 @@ def test_render_gt_writes_compact_targets_into_the_store(tmp_path) -> None:
             assert np.allclose(getattr(got, name), getattr(want, name), atol=1e-6), name
         for name in ("lm_index", "classes", "grasp_index", "kept"):
             assert np.array_equal(getattr(got, name), getattr(want, name)), name
+        assert (got.dropped_collision, got.duplicate_keypoints) == (want.dropped_collision, want.duplicate_keypoints)
     # again with other settings: replaced, not duplicated
     assert CliRunner().invoke(cli, ["render-gt", str(store), "--radius", "fixed:2"]).exit_code == 0
     _, attrs2 = read_derived(store, "targets")
@@ -183,3 +215,29 @@ def test_show_gt_overlays_rendered_targets(tmp_path) -> None:
     ov = gt_overlay((128, 128), t, m)
     assert ov[64, 44, 2] == 255 and ov[64, 84, 0] == 255 and ov[64, 64, 1] > 0  # lm (44, 64), rm (84, 64), ct
     assert ov[10, 10, 3] == 0
+
+
+def test_duplicates_and_collisions_on_the_real_jacquard_samples(samples, tmp_path) -> None:
+    """The 10 real Jacquard images: 941 lines, 268 distinct ``x;y;theta;opening`` (the rest repeat
+    a grasp at another jaw size). At 512 px / 36 classes / stride 4 each repeat shares the first
+    copy's keypoint pixels and class (673 duplicates); 5 of the 268 distinct grasps collide."""
+    import gkdata
+    from gkdata.ingest import IngestOptions, ingest
+    from gkdata.render import render_store
+
+    store = tmp_path / "j.h5"
+    ingest(IngestOptions("jacquard", str(samples / "jacquard"), str(store)))
+    lines = [ln.strip() for f in sorted((samples / "jacquard").rglob("*_grasps.txt")) for ln in f.read_text().splitlines() if ln.strip()]
+    by_image = {}
+    for f in sorted((samples / "jacquard").rglob("*_grasps.txt")):
+        by_image[f.name] = {tuple(ln.strip().split(";")[:4]) for ln in f.read_text().splitlines() if ln.strip()}
+    distinct_lines = sum(len(v) for v in by_image.values())
+    s = gkdata.open_store(store)
+    arrays, attrs = render_store(s, RenderSettings((512, 512), 36, 4))
+    s.close()
+    m = attrs["summary"]
+    assert (len(lines), distinct_lines) == (941, 268)
+    assert m["grasps"] == 941 and m["distinct_grasps"] == distinct_lines == 268
+    assert (m["kept"], m["duplicate_keypoints"], m["dropped_collision"], m["dropped_outside"]) == (263, 673, 5, 0)
+    assert m["collision_drop_rate"] == pytest.approx(5 / 268)
+    assert arrays["duplicate_keypoints"].sum() == 673 and arrays["dropped_collision"].sum() == 5
