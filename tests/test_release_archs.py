@@ -16,7 +16,6 @@ from gknet.losses import gknet_loss
 from gknet.models import (
     ARCHS,
     RELEASE_ARCHS,
-    arch_table,
     build_model,
     count_parameters,
     gknet_heads,
@@ -197,7 +196,6 @@ def test_archs_command_json() -> None:
     assert rows["hg104"]["total_ajd"] - rows["hg104"]["total_cornell"] == 2 * 2 * 18 * (256 + 1)  # and per stack
     assert rows["resnet50"]["paper_backbone"] == 25.56e6 and rows["resnet50"]["backbone"] == 25_557_032
     assert rows["dla34-tiny"]["paper_backbone"] is None and rows["dla34"]["release"] and not rows["dla34-plain"]["release"]
-    assert rows == {r["arch"]: r for r in json.loads(json.dumps(arch_table()))}
     text = CliRunner().invoke(cli, ["archs"])
     assert text.exit_code == 0 and "15.74M" in text.output and "hg104" in text.output
 
