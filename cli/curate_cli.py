@@ -21,6 +21,8 @@ from typing import Any, NoReturn
 
 import click
 
+from cli.common import guard_folder, guard_outputs
+
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 
 __all__ = ["build_ajd", "review", "COMMANDS", "main"]
@@ -132,20 +134,25 @@ def build_ajd(jacquard_store: str, out: str, keep_above: float, drop_below: floa
     """
     from gkdata.curate import CurationError, CurationParams, decisions_csv
     from gkdata.curate import build_ajd as run_build
+    from gkdata.outputs import atomic_write
+    from gkdata.store import StoreError
 
     try:
         params = CurationParams(keep_above=keep_above, drop_below=drop_below, size=size, pending=pending)
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
-    if report_csv is not None and not Path(report_csv).resolve().parent.is_dir():
-        _fail(f"{report_csv}: folder {Path(report_csv).resolve().parent} does not exist", EXIT_IO)
+    guard_outputs("gkdata", [("-o", out), ("--report", report_csv)], [("the source store", jacquard_store)],
+                  stores=[jacquard_store, out])
+    guard_folder("gkdata", "--report", report_csv)
     try:
         report, decisions = _progress(lambda cb: run_build(jacquard_store, out, params, progress=cb), quiet=as_json)
-    except CurationError as exc:
+    except (CurationError, StoreError) as exc:
         _fail(str(exc), EXIT_IO)
+    except OSError as exc:  # a full disk: the stores are left as they were (every write is atomic)
+        _fail(f"{out}: could not write the AJD store ({exc.strerror or exc})", EXIT_IO)
     if report_csv is not None:
         try:
-            Path(report_csv).write_text(decisions_csv(decisions))
+            atomic_write(report_csv, decisions_csv(decisions))
         except OSError as exc:
             _fail(f"{report_csv}: cannot write the report ({exc.strerror or exc})", EXIT_IO)
     if as_json:
@@ -183,6 +190,8 @@ def _decisions(store: str, order: str, keep_above: float, drop_below: float) -> 
         state = read_journal(journal_path(store))
     except (StoreError, JournalError, CurationError) as exc:
         _fail(str(exc), EXIT_IO)
+    except OSError as exc:  # a full disk while caching the ratios: the store is left as it was
+        _fail(f"{store}: could not cache the ratios ({exc.strerror or exc})", EXIT_IO)
     decisions = decide(table, params, state.effective)
     return decisions, review_queue(decisions, order=order), state
 
@@ -314,6 +323,8 @@ def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grp
 
     if apply_csv and list_queue:
         _fail("give --apply or --list, not both", EXIT_USAGE)
+    guard_outputs("gkdata", [("--rrd", rrd if viewer == "save" else None)],
+                  [("the store", jacquard_store), ("the --apply file", apply_csv)], stores=[jacquard_store])
     try:
         name = check_reviewer(reviewer if reviewer is not None else _default_reviewer())
     except ValueError as exc:

@@ -25,6 +25,9 @@ from typing import Any, NoReturn
 
 import click
 
+from cli.common import dumps as _dumps
+from cli.common import guard_folder, guard_outputs
+
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
 PICK_FORMAT = "gknet-pick"
 PICK_FORMAT_VERSION = "1.1"  # 1.1: the plane support says its model
@@ -328,8 +331,10 @@ def pick(checkpoint: str | None, candidates_path: str | None, rgb_path: str | No
     if checkpoint is not None and rgb_path is None:
         _fail("--checkpoint needs --rgb (the network's input)", EXIT_USAGE)
     w8 = _weights(weights)
-    if save is not None and not Path(save).resolve().parent.is_dir():
-        _fail(f"{save}: folder {Path(save).resolve().parent} does not exist", EXIT_IO)
+    guard_outputs("gknet", [("--save", save)], [("the checkpoint", checkpoint), ("the rgb image", rgb_path),
+                                                 ("the depth", depth_path), ("the candidates file", candidates_path),
+                                                 ("the gripper file", gripper_path)])
+    guard_folder("gknet", "--save", save)
     from gknet.scoring import GripperModel, fit_support_plane, score_grasps
 
     try:
@@ -403,14 +408,17 @@ def pick(checkpoint: str | None, candidates_path: str | None, rgb_path: str | No
         "chosen": chosen,
     }
     if save:
+        from gkdata.outputs import atomic_path
+
         try:
-            _save_recording(save, rgb, depth, support, sc, net_scores)
+            with atomic_path(save) as tmp:
+                _save_recording(str(tmp), rgb, depth, support, sc, net_scores)
         except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
             _fail(f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
         doc["recording"] = save
     doc["seconds"] = round(time.perf_counter() - t0, 4)
     if as_json:
-        click.echo(json.dumps(doc, indent=2))
+        click.echo(_dumps(doc, indent=2))
         return
     _print(doc, show_rows)
     if save:

@@ -565,7 +565,7 @@ def resize_sample(sample: Sample, size: int) -> tuple[Sample, np.ndarray]:
 
 def _sample_attr(store: "Store", key: str, name: str) -> str | None:
     """A sample group attribute as stored (the provenance ``files`` JSON, say), without reading arrays."""
-    a = store.h5["samples"][key].attrs
+    a = store.group(key).attrs
     return str(a[name]) if name in a else None
 
 
@@ -654,9 +654,12 @@ def build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], param
     if out_path.resolve() == src_path.resolve():
         raise CurationError(f"{out_path}: the AJD store cannot be the source store itself; choose another -o")
     try:
-        open_store(src_path).close()
+        with open_store(src_path) as s:
+            kind = s.source
     except StoreError as exc:
         raise CurationError(str(exc)) from None
+    if kind != "jacquard":
+        raise CurationError(f"{src_path}: a {kind} store; build-ajd curates a Jacquard store (gkdata ingest jacquard)")
     try:
         table, cached = ratios_for_store(src_path, progress=progress)
     except StoreError as exc:
@@ -722,7 +725,10 @@ def build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], param
                     assert existing is not None
                     b.copy_sample(existing, d.key, extra=_extra_of(d))
                 else:
-                    resized, _ = resize_sample(store[d.key], params.size)
+                    try:
+                        resized, _ = resize_sample(store[d.key], params.size)
+                    except ValueError as exc:  # a sample the store lost its image of
+                        raise CurationError(f"{src_path}: {exc}; the store is damaged") from None
                     b.add_sample(resized, extra=_extra_of(d))
                 if progress is not None:
                     progress("build", i + 1, len(selected))
@@ -905,5 +911,7 @@ def _json_default(o: Any) -> Any:  # pragma: no cover - numpy scalars in reports
 
 
 def report_json(report: Mapping[str, Any]) -> str:
-    """The report as indented JSON (numpy scalars converted)."""
-    return json.dumps(report, indent=2, default=_json_default)
+    """The report as indented strict JSON (numpy scalars converted, non-finite floats as null)."""
+    from gkdata.outputs import dumps
+
+    return dumps(report, indent=2, default=_json_default)

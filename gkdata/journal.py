@@ -147,6 +147,19 @@ class JournalState:
     valid_bytes: int = 0
 
 
+def _check_store_name(header: dict[str, Any], path: Path, where: str) -> None:
+    """A journal ``<store>.review.jsonl`` must name ``<store>`` in its header: one copied from beside
+    another store would apply that store's decisions here."""
+    suffix = ".review.jsonl"
+    if not path.name.endswith(suffix) or "store" not in header:
+        return
+    expected = path.name[: -len(suffix)]
+    if header["store"] != expected:
+        raise JournalError(f"{where}: the journal's header names the store {header['store']!r}, not {expected!r}: it was "
+                           f"written for another store. Move it away; or, if you renamed the store, set the header's "
+                           f"\"store\" to {expected!r}")
+
+
 def _check_header(obj: Any, where: str) -> dict[str, Any]:
     if not isinstance(obj, dict) or obj.get("format") != JOURNAL_FORMAT:
         raise JournalError(f"{where}: not a gkdata review journal (first line has no format {JOURNAL_FORMAT!r})")
@@ -239,6 +252,7 @@ def read_journal(path: str | os.PathLike[str]) -> JournalState:
             break
         if lineno == 1:
             state.header = _check_header(obj, where)
+            _check_store_name(state.header, path, where)
         else:
             state.entries.append(_parse_entry(obj, where, lineno))
         pos = end + 1

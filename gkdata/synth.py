@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from gkdata.geometry import grasps_to_corners, normalize_angle
+from gkdata.outputs import dumps
 
 __all__ = ["SynthOptions", "SynthImage", "make_scene", "jacquard_depth", "cornell_points", "synth_dataset", "DEFECTS", "OBJECT_KINDS", "COMPRESSIONS"]
 
@@ -881,7 +882,7 @@ def _synth_tree(opts: SynthOptions, progress: Callable[[int, int], None] | None,
         "images": images,
     }
     tmp = out / "manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
+    tmp.write_text(dumps(manifest, indent=1))
     os.replace(tmp, out / "manifest.json")
     if keep:
         manifest["truth"] = [img for _, img in results]

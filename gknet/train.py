@@ -44,6 +44,8 @@ from typing import Any
 
 import torch
 
+from gkdata.outputs import atomic_write, dumps
+
 __all__ = ["TrainConfig", "TrainingError", "train", "load_config", "TARGET_KEYS"]
 
 #: batch fields the loss reads
@@ -177,7 +179,7 @@ def fold_keys(cfg: "TrainConfig | dict[str, Any]", part: str) -> list[str]:
     c = asdict(cfg) if isinstance(cfg, TrainConfig) else cfg
     s = open_store(c["store"])
     try:
-        objs = [(k, s.h5["samples"][k].attrs.get("object_id")) for k in s.keys]
+        objs = [(k, s.object_id(k)) for k in s.keys]
     finally:
         s.close()
     objs = [(k, None if o is None else str(o)) for k, o in objs]
@@ -469,7 +471,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
 
     if d.main:  # only once the data and the weights are known to be usable: a run that cannot start leaves nothing
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+        atomic_write(out / "config.json", dumps(asdict(cfg), indent=1))
     loader = _loader(train_ds, cfg, d)
     n_params = count_parameters(model)
     steps_csv = epochs_csv = scalars = None
@@ -609,5 +611,5 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                "device": str(device), "world_size": d.world, "seconds": round(time.perf_counter() - t_start, 2),
                "train_samples": len(train_ds), "val_samples": len(val_ds) if val_ds else 0}
     if d.main:
-        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        atomic_write(out / "summary.json", dumps(summary, indent=1))
     return summary

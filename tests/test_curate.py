@@ -445,7 +445,7 @@ def test_dropped_with_reason(tmp_path: Path) -> None:
 
 def test_build_ajd_errors(store: Path, tmp_path: Path) -> None:
     code, _, err = _run([str(store), "-o", str(store)])
-    assert code == 3 and "cannot be the source" in err
+    assert code == 2 and "is the source store" in err  # refused before any work (usage error)
     other = tmp_path / "other.h5"
     other.write_text("not a store")
     code, _, err = _run([str(store), "-o", str(other)])

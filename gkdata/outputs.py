@@ -1,0 +1,221 @@
+"""How every file we write is written: never over an input, atomically, and as strict JSON.
+
+Three rules, one place (the CLI of both packages and the library's writers use them):
+
+* **An output is never an input.** :func:`check_outputs` compares each output path with each
+  input and the input's companions (a store's review journal and lock, its ``.tmp`` and
+  ``.partial`` siblings: :func:`store_companions`), by resolved path and, for files that exist,
+  by device and inode (a hard link or a bind mount is caught too). A conflict raises
+  :class:`OutputConflictError` before any work starts; the CLI exits 2.
+* **Nothing is half-written.** :func:`atomic_path` yields a temporary sibling of the target to
+  write; on success it is fsync'd and renamed over the target (the folder fsync'd too), on any
+  failure removed. A symlinked target is written at its real path (the link keeps pointing at
+  the new data); a replaced file keeps its mode and, where the process may set it, its owner.
+  Only regular files are ever replaced: a device, a folder or a FIFO at the target is refused
+  (:class:`OutputConflictError`), ``--overwrite`` included. A file with several hard links is
+  refused too: a rename would detach it from its other names.
+* **JSON is strict.** :func:`dumps` writes no ``NaN`` / ``Infinity`` token: a non-finite float
+  becomes ``null`` (every schema that holds a float that can be undefined allows ``null``).
+
+Text inputs are read with a size cap (:func:`read_capped`): a 300 MB grasp file of newlines is
+refused after reading ``cap + 1`` bytes, not parsed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import stat
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+__all__ = [
+    "OutputConflictError",
+    "InputTooLargeError",
+    "TEXT_CAPS",
+    "atomic_path",
+    "atomic_write",
+    "check_outputs",
+    "check_replaceable",
+    "dumps",
+    "finite_or_none",
+    "read_capped",
+    "store_companions",
+]
+
+#: Size caps on text inputs, in bytes: generous for real files (a Jacquard grasp file is < 0.2 MB,
+#: a Cornell PCD ~6 MB, Cornell's z.txt ~0.2 MB), small enough that memory stays bounded.
+TEXT_CAPS = {
+    "grasps": 16 * 2**20,
+    "pcd": 64 * 2**20,
+    "object_map": 16 * 2**20,
+    "csv": 64 * 2**20,
+    "json": 64 * 2**20,
+    "yaml": 1 * 2**20,
+}
+
+
+class OutputConflictError(ValueError):
+    """An output path that would overwrite one of the command's inputs (or their companions), or a
+    target that is not a regular file. Raised before any work starts."""
+
+
+class InputTooLargeError(ValueError):
+    """A text input over its size cap (:data:`TEXT_CAPS`)."""
+
+
+PathLike = str | os.PathLike[str]
+
+
+def store_companions(store: PathLike) -> list[Path]:
+    """The files that belong to a store besides itself: its review journal and lock
+    (:mod:`gkdata.journal`), the ``.tmp`` of an atomic rewrite, the ``.partial`` folder of an
+    interrupted ingest."""
+    p = Path(store)
+    return [p.with_name(p.name + suffix) for suffix in (".review.jsonl", ".review.lock", ".tmp", ".partial")]
+
+
+def _identity(path: Path) -> tuple[str, tuple[int, int] | None]:
+    real = os.path.realpath(path)
+    try:
+        st = os.stat(real)
+    except OSError:
+        return real, None
+    return real, (st.st_dev, st.st_ino)
+
+
+def check_outputs(outputs: Iterable[tuple[str, PathLike | None]], inputs: Iterable[tuple[str, PathLike | None]], *,
+                  stores: Iterable[PathLike | None] = ()) -> None:
+    """Refuse an output that is one of the inputs, a store's companion, or another output.
+
+    Args:
+        outputs: ``(option name, path)`` of each file the command will write (None: not written).
+        inputs: ``(what, path)`` of each file the command reads (None: not given).
+        stores: stores among the inputs: their companions (:func:`store_companions`) are protected
+            too. A store the command updates in place is not an output here.
+
+    Raises:
+        OutputConflictError: naming the option, the path and the input it would overwrite.
+    """
+    protected: list[tuple[str, str, tuple[int, int] | None]] = []
+    for what, p in inputs:
+        if p is not None:
+            protected.append((what, *_identity(Path(p))))
+    for s in stores:
+        if s is not None:
+            for c in store_companions(s):
+                protected.append((f"the companion {c.name} of the store {s}", *_identity(c)))
+    seen: list[tuple[str, str, tuple[int, int] | None]] = []
+    for option, p in outputs:
+        if p is None:
+            continue
+        real, ident = _identity(Path(p))
+        for what, other_real, other_ident in protected + seen:
+            same = real == other_real or (ident is not None and ident == other_ident)
+            if same:
+                raise OutputConflictError(f"{option} {p} is {what}; it would be overwritten; choose another path")
+        seen.append((f"the path of {option} too", real, ident))
+
+
+def check_replaceable(path: PathLike) -> None:
+    """Raise :class:`OutputConflictError` when ``path`` exists and is not a regular file with one
+    link (a device such as /dev/null, a folder, a FIFO, a hard-linked file): we only ever
+    replace regular files."""
+    try:
+        st = os.stat(os.path.realpath(path))
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(st.st_mode):
+        raise OutputConflictError(f"{path} exists and is not a regular file; refusing to replace it")
+    if st.st_nlink > 1:
+        raise OutputConflictError(f"{path} has {st.st_nlink} hard links; replacing it would detach the others "
+                                  "(copy it to a file of its own first)")
+
+
+def _fsync_path(path: PathLike) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - file systems without fsync on folders
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: PathLike, *, suffix: str = ".tmp") -> Iterator[Path]:
+    """Yield a temporary sibling of ``path`` to write; then fsync it, give it the mode (and owner)
+    of the file it replaces, rename it over ``path`` and fsync the folder. On any failure the
+    temporary file is removed and ``path`` is untouched. A symlink at ``path`` is followed: the
+    real file is replaced and the link stays. Raises :class:`OutputConflictError` when ``path``
+    is not a regular file (see :func:`check_replaceable`)."""
+    check_replaceable(path)
+    target = Path(os.path.realpath(path))
+    tmp = target.with_name(f"{target.name}{suffix}")
+    try:
+        old = os.stat(target)
+    except FileNotFoundError:
+        old = None
+    try:
+        yield tmp
+        if tmp.exists():
+            if old is not None:
+                os.chmod(tmp, stat.S_IMODE(old.st_mode))
+                if hasattr(os, "chown"):
+                    with contextlib.suppress(OSError):  # only root (or the owner, for the group) may
+                        os.chown(tmp, old.st_uid, old.st_gid)
+            _fsync_path(tmp)
+            os.replace(tmp, target)
+            _fsync_path(target.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write(path: PathLike, data: str | bytes) -> None:
+    """Write ``data`` (text as UTF-8) to ``path`` through :func:`atomic_path`."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+
+
+def finite_or_none(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, +-inf; numpy scalars too) replaced by None,
+    recursively through dicts, lists and tuples."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_none(v) for v in obj]
+    if hasattr(obj, "dtype") and getattr(obj, "shape", None) == () and getattr(obj.dtype, "kind", "") == "f":
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    return obj
+
+
+def dumps(obj: Any, **kwargs: Any) -> str:
+    """``json.dumps`` that writes strict JSON: non-finite floats become null
+    (:func:`finite_or_none`) and ``allow_nan=False`` guarantees no NaN token slips through."""
+    return json.dumps(finite_or_none(obj), allow_nan=False, **kwargs)
+
+
+def read_capped(source: PathLike | IO[bytes], cap: int, *, what: str = "file", name: str | None = None) -> bytes:
+    """The bytes of ``source`` (a path or a binary file object), at most ``cap``: a larger input
+    raises :class:`InputTooLargeError` after reading ``cap + 1`` bytes (memory stays bounded)."""
+    if isinstance(source, (str, os.PathLike)):
+        with open(source, "rb") as f:
+            data = f.read(cap + 1)
+        name = name or str(source)
+    else:
+        data = source.read(cap + 1)
+        name = name or str(getattr(source, "name", what))
+    if len(data) > cap:
+        raise InputTooLargeError(f"{name}: {what} larger than the {cap / 2**20:.0f} MB cap; not read")
+    return data
