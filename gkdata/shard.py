@@ -19,7 +19,10 @@ Shard file (little-endian; internal to an ingest, in ``STORE.partial/``, never a
     per sample:  u64 n, n bytes of header JSON {"attrs": {...}, "arrays": [[name, kind, dtype,
                  shape, nbytes, level, shuffle, mask], ...]}, then the arrays' bytes in that order
     trailer:     results JSON (the per-sample ingest results), then u64 offset of the results,
-                 u64 their length, b"GKSHEND1"
+                 u64 their length, u32 CRC-32 of every byte before the CRC, b"GKSHEND2"
+
+:func:`verify_shard` checks the CRC: ``gkdata ingest --resume`` redoes a committed shard whose
+bytes changed since it was written (a damaged disk, a stray write) instead of trusting it.
 
 A shard is written to ``<path>.tmp-<pid>`` and renamed into place after an fsync
 (:meth:`ShardWriter.publish`): it exists whole or not at all.
@@ -30,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -40,13 +44,14 @@ from gkdata import deflate
 from gkdata.sample import Sample
 
 __all__ = ["SUFFIX", "Array", "Record", "prepare_array", "prepare_arrays", "prepare_sample", "record_attrs", "sample_arrays", "ShardWriter", "ShardError", "read_shard",
-           "read_shard_results", "deflate_level"]
+           "read_shard_results", "verify_shard", "deflate_level"]
 
 #: file name suffix of a shard (``shard-000000.shard``)
 SUFFIX = ".shard"
-MAGIC = b"GKSHARD1"
-END = b"GKSHEND1"
-_TRAILER = struct.Struct("<QQ8s")
+MAGIC = b"GKSHARD2"
+END = b"GKSHEND2"
+_TRAILER = struct.Struct("<QQI8s")
+_CRC_AT = 16  # the CRC's offset inside the trailer: the CRC covers everything before it
 _LEN = struct.Struct("<Q")
 
 IMAGE_ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
@@ -186,7 +191,12 @@ class ShardWriter:
         self.tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
         self.codec = codec
         self._f = open(self.tmp, "wb")
-        self._f.write(MAGIC)
+        self._crc = 0
+        self._write(MAGIC)
+
+    def _write(self, data: bytes) -> None:
+        self._crc = zlib.crc32(data, self._crc)
+        self._f.write(data)
 
     def write(self, sample: Sample) -> None:
         """Prepare ``sample`` (compression included) and append it."""
@@ -196,11 +206,10 @@ class ShardWriter:
         """Append a prepared record."""
         head = json.dumps({"attrs": rec.attrs, "arrays": [[a.name, a.kind, a.dtype, list(a.shape), len(a.data), a.level,
                                                            a.shuffle, a.mask] for a in rec.arrays]}).encode()
-        f = self._f
-        f.write(_LEN.pack(len(head)))
-        f.write(head)
+        self._write(_LEN.pack(len(head)))
+        self._write(head)
         for a in rec.arrays:
-            f.write(a.data)
+            self._write(a.data)
 
     def commit(self, results: list[dict[str, Any]]) -> None:
         """:meth:`close` then :meth:`publish`."""
@@ -212,8 +221,10 @@ class ShardWriter:
         f = self._f
         offset = f.tell()
         body = json.dumps(results).encode()
-        f.write(body)
-        f.write(_TRAILER.pack(offset, len(body), END))
+        self._write(body)
+        head = struct.pack("<QQ", offset, len(body))
+        crc = zlib.crc32(head, self._crc)
+        f.write(_TRAILER.pack(offset, len(body), crc, END))
         f.close()
 
     def publish(self) -> None:
@@ -237,10 +248,29 @@ def _trailer(f: Any, path: Path) -> tuple[int, int]:
     if f.read(len(MAGIC)) != MAGIC:
         raise ShardError(f"{path}: not a gkdata shard (bad magic)")
     f.seek(size - _TRAILER.size)
-    offset, length, end = _TRAILER.unpack(f.read(_TRAILER.size))
+    offset, length, _, end = _TRAILER.unpack(f.read(_TRAILER.size))
     if end != END or offset + length + _TRAILER.size != size:
         raise ShardError(f"{path}: shard cut short or damaged (bad trailer)")
     return offset, length
+
+
+def verify_shard(path: str | os.PathLike[str]) -> None:
+    """Raise :class:`ShardError` unless the shard's bytes match the CRC-32 written with them."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        offset, length = _trailer(f, path)
+        covered = offset + length + _CRC_AT
+        f.seek(0)
+        crc, left = 0, covered
+        while left:
+            block = f.read(min(left, 1 << 22))
+            if not block:
+                raise ShardError(f"{path}: shard cut short")
+            crc = zlib.crc32(block, crc)
+            left -= len(block)
+        (stored,) = struct.unpack("<I", f.read(4))
+    if crc != stored:
+        raise ShardError(f"{path}: shard damaged (CRC-32 {crc:08x}, written {stored:08x})")
 
 
 def read_shard_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:

@@ -26,11 +26,11 @@ PNG-encoded bytes, depth as ``gzip``; needs OpenCV to decode), ``lz4`` and ``zst
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
 import math
 import os
+import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +40,7 @@ import h5py
 import numpy as np
 
 from gkdata import deflate, shard
+from gkdata.outputs import atomic_path
 from gkdata.sample import Problem, Sample, SourceFile
 
 __all__ = [
@@ -70,6 +71,13 @@ _FILTER_NAMES = itertools.count()
 
 class StoreError(Exception):
     """A store file that cannot be used: missing, not a store, too new, or malformed."""
+
+
+def _text(v: Any) -> str:
+    """An HDF5 attribute as str (h5py gives bytes or numpy scalars for some writers)."""
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    return "" if v is None else str(v)
 
 
 def _hdf5plugin(why: str) -> Any:
@@ -312,20 +320,9 @@ class _Locations:
 
 _fsync_path = shard.fsync_path
 
-
-@contextlib.contextmanager
-def _atomic_file(path: Path) -> Iterator[Path]:
-    """Yield ``<path>.tmp`` to write; on success fsync it, rename it over ``path`` and fsync the
-    folder; on any failure remove it. ``path`` is never half-written."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        yield tmp
-        _fsync_path(tmp)
-        os.replace(tmp, path)
-        _fsync_path(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+#: ``<path>.tmp`` written, fsync'd and renamed over ``path``; a symlinked ``path`` updates its target and a
+#: replaced file keeps its mode and owner (gkdata.outputs); ``path`` is never half-written.
+_atomic_file = atomic_path
 
 
 class ShardAssembler:
@@ -438,6 +435,18 @@ def write_derived(
     fsync'd and renamed over ``path``. ``attrs`` values are stored as JSON strings; ``arrays`` as
     datasets (gzip level 1 when larger than 4 KiB). Costs one sequential copy of the file."""
     path = Path(path)
+    try:
+        _rewrite_with_derived(path, name, arrays, attrs)
+    except StoreError:
+        raise
+    except Exception as exc:
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise  # the disk (ENOSPC, EACCES...): the caller reports it; the store is as it was
+        raise StoreError(f"{path}: cannot be rewritten with /derived/{name} ({type(exc).__name__}: {exc}); "
+                         "the file is damaged and was left as it was") from None
+
+
+def _rewrite_with_derived(path: Path, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
     with _atomic_file(path) as tmp:
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
             for k, v in src.attrs.items():
@@ -638,13 +647,39 @@ class Store:
         return self._handle.file
 
     def _check_header(self) -> None:
-        attrs = self.h5.attrs
-        if attrs.get("format") != FORMAT:
-            raise StoreError(f"{self.path}: not a gkdata store (root attribute format={attrs.get('format')!r})")
-        version = str(attrs.get("format_version", "0"))
+        try:
+            attrs = dict(self.h5.attrs)
+            has = {name: name in self.h5 for name in ("samples", "index/keys")}
+        except StoreError:
+            raise
+        except Exception as exc:  # damaged metadata: h5py raises many types (or hands out None objects)
+            raise StoreError(f"{self.path}: the store's root cannot be read ({type(exc).__name__}: {exc}); "
+                             "the file is damaged") from None
+        if _text(attrs.get("format")) != FORMAT:
+            raise StoreError(f"{self.path}: not a gkdata store (root attribute format={_text(attrs.get('format'))!r})")
+        version = _text(attrs.get("format_version", "0"))
+        if not re.fullmatch(r"\d+\.\d+", version):
+            raise StoreError(f"{self.path}: root attribute format_version={version!r} is not MAJOR.MINOR; the file is damaged")
         major = int(version.split(".")[0])
         if major > int(FORMAT_VERSION.split(".")[0]):
             raise StoreError(f"{self.path}: store format {version} is newer than this gkdata reads ({FORMAT_VERSION}); upgrade gkdata")
+        missing = [f"/{n}" for n, ok in has.items() if not ok] + (["the root attribute source"] if "source" not in attrs else [])
+        if missing:
+            raise StoreError(f"{self.path}: not a complete gkdata store (no {', '.join(missing)}); the file is damaged "
+                             "or was not finished")
+
+    def group(self, item: int | str) -> h5py.Group:
+        """The HDF5 group of one sample; StoreError (naming the key) when the index lists a sample
+        whose group is missing or unreadable."""
+        key = self._key_of(item)
+        try:
+            g = self.h5["samples"][key]
+            if isinstance(g, h5py.Group):
+                return g
+        except Exception:  # KeyError, OSError, RuntimeError...: the group is gone or damaged
+            pass
+        raise StoreError(f"{self.path}: sample {key!r} is listed in /index/keys but its group /samples/{key} is "
+                         "missing or unreadable; the file is damaged")
 
     @property
     def source(self) -> str:
@@ -657,7 +692,13 @@ class Store:
     @property
     def keys(self) -> list[str]:
         if self._keys is None:
-            self._keys = [k.decode() if isinstance(k, bytes) else str(k) for k in self.h5["index/keys"][()]]
+            try:
+                raw = self.h5["index/keys"][()]
+                keys = [k.decode() if isinstance(k, bytes) else str(k) for k in np.atleast_1d(raw)]
+            except (OSError, RuntimeError, KeyError, ValueError, TypeError, UnicodeDecodeError) as exc:
+                raise StoreError(f"{self.path}: /index/keys cannot be read ({type(exc).__name__}: {exc}); "
+                                 "the file is damaged") from None
+            self._keys = keys
             self._index = {k: i for i, k in enumerate(self._keys)}
         return self._keys
 
@@ -686,18 +727,22 @@ class Store:
 
     def __getitem__(self, item: int | str) -> Sample:
         key = self._key_of(item)
-        g = self.h5["samples"][key]
+        g = self.group(key)
         arrays = self.read(key, ARRAYS)
-        a = g.attrs
-        return Sample(
-            key=key,
-            source=str(a["source"]),
-            object_id=str(a["object_id"]) if "object_id" in a else None,
-            background=str(a["background"]) if "background" in a else None,
-            files=[SourceFile(**f) for f in json.loads(a["files"])],
-            problems=[Problem.from_dict(p) for p in json.loads(a["problems"])],
-            **arrays,
-        )
+        try:
+            a = g.attrs
+            return Sample(
+                key=key,
+                source=str(a["source"]),
+                object_id=str(a["object_id"]) if "object_id" in a else None,
+                background=str(a["background"]) if "background" in a else None,
+                files=[SourceFile(**f) for f in json.loads(a["files"])],
+                problems=[Problem.from_dict(p) for p in json.loads(a["problems"])],
+                **arrays,
+            )
+        except Exception as exc:  # KeyError, JSON errors, h5py's OSError / RuntimeError on damaged metadata
+            raise StoreError(f"{self.path}: sample {key!r}: its attributes cannot be read "
+                             f"({type(exc).__name__}: {exc}); the file is damaged") from None
 
     def read(self, item: int | str, arrays: str | Sequence[str] = ("rgb", "depth", "grasps"), *,
              writeable: bool = True) -> dict[str, np.ndarray | None]:
@@ -743,27 +788,46 @@ class Store:
             if gid is None:
                 try:
                     gid = h5py.h5g.open(h5.id, f"samples/{key}".encode())
-                except (KeyError, ValueError):
-                    raise KeyError(f"{key!r}: listed in the index of {self.path} but its sample group is missing") from None
+                except (KeyError, ValueError, OSError, RuntimeError):
+                    raise StoreError(f"{self.path}: sample {key!r} is listed in /index/keys but its group /samples/{key} "
+                                     "is missing or unreadable; the file is damaged") from None
             try:
                 did = h5py.h5d.open(gid, name.encode())
             except KeyError:  # the sample has no such array
                 locs.set(i, j, _ABSENT)
                 out[name] = None
                 continue
-            found = _location(did) if fd is not None and loc == _UNKNOWN else None
-            if found is None:
-                locs.set(i, j, _VIA_HDF5)
-                out[name] = _read_id(did, writeable=writeable)
-            else:
-                locs.set(i, j, found)
-                out[name] = _read_loc(fd, found, writeable)  # type: ignore[arg-type]
+            try:
+                found = _location(did) if fd is not None and loc == _UNKNOWN else None
+                if found is None:
+                    locs.set(i, j, _VIA_HDF5)
+                    out[name] = _read_id(did, writeable=writeable)
+                else:
+                    locs.set(i, j, found)
+                    out[name] = _read_loc(fd, found, writeable)  # type: ignore[arg-type]
+            except Exception as exc:  # a damaged chunk: the codec's own error (IsalError, zlib, OSError...)
+                raise StoreError(f"{self.path}: sample {key!r}, array {name!r} cannot be decoded "
+                                 f"({type(exc).__name__}: {exc}); the file is damaged") from None
         return out
+
+    def object_id(self, item: int | str) -> str | None:
+        """The sample's object id (None when it has none); StoreError for damaged metadata."""
+        try:
+            a = self.group(item).attrs
+            return _text(a["object_id"]) if "object_id" in a else None
+        except StoreError:
+            raise
+        except Exception as exc:
+            raise StoreError(f"{self.path}: sample {self._key_of(item)!r}: attribute object_id cannot be read "
+                             f"({type(exc).__name__}: {exc}); the file is damaged") from None
 
     def extra(self, item: int | str) -> dict[str, Any]:
         """The ``extra`` JSON attribute of a sample (derived stores: ratio, decision...), or {}."""
-        a = self.h5["samples"][self._key_of(item)].attrs
-        return json.loads(a["extra"]) if "extra" in a else {}
+        a = self.group(item).attrs
+        try:
+            return json.loads(a["extra"]) if "extra" in a else {}
+        except (TypeError, ValueError) as exc:
+            raise StoreError(f"{self.path}: sample {self._key_of(item)!r}: attribute 'extra' is not JSON ({exc})") from None
 
     def background(self, name: str) -> np.ndarray:
         """The background frame ``name`` (Cornell), (H, W, 3) uint8."""
@@ -775,13 +839,66 @@ class Store:
 
     @property
     def ingest_report(self) -> dict[str, Any]:
-        return json.loads(self.h5["ingest"].attrs["report"]) if "ingest" in self.h5 else {}
+        """The ingest report recorded in the store ({} for a store without one)."""
+        try:
+            report = json.loads(self.h5["ingest"].attrs["report"]) if "ingest" in self.h5 else {}
+            if not isinstance(report, dict):
+                raise TypeError(f"a JSON {type(report).__name__}, not an object")
+            return report
+        except Exception as exc:  # KeyError, ValueError, TypeError, h5py's errors: a damaged record
+            raise StoreError(f"{self.path}: /ingest report cannot be read ({type(exc).__name__}: {exc}); "
+                             "the file is damaged") from None
 
     @property
     def problems(self) -> list[Problem]:
-        if "ingest" not in self.h5:
-            return []
-        return [Problem.from_dict(json.loads(s)) for s in self.h5["ingest/problems"].asstr()[()]]
+        """Every problem recorded at ingest."""
+        try:
+            if "ingest" not in self.h5:
+                return []
+            return [Problem.from_dict(json.loads(s)) for s in self.h5["ingest/problems"].asstr()[()]]
+        except Exception as exc:
+            raise StoreError(f"{self.path}: /ingest/problems cannot be read ({type(exc).__name__}: {exc}); "
+                             "the file is damaged") from None
+
+    def summary(self) -> dict[str, Any]:
+        """What ``gkdata info`` shows: samples, objects, grasps, image sizes, problems, size on disk.
+        Raises StoreError, naming the sample, for a damaged store."""
+        rep = self.ingest_report
+        n_grasps, sizes, objects = [], set(), set()
+        for k in self.keys:
+            g = self.group(k)
+            try:
+                n_grasps.append(int(g["grasps"].shape[0]) if "grasps" in g else 0)
+                if "rgb" in g:
+                    rgb = g["rgb"]
+                    sizes.add(tuple(int(x) for x in rgb.attrs.get("shape", rgb.shape))[:2])
+                if (o := self.object_id(k)) is not None:
+                    objects.add(o)
+            except StoreError:
+                raise
+            except Exception as exc:
+                raise StoreError(f"{self.path}: sample {k!r} cannot be read ({type(exc).__name__}: {exc}); "
+                                 "the file is damaged") from None
+        a = self.h5.attrs
+        return {
+            "path": str(self.path),
+            "format_version": self.format_version,
+            "source": self.source,
+            "codec": _text(a.get("codec", "")),
+            "created": _text(a.get("created", "")),
+            "samples": len(self),
+            "objects": len(objects),
+            "grasps": int(sum(n_grasps)),
+            "grasps_per_sample": {"min": int(min(n_grasps, default=0)),
+                                  "mean": float(np.mean(n_grasps)) if n_grasps else 0.0,
+                                  "max": int(max(n_grasps, default=0))},
+            "image_sizes": [{"height": int(h), "width": int(w)} for h, w in sorted(sizes)],
+            "backgrounds": len(self.background_names),
+            "problems": len(self.problems),
+            "problems_by_kind": rep.get("problems_by_kind", {}),
+            "bytes": self.path.stat().st_size,
+            "ingest": {k: rep.get(k) for k in ("source_path", "found", "skipped", "dropped_grasps", "finished")},
+        }
 
     def close(self) -> None:
         if self._handle is not None and self._handle.pid == os.getpid():
@@ -808,16 +925,18 @@ def describe_store(path: str | os.PathLike[str]) -> dict[str, Any]:
     attributes), the document that :func:`validate_store` checks against the schema."""
 
     def attrs_of(obj: h5py.HLObject) -> dict[str, Any]:
-        out = {}
-        for k, v in obj.attrs.items():
-            if isinstance(v, bytes):
-                v = v.decode()
-            elif isinstance(v, np.ndarray):
+        def plain(v: Any) -> Any:
+            if isinstance(v, np.ndarray):
                 v = v.tolist()
             elif isinstance(v, np.generic):
                 v = v.item()
-            out[k] = v
-        return out
+            if isinstance(v, bytes):
+                return v.decode(errors="replace")
+            if isinstance(v, list):
+                return [plain(x) for x in v]
+            return v
+
+        return {k: plain(v) for k, v in obj.attrs.items()}
 
     def ds_of(ds: h5py.Dataset) -> dict[str, Any]:
         dt = ds.dtype
@@ -836,17 +955,18 @@ def describe_store(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         with h5py.File(path, "r") as h:
             return group_of(h)
-    except OSError as exc:
-        raise StoreError(f"{path}: not a readable HDF5 file ({exc})") from None
+    except Exception as exc:  # any error of h5py's on a damaged file (it even hands out None objects)
+        raise StoreError(f"{path}: not a readable HDF5 file ({type(exc).__name__}: {exc})") from None
 
 
 def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> list[str]:
     """Errors found in a store file (empty list: valid).
 
     Checks the layout against ``schemas/store.schema.json`` and, with ``check_data``, what a
-    schema cannot say: the index matches the sample groups, image arrays of one sample agree in
-    size, grasp arrays are finite with positive sizes and normalised angles, and the JSON
-    attributes parse.
+    schema cannot say: the index matches the sample groups, every array of every sample decodes
+    (each chunk is inflated: a damaged chunk is named by sample and array), image arrays of one
+    sample agree in size, grasp arrays are finite with positive sizes and normalised angles, and
+    the JSON attributes parse. Raises StoreError only when the file is no HDF5 file at all.
     """
     from gkdata.schemas import load_schema, validate
 
@@ -854,38 +974,50 @@ def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> 
     errors = [f"{path}: {e}" for e in validate(doc, load_schema("store"))]
     if not check_data or any("/groups/index" in e or "/groups/samples:" in e for e in errors):
         return errors
-    with h5py.File(path, "r") as h:
-        if "index" not in h or "keys" not in h["index"] or "samples" not in h:
-            return errors
-        keys = [k for k in h["index/keys"].asstr()[()]]
+    try:
+        store = Store(path)
+        keys = store.keys
+    except StoreError as exc:
+        return errors + [str(exc)]
+    try:
+        h = store.h5
         groups = set(h["samples"].keys())
         if len(set(keys)) != len(keys):
             errors.append(f"{path}: /index/keys holds duplicate keys")
         if set(keys) != groups:
             errors.append(f"{path}: /index/keys and /samples disagree ({len(set(keys) ^ groups)} keys differ)")
         for key in keys:
-            if key not in groups:
-                continue
-            g = h["samples"][key]
-            where = f"{path}: /samples/{key}"
-            shapes = {}
-            for name in IMAGE_ARRAYS:
-                if name in g:
-                    ds = g[name]
-                    shape = tuple(ds.attrs["shape"]) if ds.attrs.get("encoding") == "png" else ds.shape
-                    shapes[name] = tuple(shape[:2])
-            if len(set(shapes.values())) > 1:
-                errors.append(f"{where}: image arrays differ in size {shapes}")
-            for name in GRASP_ARRAYS:
-                if name in g:
-                    arr = g[name][()]
-                    if not np.isfinite(arr).all():
-                        errors.append(f"{where}/{name}: non-finite values")
-                    elif len(arr) and ((arr[:, 2:4] <= 0).any() or (arr[:, 4] < -np.pi / 2 - 1e-6).any() or (arr[:, 4] >= np.pi / 2 + 1e-6).any()):
-                        errors.append(f"{where}/{name}: sizes must be positive and theta in [-pi/2, pi/2)")
-            for attr in ("files", "problems"):
-                try:
-                    json.loads(g.attrs[attr])
-                except (KeyError, ValueError) as exc:
-                    errors.append(f"{where}: attribute {attr!r} is not JSON ({exc})")
+            if key in groups:
+                errors.extend(_sample_errors(store, key, f"{path}: /samples/{key}"))
+    finally:
+        store.close()
+    return errors
+
+
+def _sample_errors(store: Store, key: str, where: str) -> list[str]:
+    """What :func:`validate_store` finds wrong with one sample (every array decoded)."""
+    errors: list[str] = []
+    try:
+        g = store.group(key)
+        arrays = store.read(key, ARRAYS)
+    except StoreError as exc:
+        return [str(exc)]
+    shapes = {name: tuple(a.shape[:2]) for name, a in arrays.items() if name in IMAGE_ARRAYS and a is not None}
+    if len(set(shapes.values())) > 1:
+        errors.append(f"{where}: image arrays differ in size {shapes}")
+    for name in GRASP_ARRAYS:
+        arr = arrays[name]
+        if arr is None:
+            continue
+        if arr.ndim != 2 or arr.shape[1] != 5:
+            errors.append(f"{where}/{name}: shape {arr.shape}, expected (N, 5)")
+        elif not np.isfinite(arr).all():
+            errors.append(f"{where}/{name}: non-finite values")
+        elif len(arr) and ((arr[:, 2:4] <= 0).any() or (arr[:, 4] < -np.pi / 2 - 1e-6).any() or (arr[:, 4] >= np.pi / 2 + 1e-6).any()):
+            errors.append(f"{where}/{name}: sizes must be positive and theta in [-pi/2, pi/2)")
+    for attr in ("files", "problems"):
+        try:
+            json.loads(g.attrs[attr])
+        except (KeyError, TypeError, ValueError, OSError) as exc:
+            errors.append(f"{where}: attribute {attr!r} is not JSON ({exc})")
     return errors

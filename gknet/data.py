@@ -552,12 +552,7 @@ class GraspTransform:
 
 
 def _object_ids(store: Store, keys: Sequence[str]) -> dict[str, str | None]:
-    samples = store.h5["samples"]
-    out: dict[str, str | None] = {}
-    for k in keys:
-        o = samples[k].attrs.get("object_id")
-        out[k] = None if o is None else (o.decode() if isinstance(o, bytes) else str(o))
-    return out
+    return {k: store.object_id(k) for k in keys}
 
 
 def split_keys(
