@@ -38,13 +38,13 @@ from typing import Any
 
 from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
-from gkdata.shard import SUFFIX
+from gkdata.shard import SUFFIX, ShardError, verify_shard
 
 __all__ = ["IngestOptions", "IngestError", "StrictError", "ingest", "DROP_KINDS"]
 
 JOB_VERSION = 2  # 2: flat shard files (gkdata.shard) instead of HDF5 shards
 #: problem kinds that mean one rectangle / grasp line was dropped
-DROP_KINDS = ("nan_corner", "malformed_line", "incomplete_rectangle", "degenerate_rectangle", "non_finite")
+DROP_KINDS = ("nan_corner", "malformed_line", "incomplete_rectangle", "degenerate_rectangle", "non_finite", "out_of_range")
 
 
 class IngestError(Exception):
@@ -412,6 +412,18 @@ def _lock(work: Path) -> Any:
     return fh
 
 
+def check_output(opts: IngestOptions) -> None:
+    """Refuse (:class:`~gkdata.outputs.OutputConflictError`) an output that is the source, the object
+    map, a file inside the source folder, or an existing path that is not a regular file."""
+    from gkdata.outputs import OutputConflictError, check_outputs, check_replaceable
+
+    check_outputs([("-o", opts.out)], [("the source", opts.src), ("the object map", opts.object_map)])
+    src = os.path.realpath(opts.src)
+    if os.path.isdir(src) and os.path.realpath(opts.out).startswith(src.rstrip(os.sep) + os.sep) and os.path.lexists(opts.out):
+        raise OutputConflictError(f"-o {opts.out} is a file inside the source folder {opts.src}; it would be overwritten")
+    check_replaceable(opts.out)
+
+
 def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool, Any]:
     out = Path(opts.out)
     work = out.with_name(out.name + ".partial")
@@ -479,6 +491,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         raise StrictError(discovery_problems[0])
     keys = [r.key for r in refs]
     job = opts.job(keys)
+    check_output(opts)
     work, resumed, lock = _prepare_output(opts, job)
     out = Path(opts.out)
     if opts.resume and out.exists() and not work.exists():
@@ -492,6 +505,14 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         p.unlink(missing_ok=True)
     for p in out.parent.glob(out.name + ".tmp-*"):
         p.unlink(missing_ok=True)  # an assembler's file of a killed run (we hold the job's lock)
+    damaged = []
+    for p in shard_paths:
+        if p.exists():
+            try:
+                verify_shard(p)  # a committed shard is trusted only if its bytes are those written
+            except ShardError as exc:
+                damaged.append(str(exc))
+                p.unlink()
     done = {i for i, p in enumerate(shard_paths) if p.exists()}
     pending = [i for i in range(len(shards)) if i not in done]
     total = len(refs)
@@ -510,8 +531,11 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         ahead = _AheadAssembler(out, work, len(shard_paths), opts.fmt, opts.codec,
                                 feed=opts.workers == 1 or len(pending) <= 1)
     try:
-        return _finish_job(opts, reader, shards, shard_paths, pending, done, work, out, lock, resumed,
-                           discovery_problems, total, tick, progress, ahead, t0)
+        report = _finish_job(opts, reader, shards, shard_paths, pending, done, work, out, lock, resumed,
+                             discovery_problems, total, tick, progress, ahead, t0)
+        if damaged:
+            report["damaged_shards"] = damaged
+        return report
     finally:
         if ahead is not None:
             ahead.close()
@@ -583,6 +607,8 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
         "seconds": 0.0,
         "finished": _now(),
     }
+    if getattr(reader, "object_ids", None) is not None:  # Cornell: z.txt, the --object-map, or none
+        report["object_ids"] = reader.object_ids
     assembled = 0
 
     def on_sample() -> None:

@@ -1,5 +1,5 @@
-"""What the dataset readers share: a file tree that may be a folder or zip archives, safe image
-decoding, and the error type that aborts one sample.
+"""What the dataset readers share: a file tree that may be a folder, zip archives or tar archives
+(:mod:`gkdata.readers.archive`), safe image decoding, and the error type that aborts one sample.
 
 Nothing here knows a dataset format; the Cornell and Jacquard readers build on it.
 """
@@ -11,17 +11,25 @@ import os
 import posixpath
 import re
 import struct
+import tarfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+from gkdata.readers.archive import is_tar_file, is_tar_name, open_member, tar_index
 from gkdata.sample import Problem, SourceFile
 
 __all__ = [
     "MAX_PIXELS",
+    "IMAGE_CAP",
+    "beyond_float32",
+    "parse_decimal",
+    "size_cap",
     "SampleError",
     "SourceTree",
     "SampleRef",
@@ -34,6 +42,28 @@ __all__ = [
 
 #: images whose header announces more pixels than this are refused before decoding
 MAX_PIXELS = 50_000_000
+#: image files larger than this are refused unread (a real Jacquard perfect-depth TIFF is ~4 MB)
+IMAGE_CAP = 256 * 2**20
+
+_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_NON_FINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"}
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def parse_decimal(token: str) -> float:
+    """A number as the datasets write them: a plain decimal (``12``, ``-3.5``, ``1e-3``) or a
+    NaN / infinity token (Cornell's NaN rectangles; callers report non-finite values). Python's
+    other float syntaxes (``1_000``, ``0x1p3``, full-width digits) raise ValueError."""
+    t = token.strip()
+    if _DECIMAL.fullmatch(t) or t.lower() in _NON_FINITE:
+        return float(t)
+    raise ValueError(f"{token!r} is not a plain decimal number")
+
+
+def beyond_float32(values: "np.ndarray | list[float]") -> bool:
+    """True when a finite value is too large in magnitude to be stored as float32 (it would be inf)."""
+    a = np.abs(np.asarray(values, np.float64))
+    return bool((np.isfinite(a) & (a > FLOAT32_MAX)).any())
 
 ZIP_SEP = "!"
 
@@ -63,13 +93,16 @@ def _unsafe_member(name: str) -> bool:
 
 
 class SourceTree:
-    """A read-only view of a dataset root: a folder, a zip file, or a folder holding zip files.
+    """A read-only view of a dataset root: a folder, a zip or tar archive, or a folder holding
+    zip and tar archives (``.zip``, ``.tar``, ``.tar.gz``, ``.tgz``).
 
-    Paths are POSIX strings relative to the root; a zip member is named ``<archive>!<member>``
-    where ``<archive>`` is the zip's path relative to the root (or its file name when the root is
-    the zip itself). Zip members that are absolute or climb out with ``..`` are refused and
-    reported in :attr:`problems`. Opening is cheap; zip handles are opened lazily per process, so
-    a tree can be pickled to worker processes.
+    Paths are POSIX strings relative to the root; an archive member is named
+    ``<archive>!<member>`` where ``<archive>`` is the archive's path relative to the root (or its
+    file name when the root is the archive itself). Members that are absolute or climb out with
+    ``..`` are refused and reported in :attr:`problems`, and so are a tar's links, devices and
+    FIFOs (:mod:`gkdata.readers.archive`, which also says what random access into a ``.tar.gz``
+    costs). Opening is cheap; zip handles are opened lazily per process and tar indexes are kept
+    per process, so a tree can be pickled to worker processes.
     """
 
     def __init__(self, root: str | os.PathLike[str]):
@@ -120,6 +153,24 @@ class SourceTree:
                 continue
             out.append(f"{archive}{ZIP_SEP}{info.filename}")
 
+    def _scan_tar(self, archive: str, out: list[str]) -> None:
+        try:
+            idx = tar_index(self._zip_path(archive))
+        except (tarfile.TarError, OSError, EOFError, zlib.error, ValueError) as exc:
+            self.problems.append(Problem("unreadable_archive", archive, f"cannot open tar archive: {exc}", "error"))
+            return
+        for kind, message, value in idx.problems:
+            self.problems.append(Problem(kind, archive, message, "error" if kind != "duplicate_member" else "warning",
+                                         value=value))
+        out.extend(f"{archive}{ZIP_SEP}{name}" for name in idx.members)
+
+    def _is_tar(self, archive: str) -> bool:
+        """Whether the archive ``archive`` (a tree path) is read as a tar: by its name inside a
+        folder (as zips are), by its content when the root is the archive itself."""
+        if self.root.is_file():
+            return not zipfile.is_zipfile(self.root) and (is_tar_name(self.root.name) or is_tar_file(self.root))
+        return is_tar_name(archive)
+
     def paths(self) -> list[str]:
         """All file paths in the tree, sorted (deterministic)."""
         if self._paths is not None:
@@ -128,8 +179,10 @@ class SourceTree:
         if self.root.is_file():
             if zipfile.is_zipfile(self.root):
                 self._scan_zip(self.root.name, out)
+            elif self._is_tar(self.root.name):
+                self._scan_tar(self.root.name, out)
             else:
-                raise ValueError(f"{self.root}: not a folder or a zip archive")
+                raise ValueError(f"{self.root}: not a folder, a zip archive or a tar archive")
         else:
             for dirpath, dirnames, filenames in os.walk(self.root):
                 dirnames.sort()
@@ -137,18 +190,28 @@ class SourceTree:
                     rel = Path(dirpath, fn).relative_to(self.root).as_posix()
                     if fn.lower().endswith(".zip"):
                         self._scan_zip(rel, out)
+                    elif is_tar_name(fn):
+                        self._scan_tar(rel, out)
                     else:
                         out.append(rel)
         out.sort()
         self._paths = out
         return out
 
-    def read_bytes(self, path: str) -> bytes:
-        """The bytes of one file; raises OSError (or zipfile errors) when it cannot be read."""
+    def read_bytes(self, path: str, *, cap: int | None = None) -> bytes:
+        """The bytes of one file, at most ``cap`` (default :func:`size_cap` of its name); raises
+        OSError (or zipfile errors) when it cannot be read, :class:`~gkdata.outputs.InputTooLargeError`
+        over the cap (after reading at most ``cap + 1`` bytes: memory stays bounded whatever a
+        zip member's header claims; a tar member is read through its own index, see
+        :mod:`gkdata.readers.archive`)."""
+        cap = size_cap(path) if cap is None else cap
         if ZIP_SEP in path and not (self.root / path).exists():
             archive, member = path.split(ZIP_SEP, 1)
-            return self._zip(archive).read(member)
-        return (self.root / path).read_bytes()
+            if self._is_tar(archive):
+                return read_capped(open_member(self._zip_path(archive), member), cap, what=_what(path), name=path)
+            with self._zip(archive).open(member) as f:
+                return read_capped(f, cap, what=_what(path), name=path)
+        return read_capped(self.root / path, cap, what=_what(path), name=path)
 
     def describe(self) -> str:
         return str(self.root)
@@ -159,10 +222,28 @@ class SourceTree:
         self._zips.clear()
 
 
+def size_cap(path: str) -> int:
+    """The size cap of a source file by its name: text files (grasp lists, mappings) and PCD
+    point clouds get :data:`gkdata.outputs.TEXT_CAPS`, images :data:`IMAGE_CAP`."""
+    name = path.lower()
+    if name.endswith(".txt"):
+        return TEXT_CAPS["grasps"]
+    if name.endswith(".pcd"):
+        return TEXT_CAPS["pcd"]
+    return IMAGE_CAP
+
+
+def _what(path: str) -> str:
+    return "text file" if path.lower().endswith(".txt") else "point cloud" if path.lower().endswith(".pcd") else "file"
+
+
 def read_source(tree: SourceTree, path: str, key: str) -> bytes:
-    """The bytes of one of a sample's files; any failure becomes a SampleError for that sample."""
+    """The bytes of one of a sample's files; any failure becomes a SampleError for that sample
+    (kind ``too_large`` over its size cap, ``unreadable_file`` otherwise)."""
     try:
         return tree.read_bytes(path)
+    except InputTooLargeError as exc:
+        raise SampleError(Problem("too_large", path, f"{exc}; sample skipped", "error", key=key)) from None
     except Exception as exc:  # OSError, zip errors, CRC mismatch
         raise SampleError(Problem("unreadable_file", path, f"cannot read: {exc}", "error", key=key)) from None
 

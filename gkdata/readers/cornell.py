@@ -3,8 +3,12 @@
 Per frame: ``pcdNNNNr.png`` (640x480 RGB), ``pcdNNNNcpos.txt`` / ``pcdNNNNcneg.txt`` (4 lines
 ``x y`` per rectangle, corners p0..p3, edge p0->p1 the opening direction), depth from the point
 cloud ``pcdNNNN.txt`` (PCD v0.7 ASCII) or, when absent, a GG-CNN style ``pcdNNNNd.tiff``.
-Background frames ``pcdbNNNNr.png`` and ``backgroundMapping.txt`` are read when present; object
-ids only come from an object map the user supplies (see :func:`parse_object_map`).
+Background frames ``pcdbNNNNr.png`` and ``backgroundMapping.txt`` are read when present. Object ids
+come from the download's ``z.txt`` when SRC holds one (in a folder, a part or an archive; one line
+per rectangle, four space-separated fields: the image id ``0000``-``1034``, the object id
+``0``-``281``, a short description, the background id; only the first two are used), or from an
+object map the user supplies, which overrides it (both parsed by :func:`parse_object_map`).
+With a map, a frame that it does not list is a counted ``missing_object_id`` warning.
 
 Quirks handled here and nowhere else: CRLF / mixed line endings and trailing spaces, NaN corners
 (the rectangle is dropped and reported with its line), empty cneg files, any corner winding.
@@ -18,14 +22,17 @@ from collections.abc import Iterator
 import numpy as np
 
 from gkdata.geometry import corners_to_grasps
+from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
 from gkdata.readers.common import (
     SampleError,
     SampleRef,
     SourceTree,
     basename,
     decode_image,
+    beyond_float32,
     decode_text,
     file_record,
+    parse_decimal,
     read_source,
 )
 from gkdata.readers.pcd import CORNELL_SHAPE, parse_pcd_depth
@@ -69,13 +76,16 @@ def parse_rectangles(
             try:
                 if len(parts) != 2:
                     raise ValueError
-                pts[j] = (float(parts[0]), float(parts[1]))
+                pts[j] = (parse_decimal(parts[0]), parse_decimal(parts[1]))
             except ValueError:
-                bad = Problem("malformed_line", file, f"corner of rectangle {rect_no} is not two numbers 'x y'; rectangle dropped",
-                              line=lineno, value=s[:80], key=key)
+                bad = Problem("malformed_line", file, f"corner of rectangle {rect_no} is not two plain decimal numbers 'x y'; "
+                              "rectangle dropped", line=lineno, value=s[:80], key=key)
                 break
             if not np.isfinite(pts[j]).all() and bad is None:
                 bad = Problem("nan_corner", file, f"rectangle {rect_no} has a non-finite corner; dropped",
+                              line=lineno, value=s[:80], key=key)
+            elif beyond_float32(pts[j]) and bad is None:
+                bad = Problem("out_of_range", file, f"rectangle {rect_no} has a corner too large for float32; dropped",
                               line=lineno, value=s[:80], key=key)
         if bad is not None:
             problems.append(bad)
@@ -85,6 +95,12 @@ def parse_rectangles(
     if not corners:
         return np.zeros((0, 5), np.float32), problems
     grasps = corners_to_grasps(np.stack(corners).astype(np.float32))
+    huge = ~np.isfinite(grasps).all(axis=1)  # corners that fit float32 but whose sides do not
+    if huge.any():
+        for i in np.flatnonzero(huge):
+            problems.append(Problem("out_of_range", file, "rectangle's size is too large for float32; dropped",
+                                    line=first_lines[i], value=str(corners[i].tolist())[:80], key=key))
+        grasps, first_lines = grasps[~huge], [n for n, h in zip(first_lines, huge) if not h]
     small = (grasps[:, 2] < min_size) | (grasps[:, 3] < min_size)
     if small.any():
         for i in np.flatnonzero(small):
@@ -102,12 +118,13 @@ def _image_id(token: str) -> int | None:
 
 
 def parse_object_map(text: str, *, file: str) -> tuple[dict[str, str], list[Problem]]:
-    """Image key -> object id from a user's object map.
+    """Image key -> object id from a user's object map or Cornell's ``z.txt``.
 
     One entry per line: ``<image> <object>`` separated by whitespace, a comma, a semicolon or a tab;
-    further columns (a description) are ignored; ``<image>`` is ``100``, ``0100`` or ``pcd0100``; a
-    first line whose image column is not a number is taken as a header. Malformed lines and
-    contradictory duplicates are reported.
+    further columns (z.txt's description and background id) are ignored; ``<image>`` is ``100``,
+    ``0100`` or ``pcd0100``; a first line whose image column is not a number is taken as a header.
+    z.txt repeats an image on every one of its rectangles' lines: repeats that agree are one entry.
+    Malformed lines and contradictory duplicates (the first is kept) are reported.
     """
     out: dict[str, str] = {}
     problems: list[Problem] = []
@@ -166,6 +183,8 @@ class CornellReader:
         self.object_map: dict[str, str] = {}
         self.background_map: dict[str, str] = {}
         self.backgrounds: dict[str, str] = {}
+        #: where the object ids came from (the ingest report's ``object_ids``), set by discover()
+        self.object_ids: dict[str, object] | None = None
 
     def discover(self) -> tuple[list[SampleRef], list[Problem]]:
         """Sample references sorted by key, and the problems found while listing files."""
@@ -173,6 +192,7 @@ class CornellReader:
         frames: dict[str, dict[str, str]] = {}
         dups: list[Problem] = []
         mapping_files: list[str] = []
+        z_files: list[str] = []
         for path in self.tree.paths():
             name = basename(path)
             m = _FRAME.match(name)
@@ -190,6 +210,8 @@ class CornellReader:
                 self.backgrounds.setdefault(f"pcdb{b.group(1)}", path)
             elif name == "backgroundMapping.txt":
                 mapping_files.append(path)
+            elif name.lower() == "z.txt":
+                z_files.append(path)
         problems.extend(self.tree.problems)
         problems.extend(dups)
         for path in mapping_files:
@@ -201,9 +223,24 @@ class CornellReader:
             from pathlib import Path
 
             p = Path(self.object_map_path)
-            text = decode_text(p.read_bytes(), file=str(p), key=None, problems=problems)
+            text = decode_text(read_capped(p, TEXT_CAPS["object_map"], what="object map"), file=str(p), key=None,
+                               problems=problems)
             self.object_map, probs = parse_object_map(text, file=str(p))
             problems.extend(probs)
+            source, map_files = "object map", [str(p)]
+        elif z_files:
+            self.object_map = self._read_z_files(z_files, problems)
+            source, map_files = "z.txt", z_files
+        else:
+            source, map_files = None, []
+        missing = [k for k in sorted(frames) if k not in self.object_map] if source else sorted(frames)
+        if source:
+            for k in missing:
+                problems.append(Problem("missing_object_id", map_files[0], f"{k} is not in the {source}; it has no object id "
+                                        "(object-wise splits place it by its key)", key=k))
+        self.object_ids = {"source": source, "files": map_files,
+                           "objects": len({self.object_map[k] for k in frames if k in self.object_map}),
+                           "frames": len(frames) - len(missing), "missing": len(missing)}
         refs = []
         for key in sorted(frames):
             extra = {}
@@ -213,6 +250,29 @@ class CornellReader:
                 extra["background"] = self.background_map[key]
             refs.append(SampleRef(key, frames[key], extra))
         return refs, problems
+
+    def _read_z_files(self, paths: list[str], problems: list[Problem]) -> dict[str, str]:
+        """Image key -> object id from every ``z.txt`` of the tree (sorted paths; an image that a
+        later file maps to another object keeps the first one, reported)."""
+        out: dict[str, str] = {}
+        for path in paths:
+            try:
+                data = self.tree.read_bytes(path, cap=TEXT_CAPS["object_map"])
+            except InputTooLargeError as exc:
+                problems.append(Problem("too_large", path, f"{exc}; its object ids are not used", "error"))
+                continue
+            except Exception as exc:  # OSError, archive errors
+                problems.append(Problem("unreadable_file", path, f"cannot read z.txt: {exc}; its object ids are not used", "error"))
+                continue
+            mapping, probs = parse_object_map(decode_text(data, file=path, key=None, problems=problems), file=path)
+            problems.extend(probs)
+            for k, obj in mapping.items():
+                if k in out and out[k] != obj:
+                    problems.append(Problem("duplicate_key", path, f"{k} mapped to {obj!r} here and to {out[k]!r} by an "
+                                            "earlier z.txt; the first kept", value=obj, key=k))
+                    continue
+                out.setdefault(k, obj)
+        return out
 
     def background_refs(self) -> list[tuple[str, str]]:
         """(name, path) of every background frame, sorted by name."""

@@ -22,9 +22,11 @@ from gkdata.readers.common import (
     SourceTree,
     basename,
     decode_image,
+    beyond_float32,
     decode_text,
     dirname,
     file_record,
+    parse_decimal,
     read_source,
 )
 from gkdata.sample import Problem, Sample
@@ -32,6 +34,8 @@ from gkdata.sample import Problem, Sample
 __all__ = ["JacquardReader", "parse_jacquard_grasps"]
 
 _FILE = re.compile(r"^(\d+)_([0-9A-Za-z]+)_(RGB\.png|mask\.png|perfect_depth\.tiff|stereo_depth\.tiff|grasps\.txt)$")
+#: a file named like a Jacquard file whose object id is not the dataset's letters and digits
+_NEAR_FILE = re.compile(r"^(\d+)_(.+)_(RGB\.png|mask\.png|perfect_depth\.tiff|stereo_depth\.tiff|grasps\.txt)$")
 _ROLE = {
     "RGB.png": "rgb",
     "mask.png": "mask",
@@ -57,17 +61,25 @@ def parse_jacquard_grasps(text: str, *, file: str, key: str | None = None) -> tu
         try:
             if len(parts) != 5:
                 raise ValueError(f"expected 5 fields 'x;y;theta;opening;jaw', found {len(parts)}")
-            x, y, t, o, j = (float(p) for p in parts)
+            x, y, t, o, j = (parse_decimal(p) for p in parts)
         except ValueError as exc:
-            msg = str(exc) if "expected" in str(exc) else "a field is not a number"
+            msg = str(exc) if "expected" in str(exc) else "a field is not a plain decimal number"
             problems.append(Problem("malformed_line", file, f"{msg}; line dropped", line=i + 1, value=s[:80], key=key))
             continue
         if not np.isfinite([x, y, t, o, j]).all():
             problems.append(Problem("non_finite", file, "non-finite value; line dropped", line=i + 1, value=s[:80], key=key))
             continue
+        if beyond_float32([x, y, t, o, j]):
+            problems.append(Problem("out_of_range", file, "a value is too large for float32 (it would be stored as inf); "
+                                    "line dropped", line=i + 1, value=s[:80], key=key))
+            continue
         if o <= 0 or j <= 0:
             problems.append(Problem("degenerate_rectangle", file, "opening or jaw size is not positive; line dropped",
                                     line=i + 1, value=s[:80], key=key))
+            continue
+        if np.float32(o) == 0 or np.float32(j) == 0:
+            problems.append(Problem("out_of_range", file, "opening or jaw size is 0 in float32 (too small to store); "
+                                    "line dropped", line=i + 1, value=s[:80], key=key))
             continue
         rows.append((x, y, o, j, t))
     if not rows:
@@ -95,6 +107,10 @@ class JacquardReader:
         for path in self.tree.paths():
             m = _FILE.match(basename(path))
             if not m:
+                near = _NEAR_FILE.match(basename(path))
+                if near:
+                    problems.append(Problem("bad_object_id", path, f"object id {near.group(2)!r} is not letters and digits "
+                                            "(Jacquard's ids are); file skipped", "error", value=near.group(2)))
                 continue
             n, obj, suffix = m.groups()
             key = f"{n}_{obj}"
