@@ -13,6 +13,8 @@ from typing import Any
 
 import click
 
+from cli.common import dumps, guard_folder, guard_outputs
+
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 
 
@@ -30,7 +32,7 @@ def _human_bytes(n: float) -> str:
 
 
 def _print_json(obj: Any) -> None:
-    click.echo(json.dumps(obj, indent=2, sort_keys=False))
+    click.echo(dumps(obj, indent=2))
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -71,7 +73,8 @@ def cli() -> None:
               "RGB/mask as PNG bytes (needs OpenCV to read). See BENCHMARKS.md.")
 @click.option("--object-map", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="Cornell only: file mapping image -> object id, one '<image> <object>' per line "
-              "(image as 100, 0100 or pcd0100; whitespace, comma or ';'). Default: no object ids.")
+              "(image as 100, 0100 or pcd0100; whitespace, comma or ';'). Default: the z.txt of the Cornell "
+              "download when SRC holds one (object ids for object-wise splits), else no object ids.")
 @click.option("--shard-size", default=32, show_default=True, type=click.IntRange(1, 100000),
               help="Samples per shard, the unit of work that a crash can lose and --resume redoes.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object instead of a table.")
@@ -79,12 +82,19 @@ def ingest(fmt: str, src: str, out: str, workers: int, resume: bool, strict: boo
            object_map: str | None, shard_size: int, as_json: bool) -> None:
     """Read a Cornell or Jacquard dataset from SRC into one HDF5 store.
 
-    SRC is the dataset folder as downloaded, a zip archive of it, or a folder of zip archives
-    (Jacquard's parts are read straight from the zips). Bad samples are skipped and every problem
-    is recorded with its file, line and value; the summary counts them by kind.
+    SRC is the dataset folder as downloaded, a zip or tar archive of it (.zip, .tar, .tar.gz,
+    .tgz), or a folder of such archives (Jacquard's parts are read straight from the zips).
+    Nothing is extracted. A .tar.gz / .tgz is decompressed once in full to index it (about the time
+    gunzip takes, and at most ~40 KB of memory per 2 MB of tar data), then read in any order: on
+    the real Jacquard samples ingest from a .tgz took 1.1x the time from the folder, a .tar 1.0x
+    (BENCHMARKS.md). Archive members that are symbolic or hard links, devices, or named outside
+    the archive are refused and reported. Cornell object ids come from the download's z.txt when SRC
+    holds one. Bad samples are skipped and every problem is recorded with its file, line and
+    value; the summary counts them by kind.
     """
     from gkdata.ingest import IngestError, IngestOptions, StrictError
     from gkdata.ingest import ingest as run_ingest
+    from gkdata.outputs import OutputConflictError
 
     opts = IngestOptions(fmt=fmt, src=src, out=out, workers=workers, resume=resume, strict=strict,
                          overwrite=overwrite, codec=codec, object_map=object_map, shard_size=shard_size)
@@ -92,8 +102,12 @@ def ingest(fmt: str, src: str, out: str, workers: int, resume: bool, strict: boo
         report = _with_progress(lambda cb: run_ingest(opts, progress=cb), quiet=as_json)
     except StrictError as exc:
         _fail(str(exc), EXIT_CHECK)
+    except OutputConflictError as exc:
+        _fail(str(exc), EXIT_USAGE)
     except IngestError as exc:
         _fail(str(exc), EXIT_IO)
+    except OSError as exc:  # a full disk: the store is not written (OUT.partial/ keeps the committed shards)
+        _fail(f"{out}: could not write the store ({exc.strerror or exc}); --resume continues after space is freed", EXIT_IO)
     if as_json:
         _print_json(report)
     else:
@@ -135,6 +149,11 @@ def _print_ingest_table(r: dict[str, Any]) -> None:
     rows += [(f"  {k}", str(v)) for k, v in r["problems_by_kind"].items()]
     if r.get("backgrounds"):
         rows.append(("background frames", str(r["backgrounds"])))
+    if r.get("object_ids"):
+        o = r["object_ids"]
+        rows.append(("object ids", f"from {o['source']}: {o['objects']} objects"
+                     + (f"; {o['missing']} frames not in it" if o["missing"] else "") if o["source"]
+                     else "none (no z.txt in SRC, no --object-map): splits are image-wise"))
     rows += [
         ("bytes in / out", f"{_human_bytes(r['bytes_in'])} / {_human_bytes(r['bytes_out'])}"),
         ("codec, workers", f"{r['codec']}, {r['workers']}"),
@@ -142,6 +161,8 @@ def _print_ingest_table(r: dict[str, Any]) -> None:
     ]
     if r.get("resumed_shards"):
         rows.append(("resumed shards", str(r["resumed_shards"])))
+    if r.get("damaged_shards"):
+        rows.append(("damaged shards redone", f"{len(r['damaged_shards'])}: {r['damaged_shards'][0]}"))
     if r.get("note"):
         rows.append(("note", r["note"]))
     for a, b in rows:
@@ -158,40 +179,17 @@ def _open(path: str) -> Any:
         _fail(str(exc), EXIT_IO)
 
 
-def store_info(store: Any) -> dict[str, Any]:
-    import numpy as np
-
-    rep = store.ingest_report
-    n_grasps = [len(store.h5["samples"][k]["grasps"]) for k in store.keys]
-    sizes = sorted({tuple(store.h5["samples"][k]["rgb"].attrs.get("shape", store.h5["samples"][k]["rgb"].shape))[:2]
-                    for k in store.keys})
-    objects = {store.h5["samples"][k].attrs.get("object_id") for k in store.keys} - {None}
-    return {
-        "path": str(store.path),
-        "format_version": store.format_version,
-        "source": store.source,
-        "codec": str(store.h5.attrs.get("codec", "")),
-        "created": str(store.h5.attrs.get("created", "")),
-        "samples": len(store),
-        "objects": len(objects),
-        "grasps": int(sum(n_grasps)),
-        "grasps_per_sample": {"min": int(min(n_grasps, default=0)), "mean": float(np.mean(n_grasps)) if n_grasps else 0.0,
-                              "max": int(max(n_grasps, default=0))},
-        "image_sizes": [{"height": int(h), "width": int(w)} for h, w in sizes],
-        "backgrounds": len(store.background_names),
-        "problems": len(store.problems),
-        "problems_by_kind": rep.get("problems_by_kind", {}),
-        "bytes": store.path.stat().st_size,
-        "ingest": {k: rep.get(k) for k in ("source_path", "found", "skipped", "dropped_grasps", "finished")},
-    }
-
-
 @cli.command()
 @click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 def info(store: str, as_json: bool) -> None:
     """Summarise a store: samples, objects, grasps, image sizes, problems recorded at ingest."""
-    d = store_info(_open(store))
+    from gkdata.store import StoreError
+
+    try:
+        d = _open(store).summary()
+    except (StoreError, OSError) as exc:  # a damaged store: its own message, no traceback
+        _fail(str(exc).strip("'\""), EXIT_IO)
     if as_json:
         _print_json(d)
         return
@@ -329,7 +327,8 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
     t.add_row("build-ajd", b.get("skipped") or f"kept {b['kept']}, dropped {b['dropped']}; precision {b['precision']:.2f}, "
               f"recall {b['recall']:.2f} vs the planted defects", f"{b['seconds']}")
     r = st["render_gt"]
-    t.add_row("render-gt", f"{r['kept']} of {r['grasps']} grasps kept ({100 * r['collision_drop_rate']:.1f} % collisions)", f"{r['seconds']}")
+    t.add_row("render-gt", f"{r['kept']} of {r['distinct_grasps']} distinct grasps kept ({100 * r['collision_drop_rate']:.1f} % "
+              f"collisions; {r['duplicate_keypoints']} of {r['grasps']} repeat another's keypoints)", f"{r['seconds']}")
     e = st["eval_oracle"]
     t.add_row("eval --oracle", f"top-1 {100 * e['top1_accuracy']:.1f} %, top-5 {100 * e['top5_accuracy']:.1f} %", f"{e['seconds']}")
     if "train" in st:
@@ -360,7 +359,9 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
 def render_gt(store: str, classes: int, stride: int, input_size: int, radius: str, as_json: bool) -> None:
     """Render keypoint ground truth for every sample into STORE (/derived/targets).
 
-    Collision-free mapping (first grasp in stored order wins, CONVENTIONS.md); the targets are
+    Collision-free mapping (first grasp in stored order wins, CONVENTIONS.md); a grasp that repeats
+    an earlier one's lm and rm pixels and orientation class (a jaw-size variant) is counted as a
+    duplicate, not a collision, and the collision rate is over the distinct grasps. The targets are
     kept in compact form (kept grasps' classes, peak indices, offsets, radii) with the settings
     that made them; heatmaps are re-drawn from them on demand. The store is rewritten atomically.
     """
@@ -375,8 +376,13 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     import time
 
     t0 = time.perf_counter()
-    arrays, attrs = _with_progress(lambda cb: render_store(s, settings, progress=lambda d, n: cb("render", d, n)), quiet=as_json)
-    s.close()
+    try:
+        arrays, attrs = _with_progress(lambda cb: render_store(s, settings, progress=lambda d, n: cb("render", d, n)),
+                                       quiet=as_json)
+    except (StoreError, KeyError) as exc:  # a damaged store: nothing is written
+        _fail(str(exc).strip("'\""), EXIT_IO)
+    finally:
+        s.close()
     try:
         write_derived(store, "targets", arrays, attrs)
     except (OSError, StoreError) as exc:  # a full disk, a read-only folder: the store is left as it was
@@ -393,7 +399,9 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     for a, b in [
         ("samples", str(summary["samples"])),
         ("grasps / kept", f"{summary['grasps']} / {summary['kept']}"),
-        ("dropped by collisions", f"{summary['dropped_collision']} ({100 * summary['collision_drop_rate']:.1f} %)"),
+        ("repeating another's keypoints", f"{summary['duplicate_keypoints']} (jaw-size variants: not collisions)"),
+        ("distinct grasps", str(summary["distinct_grasps"])),
+        ("dropped by collisions", f"{summary['dropped_collision']} ({100 * summary['collision_drop_rate']:.1f} % of distinct grasps)"),
         ("dropped outside the map", str(summary["dropped_outside"])),
         ("kept per image", f"min {kp['min']}, mean {kp['mean']:.1f}, max {kp['max']}"),
         ("settings", f"{classes} classes, stride {stride}, input {input_size}, radius {radius}"),
@@ -412,22 +420,32 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
               "viewer option is given: STORE-KEY.rrd (the store's file name without .h5) in the current folder.")
 @click.option("--web", is_flag=True, help="Serve the rerun web viewer on 127.0.0.1 only and wait for Ctrl-C.")
 @click.option("--spawn", is_flag=True, help="Start a native rerun viewer (needs a display).")
-@click.option("--port", default=9090, show_default=True, type=int, help="Web viewer port with --web.")
+@click.option("--port", default=9090, show_default=True, type=click.IntRange(1, 65535), help="Web viewer port with --web.")
+@click.option("--grpc-port", default=9876, show_default=True, type=click.IntRange(1, 65535),
+              help="Port of the data server behind the web viewer with --web (127.0.0.1 only).")
 @click.option("--gt", is_flag=True, help="Overlay the ground truth rendered by 'gkdata render-gt' (heatmaps, kept grasps).")
-def show(store: str, key: str | None, index: int | None, save: str | None, web: bool, spawn: bool, port: int, gt: bool) -> None:
+def show(store: str, key: str | None, index: int | None, save: str | None, web: bool, spawn: bool, port: int,
+         grpc_port: int, gt: bool) -> None:
     """Show one sample in rerun: RGB, depth, mask, grasp rectangles and lm / rm / ct keypoints.
 
     Exactly one of --save, --web or --spawn; default --save STORE-KEY.rrd when none is given.
+    A recording is written as FILE.tmp and renamed when complete.
     """
+    from gkdata.store import StoreError
+
     if sum(bool(x) for x in (save, web, spawn)) > 1:
         _fail("give only one of --save, --web, --spawn", EXIT_USAGE)
     if key is not None and index is not None:
         _fail("give --key or --index, not both", EXIT_USAGE)
+    guard_outputs("gkdata", [("--save", save)], [("the store", store)], stores=[store])
+    guard_folder("gkdata", "--save", save)
     s = _open(store)
     try:
         sample = s[key] if key is not None else s[index or 0]
     except (KeyError, IndexError) as exc:
         _fail(str(exc).strip('"'), EXIT_IO)
+    except StoreError as exc:
+        _fail(str(exc), EXIT_IO)
     from gkdata import viz
 
     overlay = None
@@ -445,8 +463,18 @@ def show(store: str, key: str | None, index: int | None, save: str | None, web: 
         overlay = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
     if not (save or web or spawn):
         save = f"{s.path.stem}-{sample.key}.rrd"
-    mode = "save" if save else "web" if web else "spawn"
-    viz.show_sample(sample, store_name=s.path.stem, mode=mode, path=save, web_port=port, gt=overlay)
+        guard_outputs("gkdata", [("the recording", save)], [("the store", store)], stores=[store])
+    try:
+        if save:
+            from gkdata.outputs import atomic_path
+
+            with atomic_path(save) as tmp:
+                viz.show_sample(sample, store_name=s.path.stem, mode="save", path=tmp, gt=overlay)
+        else:
+            viz.show_sample(sample, store_name=s.path.stem, mode="web" if web else "spawn", web_port=port,
+                            grpc_port=grpc_port, gt=overlay)
+    except (OSError, RuntimeError) as exc:  # a full disk, a port taken, no viewer binary
+        _fail(str(exc), EXIT_IO)
     if save:
         click.echo(f"wrote {save} (open it with: rerun {save})")
 

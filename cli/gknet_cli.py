@@ -12,6 +12,9 @@ import sys
 
 import click
 
+from cli.common import dumps as _dumps
+from cli.common import guard_folder, guard_outputs
+
 EXIT_OK, EXIT_USAGE, EXIT_IO, EXIT_TRAIN = 0, 2, 3, 4
 
 
@@ -87,18 +90,20 @@ def eval_cmd(checkpoint: str | None, oracle: bool, store_path: str, split: str |
     except ValueError as exc:
         _fail(str(exc), EXIT_IO)
     if as_json:
-        click.echo(json.dumps(rep, indent=2))
+        click.echo(_dumps(rep, indent=2))
         return
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title=f"oracle evaluation of {store_path} ({split})", show_header=False)
     for a, b in [
-        ("samples", str(rep["samples"])),
+        *_sample_rows(rep),
         ("top-1 accuracy", f"{100 * rep['top1_accuracy']:.2f} %"),
         ("any-of-top-5 accuracy", f"{100 * rep['top5_accuracy']:.2f} %"),
         ("grasps / kept", f"{rep['grasps']} / {rep['kept_grasps']}"),
-        ("dropped by collisions", f"{rep['dropped_collision']} ({100 * rep['collision_drop_rate']:.1f} %)"),
+        ("repeating another's keypoints", f"{rep['duplicate_keypoints']} (jaw-size variants: not collisions)"),
+        ("distinct grasps", str(rep["distinct_grasps"])),
+        ("dropped by collisions", f"{rep['dropped_collision']} ({100 * rep['collision_drop_rate']:.1f} % of distinct grasps)"),
         ("dropped outside the map", str(rep["dropped_outside"])),
         ("fixed height h", f"{rep['height']:.2f} px ({rep['height_source']})"),
         ("preset, classes, input", f"{rep['decode']['preset']}, {rep['decode']['num_classes']}, {rep['render']['input_size'][0]} px"),
@@ -107,6 +112,16 @@ def eval_cmd(checkpoint: str | None, oracle: bool, store_path: str, split: str |
     ]:
         t.add_row(a, b)
     Console().print(t)
+
+
+def _sample_rows(rep: dict) -> list[tuple[str, str]]:
+    """Table rows that say how many images the accuracies are over, and which could not be evaluated."""
+    unusable = rep["unusable"]
+    if not unusable:
+        return [("samples", str(rep["samples"]))]
+    names = ", ".join(u["key"] for u in unusable[:10]) + (f" ... and {len(unusable) - 10} more" if len(unusable) > 10 else "")
+    return [("samples", f"{rep['samples']} of the {rep['selected']} selected: the accuracies below are over these {rep['samples']}"),
+            ("could not be evaluated", f"{len(unusable)}, left out of the accuracies: {names} (first reason: {unusable[0]['reason']})")]
 
 
 def _device(name: str) -> "torch.device":  # noqa: F821
@@ -131,6 +146,12 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
     from gknet.evaluate import evaluate_model
     from gknet.predict import _params, load_model, time_inference
 
+    from gkdata.outputs import atomic_write, dumps
+
+    out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
+    guard_outputs("gknet", [("--per-sample", out)], [("the checkpoint", checkpoint), ("the store", store_path)],
+                  stores=[store_path])
+    guard_folder("gknet", "--per-sample", out)
     dev = _device(device_name)
     try:
         model, ck = load_model(checkpoint, dev)
@@ -156,23 +177,20 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
     if speed_runs:
         xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
         rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
-    out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split.split()[0]}.jsonl"
     try:
-        with open(out, "w") as f:
-            for row in rep["per_sample"]:
-                f.write(json.dumps(row) + "\n")
+        atomic_write(out, "".join(dumps(row) + "\n" for row in rep["per_sample"]))
     except OSError as exc:
         _fail(f"{out}: could not write the per-sample results: {exc}", EXIT_IO)
     rep["per_sample_file"] = str(out)
     if as_json:
-        click.echo(json.dumps(rep, indent=2))
+        click.echo(dumps(rep, indent=2))
         return
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title=f"{checkpoint} on {store_path} ({split})", show_header=False)
     rows = [
-        ("samples", str(rep["samples"])),
+        *_sample_rows(rep),
         ("top-1 accuracy", f"{100 * rep['top1_accuracy']:.2f} % (without the orientation filter "
                            f"{100 * rep['top1_accuracy_no_filter']:.2f} %)"),
         ("any-of-top-5 accuracy", f"{100 * rep['top5_accuracy']:.2f} % (without the filter {100 * rep['top5_accuracy_no_filter']:.2f} %)"),
@@ -275,7 +293,7 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
     if int(os.environ.get("RANK", "0")) != 0:
         return  # under torchrun rank 0 reports; the other ranks' summaries know no validation
     if as_json:
-        click.echo(json.dumps(summary, indent=2))
+        click.echo(_dumps(summary, indent=2))
     else:
         b = summary["best"]
         best = f"best val top-1 {100 * b['value']:.1f} % at epoch {b['epoch']}" if b.get("value") is not None else "no val split"
@@ -302,6 +320,8 @@ def predict_cmd(checkpoint: str, image: str, depth_path: str | None, top: int, n
     from gknet.checkpoint import CheckpointError
     from gknet.predict import PREDICTION_FORMAT, load_model, predict, read_depth, read_image
 
+    guard_outputs("gknet", [("--save", save)], [("the checkpoint", checkpoint), ("the image", image), ("the depth", depth_path)])
+    guard_folder("gknet", "--save", save)
     dev = _device(device)
     try:
         model, ck = load_model(checkpoint, dev)
@@ -315,10 +335,16 @@ def predict_cmd(checkpoint: str, image: str, depth_path: str | None, top: int, n
     doc = {"format": PREDICTION_FORMAT, "format_version": "1.0", "image": image, "depth": depth_path,
            "checkpoint": checkpoint, "image_size": [int(rgb.shape[1]), int(rgb.shape[0])], **res}
     if save:
-        _save_prediction(save, rgb, depth, res)
+        from gkdata.outputs import atomic_path
+
+        try:
+            with atomic_path(save) as tmp:
+                _save_prediction(str(tmp), rgb, depth, res)
+        except OSError as exc:
+            _fail(f"{save}: cannot write the recording ({exc.strerror or exc})", EXIT_IO)
         doc["recording"] = save
     if as_json:
-        click.echo(json.dumps(doc, indent=2))
+        click.echo(_dumps(doc, indent=2))
         return
     from rich.console import Console
     from rich.table import Table

@@ -10,8 +10,22 @@ functions" and "Jacquard Dataset" sections:
   ``ct = c`` to the single centre channel.
 * Collision-free mapping (the paper's "first grasp processed wins"): grasps are taken in stored
   order; one whose integer ``lm`` pixel is already used by a kept grasp's ``lm``, or whose ``rm``
-  pixel is used by a kept grasp's ``rm`` (whatever the class), is left out and counted. A grasp
-  whose keypoints fall outside the heatmap is left out and counted separately.
+  pixel is used by a kept grasp's ``rm`` (whatever the class), is left out. A grasp whose
+  keypoints fall outside the heatmap is left out and counted apart (``dropped_outside``).
+* Duplicates are not collisions. A grasp on the map *repeats an earlier grasp's keypoints* when
+  its key ``(lm pixel, rm pixel, orientation class)`` -- the integer heatmap cells
+  ``floor(p / R)`` of ``lm`` and ``rm`` and the class ``round((theta + pi/2) C / pi) mod C``, all
+  computed after the affine that maps the image to the network input (the letterbox of
+  :func:`render_store`) -- equals that of a grasp earlier in stored order (kept or not). Such a
+  grasp would draw the very peaks the earlier one draws (Jacquard's jaw-size variants: the same
+  ``x;y;theta;opening``, another jaw size); it is left out and counted as ``duplicate_keypoints``.
+  The centre cell is not part of the key: it is the midpoint of ``lm`` and ``rm``, and on the 10
+  real Jacquard samples adding it changes no count. Every other left-out grasp on the map is a
+  real collision (``dropped_collision``); the first grasp of each key is a *distinct* grasp, so
+  per image ``kept + dropped_collision = distinct grasps`` and
+  ``kept + dropped_collision + duplicate_keypoints + dropped_outside = N``. The collision rate is
+  ``dropped_collision / distinct grasps``. (A duplicate never changes what is kept: its ``lm``
+  pixel is the earlier grasp's, so it could not be kept anyway.)
 * Peaks are Gaussians of diameter ``2r + 1``, sigma = diameter / 6, merged by element-wise maximum
   and clipped at the border. The radius ``r``:
     - ``corrected`` (default): CornerNet's corrected Gaussian radius for min overlap 0.7 of the
@@ -105,7 +119,9 @@ class Targets:
     ``lm_offset`` / ``rm_offset`` / ``ct_offset``: (K, 2) float32, (x, y) in [0, 1).
     ``lm_index`` / ``rm_index`` / ``ct_index``: (K,) int64 flat spatial index ``y * (W/R) + x``.
     ``classes``: (K,) int64 orientation class; ``radius``: (K,) int64; ``grasp_index``: (K,) int64,
-    which input grasp each kept one is. ``kept``: (N,) bool.
+    which input grasp each kept one is. ``kept``: (N,) bool. ``dropped_collision``: grasps left out
+    by a real collision; ``duplicate_keypoints``: grasps left out because they repeat an earlier
+    grasp's keypoints (module docstring); ``dropped_outside``: grasps off the map.
     """
 
     lm: np.ndarray
@@ -124,10 +140,16 @@ class Targets:
     dropped_collision: int = 0
     dropped_outside: int = 0
     settings: dict[str, Any] = field(default_factory=dict)
+    duplicate_keypoints: int = 0
 
     @property
     def num_kept(self) -> int:
         return int(len(self.grasp_index))
+
+    @property
+    def distinct_grasps(self) -> int:
+        """Grasps on the map that repeat no earlier grasp's keypoints: ``kept + dropped_collision``."""
+        return self.num_kept + self.dropped_collision
 
 
 def _radius_formula(height: np.ndarray, width: np.ndarray, min_overlap: float, *, corrected: bool) -> np.ndarray:
@@ -168,23 +190,32 @@ def _radii(g: np.ndarray, lm: np.ndarray, rm: np.ndarray, s: RenderSettings) -> 
     return np.maximum(0, np.floor(r)).astype(np.int64)
 
 
-def _collision_free(lm_pix: np.ndarray, rm_pix: np.ndarray, inside: np.ndarray) -> np.ndarray:
+def _collision_free(lm_pix: np.ndarray, rm_pix: np.ndarray, classes: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, int]:
     """Stored order, first wins: a grasp is kept unless its lm pixel is a kept lm's or its rm pixel
-    a kept rm's. (Sequential by definition; O(N) with hash sets.)"""
+    a kept rm's. Returns the kept mask (N,) and how many of the others repeat an earlier grasp's
+    key ``(lm pixel, rm pixel, class)`` (duplicates, not collisions). (Sequential by definition;
+    O(N) with hash sets.)"""
     kept = np.zeros(len(lm_pix), bool)
     used_l: set[int] = set()
     used_r: set[int] = set()
-    ls, rs = lm_pix.tolist(), rm_pix.tolist()  # Python ints: no numpy scalar per element
+    seen: set[tuple[int, int, int]] = set()
+    ls, rs, cs = lm_pix.tolist(), rm_pix.tolist(), classes.tolist()  # Python ints: no numpy scalar per element
     keep = []
+    duplicates = 0
     for i in np.flatnonzero(inside).tolist():
         a, b = ls[i], rs[i]
+        key = (a, b, cs[i])
+        if key in seen:
+            duplicates += 1
+            continue
+        seen.add(key)
         if a in used_l or b in used_r:
             continue
         used_l.add(a)
         used_r.add(b)
         keep.append(i)
     kept[keep] = True
-    return kept
+    return kept, duplicates
 
 
 def _stencil(radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -264,9 +295,11 @@ def render_targets(grasps: np.ndarray, settings: RenderSettings, *, out: Any = N
     inside = on_map(lpix) & on_map(rpix) & on_map(cpix) & np.isfinite(g).all(axis=1)
     lflat = lpix[:, 1] * Wo + lpix[:, 0]
     rflat = rpix[:, 1] * Wo + rpix[:, 0]
-    kept = _collision_free(lflat, rflat, inside)
+    all_classes = np.zeros(len(g), np.int64)
+    all_classes[inside] = angle_to_class(g[inside, 4], C)
+    kept, duplicates = _collision_free(lflat, rflat, all_classes, inside)
     idx = np.flatnonzero(kept)
-    classes = angle_to_class(g[idx, 4], C).astype(np.int64)
+    classes = all_classes[idx]
     radius = _radii(g[idx], lm[idx], rm[idx], s)
     heat_l, heat_r, heat_c = _heat_buffers(out, C, Ho, Wo, clear)
     stencil = _stencil(radius) if len(idx) and int(radius.max()) > 0 else None  # shared by lm, rm and ct
@@ -287,9 +320,10 @@ def render_targets(grasps: np.ndarray, settings: RenderSettings, *, out: Any = N
         radius=radius,
         grasp_index=idx.astype(np.int64),
         kept=kept,
-        dropped_collision=int(inside.sum() - kept.sum()),
+        dropped_collision=int(inside.sum() - kept.sum()) - duplicates,
         dropped_outside=int((~inside).sum()),
         settings=s.to_dict(),
+        duplicate_keypoints=duplicates,
     )
 
 
@@ -320,8 +354,9 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
     lo, ro, co, li, ri, ci, cls, rad, gi = [], [], [], [], [], [], [], [], []
     used_l: set[int] = set()
     used_r: set[int] = set()
+    seen: set[tuple[int, int, int]] = set()
     kept = np.zeros(len(g), bool)
-    outside = collide = 0
+    outside = collide = duplicate = 0
     for i, (cx, cy, w, h, t) in enumerate(g.astype(np.float64)):
         kp = grasps_to_keypoints(g[i : i + 1])
         pts = [k[0].astype(np.float64) / R for k in kp]
@@ -330,13 +365,17 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
             outside += 1
             continue
         a, b = int(pix[0][1] * Wo + pix[0][0]), int(pix[1][1] * Wo + pix[1][0])
+        c = int(angle_to_class(np.float32(t), C))
+        if (a, b, c) in seen:
+            duplicate += 1
+            continue
+        seen.add((a, b, c))
         if a in used_l or b in used_r:
             collide += 1
             continue
         used_l.add(a)
         used_r.add(b)
         kept[i] = True
-        c = int(angle_to_class(np.float32(t), C))
         if s.radius == "legacy":
             r = int(max(0, math.floor(float(gaussian_radius_legacy(LEGACY_HEIGHT / R, float(np.linalg.norm(pts[1] - pts[0])), s.min_overlap)))))
         elif _fixed_radius(s.radius) is not None:
@@ -356,7 +395,7 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
     k = len(gi)
     return Targets(heat_l, heat_r, heat_c, arr(lo, np.float32, (k, 2)), arr(ro, np.float32, (k, 2)), arr(co, np.float32, (k, 2)),
                    arr(li, np.int64, (k,)), arr(ri, np.int64, (k,)), arr(ci, np.int64, (k,)), arr(cls, np.int64, (k,)),
-                   arr(rad, np.int64, (k,)), arr(gi, np.int64, (k,)), kept, collide, outside, s.to_dict())
+                   arr(rad, np.int64, (k,)), arr(gi, np.int64, (k,)), kept, collide, outside, s.to_dict(), duplicate)
 
 
 def pad_targets(t: Targets, max_grasps: int) -> dict[str, np.ndarray]:
@@ -389,11 +428,16 @@ def render_store(store: Any, settings: RenderSettings, *, progress: Any = None) 
     """Targets for every sample of a store, in compact form (the heatmaps are re-drawn from it on
     demand by :func:`targets_from_compact`, ~1 ms, instead of storing ~5 MB of mostly-zero maps
     per image). Each image is letterboxed to ``settings.input_size`` through one affine, stored
-    per sample as ``matrix``. Returns the arrays and the attributes for ``/derived/targets``."""
+    per sample as ``matrix``. Returns the arrays and the attributes for ``/derived/targets``.
+
+    The summary counts (module docstring): ``grasps`` = ``kept + dropped_collision +
+    duplicate_keypoints + dropped_outside``; ``distinct_grasps`` = ``kept + dropped_collision`` (grasps
+    on the map that repeat no earlier grasp's keypoints); ``collision_drop_rate`` =
+    ``dropped_collision / distinct_grasps`` (0 without grasps)."""
     from gkdata.geometry import affine_grasps, letterbox_matrix
 
     parts: dict[str, list[np.ndarray]] = {k: [] for k in COMPACT_FIELDS}
-    counts, coll, outside, mats, keys = [], [], [], [], []
+    counts, coll, dup, outside, mats, keys = [], [], [], [], [], []
     for i, key in enumerate(store.keys):
         s = store[key]
         h, w = s.rgb.shape[:2]
@@ -403,6 +447,7 @@ def render_store(store: Any, settings: RenderSettings, *, progress: Any = None) 
             parts[k].append(getattr(t, k))
         counts.append(t.num_kept)
         coll.append(t.dropped_collision)
+        dup.append(t.duplicate_keypoints)
         outside.append(t.dropped_outside)
         mats.append(m)
         keys.append(key)
@@ -414,17 +459,21 @@ def render_store(store: Any, settings: RenderSettings, *, progress: Any = None) 
     arrays["keys"] = np.asarray(keys, dtype=object)
     arrays["offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     arrays["dropped_collision"] = np.asarray(coll, np.int32)
+    arrays["duplicate_keypoints"] = np.asarray(dup, np.int32)
     arrays["dropped_outside"] = np.asarray(outside, np.int32)
-    arrays["num_grasps"] = np.asarray([len(store.h5["samples"][k]["grasps"]) for k in keys], np.int64)
+    arrays["num_grasps"] = np.asarray([len(store.group(k)["grasps"]) for k in keys], np.int64)
     arrays["matrix"] = np.asarray(mats, np.float64).reshape(-1, 2, 3)
     total = int(arrays["num_grasps"].sum())
+    distinct = int(sum(counts) + sum(coll))
     summary = {
         "samples": len(keys),
         "grasps": total,
         "kept": int(sum(counts)),
+        "duplicate_keypoints": int(sum(dup)),
+        "distinct_grasps": distinct,
         "dropped_collision": int(sum(coll)),
         "dropped_outside": int(sum(outside)),
-        "collision_drop_rate": float(sum(coll) / max(1, total)),
+        "collision_drop_rate": float(sum(coll) / max(1, distinct)),
         "kept_per_image": {"min": int(min(counts, default=0)), "mean": float(np.mean(counts)) if counts else 0.0,
                            "max": int(max(counts, default=0))},
         "collisions_per_image": {"mean": float(np.mean(coll)) if coll else 0.0, "max": int(max(coll, default=0))},
@@ -456,6 +505,8 @@ def targets_from_compact(arrays: dict[str, np.ndarray], attrs: dict[str, Any], k
         radius=part["radius"].astype(np.int64), grasp_index=part["grasp_index"].astype(np.int64),
         kept=np.isin(np.arange(int(arrays["num_grasps"][i])), part["grasp_index"]), dropped_collision=int(arrays["dropped_collision"][i]),
         dropped_outside=int(arrays["dropped_outside"][i]), settings=s.to_dict(),
+        # stores rendered before duplicates were counted apart hold no duplicate_keypoints (0 here)
+        duplicate_keypoints=int(arrays["duplicate_keypoints"][i]) if "duplicate_keypoints" in arrays else 0,
     )
 
 

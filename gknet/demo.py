@@ -7,12 +7,13 @@ what it did; the summary's numbers are checked by the test suite.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from gkdata.outputs import atomic_write, dumps
 
 __all__ = ["DemoOptions", "run_demo"]
 
@@ -84,8 +85,10 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     store.close()
     write_derived(eval_path, "targets", arrays, attrs)
     steps["render_gt"] = dict(attrs["summary"], seconds=round(time.perf_counter() - t, 2))
-    say(f"[4/{N}] render-gt: {attrs['summary']['kept']} of {attrs['summary']['grasps']} grasps kept after the collision-free "
-        f"mapping ({100 * attrs['summary']['collision_drop_rate']:.1f} % dropped)")
+    rs = attrs["summary"]
+    say(f"[4/{N}] render-gt: {rs['kept']} of {rs['distinct_grasps']} distinct grasps kept after the collision-free mapping "
+        f"({100 * rs['collision_drop_rate']:.1f} % lost to collisions; {rs['duplicate_keypoints']} of {rs['grasps']} grasps "
+        "repeat another's keypoints)")
 
     t = time.perf_counter()
     ev = evaluate_oracle(open_store(eval_path), preset=preset)
@@ -101,7 +104,7 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     _save_recording(eval_path, rrd)
     summary = {"out": str(out), "format": opts.fmt, "steps": steps, "recording": str(rrd),
                "seconds": round(time.perf_counter() - t0, 2)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    atomic_write(out / "summary.json", dumps(summary, indent=1))
     return summary
 
 

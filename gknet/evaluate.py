@@ -23,6 +23,7 @@ import torch
 from gkdata.geometry import affine_grasps, grasp_correct, invert_affine, letterbox_matrix
 from gkdata.render import RenderSettings, render_targets
 from gkdata.splits import split_of
+from gkdata.store import StoreError
 from gknet.decode import PRESETS, decode
 from gknet.oracle import oracle_outputs
 
@@ -33,8 +34,11 @@ DEFAULT_INPUT = {"cornell": 256, "ajd": 512}
 
 def mean_height(store: Any, keys: list[str]) -> float:
     """Mean grasp height h (store pixels) over ``keys``: the metric's fixed prediction height."""
-    hs = [store.h5["samples"][k]["grasps"][:, 3] for k in keys]
-    hs = [h for h in hs if len(h)]
+    hs = []
+    for k in keys:
+        g = store.read(k, "grasps")["grasps"]
+        if g is not None and len(g):
+            hs.append(g[:, 3])
     if not hs:
         raise ValueError("no grasps to take the mean height from")
     return float(np.concatenate(hs).mean())
@@ -52,7 +56,12 @@ def evaluate_oracle(
     batch_size: int = 8,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Top-1 and any-of-top-5 rectangle accuracy of the oracle over a store split."""
+    """Top-1 and any-of-top-5 rectangle accuracy of the oracle over a store split.
+
+    The grasp counts are those of :func:`gkdata.render.render_store`: ``grasps`` = ``kept_grasps +
+    dropped_collision + duplicate_keypoints + dropped_outside``; grasps that repeat an earlier grasp's
+    keypoints (Jacquard's jaw-size variants) are ``duplicate_keypoints``, not collisions, and
+    ``collision_drop_rate`` is ``dropped_collision / distinct_grasps``."""
     t0 = time.perf_counter()
     if preset is None:
         preset = "cornell" if store.source == "cornell" else "ajd"
@@ -61,7 +70,7 @@ def evaluate_oracle(
     params = replace(PRESETS[preset], orientation_filter=orientation_filter)
     size = input_size or DEFAULT_INPUT[preset]
     settings = RenderSettings((size, size), params.num_classes, params.stride, radius)
-    objects = {k: store.h5["samples"][k].attrs.get("object_id") for k in store.keys}
+    objects = {k: store.object_id(k) for k in store.keys}
     splits = {k: split_of(k, None if o is None else str(o)) for k, o in objects.items()}
     keys = list(store.keys) if split == "all" else [k for k in store.keys if splits[k] == split]
     if not keys:
@@ -74,9 +83,22 @@ def evaluate_oracle(
         else:
             height, h_source = mean_height(store, keys), "mean h of the evaluated samples (the train split is empty)"
     rows: list[dict[str, Any]] = []
-    totals = {"grasps": 0, "kept": 0, "dropped_collision": 0, "dropped_outside": 0}
+    totals = {"grasps": 0, "kept": 0, "dropped_collision": 0, "duplicate_keypoints": 0, "dropped_outside": 0}
+    unusable: list[dict[str, str]] = []
     for start in range(0, len(keys), batch_size):
-        batch = [store[k] for k in keys[start : start + batch_size]]
+        batch = []
+        for k in keys[start : start + batch_size]:
+            try:  # each selected image once: one that cannot be read is listed, never replaced
+                s = store[k]
+            except StoreError as exc:
+                unusable.append({"key": k, "reason": f"StoreError: {exc}"})
+                continue
+            if s.rgb is None or s.grasps is None:
+                unusable.append({"key": k, "reason": f"the sample has no {'rgb' if s.rgb is None else 'grasps'} array"})
+            else:
+                batch.append(s)
+        if not batch:
+            continue
         mats, targets = [], []
         for s in batch:
             hgt, wid = s.rgb.shape[:2]
@@ -87,6 +109,7 @@ def evaluate_oracle(
             totals["grasps"] += len(s.grasps)
             totals["kept"] += t.num_kept
             totals["dropped_collision"] += t.dropped_collision
+            totals["duplicate_keypoints"] += t.duplicate_keypoints
             totals["dropped_outside"] += t.dropped_outside
         with torch.no_grad():
             out = decode(oracle_outputs(targets), params, h=float(height) * float(mats[0][0, 0]))
@@ -99,13 +122,18 @@ def evaluate_oracle(
             rows.append({"key": s.key, "grasps": len(s.grasps), "kept": targets[i].num_kept, "predictions": int(valid.sum()),
                          "top1": top1, "top5": top5})
         if progress:
-            progress(len(rows), len(keys))
+            progress(len(rows) + len(unusable), len(keys))
     n = len(rows)
+    if not n:
+        raise StoreError(f"{store.path}: none of the {len(keys)} samples of split {split!r} can be evaluated; "
+                         f"first: {unusable[0]['key']}: {unusable[0]['reason']}")
     return {
         "mode": "oracle",
         "store": str(store.path),
         "split": split,
         "samples": n,
+        "selected": len(keys),
+        "unusable": unusable,
         "top1_accuracy": sum(r["top1"] for r in rows) / n,
         "top5_accuracy": sum(r["top5"] for r in rows) / n,
         "height": height,
@@ -113,8 +141,10 @@ def evaluate_oracle(
         "grasps": totals["grasps"],
         "kept_grasps": totals["kept"],
         "dropped_collision": totals["dropped_collision"],
+        "duplicate_keypoints": totals["duplicate_keypoints"],
+        "distinct_grasps": totals["kept"] + totals["dropped_collision"],
         "dropped_outside": totals["dropped_outside"],
-        "collision_drop_rate": totals["dropped_collision"] / max(1, totals["grasps"]),
+        "collision_drop_rate": totals["dropped_collision"] / max(1, totals["kept"] + totals["dropped_collision"]),
         "render": settings.to_dict(),
         "decode": {**asdict(params), "preset": preset},
         "failures": [r["key"] for r in rows if not r["top1"]],
@@ -130,6 +160,17 @@ def score_predictions(pred_store: np.ndarray, gts: np.ndarray, height: float) ->
     top1 = grasp_correct(pred_store[0], gts, h=height)
     top5 = top1 or any(grasp_correct(p, gts, h=height) for p in pred_store[1:5])
     return bool(top1), bool(top5)
+
+
+def _unusable_errors() -> tuple[type[BaseException], ...]:
+    import cv2
+
+    from gknet.data import SampleError
+
+    return (SampleError, StoreError, OSError, KeyError, ValueError, cv2.error)
+
+
+_UNUSABLE = _unusable_errors()
 
 
 def evaluate_model(
@@ -154,8 +195,11 @@ def evaluate_model(
         keep_predictions: also return the best ``keep_predictions`` grasps (store pixels) per sample.
 
     Returns:
-        ``{"samples", "top1_accuracy", "top5_accuracy", "top1_accuracy_no_filter",
-        "top5_accuracy_no_filter", "per_sample": [...]}``.
+        ``{"samples", "selected", "unusable", "top1_accuracy", "top5_accuracy", "top1_accuracy_no_filter",
+        "top5_accuracy_no_filter", "per_sample": [...]}``. Every selected image is evaluated once:
+        one that cannot be read (no depth, a corrupt chunk) is listed in ``unusable`` (key and
+        reason) and left out of the denominator: the accuracies are over ``samples`` images, of
+        the ``selected``.
     """
     from gkdata.store import open_store
 
@@ -166,10 +210,18 @@ def evaluate_model(
     p_on = replace(params, orientation_filter=True)
     p_off = replace(params, orientation_filter=False)
     rows: list[dict[str, Any]] = []
+    unusable: list[dict[str, str]] = []
     try:
         n = len(dataset)
         for start in range(0, n, batch_size):
-            items = [dataset[i] for i in range(start, min(n, start + batch_size))]
+            items = []
+            for i in range(start, min(n, start + batch_size)):
+                try:  # each selected image once: one that cannot be read is listed, never replaced by another
+                    items.append(dataset.load(i))
+                except _UNUSABLE as exc:
+                    unusable.append({"key": str(dataset.keys[i]), "reason": f"{type(exc).__name__}: {exc}"})
+            if not items:
+                continue
             x = torch.stack([it["input"] for it in items]).to(device)
             with torch.no_grad():
                 if amp_dtype is not None:
@@ -181,7 +233,7 @@ def evaluate_model(
                 scale = float(items[0]["matrix"][0, 0])
                 dec = {"filter": decode(out, p_on, h=height * scale), "no_filter": decode(out, p_off, h=height * scale)}
             for i, it in enumerate(items):
-                gts = store.h5["samples"][it["key"]]["grasps"][()]
+                gts = store.group(it["key"])["grasps"][()]
                 inv = invert_affine(it["matrix"].numpy())
                 row: dict[str, Any] = {"key": it["key"], "grasps": int(len(gts))}
                 for name, d in dec.items():
@@ -200,13 +252,15 @@ def evaluate_model(
                             row["best"] = [[round(float(v), 3) for v in g] for g in pk]
                 rows.append(row)
             if progress:
-                progress(len(rows), n)
+                progress(len(rows) + len(unusable), n)
     finally:
         store.close()
         model.train(was_training)
     m = max(1, len(rows))
     return {
         "samples": len(rows),
+        "selected": n,
+        "unusable": unusable,
         "top1_accuracy": sum(r["top1"] for r in rows) / m,
         "top5_accuracy": sum(r["top5"] for r in rows) / m,
         "top1_accuracy_no_filter": sum(r["top1_no_filter"] for r in rows) / m,
