@@ -207,9 +207,11 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
     """Record the decisions of a CSV ``key,decision,reason,reviewer``; returns (recorded, bad lines)."""
     from gkdata.journal import JournalWriter, check_reviewer
 
+    from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+
     try:
-        text = Path(path).read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
+        text = read_capped(path, TEXT_CAPS["csv"], what="CSV file").decode("utf-8-sig")
+    except (OSError, UnicodeDecodeError, InputTooLargeError) as exc:
         _fail(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
     rows = list(csv.reader(text.splitlines()))
     if not rows or [c.strip() for c in rows[0]] != ["key", "decision", "reason", "reviewer"]:
@@ -217,6 +219,7 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
         _fail(f"{path}:1: expected the header key,decision,reason,reviewer; got {got!r}", EXIT_USAGE)
     good: list[tuple[str, str, str | None, str]] = []
     bad: list[str] = []
+    lines: dict[str, list[int]] = {}
     for n, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -240,6 +243,11 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
             bad.append(f"{where}: {exc}")
             continue
         good.append((key, decision, reason or None, who))
+        lines.setdefault(key, []).append(n)
+    repeated = {k: ns for k, ns in lines.items() if len(ns) > 1}
+    for k, ns in repeated.items():  # which row was meant is not ours to guess: none of them is recorded
+        bad.append(f"{path}:{ns[0]}: sample {k!r} has {len(ns)} rows (lines {', '.join(map(str, ns))}); none recorded")
+    good = [g for g in good if g[0] not in repeated]
     from gkdata.journal import JournalError
 
     try:
@@ -248,6 +256,8 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
                 w.record(key, decision, reason=reason, reviewer=who)
     except JournalError as exc:
         _fail(str(exc), EXIT_IO)
+    except OSError as exc:  # a full disk: the decisions recorded before it stay, fsync'd; the rest are not
+        _fail(f"{store}: could not record the decisions in its journal ({exc.strerror or exc})", EXIT_IO)
     return len(good), bad
 
 
@@ -305,7 +315,8 @@ def _prompt_reason() -> str:
 @click.option("--drop-below", default=0.2, show_default=True, type=click.FloatRange(0, 1), help="See --keep-above.")
 @click.option("--apply", "apply_csv", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="Record the decisions of a CSV (header key,decision,reason,reviewer; decision keep or reject) "
-              "without any UI. Bad lines are reported with their line number and skipped (exit 1).")
+              "without any UI. Bad lines are reported with their line number and skipped (exit 1); a key on two rows "
+              "records neither. At most 64 MB.")
 @click.option("--list", "list_queue", is_flag=True, help="Print the pending queue and exit.")
 @click.option("--json", "as_json", is_flag=True, help="With --list or --apply: print JSON.")
 def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grpc_port: int, order: str,

@@ -61,10 +61,13 @@ def cli() -> None:
               help="Write per-sample results as JSON lines (--checkpoint; default: CHECKPOINT_DIR/eval-SPLIT.jsonl).")
 @click.option("--speed-runs", default=20, show_default=True, type=click.IntRange(0, 10000),
               help="Batch-1 forward + decode runs timed after 3 warm-up runs (--checkpoint; 0 = no timing).")
+@click.option("--split-mode", default=None, type=click.Choice(["object", "image"]),
+              help="--checkpoint: draw the split by object or by image (for a store without object ids).  "
+              "[default: the checkpoint's training split mode]")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (per-sample rows included).")
 def eval_cmd(checkpoint: str | None, oracle: bool, store_path: str, split: str | None, preset: str | None,
              input_size: int | None, height: float | None, radius: str, no_orientation_filter: bool, device: str,
-             per_sample: str | None, speed_runs: int, as_json: bool) -> None:
+             per_sample: str | None, speed_runs: int, split_mode: str | None, as_json: bool) -> None:
     """Rectangle-metric accuracy (top-1 and any-of-top-5) of a checkpoint, or of the oracle, on a store split.
 
     With --checkpoint: both of the paper's accuracy columns (with and without the orientation
@@ -75,7 +78,8 @@ def eval_cmd(checkpoint: str | None, oracle: bool, store_path: str, split: str |
     if (checkpoint is None) == (not oracle):
         _fail("give either --checkpoint CKPT or --oracle", EXIT_USAGE)
     if checkpoint is not None:
-        _eval_checkpoint(checkpoint, store_path, split or "test", height, device, per_sample, speed_runs, as_json)
+        _eval_checkpoint(checkpoint, store_path, split or "test", height, device, per_sample, speed_runs, as_json,
+                         split_mode=split_mode)
         return
     split = split or "all"
     from gkdata.store import StoreError, open_store
@@ -137,7 +141,7 @@ def _device(name: str) -> "torch.device":  # noqa: F821
 
 
 def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float | None, device_name: str,
-                     per_sample: str | None, speed_runs: int, as_json: bool) -> None:
+                     per_sample: str | None, speed_runs: int, as_json: bool, *, split_mode: str | None = None) -> None:
     from pathlib import Path
 
     from gkdata.store import StoreError
@@ -166,7 +170,8 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
             split_arg = None if split == "all" else split
         ds = GraspDataset(store_path, keys, split=split_arg, input_size=int(ck["input_size"]),
                           num_classes=int(ck["num_classes"]), norm=Normalization.from_dict(ck["normalization"]),
-                          max_grasps=int(cfg.get("max_grasps") or 128), depth_array=str(cfg.get("depth_array", "depth")))
+                          max_grasps=int(cfg.get("max_grasps") or 128), depth_array=str(cfg.get("depth_array", "depth")),
+                          image_wise_split=bool(cfg.get("image_wise_split")) if split_mode is None else split_mode == "image")
     except (CheckpointError, StoreError, ValueError, KeyError) as exc:
         _fail(str(exc).strip("'\""), EXIT_IO)
     h = float(ck["height"]) if height is None else float(height)
@@ -234,6 +239,9 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
               help="k-fold cross-validation (Cornell): train on the other folds, val a hashed 10 % of them, "
               "fold --fold is the test fold (gknet eval --split test uses it). 0: the train/val/test split.  [default: 0]")
 @click.option("--fold", default=None, type=click.IntRange(0, 99), help="Which fold is held out.  [default: 0]")
+@click.option("--split-mode", default=None, type=click.Choice(["object", "image"]),
+              help="How the train / val / test split is drawn: by object (the paper's; needs object ids) or by image "
+              "(for a store without object ids, e.g. Cornell ingested without z.txt).  [default: object]")
 @click.option("--fold-mode", default=None, type=click.Choice(["image", "object"]),
               help="Image-wise or object-wise folds (object-wise needs object ids: an object map for Cornell).  [default: image]")
 @click.option("--save-every", default=None, type=click.IntRange(0, 10**9),
@@ -245,8 +253,8 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
 def train_cmd(store_path: str, config_path: str | None, arch: str | None, width: float | None, epochs: int | None,
               lr: float | None, lr_steps: str | None, batch_size: int | None, input_size: int | None, device: str | None,
               amp: bool | None, workers: int | None, seed: int | None, no_augment: bool, init: str | None,
-              folds: int | None, fold: int | None, fold_mode: str | None, save_every: int | None, out: str | None,
-              resume: bool, as_json: bool) -> None:
+              split_mode: str | None, folds: int | None, fold: int | None, fold_mode: str | None, save_every: int | None,
+              out: str | None, resume: bool, as_json: bool) -> None:
     """Train GKNet (Adam, step lr, the paper's losses) with per-step and per-epoch metrics to CSV and
     rerun, atomic checkpoints (last.pt, and best.pt selected on the val split, never on test).
 
@@ -275,6 +283,8 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
             _fail(f"--lr-steps must be comma-separated epochs (value {lr_steps!r})", EXIT_USAGE)
     if no_augment:
         settings["augment"] = False
+    if split_mode is not None:
+        settings["image_wise_split"] = split_mode == "image"
     settings["store"] = store_path
     known = {f.name for f in fields(TrainConfig)}
     try:

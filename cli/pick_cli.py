@@ -116,9 +116,13 @@ def read_gripper(path: str | Path) -> "GripperModel":  # noqa: F821
     """
     from gknet.scoring import GripperModel
 
+    from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+
     p = Path(path)
     try:
-        text = p.read_bytes().decode("utf-8")
+        text = read_capped(p, TEXT_CAPS["yaml"], what="gripper file").decode("utf-8")
+    except InputTooLargeError as exc:
+        raise GripperFileError(str(exc)) from None
     except OSError as exc:
         raise GripperFileError(f"{p}: cannot read the gripper file ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
@@ -164,15 +168,21 @@ def read_candidates(path: str | Path, image_size: tuple[int, int] | None = None)
     Raises:
         CandidatesError: naming the file and the offending entry.
     """
+    from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+
     p = Path(path)
     try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
+        doc = json.loads(read_capped(p, TEXT_CAPS["json"], what="candidates file").decode("utf-8"))
     except OSError as exc:
         raise CandidatesError(f"{p}: cannot read the candidates file ({exc.strerror or exc})") from None
+    except InputTooLargeError as exc:
+        raise CandidatesError(str(exc)) from None
     except UnicodeDecodeError as exc:
         raise CandidatesError(f"{p}: not UTF-8 text (byte {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise CandidatesError(f"{p}: not JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except RecursionError:
+        raise CandidatesError(f"{p}: JSON nested too deeply (a candidates file is a list of 5-number lists)") from None
     scores = None
     if isinstance(doc, dict):
         if "grasps" not in doc:
@@ -293,7 +303,7 @@ depth for the support plane).
 @click.option("--checkpoint", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="GKNet checkpoint that proposes the candidates (needs --rgb). Either this or --candidates.")
 @click.option("--candidates", "candidates_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="JSON file of candidate grasps from any detector, instead of --checkpoint.")
+              help="JSON file of candidate grasps from any detector, instead of --checkpoint (at most 64 MB).")
 @click.option("--rgb", "rgb_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
               help="Colour image (needed with --checkpoint; with --candidates only shown in the recording).")
 @click.option("--depth", "depth_path", required=True, type=click.Path(exists=True, dir_okay=False, path_type=str),
@@ -307,7 +317,7 @@ depth for the support plane).
               "pinhole camera, tilted or not) or depth (d affine in the pixel: exact only for a table facing the camera; "
               "off by up to 2.3 mm under Jacquard's tilted camera).")
 @click.option("--gripper", "gripper_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="Gripper model, flat YAML (keys above). Default: 10 px fingers, grasp's h, 200 px opening.")
+              help="Gripper model, flat YAML (keys above; at most 1 MB). Default: 10 px fingers, grasp's h, 200 px opening.")
 @click.option("--weights", default="1,1,1", show_default=True, help="Weights of s_c, s_o, s_h in s_g.")
 @click.option("--top", default=100, show_default=True, type=click.IntRange(1, 10000),
               help="Candidates scored: the network's best --top, or the file's first --top (by score when it has scores).")

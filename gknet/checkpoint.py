@@ -24,7 +24,9 @@ fsync'd): a crash leaves the previous checkpoint or the new one, never a torn fi
 
 from __future__ import annotations
 
+import math
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +84,10 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torn file, pickle refused by weights_only, not a torch file
+        if isinstance(exc, pickle.UnpicklingError) or "weights_only" in str(exc):
+            # torch's message advises weights_only=False, i.e. running the file's code: never do that
+            raise CheckpointError(f"{path}: not a torch weights file that loads without running code "
+                                  f"({type(exc).__name__}); not a gknet checkpoint") from None
         raise CheckpointError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a gknet checkpoint (no format {CHECKPOINT_FORMAT!r})")
@@ -96,7 +102,46 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
     for k in ("model", "arch", "normalization", "input_size", "num_classes"):
         if k not in data:
             raise CheckpointError(f"{path}: checkpoint lacks {k!r}")
+    check_fields(data, path)
     return upgrade_checkpoint(data)
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_fields(data: dict[str, Any], path: str | os.PathLike[str]) -> None:
+    """Refuse (CheckpointError naming the field and value) a checkpoint whose settings cannot be
+    right: class counts that disagree, an input size that is no positive multiple of 32, a
+    normalisation that is not 3 finite means and 3 positive stds, a non-finite height, or weights
+    holding NaN / inf."""
+    arch = data["arch"]
+    if not isinstance(arch, dict) or not isinstance(arch.get("arch"), str):
+        raise CheckpointError(f"{path}: 'arch' must name the architecture, got {str(arch)[:80]!r}")
+    n = data["num_classes"]
+    if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 360:
+        raise CheckpointError(f"{path}: num_classes must be a whole number 1-360, got {n!r}")
+    if arch.get("num_classes", n) != n:
+        raise CheckpointError(f"{path}: num_classes {n} disagrees with the architecture's {arch.get('num_classes')!r}")
+    size = data["input_size"]
+    if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096 or size % 32:
+        raise CheckpointError(f"{path}: input_size must be a multiple of 32 from 32 to 4096, got {size!r}")
+    norm = data["normalization"]
+    mean, std = (norm.get("mean"), norm.get("std")) if isinstance(norm, dict) else (None, None)
+    if not (isinstance(mean, (list, tuple)) and isinstance(std, (list, tuple)) and len(mean) == 3 == len(std)
+            and all(_finite(v) for v in (*mean, *std)) and all(v > 0 for v in std)):
+        raise CheckpointError(f"{path}: normalization must be 3 finite means and 3 positive stds, got {str(norm)[:120]}")
+    if "height" in data and data["height"] is not None and not (_finite(data["height"]) and data["height"] > 0):
+        raise CheckpointError(f"{path}: height (the evaluation's fixed grasp height) must be a finite number > 0, "
+                              f"got {data['height']!r}")
+    model = data["model"]
+    if not isinstance(model, dict):
+        raise CheckpointError(f"{path}: 'model' must be a state dict, got {type(model).__name__}")
+    for k, v in model.items():
+        if not isinstance(v, torch.Tensor):
+            raise CheckpointError(f"{path}: weight {k!r} is not a tensor ({type(v).__name__})")
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise CheckpointError(f"{path}: weight {k!r} holds NaN or infinite values")
 
 
 def upgrade_checkpoint(data: dict[str, Any]) -> dict[str, Any]:

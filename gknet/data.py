@@ -584,7 +584,8 @@ def split_keys(
         lacking = [k for k, o in objects.items() if o is None]
         if lacking:
             raise ValueError(f"{store.path}: {len(lacking)} samples have no object id (e.g. {lacking[0]!r}), so an object-wise "
-                             "split is impossible; ingest Cornell with an object map, or pass image_wise_split=True")
+                             "split is impossible; give Cornell's z.txt or an object map at ingest, or split image-wise "
+                             "(gknet train / eval --split-mode image; image_wise_split=True)")
     return [k for k in all_keys if split_of(k, objects[k], fractions) == split]
 
 

@@ -34,7 +34,9 @@ def load_model(checkpoint: str | os.PathLike[str], device: str | torch.device = 
         model = build_model(a["arch"], int(a["num_classes"]), width=a.get("width"), non_local=bool(a.get("non_local", True)))
         model.load_state_dict(ck["model"])
     except (ValueError, RuntimeError, KeyError) as exc:
-        raise CheckpointError(f"{checkpoint}: the weights do not fit the model {a}: {str(exc).splitlines()[0][:300]}") from None
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        detail = next((ln for ln in lines if ln.startswith(("size mismatch", "Missing key", "Unexpected key"))), lines[0] if lines else "")
+        raise CheckpointError(f"{checkpoint}: the weights do not fit the model {a}: {detail[:300]}") from None
     return model.to(device).eval(), ck
 
 

@@ -166,7 +166,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(store: Path, tmp_path
 
 def test_checkpoint_versions_and_torn_files(tmp_path: Path) -> None:
     p = tmp_path / "c.pt"
-    good = {"model": {"w": torch.ones(2)}, "arch": {"arch": "x"}, "normalization": {}, "input_size": 64, "num_classes": 36}
+    good = {"model": {"w": torch.ones(2)}, "arch": {"arch": "x"}, "normalization": {"mean": [0.5, 0.5, 0.5], "std": [0.2, 0.2, 0.2]}, "input_size": 64, "num_classes": 36}
     save_checkpoint(p, good)
     assert not (tmp_path / "c.pt.tmp").exists()
     assert torch.equal(load_checkpoint(p)["model"]["w"], torch.ones(2))

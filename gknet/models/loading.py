@@ -113,7 +113,14 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
 
         key_map = "gknet" if isinstance(model, GKNet) else "release"
     rules = KEY_MAPS[key_map] if isinstance(key_map, str) else tuple(key_map)
-    ckpt = _state_dict_of(torch.load(p, map_location="cpu", weights_only=True), p)
+    try:
+        raw = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a random file, a torn file, a pickle with code (weights_only refuses it)
+        raise ValueError(f"{p}: not a torch weights file that loads without running code ({type(exc).__name__})") from None
+    ckpt = _state_dict_of(raw, p)
+    for key, value in ckpt.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{p}: tensor {key!r} holds NaN or infinite values; refusing to start from it")
     target = model.state_dict()
     report = LoadReport(path=p)
     new: dict[str, torch.Tensor] = {}
