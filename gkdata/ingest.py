@@ -29,7 +29,7 @@ import os
 import shutil
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Container, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -40,11 +40,37 @@ from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
 from gkdata.shard import SUFFIX, ShardError, verify_shard
 
-__all__ = ["IngestOptions", "IngestError", "StrictError", "ingest", "DROP_KINDS"]
+__all__ = ["IngestOptions", "IngestError", "StrictError", "ingest", "DROP_KINDS", "problem_action", "problem_records"]
 
 JOB_VERSION = 2  # 2: flat shard files (gkdata.shard) instead of HDF5 shards
 #: problem kinds that mean one rectangle / grasp line was dropped
 DROP_KINDS = ("nan_corner", "malformed_line", "incomplete_rectangle", "degenerate_rectangle", "non_finite", "out_of_range")
+
+
+def problem_action(p: Problem, ingested: Container[str]) -> str:
+    """What ingest did about one problem, in a few words: ``sample skipped`` (an error on a
+    sample that is not in the store), ``file not used`` (an error that left the sample, or no
+    sample, in: a duplicate copy, an unreadable z.txt or archive, a refused member),
+    ``grasp dropped`` (a rectangle / grasp line, :data:`DROP_KINDS`; ``line ignored`` in an
+    object or background map), ``read as Latin-1``
+    (non-UTF-8 text), or ``sample kept`` (a warning: the sample is in the store without the faulty
+    part, e.g. no negative grasps, no depth, no object id)."""
+    if p.severity == "error":
+        return "sample skipped" if p.key is not None and p.key not in ingested else "file not used"
+    if p.kind in DROP_KINDS:
+        return "grasp dropped" if p.key is not None else "line ignored"  # key None: an object / background map line
+    if p.kind == "non_utf8":
+        return "read as Latin-1"
+    return "sample kept"
+
+
+def problem_records(problems: Sequence[Problem], ingested: Container[str]) -> list[dict[str, Any]]:
+    """Every problem as a record of schemas/ingest-report.schema.json ``$defs/problem`` with its
+    ``action`` (:func:`problem_action`; ``ingested``: the keys in the store), the skipped samples
+    first, then by file and line."""
+    rows = [dict(p.to_dict(), action=problem_action(p, ingested)) for p in problems]
+    rows.sort(key=lambda r: (r["action"] != "sample skipped", r["file"], r["line"] or 0))
+    return rows
 
 
 class IngestError(Exception):
@@ -495,8 +521,10 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     work, resumed, lock = _prepare_output(opts, job)
     out = Path(opts.out)
     if opts.resume and out.exists() and not work.exists():
-        report = open_store(out).ingest_report
-        report = dict(report, note="already complete; nothing to do")
+        done_store = open_store(out)
+        report = dict(done_store.ingest_report, note="already complete; nothing to do",
+                      problem_list=problem_records(done_store.problems, set(done_store.keys)))
+        done_store.close()
         return report
 
     shards = [refs[i : i + opts.shard_size] for i in range(0, len(refs), opts.shard_size)]
@@ -631,6 +659,7 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
         lock.close()
     report["bytes_out"] = out.stat().st_size
     report["seconds"] = round(time.perf_counter() - t0, 3)
+    report["problem_list"] = problem_records(problems, {r["key"] for r in ok})  # not in the store's copy of the report
     return report
 
 

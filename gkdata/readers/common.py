@@ -11,11 +11,15 @@ import os
 import posixpath
 import re
 import struct
+import sys
 import tarfile
+import tempfile
+import threading
 import zipfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import cv2
 import numpy as np
@@ -316,12 +320,89 @@ def _tiff_size(data: bytes) -> tuple[int, int]:
     return int(width), int(height)
 
 
-def decode_image(data: bytes, *, file: str, key: str, mode: str) -> np.ndarray:
+#: at most this much of what the decoders print for one image is kept (in the problem's message)
+DECODER_TEXT_CAP = 600
+_DECODE_LOCK = threading.Lock()
+_sink: tuple[int, IO[bytes]] | None = None  # (pid, capture file) of this process
+_CV_LOG_PREFIX = re.compile(r"^\[\s*[A-Z]+:\d+@[\d.]+\]\s+(?:global\s+)?\S+:\d+\s+\S+\s+")
+
+
+def _sink_fd() -> int:
+    """This process's capture file (an unlinked temporary file, made once per process: a forked
+    worker gets its own instead of sharing the parent's offset)."""
+    global _sink
+    if _sink is None or _sink[0] != os.getpid():
+        _sink = (os.getpid(), tempfile.TemporaryFile(prefix="gkdata-decoder-"))
+    return _sink[1].fileno()
+
+
+def _decoder_text(raw: bytes) -> str:
+    """What the decoders printed, one clause per line: OpenCV's log prefix (``[ WARN:0@0.1] global
+    grfmt_png.cpp:792 readFromStreamOrBuffer``) removed, libpng's / libtiff's own lines as printed."""
+    lines = [_CV_LOG_PREFIX.sub("", ln).strip() for ln in raw.decode("utf-8", "replace").splitlines()]
+    text = "; ".join(ln for ln in lines if ln)
+    return text if len(text) <= DECODER_TEXT_CAP else text[: DECODER_TEXT_CAP - 3] + "..."
+
+
+def _imdecode_quietly(buf: np.ndarray) -> tuple[np.ndarray | None, str, str]:
+    """``cv2.imdecode`` with file descriptor 2 pointed at a capture file while it runs.
+
+    OpenCV logs decoder failures (``PNG input buffer is incomplete``, libtiff's ``TIFFReadDirectory:
+    ...``) and libpng prints its own ``libpng error`` / ``warning`` lines on the C-level stderr,
+    where Python's ``sys.stderr`` redirection cannot reach. Here fd 2 is duplicated, replaced by a
+    per-process temporary file for the call, and restored; whatever landed in the file is returned
+    (and the file emptied). A lock serialises the decodes of one process so that no two redirects
+    overlap (ingest decodes on one thread per process, so it costs no parallelism); other threads'
+    C-level writes to fd 2 during a decode land in the capture too, which is why ``gkdata``'s
+    progress bars write to a duplicate of fd 2 (cli). Without a usable fd 2 the decode runs plain.
+    Cost: five system calls per image (~10 us; BENCHMARKS.md), against milliseconds of decoding.
+
+    Returns (image or None, OpenCV's exception text or "", what the decoders printed or "").
+    """
+    with _DECODE_LOCK:
+        try:
+            sink = _sink_fd()
+            saved = os.dup(2)
+        except OSError:
+            sink = saved = -1
+        if saved >= 0:
+            try:
+                sys.stderr.flush()  # Python's own buffered text goes out before fd 2 is replaced
+            except (AttributeError, OSError, ValueError):
+                pass
+            os.dup2(sink, 2)
+        error = ""
+        try:
+            img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            img = None
+            error = str(exc).strip().splitlines()[-1] if str(exc).strip() else "decoder error"
+        finally:
+            if saved >= 0:
+                os.dup2(saved, 2)
+                os.close(saved)
+        said = ""
+        if saved >= 0:
+            n = os.fstat(sink).st_size
+            if n:
+                said = _decoder_text(os.pread(sink, min(n, 16 * DECODER_TEXT_CAP), 0))
+                os.ftruncate(sink, 0)
+                os.lseek(sink, 0, os.SEEK_SET)
+    return img, error, said
+
+
+def decode_image(data: bytes, *, file: str, key: str | None, mode: str,
+                 problems: list[Problem] | None = None) -> np.ndarray:
     """Decode PNG or TIFF bytes; raise SampleError with a Problem on any failure.
 
     ``mode``: ``"rgb"`` -> (H, W, 3) uint8 in RGB order; ``"gray"`` -> (H, W) uint8 (the maximum
     over channels if the file has several); ``"float"`` -> (H, W) float32 as stored.
     Images whose header announces more than MAX_PIXELS pixels are refused before decoding.
+
+    Nothing the decoders print (OpenCV, libpng, libtiff) reaches the terminal
+    (:func:`_imdecode_quietly`): on a failure their words end the problem's message ("...; the
+    decoder said: PNG input buffer is incomplete"); on a success they become a
+    ``decoder_warning`` problem appended to ``problems`` (dropped when it is None).
     """
     if len(data) == 0:
         raise SampleError(Problem("empty_file", file, "image file is empty", "error", key=key))
@@ -340,14 +421,10 @@ def decode_image(data: bytes, *, file: str, key: str, mode: str) -> np.ndarray:
                 key=key,
             )
         )
-    buf = np.frombuffer(data, np.uint8)
-    try:
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    except cv2.error as exc:
-        img = None
-        detail = str(exc).strip().splitlines()[-1] if str(exc).strip() else "decoder error"
-    else:
-        detail = "decoder returned nothing (truncated or not an image)"
+    img, error, said = _imdecode_quietly(np.frombuffer(data, np.uint8))
+    detail = error or "decoder returned nothing (truncated or not an image)"
+    if said:
+        detail += f"; the decoder said: {said}"
     if img is None:
         raise SampleError(Problem("unreadable_image", file, f"cannot decode image: {detail}", "error", key=key))
     if size is not None and (img.shape[1], img.shape[0]) != size:
@@ -355,11 +432,14 @@ def decode_image(data: bytes, *, file: str, key: str, mode: str) -> np.ndarray:
             Problem(
                 "unreadable_image",
                 file,
-                f"decoded size {img.shape[1]}x{img.shape[0]} differs from the header's {size[0]}x{size[1]} (truncated?)",
+                f"decoded size {img.shape[1]}x{img.shape[0]} differs from the header's {size[0]}x{size[1]} (truncated?)"
+                + (f"; the decoder said: {said}" if said else ""),
                 "error",
                 key=key,
             )
         )
+    if said and problems is not None:
+        problems.append(Problem("decoder_warning", file, f"decoded, with a warning: {said}", "warning", key=key))
     if mode == "rgb":
         if img.dtype != np.uint8:
             raise SampleError(

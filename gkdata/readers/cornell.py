@@ -294,7 +294,7 @@ class CornellReader:
             raise SampleError(Problem("missing_file", files["rgb"], f"{key}: no {key}cpos.txt beside it; frame skipped", "error", key=key))
         data = self._read(files["rgb"], key)
         records.append(file_record("rgb", files["rgb"], data))
-        rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb")
+        rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb", problems=problems)
         if rgb.shape[:2] != CORNELL_SHAPE:
             raise SampleError(Problem("wrong_size", files["rgb"], f"Cornell images are 640x480, this one is {rgb.shape[1]}x{rgb.shape[0]}",
                                       "error", value=f"{rgb.shape[1]}x{rgb.shape[0]}", key=key))
@@ -321,7 +321,7 @@ class CornellReader:
         elif "depth_tiff" in files:
             data = self._read(files["depth_tiff"], key)
             records.append(file_record("depth_tiff", files["depth_tiff"], data))
-            depth = decode_image(data, file=files["depth_tiff"], key=key, mode="float")
+            depth = decode_image(data, file=files["depth_tiff"], key=key, mode="float", problems=problems)
             if depth.shape != CORNELL_SHAPE:
                 raise SampleError(Problem("wrong_size", files["depth_tiff"], f"depth is {depth.shape[1]}x{depth.shape[0]}, the image 640x480",
                                           "error", value=f"{depth.shape[1]}x{depth.shape[0]}", key=key))

@@ -141,7 +141,7 @@ class JacquardReader:
                 raise SampleError(Problem("missing_file", anyfile, f"{key}: no {key}_{suffix}; image skipped", "error", key=key))
         data = self._read(files["rgb"], key)
         records.append(file_record("rgb", files["rgb"], data))
-        rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb")
+        rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb", problems=problems)
         shape = rgb.shape[:2]
 
         def companion(role: str, mode: str) -> np.ndarray | None:
@@ -150,7 +150,7 @@ class JacquardReader:
                 return None
             raw = self._read(files[role], key)
             records.append(file_record(role, files[role], raw))
-            img = decode_image(raw, file=files[role], key=key, mode=mode)
+            img = decode_image(raw, file=files[role], key=key, mode=mode, problems=problems)
             if img.shape[:2] != shape:
                 raise SampleError(Problem("wrong_size", files[role], f"{img.shape[1]}x{img.shape[0]}, but the RGB image is {shape[1]}x{shape[0]}",
                                           "error", value=f"{img.shape[1]}x{img.shape[0]}", key=key))
