@@ -313,13 +313,18 @@ def compute_ratios(store: "Store", *, progress: Progress | None = None) -> Ratio
     return RatioTable(keys, ratio, grasps, reason)
 
 
-def ratios_for_store(path: str | os.PathLike[str], *, progress: Progress | None = None) -> tuple[RatioTable, bool]:
+def ratios_for_store(path: str | os.PathLike[str], *, progress: Progress | None = None,
+                     defer: list[Callable[[], None]] | None = None) -> tuple[RatioTable, bool]:
     """The ratios of the store at ``path``, from its cache ``/derived/curation_ratios`` when that was
     made with :data:`RATIO_PARAMS` for the same samples, else computed and cached there.
 
     Caching rewrites the store atomically (:func:`gkdata.store.write_derived`). The cache holds
     ``keys``, ``ratio``, ``grasps``, ``reason`` and attrs ``params`` (:data:`RATIO_PARAMS`),
     ``store_created`` (the store's creation stamp) and ``computed`` (UTC time).
+
+    ``defer``: instead of writing the cache now, append the write (a callable) to this list; a
+    command that may still fail (build-ajd) writes it only once it succeeded, so a failed command
+    leaves its input store as it was.
 
     Returns:
         ``(table, cached)``: cached is True when the cache was used.
@@ -338,8 +343,14 @@ def ratios_for_store(path: str | os.PathLike[str], *, progress: Progress | None 
         table = compute_ratios(store, progress=progress)
     finally:
         store.close()
-    write_derived(path, "curation_ratios", table.to_arrays(),
-                  {"params": RATIO_PARAMS, "store_created": created, "computed": utc_now()})
+    def write() -> None:
+        write_derived(path, "curation_ratios", table.to_arrays(),
+                      {"params": RATIO_PARAMS, "store_created": created, "computed": utc_now()})
+
+    if defer is None:
+        write()
+    else:
+        defer.append(write)
     return table, False
 
 
@@ -624,6 +635,18 @@ def _report(decisions: Sequence[Decision], selected: Sequence[Decision], params:
 
 def build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], params: CurationParams, *,
               progress: Progress | None = None) -> tuple[dict[str, Any], list[Decision]]:
+    """Build (or bring up to date) the AJD store at ``out`` (:func:`_build_ajd` has the steps); the
+    ratio cache is written into ``source`` only after the AJD store is complete, so a build that
+    fails leaves ``source`` as it was."""
+    deferred: list[Callable[[], None]] = []
+    result = _build_ajd(source, out, params, progress=progress, defer=deferred)
+    for write in deferred:
+        write()
+    return result
+
+
+def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], params: CurationParams, *,
+               progress: Progress | None, defer: list[Callable[[], None]]) -> tuple[dict[str, Any], list[Decision]]:
     """Build (or bring up to date) the AJD store at ``out`` from the Jacquard store ``source``.
 
     1. ratios: from the source's cache, else computed and cached (:func:`ratios_for_store`);
@@ -661,7 +684,7 @@ def build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], param
     if kind != "jacquard":
         raise CurationError(f"{src_path}: a {kind} store; build-ajd curates a Jacquard store (gkdata ingest jacquard)")
     try:
-        table, cached = ratios_for_store(src_path, progress=progress)
+        table, cached = ratios_for_store(src_path, progress=progress, defer=defer)
     except StoreError as exc:
         raise CurationError(str(exc)) from None
     t_ratio = time.perf_counter() - t0
