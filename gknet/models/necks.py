@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -67,7 +68,7 @@ def release_deconv_layers(in_channels: int, channels: int = 256, *, first_paddin
     return nn.Sequential(*layers)
 
 
-class DeconvGKNet(ReleaseHeads, nn.Module):
+class DeconvGKNet(ReleaseHeads, nn.Module, metaclass=abc.ABCMeta):
     """Base of the release's ResNet / VGG / AlexNet GKNets: a subclass builds its backbone modules
     as direct attributes (the release's names) and defines :meth:`backbone_forward` and
     :meth:`backbone_modules`; this class adds ``deconv_layers``, ``non_local`` and the heads.
@@ -88,13 +89,13 @@ class DeconvGKNet(ReleaseHeads, nn.Module):
         self.non_local: nn.Module = ReleaseNonLocalBlock(channels) if non_local else nn.Identity()
         self._add_heads(heads, channels, head_conv)
 
+    @abc.abstractmethod
     def backbone_forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) -> the stride-32 map."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def backbone_modules(self) -> list[nn.Module]:
         """The backbone's modules (for the parameter breakdown)."""
-        raise NotImplementedError
 
     def part_modules(self) -> dict[str, list[nn.Module]]:
         """Modules by part, for :func:`gknet.models.registry.parameter_breakdown`."""
