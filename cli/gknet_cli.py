@@ -146,7 +146,7 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
 
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
-    from gknet.data import GraspDataset, Normalization
+    from gknet.data import GraspDataset, Normalization, transform_options
     from gknet.evaluate import evaluate_model
     from gknet.predict import _params, load_model, time_inference
 
@@ -171,7 +171,8 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
         ds = GraspDataset(store_path, keys, split=split_arg, input_size=int(ck["input_size"]),
                           num_classes=int(ck["num_classes"]), norm=Normalization.from_dict(ck["normalization"]),
                           max_grasps=int(cfg.get("max_grasps") or 128), depth_array=str(cfg.get("depth_array", "depth")),
-                          image_wise_split=bool(cfg.get("image_wise_split")) if split_mode is None else split_mode == "image")
+                          image_wise_split=bool(cfg.get("image_wise_split")) if split_mode is None else split_mode == "image",
+                          **transform_options(ck.get("preprocess")))
     except (CheckpointError, StoreError, ValueError, KeyError) as exc:
         _fail(str(exc).strip("'\""), EXIT_IO)
     h = float(ck["height"]) if height is None else float(height)
@@ -233,8 +234,12 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
 @click.option("--seed", default=None, type=int, help="Seed of data order and augmentation.  [default: 0]")
 @click.option("--no-augment", is_flag=True, default=False, help="Train without the random affine augmentation.")
 @click.option("--init", "init", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="Initial weights from a local file (CenterNet / GKNet checkpoint keys mapped where shapes match). "
-              "Nothing is ever downloaded.")
+              help="Initial weights from a local file (CenterNet / GKNet / release checkpoint keys mapped). Refused "
+              "unless it sets every model tensor and uses every file tensor (see --init-partial). Nothing is ever downloaded.")
+@click.option("--init-partial", "init_partial", is_flag=True, default=None,
+              help="Accept an --init that sets only some tensors (CenterNet's COCO weights, an ImageNet backbone): "
+              "the tensors that fit are copied, the rest keep their initial values, and both lists are printed and "
+              "kept in summary.json.")
 @click.option("--folds", default=None, type=click.IntRange(0, 100),
               help="k-fold cross-validation (Cornell): train on the other folds, val a hashed 10 % of them, "
               "fold --fold is the test fold (gknet eval --split test uses it). 0: the train/val/test split.  [default: 0]")
@@ -253,7 +258,7 @@ def _eval_checkpoint(checkpoint: str, store_path: str, split: str, height: float
 def train_cmd(store_path: str, config_path: str | None, arch: str | None, width: float | None, epochs: int | None,
               lr: float | None, lr_steps: str | None, batch_size: int | None, input_size: int | None, device: str | None,
               amp: bool | None, workers: int | None, seed: int | None, no_augment: bool, init: str | None,
-              split_mode: str | None, folds: int | None, fold: int | None, fold_mode: str | None, save_every: int | None,
+              init_partial: bool | None, split_mode: str | None, folds: int | None, fold: int | None, fold_mode: str | None, save_every: int | None,
               out: str | None, resume: bool, as_json: bool) -> None:
     """Train GKNet (Adam, step lr, the paper's losses) with per-step and per-epoch metrics to CSV and
     rerun, atomic checkpoints (last.pt, and best.pt selected on the val split, never on test).
@@ -273,7 +278,7 @@ def train_cmd(store_path: str, config_path: str | None, arch: str | None, width:
         except ValueError as exc:
             _fail(str(exc), EXIT_USAGE)
     given = {"arch": arch, "width": width, "epochs": epochs, "lr": lr, "batch_size": batch_size, "input_size": input_size,
-             "device": device, "amp": amp, "workers": workers, "seed": seed, "init": init, "save_every": save_every, "out": out,
+             "device": device, "amp": amp, "workers": workers, "seed": seed, "init": init, "init_partial": init_partial, "save_every": save_every, "out": out,
              "folds": folds, "fold": fold, "fold_mode": fold_mode}
     settings.update({k: v for k, v in given.items() if v is not None})
     if lr_steps is not None:
@@ -391,6 +396,48 @@ def _save_prediction(path: str, rgb: "np.ndarray", depth: "np.ndarray | None", r
     rec.log("predict/keypoints/rm", rr.Points2D(np.asarray(res["rm"]).reshape(-1, 2), colors=(0, 0, 255), radii=3.0), static=True)
     rec.flush()
     rec.disconnect()
+
+
+@cli.command("import-official")
+@click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--arch", required=True, type=click.Choice(["dla34", "resnet18", "resnet50", "vgg16", "alexnet", "hg52", "hg104"]),
+              help="The release network the file holds (its name: model_ARCH_DATASET.pth).")
+@click.option("--dataset", required=True, type=click.Choice(["ajd", "cornell"]),
+              help="What it was trained on: ajd (36 classes, input 512) or cornell (18 classes, input 256).")
+@click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=str),
+              help="The gknet checkpoint to write (for gknet eval / predict / pick).")
+@click.option("--depth-range", "depth_range", default=None,
+              help="NEAR,FAR metres: scale depth linearly over this range into the depth channel instead of "
+              "per image (min to max).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object.")
+def import_official_cmd(checkpoint: str, arch: str, dataset: str, out: str, depth_range: str | None, as_json: bool) -> None:
+    """Turn a checkpoint of the GKNet release (ivalab/GraspKpNet: model_{dla34,resnet18,resnet50,vgg16,
+    alexnet,hg52,hg104}_{ajd,cornell}.pth) into a gknet checkpoint with the release's test-time input
+    (size, letterbox, channel order, mean / std) and fixed grasp height. Every tensor must match the
+    network exactly: anything missing, extra or of the wrong shape is refused (exit 3) and nothing is written.
+    """
+    from gknet.models.release_import import import_release_checkpoint
+
+    rng = None
+    if depth_range is not None:
+        try:
+            rng = tuple(float(x) for x in depth_range.split(","))
+            assert len(rng) == 2
+        except (ValueError, AssertionError):
+            _fail(f"--depth-range must be NEAR,FAR metres (value {depth_range!r})", EXIT_USAGE)
+    guard_outputs("gknet", [("-o", out)], [("the release checkpoint", checkpoint)])
+    guard_folder("gknet", "-o", out)
+    try:
+        rep = import_release_checkpoint(checkpoint, arch=arch, dataset=dataset, out=out, depth_range=rng)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        click.echo(_dumps(rep))
+        return
+    dropped = f", {len(rep['dropped'])} never-used release tensors dropped" if rep["dropped"] else ""
+    click.echo(f"{out}: {arch} ({dataset}, epoch {rep['epoch']}), {rep['tensors']} tensors{dropped}; "
+               f"orientation channels mapped (release channel j -> class {'(j + 1) mod 36' if dataset == 'ajd' else '17 - j'}); "
+               f"input {rep['input_size']} px, channels {rep['preprocess']['channels']}, height {rep['height']} px")
 
 
 @cli.command("archs")

@@ -17,6 +17,12 @@ A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts (noth
     optimizer, scheduler   their state_dicts (absent in a weights-only export)
     rng               {"torch": ByteTensor, "cuda": [ByteTensor...]}: the global RNG states
     metrics           the last epoch's metrics; best: {"metric", "value", "epoch"}
+    preprocess        (format 1.2, optional) how the input is built when it is not gknet's own:
+                      {"channels": "RGD" | "DGR" (what input indices 0, 1, 2 hold), "antialias": bool,
+                      "depth_border": 0-255 (the depth channel's letterbox padding),
+                      "depth": {"fixed_range", "clip", "fill"} (gknet.data.DepthOptions)};
+                      absent: gknet's (RGD, anti-aliased, padding 255, per-image robust depth range)
+    origin            (format 1.2, optional) where imported weights came from (``gknet import-official``)
 
 Written to ``PATH.tmp`` in the same folder, fsync'd, then renamed over ``PATH`` (and the folder
 fsync'd): a crash leaves the previous checkpoint or the new one, never a torn file.
@@ -38,7 +44,8 @@ __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_c
 CHECKPOINT_FORMAT = "gknet-checkpoint"
 #: 1.1: arch names are those of gknet.models (``dla34`` is the deformable network; 1.0's ``dla34`` is
 #: ``dla34-plain``, see :func:`upgrade_checkpoint`).
-CHECKPOINT_VERSION = "1.1"
+#: 1.2: optional ``preprocess`` and ``origin`` (imported release checkpoints); 1.0 / 1.1 files read unchanged.
+CHECKPOINT_VERSION = "1.2"
 
 
 class CheckpointError(Exception):
@@ -134,6 +141,14 @@ def check_fields(data: dict[str, Any], path: str | os.PathLike[str]) -> None:
     if "height" in data and data["height"] is not None and not (_finite(data["height"]) and data["height"] > 0):
         raise CheckpointError(f"{path}: height (the evaluation's fixed grasp height) must be a finite number > 0, "
                               f"got {data['height']!r}")
+    pre = data.get("preprocess")
+    if pre is not None:
+        from gknet.data import transform_options
+
+        try:
+            transform_options(pre)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise CheckpointError(f"{path}: preprocess {str(pre)[:120]} is not usable: {exc}") from None
     model = data["model"]
     if not isinstance(model, dict):
         raise CheckpointError(f"{path}: 'model' must be a state dict, got {type(model).__name__}")

@@ -83,6 +83,7 @@ __all__ = [
     "EpochSampler",
     "depth_to_uint8",
     "rgd_image",
+    "transform_options",
     "augment_matrix",
     "compose_affine",
     "sample_rng",
@@ -408,6 +409,32 @@ def _warp(img: np.ndarray, matrix: np.ndarray, size: tuple[int, int], border: tu
 # --------------------------------------------------------------------------------------------
 
 
+#: Input channel order -> the RG-D plane (0 R, 1 G, 2 depth) each input index reads.
+_CHANNEL_ORDERS: dict[str, tuple[int, int, int]] = {"RGD": (0, 1, 2), "DGR": (2, 1, 0)}
+
+
+def transform_options(preprocess: dict[str, Any] | None) -> dict[str, Any]:
+    """:class:`GraspTransform` / :class:`GraspDataset` keyword arguments from a checkpoint's
+    ``preprocess`` (:mod:`gknet.checkpoint`; None: gknet's own pipeline, i.e. no arguments).
+    Raises ValueError / TypeError / KeyError for an unusable one."""
+    if preprocess is None:
+        return {}
+    if not isinstance(preprocess, dict):
+        raise TypeError(f"preprocess must be a dict, got {type(preprocess).__name__}")
+    d = preprocess.get("depth") or {}
+    rng = d.get("fixed_range")
+    depth = DepthOptions(fixed_range=None if rng is None else (float(rng[0]), float(rng[1])),
+                         clip=float(d.get("clip", DepthOptions.clip)), fill=int(d.get("fill", DepthOptions.fill)))
+    channels = str(preprocess.get("channels", "RGD"))
+    if channels not in _CHANNEL_ORDERS:
+        raise ValueError(f"channels must be one of {', '.join(_CHANNEL_ORDERS)}, got {channels!r}")
+    border = preprocess.get("depth_border")
+    if border is not None and not 0 <= int(border) <= 255:
+        raise ValueError(f"depth_border must be 0-255, got {border!r}")
+    return {"depth": depth, "antialias": bool(preprocess.get("antialias", True)), "channels": channels,
+            "depth_border": None if border is None else int(border)}
+
+
 class GraspTransform:
     """RGB + depth + grasps of one image -> a training example (tensors). Reads nothing: the
     store-backed :class:`GraspDataset` and any other loader share it.
@@ -423,6 +450,10 @@ class GraspTransform:
         max_grasps: slots of the padded per-grasp targets (128 AJD, 32 Cornell in GKNet).
         depth: depth scaling.
         antialias: prefilter downscales (see :func:`_warp`).
+        channels: what input indices 0, 1, 2 hold: ``"RGD"`` (gknet's) or ``"DGR"`` (the GKNet
+            release's networks: its RG-D PNGs read by cv2 in BGR order); whitening is by index.
+        depth_border: the depth channel's value in the letterbox padding (None: ``depth.fill``;
+            the release pads every channel with 0).
     """
 
     def __init__(
@@ -438,6 +469,8 @@ class GraspTransform:
         max_grasps: int = 128,
         depth: DepthOptions = DepthOptions(),
         antialias: bool = True,
+        channels: str = "RGD",
+        depth_border: int | None = None,
     ):
         if max_grasps < 1:
             raise ValueError(f"max_grasps must be >= 1, got {max_grasps}")
@@ -449,6 +482,12 @@ class GraspTransform:
         self.max_grasps = int(max_grasps)
         self.depth = depth
         self.antialias = bool(antialias)
+        if channels not in _CHANNEL_ORDERS:
+            raise ValueError(f"channels must be one of {', '.join(_CHANNEL_ORDERS)}, got {channels!r}")
+        self.channels = channels
+        self.depth_border = int(depth.fill if depth_border is None else depth_border)
+        if not 0 <= self.depth_border <= 255:
+            raise ValueError(f"depth_border must be 0-255, got {depth_border}")
         self._lut = self.norm.lut()
         self._scratch = _Scratch()
 
@@ -481,13 +520,13 @@ class GraspTransform:
 
     def rgd_input(self, rgb: np.ndarray, depth: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         """``(S, S, 3)`` uint8 RG-D network input before whitening."""
-        fill = int(self.depth.fill)
+        fill = self.depth_border
         return _warp(rgd_image(rgb, depth, self.depth), matrix, (self.input_size, self.input_size), (0, 0, fill), self.antialias)
 
     def _rgd_input_scratch(self, rgb: np.ndarray, depth: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         """:meth:`rgd_input` in this thread's work arrays (valid until the next call)."""
         sc = self._scratch
-        fill = int(self.depth.fill)
+        fill = self.depth_border
         return _warp(_rgd_scratch(rgb, depth, self.depth, sc), matrix, (self.input_size, self.input_size), (0, 0, fill),
                      self.antialias, sc)
 
@@ -501,8 +540,8 @@ class GraspTransform:
             raise ValueError(f"whiten: out must be a C-contiguous float32 array of shape {(3, h, w)}, got {out.dtype} {out.shape}")
         sc = self._scratch
         planes = cv2.split(img, [sc.get(f"plane{c}", (h, w)) for c in range(3)])
-        for c in range(3):
-            cv2.LUT(planes[c], self._lut[c].reshape(1, 256), dst=out[c])
+        for c, src in enumerate(_CHANNEL_ORDERS[self.channels]):  # input index c holds RG-D plane src
+            cv2.LUT(planes[src], self._lut[c].reshape(1, 256), dst=out[c])
         return out
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, grasps: np.ndarray, *, rng: np.random.Generator | None = None,
@@ -638,6 +677,8 @@ class GraspDataset(Dataset):
         depth: DepthOptions = DepthOptions(),
         depth_array: str = "depth",
         antialias: bool = True,
+        channels: str = "RGD",
+        depth_border: int | None = None,
         split_fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
         image_wise_split: bool = False,
         max_skips: int = 16,
@@ -645,7 +686,7 @@ class GraspDataset(Dataset):
         self.store_path = os.fspath(store_path)
         self.transform = GraspTransform(input_size=input_size, num_classes=num_classes, stride=stride, radius=radius,
                                         augment=augment, aug=aug, norm=norm, max_grasps=max_grasps, depth=depth,
-                                        antialias=antialias)
+                                        antialias=antialias, channels=channels, depth_border=depth_border)
         if depth_array not in ("depth", "stereo_depth"):
             raise ValueError(f"depth_array must be 'depth' or 'stereo_depth', got {depth_array!r}")
         self.depth_array = depth_array

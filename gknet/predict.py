@@ -1,7 +1,8 @@
 """Running a trained GKNet: checkpoint -> model, image (+ depth) -> grasps (``gknet predict``).
 
 The input goes through exactly the evaluation pipeline of training (RG-D, letterbox to the
-checkpoint's input size, the checkpoint's normalisation); the decoded grasps are mapped back to
+checkpoint's input size, the checkpoint's normalisation; an imported release checkpoint's
+``preprocess``: its channel order, depth scaling and plain bilinear letterbox); the decoded grasps are mapped back to
 the image's pixels through the inverse of the letterbox, in the grasp layout of CONVENTIONS.md,
 with ``h`` the checkpoint's evaluation height (mean h of its training split).
 """
@@ -74,10 +75,11 @@ def read_depth(path: str | os.PathLike[str], shape: tuple[int, int]) -> np.ndarr
 
 
 def _transform(ck: dict[str, Any]) -> Any:
-    from gknet.data import GraspTransform, Normalization
+    from gknet.data import GraspTransform, Normalization, transform_options
 
     return GraspTransform(input_size=int(ck["input_size"]), num_classes=int(ck["num_classes"]),
-                          norm=Normalization.from_dict(ck["normalization"]), max_grasps=1)
+                          norm=Normalization.from_dict(ck["normalization"]), max_grasps=1,
+                          **transform_options(ck.get("preprocess")))
 
 
 def _params(ck: dict[str, Any], orientation_filter: bool) -> Any:

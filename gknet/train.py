@@ -92,6 +92,7 @@ class TrainConfig:
     aug_rotate: float = 0.0
     aug_flip: float = 0.0
     init: str | None = None
+    init_partial: bool = False
     save_every: int = 0
     val_every: int = 1
     val_batch_size: int = 4
@@ -446,10 +447,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     arch = {"arch": cfg.arch, "num_classes": cfg.num_classes, "width": cfg.width, "non_local": cfg.non_local}
     torch.manual_seed(cfg.seed)  # the initial weights are a function of the seed (same on every rank)
     model = build_model(cfg.arch, cfg.num_classes, width=cfg.width, non_local=cfg.non_local).to(device)
+    init_doc: dict[str, Any] | None = None
     if cfg.init and ck is None:
-        rep = load_init_weights(model, cfg.init)
+        rep = load_init_weights(model, cfg.init, partial=cfg.init_partial)
+        init_doc = {"path": cfg.init, "partial": cfg.init_partial, "loaded": len(rep.loaded),
+                    "missing": rep.missing, "skipped": rep.skipped}
         if d.main:
             say(f"init weights from {cfg.init}: {rep}")
+            if rep.missing or rep.skipped:
+                say("  left at their initial values: " + (", ".join(rep.missing) or "none"))
+                say("  file tensors not used: " + (", ".join(f"{k} ({why})" for k, why in rep.skipped.items()) or "none"))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.lr_steps), gamma=0.1)
     epoch, step, batch_in_epoch = 0, 0, 0
@@ -610,6 +617,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                "steps": step, "finished": epoch >= cfg.epochs, "best": best, "last": last_metrics,
                "device": str(device), "world_size": d.world, "seconds": round(time.perf_counter() - t_start, 2),
                "train_samples": len(train_ds), "val_samples": len(val_ds) if val_ds else 0}
+    if init_doc is not None:
+        summary["init"] = init_doc
     if d.main:
         atomic_write(out / "summary.json", dumps(summary, indent=1))
     return summary

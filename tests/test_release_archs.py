@@ -215,7 +215,7 @@ def test_format_1_0_checkpoints_named_the_plain_network(tmp_path: Path) -> None:
     a 1.1 'dla34' is the deformable one."""
     from gknet.predict import load_model
 
-    assert CHECKPOINT_VERSION == "1.1"
+    assert CHECKPOINT_VERSION in ("1.1", "1.2")  # 1.2 added optional fields only
     old = tmp_path / "old.pt"
     source = _plain_checkpoint(old, "1.0", "dla34")
     ck = load_checkpoint(old)

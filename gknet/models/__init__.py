@@ -36,6 +36,7 @@ Modules
 ``gknet``           ``GKNet``: the generic base + neck + heads network of the plain variants
 ``loading``         :func:`load_init_weights`, :data:`KEY_MAPS`, :class:`LoadReport`, the release's
                     key map per architecture
+``release_import``  the release's trained checkpoints as gknet checkpoints (``gknet import-official``)
 ``layers``          small shared blocks: widths, BatchNorm, bilinear upsamplers, input checks
 ==================  ==========================================================================
 
@@ -53,6 +54,7 @@ from gknet.models.loading import (
     RELEASE_DROPPED_KEYS,
     RELEASE_KEY_MAPS,
     LoadReport,
+    PartialInitError,
     load_init_weights,
     map_release_state_dict,
 )
@@ -80,6 +82,7 @@ __all__ = [
     "KEY_MAPS",
     "LoadReport",
     "NonLocalBlock",
+    "PartialInitError",
     "PAPER_BACKBONE_PARAMS",
     "RELEASE_ARCHS",
     "RELEASE_DROPPED_KEYS",

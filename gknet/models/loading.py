@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-__all__ = ["KEY_MAPS", "LoadReport", "load_init_weights", "RELEASE_KEY_MAPS", "RELEASE_DROPPED_KEYS",
+__all__ = ["KEY_MAPS", "LoadReport", "PartialInitError", "load_init_weights", "RELEASE_KEY_MAPS", "RELEASE_DROPPED_KEYS",
            "map_release_state_dict"]
 
 #: Key maps: ordered (regex, replacement) pairs applied to each checkpoint key with re.sub.
@@ -63,6 +63,15 @@ class LoadReport:
         return self.summary()
 
 
+class PartialInitError(ValueError):
+    """An init file that would leave model tensors at their initial values or not use some of its
+    own tensors, when a complete init was asked for; ``report`` says which."""
+
+    def __init__(self, message: str, report: LoadReport):
+        super().__init__(message)
+        self.report = report
+
+
 def _state_dict_of(obj: object, path: str) -> Mapping[str, object]:
     if isinstance(obj, Mapping):
         for key in ("state_dict", "model", "model_state_dict"):
@@ -82,7 +91,8 @@ _KNOWN_ABSENT = (
 
 
 def load_init_weights(model: nn.Module, path: str | Path, *,
-                      key_map: str | Sequence[tuple[str, str]] | None = None, class_shift: int = 0) -> LoadReport:
+                      key_map: str | Sequence[tuple[str, str]] | None = None, class_shift: int = 0,
+                      partial: bool = True) -> LoadReport:
     """Initialise ``model`` from a local checkpoint, tensor by tensor; never downloads.
 
     The file is read with ``torch.load(weights_only=True)``; a dict holding ``state_dict`` (CenterNet
@@ -91,6 +101,10 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
     the mapped key exists in the model (parameters and buffers) with the same shape. Everything
     else is reported, not raised: a class-count change (18 vs 36 channels), the DCN offset branch,
     CenterNet's ``hm`` / ``wh`` / ``reg`` heads, the ImageNet ``fc``.
+
+    ``partial=False``: refuse (:class:`PartialInitError`, the model untouched) unless every model
+    tensor is set and every file tensor used; ``gknet train --init`` asks for that unless
+    ``--init-partial`` is given.
 
     ``class_shift``: output channel c of the ``lm`` / ``rm`` heads takes the file's channel
     ``(c - class_shift) mod C``. GKNet's released checkpoints need ``class_shift=1``: their decoder
@@ -144,9 +158,15 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
                 value = torch.roll(value, shifts=int(class_shift), dims=0)
             new[name] = value.to(dtype=target[name].dtype)
             source[name] = str(key)
-    model.load_state_dict(new, strict=False)
     report.loaded = sorted(new)
     report.missing = sorted(k for k in target if k not in new)
+    if not partial and (report.missing or report.skipped):
+        first = (f"model tensor {report.missing[0]!r} is not in the file" if report.missing else
+                 f"file tensor {next(iter(report.skipped))!r} is not used ({next(iter(report.skipped.values()))})")
+        raise PartialInitError(f"{p}: a partial init ({len(report.missing)} model tensors left at their initial values, "
+                               f"{len(report.skipped)} file tensors not used; first: {first}); pass --init-partial "
+                               "to accept it, or import a release checkpoint with gknet import-official", report)
+    model.load_state_dict(new, strict=False)
     return report
 
 
