@@ -1,4 +1,4 @@
-"""Bin-picking simulation: does the paper's grasp score (gknet/scoring.py) choose executable grasps
+"""Bin-picking simulation: does the paper's grasp score (gknet/pick/scoring.py) choose executable grasps
 in clutter better than the detector's own top-1?
 
 Scenes (generated, deterministic for --seed): gkdata.synth's Jacquard camera over a tilted table
@@ -75,7 +75,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gkdata.geometry import normalize_angle  # noqa: E402
 from gkdata.synth import OBJECT_KINDS, _draw_shape, _floor_view, _sample_grasps, jacquard_depth  # noqa: E402
-from gknet.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
+from gknet.pick.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
 
 SIZE = 320
 FINGER_W, FINGER_D, MAX_OPEN = 6.0, 12.0, 80.0
@@ -441,7 +441,7 @@ def loop_reference(depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float
 
 def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None, support_model: str = "inverse_depth") -> dict[str, Any]:
     """detector: None (the stand-in) or a callable (scene, rgb) -> (grasps, network scores, kinds);
-    support_model: the fitted support plane's form (gknet.scoring.SUPPORT_MODELS)."""
+    support_model: the fitted support plane's form (gknet.pick.scoring.SUPPORT_MODELS)."""
     strategies = ("network top-1", "s_g top-1 (paper)", "s_c + s_o (no s_h)", "s_g + network", "random valid", "oracle (any candidate)")
     res = {s: {"collision_free": 0, "on_object": 0, "success": 0} for s in strategies}
     chosen_kind = {s: np.zeros(len(KINDS), int) for s in strategies[:-1]}
@@ -582,7 +582,7 @@ def main() -> None:
     ap.add_argument("--widen", type=float, nargs="+", default=[0.0],
                     help="pixels added to GKNet's predicted openings; several values: one GKNet table each (default 0)")
     ap.add_argument("--support-model", choices=("inverse_depth", "depth"), default="inverse_depth",
-                    help="form of the fitted support plane (gknet.scoring.fit_support_plane; default inverse_depth, exact for "
+                    help="form of the fitted support plane (gknet.pick.scoring.fit_support_plane; default inverse_depth, exact for "
                     "these tables; depth: the first-order form)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")
     ap.add_argument("--json-out", default=None, help="also write that JSON object to this file")

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.pick_cli import GRIPPER_KEYS, GripperFileError, parse_gripper_text, pick, read_gripper
+from cli.pick_cli import pick
+from gknet.pick.gripper import GRIPPER_KEYS, GripperFileError, parse_gripper_text, read_gripper
 from gkdata.schemas import load_schema, validate
 
 
@@ -101,7 +102,7 @@ def test_pick_save_writes_a_recording_with_the_layout(files: dict[str, Path], tm
 
 
 @pytest.mark.parametrize("text, line, fragment", [
-    ("finger_width_px: 6\n  max_opening_px: 90\n", 2, "indented line"),
+    ("finger_width_px: 6\n  max_opening_px: 90\n", 2, "not valid YAML (mapping values are not allowed here)"),
     ("finger_width_px: 6\nmax_opening_px: '90'\n", 2, "must be a plain number, got \"'90'\""),
     ("finger_width_px: 6\r\nfinger_width_px: 7\r\n", 2, "given twice (first on line 1)"),
     ("# c\ngrip_force: 20\n", 2, "unknown key 'grip_force'"),
@@ -110,13 +111,22 @@ def test_pick_save_writes_a_recording_with_the_layout(files: dict[str, Path], tm
     ("fingers:\n", 1, "fingers"),
     ("max_opening_px:\n", 1, "has no value"),
     ("- 1\n", 1, "expected 'key: number', got '- 1'"),
-    ("---\nmax_opening_px: 1\n", 1, "expected 'key: number', got '---'"),
+    ("max_opening_px: yes\n", 1, "plain number, got 'yes'"),
+    ("a: 1\n---\nb: 2\n", 2, "not valid YAML"),
     ("max_opening_px: [1, 2]\n", 1, "plain number, got '[1, 2]'"),
 ])
 def test_gripper_parser_refuses_what_is_not_flat_key_number(text: str, line: int, fragment: str) -> None:
     with pytest.raises(GripperFileError) as exc:
         parse_gripper_text(text, "g.yaml")
     assert str(exc.value).startswith(f"g.yaml:{line}: ") and fragment in str(exc.value)
+
+
+def test_gripper_files_are_yaml() -> None:
+    """What YAML allows and a gripper can mean is read: document markers, flow style, comments, CRLF."""
+    assert parse_gripper_text("---\nmax_opening_px: 90\n...\n", "g.yaml") == {"max_opening_px": (90.0, 2)}
+    assert parse_gripper_text("{finger_width_px: 6, max_opening_px: 1e2}", "g.yaml") == {
+        "finger_width_px": (6.0, 1), "max_opening_px": (100.0, 1)}
+    assert parse_gripper_text("# only a comment\r\n", "g.yaml") == {}
 
 
 def test_gripper_files_units_and_cli_exit_code(tmp_path: Path, files: dict[str, Path]) -> None:
@@ -233,7 +243,7 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
     assert len(doc["candidates"]) <= 7 and all(c["network_score"] is not None for c in doc["candidates"])
     assert (doc["chosen"] is None) == (doc["valid"] == 0)
     from gkdata.synth import jacquard_depth
-    from gknet.scoring import SupportPlane
+    from gknet.pick.scoring import SupportPlane
 
     sup = doc["support"]
     assert sup["kind"] == "plane" and sup["inlier_share"] > 0.8

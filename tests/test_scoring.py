@@ -1,4 +1,4 @@
-"""gknet.scoring on constructed top-down depth scenes whose answers are known by hand.
+"""gknet.pick.scoring on constructed top-down depth scenes whose answers are known by hand.
 
 Scenes: a table 1 m below the camera (depth 1.0), axis-aligned boxes of known heights. A box's
 pixels are ``[x0, x1) x [y0, y1)`` (integer pixel centres), so a rectangle edge at ``x0 - 0.5``
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gkdata.geometry import grasps_to_keypoints
-from gknet.scoring import (
+from gknet.pick.scoring import (
     REASONS,
     GripperModel,
     ScoreWeights,
@@ -269,5 +269,5 @@ def test_input_checks() -> None:
 
 
 def test_scoring_imports_no_torch() -> None:
-    code = "import sys, gknet.scoring, gknet.tracking; assert 'torch' not in sys.modules, 'torch imported'"
+    code = "import sys, gknet.pick.scoring, gknet.pick.tracking; assert 'torch' not in sys.modules, 'torch imported'"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

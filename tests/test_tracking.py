@@ -1,4 +1,4 @@
-"""gknet.tracking: static top-1 with keypoints in view; the paper's dynamic grasp selection on a
+"""gknet.pick.tracking: static top-1 with keypoints in view; the paper's dynamic grasp selection on a
 synthetic object that translates 100 px and turns 25 degrees over 30 frames, with occluded frames."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gkdata.geometry import angle_diff
-from gknet.tracking import DynamicSelector, grasp_distance, select_static
+from gknet.pick.tracking import DynamicSelector, grasp_distance, select_static
 
 
 def test_static_takes_the_best_candidate_whose_keypoints_are_in_view() -> None:
