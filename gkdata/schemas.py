@@ -1,15 +1,12 @@
-"""The JSON Schemas in ``schemas/`` and a small validator for the subset of JSON Schema they use.
+"""The JSON Schemas in ``schemas/`` (Draft 2020-12) and their validation with the ``jsonschema`` package.
 
-Supported keywords: type, enum, const, properties, required, additionalProperties (bool or
-schema), patternProperties, propertyNames (pattern), items, minItems, maxItems, minimum, maximum,
-exclusiveMinimum, exclusiveMaximum, pattern, minLength, anyOf, $ref (local ``#/$defs/...``).
-Written here so that validating our own files needs no extra dependency.
+Every keyword of Draft 2020-12 is checked (``validate``); a schema using one we have not used
+before is checked too, not silently passed over. Arrays may be Python tuples as well as lists.
 """
 
 from __future__ import annotations
 
 import json
-import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -18,16 +15,6 @@ __all__ = ["SCHEMA_DIR", "load_schema", "validate"]
 
 #: the repository's schemas/ folder (gkdata is installed editable, or run from a checkout)
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
-
-_TYPES = {
-    "object": dict,
-    "array": (list, tuple),
-    "string": str,
-    "integer": int,
-    "number": (int, float),
-    "boolean": bool,
-    "null": type(None),
-}
 
 
 @lru_cache(maxsize=None)
@@ -39,85 +26,28 @@ def load_schema(name: str) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
-def _type_ok(value: Any, t: str) -> bool:
-    if t in ("integer", "number") and isinstance(value, bool):
-        return False
-    if t == "integer" and isinstance(value, float):
-        return value.is_integer()
-    return isinstance(value, _TYPES[t])
+@lru_cache(maxsize=1)
+def _validator_class() -> Any:
+    from jsonschema import Draft202012Validator, validators
+
+    checker = Draft202012Validator.TYPE_CHECKER.redefine("array", lambda _, v: isinstance(v, (list, tuple)))
+    return validators.extend(Draft202012Validator, type_checker=checker)
 
 
-def validate(doc: Any, schema: dict[str, Any], *, root: dict[str, Any] | None = None, path: str = "") -> list[str]:
-    """Errors (``path: message``) where ``doc`` breaks ``schema``; empty when it conforms."""
-    root = schema if root is None else root
-    where = path or "/"
-    if "$ref" in schema:
-        ref = schema["$ref"]
-        if not ref.startswith("#/"):
-            raise ValueError(f"only local $ref supported, got {ref!r}")
-        target: Any = root
-        for part in ref[2:].split("/"):
-            target = target[part]
-        return validate(doc, target, root=root, path=path)
-    errors: list[str] = []
-    if "anyOf" in schema:
-        if all(validate(doc, s, root=root, path=path) for s in schema["anyOf"]):
-            errors.append(f"{where}: matches none of the allowed forms")
-    t = schema.get("type")
-    if t is not None:
-        types = t if isinstance(t, list) else [t]
-        if not any(_type_ok(doc, x) for x in types):
-            return errors + [f"{where}: expected {' or '.join(types)}, got {type(doc).__name__} {str(doc)[:60]!r}"]
-    if "enum" in schema and doc not in schema["enum"]:
-        errors.append(f"{where}: {doc!r} is not one of {schema['enum']}")
-    if "const" in schema and doc != schema["const"]:
-        errors.append(f"{where}: expected {schema['const']!r}, got {doc!r}")
-    if isinstance(doc, str):
-        if "pattern" in schema and not re.search(schema["pattern"], doc):
-            errors.append(f"{where}: {doc!r} does not match {schema['pattern']!r}")
-        if len(doc) < schema.get("minLength", 0):
-            errors.append(f"{where}: shorter than {schema['minLength']}")
-    if isinstance(doc, (int, float)) and not isinstance(doc, bool):
-        if "minimum" in schema and doc < schema["minimum"]:
-            errors.append(f"{where}: {doc} < minimum {schema['minimum']}")
-        if "maximum" in schema and doc > schema["maximum"]:
-            errors.append(f"{where}: {doc} > maximum {schema['maximum']}")
-        if "exclusiveMinimum" in schema and doc <= schema["exclusiveMinimum"]:
-            errors.append(f"{where}: {doc} <= exclusive minimum {schema['exclusiveMinimum']}")
-        if "exclusiveMaximum" in schema and doc >= schema["exclusiveMaximum"]:
-            errors.append(f"{where}: {doc} >= exclusive maximum {schema['exclusiveMaximum']}")
-    if isinstance(doc, (list, tuple)):
-        if len(doc) < schema.get("minItems", 0):
-            errors.append(f"{where}: fewer than {schema['minItems']} items")
-        if "maxItems" in schema and len(doc) > schema["maxItems"]:
-            errors.append(f"{where}: more than {schema['maxItems']} items")
-        items = schema.get("items")
-        if isinstance(items, dict):
-            for i, v in enumerate(doc):
-                errors += validate(v, items, root=root, path=f"{path}/{i}")
-    if isinstance(doc, dict):
-        props = schema.get("properties", {})
-        for r in schema.get("required", []):
-            if r not in doc:
-                errors.append(f"{where}: missing required {r!r}")
-        pats = schema.get("patternProperties", {})
-        names = schema.get("propertyNames")
-        addl = schema.get("additionalProperties", True)
-        for k, v in doc.items():
-            sub = f"{path}/{k}"
-            if names and "pattern" in names and not re.search(names["pattern"], k):
-                errors.append(f"{sub}: name does not match {names['pattern']!r}")
-            matched = False
-            if k in props:
-                errors += validate(v, props[k], root=root, path=sub)
-                matched = True
-            for p, s in pats.items():
-                if re.search(p, k):
-                    errors += validate(v, s, root=root, path=sub)
-                    matched = True
-            if not matched:
-                if addl is False:
-                    errors.append(f"{sub}: unexpected entry")
-                elif isinstance(addl, dict):
-                    errors += validate(v, addl, root=root, path=sub)
-    return errors
+_VALIDATORS: dict[int, tuple[dict[str, Any], Any]] = {}
+
+
+def _validator(schema: dict[str, Any]) -> Any:
+    hit = _VALIDATORS.get(id(schema))
+    if hit is None or hit[0] is not schema:
+        cls = _validator_class()
+        cls.check_schema(schema)
+        hit = _VALIDATORS[id(schema)] = (schema, cls(schema))
+    return hit[1]
+
+
+def validate(doc: Any, schema: dict[str, Any]) -> list[str]:
+    """Errors (``/json/pointer: message``) where ``doc`` breaks ``schema``; empty when it conforms.
+    Raises ``jsonschema.SchemaError`` for a schema that is not valid Draft 2020-12."""
+    errors = sorted(_validator(schema).iter_errors(doc), key=lambda e: [str(p) for p in e.absolute_path])
+    return [f"/{'/'.join(str(p) for p in e.absolute_path)}: {e.message}" for e in errors]
