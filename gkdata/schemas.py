@@ -13,8 +13,9 @@ from typing import Any
 
 __all__ = ["SCHEMA_DIR", "load_schema", "validate"]
 
-#: the repository's schemas/ folder (gkdata is installed editable, or run from a checkout)
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+#: the schemas, inside the package: ``gkdata/schema_files`` links to the repository's ``schemas/``
+#: (a checkout, an editable install) and holds copies of its files in a wheel
+SCHEMA_DIR = Path(__file__).parent / "schema_files"
 
 
 @lru_cache(maxsize=None)
@@ -22,7 +23,7 @@ def load_schema(name: str) -> dict[str, Any]:
     """The schema ``schemas/<name>.schema.json``."""
     path = SCHEMA_DIR / f"{name}.schema.json"
     if not path.exists():
-        raise FileNotFoundError(f"{path}: schema not found (is gkdata installed from a checkout with 'pip install -e'?)")
+        raise FileNotFoundError(f"{path}: schema not found; expected {name!r} among the package's schemas in {SCHEMA_DIR}")
     return json.loads(path.read_text())
 
 
