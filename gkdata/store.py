@@ -40,7 +40,7 @@ import h5py
 import numpy as np
 
 from gkdata import deflate, shard
-from gkdata.outputs import atomic_path
+from gkdata.outputs import OutputConflictError, atomic_path
 from gkdata.sample import Problem, Sample, SourceFile
 
 __all__ = [
@@ -439,6 +439,8 @@ def write_derived(
         _rewrite_with_derived(path, name, arrays, attrs)
     except StoreError:
         raise
+    except OutputConflictError as exc:  # a store with several hard links: a rewrite would detach them
+        raise StoreError(str(exc)) from None
     except Exception as exc:
         if isinstance(exc, OSError) and exc.errno is not None:
             raise  # the disk (ENOSPC, EACCES...): the caller reports it; the store is as it was

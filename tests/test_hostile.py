@@ -148,6 +148,10 @@ def test_rewrites_keep_mode_and_follow_symlinks(store: Path, tmp_path: Path) -> 
     assert res.exit_code == 0 and link.is_symlink() and stat.S_IMODE(os.stat(store).st_mode) == 0o600
     with h5py.File(store, "r") as h:
         assert {"targets", "curation_ratios"} <= set(h["derived"])
+    os.link(store, tmp_path / "second-name.h5")  # a rewrite would leave the other name with the old data
+    before = _digest(store)
+    res = _run(gkdata, ["render-gt", store, "--input-size", "32"])
+    assert res.exit_code == 3 and "2 hard links" in res.stderr and _digest(store) == before
 
 
 def test_atomic_write_keeps_mode_and_refuses_hard_links(tmp_path: Path) -> None:
