@@ -8,6 +8,8 @@ output, unreadable store, interrupted job that does not match).
 from __future__ import annotations
 
 import json
+import os
+import shlex
 import sys
 from typing import Any
 
@@ -90,7 +92,11 @@ def ingest(fmt: str, src: str, out: str, workers: int, resume: bool, strict: boo
     (BENCHMARKS.md). Archive members that are symbolic or hard links, devices, or named outside
     the archive are refused and reported. Cornell object ids come from the download's z.txt when SRC
     holds one. Bad samples are skipped and every problem is recorded with its file, line and
-    value; the summary counts them by kind.
+    value; the summary counts them by kind. Source files are read under size caps (text files 16 MB,
+    PCD point clouds 64 MB, images 256 MB; real ones are far smaller): a larger one skips its sample
+    with a too_large problem. Numbers must be plain decimals that fit float32. -o may not be the
+    source, the object map or a file inside the source folder, and --overwrite replaces only a
+    regular file (exit 2).
     """
     from gkdata.ingest import IngestError, IngestOptions, StrictError
     from gkdata.ingest import ingest as run_ingest
@@ -112,14 +118,63 @@ def ingest(fmt: str, src: str, out: str, workers: int, resume: bool, strict: boo
         _print_json(report)
     else:
         _print_ingest_table(report)
+        if report.get("problem_list"):
+            _print_problems(report["problem_list"], limit=PROBLEMS_SHOWN, store=out)
+
+
+#: rows of the problem table printed after an ingest (the rest: gkdata info STORE --problems)
+PROBLEMS_SHOWN = 20
+
+
+def _print_problems(rows: list[dict[str, Any]], *, limit: int | None, store: str, title: str | None = None) -> None:
+    """The problems as a table (file:line, kind, value, what was done, message), the first
+    ``limit`` of them, then a line naming how many more there are and the command that lists them."""
+    from rich import box
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(title=title or f"{_skipped(rows)} samples skipped; {len(rows)} problems", title_justify="left",
+              box=box.SIMPLE_HEAD)
+    t.add_column("file:line", overflow="fold", ratio=3)
+    t.add_column("kind", overflow="fold", ratio=2)
+    t.add_column("value", overflow="fold", ratio=2)
+    t.add_column("what was done", overflow="fold", ratio=2)
+    t.add_column("message", overflow="fold", ratio=5)
+    shown = rows if limit is None else rows[:limit]
+    for r in shown:
+        where = r["file"] + (f":{r['line']}" if r["line"] is not None else "")
+        t.add_row(*(escape("" if v is None else str(v)) for v in (where, r["kind"], r["value"], r["action"], r["message"])))
+    Console().print(t)
+    if len(rows) > len(shown):
+        click.echo(f"... and {len(rows) - len(shown)} more: gkdata info {shlex.quote(store)} --problems")
+
+
+def _skipped(rows: list[dict[str, Any]]) -> int:
+    return len({r["key"] for r in rows if r["action"] == "sample skipped"})
 
 
 def _with_progress(fn: Any, *, quiet: bool) -> Any:
     from rich.console import Console
+
+    # the bar writes to its own copy of fd 2: while an image decodes, fd 2 itself points at the file that
+    # catches what OpenCV / libpng print (gkdata.readers.common.decode_image)
+    try:
+        err = os.fdopen(os.dup(sys.stderr.fileno()), "w", buffering=1)
+    except (OSError, ValueError, AttributeError):  # no real stderr (CliRunner, a closed fd 2)
+        err = sys.stderr
+    console = Console(file=err)
+    disable = quiet or not console.is_terminal
+    try:
+        return _run_with_bar(fn, console, disable)
+    finally:
+        if err is not sys.stderr:
+            err.close()
+
+
+def _run_with_bar(fn: Any, console: Any, disable: bool) -> Any:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    console = Console(stderr=True)
-    disable = quiet or not console.is_terminal
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console, disable=disable) as bar:
         tasks: dict[str, Any] = {}
@@ -181,11 +236,24 @@ def _open(path: str) -> Any:
 
 @cli.command()
 @click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
+@click.option("--problems", "list_problems", is_flag=True,
+              help="List every problem recorded at ingest (file, line, kind, value, what was done, message), "
+              "the skipped samples first, instead of the summary.")
+@click.option("--kind", "kinds", multiple=True, metavar="KIND",
+              help="With --problems: only problems of this kind (e.g. unreadable_image, malformed_line); repeatable.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
-def info(store: str, as_json: bool) -> None:
-    """Summarise a store: samples, objects, grasps, image sizes, problems recorded at ingest."""
+def info(store: str, list_problems: bool, kinds: tuple[str, ...], as_json: bool) -> None:
+    """Summarise a store: samples, objects, grasps, image sizes, problems recorded at ingest.
+
+    With --problems, list the problems themselves: --json prints {store, problems, kinds,
+    problem_list}, each record as in `gkdata ingest --json` (schemas/ingest-report.schema.json)."""
     from gkdata.store import StoreError
 
+    if kinds and not list_problems:
+        _fail("--kind filters the problem list: add --problems", EXIT_USAGE)
+    if list_problems:
+        _info_problems(store, kinds, as_json)
+        return
     try:
         d = _open(store).summary()
     except (StoreError, OSError) as exc:  # a damaged store: its own message, no traceback
@@ -210,6 +278,30 @@ def info(store: str, as_json: bool) -> None:
     ]:
         t.add_row(a, b)
     Console().print(t)
+
+
+def _info_problems(store: str, kinds: tuple[str, ...], as_json: bool) -> None:
+    from gkdata.ingest import problem_records
+    from gkdata.store import StoreError
+
+    try:
+        s = _open(store)
+        rows = problem_records(s.problems, set(s.keys))
+    except (StoreError, OSError) as exc:
+        _fail(str(exc).strip("'\""), EXIT_IO)
+    recorded = sorted({r["kind"] for r in rows})
+    if kinds:
+        rows = [r for r in rows if r["kind"] in kinds]
+    if as_json:
+        _print_json({"store": store, "problems": len(rows), "kinds": list(kinds) or None, "problem_list": rows})
+        return
+    of_kind = f" of kind {', '.join(kinds)}" if kinds else ""
+    if not rows:
+        click.echo(f"{store}: no problems{of_kind} recorded at ingest"
+                   + (f" (kinds recorded: {', '.join(recorded)})" if kinds and recorded else ""))
+        return
+    _print_problems(rows, limit=None, store=store,
+                    title=f"{store}: {len(rows)} problems{of_kind}; {_skipped(rows)} samples skipped")
 
 
 @cli.command()
@@ -293,16 +385,23 @@ def synth(fmt: str, n: int, out: str, seed: int, size: int, views: int, defect_f
               help="Working folder for every step's output (created; must be empty or absent).")
 @click.option("--format", "fmt", default="jacquard", show_default=True, type=click.Choice(["jacquard", "cornell"]),
               help="Dataset format to generate and run through the pipeline.")
-@click.option("-n", "n", default=120, show_default=True, type=click.IntRange(5, 100000), help="Images to generate.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the generated dataset.")
-@click.option("--train-epochs", default=16, show_default=True, type=click.IntRange(0, 1000),
-              help="Epochs of the short GKNet training (dla34-tiny at 128 px) and its evaluation on held-out objects; 0 skips both.")
+@click.option("-n", "n", default=600, show_default=True, type=click.IntRange(5, 100000),
+              help="Images to generate (Jacquard: 128 px, 2 views per object).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the generated dataset and of the training.")
+@click.option("--train-epochs", default=7, show_default=True, type=click.IntRange(0, 1000),
+              help="Epochs of GKNet training (dla34-tiny at 128 px, Adam 3e-3, 10x lower for the last 2) and its "
+              "evaluation on the test split's objects, never seen in training; 0 skips both.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool) -> None:
-    """Run the whole pipeline on a generated dataset: synth, ingest, build-ajd (the review queue
-    answered from the generator's manifest), render-gt, gknet eval --oracle, a short gknet train
-    and gknet eval of its best checkpoint on held-out objects; then a summary and OUT/demo.rrd to
-    open with `rerun OUT/demo.rrd`. About a minute on 2 cores with the defaults (52-70 s measured)."""
+    """Run the whole pipeline on a generated dataset and show that GKNet learns: synth, ingest,
+    build-ajd (the review queue answered from the generator's manifest), render-gt, gknet eval
+    --oracle, gknet train, and gknet eval of its best checkpoint on objects it never saw; then a
+    summary table, OUT/demo.rrd to open with `rerun OUT/demo.rrd`, and one sentence saying what the
+    model reached. With the defaults: top-1 91-96 % on 39-59 images of unseen objects, in 85-92 s
+    on 2 CPU cores (five seeds, BENCHMARKS.md)."""
+    # torch's OpenMP threads sleep instead of spinning while they wait: on a shared 2-core machine a
+    # spinning pool made a training step up to 30x slower; idle, passive waiting costs ~25 % (BENCHMARKS.md)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from gknet.demo import DemoOptions, run_demo
 
     try:
@@ -335,14 +434,18 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
         tr, ev = st["train"], st["eval"]
         best = ("no val split" if tr["best_val_top1"] is None
                 else f"best val top-1 {100 * tr['best_val_top1']:.1f} % (epoch {tr['best_epoch']})")
-        t.add_row("train", f"dla34-tiny, {tr['epochs']} epochs on {tr['train_samples']} images; {best}", f"{tr['seconds']}")
+        t.add_row("train", f"{tr['arch']}, {tr['epochs']} epochs on {tr['train_samples']} images of {tr['train_objects']} "
+                  f"objects; {best}", f"{tr['seconds']}")
         if ev["split"] is None:
             t.add_row("eval", "skipped: no held-out objects (use a larger -n)", "0")
         else:
-            t.add_row("eval", f"{ev['split']} ({ev['samples']} images, unseen objects): top-1 {100 * ev['top1_accuracy']:.1f} % "
-                      f"(no filter {100 * ev['top1_accuracy_no_filter']:.1f} %), top-5 {100 * ev['top5_accuracy']:.1f} %", f"{ev['seconds']}")
-    Console().print(t)
+            t.add_row("eval", f"{ev['split']} ({ev['samples']} images of {ev['objects']} objects, {ev['unseen_objects']} unseen): "
+                      f"top-1 {100 * ev['top1_accuracy']:.1f} % (no filter {100 * ev['top1_accuracy_no_filter']:.1f} %), "
+                      f"top-5 {100 * ev['top5_accuracy']:.1f} %", f"{ev['seconds']}")
+    console = Console()
+    console.print(t)
     click.echo(f"open the recording with: rerun {summary['recording']}")
+    console.print(summary["headline"], style="bold green" if summary["verdict"] == "learned" else "bold", highlight=False)
 
 
 @cli.command("render-gt")
