@@ -1,8 +1,10 @@
-"""`gkdata demo`: the whole pipeline on a generated dataset, in about a minute on 2 cores.
+"""`gkdata demo`: the whole pipeline on a generated dataset, and a GKNet that works, in under two
+minutes on 2 cores.
 
 synth -> ingest -> build-ajd (the review queue answered from the manifest, as a reviewer would)
--> render-gt -> gknet eval --oracle -> a summary and an .rrd to open in rerun. Every step reports
-what it did; the summary's numbers are checked by the test suite.
+-> render-gt -> gknet eval --oracle -> gknet train -> gknet eval on the test split's objects,
+never seen in training -> a summary, its one-sentence verdict (:func:`headline`) and an .rrd to
+open in rerun. Every step reports what it did; the summary's numbers are checked by the test suite.
 """
 
 from __future__ import annotations
@@ -20,17 +22,34 @@ __all__ = ["DemoOptions", "run_demo"]
 
 @dataclass(frozen=True)
 class DemoOptions:
-    """Args: out: working folder (created); fmt: jacquard or cornell; n: images; seed; size:
-    Jacquard image size; train_epochs: epochs of the short GKNet training (0: no training);
-    train_input: its network input size."""
+    """What the demo generates and how it trains.
+
+    The defaults are the measured recipe that gets a working model in under two minutes on 2 CPU
+    cores (BENCHMARKS.md, "gkdata demo"): 600 Jacquard images of 128 px, 2 views per object (300
+    objects; the AJD keeps ~465 images, ~370 to train on), dla34-tiny at 128 px, Adam at 3e-3 for
+    5 epochs then 3e-4 for 2, batch 8: top-1 ~90 % on the test split's unseen objects.
+
+    Args:
+        out: working folder (created). fmt: jacquard or cornell. n: images. seed: seed of the
+        generated data and of the training. size: Jacquard image size, px (the AJD store's too).
+        views: views per generated object. train_epochs: epochs of training (0: none).
+        train_input: network input size, px (the ground truth and the oracle use it too).
+        train_arch: architecture (``gknet archs``). train_lr: Adam learning rate. train_lr_drop:
+        the rate drops 10x for this many last epochs. train_batch: batch size.
+    """
 
     out: str = "gkdata-demo"
     fmt: str = "jacquard"
-    n: int = 120
+    n: int = 600
     seed: int = 0
-    size: int = 512
-    train_epochs: int = 16
+    size: int = 128
+    views: int = 2
+    train_epochs: int = 7
     train_input: int = 128
+    train_arch: str = "dla34-tiny"
+    train_lr: float = 3e-3
+    train_lr_drop: int = 2
+    train_batch: int = 8
 
 
 def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[str, Any]:
@@ -50,7 +69,8 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     N = 7 if opts.train_epochs > 0 else 5
 
     t = time.perf_counter()
-    manifest = synth_dataset(SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size))
+    manifest = synth_dataset(SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size,
+                                          views=opts.views))
     defects = sum(1 for i in manifest["images"] if i["defect"])
     steps["synth"] = {"images": len(manifest["images"]), "defects": defects, "seconds": round(time.perf_counter() - t, 2)}
     say(f"[1/{N}] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)")
@@ -79,7 +99,8 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
 
     t = time.perf_counter()
     preset = "cornell" if opts.fmt == "cornell" else "ajd"
-    settings = RenderSettings((256, 256) if preset == "cornell" else (512, 512), 18 if preset == "cornell" else 36, 4)
+    gt_size = opts.train_input  # the ground truth and its ceiling at the size the network sees
+    settings = RenderSettings((gt_size, gt_size), 18 if preset == "cornell" else 36, 4)
     store = open_store(eval_path)
     arrays, attrs = render_store(store, settings)
     store.close()
@@ -91,65 +112,117 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
         "repeat another's keypoints)")
 
     t = time.perf_counter()
-    ev = evaluate_oracle(open_store(eval_path), preset=preset)
+    ev = evaluate_oracle(open_store(eval_path), preset=preset, input_size=gt_size)
     steps["eval_oracle"] = {k: ev[k] for k in ("samples", "top1_accuracy", "top5_accuracy", "height")}
+    steps["eval_oracle"]["input_size"] = gt_size
     steps["eval_oracle"]["seconds"] = round(time.perf_counter() - t, 2)
     say(f"[5/{N}] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
-        f"on {ev['samples']} images")
+        f"on {ev['samples']} images at the network's input size {gt_size} px (the ceiling the ground truth allows)")
 
     if opts.train_epochs > 0:
         steps["train"], steps["eval"] = _train_and_eval(eval_path, out, opts, preset, say, N)
 
     rrd = out / "demo.rrd"
     _save_recording(eval_path, rrd)
-    summary = {"out": str(out), "format": opts.fmt, "steps": steps, "recording": str(rrd),
-               "seconds": round(time.perf_counter() - t0, 2)}
+    verdict, sentence = headline(steps, opts)
+    summary = {"out": str(out), "format": opts.fmt, "options": _options(opts), "steps": steps, "recording": str(rrd),
+               "verdict": verdict, "headline": sentence, "seconds": round(time.perf_counter() - t0, 2)}
     atomic_write(out / "summary.json", dumps(summary, indent=1))
     return summary
 
 
 def _train_and_eval(store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None],
                     n_steps: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A short GKNet training (dla34-tiny, small input) and its evaluation on held-out objects."""
-    from gknet.data import GraspDataset, Normalization
+    """A short GKNet training (``opts.train_arch``, small input) and its evaluation on held-out
+    objects (the test split; val when test is empty)."""
+    from gkdata.store import open_store
+    from gknet.data import GraspDataset, Normalization, split_keys
     from gknet.evaluate import evaluate_model
     from gknet.predict import _params, load_model
     from gknet.train import TrainConfig, train
 
+    image_wise = preset == "cornell"
     t = time.perf_counter()
-    cfg = TrainConfig(store=str(store_path), out=str(out / "run"), arch="dla34-tiny", input_size=opts.train_input,
-                      epochs=opts.train_epochs, lr=1e-3, lr_steps=[max(1, opts.train_epochs - 2)], batch_size=8,
-                      seed=opts.seed, aug_scale=[0.8, 1.2], aug_shift=0.1,
-                      image_wise_split=preset == "cornell")
+    cfg = TrainConfig(store=str(store_path), out=str(out / "run"), arch=opts.train_arch, input_size=opts.train_input,
+                      epochs=opts.train_epochs, lr=opts.train_lr, lr_steps=[max(1, opts.train_epochs - opts.train_lr_drop)],
+                      batch_size=opts.train_batch,
+                      seed=opts.seed, aug_scale=[0.8, 1.2], aug_shift=0.1, image_wise_split=image_wise)
     s = train(cfg, say=lambda m: None, progress=False)
-    tr = {"epochs": s["epochs"], "steps": s["steps"], "train_samples": s["train_samples"], "val_samples": s["val_samples"],
+    store = open_store(store_path)
+    train_objects = {store.object_id(k) for k in split_keys(store, "train", image_wise=image_wise)}
+    tr = {"arch": opts.train_arch, "epochs": s["epochs"], "steps": s["steps"], "train_samples": s["train_samples"],
+          "train_objects": len(train_objects), "val_samples": s["val_samples"],
           "best_epoch": s["best"]["epoch"], "best_val_top1": s["best"]["value"], "parameters": s["parameters"],
           "seconds": round(time.perf_counter() - t, 2), "checkpoint": str(out / "run" / "best.pt")}
     best = ("no val split" if s["best"]["value"] is None
             else f"best val top-1 {100 * s['best']['value']:.1f} % at epoch {s['best']['epoch']}")
-    say(f"[6/{n_steps}] gknet train: dla34-tiny, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} images, "
-        f"{best} -> {out / 'run' / 'best.pt'}")
+    say(f"[6/{n_steps}] gknet train: {opts.train_arch}, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} "
+        f"images of {len(train_objects)} objects, {best} -> {out / 'run' / 'best.pt'}")
     t = time.perf_counter()
     model, ck = load_model(out / "run" / "best.pt")
     ds = None
     for split in ("test", "val"):  # with very few objects the test split can be empty
         try:
             ds = GraspDataset(store_path, split=split, input_size=opts.train_input, num_classes=int(ck["num_classes"]),
-                              norm=Normalization.from_dict(ck["normalization"]), image_wise_split=preset == "cornell")
+                              norm=Normalization.from_dict(ck["normalization"]), image_wise_split=image_wise)
             break
         except ValueError:
             continue
     if ds is None:
+        store.close()
         say(f"[7/{n_steps}] gknet eval: skipped: no held-out objects (too few images; use a larger -n)")
-        return tr, {"split": None, "samples": 0, "top1_accuracy": None, "top5_accuracy": None,
-                    "top1_accuracy_no_filter": None, "seconds": 0.0}
+        return tr, {"split": None, "samples": 0, "objects": 0, "unseen_objects": 0, "top1_accuracy": None,
+                    "top5_accuracy": None, "top1_accuracy_no_filter": None, "seconds": 0.0}
+    objects = {store.object_id(k) for k in ds.keys}
+    store.close()
     ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
-    e = {"split": split, "samples": ev["samples"], "top1_accuracy": ev["top1_accuracy"], "top5_accuracy": ev["top5_accuracy"],
+    e = {"split": split, "samples": ev["samples"], "objects": len(objects), "unseen_objects": len(objects - train_objects),
+         "top1_accuracy": ev["top1_accuracy"], "top5_accuracy": ev["top5_accuracy"],
          "top1_accuracy_no_filter": ev["top1_accuracy_no_filter"], "seconds": round(time.perf_counter() - t, 2)}
+    unseen = ("objects never seen in training" if e["unseen_objects"] == e["objects"]
+              else f"{e['unseen_objects']} of its {e['objects']} objects never seen in training")
     say(f"[7/{n_steps}] gknet eval: top-1 {100 * e['top1_accuracy']:.1f} % (without the orientation filter "
         f"{100 * e['top1_accuracy_no_filter']:.1f} %), top-5 {100 * e['top5_accuracy']:.1f} % on the {ev['samples']} "
-        f"{split} images (objects never seen in training)")
+        f"{split} images ({unseen})")
     return tr, e
+
+
+#: top-1 on held-out objects from which the demo says GKNet learned the task
+LEARNED_TOP1 = 0.85
+
+
+def headline(steps: dict[str, Any], opts: DemoOptions) -> tuple[str, str]:
+    """(verdict, sentence): what the demo showed, in the words it ends with.
+
+    verdict: ``learned`` (top-1 >= :data:`LEARNED_TOP1` on the held-out images), ``learning``
+    (>= 0.5), ``not_learned``, ``no_test`` (nothing held out), ``not_trained`` (``train_epochs`` 0).
+    """
+    if "train" not in steps:
+        o = steps["eval_oracle"]
+        return "not_trained", (f"No training (--train-epochs 0): the ground truth itself scores top-1 "
+                               f"{100 * o['top1_accuracy']:.0f} % through GKNet's decoder and metric (the ceiling).")
+    tr, ev = steps["train"], steps["eval"]
+    if ev["split"] is None:
+        return "no_test", (f"GKNet trained for {tr['epochs']} epochs, but no objects were left to test it on "
+                           "(too few images: use a larger -n).")
+    top1 = ev["top1_accuracy"]
+    on = f"{ev['samples']} images of {ev['objects']} objects"
+    on += (" it never saw in training" if ev["unseen_objects"] == ev["objects"]
+           else f" ({ev['unseen_objects']} of them never seen in training)")
+    pct = f"top-1 {100 * top1:.0f} % on {on}"
+    if top1 >= LEARNED_TOP1:
+        return "learned", f"GKNet learned to grasp unseen objects: {pct}."
+    if top1 >= 0.5:
+        return "learning", f"GKNet is learning, not there yet after {tr['epochs']} epochs: {pct}."
+    return "not_learned", (f"GKNet has not learned the task yet after {tr['epochs']} epochs: {pct} "
+                           f"(the defaults train {DemoOptions.train_epochs} epochs on {DemoOptions.n} images).")
+
+
+def _options(opts: DemoOptions) -> dict[str, Any]:
+    """What the run was asked for (summary.json ``options``)."""
+    return {"images": opts.n, "seed": opts.seed, "size": opts.size, "views": opts.views, "train_epochs": opts.train_epochs,
+            "train_input": opts.train_input, "train_arch": opts.train_arch, "train_lr": opts.train_lr,
+            "train_lr_drop": opts.train_lr_drop, "train_batch": opts.train_batch}
 
 
 def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int) -> tuple[Path, dict[str, Any]]:

@@ -150,7 +150,7 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
     root = tmp_path_factory.mktemp("demo")
     # 20 Jacquard images (4 objects): the short training, and an eval on held-out objects
-    run_demo(DemoOptions(out=str(root / "j"), n=20, size=128, seed=0, train_epochs=1, train_input=64), say=lambda m: None)
+    run_demo(DemoOptions(out=str(root / "j"), n=20, size=128, views=5, seed=0, train_epochs=1, train_input=64), say=lambda m: None)
     run_demo(DemoOptions(out=str(root / "c"), fmt="cornell", n=5, seed=0, train_epochs=0), say=lambda m: None)
     return {"jacquard": root / "j", "cornell": root / "c"}
 
@@ -176,7 +176,8 @@ def test_demo_summary_schema_rejects_broken_copies(demos: dict[str, Path]) -> No
                     ("steps/eval",), ("steps/eval/split", "train"), ("steps/synth/images", 0),
                     ("steps/build_ajd", c["steps"]["build_ajd"]),  # a Jacquard run has a real AJD step
                     ("steps/build_ajd/defects_by_kind/smudged", {"planted": 1, "kept": 0}),
-                    ("steps/build_ajd/ratio_histogram", [1, 2, 3]), ("steps/train/best_val_top1", "n/a"), ("seconds", -1))
+                    ("steps/build_ajd/ratio_histogram", [1, 2, 3]), ("steps/train/best_val_top1", "n/a"), ("seconds", -1),
+                    ("verdict", "great"), ("headline",), ("options/train_lr", 0), ("steps/eval/unseen_objects", -1))
     assert_rejected(c, "demo-summary",
                     ("format", "jacquard"), ("steps/build_ajd/skipped",), ("steps/eval", j["steps"]["eval"]),
                     ("steps/eval_oracle/top1_accuracy", None), ("recording",))
