@@ -52,29 +52,17 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be read or used (missing, torn, foreign, or from a newer gknet)."""
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
-    """Write ``payload`` (with format and version added) atomically to ``path``."""
+    """Write ``payload`` (with format and version added) atomically to ``path``
+    (:func:`gkdata.outputs.atomic_path`: ``PATH.tmp``, fsync, rename, folder fsync)."""
+    from gkdata.outputs import atomic_path
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **payload}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(data, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            torch.save(data, f)
     return path
 
 
