@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import statistics
 import sys
 import time
@@ -34,6 +33,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from gkdata.sysinfo import cpu_name  # noqa: E402
 from gknet.models.dcn import DCN, deform_conv2d  # noqa: E402
 
 # (in channels, out channels, feature side at a 512 input, nodes, where): DLA-up's ida_0 (16 -> 32),
@@ -148,16 +148,6 @@ def node_row(channels: int, out_channels: int, side: int, *, repeats: int, warmu
     x = x.contiguous(memory_format=torch.channels_last)  # the input a channels_last network passes
     row["dcn_fwd_cl_ms"], _ = median_ms(inference(dcn), repeats=repeats, warmup=warmup)
     return row
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> None:
