@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gkdata.outputs import atomic_write, dumps
+from gkdata.outputs import atomic_path, atomic_write, dumps
 
 __all__ = ["DemoOptions", "run_demo"]
 
@@ -272,4 +272,5 @@ def _save_recording(store_path: Path, rrd: Path) -> None:
     arrays, attrs = read_derived(s, "targets")
     keys = list(arrays["keys"])
     gt = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
-    viz.show_sample(sample, store_name=store_path.stem, mode="save", path=str(rrd), gt=gt)
+    with atomic_path(rrd) as tmp:  # written whole or not at all
+        viz.show_sample(sample, store_name=store_path.stem, mode="save", path=str(tmp), gt=gt)
