@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import torch
 import torch.nn as nn
 
-from gknet.models.layers import init_convs, scaled
+from gknet.models.layers import fc_classifier_params, init_convs, scaled
 from gknet.models.necks import DeconvGKNet
 
 __all__ = ["AlexNet", "AlexNetGKNet"]
@@ -47,7 +47,7 @@ class AlexNet(nn.Module):
     @property
     def imagenet_classifier_params(self) -> int:
         """AlexNet's three fully connected layers on the 6x6 pooled map (4096, 4096, 1000)."""
-        return (self.out_channels * 36 * 4096 + 4096) + (4096 * 4096 + 4096) + (4096 * 1000 + 1000)
+        return fc_classifier_params(self.out_channels * 36)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         return [self.features(x)]

@@ -6,13 +6,19 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["STRIDE", "INPUT_MULTIPLE", "scaled", "bn", "init_convs", "bilinear_kernel", "bilinear_upsampler",
+__all__ = ["STRIDE", "INPUT_MULTIPLE", "fc_classifier_params", "scaled", "bn", "init_convs", "bilinear_kernel", "bilinear_upsampler",
            "check_input"]
 
 #: Output stride of every architecture.
 STRIDE = 4
 #: Input sides must be multiples of this for the backbones that reduce by 32 (Hourglass: 128).
 INPUT_MULTIPLE = 32
+
+
+def fc_classifier_params(in_features: int) -> int:
+    """Parameters of the AlexNet / VGG ImageNet classifier: three fully connected layers
+    ``in_features -> 4096 -> 4096 -> 1000`` with biases (counted as the paper's backbone table counts)."""
+    return (in_features * 4096 + 4096) + (4096 * 4096 + 4096) + (4096 * 1000 + 1000)
 
 
 def scaled(channels: int, width: float) -> int:

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import torch
 import torch.nn as nn
 
-from gknet.models.layers import bn, init_convs, scaled
+from gknet.models.layers import bn, fc_classifier_params, init_convs, scaled
 from gknet.models.necks import DeconvGKNet
 
 __all__ = ["VGG16", "VGGGKNet", "VGG16_LAYOUT"]
@@ -44,7 +44,7 @@ class VGG16(nn.Module):
     @property
     def imagenet_classifier_params(self) -> int:
         """VGG's three fully connected layers on the 7x7 pooled map (4096, 4096, 1000)."""
-        return (self.out_channels * 49 * 4096 + 4096) + (4096 * 4096 + 4096) + (4096 * 1000 + 1000)
+        return fc_classifier_params(self.out_channels * 49)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         return [self.features(x)]
