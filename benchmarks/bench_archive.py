@@ -59,7 +59,9 @@ def _build(work: Path, copies: int) -> dict[str, Path]:
             z.write(f, f.relative_to(work).as_posix())
     out["zip"] = work / "j.zip"
     for name, mode in (("tar", "w"), ("tar.gz", "w:gz")):
-        with tarfile.open(work / f"j.{name}", mode, dereference=True) as t:  # the copies are hard links: store files
+        with tarfile.open(
+            work / f"j.{name}", mode, dereference=True
+        ) as t:  # the copies are hard links: store files
             for f in files:
                 t.add(f, f.relative_to(work).as_posix())
         out[name] = work / f"j.{name}"
@@ -112,20 +114,34 @@ def main() -> None:
                 n = rep["samples"]
             reads["ours"].append(_reads_ours(srcs["tar.gz"]))
             reads["tarfile"].append(_reads_tarfile(srcs["tar.gz"]))
-        sizes = {k: (sum(f.stat().st_size for f in v.rglob("*") if f.is_file()) if v.is_dir() else v.stat().st_size)
-                 for k, v in srcs.items()}
+        sizes = {
+            k: (
+                sum(f.stat().st_size for f in v.rglob("*") if f.is_file()) if v.is_dir() else v.stat().st_size
+            )
+            for k, v in srcs.items()
+        }
     med = {k: statistics.median(v) for k, v in times.items()}
-    res = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "samples": n,
-           "rounds": a.rounds, "ingest_s": med, "ratio_to_folder": {k: med[k] / med["folder"] for k in med},
-           "bytes": sizes, "reads_tar_gz_s": {k: statistics.median(v) for k, v in reads.items()}}
+    res = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "samples": n,
+        "rounds": a.rounds,
+        "ingest_s": med,
+        "ratio_to_folder": {k: med[k] / med["folder"] for k in med},
+        "bytes": sizes,
+        "reads_tar_gz_s": {k: statistics.median(v) for k, v in reads.items()},
+    }
     if a.json:
         print(json.dumps(res, indent=1))
         return
     print(f"{n} samples, median of {a.rounds} rounds")
     for k in med:
-        print(f"  ingest from {k:7s} {med[k]:6.2f} s  x{med[k] / med['folder']:.2f}  ({sizes[k] / 2**20:.1f} MiB)")
+        print(
+            f"  ingest from {k:7s} {med[k]:6.2f} s  x{med[k] / med['folder']:.2f}  ({sizes[k] / 2**20:.1f} MiB)"
+        )
     r = res["reads_tar_gz_s"]
-    print(f"  read every file of the tar.gz in the reader's order: gkdata {r['ours']:.2f} s, tarfile {r['tarfile']:.2f} s")
+    print(
+        f"  read every file of the tar.gz in the reader's order: gkdata {r['ours']:.2f} s, tarfile {r['tarfile']:.2f} s"
+    )
 
 
 if __name__ == "__main__":

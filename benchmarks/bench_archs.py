@@ -60,7 +60,9 @@ def memory_child(arch: str, size: int) -> dict[str, float]:
 
 
 def memory(arch: str, size: int, threads: int | None) -> dict[str, float]:
-    cmd = [sys.executable, __file__, "--memory-child", arch, str(size)] + (["--threads", str(threads)] if threads else [])
+    cmd = [sys.executable, __file__, "--memory-child", arch, str(size)] + (
+        ["--threads", str(threads)] if threads else []
+    )
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -78,8 +80,14 @@ def timings(archs: list[str], size: int, *, repeats: int, warmup: int) -> dict[s
                 models[a](x)
                 if i >= warmup:
                     ms[a].append((time.perf_counter() - t) * 1e3)
-    return {a: {"forward_ms": statistics.median(v), "forward_min_ms": min(v), "parameters": count_parameters(models[a])}
-            for a, v in ms.items()}
+    return {
+        a: {
+            "forward_ms": statistics.median(v),
+            "forward_min_ms": min(v),
+            "parameters": count_parameters(models[a]),
+        }
+        for a, v in ms.items()
+    }
 
 
 def _cpu_model() -> str:
@@ -113,23 +121,41 @@ def main() -> None:
         t = timings(args.archs, size, repeats=args.repeats, warmup=args.warmup)
         base = t[args.archs[-1]]["forward_ms"]
         for a in args.archs:
-            row = {"arch": a, "size": size, "classes": CLASSES.get(size, 36), **t[a], "ratio": t[a]["forward_ms"] / base}
+            row = {
+                "arch": a,
+                "size": size,
+                "classes": CLASSES.get(size, 36),
+                **t[a],
+                "ratio": t[a]["forward_ms"] / base,
+            }
             if not args.no_memory:
                 row.update(memory(a, size, args.threads))
             rows.append(row)
-    env = {"cpu": _cpu_model(), "threads": torch.get_num_threads(), "torch": torch.__version__,
-           "repeats": args.repeats, "warmup": args.warmup, "ratio_to": args.archs[-1]}
+    env = {
+        "cpu": _cpu_model(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+        "ratio_to": args.archs[-1],
+    }
     if args.json:
         print(json.dumps({"env": env, "rows": rows}, indent=1))
         return
-    print(f"{env['cpu']}, {env['threads']} threads, torch {env['torch']}, batch 1, inference mode, "
-          f"median (min) of {args.repeats} after {args.warmup} warm-up, archs alternating\n")
-    print(f"| arch | input | classes | parameters | forward ms (min) | x {env['ratio_to']} | forward peak MiB | peak RSS MiB |")
+    print(
+        f"{env['cpu']}, {env['threads']} threads, torch {env['torch']}, batch 1, inference mode, "
+        f"median (min) of {args.repeats} after {args.warmup} warm-up, archs alternating\n"
+    )
+    print(
+        f"| arch | input | classes | parameters | forward ms (min) | x {env['ratio_to']} | forward peak MiB | peak RSS MiB |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        mem = (f"{r['forward_peak_mib']:.0f} | {r['peak_mib']:.0f}" if "peak_mib" in r else "- | -")
-        print(f"| {r['arch']} | {r['size']} | {r['classes']} | {r['parameters'] / 1e6:.2f}M | {r['forward_ms']:.1f} "
-              f"({r['forward_min_ms']:.1f}) | {r['ratio']:.2f} | {mem} |")
+        mem = f"{r['forward_peak_mib']:.0f} | {r['peak_mib']:.0f}" if "peak_mib" in r else "- | -"
+        print(
+            f"| {r['arch']} | {r['size']} | {r['classes']} | {r['parameters'] / 1e6:.2f}M | {r['forward_ms']:.1f} "
+            f"({r['forward_min_ms']:.1f}) | {r['ratio']:.2f} | {mem} |"
+        )
 
 
 if __name__ == "__main__":

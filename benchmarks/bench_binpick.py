@@ -94,7 +94,9 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
     labels = np.zeros((h, w), np.int32)
     base = [0.0]  # per object label: the height of the surface it rests on (label 0: the table)
     centres: list[tuple[float, float]] = []
-    objects: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # (label, X, Y, base) in placement (= z) order
+    objects: list[
+        tuple[int, np.ndarray, np.ndarray, float]
+    ] = []  # (label, X, Y, base) in placement (= z) order
     for k in range(1, n_objects + 1):
         kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         scale = SIZE * rng.uniform(0.07, 0.11)
@@ -128,14 +130,23 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
     # inverse depth is affine in the pixel
     rows = jacquard_depth(np.zeros((h, 1), np.float32))[:, 0].astype(np.float64) - 0.5
     inv_top, inv_bottom = 1.0 / rows[0], 1.0 / rows[-1]
-    inv = inv_top + (inv_bottom - inv_top) * yy / max(h - 1, 1) - (ta * (xx - w / 2) + tb * (yy - h / 2))  # d(1/z) = -dz / z^2, z ~ 1 m
+    inv = (
+        inv_top + (inv_bottom - inv_top) * yy / max(h - 1, 1) - (ta * (xx - w / 2) + tb * (yy - h / 2))
+    )  # d(1/z) = -dz / z^2, z ~ 1 m
     table = 1.0 / inv
     depth = table - height + rng.normal(0, 0.001, (h, w))
     depth[rng.random((h, w)) < 0.003] = np.nan
     edges = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
     depth[edges & (rng.random((h, w)) < 0.3)] = np.nan
-    return {"depth": depth.astype(np.float32), "height": height, "labels": labels, "base": np.asarray(base), "table": (ta, tb),
-            "table_depth": table, "objects": objects}
+    return {
+        "depth": depth.astype(np.float32),
+        "height": height,
+        "labels": labels,
+        "base": np.asarray(base),
+        "table": (ta, tb),
+        "table_depth": table,
+        "objects": objects,
+    }
 
 
 def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
@@ -165,9 +176,11 @@ def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def stand_in_candidates(sc: dict[str, Any], rng: np.random.Generator, top: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def stand_in_candidates(
+    sc: dict[str, Any], rng: np.random.Generator, top: int = 100
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(grasps (M, 5), network scores (M,), kind index (M,)), best score first, M <= top."""
-    labels, h, w = sc["labels"], SIZE, SIZE
+    labels = sc["labels"]
     rows: list[np.ndarray] = []
     score: list[np.ndarray] = []
     kind: list[np.ndarray] = []
@@ -187,7 +200,16 @@ def stand_in_candidates(sc: dict[str, Any], rng: np.random.Generator, top: int =
         # part grasps: random centres on the object, random angles and openings
         n = 3
         pick = rng.integers(0, len(xs), n)
-        part = np.stack([xs[pick], ys[pick], rng.uniform(15, 60, n), np.full(n, FINGER_D), rng.uniform(-math.pi / 2, math.pi / 2, n)], 1)
+        part = np.stack(
+            [
+                xs[pick],
+                ys[pick],
+                rng.uniform(15, 60, n),
+                np.full(n, FINGER_D),
+                rng.uniform(-math.pi / 2, math.pi / 2, n),
+            ],
+            1,
+        )
         rows.append(part)
         score.append(rng.uniform(0.3, 0.8, n))
         kind.append(np.full(n, 2))
@@ -207,11 +229,22 @@ def stand_in_candidates(sc: dict[str, Any], rng: np.random.Generator, top: int =
             rows.append(np.array([[c[0], c[1], opening, FINGER_D, t]]))
             score.append(rng.uniform(0.5, 0.95, 1))
             kind.append(np.full(1, 1))
-    free = np.argwhere((labels == 0) & (cv2.dilate((labels > 0).astype(np.uint8), np.ones((41, 41), np.uint8)) > 0))
+    free = np.argwhere(
+        (labels == 0) & (cv2.dilate((labels > 0).astype(np.uint8), np.ones((41, 41), np.uint8)) > 0)
+    )
     if len(free):
         n = 10
         pick = free[rng.integers(0, len(free), n)]
-        tab = np.stack([pick[:, 1], pick[:, 0], rng.uniform(20, 60, n), np.full(n, FINGER_D), rng.uniform(-math.pi / 2, math.pi / 2, n)], 1)
+        tab = np.stack(
+            [
+                pick[:, 1],
+                pick[:, 0],
+                rng.uniform(20, 60, n),
+                np.full(n, FINGER_D),
+                rng.uniform(-math.pi / 2, math.pi / 2, n),
+            ],
+            1,
+        )
         rows.append(tab)
         score.append(rng.uniform(0.2, 0.7, n))
         kind.append(np.full(n, 3))
@@ -243,14 +276,32 @@ def train_checkpoint(root: Path, images: int, epochs: int, say: Any = None) -> d
     ingest(IngestOptions("jacquard", str(root / "src"), str(root / "j.h5")))
     rep, _ = build_ajd(root / "j.h5", root / "ajd.h5", CurationParams(size=256))
     prep = time.perf_counter() - t0
-    cfg = TrainConfig(store=str(root / "ajd.h5"), out=str(root / "run"), arch="dla34-tiny", input_size=128, batch_size=8, lr=1e-3,
-                      epochs=epochs, lr_steps=[int(0.8 * epochs)], aug_scale=[0.8, 1.2], aug_shift=0.1, seed=0)
+    cfg = TrainConfig(
+        store=str(root / "ajd.h5"),
+        out=str(root / "run"),
+        arch="dla34-tiny",
+        input_size=128,
+        batch_size=8,
+        lr=1e-3,
+        epochs=epochs,
+        lr_steps=[int(0.8 * epochs)],
+        aug_scale=[0.8, 1.2],
+        aug_shift=0.1,
+        seed=0,
+    )
     t1 = time.perf_counter()
     summary = train(cfg, progress=False, say=say)
-    return {"checkpoint": str(root / "run" / "best.pt"), "images": images, "epochs": epochs, "ajd_kept": rep["kept"],
-            "prep_seconds": round(prep, 1), "train_seconds": round(time.perf_counter() - t1, 1),
-            "train_samples": summary.get("train_samples"), "val_samples": summary.get("val_samples"),
-            "best": summary.get("best")}
+    return {
+        "checkpoint": str(root / "run" / "best.pt"),
+        "images": images,
+        "epochs": epochs,
+        "ajd_kept": rep["kept"],
+        "prep_seconds": round(prep, 1),
+        "train_seconds": round(time.perf_counter() - t1, 1),
+        "train_samples": summary.get("train_samples"),
+        "val_samples": summary.get("val_samples"),
+        "best": summary.get("best"),
+    }
 
 
 def tile_origins(size: int, tiles: int, tile: int) -> list[tuple[int, int]]:
@@ -261,8 +312,17 @@ def tile_origins(size: int, tiles: int, tile: int) -> list[tuple[int, int]]:
     return [(x, y) for y in starts for x in starts]
 
 
-def gknet_candidates(model: Any, ck: dict[str, Any], sc: dict[str, Any], rgb: np.ndarray, *, top: int, tiles: int, tile: int,
-                     widen: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gknet_candidates(
+    model: Any,
+    ck: dict[str, Any],
+    sc: dict[str, Any],
+    rgb: np.ndarray,
+    *,
+    top: int,
+    tiles: int,
+    tile: int,
+    widen: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(grasps (M, 5), network scores (M,), kind index (M,)) from GKNet, best score first, M <= top.
 
     tiles = 1: the whole scene, letterboxed by predict to the checkpoint's input size. tiles > 1:
@@ -281,8 +341,13 @@ def gknet_candidates(model: Any, ck: dict[str, Any], sc: dict[str, Any], rgb: np
     rows, scores = [], []
     for ox, oy in tile_origins(w, tiles, tile) if tiles > 1 else [(0, 0)]:
         tw = tile if tiles > 1 else w
-        p = predict(model, ck, np.ascontiguousarray(rgb[oy:oy + tw, ox:ox + tw]), np.ascontiguousarray(depth[oy:oy + tw, ox:ox + tw]),
-                    top=top)
+        p = predict(
+            model,
+            ck,
+            np.ascontiguousarray(rgb[oy : oy + tw, ox : ox + tw]),
+            np.ascontiguousarray(depth[oy : oy + tw, ox : ox + tw]),
+            top=top,
+        )
         g = np.asarray(p["grasps"], np.float32).reshape(-1, 5)
         sg = np.asarray(p["scores"], np.float64)
         if not len(g):
@@ -292,7 +357,9 @@ def gknet_candidates(model: Any, ck: dict[str, Any], sc: dict[str, Any], rgb: np
             c = np.concatenate([left, right], 1)  # (N, 8, 2)
             lo_x, hi_x = (-1e9 if ox == 0 else 4.0), (1e9 if ox + tw >= w else tw - 4.0)
             lo_y, hi_y = (-1e9 if oy == 0 else 4.0), (1e9 if oy + tw >= h else tw - 4.0)
-            keep = ((c[..., 0] >= lo_x) & (c[..., 0] <= hi_x) & (c[..., 1] >= lo_y) & (c[..., 1] <= hi_y)).all(1)
+            keep = (
+                (c[..., 0] >= lo_x) & (c[..., 0] <= hi_x) & (c[..., 1] >= lo_y) & (c[..., 1] <= hi_y)
+            ).all(1)
             g, sg = g[keep], sg[keep]
         g[:, 0] += ox
         g[:, 1] += oy
@@ -378,11 +445,17 @@ def outcome(sc: dict[str, Any], g: np.ndarray) -> tuple[bool, bool]:
     z_g = 0.5 * (top + float(sc["base"][k])) if k else 0.0
     left, right, inner = gripper_regions(g[None], FINGER_W, FINGER_D)
     corners = np.concatenate([left[0], right[0]])
-    inside = bool((corners[:, 0] >= -0.5).all() and (corners[:, 0] < w - 0.5).all() and (corners[:, 1] >= -0.5).all()
-                  and (corners[:, 1] < h - 0.5).all())
+    inside = bool(
+        (corners[:, 0] >= -0.5).all()
+        and (corners[:, 0] < w - 0.5).all()
+        and (corners[:, 1] >= -0.5).all()
+        and (corners[:, 1] < h - 0.5).all()
+    )
     inside = inside and float(g[2]) <= MAX_OPEN  # the gripper cannot open wider
     fingers = _fill((h, w), left[0]) | _fill((h, w), right[0])
-    free = inside and bool((height[fingers] < z_g).all()) if k else inside and bool((height[fingers] <= 0).all())
+    free = (
+        inside and bool((height[fingers] < z_g).all()) if k else inside and bool((height[fingers] <= 0).all())
+    )
     if not k:
         return free, False
     interior = _fill((h, w), inner[0])
@@ -396,7 +469,9 @@ def outcome(sc: dict[str, Any], g: np.ndarray) -> tuple[bool, bool]:
 # --------------------------------------------------------------------------------------------
 
 
-def loop_reference(depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
+def loop_reference(
+    depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float = 0.004
+) -> tuple[np.ndarray, np.ndarray]:
     """s_c and s_o one candidate at a time: rasterise each rectangle in its bounding box (exact pixel
     shares), the same centre-depth rule and support as score_grasps."""
     h, w = depth.shape
@@ -439,10 +514,19 @@ def loop_reference(depth: np.ndarray, grasps: np.ndarray, table: Any, tol: float
 # --------------------------------------------------------------------------------------------
 
 
-def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None, support_model: str = "inverse_depth") -> dict[str, Any]:
+def run_config(
+    n_objects: int, scenes: int, seed: int, detector: Any = None, support_model: str = "inverse_depth"
+) -> dict[str, Any]:
     """detector: None (the stand-in) or a callable (scene, rgb) -> (grasps, network scores, kinds);
     support_model: the fitted support plane's form (gknet.pick.scoring.SUPPORT_MODELS)."""
-    strategies = ("network top-1", "s_g top-1 (paper)", "s_c + s_o (no s_h)", "s_g + network", "random valid", "oracle (any candidate)")
+    strategies = (
+        "network top-1",
+        "s_g top-1 (paper)",
+        "s_c + s_o (no s_h)",
+        "s_g + network",
+        "random valid",
+        "oracle (any candidate)",
+    )
     res = {s: {"collision_free": 0, "on_object": 0, "success": 0} for s in strategies}
     chosen_kind = {s: np.zeros(len(KINDS), int) for s in strategies[:-1]}
     causes: dict[str, dict[str, int]] = {s: {} for s in strategies[:-1]}
@@ -455,7 +539,11 @@ def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None, sup
         else:  # the same scenes; the RGB from its own generator, so the stand-in's draws are unchanged
             g, net, kd = detector(sc, render_rgb(sc, np.random.default_rng([seed, n_objects, i, 7])))
         if not len(g):
-            g, net, kd = np.zeros((1, 5), np.float32) + [0, 0, 10, FINGER_D, 0], np.zeros(1), np.full(1, KINDS.index("table"))
+            g, net, kd = (
+                np.zeros((1, 5), np.float32) + [0, 0, 10, FINGER_D, 0],
+                np.zeros(1),
+                np.full(1, KINDS.index("table")),
+            )
         plane = fit_support_plane(sc["depth"], model=support_model)
         plane_err.append(float(np.abs(plane.depth_map(sc["depth"].shape) - sc["table_depth"]).max()) * 1e3)
         r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
@@ -496,9 +584,17 @@ def run_config(n_objects: int, scenes: int, seed: int, detector: Any = None, sup
         if s in chosen_kind:
             rows[s]["chosen_kind"] = {KINDS[t]: int(chosen_kind[s][t]) for t in range(len(KINDS))}
             rows[s]["collision_causes"] = dict(sorted(causes[s].items()))
-    return {"objects": n_objects, "scenes": scenes, "strategies": rows, "candidates_per_scene": float(np.mean(cand_counts)),
-            "successful_candidate_share": round(100 * float(np.mean(cand_success)), 1),
-            "plane_fit_error_mm": {"median": round(float(np.median(plane_err)), 3), "max": round(float(np.max(plane_err)), 3)}}
+    return {
+        "objects": n_objects,
+        "scenes": scenes,
+        "strategies": rows,
+        "candidates_per_scene": float(np.mean(cand_counts)),
+        "successful_candidate_share": round(100 * float(np.mean(cand_success)), 1),
+        "plane_fit_error_mm": {
+            "median": round(float(np.median(plane_err)), 3),
+            "max": round(float(np.max(plane_err)), 3),
+        },
+    }
 
 
 def timing(seed: int, repeats: int) -> dict[str, Any]:
@@ -521,69 +617,126 @@ def timing(seed: int, repeats: int) -> dict[str, Any]:
     vec = best_of(lambda: score_grasps(sc["depth"], g, GRIPPER, support=plane))
     loop = best_of(lambda: loop_reference(sc["depth"], g, plane))
     fit = best_of(lambda: fit_support_plane(sc["depth"]))
-    big = np.full((480, 640), 0.7, np.float32) + np.random.default_rng(1).normal(0, 0.001, (480, 640)).astype(np.float32)
+    big = np.full((480, 640), 0.7, np.float32) + np.random.default_rng(1).normal(0, 0.001, (480, 640)).astype(
+        np.float32
+    )
     fit_vga = best_of(lambda: fit_support_plane(big))
     r = score_grasps(sc["depth"], g, GRIPPER, support=plane)
     ref_c, ref_o = loop_reference(sc["depth"], g, plane)
     both = np.isfinite(ref_c) & np.isfinite(r.collision)
-    return {"candidates": int(len(g)), "image": f"{SIZE}x{SIZE}", "score_grasps_ms": round(vec, 3), "loop_reference_ms": round(loop, 2),
-            "speedup": round(loop / vec, 1), "fit_support_plane_ms": round(fit, 2), "fit_support_plane_640x480_ms": round(fit_vga, 2),
-            "mean_abs_diff_s_c": round(float(np.mean(np.abs(r.collision[both] - ref_c[both]))), 4),
-            "mean_abs_diff_s_o": round(float(np.mean(np.abs(r.occupancy[both] - ref_o[both]))), 4),
-            "same_best_as_loop": bool(r.best == int(np.nanargmax(np.where(r.valid, ref_c + ref_o + r.height, np.nan))))}
+    return {
+        "candidates": int(len(g)),
+        "image": f"{SIZE}x{SIZE}",
+        "score_grasps_ms": round(vec, 3),
+        "loop_reference_ms": round(loop, 2),
+        "speedup": round(loop / vec, 1),
+        "fit_support_plane_ms": round(fit, 2),
+        "fit_support_plane_640x480_ms": round(fit_vga, 2),
+        "mean_abs_diff_s_c": round(float(np.mean(np.abs(r.collision[both] - ref_c[both]))), 4),
+        "mean_abs_diff_s_o": round(float(np.mean(np.abs(r.occupancy[both] - ref_o[both]))), 4),
+        "same_best_as_loop": bool(
+            r.best == int(np.nanargmax(np.where(r.valid, ref_c + ref_o + r.height, np.nan)))
+        ),
+    }
 
 
 def machine() -> str:
     from gkdata.sysinfo import cpu_name
 
     cpu = cpu_name()
-    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, OpenCV {cv2.__version__}, "
-            f"{platform.system()}")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, OpenCV {cv2.__version__}, "
+        f"{platform.system()}"
+    )
 
 
 def _print_table(configs: list[dict[str, Any]], detector: str) -> None:
     print(f"**Detector: {detector}**\n")
-    print("| objects | strategy | collision-free % | on an object % | success % (both) | chosen: object / straddle / part / table |")
+    print(
+        "| objects | strategy | collision-free % | on an object % | success % (both) | chosen: object / straddle / part / table |"
+    )
     print("|---|---|---|---|---|---|")
     for c in configs:
         for s, v in c["strategies"].items():
             kinds = " / ".join(str(v["chosen_kind"][k]) for k in KINDS) if "chosen_kind" in v else "-"
-            print(f"| {c['objects']} | {s} | {v['collision_free']:.1f} | {v['on_object']:.1f} | "
-                  f"{v['success']:.1f} ± {v['success_ci95']:.1f} | {kinds} |")
+            print(
+                f"| {c['objects']} | {s} | {v['collision_free']:.1f} | {v['on_object']:.1f} | "
+                f"{v['success']:.1f} ± {v['success_ci95']:.1f} | {kinds} |"
+            )
     print()
     for c in configs:
-        print(f"- {c['objects']} objects: {c['scenes']} scenes, {c['candidates_per_scene']:.0f} candidates per scene, "
-              f"{c['successful_candidate_share']:.1f} % of candidates succeed; support plane error (max |plane - table| over the image) median "
-              f"{c['plane_fit_error_mm']['median']:.2f} mm, max {c['plane_fit_error_mm']['max']:.2f} mm"
-              + (f"; {c['seconds']:.0f} s" if "seconds" in c else ""))
+        print(
+            f"- {c['objects']} objects: {c['scenes']} scenes, {c['candidates_per_scene']:.0f} candidates per scene, "
+            f"{c['successful_candidate_share']:.1f} % of candidates succeed; support plane error (max |plane - table| over the image) median "
+            f"{c['plane_fit_error_mm']['median']:.2f} mm, max {c['plane_fit_error_mm']['max']:.2f} mm"
+            + (f"; {c['seconds']:.0f} s" if "seconds" in c else "")
+        )
     for c in configs:
         for s in ("network top-1", "s_g top-1 (paper)"):
             cc = c["strategies"][s].get("collision_causes") or {}
             if cc:
-                print(f"- {c['objects']} objects, {s}: collisions by cause: " + ", ".join(f"{k} {v}" for k, v in cc.items()))
+                print(
+                    f"- {c['objects']} objects, {s}: collisions by cause: "
+                    + ", ".join(f"{k} {v}" for k, v in cc.items())
+                )
     print()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=200, help="scenes per object count (default 200)")
-    ap.add_argument("--objects", type=int, nargs="+", default=[5, 10], help="objects per scene (default 5 10, as the paper)")
+    ap.add_argument(
+        "--objects",
+        type=int,
+        nargs="+",
+        default=[5, 10],
+        help="objects per scene (default 5 10, as the paper)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=20, help="timing repeats, median (default 20)")
-    ap.add_argument("--detector", choices=("standin", "gknet", "both"), default="standin",
-                    help="candidates from the stand-in detector (default), a trained GKNet, or both (same scenes)")
-    ap.add_argument("--checkpoint", default=None, help="GKNet checkpoint (default: train one here, see --train-*)")
-    ap.add_argument("--train-images", type=int, default=600, help="synthetic single-object images to train on (default 600)")
+    ap.add_argument(
+        "--detector",
+        choices=("standin", "gknet", "both"),
+        default="standin",
+        help="candidates from the stand-in detector (default), a trained GKNet, or both (same scenes)",
+    )
+    ap.add_argument(
+        "--checkpoint", default=None, help="GKNet checkpoint (default: train one here, see --train-*)"
+    )
+    ap.add_argument(
+        "--train-images",
+        type=int,
+        default=600,
+        help="synthetic single-object images to train on (default 600)",
+    )
     ap.add_argument("--train-epochs", type=int, default=14, help="training epochs (default 14)")
-    ap.add_argument("--workdir", default=None, help="keep the training data and run here (default: a temporary folder)")
+    ap.add_argument(
+        "--workdir", default=None, help="keep the training data and run here (default: a temporary folder)"
+    )
     ap.add_argument("--top", type=int, default=50, help="GKNet candidates per scene, best first (default 50)")
-    ap.add_argument("--tiles", type=int, default=2, help="GKNet on a tiles x tiles grid of crops (default 2; 1 = whole scene)")
-    ap.add_argument("--tile", type=int, default=200, help="crop side in pixels with --tiles > 1 (default 200)")
-    ap.add_argument("--widen", type=float, nargs="+", default=[0.0],
-                    help="pixels added to GKNet's predicted openings; several values: one GKNet table each (default 0)")
-    ap.add_argument("--support-model", choices=("inverse_depth", "depth"), default="inverse_depth",
-                    help="form of the fitted support plane (gknet.pick.scoring.fit_support_plane; default inverse_depth, exact for "
-                    "these tables; depth: the first-order form)")
+    ap.add_argument(
+        "--tiles",
+        type=int,
+        default=2,
+        help="GKNet on a tiles x tiles grid of crops (default 2; 1 = whole scene)",
+    )
+    ap.add_argument(
+        "--tile", type=int, default=200, help="crop side in pixels with --tiles > 1 (default 200)"
+    )
+    ap.add_argument(
+        "--widen",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="pixels added to GKNet's predicted openings; several values: one GKNet table each (default 0)",
+    )
+    ap.add_argument(
+        "--support-model",
+        choices=("inverse_depth", "depth"),
+        default="inverse_depth",
+        help="form of the fitted support plane (gknet.pick.scoring.fit_support_plane; default inverse_depth, exact for "
+        "these tables; depth: the first-order form)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")
     ap.add_argument("--json-out", default=None, help="also write that JSON object to this file")
     args = ap.parse_args()
@@ -592,7 +745,9 @@ def main() -> None:
     out: dict[str, Any] = {"machine": machine(), "seed": args.seed, "support_model": args.support_model}
     if args.detector in ("standin", "both"):
         t = time.perf_counter()
-        out["configs"] = [run_config(n, args.scenes, args.seed, support_model=args.support_model) for n in args.objects]
+        out["configs"] = [
+            run_config(n, args.scenes, args.seed, support_model=args.support_model) for n in args.objects
+        ]
         out["standin_seconds"] = round(time.perf_counter() - t, 1)
     if args.detector in ("gknet", "both"):
         import tempfile
@@ -601,8 +756,13 @@ def main() -> None:
 
         from gknet.predict import load_model
 
-        g: dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(), "top": args.top, "tiles": args.tiles,
-                             "tile": args.tile if args.tiles > 1 else SIZE}
+        g: dict[str, Any] = {
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "top": args.top,
+            "tiles": args.tiles,
+            "tile": args.tile if args.tiles > 1 else SIZE,
+        }
         tmp = None
         if args.checkpoint:
             g["checkpoint"] = args.checkpoint
@@ -613,11 +773,20 @@ def main() -> None:
             g["training"] = tr
             g["checkpoint"] = tr["checkpoint"]
         model, ck = load_model(g["checkpoint"])
-        g["checkpoint_info"] = {"arch": ck["arch"].get("arch"), "input_size": int(ck["input_size"]), "best": ck.get("best"),
-                                "height": float(ck["height"])}
+        g["checkpoint_info"] = {
+            "arch": ck["arch"].get("arch"),
+            "input_size": int(ck["input_size"]),
+            "best": ck.get("best"),
+            "height": float(ck["height"]),
+        }
         g["runs"] = []
         for wd in args.widen:
-            det = (lambda sc, rgb, wd=wd: gknet_candidates(model, ck, sc, rgb, top=args.top, tiles=args.tiles, tile=args.tile, widen=wd))
+
+            def det(sc, rgb, wd=wd):
+                return gknet_candidates(
+                    model, ck, sc, rgb, top=args.top, tiles=args.tiles, tile=args.tile, widen=wd
+                )
+
             cfgs = []
             for n in args.objects:
                 t = time.perf_counter()
@@ -637,29 +806,43 @@ def main() -> None:
         print(json.dumps(out, indent=2, default=float))
         return
     tm = out["timing"]
-    print(f"Machine: {out['machine']}; 1-minute load average {out['load_average'][0]:.2f} before, "
-          f"{out['load_average'][1]:.2f} after (other processes slow the timings alike)\n")
+    print(
+        f"Machine: {out['machine']}; 1-minute load average {out['load_average'][0]:.2f} before, "
+        f"{out['load_average'][1]:.2f} after (other processes slow the timings alike)\n"
+    )
     if "configs" in out:
         _print_table(out["configs"], "stand-in (antipodal + distractor grasps, random network scores)")
     if "gknet" in out:
         g = out["gknet"]
         ci = g["checkpoint_info"]
         best = ci.get("best") or {}
-        head = (f"GKNet {ci['arch']} (input {ci['input_size']}), {g['checkpoint']}, best val top-1 "
-                f"{100 * float(best.get('value') or float('nan')):.1f} % (epoch {best.get('epoch')})")
+        head = (
+            f"GKNet {ci['arch']} (input {ci['input_size']}), {g['checkpoint']}, best val top-1 "
+            f"{100 * float(best.get('value') or float('nan')):.1f} % (epoch {best.get('epoch')})"
+        )
         if "training" in g:
             tr = g["training"]
-            head += (f"; trained here on {tr['images']} synthetic single-object images ({tr['train_samples']} train / "
-                     f"{tr['val_samples']} val after AJD), {tr['epochs']} epochs: data {tr['prep_seconds']:.0f} s + training "
-                     f"{tr['train_seconds']:.0f} s")
-        grid = f"{g['tiles']}x{g['tiles']} crops of {g['tile']} px" if g["tiles"] > 1 else f"the whole {SIZE} px scene"
+            head += (
+                f"; trained here on {tr['images']} synthetic single-object images ({tr['train_samples']} train / "
+                f"{tr['val_samples']} val after AJD), {tr['epochs']} epochs: data {tr['prep_seconds']:.0f} s + training "
+                f"{tr['train_seconds']:.0f} s"
+            )
+        grid = (
+            f"{g['tiles']}x{g['tiles']} crops of {g['tile']} px"
+            if g["tiles"] > 1
+            else f"the whole {SIZE} px scene"
+        )
         for run in g["runs"]:
             wtxt = f", openings widened by {run['widen']:g} px" if run["widen"] else ", openings as predicted"
             _print_table(run["configs"], f"{head}; top {g['top']} grasps per scene from {grid}{wtxt}")
-    print(f"score_grasps, {tm['candidates']} candidates on {tm['image']}: {tm['score_grasps_ms']:.2f} ms; per-candidate loop "
-          f"(exact rasterisation): {tm['loop_reference_ms']:.1f} ms ({tm['speedup']:.0f}x); mean |diff| s_c {tm['mean_abs_diff_s_c']:.3f}, "
-          f"s_o {tm['mean_abs_diff_s_o']:.3f}; same best: {tm['same_best_as_loop']}")
-    print(f"fit_support_plane: {tm['fit_support_plane_ms']:.1f} ms at {tm['image']}, {tm['fit_support_plane_640x480_ms']:.1f} ms at 640x480")
+    print(
+        f"score_grasps, {tm['candidates']} candidates on {tm['image']}: {tm['score_grasps_ms']:.2f} ms; per-candidate loop "
+        f"(exact rasterisation): {tm['loop_reference_ms']:.1f} ms ({tm['speedup']:.0f}x); mean |diff| s_c {tm['mean_abs_diff_s_c']:.3f}, "
+        f"s_o {tm['mean_abs_diff_s_o']:.3f}; same best: {tm['same_best_as_loop']}"
+    )
+    print(
+        f"fit_support_plane: {tm['fit_support_plane_ms']:.1f} ms at {tm['image']}, {tm['fit_support_plane_640x480_ms']:.1f} ms at 640x480"
+    )
     print(f"\n({out['seconds']:.0f} s)")
 
 

@@ -50,8 +50,9 @@ NODE_SHAPES = (
 REFERENCE_SHAPE = (1, 8, 8, 8, 8)  # batch, in channels, out channels, height, width
 
 
-def brute_force(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor,
-                bias: torch.Tensor) -> torch.Tensor:
+def brute_force(
+    x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+) -> torch.Tensor:
     """DCNv2 by loops: per output pixel and tap, the four corners of the sample point (a corner
     outside the image counts 0, a point at or beyond one pixel outside is 0)."""
     batch, _, height, width = x.shape
@@ -96,11 +97,13 @@ def median_ms(fn: Callable[[], object], *, repeats: int, warmup: int) -> tuple[f
 def reference_row(*, repeats: int) -> dict[str, object]:
     batch, channels, out_channels, height, width = REFERENCE_SHAPE
     g = torch.Generator().manual_seed(0)
-    tensors = [torch.randn(batch, channels, height, width, generator=g, dtype=torch.float64),
-               (torch.rand(batch, 18, height, width, generator=g, dtype=torch.float64) * 2 - 1) * 2,
-               torch.rand(batch, 9, height, width, generator=g, dtype=torch.float64),
-               torch.randn(out_channels, channels, 3, 3, generator=g, dtype=torch.float64),
-               torch.randn(out_channels, generator=g, dtype=torch.float64)]
+    tensors = [
+        torch.randn(batch, channels, height, width, generator=g, dtype=torch.float64),
+        (torch.rand(batch, 18, height, width, generator=g, dtype=torch.float64) * 2 - 1) * 2,
+        torch.rand(batch, 9, height, width, generator=g, dtype=torch.float64),
+        torch.randn(out_channels, channels, 3, 3, generator=g, dtype=torch.float64),
+        torch.randn(out_channels, generator=g, dtype=torch.float64),
+    ]
 
     def forward_backward(fn: Callable[..., torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
         leaves = [t.clone().requires_grad_(True) for t in tensors]
@@ -113,9 +116,13 @@ def reference_row(*, repeats: int) -> dict[str, object]:
     ours_ms = median_ms(lambda: forward_backward(deform_conv2d), repeats=repeats, warmup=1)
     ref_ms = median_ms(lambda: forward_backward(brute_force), repeats=max(1, repeats // 2), warmup=0)
     names = ("input", "offset", "mask", "weight", "bias")
-    return {"shape": REFERENCE_SHAPE, "ours_ms": ours_ms[0], "reference_ms": ref_ms[0],
-            "max_diff_output": (ours_out - ref_out).abs().max().item(),
-            "max_diff_grads": {n: (a - b).abs().max().item() for n, a, b in zip(names, ours_grads, ref_grads)}}
+    return {
+        "shape": REFERENCE_SHAPE,
+        "ours_ms": ours_ms[0],
+        "reference_ms": ref_ms[0],
+        "max_diff_output": (ours_out - ref_out).abs().max().item(),
+        "max_diff_grads": {n: (a - b).abs().max().item() for n, a, b in zip(names, ours_grads, ref_grads)},
+    }
 
 
 def node_row(channels: int, out_channels: int, side: int, *, repeats: int, warmup: int) -> dict[str, float]:
@@ -130,6 +137,7 @@ def node_row(channels: int, out_channels: int, side: int, *, repeats: int, warmu
         def run() -> object:
             with torch.inference_mode():
                 return layer(x)
+
         return run
 
     def training(layer: nn.Module) -> Callable[[], object]:
@@ -139,11 +147,14 @@ def node_row(channels: int, out_channels: int, side: int, *, repeats: int, warmu
             layer.zero_grad(set_to_none=True)
             leaf.grad = None
             layer(leaf).sum().backward()
+
         return run
 
     row: dict[str, float] = {}
     for name, layer in (("dcn", dcn), ("conv", conv)):
-        row[f"{name}_fwd_ms"], row[f"{name}_fwd_min_ms"] = median_ms(inference(layer), repeats=repeats, warmup=warmup)
+        row[f"{name}_fwd_ms"], row[f"{name}_fwd_min_ms"] = median_ms(
+            inference(layer), repeats=repeats, warmup=warmup
+        )
         row[f"{name}_fwdbwd_ms"], _ = median_ms(training(layer), repeats=repeats, warmup=warmup)
     x = x.contiguous(memory_format=torch.channels_last)  # the input a channels_last network passes
     row["dcn_fwd_cl_ms"], _ = median_ms(inference(dcn), repeats=repeats, warmup=warmup)
@@ -163,38 +174,60 @@ def main() -> None:
     nodes = []
     for channels, out_channels, side, count, where in NODE_SHAPES:
         row = node_row(channels, out_channels, side, repeats=args.repeats, warmup=args.warmup)
-        nodes.append({"in": channels, "out": out_channels, "side": side, "count": count, "where": where, **row})
-    totals = {key: sum(n["count"] * n[key] for n in nodes)
-              for key in ("dcn_fwd_ms", "conv_fwd_ms", "dcn_fwd_cl_ms", "dcn_fwdbwd_ms", "conv_fwdbwd_ms")}
-    env = {"cpu": cpu_name(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-           "repeats": args.repeats, "warmup": args.warmup}
+        nodes.append(
+            {"in": channels, "out": out_channels, "side": side, "count": count, "where": where, **row}
+        )
+    totals = {
+        key: sum(n["count"] * n[key] for n in nodes)
+        for key in ("dcn_fwd_ms", "conv_fwd_ms", "dcn_fwd_cl_ms", "dcn_fwdbwd_ms", "conv_fwdbwd_ms")
+    }
+    env = {
+        "cpu": cpu_name(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+    }
     if args.json:
         print(json.dumps({"env": env, "reference": reference, "nodes": nodes, "totals": totals}, indent=2))
         return
-    print(f"{env['cpu']}, torch {env['torch']}, {env['threads']} threads, batch 1, median of {args.repeats} "
-          f"after {args.warmup} warm-up\n")
+    print(
+        f"{env['cpu']}, torch {env['torch']}, {env['threads']} threads, batch 1, median of {args.repeats} "
+        f"after {args.warmup} warm-up\n"
+    )
     b, c, o, h, w = reference["shape"]
     grads = ", ".join(f"{k} {v:.1e}" for k, v in reference["max_diff_grads"].items())
-    print(f"Against the brute-force reference, float64, {b} x {c} -> {o} channels, {h} x {w} (this shape only):\n")
+    print(
+        f"Against the brute-force reference, float64, {b} x {c} -> {o} channels, {h} x {w} (this shape only):\n"
+    )
     print("| forward + backward | ms | ratio |")
     print("|---|---|---|")
     print(f"| brute-force reference (loops over pixels and taps) | {reference['reference_ms']:.0f} | 1 |")
-    print(f"| gknet.models.dcn.deform_conv2d | {reference['ours_ms']:.2f} | "
-          f"1/{reference['reference_ms'] / reference['ours_ms']:.0f} |")
+    print(
+        f"| gknet.models.dcn.deform_conv2d | {reference['ours_ms']:.2f} | "
+        f"1/{reference['reference_ms'] / reference['ours_ms']:.0f} |"
+    )
     print(f"\nLargest differences: output {reference['max_diff_output']:.1e}; gradients {grads}.\n")
     print("DLA-34's 16 DCN nodes at a 512 input, float32 (DCN includes its offset / mask convolution):\n")
-    print("| in -> out | side | nodes | where | conv fwd ms | DCN fwd ms (min) | ratio | DCN fwd ms, channels_last in | ratio "
-          "| conv fwd+bwd ms | DCN fwd+bwd ms | ratio |")
+    print(
+        "| in -> out | side | nodes | where | conv fwd ms | DCN fwd ms (min) | ratio | DCN fwd ms, channels_last in | ratio "
+        "| conv fwd+bwd ms | DCN fwd+bwd ms | ratio |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in nodes:
-        print(f"| {n['in']} -> {n['out']} | {n['side']} | {n['count']} | {n['where']} | {n['conv_fwd_ms']:.1f} | "
-              f"{n['dcn_fwd_ms']:.1f} ({n['dcn_fwd_min_ms']:.1f}) | {n['dcn_fwd_ms'] / n['conv_fwd_ms']:.2f} | "
-              f"{n['dcn_fwd_cl_ms']:.1f} | {n['dcn_fwd_cl_ms'] / n['conv_fwd_ms']:.2f} | "
-              f"{n['conv_fwdbwd_ms']:.1f} | {n['dcn_fwdbwd_ms']:.1f} | {n['dcn_fwdbwd_ms'] / n['conv_fwdbwd_ms']:.2f} |")
+        print(
+            f"| {n['in']} -> {n['out']} | {n['side']} | {n['count']} | {n['where']} | {n['conv_fwd_ms']:.1f} | "
+            f"{n['dcn_fwd_ms']:.1f} ({n['dcn_fwd_min_ms']:.1f}) | {n['dcn_fwd_ms'] / n['conv_fwd_ms']:.2f} | "
+            f"{n['dcn_fwd_cl_ms']:.1f} | {n['dcn_fwd_cl_ms'] / n['conv_fwd_ms']:.2f} | "
+            f"{n['conv_fwdbwd_ms']:.1f} | {n['dcn_fwdbwd_ms']:.1f} | {n['dcn_fwdbwd_ms'] / n['conv_fwdbwd_ms']:.2f} |"
+        )
     t = totals
-    print(f"| all 16 nodes | | 16 | | {t['conv_fwd_ms']:.1f} | {t['dcn_fwd_ms']:.1f} | {t['dcn_fwd_ms'] / t['conv_fwd_ms']:.2f} | "
-          f"{t['dcn_fwd_cl_ms']:.1f} | {t['dcn_fwd_cl_ms'] / t['conv_fwd_ms']:.2f} | {t['conv_fwdbwd_ms']:.1f} | "
-          f"{t['dcn_fwdbwd_ms']:.1f} | {t['dcn_fwdbwd_ms'] / t['conv_fwdbwd_ms']:.2f} |")
+    print(
+        f"| all 16 nodes | | 16 | | {t['conv_fwd_ms']:.1f} | {t['dcn_fwd_ms']:.1f} | {t['dcn_fwd_ms'] / t['conv_fwd_ms']:.2f} | "
+        f"{t['dcn_fwd_cl_ms']:.1f} | {t['dcn_fwd_cl_ms'] / t['conv_fwd_ms']:.2f} | {t['conv_fwdbwd_ms']:.1f} | "
+        f"{t['dcn_fwdbwd_ms']:.1f} | {t['dcn_fwdbwd_ms'] / t['conv_fwdbwd_ms']:.2f} |"
+    )
+
 
 if __name__ == "__main__":
     main()

@@ -128,9 +128,22 @@ def make_ajd_fallback(jacquard: Path, out: Path) -> str:
             s = src[key]
             h, w = s.rgb.shape[:2]
             m = letterbox_matrix((w, h), (INPUT, INPUT))
-            rgb = cv2.warpAffine(cv2.GaussianBlur(s.rgb, (0, 0), 0.5), m, (INPUT, INPUT), flags=cv2.INTER_LINEAR)
-            depth = cv2.warpAffine(s.depth, m, (INPUT, INPUT), flags=cv2.INTER_NEAREST, borderValue=float("nan"))
-            b.add_sample(Sample(key=key, source="ajd", rgb=rgb, depth=depth, grasps=affine_grasps(s.grasps, m), object_id=s.object_id))
+            rgb = cv2.warpAffine(
+                cv2.GaussianBlur(s.rgb, (0, 0), 0.5), m, (INPUT, INPUT), flags=cv2.INTER_LINEAR
+            )
+            depth = cv2.warpAffine(
+                s.depth, m, (INPUT, INPUT), flags=cv2.INTER_NEAREST, borderValue=float("nan")
+            )
+            b.add_sample(
+                Sample(
+                    key=key,
+                    source="ajd",
+                    rgb=rgb,
+                    depth=depth,
+                    grasps=affine_grasps(s.grasps, m),
+                    object_id=s.object_id,
+                )
+            )
     return "fallback resize (gkdata.curate not importable)"
 
 
@@ -187,8 +200,14 @@ class SourceFileBatchDataset(SourceFileDataset):
         out = []
         for j, (epoch, i) in enumerate(items):
             rgb, depth, g = self.read(self.items[i])
-            ex = self.transform(rgb, depth, g, rng=sample_rng(self.seed, epoch, i), out={k: v[j] for k, v in bufs.items()},
-                                clear=False)
+            ex = self.transform(
+                rgb,
+                depth,
+                g,
+                rng=sample_rng(self.seed, epoch, i),
+                out={k: v[j] for k, v in bufs.items()},
+                clear=False,
+            )
             ex["key"] = Path(self.items[i]).name
             ex["index"] = i
             out.append(_BatchExample(ex, bufs, j))
@@ -246,8 +265,18 @@ def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float
     sc = tf._scratch
     store = ds.open()
     n = len(ds)
-    t = {k: 0.0 for k in ("read (store)", "RG-D (depth scaling)", "affine warp", "targets (render + pad)", "whitening",
-                          "batch tensors (allocate, zero heatmaps)", "collate")}
+    t = {
+        k: 0.0
+        for k in (
+            "read (store)",
+            "RG-D (depth scaling)",
+            "affine warp",
+            "targets (render + pad)",
+            "whitening",
+            "batch tensors (allocate, zero heatmaps)",
+            "collate",
+        )
+    }
     examples: list[Any] = []
     bufs: dict[str, torch.Tensor] = {}
     for c in range(count):
@@ -266,13 +295,18 @@ def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float
         img = _warp(rgd, m, (tf.input_size, tf.input_size), (0, 0, tf.depth.fill), tf.antialias, sc)
         t3 = time.perf_counter()
         heat = tuple(bufs[k][j].numpy() for k in ("lm", "rm", "ct"))
-        targets = pad_targets(render_targets(affine_grasps(g, m), tf.settings, out=heat, clear=False), tf.max_grasps)
+        targets = pad_targets(
+            render_targets(affine_grasps(g, m), tf.settings, out=heat, clear=False), tf.max_grasps
+        )
         t4 = time.perf_counter()
         tf.whiten(img, out=bufs["input"][j].numpy())
         t5 = time.perf_counter()
         for k, a in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
             t[k] += a
-        ex = {"input": bufs["input"][j], **{k: (bufs[k][j] if k in bufs else torch.from_numpy(v)) for k, v in targets.items()}}
+        ex = {
+            "input": bufs["input"][j],
+            **{k: (bufs[k][j] if k in bufs else torch.from_numpy(v)) for k, v in targets.items()},
+        }
         examples.append(_BatchExample(ex, bufs, j))
         if len(examples) == len(bufs["input"]):
             t6 = time.perf_counter()
@@ -307,11 +341,17 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=48, help="images in the generated tree")
     ap.add_argument("--samples", type=int, default=240, help="samples timed per feed")
     ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds; the best of each is reported")
+    ap.add_argument(
+        "--rounds", type=int, default=3, help="interleaved timing rounds; the best of each is reported"
+    )
     ap.add_argument("--size", type=int, default=1024, help="source image size (synthetic data)")
     ap.add_argument("--data", choices=("synth", "real"), default="synth")
-    ap.add_argument("--loader-workers", type=int, default=2, help="workers of the extra make_loader row (0: skip)")
-    ap.add_argument("--workdir", default=None, help="keep the generated data here (default: a temporary folder)")
+    ap.add_argument(
+        "--loader-workers", type=int, default=2, help="workers of the extra make_loader row (0: skip)"
+    )
+    ap.add_argument(
+        "--workdir", default=None, help="keep the generated data here (default: a temporary folder)"
+    )
     ap.add_argument("--json", default=None, help="also write the results as JSON to this file")
     args = ap.parse_args()
 
@@ -323,7 +363,11 @@ def main() -> None:
         t = time.perf_counter()
         src = tmp / "src"
         if not src.exists():
-            src = make_synth(tmp, args.images, args.size) if args.data == "synth" else make_real(tmp, args.images)
+            src = (
+                make_synth(tmp, args.images, args.size)
+                if args.data == "synth"
+                else make_real(tmp, args.images)
+            )
         jac = tmp / "jacquard.h5"
         if not jac.exists():
             ingest(IngestOptions("jacquard", str(src), str(jac)))
@@ -331,7 +375,9 @@ def main() -> None:
         how = make_ajd(jac, ajd) if not ajd.exists() else "existing"
         setup_s = time.perf_counter() - t
 
-        common = dict(input_size=INPUT, num_classes=CLASSES, augment=True, aug=AUG, norm="paper-ajd", max_grasps=128)
+        common = dict(
+            input_size=INPUT, num_classes=CLASSES, augment=True, aug=AUG, norm="paper-ajd", max_grasps=128
+        )
         feeds: list[tuple[str, Any, Any, bool]] = []
         ds_ajd = GraspDataset(ajd, **common)
         ds_cold = GraspDataset(ajd, **common)
@@ -345,15 +391,41 @@ def main() -> None:
                 ds_cold.close()
             return _read_arrays(ds_cold.open(), ds_cold.keys[i], "depth", writeable=False)
 
-        feeds.append(("gknet.data, AJD-like store (512 px)", ds_ajd,
-                      lambda i: _read_arrays(store_a, ds_ajd.keys[i], "depth", writeable=False), False))
-        feeds.append(("gknet.data, AJD-like store, first reads (store reopened every epoch)", ds_cold, read_cold, True))
-        feeds.append(("gknet.data, Jacquard store (1024 px, letterboxed online)", ds_jac,
-                      lambda i: _read_arrays(store_j, ds_jac.keys[i], "depth", writeable=False), False))
-        feeds.append(("(reference) GG-CNN-style reads + gknet.data's batch path", ds_src_b,
-                      lambda i: SourceFileDataset.read(ds_src_b.items[i]), False))
-        feeds.append(("GG-CNN-style: source PNG + TIFF + grasps.txt per sample", ds_src,
-                      lambda i: SourceFileDataset.read(ds_src.items[i]), False))
+        feeds.append(
+            (
+                "gknet.data, AJD-like store (512 px)",
+                ds_ajd,
+                lambda i: _read_arrays(store_a, ds_ajd.keys[i], "depth", writeable=False),
+                False,
+            )
+        )
+        feeds.append(
+            ("gknet.data, AJD-like store, first reads (store reopened every epoch)", ds_cold, read_cold, True)
+        )
+        feeds.append(
+            (
+                "gknet.data, Jacquard store (1024 px, letterboxed online)",
+                ds_jac,
+                lambda i: _read_arrays(store_j, ds_jac.keys[i], "depth", writeable=False),
+                False,
+            )
+        )
+        feeds.append(
+            (
+                "(reference) GG-CNN-style reads + gknet.data's batch path",
+                ds_src_b,
+                lambda i: SourceFileDataset.read(ds_src_b.items[i]),
+                False,
+            )
+        )
+        feeds.append(
+            (
+                "GG-CNN-style: source PNG + TIFF + grasps.txt per sample",
+                ds_src,
+                lambda i: SourceFileDataset.read(ds_src.items[i]),
+                False,
+            )
+        )
 
         grasps = [len(store_j.h5["samples"][k]["grasps"]) for k in store_j.keys]
         load_before = os.getloadavg()
@@ -370,10 +442,21 @@ def main() -> None:
         rows = []
         for name, _, _, _ in feeds:
             dt, read_s = best[name]["seconds"], best[name]["read_s"]
-            rows.append({"feed": name, "samples": args.samples, "seconds": dt, "samples_per_s": args.samples / dt,
-                         "ms_per_sample": dt / args.samples * 1e3, "read_ms": read_s * 1e3,
-                         "rest_ms": dt / args.samples * 1e3 - read_s * 1e3})
-        stages = min((stage_breakdown(ds_ajd, args.samples, args.batch) for _ in range(args.rounds)), key=lambda d: sum(d.values()))
+            rows.append(
+                {
+                    "feed": name,
+                    "samples": args.samples,
+                    "seconds": dt,
+                    "samples_per_s": args.samples / dt,
+                    "ms_per_sample": dt / args.samples * 1e3,
+                    "read_ms": read_s * 1e3,
+                    "rest_ms": dt / args.samples * 1e3 - read_s * 1e3,
+                }
+            )
+        stages = min(
+            (stage_breakdown(ds_ajd, args.samples, args.batch) for _ in range(args.rounds)),
+            key=lambda d: sum(d.values()),
+        )
         base, base_b = rows[-1]["samples_per_s"], rows[-2]["samples_per_s"]
         for r in rows:
             r["vs_ggcnn"] = r["samples_per_s"] / base
@@ -382,8 +465,13 @@ def main() -> None:
         loader_row = None
         if args.loader_workers > 0:
             dt = run_loader(ds_ajd, args.samples, args.batch, args.loader_workers)
-            loader_row = {"feed": f"gknet.data, AJD-like store, make_loader({args.loader_workers} workers)", "samples": args.samples,
-                          "seconds": dt, "samples_per_s": args.samples / dt, "ms_per_sample": dt / args.samples * 1e3}
+            loader_row = {
+                "feed": f"gknet.data, AJD-like store, make_loader({args.loader_workers} workers)",
+                "samples": args.samples,
+                "seconds": dt,
+                "samples_per_s": args.samples / dt,
+                "ms_per_sample": dt / args.samples * 1e3,
+            }
         ds_ajd.close()
         ds_cold.close()
         ds_jac.close()
@@ -391,32 +479,65 @@ def main() -> None:
         if not args.workdir:
             shutil.rmtree(tmp, ignore_errors=True)
 
-    env = {"python": platform.python_version(), "numpy": np.__version__, "torch": torch.__version__, "opencv": cv2.__version__,
-           "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
-    print(f"Data: {args.data}, {args.images} images at {args.size} px, {np.mean(grasps):.1f} grasp lines per image; "
-          f"AJD-like store: {how}; setup {setup_s:.1f} s.")
-    print(f"Per sample: RG-D, letterbox to {INPUT} + random affine (one matrix), targets ({CLASSES} classes, stride 4, "
-          f"max 128), whitening, collate (batch {args.batch}). One process, 1 OpenCV / 1 torch thread.\n")
-    print(f"Best of {args.rounds} interleaved rounds of {args.samples} samples; load average before timing "
-          f"{load_before[0]:.2f} (other processes on the machine slow every row alike).\n")
-    print("| feed | samples/s per core | ms / sample | of which reading ms | rest ms | vs GG-CNN-style | "
-          "vs GG-CNN-style + batch path | reading vs GG-CNN-style |")
+    env = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "opencv": cv2.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+    }
+    print(
+        f"Data: {args.data}, {args.images} images at {args.size} px, {np.mean(grasps):.1f} grasp lines per image; "
+        f"AJD-like store: {how}; setup {setup_s:.1f} s."
+    )
+    print(
+        f"Per sample: RG-D, letterbox to {INPUT} + random affine (one matrix), targets ({CLASSES} classes, stride 4, "
+        f"max 128), whitening, collate (batch {args.batch}). One process, 1 OpenCV / 1 torch thread.\n"
+    )
+    print(
+        f"Best of {args.rounds} interleaved rounds of {args.samples} samples; load average before timing "
+        f"{load_before[0]:.2f} (other processes on the machine slow every row alike).\n"
+    )
+    print(
+        "| feed | samples/s per core | ms / sample | of which reading ms | rest ms | vs GG-CNN-style | "
+        "vs GG-CNN-style + batch path | reading vs GG-CNN-style |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['feed']} | {r['samples_per_s']:.1f} | {r['ms_per_sample']:.2f} | {r['read_ms']:.2f} | {r['rest_ms']:.2f} | "
-              f"{r['vs_ggcnn']:.2f}x | {r['vs_ggcnn_batch_path']:.2f}x | {r['read_vs_ggcnn']:.2f}x |")
+        print(
+            f"| {r['feed']} | {r['samples_per_s']:.1f} | {r['ms_per_sample']:.2f} | {r['read_ms']:.2f} | {r['rest_ms']:.2f} | "
+            f"{r['vs_ggcnn']:.2f}x | {r['vs_ggcnn_batch_path']:.2f}x | {r['read_vs_ggcnn']:.2f}x |"
+        )
     if loader_row:
-        print(f"| {loader_row['feed']} (whole machine, not per core) | {loader_row['samples_per_s']:.1f} | "
-              f"{loader_row['ms_per_sample']:.2f} | | | | | |")
-    print(f"\nWhere the time goes (gknet.data, AJD-like store; each stage timed on its own, best of {args.rounds}):\n")
+        print(
+            f"| {loader_row['feed']} (whole machine, not per core) | {loader_row['samples_per_s']:.1f} | "
+            f"{loader_row['ms_per_sample']:.2f} | | | | | |"
+        )
+    print(
+        f"\nWhere the time goes (gknet.data, AJD-like store; each stage timed on its own, best of {args.rounds}):\n"
+    )
     print("| stage | ms / sample |")
     print("|---|---|")
     for k, v in stages.items():
         print(f"| {k} | {v:.2f} |")
     print(f"| **sum** | **{sum(stages.values()):.2f}** |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"env": env, "args": vars(args), "ajd_store": how, "rows": rows, "load_before": load_before,
-                                               "loader": loader_row, "stages_ms": stages, "grasps_per_image": float(np.mean(grasps))}, indent=1))
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "env": env,
+                    "args": vars(args),
+                    "ajd_store": how,
+                    "rows": rows,
+                    "load_before": load_before,
+                    "loader": loader_row,
+                    "stages_ms": stages,
+                    "grasps_per_image": float(np.mean(grasps)),
+                },
+                indent=1,
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -59,8 +59,8 @@ def replicate_cornell(src: Path, dst: Path, copies: int, *, pcd: bool) -> None:
     """Real Cornell frames hard-linked under new ids (``copies`` frames). With ``pcd``, only the
     frames that have a depth TIFF are used and each gets a PCD v0.7 ASCII point cloud written from
     it (the format of the original pcdNNNN.txt), so that depth comes from the point-cloud parser."""
-    import numpy as np
     import cv2
+    import numpy as np
 
     frames = sorted(p.name[3:7] for p in src.rglob("pcd????r.png"))
     if pcd:
@@ -78,10 +78,14 @@ def replicate_cornell(src: Path, dst: Path, copies: int, *, pcd: bool) -> None:
                 depth = cv2.imread(str(src / "01" / f"pcd{f}d.tiff"), cv2.IMREAD_UNCHANGED)
                 idx = np.flatnonzero(np.isfinite(depth.reshape(-1)))
                 r = depth.reshape(-1)[idx].astype(np.float64) * 1000
-                rows = "\n".join(f"{0.6 * v:.4f} {0.0:.4f} {0.8 * v:.4f} 4.808e+06 {i}" for v, i in zip(r, idx))
-                head = (f"# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\n"
-                        f"TYPE F F F F U\nCOUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-                        f"POINTS {len(idx)}\nDATA ascii\n")
+                rows = "\n".join(
+                    f"{0.6 * v:.4f} {0.0:.4f} {0.8 * v:.4f} 4.808e+06 {i}" for v, i in zip(r, idx)
+                )
+                head = (
+                    f"# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\n"
+                    f"TYPE F F F F U\nCOUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+                    f"POINTS {len(idx)}\nDATA ascii\n"
+                )
                 clouds[f] = work_cloud = dst / f"cloud-{f}.pcd"
                 work_cloud.write_text(head + rows + "\n")
             os.link(clouds[f], out / f"pcd{new}.txt")
@@ -144,7 +148,11 @@ def memory_run(work: Path, images: int) -> dict:
         src = work / f"mem-{n}"
         _replicate(seed, src, n)
         rep, kb = _ingest_peak_rss(src, work / f"mem-{n}.h5")
-        out[n] = {"peak_rss_mb": kb / 1024, "seconds": rep["seconds"], "store_mb": (work / f"mem-{n}.h5").stat().st_size / 2**20}
+        out[n] = {
+            "peak_rss_mb": kb / 1024,
+            "seconds": rep["seconds"],
+            "store_mb": (work / f"mem-{n}.h5").stat().st_size / 2**20,
+        }
         shutil.rmtree(src)
         (work / f"mem-{n}.h5").unlink()
     return out
@@ -161,9 +169,23 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--copies", type=int, default=60, help="Jacquard images to ingest (default 60)")
     ap.add_argument("--reads", type=int, default=40, help="random sample reads per codec (default 40)")
-    ap.add_argument("--memory-images", type=int, default=5000, help="images for the peak-RSS run (default 5000; 0 skips it)")
-    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the throughput table; best of each (default 3)")
-    ap.add_argument("--skip-codecs", action="store_true", help="only the throughput table (and memory, unless --memory-images 0)")
+    ap.add_argument(
+        "--memory-images",
+        type=int,
+        default=5000,
+        help="images for the peak-RSS run (default 5000; 0 skips it)",
+    )
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="interleaved rounds of the throughput table; best of each (default 3)",
+    )
+    ap.add_argument(
+        "--skip-codecs",
+        action="store_true",
+        help="only the throughput table (and memory, unless --memory-images 0)",
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     args = ap.parse_args()
     try:
@@ -183,8 +205,11 @@ def main() -> None:
         cor, corpcd = work / "cornell", work / "cornell-pcd"
         replicate_cornell(root / "cornell", cor, 5 * args.copies, pcd=False)
         replicate_cornell(root / "cornell", corpcd, args.copies, pcd=True)
-        datasets = [("jacquard", jac, "jacquard"), ("cornell", cor, "cornell (png + tiff depth)"),
-                    ("cornell", corpcd, "cornell (png + PCD depth)")]
+        datasets = [
+            ("jacquard", jac, "jacquard"),
+            ("cornell", cor, "cornell (png + tiff depth)"),
+            ("cornell", corpcd, "cornell (png + PCD depth)"),
+        ]
         for fmt, src, label in datasets:
             decode_only(fmt, src)  # warm the page cache
             # interleaved rounds; the table gives the best of each and the median of the per-round
@@ -204,8 +229,14 @@ def main() -> None:
                     best[w] = min(best[w], rep["wall"])
                     r[f"ingest_w{w}_s"] = rep["wall"]
                 rounds.append(r)
-            row = {"format": label, "samples": n, "rounds": rounds, "decode_only_per_s": n / best["dec"],
-                   "ingest_w1_per_s": n / best[1], "ingest_w2_per_s": n / best[2]}
+            row = {
+                "format": label,
+                "samples": n,
+                "rounds": rounds,
+                "decode_only_per_s": n / best["dec"],
+                "ingest_w1_per_s": n / best[1],
+                "ingest_w2_per_s": n / best[2],
+            }
             row["ratio_w1"] = row["ingest_w1_per_s"] / row["decode_only_per_s"]
             row["ratio_w2"] = row["ingest_w2_per_s"] / row["decode_only_per_s"]
             row["ratio_w1_per_round"] = [r["decode_only_s"] / r["ingest_w1_s"] for r in rounds]
@@ -221,9 +252,17 @@ def main() -> None:
                 out = work / f"{fmt}-{codec}.h5"
                 rep = timed_ingest(fmt, src, out, codec=codec)
                 ms_store, ms_src = random_reads(fmt, src, out, args.reads)
-                crow = {"format": label, "codec": codec, "source_mb": src_bytes / 2**20, "store_mb": out.stat().st_size / 2**20,
-                        "size_ratio": out.stat().st_size / src_bytes, "ingest_per_s": n / rep["wall"],
-                        "read_ms": ms_store, "source_decode_ms": ms_src, "read_speedup": ms_src / ms_store}
+                crow = {
+                    "format": label,
+                    "codec": codec,
+                    "source_mb": src_bytes / 2**20,
+                    "store_mb": out.stat().st_size / 2**20,
+                    "size_ratio": out.stat().st_size / src_bytes,
+                    "ingest_per_s": n / rep["wall"],
+                    "read_ms": ms_store,
+                    "source_decode_ms": ms_src,
+                    "read_speedup": ms_src / ms_store,
+                }
                 results["codecs"].append(crow)
                 print(json.dumps(crow), flush=True)
         results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -234,27 +273,39 @@ def main() -> None:
     print()
     print(f"Machine: {results['machine']}; deflate backend: {results['deflate_backend']}")
     print()
-    print("| format | samples | decode-only /s | ingest 1 worker /s | ratio | median of rounds | "
-          "ingest 2 workers /s | ratio | median of rounds |")
+    print(
+        "| format | samples | decode-only /s | ingest 1 worker /s | ratio | median of rounds | "
+        "ingest 2 workers /s | ratio | median of rounds |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results["throughput"]:
-        print(f"| {r['format']} | {r['samples']} | {r['decode_only_per_s']:.1f} | {r['ingest_w1_per_s']:.1f} | {r['ratio_w1']:.2f} | "
-              f"{r['ratio_w1_median']:.2f} | {r['ingest_w2_per_s']:.1f} | {r['ratio_w2']:.2f} | {r['ratio_w2_median']:.2f} |")
+        print(
+            f"| {r['format']} | {r['samples']} | {r['decode_only_per_s']:.1f} | {r['ingest_w1_per_s']:.1f} | {r['ratio_w1']:.2f} | "
+            f"{r['ratio_w1_median']:.2f} | {r['ingest_w2_per_s']:.1f} | {r['ratio_w2']:.2f} | {r['ratio_w2_median']:.2f} |"
+        )
     print()
     for r in results["throughput"]:
         for w in (1, 2):
-            print(f"{r['format']}: {w}-worker ratio per round (decode-only / ingest of the same round): "
-                  + ", ".join(f"{x:.2f}" for x in r[f"ratio_w{w}_per_round"]))
+            print(
+                f"{r['format']}: {w}-worker ratio per round (decode-only / ingest of the same round): "
+                + ", ".join(f"{x:.2f}" for x in r[f"ratio_w{w}_per_round"])
+            )
     print()
-    print("| format | codec | source MB | store MB | store/source | ingest /s (1 worker) | read one sample ms | decode from source ms | speed-up |")
+    print(
+        "| format | codec | source MB | store MB | store/source | ingest /s (1 worker) | read one sample ms | decode from source ms | speed-up |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results["codecs"]:
-        print(f"| {r['format']} | {r['codec']} | {r['source_mb']:.1f} | {r['store_mb']:.1f} | {r['size_ratio']:.2f} | {r['ingest_per_s']:.1f} | "
-              f"{r['read_ms']:.1f} | {r['source_decode_ms']:.1f} | {r['read_speedup']:.2f}x |")
+        print(
+            f"| {r['format']} | {r['codec']} | {r['source_mb']:.1f} | {r['store_mb']:.1f} | {r['size_ratio']:.2f} | {r['ingest_per_s']:.1f} | "
+            f"{r['read_ms']:.1f} | {r['source_decode_ms']:.1f} | {r['read_speedup']:.2f}x |"
+        )
     print(f"\npeak RSS of the benchmark process: {results['peak_rss_mb']:.0f} MiB")
     for n, m in results.get("memory", {}).items():
-        print(f"ingest of {n} generated 512 px Jacquard images: peak RSS {m['peak_rss_mb']:.0f} MiB, {m['seconds']:.0f} s, "
-              f"store {m['store_mb']:.0f} MB")
+        print(
+            f"ingest of {n} generated 512 px Jacquard images: peak RSS {m['peak_rss_mb']:.0f} MiB, {m['seconds']:.0f} s, "
+            f"store {m['store_mb']:.0f} MB"
+        )
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

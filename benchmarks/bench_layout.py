@@ -39,8 +39,15 @@ def build_columnar(store_path: Path, out: Path) -> None:
         first = src["samples"][keys[0]]
         for name in ARRAYS:
             ds0 = first[name]
-            ds = dst.create_dataset(name, shape=(len(keys), *ds0.shape), dtype=ds0.dtype, chunks=(1, *ds0.shape),
-                                    compression="gzip", compression_opts=1, shuffle=ds0.shuffle)
+            ds = dst.create_dataset(
+                name,
+                shape=(len(keys), *ds0.shape),
+                dtype=ds0.dtype,
+                chunks=(1, *ds0.shape),
+                compression="gzip",
+                compression_opts=1,
+                shuffle=ds0.shuffle,
+            )
             for i, k in enumerate(keys):
                 mask, chunk = src["samples"][k][name].id.read_direct_chunk((0,) * ds0.ndim)
                 ds.id.write_direct_chunk((i,) + (0,) * ds0.ndim, chunk, mask)
@@ -56,7 +63,11 @@ def read_columnar(h: h5py.File, i: int) -> dict:
         mask, chunk = ds.id.read_direct_chunk((i,) + (0,) * (ds.ndim - 1))
         raw = deflate.decompress(chunk)
         shape = ds.shape[1:]
-        out[name] = deflate.unshuffle(raw, ds.dtype, shape) if ds.shuffle else np.frombuffer(raw, ds.dtype).reshape(shape)
+        out[name] = (
+            deflate.unshuffle(raw, ds.dtype, shape)
+            if ds.shuffle
+            else np.frombuffer(raw, ds.dtype).reshape(shape)
+        )
     o = h["grasps/offsets"]
     a, b = int(o[i]), int(o[i + 1])
     out["grasps"] = h["grasps/data"][a:b]

@@ -68,7 +68,9 @@ def main() -> None:
     images = []
     for _ in range(args.images):
         gts = rand(args.gts)
-        pred = gts[rng.integers(len(gts))] + np.concatenate([rng.normal(0, 8, 2), rng.normal(0, 6, 2), rng.normal(0, 0.3, 1)]).astype(np.float32)
+        pred = gts[rng.integers(len(gts))] + np.concatenate(
+            [rng.normal(0, 8, 2), rng.normal(0, 6, 2), rng.normal(0, 0.3, 1)]
+        ).astype(np.float32)
         images.append((pred, gts))
     top1_accuracy([p[None] for p, _ in images[:10]], [g for _, g in images[:10]])  # warm-up (imports, caches)
     raster_correct(*images[0])
@@ -96,19 +98,31 @@ def main() -> None:
     border = np.array([not (inside(a) and inside(b)) for a, b in zip(pairs_a, pairs_b)])
     print("| what | exact vectorised (ours) | rasterised per pair (GG-CNN style) | speed-up |")
     print("|---|---|---|---|")
-    print(f"| top-1 accuracy over {args.images} images, per image ({args.gts} ground truths each; `top1_accuracy`, batched) "
-          f"| {t_batch:.3f} ms | {t_raster:.3f} ms | {t_raster / t_batch:.1f}x |")
-    print(f"| one image's decision on its own (`grasp_correct`) | {t_ours:.3f} ms | {t_raster:.3f} ms | {t_raster / t_ours:.1f}x |")
-    print(f"| one IoU (20,000 random pairs) | {t_pairs_ours:.2f} us | {t_pairs_raster:.2f} us | {t_pairs_raster / t_pairs_ours:.1f}x |")
+    print(
+        f"| top-1 accuracy over {args.images} images, per image ({args.gts} ground truths each; `top1_accuracy`, batched) "
+        f"| {t_batch:.3f} ms | {t_raster:.3f} ms | {t_raster / t_batch:.1f}x |"
+    )
+    print(
+        f"| one image's decision on its own (`grasp_correct`) | {t_ours:.3f} ms | {t_raster:.3f} ms | {t_raster / t_ours:.1f}x |"
+    )
+    print(
+        f"| one IoU (20,000 random pairs) | {t_pairs_ours:.2f} us | {t_pairs_raster:.2f} us | {t_pairs_raster / t_pairs_ours:.1f}x |"
+    )
     print()
-    print(f"image decisions that differ: {len(differ)} of {len(images)} (top-1 accuracy exact {np.mean(ours):.3f}, "
-          f"rasterised {np.mean(raster):.3f})")
-    print(f"pair decisions (IoU > 0.25) that differ: {int(dec_diff.sum())} of {len(dec_diff)}: "
-          f"{int((dec_diff & border).sum())} with a rectangle crossing the image border (clipped by the raster route), "
-          f"{int((dec_diff & ~border).sum())} inside the image (rasterisation; |exact - raster| there: "
-          f"max {np.abs(exact - rast)[dec_diff & ~border].max(initial=0):.3f})")
-    print(f"mean |exact - raster| IoU: inside the image {np.abs(exact - rast)[~border].mean():.4f}, "
-          f"crossing the border {np.abs(exact - rast)[border].mean():.4f}")
+    print(
+        f"image decisions that differ: {len(differ)} of {len(images)} (top-1 accuracy exact {np.mean(ours):.3f}, "
+        f"rasterised {np.mean(raster):.3f})"
+    )
+    print(
+        f"pair decisions (IoU > 0.25) that differ: {int(dec_diff.sum())} of {len(dec_diff)}: "
+        f"{int((dec_diff & border).sum())} with a rectangle crossing the image border (clipped by the raster route), "
+        f"{int((dec_diff & ~border).sum())} inside the image (rasterisation; |exact - raster| there: "
+        f"max {np.abs(exact - rast)[dec_diff & ~border].max(initial=0):.3f})"
+    )
+    print(
+        f"mean |exact - raster| IoU: inside the image {np.abs(exact - rast)[~border].mean():.4f}, "
+        f"crossing the border {np.abs(exact - rast)[border].mean():.4f}"
+    )
 
 
 if __name__ == "__main__":

@@ -50,9 +50,17 @@ def time_arch(arch: str, size: int, preset: str, h: float, *, repeats: int, warm
                 e2e.append((t2 - t0) * 1e3)
                 share.append((t2 - t1) / (t2 - t0))
     med = statistics.median
-    return {"arch": arch, "size": size, "preset": preset, "forward_ms": med(fwd), "decode_ms": med(dec),
-            "end_to_end_ms": med(e2e), "end_to_end_min_ms": min(e2e), "decode_share": med(share),
-            "fps": 1e3 / med(e2e)}
+    return {
+        "arch": arch,
+        "size": size,
+        "preset": preset,
+        "forward_ms": med(fwd),
+        "decode_ms": med(dec),
+        "end_to_end_ms": med(e2e),
+        "end_to_end_min_ms": min(e2e),
+        "decode_share": med(share),
+        "fps": 1e3 / med(e2e),
+    }
 
 
 def param_rows() -> list[dict[str, object]]:
@@ -61,8 +69,17 @@ def param_rows() -> list[dict[str, object]]:
         with torch.device("meta"):  # counts only
             parts = parameter_breakdown(build_model(arch, 18))
         paper = spec.paper_params
-        rows.append({"arch": arch, "width": spec.width, "base": parts["base"], "base_imagenet": parts["base_imagenet"],
-                     "paper": paper, "neck": parts["neck"], "total": parts["total"]})
+        rows.append(
+            {
+                "arch": arch,
+                "width": spec.width,
+                "base": parts["base"],
+                "base_imagenet": parts["base_imagenet"],
+                "paper": paper,
+                "neck": parts["neck"],
+                "total": parts["total"],
+            }
+        )
     return rows
 
 
@@ -70,35 +87,57 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--archs", nargs="+", default=["dla34", "dla34-tiny"], choices=list(ARCHS),
-                    help="architectures to time (dla34: the deformable network; benchmarks/bench_archs.py compares it "
-                         "with dla34-plain)")
+    ap.add_argument(
+        "--archs",
+        nargs="+",
+        default=["dla34", "dla34-tiny"],
+        choices=list(ARCHS),
+        help="architectures to time (dla34: the deformable network; benchmarks/bench_archs.py compares it "
+        "with dla34-plain)",
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of Markdown")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    timings = [time_arch(a, s, p, h, repeats=args.repeats, warmup=args.warmup) for a in args.archs for s, p, h in CASES]
+    timings = [
+        time_arch(a, s, p, h, repeats=args.repeats, warmup=args.warmup)
+        for a in args.archs
+        for s, p, h in CASES
+    ]
     params = param_rows()
-    env = {"torch": torch.__version__, "threads": torch.get_num_threads(), "device": "cpu",
-           "repeats": args.repeats, "warmup": args.warmup}
+    env = {
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "device": "cpu",
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+    }
     if args.json:
         print(json.dumps({"env": env, "timings": timings, "parameters": params}, indent=2))
         return
-    print(f"CPU, torch {env['torch']}, {env['threads']} threads, batch 1, median of {args.repeats} after {args.warmup} warm-up\n")
+    print(
+        f"CPU, torch {env['torch']}, {env['threads']} threads, batch 1, median of {args.repeats} after {args.warmup} warm-up\n"
+    )
     print("| arch | input | classes | forward ms | decode ms | end-to-end ms (min) | decode share | fps |")
     print("|---|---|---|---|---|---|---|---|")
     for t in timings:
-        print(f"| {t['arch']} | {t['size']} | {PRESETS[t['preset']].num_classes} | {t['forward_ms']:.1f} | {t['decode_ms']:.1f} | "
-              f"{t['end_to_end_ms']:.1f} ({t['end_to_end_min_ms']:.1f}) | {100 * t['decode_share']:.1f}% | {t['fps']:.2f} |")
-    print("\nPaper: DLA-34 15.74M is GKNet's own row; 25.56M is the table's figure for other works' ResNet-50.\n")
+        print(
+            f"| {t['arch']} | {t['size']} | {PRESETS[t['preset']].num_classes} | {t['forward_ms']:.1f} | {t['decode_ms']:.1f} | "
+            f"{t['end_to_end_ms']:.1f} ({t['end_to_end_min_ms']:.1f}) | {100 * t['decode_share']:.1f}% | {t['fps']:.2f} |"
+        )
+    print(
+        "\nPaper: DLA-34 15.74M is GKNet's own row; 25.56M is the table's figure for other works' ResNet-50.\n"
+    )
     print("| arch | width | base | base + ImageNet head | paper | neck | GKNet total (C = 18) |")
     print("|---|---|---|---|---|---|---|")
     for r in params:
         paper = f"{r['paper'] / 1e6:.2f}M" if r["paper"] else "-"
         imagenet = f"{r['base_imagenet'] / 1e6:.2f}M" if r["width"] == 1.0 else "-"
-        print(f"| {r['arch']} | {r['width']} | {r['base'] / 1e6:.2f}M | {imagenet} | {paper} | "
-              f"{r['neck'] / 1e6:.2f}M | {r['total'] / 1e6:.2f}M |")
+        print(
+            f"| {r['arch']} | {r['width']} | {r['base'] / 1e6:.2f}M | {imagenet} | {paper} | "
+            f"{r['neck'] / 1e6:.2f}M | {r['total'] / 1e6:.2f}M |"
+        )
 
 
 if __name__ == "__main__":

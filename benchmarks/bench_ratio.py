@@ -31,7 +31,10 @@ from gkdata.curate import coverage_ratio, coverage_ratio_exact  # noqa: E402
 
 
 def real_images() -> list[tuple[np.ndarray, np.ndarray]]:
-    root = Path(os.environ.get("GKDATA_SAMPLES", Path(__file__).resolve().parents[2] / "shared" / "data")) / "jacquard"
+    root = (
+        Path(os.environ.get("GKDATA_SAMPLES", Path(__file__).resolve().parents[2] / "shared" / "data"))
+        / "jacquard"
+    )
     if not root.is_dir():
         return []
     from gkdata.readers import make_reader
@@ -72,26 +75,41 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     args = ap.parse_args()
 
-    sets = {"real Jacquard (shared/data)": real_images(), "synthetic Jacquard 1024 px": synth_images(args.synth)}
+    sets = {
+        "real Jacquard (shared/data)": real_images(),
+        "synthetic Jacquard 1024 px": synth_images(args.synth),
+    }
     rows = []
     for name, images in sets.items():
         if not images:
             continue
         t_ours, ours = time_route(coverage_ratio, images, args.repeat)
         t_shp, exact = time_route(coverage_ratio_exact, images, args.repeat)
-        rows.append({"images": name, "n": len(images), "grasps_mean": float(np.mean([len(g) for g, _ in images])),
-                     "ours_ms": 1e3 * t_ours, "shapely_ms": 1e3 * t_shp, "speedup": t_shp / t_ours,
-                     "max_abs_diff": float(np.max(np.abs(np.subtract(ours, exact))))})
+        rows.append(
+            {
+                "images": name,
+                "n": len(images),
+                "grasps_mean": float(np.mean([len(g) for g, _ in images])),
+                "ours_ms": 1e3 * t_ours,
+                "shapely_ms": 1e3 * t_shp,
+                "speedup": t_shp / t_ours,
+                "max_abs_diff": float(np.max(np.abs(np.subtract(ours, exact)))),
+            }
+        )
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     if args.json:
         print(json.dumps({"machine": machine, "rows": rows}, indent=1))
         return
     print(f"machine: {machine}\n")
-    print("| images | n | grasps/image | ours ms/image | shapely unary_union ms/image | speed-up | max abs ratio diff |")
+    print(
+        "| images | n | grasps/image | ours ms/image | shapely unary_union ms/image | speed-up | max abs ratio diff |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['images']} | {r['n']} | {r['grasps_mean']:.0f} | {r['ours_ms']:.2f} | {r['shapely_ms']:.2f} | "
-              f"{r['speedup']:.1f}x | {r['max_abs_diff']:.4f} |")
+        print(
+            f"| {r['images']} | {r['n']} | {r['grasps_mean']:.0f} | {r['ours_ms']:.2f} | {r['shapely_ms']:.2f} | "
+            f"{r['speedup']:.1f}x | {r['max_abs_diff']:.4f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -49,7 +49,9 @@ def main() -> None:
             t = time.perf_counter()
             kept = [fn(g, s).num_kept for g in scenes]
             times[name] = (time.perf_counter() - t) / len(scenes) * 1e3
-        print(f"| {radius} | {times['vec']:.2f} | {times['loop']:.2f} | {times['loop'] / times['vec']:.1f}x | {np.mean(kept):.1f} |")
+        print(
+            f"| {radius} | {times['vec']:.2f} | {times['loop']:.2f} | {times['loop'] / times['vec']:.1f}x | {np.mean(kept):.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -58,7 +58,9 @@ def encoder_floor(base: Path, n: int, size: int, compression: str) -> float:
     from gkdata import synth
 
     src = base / f"floor-src-{compression}"
-    m = synth_dataset(SynthOptions("jacquard", n, str(src), seed=1, size=size, compression=compression), keep=True)
+    m = synth_dataset(
+        SynthOptions("jacquard", n, str(src), seed=1, size=size, compression=compression), keep=True
+    )
     texts = {p.name[: -len("_grasps.txt")]: p.read_bytes() for p in src.rglob("*_grasps.txt")}
     imgs = [(t, np.where(np.isnan(t.stereo_depth), np.float32(-1.0), t.stereo_depth)) for t in m["truth"]]
     out = base / f"floor-out-{compression}"
@@ -87,12 +89,19 @@ def pcd_formatting(frames: int) -> tuple[float, float, int]:
     pts, rgbf, idx = _pcd_points(z, depth, rng)
     t0 = time.perf_counter()
     for _ in range(frames):
-        ours = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
+        ours = format_rows(
+            [("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)]
+        )
     t_ours = (time.perf_counter() - t0) / frames
     t0 = time.perf_counter()
     for _ in range(frames):
         rows = np.column_stack([pts, rgbf]).tolist()
-        naive = ("\n".join(["%.6f %.6f %.6f %.4e %d" % (x, y, z, c, i) for (x, y, z, c), i in zip(rows, idx.tolist())]) + "\n").encode()
+        naive = (
+            "\n".join(
+                ["%.6f %.6f %.6f %.4e %d" % (x, y, z, c, i) for (x, y, z, c), i in zip(rows, idx.tolist())]
+            )
+            + "\n"
+        ).encode()
     t_naive = (time.perf_counter() - t0) / frames
     same = sum(a == b for a, b in zip(ours.split(b"\n"), naive.split(b"\n")))
     assert same >= len(idx) - len(idx) // 1000, "format_rows disagrees with %-formatting"
@@ -116,33 +125,75 @@ def main() -> None:
         for comp in ("format", "none"):
             floor = encoder_floor(base, args.floor, args.size, comp)
             for workers in (1, 2):
-                dt, size = run(SynthOptions("jacquard", args.n, str(base / f"j-{comp}-{workers}"), seed=1, size=args.size,
-                                            compression=comp), workers, args.repeat)
-                rows.append({"format": f"jacquard {args.size} px", "compression": comp, "workers": workers, "images": args.n,
-                             "ms_per_image": 1e3 * dt / args.n, "encoder_floor_ms": 1e3 * floor,
-                             "mb_per_image": size / args.n / 1e6})
+                dt, size = run(
+                    SynthOptions(
+                        "jacquard",
+                        args.n,
+                        str(base / f"j-{comp}-{workers}"),
+                        seed=1,
+                        size=args.size,
+                        compression=comp,
+                    ),
+                    workers,
+                    args.repeat,
+                )
+                rows.append(
+                    {
+                        "format": f"jacquard {args.size} px",
+                        "compression": comp,
+                        "workers": workers,
+                        "images": args.n,
+                        "ms_per_image": 1e3 * dt / args.n,
+                        "encoder_floor_ms": 1e3 * floor,
+                        "mb_per_image": size / args.n / 1e6,
+                    }
+                )
         for workers in (1, 2):
-            dt, size = run(SynthOptions("cornell", args.cornell, str(base / f"c-{workers}"), seed=1), workers, args.repeat)
-            rows.append({"format": "cornell 640x480 + PCD", "compression": "format", "workers": workers, "images": args.cornell,
-                         "ms_per_image": 1e3 * dt / args.cornell, "encoder_floor_ms": None, "mb_per_image": size / args.cornell / 1e6})
+            dt, size = run(
+                SynthOptions("cornell", args.cornell, str(base / f"c-{workers}"), seed=1),
+                workers,
+                args.repeat,
+            )
+            rows.append(
+                {
+                    "format": "cornell 640x480 + PCD",
+                    "compression": "format",
+                    "workers": workers,
+                    "images": args.cornell,
+                    "ms_per_image": 1e3 * dt / args.cornell,
+                    "encoder_floor_ms": None,
+                    "mb_per_image": size / args.cornell / 1e6,
+                }
+            )
         t_ours, t_naive, n_rows = pcd_formatting(3)
     finally:
         shutil.rmtree(base, ignore_errors=True)
     fs = args.dir or tempfile.gettempdir()
     machine = f"{cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, files in {fs}"
-    pcd = {"rows": n_rows, "format_rows_ms": 1e3 * t_ours, "percent_formatting_ms": 1e3 * t_naive, "speedup": t_naive / t_ours}
+    pcd = {
+        "rows": n_rows,
+        "format_rows_ms": 1e3 * t_ours,
+        "percent_formatting_ms": 1e3 * t_naive,
+        "speedup": t_naive / t_ours,
+    }
     if args.json:
         print(json.dumps({"machine": machine, "rows": rows, "pcd_text": pcd}, indent=1))
         return
     print(f"machine: {machine}\n")
-    print("| dataset | compression | workers | images | ms / image | encoder floor ms / image (1 worker) | MB / image |")
+    print(
+        "| dataset | compression | workers | images | ms / image | encoder floor ms / image (1 worker) | MB / image |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
         floor = f"{r['encoder_floor_ms']:.1f}" if r["encoder_floor_ms"] is not None else "-"
-        print(f"| {r['format']} | {r['compression']} | {r['workers']} | {r['images']} | {r['ms_per_image']:.1f} | {floor} | "
-              f"{r['mb_per_image']:.2f} |")
-    print(f"\nPCD text of one Cornell frame ({n_rows} rows): format_rows {pcd['format_rows_ms']:.0f} ms, "
-          f"%-formatting {pcd['percent_formatting_ms']:.0f} ms ({pcd['speedup']:.1f}x)")
+        print(
+            f"| {r['format']} | {r['compression']} | {r['workers']} | {r['images']} | {r['ms_per_image']:.1f} | {floor} | "
+            f"{r['mb_per_image']:.2f} |"
+        )
+    print(
+        f"\nPCD text of one Cornell frame ({n_rows} rows): format_rows {pcd['format_rows_ms']:.0f} ms, "
+        f"%-formatting {pcd['percent_formatting_ms']:.0f} ms ({pcd['speedup']:.1f}x)"
+    )
 
 
 if __name__ == "__main__":

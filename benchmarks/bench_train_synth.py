@@ -34,7 +34,9 @@ def main() -> None:
     ap.add_argument("--arch", default="dla34-tiny", help="architecture (default dla34-tiny)")
     ap.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
     ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
-    ap.add_argument("--epochs", type=int, default=40, help="epochs (default 40; lr drops 10x after 80 %% of them)")
+    ap.add_argument(
+        "--epochs", type=int, default=40, help="epochs (default 40; lr drops 10x after 80 %% of them)"
+    )
     ap.add_argument("--workers", type=int, default=1, help="loader workers (default 1)")
     ap.add_argument("--out", default=None, help="keep the run folder here (default: a temporary folder)")
     ap.add_argument("--json", action="store_true")
@@ -59,9 +61,20 @@ def main() -> None:
 
     budget = args.minutes * 60
     lr_steps = [int(args.epochs * 0.8)]
-    cfg = TrainConfig(store=str(root / "ajd.h5"), out=str(root / "run"), arch=args.arch, input_size=args.input,
-                      batch_size=args.batch, lr=args.lr, lr_steps=lr_steps, epochs=args.epochs, workers=args.workers,
-                      seed=0, aug_scale=[0.8, 1.2], aug_shift=0.1)
+    cfg = TrainConfig(
+        store=str(root / "ajd.h5"),
+        out=str(root / "run"),
+        arch=args.arch,
+        input_size=args.input,
+        batch_size=args.batch,
+        lr=args.lr,
+        lr_steps=lr_steps,
+        epochs=args.epochs,
+        workers=args.workers,
+        seed=0,
+        aug_scale=[0.8, 1.2],
+        aug_shift=0.1,
+    )
 
     t_train = time.perf_counter()
     summary = train(cfg, say=lambda m: print(m, file=sys.stderr), progress=False, max_seconds=budget)
@@ -72,33 +85,62 @@ def main() -> None:
         elapsed = 0.0
         for r in csv.DictReader(f):
             elapsed += float(r["seconds"])
-            curve.append({"epoch": int(r["epoch"]), "elapsed_s": round(elapsed, 1), "train_loss": float(r["train_loss"]),
-                          "val_top1": float(r["val_top1"]), "val_top5": float(r["val_top5"]),
-                          "val_top1_no_filter": float(r["val_top1_no_filter"])})
+            curve.append(
+                {
+                    "epoch": int(r["epoch"]),
+                    "elapsed_s": round(elapsed, 1),
+                    "train_loss": float(r["train_loss"]),
+                    "val_top1": float(r["val_top1"]),
+                    "val_top5": float(r["val_top5"]),
+                    "val_top1_no_filter": float(r["val_top1_no_filter"]),
+                }
+            )
     model, ck = load_model(root / "run" / "best.pt")
-    test = GraspDataset(root / "ajd.h5", split="test", input_size=args.input, num_classes=36,
-                        norm=Normalization.from_dict(ck["normalization"]))
+    test = GraspDataset(
+        root / "ajd.h5",
+        split="test",
+        input_size=args.input,
+        num_classes=36,
+        norm=Normalization.from_dict(ck["normalization"]),
+    )
     ev = evaluate_model(model, test, params=_params(ck, True), height=float(ck["height"]))
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {__import__('torch').__version__}"
-    res = {"machine": machine, "prep_seconds": round(prep, 1), "train_seconds": round(train_s, 1), "ajd_kept": rep["kept"],
-           "train_samples": summary["train_samples"], "val_samples": summary["val_samples"], "test_samples": ev["samples"],
-           "parameters": summary["parameters"], "best_epoch": ck["best"]["epoch"], "config": vars(args),
-           "test_top1": ev["top1_accuracy"], "test_top5": ev["top5_accuracy"],
-           "test_top1_no_filter": ev["top1_accuracy_no_filter"], "curve": curve}
+    res = {
+        "machine": machine,
+        "prep_seconds": round(prep, 1),
+        "train_seconds": round(train_s, 1),
+        "ajd_kept": rep["kept"],
+        "train_samples": summary["train_samples"],
+        "val_samples": summary["val_samples"],
+        "test_samples": ev["samples"],
+        "parameters": summary["parameters"],
+        "best_epoch": ck["best"]["epoch"],
+        "config": vars(args),
+        "test_top1": ev["top1_accuracy"],
+        "test_top5": ev["top5_accuracy"],
+        "test_top1_no_filter": ev["top1_accuracy_no_filter"],
+        "curve": curve,
+    }
     if args.json:
         print(json.dumps(res, indent=1))
         return
-    print(f"machine: {machine}; {args.arch} ({summary['parameters'] / 1e6:.2f}M parameters), input {args.input}, batch "
-          f"{args.batch}, lr {args.lr}; AJD of {args.images} synthetic images: {summary['train_samples']} train / "
-          f"{summary['val_samples']} val / {ev['samples']} test images (object-wise)\n")
+    print(
+        f"machine: {machine}; {args.arch} ({summary['parameters'] / 1e6:.2f}M parameters), input {args.input}, batch "
+        f"{args.batch}, lr {args.lr}; AJD of {args.images} synthetic images: {summary['train_samples']} train / "
+        f"{summary['val_samples']} val / {ev['samples']} test images (object-wise)\n"
+    )
     print("| epoch | elapsed s | train loss | val top-1 | val top-1 no filter | val top-5 |")
     print("|---:|---:|---:|---:|---:|---:|")
     for c in curve:
-        print(f"| {c['epoch']} | {c['elapsed_s']} | {c['train_loss']:.3f} | {100 * c['val_top1']:.1f} % | "
-              f"{100 * c['val_top1_no_filter']:.1f} % | {100 * c['val_top5']:.1f} % |")
-    print(f"\nbest on val: epoch {res['best_epoch']}; on the held-out test objects: top-1 {100 * res['test_top1']:.1f} %, "
-          f"top-1 without the orientation filter {100 * res['test_top1_no_filter']:.1f} %, top-5 {100 * res['test_top5']:.1f} % "
-          f"(training {train_s / 60:.1f} min, data preparation {prep:.0f} s)")
+        print(
+            f"| {c['epoch']} | {c['elapsed_s']} | {c['train_loss']:.3f} | {100 * c['val_top1']:.1f} % | "
+            f"{100 * c['val_top1_no_filter']:.1f} % | {100 * c['val_top5']:.1f} % |"
+        )
+    print(
+        f"\nbest on val: epoch {res['best_epoch']}; on the held-out test objects: top-1 {100 * res['test_top1']:.1f} %, "
+        f"top-1 without the orientation filter {100 * res['test_top1_no_filter']:.1f} %, top-5 {100 * res['test_top5']:.1f} % "
+        f"(training {train_s / 60:.1f} min, data preparation {prep:.0f} s)"
+    )
 
 
 if __name__ == "__main__":

@@ -28,8 +28,12 @@ def fail(prog: str, message: str, code: int) -> NoReturn:
     sys.exit(code)
 
 
-def guard_outputs(prog: str, outputs: Iterable[tuple[str, PathArg]], inputs: Iterable[tuple[str, PathArg]],
-                  stores: Iterable[PathArg] = ()) -> None:
+def guard_outputs(
+    prog: str,
+    outputs: Iterable[tuple[str, PathArg]],
+    inputs: Iterable[tuple[str, PathArg]],
+    stores: Iterable[PathArg] = (),
+) -> None:
     """Exit 2 before any work when an output would overwrite an input, a store's companion (journal,
     lock) or another output, or is not a regular file."""
     from gkdata.outputs import OutputConflictError, check_outputs, check_replaceable

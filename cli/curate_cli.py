@@ -14,7 +14,6 @@ reviewing the store, an output that is not an AJD store).
 from __future__ import annotations
 
 import csv
-import json
 import sys
 from pathlib import Path
 from typing import Any, NoReturn
@@ -28,8 +27,18 @@ EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 __all__ = ["build_ajd", "review", "COMMANDS", "main"]
 
 _REASON_MENU = ("one_sided", "implausible", "sparse", "orientation_dependent")
-_ACTIONS = {"k": "keep", "keep": "keep", "r": "reject", "reject": "reject", "s": "skip", "skip": "skip",
-            "u": "undo", "undo": "undo", "q": "quit", "quit": "quit"}
+_ACTIONS = {
+    "k": "keep",
+    "keep": "keep",
+    "r": "reject",
+    "reject": "reject",
+    "s": "skip",
+    "skip": "skip",
+    "u": "undo",
+    "undo": "undo",
+    "q": "quit",
+    "quit": "quit",
+}
 
 
 def _fail(message: str, code: int) -> NoReturn:
@@ -46,11 +55,25 @@ def _print_json(obj: Any) -> None:
 def _progress(fn: Any, *, quiet: bool) -> Any:
     """Run ``fn(callback)`` under the house progress bars (rich, on stderr, only on a terminal)."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     console = Console(stderr=True)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=console, disable=quiet or not console.is_terminal) as bar:
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet or not console.is_terminal,
+    ) as bar:
         tasks: dict[str, Any] = {}
 
         def cb(stage: str, done: int, total: int) -> None:
@@ -91,8 +114,16 @@ def _print_build_report(r: dict[str, Any]) -> None:
         ("decided by", ", ".join(f"{k} {v}" for k, v in r["decided_by"].items())),
         ("grasps in the AJD store", f"{g['in_output']} of {g['total']} ({100 * g['share_in_output']:.1f} %)"),
         ("grasps per image (AJD)", f"min {pi['min']}, mean {pi['mean']:.1f}, max {pi['max']}"),
-        ("ratios", "from the cache" if r["ratios"]["cached"] else f"computed in {r['ratios']['seconds']:.1f} s and cached"),
-        ("thresholds", f"keep > {r['params']['keep_above']}, drop < {r['params']['drop_below']}; size {r['params']['size']}"),
+        (
+            "ratios",
+            "from the cache"
+            if r["ratios"]["cached"]
+            else f"computed in {r['ratios']['seconds']:.1f} s and cached",
+        ),
+        (
+            "thresholds",
+            f"keep > {r['params']['keep_above']}, drop < {r['params']['drop_below']}; size {r['params']['size']}",
+        ),
         ("written", "yes" if r["written"] else "no, already up to date"),
         ("time", f"{r['seconds']:.1f} s"),
     ]
@@ -109,22 +140,66 @@ def _print_build_report(r: dict[str, Any]) -> None:
 
 @click.command("build-ajd")
 @click.argument("jacquard_store", type=click.Path(exists=True, dir_okay=False, path_type=str))
-@click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=str),
-              help="AJD store to write (HDF5). An existing AJD store there is brought up to date: unchanged "
-              "samples are copied, only new ones resized. Written as OUT.tmp and renamed when complete.")
-@click.option("--keep-above", default=0.8, show_default=True, type=click.FloatRange(0, 1),
-              help="Rule: keep an image whose ratio (union of grasp rectangles AND mask / mask) is larger.")
-@click.option("--drop-below", default=0.2, show_default=True, type=click.FloatRange(0, 1),
-              help="Rule: drop an image whose ratio is smaller. Between the two: pending (for review).")
-@click.option("--size", default=512, show_default=True, type=click.IntRange(16, 8192),
-              help="Side of the square AJD images; image, depths, mask and grasps go through one letterbox affine.")
-@click.option("--pending", default="exclude", show_default=True, type=click.Choice(["exclude", "include"]),
-              help="Leave images still pending review out of the AJD store, or put them in.")
-@click.option("--report", "report_csv", default=None, type=click.Path(dir_okay=False, path_type=str),
-              help="Also write a CSV: key,ratio,grasps,decision,origin (decision keep/drop/pending; origin rule or a reviewer).")
-@click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (schemas/ajd-report.schema.json).")
-def build_ajd(jacquard_store: str, out: str, keep_above: float, drop_below: float, size: int, pending: str,
-              report_csv: str | None, as_json: bool) -> None:
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="AJD store to write (HDF5). An existing AJD store there is brought up to date: unchanged "
+    "samples are copied, only new ones resized. Written as OUT.tmp and renamed when complete.",
+)
+@click.option(
+    "--keep-above",
+    default=0.8,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Rule: keep an image whose ratio (union of grasp rectangles AND mask / mask) is larger.",
+)
+@click.option(
+    "--drop-below",
+    default=0.2,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Rule: drop an image whose ratio is smaller. Between the two: pending (for review).",
+)
+@click.option(
+    "--size",
+    default=512,
+    show_default=True,
+    type=click.IntRange(16, 8192),
+    help="Side of the square AJD images; image, depths, mask and grasps go through one letterbox affine.",
+)
+@click.option(
+    "--pending",
+    default="exclude",
+    show_default=True,
+    type=click.Choice(["exclude", "include"]),
+    help="Leave images still pending review out of the AJD store, or put them in.",
+)
+@click.option(
+    "--report",
+    "report_csv",
+    default=None,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="Also write a CSV: key,ratio,grasps,decision,origin (decision keep/drop/pending; origin rule or a reviewer).",
+)
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the report as one JSON object (schemas/ajd-report.schema.json).",
+)
+def build_ajd(
+    jacquard_store: str,
+    out: str,
+    keep_above: float,
+    drop_below: float,
+    size: int,
+    pending: str,
+    report_csv: str | None,
+    as_json: bool,
+) -> None:
     """Build the Abridged Jacquard Dataset from JACQUARD_STORE, as in the GKNet paper.
 
     The ratio of each image (covered share of the object mask) is computed once and cached in
@@ -141,11 +216,17 @@ def build_ajd(jacquard_store: str, out: str, keep_above: float, drop_below: floa
         params = CurationParams(keep_above=keep_above, drop_below=drop_below, size=size, pending=pending)
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
-    guard_outputs("gkdata", [("-o", out), ("--report", report_csv)], [("the source store", jacquard_store)],
-                  stores=[jacquard_store, out])
+    guard_outputs(
+        "gkdata",
+        [("-o", out), ("--report", report_csv)],
+        [("the source store", jacquard_store)],
+        stores=[jacquard_store, out],
+    )
     guard_folder("gkdata", "--report", report_csv)
     try:
-        report, decisions = _progress(lambda cb: run_build(jacquard_store, out, params, progress=cb), quiet=as_json)
+        report, decisions = _progress(
+            lambda cb: run_build(jacquard_store, out, params, progress=cb), quiet=as_json
+        )
     except (CurationError, StoreError) as exc:
         _fail(str(exc), EXIT_IO)
     except OSError as exc:  # a full disk: the stores are left as they were (every write is atomic)
@@ -175,7 +256,9 @@ def _default_reviewer() -> str:
         return "reviewer"
 
 
-def _decisions(store: str, order: str, keep_above: float, drop_below: float) -> tuple[list[Any], list[Any], Any]:
+def _decisions(
+    store: str, order: str, keep_above: float, drop_below: float
+) -> tuple[list[Any], list[Any], Any]:
     """(all decisions, review queue, journal state) for the rule band drop_below .. keep_above."""
     from gkdata.curate import CurationError, CurationParams, decide, ratios_for_store, review_queue
     from gkdata.journal import JournalError, journal_path, read_journal
@@ -206,7 +289,6 @@ def _parse_reason(text: str) -> str:
 def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[int, list[str]]:
     """Record the decisions of a CSV ``key,decision,reason,reviewer``; returns (recorded, bad lines)."""
     from gkdata.journal import JournalWriter, check_reviewer
-
     from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
 
     try:
@@ -225,7 +307,9 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
             continue
         where = f"{path}:{n}"
         if len(row) != 4:
-            bad.append(f"{where}: expected 4 columns key,decision,reason,reviewer; got {len(row)} (value {','.join(row)!r})")
+            bad.append(
+                f"{where}: expected 4 columns key,decision,reason,reviewer; got {len(row)} (value {','.join(row)!r})"
+            )
             continue
         key, decision, reason, who = (c.strip() for c in row)
         if key not in known:
@@ -246,7 +330,9 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
         lines.setdefault(key, []).append(n)
     repeated = {k: ns for k, ns in lines.items() if len(ns) > 1}
     for k, ns in repeated.items():  # which row was meant is not ours to guess: none of them is recorded
-        bad.append(f"{path}:{ns[0]}: sample {k!r} has {len(ns)} rows (lines {', '.join(map(str, ns))}); none recorded")
+        bad.append(
+            f"{path}:{ns[0]}: sample {k!r} has {len(ns)} rows (lines {', '.join(map(str, ns))}); none recorded"
+        )
     good = [g for g in good if g[0] not in repeated]
     from gkdata.journal import JournalError
 
@@ -263,9 +349,22 @@ def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[i
 
 def _list_queue(queue: list[Any], as_json: bool, store: str) -> None:
     if as_json:
-        _print_json({"store": store, "pending": len(queue),
-                     "queue": [{"position": i + 1, "key": d.key, "ratio": d.ratio, "grasps": d.grasps,
-                                "skipped": d.reviewed == "skip"} for i, d in enumerate(queue)]})
+        _print_json(
+            {
+                "store": store,
+                "pending": len(queue),
+                "queue": [
+                    {
+                        "position": i + 1,
+                        "key": d.key,
+                        "ratio": d.ratio,
+                        "grasps": d.grasps,
+                        "skipped": d.reviewed == "skip",
+                    }
+                    for i, d in enumerate(queue)
+                ],
+            }
+        )
         return
     from rich.console import Console
     from rich.table import Table
@@ -274,7 +373,9 @@ def _list_queue(queue: list[Any], as_json: bool, store: str) -> None:
     for col in ("#", "key", "ratio", "grasps", "status"):
         t.add_column(col)
     for i, d in enumerate(queue):
-        t.add_row(str(i + 1), d.key, f"{d.ratio:.3f}", str(d.grasps), "skipped" if d.reviewed == "skip" else "new")
+        t.add_row(
+            str(i + 1), d.key, f"{d.ratio:.3f}", str(d.grasps), "skipped" if d.reviewed == "skip" else "new"
+        )
     Console().print(t)
 
 
@@ -299,29 +400,77 @@ def _prompt_reason() -> str:
 
 @click.command("review")
 @click.argument("jacquard_store", type=click.Path(exists=True, dir_okay=False, path_type=str))
-@click.option("--viewer", default="spawn", show_default=True, type=click.Choice(["spawn", "web", "save"]),
-              help="Where the images go: a native rerun viewer (needs a display), the web viewer served on "
-              "127.0.0.1 only, or save to an .rrd file (headless; see --rrd).")
-@click.option("--rrd", default=None, type=click.Path(dir_okay=False, path_type=str),
-              help="The .rrd file of --viewer save (default: JACQUARD_STORE.review.rrd).")
-@click.option("--web-port", default=9090, show_default=True, type=click.IntRange(1, 65535), help="Web viewer port (--viewer web).")
-@click.option("--grpc-port", default=9876, show_default=True, type=click.IntRange(1, 65535),
-              help="Port of the data server behind the web viewer (--viewer web).")
-@click.option("--order", default="ratio", show_default=True, type=click.Choice(["ratio", "key"]),
-              help="Queue order: lowest ratio first, or by key. Skipped images come after the rest.")
+@click.option(
+    "--viewer",
+    default="spawn",
+    show_default=True,
+    type=click.Choice(["spawn", "web", "save"]),
+    help="Where the images go: a native rerun viewer (needs a display), the web viewer served on "
+    "127.0.0.1 only, or save to an .rrd file (headless; see --rrd).",
+)
+@click.option(
+    "--rrd",
+    default=None,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="The .rrd file of --viewer save (default: JACQUARD_STORE.review.rrd).",
+)
+@click.option(
+    "--web-port",
+    default=9090,
+    show_default=True,
+    type=click.IntRange(1, 65535),
+    help="Web viewer port (--viewer web).",
+)
+@click.option(
+    "--grpc-port",
+    default=9876,
+    show_default=True,
+    type=click.IntRange(1, 65535),
+    help="Port of the data server behind the web viewer (--viewer web).",
+)
+@click.option(
+    "--order",
+    default="ratio",
+    show_default=True,
+    type=click.Choice(["ratio", "key"]),
+    help="Queue order: lowest ratio first, or by key. Skipped images come after the rest.",
+)
 @click.option("--reviewer", default=None, help="Your name in the journal (default: the login name).")
-@click.option("--keep-above", default=0.8, show_default=True, type=click.FloatRange(0, 1),
-              help="The rule band to review is drop-below .. keep-above (use build-ajd's values).")
-@click.option("--drop-below", default=0.2, show_default=True, type=click.FloatRange(0, 1), help="See --keep-above.")
-@click.option("--apply", "apply_csv", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="Record the decisions of a CSV (header key,decision,reason,reviewer; decision keep or reject) "
-              "without any UI. Bad lines are reported with their line number and skipped (exit 1); a key on two rows "
-              "records neither. At most 64 MB.")
+@click.option(
+    "--keep-above",
+    default=0.8,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="The rule band to review is drop-below .. keep-above (use build-ajd's values).",
+)
+@click.option(
+    "--drop-below", default=0.2, show_default=True, type=click.FloatRange(0, 1), help="See --keep-above."
+)
+@click.option(
+    "--apply",
+    "apply_csv",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Record the decisions of a CSV (header key,decision,reason,reviewer; decision keep or reject) "
+    "without any UI. Bad lines are reported with their line number and skipped (exit 1); a key on two rows "
+    "records neither. At most 64 MB.",
+)
 @click.option("--list", "list_queue", is_flag=True, help="Print the pending queue and exit.")
 @click.option("--json", "as_json", is_flag=True, help="With --list or --apply: print JSON.")
-def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grpc_port: int, order: str,
-           reviewer: str | None, keep_above: float, drop_below: float, apply_csv: str | None, list_queue: bool,
-           as_json: bool) -> None:
+def review(
+    jacquard_store: str,
+    viewer: str,
+    rrd: str | None,
+    web_port: int,
+    grpc_port: int,
+    order: str,
+    reviewer: str | None,
+    keep_above: float,
+    drop_below: float,
+    apply_csv: str | None,
+    list_queue: bool,
+    as_json: bool,
+) -> None:
     """Review the images whose ratio is between the thresholds (0.2 .. 0.8 by default), one at a time.
 
     Each pending image goes to rerun (RGB, mask, grasp rectangles, covered / uncovered parts of
@@ -334,8 +483,12 @@ def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grp
 
     if apply_csv and list_queue:
         _fail("give --apply or --list, not both", EXIT_USAGE)
-    guard_outputs("gkdata", [("--rrd", rrd if viewer == "save" else None)],
-                  [("the store", jacquard_store), ("the --apply file", apply_csv)], stores=[jacquard_store])
+    guard_outputs(
+        "gkdata",
+        [("--rrd", rrd if viewer == "save" else None)],
+        [("the store", jacquard_store), ("the --apply file", apply_csv)],
+        stores=[jacquard_store],
+    )
     try:
         name = check_reviewer(reviewer if reviewer is not None else _default_reviewer())
     except ValueError as exc:
@@ -353,7 +506,10 @@ def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grp
         if as_json:
             _print_json({"store": jacquard_store, "csv": apply_csv, "recorded": recorded, "bad_lines": bad})
         else:
-            click.echo(f"{apply_csv}: {recorded} decisions recorded" + (f", {len(bad)} bad lines skipped" if bad else ""))
+            click.echo(
+                f"{apply_csv}: {recorded} decisions recorded"
+                + (f", {len(bad)} bad lines skipped" if bad else "")
+            )
         sys.exit(EXIT_CHECK if bad else EXIT_OK)
 
     if not queue:
@@ -364,13 +520,23 @@ def review(jacquard_store: str, viewer: str, rrd: str | None, web_port: int, grp
     except JournalError as exc:
         _fail(str(exc), EXIT_IO)
     try:
-        _review_loop(jacquard_store, writer, queue, viewer=viewer, rrd=rrd, web_port=web_port, grpc_port=grpc_port)
+        _review_loop(
+            jacquard_store, writer, queue, viewer=viewer, rrd=rrd, web_port=web_port, grpc_port=grpc_port
+        )
     finally:
         writer.close()
 
 
-def _review_loop(store_path: str, writer: Any, queue: list[Any], *, viewer: str, rrd: str | None, web_port: int,
-                 grpc_port: int) -> None:
+def _review_loop(
+    store_path: str,
+    writer: Any,
+    queue: list[Any],
+    *,
+    viewer: str,
+    rrd: str | None,
+    web_port: int,
+    grpc_port: int,
+) -> None:
     from gkdata.curate import log_review_item, open_review_viewer
     from gkdata.store import StoreError, open_store
 
@@ -381,8 +547,13 @@ def _review_loop(store_path: str, writer: Any, queue: list[Any], *, viewer: str,
     if viewer == "save" and rrd is None:
         rrd = f"{store_path}.review.rrd"
     try:
-        v = open_review_viewer(viewer, path=rrd, web_port=web_port, grpc_port=grpc_port,
-                               recording_id=f"review/{Path(store_path).name}")
+        v = open_review_viewer(
+            viewer,
+            path=rrd,
+            web_port=web_port,
+            grpc_port=grpc_port,
+            recording_id=f"review/{Path(store_path).name}",
+        )
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         _fail(f"cannot start the viewer: {exc}", EXIT_IO)
     if v.url:
@@ -425,16 +596,21 @@ def _review_loop(store_path: str, writer: Any, queue: list[Any], *, viewer: str,
                     else:
                         todo.insert(pos, todo.pop(idx))
                 else:
-                    click.echo(f"  {last} was decided in an earlier session; it is pending again for the next review")
+                    click.echo(
+                        f"  {last} was decided in an earlier session; it is pending again for the next review"
+                    )
                 click.echo(f"  undone: {last}")
                 continue
             writer.record(key, action, reason=reason)
             decided += 1
             pos += 1
         left = len(todo) - pos
-        click.echo(f"{decided} decisions" + (f" and {undone} undos" if undone else "") + f" recorded in {writer.path}; "
-                   f"{left} of {total} left"
-                   + ("; run review again to continue" if left else ""))
+        click.echo(
+            f"{decided} decisions"
+            + (f" and {undone} undos" if undone else "")
+            + f" recorded in {writer.path}; "
+            f"{left} of {total} left" + ("; run review again to continue" if left else "")
+        )
     finally:
         v.close()
         store.close()

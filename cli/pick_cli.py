@@ -46,7 +46,7 @@ def _torch_device(name: str) -> Any:
     return torch.device(name)
 
 
-def _weights(text: str) -> "ScoreWeights":  # noqa: F821
+def _weights(text: str) -> ScoreWeights:  # noqa: F821
     from gknet.pick.scoring import ScoreWeights
 
     parts = [s.strip() for s in text.split(",")]
@@ -56,10 +56,13 @@ def _weights(text: str) -> "ScoreWeights":  # noqa: F821
             raise ValueError
         return ScoreWeights(*vals)
     except ValueError:
-        _fail(f"--weights must be three numbers >= 0, collision,occupancy,height (value {text!r})", EXIT_USAGE)
+        _fail(
+            f"--weights must be three numbers >= 0, collision,occupancy,height (value {text!r})", EXIT_USAGE
+        )
 
 
-_HELP = f"""Choose the grasp to execute in clutter: score candidate grasps on a top-down depth image with the
+_HELP = (
+    """Choose the grasp to execute in clutter: score candidate grasps on a top-down depth image with the
 bin-picking score of the GKNet paper, rank them and show the chosen one.
 
 \b
@@ -76,12 +79,14 @@ outside_image, no_depth_at_centre, no_support_at_centre, opening_exceeds_gripper
 Candidates: --checkpoint runs GKNet on --rgb and --depth and scores its --top best grasps;
 --candidates FILE.json takes grasps from any detector instead (schemas/candidates.schema.json):
   [[cx, cy, w, h, theta], ...]                      pixels, radians, best first
-  {{"grasps": [[...], ...], "scores": [s, ...]}}     optional scores (higher better) order them
+  {"grasps": [[...], ...], "scores": [s, ...]}     optional scores (higher better) order them
 `gknet predict --json` output is accepted as it is (other keys are ignored).
 
 \b
 --gripper FILE.yaml: YAML, 'key: number' for these keys (default); at most 1 MB:
-""" + "\n".join(f"  {k:<16} {m} ({d})" for k, (m, d) in GRIPPER_KEYS.items()) + """
+"""
+    + "\n".join(f"  {k:<16} {m} ({d})" for k, (m, d) in GRIPPER_KEYS.items())
+    + """
 Give all lengths in _px, or all in _m with fx. Without --gripper: 10 px fingers of the grasp's h,
 200 px maximum opening.
 
@@ -90,56 +95,143 @@ Exit codes: 0 success (chosen is null when no candidate is valid); 2 usage error
 gripper file); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
 depth for the support plane).
 """
+)
 
 
-@click.command("pick", help=_HELP, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110})
-@click.option("--checkpoint", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="GKNet checkpoint that proposes the candidates (needs --rgb). Either this or --candidates.")
-@click.option("--candidates", "candidates_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="JSON file of candidate grasps from any detector, instead of --checkpoint (at most 64 MB).")
-@click.option("--rgb", "rgb_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="Colour image (needed with --checkpoint; with --candidates only shown in the recording).")
-@click.option("--depth", "depth_path", required=True, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="Top-down depth of the scene: float TIFF in metres, 16-bit PNG in mm, or .npy in metres; non-positive "
-              "values are invalid. Required.")
-@click.option("--table-depth", default=None, type=click.FloatRange(min=0, min_open=True),
-              help="Depth of the support surface (table, bin floor) in metres. Default: a plane fitted robustly (RANSAC) "
-              "to the depth image.")
-@click.option("--support-model", default="inverse_depth", show_default=True, type=click.Choice(["inverse_depth", "depth"]),
-              help="Form of the fitted support plane: inverse_depth (1/d affine in the pixel: exact for a table seen by a "
-              "pinhole camera, tilted or not) or depth (d affine in the pixel: exact only for a table facing the camera; "
-              "off by up to 2.3 mm under Jacquard's tilted camera).")
-@click.option("--gripper", "gripper_path", default=None, type=click.Path(exists=True, dir_okay=False, path_type=str),
-              help="Gripper model, a YAML file of the keys above (at most 1 MB). Default: 10 px fingers, grasp's h, 200 px opening.")
+@click.command(
+    "pick", help=_HELP, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110}
+)
+@click.option(
+    "--checkpoint",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="GKNet checkpoint that proposes the candidates (needs --rgb). Either this or --candidates.",
+)
+@click.option(
+    "--candidates",
+    "candidates_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="JSON file of candidate grasps from any detector, instead of --checkpoint (at most 64 MB).",
+)
+@click.option(
+    "--rgb",
+    "rgb_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Colour image (needed with --checkpoint; with --candidates only shown in the recording).",
+)
+@click.option(
+    "--depth",
+    "depth_path",
+    required=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Top-down depth of the scene: float TIFF in metres, 16-bit PNG in mm, or .npy in metres; non-positive "
+    "values are invalid. Required.",
+)
+@click.option(
+    "--table-depth",
+    default=None,
+    type=click.FloatRange(min=0, min_open=True),
+    help="Depth of the support surface (table, bin floor) in metres. Default: a plane fitted robustly (RANSAC) "
+    "to the depth image.",
+)
+@click.option(
+    "--support-model",
+    default="inverse_depth",
+    show_default=True,
+    type=click.Choice(["inverse_depth", "depth"]),
+    help="Form of the fitted support plane: inverse_depth (1/d affine in the pixel: exact for a table seen by a "
+    "pinhole camera, tilted or not) or depth (d affine in the pixel: exact only for a table facing the camera; "
+    "off by up to 2.3 mm under Jacquard's tilted camera).",
+)
+@click.option(
+    "--gripper",
+    "gripper_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Gripper model, a YAML file of the keys above (at most 1 MB). Default: 10 px fingers, grasp's h, 200 px opening.",
+)
 @click.option("--weights", default="1,1,1", show_default=True, help="Weights of s_c, s_o, s_h in s_g.")
-@click.option("--top", default=100, show_default=True, type=click.IntRange(1, 10000),
-              help="Candidates scored: the network's best --top, or the file's first --top (by score when it has scores).")
-@click.option("--device", default="auto", show_default=True, help="auto (CUDA when available), cpu or cuda (--checkpoint).")
-@click.option("--show", "show_rows", default=20, show_default=True, type=click.IntRange(0, 10000),
-              help="Rows of the ranked list printed (0 = all); --json always has all.")
-@click.option("--save", default=None, type=click.Path(dir_okay=False, path_type=str),
-              help="Also write a rerun recording (.rrd): rgb, depth, support, candidates, the chosen grasp with its finger "
-              "rectangles and free / colliding pixels, and per-candidate score maps.")
-@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object (schemas/pick.schema.json).")
-def pick(checkpoint: str | None, candidates_path: str | None, rgb_path: str | None, depth_path: str, table_depth: float | None,
-         support_model: str, gripper_path: str | None, weights: str, top: int, device: str, show_rows: int, save: str | None,
-         as_json: bool) -> None:
+@click.option(
+    "--top",
+    default=100,
+    show_default=True,
+    type=click.IntRange(1, 10000),
+    help="Candidates scored: the network's best --top, or the file's first --top (by score when it has scores).",
+)
+@click.option(
+    "--device",
+    default="auto",
+    show_default=True,
+    help="auto (CUDA when available), cpu or cuda (--checkpoint).",
+)
+@click.option(
+    "--show",
+    "show_rows",
+    default=20,
+    show_default=True,
+    type=click.IntRange(0, 10000),
+    help="Rows of the ranked list printed (0 = all); --json always has all.",
+)
+@click.option(
+    "--save",
+    default=None,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="Also write a rerun recording (.rrd): rgb, depth, support, candidates, the chosen grasp with its finger "
+    "rectangles and free / colliding pixels, and per-candidate score maps.",
+)
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print the result as one JSON object (schemas/pick.schema.json)."
+)
+def pick(
+    checkpoint: str | None,
+    candidates_path: str | None,
+    rgb_path: str | None,
+    depth_path: str,
+    table_depth: float | None,
+    support_model: str,
+    gripper_path: str | None,
+    weights: str,
+    top: int,
+    device: str,
+    show_rows: int,
+    save: str | None,
+    as_json: bool,
+) -> None:
     if (checkpoint is None) == (candidates_path is None):
         _fail("give either --checkpoint CKPT or --candidates FILE.json", EXIT_USAGE)
     if checkpoint is not None and rgb_path is None:
         _fail("--checkpoint needs --rgb (the network's input)", EXIT_USAGE)
     w8 = _weights(weights)
-    guard_outputs("gknet", [("--save", save)], [("the checkpoint", checkpoint), ("the rgb image", rgb_path),
-                                                 ("the depth", depth_path), ("the candidates file", candidates_path),
-                                                 ("the gripper file", gripper_path)])
+    guard_outputs(
+        "gknet",
+        [("--save", save)],
+        [
+            ("the checkpoint", checkpoint),
+            ("the rgb image", rgb_path),
+            ("the depth", depth_path),
+            ("the candidates file", candidates_path),
+            ("the gripper file", gripper_path),
+        ],
+    )
     guard_folder("gknet", "--save", save)
     from gknet.pick.choose import PickInputError, choose_grasp
     from gknet.pick.gripper import GripperFileError
 
     try:
-        result = choose_grasp(depth_path=depth_path, checkpoint=checkpoint, candidates_path=candidates_path, rgb_path=rgb_path,
-                              table_depth=table_depth, support_model=support_model, gripper_path=gripper_path, weights=w8,
-                              top=top, device=_torch_device(device) if checkpoint is not None else "cpu")
+        result = choose_grasp(
+            depth_path=depth_path,
+            checkpoint=checkpoint,
+            candidates_path=candidates_path,
+            rgb_path=rgb_path,
+            table_depth=table_depth,
+            support_model=support_model,
+            gripper_path=gripper_path,
+            weights=w8,
+            top=top,
+            device=_torch_device(device) if checkpoint is not None else "cpu",
+        )
     except GripperFileError as exc:
         _fail(str(exc), EXIT_USAGE)
     except PickInputError as exc:
@@ -151,7 +243,9 @@ def pick(checkpoint: str | None, candidates_path: str | None, rgb_path: str | No
 
         try:
             with atomic_path(save) as tmp:
-                save_pick_recording(tmp, result.rgb, result.depth, result.support, result.scores, result.network_scores)
+                save_pick_recording(
+                    tmp, result.rgb, result.depth, result.support, result.scores, result.network_scores
+                )
         except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
             _fail(f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
         doc["recording"] = save
@@ -171,28 +265,52 @@ def _print(doc: dict[str, Any], show_rows: int) -> None:
         return "-" if x is None else format(x, fmt)
 
     rows = doc["candidates"] if show_rows == 0 else doc["candidates"][:show_rows]
-    t = Table(title=f"{doc['depth']}: {len(doc['candidates'])} candidates, {doc['valid']} valid"
-              + (f" (showing {len(rows)})" if len(rows) < len(doc["candidates"]) else ""))
+    t = Table(
+        title=f"{doc['depth']}: {len(doc['candidates'])} candidates, {doc['valid']} valid"
+        + (f" (showing {len(rows)})" if len(rows) < len(doc["candidates"]) else "")
+    )
     for c in ("rank", "#", "cx", "cy", "w", "theta (deg)", "network", "s_c", "s_o", "s_h", "s_g", "rejected"):
         t.add_column(c, justify="left" if c == "rejected" else "right")
     for r in rows:
         g = r["grasp"]
-        t.add_row(str(r["rank"]), str(r["index"]), f"{g[0]:.1f}", f"{g[1]:.1f}", f"{g[2]:.1f}", f"{math.degrees(g[4]):.1f}",
-                  f(r["network_score"]), f(r["s_c"]), f(r["s_o"]), f(r["s_h"]), f(r["s_g"]), r["reason"] or "")
+        t.add_row(
+            str(r["rank"]),
+            str(r["index"]),
+            f"{g[0]:.1f}",
+            f"{g[1]:.1f}",
+            f"{g[2]:.1f}",
+            f"{math.degrees(g[4]):.1f}",
+            f(r["network_score"]),
+            f(r["s_c"]),
+            f(r["s_o"]),
+            f(r["s_h"]),
+            f(r["s_g"]),
+            r["reason"] or "",
+        )
     con = Console()
     con.print(t)
     s = doc["support"]
-    sup = (f"table at {s['depth']:.4f} m" if s["kind"] == "table" else
-           (f"plane 1/d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} /m" if s["model"] == "inverse_depth" else
-            f"plane d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} m") + f" ({100 * s['inlier_share']:.0f} % inliers)")
+    sup = (
+        f"table at {s['depth']:.4f} m"
+        if s["kind"] == "table"
+        else (
+            f"plane 1/d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} /m"
+            if s["model"] == "inverse_depth"
+            else f"plane d = {s['a']:.3g} x + {s['b']:.3g} y + {s['c']:.4f} m"
+        )
+        + f" ({100 * s['inlier_share']:.0f} % inliers)"
+    )
     con.print(f"support: {sup}", highlight=False)
     c = doc["chosen"]
     if c is None:
         click.echo("gknet: warning: no valid candidate; nothing chosen", err=True)
     else:
         g = c["grasp"]
-        con.print(f"chosen: #{c['index']} at ({g[0]:.1f}, {g[1]:.1f}), w {g[2]:.1f} px, theta {math.degrees(g[4]):.1f} deg: "
-                  f"s_g {c['s_g']:.3f} = s_c {c['s_c']:.3f} + s_o {c['s_o']:.3f} + s_h {c['s_h']:.3f}", highlight=False)
+        con.print(
+            f"chosen: #{c['index']} at ({g[0]:.1f}, {g[1]:.1f}), w {g[2]:.1f} px, theta {math.degrees(g[4]):.1f} deg: "
+            f"s_g {c['s_g']:.3f} = s_c {c['s_c']:.3f} + s_o {c['s_o']:.3f} + s_h {c['s_h']:.3f}",
+            highlight=False,
+        )
 
 
 COMMANDS = [pick]

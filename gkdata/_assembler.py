@@ -140,7 +140,7 @@ def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
 
     from gkdata.shard import Record, ShardWriter, prepare_arrays
 
-    slots = _Slots([int(x) for x in feed[len("memfd:"):].split(",")]) if feed.startswith("memfd:") else None
+    slots = _Slots([int(x) for x in feed[len("memfd:") :].split(",")]) if feed.startswith("memfd:") else None
     stdin, out = sys.stdin.buffer, sys.stdout
     publisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gkdata-commit")
     publishing: list[Future[None]] = []
@@ -173,7 +173,9 @@ def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
                         arrays[name] = np.frombuffer(data, np.dtype(dtype)).reshape(shape)
                     else:  # in the slot: data is the byte count
                         assert view is not None
-                        arrays[name] = np.frombuffer(view[offset:offset + data], np.dtype(dtype)).reshape(shape)
+                        arrays[name] = np.frombuffer(view[offset : offset + data], np.dtype(dtype)).reshape(
+                            shape
+                        )
                 rec = Record(attrs["key"], attrs, prepare_arrays(arrays, codec))
                 arrays.clear()
                 view = None  # the slot's memory is no longer used: the driver may fill it again
@@ -189,7 +191,9 @@ def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
                     writer = start(index)
                 listed = [r["key"] for r in results if r["status"] == "ok"]
                 if listed != keys:
-                    raise ValueError(f"shard {index}: results list {len(listed)} samples, {len(keys)} were sent")
+                    raise ValueError(
+                        f"shard {index}: results list {len(listed)} samples, {len(keys)} were sent"
+                    )
                 writer.close(results)
                 for f in [f for f in publishing if f.done()]:
                     f.result()  # a failed publish (a full disk) stops the ingest here

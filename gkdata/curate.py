@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import time
@@ -94,7 +93,12 @@ __all__ = [
 
 #: How the ratio is computed; stored with the cached ratios (``/derived/curation_ratios``) so that
 #: a cache made another way is recomputed.
-RATIO_PARAMS: dict[str, Any] = {"method": "fillConvexPoly-centre-sampling", "shift": 4, "inset_px": 0.5, "version": 1}
+RATIO_PARAMS: dict[str, Any] = {
+    "method": "fillConvexPoly-centre-sampling",
+    "shift": 4,
+    "inset_px": 0.5,
+    "version": 1,
+}
 
 #: Why an image has no ratio (and is dropped).
 DROP_REASONS = ("no_mask", "empty_mask", "no_grasps")
@@ -135,7 +139,9 @@ def _object_mask(mask: npt.ArrayLike) -> np.ndarray:
     return m > 0
 
 
-def grasp_union_mask(grasps: npt.ArrayLike, shape: tuple[int, int], *, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+def grasp_union_mask(
+    grasps: npt.ArrayLike, shape: tuple[int, int], *, origin: tuple[int, int] = (0, 0)
+) -> np.ndarray:
     """Pixels whose centre lies in at least one grasp rectangle.
 
     Each rectangle is rasterised on its own (``cv2.fillConvexPoly``, vertices in fixed point with
@@ -286,16 +292,24 @@ class RatioTable:
     reason: list[str]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"keys": np.asarray(self.keys, dtype=object), "ratio": self.ratio.astype(np.float64),
-                "grasps": self.grasps.astype(np.int64), "reason": np.asarray(self.reason, dtype=object)}
+        return {
+            "keys": np.asarray(self.keys, dtype=object),
+            "ratio": self.ratio.astype(np.float64),
+            "grasps": self.grasps.astype(np.int64),
+            "reason": np.asarray(self.reason, dtype=object),
+        }
 
     @classmethod
-    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> "RatioTable":
-        return cls([str(k) for k in arrays["keys"]], np.asarray(arrays["ratio"], np.float64),
-                   np.asarray(arrays["grasps"], np.int64), [str(r) for r in arrays["reason"]])
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> RatioTable:
+        return cls(
+            [str(k) for k in arrays["keys"]],
+            np.asarray(arrays["ratio"], np.float64),
+            np.asarray(arrays["grasps"], np.int64),
+            [str(r) for r in arrays["reason"]],
+        )
 
 
-def compute_ratios(store: "Store", *, progress: Progress | None = None) -> RatioTable:
+def compute_ratios(store: Store, *, progress: Progress | None = None) -> RatioTable:
     """:func:`sample_ratio` of every sample of ``store`` (reads each sample once)."""
     keys = list(store.keys)
     ratio = np.full(len(keys), np.nan)
@@ -313,8 +327,12 @@ def compute_ratios(store: "Store", *, progress: Progress | None = None) -> Ratio
     return RatioTable(keys, ratio, grasps, reason)
 
 
-def ratios_for_store(path: str | os.PathLike[str], *, progress: Progress | None = None,
-                     defer: list[Callable[[], None]] | None = None) -> tuple[RatioTable, bool]:
+def ratios_for_store(
+    path: str | os.PathLike[str],
+    *,
+    progress: Progress | None = None,
+    defer: list[Callable[[], None]] | None = None,
+) -> tuple[RatioTable, bool]:
     """The ratios of the store at ``path``, from its cache ``/derived/curation_ratios`` when that was
     made with :data:`RATIO_PARAMS` for the same samples, else computed and cached there.
 
@@ -337,15 +355,23 @@ def ratios_for_store(path: str | os.PathLike[str], *, progress: Progress | None 
         derived = read_derived(store, "curation_ratios")
         if derived is not None:
             arrays, attrs = derived
-            if (attrs.get("params") == RATIO_PARAMS and attrs.get("store_created") == created
-                    and [str(k) for k in arrays["keys"]] == list(store.keys)):
+            if (
+                attrs.get("params") == RATIO_PARAMS
+                and attrs.get("store_created") == created
+                and [str(k) for k in arrays["keys"]] == list(store.keys)
+            ):
                 return RatioTable.from_arrays(arrays), True
         table = compute_ratios(store, progress=progress)
     finally:
         store.close()
+
     def write() -> None:
-        write_derived(path, "curation_ratios", table.to_arrays(),
-                      {"params": RATIO_PARAMS, "store_created": created, "computed": utc_now()})
+        write_derived(
+            path,
+            "curation_ratios",
+            table.to_arrays(),
+            {"params": RATIO_PARAMS, "store_created": created, "computed": utc_now()},
+        )
 
     if defer is None:
         write()
@@ -423,7 +449,9 @@ def rule_decision(ratio: float, *, keep_above: float = 0.8, drop_below: float = 
     return "pending"
 
 
-def decide(table: RatioTable, params: CurationParams, effective: Mapping[str, JournalEntry] | None = None) -> list[Decision]:
+def decide(
+    table: RatioTable, params: CurationParams, effective: Mapping[str, JournalEntry] | None = None
+) -> list[Decision]:
     """Rule decisions for every image of ``table``, with reviewers' keep / reject over them.
 
     Args:
@@ -451,7 +479,9 @@ def decide(table: RatioTable, params: CurationParams, effective: Mapping[str, Jo
         elif e is not None and e.decision == "reject":
             out.append(Decision(key, r, n, "drop", e.reviewer, rule, e.reason, reviewed))
         else:
-            out.append(Decision(key, r, n, rule, "rule", rule, "ratio_below" if rule == "drop" else None, reviewed))
+            out.append(
+                Decision(key, r, n, rule, "rule", rule, "ratio_below" if rule == "drop" else None, reviewed)
+            )
     return out
 
 
@@ -466,9 +496,14 @@ def review_queue(decisions: Sequence[Decision], *, order: str = "ratio") -> list
         raise ValueError(f"order must be 'ratio' or 'key'; got {order!r}")
     pending = [d for d in decisions if d.decision == "pending"]
     if order == "ratio":
-        sort_key: Callable[[Decision], Any] = lambda d: (d.reviewed == "skip", d.ratio if d.ratio is not None else -1.0, d.key)
+
+        def sort_key(d: Decision) -> Any:
+            return (d.reviewed == "skip", d.ratio if d.ratio is not None else -1.0, d.key)
     else:
-        sort_key = lambda d: (d.reviewed == "skip", d.key)
+
+        def sort_key(d: Decision) -> Any:
+            return (d.reviewed == "skip", d.key)
+
     return sorted(pending, key=sort_key)
 
 
@@ -508,11 +543,19 @@ def warp_image(img: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int]) ->
     """
     m = np.asarray(matrix, np.float64)
     src = _prefilter(np.ascontiguousarray(img), _scale_of(m))
-    return cv2.warpAffine(src, m, (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.warpAffine(
+        src,
+        m,
+        (int(size[0]), int(size[1])),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
 
 
-def warp_depth(depth: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int], *, min_valid: float = 0.5) -> np.ndarray:
+def warp_depth(
+    depth: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int], *, min_valid: float = 0.5
+) -> np.ndarray:
     """A depth map (float32 metres, NaN invalid) through ``matrix`` without NaN bleeding.
 
     Normalised convolution: the depth with invalid pixels set to 0 and the validity (1 / 0) are
@@ -536,8 +579,14 @@ def warp_depth(depth: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int], 
 
 def warp_mask(mask: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int]) -> np.ndarray:
     """A label mask through ``matrix`` with ``INTER_NEAREST`` (labels never mix); padding 0."""
-    return cv2.warpAffine(np.ascontiguousarray(mask), np.asarray(matrix, np.float64), (int(size[0]), int(size[1])),
-                          flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.warpAffine(
+        np.ascontiguousarray(mask),
+        np.asarray(matrix, np.float64),
+        (int(size[0]), int(size[1])),
+        flags=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
 
 
 def resize_sample(sample: Sample, size: int) -> tuple[Sample, np.ndarray]:
@@ -560,10 +609,17 @@ def resize_sample(sample: Sample, size: int) -> tuple[Sample, np.ndarray]:
         return None if g is None else affine_grasps(g, m)
 
     out = Sample(
-        key=sample.key, source=sample.source, rgb=warp_image(sample.rgb, m, dst),
-        depth=opt(sample.depth, warp_depth), stereo_depth=opt(sample.stereo_depth, warp_depth),
-        mask=opt(sample.mask, warp_mask), grasps=grasps(sample.grasps), neg_grasps=grasps(sample.neg_grasps),
-        object_id=sample.object_id, background=sample.background, files=list(sample.files),
+        key=sample.key,
+        source=sample.source,
+        rgb=warp_image(sample.rgb, m, dst),
+        depth=opt(sample.depth, warp_depth),
+        stereo_depth=opt(sample.stereo_depth, warp_depth),
+        mask=opt(sample.mask, warp_mask),
+        grasps=grasps(sample.grasps),
+        neg_grasps=grasps(sample.neg_grasps),
+        object_id=sample.object_id,
+        background=sample.background,
+        files=list(sample.files),
         problems=list(sample.problems),
     )
     return out, m
@@ -574,7 +630,7 @@ def resize_sample(sample: Sample, size: int) -> tuple[Sample, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 
-def _sample_attr(store: "Store", key: str, name: str) -> str | None:
+def _sample_attr(store: Store, key: str, name: str) -> str | None:
     """A sample group attribute as stored (the provenance ``files`` JSON, say), without reading arrays."""
     a = store.group(key).attrs
     return str(a[name]) if name in a else None
@@ -595,8 +651,17 @@ def decisions_csv(decisions: Sequence[Decision]) -> str:
     return buf.getvalue()
 
 
-def _report(decisions: Sequence[Decision], selected: Sequence[Decision], params: CurationParams, *, source: Path,
-            output: Path, cached: bool, ratio_seconds: float, journal: dict[str, Any]) -> dict[str, Any]:
+def _report(
+    decisions: Sequence[Decision],
+    selected: Sequence[Decision],
+    params: CurationParams,
+    *,
+    source: Path,
+    output: Path,
+    cached: bool,
+    ratio_seconds: float,
+    journal: dict[str, Any],
+) -> dict[str, Any]:
     counts = Counter(d.decision for d in decisions)
     by_reason: Counter[str] = Counter()
     for d in decisions:
@@ -622,19 +687,29 @@ def _report(decisions: Sequence[Decision], selected: Sequence[Decision], params:
             "total": total,
             "in_output": int(sum(g_out)),
             "share_in_output": (sum(g_out) / total) if total else 0.0,
-            "per_image_in_output": {"min": int(min(g_out, default=0)), "mean": float(np.mean(g_out)) if g_out else 0.0,
-                                    "max": int(max(g_out, default=0))},
-            "per_image_all": {"min": int(min((d.grasps for d in decisions), default=0)),
-                              "mean": float(np.mean([d.grasps for d in decisions])) if decisions else 0.0,
-                              "max": int(max((d.grasps for d in decisions), default=0))},
+            "per_image_in_output": {
+                "min": int(min(g_out, default=0)),
+                "mean": float(np.mean(g_out)) if g_out else 0.0,
+                "max": int(max(g_out, default=0)),
+            },
+            "per_image_all": {
+                "min": int(min((d.grasps for d in decisions), default=0)),
+                "mean": float(np.mean([d.grasps for d in decisions])) if decisions else 0.0,
+                "max": int(max((d.grasps for d in decisions), default=0)),
+            },
         },
         "ratios": {"cached": cached, "seconds": round(ratio_seconds, 4)},
         "journal": journal,
     }
 
 
-def build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], params: CurationParams, *,
-              progress: Progress | None = None) -> tuple[dict[str, Any], list[Decision]]:
+def build_ajd(
+    source: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    params: CurationParams,
+    *,
+    progress: Progress | None = None,
+) -> tuple[dict[str, Any], list[Decision]]:
     """Build (or bring up to date) the AJD store at ``out`` (:func:`_build_ajd` has the steps); the
     ratio cache is written into ``source`` only after the AJD store is complete, so a build that
     fails leaves ``source`` as it was."""
@@ -645,8 +720,14 @@ def build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], param
     return result
 
 
-def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], params: CurationParams, *,
-               progress: Progress | None, defer: list[Callable[[], None]]) -> tuple[dict[str, Any], list[Decision]]:
+def _build_ajd(
+    source: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    params: CurationParams,
+    *,
+    progress: Progress | None,
+    defer: list[Callable[[], None]],
+) -> tuple[dict[str, Any], list[Decision]]:
     """Build (or bring up to date) the AJD store at ``out`` from the Jacquard store ``source``.
 
     1. ratios: from the source's cache, else computed and cached (:func:`ratios_for_store`);
@@ -682,7 +763,9 @@ def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], para
     except StoreError as exc:
         raise CurationError(str(exc)) from None
     if kind != "jacquard":
-        raise CurationError(f"{src_path}: a {kind} store; build-ajd curates a Jacquard store (gkdata ingest jacquard)")
+        raise CurationError(
+            f"{src_path}: a {kind} store; build-ajd curates a Jacquard store (gkdata ingest jacquard)"
+        )
     try:
         table, cached = ratios_for_store(src_path, progress=progress, defer=defer)
     except StoreError as exc:
@@ -693,11 +776,19 @@ def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], para
     except JournalError as exc:
         raise CurationError(str(exc)) from None
     decisions = decide(table, params, jstate.effective)
-    selected = [d for d in decisions if d.decision == "keep" or (params.pending == "include" and d.decision == "pending")]
+    selected = [
+        d
+        for d in decisions
+        if d.decision == "keep" or (params.pending == "include" and d.decision == "pending")
+    ]
     build = {"size": params.size, "resize_version": RESIZE_VERSION, "ratio_params": RATIO_PARAMS}
     keyset = set(table.keys)
-    journal = {"path": str(jstate.path), "entries": len(jstate.entries), "truncated": jstate.truncated,
-               "unknown_keys": len({k for k in jstate.effective if k not in keyset})}
+    journal = {
+        "path": str(jstate.path),
+        "entries": len(jstate.entries),
+        "truncated": jstate.truncated,
+        "unknown_keys": len({k for k in jstate.effective if k not in keyset}),
+    }
 
     store = open_store(src_path)
     existing: Store | None = None
@@ -709,9 +800,13 @@ def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], para
                 existing = open_store(out_path)
                 derived = read_derived(existing, "curation")
             except StoreError as exc:
-                raise CurationError(f"{out_path} exists and is not a gkdata store ({exc}); remove it or choose another -o") from None
+                raise CurationError(
+                    f"{out_path} exists and is not a gkdata store ({exc}); remove it or choose another -o"
+                ) from None
             if derived is None or existing.source != "ajd":
-                raise CurationError(f"{out_path} exists and is not an AJD store made by build-ajd; remove it or choose another -o")
+                raise CurationError(
+                    f"{out_path} exists and is not an AJD store made by build-ajd; remove it or choose another -o"
+                )
             old_attrs = derived[1]
             if old_attrs.get("build") != build:
                 existing.close()
@@ -720,16 +815,34 @@ def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], para
                 old_extra = {k: existing.extra(k) for k in existing.keys}
         reuse: dict[str, bool] = {}
         for d in selected:
-            reuse[d.key] = (existing is not None and d.key in old_extra
-                            and _sample_attr(existing, d.key, "files") == _sample_attr(store, d.key, "files"))
-        report = _report(decisions, selected, params, source=src_path, output=out_path, cached=cached,
-                         ratio_seconds=t_ratio, journal=journal)
-        up_to_date = (existing is not None and list(existing.keys) == [d.key for d in selected]
-                      and all(reuse.values()) and all(old_extra[d.key] == _extra_of(d) for d in selected)
-                      and derived is not None and derived[1].get("params") == asdict(params))
+            reuse[d.key] = (
+                existing is not None
+                and d.key in old_extra
+                and _sample_attr(existing, d.key, "files") == _sample_attr(store, d.key, "files")
+            )
+        report = _report(
+            decisions,
+            selected,
+            params,
+            source=src_path,
+            output=out_path,
+            cached=cached,
+            ratio_seconds=t_ratio,
+            journal=journal,
+        )
+        up_to_date = (
+            existing is not None
+            and list(existing.keys) == [d.key for d in selected]
+            and all(reuse.values())
+            and all(old_extra[d.key] == _extra_of(d) for d in selected)
+            and derived is not None
+            and derived[1].get("params") == asdict(params)
+        )
         report["resized"] = 0 if up_to_date else sum(not r for r in reuse.values())
         report["copied"] = len(selected) if up_to_date else sum(reuse.values())
-        report["unchanged_samples"] = sum(1 for d in selected if reuse[d.key] and old_extra.get(d.key) == _extra_of(d))
+        report["unchanged_samples"] = sum(
+            1 for d in selected if reuse[d.key] and old_extra.get(d.key) == _extra_of(d)
+        )
         report["written"] = not up_to_date
         report["finished"] = utc_now()
         report["seconds"] = round(time.perf_counter() - t0, 4)
@@ -742,7 +855,9 @@ def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], para
             "decision": np.asarray([d.decision for d in decisions], dtype=object),
             "origin": np.asarray([d.origin for d in decisions], dtype=object),
         }
-        with StoreBuilder(out_path, source="ajd", codec=str(store.h5.attrs.get("codec", "gzip")), creator="gkdata build-ajd") as b:
+        with StoreBuilder(
+            out_path, source="ajd", codec=str(store.h5.attrs.get("codec", "gzip")), creator="gkdata build-ajd"
+        ) as b:
             for i, d in enumerate(selected):
                 if reuse[d.key]:
                     assert existing is not None
@@ -755,8 +870,16 @@ def _build_ajd(source: str | os.PathLike[str], out: str | os.PathLike[str], para
                     b.add_sample(resized, extra=_extra_of(d))
                 if progress is not None:
                     progress("build", i + 1, len(selected))
-            b.set_derived("curation", curation_arrays, {"params": asdict(params), "build": build,
-                                                        "source": src_path.name, "journal_entries": len(jstate.entries)})
+            b.set_derived(
+                "curation",
+                curation_arrays,
+                {
+                    "params": asdict(params),
+                    "build": build,
+                    "source": src_path.name,
+                    "journal_entries": len(jstate.entries),
+                },
+            )
             report["seconds"] = round(time.perf_counter() - t0, 4)
             b.set_report(report)
         return report, decisions
@@ -788,30 +911,46 @@ def review_paths(key: str) -> dict[str, str]:
     import rerun as rr
 
     root = f"review/{rr.escape_entity_path_part(key)}"
-    return {"rgb": f"{root}/rgb", "mask": f"{root}/mask", "grasps": f"{root}/grasps",
-            "covered": f"{root}/coverage/covered", "uncovered": f"{root}/coverage/uncovered", "info": f"{root}/info"}
+    return {
+        "rgb": f"{root}/rgb",
+        "mask": f"{root}/mask",
+        "grasps": f"{root}/grasps",
+        "covered": f"{root}/coverage/covered",
+        "uncovered": f"{root}/coverage/uncovered",
+        "info": f"{root}/info",
+    }
 
 
-def log_review_context(rec: "rr.RecordingStream") -> None:
+def log_review_context(rec: rr.RecordingStream) -> None:
     """The static AnnotationContext of the review classes at ``review``."""
     import rerun as rr
 
-    classes = [rr.ClassDescription(info=rr.AnnotationInfo(id=i, label=label, color=color))
-               for i, (label, color) in _REVIEW_CLASSES.items()]
+    classes = [
+        rr.ClassDescription(info=rr.AnnotationInfo(id=i, label=label, color=color))
+        for i, (label, color) in _REVIEW_CLASSES.items()
+    ]
     rec.log("review", rr.AnnotationContext(classes), static=True)
 
 
 def review_info_markdown(d: Decision, *, position: int, total: int) -> str:
     """Text panel of a review item: key, ratio, grasp count, queue position."""
     ratio = "none" if d.ratio is None else f"{d.ratio:.3f}"
-    lines = [f"## `{d.key}`", "", f"- ratio: {ratio}", f"- grasps: {d.grasps}", f"- queue: {position} of {total}",
-             f"- rule: {d.rule}"]
+    lines = [
+        f"## `{d.key}`",
+        "",
+        f"- ratio: {ratio}",
+        f"- grasps: {d.grasps}",
+        f"- queue: {position} of {total}",
+        f"- rule: {d.rule}",
+    ]
     if d.reviewed:
         lines.append(f"- previously: {d.reviewed} ({d.origin if d.origin != 'rule' else 'a reviewer'})")
     return "\n".join(lines) + "\n"
 
 
-def log_review_item(rec: "rr.RecordingStream", sample: Sample, d: Decision, *, position: int, total: int) -> dict[str, str]:
+def log_review_item(
+    rec: rr.RecordingStream, sample: Sample, d: Decision, *, position: int, total: int
+) -> dict[str, str]:
     """Log one pending image for review at ``position`` of the ``queue`` timeline.
 
     RGB; the object mask as an overlay; every grasp rectangle (closed line strips); the covered
@@ -835,12 +974,28 @@ def log_review_item(rec: "rr.RecordingStream", sample: Sample, d: Decision, *, p
         obj = np.asarray(sample.mask) > 0
         put("mask", rr.SegmentationImage(np.where(obj, _CLASS_OBJECT, 0).astype(np.uint8), draw_order=1.0))
         union = grasp_union_mask(grasps, obj.shape)
-        put("covered", rr.SegmentationImage(np.where(obj & union, _CLASS_COVERED, 0).astype(np.uint8), draw_order=2.0))
-        put("uncovered", rr.SegmentationImage(np.where(obj & ~union, _CLASS_UNCOVERED, 0).astype(np.uint8), draw_order=2.0))
+        put(
+            "covered",
+            rr.SegmentationImage(np.where(obj & union, _CLASS_COVERED, 0).astype(np.uint8), draw_order=2.0),
+        )
+        put(
+            "uncovered",
+            rr.SegmentationImage(
+                np.where(obj & ~union, _CLASS_UNCOVERED, 0).astype(np.uint8), draw_order=2.0
+            ),
+        )
     corners = grasps_to_corners(grasps)
     strips = np.concatenate([corners, corners[:, :1]], axis=1)
-    put("grasps", rr.LineStrips2D(strips, class_ids=_CLASS_GRASP, radii=rr.Radius.ui_points(1.0), draw_order=10.0))
-    put("info", rr.TextDocument(review_info_markdown(d, position=position, total=total), media_type=rr.MediaType.MARKDOWN))
+    put(
+        "grasps",
+        rr.LineStrips2D(strips, class_ids=_CLASS_GRASP, radii=rr.Radius.ui_points(1.0), draw_order=10.0),
+    )
+    put(
+        "info",
+        rr.TextDocument(
+            review_info_markdown(d, position=position, total=total), media_type=rr.MediaType.MARKDOWN
+        ),
+    )
     return logged
 
 
@@ -873,8 +1028,14 @@ class ReviewViewer:
                     self.process.wait()
 
 
-def open_review_viewer(mode: str, *, path: str | os.PathLike[str] | None = None, web_port: int = 9090,
-                       grpc_port: int = 9876, recording_id: str = "review") -> ReviewViewer:
+def open_review_viewer(
+    mode: str,
+    *,
+    path: str | os.PathLike[str] | None = None,
+    web_port: int = 9090,
+    grpc_port: int = 9876,
+    recording_id: str = "review",
+) -> ReviewViewer:
     """Start the recording of a review session.
 
     Args:
@@ -891,10 +1052,13 @@ def open_review_viewer(mode: str, *, path: str | os.PathLike[str] | None = None,
     import rerun as rr
     import rerun.blueprint as rrb
 
-    blueprint = rrb.Blueprint(rrb.Horizontal(
-        rrb.Spatial2DView(name="image", origin="/review"),
-        rrb.TextDocumentView(name="info", origin="/review"),
-        column_shares=[3, 1]))
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="image", origin="/review"),
+            rrb.TextDocumentView(name="info", origin="/review"),
+            column_shares=[3, 1],
+        )
+    )
     rec = rr.RecordingStream("gkdata-review", recording_id=recording_id)
     if mode == "save":
         if path is None:
@@ -915,7 +1079,15 @@ def open_review_viewer(mode: str, *, path: str | os.PathLike[str] | None = None,
         sink = rr.GrpcServerSink(bind_ip=viz.LOCALHOST, port=int(grpc_port))
         rec.set_sinks(sink, default_blueprint=blueprint)
         uri = str(sink.uri)
-        cmd = [viz._rerun_executable(), "--serve-web", "--bind", viz.LOCALHOST, "--web-viewer-port", str(int(web_port)), uri]
+        cmd = [
+            viz._rerun_executable(),
+            "--serve-web",
+            "--bind",
+            viz.LOCALHOST,
+            "--web-viewer-port",
+            str(int(web_port)),
+            uri,
+        ]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         from urllib.parse import quote
 

@@ -190,15 +190,10 @@ def angle_diff(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray | np.generic:
     try:
         np.broadcast_shapes(a_arr.shape, b_arr.shape)
     except ValueError as exc:
-        raise ValueError(
-            f"angle_diff: shapes {a_arr.shape} and {b_arr.shape} do not broadcast"
-        ) from exc
+        raise ValueError(f"angle_diff: shapes {a_arr.shape} and {b_arr.shape} do not broadcast") from exc
     dtype = _angle_dtype(a_arr.dtype, b_arr.dtype)
     with np.errstate(invalid="ignore"):
-        d = np.abs(
-            np.mod(a_arr.astype(np.float64) - b_arr.astype(np.float64) + _HALF_PI, math.pi)
-            - _HALF_PI
-        )
+        d = np.abs(np.mod(a_arr.astype(np.float64) - b_arr.astype(np.float64) + _HALF_PI, math.pi) - _HALF_PI)
     return _scalar_or_array(d.astype(dtype))
 
 
@@ -243,9 +238,7 @@ def class_to_angle(c: npt.ArrayLike, num_classes: int) -> np.ndarray | np.generi
             raise ValueError(f"class_to_angle: classes must be integers; got {arr!r}")
     if np.any((arr < 0) | (arr >= n)):
         bad = arr[(arr < 0) | (arr >= n)]
-        raise ValueError(
-            f"class_to_angle: classes must lie in [0, {n}); got {bad.ravel()[:5].tolist()}"
-        )
+        raise ValueError(f"class_to_angle: classes must lie in [0, {n}); got {bad.ravel()[:5].tolist()}")
     out = arr.astype(np.float64) * math.pi / n - _HALF_PI
     return _scalar_or_array(out)
 
@@ -262,8 +255,7 @@ def _grasp_shape(arr: np.ndarray, name: str) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != 5:
         hint = " (one grasp? wrap it as [g] or use g.reshape(1, 5))" if arr.shape == (5,) else ""
         raise ValueError(
-            f"{name} must have shape (N, 5) with columns (cx, cy, w, h, theta); "
-            f"got shape {arr.shape}{hint}"
+            f"{name} must have shape (N, 5) with columns (cx, cy, w, h, theta); got shape {arr.shape}{hint}"
         )
     return arr
 
@@ -300,8 +292,7 @@ def validate_grasps(g: npt.ArrayLike, *, name: str = "grasps") -> None:
     if not finite.all():
         bad = np.flatnonzero(~finite)
         raise ValueError(
-            f"{name}: {bad.size} row(s) with non-finite values; first is row {bad[0]}: "
-            f"{arr[bad[0]].tolist()}"
+            f"{name}: {bad.size} row(s) with non-finite values; first is row {bad[0]}: {arr[bad[0]].tolist()}"
         )
     negative = (arr[:, 2] < 0) | (arr[:, 3] < 0)
     if negative.any():
@@ -398,9 +389,7 @@ def grasps_to_keypoints(g: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.nd
     return (c - a).astype(np.float32), (c + a).astype(np.float32), c.astype(np.float32)
 
 
-def keypoints_to_grasps(
-    lm: npt.ArrayLike, rm: npt.ArrayLike, h: npt.ArrayLike
-) -> np.ndarray:
+def keypoints_to_grasps(lm: npt.ArrayLike, rm: npt.ArrayLike, h: npt.ArrayLike) -> np.ndarray:
     """Grasps from left/right keypoints and a jaw size.
 
     ``c = (lm + rm) / 2``, ``w = |rm - lm|``, ``theta`` = angle of ``rm - lm`` normalised to
@@ -424,9 +413,7 @@ def keypoints_to_grasps(
         if arr.ndim != 2 or arr.shape[1] != 2:
             raise ValueError(f"{name} must have shape (N, 2); got shape {arr.shape}")
     if lm_arr.shape != rm_arr.shape:
-        raise ValueError(
-            f"lm and rm must have the same shape (N, 2); got {lm_arr.shape} and {rm_arr.shape}"
-        )
+        raise ValueError(f"lm and rm must have the same shape (N, 2); got {lm_arr.shape} and {rm_arr.shape}")
     n = lm_arr.shape[0]
     h_arr = _real_array(h, "h").astype(np.float64)
     if h_arr.ndim == 0:
@@ -473,8 +460,7 @@ def _rectangles64(x: npt.ArrayLike, name: str) -> np.ndarray:
     arr = _real_array(x, name)
     if arr.ndim == 0 or arr.shape[-1] != 5:
         raise ValueError(
-            f"{name} must have shape (..., 5) with columns (cx, cy, w, h, theta); "
-            f"got shape {arr.shape}"
+            f"{name} must have shape (..., 5) with columns (cx, cy, w, h, theta); got shape {arr.shape}"
         )
     arr = arr.astype(np.float64)
     if not np.all(np.isfinite(arr)):
@@ -563,9 +549,7 @@ def grasp_correct(
     """
     p = _real_array(pred, "pred").astype(np.float64)
     if p.shape != (5,):
-        raise ValueError(
-            f"pred must have shape (5,) (one grasp cx, cy, w, h, theta); got shape {p.shape}"
-        )
+        raise ValueError(f"pred must have shape (5,) (one grasp cx, cy, w, h, theta); got shape {p.shape}")
     g = as_grasps(gts, name="gts")
     if g.shape[0] == 0:
         return False
@@ -627,8 +611,9 @@ def topk_accuracy(
     gts = [as_grasps(g, name=f"gts_list[{i}]") for i, g in enumerate(gts_list)]
     image = np.concatenate([np.full(len(p), i) for i, p in enumerate(preds)]).astype(np.int64)
     flat = np.concatenate(preds) if image.size else np.zeros((0, 5), np.float32)
-    ok = grasps_correct(flat, [gts[i] for i in image], h=h, iou_threshold=iou_threshold,
-                        angle_threshold=angle_threshold)
+    ok = grasps_correct(
+        flat, [gts[i] for i in image], h=h, iou_threshold=iou_threshold, angle_threshold=angle_threshold
+    )
     hit = np.zeros(len(preds), bool)
     hit[image[ok]] = True
     return float(hit.mean())

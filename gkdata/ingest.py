@@ -40,11 +40,26 @@ from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
 from gkdata.shard import SUFFIX, ShardError, verify_shard
 
-__all__ = ["IngestOptions", "IngestError", "StrictError", "ingest", "DROP_KINDS", "problem_action", "problem_records"]
+__all__ = [
+    "IngestOptions",
+    "IngestError",
+    "StrictError",
+    "ingest",
+    "DROP_KINDS",
+    "problem_action",
+    "problem_records",
+]
 
 JOB_VERSION = 2  # 2: flat shard files (gkdata.shard) instead of HDF5 shards
 #: problem kinds that mean one rectangle / grasp line was dropped
-DROP_KINDS = ("nan_corner", "malformed_line", "incomplete_rectangle", "degenerate_rectangle", "non_finite", "out_of_range")
+DROP_KINDS = (
+    "nan_corner",
+    "malformed_line",
+    "incomplete_rectangle",
+    "degenerate_rectangle",
+    "non_finite",
+    "out_of_range",
+)
 
 
 def problem_action(p: Problem, ingested: Container[str]) -> str:
@@ -58,7 +73,9 @@ def problem_action(p: Problem, ingested: Container[str]) -> str:
     if p.severity == "error":
         return "sample skipped" if p.key is not None and p.key not in ingested else "file not used"
     if p.kind in DROP_KINDS:
-        return "grasp dropped" if p.key is not None else "line ignored"  # key None: an object / background map line
+        return (
+            "grasp dropped" if p.key is not None else "line ignored"
+        )  # key None: an object / background map line
     if p.kind == "non_utf8":
         return "read as Latin-1"
     return "sample kept"
@@ -172,9 +189,15 @@ class _Committer:
         self._pool.shutdown(wait=True)
 
 
-def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: str,
-               tick: Callable[[], None] | None = None, committer: _Committer | None = None,
-               sink: "_AheadAssembler | None" = None) -> dict[str, Any]:
+def _run_shard(
+    opts: IngestOptions,
+    index: int,
+    refs: list[SampleRef],
+    workdir: str,
+    tick: Callable[[], None] | None = None,
+    committer: _Committer | None = None,
+    sink: _AheadAssembler | None = None,
+) -> dict[str, Any]:
     """Read ``refs`` as shard ``index``; returns the shard's summary. The samples go to ``sink``
     (the assembler process, which writes and commits the shard) when given; else this process
     writes the shard and commits it (with ``committer``: hands the fsync and rename to it and
@@ -182,7 +205,11 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
     from gkdata.shard import ShardWriter
 
     reader = make_reader(opts.fmt, opts.src, object_map=None)
-    writer = None if sink is not None else ShardWriter(Path(workdir) / f"shard-{index:06d}{SUFFIX}", codec=opts.codec)
+    writer = (
+        None
+        if sink is not None
+        else ShardWriter(Path(workdir) / f"shard-{index:06d}{SUFFIX}", codec=opts.codec)
+    )
     results: list[dict[str, Any]] = []
     # one writer thread: sample i is compressed and written while sample i+1 is read and decoded
     # (OpenCV, hashlib and ISA-L release the GIL); at most two samples are in memory
@@ -195,14 +222,35 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
                 sample.object_id = ref.extra.get("object_id", sample.object_id)
                 sample.background = ref.extra.get("background", sample.background)
             except SampleError as exc:
-                results.append({"key": ref.key, "status": "skipped", "problems": [exc.problem.to_dict()], "bytes_in": 0,
-                                "grasps": 0, "neg_grasps": 0})
+                results.append(
+                    {
+                        "key": ref.key,
+                        "status": "skipped",
+                        "problems": [exc.problem.to_dict()],
+                        "bytes_in": 0,
+                        "grasps": 0,
+                        "neg_grasps": 0,
+                    }
+                )
             except Exception as exc:  # a reader bug must not sink a run of thousands: record it, go on
                 first = next(iter(ref.files.values()))
-                problem = Problem("internal_error", first, f"unexpected {type(exc).__name__} while reading: {exc}"
-                                  " (please report this)", "error", key=ref.key)
-                results.append({"key": ref.key, "status": "skipped", "problems": [problem.to_dict()], "bytes_in": 0,
-                                "grasps": 0, "neg_grasps": 0})
+                problem = Problem(
+                    "internal_error",
+                    first,
+                    f"unexpected {type(exc).__name__} while reading: {exc} (please report this)",
+                    "error",
+                    key=ref.key,
+                )
+                results.append(
+                    {
+                        "key": ref.key,
+                        "status": "skipped",
+                        "problems": [problem.to_dict()],
+                        "bytes_in": 0,
+                        "grasps": 0,
+                        "neg_grasps": 0,
+                    }
+                )
             else:
                 if opts.strict and sample.problems:
                     raise StrictError(sample.problems[0])
@@ -213,14 +261,16 @@ def _run_shard(opts: IngestOptions, index: int, refs: list[SampleRef], workdir: 
                     if writing is not None:
                         writing.result()
                     writing = pool.submit(writer.write, sample)
-                results.append({
-                    "key": sample.key,
-                    "status": "ok",
-                    "problems": [p.to_dict() for p in sample.problems],
-                    "bytes_in": sum(f.bytes for f in sample.files),
-                    "grasps": 0 if sample.grasps is None else int(len(sample.grasps)),
-                    "neg_grasps": 0 if sample.neg_grasps is None else int(len(sample.neg_grasps)),
-                })
+                results.append(
+                    {
+                        "key": sample.key,
+                        "status": "ok",
+                        "problems": [p.to_dict() for p in sample.problems],
+                        "bytes_in": sum(f.bytes for f in sample.files),
+                        "grasps": 0 if sample.grasps is None else int(len(sample.grasps)),
+                        "neg_grasps": 0 if sample.neg_grasps is None else int(len(sample.neg_grasps)),
+                    }
+                )
             if opts.strict and results[-1]["status"] != "ok":
                 raise StrictError(Problem.from_dict(results[-1]["problems"][0]))
             if tick is not None:
@@ -284,19 +334,31 @@ class _AheadAssembler:
         self._maps: list[Any] = []
         self._free: list[int] = []
         self.feed = feed
-        argv = [sys.executable, "-m", "gkdata._assembler", str(self.tmp), str(work), str(n_shards), source, codec,
-                str(os.getpid())]
+        argv = [
+            sys.executable,
+            "-m",
+            "gkdata._assembler",
+            str(self.tmp),
+            str(work),
+            str(n_shards),
+            source,
+            codec,
+            str(os.getpid()),
+        ]
         if feed:
             if hasattr(os, "memfd_create"):
-                self._fds = [os.memfd_create(f"gkdata-slot-{k}") for k in range(FEED_SLOTS)]  # close-on-exec; pass_fds hands them on
+                self._fds = [
+                    os.memfd_create(f"gkdata-slot-{k}") for k in range(FEED_SLOTS)
+                ]  # close-on-exec; pass_fds hands them on
                 self._maps = [None] * FEED_SLOTS
                 self._free = list(range(FEED_SLOTS))
                 argv.append("memfd:" + ",".join(map(str, self._fds)))
             else:
                 argv.append("inline")
         with self._log.open("wb") as err:
-            self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
-                                          pass_fds=self._fds)
+            self._proc = subprocess.Popen(
+                argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, pass_fds=self._fds
+            )
         self._done = False
 
     def _failed(self) -> IngestError:
@@ -305,8 +367,10 @@ class _AheadAssembler:
             err = self._log.read_text(errors="replace").strip()
         except OSError:
             err = ""
-        return IngestError(f"{self.tmp}: assembling the store failed (exit code {code}): "
-                           f"{err.splitlines()[-1] if err else 'no message'}")
+        return IngestError(
+            f"{self.tmp}: assembling the store failed (exit code {code}): "
+            f"{err.splitlines()[-1] if err else 'no message'}"
+        )
 
     def _send(self, msg: tuple) -> None:
         import pickle
@@ -369,13 +433,20 @@ class _AheadAssembler:
         """Shard ``index`` is read whole: the assembler records ``results`` and commits it."""
         self._send(("close", index, results))
 
-    def finish(self, report: dict[str, Any], problems: list[Problem], backgrounds: list[Any],
-               on_progress: Callable[[int], None]) -> None:
+    def finish(
+        self,
+        report: dict[str, Any],
+        problems: list[Problem],
+        backgrounds: list[Any],
+        on_progress: Callable[[int], None],
+    ) -> None:
         import pickle
 
         assert self._proc.stdin is not None and self._proc.stdout is not None
         try:
-            pickle.dump(("finish", report, [p.to_dict() for p in problems], backgrounds), self._proc.stdin, protocol=5)
+            pickle.dump(
+                ("finish", report, [p.to_dict() for p in problems], backgrounds), self._proc.stdin, protocol=5
+            )
             self._proc.stdin.close()
         except (BrokenPipeError, OSError):
             pass  # it died: reported below
@@ -423,6 +494,7 @@ class _AheadAssembler:
 
 # -- driver ----------------------------------------------------------------------------------
 
+
 def _lock(work: Path) -> Any:
     """Hold an exclusive lock on the job folder for this process's life (released even by kill -9)."""
     try:
@@ -445,8 +517,14 @@ def check_output(opts: IngestOptions) -> None:
 
     check_outputs([("-o", opts.out)], [("the source", opts.src), ("the object map", opts.object_map)])
     src = os.path.realpath(opts.src)
-    if os.path.isdir(src) and os.path.realpath(opts.out).startswith(src.rstrip(os.sep) + os.sep) and os.path.lexists(opts.out):
-        raise OutputConflictError(f"-o {opts.out} is a file inside the source folder {opts.src}; it would be overwritten")
+    if (
+        os.path.isdir(src)
+        and os.path.realpath(opts.out).startswith(src.rstrip(os.sep) + os.sep)
+        and os.path.lexists(opts.out)
+    ):
+        raise OutputConflictError(
+            f"-o {opts.out} is a file inside the source folder {opts.src}; it would be overwritten"
+        )
     check_replaceable(opts.out)
 
 
@@ -465,14 +543,18 @@ def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, boo
     if work.exists():
         lock = _lock(work)
         if not opts.resume:
-            raise IngestError(f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder")
+            raise IngestError(
+                f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder"
+            )
         try:
             old = json.loads(job_file.read_text())
         except (OSError, ValueError):
             old = None
         if old != job:
             diff = [k for k in job if old is None or old.get(k) != job[k]]
-            raise IngestError(f"{work}: holds a different ingest job (differs in {', '.join(diff)}); remove it to start again")
+            raise IngestError(
+                f"{work}: holds a different ingest job (differs in {', '.join(diff)}); remove it to start again"
+            )
         return work, True, lock
     if out.exists() and opts.resume and not opts.overwrite:
         return work, False, None  # finished before: caller reports
@@ -497,8 +579,9 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         raise IngestError(f"--workers must be at least 1, got {opts.workers}")
     if opts.shard_size < 1:
         raise IngestError(f"shard size must be at least 1, got {opts.shard_size}")
-    from gkdata.store import CODECS, _filter_kwargs, StoreError
     import numpy as np
+
+    from gkdata.store import CODECS, StoreError, _filter_kwargs
 
     if opts.codec not in CODECS:
         raise IngestError(f"unknown codec {opts.codec!r}; expected one of {', '.join(CODECS)}")
@@ -522,8 +605,11 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     out = Path(opts.out)
     if opts.resume and out.exists() and not work.exists():
         done_store = open_store(out)
-        report = dict(done_store.ingest_report, note="already complete; nothing to do",
-                      problem_list=problem_records(done_store.problems, set(done_store.keys)))
+        report = dict(
+            done_store.ingest_report,
+            note="already complete; nothing to do",
+            problem_list=problem_records(done_store.problems, set(done_store.keys)),
+        )
         done_store.close()
         return report
 
@@ -556,11 +642,28 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     ahead = None
     if len(shard_paths) >= ASSEMBLE_AHEAD_SHARDS and os.name == "posix":
-        ahead = _AheadAssembler(out, work, len(shard_paths), opts.fmt, opts.codec,
-                                feed=opts.workers == 1 or len(pending) <= 1)
+        ahead = _AheadAssembler(
+            out, work, len(shard_paths), opts.fmt, opts.codec, feed=opts.workers == 1 or len(pending) <= 1
+        )
     try:
-        report = _finish_job(opts, reader, shards, shard_paths, pending, done, work, out, lock, resumed,
-                             discovery_problems, total, tick, progress, ahead, t0)
+        report = _finish_job(
+            opts,
+            reader,
+            shards,
+            shard_paths,
+            pending,
+            done,
+            work,
+            out,
+            lock,
+            resumed,
+            discovery_problems,
+            total,
+            tick,
+            progress,
+            ahead,
+            t0,
+        )
         if damaged:
             report["damaged_shards"] = damaged
         return report
@@ -569,11 +672,24 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
             ahead.close()
 
 
-def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]], shard_paths: list[Path],
-                pending: list[int], done: set[int], work: Path, out: Path, lock: Any, resumed: bool,
-                discovery_problems: list[Problem], total: int, tick: Callable[[], None],
-                progress: Callable[[str, int, int], None] | None, ahead: "_AheadAssembler | None",
-                t0: float) -> dict[str, Any]:
+def _finish_job(
+    opts: IngestOptions,
+    reader: Any,
+    shards: list[list[SampleRef]],
+    shard_paths: list[Path],
+    pending: list[int],
+    done: set[int],
+    work: Path,
+    out: Path,
+    lock: Any,
+    resumed: bool,
+    discovery_problems: list[Problem],
+    total: int,
+    tick: Callable[[], None],
+    progress: Callable[[str, int, int], None] | None,
+    ahead: _AheadAssembler | None,
+    t0: float,
+) -> dict[str, Any]:
     """Read the pending shards, then assemble (or let ``ahead`` finish) and rename the store."""
     from gkdata.shard import read_shard_results
     from gkdata.store import _fsync_path, merge_shards
@@ -646,12 +762,22 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
             progress("assemble", assembled, len(ok))
 
     if ahead is not None:
-        ahead.finish(report, problems, backgrounds, lambda n: progress("assemble", n, len(ok)) if progress else None)
+        ahead.finish(
+            report, problems, backgrounds, lambda n: progress("assemble", n, len(ok)) if progress else None
+        )
         os.replace(ahead.tmp, out)  # fsync'd by the assembler
         _fsync_path(out.parent)
     else:
-        merge_shards(shard_paths, out, source=opts.fmt, codec=opts.codec, report=report, problems=problems,
-                     backgrounds=backgrounds, on_sample=on_sample)
+        merge_shards(
+            shard_paths,
+            out,
+            source=opts.fmt,
+            codec=opts.codec,
+            report=report,
+            problems=problems,
+            backgrounds=backgrounds,
+            on_sample=on_sample,
+        )
     trash = work.with_name(f"{work.name}.done-{os.getpid()}")
     os.replace(work, trash)  # one atomic step: a later --resume never sees a half-deleted job
     shutil.rmtree(trash, ignore_errors=True)
@@ -659,18 +785,27 @@ def _finish_job(opts: IngestOptions, reader: Any, shards: list[list[SampleRef]],
         lock.close()
     report["bytes_out"] = out.stat().st_size
     report["seconds"] = round(time.perf_counter() - t0, 3)
-    report["problem_list"] = problem_records(problems, {r["key"] for r in ok})  # not in the store's copy of the report
+    report["problem_list"] = problem_records(
+        problems, {r["key"] for r in ok}
+    )  # not in the store's copy of the report
     return report
 
 
-def _run_parallel(opts: IngestOptions, shards: list[list[SampleRef]], pending: list[int], work: Path,
-                  tick: Callable[[], None]) -> dict[int, list[dict[str, Any]]]:
+def _run_parallel(
+    opts: IngestOptions,
+    shards: list[list[SampleRef]],
+    pending: list[int],
+    work: Path,
+    tick: Callable[[], None],
+) -> dict[int, list[dict[str, Any]]]:
     """Read the pending shards in worker processes (each writes and commits its shards); returns
     each shard's per-sample results."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     ran: dict[int, list[dict[str, Any]]] = {}
-    with ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=opts.workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)
+    ) as pool:
         futures = {pool.submit(_run_shard, opts, i, shards[i], str(work)) for i in pending}
         try:
             while futures:

@@ -121,7 +121,13 @@ class JournalEntry:
     line: int = 0
 
     def to_json(self) -> dict[str, Any]:
-        return {"key": self.key, "decision": self.decision, "reason": self.reason, "reviewer": self.reviewer, "time": self.time}
+        return {
+            "key": self.key,
+            "decision": self.decision,
+            "reason": self.reason,
+            "reviewer": self.reviewer,
+            "time": self.time,
+        }
 
 
 @dataclass
@@ -155,19 +161,25 @@ def _check_store_name(header: dict[str, Any], path: Path, where: str) -> None:
         return
     expected = path.name[: -len(suffix)]
     if header["store"] != expected:
-        raise JournalError(f"{where}: the journal's header names the store {header['store']!r}, not {expected!r}: it was "
-                           f"written for another store. Move it away; or, if you renamed the store, set the header's "
-                           f"\"store\" to {expected!r}")
+        raise JournalError(
+            f"{where}: the journal's header names the store {header['store']!r}, not {expected!r}: it was "
+            f"written for another store. Move it away; or, if you renamed the store, set the header's "
+            f'"store" to {expected!r}'
+        )
 
 
 def _check_header(obj: Any, where: str) -> dict[str, Any]:
     if not isinstance(obj, dict) or obj.get("format") != JOURNAL_FORMAT:
-        raise JournalError(f"{where}: not a gkdata review journal (first line has no format {JOURNAL_FORMAT!r})")
+        raise JournalError(
+            f"{where}: not a gkdata review journal (first line has no format {JOURNAL_FORMAT!r})"
+        )
     version = str(obj.get("format_version", ""))
     if not re.match(r"^\d+\.\d+$", version):
         raise JournalError(f"{where}: bad format_version {version!r}")
     if int(version.split(".")[0]) > int(JOURNAL_VERSION.split(".")[0]):
-        raise JournalError(f"{where}: journal format {version} is newer than this gkdata reads ({JOURNAL_VERSION}); upgrade gkdata")
+        raise JournalError(
+            f"{where}: journal format {version} is newer than this gkdata reads ({JOURNAL_VERSION}); upgrade gkdata"
+        )
     return obj
 
 
@@ -178,7 +190,9 @@ def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
         if not isinstance(obj.get(name), str) or not obj[name]:
             raise JournalError(f"{where}: missing or empty {name!r} (value {obj.get(name)!r})")
     if obj["decision"] not in DECISIONS:
-        raise JournalError(f"{where}: unknown decision {obj['decision']!r}; expected one of {', '.join(DECISIONS)}")
+        raise JournalError(
+            f"{where}: unknown decision {obj['decision']!r}; expected one of {', '.join(DECISIONS)}"
+        )
     reason = obj.get("reason")
     if reason is not None and not isinstance(reason, str):
         raise JournalError(f"{where}: reason must be a string or null (value {reason!r})")
@@ -291,8 +305,12 @@ class JournalWriter:
             if self.state.header is None:
                 if self.state.valid_bytes == 0:
                     os.ftruncate(self._fd, 0)
-                header = {"format": JOURNAL_FORMAT, "format_version": JOURNAL_VERSION, "store": self.store_path.name,
-                          "created": utc_now()}
+                header = {
+                    "format": JOURNAL_FORMAT,
+                    "format_version": JOURNAL_VERSION,
+                    "store": self.store_path.name,
+                    "created": utc_now(),
+                }
                 self._append(header)
                 self.state.header = header
             self._lines = self._count_lines()
@@ -319,8 +337,9 @@ class JournalWriter:
                 who = f" by {info.get('reviewer')!r} (pid {info.get('pid')}, since {info.get('since')})"
             except ValueError:
                 pass
-            raise JournalLockedError(f"{store}: the store is being reviewed{who}; "
-                                     f"one reviewer at a time (lock {path})") from None
+            raise JournalLockedError(
+                f"{store}: the store is being reviewed{who}; one reviewer at a time (lock {path})"
+            ) from None
         return fd
 
     def _write_lock_info(self) -> None:
@@ -341,7 +360,9 @@ class JournalWriter:
             raise JournalError(f"{self.path}: short write ({n} of {len(data)} bytes)")
         os.fsync(self._fd)
 
-    def record(self, key: str, decision: str, *, reason: str | None = None, reviewer: str | None = None) -> JournalEntry:
+    def record(
+        self, key: str, decision: str, *, reason: str | None = None, reviewer: str | None = None
+    ) -> JournalEntry:
         """Append one decision (fsync'd before returning) and update :attr:`state`.
 
         Args:
@@ -385,7 +406,7 @@ class JournalWriter:
         """Release the lock and close the journal."""
         self._release()
 
-    def __enter__(self) -> "JournalWriter":
+    def __enter__(self) -> JournalWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

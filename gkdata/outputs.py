@@ -87,8 +87,12 @@ def _identity(path: Path) -> tuple[str, tuple[int, int] | None]:
     return real, (st.st_dev, st.st_ino)
 
 
-def check_outputs(outputs: Iterable[tuple[str, PathLike | None]], inputs: Iterable[tuple[str, PathLike | None]], *,
-                  stores: Iterable[PathLike | None] = ()) -> None:
+def check_outputs(
+    outputs: Iterable[tuple[str, PathLike | None]],
+    inputs: Iterable[tuple[str, PathLike | None]],
+    *,
+    stores: Iterable[PathLike | None] = (),
+) -> None:
     """Refuse an output that is one of the inputs, a store's companion, or another output.
 
     Args:
@@ -116,7 +120,9 @@ def check_outputs(outputs: Iterable[tuple[str, PathLike | None]], inputs: Iterab
         for what, other_real, other_ident in protected + seen:
             same = real == other_real or (ident is not None and ident == other_ident)
             if same:
-                raise OutputConflictError(f"{option} {p} is {what}; it would be overwritten; choose another path")
+                raise OutputConflictError(
+                    f"{option} {p} is {what}; it would be overwritten; choose another path"
+                )
         seen.append((f"the path of {option} too", real, ident))
 
 
@@ -131,8 +137,10 @@ def check_replaceable(path: PathLike) -> None:
     if not stat.S_ISREG(st.st_mode):
         raise OutputConflictError(f"{path} exists and is not a regular file; refusing to replace it")
     if st.st_nlink > 1:
-        raise OutputConflictError(f"{path} has {st.st_nlink} hard links; replacing it would detach the others "
-                                  "(copy it to a file of its own first)")
+        raise OutputConflictError(
+            f"{path} has {st.st_nlink} hard links; replacing it would detach the others "
+            "(copy it to a file of its own first)"
+        )
 
 
 def _fsync_path(path: PathLike) -> None:
@@ -206,7 +214,9 @@ def dumps(obj: Any, **kwargs: Any) -> str:
     return json.dumps(finite_or_none(obj), allow_nan=False, **kwargs)
 
 
-def read_capped(source: PathLike | IO[bytes], cap: int, *, what: str = "file", name: str | None = None) -> bytes:
+def read_capped(
+    source: PathLike | IO[bytes], cap: int, *, what: str = "file", name: str | None = None
+) -> bytes:
     """The bytes of ``source`` (a path or a binary file object), at most ``cap``: a larger input
     raises :class:`InputTooLargeError` after reading ``cap + 1`` bytes (memory stays bounded)."""
     if isinstance(source, (str, os.PathLike)):

@@ -87,7 +87,9 @@ class RenderSettings:
         if w % self.stride or h % self.stride or w <= 0 or h <= 0:
             raise ValueError(f"input size {w}x{h} must be positive multiples of the stride {self.stride}")
         if not (self.radius in ("corrected", "legacy") or _fixed_radius(self.radius) is not None):
-            raise ValueError(f"radius must be 'corrected', 'legacy' or 'fixed:N' (N >= 0), got {self.radius!r}")
+            raise ValueError(
+                f"radius must be 'corrected', 'legacy' or 'fixed:N' (N >= 0), got {self.radius!r}"
+            )
 
     @property
     def output_size(self) -> tuple[int, int]:
@@ -97,8 +99,13 @@ class RenderSettings:
     def to_dict(self) -> dict[str, Any]:
         # what dataclasses.asdict gives (every field a plain value), without its deep copies:
         # this runs once per rendered image
-        return {"input_size": list(self.input_size), "num_classes": self.num_classes, "stride": self.stride,
-                "radius": self.radius, "min_overlap": self.min_overlap}
+        return {
+            "input_size": list(self.input_size),
+            "num_classes": self.num_classes,
+            "stride": self.stride,
+            "radius": self.radius,
+            "min_overlap": self.min_overlap,
+        }
 
 
 def _fixed_radius(spec: str) -> int | None:
@@ -152,7 +159,9 @@ class Targets:
         return self.num_kept + self.dropped_collision
 
 
-def _radius_formula(height: np.ndarray, width: np.ndarray, min_overlap: float, *, corrected: bool) -> np.ndarray:
+def _radius_formula(
+    height: np.ndarray, width: np.ndarray, min_overlap: float, *, corrected: bool
+) -> np.ndarray:
     h = np.asarray(height, np.float64)
     w = np.asarray(width, np.float64)
     a1, b1, c1 = 1.0, h + w, w * h * (1 - min_overlap) / (1 + min_overlap)
@@ -190,7 +199,9 @@ def _radii(g: np.ndarray, lm: np.ndarray, rm: np.ndarray, s: RenderSettings) -> 
     return np.maximum(0, np.floor(r)).astype(np.int64)
 
 
-def _collision_free(lm_pix: np.ndarray, rm_pix: np.ndarray, classes: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, int]:
+def _collision_free(
+    lm_pix: np.ndarray, rm_pix: np.ndarray, classes: np.ndarray, inside: np.ndarray
+) -> tuple[np.ndarray, int]:
     """Stored order, first wins: a grasp is kept unless its lm pixel is a kept lm's or its rm pixel
     a kept rm's. Returns the kept mask (N,) and how many of the others repeat an earlier grasp's
     key ``(lm pixel, rm pixel, class)`` (duplicates, not collisions). (Sequential by definition;
@@ -199,7 +210,11 @@ def _collision_free(lm_pix: np.ndarray, rm_pix: np.ndarray, classes: np.ndarray,
     used_l: set[int] = set()
     used_r: set[int] = set()
     seen: set[tuple[int, int, int]] = set()
-    ls, rs, cs = lm_pix.tolist(), rm_pix.tolist(), classes.tolist()  # Python ints: no numpy scalar per element
+    ls, rs, cs = (
+        lm_pix.tolist(),
+        rm_pix.tolist(),
+        classes.tolist(),
+    )  # Python ints: no numpy scalar per element
     keep = []
     duplicates = 0
     for i in np.flatnonzero(inside).tolist():
@@ -232,8 +247,14 @@ def _stencil(radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     return dx, dy, val.astype(np.float32), within
 
 
-def _draw(heat: np.ndarray, channel: np.ndarray, px: np.ndarray, py: np.ndarray, radius: np.ndarray,
-          stencil: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+def _draw(
+    heat: np.ndarray,
+    channel: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    radius: np.ndarray,
+    stencil: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> None:
     """Gaussians for all peaks at once, merged into ``heat`` (C, H, W; C-contiguous) by
     element-wise maximum. ``stencil``: :func:`_stencil` of ``radius`` when the caller has it
     already (lm, rm and ct share their radii)."""
@@ -246,7 +267,9 @@ def _draw(heat: np.ndarray, channel: np.ndarray, px: np.ndarray, py: np.ndarray,
     if int(radius.max()) == 0:  # every peak one pixel of value exp(0) = 1 (the usual case at stride 4)
         on = (px >= 0) & (px < W) & (py >= 0) & (py < H)
         flat = ((channel * H + py) * W + px)[on]
-        flat_heat[flat] = np.maximum(flat_heat[flat], np.float32(1.0))  # repeated pixels all write the same value
+        flat_heat[flat] = np.maximum(
+            flat_heat[flat], np.float32(1.0)
+        )  # repeated pixels all write the same value
         return
     dx, dy, val, within = stencil if stencil is not None else _stencil(radius)
     x = px[:, None, None] + dx[None]
@@ -256,23 +279,39 @@ def _draw(heat: np.ndarray, channel: np.ndarray, px: np.ndarray, py: np.ndarray,
     np.maximum.at(flat_heat, flat[inside], val[inside])
 
 
-def _heat_buffers(out: Any, C: int, Ho: int, Wo: int, clear: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _heat_buffers(
+    out: Any, C: int, Ho: int, Wo: int, clear: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(lm, rm, ct)`` heatmaps to draw into: new zero arrays, or the caller's ``out``."""
     if out is None:
-        return np.zeros((C, Ho, Wo), np.float32), np.zeros((C, Ho, Wo), np.float32), np.zeros((1, Ho, Wo), np.float32)
+        return (
+            np.zeros((C, Ho, Wo), np.float32),
+            np.zeros((C, Ho, Wo), np.float32),
+            np.zeros((1, Ho, Wo), np.float32),
+        )
     bufs = (out["lm"], out["rm"], out["ct"]) if isinstance(out, dict) else tuple(out)
     if len(bufs) != 3:
         raise ValueError("out must be the (lm, rm, ct) heatmap arrays")
     for name, b, shape in zip(("lm", "rm", "ct"), bufs, ((C, Ho, Wo), (C, Ho, Wo), (1, Ho, Wo))):
-        if not (isinstance(b, np.ndarray) and b.shape == shape and b.dtype == np.float32 and b.flags.c_contiguous and b.flags.writeable):
+        if not (
+            isinstance(b, np.ndarray)
+            and b.shape == shape
+            and b.dtype == np.float32
+            and b.flags.c_contiguous
+            and b.flags.writeable
+        ):
             got = f"{b.dtype} {b.shape}" if isinstance(b, np.ndarray) else type(b).__name__
-            raise ValueError(f"out {name}: expected a writable C-contiguous float32 array of shape {shape}, got {got}")
+            raise ValueError(
+                f"out {name}: expected a writable C-contiguous float32 array of shape {shape}, got {got}"
+            )
         if clear:
             b.fill(0)
     return bufs  # type: ignore[return-value]
 
 
-def render_targets(grasps: np.ndarray, settings: RenderSettings, *, out: Any = None, clear: bool = True) -> Targets:
+def render_targets(
+    grasps: np.ndarray, settings: RenderSettings, *, out: Any = None, clear: bool = True
+) -> Targets:
     """Ground truth for one image's grasps (N, 5) in input-image coordinates (vectorised).
 
     ``out``: ``(lm, rm, ct)`` (or a dict with those keys) float32 C-contiguous arrays of shapes
@@ -287,7 +326,11 @@ def render_targets(grasps: np.ndarray, settings: RenderSettings, *, out: Any = N
     Wo, Ho = s.output_size
     lm, rm, ct = (k.astype(np.float64) for k in grasps_to_keypoints(g))
     lq, rq, cq = lm / R, rm / R, ct / R
-    lpix, rpix, cpix = np.floor(lq).astype(np.int64), np.floor(rq).astype(np.int64), np.floor(cq).astype(np.int64)
+    lpix, rpix, cpix = (
+        np.floor(lq).astype(np.int64),
+        np.floor(rq).astype(np.int64),
+        np.floor(cq).astype(np.int64),
+    )
 
     def on_map(p: np.ndarray) -> np.ndarray:
         return (p[:, 0] >= 0) & (p[:, 0] < Wo) & (p[:, 1] >= 0) & (p[:, 1] < Ho)
@@ -361,7 +404,10 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
         kp = grasps_to_keypoints(g[i : i + 1])
         pts = [k[0].astype(np.float64) / R for k in kp]
         pix = [np.floor(p).astype(np.int64) for p in pts]
-        if not all(0 <= p[0] < Wo and 0 <= p[1] < Ho for p in pix) or not np.isfinite([cx, cy, w, h, t]).all():
+        if (
+            not all(0 <= p[0] < Wo and 0 <= p[1] < Ho for p in pix)
+            or not np.isfinite([cx, cy, w, h, t]).all()
+        ):
             outside += 1
             continue
         a, b = int(pix[0][1] * Wo + pix[0][0]), int(pix[1][1] * Wo + pix[1][0])
@@ -377,7 +423,18 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
         used_r.add(b)
         kept[i] = True
         if s.radius == "legacy":
-            r = int(max(0, math.floor(float(gaussian_radius_legacy(LEGACY_HEIGHT / R, float(np.linalg.norm(pts[1] - pts[0])), s.min_overlap)))))
+            r = int(
+                max(
+                    0,
+                    math.floor(
+                        float(
+                            gaussian_radius_legacy(
+                                LEGACY_HEIGHT / R, float(np.linalg.norm(pts[1] - pts[0])), s.min_overlap
+                            )
+                        )
+                    ),
+                )
+            )
         elif _fixed_radius(s.radius) is not None:
             r = int(_fixed_radius(s.radius))
         else:
@@ -385,17 +442,39 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
         _draw_one(heat_l[c], int(pix[0][0]), int(pix[0][1]), r)
         _draw_one(heat_r[c], int(pix[1][0]), int(pix[1][1]), r)
         _draw_one(heat_c[0], int(pix[2][0]), int(pix[2][1]), r)
-        lo.append(pts[0] - pix[0]); ro.append(pts[1] - pix[1]); co.append(pts[2] - pix[2])  # noqa: E702
-        li.append(a); ri.append(b); ci.append(int(pix[2][1] * Wo + pix[2][0]))  # noqa: E702
-        cls.append(c); rad.append(r); gi.append(i)  # noqa: E702
+        lo.append(pts[0] - pix[0])
+        ro.append(pts[1] - pix[1])
+        co.append(pts[2] - pix[2])  # noqa: E702
+        li.append(a)
+        ri.append(b)
+        ci.append(int(pix[2][1] * Wo + pix[2][0]))  # noqa: E702
+        cls.append(c)
+        rad.append(r)
+        gi.append(i)  # noqa: E702
 
     def arr(x: list, dt: Any, shape: tuple[int, ...]) -> np.ndarray:
         return np.asarray(x, dt).reshape(shape)
 
     k = len(gi)
-    return Targets(heat_l, heat_r, heat_c, arr(lo, np.float32, (k, 2)), arr(ro, np.float32, (k, 2)), arr(co, np.float32, (k, 2)),
-                   arr(li, np.int64, (k,)), arr(ri, np.int64, (k,)), arr(ci, np.int64, (k,)), arr(cls, np.int64, (k,)),
-                   arr(rad, np.int64, (k,)), arr(gi, np.int64, (k,)), kept, collide, outside, s.to_dict(), duplicate)
+    return Targets(
+        heat_l,
+        heat_r,
+        heat_c,
+        arr(lo, np.float32, (k, 2)),
+        arr(ro, np.float32, (k, 2)),
+        arr(co, np.float32, (k, 2)),
+        arr(li, np.int64, (k,)),
+        arr(ri, np.int64, (k,)),
+        arr(ci, np.int64, (k,)),
+        arr(cls, np.int64, (k,)),
+        arr(rad, np.int64, (k,)),
+        arr(gi, np.int64, (k,)),
+        kept,
+        collide,
+        outside,
+        s.to_dict(),
+        duplicate,
+    )
 
 
 def pad_targets(t: Targets, max_grasps: int) -> dict[str, np.ndarray]:
@@ -421,10 +500,22 @@ def pad_targets(t: Targets, max_grasps: int) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 #: what /derived/targets holds per kept grasp (concatenated over samples, ``offsets`` slices them)
-COMPACT_FIELDS = ("grasp_index", "classes", "radius", "lm_index", "rm_index", "ct_index", "lm_offset", "rm_offset", "ct_offset")
+COMPACT_FIELDS = (
+    "grasp_index",
+    "classes",
+    "radius",
+    "lm_index",
+    "rm_index",
+    "ct_index",
+    "lm_offset",
+    "rm_offset",
+    "ct_offset",
+)
 
 
-def render_store(store: Any, settings: RenderSettings, *, progress: Any = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def render_store(
+    store: Any, settings: RenderSettings, *, progress: Any = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Targets for every sample of a store, in compact form (the heatmaps are re-drawn from it on
     demand by :func:`targets_from_compact`, ~1 ms, instead of storing ~5 MB of mostly-zero maps
     per image). Each image is letterboxed to ``settings.input_size`` through one affine, stored
@@ -474,9 +565,15 @@ def render_store(store: Any, settings: RenderSettings, *, progress: Any = None) 
         "dropped_collision": int(sum(coll)),
         "dropped_outside": int(sum(outside)),
         "collision_drop_rate": float(sum(coll) / max(1, distinct)),
-        "kept_per_image": {"min": int(min(counts, default=0)), "mean": float(np.mean(counts)) if counts else 0.0,
-                           "max": int(max(counts, default=0))},
-        "collisions_per_image": {"mean": float(np.mean(coll)) if coll else 0.0, "max": int(max(coll, default=0))},
+        "kept_per_image": {
+            "min": int(min(counts, default=0)),
+            "mean": float(np.mean(counts)) if counts else 0.0,
+            "max": int(max(counts, default=0)),
+        },
+        "collisions_per_image": {
+            "mean": float(np.mean(coll)) if coll else 0.0,
+            "max": int(max(coll, default=0)),
+        },
     }
     return arrays, {"settings": settings.to_dict(), "summary": summary}
 
@@ -496,15 +593,30 @@ def targets_from_compact(arrays: dict[str, np.ndarray], attrs: dict[str, Any], k
     for n in ("lm", "rm", "ct"):
         y, x = np.divmod(part[f"{n}_index"], Wo)
         channel = part["classes"] if n != "ct" else np.zeros_like(part["classes"])
-        _draw(heat[n], channel.astype(np.int64), x.astype(np.int64), y.astype(np.int64), part["radius"].astype(np.int64))
+        _draw(
+            heat[n],
+            channel.astype(np.int64),
+            x.astype(np.int64),
+            y.astype(np.int64),
+            part["radius"].astype(np.int64),
+        )
     return Targets(
-        lm=heat["lm"], rm=heat["rm"], ct=heat["ct"],
-        lm_offset=part["lm_offset"], rm_offset=part["rm_offset"], ct_offset=part["ct_offset"],
-        lm_index=part["lm_index"].astype(np.int64), rm_index=part["rm_index"].astype(np.int64),
-        ct_index=part["ct_index"].astype(np.int64), classes=part["classes"].astype(np.int64),
-        radius=part["radius"].astype(np.int64), grasp_index=part["grasp_index"].astype(np.int64),
-        kept=np.isin(np.arange(int(arrays["num_grasps"][i])), part["grasp_index"]), dropped_collision=int(arrays["dropped_collision"][i]),
-        dropped_outside=int(arrays["dropped_outside"][i]), settings=s.to_dict(),
+        lm=heat["lm"],
+        rm=heat["rm"],
+        ct=heat["ct"],
+        lm_offset=part["lm_offset"],
+        rm_offset=part["rm_offset"],
+        ct_offset=part["ct_offset"],
+        lm_index=part["lm_index"].astype(np.int64),
+        rm_index=part["rm_index"].astype(np.int64),
+        ct_index=part["ct_index"].astype(np.int64),
+        classes=part["classes"].astype(np.int64),
+        radius=part["radius"].astype(np.int64),
+        grasp_index=part["grasp_index"].astype(np.int64),
+        kept=np.isin(np.arange(int(arrays["num_grasps"][i])), part["grasp_index"]),
+        dropped_collision=int(arrays["dropped_collision"][i]),
+        dropped_outside=int(arrays["dropped_outside"][i]),
+        settings=s.to_dict(),
         # stores rendered before duplicates were counted apart hold no duplicate_keypoints (0 here)
         duplicate_keypoints=int(arrays["duplicate_keypoints"][i]) if "duplicate_keypoints" in arrays else 0,
     )

@@ -45,7 +45,7 @@ class Problem:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Problem":
+    def from_dict(cls, d: dict[str, Any]) -> Problem:
         return cls(
             kind=d["kind"],
             file=d["file"],

@@ -7,7 +7,7 @@ before is checked too, not silently passed over. Arrays may be Python tuples as 
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -18,12 +18,14 @@ __all__ = ["SCHEMA_DIR", "load_schema", "validate"]
 SCHEMA_DIR = Path(__file__).parent / "schema_files"
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(name: str) -> dict[str, Any]:
     """The schema ``schemas/<name>.schema.json``."""
     path = SCHEMA_DIR / f"{name}.schema.json"
     if not path.exists():
-        raise FileNotFoundError(f"{path}: schema not found; expected {name!r} among the package's schemas in {SCHEMA_DIR}")
+        raise FileNotFoundError(
+            f"{path}: schema not found; expected {name!r} among the package's schemas in {SCHEMA_DIR}"
+        )
     return json.loads(path.read_text())
 
 

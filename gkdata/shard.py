@@ -43,8 +43,22 @@ import numpy as np
 from gkdata import deflate
 from gkdata.sample import Sample
 
-__all__ = ["SUFFIX", "Array", "Record", "prepare_array", "prepare_arrays", "prepare_sample", "record_attrs", "sample_arrays", "ShardWriter", "ShardError", "read_shard",
-           "read_shard_results", "verify_shard", "deflate_level"]
+__all__ = [
+    "SUFFIX",
+    "Array",
+    "Record",
+    "prepare_array",
+    "prepare_arrays",
+    "prepare_sample",
+    "record_attrs",
+    "sample_arrays",
+    "ShardWriter",
+    "ShardError",
+    "read_shard",
+    "read_shard_results",
+    "verify_shard",
+    "deflate_level",
+]
 
 #: file name suffix of a shard (``shard-000000.shard``)
 SUFFIX = ".shard"
@@ -204,8 +218,15 @@ class ShardWriter:
 
     def write_record(self, rec: Record) -> None:
         """Append a prepared record."""
-        head = json.dumps({"attrs": rec.attrs, "arrays": [[a.name, a.kind, a.dtype, list(a.shape), len(a.data), a.level,
-                                                           a.shuffle, a.mask] for a in rec.arrays]}).encode()
+        head = json.dumps(
+            {
+                "attrs": rec.attrs,
+                "arrays": [
+                    [a.name, a.kind, a.dtype, list(a.shape), len(a.data), a.level, a.shuffle, a.mask]
+                    for a in rec.arrays
+                ],
+            }
+        ).encode()
         self._write(_LEN.pack(len(head)))
         self._write(head)
         for a in rec.arrays:

@@ -20,7 +20,9 @@ def unit_hash(text: str) -> float:
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big") / 2**64
 
 
-def split_of(key: str, object_id: str | None, fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> str:
+def split_of(
+    key: str, object_id: str | None, fractions: tuple[float, float, float] = DEFAULT_FRACTIONS
+) -> str:
     """``train``, ``val`` or ``test`` for a sample (object-wise when it has an object id)."""
     if abs(sum(fractions) - 1) > 1e-9 or min(fractions) < 0:
         raise ValueError(f"split fractions must be non-negative and sum to 1, got {fractions}")
@@ -45,8 +47,9 @@ def kfold_of(key: str, object_id: str | None, k: int, *, object_wise: bool) -> i
     return min(int(u * k), k - 1)
 
 
-def kfold_split(key: str, object_id: str | None, k: int, fold: int, *, object_wise: bool,
-                val_fraction: float = 0.1) -> str:
+def kfold_split(
+    key: str, object_id: str | None, k: int, fold: int, *, object_wise: bool, val_fraction: float = 0.1
+) -> str:
     """``test`` for the samples of fold ``fold``; of the others, ``val`` for a hashed
     ``val_fraction`` (by object when object-wise, so val objects are not trained on either) and
     ``train`` for the rest. Checkpoints are chosen on ``val``, never on the test fold."""
@@ -58,8 +61,14 @@ def kfold_split(key: str, object_id: str | None, k: int, fold: int, *, object_wi
     return "val" if u < val_fraction else "train"
 
 
-def kfold_keys(keys_and_objects: "list[tuple[str, str | None]]", k: int, fold: int, *, object_wise: bool,
-               val_fraction: float = 0.1) -> dict[str, list[str]]:
+def kfold_keys(
+    keys_and_objects: list[tuple[str, str | None]],
+    k: int,
+    fold: int,
+    *,
+    object_wise: bool,
+    val_fraction: float = 0.1,
+) -> dict[str, list[str]]:
     """``{"train": [...], "val": [...], "test": [...]}`` keys (input order) of one fold."""
     out: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     for key, obj in keys_and_objects:

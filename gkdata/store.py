@@ -99,8 +99,20 @@ def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
     if codec in PLUGIN_CODECS:
         hdf5plugin = _hdf5plugin(f"codec {codec!r} needs the hdf5plugin package")
         if codec == "lz4":
-            return dict(hdf5plugin.Blosc(cname="lz4", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE))
-        return dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE))
+            return dict(
+                hdf5plugin.Blosc(
+                    cname="lz4",
+                    clevel=5,
+                    shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE,
+                )
+            )
+        return dict(
+            hdf5plugin.Blosc(
+                cname="zstd",
+                clevel=3,
+                shuffle=hdf5plugin.Blosc.SHUFFLE if floaty else hdf5plugin.Blosc.NOSHUFFLE,
+            )
+        )
     raise StoreError(f"unknown codec {codec!r}; expected one of {', '.join(CODECS)}")
 
 
@@ -120,12 +132,24 @@ def _put_array(group: h5py.Group, a: shard.Array, codec: str) -> None:
     elif a.kind == "chunk":
         # the standard shuffle + deflate pipeline, one chunk, compressed beforehand (fast, with
         # ISA-L, and outside h5py's lock); any HDF5 reader decodes it with its built-in filters
-        ds = group.create_dataset(a.name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=a.shape, compression="gzip",
-                                  compression_opts=a.level, shuffle=a.shuffle)
+        ds = group.create_dataset(
+            a.name,
+            shape=a.shape,
+            dtype=np.dtype(a.dtype),
+            chunks=a.shape,
+            compression="gzip",
+            compression_opts=a.level,
+            shuffle=a.shuffle,
+        )
         ds.id.write_direct_chunk((0,) * len(a.shape), a.data, 0)
     elif a.kind == "filtered":
-        ds = group.create_dataset(a.name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=a.shape,
-                                  **_filter_kwargs(codec, np.dtype(a.dtype)))
+        ds = group.create_dataset(
+            a.name,
+            shape=a.shape,
+            dtype=np.dtype(a.dtype),
+            chunks=a.shape,
+            **_filter_kwargs(codec, np.dtype(a.dtype)),
+        )
         ds.id.write_direct_chunk((0,) * len(a.shape), a.data, a.mask)
     elif a.kind == "raw":
         arr = a.array()
@@ -170,7 +194,10 @@ def _put_record(samples: h5py.Group, rec: shard.Record, codec: str) -> h5py.Grou
 
 
 #: filter pipelines decoded by hand (value: byte shuffle first), see _read_id
-_DEFLATE_PIPELINES = {(h5py.h5z.FILTER_DEFLATE,): False, (h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE): True}
+_DEFLATE_PIPELINES = {
+    (h5py.h5z.FILTER_DEFLATE,): False,
+    (h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE): True,
+}
 
 
 def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
@@ -191,7 +218,9 @@ def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
         plist = did.get_create_plist()
         layout = plist.get_layout()
         if layout == h5py.h5d.CHUNKED and plist.get_chunk() == shape:
-            shuffled = _DEFLATE_PIPELINES.get(tuple(plist.get_filter(i)[0] for i in range(plist.get_nfilters())))
+            shuffled = _DEFLATE_PIPELINES.get(
+                tuple(plist.get_filter(i)[0] for i in range(plist.get_nfilters()))
+            )
             if shuffled is not None:
                 mask, chunk = did.read_direct_chunk((0,) * len(shape))
                 if mask == 0:
@@ -274,7 +303,9 @@ def _read_loc(fd: int, loc: _Loc, writeable: bool) -> np.ndarray:
     if loc.coding:
         data = deflate.decompress(data, nbytes)
         if len(data) != nbytes:
-            raise StoreError(f"a chunk at offset {loc.offset} inflates to {len(data)} bytes, expected {nbytes}")
+            raise StoreError(
+                f"a chunk at offset {loc.offset} inflates to {len(data)} bytes, expected {nbytes}"
+            )
         if loc.coding == 2:
             return deflate.unshuffle(data, loc.dtype, loc.shape)
     arr = np.frombuffer(data, loc.dtype).reshape(loc.shape)
@@ -298,14 +329,14 @@ class _Locations:
         self.types: list[tuple[tuple[int, ...], np.dtype, int]] = []
         self._codes: dict[tuple[tuple[int, ...], str, int], int] = {}
 
-    def get(self, i: int, j: int) -> "_Loc | int":
+    def get(self, i: int, j: int) -> _Loc | int:
         offset, size = self.table[i, j].tolist()
         if offset < 0:
             return offset
         shape, dtype, coding = self.types[self.kind[i, j]]
         return _Loc(offset, size, shape, dtype, coding)
 
-    def set(self, i: int, j: int, loc: "_Loc | int") -> None:
+    def set(self, i: int, j: int, loc: _Loc | int) -> None:
         if isinstance(loc, int):
             self.table[i, j] = (loc, 0)
             return
@@ -336,7 +367,13 @@ class ShardAssembler:
         self.keys: list[str] = []
         self._h = h5py.File(self.tmp, "w")
         a = self._h.attrs
-        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = FORMAT, FORMAT_VERSION, source, codec, creator
+        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = (
+            FORMAT,
+            FORMAT_VERSION,
+            source,
+            codec,
+            creator,
+        )
         a["created"] = ""
         self._samples = self._h.create_group("samples")
         self._codec = codec
@@ -351,8 +388,10 @@ class ShardAssembler:
         n = 0
         for rec in shard.read_shard(path):
             if n >= len(ok) or rec.key != ok[n]:
-                raise StoreError(f"{path}: shard holds sample {rec.key!r} where its results list "
-                                 f"{ok[n] if n < len(ok) else 'no more samples'!r}")
+                raise StoreError(
+                    f"{path}: shard holds sample {rec.key!r} where its results list "
+                    f"{ok[n] if n < len(ok) else 'no more samples'!r}"
+                )
             self.add_record(rec)
             n += 1
             if on_sample is not None:
@@ -372,8 +411,13 @@ class ShardAssembler:
         _put_record(self._samples, rec, self._codec)
         self.keys.append(rec.key)
 
-    def finish(self, *, report: dict[str, Any], problems: Sequence[Problem],
-               backgrounds: Sequence[tuple[str, np.ndarray]] = ()) -> None:
+    def finish(
+        self,
+        *,
+        report: dict[str, Any],
+        problems: Sequence[Problem],
+        backgrounds: Sequence[tuple[str, np.ndarray]] = (),
+    ) -> None:
         """Write the index, backgrounds and ingest report; close and fsync ``tmp``."""
         h = self._h
         h.attrs["created"] = report.get("finished", "")
@@ -384,7 +428,9 @@ class ShardAssembler:
                 _write_array(bg.create_group(name), "rgb", img, self._codec)
         ing = h.create_group("ingest")
         ing.attrs["report"] = json.dumps(report)
-        ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR)
+        ing.create_dataset(
+            "problems", data=np.asarray([json.dumps(p.to_dict()) for p in problems], dtype=object), dtype=_STR
+        )
         h.close()
         _fsync_path(self.tmp)
 
@@ -415,8 +461,8 @@ def merge_shards(
     with _atomic_file(Path(out)) as tmp:
         asm = ShardAssembler(tmp, source=source, codec=codec, creator=creator)
         try:
-            for shard in shards:
-                asm.add_shard(shard, on_sample)
+            for one in shards:
+                asm.add_shard(one, on_sample)
             asm.finish(report=report, problems=problems, backgrounds=backgrounds)
         except BaseException:
             asm.abort()
@@ -444,11 +490,15 @@ def write_derived(
     except Exception as exc:
         if isinstance(exc, OSError) and exc.errno is not None:
             raise  # the disk (ENOSPC, EACCES...): the caller reports it; the store is as it was
-        raise StoreError(f"{path}: cannot be rewritten with /derived/{name} ({type(exc).__name__}: {exc}); "
-                         "the file is damaged and was left as it was") from None
+        raise StoreError(
+            f"{path}: cannot be rewritten with /derived/{name} ({type(exc).__name__}: {exc}); "
+            "the file is damaged and was left as it was"
+        ) from None
 
 
-def _rewrite_with_derived(path: Path, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+def _rewrite_with_derived(
+    path: Path, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]
+) -> None:
     with _atomic_file(path) as tmp:
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
             for k, v in src.attrs.items():
@@ -478,7 +528,9 @@ class StoreBuilder:
     Samples are written in the order they are added; keys must be unique.
     """
 
-    def __init__(self, out: str | os.PathLike[str], *, source: str, codec: str = "gzip", creator: str = "gkdata"):
+    def __init__(
+        self, out: str | os.PathLike[str], *, source: str, codec: str = "gzip", creator: str = "gkdata"
+    ):
         self.out = Path(out)
         _filter_kwargs(codec, np.dtype(np.uint8))
         self.codec = codec
@@ -486,7 +538,13 @@ class StoreBuilder:
         self._tmp = self._ctx.__enter__()
         self._h = h5py.File(self._tmp, "w")
         a = self._h.attrs
-        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = FORMAT, FORMAT_VERSION, source, codec, creator
+        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = (
+            FORMAT,
+            FORMAT_VERSION,
+            source,
+            codec,
+            creator,
+        )
         a["created"] = ""
         self._samples = self._h.create_group("samples")
         self._keys: list[str] = []
@@ -504,7 +562,7 @@ class StoreBuilder:
             g.attrs["extra"] = json.dumps(extra)
         self._keys.append(sample.key)
 
-    def copy_sample(self, store: "Store", key: str, *, extra: dict[str, Any] | None = None) -> None:
+    def copy_sample(self, store: Store, key: str, *, extra: dict[str, Any] | None = None) -> None:
         """Copy a sample of another store as it is stored (its codec is kept)."""
         self._check_key(key)
         self._h.copy(store.h5["samples"][key], self._samples, name=key)
@@ -525,7 +583,11 @@ class StoreBuilder:
         h.create_group("index").create_dataset("keys", data=np.asarray(self._keys, dtype=object), dtype=_STR)
         ing = h.create_group("ingest")
         ing.attrs["report"] = json.dumps(self._report)
-        ing.create_dataset("problems", data=np.asarray([json.dumps(p.to_dict()) for p in self._problems], dtype=object), dtype=_STR)
+        ing.create_dataset(
+            "problems",
+            data=np.asarray([json.dumps(p.to_dict()) for p in self._problems], dtype=object),
+            dtype=_STR,
+        )
         h.close()
         self._ctx.__exit__(None, None, None)
 
@@ -538,7 +600,7 @@ class StoreBuilder:
             except BaseException:
                 pass
 
-    def __enter__(self) -> "StoreBuilder":
+    def __enter__(self) -> StoreBuilder:
         return self
 
     def __exit__(self, typ: Any, exc: BaseException | None, tb: Any) -> None:
@@ -560,12 +622,16 @@ def _derived_group(h: h5py.File, name: str, arrays: dict[str, np.ndarray], attrs
         if arr.dtype.kind in "OU":
             g.create_dataset(k, data=np.asarray(arr, dtype=object), dtype=_STR)
         elif arr.nbytes > 4096:
-            g.create_dataset(k, data=arr, compression="gzip", compression_opts=1, shuffle=arr.dtype.itemsize > 1)
+            g.create_dataset(
+                k, data=arr, compression="gzip", compression_opts=1, shuffle=arr.dtype.itemsize > 1
+            )
         else:
             g.create_dataset(k, data=arr)
 
 
-def read_derived(path_or_store: "str | os.PathLike[str] | Store", name: str) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+def read_derived(
+    path_or_store: str | os.PathLike[str] | Store, name: str
+) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
     """(arrays, attrs) of ``/derived/<name>``, or None when the store has none."""
     h = path_or_store.h5 if isinstance(path_or_store, Store) else h5py.File(path_or_store, "r")
     try:
@@ -587,7 +653,7 @@ class _Handle:
     #: the file descriptor of h5py's (sec2) driver, for reads that bypass HDF5; None otherwise
     fd: int | None = None
     #: where the arrays read so far lie in the file, filled by Store.read
-    locations: "_Locations | None" = None
+    locations: _Locations | None = None
 
 
 class Store:
@@ -634,14 +700,21 @@ class Store:
             if f.driver == "sec2":
                 try:
                     fd = int(f.id.get_vfd_handle())
-                except (AttributeError, TypeError, ValueError, RuntimeError):  # pragma: no cover - h5py without it
+                except (
+                    AttributeError,
+                    TypeError,
+                    ValueError,
+                    RuntimeError,
+                ):  # pragma: no cover - h5py without it
                     fd = None
             # here, not only at open_store: a spawned DataLoader worker gets the Store unpickled
             codec = str(f.attrs.get("codec", "gzip"))
             if codec in PLUGIN_CODECS:
                 try:
-                    _hdf5plugin(f"{self.path}: its arrays are compressed with the {codec!r} codec, which needs "
-                                "the hdf5plugin package to read")
+                    _hdf5plugin(
+                        f"{self.path}: its arrays are compressed with the {codec!r} codec, which needs "
+                        "the hdf5plugin package to read"
+                    )
                 except StoreError:
                     f.close()
                     raise
@@ -655,20 +728,32 @@ class Store:
         except StoreError:
             raise
         except Exception as exc:  # damaged metadata: h5py raises many types (or hands out None objects)
-            raise StoreError(f"{self.path}: the store's root cannot be read ({type(exc).__name__}: {exc}); "
-                             "the file is damaged") from None
+            raise StoreError(
+                f"{self.path}: the store's root cannot be read ({type(exc).__name__}: {exc}); "
+                "the file is damaged"
+            ) from None
         if _text(attrs.get("format")) != FORMAT:
-            raise StoreError(f"{self.path}: not a gkdata store (root attribute format={_text(attrs.get('format'))!r})")
+            raise StoreError(
+                f"{self.path}: not a gkdata store (root attribute format={_text(attrs.get('format'))!r})"
+            )
         version = _text(attrs.get("format_version", "0"))
         if not re.fullmatch(r"\d+\.\d+", version):
-            raise StoreError(f"{self.path}: root attribute format_version={version!r} is not MAJOR.MINOR; the file is damaged")
+            raise StoreError(
+                f"{self.path}: root attribute format_version={version!r} is not MAJOR.MINOR; the file is damaged"
+            )
         major = int(version.split(".")[0])
         if major > int(FORMAT_VERSION.split(".")[0]):
-            raise StoreError(f"{self.path}: store format {version} is newer than this gkdata reads ({FORMAT_VERSION}); upgrade gkdata")
-        missing = [f"/{n}" for n, ok in has.items() if not ok] + (["the root attribute source"] if "source" not in attrs else [])
+            raise StoreError(
+                f"{self.path}: store format {version} is newer than this gkdata reads ({FORMAT_VERSION}); upgrade gkdata"
+            )
+        missing = [f"/{n}" for n, ok in has.items() if not ok] + (
+            ["the root attribute source"] if "source" not in attrs else []
+        )
         if missing:
-            raise StoreError(f"{self.path}: not a complete gkdata store (no {', '.join(missing)}); the file is damaged "
-                             "or was not finished")
+            raise StoreError(
+                f"{self.path}: not a complete gkdata store (no {', '.join(missing)}); the file is damaged "
+                "or was not finished"
+            )
 
     def group(self, item: int | str) -> h5py.Group:
         """The HDF5 group of one sample; StoreError (naming the key) when the index lists a sample
@@ -680,8 +765,10 @@ class Store:
                 return g
         except Exception:  # KeyError, OSError, RuntimeError...: the group is gone or damaged
             pass
-        raise StoreError(f"{self.path}: sample {key!r} is listed in /index/keys but its group /samples/{key} is "
-                         "missing or unreadable; the file is damaged")
+        raise StoreError(
+            f"{self.path}: sample {key!r} is listed in /index/keys but its group /samples/{key} is "
+            "missing or unreadable; the file is damaged"
+        )
 
     @property
     def source(self) -> str:
@@ -698,8 +785,10 @@ class Store:
                 raw = self.h5["index/keys"][()]
                 keys = [k.decode() if isinstance(k, bytes) else str(k) for k in np.atleast_1d(raw)]
             except (OSError, RuntimeError, KeyError, ValueError, TypeError, UnicodeDecodeError) as exc:
-                raise StoreError(f"{self.path}: /index/keys cannot be read ({type(exc).__name__}: {exc}); "
-                                 "the file is damaged") from None
+                raise StoreError(
+                    f"{self.path}: /index/keys cannot be read ({type(exc).__name__}: {exc}); "
+                    "the file is damaged"
+                ) from None
             self._keys = keys
             self._index = {k: i for i, k in enumerate(self._keys)}
         return self._keys
@@ -708,7 +797,7 @@ class Store:
         return len(self.keys)
 
     def __contains__(self, key: object) -> bool:
-        self.keys
+        _ = self.keys  # reads the index on first use
         assert self._index is not None
         return key in self._index
 
@@ -743,11 +832,18 @@ class Store:
                 **arrays,
             )
         except Exception as exc:  # KeyError, JSON errors, h5py's OSError / RuntimeError on damaged metadata
-            raise StoreError(f"{self.path}: sample {key!r}: its attributes cannot be read "
-                             f"({type(exc).__name__}: {exc}); the file is damaged") from None
+            raise StoreError(
+                f"{self.path}: sample {key!r}: its attributes cannot be read "
+                f"({type(exc).__name__}: {exc}); the file is damaged"
+            ) from None
 
-    def read(self, item: int | str, arrays: str | Sequence[str] = ("rgb", "depth", "grasps"), *,
-             writeable: bool = True) -> dict[str, np.ndarray | None]:
+    def read(
+        self,
+        item: int | str,
+        arrays: str | Sequence[str] = ("rgb", "depth", "grasps"),
+        *,
+        writeable: bool = True,
+    ) -> dict[str, np.ndarray | None]:
         """Some arrays of one sample, decoding only those: ``{name: array}`` in the order of
         ``arrays``, None for an array the sample does not have (as the :class:`Sample` field
         would be). Each array is exactly what ``store[item].<name>`` holds. Repeated reads of an
@@ -791,8 +887,10 @@ class Store:
                 try:
                     gid = h5py.h5g.open(h5.id, f"samples/{key}".encode())
                 except (KeyError, ValueError, OSError, RuntimeError):
-                    raise StoreError(f"{self.path}: sample {key!r} is listed in /index/keys but its group /samples/{key} "
-                                     "is missing or unreadable; the file is damaged") from None
+                    raise StoreError(
+                        f"{self.path}: sample {key!r} is listed in /index/keys but its group /samples/{key} "
+                        "is missing or unreadable; the file is damaged"
+                    ) from None
             try:
                 did = h5py.h5d.open(gid, name.encode())
             except KeyError:  # the sample has no such array
@@ -808,8 +906,10 @@ class Store:
                     locs.set(i, j, found)
                     out[name] = _read_loc(fd, found, writeable)  # type: ignore[arg-type]
             except Exception as exc:  # a damaged chunk: the codec's own error (IsalError, zlib, OSError...)
-                raise StoreError(f"{self.path}: sample {key!r}, array {name!r} cannot be decoded "
-                                 f"({type(exc).__name__}: {exc}); the file is damaged") from None
+                raise StoreError(
+                    f"{self.path}: sample {key!r}, array {name!r} cannot be decoded "
+                    f"({type(exc).__name__}: {exc}); the file is damaged"
+                ) from None
         return out
 
     def object_id(self, item: int | str) -> str | None:
@@ -820,8 +920,10 @@ class Store:
         except StoreError:
             raise
         except Exception as exc:
-            raise StoreError(f"{self.path}: sample {self._key_of(item)!r}: attribute object_id cannot be read "
-                             f"({type(exc).__name__}: {exc}); the file is damaged") from None
+            raise StoreError(
+                f"{self.path}: sample {self._key_of(item)!r}: attribute object_id cannot be read "
+                f"({type(exc).__name__}: {exc}); the file is damaged"
+            ) from None
 
     def extra(self, item: int | str) -> dict[str, Any]:
         """The ``extra`` JSON attribute of a sample (derived stores: ratio, decision...), or {}."""
@@ -829,7 +931,9 @@ class Store:
         try:
             return json.loads(a["extra"]) if "extra" in a else {}
         except (TypeError, ValueError) as exc:
-            raise StoreError(f"{self.path}: sample {self._key_of(item)!r}: attribute 'extra' is not JSON ({exc})") from None
+            raise StoreError(
+                f"{self.path}: sample {self._key_of(item)!r}: attribute 'extra' is not JSON ({exc})"
+            ) from None
 
     def background(self, name: str) -> np.ndarray:
         """The background frame ``name`` (Cornell), (H, W, 3) uint8."""
@@ -848,8 +952,10 @@ class Store:
                 raise TypeError(f"a JSON {type(report).__name__}, not an object")
             return report
         except Exception as exc:  # KeyError, ValueError, TypeError, h5py's errors: a damaged record
-            raise StoreError(f"{self.path}: /ingest report cannot be read ({type(exc).__name__}: {exc}); "
-                             "the file is damaged") from None
+            raise StoreError(
+                f"{self.path}: /ingest report cannot be read ({type(exc).__name__}: {exc}); "
+                "the file is damaged"
+            ) from None
 
     @property
     def problems(self) -> list[Problem]:
@@ -859,8 +965,10 @@ class Store:
                 return []
             return [Problem.from_dict(json.loads(s)) for s in self.h5["ingest/problems"].asstr()[()]]
         except Exception as exc:
-            raise StoreError(f"{self.path}: /ingest/problems cannot be read ({type(exc).__name__}: {exc}); "
-                             "the file is damaged") from None
+            raise StoreError(
+                f"{self.path}: /ingest/problems cannot be read ({type(exc).__name__}: {exc}); "
+                "the file is damaged"
+            ) from None
 
     def summary(self) -> dict[str, Any]:
         """What ``gkdata info`` shows: samples, objects, grasps, image sizes, problems, size on disk.
@@ -879,8 +987,10 @@ class Store:
             except StoreError:
                 raise
             except Exception as exc:
-                raise StoreError(f"{self.path}: sample {k!r} cannot be read ({type(exc).__name__}: {exc}); "
-                                 "the file is damaged") from None
+                raise StoreError(
+                    f"{self.path}: sample {k!r} cannot be read ({type(exc).__name__}: {exc}); "
+                    "the file is damaged"
+                ) from None
         a = self.h5.attrs
         return {
             "path": str(self.path),
@@ -891,15 +1001,19 @@ class Store:
             "samples": len(self),
             "objects": len(objects),
             "grasps": int(sum(n_grasps)),
-            "grasps_per_sample": {"min": int(min(n_grasps, default=0)),
-                                  "mean": float(np.mean(n_grasps)) if n_grasps else 0.0,
-                                  "max": int(max(n_grasps, default=0))},
+            "grasps_per_sample": {
+                "min": int(min(n_grasps, default=0)),
+                "mean": float(np.mean(n_grasps)) if n_grasps else 0.0,
+                "max": int(max(n_grasps, default=0)),
+            },
             "image_sizes": [{"height": int(h), "width": int(w)} for h, w in sorted(sizes)],
             "backgrounds": len(self.background_names),
             "problems": len(self.problems),
             "problems_by_kind": rep.get("problems_by_kind", {}),
             "bytes": self.path.stat().st_size,
-            "ingest": {k: rep.get(k) for k in ("source_path", "found", "skipped", "dropped_grasps", "finished")},
+            "ingest": {
+                k: rep.get(k) for k in ("source_path", "found", "skipped", "dropped_grasps", "finished")
+            },
         }
 
     def close(self) -> None:
@@ -907,7 +1021,7 @@ class Store:
             self._handle.file.close()
         self._handle = None
 
-    def __enter__(self) -> "Store":
+    def __enter__(self) -> Store:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -987,7 +1101,9 @@ def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> 
         if len(set(keys)) != len(keys):
             errors.append(f"{path}: /index/keys holds duplicate keys")
         if set(keys) != groups:
-            errors.append(f"{path}: /index/keys and /samples disagree ({len(set(keys) ^ groups)} keys differ)")
+            errors.append(
+                f"{path}: /index/keys and /samples disagree ({len(set(keys) ^ groups)} keys differ)"
+            )
         for key in keys:
             if key in groups:
                 errors.extend(_sample_errors(store, key, f"{path}: /samples/{key}"))
@@ -1004,7 +1120,9 @@ def _sample_errors(store: Store, key: str, where: str) -> list[str]:
         arrays = store.read(key, ARRAYS)
     except StoreError as exc:
         return [str(exc)]
-    shapes = {name: tuple(a.shape[:2]) for name, a in arrays.items() if name in IMAGE_ARRAYS and a is not None}
+    shapes = {
+        name: tuple(a.shape[:2]) for name, a in arrays.items() if name in IMAGE_ARRAYS and a is not None
+    }
     if len(set(shapes.values())) > 1:
         errors.append(f"{where}: image arrays differ in size {shapes}")
     for name in GRASP_ARRAYS:
@@ -1015,7 +1133,11 @@ def _sample_errors(store: Store, key: str, where: str) -> list[str]:
             errors.append(f"{where}/{name}: shape {arr.shape}, expected (N, 5)")
         elif not np.isfinite(arr).all():
             errors.append(f"{where}/{name}: non-finite values")
-        elif len(arr) and ((arr[:, 2:4] <= 0).any() or (arr[:, 4] < -np.pi / 2 - 1e-6).any() or (arr[:, 4] >= np.pi / 2 + 1e-6).any()):
+        elif len(arr) and (
+            (arr[:, 2:4] <= 0).any()
+            or (arr[:, 4] < -np.pi / 2 - 1e-6).any()
+            or (arr[:, 4] >= np.pi / 2 + 1e-6).any()
+        ):
             errors.append(f"{where}/{name}: sizes must be positive and theta in [-pi/2, pi/2)")
     for attr in ("files", "problems"):
         try:

@@ -26,7 +26,6 @@ tests do.
 from __future__ import annotations
 
 import functools
-import json
 import math
 import os
 import secrets
@@ -42,7 +41,17 @@ import numpy as np
 from gkdata.geometry import grasps_to_corners, normalize_angle
 from gkdata.outputs import dumps
 
-__all__ = ["SynthOptions", "SynthImage", "make_scene", "jacquard_depth", "cornell_points", "synth_dataset", "DEFECTS", "OBJECT_KINDS", "COMPRESSIONS"]
+__all__ = [
+    "SynthOptions",
+    "SynthImage",
+    "make_scene",
+    "jacquard_depth",
+    "cornell_points",
+    "synth_dataset",
+    "DEFECTS",
+    "OBJECT_KINDS",
+    "COMPRESSIONS",
+]
 
 DEFECTS = ("one_sided", "implausible", "sparse", "orientation_dependent")
 OBJECT_KINDS = ("box", "cylinder", "l_shape", "t_shape", "mug", "tool")
@@ -97,6 +106,7 @@ class SynthImage:
 
 # -- shapes --------------------------------------------------------------------------------------
 
+
 def _poly(points: list[tuple[float, float]], cx: float, cy: float, angle: float, scale: float) -> np.ndarray:
     p = np.asarray(points, np.float64) * scale
     c, s = math.cos(angle), math.sin(angle)
@@ -104,7 +114,9 @@ def _poly(points: list[tuple[float, float]], cx: float, cy: float, angle: float,
     return rot + [cx, cy]
 
 
-def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: float) -> tuple[np.ndarray, np.ndarray]:
+def _draw_shape(
+    kind: str, h: int, w: int, rng: np.random.Generator, scale: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(mask uint8 0/1, height map float32 metres) of one object at a random pose."""
     cx = rng.uniform(0.38, 0.62) * w
     cy = rng.uniform(0.38, 0.62) * h
@@ -115,7 +127,9 @@ def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: floa
     shift = 4  # sub-pixel vertices (1/16 px)
 
     def fill(poly: np.ndarray, value: int = 1) -> None:
-        cv2.fillPoly(mask, [np.round(poly * (1 << shift)).astype(np.int32)], value, lineType=cv2.LINE_8, shift=shift)
+        cv2.fillPoly(
+            mask, [np.round(poly * (1 << shift)).astype(np.int32)], value, lineType=cv2.LINE_8, shift=shift
+        )
 
     if kind == "box":
         a, b = rng.uniform(0.6, 1.0), rng.uniform(0.3, 0.6)
@@ -127,20 +141,59 @@ def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: floa
         height[mask > 0] = top
     elif kind == "l_shape":
         t = rng.uniform(0.25, 0.4)
-        fill(_poly([(-0.8, -0.8), (0.8, -0.8), (0.8, -0.8 + t * 2), (-0.8 + t * 2, -0.8 + t * 2), (-0.8 + t * 2, 0.8),
-                    (-0.8, 0.8)], cx, cy, angle, scale))
+        fill(
+            _poly(
+                [
+                    (-0.8, -0.8),
+                    (0.8, -0.8),
+                    (0.8, -0.8 + t * 2),
+                    (-0.8 + t * 2, -0.8 + t * 2),
+                    (-0.8 + t * 2, 0.8),
+                    (-0.8, 0.8),
+                ],
+                cx,
+                cy,
+                angle,
+                scale,
+            )
+        )
         height[mask > 0] = top
     elif kind == "t_shape":
         t = rng.uniform(0.2, 0.35)
-        fill(_poly([(-0.9, -0.8), (0.9, -0.8), (0.9, -0.8 + 2 * t), (t, -0.8 + 2 * t), (t, 0.9), (-t, 0.9), (-t, -0.8 + 2 * t),
-                    (-0.9, -0.8 + 2 * t)], cx, cy, angle, scale))
+        fill(
+            _poly(
+                [
+                    (-0.9, -0.8),
+                    (0.9, -0.8),
+                    (0.9, -0.8 + 2 * t),
+                    (t, -0.8 + 2 * t),
+                    (t, 0.9),
+                    (-t, 0.9),
+                    (-t, -0.8 + 2 * t),
+                    (-0.9, -0.8 + 2 * t),
+                ],
+                cx,
+                cy,
+                angle,
+                scale,
+            )
+        )
         height[mask > 0] = top
     elif kind == "mug":
         r = rng.uniform(0.3, 0.42) * scale
         hx = cx + math.cos(angle) * r * 1.15
         hy = cy + math.sin(angle) * r * 1.15
-        cv2.ellipse(mask, (int(round(hx * 16)), int(round(hy * 16))), (int(r * 0.45 * 16), int(r * 0.28 * 16)),
-                    math.degrees(angle), 0, 360, 1, max(2, int(r * 0.12)) * 16 // 16, shift=4)
+        cv2.ellipse(
+            mask,
+            (int(round(hx * 16)), int(round(hy * 16))),
+            (int(r * 0.45 * 16), int(r * 0.28 * 16)),
+            math.degrees(angle),
+            0,
+            360,
+            1,
+            max(2, int(r * 0.12)) * 16 // 16,
+            shift=4,
+        )
         handle = mask.copy()
         cv2.circle(mask, (int(round(cx * 16)), int(round(cy * 16))), int(round(r * 16)), 1, -1, shift=4)
         body = (mask > 0) & ~(handle > 0)
@@ -148,8 +201,24 @@ def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: floa
         height[body] = top
     elif kind == "tool":
         a, b = rng.uniform(0.8, 1.1), rng.uniform(0.06, 0.12)
-        fill(_poly([(-a, -b), (a * 0.3, -b), (a * 0.3, -b * 2.2), (a, -b * 2.2), (a, b * 2.2), (a * 0.3, b * 2.2), (a * 0.3, b),
-                    (-a, b)], cx, cy, angle, scale))
+        fill(
+            _poly(
+                [
+                    (-a, -b),
+                    (a * 0.3, -b),
+                    (a * 0.3, -b * 2.2),
+                    (a, -b * 2.2),
+                    (a, b * 2.2),
+                    (a * 0.3, b * 2.2),
+                    (a * 0.3, b),
+                    (-a, b),
+                ],
+                cx,
+                cy,
+                angle,
+                scale,
+            )
+        )
         height[mask > 0] = min(top, 0.03)
     else:
         raise ValueError(f"unknown object kind {kind!r}")
@@ -157,6 +226,7 @@ def _draw_shape(kind: str, h: int, w: int, rng: np.random.Generator, scale: floa
 
 
 # -- grasps --------------------------------------------------------------------------------------
+
 
 def _pixel(coord: np.ndarray, size: int) -> np.ndarray:
     """Nearest pixel index of ``coord``, clamped into [0, size - 1] (np.clip costs ~40 us a call)."""
@@ -173,8 +243,9 @@ def _run_length(on: np.ndarray) -> np.ndarray:
     return n
 
 
-def _any_on_outside(on: np.ndarray, mid: int, shift: np.ndarray, reach: np.ndarray, lo: np.ndarray,
-                    hi: np.ndarray) -> np.ndarray:
+def _any_on_outside(
+    on: np.ndarray, mid: int, shift: np.ndarray, reach: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
     """Per row of ``on`` (m, S): is any sample k with |k - mid - shift| <= reach, k < lo or k > hi,
     True? The window is an interval: its ends are found from the rounded bounds and checked with
     the same float comparison, then the True samples are counted by prefix sums (the same answer
@@ -211,8 +282,16 @@ def _jaw_samples(jaw: float) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def _sample_grasps(mask: np.ndarray, rng: np.random.Generator, *, count: int, max_opening: float, jaw: float,
-                   clearance: float, friction_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+def _sample_grasps(
+    mask: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    count: int,
+    max_opening: float,
+    jaw: float,
+    clearance: float,
+    friction_deg: float = 25.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Antipodal grasps on ``mask`` (vectorised over candidates); returns (good (N, 5), bad (M, 5)),
     ``bad`` being candidates that fail one test (negatives for Cornell)."""
     h, w = mask.shape
@@ -333,10 +412,14 @@ _LIGHTS: dict[int, np.ndarray] = {}
 _BOARDS: dict[int, np.ndarray] = {}
 
 
-def _noise_field(rng: np.random.Generator, cells: tuple[int, int], size: tuple[int, int], std: float) -> np.ndarray:
+def _noise_field(
+    rng: np.random.Generator, cells: tuple[int, int], size: tuple[int, int], std: float
+) -> np.ndarray:
     """A smooth random field: ``cells`` (rows, cols) of white noise, cubic-upsampled to ``size``
     (h, w), scaled to ``std``."""
-    f = cv2.resize(rng.standard_normal(cells, dtype=np.float32), (size[1], size[0]), interpolation=cv2.INTER_CUBIC)
+    f = cv2.resize(
+        rng.standard_normal(cells, dtype=np.float32), (size[1], size[0]), interpolation=cv2.INTER_CUBIC
+    )
     f *= np.float32(std / max(float(f.std()), 1e-6))
     return f
 
@@ -364,7 +447,9 @@ def _light(size: int) -> np.ndarray:
         x, y = t[None, :], t[:, None]
         c = JACQUARD_LIGHT
         _LIGHTS.clear()
-        _LIGHTS[size] = (c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * y * y + c[5] * x * y).astype(np.float32)
+        _LIGHTS[size] = (c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * y * y + c[5] * x * y).astype(
+            np.float32
+        )
     return _LIGHTS[size]
 
 
@@ -372,7 +457,7 @@ def _floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """A (size, size, 3) uint8 RGB view of the dataset's floor at an offset drawn from ``rng``,
     under the fixed light."""
     y, x = rng.integers(0, size // 2 + 1, 2)
-    g = cv2.add(_floor(seed, size)[y:y + size, x:x + size], _light(size))
+    g = cv2.add(_floor(seed, size)[y : y + size, x : x + size], _light(size))
     grey = cv2.convertScaleAbs(g)  # rounded and saturated to uint8 (the floor is > 0)
     blue = cv2.convertScaleAbs(g, beta=-0.4)  # blue a shade lower, as the real floor's
     return cv2.merge([grey, grey, blue])
@@ -384,7 +469,9 @@ def _board(b: int) -> np.ndarray:
         rng = np.random.default_rng([b, 7])
         h, w = 480, 640
         v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-        light = (u / w - 0.5) * np.float32(rng.uniform(35, 50)) + (v / h - 0.5) * np.float32(rng.uniform(15, 30))
+        light = (u / w - 0.5) * np.float32(rng.uniform(35, 50)) + (v / h - 0.5) * np.float32(
+            rng.uniform(15, 30)
+        )
         light += _noise_field(rng, (6, 8), (h, w), 3.0)
         base = np.array([221.5, 208.5, 207.0], np.float32) + rng.normal(0, 1.5, 3).astype(np.float32)  # RGB
         _BOARDS[b] = np.clip(np.rint(base + light[..., None]), 0, 255).astype(np.uint8)
@@ -445,7 +532,13 @@ JACQUARD_CAMERA_DISTANCE = 1.5
 # GG-CNN range images over the white board to a median of 0.6 mm (fitted by least squares on
 # pcd0100d.tiff's 159k board pixels; range 0.80 m at the bottom to 1.55 m at the top, against a
 # flat 0.7 m before this model).
-CORNELL_CAMERA = {"f": 580.0, "tilt": 0.6715, "roll": 0.1031, "distance": 0.7806, "base": (-0.2262, 0.7331, 0.1598)}
+CORNELL_CAMERA = {
+    "f": 580.0,
+    "tilt": 0.6715,
+    "roll": 0.1031,
+    "distance": 0.7806,
+    "base": (-0.2262, 0.7331, 0.1598),
+}
 
 
 def jacquard_depth(height: np.ndarray) -> np.ndarray:
@@ -473,8 +566,14 @@ def _cornell_rays() -> dict[str, np.ndarray]:
         t, r = c["tilt"], c["roll"]
         normal = np.array([math.sin(r), math.sin(t) * math.cos(r), math.cos(t) * math.cos(r)])
         base = np.asarray(c["base"], np.float64)
-        _CORNELL_RAYS.update(inv_ndr=1.0 / (ray @ normal), rr=(ray * ray).sum(-1), ro=ray @ base,
-                             oo=np.array(base @ base), ray_pcd=(ray @ _ROT.T).reshape(-1, 3), base_pcd=base @ _ROT.T)
+        _CORNELL_RAYS.update(
+            inv_ndr=1.0 / (ray @ normal),
+            rr=(ray * ray).sum(-1),
+            ro=ray @ base,
+            oo=np.array(base @ base),
+            ray_pcd=(ray @ _ROT.T).reshape(-1, 3),
+            base_pcd=base @ _ROT.T,
+        )
     return _CORNELL_RAYS
 
 
@@ -494,8 +593,15 @@ def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return z, np.sqrt(sq).astype(np.float32)
 
 
-def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, table: np.ndarray, grasp_count: int,
-           max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _scene(
+    kind: str,
+    *,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+    table: np.ndarray,
+    grasp_count: int,
+    max_opening: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, height (H, W) float32 m above the table, mask (H, W) uint8 0/1,
     grasps (N, 5), negatives (M, 5)). ``table``: the (H, W, 3) uint8 image the object lies on, drawn
     on in place (a fresh array: the cached Cornell boards are passed as copies)."""
@@ -504,13 +610,21 @@ def _scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, table:
     mask, height = _draw_shape(kind, h, w, rng, scale)
     rgb = _shade(mask, height, rng, table)
     jaw = max(4.0, min(w, h) * 0.02)
-    good, bad = _sample_grasps(mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw,
-                               clearance=max(2.0, 0.006 * w))
+    good, bad = _sample_grasps(
+        mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw, clearance=max(2.0, 0.006 * w)
+    )
     return rgb, height, mask, good, bad
 
 
-def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, camera: str = "jacquard",
-               grasp_count: int, max_opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def make_scene(
+    kind: str,
+    *,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+    camera: str = "jacquard",
+    grasp_count: int,
+    max_opening: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (H, W, 3) uint8, depth (H, W) float32 m, mask (H, W) uint8 0/1, grasps (N, 5), negatives (M, 5)).
 
     ``camera``: ``jacquard`` (z depth, :func:`jacquard_depth`, on seed 0's floor; ``size`` square)
@@ -526,7 +640,9 @@ def make_scene(kind: str, *, size: tuple[int, int], rng: np.random.Generator, ca
         table = _board(0).copy()  # the cached board stays clean
     else:
         raise ValueError(f"camera must be jacquard or cornell, got {camera!r}")
-    rgb, height, mask, good, bad = _scene(kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening)
+    rgb, height, mask, good, bad = _scene(
+        kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening
+    )
     depth = jacquard_depth(height) if camera == "jacquard" else cornell_points(height)[1]
     return rgb, depth, mask, good, bad
 
@@ -547,7 +663,9 @@ def _defect(kind: str, g: np.ndarray, mask: np.ndarray, rng: np.random.Generator
         t0 = float(g[rng.integers(len(g)), 4])
         keep = np.abs(((g[:, 4] - t0 + math.pi / 2) % math.pi) - math.pi / 2) < math.radians(12)
         return g[keep]
-    if kind == "implausible":  # physically implausible grasps mixed in: across empty table, jaws on the object
+    if (
+        kind == "implausible"
+    ):  # physically implausible grasps mixed in: across empty table, jaws on the object
         n = max(3, len(g) // 3)
         bad = g[rng.integers(len(g), size=n)].copy()
         bad[:, 0:2] += rng.normal(0, 1, (n, 2)) * g[:, 2:3].mean() * 1.5
@@ -576,13 +694,23 @@ COMPRESSIONS = ("format", "none")
 # - Jacquard depth TIFFs: LZW without a predictor, as the real files (OpenCV's default for float
 #   LZW is the floating-point predictor: other bytes, and 1.3x the time to write).
 # "none" writes stored PNGs and uncompressed TIFFs (any reader takes both).
-_PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1],
-               "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
-_CORNELL_PNG_PARAMS = {"format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
-                       "none": _PNG_PARAMS["none"]}
-_TIFF_PARAMS = {"format": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW,
-                           cv2.IMWRITE_TIFF_PREDICTOR, cv2.IMWRITE_TIFF_PREDICTOR_NONE],
-                "none": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_NONE]}
+_PNG_PARAMS = {
+    "format": [cv2.IMWRITE_PNG_COMPRESSION, 1],
+    "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
+}
+_CORNELL_PNG_PARAMS = {
+    "format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
+    "none": _PNG_PARAMS["none"],
+}
+_TIFF_PARAMS = {
+    "format": [
+        cv2.IMWRITE_TIFF_COMPRESSION,
+        cv2.IMWRITE_TIFF_COMPRESSION_LZW,
+        cv2.IMWRITE_TIFF_PREDICTOR,
+        cv2.IMWRITE_TIFF_PREDICTOR_NONE,
+    ],
+    "none": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_NONE],
+}
 
 
 def _write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:
@@ -603,7 +731,11 @@ def _jacquard_lines(g: np.ndarray, rng: np.random.Generator) -> tuple[list[str],
     # the random draws one grasp after the other (the stream stays that of the per-grasp loop this
     # was); the rounding of all jaw sizes in one call; Python floats for the text from then on
     factors = [rng.choice([0.5, 1.0, 1.5], int(rng.integers(1, 4)), replace=False) for _ in range(len(g64))]
-    jaws = np.round(np.concatenate(factors) * np.repeat(g64[:, 3], [len(f) for f in factors]), 4).tolist() if factors else []
+    jaws = (
+        np.round(np.concatenate(factors) * np.repeat(g64[:, 3], [len(f) for f in factors]), 4).tolist()
+        if factors
+        else []
+    )
     k = 0
     for (x, y, w, _, t), f in zip(g64.tolist(), factors):
         deg = f"{math.degrees(t):.4f}"
@@ -639,18 +771,24 @@ def _cornell_text(g: np.ndarray, rng: np.random.Generator, *, nan_rect: bool) ->
         at = int(rng.integers(0, len(lines) // 4 + 1)) * 4
         lines[at:at] = ["NaN NaN ", "300 305 ", "321 305 ", "NaN NaN"]
     text = ""
-    for i, ln in enumerate(lines):
+    for ln in lines:
         text += ln + ("\n" if (rng.random() < 0.1) else "\r\n")
     from gkdata.geometry import corners_to_grasps
 
-    truth = corners_to_grasps(np.asarray(truth_rows, np.float32).reshape(-1, 4, 2)) if truth_rows else np.zeros((0, 5), np.float32)
+    truth = (
+        corners_to_grasps(np.asarray(truth_rows, np.float32).reshape(-1, 4, 2))
+        if truth_rows
+        else np.zeros((0, 5), np.float32)
+    )
     return text, truth
 
 
 _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a rotation: robot-base-like axes
 
 
-def _pcd_points(z: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pcd_points(
+    z: np.ndarray, depth_m: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The PCD rows of a frame: (points (N, 3) mm in a robot-base-like frame, rgb floats (N,),
     pixel indices (N,)), one per pixel where ``depth_m`` is finite. ``z``: the camera z of each
     pixel (:func:`cornell_points`). The points are moved to CORNELL_CAMERA's base origin and
@@ -669,9 +807,13 @@ def _pcd_format(pts: np.ndarray, rgbf: np.ndarray, idx: np.ndarray) -> bytes:
     draws: the writer threads run it). Rows are ``"%.6f %.6f %.6f %.4e %d"``, formatted by array
     arithmetic (format_rows), ~4.5x faster than Python's %-formatting of 300k rows
     (benchmarks/bench_synth.py)."""
-    body = format_rows([("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)])
-    head = ("# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
-            f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n")
+    body = format_rows(
+        [("f", pts[:, 0], 6), ("f", pts[:, 1], 6), ("f", pts[:, 2], 6), ("e", rgbf, 4), ("d", idx, 0)]
+    )
+    head = (
+        "# .PCD v.7 - Point Cloud Data file format\nVERSION .7\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\nTYPE F F F F U\n"
+        f"COUNT 1 1 1 1 1\nWIDTH {len(idx)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(idx)}\nDATA ascii\n"
+    )
     return head.encode() + body
 
 
@@ -684,12 +826,16 @@ def _digit_tables() -> dict[tuple[int, str], np.ndarray]:
         full = [f"{i:0{w}d}".encode() for i in range(10**w)]
         t[(w, "full")] = np.array(full, f"S{w}")
         t[(w, "last")] = np.array([f"{i:{w}d}".replace(" ", "\0").encode() for i in range(10**w)], f"S{w}")
-        t[(w, "inner")] = np.array([b"\0" * w] + [f"{i:{w}d}".replace(" ", "\0").encode() for i in range(1, 10**w)], f"S{w}")
+        t[(w, "inner")] = np.array(
+            [b"\0" * w] + [f"{i:{w}d}".replace(" ", "\0").encode() for i in range(1, 10**w)], f"S{w}"
+        )
     return t
 
 
 _DIGITS = _digit_tables()
-_POW10 = 10.0 ** np.arange(-300, 301)  # exact powers of ten where a float has them (pow() per element is slow)
+_POW10 = 10.0 ** np.arange(
+    -300, 301
+)  # exact powers of ten where a float has them (pow() per element is slow)
 
 
 def _int_segments(n: np.ndarray, width: int, *, pad: bool) -> list[np.ndarray]:
@@ -741,7 +887,9 @@ def format_rows(fields: list[tuple[str, np.ndarray, int]], sep: bytes = b" ", en
         if kind == "f":
             v = np.asarray(v, np.float64)
             if n and not np.abs(v).max() * 10.0**d < 2.0**62:
-                raise ValueError(f"format_rows: %.{d}f of {np.abs(v).max():g} does not fit the int64 digit arithmetic")
+                raise ValueError(
+                    f"format_rows: %.{d}f of {np.abs(v).max():g} does not fit the int64 digit arithmetic"
+                )
             scaled = np.rint(np.abs(v) * 10.0**d).astype(np.int64)
             ip, fp = np.divmod(scaled, 10**d)
             segs.append((np.signbit(v).astype(np.uint8) * np.uint8(ord("-"))).view("S1"))
@@ -778,8 +926,13 @@ def format_rows(fields: list[tuple[str, np.ndarray, int]], sep: bytes = b" ", en
     return flat[flat != 0].tobytes()
 
 
-def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | None = None,
-                  keep: bool = False, workers: int = 1) -> dict[str, Any]:
+def synth_dataset(
+    opts: SynthOptions,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    keep: bool = False,
+    workers: int = 1,
+) -> dict[str, Any]:
     """Write the dataset; returns the manifest (also written as ``manifest.json``). With ``keep``,
     the manifest's ``images`` entries also carry the SynthImage (for tests; memory grows with n).
 
@@ -798,7 +951,9 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     if opts.n < 1:
         raise ValueError(f"-n must be at least 1, got {opts.n}")
     if opts.compression not in COMPRESSIONS:
-        raise ValueError(f"unknown compression {opts.compression!r}; expected one of {', '.join(COMPRESSIONS)}")
+        raise ValueError(
+            f"unknown compression {opts.compression!r}; expected one of {', '.join(COMPRESSIONS)}"
+        )
     if workers < 1:
         raise ValueError(f"--workers must be at least 1, got {workers}")
     if opts.views < 1:
@@ -808,7 +963,9 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     if not 0.0 <= opts.defect_fraction <= 1.0:
         raise ValueError(f"--defects must be a share within 0..1, got {opts.defect_fraction}")
     if not 0.0 < opts.max_opening <= 1.0:
-        raise ValueError(f"max_opening must be a share of the image width within (0, 1], got {opts.max_opening}")
+        raise ValueError(
+            f"max_opening must be a share of the image width within (0, 1], got {opts.max_opening}"
+        )
     out = Path(opts.out)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
@@ -841,18 +998,25 @@ def synth_dataset(opts: SynthOptions, *, progress: Callable[[int, int], None] | 
     return manifest
 
 
-def _synth_tree(opts: SynthOptions, progress: Callable[[int, int], None] | None, keep: bool, workers: int) -> dict[str, Any]:
+def _synth_tree(
+    opts: SynthOptions, progress: Callable[[int, int], None] | None, keep: bool, workers: int
+) -> dict[str, Any]:
     """synth_dataset's work, into the (new, empty) folder ``opts.out``."""
     out = Path(opts.out)
     rng = np.random.default_rng(opts.seed)
     n_objects = math.ceil(opts.n / opts.views)
     objects = []
     for o in range(n_objects):
-        kind = OBJECT_KINDS[o % len(OBJECT_KINDS)] if o < len(OBJECT_KINDS) else OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
+        kind = (
+            OBJECT_KINDS[o % len(OBJECT_KINDS)]
+            if o < len(OBJECT_KINDS)
+            else OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
+        )
         objects.append((kind, _object_id(rng, short=rng.random() < 0.1), int(rng.integers(0, 2**31))))
     jobs = [(opts, i, *objects[i // opts.views], keep) for i in range(opts.n)]
     results: list[tuple[dict[str, Any], SynthImage | None]] = []
     if workers == 1 or opts.n < 2:
+
         def on_image(r: tuple[dict[str, Any], SynthImage | None]) -> None:
             results.append(r)
             if progress:
@@ -876,9 +1040,14 @@ def _synth_tree(opts: SynthOptions, progress: Callable[[int, int], None] | None,
     if opts.fmt == "cornell":
         _write_cornell_extras(out, images, rng)
     manifest = {
-        "format": "gkdata-synth-manifest", "format_version": MANIFEST_VERSION, "dataset": opts.fmt, "seed": opts.seed,
-        "size": [640, 480] if opts.fmt == "cornell" else [opts.size, opts.size], "views": opts.views,
-        "defect_fraction": opts.defect_fraction if opts.fmt == "jacquard" else 0.0, "compression": opts.compression,
+        "format": "gkdata-synth-manifest",
+        "format_version": MANIFEST_VERSION,
+        "dataset": opts.fmt,
+        "seed": opts.seed,
+        "size": [640, 480] if opts.fmt == "cornell" else [opts.size, opts.size],
+        "views": opts.views,
+        "defect_fraction": opts.defect_fraction if opts.fmt == "jacquard" else 0.0,
+        "compression": opts.compression,
         "images": images,
     }
     tmp = out / "manifest.json.tmp"
@@ -893,7 +1062,9 @@ def _synth_tree(opts: SynthOptions, progress: Callable[[int, int], None] | None,
 WRITE_THREADS = 2
 
 
-def _generate(jobs: list[tuple[Any, ...]], on_image: Callable[[tuple[dict[str, Any], SynthImage | None]], Any]) -> None:
+def _generate(
+    jobs: list[tuple[Any, ...]], on_image: Callable[[tuple[dict[str, Any], SynthImage | None]], Any]
+) -> None:
     """Generate the images of ``jobs`` in order; the files of the last WRITE_THREADS images are
     encoded and written by threads while the next image is generated (OpenCV's encoders and file
     writes release the GIL). Returns when every file is written; a failed write (a full disk) is
@@ -922,8 +1093,9 @@ def _one_image_job(job: tuple[Any, ...]) -> tuple[dict[str, Any], SynthImage | N
     return entry, img
 
 
-def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep: bool, *,
-               write_now: bool = True) -> tuple[dict[str, Any], SynthImage | None, Callable[[], None]]:
+def _one_image(
+    opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep: bool, *, write_now: bool = True
+) -> tuple[dict[str, Any], SynthImage | None, Callable[[], None]]:
     """Generate image ``i`` (of object ``obj``) and write its files; returns its manifest entry,
     the SynthImage (with ``keep``) and the function that writes the files. With ``write_now``
     false the files are not written yet: the caller runs that function (every random draw is
@@ -933,19 +1105,35 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
     srng = np.random.default_rng([oseed, view])
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)
-        rgb, height, mask, good, bad = _scene(kind, size=size, rng=srng, table=_floor_view(opts.seed, opts.size, srng),
-                                              grasp_count=40, max_opening=opts.max_opening)
+        rgb, height, mask, good, bad = _scene(
+            kind,
+            size=size,
+            rng=srng,
+            table=_floor_view(opts.seed, opts.size, srng),
+            grasp_count=40,
+            max_opening=opts.max_opening,
+        )
         depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
         img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
         img.kind, img.defect = kind, defect
     else:
-        rgb, height, mask, good, bad = _scene(kind, size=(640, 480), rng=srng, table=_board(_background_of(i)).copy(), grasp_count=6,
-                                              max_opening=opts.max_opening * 1.6)
-        rgb = _camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
+        rgb, height, mask, good, bad = _scene(
+            kind,
+            size=(640, 480),
+            rng=srng,
+            table=_board(_background_of(i)).copy(),
+            grasp_count=6,
+            max_opening=opts.max_opening * 1.6,
+        )
+        rgb = _camera_noise(
+            rgb, np.random.default_rng([oseed, view, 1])
+        )  # own stream: srng's draws unchanged
         z, depth = cornell_points(height)
-        img, write = _write_cornell(out, 100 + i, obj, rgb, z, depth, mask, good[:6], bad[:4], srng, opts.compression)
+        img, write = _write_cornell(
+            out, 100 + i, obj, rgb, z, depth, mask, good[:6], bad[:4], srng, opts.compression
+        )
         img.kind = kind
     if write_now:
         write()
@@ -953,8 +1141,16 @@ def _one_image(opts: SynthOptions, i: int, kind: str, obj: str, oseed: int, keep
         st = img.stereo_depth.copy()
         st[st <= 0] = np.nan
         img.stereo_depth = st
-    entry = {"key": img.key, "object_id": img.object_id, "kind": img.kind, "view": view, "defect": img.defect,
-             "grasps": int(len(img.grasps)), "neg_grasps": int(len(img.neg_grasps)), **img.meta}
+    entry = {
+        "key": img.key,
+        "object_id": img.object_id,
+        "kind": img.kind,
+        "view": view,
+        "defect": img.defect,
+        "grasps": int(len(img.grasps)),
+        "neg_grasps": int(len(img.neg_grasps)),
+        **img.meta,
+    }
     return entry, (img if keep else None), write
 
 
@@ -1008,7 +1204,9 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray 
         rows = stereo.reshape(h // 4, 4, w)
         rows += np.repeat(noise, 4, axis=1)[:, None, :]  # contiguous rows: numpy's fast inner loop
     else:
-        stereo += cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[:h, :w]
+        stereo += cv2.resize(noise, ((w + 3) // 4 * 4, (h + 3) // 4 * 4), interpolation=cv2.INTER_NEAREST)[
+            :h, :w
+        ]
     np.floor(stereo, out=stereo)  # the level
     cv2.max(stereo, 1.0, dst=stereo)  # at least level 1 (numpy's maximum is ~5x slower here)
     np.divide(k, stereo, out=stereo)
@@ -1028,12 +1226,23 @@ def _stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray 
     cc = np.repeat(c[:, None, None] + d[None, None, :], 5, axis=1).reshape(-1)
     inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
     stereo[rr[inside], cc[inside]] = -1.0
-    stereo.reshape(-1)[rng.integers(0, h * w, int(rng.poisson(0.0005 * h * w)))] = 4.2  # outliers, as the real stereo depth has
+    stereo.reshape(-1)[rng.integers(0, h * w, int(rng.poisson(0.0005 * h * w)))] = (
+        4.2  # outliers, as the real stereo depth has
+    )
     return stereo
 
 
-def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, g: np.ndarray,
-                    rng: np.random.Generator, compression: str = "format") -> tuple[SynthImage, Callable[[], None]]:
+def _write_jacquard(
+    out: Path,
+    obj: str,
+    view: int,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    g: np.ndarray,
+    rng: np.random.Generator,
+    compression: str = "format",
+) -> tuple[SynthImage, Callable[[], None]]:
     """The image's stereo depth and grasp lines (drawn from ``rng`` now) and the function that
     writes its five files."""
     folder = out / obj
@@ -1053,12 +1262,33 @@ def _write_jacquard(out: Path, obj: str, view: int, rgb: np.ndarray, depth: np.n
 
     # stereo_depth holds the file's values here; _one_image turns them into the readers' (holes NaN)
     # only for the images it keeps
-    return SynthImage(key, obj, "", rgb, depth, mask, truth, np.zeros((0, 5), np.float32), stereo_depth=stereo,
-                      meta={"lines": len(lines)}), write
+    return SynthImage(
+        key,
+        obj,
+        "",
+        rgb,
+        depth,
+        mask,
+        truth,
+        np.zeros((0, 5), np.float32),
+        stereo_depth=stereo,
+        meta={"lines": len(lines)},
+    ), write
 
 
-def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, z: np.ndarray, depth: np.ndarray, mask: np.ndarray, good: np.ndarray,
-                   bad: np.ndarray, rng: np.random.Generator, compression: str = "format") -> SynthImage:
+def _write_cornell(
+    out: Path,
+    num: int,
+    obj: str,
+    rgb: np.ndarray,
+    z: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    good: np.ndarray,
+    bad: np.ndarray,
+    rng: np.random.Generator,
+    compression: str = "format",
+) -> SynthImage:
     folder = out / f"{num // 100:02d}"
     folder.mkdir(exist_ok=True)
     key = f"pcd{num:04d}"
@@ -1068,7 +1298,9 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, z: np.ndarray
     nan_rect = rng.random() < 0.15
     pos_text, pos = _cornell_text(good, rng, nan_rect=nan_rect)
     empty_neg = rng.random() < 0.15
-    neg_text, neg = ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
+    neg_text, neg = (
+        ("", np.zeros((0, 5), np.float32)) if empty_neg else _cornell_text(bad, rng, nan_rect=False)
+    )
     points = _pcd_points(z, d, rng)  # the draws now; the text (~3/4 of a frame's time) in the writer
 
     def write() -> None:
@@ -1077,7 +1309,9 @@ def _write_cornell(out: Path, num: int, obj: str, rgb: np.ndarray, z: np.ndarray
         (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
         (folder / f"{key}.txt").write_bytes(_pcd_format(*points))
 
-    return SynthImage(key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg}), write
+    return SynthImage(
+        key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg}
+    ), write
 
 
 CORNELL_BACKGROUNDS = 2

@@ -175,7 +175,7 @@ def context_path(store_name: str) -> str:
 # --------------------------------------------------------------------------------------------
 
 
-def log_annotation_context(rec: "rr.RecordingStream", *, store_name: str) -> None:
+def log_annotation_context(rec: rr.RecordingStream, *, store_name: str) -> None:
     """Log the static AnnotationContext of :data:`CLASS_COLORS` at ``{store_name}``.
 
     Static data replaces itself, so logging it again (one call per sample) keeps one context.
@@ -234,8 +234,14 @@ def sample_info_markdown(sample: Sample) -> str:
     return "\n".join(lines) + "\n"
 
 
-def log_sample(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, index: int = 0,
-               gt: "tuple[Any, np.ndarray] | None" = None) -> dict[str, str]:
+def log_sample(
+    rec: rr.RecordingStream,
+    sample: Sample,
+    *,
+    store_name: str,
+    index: int = 0,
+    gt: tuple[Any, np.ndarray] | None = None,
+) -> dict[str, str]:
     """Log one sample to ``rec`` under the fixed layout of :func:`layout_paths`.
 
     The static AnnotationContext is (re)logged at ``{store_name}``; everything else is logged at
@@ -281,11 +287,15 @@ def log_sample(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, in
 
     grasps = np.zeros((0, 5), np.float32) if sample.grasps is None else sample.grasps
     lines = rr.Radius.ui_points(_LINE_RADIUS_UI)
-    put("grasps", rr.LineStrips2D(_closed_strips(grasps), class_ids=CLASS_GRASP, radii=lines, draw_order=10.0))
+    put(
+        "grasps", rr.LineStrips2D(_closed_strips(grasps), class_ids=CLASS_GRASP, radii=lines, draw_order=10.0)
+    )
     if sample.neg_grasps is not None:
         put(
             "neg_grasps",
-            rr.LineStrips2D(_closed_strips(sample.neg_grasps), class_ids=CLASS_NEG_GRASP, radii=lines, draw_order=9.0),
+            rr.LineStrips2D(
+                _closed_strips(sample.neg_grasps), class_ids=CLASS_NEG_GRASP, radii=lines, draw_order=9.0
+            ),
         )
     lm, rm, ct = grasps_to_keypoints(grasps)
     dots = rr.Radius.ui_points(_KEYPOINT_RADIUS_UI)
@@ -296,9 +306,15 @@ def log_sample(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, in
     if gt is not None and sample.rgb is not None:
         targets, matrix = gt
         paths.update(gt_paths(store_name, sample.key))
-        put("gt_heatmaps", rr.Image(gt_overlay(sample.rgb.shape[:2], targets, matrix), color_model="RGBA", draw_order=5.0))
+        put(
+            "gt_heatmaps",
+            rr.Image(gt_overlay(sample.rgb.shape[:2], targets, matrix), color_model="RGBA", draw_order=5.0),
+        )
         kept = grasps[targets.grasp_index] if len(grasps) else grasps
-        put("gt_kept", rr.LineStrips2D(_closed_strips(kept), colors=[255, 255, 255], radii=lines, draw_order=11.0))
+        put(
+            "gt_kept",
+            rr.LineStrips2D(_closed_strips(kept), colors=[255, 255, 255], radii=lines, draw_order=11.0),
+        )
     return logged
 
 
@@ -340,8 +356,11 @@ def _blueprint(paths: dict[str, str]) -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(name="rgb", origin="/", contents=[paths["rgb"], paths["mask"], *marks]),
-            rrb.Spatial2DView(name="depth / ground truth", origin="/",
-                              contents=[paths["depth"], paths["rgb"].rsplit("/", 1)[0] + "/gt/**", *marks]),
+            rrb.Spatial2DView(
+                name="depth / ground truth",
+                origin="/",
+                contents=[paths["depth"], paths["rgb"].rsplit("/", 1)[0] + "/gt/**", *marks],
+            ),
             rrb.TextDocumentView(name="info", origin=paths["info"]),
             column_shares=[2, 2, 1],
         ),
@@ -367,8 +386,16 @@ def _rerun_executable() -> str:
     raise RuntimeError("the rerun viewer binary was not found (install rerun-sdk, or set RERUN_CLI_PATH)")
 
 
-def _serve_web(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, blueprint: Any,
-               web_port: int, grpc_port: int, gt: Any = None) -> None:
+def _serve_web(
+    rec: rr.RecordingStream,
+    sample: Sample,
+    *,
+    store_name: str,
+    blueprint: Any,
+    web_port: int,
+    grpc_port: int,
+    gt: Any = None,
+) -> None:
     """Serve the web viewer and its data on 127.0.0.1 only, blocking until Ctrl-C.
 
     * Data: ``rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)`` attached with
@@ -391,7 +418,15 @@ def _serve_web(rec: "rr.RecordingStream", sample: Sample, *, store_name: str, bl
         rec.disconnect()
         raise RuntimeError(f"could not serve the data on {LOCALHOST}:{grpc_port}: {exc}") from exc
     uri = str(sink.uri)
-    cmd = [_rerun_executable(), "--serve-web", "--bind", LOCALHOST, "--web-viewer-port", str(int(web_port)), uri]
+    cmd = [
+        _rerun_executable(),
+        "--serve-web",
+        "--bind",
+        LOCALHOST,
+        "--web-viewer-port",
+        str(int(web_port)),
+        uri,
+    ]
     # Ctrl-C must reach Python as KeyboardInterrupt: re-install Python's handler with sigaction in
     # case a native library (rerun's server threads) took SIGINT over; restored below
     previous = None
@@ -432,7 +467,9 @@ def _check_port_free(port: int, what: str) -> None:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         probe.bind((LOCALHOST, port))
     except OSError as exc:
-        raise RuntimeError(f"{what} {LOCALHOST}:{port} is not available ({exc.strerror or exc}); choose another port") from exc
+        raise RuntimeError(
+            f"{what} {LOCALHOST}:{port} is not available ({exc.strerror or exc}); choose another port"
+        ) from exc
     finally:
         probe.close()
 
@@ -496,4 +533,12 @@ def show_sample(
         finally:
             rec.disconnect()
     else:
-        _serve_web(rec, sample, store_name=store_name, blueprint=blueprint, web_port=web_port, grpc_port=grpc_port, gt=gt)
+        _serve_web(
+            rec,
+            sample,
+            store_name=store_name,
+            blueprint=blueprint,
+            web_port=web_port,
+            grpc_port=grpc_port,
+            gt=gt,
+        )

@@ -38,8 +38,14 @@ from typing import Any
 
 import torch
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint",
-           "upgrade_checkpoint"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "save_checkpoint",
+    "load_checkpoint",
+    "upgrade_checkpoint",
+]
 
 CHECKPOINT_FORMAT = "gknet-checkpoint"
 #: 1.1: arch names are those of gknet.models (``dla34`` is the deformable network; 1.0's ``dla34`` is
@@ -66,7 +72,9 @@ def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Pa
     return path
 
 
-def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike[str], *, map_location: str | torch.device = "cpu"
+) -> dict[str, Any]:
     """Read a checkpoint with ``torch.load(weights_only=True)`` and check its format and version.
 
     Raises:
@@ -81,9 +89,13 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
     except Exception as exc:  # torn file, pickle refused by weights_only, not a torch file
         if isinstance(exc, pickle.UnpicklingError) or "weights_only" in str(exc):
             # torch's message advises weights_only=False, i.e. running the file's code: never do that
-            raise CheckpointError(f"{path}: not a torch weights file that loads without running code "
-                                  f"({type(exc).__name__}); not a gknet checkpoint") from None
-        raise CheckpointError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+            raise CheckpointError(
+                f"{path}: not a torch weights file that loads without running code "
+                f"({type(exc).__name__}); not a gknet checkpoint"
+            ) from None
+        raise CheckpointError(
+            f"{path}: cannot read the checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+        ) from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a gknet checkpoint (no format {CHECKPOINT_FORMAT!r})")
     version = str(data.get("format_version", ""))
@@ -92,8 +104,10 @@ def load_checkpoint(path: str | os.PathLike[str], *, map_location: str | torch.d
     except ValueError:
         raise CheckpointError(f"{path}: bad format_version {version!r}") from None
     if major > int(CHECKPOINT_VERSION.split(".")[0]):
-        raise CheckpointError(f"{path}: checkpoint format {version} is newer than this gknet reads ({CHECKPOINT_VERSION}); "
-                              "upgrade gknet to use it")
+        raise CheckpointError(
+            f"{path}: checkpoint format {version} is newer than this gknet reads ({CHECKPOINT_VERSION}); "
+            "upgrade gknet to use it"
+        )
     for k in ("model", "arch", "normalization", "input_size", "num_classes"):
         if k not in data:
             raise CheckpointError(f"{path}: checkpoint lacks {k!r}")
@@ -117,18 +131,33 @@ def check_fields(data: dict[str, Any], path: str | os.PathLike[str]) -> None:
     if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 360:
         raise CheckpointError(f"{path}: num_classes must be a whole number 1-360, got {n!r}")
     if arch.get("num_classes", n) != n:
-        raise CheckpointError(f"{path}: num_classes {n} disagrees with the architecture's {arch.get('num_classes')!r}")
+        raise CheckpointError(
+            f"{path}: num_classes {n} disagrees with the architecture's {arch.get('num_classes')!r}"
+        )
     size = data["input_size"]
     if not isinstance(size, int) or isinstance(size, bool) or not 32 <= size <= 4096 or size % 32:
         raise CheckpointError(f"{path}: input_size must be a multiple of 32 from 32 to 4096, got {size!r}")
     norm = data["normalization"]
     mean, std = (norm.get("mean"), norm.get("std")) if isinstance(norm, dict) else (None, None)
-    if not (isinstance(mean, (list, tuple)) and isinstance(std, (list, tuple)) and len(mean) == 3 == len(std)
-            and all(_finite(v) for v in (*mean, *std)) and all(v > 0 for v in std)):
-        raise CheckpointError(f"{path}: normalization must be 3 finite means and 3 positive stds, got {str(norm)[:120]}")
-    if "height" in data and data["height"] is not None and not (_finite(data["height"]) and data["height"] > 0):
-        raise CheckpointError(f"{path}: height (the evaluation's fixed grasp height) must be a finite number > 0, "
-                              f"got {data['height']!r}")
+    if not (
+        isinstance(mean, (list, tuple))
+        and isinstance(std, (list, tuple))
+        and len(mean) == 3 == len(std)
+        and all(_finite(v) for v in (*mean, *std))
+        and all(v > 0 for v in std)
+    ):
+        raise CheckpointError(
+            f"{path}: normalization must be 3 finite means and 3 positive stds, got {str(norm)[:120]}"
+        )
+    if (
+        "height" in data
+        and data["height"] is not None
+        and not (_finite(data["height"]) and data["height"] > 0)
+    ):
+        raise CheckpointError(
+            f"{path}: height (the evaluation's fixed grasp height) must be a finite number > 0, "
+            f"got {data['height']!r}"
+        )
     pre = data.get("preprocess")
     if pre is not None:
         from gknet.data import transform_options

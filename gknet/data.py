@@ -64,7 +64,14 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler, default_collate, get_worker_info
+from torch.utils.data import (
+    DataLoader,
+    Dataset,
+    DistributedSampler,
+    Sampler,
+    default_collate,
+    get_worker_info,
+)
 
 from gkdata.geometry import affine_grasps, letterbox_matrix
 from gkdata.render import RenderSettings, pad_targets, render_targets
@@ -140,7 +147,7 @@ class AugmentOptions:
             raise ValueError(f"flip must be a probability in [0, 1], got {self.flip}")
 
     @classmethod
-    def identity(cls) -> "AugmentOptions":
+    def identity(cls) -> AugmentOptions:
         """Options whose every draw is the identity (for tests and ablations)."""
         return cls(scale=(1.0, 1.0), rotation=(0.0, 0.0), shift=0.0, flip=0.0)
 
@@ -166,7 +173,9 @@ class DepthOptions:
     def __post_init__(self) -> None:
         r = self.fixed_range
         if r is not None and not (math.isfinite(r[0]) and r[0] < r[1] < math.inf):
-            raise ValueError(f"depth range must be (near, far) metres with near < far, got {self.fixed_range}")
+            raise ValueError(
+                f"depth range must be (near, far) metres with near < far, got {self.fixed_range}"
+            )
         if not (0 <= self.clip < 0.5):
             raise ValueError(f"depth clip must be in [0, 0.5), got {self.clip}")
         if not (0 <= int(self.fill) <= 255):
@@ -183,7 +192,7 @@ class Normalization(NamedTuple):
     std: tuple[float, float, float]
 
     @classmethod
-    def coerce(cls, value: "Normalization | str | Sequence[Sequence[float]] | None") -> "Normalization":
+    def coerce(cls, value: Normalization | str | Sequence[Sequence[float]] | None) -> Normalization:
         """None -> mean 0, std 1 (input = v / 255); ``"paper-ajd"`` / ``"paper-cornell"`` -> the
         paper's published values (computed with GKNet's own, unknown, depth scaling);
         ``(mean, std)`` -> as given."""
@@ -191,7 +200,9 @@ class Normalization(NamedTuple):
             return cls((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
         if isinstance(value, str):
             if value not in PAPER_NORMALIZATION:
-                raise ValueError(f"unknown normalization {value!r}; expected one of {', '.join(PAPER_NORMALIZATION)} or (mean, std)")
+                raise ValueError(
+                    f"unknown normalization {value!r}; expected one of {', '.join(PAPER_NORMALIZATION)} or (mean, std)"
+                )
             return PAPER_NORMALIZATION[value]
         mean, std = value
         mean_t = tuple(float(x) for x in mean)
@@ -206,7 +217,7 @@ class Normalization(NamedTuple):
         return {"mean": list(self.mean), "std": list(self.std)}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Sequence[float]]) -> "Normalization":
+    def from_dict(cls, d: dict[str, Sequence[float]]) -> Normalization:
         return cls.coerce((d["mean"], d["std"]))
 
     def lut(self) -> np.ndarray:
@@ -270,7 +281,9 @@ def _depth_range(d: np.ndarray, opts: DepthOptions, all_finite: bool = False) ->
     return float(low[k1]), hi
 
 
-def _depth_u8(d: np.ndarray, opts: DepthOptions, out: np.ndarray | None = None, tmp: np.ndarray | None = None) -> np.ndarray:
+def _depth_u8(
+    d: np.ndarray, opts: DepthOptions, out: np.ndarray | None = None, tmp: np.ndarray | None = None
+) -> np.ndarray:
     """:func:`depth_to_uint8` of a float32 (H, W) map into ``out`` (uint8, or new), with ``tmp``
     (float32 (H, W)) as work space when given."""
     all_finite = bool(np.isfinite(d).all())  # the usual case: no invalid pixel, one fast pass to know it
@@ -374,8 +387,14 @@ def augment_matrix(rng: np.random.Generator, opts: AugmentOptions, input_size: t
     return m
 
 
-def _warp(img: np.ndarray, matrix: np.ndarray, size: tuple[int, int], border: tuple[int, int, int], antialias: bool,
-          scratch: _Scratch | None = None) -> np.ndarray:
+def _warp(
+    img: np.ndarray,
+    matrix: np.ndarray,
+    size: tuple[int, int],
+    border: tuple[int, int, int],
+    antialias: bool,
+    scratch: _Scratch | None = None,
+) -> np.ndarray:
     """``cv2.warpAffine`` of a uint8 image by ``matrix`` (source -> output pixels), anti-aliased
     for downscales: an integer ``INTER_AREA`` reduction by ``k = floor(1 / s)`` (its own pixel
     grid folded into the matrix), then a Gaussian of sigma ``(1 / s' - 1) / 2`` for what is left.
@@ -398,10 +417,23 @@ def _warp(img: np.ndarray, matrix: np.ndarray, size: tuple[int, int], border: tu
             s = math.sqrt(abs(float(np.linalg.det(m[:, :2]))))
         if s < 1.0 - 1e-6:
             sigma = (1.0 / s - 1.0) / 2.0
-            img = cv2.GaussianBlur(img, (0, 0), dst=buf("warp_blur", img.shape[:2]), sigmaX=sigma, sigmaY=sigma,
-                                   borderType=cv2.BORDER_REFLECT)
-    return cv2.warpAffine(img, m, (int(size[0]), int(size[1])), dst=buf("warp_out", (int(size[1]), int(size[0]))),
-                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+            img = cv2.GaussianBlur(
+                img,
+                (0, 0),
+                dst=buf("warp_blur", img.shape[:2]),
+                sigmaX=sigma,
+                sigmaY=sigma,
+                borderType=cv2.BORDER_REFLECT,
+            )
+    return cv2.warpAffine(
+        img,
+        m,
+        (int(size[0]), int(size[1])),
+        dst=buf("warp_out", (int(size[1]), int(size[0]))),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=border,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -423,16 +455,23 @@ def transform_options(preprocess: dict[str, Any] | None) -> dict[str, Any]:
         raise TypeError(f"preprocess must be a dict, got {type(preprocess).__name__}")
     d = preprocess.get("depth") or {}
     rng = d.get("fixed_range")
-    depth = DepthOptions(fixed_range=None if rng is None else (float(rng[0]), float(rng[1])),
-                         clip=float(d.get("clip", DepthOptions.clip)), fill=int(d.get("fill", DepthOptions.fill)))
+    depth = DepthOptions(
+        fixed_range=None if rng is None else (float(rng[0]), float(rng[1])),
+        clip=float(d.get("clip", DepthOptions.clip)),
+        fill=int(d.get("fill", DepthOptions.fill)),
+    )
     channels = str(preprocess.get("channels", "RGD"))
     if channels not in _CHANNEL_ORDERS:
         raise ValueError(f"channels must be one of {', '.join(_CHANNEL_ORDERS)}, got {channels!r}")
     border = preprocess.get("depth_border")
     if border is not None and not 0 <= int(border) <= 255:
         raise ValueError(f"depth_border must be 0-255, got {border!r}")
-    return {"depth": depth, "antialias": bool(preprocess.get("antialias", True)), "channels": channels,
-            "depth_border": None if border is None else int(border)}
+    return {
+        "depth": depth,
+        "antialias": bool(preprocess.get("antialias", True)),
+        "channels": channels,
+        "depth_border": None if border is None else int(border),
+    }
 
 
 class GraspTransform:
@@ -474,7 +513,9 @@ class GraspTransform:
     ):
         if max_grasps < 1:
             raise ValueError(f"max_grasps must be >= 1, got {max_grasps}")
-        self.settings = RenderSettings((int(input_size), int(input_size)), int(num_classes), int(stride), radius)
+        self.settings = RenderSettings(
+            (int(input_size), int(input_size)), int(num_classes), int(stride), radius
+        )
         self.input_size = int(input_size)
         self.augment = bool(augment)
         self.aug = aug
@@ -521,14 +562,26 @@ class GraspTransform:
     def rgd_input(self, rgb: np.ndarray, depth: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         """``(S, S, 3)`` uint8 RG-D network input before whitening."""
         fill = self.depth_border
-        return _warp(rgd_image(rgb, depth, self.depth), matrix, (self.input_size, self.input_size), (0, 0, fill), self.antialias)
+        return _warp(
+            rgd_image(rgb, depth, self.depth),
+            matrix,
+            (self.input_size, self.input_size),
+            (0, 0, fill),
+            self.antialias,
+        )
 
     def _rgd_input_scratch(self, rgb: np.ndarray, depth: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         """:meth:`rgd_input` in this thread's work arrays (valid until the next call)."""
         sc = self._scratch
         fill = self.depth_border
-        return _warp(_rgd_scratch(rgb, depth, self.depth, sc), matrix, (self.input_size, self.input_size), (0, 0, fill),
-                     self.antialias, sc)
+        return _warp(
+            _rgd_scratch(rgb, depth, self.depth, sc),
+            matrix,
+            (self.input_size, self.input_size),
+            (0, 0, fill),
+            self.antialias,
+            sc,
+        )
 
     def whiten(self, img: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``(S, S, 3)`` uint8 -> ``(3, S, S)`` float32 ``(v / 255 - mean) / std`` (a lookup table
@@ -537,15 +590,25 @@ class GraspTransform:
         if out is None:
             out = np.empty((3, h, w), np.float32)
         elif out.shape != (3, h, w) or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise ValueError(f"whiten: out must be a C-contiguous float32 array of shape {(3, h, w)}, got {out.dtype} {out.shape}")
+            raise ValueError(
+                f"whiten: out must be a C-contiguous float32 array of shape {(3, h, w)}, got {out.dtype} {out.shape}"
+            )
         sc = self._scratch
         planes = cv2.split(img, [sc.get(f"plane{c}", (h, w)) for c in range(3)])
         for c, src in enumerate(_CHANNEL_ORDERS[self.channels]):  # input index c holds RG-D plane src
             cv2.LUT(planes[src], self._lut[c].reshape(1, 256), dst=out[c])
         return out
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, grasps: np.ndarray, *, rng: np.random.Generator | None = None,
-                 out: dict[str, Any] | None = None, clear: bool = True) -> dict[str, Any]:
+    def __call__(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        grasps: np.ndarray,
+        *,
+        rng: np.random.Generator | None = None,
+        out: dict[str, Any] | None = None,
+        clear: bool = True,
+    ) -> dict[str, Any]:
         """The example. Shapes (S = input size, C classes, Ho = S / R, M = ``max_grasps``, N grasps):
 
         ``input`` (3, S, S) float32; ``lm``, ``rm`` (C, Ho, Ho) and ``ct`` (1, Ho, Ho) float32
@@ -569,8 +632,13 @@ class GraspTransform:
             x = torch.from_numpy(self.whiten(img))
             heat = {"lm": torch.from_numpy(t.lm), "rm": torch.from_numpy(t.rm), "ct": torch.from_numpy(t.ct)}
         else:
-            bufs = {k: out[k] if isinstance(out[k], torch.Tensor) else torch.from_numpy(out[k]) for k in ("input", "lm", "rm", "ct")}
-            t = render_targets(g, self.settings, out=tuple(bufs[k].numpy() for k in ("lm", "rm", "ct")), clear=clear)
+            bufs = {
+                k: out[k] if isinstance(out[k], torch.Tensor) else torch.from_numpy(out[k])
+                for k in ("input", "lm", "rm", "ct")
+            }
+            t = render_targets(
+                g, self.settings, out=tuple(bufs[k].numpy() for k in ("lm", "rm", "ct")), clear=clear
+            )
             self.whiten(img, out=bufs["input"].numpy())
             x = bufs["input"]
             heat = {k: bufs[k] for k in ("lm", "rm", "ct")}
@@ -613,7 +681,10 @@ def split_keys(
     if keys is not None:
         missing = [k for k in all_keys if k not in store]
         if missing:
-            raise KeyError(f"{store.path}: no such samples: {', '.join(missing[:5])}" + (" ..." if len(missing) > 5 else ""))
+            raise KeyError(
+                f"{store.path}: no such samples: {', '.join(missing[:5])}"
+                + (" ..." if len(missing) > 5 else "")
+            )
     if split is None:
         return all_keys
     if split not in SPLITS:
@@ -622,14 +693,17 @@ def split_keys(
     if not image_wise:
         lacking = [k for k, o in objects.items() if o is None]
         if lacking:
-            raise ValueError(f"{store.path}: {len(lacking)} samples have no object id (e.g. {lacking[0]!r}), so an object-wise "
-                             "split is impossible; give Cornell's z.txt or an object map at ingest, or split image-wise "
-                             "(gknet train / eval --split-mode image; image_wise_split=True)")
+            raise ValueError(
+                f"{store.path}: {len(lacking)} samples have no object id (e.g. {lacking[0]!r}), so an object-wise "
+                "split is impossible; give Cornell's z.txt or an object map at ingest, or split image-wise "
+                "(gknet train / eval --split-mode image; image_wise_split=True)"
+            )
     return [k for k in all_keys if split_of(k, objects[k], fractions) == split]
 
 
-def _read_arrays(store: Store, key: str, depth_array: str, *, writeable: bool = True
-                 ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+def _read_arrays(
+    store: Store, key: str, depth_array: str, *, writeable: bool = True
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """(rgb, depth, grasps) of one sample, decoding only those arrays (:meth:`Store.read`;
     ``store[key]`` also inflates a Jacquard sample's stereo depth and mask, ~2x the work)."""
     a = store.read(key, ("rgb", depth_array, "grasps"), writeable=writeable)
@@ -684,9 +758,20 @@ class GraspDataset(Dataset):
         max_skips: int = 16,
     ):
         self.store_path = os.fspath(store_path)
-        self.transform = GraspTransform(input_size=input_size, num_classes=num_classes, stride=stride, radius=radius,
-                                        augment=augment, aug=aug, norm=norm, max_grasps=max_grasps, depth=depth,
-                                        antialias=antialias, channels=channels, depth_border=depth_border)
+        self.transform = GraspTransform(
+            input_size=input_size,
+            num_classes=num_classes,
+            stride=stride,
+            radius=radius,
+            augment=augment,
+            aug=aug,
+            norm=norm,
+            max_grasps=max_grasps,
+            depth=depth,
+            antialias=antialias,
+            channels=channels,
+            depth_border=depth_border,
+        )
         if depth_array not in ("depth", "stereo_depth"):
             raise ValueError(f"depth_array must be 'depth' or 'stereo_depth', got {depth_array!r}")
         self.depth_array = depth_array
@@ -696,7 +781,9 @@ class GraspDataset(Dataset):
         self.max_skips = int(max_skips)
         store = open_store(self.store_path)
         try:
-            self.keys: list[str] = split_keys(store, split, keys, fractions=split_fractions, image_wise=image_wise_split)
+            self.keys: list[str] = split_keys(
+                store, split, keys, fractions=split_fractions, image_wise=image_wise_split
+            )
             self.source = store.source
         finally:
             store.close()
@@ -733,8 +820,16 @@ class GraspDataset(Dataset):
     def __len__(self) -> int:
         return len(self.keys)
 
-    def load(self, index: int, *, epoch: int | None = None, attempt: int = 0, rng_index: int | None = None,
-             out: dict[str, Any] | None = None, clear: bool = True) -> dict[str, Any]:
+    def load(
+        self,
+        index: int,
+        *,
+        epoch: int | None = None,
+        attempt: int = 0,
+        rng_index: int | None = None,
+        out: dict[str, Any] | None = None,
+        clear: bool = True,
+    ) -> dict[str, Any]:
         """The example of dataset index ``index`` (no bad-sample handling: errors propagate).
         ``out`` / ``clear``: buffers to write the input and heatmaps into (:class:`GraspTransform`)."""
         key = self.keys[index]
@@ -743,13 +838,21 @@ class GraspDataset(Dataset):
         if rgb is None:
             raise SampleError(f"{self.store_path}: sample {key!r} has no rgb image")
         if depth is None:
-            raise SampleError(f"{self.store_path}: sample {key!r} has no {self.depth_array!r} (RG-D input needs depth)")
+            raise SampleError(
+                f"{self.store_path}: sample {key!r} has no {self.depth_array!r} (RG-D input needs depth)"
+            )
         if grasps is None:
             grasps = np.zeros((0, 5), np.float32)
         if depth.shape != rgb.shape[:2]:
-            raise SampleError(f"{self.store_path}: sample {key!r}: depth {depth.shape} and rgb {rgb.shape[:2]} differ in size")
+            raise SampleError(
+                f"{self.store_path}: sample {key!r}: depth {depth.shape} and rgb {rgb.shape[:2]} differ in size"
+            )
         e = self.epoch if epoch is None else int(epoch)
-        rng = sample_rng(self.seed, e, index if rng_index is None else rng_index, attempt) if self.transform.augment else None
+        rng = (
+            sample_rng(self.seed, e, index if rng_index is None else rng_index, attempt)
+            if self.transform.augment
+            else None
+        )
         ex = self.transform(rgb, depth, grasps, rng=rng, out=out, clear=clear)
         ex["key"] = key
         ex["index"] = int(index)
@@ -765,9 +868,14 @@ class GraspDataset(Dataset):
         without stacking (a copy of ~8 MB per 512 px example saved). Inside a DataLoader worker
         those tensors live in shared memory, as ``default_collate`` allocates its batches."""
         bufs = _batch_buffers(len(items), self.transform)
-        return [_BatchExample(self._fetch(item, {k: v[j] for k, v in bufs.items()}), bufs, j) for j, item in enumerate(items)]
+        return [
+            _BatchExample(self._fetch(item, {k: v[j] for k, v in bufs.items()}), bufs, j)
+            for j, item in enumerate(items)
+        ]
 
-    def _fetch(self, item: int | tuple[int, int], out: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
+    def _fetch(
+        self, item: int | tuple[int, int], out: dict[str, torch.Tensor] | None = None
+    ) -> dict[str, Any]:
         """One example with bad-sample replacement (module docstring); ``out``: zeroed buffers."""
         if isinstance(item, tuple):
             epoch, index = int(item[0]), int(item[1])
@@ -787,9 +895,15 @@ class GraspDataset(Dataset):
                 last = exc
                 key = self.keys[j]
                 self.bad_samples[key] = f"{type(exc).__name__}: {exc}"
-                warnings.warn(f"skipping bad sample {key!r} ({type(exc).__name__}: {exc}); using the next index "
-                              f"({len(self.bad_samples)} bad so far in this process)", BadSampleWarning, stacklevel=3)
-        raise SampleError(f"{self.store_path}: {self.max_skips + 1} consecutive bad samples from index {index}; last: {last}") from last
+                warnings.warn(
+                    f"skipping bad sample {key!r} ({type(exc).__name__}: {exc}); using the next index "
+                    f"({len(self.bad_samples)} bad so far in this process)",
+                    BadSampleWarning,
+                    stacklevel=3,
+                )
+        raise SampleError(
+            f"{self.store_path}: {self.max_skips + 1} consecutive bad samples from index {index}; last: {last}"
+        ) from last
 
 
 # --------------------------------------------------------------------------------------------
@@ -820,7 +934,11 @@ def compute_normalization(
     """
     store = open_store(store_path)
     try:
-        ks = split_keys(store, "train", None, image_wise=image_wise_split) if keys is None else [str(k) for k in keys]
+        ks = (
+            split_keys(store, "train", None, image_wise=image_wise_split)
+            if keys is None
+            else [str(k) for k in keys]
+        )
         if not ks:
             raise ValueError(f"{store_path}: no samples to compute normalization statistics on")
         if max_images is not None and max_images < len(ks):
@@ -837,7 +955,11 @@ def compute_normalization(
         for key in ks:
             rgb, dep, _ = _read_arrays(store, key, depth_array)
             if rgb is None or dep is None or dep.shape != rgb.shape[:2]:
-                warnings.warn(f"normalization: skipping sample {key!r} (no rgb or depth, or sizes differ)", BadSampleWarning, stacklevel=2)
+                warnings.warn(
+                    f"normalization: skipping sample {key!r} (no rgb or depth, or sizes differ)",
+                    BadSampleWarning,
+                    stacklevel=2,
+                )
                 continue
             h, w = rgb.shape[:2]
             m = letterbox_matrix((w, h), (S, S))
@@ -878,9 +1000,17 @@ def _batch_tensor(shape: tuple[int, ...], zero: bool) -> torch.Tensor:
     nothing), ordinary memory otherwise."""
     if get_worker_info() is not None:
         try:
-            storage = torch.empty(0, dtype=torch.float32)._typed_storage()._new_shared(math.prod(shape), device="cpu")
+            storage = (
+                torch.empty(0, dtype=torch.float32)
+                ._typed_storage()
+                ._new_shared(math.prod(shape), device="cpu")
+            )
             t = torch.empty(0, dtype=torch.float32).new(storage).view(shape)
-        except (AttributeError, RuntimeError, TypeError):  # pragma: no cover - private torch API moved: sent by copy then
+        except (
+            AttributeError,
+            RuntimeError,
+            TypeError,
+        ):  # pragma: no cover - private torch API moved: sent by copy then
             pass
         else:
             if zero:
@@ -889,7 +1019,7 @@ def _batch_tensor(shape: tuple[int, ...], zero: bool) -> torch.Tensor:
     return torch.from_numpy(np.zeros(shape, np.float32) if zero else np.empty(shape, np.float32))
 
 
-def _batch_buffers(n: int, tf: "GraspTransform") -> dict[str, torch.Tensor]:
+def _batch_buffers(n: int, tf: GraspTransform) -> dict[str, torch.Tensor]:
     """Batch tensors for ``n`` examples of ``tf``: ``input`` (uninitialised: fully written) and
     the zeroed heatmaps."""
     s = tf.input_size
@@ -921,8 +1051,14 @@ def _shared_fields(batch: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
     for name, t in bufs.items():
         if t.shape[0] != len(batch):
             return {}
-        if all(isinstance(b.get(name), torch.Tensor) and b[name].data_ptr() == t[j].data_ptr() and b[name].shape == t.shape[1:]
-               and b[name].dtype == t.dtype and b[name].is_contiguous() for j, b in enumerate(batch)):
+        if all(
+            isinstance(b.get(name), torch.Tensor)
+            and b[name].data_ptr() == t[j].data_ptr()
+            and b[name].shape == t.shape[1:]
+            and b[name].dtype == t.dtype
+            and b[name].is_contiguous()
+            for j, b in enumerate(batch)
+        ):
             out[name] = t
     return out
 
@@ -950,7 +1086,9 @@ def collate(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
             out[name] = list(vals)
         elif isinstance(v0, torch.Tensor):
             if any(v.shape != v0.shape for v in vals):
-                raise ValueError(f"collate: field {name!r} has shapes {sorted({tuple(v.shape) for v in vals})} across the batch")
+                raise ValueError(
+                    f"collate: field {name!r} has shapes {sorted({tuple(v.shape) for v in vals})} across the batch"
+                )
             # torch's own stacking: inside a DataLoader worker it writes the batch straight into
             # shared memory, saving the copy that sending a private tensor to the main process costs
             out[name] = default_collate(vals)
@@ -984,7 +1122,9 @@ class EpochSampler(Sampler):
         self.epoch = 0
         self.inner: DistributedSampler | None = None
         if distributed:
-            self.inner = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=drop_last)
+            self.inner = DistributedSampler(
+                dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=drop_last
+            )
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -999,7 +1139,9 @@ class EpochSampler(Sampler):
             order = list(self.inner)
         elif self.shuffle:
             g = torch.Generator()
-            g.manual_seed(int(np.random.SeedSequence([self.seed, self.epoch]).generate_state(1, np.uint64)[0] >> 1))
+            g.manual_seed(
+                int(np.random.SeedSequence([self.seed, self.epoch]).generate_state(1, np.uint64)[0] >> 1)
+            )
             order = torch.randperm(self.n, generator=g).tolist()
         else:
             order = list(range(self.n))
@@ -1057,17 +1199,38 @@ def make_loader(
     start-up when the parent is known to be clean."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    sampler = EpochSampler(dataset, shuffle=shuffle, seed=seed, distributed=distributed, num_replicas=num_replicas, rank=rank,
-                           drop_last=drop_last)
+    sampler = EpochSampler(
+        dataset,
+        shuffle=shuffle,
+        seed=seed,
+        distributed=distributed,
+        num_replicas=num_replicas,
+        rank=rank,
+        drop_last=drop_last,
+    )
     g = torch.Generator()
     g.manual_seed(int(seed))
     kw: dict[str, Any] = {}
     if workers > 0:
         methods = multiprocessing.get_all_start_methods()
         ctx = multiprocessing.get_context(start_method if start_method in methods else "spawn")
-        kw = {"persistent_workers": persistent_workers, "prefetch_factor": prefetch_factor, "multiprocessing_context": ctx}
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=int(workers), collate_fn=collate_fn,
-                      worker_init_fn=worker_init, generator=g, drop_last=drop_last, pin_memory=pin_memory, **kw)
+        kw = {
+            "persistent_workers": persistent_workers,
+            "prefetch_factor": prefetch_factor,
+            "multiprocessing_context": ctx,
+        }
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=int(workers),
+        collate_fn=collate_fn,
+        worker_init_fn=worker_init,
+        generator=g,
+        drop_last=drop_last,
+        pin_memory=pin_memory,
+        **kw,
+    )
 
 
 def set_epoch(loader: DataLoader, epoch: int) -> None:

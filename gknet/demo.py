@@ -69,29 +69,46 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     N = 7 if opts.train_epochs > 0 else 5
 
     t = time.perf_counter()
-    manifest = synth_dataset(SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size,
-                                          views=opts.views))
+    manifest = synth_dataset(
+        SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size, views=opts.views)
+    )
     defects = sum(1 for i in manifest["images"] if i["defect"])
-    steps["synth"] = {"images": len(manifest["images"]), "defects": defects, "seconds": round(time.perf_counter() - t, 2)}
-    say(f"[1/{N}] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)")
+    steps["synth"] = {
+        "images": len(manifest["images"]),
+        "defects": defects,
+        "seconds": round(time.perf_counter() - t, 2),
+    }
+    say(
+        f"[1/{N}] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)"
+    )
 
     t = time.perf_counter()
     store_path = out / f"{opts.fmt}.h5"
     omap = out / "synth" / "object_map.txt"
-    rep = ingest(IngestOptions(opts.fmt, str(out / "synth"), str(store_path),
-                               object_map=str(omap) if opts.fmt == "cornell" else None))
+    rep = ingest(
+        IngestOptions(
+            opts.fmt,
+            str(out / "synth"),
+            str(store_path),
+            object_map=str(omap) if opts.fmt == "cornell" else None,
+        )
+    )
     steps["ingest"] = {k: rep[k] for k in ("samples", "skipped", "grasps", "dropped_grasps", "problems")}
     steps["ingest"]["seconds"] = round(time.perf_counter() - t, 2)
-    say(f"[2/{N}] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
-        f"and reported, into {store_path}")
+    say(
+        f"[2/{N}] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
+        f"and reported, into {store_path}"
+    )
 
     eval_path = store_path
     t = time.perf_counter()
     if opts.fmt == "jacquard":
         eval_path, steps["build_ajd"] = _build_ajd(store_path, out, manifest, opts.size)
         b = steps["build_ajd"]
-        say(f"[3/{N}] build-ajd: kept {b['kept']}, dropped {b['dropped']} (rules: {b['rule_pending']} pending, answered "
-            f"from the manifest); filter vs planted defects: precision {b['precision']:.2f}, recall {b['recall']:.2f}")
+        say(
+            f"[3/{N}] build-ajd: kept {b['kept']}, dropped {b['dropped']} (rules: {b['rule_pending']} pending, answered "
+            f"from the manifest); filter vs planted defects: precision {b['precision']:.2f}, recall {b['recall']:.2f}"
+        )
     else:
         steps["build_ajd"] = {"skipped": "the AJD filter applies to Jacquard"}
         say(f"[3/{N}] build-ajd: skipped (the AJD filter applies to Jacquard)")
@@ -107,17 +124,21 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     write_derived(eval_path, "targets", arrays, attrs)
     steps["render_gt"] = dict(attrs["summary"], seconds=round(time.perf_counter() - t, 2))
     rs = attrs["summary"]
-    say(f"[4/{N}] render-gt: {rs['kept']} of {rs['distinct_grasps']} distinct grasps kept after the collision-free mapping "
+    say(
+        f"[4/{N}] render-gt: {rs['kept']} of {rs['distinct_grasps']} distinct grasps kept after the collision-free mapping "
         f"({100 * rs['collision_drop_rate']:.1f} % lost to collisions; {rs['duplicate_keypoints']} of {rs['grasps']} grasps "
-        "repeat another's keypoints)")
+        "repeat another's keypoints)"
+    )
 
     t = time.perf_counter()
     ev = evaluate_oracle(open_store(eval_path), preset=preset, input_size=gt_size)
     steps["eval_oracle"] = {k: ev[k] for k in ("samples", "top1_accuracy", "top5_accuracy", "height")}
     steps["eval_oracle"]["input_size"] = gt_size
     steps["eval_oracle"]["seconds"] = round(time.perf_counter() - t, 2)
-    say(f"[5/{N}] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
-        f"on {ev['samples']} images at the network's input size {gt_size} px (the ceiling the ground truth allows)")
+    say(
+        f"[5/{N}] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
+        f"on {ev['samples']} images at the network's input size {gt_size} px (the ceiling the ground truth allows)"
+    )
 
     if opts.train_epochs > 0:
         steps["train"], steps["eval"] = _train_and_eval(eval_path, out, opts, preset, say, N)
@@ -125,14 +146,23 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     rrd = out / "demo.rrd"
     _save_recording(eval_path, rrd)
     verdict, sentence = headline(steps, opts)
-    summary = {"out": str(out), "format": opts.fmt, "options": _options(opts), "steps": steps, "recording": str(rrd),
-               "verdict": verdict, "headline": sentence, "seconds": round(time.perf_counter() - t0, 2)}
+    summary = {
+        "out": str(out),
+        "format": opts.fmt,
+        "options": _options(opts),
+        "steps": steps,
+        "recording": str(rrd),
+        "verdict": verdict,
+        "headline": sentence,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
     atomic_write(out / "summary.json", dumps(summary, indent=1))
     return summary
 
 
-def _train_and_eval(store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None],
-                    n_steps: int) -> tuple[dict[str, Any], dict[str, Any]]:
+def _train_and_eval(
+    store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None], n_steps: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """A short GKNet training (``opts.train_arch``, small input) and its evaluation on held-out
     objects (the test split; val when test is empty)."""
     from gkdata.store import open_store
@@ -143,47 +173,97 @@ def _train_and_eval(store_path: Path, out: Path, opts: DemoOptions, preset: str,
 
     image_wise = preset == "cornell"
     t = time.perf_counter()
-    cfg = TrainConfig(store=str(store_path), out=str(out / "run"), arch=opts.train_arch, input_size=opts.train_input,
-                      epochs=opts.train_epochs, lr=opts.train_lr, lr_steps=[max(1, opts.train_epochs - opts.train_lr_drop)],
-                      batch_size=opts.train_batch,
-                      seed=opts.seed, aug_scale=[0.8, 1.2], aug_shift=0.1, image_wise_split=image_wise)
+    cfg = TrainConfig(
+        store=str(store_path),
+        out=str(out / "run"),
+        arch=opts.train_arch,
+        input_size=opts.train_input,
+        epochs=opts.train_epochs,
+        lr=opts.train_lr,
+        lr_steps=[max(1, opts.train_epochs - opts.train_lr_drop)],
+        batch_size=opts.train_batch,
+        seed=opts.seed,
+        aug_scale=[0.8, 1.2],
+        aug_shift=0.1,
+        image_wise_split=image_wise,
+    )
     s = train(cfg, say=lambda m: None, progress=False)
     store = open_store(store_path)
     train_objects = {store.object_id(k) for k in split_keys(store, "train", image_wise=image_wise)}
-    tr = {"arch": opts.train_arch, "epochs": s["epochs"], "steps": s["steps"], "train_samples": s["train_samples"],
-          "train_objects": len(train_objects), "val_samples": s["val_samples"],
-          "best_epoch": s["best"]["epoch"], "best_val_top1": s["best"]["value"], "parameters": s["parameters"],
-          "seconds": round(time.perf_counter() - t, 2), "checkpoint": str(out / "run" / "best.pt")}
-    best = ("no val split" if s["best"]["value"] is None
-            else f"best val top-1 {100 * s['best']['value']:.1f} % at epoch {s['best']['epoch']}")
-    say(f"[6/{n_steps}] gknet train: {opts.train_arch}, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} "
-        f"images of {len(train_objects)} objects, {best} -> {out / 'run' / 'best.pt'}")
+    tr = {
+        "arch": opts.train_arch,
+        "epochs": s["epochs"],
+        "steps": s["steps"],
+        "train_samples": s["train_samples"],
+        "train_objects": len(train_objects),
+        "val_samples": s["val_samples"],
+        "best_epoch": s["best"]["epoch"],
+        "best_val_top1": s["best"]["value"],
+        "parameters": s["parameters"],
+        "seconds": round(time.perf_counter() - t, 2),
+        "checkpoint": str(out / "run" / "best.pt"),
+    }
+    best = (
+        "no val split"
+        if s["best"]["value"] is None
+        else f"best val top-1 {100 * s['best']['value']:.1f} % at epoch {s['best']['epoch']}"
+    )
+    say(
+        f"[6/{n_steps}] gknet train: {opts.train_arch}, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} "
+        f"images of {len(train_objects)} objects, {best} -> {out / 'run' / 'best.pt'}"
+    )
     t = time.perf_counter()
     model, ck = load_model(out / "run" / "best.pt")
     ds = None
     for split in ("test", "val"):  # with very few objects the test split can be empty
         try:
-            ds = GraspDataset(store_path, split=split, input_size=opts.train_input, num_classes=int(ck["num_classes"]),
-                              norm=Normalization.from_dict(ck["normalization"]), image_wise_split=image_wise)
+            ds = GraspDataset(
+                store_path,
+                split=split,
+                input_size=opts.train_input,
+                num_classes=int(ck["num_classes"]),
+                norm=Normalization.from_dict(ck["normalization"]),
+                image_wise_split=image_wise,
+            )
             break
         except ValueError:
             continue
     if ds is None:
         store.close()
         say(f"[7/{n_steps}] gknet eval: skipped: no held-out objects (too few images; use a larger -n)")
-        return tr, {"split": None, "samples": 0, "objects": 0, "unseen_objects": 0, "top1_accuracy": None,
-                    "top5_accuracy": None, "top1_accuracy_no_filter": None, "seconds": 0.0}
+        return tr, {
+            "split": None,
+            "samples": 0,
+            "objects": 0,
+            "unseen_objects": 0,
+            "top1_accuracy": None,
+            "top5_accuracy": None,
+            "top1_accuracy_no_filter": None,
+            "seconds": 0.0,
+        }
     objects = {store.object_id(k) for k in ds.keys}
     store.close()
     ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
-    e = {"split": split, "samples": ev["samples"], "objects": len(objects), "unseen_objects": len(objects - train_objects),
-         "top1_accuracy": ev["top1_accuracy"], "top5_accuracy": ev["top5_accuracy"],
-         "top1_accuracy_no_filter": ev["top1_accuracy_no_filter"], "seconds": round(time.perf_counter() - t, 2)}
-    unseen = ("objects never seen in training" if e["unseen_objects"] == e["objects"]
-              else f"{e['unseen_objects']} of its {e['objects']} objects never seen in training")
-    say(f"[7/{n_steps}] gknet eval: top-1 {100 * e['top1_accuracy']:.1f} % (without the orientation filter "
+    e = {
+        "split": split,
+        "samples": ev["samples"],
+        "objects": len(objects),
+        "unseen_objects": len(objects - train_objects),
+        "top1_accuracy": ev["top1_accuracy"],
+        "top5_accuracy": ev["top5_accuracy"],
+        "top1_accuracy_no_filter": ev["top1_accuracy_no_filter"],
+        "seconds": round(time.perf_counter() - t, 2),
+    }
+    unseen = (
+        "objects never seen in training"
+        if e["unseen_objects"] == e["objects"]
+        else f"{e['unseen_objects']} of its {e['objects']} objects never seen in training"
+    )
+    say(
+        f"[7/{n_steps}] gknet eval: top-1 {100 * e['top1_accuracy']:.1f} % (without the orientation filter "
         f"{100 * e['top1_accuracy_no_filter']:.1f} %), top-5 {100 * e['top5_accuracy']:.1f} % on the {ev['samples']} "
-        f"{split} images ({unseen})")
+        f"{split} images ({unseen})"
+    )
     return tr, e
 
 
@@ -199,33 +279,53 @@ def headline(steps: dict[str, Any], opts: DemoOptions) -> tuple[str, str]:
     """
     if "train" not in steps:
         o = steps["eval_oracle"]
-        return "not_trained", (f"No training (--train-epochs 0): the ground truth itself scores top-1 "
-                               f"{100 * o['top1_accuracy']:.0f} % through GKNet's decoder and metric (the ceiling).")
+        return "not_trained", (
+            f"No training (--train-epochs 0): the ground truth itself scores top-1 "
+            f"{100 * o['top1_accuracy']:.0f} % through GKNet's decoder and metric (the ceiling)."
+        )
     tr, ev = steps["train"], steps["eval"]
     if ev["split"] is None:
-        return "no_test", (f"GKNet trained for {tr['epochs']} epochs, but no objects were left to test it on "
-                           "(too few images: use a larger -n).")
+        return "no_test", (
+            f"GKNet trained for {tr['epochs']} epochs, but no objects were left to test it on "
+            "(too few images: use a larger -n)."
+        )
     top1 = ev["top1_accuracy"]
     on = f"{ev['samples']} images of {ev['objects']} objects"
-    on += (" it never saw in training" if ev["unseen_objects"] == ev["objects"]
-           else f" ({ev['unseen_objects']} of them never seen in training)")
+    on += (
+        " it never saw in training"
+        if ev["unseen_objects"] == ev["objects"]
+        else f" ({ev['unseen_objects']} of them never seen in training)"
+    )
     pct = f"top-1 {100 * top1:.0f} % on {on}"
     if top1 >= LEARNED_TOP1:
         return "learned", f"GKNet learned to grasp unseen objects: {pct}."
     if top1 >= 0.5:
         return "learning", f"GKNet is learning, not there yet after {tr['epochs']} epochs: {pct}."
-    return "not_learned", (f"GKNet has not learned the task yet after {tr['epochs']} epochs: {pct} "
-                           f"(the defaults train {DemoOptions.train_epochs} epochs on {DemoOptions.n} images).")
+    return "not_learned", (
+        f"GKNet has not learned the task yet after {tr['epochs']} epochs: {pct} "
+        f"(the defaults train {DemoOptions.train_epochs} epochs on {DemoOptions.n} images)."
+    )
 
 
 def _options(opts: DemoOptions) -> dict[str, Any]:
     """What the run was asked for (summary.json ``options``)."""
-    return {"images": opts.n, "seed": opts.seed, "size": opts.size, "views": opts.views, "train_epochs": opts.train_epochs,
-            "train_input": opts.train_input, "train_arch": opts.train_arch, "train_lr": opts.train_lr,
-            "train_lr_drop": opts.train_lr_drop, "train_batch": opts.train_batch}
+    return {
+        "images": opts.n,
+        "seed": opts.seed,
+        "size": opts.size,
+        "views": opts.views,
+        "train_epochs": opts.train_epochs,
+        "train_input": opts.train_input,
+        "train_arch": opts.train_arch,
+        "train_lr": opts.train_lr,
+        "train_lr_drop": opts.train_lr_drop,
+        "train_batch": opts.train_batch,
+    }
 
 
-def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int) -> tuple[Path, dict[str, Any]]:
+def _build_ajd(
+    store_path: Path, out: Path, manifest: dict[str, Any], size: int
+) -> tuple[Path, dict[str, Any]]:
     """Rule decisions, then the pending queue answered from the manifest (a defect -> reject with
     its kind as the reason, a clean image -> keep), then the AJD store."""
     from gkdata.curate import CurationParams, build_ajd, decide, ratios_for_store, review_queue
@@ -242,7 +342,9 @@ def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int)
             kind = defect.get(d.key)
             w.record(d.key, "reject" if kind else "keep", reason=kind)
     report, final = build_ajd(store_path, ajd, params)
-    flagged = {d.key for d in rules if d.decision != "keep"}  # rules that did not keep: dropped or sent to review
+    flagged = {
+        d.key for d in rules if d.decision != "keep"
+    }  # rules that did not keep: dropped or sent to review
     bad = {k for k, d in defect.items() if d}
     tp = len(flagged & bad)
     kept_bad = sorted(d.key for d in final if d.decision == "keep" and d.key in bad)
@@ -252,11 +354,17 @@ def _build_ajd(store_path: Path, out: Path, manifest: dict[str, Any], size: int)
         e["planted"] += 1
         e["kept"] += k in kept_bad
     return ajd, {
-        "kept": report["kept"], "dropped": report["dropped"], "pending": report["pending"],
-        "rule_keep": sum(d.decision == "keep" for d in rules), "rule_drop": sum(d.decision == "drop" for d in rules),
-        "rule_pending": len(queue), "planted_defects": len(bad), "defects_kept": len(kept_bad),
+        "kept": report["kept"],
+        "dropped": report["dropped"],
+        "pending": report["pending"],
+        "rule_keep": sum(d.decision == "keep" for d in rules),
+        "rule_drop": sum(d.decision == "drop" for d in rules),
+        "rule_pending": len(queue),
+        "planted_defects": len(bad),
+        "defects_kept": len(kept_bad),
         "defects_by_kind": dict(sorted(by_kind.items())),
-        "precision": tp / len(flagged) if flagged else 1.0, "recall": tp / len(bad) if bad else 1.0,
+        "precision": tp / len(flagged) if flagged else 1.0,
+        "recall": tp / len(bad) if bad else 1.0,
         "ratio_histogram": report["ratio_histogram"]["counts"],
     }
 

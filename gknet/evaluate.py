@@ -81,7 +81,10 @@ def evaluate_oracle(
         if train:
             height, h_source = mean_height(store, train), "mean h of the train split"
         else:
-            height, h_source = mean_height(store, keys), "mean h of the evaluated samples (the train split is empty)"
+            height, h_source = (
+                mean_height(store, keys),
+                "mean h of the evaluated samples (the train split is empty)",
+            )
     rows: list[dict[str, Any]] = []
     totals = {"grasps": 0, "kept": 0, "dropped_collision": 0, "duplicate_keypoints": 0, "dropped_outside": 0}
     unusable: list[dict[str, str]] = []
@@ -94,7 +97,9 @@ def evaluate_oracle(
                 unusable.append({"key": k, "reason": f"StoreError: {exc}"})
                 continue
             if s.rgb is None or s.grasps is None:
-                unusable.append({"key": k, "reason": f"the sample has no {'rgb' if s.rgb is None else 'grasps'} array"})
+                unusable.append(
+                    {"key": k, "reason": f"the sample has no {'rgb' if s.rgb is None else 'grasps'} array"}
+                )
             else:
                 batch.append(s)
         if not batch:
@@ -116,17 +121,31 @@ def evaluate_oracle(
         for i, s in enumerate(batch):
             valid = out.valid[i].numpy()
             pred_in = out.grasps[i].numpy()[valid]
-            pred = affine_grasps(pred_in, invert_affine(mats[i])) if len(pred_in) else np.zeros((0, 5), np.float32)
+            pred = (
+                affine_grasps(pred_in, invert_affine(mats[i]))
+                if len(pred_in)
+                else np.zeros((0, 5), np.float32)
+            )
             top1 = bool(len(pred)) and grasp_correct(pred[0], s.grasps, h=height)
             top5 = any(grasp_correct(p, s.grasps, h=height) for p in pred[:5])
-            rows.append({"key": s.key, "grasps": len(s.grasps), "kept": targets[i].num_kept, "predictions": int(valid.sum()),
-                         "top1": top1, "top5": top5})
+            rows.append(
+                {
+                    "key": s.key,
+                    "grasps": len(s.grasps),
+                    "kept": targets[i].num_kept,
+                    "predictions": int(valid.sum()),
+                    "top1": top1,
+                    "top5": top5,
+                }
+            )
         if progress:
             progress(len(rows) + len(unusable), len(keys))
     n = len(rows)
     if not n:
-        raise StoreError(f"{store.path}: none of the {len(keys)} samples of split {split!r} can be evaluated; "
-                         f"first: {unusable[0]['key']}: {unusable[0]['reason']}")
+        raise StoreError(
+            f"{store.path}: none of the {len(keys)} samples of split {split!r} can be evaluated; "
+            f"first: {unusable[0]['key']}: {unusable[0]['reason']}"
+        )
     return {
         "mode": "oracle",
         "store": str(store.path),
@@ -144,7 +163,8 @@ def evaluate_oracle(
         "duplicate_keypoints": totals["duplicate_keypoints"],
         "distinct_grasps": totals["kept"] + totals["dropped_collision"],
         "dropped_outside": totals["dropped_outside"],
-        "collision_drop_rate": totals["dropped_collision"] / max(1, totals["kept"] + totals["dropped_collision"]),
+        "collision_drop_rate": totals["dropped_collision"]
+        / max(1, totals["kept"] + totals["dropped_collision"]),
         "render": settings.to_dict(),
         "decode": {**asdict(params), "preset": preset},
         "failures": [r["key"] for r in rows if not r["top1"]],
@@ -231,7 +251,10 @@ def evaluate_model(
                     out = model(x)
                 out = {k: v.float() for k, v in out.items()}
                 scale = float(items[0]["matrix"][0, 0])
-                dec = {"filter": decode(out, p_on, h=height * scale), "no_filter": decode(out, p_off, h=height * scale)}
+                dec = {
+                    "filter": decode(out, p_on, h=height * scale),
+                    "no_filter": decode(out, p_off, h=height * scale),
+                }
             for i, it in enumerate(items):
                 gts = store.group(it["key"])["grasps"][()]
                 inv = invert_affine(it["matrix"].numpy())

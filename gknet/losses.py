@@ -46,7 +46,18 @@ import torch.nn.functional as F
 
 __all__ = ["LossWeights", "focal_loss", "embedding_losses", "offset_loss", "gknet_loss", "stack_targets"]
 
-TARGET_KEYS = ("lm", "rm", "ct", "lm_offset", "rm_offset", "ct_offset", "lm_index", "rm_index", "ct_index", "mask")
+TARGET_KEYS = (
+    "lm",
+    "rm",
+    "ct",
+    "lm_offset",
+    "rm_offset",
+    "ct_offset",
+    "lm_index",
+    "rm_index",
+    "ct_index",
+    "mask",
+)
 
 
 @dataclass(frozen=True)
@@ -60,7 +71,9 @@ class LossWeights:
     offset: float = 1.0
 
 
-def focal_loss(logits: torch.Tensor, target: torch.Tensor, *, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+def focal_loss(
+    logits: torch.Tensor, target: torch.Tensor, *, alpha: float = 2.0, beta: float = 4.0
+) -> torch.Tensor:
     """CornerNet's penalty-reduced focal loss on a heatmap.
 
     Args:
@@ -70,7 +83,9 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, *, alpha: float = 2.0
         scalar: -(sum of the positive and negative terms) / max(1, number of positives).
     """
     if logits.shape != target.shape:
-        raise ValueError(f"heatmap logits {tuple(logits.shape)} and target {tuple(target.shape)} differ in shape")
+        raise ValueError(
+            f"heatmap logits {tuple(logits.shape)} and target {tuple(target.shape)} differ in shape"
+        )
     x = logits.float()
     y = target.to(x.dtype)
     pos = y.eq(1)
@@ -90,8 +105,16 @@ def _gather_flat(fmap: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return fmap.reshape(b, d, h * w).gather(2, idx[:, None, :].expand(b, d, idx.shape[1])).transpose(1, 2)
 
 
-def embedding_losses(lm_tag: torch.Tensor, rm_tag: torch.Tensor, lm_index: torch.Tensor, rm_index: torch.Tensor,
-                     mask: torch.Tensor, *, margin: float = 1.0, reduction: str = "mean") -> tuple[torch.Tensor, torch.Tensor]:
+def embedding_losses(
+    lm_tag: torch.Tensor,
+    rm_tag: torch.Tensor,
+    lm_index: torch.Tensor,
+    rm_index: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    margin: float = 1.0,
+    reduction: str = "mean",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Associative-embedding pull and push losses (paper eqs. loss_pull, loss_push).
 
     Args:
@@ -123,7 +146,9 @@ def embedding_losses(lm_tag: torch.Tensor, rm_tag: torch.Tensor, lm_index: torch
     return pull, push
 
 
-def offset_loss(reg: torch.Tensor, index: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def offset_loss(
+    reg: torch.Tensor, index: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
     """Smooth-L1 offset loss (paper eq. loss_offset) at the valid keypoints.
 
     Args:
@@ -140,24 +165,33 @@ def offset_loss(reg: torch.Tensor, index: torch.Tensor, target: torch.Tensor, ma
 
 def _check(outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> None:
     missing_o = [k for k in ("lm", "rm", "ct", "lm_tag", "rm_tag", "lm_reg", "rm_reg") if k not in outputs]
-    needed = [k for k in TARGET_KEYS if not k.startswith("ct_")] + (["ct_offset", "ct_index"] if "ct_reg" in outputs else [])
+    needed = [k for k in TARGET_KEYS if not k.startswith("ct_")] + (
+        ["ct_offset", "ct_index"] if "ct_reg" in outputs else []
+    )
     missing_t = [k for k in needed if k not in targets]
     if missing_o or missing_t:
         raise KeyError(f"gknet_loss: missing outputs {missing_o} / targets {missing_t}")
     for k in ("lm", "rm", "ct"):
         if tuple(outputs[k].shape) != tuple(targets[k].shape):
-            raise ValueError(f"gknet_loss: output {k!r} has shape {tuple(outputs[k].shape)}, its target "
-                             f"{tuple(targets[k].shape)} (same num_classes, input size and stride?)")
+            raise ValueError(
+                f"gknet_loss: output {k!r} has shape {tuple(outputs[k].shape)}, its target "
+                f"{tuple(targets[k].shape)} (same num_classes, input size and stride?)"
+            )
     b, kk = targets["mask"].shape
     for k in ("lm_index", "rm_index"):
         if tuple(targets[k].shape) != (b, kk):
-            raise ValueError(f"gknet_loss: target {k!r} has shape {tuple(targets[k].shape)}, expected {(b, kk)}")
+            raise ValueError(
+                f"gknet_loss: target {k!r} has shape {tuple(targets[k].shape)}, expected {(b, kk)}"
+            )
 
 
-def gknet_loss(outputs: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch.Tensor]],
-               targets: Mapping[str, torch.Tensor], *,
-               weights: LossWeights = LossWeights(), embedding_reduction: str = "mean",
-               ) -> tuple[torch.Tensor, dict[str, float]]:
+def gknet_loss(
+    outputs: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch.Tensor]],
+    targets: Mapping[str, torch.Tensor],
+    *,
+    weights: LossWeights = LossWeights(),
+    embedding_reduction: str = "mean",
+) -> tuple[torch.Tensor, dict[str, float]]:
     """The total training loss and its components.
 
     Args:
@@ -174,12 +208,16 @@ def gknet_loss(outputs: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch
         (``offset_ct`` when ``outputs`` has ``ct_reg``) and ``total``.
     """
     if not isinstance(outputs, Mapping):
-        per_stack = [gknet_loss(o, targets, weights=weights, embedding_reduction=embedding_reduction) for o in outputs]
+        per_stack = [
+            gknet_loss(o, targets, weights=weights, embedding_reduction=embedding_reduction) for o in outputs
+        ]
         if not per_stack:
             raise ValueError("gknet_loss: an empty list of stack outputs")
         n = len(per_stack)
-        return (sum(t for t, _ in per_stack) / n,  # type: ignore[return-value]
-                {k: sum(p[k] for _, p in per_stack) / n for k in per_stack[0][1]})
+        return (
+            sum(t for t, _ in per_stack) / n,  # type: ignore[return-value]
+            {k: sum(p[k] for _, p in per_stack) / n for k in per_stack[0][1]},
+        )
     _check(outputs, targets)
     mask = targets["mask"].bool()
     parts: dict[str, torch.Tensor] = {
@@ -187,13 +225,23 @@ def gknet_loss(outputs: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch
         "focal_rm": focal_loss(outputs["rm"], targets["rm"]),
         "focal_ct": focal_loss(outputs["ct"], targets["ct"]),
     }
-    parts["pull"], parts["push"] = embedding_losses(outputs["lm_tag"], outputs["rm_tag"], targets["lm_index"],
-                                                    targets["rm_index"], mask, reduction=embedding_reduction)
+    parts["pull"], parts["push"] = embedding_losses(
+        outputs["lm_tag"],
+        outputs["rm_tag"],
+        targets["lm_index"],
+        targets["rm_index"],
+        mask,
+        reduction=embedding_reduction,
+    )
     parts["offset_lm"] = offset_loss(outputs["lm_reg"], targets["lm_index"], targets["lm_offset"], mask)
     parts["offset_rm"] = offset_loss(outputs["rm_reg"], targets["rm_index"], targets["rm_offset"], mask)
-    total = (weights.det * (parts["focal_lm"] + parts["focal_rm"]) + weights.center * parts["focal_ct"]
-             + weights.pull * parts["pull"] + weights.push * parts["push"]
-             + weights.offset * (parts["offset_lm"] + parts["offset_rm"]))
+    total = (
+        weights.det * (parts["focal_lm"] + parts["focal_rm"])
+        + weights.center * parts["focal_ct"]
+        + weights.pull * parts["pull"]
+        + weights.push * parts["push"]
+        + weights.offset * (parts["offset_lm"] + parts["offset_rm"])
+    )
     if "ct_reg" in outputs:
         parts["offset_ct"] = offset_loss(outputs["ct_reg"], targets["ct_index"], targets["ct_offset"], mask)
         total = total + weights.offset * parts["offset_ct"]
@@ -202,8 +250,11 @@ def gknet_loss(outputs: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch
     return total, floats
 
 
-def stack_targets(padded: Sequence[Mapping[str, np.ndarray]], *, device: torch.device | str | None = None,
-                  ) -> dict[str, torch.Tensor]:
+def stack_targets(
+    padded: Sequence[Mapping[str, np.ndarray]],
+    *,
+    device: torch.device | str | None = None,
+) -> dict[str, torch.Tensor]:
     """Batch :func:`gkdata.render.pad_targets` outputs (equal settings and ``max_grasps``) into
     tensors: heatmaps and offsets float32, indices int64, ``mask`` bool."""
     if not padded:

@@ -19,12 +19,22 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["load_model", "read_image", "read_depth", "predict", "device_name", "time_inference", "PREDICTION_FORMAT"]
+__all__ = [
+    "load_model",
+    "read_image",
+    "read_depth",
+    "predict",
+    "device_name",
+    "time_inference",
+    "PREDICTION_FORMAT",
+]
 
 PREDICTION_FORMAT = "gknet-prediction"
 
 
-def load_model(checkpoint: str | os.PathLike[str], device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict[str, Any]]:
+def load_model(
+    checkpoint: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[torch.nn.Module, dict[str, Any]]:
     """The model of a checkpoint in eval mode on ``device``, and the checkpoint dict."""
     from gknet.checkpoint import CheckpointError, load_checkpoint
     from gknet.models import build_model
@@ -32,11 +42,16 @@ def load_model(checkpoint: str | os.PathLike[str], device: str | torch.device = 
     ck = load_checkpoint(checkpoint)
     a = ck["arch"]
     try:
-        model = build_model(a["arch"], int(a["num_classes"]), width=a.get("width"), non_local=bool(a.get("non_local", True)))
+        model = build_model(
+            a["arch"], int(a["num_classes"]), width=a.get("width"), non_local=bool(a.get("non_local", True))
+        )
         model.load_state_dict(ck["model"])
     except (ValueError, RuntimeError, KeyError) as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        detail = next((ln for ln in lines if ln.startswith(("size mismatch", "Missing key", "Unexpected key"))), lines[0] if lines else "")
+        detail = next(
+            (ln for ln in lines if ln.startswith(("size mismatch", "Missing key", "Unexpected key"))),
+            lines[0] if lines else "",
+        )
         raise CheckpointError(f"{checkpoint}: the weights do not fit the model {a}: {detail[:300]}") from None
     return model.to(device).eval(), ck
 
@@ -77,9 +92,13 @@ def read_depth(path: str | os.PathLike[str], shape: tuple[int, int]) -> np.ndarr
 def _transform(ck: dict[str, Any]) -> Any:
     from gknet.data import GraspTransform, Normalization, transform_options
 
-    return GraspTransform(input_size=int(ck["input_size"]), num_classes=int(ck["num_classes"]),
-                          norm=Normalization.from_dict(ck["normalization"]), max_grasps=1,
-                          **transform_options(ck.get("preprocess")))
+    return GraspTransform(
+        input_size=int(ck["input_size"]),
+        num_classes=int(ck["num_classes"]),
+        norm=Normalization.from_dict(ck["normalization"]),
+        max_grasps=1,
+        **transform_options(ck.get("preprocess")),
+    )
 
 
 def _params(ck: dict[str, Any], orientation_filter: bool) -> Any:
@@ -89,8 +108,16 @@ def _params(ck: dict[str, Any], orientation_filter: bool) -> Any:
     return replace(PRESETS[preset], num_classes=int(ck["num_classes"]), orientation_filter=orientation_filter)
 
 
-def predict(model: torch.nn.Module, ck: dict[str, Any], rgb: np.ndarray, depth: np.ndarray | None, *, top: int = 5,
-            orientation_filter: bool = True, device: str | torch.device = "cpu") -> dict[str, Any]:
+def predict(
+    model: torch.nn.Module,
+    ck: dict[str, Any],
+    rgb: np.ndarray,
+    depth: np.ndarray | None,
+    *,
+    top: int = 5,
+    orientation_filter: bool = True,
+    device: str | torch.device = "cpu",
+) -> dict[str, Any]:
     """Grasps for one image, best first: ``{"grasps": [[cx, cy, w, h, theta]...], "scores",
     "lm", "rm", "classes", "input_size", "height", "seconds"}`` in the image's pixels.
 
@@ -109,7 +136,9 @@ def predict(model: torch.nn.Module, ck: dict[str, Any], rgb: np.ndarray, depth: 
     height = float(ck["height"])
     with torch.no_grad():
         out = model(x)
-        d = decode({k: v.float() for k, v in out.items()}, _params(ck, orientation_filter), h=height * float(m[0, 0]))
+        d = decode(
+            {k: v.float() for k, v in out.items()}, _params(ck, orientation_filter), h=height * float(m[0, 0])
+        )
     valid = d.valid[0].cpu().numpy()
     n = min(int(top), int(valid.sum()))
     inv = invert_affine(m)
@@ -121,10 +150,17 @@ def predict(model: torch.nn.Module, ck: dict[str, Any], rgb: np.ndarray, depth: 
         q = p[0].cpu().numpy()[valid][:n].astype(np.float64)
         return q @ inv[:, :2].T + inv[:, 2] if n else np.zeros((0, 2))
 
-    return {"grasps": grasps.tolist(), "scores": d.scores[0].cpu().numpy()[valid][:n].tolist(),
-            "lm": pts(d.lm).tolist(), "rm": pts(d.rm).tolist(), "classes": d.classes[0].cpu().numpy()[valid][:n].tolist(),
-            "input_size": int(ck["input_size"]), "height": height, "orientation_filter": orientation_filter,
-            "seconds": round(time.perf_counter() - t0, 4)}
+    return {
+        "grasps": grasps.tolist(),
+        "scores": d.scores[0].cpu().numpy()[valid][:n].tolist(),
+        "lm": pts(d.lm).tolist(),
+        "rm": pts(d.rm).tolist(),
+        "classes": d.classes[0].cpu().numpy()[valid][:n].tolist(),
+        "input_size": int(ck["input_size"]),
+        "height": height,
+        "orientation_filter": orientation_filter,
+        "seconds": round(time.perf_counter() - t0, 4),
+    }
 
 
 def device_name(device: torch.device) -> str:
@@ -136,8 +172,15 @@ def device_name(device: torch.device) -> str:
     return f"{cpu_name()} ({torch.get_num_threads()} threads)"
 
 
-def time_inference(model: torch.nn.Module, ck: dict[str, Any], inputs: list[torch.Tensor], *, device: torch.device,
-                   warmup: int = 3, orientation_filter: bool = True) -> dict[str, Any]:
+def time_inference(
+    model: torch.nn.Module,
+    ck: dict[str, Any],
+    inputs: list[torch.Tensor],
+    *,
+    device: torch.device,
+    warmup: int = 3,
+    orientation_filter: bool = True,
+) -> dict[str, Any]:
     """Batch-1 forward + decode time over ``inputs`` (each (3, S, S)), after ``warmup`` runs:
     median milliseconds of forward, decode and both, and frames per second."""
     from gknet.decode import decode
@@ -164,6 +207,13 @@ def time_inference(model: torch.nn.Module, ck: dict[str, Any], inputs: list[torc
                 fwd.append(t1 - t0)
                 dec.append(t2 - t1)
     f, d_ = float(np.median(fwd)) * 1e3, float(np.median(dec)) * 1e3
-    return {"device": device_name(device), "runs": len(fwd), "forward_ms": round(f, 3), "decode_ms": round(d_, 3),
-            "total_ms": round(f + d_, 3), "fps": round(1e3 / (f + d_), 2), "decode_share": round(d_ / (f + d_), 4),
-            "input_size": int(ck["input_size"])}
+    return {
+        "device": device_name(device),
+        "runs": len(fwd),
+        "forward_ms": round(f, 3),
+        "decode_ms": round(d_, 3),
+        "total_ms": round(f + d_, 3),
+        "fps": round(1e3 / (f + d_), 2),
+        "decode_share": round(d_ / (f + d_), 4),
+        "input_size": int(ck["input_size"]),
+    }

@@ -49,10 +49,23 @@ from gkdata.outputs import atomic_write, dumps
 __all__ = ["TrainConfig", "TrainingError", "train", "load_config", "TARGET_KEYS"]
 
 #: batch fields the loss reads
-TARGET_KEYS = ("lm", "rm", "ct", "lm_offset", "rm_offset", "ct_offset", "lm_index", "rm_index", "ct_index", "mask")
+TARGET_KEYS = (
+    "lm",
+    "rm",
+    "ct",
+    "lm_offset",
+    "rm_offset",
+    "ct_offset",
+    "lm_index",
+    "rm_index",
+    "ct_index",
+    "mask",
+)
 
-PRESET_DEFAULTS = {"cornell": {"num_classes": 18, "input_size": 256, "max_grasps": 32},
-                   "ajd": {"num_classes": 36, "input_size": 512, "max_grasps": 128}}
+PRESET_DEFAULTS = {
+    "cornell": {"num_classes": 18, "input_size": 256, "max_grasps": 32},
+    "ajd": {"num_classes": 36, "input_size": 512, "max_grasps": 128},
+}
 
 
 class TrainingError(Exception):
@@ -104,20 +117,27 @@ class TrainConfig:
     fold: int = 0
     fold_mode: str = "image"
 
-    def resolved(self, source: str) -> "TrainConfig":
+    def resolved(self, source: str) -> TrainConfig:
         """A copy with the preset and its defaults filled in from the store's ``source``."""
         preset = self.preset or ("cornell" if source == "cornell" else "ajd")
         if preset not in PRESET_DEFAULTS:
             raise ValueError(f"preset must be cornell or ajd, got {preset!r}")
         d = PRESET_DEFAULTS[preset]
-        return replace(self, preset=preset, num_classes=self.num_classes or d["num_classes"],
-                       input_size=self.input_size or d["input_size"], max_grasps=self.max_grasps or d["max_grasps"])
+        return replace(
+            self,
+            preset=preset,
+            num_classes=self.num_classes or d["num_classes"],
+            input_size=self.input_size or d["input_size"],
+            max_grasps=self.max_grasps or d["max_grasps"],
+        )
 
     def check(self) -> None:
         if not self.store:
             raise ValueError("a store is needed (--store)")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or not math.isfinite(self.lr):
-            raise ValueError(f"epochs and batch size must be >= 1 and lr > 0 (got {self.epochs}, {self.batch_size}, {self.lr})")
+            raise ValueError(
+                f"epochs and batch size must be >= 1 and lr > 0 (got {self.epochs}, {self.batch_size}, {self.lr})"
+            )
         if self.input_size is not None and self.input_size % 32:
             raise ValueError(f"input size must be a multiple of 32, got {self.input_size}")
         if any(s < 1 for s in self.lr_steps) or sorted(self.lr_steps) != list(self.lr_steps):
@@ -125,21 +145,35 @@ class TrainConfig:
         for name in ("train_split", "val_split"):
             if getattr(self, name) not in ("train", "val", "test", "all"):
                 raise ValueError(f"{name} must be train, val, test or all, got {getattr(self, name)!r}")
-        if self.folds and (self.folds < 2 or not 0 <= self.fold < self.folds or self.fold_mode not in ("image", "object")):
-            raise ValueError(f"k-fold needs folds >= 2, 0 <= fold < folds and fold_mode image or object "
-                             f"(got {self.folds}, {self.fold}, {self.fold_mode!r})")
+        if self.folds and (
+            self.folds < 2 or not 0 <= self.fold < self.folds or self.fold_mode not in ("image", "object")
+        ):
+            raise ValueError(
+                f"k-fold needs folds >= 2, 0 <= fold < folds and fold_mode image or object "
+                f"(got {self.folds}, {self.fold}, {self.fold_mode!r})"
+            )
         if self.val_split == "test":
-            raise ValueError("val_split 'test' would select checkpoints on the test split; use val (or all for overfit checks)")
+            raise ValueError(
+                "val_split 'test' would select checkpoints on the test split; use val (or all for overfit checks)"
+            )
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
-        for name, low in (("val_every", 1), ("val_batch_size", 1), ("save_every", 0), ("workers", 0), ("seed", 0)):
+        for name, low in (
+            ("val_every", 1),
+            ("val_batch_size", 1),
+            ("save_every", 0),
+            ("workers", 0),
+            ("seed", 0),
+        ):
             if getattr(self, name) < low:
                 raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
         if len(self.aug_scale) != 2 or not 0 < self.aug_scale[0] <= self.aug_scale[1]:
             raise ValueError(f"aug_scale must be [low, high] with 0 < low <= high, got {self.aug_scale}")
         if not (self.aug_shift >= 0 and 0 <= self.aug_flip <= 1 and self.aug_rotate >= 0):
-            raise ValueError(f"aug_shift and aug_rotate must be >= 0 and aug_flip in [0, 1] "
-                             f"(got {self.aug_shift}, {self.aug_rotate}, {self.aug_flip})")
+            raise ValueError(
+                f"aug_shift and aug_rotate must be >= 0 and aug_flip in [0, 1] "
+                f"(got {self.aug_shift}, {self.aug_rotate}, {self.aug_flip})"
+            )
         if self.depth_array not in ("depth", "stereo_depth"):
             raise ValueError(f"depth_array must be depth or stereo_depth, got {self.depth_array!r}")
         from gkdata.render import RenderSettings
@@ -152,8 +186,15 @@ class TrainConfig:
 
 # the types a config file may give each TrainConfig field (ints are accepted where floats are)
 _FIELD_TYPES: dict[str, tuple[type, ...]] = {
-    "str": (str,), "int": (int,), "float": (int, float), "bool": (bool,), "float | None": (int, float, type(None)),
-    "int | None": (int, type(None)), "str | None": (str, type(None)), "list[int]": (list,), "list[float]": (list,),
+    "str": (str,),
+    "int": (int,),
+    "float": (int, float),
+    "bool": (bool,),
+    "float | None": (int, float, type(None)),
+    "int | None": (int, type(None)),
+    "str | None": (str, type(None)),
+    "list[int]": (list,),
+    "list[float]": (list,),
 }
 
 
@@ -171,7 +212,7 @@ def _check_types(data: dict[str, Any], where: str) -> None:
             raise ValueError(f"{where}: setting {f.name!r} must be {f.type}, got {type(v).__name__} {v!r}")
 
 
-def fold_keys(cfg: "TrainConfig | dict[str, Any]", part: str) -> list[str]:
+def fold_keys(cfg: TrainConfig | dict[str, Any], part: str) -> list[str]:
     """The keys of ``part`` (train / val / test) of the k-fold split a config asks for
     (:func:`gkdata.splits.kfold_split`; Cornell's image-wise or object-wise protocol)."""
     from gkdata.splits import kfold_keys
@@ -259,10 +300,33 @@ def _device(cfg: TrainConfig, d: _Dist) -> torch.device:
 # --------------------------------------------------------------------------------------------
 
 
-STEP_FIELDS = ["epoch", "step", "lr", "total", "focal_lm", "focal_rm", "focal_ct", "pull", "push", "offset_lm",
-               "offset_rm", "seconds"]
-EPOCH_FIELDS = ["epoch", "steps", "lr", "train_loss", "val_top1", "val_top5", "val_top1_no_filter", "val_top5_no_filter",
-                "val_samples", "seconds", "best"]
+STEP_FIELDS = [
+    "epoch",
+    "step",
+    "lr",
+    "total",
+    "focal_lm",
+    "focal_rm",
+    "focal_ct",
+    "pull",
+    "push",
+    "offset_lm",
+    "offset_rm",
+    "seconds",
+]
+EPOCH_FIELDS = [
+    "epoch",
+    "steps",
+    "lr",
+    "train_loss",
+    "val_top1",
+    "val_top5",
+    "val_top1_no_filter",
+    "val_top5_no_filter",
+    "val_samples",
+    "seconds",
+    "best",
+]
 
 
 class _Csv:
@@ -338,16 +402,39 @@ class _Skip(torch.utils.data.Sampler):
 def _loader(ds: Any, cfg: TrainConfig, d: _Dist) -> torch.utils.data.DataLoader:
     from gknet.data import EpochSampler, collate, worker_init
 
-    sampler = _Skip(EpochSampler(ds, shuffle=True, seed=cfg.seed, distributed=d.world > 1,
-                                 num_replicas=d.world if d.world > 1 else None, rank=d.rank if d.world > 1 else None))
+    sampler = _Skip(
+        EpochSampler(
+            ds,
+            shuffle=True,
+            seed=cfg.seed,
+            distributed=d.world > 1,
+            num_replicas=d.world if d.world > 1 else None,
+            rank=d.rank if d.world > 1 else None,
+        )
+    )
     g = torch.Generator()
     g.manual_seed(cfg.seed)
     # forkserver, not fork: a forked worker inherits OpenCV's and OpenMP's thread pools mid-state and
     # can deadlock on its first cv2 call (seen here: pthread_cond_destroy in cv2.setNumThreads)
-    kw: dict[str, Any] = ({"persistent_workers": True, "prefetch_factor": 4,
-                           "multiprocessing_context": torch.multiprocessing.get_context("forkserver")} if cfg.workers > 0 else {})
-    return torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
-                                       collate_fn=collate, worker_init_fn=worker_init, generator=g, **kw)
+    kw: dict[str, Any] = (
+        {
+            "persistent_workers": True,
+            "prefetch_factor": 4,
+            "multiprocessing_context": torch.multiprocessing.get_context("forkserver"),
+        }
+        if cfg.workers > 0
+        else {}
+    )
+    return torch.utils.data.DataLoader(
+        ds,
+        batch_size=cfg.batch_size,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        collate_fn=collate,
+        worker_init_fn=worker_init,
+        generator=g,
+        **kw,
+    )
 
 
 def _rng_state() -> dict[str, Any]:
@@ -372,8 +459,15 @@ def _check_resume(old: dict[str, Any], new: TrainConfig) -> TrainConfig:
     return merged
 
 
-def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] = print, progress: bool = True,
-          stop_after_steps: int | None = None, max_seconds: float | None = None) -> dict[str, Any]:
+def train(
+    cfg: TrainConfig,
+    *,
+    resume: bool = False,
+    say: Callable[[str], None] = print,
+    progress: bool = True,
+    stop_after_steps: int | None = None,
+    max_seconds: float | None = None,
+) -> dict[str, Any]:
     """Train GKNet as configured; returns the summary (also ``out/summary.json``).
 
     Args:
@@ -408,9 +502,15 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         ck = load_checkpoint(last_path)
         cfg = _check_resume(ck["config"], cfg)
     elif last_path.exists():
-        raise TrainingError(f"{out} already holds a run ({last_path}); pass --resume to continue it or choose another --out")
+        raise TrainingError(
+            f"{out} already holds a run ({last_path}); pass --resume to continue it or choose another --out"
+        )
     cfg.check()
-    d = _init_distributed("cuda" if cfg.device.startswith("cuda") or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
+    d = _init_distributed(
+        "cuda"
+        if cfg.device.startswith("cuda") or (cfg.device == "auto" and torch.cuda.is_available())
+        else "cpu"
+    )
     device = _device(cfg, d)
     store = open_store(cfg.store)
     source = store.source
@@ -419,10 +519,20 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     assert cfg.num_classes and cfg.input_size and cfg.max_grasps and cfg.preset
     params = replace(PRESETS[cfg.preset], num_classes=cfg.num_classes)
 
-    aug = AugmentOptions(scale=(float(cfg.aug_scale[0]), float(cfg.aug_scale[1])), shift=cfg.aug_shift,
-                         rotation=(-float(cfg.aug_rotate), float(cfg.aug_rotate)), flip=cfg.aug_flip)
-    common = dict(input_size=cfg.input_size, num_classes=cfg.num_classes, radius=cfg.radius, max_grasps=cfg.max_grasps,
-                  depth_array=cfg.depth_array, image_wise_split=cfg.image_wise_split)
+    aug = AugmentOptions(
+        scale=(float(cfg.aug_scale[0]), float(cfg.aug_scale[1])),
+        shift=cfg.aug_shift,
+        rotation=(-float(cfg.aug_rotate), float(cfg.aug_rotate)),
+        flip=cfg.aug_flip,
+    )
+    common = dict(
+        input_size=cfg.input_size,
+        num_classes=cfg.num_classes,
+        radius=cfg.radius,
+        max_grasps=cfg.max_grasps,
+        depth_array=cfg.depth_array,
+        image_wise_split=cfg.image_wise_split,
+    )
     train_split = None if cfg.train_split == "all" else cfg.train_split
     val_split = None if cfg.val_split == "all" else cfg.val_split
     train_keys = val_keys = None
@@ -434,14 +544,30 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         norm = Normalization.from_dict(ck["normalization"])
         height = float(ck["height"])
     else:
-        norm = Normalization.coerce(compute_normalization(cfg.store, probe.keys, input_size=cfg.input_size,
-                                                            depth_array=cfg.depth_array, max_images=500))
+        norm = Normalization.coerce(
+            compute_normalization(
+                cfg.store, probe.keys, input_size=cfg.input_size, depth_array=cfg.depth_array, max_images=500
+            )
+        )
         s = open_store(cfg.store)
         height = mean_height(s, probe.keys)
         s.close()
-    train_ds = GraspDataset(cfg.store, train_keys, split=train_split, augment=cfg.augment, aug=aug, norm=norm, seed=cfg.seed, **common)
+    train_ds = GraspDataset(
+        cfg.store,
+        train_keys,
+        split=train_split,
+        augment=cfg.augment,
+        aug=aug,
+        norm=norm,
+        seed=cfg.seed,
+        **common,
+    )
     try:
-        val_ds: GraspDataset | None = GraspDataset(cfg.store, val_keys, split=val_split, norm=norm, **common) if val_keys != [] else None
+        val_ds: GraspDataset | None = (
+            GraspDataset(cfg.store, val_keys, split=val_split, norm=norm, **common)
+            if val_keys != []
+            else None
+        )
     except ValueError:
         val_ds = None  # an empty val split: no model selection possible, last == best
     arch = {"arch": cfg.arch, "num_classes": cfg.num_classes, "width": cfg.width, "non_local": cfg.non_local}
@@ -450,13 +576,21 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     init_doc: dict[str, Any] | None = None
     if cfg.init and ck is None:
         rep = load_init_weights(model, cfg.init, partial=cfg.init_partial)
-        init_doc = {"path": cfg.init, "partial": cfg.init_partial, "loaded": len(rep.loaded),
-                    "missing": rep.missing, "skipped": rep.skipped}
+        init_doc = {
+            "path": cfg.init,
+            "partial": cfg.init_partial,
+            "loaded": len(rep.loaded),
+            "missing": rep.missing,
+            "skipped": rep.skipped,
+        }
         if d.main:
             say(f"init weights from {cfg.init}: {rep}")
             if rep.missing or rep.skipped:
                 say("  left at their initial values: " + (", ".join(rep.missing) or "none"))
-                say("  file tensors not used: " + (", ".join(f"{k} ({why})" for k, why in rep.skipped.items()) or "none"))
+                say(
+                    "  file tensors not used: "
+                    + (", ".join(f"{k} ({why})" for k, why in rep.skipped.items()) or "none")
+                )
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.lr_steps), gamma=0.1)
     epoch, step, batch_in_epoch = 0, 0, 0
@@ -472,11 +606,15 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
     if d.world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
-        ddp_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        ddp_model = DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
     amp_dtype = (torch.bfloat16 if device.type == "cpu" else torch.float16) if cfg.amp else None
     scaler = torch.amp.GradScaler("cuda") if (cfg.amp and device.type == "cuda") else None
 
-    if d.main:  # only once the data and the weights are known to be usable: a run that cannot start leaves nothing
+    if (
+        d.main
+    ):  # only once the data and the weights are known to be usable: a run that cannot start leaves nothing
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "config.json", dumps(asdict(cfg), indent=1))
     loader = _loader(train_ds, cfg, d)
@@ -487,17 +625,34 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         epochs_csv = _Csv(out / "epochs.csv", EPOCH_FIELDS, keep=lambda r: int(r["epoch"]) <= epoch)
         seg = len(list(out.glob("metrics-*.rrd")))
         scalars = _Scalars(out / f"metrics-{seg}.rrd", recording_id=f"gknet-train/{out.name}")
-        say(f"training {cfg.arch} ({n_params / 1e6:.2f}M parameters) on {cfg.store}: {len(train_ds)} train / "
+        say(
+            f"training {cfg.arch} ({n_params / 1e6:.2f}M parameters) on {cfg.store}: {len(train_ds)} train / "
             f"{len(val_ds) if val_ds else 0} val images, input {cfg.input_size}, {cfg.num_classes} classes, "
             f"device {device}{' x' + str(d.world) if d.world > 1 else ''}"
-            + (f"; resuming at epoch {epoch + 1}, step {step}" if ck is not None else ""))
+            + (f"; resuming at epoch {epoch + 1}, step {step}" if ck is not None else "")
+        )
 
     def payload(ep: int, st: int, bie: int, metrics: dict[str, Any]) -> dict[str, Any]:
-        return {"model": model.state_dict(), "arch": arch, "config": asdict(cfg), "normalization": norm.to_dict(),
-                "input_size": cfg.input_size, "num_classes": cfg.num_classes, "stride": 4, "preset": cfg.preset,
-                "height": height, "epoch": ep, "step": st, "batch_in_epoch": bie, "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(), "rng": _rng_state(), "metrics": metrics, "best": best,
-                "parameters": n_params}
+        return {
+            "model": model.state_dict(),
+            "arch": arch,
+            "config": asdict(cfg),
+            "normalization": norm.to_dict(),
+            "input_size": cfg.input_size,
+            "num_classes": cfg.num_classes,
+            "stride": 4,
+            "preset": cfg.preset,
+            "height": height,
+            "epoch": ep,
+            "step": st,
+            "batch_in_epoch": bie,
+            "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(),
+            "rng": _rng_state(),
+            "metrics": metrics,
+            "best": best,
+            "parameters": n_params,
+        }
 
     def barrier() -> None:
         if d.world > 1:
@@ -506,12 +661,26 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
             dist.barrier()
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     console = Console(stderr=True)
-    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                   TimeRemainingColumn(), TextColumn("{task.fields[loss]}"), console=console,
-                   disable=not (progress and d.main and console.is_terminal))
+    bar = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[loss]}"),
+        console=console,
+        disable=not (progress and d.main and console.is_terminal),
+    )
     last_metrics: dict[str, Any] = dict(ck.get("metrics", {})) if ck is not None else {}
     stopped = False
     try:
@@ -520,8 +689,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                 loader.sampler.skip = batch_in_epoch * cfg.batch_size  # type: ignore[attr-defined]
                 loader.sampler.set_epoch(epoch)  # type: ignore[attr-defined]
                 train_ds.set_epoch(epoch)
-                task = bar.add_task(f"epoch {epoch + 1}/{cfg.epochs}", total=len(loader) + batch_in_epoch,
-                                    completed=batch_in_epoch, loss="")
+                task = bar.add_task(
+                    f"epoch {epoch + 1}/{cfg.epochs}",
+                    total=len(loader) + batch_in_epoch,
+                    completed=batch_in_epoch,
+                    loss="",
+                )
                 t_epoch = time.perf_counter()
                 losses: list[float] = []
                 ddp_model.train()
@@ -532,15 +705,20 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                     if amp_dtype is not None:
                         with torch.autocast(device.type, dtype=amp_dtype):
                             outputs = ddp_model(x)
-                        outputs = ({k: v.float() for k, v in outputs.items()} if isinstance(outputs, dict)
-                                   else [{k: v.float() for k, v in o.items()} for o in outputs])  # hg104: per stack
+                        outputs = (
+                            {k: v.float() for k, v in outputs.items()}
+                            if isinstance(outputs, dict)
+                            else [{k: v.float() for k, v in o.items()} for o in outputs]
+                        )  # hg104: per stack
                     else:
                         outputs = ddp_model(x)
                     loss, parts = gknet_loss(outputs, targets)
                     if not math.isfinite(parts["total"]):
                         bad = ", ".join(f"{k} {v:.4g}" for k, v in parts.items())
-                        raise TrainingError(f"non-finite loss at epoch {epoch + 1}, step {step + 1} ({bad}); stopped. "
-                                            f"{last_path} holds the last good state (step {step}); lower --lr or check the data")
+                        raise TrainingError(
+                            f"non-finite loss at epoch {epoch + 1}, step {step + 1} ({bad}); stopped. "
+                            f"{last_path} holds the last good state (step {step}); lower --lr or check the data"
+                        )
                     opt.zero_grad(set_to_none=True)
                     if scaler is not None:
                         scaler.scale(loss).backward()
@@ -555,7 +733,15 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                     lr = opt.param_groups[0]["lr"]
                     if d.main:
                         assert steps_csv is not None and scalars is not None
-                        steps_csv.write({"epoch": epoch + 1, "step": step, "lr": lr, **parts, "seconds": time.perf_counter() - t_step})
+                        steps_csv.write(
+                            {
+                                "epoch": epoch + 1,
+                                "step": step,
+                                "lr": lr,
+                                **parts,
+                                "seconds": time.perf_counter() - t_step,
+                            }
+                        )
                         scalars.log(step, {**parts, "lr": lr}, "train")
                     bar.update(task, advance=1, loss=f"loss {parts['total']:.3f}")
                     if cfg.save_every and step % cfg.save_every == 0:
@@ -575,16 +761,33 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                 sched.step()
                 epoch += 1
                 batch_in_epoch = 0
-                metrics: dict[str, Any] = {"epoch": epoch, "steps": step, "lr": opt.param_groups[0]["lr"],
-                                           "train_loss": sum(losses) / max(1, len(losses))}
+                metrics: dict[str, Any] = {
+                    "epoch": epoch,
+                    "steps": step,
+                    "lr": opt.param_groups[0]["lr"],
+                    "train_loss": sum(losses) / max(1, len(losses)),
+                }
                 is_best = False
                 if d.main:
                     if val_ds is not None and (epoch % cfg.val_every == 0 or epoch == cfg.epochs):
-                        ev = evaluate_model(model, val_ds, params=params, height=height, device=device,
-                                            batch_size=cfg.val_batch_size, amp_dtype=amp_dtype)
-                        metrics.update({"val_top1": ev["top1_accuracy"], "val_top5": ev["top5_accuracy"],
-                                        "val_top1_no_filter": ev["top1_accuracy_no_filter"],
-                                        "val_top5_no_filter": ev["top5_accuracy_no_filter"], "val_samples": ev["samples"]})
+                        ev = evaluate_model(
+                            model,
+                            val_ds,
+                            params=params,
+                            height=height,
+                            device=device,
+                            batch_size=cfg.val_batch_size,
+                            amp_dtype=amp_dtype,
+                        )
+                        metrics.update(
+                            {
+                                "val_top1": ev["top1_accuracy"],
+                                "val_top5": ev["top5_accuracy"],
+                                "val_top1_no_filter": ev["top1_accuracy_no_filter"],
+                                "val_top5_no_filter": ev["top5_accuracy_no_filter"],
+                                "val_samples": ev["samples"],
+                            }
+                        )
                         # ties go to the later epoch: equally good on val and trained longer
                         if best["value"] is None or ev["top1_accuracy"] >= best["value"]:
                             best = {"metric": "val_top1", "value": ev["top1_accuracy"], "epoch": epoch}
@@ -597,15 +800,25 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
                     last_metrics = metrics
                     assert epochs_csv is not None and scalars is not None
                     epochs_csv.write(metrics)
-                    scalars.log(step, {k: v for k, v in metrics.items() if k.startswith("val_") or k == "train_loss"}, "epoch")
+                    scalars.log(
+                        step,
+                        {k: v for k, v in metrics.items() if k.startswith("val_") or k == "train_loss"},
+                        "epoch",
+                    )
                     ckp = payload(epoch, step, 0, metrics)
                     save_checkpoint(last_path, ckp)
                     if is_best:
                         save_checkpoint(best_path, ckp)
-                    val = (f", val top-1 {100 * metrics['val_top1']:.1f} % (no filter {100 * metrics['val_top1_no_filter']:.1f} %), "
-                           f"top-5 {100 * metrics['val_top5']:.1f} %" if "val_top1" in metrics else "")
-                    say(f"epoch {epoch}/{cfg.epochs}: loss {metrics['train_loss']:.4f}{val} in {metrics['seconds']:.1f} s"
-                        + ("  [best]" if is_best else ""))
+                    val = (
+                        f", val top-1 {100 * metrics['val_top1']:.1f} % (no filter {100 * metrics['val_top1_no_filter']:.1f} %), "
+                        f"top-5 {100 * metrics['val_top5']:.1f} %"
+                        if "val_top1" in metrics
+                        else ""
+                    )
+                    say(
+                        f"epoch {epoch}/{cfg.epochs}: loss {metrics['train_loss']:.4f}{val} in {metrics['seconds']:.1f} s"
+                        + ("  [best]" if is_best else "")
+                    )
                 barrier()
                 if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
                     break
@@ -613,10 +826,22 @@ def train(cfg: TrainConfig, *, resume: bool = False, say: Callable[[str], None] 
         for x in (steps_csv, epochs_csv, scalars):
             if x is not None:
                 x.close()
-    summary = {"out": str(out), "store": cfg.store, "arch": cfg.arch, "parameters": n_params, "epochs": epoch,
-               "steps": step, "finished": epoch >= cfg.epochs, "best": best, "last": last_metrics,
-               "device": str(device), "world_size": d.world, "seconds": round(time.perf_counter() - t_start, 2),
-               "train_samples": len(train_ds), "val_samples": len(val_ds) if val_ds else 0}
+    summary = {
+        "out": str(out),
+        "store": cfg.store,
+        "arch": cfg.arch,
+        "parameters": n_params,
+        "epochs": epoch,
+        "steps": step,
+        "finished": epoch >= cfg.epochs,
+        "best": best,
+        "last": last_metrics,
+        "device": str(device),
+        "world_size": d.world,
+        "seconds": round(time.perf_counter() - t_start, 2),
+        "train_samples": len(train_ds),
+        "val_samples": len(val_ds) if val_ds else 0,
+    }
     if init_doc is not None:
         summary["init"] = init_doc
     if d.main:

@@ -108,8 +108,9 @@ def write_cornell(root: Path, n: int = 4, *, seed: int = 0, pcd: bool = True, st
     return truth
 
 
-def write_jacquard(root: Path, objects: int = 2, views: int = 2, *, size: int = 128, seed: int = 0,
-                   smooth: bool = False) -> Truth:
+def write_jacquard(
+    root: Path, objects: int = 2, views: int = 2, *, size: int = 128, seed: int = 0, smooth: bool = False
+) -> Truth:
     """Jacquard images <n>_<id>_* in root/<id>/: RGB, mask, both depths, grasps with jaw repeats.
 
     ``smooth``: gradient images that compress like real ones (default: noise, the worst case).
@@ -139,8 +140,15 @@ def write_jacquard(root: Path, objects: int = 2, views: int = 2, *, size: int = 
                 theta_deg = float(np.degrees(g[4]))
                 for jaw in rng.uniform(5, 30, int(rng.integers(1, 4))):
                     lines.append(f"{g[0]:.5f};{g[1]:.5f};{theta_deg:.4f};{g[2]:.1f};{jaw:.4f}")
-                    gs.append((float(f"{g[0]:.5f}"), float(f"{g[1]:.5f}"), float(f"{g[2]:.1f}"), float(f"{jaw:.4f}"),
-                               float(np.radians(float(f"{theta_deg:.4f}")))))
+                    gs.append(
+                        (
+                            float(f"{g[0]:.5f}"),
+                            float(f"{g[1]:.5f}"),
+                            float(f"{g[2]:.1f}"),
+                            float(f"{jaw:.4f}"),
+                            float(np.radians(float(f"{theta_deg:.4f}"))),
+                        )
+                    )
             g = np.asarray(gs, np.float32)
             g[:, 4] = normalize_angle(g[:, 4])
             p = folder / key

@@ -31,8 +31,10 @@ def _content(path: Path) -> dict:
     s = gkdata.open_store(path)
     out: dict = {"keys": s.keys, "backgrounds": {n: s.background(n).tobytes() for n in s.background_names}}
     for smp in s:
-        arrays = {n: None if getattr(smp, n) is None else np.nan_to_num(getattr(smp, n), nan=-7).tobytes()
-                  for n in ("rgb", "depth", "stereo_depth", "mask", "grasps", "neg_grasps")}
+        arrays = {
+            n: None if getattr(smp, n) is None else np.nan_to_num(getattr(smp, n), nan=-7).tobytes()
+            for n in ("rgb", "depth", "stereo_depth", "mask", "grasps", "neg_grasps")
+        }
         files = [(f.role, basename(f.path), f.sha256, f.bytes) for f in smp.files]
         probs = [(p.kind, p.key, p.line, p.value, basename(p.file)) for p in smp.problems]
         out[smp.key] = (arrays, smp.object_id, smp.background, files, probs)
@@ -49,7 +51,9 @@ def _tar(src: Path, dest: Path, mode: str, *, prefix: str = "") -> Path:
 
 @pytest.mark.parametrize("suffix,mode", [(".tar", "w"), (".tar.gz", "w:gz"), (".tgz", "w:gz")])
 @pytest.mark.parametrize("fmt", ["cornell", "jacquard"])
-def test_tar_ingests_to_the_same_samples_as_the_folder(tmp_path: Path, fmt: str, suffix: str, mode: str) -> None:
+def test_tar_ingests_to_the_same_samples_as_the_folder(
+    tmp_path: Path, fmt: str, suffix: str, mode: str
+) -> None:
     src = tmp_path / "src"
     if fmt == "cornell":
         write_cornell(src, 3, seed=3)
@@ -60,7 +64,10 @@ def test_tar_ingests_to_the_same_samples_as_the_folder(tmp_path: Path, fmt: str,
     a, b = tmp_path / "folder.h5", tmp_path / "tar.h5"
     ra = ingest(IngestOptions(fmt, str(src), str(a), shard_size=2))
     rb = ingest(IngestOptions(fmt, str(arch), str(b), shard_size=2))
-    assert rb["samples"] == ra["samples"] == {"cornell": 3, "jacquard": 4}[fmt] and rb["problems"] == ra["problems"]
+    assert (
+        rb["samples"] == ra["samples"] == {"cornell": 3, "jacquard": 4}[fmt]
+        and rb["problems"] == ra["problems"]
+    )
     assert _content(a) == _content(b)
     assert all(f.path.startswith(f"data{suffix}!") for f in gkdata.open_store(b)[0].files)
     if fmt == "cornell":  # z.txt found inside the archive
@@ -82,7 +89,9 @@ def test_folder_of_tgz_parts_and_a_real_tar(tmp_path: Path) -> None:
     r = CornellReader(str(parts))
     refs, problems = r.discover()
     assert [x.key for x in refs] == ["pcd0100", "pcd0101", "pcd0200", "pcd0201"]
-    assert [(p.kind, p.key) for p in problems if p.kind == "missing_object_id"] == [("missing_object_id", "pcd0201")]
+    assert [(p.kind, p.key) for p in problems if p.kind == "missing_object_id"] == [
+        ("missing_object_id", "pcd0201")
+    ]
     assert r.object_ids == {"source": "z.txt", "files": ["z.txt"], "objects": 2, "frames": 3, "missing": 1}
     s = r.read(refs[2])
     assert s.rgb.shape == (480, 640, 3) and refs[2].files["rgb"] == "cornell_part2.TGZ!02/pcd0200r.png"
@@ -118,12 +127,25 @@ def test_unsafe_tar_members_are_refused_as_problems(tmp_path: Path, mode: str) -
     refs, problems = r.discover()
     assert [x.key for x in refs] == [key]  # nothing refused became a sample
     unsafe = sorted((p.value, p.message.split(";")[0]) for p in problems if p.kind == "unsafe_member")
-    assert [v for v, _ in unsafe] == sorted(["../evil/1_x_RGB.png", "/abs/2_y_RGB.png", "J/a/b/../../../3_z_RGB.png",
-                                             f"J/{obj}/4_{obj}_RGB.png", f"J/{obj}/5_{obj}_RGB.png",
-                                             f"J/{obj}/6_{obj}_RGB.png", f"J/{obj}/7_{obj}_RGB.png"])
+    assert [v for v, _ in unsafe] == sorted(
+        [
+            "../evil/1_x_RGB.png",
+            "/abs/2_y_RGB.png",
+            "J/a/b/../../../3_z_RGB.png",
+            f"J/{obj}/4_{obj}_RGB.png",
+            f"J/{obj}/5_{obj}_RGB.png",
+            f"J/{obj}/6_{obj}_RGB.png",
+            f"J/{obj}/7_{obj}_RGB.png",
+        ]
+    )
     msgs = dict(unsafe)
-    assert "symbolic link" in msgs[f"J/{obj}/4_{obj}_RGB.png"] and "hard link" in msgs[f"J/{obj}/5_{obj}_RGB.png"]
-    assert "device" in msgs[f"J/{obj}/6_{obj}_RGB.png"] and "device or FIFO" in msgs[f"J/{obj}/7_{obj}_RGB.png"]
+    assert (
+        "symbolic link" in msgs[f"J/{obj}/4_{obj}_RGB.png"]
+        and "hard link" in msgs[f"J/{obj}/5_{obj}_RGB.png"]
+    )
+    assert (
+        "device" in msgs[f"J/{obj}/6_{obj}_RGB.png"] and "device or FIFO" in msgs[f"J/{obj}/7_{obj}_RGB.png"]
+    )
     assert all(p.severity == "error" and p.file == dest.name for p in problems if p.kind == "unsafe_member")
     dup = [p for p in problems if p.kind == "duplicate_member"]
     assert [(p.value, p.severity) for p in dup] == [(f"J/{obj}/{key}_RGB.png", "warning")]
@@ -142,7 +164,9 @@ def test_oversized_tar_member_is_a_counted_too_large_problem(tmp_path: Path, mon
     path = next(p for p in tree.paths() if p.endswith(f"{big}_grasps.txt"))
     asked: list[int] = []
     real = archive.TarIndex.read_at
-    monkeypatch.setattr(archive.TarIndex, "read_at", lambda self, off, n: asked.append(n) or real(self, off, n))
+    monkeypatch.setattr(
+        archive.TarIndex, "read_at", lambda self, off, n: asked.append(n) or real(self, off, n)
+    )
     with pytest.raises(InputTooLargeError, match="larger than"):
         tree.read_bytes(path)
     assert sum(asked) == 4001  # cap + 1 bytes read, not the member's ~10 kB
@@ -173,15 +197,23 @@ def test_truncated_tgz_keeps_the_members_before_the_damage(tmp_path: Path) -> No
 
 def test_inflater_random_access_matches_the_data(tmp_path: Path) -> None:
     rng = random.Random(3)
-    raw = b"".join(rng.randbytes(rng.randint(1, 40_000)) if rng.random() < 0.5 else bytes([rng.randint(0, 3)]) * rng.randint(1, 200_000)
-                   for _ in range(40))
+    raw = b"".join(
+        rng.randbytes(rng.randint(1, 40_000))
+        if rng.random() < 0.5
+        else bytes([rng.randint(0, 3)]) * rng.randint(1, 200_000)
+        for _ in range(40)
+    )
     half = len(raw) // 2  # two gzip members with zero padding between them, as concatenated .gz files are
     (tmp_path / "x.gz").write_bytes(gzip.compress(raw[:half]) + b"\0" * 100 + gzip.compress(raw[half:]))
     inf = _Inflater(str(tmp_path / "x.gz"), 1 << 16)
     assert inf.read() == raw and len(inf._checkpoints) > 10
     for _ in range(200):
         off, n = rng.randint(0, len(raw)), rng.randint(0, 300_000)
-        assert inf.seek(off) == off and inf.read(n) == raw[off : off + n] and inf.tell() == min(len(raw), off + n)
+        assert (
+            inf.seek(off) == off
+            and inf.read(n) == raw[off : off + n]
+            and inf.tell() == min(len(raw), off + n)
+        )
     inf.close()
 
 
@@ -191,7 +223,11 @@ def test_real_samples_from_tgz_equal_the_folder(samples: Path, tmp_path: Path) -
         a, b = tmp_path / f"{fmt}-folder.h5", tmp_path / f"{fmt}-tgz.h5"
         ra = ingest(IngestOptions(fmt, str(samples / fmt), str(a)))
         rb = ingest(IngestOptions(fmt, str(arch), str(b)))
-        assert (rb["samples"], rb["grasps"]) == (ra["samples"], ra["grasps"]) == {"cornell": (15, 76), "jacquard": (10, 941)}[fmt]
+        assert (
+            (rb["samples"], rb["grasps"])
+            == (ra["samples"], ra["grasps"])
+            == {"cornell": (15, 76), "jacquard": (10, 941)}[fmt]
+        )
         assert _content(a) == _content(b)
 
 
@@ -199,18 +235,35 @@ def test_real_samples_from_tgz_equal_the_folder(samples: Path, tmp_path: Path) -
 # Cornell object ids from z.txt
 # --------------------------------------------------------------------------------------------
 
+
 def test_z_txt_gives_object_ids_and_object_map_overrides(tmp_path: Path) -> None:
     from cli.gkdata_cli import cli
 
     src = tmp_path / "src"
     write_cornell(src, 4, seed=2, pcd=False)
     # one line per rectangle, as in the download: an image repeats on each of its rectangles' lines
-    (src / "z.txt").write_text("0100 12 mug 2\n0100 12 mug 2\n0101 12 mug 2\n0102 40 shoe 3\n0102 40 shoe 3\n")
+    (src / "z.txt").write_text(
+        "0100 12 mug 2\n0100 12 mug 2\n0101 12 mug 2\n0102 40 shoe 3\n0102 40 shoe 3\n"
+    )
     rep = ingest(IngestOptions("cornell", str(src), str(tmp_path / "c.h5")))
-    assert rep["object_ids"] == {"source": "z.txt", "files": ["z.txt"], "objects": 2, "frames": 3, "missing": 1}
-    assert rep["problems_by_kind"]["missing_object_id"] == 1 and validate(rep, load_schema("ingest-report")) == []
+    assert rep["object_ids"] == {
+        "source": "z.txt",
+        "files": ["z.txt"],
+        "objects": 2,
+        "frames": 3,
+        "missing": 1,
+    }
+    assert (
+        rep["problems_by_kind"]["missing_object_id"] == 1
+        and validate(rep, load_schema("ingest-report")) == []
+    )
     s = gkdata.open_store(tmp_path / "c.h5")
-    assert {k: s[k].object_id for k in s.keys} == {"pcd0100": "12", "pcd0101": "12", "pcd0102": "40", "pcd0103": None}
+    assert {k: s[k].object_id for k in s.keys} == {
+        "pcd0100": "12",
+        "pcd0101": "12",
+        "pcd0102": "40",
+        "pcd0103": None,
+    }
     (miss,) = [p for p in s.problems if p.kind == "missing_object_id"]
     assert (miss.key, miss.severity, miss.file) == ("pcd0103", "warning", "z.txt")
     s.close()
@@ -218,7 +271,13 @@ def test_z_txt_gives_object_ids_and_object_map_overrides(tmp_path: Path) -> None
     omap = tmp_path / "map.txt"
     omap.write_text("pcd0100 A\npcd0101 B\npcd0102 B\npcd0103 C\n")
     rep = ingest(IngestOptions("cornell", str(src), str(tmp_path / "m.h5"), object_map=str(omap)))
-    assert rep["object_ids"] == {"source": "object map", "files": [str(omap)], "objects": 3, "frames": 4, "missing": 0}
+    assert rep["object_ids"] == {
+        "source": "object map",
+        "files": [str(omap)],
+        "objects": 3,
+        "frames": 4,
+        "missing": 0,
+    }
     assert "missing_object_id" not in rep["problems_by_kind"]
     assert gkdata.open_store(tmp_path / "m.h5")["pcd0100"].object_id == "A"
     # the table says where the ids came from
@@ -254,6 +313,8 @@ def test_z_txt_over_its_cap_is_a_problem_not_a_crash(tmp_path: Path, monkeypatch
     monkeypatch.setitem(TEXT_CAPS, "object_map", 1000)
     r = CornellReader(str(src))
     refs, problems = r.discover()
-    assert [(p.kind, p.severity, p.file) for p in problems if p.kind == "too_large"] == [("too_large", "error", "z.txt")]
+    assert [(p.kind, p.severity, p.file) for p in problems if p.kind == "too_large"] == [
+        ("too_large", "error", "z.txt")
+    ]
     assert refs[0].extra.get("object_id") is None and r.object_ids["missing"] == 1
     assert json.dumps(r.object_ids)  # plain data for the report

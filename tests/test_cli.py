@@ -35,7 +35,11 @@ def test_ingest_info_validate_json(tmp_path: Path) -> None:
         res = runner.invoke(cli, ["info", "j.h5", "--json"])
         assert res.exit_code == 0
         info = json.loads(res.stdout)
-        assert info["samples"] == 4 and info["objects"] == 2 and info["image_sizes"] == [{"height": 128, "width": 128}]
+        assert (
+            info["samples"] == 4
+            and info["objects"] == 2
+            and info["image_sizes"] == [{"height": 128, "width": 128}]
+        )
         assert info["grasps"] == rep["grasps"]
         res = runner.invoke(cli, ["validate", "j.h5", "--json"])
         assert res.exit_code == 0 and json.loads(res.stdout) == {"store": "j.h5", "valid": True, "errors": []}
@@ -81,7 +85,17 @@ def test_validate_reports_invalid(tmp_path: Path) -> None:
 def test_help_lists_every_option_with_defaults() -> None:
     res = CliRunner().invoke(cli, ["ingest", "--help"])
     assert res.exit_code == 0
-    for opt in ("--out", "--workers", "--resume", "--strict", "--overwrite", "--codec", "--object-map", "--shard-size", "--json"):
+    for opt in (
+        "--out",
+        "--workers",
+        "--resume",
+        "--strict",
+        "--overwrite",
+        "--codec",
+        "--object-map",
+        "--shard-size",
+        "--json",
+    ):
         assert opt in res.output
     assert "default: 1" in res.output and "default: gzip" in res.output
     top = CliRunner().invoke(cli, ["--help"])
@@ -99,7 +113,9 @@ def test_show_save_writes_recording(tmp_path: Path) -> None:
         res = runner.invoke(cli, ["show", "j.h5", "--key", key, "--save", "one.rrd"])
         assert res.exit_code == 0, res.output
         paths = {str(c.entity_path) for c in RrdReader("one.rrd").stream()}
-        assert any(p.endswith(f"{key}/grasps") for p in paths) and any(p.endswith(f"{key}/keypoints/lm") for p in paths)
+        assert any(p.endswith(f"{key}/grasps") for p in paths) and any(
+            p.endswith(f"{key}/keypoints/lm") for p in paths
+        )
         res = runner.invoke(cli, ["show", "j.h5", "--index", "7"])
         assert res.exit_code == 3 and "out of range" in res.stderr
         res = runner.invoke(cli, ["show", "j.h5", "--web", "--spawn"])

@@ -16,15 +16,26 @@ from factories import write_jacquard
 
 from cli.curate_cli import build_ajd
 from gkdata import curate
-from gkdata.curate import (CurationParams, RatioTable, coverage_ratio, coverage_ratio_exact, decide,
-                           grasp_union_mask, ratios_for_store, resize_sample, rule_decision, sample_ratio,
-                           warp_depth)
+from gkdata.curate import (
+    CurationParams,
+    RatioTable,
+    coverage_ratio,
+    coverage_ratio_exact,
+    decide,
+    grasp_union_mask,
+    ratios_for_store,
+    resize_sample,
+    rule_decision,
+    sample_ratio,
+    warp_depth,
+)
 from gkdata.geometry import affine_grasps, grasps_to_corners, letterbox_matrix
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.journal import JournalEntry, JournalWriter
 from gkdata.sample import Sample
 from gkdata.schemas import load_schema, validate
 from gkdata.store import StoreBuilder, open_store, read_derived, write_derived
+
 
 def _square_mask(size: int = 40, lo: int = 10, hi: int = 30) -> np.ndarray:
     m = np.zeros((size, size), np.uint8)
@@ -90,7 +101,9 @@ def test_sample_ratio_reasons() -> None:
     assert sample_ratio(Sample("a", "jacquard", rgb=rgb, grasps=g)).reason == "no_mask"
     r = sample_ratio(Sample("b", "jacquard", rgb=rgb, grasps=g, mask=np.zeros((40, 40), np.uint8)))
     assert (r.ratio, r.reason, r.grasps) == (None, "empty_mask", 1)
-    r = sample_ratio(Sample("c", "jacquard", rgb=rgb, grasps=np.zeros((0, 5), np.float32), mask=_square_mask()))
+    r = sample_ratio(
+        Sample("c", "jacquard", rgb=rgb, grasps=np.zeros((0, 5), np.float32), mask=_square_mask())
+    )
     assert (r.ratio, r.reason) == (None, "no_grasps")
     r = sample_ratio(Sample("d", "jacquard", rgb=rgb, grasps=g, mask=_square_mask() * 255))  # 0/255 masks too
     assert r.reason is None and r.ratio == pytest.approx(0.5)
@@ -103,8 +116,15 @@ def test_union_mask_is_centre_sampling_up_to_edge_rounding() -> None:
     yy, xx = np.mgrid[0:60, 0:60]
     dists, got_px, want_px = [], 0, 0
     for _ in range(400):
-        g = _g((rng.uniform(10, 50), rng.uniform(10, 50), rng.uniform(1.5, 40), rng.uniform(1.5, 30),
-                rng.uniform(-math.pi / 2, math.pi / 2)))
+        g = _g(
+            (
+                rng.uniform(10, 50),
+                rng.uniform(10, 50),
+                rng.uniform(1.5, 40),
+                rng.uniform(1.5, 30),
+                rng.uniform(-math.pi / 2, math.pi / 2),
+            )
+        )
         got = grasp_union_mask(g, (60, 60))
         poly = shapely.Polygon(grasps_to_corners(g)[0])
         inside = shapely.contains_xy(poly, xx, yy)
@@ -150,11 +170,27 @@ def test_agreement_on_generated_images() -> None:
     for _ in range(25):
         size = 256
         mask = np.zeros((size, size), np.uint8)
-        cv2.ellipse(mask, (int(rng.integers(90, 160)), int(rng.integers(90, 160))),
-                    (int(rng.integers(20, 70)), int(rng.integers(20, 70))), float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        cv2.ellipse(
+            mask,
+            (int(rng.integers(90, 160)), int(rng.integers(90, 160))),
+            (int(rng.integers(20, 70)), int(rng.integers(20, 70))),
+            float(rng.uniform(0, 180)),
+            0,
+            360,
+            1,
+            -1,
+        )
         n = int(rng.integers(1, 60))
-        g = np.stack([rng.uniform(60, 200, n), rng.uniform(60, 200, n), rng.uniform(10, 60, n), rng.uniform(5, 30, n),
-                      rng.uniform(-math.pi / 2, math.pi / 2, n)], 1).astype(np.float32)
+        g = np.stack(
+            [
+                rng.uniform(60, 200, n),
+                rng.uniform(60, 200, n),
+                rng.uniform(10, 60, n),
+                rng.uniform(5, 30, n),
+                rng.uniform(-math.pi / 2, math.pi / 2, n),
+            ],
+            1,
+        ).astype(np.float32)
         worst = max(worst, abs(coverage_ratio(g, mask) - coverage_ratio_exact(g, mask)))
     assert worst < 0.01
 
@@ -162,7 +198,10 @@ def test_agreement_on_generated_images() -> None:
 def test_agreement_on_factory_store_images(tmp_path: Path) -> None:
     truth = write_jacquard(tmp_path / "src", 3, 2, seed=5, smooth=True)
     for k in truth.keys:
-        a, b = coverage_ratio(truth.grasps[k], truth.mask[k]), coverage_ratio_exact(truth.grasps[k], truth.mask[k])
+        a, b = (
+            coverage_ratio(truth.grasps[k], truth.mask[k]),
+            coverage_ratio_exact(truth.grasps[k], truth.mask[k]),
+        )
         assert abs(a - b) < 0.01 and 0 < a < 1
 
 
@@ -192,12 +231,26 @@ def _entry(key: str, decision: str, reviewer: str = "ana", reason: str | None = 
 
 
 def test_reviewer_decisions_override_rules() -> None:
-    table = RatioTable(["hi", "mid", "low", "empty", "mid2"], np.array([0.9, 0.5, 0.1, np.nan, 0.6]),
-                       np.array([3, 4, 5, 6, 7]), ["", "", "", "empty_mask", ""])
-    eff = {"hi": _entry("hi", "reject", reason="implausible"), "low": _entry("low", "keep", "bo"),
-           "empty": _entry("empty", "keep"), "mid2": _entry("mid2", "skip"), "ghost": _entry("ghost", "keep")}
+    table = RatioTable(
+        ["hi", "mid", "low", "empty", "mid2"],
+        np.array([0.9, 0.5, 0.1, np.nan, 0.6]),
+        np.array([3, 4, 5, 6, 7]),
+        ["", "", "", "empty_mask", ""],
+    )
+    eff = {
+        "hi": _entry("hi", "reject", reason="implausible"),
+        "low": _entry("low", "keep", "bo"),
+        "empty": _entry("empty", "keep"),
+        "mid2": _entry("mid2", "skip"),
+        "ghost": _entry("ghost", "keep"),
+    }
     d = {x.key: x for x in decide(table, CurationParams(), eff)}
-    assert (d["hi"].decision, d["hi"].origin, d["hi"].rule, d["hi"].reason) == ("drop", "ana", "keep", "implausible")
+    assert (d["hi"].decision, d["hi"].origin, d["hi"].rule, d["hi"].reason) == (
+        "drop",
+        "ana",
+        "keep",
+        "implausible",
+    )
     assert (d["low"].decision, d["low"].origin, d["low"].rule) == ("keep", "bo", "drop")
     assert (d["mid"].decision, d["mid"].origin) == ("pending", "rule")
     assert (d["mid2"].decision, d["mid2"].reviewed) == ("pending", "skip")  # a skip leaves it pending
@@ -300,8 +353,13 @@ def _content(path: Path) -> dict[str, tuple]:
     out = {}
     for k in s.keys:
         x = s[k]
-        out[k] = (x.rgb.tobytes(), np.nan_to_num(x.depth, nan=-1).tobytes(), x.mask.tobytes(), x.grasps.tobytes(),
-                  json.dumps(s.extra(k), sort_keys=True))
+        out[k] = (
+            x.rgb.tobytes(),
+            np.nan_to_num(x.depth, nan=-1).tobytes(),
+            x.mask.tobytes(),
+            x.grasps.tobytes(),
+            json.dumps(s.extra(k), sort_keys=True),
+        )
     s.close()
     return out
 
@@ -309,14 +367,32 @@ def _content(path: Path) -> dict[str, tuple]:
 def test_build_ajd_end_to_end(store: Path, tmp_path: Path) -> None:
     keep_above, drop_below, ratios = _thresholds(store)
     out, csv_path = tmp_path / "ajd.h5", tmp_path / "r.csv"
-    code, stdout, _ = _run([str(store), "-o", str(out), "--keep-above", str(keep_above), "--drop-below", str(drop_below),
-                            "--size", "64", "--report", str(csv_path), "--json"])
+    code, stdout, _ = _run(
+        [
+            str(store),
+            "-o",
+            str(out),
+            "--keep-above",
+            str(keep_above),
+            "--drop-below",
+            str(drop_below),
+            "--size",
+            "64",
+            "--report",
+            str(csv_path),
+            "--json",
+        ]
+    )
     assert code == 0
     rep = json.loads(stdout)
     assert validate(rep, load_schema("ajd-report")) == []
     want_keep = sorted(k for k, r in ratios.items() if r > keep_above)
     want_drop = sorted(k for k, r in ratios.items() if r < drop_below)
-    assert (rep["kept"], rep["dropped"], rep["pending"]) == (len(want_keep), len(want_drop), 8 - len(want_keep) - len(want_drop))
+    assert (rep["kept"], rep["dropped"], rep["pending"]) == (
+        len(want_keep),
+        len(want_drop),
+        8 - len(want_keep) - len(want_drop),
+    )
     assert rep["kept"] >= 2 and rep["dropped"] >= 2 and rep["pending"] >= 2
     assert rep["ratios"]["cached"] is False and rep["written"] and rep["resized"] == rep["kept"]
     assert sum(rep["ratio_histogram"]["counts"]) == 8
@@ -332,7 +408,11 @@ def test_build_ajd_end_to_end(store: Path, tmp_path: Path) -> None:
         np.testing.assert_array_equal(a.grasps, affine_grasps(s.grasps, m))  # every line, one affine
         assert len(a.grasps) == len(s.grasps)
         ex = ajd.extra(k)
-        assert ex["decision"] == "keep" and ex["origin"] == "rule" and ex["ratio"] == pytest.approx(ratios[k], abs=1e-12)
+        assert (
+            ex["decision"] == "keep"
+            and ex["origin"] == "rule"
+            and ex["ratio"] == pytest.approx(ratios[k], abs=1e-12)
+        )
     assert rep["grasps"]["in_output"] == sum(len(ajd[k].grasps) for k in ajd.keys)
     # the ratios are cached in the source store with their parameters
     arrays, attrs = read_derived(src, "curation_ratios")
@@ -341,7 +421,9 @@ def test_build_ajd_end_to_end(store: Path, tmp_path: Path) -> None:
     ajd.close()
     from gkdata.store import validate_store
 
-    assert validate_store(out) == [] and validate_store(store) == []  # schemas/store.schema.json: curation groups, extra
+    assert (
+        validate_store(out) == [] and validate_store(store) == []
+    )  # schemas/store.schema.json: curation groups, extra
 
     # the report CSV
     lines = csv_path.read_text().splitlines()
@@ -354,8 +436,21 @@ def test_build_ajd_end_to_end(store: Path, tmp_path: Path) -> None:
 
 def test_build_ajd_text_output_and_pending_include(store: Path, tmp_path: Path) -> None:
     keep_above, drop_below, _ = _thresholds(store)
-    code, stdout, _ = _run([str(store), "-o", str(tmp_path / "a.h5"), "--keep-above", str(keep_above),
-                            "--drop-below", str(drop_below), "--size", "32", "--pending", "include"])
+    code, stdout, _ = _run(
+        [
+            str(store),
+            "-o",
+            str(tmp_path / "a.h5"),
+            "--keep-above",
+            str(keep_above),
+            "--drop-below",
+            str(drop_below),
+            "--size",
+            "32",
+            "--pending",
+            "include",
+        ]
+    )
     assert code == 0
     assert "ratio histogram" in stdout and "kept" in stdout and "pending" in stdout and "#" in stdout
     a = open_store(tmp_path / "a.h5")
@@ -384,8 +479,18 @@ def test_ratio_cache_reused_and_recomputed(store: Path, monkeypatch: pytest.Monk
 def test_idempotent_and_incremental(store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     keep_above, drop_below, ratios = _thresholds(store)
     out = tmp_path / "ajd.h5"
-    args = [str(store), "-o", str(out), "--keep-above", str(keep_above), "--drop-below", str(drop_below),
-            "--size", "64", "--json"]
+    args = [
+        str(store),
+        "-o",
+        str(out),
+        "--keep-above",
+        str(keep_above),
+        "--drop-below",
+        str(drop_below),
+        "--size",
+        "64",
+        "--json",
+    ]
     assert _run(args)[0] == 0
     first = _content(out)
     stamp = out.stat().st_mtime_ns, out.read_bytes()
@@ -411,8 +516,12 @@ def test_idempotent_and_incremental(store: Path, tmp_path: Path, monkeypatch: py
     second = _content(out)
     assert set(second) == set(first) | {new_key}
     assert {k: v for k, v in second.items() if k != new_key} == first
-    assert json.loads(second[new_key][4]) == {"ratio": pytest.approx(ratios[new_key]), "decision": "keep",
-                                              "origin": "ana", "reason": None}
+    assert json.loads(second[new_key][4]) == {
+        "ratio": pytest.approx(ratios[new_key]),
+        "decision": "keep",
+        "origin": "ana",
+        "reason": None,
+    }
 
     # a different size resizes everything
     resized.clear()
@@ -425,7 +534,11 @@ def _tiny_store(path: Path) -> None:
     rgb = np.zeros((40, 40, 3), np.uint8)
     m = _square_mask()
     with StoreBuilder(path, source="jacquard") as b:
-        b.add_sample(Sample("a_empty", "jacquard", rgb=rgb, mask=np.zeros((40, 40), np.uint8), grasps=_g((5, 5, 4, 4, 0))))
+        b.add_sample(
+            Sample(
+                "a_empty", "jacquard", rgb=rgb, mask=np.zeros((40, 40), np.uint8), grasps=_g((5, 5, 4, 4, 0))
+            )
+        )
         b.add_sample(Sample("b_nograsp", "jacquard", rgb=rgb, mask=m, grasps=np.zeros((0, 5), np.float32)))
         b.add_sample(Sample("c_full", "jacquard", rgb=rgb, mask=m, grasps=_g((19.5, 19.5, 30, 30, 0))))
         b.set_report({"finished": "2025-01-01T00:00:00Z"})
@@ -433,13 +546,26 @@ def _tiny_store(path: Path) -> None:
 
 def test_dropped_with_reason(tmp_path: Path) -> None:
     _tiny_store(tmp_path / "t.h5")
-    code, stdout, _ = _run([str(tmp_path / "t.h5"), "-o", str(tmp_path / "a.h5"), "--size", "20", "--json",
-                            "--report", str(tmp_path / "r.csv")])
+    code, stdout, _ = _run(
+        [
+            str(tmp_path / "t.h5"),
+            "-o",
+            str(tmp_path / "a.h5"),
+            "--size",
+            "20",
+            "--json",
+            "--report",
+            str(tmp_path / "r.csv"),
+        ]
+    )
     rep = json.loads(stdout)
     assert code == 0 and rep["kept"] == 1 and rep["dropped"] == 2
     assert rep["dropped_by_reason"] == {"empty_mask": 1, "no_grasps": 1}
     assert (tmp_path / "r.csv").read_text().splitlines()[1:] == [
-        "a_empty,,1,drop,rule", "b_nograsp,,0,drop,rule", "c_full,1.000000,1,keep,rule"]
+        "a_empty,,1,drop,rule",
+        "b_nograsp,,0,drop,rule",
+        "c_full,1.000000,1,keep,rule",
+    ]
     assert open_store(tmp_path / "a.h5").keys == ["c_full"]
 
 
@@ -449,15 +575,26 @@ def test_build_ajd_errors(store: Path, tmp_path: Path) -> None:
     other = tmp_path / "other.h5"
     other.write_text("not a store")
     code, _, err = _run([str(store), "-o", str(other)])
-    assert code == 3 and "is not a gkdata store" in err and "Traceback" not in err and other.read_text() == "not a store"
-    code, _, err = _run([str(store), "-o", str(store.with_name("j2.h5"))])  # a real store, but no AJD: refused
+    assert (
+        code == 3
+        and "is not a gkdata store" in err
+        and "Traceback" not in err
+        and other.read_text() == "not a store"
+    )
+    code, _, err = _run(
+        [str(store), "-o", str(store.with_name("j2.h5"))]
+    )  # a real store, but no AJD: refused
     assert code == 0  # (fresh output is fine)
     shutil.copy(store, tmp_path / "plain.h5")
     code, _, err = _run([str(store), "-o", str(tmp_path / "plain.h5")])
     assert code == 3 and "not an AJD store" in err
-    code, _, err = _run([str(store), "-o", str(tmp_path / "x.h5"), "--keep-above", "0.3", "--drop-below", "0.6"])
+    code, _, err = _run(
+        [str(store), "-o", str(tmp_path / "x.h5"), "--keep-above", "0.3", "--drop-below", "0.6"]
+    )
     assert code == 2 and "must not exceed" in err and not (tmp_path / "x.h5").exists()
-    code, _, err = _run([str(store), "-o", str(tmp_path / "y.h5"), "--report", str(tmp_path / "nope" / "r.csv")])
+    code, _, err = _run(
+        [str(store), "-o", str(tmp_path / "y.h5"), "--report", str(tmp_path / "nope" / "r.csv")]
+    )
     assert code == 3 and "does not exist" in err
 
 

@@ -41,7 +41,9 @@ STRIDE = 4
 def synth_store(tmp_path_factory) -> Path:
     """12 synthetic Jacquard images of 12 objects, 256 px, ingested into a store."""
     root = tmp_path_factory.mktemp("data_synth")
-    synth_dataset(SynthOptions("jacquard", 12, str(root / "src"), seed=11, size=256, views=1, defect_fraction=0.0))
+    synth_dataset(
+        SynthOptions("jacquard", 12, str(root / "src"), seed=11, size=256, views=1, defect_fraction=0.0)
+    )
     ingest(IngestOptions("jacquard", str(root / "src"), str(root / "j.h5")))
     return root / "j.h5"
 
@@ -87,7 +89,9 @@ def test_example_shapes_dtypes_and_values(synth_store: Path) -> None:
     s = store[x["key"]]
     m = letterbox_matrix((256, 256), (SIZE, SIZE))
     assert x["matrix"].dtype == torch.float64 and np.array_equal(x["matrix"].numpy(), m)
-    assert x["grasps"].dtype == torch.float32 and np.array_equal(x["grasps"].numpy(), affine_grasps(s.grasps, m))
+    assert x["grasps"].dtype == torch.float32 and np.array_equal(
+        x["grasps"].numpy(), affine_grasps(s.grasps, m)
+    )
     # a kept grasp's lm peak is 1 in its class channel, and decodes back to its keypoint
     k = int(x["mask"].sum())
     lm_pts = peak_points(x, "lm")
@@ -111,8 +115,13 @@ def test_depth_lands_in_blue_scaled_to_0_255(tmp_path: Path) -> None:
     depth[5:9, 20:30] = np.nan
     depth[40, 40] = np.inf
     g = np.array([[32, 32, 20, 10, 0.0]], np.float32)
-    path = build_store(tmp_path / "d.h5", [Sample(key="0_a", source="jacquard", rgb=rgb, depth=depth, grasps=g, object_id="a")])
-    x = GraspDataset(path, input_size=64, depth=DepthOptions(clip=0.0))[0]["input"].numpy() * 255  # norm None: v / 255
+    path = build_store(
+        tmp_path / "d.h5",
+        [Sample(key="0_a", source="jacquard", rgb=rgb, depth=depth, grasps=g, object_id="a")],
+    )
+    x = (
+        GraspDataset(path, input_size=64, depth=DepthOptions(clip=0.0))[0]["input"].numpy() * 255
+    )  # norm None: v / 255
     assert np.allclose(x[0], 10, atol=1e-3) and np.allclose(x[1], 20, atol=1e-3)
     blue = np.rint(x[2]).astype(int)
     valid = np.isfinite(depth)
@@ -126,7 +135,9 @@ def test_depth_lands_in_blue_scaled_to_0_255(tmp_path: Path) -> None:
     assert row[0] == 0 and row[-1] == 255 and (np.diff(row) >= 0).all()
     # fixed range: 1.5 m in a 1-3 m range is a quarter of the way
     fixed = depth_to_uint8(depth, DepthOptions(fixed_range=(1.0, 3.0)))
-    assert abs(int(fixed[0, 32]) - round((float(depth[0, 32]) - 1.0) / 2.0 * 255)) <= 1 and fixed[6, 25] == 255
+    assert (
+        abs(int(fixed[0, 32]) - round((float(depth[0, 32]) - 1.0) / 2.0 * 255)) <= 1 and fixed[6, 25] == 255
+    )
     assert (depth_to_uint8(np.full((4, 4), np.nan, np.float32)) == 255).all()
     assert (depth_to_uint8(np.full((4, 4), 1.5, np.float32)) == 0).all()
 
@@ -134,7 +145,9 @@ def test_depth_lands_in_blue_scaled_to_0_255(tmp_path: Path) -> None:
 def test_identity_augmentation_gives_the_unaugmented_sample(synth_store: Path) -> None:
     plain = dataset(synth_store, augment=False)
     ident = dataset(synth_store, augment=True, aug=AugmentOptions.identity(), seed=3)
-    assert np.array_equal(augment_matrix(np.random.default_rng(0), AugmentOptions.identity(), (SIZE, SIZE)), np.eye(3)[:2])
+    assert np.array_equal(
+        augment_matrix(np.random.default_rng(0), AugmentOptions.identity(), (SIZE, SIZE)), np.eye(3)[:2]
+    )
     for i in (0, 5):
         a, b = plain[(0, i)], ident[(7, i)]
         assert a.keys() == b.keys()
@@ -163,7 +176,9 @@ def _dot_sample(key: str) -> tuple[Sample, np.ndarray]:
 def test_rotation_moves_keypoint_targets_with_the_image(tmp_path: Path) -> None:
     s, g = _dot_sample("0_dots")
     path = build_store(tmp_path / "dots.h5", [s])
-    ds = GraspDataset(path, input_size=96, augment=True, aug=AugmentOptions(scale=(1, 1), rotation=(40, 40), shift=0.0))
+    ds = GraspDataset(
+        path, input_size=96, augment=True, aug=AugmentOptions(scale=(1, 1), rotation=(40, 40), shift=0.0)
+    )
     x = ds[0]
     m = x["matrix"].numpy()
     assert abs(math.degrees(math.atan2(m[1, 0], m[0, 0])) - 40) < 1e-9  # a 40 degree clockwise turn
@@ -196,19 +211,41 @@ def test_downscaled_content_lands_where_the_matrix_says(tmp_path: Path, antialia
     rgb = np.zeros((203, 203, 3), np.uint8)
     rgb[117:126, 59:68, 0] = 255  # a 9x9 dot centred on (63, 121)
     depth = np.full((203, 203), 1.0, np.float32)
-    path = build_store(tmp_path / "big.h5", [Sample(key="0_b", source="jacquard", rgb=rgb, depth=depth, grasps=np.zeros((0, 5), np.float32), object_id="b")])
-    ds = GraspDataset(path, input_size=96, augment=True, aug=AugmentOptions(scale=(0.9, 0.9), rotation=(30, 30), shift=0.05), antialias=antialias)
+    path = build_store(
+        tmp_path / "big.h5",
+        [
+            Sample(
+                key="0_b",
+                source="jacquard",
+                rgb=rgb,
+                depth=depth,
+                grasps=np.zeros((0, 5), np.float32),
+                object_id="b",
+            )
+        ],
+    )
+    ds = GraspDataset(
+        path,
+        input_size=96,
+        augment=True,
+        aug=AugmentOptions(scale=(0.9, 0.9), rotation=(30, 30), shift=0.05),
+        antialias=antialias,
+    )
     x = ds[0]
     m = x["matrix"].numpy()
     red = x["input"][0].numpy().astype(np.float64)
     yy, xx = np.mgrid[0:96, 0:96]
     centroid = np.array([(red * xx).sum(), (red * yy).sum()]) / red.sum()
     assert np.abs(centroid - (m[:, :2] @ [63.0, 121.0] + m[:, 2])).max() < 0.2
-    assert abs(red.sum() - 81 * abs(np.linalg.det(m[:, :2]))) < 0.1 * 81 * abs(np.linalg.det(m[:, :2]))  # the dot's mass scales with the area
+    assert abs(red.sum() - 81 * abs(np.linalg.det(m[:, :2]))) < 0.1 * 81 * abs(
+        np.linalg.det(m[:, :2])
+    )  # the dot's mass scales with the area
 
 
 def test_rotation_keeps_grasp_centres_on_the_warped_object_mask(synth_store: Path) -> None:
-    ds = dataset(synth_store, augment=True, aug=AugmentOptions(scale=(0.8, 1.1), rotation=(-60, 60), shift=0.1), seed=1)
+    ds = dataset(
+        synth_store, augment=True, aug=AugmentOptions(scale=(0.8, 1.1), rotation=(-60, 60), shift=0.1), seed=1
+    )
     store = open_store(synth_store)
     checked = 0
     for i in range(len(ds)):
@@ -241,7 +278,11 @@ def test_same_seed_epoch_index_same_sample(synth_store: Path) -> None:
     a = dataset(synth_store, augment=True, aug=aug, seed=4)
     b = dataset(synth_store, augment=True, aug=aug, seed=4)
     x, y = a[(2, 3)], b[(2, 3)]
-    assert torch.equal(x["input"], y["input"]) and torch.equal(x["lm"], y["lm"]) and torch.equal(x["matrix"], y["matrix"])
+    assert (
+        torch.equal(x["input"], y["input"])
+        and torch.equal(x["lm"], y["lm"])
+        and torch.equal(x["matrix"], y["matrix"])
+    )
     a.set_epoch(2)
     assert torch.equal(a[3]["input"], x["input"])
     assert not torch.equal(a[(3, 3)]["matrix"], x["matrix"])  # another epoch, another draw
@@ -261,7 +302,11 @@ def test_loader_same_batches_with_0_and_2_workers(synth_store: Path) -> None:
     assert len(b0) == len(b2) == 3
     for u, v in zip(b0, b2):
         assert u["key"] == v["key"]
-        assert torch.equal(u["input"], v["input"]) and torch.equal(u["rm"], v["rm"]) and torch.equal(u["matrix"], v["matrix"])
+        assert (
+            torch.equal(u["input"], v["input"])
+            and torch.equal(u["rm"], v["rm"])
+            and torch.equal(u["matrix"], v["matrix"])
+        )
         assert all(torch.equal(p, q) for p, q in zip(u["grasps"], v["grasps"]))
     keys = [k for b in b0 for k in b["key"]]
     assert sorted(keys) == sorted(ds.keys)  # an epoch is a permutation
@@ -287,7 +332,11 @@ def test_splits_are_disjoint_by_object(synth_store: Path) -> None:
     parts = {sp: dataset(synth_store, split=sp, split_fractions=fr) for sp in ("train", "val", "test")}
     assert sorted(k for d in parts.values() for k in d.keys) == sorted(store.keys)
     objs = {sp: {obj[k] for k in d.keys} for sp, d in parts.items()}
-    assert not objs["train"] & objs["val"] and not objs["train"] & objs["test"] and not objs["val"] & objs["test"]
+    assert (
+        not objs["train"] & objs["val"]
+        and not objs["train"] & objs["test"]
+        and not objs["val"] & objs["test"]
+    )
     for sp, d in parts.items():
         assert all(split_of(k, obj[k], fr) == sp for k in d.keys)
 
@@ -311,12 +360,16 @@ def test_normalization_matches_direct_numpy(synth_store: Path) -> None:
     assert np.allclose(mean, allpix.mean(1), atol=0.01) and np.allclose(std, allpix.std(1), atol=0.01)
     assert all(0 < s < 1 for s in std)
     train = dataset(synth_store, split="train").keys
-    assert compute_normalization(synth_store, None, input_size=SIZE) == compute_normalization(synth_store, train, input_size=SIZE)
+    assert compute_normalization(synth_store, None, input_size=SIZE) == compute_normalization(
+        synth_store, train, input_size=SIZE
+    )
     # on every pixel the statistics are exact, and whitening with them gives zero mean, unit std
     # (the default grid of ~4096 pixels is within 0.01 above, but on a grey floor the R and G
     # std is carried by the few object pixels, so its relative error is ~7 % for 12 images)
     full = compute_normalization(synth_store, keys, input_size=SIZE, pixels_per_image=SIZE * SIZE)
-    assert np.allclose(full.mean, allpix.mean(1), atol=1e-4) and np.allclose(full.std, allpix.std(1), atol=1e-4)
+    assert np.allclose(full.mean, allpix.mean(1), atol=1e-4) and np.allclose(
+        full.std, allpix.std(1), atol=1e-4
+    )
     w = dataset(synth_store, norm=full)
     z = np.concatenate([w[i]["input"].numpy().reshape(3, -1) for i in range(len(w))], axis=1)
     assert np.allclose(z.mean(1), 0, atol=0.01) and np.allclose(z.std(1), 1, atol=0.01)
@@ -327,9 +380,23 @@ def test_normalization_excludes_letterbox_padding(tmp_path: Path) -> None:
     rgb = np.zeros((32, 64, 3), np.uint8)
     rgb[...] = (51, 102, 0)
     depth = np.full((32, 64), 1.2, np.float32)
-    path = build_store(tmp_path / "wide.h5", [Sample(key="0_w", source="jacquard", rgb=rgb, depth=depth, grasps=np.zeros((0, 5), np.float32), object_id="w")])
+    path = build_store(
+        tmp_path / "wide.h5",
+        [
+            Sample(
+                key="0_w",
+                source="jacquard",
+                rgb=rgb,
+                depth=depth,
+                grasps=np.zeros((0, 5), np.float32),
+                object_id="w",
+            )
+        ],
+    )
     mean, std = compute_normalization(path, ["0_w"], input_size=64)
-    assert np.allclose(mean, (0.2, 0.4, 0.0), atol=1e-6) and max(std) < 1e-3  # padding rows (0, 0, 255) not counted
+    assert (
+        np.allclose(mean, (0.2, 0.4, 0.0), atol=1e-6) and max(std) < 1e-3
+    )  # padding rows (0, 0, 255) not counted
 
 
 def test_bad_sample_is_skipped_with_a_warning(tmp_path: Path) -> None:
@@ -367,4 +434,7 @@ def test_options_validate_and_collate_refuses_mismatched_shapes() -> None:
     with pytest.raises(ValueError, match="'input' has shapes"):
         collate([{"input": torch.zeros(3, 4, 4)}, {"input": torch.zeros(3, 8, 8)}])
     b = collate([{"grasps": torch.zeros(2, 5), "key": "a"}, {"grasps": torch.zeros(2, 5), "key": "b"}])
-    assert isinstance(b["grasps"], list) and b["key"] == ["a", "b"]  # grasps stay a list even when sizes agree
+    assert isinstance(b["grasps"], list) and b["key"] == [
+        "a",
+        "b",
+    ]  # grasps stay a list even when sizes agree

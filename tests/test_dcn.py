@@ -53,8 +53,9 @@ def deform_conv2d_reference(input, offset, mask, weight, bias=None, padding=1) -
     return torch.from_numpy(out)
 
 
-def random_case(seed: int, *, batch=2, channels=3, out_channels=4, size=(5, 6), kernel=3, spread=2.5,
-                dtype=torch.float64):
+def random_case(
+    seed: int, *, batch=2, channels=3, out_channels=4, size=(5, 6), kernel=3, spread=2.5, dtype=torch.float64
+):
     g = torch.Generator().manual_seed(seed)
     height, width = size
     taps = kernel * kernel
@@ -77,8 +78,10 @@ def evaluation(request, monkeypatch):
             with torch.no_grad():
                 return deform_conv2d(*args, **kwargs)
     else:
+
         def run(x, *args, **kwargs):
             return deform_conv2d(x.clone().requires_grad_(True), *args, **kwargs).detach()
+
     return run
 
 
@@ -87,19 +90,27 @@ def test_random_offsets_match_the_reference(evaluation, seed):
     x, offset, mask, weight, bias = random_case(seed)
     got = evaluation(x, offset, mask, weight, bias)
     assert got.shape == (2, 4, 5, 6) and got.dtype == torch.float64
-    torch.testing.assert_close(got, deform_conv2d_reference(x, offset, mask, weight, bias), rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        got, deform_conv2d_reference(x, offset, mask, weight, bias), rtol=0, atol=1e-10
+    )
 
 
-@pytest.mark.parametrize("kernel, padding, size", [(1, 0, (4, 5)), (5, 2, (6, 5)), (3, 0, (5, 6)), (3, 1, (1, 4)), (3, 1, (4, 1))])
+@pytest.mark.parametrize(
+    "kernel, padding, size", [(1, 0, (4, 5)), (5, 2, (6, 5)), (3, 0, (5, 6)), (3, 1, (1, 4)), (3, 1, (4, 1))]
+)
 def test_other_kernels_paddings_and_one_pixel_images(evaluation, kernel, padding, size):
     x, _, _, weight, bias = random_case(2, kernel=kernel, size=size)
     out_h, out_w = size[0] + 2 * padding - kernel + 1, size[1] + 2 * padding - kernel + 1
     g = torch.Generator().manual_seed(3)
-    offset = (torch.rand(2, 2 * kernel * kernel, out_h, out_w, generator=g, dtype=torch.float64) * 2 - 1) * 1.5
+    offset = (
+        torch.rand(2, 2 * kernel * kernel, out_h, out_w, generator=g, dtype=torch.float64) * 2 - 1
+    ) * 1.5
     mask = torch.rand(2, kernel * kernel, out_h, out_w, generator=g, dtype=torch.float64)
     got = evaluation(x, offset, mask, weight, bias, padding=padding)
     assert got.shape == (2, 4, out_h, out_w)
-    torch.testing.assert_close(got, deform_conv2d_reference(x, offset, mask, weight, bias, padding), rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        got, deform_conv2d_reference(x, offset, mask, weight, bias, padding), rtol=0, atol=1e-10
+    )
 
 
 def test_zero_offsets_and_mask_one_equal_conv2d(evaluation):
@@ -196,7 +207,9 @@ def test_mask_scales_each_tap(evaluation):
     only[:, 7] = 1.0
     tap_weight = torch.zeros_like(weight)
     tap_weight[:, :, 2, 1] = weight[:, :, 2, 1]
-    torch.testing.assert_close(evaluation(x, offset, only, weight), evaluation(x, offset, ones, tap_weight), rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        evaluation(x, offset, only, weight), evaluation(x, offset, ones, tap_weight), rtol=0, atol=1e-12
+    )
 
 
 def test_channel_layout_dy_in_2k_dx_in_2k_plus_1(evaluation):
@@ -223,7 +236,9 @@ def test_channel_layout_dy_in_2k_dx_in_2k_plus_1(evaluation):
 
 
 def test_gradients_match_finite_differences():
-    x, offset, mask, weight, bias = random_case(7, batch=1, channels=2, out_channels=2, size=(3, 4), spread=1.8)
+    x, offset, mask, weight, bias = random_case(
+        7, batch=1, channels=2, out_channels=2, size=(3, 4), spread=1.8
+    )
     inputs = tuple(t.clone().requires_grad_(True) for t in (x, offset, mask, weight, bias))
     assert torch.autograd.gradcheck(lambda *t: deform_conv2d(*t), inputs, eps=1e-6, atol=1e-7)
 
@@ -243,8 +258,12 @@ def test_gradient_flows_through_the_dcn_module_offset_branch():
 def test_dcn_state_dict_names_shapes_and_initialisation():
     layer = DCN(16, 8)
     shapes = {k: tuple(v.shape) for k, v in layer.state_dict().items()}
-    assert shapes == {"weight": (8, 16, 3, 3), "bias": (8,), "conv_offset_mask.weight": (27, 16, 3, 3),
-                      "conv_offset_mask.bias": (27,)}
+    assert shapes == {
+        "weight": (8, 16, 3, 3),
+        "bias": (8,),
+        "conv_offset_mask.weight": (27, 16, 3, 3),
+        "conv_offset_mask.bias": (27,),
+    }
     bound = 1 / math.sqrt(16 * 9)
     assert layer.weight.abs().max() <= bound and layer.weight.std() > bound / 3
     assert torch.all(layer.bias == 0) and torch.all(layer.conv_offset_mask.weight == 0)
@@ -283,8 +302,18 @@ def test_dcn_wiring_chunk_cat_sigmoid():
     torch.testing.assert_close(layer(x).detach(), expected, rtol=0, atol=1e-10)
 
 
-@pytest.mark.parametrize("kwargs", [{"kernel_size": 5}, {"kernel_size": (3, 1)}, {"stride": 2}, {"padding": 0},
-                                    {"dilation": 2}, {"deformable_groups": 2}, {"implementation": "cuda"}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"kernel_size": 5},
+        {"kernel_size": (3, 1)},
+        {"stride": 2},
+        {"padding": 0},
+        {"dilation": 2},
+        {"deformable_groups": 2},
+        {"implementation": "cuda"},
+    ],
+)
 def test_dcn_refuses_settings_the_release_does_not_use(kwargs):
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name if name != "implementation" else "implementation must be"):
@@ -308,7 +337,9 @@ def test_shape_checks_name_the_wrong_tensor():
 
 @pytest.mark.parametrize("with_grad", [False, True])
 def test_cpu_autocast_bfloat16_matches_float32(with_grad):
-    x, offset, mask, weight, bias = random_case(9, batch=1, channels=8, out_channels=6, size=(9, 11), dtype=torch.float32)
+    x, offset, mask, weight, bias = random_case(
+        9, batch=1, channels=8, out_channels=6, size=(9, 11), dtype=torch.float32
+    )
     expected = deform_conv2d(x, offset, mask, weight, bias)
     x = x.clone().requires_grad_(with_grad)
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -332,7 +363,9 @@ def test_select_implementation():
             select_implementation("torchvision")
 
 
-@pytest.mark.skipif(dcn_module._torchvision_deform_conv2d() is None, reason="torchvision.ops.deform_conv2d does not import")
+@pytest.mark.skipif(
+    dcn_module._torchvision_deform_conv2d() is None, reason="torchvision.ops.deform_conv2d does not import"
+)
 def test_torchvision_fast_path_agrees():
     x, offset, mask, weight, bias = random_case(10, dtype=torch.float64)
     ours = deform_conv2d(x, offset, mask, weight, bias)

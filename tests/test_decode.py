@@ -22,13 +22,19 @@ NEG = -9.0  # logit of ~1e-4
 
 def empty(b: int = 1) -> dict[str, torch.Tensor]:
     return {
-        "lm": torch.full((b, C, H, W), NEG), "rm": torch.full((b, C, H, W), NEG), "ct": torch.full((b, 1, H, W), NEG),
-        "lm_tag": torch.zeros(b, 1, H, W), "rm_tag": torch.zeros(b, 1, H, W),
-        "lm_reg": torch.zeros(b, 2, H, W), "rm_reg": torch.zeros(b, 2, H, W),
+        "lm": torch.full((b, C, H, W), NEG),
+        "rm": torch.full((b, C, H, W), NEG),
+        "ct": torch.full((b, 1, H, W), NEG),
+        "lm_tag": torch.zeros(b, 1, H, W),
+        "rm_tag": torch.zeros(b, 1, H, W),
+        "lm_reg": torch.zeros(b, 2, H, W),
+        "rm_reg": torch.zeros(b, 2, H, W),
     }
 
 
-def put(out, *, lm, rm, cls, tag, cls_r=None, tag_r=None, ct=True, b=0, off_l=(0.0, 0.0), off_r=(0.0, 0.0)) -> None:
+def put(
+    out, *, lm, rm, cls, tag, cls_r=None, tag_r=None, ct=True, b=0, off_l=(0.0, 0.0), off_r=(0.0, 0.0)
+) -> None:
     """A keypoint pair at heatmap pixels lm=(x, y), rm=(x, y) with class cls and tag."""
     out["lm"][b, cls, lm[1], lm[0]] = 5.0
     out["rm"][b, cls if cls_r is None else cls_r, rm[1], rm[0]] = 5.0
@@ -49,13 +55,18 @@ def valid_grasps(d, b: int = 0) -> np.ndarray:
 def test_two_separate_grasps() -> None:
     out = empty()
     put(out, lm=(4, 5), rm=(10, 5), cls=9, tag=1.0)  # horizontal: class 9 of 18 is theta 0
-    put(out, lm=(20, 10), rm=(20, 20), cls=0, tag=5.0, off_l=(0.5, 0.25), off_r=(0.5, 0.25))  # vertical: class 0
+    put(
+        out, lm=(20, 10), rm=(20, 20), cls=0, tag=5.0, off_l=(0.5, 0.25), off_r=(0.5, 0.25)
+    )  # vertical: class 0
     d = decode(out, P, h=12.0)
     g = valid_grasps(d)
     assert len(g) == 2
     got = sorted(g.tolist())
     assert np.allclose(got[0], [28.0, 20.0, 24.0, 12.0, 0.0], atol=1e-5)
-    assert np.allclose(got[1][:4], [82.0, 61.0, 40.0, 12.0], atol=1e-5) and angle_diff(got[1][4], -math.pi / 2) < 1e-6
+    assert (
+        np.allclose(got[1][:4], [82.0, 61.0, 40.0, 12.0], atol=1e-5)
+        and angle_diff(got[1][4], -math.pi / 2) < 1e-6
+    )
     assert d.classes[0][d.valid[0]].sort().values.tolist() == [0, 9]
     assert torch.isnan(d.grasps[0][~d.valid[0]]).all()  # never padded with fake grasps
     assert (d.lm[0][d.valid[0]][:, 0] <= d.rm[0][d.valid[0]][:, 0] + 1e-6).all()
@@ -110,18 +121,36 @@ def test_batch_equals_single_images() -> None:
 
 
 def test_presets_match_the_paper() -> None:
-    assert (PRESETS["cornell"].num_classes, PRESETS["cornell"].rho_embed, PRESETS["cornell"].rho_center,
-            PRESETS["cornell"].tau_orient) == (18, 1.0, 0.05, 0.24)
-    assert (PRESETS["ajd"].num_classes, PRESETS["ajd"].rho_embed, PRESETS["ajd"].rho_center,
-            PRESETS["ajd"].tau_orient) == (36, 0.65, 0.15, 0.1745)
+    assert (
+        PRESETS["cornell"].num_classes,
+        PRESETS["cornell"].rho_embed,
+        PRESETS["cornell"].rho_center,
+        PRESETS["cornell"].tau_orient,
+    ) == (18, 1.0, 0.05, 0.24)
+    assert (
+        PRESETS["ajd"].num_classes,
+        PRESETS["ajd"].rho_embed,
+        PRESETS["ajd"].rho_center,
+        PRESETS["ajd"].tau_orient,
+    ) == (36, 0.65, 0.15, 0.1745)
     assert PRESETS["ajd"].k == 100 and PRESETS["ajd"].num_out == 100
 
 
 @st.composite
 def scenes(draw):
     n = draw(st.integers(1, 12))
-    rows = [draw(st.tuples(st.floats(30, 226), st.floats(30, 226), st.floats(12, 60), st.floats(4, 30),
-                           st.floats(-math.pi / 2, math.pi / 2 - 1e-3))) for _ in range(n)]
+    rows = [
+        draw(
+            st.tuples(
+                st.floats(30, 226),
+                st.floats(30, 226),
+                st.floats(12, 60),
+                st.floats(4, 30),
+                st.floats(-math.pi / 2, math.pi / 2 - 1e-3),
+            )
+        )
+        for _ in range(n)
+    ]
     return np.asarray(rows, np.float32)
 
 
@@ -137,8 +166,11 @@ def test_render_oracle_decode_recovers_kept_grasps(g: np.ndarray, preset: str) -
     assert len(pred) == len(kept)
     for k in kept:
         # exact offsets: centre, width and the continuous angle come back (well within a heatmap pixel)
-        close = ((np.linalg.norm(pred[:, :2] - k[:2], axis=1) <= p.stride) & (np.abs(pred[:, 2] - k[2]) <= 2 * p.stride)
-                 & (angle_diff(pred[:, 4], k[4]) < 0.05))
+        close = (
+            (np.linalg.norm(pred[:, :2] - k[:2], axis=1) <= p.stride)
+            & (np.abs(pred[:, 2] - k[2]) <= 2 * p.stride)
+            & (angle_diff(pred[:, 4], k[4]) < 0.05)
+        )
         assert close.any(), k
 
 

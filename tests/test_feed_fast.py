@@ -50,7 +50,9 @@ def _unshuffle_reference(buf: bytes, dtype: np.dtype, shape: tuple[int, ...]) ->
 
 
 @pytest.mark.parametrize("dtype", ["<f4", ">f4", "<f8", "<f2", "<i2", "<u2", "<i4", "<i8", "u1", "<c8", "V3"])
-@pytest.mark.parametrize("shape", [(1,), (3,), (7, 5), (79, 5), (2, 3, 4), (257, 131), (512, 512), (0,), (0, 5)])
+@pytest.mark.parametrize(
+    "shape", [(1,), (3,), (7, 5), (79, 5), (2, 3, 4), (257, 131), (512, 512), (0,), (0, 5)]
+)
 def test_unshuffle_equals_the_numpy_reference_bit_for_bit(dtype: str, shape: tuple[int, ...]) -> None:
     rng = np.random.default_rng(abs(hash((dtype, shape))) % 2**32)
     dt = np.dtype(dtype)
@@ -69,7 +71,11 @@ def test_unshuffle_of_real_floats_with_nan_and_a_large_map() -> None:
     d = rng.uniform(0.5, 2.0, (1024, 1024)).astype(np.float32)
     d[rng.random(d.shape) < 0.05] = np.nan
     buf = deflate.shuffle(d)
-    assert deflate.unshuffle(buf, d.dtype, d.shape).tobytes() == d.tobytes() == _unshuffle_reference(buf, d.dtype, d.shape).tobytes()
+    assert (
+        deflate.unshuffle(buf, d.dtype, d.shape).tobytes()
+        == d.tobytes()
+        == _unshuffle_reference(buf, d.dtype, d.shape).tobytes()
+    )
     with pytest.raises(ValueError, match="whole number"):
         deflate.unshuffle(buf[:-1], d.dtype, (d.size,))
 
@@ -90,7 +96,9 @@ def test_decompress_with_a_size_hint_gives_the_stream(n: int) -> None:
 @pytest.fixture(scope="module")
 def jacquard_src(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("feed_fast")
-    synth_dataset(SynthOptions("jacquard", 4, str(root / "src"), seed=5, size=128, views=1, defect_fraction=0.0))
+    synth_dataset(
+        SynthOptions("jacquard", 4, str(root / "src"), seed=5, size=128, views=1, defect_fraction=0.0)
+    )
     return root / "src"
 
 
@@ -125,7 +133,9 @@ def test_partial_read_gives_exactly_the_arrays_of_the_sample(stores: dict[str, P
     samples = {k: full[k] for k in full.keys}
     full.close()
     st = open_store(stores[codec])
-    for rounds in range(3):  # first reads (through HDF5), then the remembered chunk locations, then after reopening
+    for rounds in range(
+        3
+    ):  # first reads (through HDF5), then the remembered chunk locations, then after reopening
         if rounds == 2:
             st.close()
         for i, k in enumerate(st.keys):
@@ -135,8 +145,14 @@ def test_partial_read_gives_exactly_the_arrays_of_the_sample(stores: dict[str, P
                 assert _same(got[name], getattr(samples[k], name)), (codec, k, name)
                 if got[name] is not None:
                     assert got[name].flags.writeable
-            some = st.read(i, ("grasps", "rgb"), writeable=False)  # by index, in the order asked, read-only allowed
-            assert list(some) == ["grasps", "rgb"] and _same(some["rgb"], samples[k].rgb) and _same(some["grasps"], samples[k].grasps)
+            some = st.read(
+                i, ("grasps", "rgb"), writeable=False
+            )  # by index, in the order asked, read-only allowed
+            assert (
+                list(some) == ["grasps", "rgb"]
+                and _same(some["rgb"], samples[k].rgb)
+                and _same(some["grasps"], samples[k].grasps)
+            )
             assert _same(st.read(k, "depth")["depth"], samples[k].depth)
             assert st.read(k, "neg_grasps") == {"neg_grasps": None}  # Jacquard has none
             assert _same(st[k].rgb, samples[k].rgb)
@@ -155,7 +171,10 @@ def test_chunk_locations_are_remembered_only_for_plain_deflate_arrays(stores: di
     locs = st._handle.locations
     i = st.keys.index(k)
     table = {name: int(locs.table[i, j, 0]) for j, name in enumerate(ARRAYS)}
-    assert all(table[n] >= 0 for n in ("rgb", "depth", "stereo_depth", "mask", "grasps")) and table["neg_grasps"] == -2
+    assert (
+        all(table[n] >= 0 for n in ("rgb", "depth", "stereo_depth", "mask", "grasps"))
+        and table["neg_grasps"] == -2
+    )
     png = open_store(stores["png"])
     png.read(k, ARRAYS)
     t = {name: int(png._handle.locations.table[png.keys.index(k), j, 0]) for j, name in enumerate(ARRAYS)}
@@ -172,18 +191,42 @@ def test_chunk_locations_are_remembered_only_for_plain_deflate_arrays(stores: di
 
 def _grasps(n: int, seed: int, size: int = 128) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    g = np.column_stack([rng.uniform(-10, size + 10, n), rng.uniform(-10, size + 10, n), rng.uniform(4, 60, n),
-                         rng.uniform(2, 30, n), rng.uniform(-np.pi / 2, np.pi / 2, n)]).astype(np.float32)
+    g = np.column_stack(
+        [
+            rng.uniform(-10, size + 10, n),
+            rng.uniform(-10, size + 10, n),
+            rng.uniform(4, 60, n),
+            rng.uniform(2, 30, n),
+            rng.uniform(-np.pi / 2, np.pi / 2, n),
+        ]
+    ).astype(np.float32)
     g[: n // 4] = g[n // 2 : n // 2 + n // 4]  # repeated grasps: collisions
     return g
 
 
 def _targets_equal(a, b) -> None:
-    for name in ("lm", "rm", "ct", "lm_offset", "rm_offset", "ct_offset", "lm_index", "rm_index", "ct_index", "classes", "radius",
-                 "grasp_index", "kept"):
+    for name in (
+        "lm",
+        "rm",
+        "ct",
+        "lm_offset",
+        "rm_offset",
+        "ct_offset",
+        "lm_index",
+        "rm_index",
+        "ct_index",
+        "classes",
+        "radius",
+        "grasp_index",
+        "kept",
+    ):
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
-    assert (a.dropped_collision, a.dropped_outside, a.settings) == (b.dropped_collision, b.dropped_outside, b.settings)
+    assert (a.dropped_collision, a.dropped_outside, a.settings) == (
+        b.dropped_collision,
+        b.dropped_outside,
+        b.settings,
+    )
 
 
 @pytest.mark.parametrize("radius", ["corrected", "legacy", "fixed:0", "fixed:3"])
@@ -194,17 +237,28 @@ def test_render_into_buffers_equals_render_into_new_arrays(radius: str, n: int) 
     want = render_targets(g, s)
     C, (Wo, Ho) = s.num_classes, s.output_size
     rng = np.random.default_rng(1)
-    dirty = (rng.random((C, Ho, Wo), dtype=np.float32), rng.random((C, Ho, Wo), dtype=np.float32),
-             rng.random((1, Ho, Wo), dtype=np.float32))
+    dirty = (
+        rng.random((C, Ho, Wo), dtype=np.float32),
+        rng.random((C, Ho, Wo), dtype=np.float32),
+        rng.random((1, Ho, Wo), dtype=np.float32),
+    )
     got = render_targets(g, s, out=dirty)  # cleared first
     _targets_equal(got, want)
     assert got.lm is dirty[0] and got.rm is dirty[1] and got.ct is dirty[2]
-    zero = {"lm": np.zeros((C, Ho, Wo), np.float32), "rm": np.zeros((C, Ho, Wo), np.float32), "ct": np.zeros((1, Ho, Wo), np.float32)}
+    zero = {
+        "lm": np.zeros((C, Ho, Wo), np.float32),
+        "rm": np.zeros((C, Ho, Wo), np.float32),
+        "ct": np.zeros((1, Ho, Wo), np.float32),
+    }
     _targets_equal(render_targets(g, s, out=zero, clear=False), want)
     batch = torch.zeros(3, C, Ho, Wo)  # slots of a batch tensor, as GraspDataset.__getitems__ passes them
     ct = torch.zeros(3, 1, Ho, Wo)
-    _targets_equal(render_targets(g, s, out=(batch[1].numpy(), batch[2].numpy(), ct[1].numpy()), clear=False), want)
-    assert torch.equal(batch[1], torch.from_numpy(want.lm)) and torch.equal(batch[2], torch.from_numpy(want.rm))
+    _targets_equal(
+        render_targets(g, s, out=(batch[1].numpy(), batch[2].numpy(), ct[1].numpy()), clear=False), want
+    )
+    assert torch.equal(batch[1], torch.from_numpy(want.lm)) and torch.equal(
+        batch[2], torch.from_numpy(want.rm)
+    )
     assert not batch[0].any() and not ct[0].any() and not ct[2].any()
     if radius in ("fixed:0", "fixed:3"):
         _targets_equal(render_targets_loop(g, s), want)
@@ -213,8 +267,16 @@ def test_render_into_buffers_equals_render_into_new_arrays(radius: str, n: int) 
 def test_render_refuses_unusable_buffers() -> None:
     s = RenderSettings((64, 64), 18, 4)
     g = _grasps(5, 0, 64)
-    ok = [np.zeros((18, 16, 16), np.float32), np.zeros((18, 16, 16), np.float32), np.zeros((1, 16, 16), np.float32)]
-    for bad in (np.zeros((18, 16, 16), np.float64), np.zeros((18, 16, 17), np.float32), np.zeros((18, 16, 32), np.float32)[:, :, ::2]):
+    ok = [
+        np.zeros((18, 16, 16), np.float32),
+        np.zeros((18, 16, 16), np.float32),
+        np.zeros((1, 16, 16), np.float32),
+    ]
+    for bad in (
+        np.zeros((18, 16, 16), np.float64),
+        np.zeros((18, 16, 17), np.float32),
+        np.zeros((18, 16, 32), np.float32)[:, :, ::2],
+    ):
         with pytest.raises(ValueError, match="out lm"):
             render_targets(g, s, out=(bad, ok[1], ok[2]))
     ro = np.zeros((1, 16, 16), np.float32)
@@ -261,12 +323,25 @@ def _depth_reference(depth: np.ndarray, opts: DepthOptions) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("opts", [DepthOptions(), DepthOptions(clip=0.0), DepthOptions(clip=0.2, fill=7, sample_pixels=100),
-                                  DepthOptions(fixed_range=(1.0, 1.6)), DepthOptions(sample_pixels=1)])
+@pytest.mark.parametrize(
+    "opts",
+    [
+        DepthOptions(),
+        DepthOptions(clip=0.0),
+        DepthOptions(clip=0.2, fill=7, sample_pixels=100),
+        DepthOptions(fixed_range=(1.0, 1.6)),
+        DepthOptions(sample_pixels=1),
+    ],
+)
 def test_depth_scaling_equals_the_reference(opts: DepthOptions) -> None:
     rng = np.random.default_rng(3)
-    maps = [rng.uniform(1.2, 1.7, (97, 131)).astype(np.float32), np.full((8, 8), 1.5, np.float32), np.full((5, 6), np.nan, np.float32),
-            np.full((1, 1), 2.0, np.float32), np.round(rng.uniform(1.2, 1.7, (300, 200)), 2).astype(np.float32)]
+    maps = [
+        rng.uniform(1.2, 1.7, (97, 131)).astype(np.float32),
+        np.full((8, 8), 1.5, np.float32),
+        np.full((5, 6), np.nan, np.float32),
+        np.full((1, 1), 2.0, np.float32),
+        np.round(rng.uniform(1.2, 1.7, (300, 200)), 2).astype(np.float32),
+    ]
     holes = rng.uniform(1.2, 1.7, (120, 90)).astype(np.float32)
     holes[rng.random(holes.shape) < 0.3] = np.nan
     holes[0, :5] = np.inf
@@ -287,15 +362,26 @@ def test_depth_scaling_equals_the_reference(opts: DepthOptions) -> None:
 
 def test_transform_into_buffers_equals_the_plain_transform(stores: dict[str, Path]) -> None:
     st = open_store(stores["gzip"])
-    tf = GraspTransform(input_size=96, num_classes=18, augment=True, aug=AugmentOptions(rotation=(-30, 30), flip=0.5), norm="paper-ajd",
-                        max_grasps=16)
+    tf = GraspTransform(
+        input_size=96,
+        num_classes=18,
+        augment=True,
+        aug=AugmentOptions(rotation=(-30, 30), flip=0.5),
+        norm="paper-ajd",
+        max_grasps=16,
+    )
     for i, k in enumerate(st.keys):
         s = st[k]
         want = tf(s.rgb, s.depth, s.grasps, rng=sample_rng(0, 0, i))
         # the public pieces agree with the example
         m = want["matrix"].numpy()
         assert np.array_equal(tf.whiten(tf.rgd_input(s.rgb, s.depth, m)), want["input"].numpy())
-        out = {"input": torch.full((3, 96, 96), 7.0), "lm": torch.ones(18, 24, 24), "rm": torch.ones(18, 24, 24), "ct": torch.ones(1, 24, 24)}
+        out = {
+            "input": torch.full((3, 96, 96), 7.0),
+            "lm": torch.ones(18, 24, 24),
+            "rm": torch.ones(18, 24, 24),
+            "ct": torch.ones(1, 24, 24),
+        }
         got = tf(s.rgb, s.depth, s.grasps, rng=sample_rng(0, 0, i), out=out)
         assert list(got) == list(want)
         for name, v in want.items():
@@ -305,11 +391,15 @@ def test_transform_into_buffers_equals_the_plain_transform(stores: dict[str, Pat
                 assert v == got[name], name
         assert all(got[n] is out[n] for n in out)
         flat = np.empty((3, 96, 96), np.float32)
-        assert tf.whiten(tf.rgd_input(s.rgb, s.depth, m), out=flat) is flat and np.array_equal(flat, want["input"].numpy())
+        assert tf.whiten(tf.rgd_input(s.rgb, s.depth, m), out=flat) is flat and np.array_equal(
+            flat, want["input"].numpy()
+        )
     clone = pickle.loads(pickle.dumps(tf))  # the per-thread work arrays stay behind
     s = st[st.keys[0]]
-    assert torch.equal(clone(s.rgb, s.depth, s.grasps, rng=sample_rng(0, 0, 0))["input"],
-                       tf(s.rgb, s.depth, s.grasps, rng=sample_rng(0, 0, 0))["input"])
+    assert torch.equal(
+        clone(s.rgb, s.depth, s.grasps, rng=sample_rng(0, 0, 0))["input"],
+        tf(s.rgb, s.depth, s.grasps, rng=sample_rng(0, 0, 0))["input"],
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -329,8 +419,15 @@ def _batches_equal(a: dict, b: dict) -> None:
 
 
 def test_getitems_and_collate_equal_stacked_items(stores: dict[str, Path]) -> None:
-    ds = GraspDataset(stores["gzip"], input_size=96, num_classes=18, augment=True, aug=AugmentOptions(rotation=(-30, 30)), seed=2,
-                      max_grasps=16)
+    ds = GraspDataset(
+        stores["gzip"],
+        input_size=96,
+        num_classes=18,
+        augment=True,
+        aug=AugmentOptions(rotation=(-30, 30)),
+        seed=2,
+        max_grasps=16,
+    )
     items = [(1, 3), (1, 0), (1, 2)]
     exs = ds.__getitems__(items)
     plain = [ds[it] for it in items]
@@ -351,7 +448,9 @@ def test_getitems_and_collate_equal_stacked_items(stores: dict[str, Path]) -> No
     _batches_equal(collate(ds.__getitems__([3, 0])), collate([ds[3], ds[0]]))
 
 
-def test_getitems_clears_what_a_failed_attempt_drew(stores: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_getitems_clears_what_a_failed_attempt_drew(
+    stores: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
     ds = GraspDataset(stores["gzip"], input_size=96, num_classes=18, augment=True, seed=4, max_grasps=16)
     calls = {"n": 0}
     whiten = GraspTransform.whiten

@@ -23,11 +23,38 @@ from gkdata.readers.pcd import parse_pcd_depth
 
 pytestmark = pytest.mark.slow
 
-FUZZ = settings(derandomize=True, max_examples=1500, deadline=None, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    derandomize=True,
+    max_examples=1500,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
-_numberish = st.sampled_from(["0", "1", "-3.5", "1e3", "NaN", "nan", "inf", "-inf", "1e400", "", " ", "x", "1,5", "٣", "0x1p3",
-                              "1_000", "+.5", "\t", "\x00", "\ufeff1"])
+_numberish = st.sampled_from(
+    [
+        "0",
+        "1",
+        "-3.5",
+        "1e3",
+        "NaN",
+        "nan",
+        "inf",
+        "-inf",
+        "1e400",
+        "",
+        " ",
+        "x",
+        "1,5",
+        "٣",
+        "0x1p3",
+        "1_000",
+        "+.5",
+        "\t",
+        "\x00",
+        "\ufeff1",
+    ]
+)
 _seps = st.sampled_from([" ", ";", "\t", "  ", ",", ";;", " ; "])
 _nl = st.sampled_from(["\n", "\r\n", "\r", "\n\n", ""])
 
@@ -82,9 +109,26 @@ def test_fuzz_maps_and_encodings(data: bytes) -> None:
     _check_problems(problems + p1 + p2, "m.txt")
 
 
-_HEADER_LINES = ["# .PCD v.7", "VERSION .7", "FIELDS x y z rgb index", "FIELDS x y z", "FIELDS index x y z", "SIZE 4 4 4 4 4",
-                 "TYPE F F F F U", "COUNT 1 1 1 1 1", "COUNT 2 1 1 1 1", "WIDTH 3", "HEIGHT 1", "POINTS 3",
-                 "VIEWPOINT 0 0 0 1 0 0 0", "DATA ascii", "DATA binary", "DATA", "", "garbage here"]
+_HEADER_LINES = [
+    "# .PCD v.7",
+    "VERSION .7",
+    "FIELDS x y z rgb index",
+    "FIELDS x y z",
+    "FIELDS index x y z",
+    "SIZE 4 4 4 4 4",
+    "TYPE F F F F U",
+    "COUNT 1 1 1 1 1",
+    "COUNT 2 1 1 1 1",
+    "WIDTH 3",
+    "HEIGHT 1",
+    "POINTS 3",
+    "VIEWPOINT 0 0 0 1 0 0 0",
+    "DATA ascii",
+    "DATA binary",
+    "DATA",
+    "",
+    "garbage here",
+]
 
 
 @st.composite
@@ -95,8 +139,12 @@ def pcd_bytes(draw) -> bytes:
     rows = []
     for _ in range(draw(st.integers(0, 8))):
         n = draw(st.integers(0, 7))
-        vals = [draw(st.one_of(_numberish, st.integers(-10, 400000).map(str), st.floats(allow_nan=True).map(repr)))
-                for _ in range(n)]
+        vals = [
+            draw(
+                st.one_of(_numberish, st.integers(-10, 400000).map(str), st.floats(allow_nan=True).map(repr))
+            )
+            for _ in range(n)
+        ]
         rows.append(" ".join(vals))
     nl = draw(st.sampled_from(["\n", "\r\n"]))
     data = (nl.join(header + rows) + nl).encode("utf-8", "surrogatepass")
@@ -121,8 +169,12 @@ def test_fuzz_pcd(data: bytes) -> None:
 def _real_images() -> list[bytes]:
     out = []
     rgb = np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8)
-    for ext, img in ((".png", rgb), (".png", rgb[:, :, 0]), (".tiff", rgb[:, :, 0].astype(np.float32) / 100),
-                     (".tiff", rgb)):
+    for ext, img in (
+        (".png", rgb),
+        (".png", rgb[:, :, 0]),
+        (".tiff", rgb[:, :, 0].astype(np.float32) / 100),
+        (".tiff", rgb),
+    ):
         ok, buf = cv2.imencode(ext, img)
         assert ok
         out.append(buf.tobytes())
@@ -133,8 +185,12 @@ _IMAGES = _real_images()
 
 
 @FUZZ
-@given(st.integers(0, len(_IMAGES) - 1), st.integers(0, 10**6), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=4),
-       st.sampled_from(["rgb", "gray", "float"]))
+@given(
+    st.integers(0, len(_IMAGES) - 1),
+    st.integers(0, 10**6),
+    st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=4),
+    st.sampled_from(["rgb", "gray", "float"]),
+)
 def test_fuzz_truncated_and_corrupt_images(which: int, cut: int, flips, mode: str) -> None:
     data = bytearray(_IMAGES[which])
     data = data[: cut % (len(data) + 1)]
@@ -174,8 +230,13 @@ def cornell_tree(tmp_path_factory) -> Path:
     return root
 
 
-@settings(derandomize=True, max_examples=600, deadline=None, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    derandomize=True,
+    max_examples=600,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 @given(st.sampled_from(["pcd0100r.png", "pcd0100cpos.txt", "pcd0100cneg.txt"]), st.binary(max_size=300))
 def test_fuzz_whole_cornell_sample(cornell_tree: Path, name: str, junk: bytes) -> None:
     f = cornell_tree / "01" / name
@@ -203,10 +264,18 @@ def jacquard_tree(tmp_path_factory) -> Path:
     return root
 
 
-@settings(derandomize=True, max_examples=600, deadline=None, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-@given(st.sampled_from(["RGB.png", "mask.png", "perfect_depth.tiff", "stereo_depth.tiff", "grasps.txt"]), st.binary(max_size=300),
-       st.integers(0, 5000))
+@settings(
+    derandomize=True,
+    max_examples=600,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(
+    st.sampled_from(["RGB.png", "mask.png", "perfect_depth.tiff", "stereo_depth.tiff", "grasps.txt"]),
+    st.binary(max_size=300),
+    st.integers(0, 5000),
+)
 def test_fuzz_whole_jacquard_sample(jacquard_tree: Path, suffix: str, junk: bytes, cut: int) -> None:
     f = next(jacquard_tree.rglob(f"*_{suffix}"))
     keep = f.read_bytes()

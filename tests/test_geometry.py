@@ -396,8 +396,9 @@ def test_iou_hand_cases() -> None:
 def test_iou_rotated_45_against_explicit_octagon() -> None:
     """A square and itself turned 45 deg: the overlap is a regular octagon, IoU = 1/sqrt(2)."""
     s = 10.0
-    turned = shapely.Polygon([(s / math.sqrt(2), 0), (0, s / math.sqrt(2)),
-                              (-s / math.sqrt(2), 0), (0, -s / math.sqrt(2))])
+    turned = shapely.Polygon(
+        [(s / math.sqrt(2), 0), (0, s / math.sqrt(2)), (-s / math.sqrt(2), 0), (0, -s / math.sqrt(2))]
+    )
     axis = shapely.box(-s / 2, -s / 2, s / 2, s / 2)
     inter = turned.intersection(axis).area
     independent = inter / (turned.area + axis.area - inter)
@@ -543,8 +544,12 @@ def test_grasps_correct_matches_grasp_correct(seed: int) -> None:
     n = int(rng.integers(1, 12))
 
     def rand(m: int) -> np.ndarray:
-        return np.c_[rng.uniform(0, 100, (m, 2)), rng.uniform(2, 40, m), rng.uniform(2, 30, m),
-                     rng.uniform(-np.pi / 2, np.pi / 2, m)].astype(np.float32)
+        return np.c_[
+            rng.uniform(0, 100, (m, 2)),
+            rng.uniform(2, 40, m),
+            rng.uniform(2, 30, m),
+            rng.uniform(-np.pi / 2, np.pi / 2, m),
+        ].astype(np.float32)
 
     preds = rand(n)
     gts = [rand(int(rng.integers(0, 8))) for _ in range(n)]

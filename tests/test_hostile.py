@@ -63,14 +63,23 @@ def store(tmp_path: Path) -> Path:
 def _checkpoint(path: Path, **over: object) -> Path:
     torch.manual_seed(0)
     model = build_model("dla34-tiny", 36)
-    payload = {"model": model.state_dict(), "arch": {"arch": "dla34-tiny", "num_classes": 36, "width": None, "non_local": True},
-               "normalization": {"mean": [0.5, 0.5, 0.5], "std": [0.2, 0.2, 0.2]}, "input_size": 64, "num_classes": 36,
-               "stride": 4, "preset": "ajd", "height": 10.0, "config": {}}
+    payload = {
+        "model": model.state_dict(),
+        "arch": {"arch": "dla34-tiny", "num_classes": 36, "width": None, "non_local": True},
+        "normalization": {"mean": [0.5, 0.5, 0.5], "std": [0.2, 0.2, 0.2]},
+        "input_size": 64,
+        "num_classes": 36,
+        "stride": 4,
+        "preset": "ajd",
+        "height": 10.0,
+        "config": {},
+    }
     payload.update(over)
     return save_checkpoint(path, payload)
 
 
 # 1. an output is never one of the command's inputs -------------------------------------------
+
 
 def test_outputs_that_are_inputs_are_refused_before_any_work(store: Path, tmp_path: Path) -> None:
     journal = store.with_name(store.name + ".review.jsonl")
@@ -87,7 +96,9 @@ def test_outputs_that_are_inputs_are_refused_before_any_work(store: Path, tmp_pa
     res = _run(gkdata, ["show", store, "--save", store])
     assert res.exit_code == 2 and "--save" in res.stderr
     ck = _checkpoint(tmp_path / "m.pt")
-    res = _run(gknet, ["eval", "--checkpoint", ck, "--store", store, "--per-sample", store, "--speed-runs", "0"])
+    res = _run(
+        gknet, ["eval", "--checkpoint", ck, "--store", store, "--per-sample", store, "--speed-runs", "0"]
+    )
     assert res.exit_code == 2 and "--per-sample" in res.stderr
     rgb = tmp_path / "rgb.png"
     import cv2
@@ -97,7 +108,10 @@ def test_outputs_that_are_inputs_are_refused_before_any_work(store: Path, tmp_pa
     res = _run(gknet, ["predict", "--checkpoint", ck, rgb, "--save", ck])
     assert res.exit_code == 2 and "the checkpoint" in res.stderr
     (tmp_path / "c.json").write_text("[[32, 32, 20, 8, 0.0]]")
-    res = _run(pick, ["--candidates", tmp_path / "c.json", "--depth", tmp_path / "d.npy", "--save", tmp_path / "d.npy"])
+    res = _run(
+        pick,
+        ["--candidates", tmp_path / "c.json", "--depth", tmp_path / "d.npy", "--save", tmp_path / "d.npy"],
+    )
     assert res.exit_code == 2 and "the depth" in res.stderr
     assert all(_digest(p) == b for p, b in kept.items()) and not ajd.exists()
     assert np.load(tmp_path / "d.npy").shape == (64, 64)
@@ -115,6 +129,7 @@ def test_check_outputs_compares_resolved_paths_and_outputs_with_each_other(tmp_p
 
 # 2. --overwrite replaces regular files only ----------------------------------------------------
 
+
 def test_overwrite_refuses_what_is_not_a_regular_file(tmp_path: Path) -> None:
     write_jacquard(tmp_path / "src", 1, 2, size=64, seed=1)
     fifo = tmp_path / "pipe"
@@ -123,8 +138,14 @@ def test_overwrite_refuses_what_is_not_a_regular_file(tmp_path: Path) -> None:
     folder.mkdir()
     for target in (fifo, folder, Path("/dev/null")):
         res = _run(gkdata, ["ingest", "jacquard", tmp_path / "src", "-o", target, "--overwrite"])
-        assert res.exit_code == 2 and ("not a regular file" in res.stderr or "is a directory" in res.stderr), res.output
-    assert stat.S_ISFIFO(os.stat(fifo).st_mode) and folder.is_dir() and stat.S_ISCHR(os.stat("/dev/null").st_mode)
+        assert res.exit_code == 2 and (
+            "not a regular file" in res.stderr or "is a directory" in res.stderr
+        ), res.output
+    assert (
+        stat.S_ISFIFO(os.stat(fifo).st_mode)
+        and folder.is_dir()
+        and stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    )
     # an output inside the source folder that exists (a source file) is refused too
     victim = next((tmp_path / "src").rglob("*_grasps.txt"))
     before = victim.read_bytes()
@@ -133,6 +154,7 @@ def test_overwrite_refuses_what_is_not_a_regular_file(tmp_path: Path) -> None:
 
 
 # 3. derived data keeps the store's identity -----------------------------------------------------
+
 
 def test_rewrites_keep_mode_and_follow_symlinks(store: Path, tmp_path: Path) -> None:
     os.chmod(store, 0o600)
@@ -144,7 +166,9 @@ def test_rewrites_keep_mode_and_follow_symlinks(store: Path, tmp_path: Path) -> 
     assert stat.S_IMODE(os.stat(store).st_mode) == 0o600
     with h5py.File(store, "r") as h:
         assert "targets" in h["derived"]  # the link's target got the data
-    res = _run(build_ajd, [link, "-o", tmp_path / "a.h5", "--size", "32", "--json"])  # caches the ratios in place
+    res = _run(
+        build_ajd, [link, "-o", tmp_path / "a.h5", "--size", "32", "--json"]
+    )  # caches the ratios in place
     assert res.exit_code == 0 and link.is_symlink() and stat.S_IMODE(os.stat(store).st_mode) == 0o600
     with h5py.File(store, "r") as h:
         assert {"targets", "curation_ratios"} <= set(h["derived"])
@@ -168,6 +192,7 @@ def test_atomic_write_keeps_mode_and_refuses_hard_links(tmp_path: Path) -> None:
 
 # 4. every selected image is evaluated exactly once -----------------------------------------------
 
+
 def test_eval_lists_unusable_images_instead_of_replacing_them(store: Path, tmp_path: Path) -> None:
     s = open_store(store)
     keys = list(s.keys)
@@ -177,15 +202,48 @@ def test_eval_lists_unusable_images_instead_of_replacing_them(store: Path, tmp_p
             del h["samples"][k]["depth"]
     ck = _checkpoint(tmp_path / "m.pt")
     per = tmp_path / "rows.jsonl"
-    res = _run(gknet, ["eval", "--checkpoint", ck, "--store", store, "--split", "all", "--speed-runs", "0",
-                       "--per-sample", per, "--json"])
+    res = _run(
+        gknet,
+        [
+            "eval",
+            "--checkpoint",
+            ck,
+            "--store",
+            store,
+            "--split",
+            "all",
+            "--speed-runs",
+            "0",
+            "--per-sample",
+            per,
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     rep = _strict_json(res.stdout)
     rows = [json.loads(line) for line in per.read_text().splitlines()]
     assert sorted(r["key"] for r in rows) == sorted(keys[2:])  # each usable image once, no stand-ins
     assert rep["samples"] == len(keys) - 2 and rep["selected"] == len(keys)
-    assert sorted(u["key"] for u in rep["unusable"]) == sorted(keys[:2]) and "depth" in rep["unusable"][0]["reason"]
-    res = _run(gknet, ["eval", "--checkpoint", ck, "--store", store, "--split", "all", "--speed-runs", "0", "--per-sample", per])
+    assert (
+        sorted(u["key"] for u in rep["unusable"]) == sorted(keys[:2])
+        and "depth" in rep["unusable"][0]["reason"]
+    )
+    res = _run(
+        gknet,
+        [
+            "eval",
+            "--checkpoint",
+            ck,
+            "--store",
+            store,
+            "--split",
+            "all",
+            "--speed-runs",
+            "0",
+            "--per-sample",
+            per,
+        ],
+    )
     assert "could not be evaluated" in res.stdout and keys[0] in res.stdout
 
 
@@ -199,8 +257,23 @@ def test_eval_on_the_real_cornell_frames_uses_each_once(samples: Path, tmp_path:
     s.close()
     ck = _checkpoint(tmp_path / "m.pt", preset="cornell", config={"image_wise_split": True})
     per = tmp_path / "rows.jsonl"
-    res = _run(gknet, ["eval", "--checkpoint", ck, "--store", out, "--split", "all", "--speed-runs", "0",
-                       "--per-sample", per, "--json"])
+    res = _run(
+        gknet,
+        [
+            "eval",
+            "--checkpoint",
+            ck,
+            "--store",
+            out,
+            "--split",
+            "all",
+            "--speed-runs",
+            "0",
+            "--per-sample",
+            per,
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     rep = _strict_json(res.stdout)
     rows = [json.loads(line)["key"] for line in per.read_text().splitlines()]
@@ -209,6 +282,7 @@ def test_eval_on_the_real_cornell_frames_uses_each_once(samples: Path, tmp_path:
 
 
 # 5. numbers are checked as stored (float32) and must be plain decimals ---------------------------
+
 
 def test_grasp_numbers_beyond_float32_or_not_plain_decimals_are_problems() -> None:
     text = "10;10;0;1e39;5\n10;10;0;20;1e-320\n1_000;10;0;20;5\n0x10;10;0;20;5\n10;10;0;20;5\n"
@@ -245,6 +319,7 @@ def test_cornell_corner_beyond_float32_is_counted(tmp_path: Path) -> None:
 
 # 6. a corrupt chunk is named; a damaged shard is redone --------------------------------------------
 
+
 def _corrupt_rgb(store: Path) -> str:
     with h5py.File(store, "r") as h:
         key = list(h["samples"])[1]
@@ -256,7 +331,9 @@ def _corrupt_rgb(store: Path) -> str:
     return key
 
 
-def test_validate_names_a_corrupt_chunk_and_readers_raise_the_store_error(store: Path, tmp_path: Path) -> None:
+def test_validate_names_a_corrupt_chunk_and_readers_raise_the_store_error(
+    store: Path, tmp_path: Path
+) -> None:
     key = _corrupt_rgb(store)
     errors = validate_store(store)
     assert len(errors) == 1 and key in errors[0] and "'rgb'" in errors[0]
@@ -265,9 +342,11 @@ def test_validate_names_a_corrupt_chunk_and_readers_raise_the_store_error(store:
     with pytest.raises(StoreError, match=key):
         open_store(store)[key]
     before = _digest(store)
-    for cmd, args in [(build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]),
-                      (gkdata, ["render-gt", store, "--input-size", "64"]),
-                      (gkdata, ["show", store, "--key", key, "--save", tmp_path / "x.rrd"])]:
+    for cmd, args in [
+        (build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]),
+        (gkdata, ["render-gt", store, "--input-size", "64"]),
+        (gkdata, ["show", store, "--key", key, "--save", tmp_path / "x.rrd"]),
+    ]:
         res = _run(cmd, args)
         assert res.exit_code == 3 and key in res.stderr, res.output
     assert _digest(store) == before and not (tmp_path / "a.h5").exists() and not (tmp_path / "x.rrd").exists()
@@ -294,15 +373,25 @@ def test_resume_redoes_a_shard_whose_bytes_changed(tmp_path: Path, monkeypatch: 
     data = bytearray(shards[1].read_bytes())
     data[len(data) // 2] ^= 0xFF  # random damage in the middle: the trailer still looks right
     shards[1].write_bytes(bytes(data))
-    rep = ingest(IngestOptions(fmt="jacquard", src=str(tmp_path / "src"), out=str(out), shard_size=2, resume=True))
-    assert len(rep["damaged_shards"]) == 1 and "CRC-32" in rep["damaged_shards"][0] and rep["resumed_shards"] == 2
+    rep = ingest(
+        IngestOptions(fmt="jacquard", src=str(tmp_path / "src"), out=str(out), shard_size=2, resume=True)
+    )
+    assert (
+        len(rep["damaged_shards"]) == 1
+        and "CRC-32" in rep["damaged_shards"][0]
+        and rep["resumed_shards"] == 2
+    )
     assert rep["samples"] == 6 and validate_store(out) == []
 
 
 # 7. strict JSON -------------------------------------------------------------------------------------
 
+
 def test_every_json_is_strict() -> None:
-    assert dumps({"a": float("inf"), "b": [float("nan"), 1.5], "c": np.float32("inf")}) == '{"a": null, "b": [null, 1.5], "c": null}'
+    assert (
+        dumps({"a": float("inf"), "b": [float("nan"), 1.5], "c": np.float32("inf")})
+        == '{"a": null, "b": [null, 1.5], "c": null}'
+    )
 
 
 def test_pick_json_with_a_huge_width_is_strict_json(tmp_path: Path) -> None:
@@ -315,6 +404,7 @@ def test_pick_json_with_a_huge_width_is_strict_json(tmp_path: Path) -> None:
 
 # 8. nothing taken silently ---------------------------------------------------------------------------
 
+
 def test_build_ajd_refuses_a_cornell_store(tmp_path: Path) -> None:
     write_cornell(tmp_path / "src", 2, seed=1, pcd=False)
     ingest(IngestOptions(fmt="cornell", src=str(tmp_path / "src"), out=str(tmp_path / "c.h5")))
@@ -325,7 +415,9 @@ def test_build_ajd_refuses_a_cornell_store(tmp_path: Path) -> None:
 def test_apply_csv_with_two_rows_for_one_key_records_neither(store: Path, tmp_path: Path) -> None:
     keys = open_store(store).keys
     csv = tmp_path / "d.csv"
-    csv.write_text(f"key,decision,reason,reviewer\n{keys[0]},keep,,ann\n{keys[1]},keep,,ann\n{keys[0]},reject,sparse,ann\n")
+    csv.write_text(
+        f"key,decision,reason,reviewer\n{keys[0]},keep,,ann\n{keys[1]},keep,,ann\n{keys[0]},reject,sparse,ann\n"
+    )
     res = _run(review, [store, "--apply", csv, "--json"])
     assert res.exit_code == 1 and "has 2 rows (lines 2, 4)" in res.stderr
     out = json.loads(res.stdout)
@@ -336,8 +428,12 @@ def test_apply_csv_with_two_rows_for_one_key_records_neither(store: Path, tmp_pa
 
 def test_a_journal_written_for_another_store_is_refused(store: Path, tmp_path: Path) -> None:
     store.with_name(store.name + ".review.jsonl").write_text(
-        '{"format": "gkdata-review-journal", "format_version": "1.0", "store": "other.h5"}\n')
-    for cmd, args in [(build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]), (review, [store, "--list"])]:
+        '{"format": "gkdata-review-journal", "format_version": "1.0", "store": "other.h5"}\n'
+    )
+    for cmd, args in [
+        (build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]),
+        (review, [store, "--list"]),
+    ]:
         res = _run(cmd, args)
         assert res.exit_code == 3 and "'other.h5'" in res.stderr and "another store" in res.stderr
 
@@ -361,16 +457,32 @@ def test_jacquard_files_with_other_object_ids_are_counted(tmp_path: Path, obj: s
 def test_train_on_a_store_without_object_ids_offers_image_wise_splits(tmp_path: Path) -> None:
     write_cornell(tmp_path / "src", 3, seed=5, pcd=True)
     ingest(IngestOptions(fmt="cornell", src=str(tmp_path / "src"), out=str(tmp_path / "c.h5")))
-    base = ["train", "--store", tmp_path / "c.h5", "--arch", "dla34-tiny", "--epochs", "1", "--input-size", "64",
-            "--batch-size", "3"]
+    base = [
+        "train",
+        "--store",
+        tmp_path / "c.h5",
+        "--arch",
+        "dla34-tiny",
+        "--epochs",
+        "1",
+        "--input-size",
+        "64",
+        "--batch-size",
+        "3",
+    ]
     res = _run(gknet, base + ["--out", tmp_path / "r1"])
-    assert res.exit_code == 3 and "--split-mode image" in res.stderr and "image_wise_split=True" not in res.stderr.split("(")[0]
+    assert (
+        res.exit_code == 3
+        and "--split-mode image" in res.stderr
+        and "image_wise_split=True" not in res.stderr.split("(")[0]
+    )
     res = _run(gknet, base + ["--out", tmp_path / "r2", "--split-mode", "image", "--json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["train_samples"] >= 1
 
 
 # 9. size caps on text inputs -----------------------------------------------------------------------------
+
 
 def test_a_zipped_grasp_file_of_newlines_is_refused_with_bounded_memory(tmp_path: Path) -> None:
     import tracemalloc
@@ -396,7 +508,9 @@ def test_a_zipped_grasp_file_of_newlines_is_refused_with_bounded_memory(tmp_path
         read_capped(tmp_path / "j.zip", 10)
 
 
-def test_candidates_and_csv_over_their_caps_are_refused(store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_candidates_and_csv_over_their_caps_are_refused(
+    store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from gkdata import outputs
 
     monkeypatch.setitem(outputs.TEXT_CAPS, "json", 100)
@@ -412,6 +526,7 @@ def test_candidates_and_csv_over_their_caps_are_refused(store: Path, tmp_path: P
 
 # 10. one error line, never a traceback ------------------------------------------------------------------
 
+
 def test_stores_without_samples_or_a_sample_group_give_one_error_line(store: Path, tmp_path: Path) -> None:
     broken = tmp_path / "nosamples.h5"
     shutil.copy(store, broken)
@@ -422,14 +537,20 @@ def test_stores_without_samples_or_a_sample_group_give_one_error_line(store: Pat
     with h5py.File(store, "r+") as h:
         key = list(h["samples"])[0]
         del h["samples"][key]
-    for cmd, args in [(gkdata, ["info", store]), (build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]),
-                      (gkdata, ["render-gt", store, "--input-size", "64"]), (review, [store, "--list"]),
-                      (gknet, ["eval", "--oracle", "--store", store, "--input-size", "64"])]:
+    for cmd, args in [
+        (gkdata, ["info", store]),
+        (build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]),
+        (gkdata, ["render-gt", store, "--input-size", "64"]),
+        (review, [store, "--list"]),
+        (gknet, ["eval", "--oracle", "--store", store, "--input-size", "64"]),
+    ]:
         res = _run(cmd, args)
         assert res.exit_code == 3 and key in res.stderr, (args, res.output)
 
 
-def test_a_full_disk_is_one_error_line_and_the_store_stays(store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_full_disk_is_one_error_line_and_the_store_stays(
+    store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from gkdata import outputs
 
     before = _digest(store)
@@ -438,8 +559,10 @@ def test_a_full_disk_is_one_error_line_and_the_store_stays(store: Path, tmp_path
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(outputs.os, "replace", full)
-    for cmd, args in [(gkdata, ["render-gt", store, "--input-size", "64"]),
-                      (build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"])]:
+    for cmd, args in [
+        (gkdata, ["render-gt", store, "--input-size", "64"]),
+        (build_ajd, [store, "-o", tmp_path / "a.h5", "--size", "32"]),
+    ]:
         res = _run(cmd, args)
         assert res.exit_code == 3 and "No space left" in res.stderr, res.output
     assert _digest(store) == before and not list(tmp_path.glob("*.tmp"))
@@ -468,19 +591,44 @@ def test_deeply_nested_candidates_and_a_random_init_file(store: Path, tmp_path: 
     res = _run(pick, ["--candidates", tmp_path / "c.json", "--depth", tmp_path / "d.npy"])
     assert res.exit_code == 3 and "nested too deeply" in res.stderr
     (tmp_path / "junk.pt").write_bytes(os.urandom(4000))
-    res = _run(gknet, ["train", "--store", store, "--arch", "dla34-tiny", "--epochs", "1", "--input-size", "32",
-                       "--init", tmp_path / "junk.pt", "--out", tmp_path / "run"])
+    res = _run(
+        gknet,
+        [
+            "train",
+            "--store",
+            store,
+            "--arch",
+            "dla34-tiny",
+            "--epochs",
+            "1",
+            "--input-size",
+            "32",
+            "--init",
+            tmp_path / "junk.pt",
+            "--out",
+            tmp_path / "run",
+        ],
+    )
     assert res.exit_code == 3 and "without running code" in res.stderr and "weights_only" not in res.stderr
 
 
-@pytest.mark.parametrize("forged, message", [
-    ({"num_classes": 18}, "disagrees"),
-    ({"input_size": 63}, "multiple of 32"),
-    ({"height": float("nan")}, "height"),
-    ({"normalization": {"mean": [0, 0], "std": [1, 1, 1]}}, "normalization"),
-    ({"nan_weights": True}, "NaN"),
-    ({"arch": {"arch": "dla34-tiny", "num_classes": 18, "width": None, "non_local": True}, "num_classes": 18}, "do not fit"),
-])
+@pytest.mark.parametrize(
+    "forged, message",
+    [
+        ({"num_classes": 18}, "disagrees"),
+        ({"input_size": 63}, "multiple of 32"),
+        ({"height": float("nan")}, "height"),
+        ({"normalization": {"mean": [0, 0], "std": [1, 1, 1]}}, "normalization"),
+        ({"nan_weights": True}, "NaN"),
+        (
+            {
+                "arch": {"arch": "dla34-tiny", "num_classes": 18, "width": None, "non_local": True},
+                "num_classes": 18,
+            },
+            "do not fit",
+        ),
+    ],
+)
 def test_eval_refuses_forged_checkpoints(store: Path, tmp_path: Path, forged: dict, message: str) -> None:
     over = dict(forged)
     if over.pop("nan_weights", False):

@@ -44,14 +44,18 @@ def alexnet_state() -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in model.state_dict().items()}
 
 
-def _release_file(path: Path, state: dict[str, torch.Tensor], *, wrapped: bool = True, prefix: str = "module.") -> Path:
+def _release_file(
+    path: Path, state: dict[str, torch.Tensor], *, wrapped: bool = True, prefix: str = "module."
+) -> Path:
     sd = {prefix + k: v for k, v in state.items()}
     torch.save({"epoch": 15, "state_dict": sd} if wrapped else sd, path)
     return path
 
 
 def _import(src: Path, out: Path, dataset: str = "cornell", arch: str = "alexnet") -> tuple[int, str]:
-    r = CliRunner().invoke(cli, ["import-official", str(src), "--arch", arch, "--dataset", dataset, "-o", str(out), "--json"])
+    r = CliRunner().invoke(
+        cli, ["import-official", str(src), "--arch", arch, "--dataset", dataset, "-o", str(out), "--json"]
+    )
     return r.exit_code, r.output
 
 
@@ -73,7 +77,11 @@ def test_class_map_is_a_bijection_and_matches_the_release_angles(dataset: str) -
     if dataset == "ajd":
         assert (release_class("ajd", 0), release_class("ajd", 35)) == (1, 0)
     else:
-        assert (release_class("cornell", 0), release_class("cornell", 8), release_class("cornell", 17)) == (17, 9, 0)
+        assert (release_class("cornell", 0), release_class("cornell", 8), release_class("cornell", 17)) == (
+            17,
+            9,
+            0,
+        )
         assert release_angle("cornell", 0) == pytest.approx(math.radians(80.0))
 
 
@@ -82,9 +90,15 @@ def _release_filter_angle(dataset: str, j: int, lm: np.ndarray, rm: np.ndarray) 
     41-55 AJD, 98-112 Cornell), in radians."""
     dx, dy = rm[0] - lm[0], rm[1] - lm[1]
     if dataset == "ajd":
-        quant, cont = math.radians(5.0 * j - 85.0), math.atan(dy / dx) if dx else math.copysign(math.pi / 2, dy)
+        quant, cont = (
+            math.radians(5.0 * j - 85.0),
+            math.atan(dy / dx) if dx else math.copysign(math.pi / 2, dy),
+        )
     else:
-        quant, cont = math.radians(10.0 * (j + 1) - 90.0), math.atan(-dy / dx) if dx else -math.copysign(math.pi / 2, dy)
+        quant, cont = (
+            math.radians(10.0 * (j + 1) - 90.0),
+            math.atan(-dy / dx) if dx else -math.copysign(math.pi / 2, dy),
+        )
     dist = abs(quant - cont)
     return math.pi - dist if dist > math.pi / 2 else dist
 
@@ -104,8 +118,10 @@ def test_maps_peaked_at_a_release_channel_decode_to_the_release_angle(dataset: s
         u = np.array([math.cos(a), math.sin(a)])
         lm, rm = np.floor(ctr - 9 * u), np.floor(ctr + 9 * u)
         assert _release_filter_angle(dataset, j, lm, rm) < math.radians(14)  # the release keeps this pair
-        out = {k: torch.zeros(1, c, size, size) for k, c in
-               (("lm_tag", 1), ("rm_tag", 1), ("lm_reg", 2), ("rm_reg", 2), ("ct_reg", 2))}
+        out = {
+            k: torch.zeros(1, c, size, size)
+            for k, c in (("lm_tag", 1), ("rm_tag", 1), ("lm_reg", 2), ("rm_reg", 2), ("ct_reg", 2))
+        }
         for head, p in (("lm", lm), ("rm", rm)):
             m = torch.full((1, n, size, size), -8.0)
             m[0, j, int(p[1]), int(p[0])] = 6.0  # release channel j
@@ -138,7 +154,9 @@ def test_round_trip_both_layouts_and_prefixes_give_the_release_outputs(alexnet_s
     states = []
     for i, (wrapped, prefix) in enumerate(((True, "module."), (False, ""), (False, "module."), (True, ""))):
         out = tmp_path / f"ours{i}.pt"
-        code, text = _import(_release_file(tmp_path / f"r{i}.pth", alexnet_state, wrapped=wrapped, prefix=prefix), out)
+        code, text = _import(
+            _release_file(tmp_path / f"r{i}.pth", alexnet_state, wrapped=wrapped, prefix=prefix), out
+        )
         assert code == 0, text
         rep = json.loads(text)
         assert rep["tensors"] == len(alexnet_state) and rep["dropped"] == {} and len(rep["permuted"]) == 4
@@ -147,7 +165,10 @@ def test_round_trip_both_layouts_and_prefixes_give_the_release_outputs(alexnet_s
     assert all(torch.equal(states[0][k], s[k]) for s in states[1:] for k in states[0])
     model, ck = load_model(tmp_path / "ours0.pt")
     assert ck["input_size"] == 256 and ck["height"] == 23.33 and ck["preset"] == "cornell"
-    assert ck["normalization"]["mean"] == [0.850092, 0.805317, 0.247344] and ck["preprocess"]["channels"] == "DGR"
+    assert (
+        ck["normalization"]["mean"] == [0.850092, 0.805317, 0.247344]
+        and ck["preprocess"]["channels"] == "DGR"
+    )
     with torch.no_grad():
         got = model(x)
     assert set(got) == set(want)
@@ -156,7 +177,9 @@ def test_round_trip_both_layouts_and_prefixes_give_the_release_outputs(alexnet_s
         assert torch.allclose(got[k], ref, atol=1e-6), k
 
 
-def test_missing_wrong_shape_and_unknown_tensors_are_refused_and_nothing_is_written(alexnet_state, tmp_path: Path) -> None:
+def test_missing_wrong_shape_and_unknown_tensors_are_refused_and_nothing_is_written(
+    alexnet_state, tmp_path: Path
+) -> None:
     keys = list(alexnet_state)
     cases = {}
     missing = dict(alexnet_state)
@@ -197,7 +220,9 @@ def test_random_and_pickled_code_files_are_one_error_line(tmp_path: Path) -> Non
     assert code == 3 and text.count("\n") == 1 and "not a torch weights file" in text
     assert "weights_only=False" not in text
     evil = tmp_path / "evil.pth"
-    torch.save({"state_dict": {"x": torch.zeros(1)}, "code": Path("x")}, evil)  # an arbitrary object: refused by weights_only
+    torch.save(
+        {"state_dict": {"x": torch.zeros(1)}, "code": Path("x")}, evil
+    )  # an arbitrary object: refused by weights_only
     code, text = _import(evil, tmp_path / "o.pt")
     assert code == 3 and text.count("\n") == 1 and not (tmp_path / "o.pt").exists()
     code, text = _import(rnd, rnd)  # -o is the input
@@ -230,7 +255,13 @@ def test_imported_transform_builds_the_release_input_tensor(tmp_path: Path) -> N
     depth[3:6, 7:9] = np.nan
     spec = RELEASE_DATASETS["ajd"]
     pre = {"channels": "DGR", "antialias": False, "depth_border": 0, "depth": dict(RELEASE_DEPTH)}
-    tf = GraspTransform(input_size=size, num_classes=36, norm=(spec["mean"], spec["std"]), max_grasps=1, **transform_options(pre))
+    tf = GraspTransform(
+        input_size=size,
+        num_classes=36,
+        norm=(spec["mean"], spec["std"]),
+        max_grasps=1,
+        **transform_options(pre),
+    )
     m = tf.matrix((w, h), None)
     assert np.allclose(m, _centernet_matrix(w, h, size), atol=1e-4)
     ours = tf.whiten(tf.rgd_input(rgb, depth, m))
@@ -238,7 +269,11 @@ def test_imported_transform_builds_the_release_input_tensor(tmp_path: Path) -> N
     assert d8[4, 8] == 0 and d8.max() == 255
     bgr_like = np.dstack([d8, rgb[:, :, 1], rgb[:, :, 0]])  # what cv2.imread gives of the release's RG-D PNG
     warped = cv2.warpAffine(bgr_like, _centernet_matrix(w, h, size), (size, size), flags=cv2.INTER_LINEAR)
-    release = ((warped / 255.0 - np.float32(spec["mean"])) / np.float32(spec["std"])).astype(np.float32).transpose(2, 0, 1)
+    release = (
+        ((warped / 255.0 - np.float32(spec["mean"])) / np.float32(spec["std"]))
+        .astype(np.float32)
+        .transpose(2, 0, 1)
+    )
     assert np.abs(ours - release).max() < 1e-4
     pad = -np.float32(spec["mean"]) / np.float32(spec["std"])  # the padding: zero in every channel
     assert np.allclose(ours[:, 0, 0], pad, atol=1e-5) and np.allclose(release[:, 0, 0], pad, atol=1e-5)
@@ -259,8 +294,23 @@ def test_gknet_eval_runs_on_an_imported_checkpoint(alexnet_state, small_store: P
     ck = tmp_path / "imported.pt"
     code, text = _import(_release_file(tmp_path / "model_alexnet_cornell.pth", alexnet_state), ck)
     assert code == 0, text
-    r = CliRunner().invoke(cli, ["eval", "--checkpoint", str(ck), "--store", str(small_store), "--split", "all",
-                                 "--speed-runs", "0", "--device", "cpu", "--json"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "eval",
+            "--checkpoint",
+            str(ck),
+            "--store",
+            str(small_store),
+            "--split",
+            "all",
+            "--speed-runs",
+            "0",
+            "--device",
+            "cpu",
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert rep["height"] == 23.33 and 0 <= rep["top1_accuracy"] <= 1 and rep["samples"] >= 1
@@ -287,8 +337,22 @@ def test_gknet_train_init_is_complete_or_partial_by_name(small_store: Path, tmp_
     model = build_model("dla34-tiny", 36)
     part = {k: v for i, (k, v) in enumerate(model.state_dict().items()) if i % 3 == 0}
     torch.save({"state_dict": part}, tmp_path / "part.pth")
-    args = ["train", "--store", str(small_store), "--arch", "dla34-tiny", "--input-size", "64", "--batch-size", "2",
-            "--epochs", "1", "--init", str(tmp_path / "part.pth"), "--json"]
+    args = [
+        "train",
+        "--store",
+        str(small_store),
+        "--arch",
+        "dla34-tiny",
+        "--input-size",
+        "64",
+        "--batch-size",
+        "2",
+        "--epochs",
+        "1",
+        "--init",
+        str(tmp_path / "part.pth"),
+        "--json",
+    ]
     r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "refused")])
     assert r.exit_code == 3 and "--init-partial" in r.output and "partial init" in r.output
     assert not (tmp_path / "refused" / "last.pt").exists()

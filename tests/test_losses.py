@@ -84,7 +84,7 @@ def _tag_maps(values_l: list[float], values_r: list[float], w: int = 8) -> tuple
     lm_index = torch.arange(k)[None]
     rm_index = (w + torch.arange(k))[None]
     lm_tag.view(-1)[:k] = torch.tensor(values_l)
-    rm_tag.view(-1)[w: w + k] = torch.tensor(values_r)
+    rm_tag.view(-1)[w : w + k] = torch.tensor(values_r)
     return lm_tag, rm_tag, lm_index, rm_index, torch.ones(1, k, dtype=torch.bool)
 
 
@@ -129,8 +129,8 @@ def test_embedding_batch_reduction_ignores_empty_images() -> None:
 
 def test_offset_loss_hand_computed() -> None:
     reg = torch.zeros(1, 2, 2, 4)
-    reg[0, 0, 1, 2] = 0.5   # x offset at (x=2, y=1): flat 1 * 4 + 2 = 6
-    reg[0, 1, 1, 2] = 3.0   # y offset
+    reg[0, 0, 1, 2] = 0.5  # x offset at (x=2, y=1): flat 1 * 4 + 2 = 6
+    reg[0, 1, 1, 2] = 3.0  # y offset
     index = torch.tensor([[6, 0]])
     target = torch.tensor([[[0.0, 1.0], [0.9, 0.9]]])
     mask = torch.tensor([[True, False]])
@@ -173,7 +173,9 @@ def test_oracle_outputs_have_zero_embedding_and_offset_loss() -> None:
     total, parts = gknet_loss(out, t)
     assert rendered[0].num_kept == 3
     assert parts["pull"] == 0.0 and parts["push"] == 0.0
-    assert parts["offset_lm"] == pytest.approx(0.0, abs=1e-7) and parts["offset_rm"] == pytest.approx(0.0, abs=1e-7)
+    assert parts["offset_lm"] == pytest.approx(0.0, abs=1e-7) and parts["offset_rm"] == pytest.approx(
+        0.0, abs=1e-7
+    )
     random = {k: torch.randn_like(v) for k, v in out.items()}
     _, rparts = gknet_loss(random, t)
     assert rparts["offset_lm"] > 0.01 and rparts["focal_lm"] > parts["focal_lm"]
@@ -182,8 +184,10 @@ def test_oracle_outputs_have_zero_embedding_and_offset_loss() -> None:
 
 def _zero_outputs(b: int, *, requires_grad: bool = False) -> dict[str, torch.Tensor]:
     shapes = {"lm": C, "rm": C, "ct": 1, "lm_tag": 1, "rm_tag": 1, "lm_reg": 2, "rm_reg": 2}
-    return {k: torch.full((b, c, 32, 32), -2.19 if k in ("lm", "rm", "ct") else 0.0, requires_grad=requires_grad)
-            for k, c in shapes.items()}
+    return {
+        k: torch.full((b, c, 32, 32), -2.19 if k in ("lm", "rm", "ct") else 0.0, requires_grad=requires_grad)
+        for k, c in shapes.items()
+    }
 
 
 def test_image_without_grasps_batch_size_one() -> None:

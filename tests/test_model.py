@@ -30,7 +30,9 @@ def _small(arch: str) -> torch.nn.Module:
     return build_model(arch, C).eval()
 
 
-@pytest.mark.parametrize("arch", [a for a in ARCHS if not ARCHS[a].release])  # release archs: test_release_archs.py
+@pytest.mark.parametrize(
+    "arch", [a for a in ARCHS if not ARCHS[a].release]
+)  # release archs: test_release_archs.py
 def test_output_keys_and_shapes(arch: str) -> None:
     model = _small(arch)
     x = torch.randn(2, 3, 64, 96)  # non-square: catches an H / W swap
@@ -127,12 +129,15 @@ def test_dla34_parameter_count_matches_the_paper() -> None:
     assert parts["non_local"] == 3 * (64 * 32 + 32) + (32 * 64 + 64) + 2 * 64
 
 
-@pytest.mark.parametrize(("arch", "torchvision_count"), [
-    ("resnet18", 11_689_512),   # torchvision resnet18
-    ("resnet50", 25_557_032),   # torchvision resnet50 (the paper's 25.56M)
-    ("vgg16", 138_365_992),     # torchvision vgg16_bn
-    ("alexnet", 61_100_840),    # torchvision alexnet
-])
+@pytest.mark.parametrize(
+    ("arch", "torchvision_count"),
+    [
+        ("resnet18", 11_689_512),  # torchvision resnet18
+        ("resnet50", 25_557_032),  # torchvision resnet50 (the paper's 25.56M)
+        ("vgg16", 138_365_992),  # torchvision vgg16_bn
+        ("alexnet", 61_100_840),  # torchvision alexnet
+    ],
+)
 def test_ablation_backbones_match_published_classifier_counts(arch: str, torchvision_count: int) -> None:
     parts = parameter_breakdown(build_model(arch, C))
     assert parts["base_imagenet"] == torchvision_count
@@ -180,7 +185,9 @@ def test_load_init_weights_from_a_centernet_style_checkpoint(tmp_path) -> None:
     state = {_centernet_name(k): v for k, v in source.state_dict().items()}
     state["module.hm.2.weight"] = torch.zeros(80, 32, 1, 1)  # CenterNet's COCO head
     state["module.dla_up.ida_0.proj_1.conv.conv_offset_mask.weight"] = torch.zeros(27, 128, 3, 3)  # DCN
-    state["module.base.level3.project.0.weight"] = torch.zeros(32, 16, 1, 1)  # the reference's dead projection
+    state["module.base.level3.project.0.weight"] = torch.zeros(
+        32, 16, 1, 1
+    )  # the reference's dead projection
     path = tmp_path / "model_last.pth"
     torch.save({"epoch": 15, "state_dict": state}, path)
 
@@ -190,8 +197,15 @@ def test_load_init_weights_from_a_centernet_style_checkpoint(tmp_path) -> None:
 
     mine = target.state_dict()
     src = source.state_dict()
-    for k in ("base.base_layer.0.weight", "neck.dla_up.ida_0.proj_1.conv.weight", "neck.ida_up.node_2.actf.0.running_mean",
-              "non_local.out.weight", "non_local.g.weight", "heads.ct.2.bias", "heads.lm_tag.0.weight"):
+    for k in (
+        "base.base_layer.0.weight",
+        "neck.dla_up.ida_0.proj_1.conv.weight",
+        "neck.ida_up.node_2.actf.0.running_mean",
+        "non_local.out.weight",
+        "non_local.g.weight",
+        "heads.ct.2.bias",
+        "heads.lm_tag.0.weight",
+    ):
         assert k in report.loaded, k
         assert torch.equal(mine[k], src[k]), k
     for k in ("module.lm.2.weight", "module.lm.2.bias", "module.rm.2.weight", "module.rm.2.bias"):
@@ -200,9 +214,16 @@ def test_load_init_weights_from_a_centernet_style_checkpoint(tmp_path) -> None:
     assert "no model tensor" in report.skipped["module.hm.2.weight"]
     assert "deformable" in report.skipped["module.dla_up.ida_0.proj_1.conv.conv_offset_mask.weight"]
     assert "never used" in report.skipped["module.base.level3.project.0.weight"]
-    assert set(report.missing) == {"heads.lm.2.weight", "heads.lm.2.bias", "heads.rm.2.weight", "heads.rm.2.bias"}
+    assert set(report.missing) == {
+        "heads.lm.2.weight",
+        "heads.lm.2.bias",
+        "heads.rm.2.weight",
+        "heads.rm.2.bias",
+    }
     assert len(report.loaded) == len(mine) - 4
-    assert not torch.equal(mine["heads.lm.2.weight"], torch.zeros_like(mine["heads.lm.2.weight"]))  # left at init
+    assert not torch.equal(
+        mine["heads.lm.2.weight"], torch.zeros_like(mine["heads.lm.2.weight"])
+    )  # left at init
     assert "loaded" in str(report)
 
 
@@ -212,7 +233,9 @@ def test_load_init_weights_class_shift_for_gknet_checkpoints(tmp_path) -> None:
     source = build_model("dla34-tiny", C)
     with torch.no_grad():
         source.heads["lm"][2].bias.copy_(torch.arange(C, dtype=torch.float32))
-        source.heads["rm"][2].weight.copy_(torch.arange(C, dtype=torch.float32)[:, None, None, None].expand_as(source.heads["rm"][2].weight))
+        source.heads["rm"][2].weight.copy_(
+            torch.arange(C, dtype=torch.float32)[:, None, None, None].expand_as(source.heads["rm"][2].weight)
+        )
     path = tmp_path / "gknet.pth"
     torch.save({"state_dict": {_centernet_name(k): v for k, v in source.state_dict().items()}}, path)
     model = build_model("dla34-tiny", C)
@@ -240,7 +263,7 @@ def test_load_init_weights_refuses_urls_and_missing_files(tmp_path) -> None:
 def test_load_init_weights_imagenet_key_map(tmp_path) -> None:
     torch.manual_seed(3)
     donor = build_model("dla34-tiny", C)
-    state = {k[len("base."):]: v for k, v in donor.state_dict().items() if k.startswith("base.")}
+    state = {k[len("base.") :]: v for k, v in donor.state_dict().items() if k.startswith("base.")}
     state["fc.weight"] = torch.zeros(1000, 128, 1, 1)
     path = tmp_path / "dla34-imagenet.pth"
     torch.save(state, path)
@@ -249,7 +272,9 @@ def test_load_init_weights_imagenet_key_map(tmp_path) -> None:
     assert all(k.startswith("base.") for k in report.loaded)
     assert len(report.loaded) == len(state) - 1
     assert list(report.skipped) == ["fc.weight"]
-    assert torch.equal(model.state_dict()["base.level5.root.conv.weight"], donor.state_dict()["base.level5.root.conv.weight"])
+    assert torch.equal(
+        model.state_dict()["base.level5.root.conv.weight"], donor.state_dict()["base.level5.root.conv.weight"]
+    )
 
 
 def test_bilinear_upsampling_at_init() -> None:

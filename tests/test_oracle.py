@@ -33,7 +33,10 @@ def test_oracle_on_real_samples_is_at_least_99_percent(real_stores, fmt: str) ->
     rep = evaluate_oracle(gkdata.open_store(real_stores[fmt]))
     assert rep["samples"] == {"cornell": 15, "jacquard": 10}[fmt]
     assert rep["top1_accuracy"] >= 0.99 and rep["top5_accuracy"] >= 0.99, rep["failures"]
-    assert rep["kept_grasps"] + rep["dropped_collision"] + rep["duplicate_keypoints"] + rep["dropped_outside"] == rep["grasps"]
+    assert (
+        rep["kept_grasps"] + rep["dropped_collision"] + rep["duplicate_keypoints"] + rep["dropped_outside"]
+        == rep["grasps"]
+    )
     assert rep["distinct_grasps"] == rep["kept_grasps"] + rep["dropped_collision"]
     assert rep["collision_drop_rate"] == pytest.approx(rep["dropped_collision"] / rep["distinct_grasps"])
     # measured (512 px, 36 classes / Cornell 256 px, 18 classes; stride 4): Jacquard's jaw-size repeats share

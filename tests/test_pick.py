@@ -12,8 +12,8 @@ import pytest
 from click.testing import CliRunner
 
 from cli.pick_cli import pick
-from gknet.pick.gripper import GRIPPER_KEYS, GripperFileError, parse_gripper_text, read_gripper
 from gkdata.schemas import load_schema, validate
+from gknet.pick.gripper import GRIPPER_KEYS, GripperFileError, parse_gripper_text, read_gripper
 
 
 def write_scene(folder: Path) -> dict[str, Path]:
@@ -25,16 +25,41 @@ def write_scene(folder: Path) -> dict[str, Path]:
     d[30:70, 65:95] = 0.92
     d[100:103, 5:8] = np.nan
     np.save(folder / "depth.npy", d)
-    grasps = [[49.5, 49.5, 30, 10, 0.0], [49.5, 49.5, 30, 10, -math.pi / 2], [130, 100, 30, 10, 0.0], [49.5, 49.5, 150, 10, 0.0]]
-    pred = {"format": "gknet-prediction", "format_version": "1.0", "image": "rgb.png", "depth": "depth.npy",
-            "checkpoint": "x.pt", "image_size": [160, 120], "grasps": grasps, "scores": [0.9, 0.5, 0.8, 0.7],
-            "lm": [[0, 0]] * 4, "rm": [[0, 0]] * 4, "classes": [0] * 4, "input_size": 64, "height": 10.0,
-            "orientation_filter": True, "seconds": 0.1}
+    grasps = [
+        [49.5, 49.5, 30, 10, 0.0],
+        [49.5, 49.5, 30, 10, -math.pi / 2],
+        [130, 100, 30, 10, 0.0],
+        [49.5, 49.5, 150, 10, 0.0],
+    ]
+    pred = {
+        "format": "gknet-prediction",
+        "format_version": "1.0",
+        "image": "rgb.png",
+        "depth": "depth.npy",
+        "checkpoint": "x.pt",
+        "image_size": [160, 120],
+        "grasps": grasps,
+        "scores": [0.9, 0.5, 0.8, 0.7],
+        "lm": [[0, 0]] * 4,
+        "rm": [[0, 0]] * 4,
+        "classes": [0] * 4,
+        "input_size": 64,
+        "height": 10.0,
+        "orientation_filter": True,
+        "seconds": 0.1,
+    }
     (folder / "pred.json").write_text(json.dumps(pred))
     (folder / "list.json").write_text(json.dumps(grasps))
-    (folder / "g.yaml").write_bytes(b"# a small gripper\r\nfinger_width_px: 6   # along the opening\r\n\r\n"
-                                    b"finger_depth_px: 10\r\nmax_opening_px: 100\r\n")
-    return {"depth": folder / "depth.npy", "pred": folder / "pred.json", "list": folder / "list.json", "gripper": folder / "g.yaml"}
+    (folder / "g.yaml").write_bytes(
+        b"# a small gripper\r\nfinger_width_px: 6   # along the opening\r\n\r\n"
+        b"finger_depth_px: 10\r\nmax_opening_px: 100\r\n"
+    )
+    return {
+        "depth": folder / "depth.npy",
+        "pred": folder / "pred.json",
+        "list": folder / "list.json",
+        "gripper": folder / "g.yaml",
+    }
 
 
 @pytest.fixture()
@@ -42,12 +67,14 @@ def files(tmp_path: Path) -> dict[str, Path]:
     return write_scene(tmp_path)
 
 
-def run(args: list[str]) -> "object":
+def run(args: list[str]) -> object:
     return CliRunner().invoke(pick, [str(a) for a in args])
 
 
 def test_pick_with_predict_output_chooses_the_collision_free_grasp(files: dict[str, Path]) -> None:
-    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--gripper", files["gripper"], "--json"])
+    res = run(
+        ["--candidates", files["pred"], "--depth", files["depth"], "--gripper", files["gripper"], "--json"]
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     assert validate(doc, load_schema("pick")) == []
@@ -57,20 +84,56 @@ def test_pick_with_predict_output_chooses_the_collision_free_grasp(files: dict[s
     assert by_index[3]["reason"] == "opening_exceeds_gripper" and doc["candidates"][-1]["index"] == 3
     assert doc["rejected"] == {"opening_exceeds_gripper": 1} and doc["valid"] == 3
     assert [c["rank"] for c in doc["candidates"]] == [1, 2, 3, 4]
-    assert doc["support"]["kind"] == "plane" and doc["support"]["c"] == pytest.approx(1.0, abs=1e-6)  # 1 / (1 m)
+    assert doc["support"]["kind"] == "plane" and doc["support"]["c"] == pytest.approx(
+        1.0, abs=1e-6
+    )  # 1 / (1 m)
     assert doc["support"]["model"] == "inverse_depth"
-    lin = run(["--candidates", files["pred"], "--depth", files["depth"], "--gripper", files["gripper"], "--support-model", "depth", "--json"])
+    lin = run(
+        [
+            "--candidates",
+            files["pred"],
+            "--depth",
+            files["depth"],
+            "--gripper",
+            files["gripper"],
+            "--support-model",
+            "depth",
+            "--json",
+        ]
+    )
     lin_doc = json.loads(lin.stdout)
     assert validate(lin_doc, load_schema("pick")) == [] and lin_doc["support"]["model"] == "depth"
-    assert lin_doc["support"]["c"] == pytest.approx(1.0, abs=1e-6) and lin_doc["chosen"]["index"] == 1  # a level table: the same
-    assert doc["gripper"] == {"finger_width": 6.0, "finger_depth": 10.0, "max_opening": 100.0, "fx": None, "unit": "px"}
-    left = np.asarray(doc["chosen"]["fingers"]["left"])  # vertical grasp: the left finger lies below (lm side)
+    assert (
+        lin_doc["support"]["c"] == pytest.approx(1.0, abs=1e-6) and lin_doc["chosen"]["index"] == 1
+    )  # a level table: the same
+    assert doc["gripper"] == {
+        "finger_width": 6.0,
+        "finger_depth": 10.0,
+        "max_opening": 100.0,
+        "fx": None,
+        "unit": "px",
+    }
+    left = np.asarray(
+        doc["chosen"]["fingers"]["left"]
+    )  # vertical grasp: the left finger lies below (lm side)
     assert left[:, 1].min() == pytest.approx(64.5) and left[:, 1].max() == pytest.approx(70.5)
     assert by_index[1]["network_score"] == 0.5
 
 
 def test_pick_with_a_bare_list_table_depth_top_and_text_output(files: dict[str, Path]) -> None:
-    res = run(["--candidates", files["list"], "--depth", files["depth"], "--table-depth", "1.0", "--top", "2", "--json"])
+    res = run(
+        [
+            "--candidates",
+            files["list"],
+            "--depth",
+            files["depth"],
+            "--table-depth",
+            "1.0",
+            "--top",
+            "2",
+            "--json",
+        ]
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     assert validate(doc, load_schema("pick")) == []
@@ -89,32 +152,65 @@ def test_pick_save_writes_a_recording_with_the_layout(files: dict[str, Path], tm
     from rerun.chunk import RrdReader
 
     rrd = tmp_path / "pick.rrd"
-    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--gripper", files["gripper"], "--save", rrd, "--json"])
+    res = run(
+        [
+            "--candidates",
+            files["pred"],
+            "--depth",
+            files["depth"],
+            "--gripper",
+            files["gripper"],
+            "--save",
+            rrd,
+            "--json",
+        ]
+    )
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["recording"] == str(rrd)
     paths = {str(c.entity_path) for c in RrdReader(str(rrd)).stream()}
-    nowhere = run(["--candidates", files["pred"], "--depth", files["depth"], "--save", tmp_path / "no" / "p.rrd"])
+    nowhere = run(
+        ["--candidates", files["pred"], "--depth", files["depth"], "--save", tmp_path / "no" / "p.rrd"]
+    )
     assert nowhere.exit_code == 3 and "does not exist" in nowhere.stderr
-    for p in ("/pick/depth", "/pick/support", "/pick/candidates", "/pick/candidates/centres", "/pick/chosen",
-              "/pick/chosen/fingers", "/pick/chosen/interior", "/pick/chosen/regions", "/pick/scores/s_c", "/pick/scores/s_o",
-              "/pick/scores/s_h", "/pick/scores/s_g", "/pick/info"):
+    for p in (
+        "/pick/depth",
+        "/pick/support",
+        "/pick/candidates",
+        "/pick/candidates/centres",
+        "/pick/chosen",
+        "/pick/chosen/fingers",
+        "/pick/chosen/interior",
+        "/pick/chosen/regions",
+        "/pick/scores/s_c",
+        "/pick/scores/s_o",
+        "/pick/scores/s_h",
+        "/pick/scores/s_g",
+        "/pick/info",
+    ):
         assert p in paths, (p, sorted(paths))
 
 
-@pytest.mark.parametrize("text, line, fragment", [
-    ("finger_width_px: 6\n  max_opening_px: 90\n", 2, "not valid YAML (mapping values are not allowed here)"),
-    ("finger_width_px: 6\nmax_opening_px: '90'\n", 2, "must be a plain number, got \"'90'\""),
-    ("finger_width_px: 6\r\nfinger_width_px: 7\r\n", 2, "given twice (first on line 1)"),
-    ("# c\ngrip_force: 20\n", 2, "unknown key 'grip_force'"),
-    ("max_opening_px: -5\n", 1, "finite number > 0, got '-5'"),
-    ("max_opening_px: .inf\n", 1, "plain number, got '.inf'"),
-    ("fingers:\n", 1, "fingers"),
-    ("max_opening_px:\n", 1, "has no value"),
-    ("- 1\n", 1, "expected 'key: number', got '- 1'"),
-    ("max_opening_px: yes\n", 1, "plain number, got 'yes'"),
-    ("a: 1\n---\nb: 2\n", 2, "not valid YAML"),
-    ("max_opening_px: [1, 2]\n", 1, "plain number, got '[1, 2]'"),
-])
+@pytest.mark.parametrize(
+    "text, line, fragment",
+    [
+        (
+            "finger_width_px: 6\n  max_opening_px: 90\n",
+            2,
+            "not valid YAML (mapping values are not allowed here)",
+        ),
+        ("finger_width_px: 6\nmax_opening_px: '90'\n", 2, "must be a plain number, got \"'90'\""),
+        ("finger_width_px: 6\r\nfinger_width_px: 7\r\n", 2, "given twice (first on line 1)"),
+        ("# c\ngrip_force: 20\n", 2, "unknown key 'grip_force'"),
+        ("max_opening_px: -5\n", 1, "finite number > 0, got '-5'"),
+        ("max_opening_px: .inf\n", 1, "plain number, got '.inf'"),
+        ("fingers:\n", 1, "fingers"),
+        ("max_opening_px:\n", 1, "has no value"),
+        ("- 1\n", 1, "expected 'key: number', got '- 1'"),
+        ("max_opening_px: yes\n", 1, "plain number, got 'yes'"),
+        ("a: 1\n---\nb: 2\n", 2, "not valid YAML"),
+        ("max_opening_px: [1, 2]\n", 1, "plain number, got '[1, 2]'"),
+    ],
+)
 def test_gripper_parser_refuses_what_is_not_flat_key_number(text: str, line: int, fragment: str) -> None:
     with pytest.raises(GripperFileError) as exc:
         parse_gripper_text(text, "g.yaml")
@@ -125,22 +221,31 @@ def test_gripper_files_are_yaml() -> None:
     """What YAML allows and a gripper can mean is read: document markers, flow style, comments, CRLF."""
     assert parse_gripper_text("---\nmax_opening_px: 90\n...\n", "g.yaml") == {"max_opening_px": (90.0, 2)}
     assert parse_gripper_text("{finger_width_px: 6, max_opening_px: 1e2}", "g.yaml") == {
-        "finger_width_px": (6.0, 1), "max_opening_px": (100.0, 1)}
+        "finger_width_px": (6.0, 1),
+        "max_opening_px": (100.0, 1),
+    }
     assert parse_gripper_text("# only a comment\r\n", "g.yaml") == {}
 
 
 def test_gripper_files_units_and_cli_exit_code(tmp_path: Path, files: dict[str, Path]) -> None:
     p = tmp_path / "m.yaml"
-    p.write_bytes(b"\xef\xbb\xbf# metres\r\nfx: 580\r\nfinger_width_m: 0.012 # 12 mm\r\nmax_opening_m: 0.085\r\n")
+    p.write_bytes(
+        b"\xef\xbb\xbf# metres\r\nfx: 580\r\nfinger_width_m: 0.012 # 12 mm\r\nmax_opening_m: 0.085\r\n"
+    )
     g = read_gripper(p)
     assert (g.finger_width, g.finger_depth, g.max_opening, g.fx, g.unit) == (0.012, None, 0.085, 580.0, "m")
     p.write_text("fx: 600\n")
     assert read_gripper(p).max_opening == 0.085 and read_gripper(p).finger_width == 0.01  # metre defaults
     g = read_gripper(files["gripper"])
     assert (g.finger_width, g.finger_depth, g.max_opening, g.fx) == (6.0, 10.0, 100.0, None)
-    for text, fragment in (("finger_width_px: 5\nmax_opening_m: 0.08\nfx: 500\n", ":2: max_opening_m mixes units with finger_width_px"),
-                           ("finger_width_m: 0.01\n", ":1: finger_width_m is in metres; fx"),
-                           ("finger_width_px: 5\nfx: 500\n", ":2: fx = 500 is only used with lengths in metres")):
+    for text, fragment in (
+        (
+            "finger_width_px: 5\nmax_opening_m: 0.08\nfx: 500\n",
+            ":2: max_opening_m mixes units with finger_width_px",
+        ),
+        ("finger_width_m: 0.01\n", ":1: finger_width_m is in metres; fx"),
+        ("finger_width_px: 5\nfx: 500\n", ":2: fx = 500 is only used with lengths in metres"),
+    ):
         p.write_text(text)
         with pytest.raises(GripperFileError, match="m.yaml" + fragment.replace("(", r"\(")):
             read_gripper(p)
@@ -152,18 +257,32 @@ def test_gripper_files_units_and_cli_exit_code(tmp_path: Path, files: dict[str, 
     assert res.exit_code == 2 and "not UTF-8" in res.stderr
 
 
-@pytest.mark.parametrize("content, fragment", [
-    ("{not json", "not JSON (Expecting property name enclosed in double quotes at line 1 column 2)"),
-    ('[[1, 2, 3, 4, 5], [1, 2, 3, 4]]', "grasps[1]: expected 5 finite numbers [cx, cy, w, h, theta], got [1, 2, 3, 4]"),
-    ('{"grasps": [[1, 2, 3, 4, 5]], "scores": [0.1, 0.2]}', "'scores' must be a list of one number per grasp (1), got 2"),
-    ('{"grasps": [[1, 2, 3, 4, 5]], "image_size": [640, 480]}', "image_size [640, 480] differs from the depth image's [160, 120]"),
-    ('{"grasps": [[1, 2, 3, 4, 5]], "format_version": "2.0"}', "format_version '2.0' is newer"),
-    ('{"rects": []}', "an object needs a 'grasps' list"),
-    ('[[1, 2, 0, 4, 5]]', "grasps[0]: need w > 0"),
-    ('{"grasps": [[1, 2, 3, 4, 5]], "scores": [null]}', "scores[0]: expected a finite number, got null"),
-    ('"grasps"', "expected a list of grasps or an object"),
-])
-def test_unusable_candidates_exit_3_naming_file_and_value(tmp_path: Path, files: dict[str, Path], content: str, fragment: str) -> None:
+@pytest.mark.parametrize(
+    "content, fragment",
+    [
+        ("{not json", "not JSON (Expecting property name enclosed in double quotes at line 1 column 2)"),
+        (
+            "[[1, 2, 3, 4, 5], [1, 2, 3, 4]]",
+            "grasps[1]: expected 5 finite numbers [cx, cy, w, h, theta], got [1, 2, 3, 4]",
+        ),
+        (
+            '{"grasps": [[1, 2, 3, 4, 5]], "scores": [0.1, 0.2]}',
+            "'scores' must be a list of one number per grasp (1), got 2",
+        ),
+        (
+            '{"grasps": [[1, 2, 3, 4, 5]], "image_size": [640, 480]}',
+            "image_size [640, 480] differs from the depth image's [160, 120]",
+        ),
+        ('{"grasps": [[1, 2, 3, 4, 5]], "format_version": "2.0"}', "format_version '2.0' is newer"),
+        ('{"rects": []}', "an object needs a 'grasps' list"),
+        ("[[1, 2, 0, 4, 5]]", "grasps[0]: need w > 0"),
+        ('{"grasps": [[1, 2, 3, 4, 5]], "scores": [null]}', "scores[0]: expected a finite number, got null"),
+        ('"grasps"', "expected a list of grasps or an object"),
+    ],
+)
+def test_unusable_candidates_exit_3_naming_file_and_value(
+    tmp_path: Path, files: dict[str, Path], content: str, fragment: str
+) -> None:
     c = tmp_path / "bad.json"
     c.write_text(content)
     res = run(["--candidates", c, "--depth", files["depth"]])
@@ -201,8 +320,21 @@ def test_help_explains_every_option_and_the_gripper_keys() -> None:
     res = run(["--help"])
     assert res.exit_code == 0
     flat = " ".join(res.output.split())
-    for opt in ("--checkpoint", "--candidates", "--rgb", "--depth", "--table-depth", "--support-model", "--gripper", "--weights",
-                "--top", "--device", "--show", "--save", "--json"):
+    for opt in (
+        "--checkpoint",
+        "--candidates",
+        "--rgb",
+        "--depth",
+        "--table-depth",
+        "--support-model",
+        "--gripper",
+        "--weights",
+        "--top",
+        "--device",
+        "--show",
+        "--save",
+        "--json",
+    ):
         assert opt in flat
     assert "default: 100" in flat and "default: 1,1,1" in flat and "Exit codes" in flat
     assert all(k in flat for k in GRIPPER_KEYS)
@@ -227,15 +359,41 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
 
     synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "src"), seed=2, size=96, views=2))
     ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(tmp_path / "j.h5")))
-    train(TrainConfig(store=str(tmp_path / "j.h5"), out=str(tmp_path / "run"), arch="dla34-tiny", input_size=64, epochs=1,
-                      batch_size=2, train_split="all", val_split="all"), stop_after_steps=1, progress=False, say=lambda m: None)
+    train(
+        TrainConfig(
+            store=str(tmp_path / "j.h5"),
+            out=str(tmp_path / "run"),
+            arch="dla34-tiny",
+            input_size=64,
+            epochs=1,
+            batch_size=2,
+            train_split="all",
+            val_split="all",
+        ),
+        stop_after_steps=1,
+        progress=False,
+        say=lambda m: None,
+    )
     key = next((tmp_path / "src").glob("*/*_RGB.png"))
     rgb_path = tmp_path / "rgb.png"
     cv2.imwrite(str(rgb_path), cv2.imread(str(key)))
     depth = cv2.imread(str(key).replace("_RGB.png", "_perfect_depth.tiff"), cv2.IMREAD_UNCHANGED)
     np.save(tmp_path / "d.npy", depth.astype(np.float32))
-    res = run(["--checkpoint", tmp_path / "run" / "last.pt", "--rgb", rgb_path, "--depth", tmp_path / "d.npy", "--top", "7",
-               "--device", "cpu", "--json"])
+    res = run(
+        [
+            "--checkpoint",
+            tmp_path / "run" / "last.pt",
+            "--rgb",
+            rgb_path,
+            "--depth",
+            tmp_path / "d.npy",
+            "--top",
+            "7",
+            "--device",
+            "cpu",
+            "--json",
+        ]
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     assert validate(doc, load_schema("pick")) == []
@@ -288,5 +446,5 @@ def test_bench_binpick_rgb_follows_the_depth_z_order_and_tiles_cover() -> None:
         cover = np.zeros((b.SIZE, b.SIZE), bool)
         tile = b.SIZE if tiles == 1 else 200
         for ox, oy in b.tile_origins(b.SIZE, tiles, tile):
-            cover[oy:oy + tile, ox:ox + tile] = True
+            cover[oy : oy + tile, ox : ox + tile] = True
         assert cover.all()

@@ -20,7 +20,11 @@ from gkdata.readers.pcd import parse_pcd_depth
 
 
 def _same_grasps(a: np.ndarray, b: np.ndarray, tol: float = 2e-3) -> bool:
-    return a.shape == b.shape and np.allclose(a[:, :4], b[:, :4], atol=tol) and bool((angle_diff(a[:, 4], b[:, 4]) < 1e-4).all())
+    return (
+        a.shape == b.shape
+        and np.allclose(a[:, :4], b[:, :4], atol=tol)
+        and bool((angle_diff(a[:, 4], b[:, 4]) < 1e-4).all())
+    )
 
 
 def _read_all(reader):
@@ -35,6 +39,7 @@ def _read_all(reader):
 
 
 # -- round trips -----------------------------------------------------------------------------
+
 
 def test_cornell_round_trip_with_point_clouds(tmp_path: Path) -> None:
     truth = write_cornell(tmp_path, 3, seed=1)
@@ -66,6 +71,7 @@ def test_jacquard_round_trip(tmp_path: Path) -> None:
 
 # -- PCD -------------------------------------------------------------------------------------
 
+
 def test_pcd_depth_is_euclidean_range_over_1000() -> None:
     rows = "3 4 0 0 0\n0 0 1200 0 641\nnan nan nan 0 5\n"
     depth, problems = parse_pcd_depth((PCD_HEADER.format(n=3) + rows).encode(), file="x.txt")
@@ -88,9 +94,11 @@ def test_pcd_malformed_rows_are_reported_with_lines() -> None:
 
 @pytest.mark.parametrize(
     "header,kind",
-    [("VERSION .7\nFIELDS x y z\nDATA ascii\n", "bad_pcd_header"),
-     ("VERSION .7\nFIELDS x y z rgb index\nDATA binary\n", "bad_pcd_header"),
-     ("VERSION .7\nFIELDS x y z rgb index\n", "bad_pcd_header")],
+    [
+        ("VERSION .7\nFIELDS x y z\nDATA ascii\n", "bad_pcd_header"),
+        ("VERSION .7\nFIELDS x y z rgb index\nDATA binary\n", "bad_pcd_header"),
+        ("VERSION .7\nFIELDS x y z rgb index\n", "bad_pcd_header"),
+    ],
 )
 def test_pcd_bad_header_is_a_sample_error(header: str, kind: str) -> None:
     with pytest.raises(SampleError) as e:
@@ -103,13 +111,24 @@ def test_pcd_text_from_factory_round_trips() -> None:
     d = np.full((480, 640), np.nan, np.float32)
     d[10:20, 30:50] = 0.75
     depth, problems = parse_pcd_depth(pcd_text(d, rng).encode(), file="f.txt")
-    assert problems == [] and np.allclose(depth[10:20, 30:50], 0.75, atol=1e-6) and np.isnan(depth).sum() == d.size - 200
+    assert (
+        problems == []
+        and np.allclose(depth[10:20, 30:50], 0.75, atol=1e-6)
+        and np.isnan(depth).sum() == d.size - 200
+    )
 
 
 # -- rectangle and grasp text ------------------------------------------------------------------
 
+
 def test_rectangles_bad_lines() -> None:
-    text = "1 1\r\n5 1 \r\n5 3\r\n1 3\n" "1 1\nfoo 1\n5 3\n1 3\n" "0 0\n4 0\n4 2\n0 2\n" "inf 0\n1 1\n2 2\n3 3\n" "7 7\n8 8\n"
+    text = (
+        "1 1\r\n5 1 \r\n5 3\r\n1 3\n"
+        "1 1\nfoo 1\n5 3\n1 3\n"
+        "0 0\n4 0\n4 2\n0 2\n"
+        "inf 0\n1 1\n2 2\n3 3\n"
+        "7 7\n8 8\n"
+    )
     g, problems = parse_rectangles(text, file="r.txt")
     assert len(g) == 2  # rectangles 1 and 3
     got = {(p.kind, p.line) for p in problems}
@@ -127,12 +146,19 @@ def test_jacquard_grasp_lines() -> None:
     g, problems = parse_jacquard_grasps(text, file="g.txt")
     assert len(g) == 2
     assert np.allclose(g[:, 4], [-np.pi / 2, -np.pi / 2])  # +-90 degrees fold to -pi/2
-    assert [(p.kind, p.line) for p in problems] == [("malformed_line", 3), ("malformed_line", 4), ("non_finite", 5),
-                                                    ("degenerate_rectangle", 6)]
+    assert [(p.kind, p.line) for p in problems] == [
+        ("malformed_line", 3),
+        ("malformed_line", 4),
+        ("non_finite", 5),
+        ("degenerate_rectangle", 6),
+    ]
 
 
 def test_object_map_and_background_mapping() -> None:
-    m, problems = parse_object_map("image,object,description\r\n100, 7, mug\r\npcd0101;8\r\n0102 9 extra words\r\nbad\r\n100 3\n", file="m.txt")
+    m, problems = parse_object_map(
+        "image,object,description\r\n100, 7, mug\r\npcd0101;8\r\n0102 9 extra words\r\nbad\r\n100 3\n",
+        file="m.txt",
+    )
     assert m == {"pcd0100": "7", "pcd0101": "8", "pcd0102": "9"}
     assert [(p.kind, p.line) for p in problems] == [("malformed_line", 5), ("duplicate_key", 6)]
     b, problems = parse_background_mapping("pcd0100r.png pcdb0002r.png\r\npcd0101r.png\r\n", file="b.txt")
@@ -140,6 +166,7 @@ def test_object_map_and_background_mapping() -> None:
 
 
 # -- bad files in a tree -----------------------------------------------------------------------
+
 
 def test_cornell_bad_samples_do_not_sink_the_rest(tmp_path: Path) -> None:
     write_cornell(tmp_path, 6, seed=3, pcd=False)
@@ -155,13 +182,18 @@ def test_cornell_bad_samples_do_not_sink_the_rest(tmp_path: Path) -> None:
     (tmp_path / "02" / "pcd0104r.png").write_bytes((f / "pcd0104r.png").read_bytes())  # duplicate key
     read, problems, errors = _read_all(CornellReader(str(tmp_path)))
     assert sorted(read) == ["pcd0102", "pcd0104", "pcd0105"]
-    assert sorted((p.kind, p.key) for p in errors) == [("missing_file", "pcd0101"), ("unreadable_image", "pcd0100"),
-                                                       ("wrong_size", "pcd0103")]
+    assert sorted((p.kind, p.key) for p in errors) == [
+        ("missing_file", "pcd0101"),
+        ("unreadable_image", "pcd0100"),
+        ("wrong_size", "pcd0103"),
+    ]
     assert [(p.kind, p.file) for p in problems] == [("duplicate_key", "02/pcd0104r.png")]
     p102 = {p.kind for p in read["pcd0102"].problems}
     assert {"non_utf8", "malformed_line"} <= p102
     assert all(p.key is not None and p.file and p.severity == "error" for p in errors)
-    assert all(any(k == "missing_file" for k in [p.kind for p in s.problems]) for s in read.values())  # no depth
+    assert all(
+        any(k == "missing_file" for k in [p.kind for p in s.problems]) for s in read.values()
+    )  # no depth
 
 
 def test_jacquard_bad_samples(tmp_path: Path) -> None:
@@ -179,14 +211,21 @@ def test_jacquard_bad_samples(tmp_path: Path) -> None:
     read, problems, errors = _read_all(JacquardReader(str(tmp_path)))
     assert problems == []
     assert sorted((p.kind, p.key) for p in errors) == sorted(
-        [("wrong_size", keys[0]), ("unreadable_image", keys[1]), ("missing_file", keys[2])])
+        [("wrong_size", keys[0]), ("unreadable_image", keys[1]), ("missing_file", keys[2])]
+    )
     assert sorted(read) == [keys[3], keys[4]]
     assert read[keys[3]].grasps.shape == (0, 5) and [p.kind for p in read[keys[3]].problems] == ["no_grasps"]
 
 
 def _png_header(w: int, h: int) -> bytes:
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + struct.pack(">I", 13)
+        + b"IHDR"
+        + ihdr
+        + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    )
 
 
 def test_huge_image_refused_before_decoding() -> None:
@@ -219,7 +258,10 @@ def test_zip_unsafe_members_refused(tmp_path: Path) -> None:
     r = JacquardReader(str(tmp_path / "data.zip"))
     refs, problems = r.discover()
     assert [x.key for x in refs] == [key]
-    assert sorted(p.value for p in problems if p.kind == "unsafe_member") == ["../evil/1_x_RGB.png", "/abs/2_y_RGB.png"]
+    assert sorted(p.value for p in problems if p.kind == "unsafe_member") == [
+        "../evil/1_x_RGB.png",
+        "/abs/2_y_RGB.png",
+    ]
     assert np.array_equal(r.read(refs[0]).rgb, truth.rgb[key])
 
 

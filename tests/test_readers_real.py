@@ -47,7 +47,9 @@ def test_cornell_grasps_match_files(cornell, samples: Path) -> None:
     _, _, _, read = cornell
     for key, s in read.items():
         for name, arr in (("cpos", s.grasps), ("cneg", s.neg_grasps)):
-            rects = [c for c in _independent_rects(samples / "cornell/01" / f"{key}{name}.txt") if c is not None]
+            rects = [
+                c for c in _independent_rects(samples / "cornell/01" / f"{key}{name}.txt") if c is not None
+            ]
             assert arr.shape == (len(rects), 5) and arr.dtype == np.float32
             for g, c in zip(arr, rects):
                 assert np.allclose(g[:2], c.mean(axis=0), atol=1e-3)

@@ -35,7 +35,11 @@ def _meta(arch: str, num_classes: int) -> torch.nn.Module:
 
 
 def test_the_release_has_exactly_our_seven() -> None:
-    assert set(FIXTURE["archs"]) == set(RELEASE_ARCHS) == {"dla34", "resnet18", "resnet50", "vgg16", "alexnet", "hg52", "hg104"}
+    assert (
+        set(FIXTURE["archs"])
+        == set(RELEASE_ARCHS)
+        == {"dla34", "resnet18", "resnet50", "vgg16", "alexnet", "hg52", "hg104"}
+    )
     assert all(ARCHS[a].release and ARCHS[a].ct_offset for a in RELEASE_ARCHS)
     assert not any(ARCHS[a].release for a in ARCHS if a not in RELEASE_ARCHS)
 
@@ -65,8 +69,9 @@ def test_release_key_map_drops_only_the_unused_dla_tensors() -> None:
     mapped, dropped = map_release_state_dict("dla34", prefixed)
     assert sorted(k for k in dropped if ".fc." in k) == ["module.base.fc.bias", "module.base.fc.weight"]
     projections = sorted(k for k in dropped if ".project." in k)
-    assert len(projections) == 12 and all(k.startswith(("module.base.level3.project.", "module.base.level4.project."))
-                                          for k in projections)
+    assert len(projections) == 12 and all(
+        k.startswith(("module.base.level3.project.", "module.base.level4.project.")) for k in projections
+    )
     assert len(dropped) == 14 and len(mapped) == len(release) - 14
     assert all(not k.startswith("module.") for k in mapped)
     assert "ImageNet classifier" in dropped["module.base.fc.weight"]
@@ -82,8 +87,15 @@ def test_dla34_has_the_sixteen_deformable_nodes_and_plain_has_none() -> None:
     assert not any(isinstance(m, DCN) for m in _meta("dla34-plain", 36).modules())
 
 
-_SMALL = {"dla34": (0.25, 64), "resnet18": (0.25, 64), "resnet50": (0.125, 64), "vgg16": (0.125, 64),
-          "alexnet": (0.25, 64), "hg52": (0.0625, 128), "hg104": (0.0625, 128)}
+_SMALL = {
+    "dla34": (0.25, 64),
+    "resnet18": (0.25, 64),
+    "resnet50": (0.125, 64),
+    "vgg16": (0.125, 64),
+    "alexnet": (0.25, 64),
+    "hg52": (0.0625, 128),
+    "hg104": (0.0625, 128),
+}
 
 
 @pytest.mark.parametrize("arch", list(RELEASE_ARCHS))
@@ -125,8 +137,12 @@ def test_validation_heads_bypass_the_release_non_local_block() -> None:
 
 def _targets(batch: int, classes: int, side: int) -> dict[str, torch.Tensor]:
     h = side // 4
-    t = {"lm": torch.zeros(batch, classes, h, h), "rm": torch.zeros(batch, classes, h, h), "ct": torch.zeros(batch, 1, h, h),
-         "mask": torch.ones(batch, 1, dtype=torch.bool)}
+    t = {
+        "lm": torch.zeros(batch, classes, h, h),
+        "rm": torch.zeros(batch, classes, h, h),
+        "ct": torch.zeros(batch, 1, h, h),
+        "mask": torch.ones(batch, 1, dtype=torch.bool),
+    }
     for k, (c, y, x) in {"lm": (3, 5, 4), "rm": (3, 5, 12), "ct": (0, 5, 8)}.items():
         t[k][:, c, y, x] = 1.0
         t[f"{k}_index"] = torch.full((batch, 1), y * h + x, dtype=torch.int64)
@@ -144,7 +160,9 @@ def test_hg104_trains_on_both_stacks_and_evaluates_the_last() -> None:
     t = _targets(2, 18, 128)
     total, parts = gknet_loss(stacks, t)
     each = [gknet_loss(s, t) for s in stacks]
-    assert torch.allclose(total, (each[0][0] + each[1][0]) / 2)  # the release: sum over stacks of loss / stacks
+    assert torch.allclose(
+        total, (each[0][0] + each[1][0]) / 2
+    )  # the release: sum over stacks of loss / stacks
     assert abs(parts["focal_lm"] - (each[0][1]["focal_lm"] + each[1][1]["focal_lm"]) / 2) < 1e-6
     assert each[0][1]["total"] != each[1][1]["total"]
     total.backward()
@@ -169,18 +187,27 @@ def test_parameter_counts_of_the_release_archs() -> None:
     the deformable neck adds the 16 offset branches (27 outputs each, 3x3) to the plain one."""
     dla, plain = parameter_breakdown(_meta("dla34", 36)), parameter_breakdown(_meta("dla34-plain", 36))
     assert dla["base_imagenet"] == plain["base_imagenet"] == 15_742_104
-    offsets = sum(m.conv_offset_mask.weight.numel() + m.conv_offset_mask.bias.numel()
-                  for m in _meta("dla34", 36).modules() if isinstance(m, DCN))
+    offsets = sum(
+        m.conv_offset_mask.weight.numel() + m.conv_offset_mask.bias.numel()
+        for m in _meta("dla34", 36).modules()
+        if isinstance(m, DCN)
+    )
     assert dla["neck"] == plain["neck"] + offsets
     assert parameter_breakdown(_meta("resnet50", 36))["base_imagenet"] == 25_557_032  # the paper's 25.56M
     hg52, hg104 = count_parameters(_meta("hg52", 36)), count_parameters(_meta("hg104", 36))
     assert 1.9 < hg104 / hg52 < 2.1
     for arch in RELEASE_ARCHS:
-        total = sum(torch.Size(s).numel() for k, s in FIXTURE["archs"][arch]["ajd"]
-                    if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
-        dropped = sum(torch.Size(s).numel() for k, s in FIXTURE["archs"][arch]["ajd"]
-                      if k.startswith(("base.fc.", "base.level3.project.", "base.level4.project."))
-                      and not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
+        total = sum(
+            torch.Size(s).numel()
+            for k, s in FIXTURE["archs"][arch]["ajd"]
+            if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))
+        )
+        dropped = sum(
+            torch.Size(s).numel()
+            for k, s in FIXTURE["archs"][arch]["ajd"]
+            if k.startswith(("base.fc.", "base.level3.project.", "base.level4.project."))
+            and not k.endswith(("running_mean", "running_var", "num_batches_tracked"))
+        )
         assert count_parameters(_meta(arch, 36)) == total - dropped, arch
 
 
@@ -192,10 +219,18 @@ def test_archs_command_json() -> None:
     rows = {r["arch"]: r for r in json.loads(res.stdout)}
     assert set(rows) == set(ARCHS)
     assert rows["dla34"]["backbone"] == 15_742_104 and rows["dla34"]["paper_backbone"] == 15.74e6
-    assert rows["dla34"]["total_ajd"] - rows["dla34"]["total_cornell"] == 2 * 18 * (256 + 1)  # lm, rm: 1x1 from 256
-    assert rows["hg104"]["total_ajd"] - rows["hg104"]["total_cornell"] == 2 * 2 * 18 * (256 + 1)  # and per stack
+    assert rows["dla34"]["total_ajd"] - rows["dla34"]["total_cornell"] == 2 * 18 * (
+        256 + 1
+    )  # lm, rm: 1x1 from 256
+    assert rows["hg104"]["total_ajd"] - rows["hg104"]["total_cornell"] == 2 * 2 * 18 * (
+        256 + 1
+    )  # and per stack
     assert rows["resnet50"]["paper_backbone"] == 25.56e6 and rows["resnet50"]["backbone"] == 25_557_032
-    assert rows["dla34-tiny"]["paper_backbone"] is None and rows["dla34"]["release"] and not rows["dla34-plain"]["release"]
+    assert (
+        rows["dla34-tiny"]["paper_backbone"] is None
+        and rows["dla34"]["release"]
+        and not rows["dla34-plain"]["release"]
+    )
     text = CliRunner().invoke(cli, ["archs"])
     assert text.exit_code == 0 and "15.74M" in text.output and "hg104" in text.output
 
@@ -203,9 +238,15 @@ def test_archs_command_json() -> None:
 def _plain_checkpoint(path: Path, version: str, arch: str) -> GKNet:
     torch.manual_seed(4)
     model = build_model("dla34-plain", 18, width=0.25)
-    payload = {"model": model.state_dict(), "arch": {"arch": arch, "num_classes": 18, "width": 0.25, "non_local": True},
-               "config": {"arch": arch}, "normalization": {"mean": [0.0] * 3, "std": [1.0] * 3}, "input_size": 64,
-               "num_classes": 18, "format_version": version}
+    payload = {
+        "model": model.state_dict(),
+        "arch": {"arch": arch, "num_classes": 18, "width": 0.25, "non_local": True},
+        "config": {"arch": arch},
+        "normalization": {"mean": [0.0] * 3, "std": [1.0] * 3},
+        "input_size": 64,
+        "num_classes": 18,
+        "format_version": version,
+    }
     save_checkpoint(path, payload)
     return model
 
@@ -224,7 +265,9 @@ def test_format_1_0_checkpoints_named_the_plain_network(tmp_path: Path) -> None:
     assert isinstance(model, GKNet)
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), source.state_dict().values()))
     for name in ("resnet18", "resnet50", "vgg16", "alexnet"):
-        save_checkpoint(tmp_path / "n.pt", {**torch.load(old, weights_only=True), "arch": {"arch": name}, "config": {}})
+        save_checkpoint(
+            tmp_path / "n.pt", {**torch.load(old, weights_only=True), "arch": {"arch": name}, "config": {}}
+        )
         assert load_checkpoint(tmp_path / "n.pt")["arch"]["arch"] == f"{name}-plain"
     save_checkpoint(tmp_path / "t.pt", {**torch.load(old, weights_only=True), "arch": {"arch": "dla34-tiny"}})
     assert load_checkpoint(tmp_path / "t.pt")["arch"]["arch"] == "dla34-tiny"  # unchanged names stay
@@ -233,6 +276,8 @@ def test_format_1_0_checkpoints_named_the_plain_network(tmp_path: Path) -> None:
     assert load_checkpoint(new)["arch"]["arch"] == "dla34"
     from gknet.checkpoint import CheckpointError
 
-    with pytest.raises(CheckpointError, match="do not fit"):  # 1.1 'dla34' is DLASegGKNet: plain weights do not fit
+    with pytest.raises(
+        CheckpointError, match="do not fit"
+    ):  # 1.1 'dla34' is DLASegGKNet: plain weights do not fit
         load_model(new)
     assert isinstance(build_model("dla34", 18, width=0.25), DLASegGKNet)

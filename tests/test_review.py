@@ -21,9 +21,23 @@ from factories import write_jacquard
 
 from cli.gkdata_cli import cli
 from gkdata import curate
-from gkdata.curate import CurationParams, coverage_ratio, decide, grasp_union_mask, ratios_for_store, review_queue
+from gkdata.curate import (
+    CurationParams,
+    coverage_ratio,
+    decide,
+    grasp_union_mask,
+    ratios_for_store,
+    review_queue,
+)
 from gkdata.ingest import IngestOptions, ingest
-from gkdata.journal import JournalError, JournalLockedError, JournalWriter, journal_path, lock_path, read_journal
+from gkdata.journal import (
+    JournalError,
+    JournalLockedError,
+    JournalWriter,
+    journal_path,
+    lock_path,
+    read_journal,
+)
 from gkdata.schemas import load_schema, validate
 from gkdata.store import open_store
 
@@ -49,7 +63,9 @@ def store(gen_store: Path, tmp_path: Path) -> Path:
 def queue_keys(store: Path, order: str = "ratio") -> list[str]:
     table, _ = ratios_for_store(store)
     state = read_journal(journal_path(store))
-    return [d.key for d in review_queue(decide(table, CurationParams(1.0, 0.0), state.effective), order=order)]
+    return [
+        d.key for d in review_queue(decide(table, CurationParams(1.0, 0.0), state.effective), order=order)
+    ]
 
 
 def invoke(args: list[str], input: str | None = None) -> Any:
@@ -87,10 +103,16 @@ def test_prompt_keep_reject_undo_skip_quit_then_resume(store: Path, tmp_path: Pa
     assert len(q) == 8
     rrd = tmp_path / "r.rrd"
     # keep #1; reject #2 as implausible (menu 2); undo it; reject #2 as sparse (typed); skip #3; quit at #4
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(rrd), "--reviewer", "ana", *ALL_PENDING],
-                 input="k\nr\n2\nu\nr\nsparse\ns\nq\n")
+    res = invoke(
+        ["review", str(store), "--viewer", "save", "--rrd", str(rrd), "--reviewer", "ana", *ALL_PENDING],
+        input="k\nr\n2\nu\nr\nsparse\ns\nq\n",
+    )
     assert res.exit_code == 0, res.output
-    assert f"[1 of 8] {q[0]}" in res.output and f"[2 of 8] {q[1]}" in res.output and f"[3 of 8] {q[2]}" in res.output
+    assert (
+        f"[1 of 8] {q[0]}" in res.output
+        and f"[2 of 8] {q[1]}" in res.output
+        and f"[3 of 8] {q[2]}" in res.output
+    )
     assert f"[4 of 8] {q[3]}" in res.output and f"undone: {q[1]}" in res.output
     assert "4 decisions and 1 undos recorded" in res.output and "5 of 8 left" in res.output
 
@@ -99,29 +121,68 @@ def test_prompt_keep_reject_undo_skip_quit_then_resume(store: Path, tmp_path: Pa
     assert all(validate(ln, schema) == [] for ln in lines)
     assert lines[0]["format"] == "gkdata-review-journal" and lines[0]["store"] == "j.h5"
     got = [(ln["key"], ln["decision"], ln["reason"], ln["reviewer"]) for ln in lines[1:]]
-    assert got == [(q[0], "keep", None, "ana"), (q[1], "reject", "implausible", "ana"), (q[1], "undo", None, "ana"),
-                   (q[1], "reject", "sparse", "ana"), (q[2], "skip", None, "ana")]
+    assert got == [
+        (q[0], "keep", None, "ana"),
+        (q[1], "reject", "implausible", "ana"),
+        (q[1], "undo", None, "ana"),
+        (q[1], "reject", "sparse", "ana"),
+        (q[2], "skip", None, "ana"),
+    ]
     eff = read_journal(journal_path(store)).effective
-    assert {k: (e.decision, e.reason) for k, e in eff.items()} == {q[0]: ("keep", None), q[1]: ("reject", "sparse"),
-                                                                   q[2]: ("skip", None)}
+    assert {k: (e.decision, e.reason) for k, e in eff.items()} == {
+        q[0]: ("keep", None),
+        q[1]: ("reject", "sparse"),
+        q[2]: ("skip", None),
+    }
 
     # resume: the never-seen images first, the skipped one last
     left = queue_keys(store)
     assert left == q[3:] + [q[2]]
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "r2.rrd"), "--reviewer", "ana",
-                  *ALL_PENDING], input="k\nq\n")
+    res = invoke(
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "r2.rrd"),
+            "--reviewer",
+            "ana",
+            *ALL_PENDING,
+        ],
+        input="k\nq\n",
+    )
     assert res.exit_code == 0, res.output
     assert f"[1 of 6] {q[3]}" in res.output and f"[2 of 6] {q[4]}" in res.output
     assert read_journal(journal_path(store)).effective[q[3]].decision == "keep"
 
     # build-ajd applies the reviewer's decisions over the rules, naming the reviewer
-    code = invoke(["build-ajd", str(store), "-o", str(tmp_path / "ajd.h5"), "--size", "64", *ALL_PENDING,
-                   "--report", str(tmp_path / "rep.csv"), "--json"])
+    code = invoke(
+        [
+            "build-ajd",
+            str(store),
+            "-o",
+            str(tmp_path / "ajd.h5"),
+            "--size",
+            "64",
+            *ALL_PENDING,
+            "--report",
+            str(tmp_path / "rep.csv"),
+            "--json",
+        ]
+    )
     assert code.exit_code == 0, code.output
     rep = json.loads(code.stdout)
-    assert (rep["kept"], rep["dropped"], rep["pending"]) == (2, 1, 5) and rep["decided_by"] == {"ana": 3, "rule": 5}
+    assert (rep["kept"], rep["dropped"], rep["pending"]) == (2, 1, 5) and rep["decided_by"] == {
+        "ana": 3,
+        "rule": 5,
+    }
     rows = {r.split(",")[0]: r.split(",") for r in (tmp_path / "rep.csv").read_text().splitlines()[1:]}
-    assert rows[q[0]][3:] == ["keep", "ana"] and rows[q[1]][3:] == ["drop", "ana"] and rows[q[2]][3:] == ["pending", "rule"]  # a skip leaves the rule in force
+    assert (
+        rows[q[0]][3:] == ["keep", "ana"]
+        and rows[q[1]][3:] == ["drop", "ana"]
+        and rows[q[2]][3:] == ["pending", "rule"]
+    )  # a skip leaves the rule in force
     ajd = open_store(tmp_path / "ajd.h5")
     assert sorted(ajd.keys) == sorted([q[0], q[3]])
     assert ajd.extra(q[0])["origin"] == "ana" and ajd.extra(q[0])["decision"] == "keep"
@@ -130,24 +191,75 @@ def test_prompt_keep_reject_undo_skip_quit_then_resume(store: Path, tmp_path: Pa
 
 def test_undo_across_sessions_puts_the_image_back_in_the_queue(store: Path, tmp_path: Path) -> None:
     q = queue_keys(store)
-    assert invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "a.rrd"), "--reviewer", "bo",
-                   *ALL_PENDING], input="r\n1\nq\n").exit_code == 0
+    assert (
+        invoke(
+            [
+                "review",
+                str(store),
+                "--viewer",
+                "save",
+                "--rrd",
+                str(tmp_path / "a.rrd"),
+                "--reviewer",
+                "bo",
+                *ALL_PENDING,
+            ],
+            input="r\n1\nq\n",
+        ).exit_code
+        == 0
+    )
     assert queue_keys(store)[0] == q[1]
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "b.rrd"), "--reviewer", "bo",
-                  *ALL_PENDING], input="u\nq\n")
+    res = invoke(
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "b.rrd"),
+            "--reviewer",
+            "bo",
+            *ALL_PENDING,
+        ],
+        input="u\nq\n",
+    )
     assert res.exit_code == 0 and f"{q[0]} was decided in an earlier session" in res.output
     assert q[0] not in read_journal(journal_path(store)).effective
     assert queue_keys(store) == q
     # nothing of mine left to undo
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "c.rrd"), "--reviewer", "bo",
-                  *ALL_PENDING], input="u\nq\n")
+    res = invoke(
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "c.rrd"),
+            "--reviewer",
+            "bo",
+            *ALL_PENDING,
+        ],
+        input="u\nq\n",
+    )
     assert "nothing to undo" in res.output
 
 
 def test_bad_answers_are_asked_again(store: Path, tmp_path: Path) -> None:
     q = queue_keys(store)
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "a.rrd"), "--reviewer", "cy",
-                  *ALL_PENDING], input="maybe\nr\n\nlooks odd\nq\n")
+    res = invoke(
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "a.rrd"),
+            "--reviewer",
+            "cy",
+            *ALL_PENDING,
+        ],
+        input="maybe\nr\n\nlooks odd\nq\n",
+    )
     assert res.exit_code == 0
     assert "'maybe'? type k, r, s, u or q" in res.output and "a reject needs a reason" in res.output
     e = read_journal(journal_path(store)).effective[q[0]]
@@ -155,8 +267,20 @@ def test_bad_answers_are_asked_again(store: Path, tmp_path: Path) -> None:
 
 
 def test_end_of_input_quits_cleanly(store: Path, tmp_path: Path) -> None:
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "a.rrd"), "--reviewer", "cy",
-                  *ALL_PENDING], input="k\n")
+    res = invoke(
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "a.rrd"),
+            "--reviewer",
+            "cy",
+            *ALL_PENDING,
+        ],
+        input="k\n",
+    )
     assert res.exit_code == 0 and "1 decisions recorded" in res.output and "7 of 8 left" in res.output
 
 
@@ -174,8 +298,13 @@ def test_nothing_pending(store: Path) -> None:
 def test_saved_recording_has_every_part_of_each_item(store: Path, tmp_path: Path) -> None:
     q = queue_keys(store)
     rrd = tmp_path / "r.rrd"
-    assert invoke(["review", str(store), "--viewer", "save", "--rrd", str(rrd), "--reviewer", "ana", *ALL_PENDING],
-                  input="k\ns\nq\n").exit_code == 0
+    assert (
+        invoke(
+            ["review", str(store), "--viewer", "save", "--rrd", str(rrd), "--reviewer", "ana", *ALL_PENDING],
+            input="k\ns\nq\n",
+        ).exit_code
+        == 0
+    )
     rows = read_rrd(rrd)
     s = open_store(store)
     for pos, key in enumerate(q[:3], start=1):  # shown: the two decided and the one quit at
@@ -232,7 +361,10 @@ def test_web_viewer_binds_loopback_only(monkeypatch: pytest.MonkeyPatch) -> None
     v = curate.open_review_viewer("web", web_port=ports[0], grpc_port=ports[1])
     try:
         assert sinks == [{"bind_ip": "127.0.0.1", "port": ports[1]}]
-        assert cmds[0][1:5] == ["--serve-web", "--bind", viz.LOCALHOST, "--web-viewer-port"] and viz.LOCALHOST == "127.0.0.1"
+        assert (
+            cmds[0][1:5] == ["--serve-web", "--bind", viz.LOCALHOST, "--web-viewer-port"]
+            and viz.LOCALHOST == "127.0.0.1"
+        )
         assert v.url is not None and v.url.startswith(f"http://127.0.0.1:{ports[0]}/")
     finally:
         v.close()
@@ -246,15 +378,19 @@ def test_web_viewer_binds_loopback_only(monkeypatch: pytest.MonkeyPatch) -> None
 def test_apply_csv_records_good_lines_and_reports_bad_ones(store: Path, tmp_path: Path) -> None:
     q = queue_keys(store)
     csv_path = tmp_path / "d.csv"
-    csv_path.write_bytes(("key,decision,reason,reviewer\r\n"
-                          f"{q[0]},keep,,ana\r\n"
-                          f"{q[1]},reject,one_sided,bo\r\n"
-                          f"{q[2]},reject,,bo\r\n"
-                          "nope,keep,,ana\r\n"
-                          f"{q[3]},maybe,,ana\r\n"
-                          f"{q[4]},keep\r\n"
-                          "\r\n"
-                          f"{q[5]},reject,orientation_dependent,\r\n").encode())
+    csv_path.write_bytes(
+        (
+            "key,decision,reason,reviewer\r\n"
+            f"{q[0]},keep,,ana\r\n"
+            f"{q[1]},reject,one_sided,bo\r\n"
+            f"{q[2]},reject,,bo\r\n"
+            "nope,keep,,ana\r\n"
+            f"{q[3]},maybe,,ana\r\n"
+            f"{q[4]},keep\r\n"
+            "\r\n"
+            f"{q[5]},reject,orientation_dependent,\r\n"
+        ).encode()
+    )
     res = invoke(["review", str(store), "--apply", str(csv_path), "--reviewer", "lead", "--json"])
     assert res.exit_code == 1
     out = json.loads(res.stdout)
@@ -265,7 +401,10 @@ def test_apply_csv_records_good_lines_and_reports_bad_ones(store: Path, tmp_path
     assert f"{csv_path}:7: expected 4 columns" in bad
     eff = read_journal(journal_path(store)).effective
     assert {k: (e.decision, e.reviewer, e.reason) for k, e in eff.items()} == {
-        q[0]: ("keep", "ana", None), q[1]: ("reject", "bo", "one_sided"), q[5]: ("reject", "lead", "orientation_dependent")}
+        q[0]: ("keep", "ana", None),
+        q[1]: ("reject", "bo", "one_sided"),
+        q[5]: ("reject", "lead", "orientation_dependent"),
+    }
     assert all(validate(ln, load_schema("review-journal")) == [] for ln in journal_lines(store))
 
 
@@ -299,9 +438,25 @@ def test_second_reviewer_is_refused(store: Path, tmp_path: Path) -> None:
     with JournalWriter(store, reviewer="ana"):
         with pytest.raises(JournalLockedError, match="being reviewed by 'ana'"):
             JournalWriter(store, reviewer="bo")
-        res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "a.rrd"), "--reviewer", "bo",
-                      *ALL_PENDING], input="k\n")
-        assert res.exit_code == 3 and "being reviewed by 'ana'" in res.output and "one reviewer at a time" in res.output
+        res = invoke(
+            [
+                "review",
+                str(store),
+                "--viewer",
+                "save",
+                "--rrd",
+                str(tmp_path / "a.rrd"),
+                "--reviewer",
+                "bo",
+                *ALL_PENDING,
+            ],
+            input="k\n",
+        )
+        assert (
+            res.exit_code == 3
+            and "being reviewed by 'ana'" in res.output
+            and "one reviewer at a time" in res.output
+        )
         res = invoke(["review", str(store), "--apply", str(tmp_path / "none.csv")])
         assert res.exit_code == 2  # a missing CSV is a usage error before any lock
     # released: a second reviewer may start now
@@ -321,15 +476,35 @@ def _wait_for(cond: Any, timeout: float = 60.0) -> None:
 
 def test_kill_a_review_process_and_resume(store: Path, tmp_path: Path) -> None:
     q = queue_keys(store)
-    cmd = [sys.executable, "-m", "cli.gkdata_cli", "review", str(store), "--viewer", "save", "--rrd",
-           str(tmp_path / "a.rrd"), "--reviewer", "ana", *ALL_PENDING]
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            cwd=Path(__file__).resolve().parents[1], start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "cli.gkdata_cli",
+        "review",
+        str(store),
+        "--viewer",
+        "save",
+        "--rrd",
+        str(tmp_path / "a.rrd"),
+        "--reviewer",
+        "ana",
+        *ALL_PENDING,
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=Path(__file__).resolve().parents[1],
+        start_new_session=True,
+    )
     try:
         assert proc.stdin is not None
         proc.stdin.write(b"k\nr\n1\n")
         proc.stdin.flush()
-        _wait_for(lambda: journal_path(store).exists() and len(journal_path(store).read_text().splitlines()) == 3)
+        _wait_for(
+            lambda: journal_path(store).exists() and len(journal_path(store).read_text().splitlines()) == 3
+        )
         # while it runs, nobody else may review
         with pytest.raises(JournalLockedError, match="'ana'"):
             JournalWriter(store, reviewer="bo")
@@ -344,10 +519,25 @@ def test_kill_a_review_process_and_resume(store: Path, tmp_path: Path) -> None:
             proc.wait()
     assert proc.returncode == -signal.SIGKILL
     st = read_journal(journal_path(store))
-    assert st.truncated is None and [(e.key, e.decision) for e in st.entries] == [(q[0], "keep"), (q[1], "reject")]
+    assert st.truncated is None and [(e.key, e.decision) for e in st.entries] == [
+        (q[0], "keep"),
+        (q[1], "reject"),
+    ]
     # the lock died with the process: the next review continues at the third image
-    res = invoke(["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "b.rrd"), "--reviewer", "ana",
-                  *ALL_PENDING], input="k\nq\n")
+    res = invoke(
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "b.rrd"),
+            "--reviewer",
+            "ana",
+            *ALL_PENDING,
+        ],
+        input="k\nq\n",
+    )
     assert res.exit_code == 0 and f"[1 of 6] {q[2]}" in res.output
     assert [(e.key, e.decision) for e in read_journal(journal_path(store)).entries][-1] == (q[2], "keep")
 
@@ -370,19 +560,25 @@ def test_torn_last_line_is_ignored_and_cut(store: Path) -> None:
 
 def test_malformed_journal_names_file_and_line(store: Path, tmp_path: Path) -> None:
     jp = journal_path(store)
-    jp.write_text('{"format": "gkdata-review-journal", "format_version": "1.0", "store": "j.h5", "created": "x"}\n'
-                  "not json\n"
-                  '{"key": "a", "decision": "keep", "reason": null, "reviewer": "ana", "time": "t"}\n')
+    jp.write_text(
+        '{"format": "gkdata-review-journal", "format_version": "1.0", "store": "j.h5", "created": "x"}\n'
+        "not json\n"
+        '{"key": "a", "decision": "keep", "reason": null, "reviewer": "ana", "time": "t"}\n'
+    )
     with pytest.raises(JournalError, match=f"{jp}:2: not a JSON line"):
         read_journal(jp)
     res = invoke(["build-ajd", str(store), "-o", str(tmp_path / "a.h5")])
     assert res.exit_code == 3 and f"{jp}:2" in res.output
-    jp.write_text('{"format": "gkdata-review-journal", "format_version": "2.0", "store": "j.h5", "created": "x"}\n')
+    jp.write_text(
+        '{"format": "gkdata-review-journal", "format_version": "2.0", "store": "j.h5", "created": "x"}\n'
+    )
     with pytest.raises(JournalError, match="newer than this gkdata reads"):
         read_journal(jp)
-    jp.write_text('{"format": "gkdata-review-journal", "format_version": "1.0", "store": "j.h5", "created": "x"}\n'
-                  '{"key": "a", "decision": "maybe", "reason": null, "reviewer": "ana", "time": "t"}\n'
-                  '{"key": "a", "decision": "keep", "reason": null, "reviewer": "ana", "time": "t"}\n')
+    jp.write_text(
+        '{"format": "gkdata-review-journal", "format_version": "1.0", "store": "j.h5", "created": "x"}\n'
+        '{"key": "a", "decision": "maybe", "reason": null, "reviewer": "ana", "time": "t"}\n'
+        '{"key": "a", "decision": "keep", "reason": null, "reviewer": "ana", "time": "t"}\n'
+    )
     with pytest.raises(JournalError, match=f"{jp}:2: unknown decision 'maybe'"):
         read_journal(jp)
     assert lock_path(store).name == "j.h5.review.lock"

@@ -29,7 +29,9 @@ from gknet.pick.scoring import (
 TABLE = 1.0
 
 
-def scene(size: tuple[int, int] = (160, 160), boxes: list[tuple[int, int, int, int, float]] = ()) -> np.ndarray:
+def scene(
+    size: tuple[int, int] = (160, 160), boxes: list[tuple[int, int, int, int, float]] = ()
+) -> np.ndarray:
     """Depth (H, W) float32: the table at 1 m and boxes (x0, y0, x1, y1, height), later ones on top
     of earlier ones where they overlap (a stack)."""
     w, h = size
@@ -107,8 +109,16 @@ def test_reasons_nan_pixels_and_ranking_of_rejected() -> None:
     d[48:51, 48:51] = np.nan  # a hole at one grasp's centre (49, 49) with one valid pixel left in its 3x3 ...
     d[48, 48] = 0.95
     d[10:13, 10:13] = np.nan  # ... and a hole with no valid neighbour at another's (11, 11)
-    g = np.array([grasp(49, 49, 30), grasp(11, 11, 6), grasp(500, 10, 10), [np.nan, 1, 1, 1, 0], grasp(49, 49, 30, -math.pi / 2)],
-                 np.float32)
+    g = np.array(
+        [
+            grasp(49, 49, 30),
+            grasp(11, 11, 6),
+            grasp(500, 10, 10),
+            [np.nan, 1, 1, 1, 0],
+            grasp(49, 49, 30, -math.pi / 2),
+        ],
+        np.float32,
+    )
     r = score_grasps(d, g, FINGERS, support=TABLE)
     assert r.reason == ("", "no_depth_at_centre", "outside_image", "not_finite", "")
     assert r.centre_depth[0] == pytest.approx(0.95)  # the one valid pixel of its 3x3 neighbourhood
@@ -120,7 +130,9 @@ def test_reasons_nan_pixels_and_ranking_of_rejected() -> None:
     sup[:20, :20] = np.nan
     rm = score_grasps(d, g[[4, 1]], FINGERS, support=sup)
     assert rm.reason == ("", "no_depth_at_centre")
-    rm = score_grasps(scene(), np.array([grasp(10, 10, 6), grasp(100, 100, 6)], np.float32), FINGERS, support=sup)
+    rm = score_grasps(
+        scene(), np.array([grasp(10, 10, 6), grasp(100, 100, 6)], np.float32), FINGERS, support=sup
+    )
     assert rm.reason == ("no_support_at_centre", "") and rm.best == 1
     # NaN under a finger is unknown space: not free
     d2 = scene(boxes=[(40, 40, 60, 60, 0.05)])
@@ -149,9 +161,15 @@ def test_finger_rectangles_sit_beyond_the_keypoints() -> None:
     lm, rm, _ = grasps_to_keypoints(g)
     assert np.allclose((left[:, 1] + left[:, 2]) / 2, lm, atol=1e-4)  # left's +u edge passes through lm
     assert np.allclose((right[:, 0] + right[:, 3]) / 2, rm, atol=1e-4)  # right's -u edge through rm
-    assert np.allclose(np.linalg.norm(left[:, 1] - left[:, 0], axis=1), 6.0, atol=1e-4)  # finger width along u
-    assert np.allclose(np.linalg.norm(left[:, 2] - left[:, 1], axis=1), g[:, 3], atol=1e-4)  # finger depth along v
-    assert np.allclose(inner[:, 0], left[:, 1], atol=1e-4) and np.allclose(inner[:, 1], right[:, 0], atol=1e-4)
+    assert np.allclose(
+        np.linalg.norm(left[:, 1] - left[:, 0], axis=1), 6.0, atol=1e-4
+    )  # finger width along u
+    assert np.allclose(
+        np.linalg.norm(left[:, 2] - left[:, 1], axis=1), g[:, 3], atol=1e-4
+    )  # finger depth along v
+    assert np.allclose(inner[:, 0], left[:, 1], atol=1e-4) and np.allclose(
+        inner[:, 1], right[:, 0], atol=1e-4
+    )
     # the outer edges are w/2 + finger width from the centre
     u = np.stack([np.cos(g[:, 4]), np.sin(g[:, 4])], 1)
     assert np.allclose((left[:, 0] + left[:, 3]) / 2, g[:, :2] - (g[:, 2:3] / 2 + 6) * u, atol=1e-3)
@@ -160,10 +178,25 @@ def test_finger_rectangles_sit_beyond_the_keypoints() -> None:
 
 def test_vectorised_scores_agree_with_exact_rasterisation() -> None:
     rng = np.random.default_rng(11)
-    d = scene(boxes=[(30, 30, 70, 60, 0.05), (80, 40, 100, 120, 0.09), (40, 90, 75, 110, 0.03), (45, 35, 60, 50, 0.04)])
+    d = scene(
+        boxes=[
+            (30, 30, 70, 60, 0.05),
+            (80, 40, 100, 120, 0.09),
+            (40, 90, 75, 110, 0.03),
+            (45, 35, 60, 50, 0.04),
+        ]
+    )
     n = 60
-    g = np.stack([rng.uniform(30, 130, n), rng.uniform(30, 130, n), rng.uniform(10, 40, n), np.full(n, 10.0),
-                  rng.uniform(-math.pi / 2, math.pi / 2, n)], 1).astype(np.float32)
+    g = np.stack(
+        [
+            rng.uniform(30, 130, n),
+            rng.uniform(30, 130, n),
+            rng.uniform(10, 40, n),
+            np.full(n, 10.0),
+            rng.uniform(-math.pi / 2, math.pi / 2, n),
+        ],
+        1,
+    ).astype(np.float32)
     r = score_grasps(d, g, FINGERS, support=TABLE, finger_samples=(6, 10), interior_samples=(40, 10))
     left, right, inner = r.regions()
     exact_c, exact_o = [], []
@@ -192,7 +225,11 @@ def test_plane_fit_recovers_a_tilted_plane_through_objects_outliers_and_holes() 
     d[out] = rng.uniform(0.3, 2.0, out.sum())  # 5 % wild outliers
     d[rng.random(d.shape) < 0.05] = np.nan  # 5 % holes
     p = fit_support_plane(d.astype(np.float32), seed=1, model="depth")  # a plane linear in depth
-    assert p.a == pytest.approx(a, abs=2e-6) and p.b == pytest.approx(b, abs=2e-6) and p.c == pytest.approx(c, abs=3e-4)
+    assert (
+        p.a == pytest.approx(a, abs=2e-6)
+        and p.b == pytest.approx(b, abs=2e-6)
+        and p.c == pytest.approx(c, abs=3e-4)
+    )
     assert 0.6 < p.inlier_share < 0.8 and p.residual < 0.001
     assert fit_support_plane(d.astype(np.float32), seed=1, model="depth") == p  # deterministic
     # a point on the table predicts its depth
@@ -230,9 +267,18 @@ def test_inverse_depth_plane_is_exact_for_a_tilted_table_seen_by_a_pinhole_camer
     assert fit_support_plane(d.astype(np.float32), seed=2) == inv  # deterministic
     # beyond an inverse-depth plane's horizon there is no support: NaN, and candidates there are rejected
     edge = SupportPlane(a=-0.01, b=0.0, c=1.0, model="inverse_depth")
-    assert float(edge.depth_at(50, 0)) == pytest.approx(2.0) and np.isnan(edge.depth_at(100, 0)) and np.isnan(edge.depth_at(150, 0))
+    assert (
+        float(edge.depth_at(50, 0)) == pytest.approx(2.0)
+        and np.isnan(edge.depth_at(100, 0))
+        and np.isnan(edge.depth_at(150, 0))
+    )
     flat = np.full((40, 160), 1.0, np.float32)
-    r = score_grasps(flat, np.array([[120.0, 20.0, 10.0, 5.0, 0.0]], np.float32), GripperModel(finger_width=2, max_opening=50), support=edge)
+    r = score_grasps(
+        flat,
+        np.array([[120.0, 20.0, 10.0, 5.0, 0.0]], np.float32),
+        GripperModel(finger_width=2, max_opening=50),
+        support=edge,
+    )
     assert not r.valid[0] and r.reason[0] == "no_support_at_centre"
     with pytest.raises(ValueError, match="model"):
         fit_support_plane(d, model="disparity")
@@ -249,9 +295,14 @@ def test_inverse_depth_plane_fits_the_real_jacquard_tables(samples) -> None:  # 
     assert len(files) == 10
     for f in files:
         d = np.ascontiguousarray(cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.float32)[::4, ::4])
-        mask = cv2.imread(str(f).replace("_perfect_depth.tiff", "_mask.png"), cv2.IMREAD_UNCHANGED)[::4, ::4] > 0
+        mask = (
+            cv2.imread(str(f).replace("_perfect_depth.tiff", "_mask.png"), cv2.IMREAD_UNCHANGED)[::4, ::4] > 0
+        )
         table = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) == 0
-        worst = {m: float(np.abs(fit_support_plane(d, model=m).depth_map(d.shape) - d)[table].max()) for m in ("inverse_depth", "depth")}
+        worst = {
+            m: float(np.abs(fit_support_plane(d, model=m).depth_map(d.shape) - d)[table].max())
+            for m in ("inverse_depth", "depth")
+        }
         assert worst["inverse_depth"] < 1e-4 and worst["depth"] > 2e-3, (f.name, worst)
 
 

@@ -32,6 +32,7 @@ def _h5_paths(path: Path) -> tuple[list[str], list[tuple[str, str]]]:
     objs: list[str] = []
     attrs: list[tuple[str, str]] = [("/", a) for a in h5py.File(path, "r").attrs]
     with h5py.File(path, "r") as h:
+
         def visit(name: str, obj: object) -> None:
             objs.append(name)
             attrs.extend((name, a) for a in obj.attrs)  # type: ignore[attr-defined]
@@ -40,7 +41,9 @@ def _h5_paths(path: Path) -> tuple[list[str], list[tuple[str, str]]]:
     return objs, attrs
 
 
-def _corrupt(src: Path, dst: Path, rng: np.random.Generator, objs: list[str], attrs: list[tuple[str, str]]) -> str:
+def _corrupt(
+    src: Path, dst: Path, rng: np.random.Generator, objs: list[str], attrs: list[tuple[str, str]]
+) -> str:
     shutil.copy(src, dst)
     kind = rng.choice(["truncate", "flip", "overwrite", "delete_object", "delete_attr", "garble_attr"])
     size = dst.stat().st_size
@@ -101,7 +104,9 @@ def test_random_store_corruptions_exit_cleanly(tmp_path: Path) -> None:
             assert "Traceback" not in res.output, where
             assert _digest(store) == before, f"{where} changed its input"
             seen.setdefault(args[0], set()).add(res.exit_code)
-        res = runner.invoke(gkdata_cli, ["build-ajd", str(store), "-o", str(work / "a.h5"), "--size", "32", "--json"])
+        res = runner.invoke(
+            gkdata_cli, ["build-ajd", str(store), "-o", str(work / "a.h5"), "--size", "32", "--json"]
+        )
         where = f"corruption {i} ({kind}): build-ajd"
         assert res.exception is None or isinstance(res.exception, SystemExit), f"{where}: {_trace(res)}"
         assert res.exit_code in (0, 1, 3), f"{where}: exit {res.exit_code}\n{res.output}"

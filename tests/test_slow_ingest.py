@@ -21,7 +21,18 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _cmd(src: Path, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "cli.gkdata_cli", "ingest", "jacquard", str(src), "-o", str(out), "--json", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "cli.gkdata_cli",
+        "ingest",
+        "jacquard",
+        str(src),
+        "-o",
+        str(out),
+        "--json",
+        *extra,
+    ]
 
 
 def _replicate(src: Path, dst: Path, copies: int) -> int:
@@ -60,8 +71,13 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
             if out.exists():
                 out.unlink()
             work = Path(str(out) + ".partial")
-            p = subprocess.Popen(_cmd(src, out, "--shard-size", "2", "--workers", workers), cwd=REPO,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            p = subprocess.Popen(
+                _cmd(src, out, "--shard-size", "2", "--workers", workers),
+                cwd=REPO,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+            )
             deadline = time.monotonic() + 300
             while p.poll() is None and time.monotonic() < deadline:
                 if work.is_dir() and len(list(work.glob("shard-*.shard"))) >= target:
@@ -74,11 +90,15 @@ def test_kill_minus_9_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
             # never a half-written store at the output path
             if out.exists():
                 assert validate_store(out) == []
-            r = subprocess.run(_cmd(src, out, "--shard-size", "2", "--resume"), cwd=REPO, capture_output=True, text=True)
+            r = subprocess.run(
+                _cmd(src, out, "--shard-size", "2", "--resume"), cwd=REPO, capture_output=True, text=True
+            )
             assert r.returncode == 0, r.stderr
             assert validate_store(out) == []
             assert _store_content(out) == want
-            assert sorted(q.name for q in tmp_path.glob(out.name + "*")) == [out.name]  # no .partial, .tmp or .tmp-PID
+            assert sorted(q.name for q in tmp_path.glob(out.name + "*")) == [
+                out.name
+            ]  # no .partial, .tmp or .tmp-PID
     # the kills while reading (targets 1-14) cannot miss; the one at assembly may find the run done
     assert interrupted >= 8, f"only {interrupted} of 10 kills landed mid-ingest"
 
@@ -97,7 +117,9 @@ def test_peak_memory_5000_images_under_1gb(tmp_path: Path) -> None:
     small = tmp_path / "small"
     _replicate(seed_dir, small, 500)
     _, small_kb = _ingest_peak_rss(small, tmp_path / "small.h5")
-    assert peak_kb < small_kb + 64 * 1024, f"{small_kb / 1024:.0f} MiB for 500 images, {peak_kb / 1024:.0f} MiB for 5000"
+    assert peak_kb < small_kb + 64 * 1024, (
+        f"{small_kb / 1024:.0f} MiB for 500 images, {peak_kb / 1024:.0f} MiB for 5000"
+    )
 
 
 def _tree_rss_kb(root: int) -> int:
@@ -130,7 +152,9 @@ def _ingest_peak_rss(src: Path, out: Path) -> tuple[dict, int]:
     driver and the store assembler process together), KiB, sampled every 20 ms."""
     import json
 
-    proc = subprocess.Popen(_cmd(src, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        _cmd(src, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     peak = 0
     while proc.poll() is None:
         peak = max(peak, _tree_rss_kb(proc.pid))

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import os
 import multiprocessing as mp
+import os
 import pickle
 from pathlib import Path
 
@@ -22,13 +22,22 @@ from gkdata.store import StoreError, describe_store, validate_store
 def _store_content(path: Path) -> dict:
     """Everything a store holds except timing and paths: for equality between runs."""
     s = gkdata.open_store(path)
-    out = {"keys": s.keys, "source": s.source, "backgrounds": {n: s.background(n).tobytes() for n in s.background_names}}
+    out = {
+        "keys": s.keys,
+        "source": s.source,
+        "backgrounds": {n: s.background(n).tobytes() for n in s.background_names},
+    }
     for smp in s:
         d = {}
         for name in ("rgb", "depth", "stereo_depth", "mask", "grasps", "neg_grasps"):
             a = getattr(smp, name)
             d[name] = None if a is None else (a.dtype.str, a.shape, np.nan_to_num(a, nan=-7).tobytes())
-        d["meta"] = (smp.object_id, smp.background, [f.__dict__ for f in smp.files], [p.to_dict() for p in smp.problems])
+        d["meta"] = (
+            smp.object_id,
+            smp.background,
+            [f.__dict__ for f in smp.files],
+            [p.to_dict() for p in smp.problems],
+        )
         out[smp.key] = d
     rep = dict(s.ingest_report)
     for k in ("seconds", "finished", "output", "workers", "bytes_out", "resumed_shards"):
@@ -73,7 +82,11 @@ def test_store_is_plain_hdf5(jac, tmp_path: Path) -> None:
         assert h.attrs["format"] == "gkdata-store" and h.attrs["format_version"] == "1.0"
         assert list(h["index/keys"].asstr()[()]) == truth.keys
         g = h["samples"][key]
-        assert g["rgb"].dtype == np.uint8 and g["rgb"].compression == "gzip" and g["rgb"].chunks == g["rgb"].shape
+        assert (
+            g["rgb"].dtype == np.uint8
+            and g["rgb"].compression == "gzip"
+            and g["rgb"].chunks == g["rgb"].shape
+        )
         assert g["depth"].dtype == np.float32 and g["depth"].shuffle
         assert np.array_equal(g["rgb"][()], truth.rgb[key])
         files = json.loads(g.attrs["files"])
@@ -120,8 +133,16 @@ def test_bad_sample_recorded_and_strict_fails(jac, tmp_path: Path) -> None:
     assert key not in s and [p.key for p in s.problems] == [key]
     for shard_size in (32, 1):  # one shard: merged at the end; nine: assembled ahead by a second process
         with pytest.raises(StrictError, match="unreadable"):
-            ingest(IngestOptions("jacquard", str(src), str(tmp_path / "strict.h5"), strict=True, workers=2,
-                                 shard_size=shard_size))
+            ingest(
+                IngestOptions(
+                    "jacquard",
+                    str(src),
+                    str(tmp_path / "strict.h5"),
+                    strict=True,
+                    workers=2,
+                    shard_size=shard_size,
+                )
+            )
         assert not list(tmp_path.glob("strict.h5*"))  # no store, .partial, .tmp or .tmp-PID
 
 
@@ -163,7 +184,10 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
     with pytest.raises(KeyboardInterrupt):
         ingest(opts)
     assert not (tmp_path / "j.h5").exists()
-    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*")) == ["shard-000000.shard", "shard-000001.shard"]
+    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*")) == [
+        "shard-000000.shard",
+        "shard-000001.shard",
+    ]
     monkeypatch.setattr(ing, "_run_shard", real)
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
     assert rep["resumed_shards"] == 2
@@ -356,25 +380,48 @@ def test_plugin_codec_store_opens_with_gkdata_alone(jac, tmp_path: Path, codec: 
     path = tmp_path / f"{codec}.h5"
     ingest(IngestOptions("jacquard", str(src), str(path), codec=codec))
     ref = gkdata.open_store(path)[1]
-    code = ("import sys, json, gkdata\n"
-            "s = gkdata.open_store(sys.argv[1])[1]\n"
-            "print(json.dumps([float(s.rgb.astype('f8').sum()), float(s.mask.sum()), float(s.depth.sum())]))")
+    code = (
+        "import sys, json, gkdata\n"
+        "s = gkdata.open_store(sys.argv[1])[1]\n"
+        "print(json.dumps([float(s.rgb.astype('f8').sum()), float(s.mask.sum()), float(s.depth.sum())]))"
+    )
     env = {k: v for k, v in os.environ.items() if k != "HDF5_PLUGIN_PATH"}
-    run = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, timeout=120)
+    run = subprocess.run(
+        [sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, timeout=120
+    )
     assert run.returncode == 0, run.stderr
-    assert json.loads(run.stdout) == [float(ref.rgb.astype("f8").sum()), float(ref.mask.sum()), float(ref.depth.sum())]
+    assert json.loads(run.stdout) == [
+        float(ref.rgb.astype("f8").sum()),
+        float(ref.mask.sum()),
+        float(ref.depth.sum()),
+    ]
     # a pickled Store, as a spawned DataLoader worker receives it (no open_store in that process)
-    spawned = ("import sys, json, pickle\n"
-               "s = pickle.loads(bytes.fromhex(sys.argv[2]))[1]\n"
-               "print(json.dumps([float(s.rgb.astype('f8').sum()), float(s.mask.sum()), float(s.depth.sum())]))")
-    run = subprocess.run([sys.executable, "-c", spawned, str(path), pickle.dumps(gkdata.open_store(path)).hex()],
-                         capture_output=True, text=True, env=env, timeout=120)
+    spawned = (
+        "import sys, json, pickle\n"
+        "s = pickle.loads(bytes.fromhex(sys.argv[2]))[1]\n"
+        "print(json.dumps([float(s.rgb.astype('f8').sum()), float(s.mask.sum()), float(s.depth.sum())]))"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", spawned, str(path), pickle.dumps(gkdata.open_store(path)).hex()],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr
-    assert json.loads(run.stdout) == [float(ref.rgb.astype("f8").sum()), float(ref.mask.sum()), float(ref.depth.sum())]
+    assert json.loads(run.stdout) == [
+        float(ref.rgb.astype("f8").sum()),
+        float(ref.mask.sum()),
+        float(ref.depth.sum()),
+    ]
     blocked = "import sys; sys.modules['hdf5plugin'] = None\n" + code
-    run = subprocess.run([sys.executable, "-c", blocked, str(path)], capture_output=True, text=True, env=env, timeout=120)
+    run = subprocess.run(
+        [sys.executable, "-c", blocked, str(path)], capture_output=True, text=True, env=env, timeout=120
+    )
     assert run.returncode == 1
-    assert f"gkdata.store.StoreError: {path}: its arrays are compressed with the {codec!r} codec" in run.stderr
+    assert (
+        f"gkdata.store.StoreError: {path}: its arrays are compressed with the {codec!r} codec" in run.stderr
+    )
     assert "pip install 'gkdata-gknet[codecs]'" in run.stderr
 
 
@@ -394,7 +441,9 @@ def test_unexpected_reader_error_is_recorded_not_fatal(jac, tmp_path: Path, monk
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5")))
     assert rep["samples"] == 8 and rep["problems_by_kind"] == {"internal_error": 1}
     p = gkdata.open_store(tmp_path / "j.h5").problems[0]
-    assert p.key == bad and "ZeroDivisionError while reading: boom" in p.message and p.file.endswith("_RGB.png")
+    assert (
+        p.key == bad and "ZeroDivisionError while reading: boom" in p.message and p.file.endswith("_RGB.png")
+    )
 
 
 def test_store_builder_copies_adds_and_is_atomic(jac, tmp_path: Path) -> None:
@@ -432,12 +481,27 @@ def _layout(path: Path) -> dict:
     out = {}
     with h5py.File(path, "r") as h:
         for key, g in h["samples"].items():
-            out[key] = {"attrs": dict(g.attrs), **{n: (d.dtype.str, d.shape, d.chunks, d.compression, d.compression_opts,
-                                                        d.shuffle, dict(d.attrs).get("encoding")) for n, d in g.items()}}
+            out[key] = {
+                "attrs": dict(g.attrs),
+                **{
+                    n: (
+                        d.dtype.str,
+                        d.shape,
+                        d.chunks,
+                        d.compression,
+                        d.compression_opts,
+                        d.shuffle,
+                        dict(d.attrs).get("encoding"),
+                    )
+                    for n, d in g.items()
+                },
+            }
     return out
 
 
-def test_store_assembled_ahead_equals_the_merge_at_the_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_store_assembled_ahead_equals_the_merge_at_the_end(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Jobs of ASSEMBLE_AHEAD_SHARDS shards or more build the store in a second process while
     reading: fed by the one reading process (through shared memory, or inside the messages where
     there is no memfd), or storing the shards that worker processes commit. Each way gives the
@@ -451,7 +515,9 @@ def test_store_assembled_ahead_equals_the_merge_at_the_end(tmp_path: Path, monke
     from gkdata.synth import SynthOptions, synth_dataset
 
     src = tmp_path / "cor"
-    synth_dataset(SynthOptions("cornell", 5, str(src), seed=5))  # backgrounds, a NaN rectangle, an empty cneg file
+    synth_dataset(
+        SynthOptions("cornell", 5, str(src), seed=5)
+    )  # backgrounds, a NaN rectangle, an empty cneg file
     stores, layouts = {}, {}
     for mode, threshold, workers in (("fed", 1, 1), ("inline", 1, 1), ("polled", 1, 2), ("merge", 10**9, 1)):
         with monkeypatch.context() as m:
@@ -459,14 +525,18 @@ def test_store_assembled_ahead_equals_the_merge_at_the_end(tmp_path: Path, monke
             if mode == "inline" and hasattr(os, "memfd_create"):
                 m.delattr(os, "memfd_create")
             if mode in ("fed", "inline"):
+
                 def forbidden(*a, **kw):
                     raise AssertionError("the reading process compressed or opened an HDF5 file")
+
                 m.setattr(gs, "prepare_array", forbidden)
                 m.setattr(h5py, "File", forbidden)
             out = tmp_path / f"{mode}.h5"
             seen: list[tuple[str, int, int]] = []
-            rep = ingest(IngestOptions("cornell", str(src), str(out), shard_size=1, workers=workers),
-                         progress=lambda *a: seen.append(a))
+            rep = ingest(
+                IngestOptions("cornell", str(src), str(out), shard_size=1, workers=workers),
+                progress=lambda *a: seen.append(a),  # noqa: B023 - called within this iteration
+            )
         assert validate_store(out) == [] and rep["samples"] == 5
         assert ("assemble", 5, 5) in seen  # the progress bar ends full either way
         stores[mode], layouts[mode] = _store_content(out), _layout(out)
@@ -509,15 +579,27 @@ def test_fed_slot_grows_within_a_sample(tmp_path: Path, monkeypatch: pytest.Monk
     work = tmp_path / "work"
     work.mkdir()
     rng = np.random.default_rng(0)
-    small = Sample("a", "cornell", rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), grasps=np.ones((2, 5), np.float32))
-    big = Sample("b", "cornell", rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
-                 depth=rng.random((64, 64), dtype=np.float32), grasps=np.zeros((0, 5), np.float32))
+    small = Sample(
+        "a",
+        "cornell",
+        rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+        grasps=np.ones((2, 5), np.float32),
+    )
+    big = Sample(
+        "b",
+        "cornell",
+        rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+        depth=rng.random((64, 64), dtype=np.float32),
+        grasps=np.zeros((0, 5), np.float32),
+    )
     asm = gi._AheadAssembler(tmp_path / "s.h5", work, 1, "cornell", "gzip", feed=True)
     try:
         results = []
         for smp in (small, big):
             asm.send_sample(0, smp)
-            results.append({"key": smp.key, "status": "ok", "problems": [], "bytes_in": 0, "grasps": 0, "neg_grasps": 0})
+            results.append(
+                {"key": smp.key, "status": "ok", "problems": [], "bytes_in": 0, "grasps": 0, "neg_grasps": 0}
+            )
         asm.close_shard(0, results)
         asm.finish({"finished": ""}, [], [], lambda n: None)
         store = gkdata.open_store(asm.tmp)
@@ -569,7 +651,10 @@ def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pyt
         sent.append(index)
         if len(sent) == 7:  # three shards handed over and closed: wait for their commit, then kill
             deadline = time.monotonic() + 30
-            while len(list((tmp_path / "j.h5.partial").glob("shard-*.shard"))) < 3 and time.monotonic() < deadline:
+            while (
+                len(list((tmp_path / "j.h5.partial").glob("shard-*.shard"))) < 3
+                and time.monotonic() < deadline
+            ):
                 time.sleep(0.02)
             os.kill(self._proc.pid, signal.SIGKILL)
             self._proc.wait()
@@ -579,7 +664,9 @@ def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pyt
     with pytest.raises(IngestError, match=r"assembling the store failed \(exit code -9\)"):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
     assert not (tmp_path / "j.h5").exists()
-    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*.shard")) == [f"shard-{i:06d}.shard" for i in range(3)]
+    assert sorted(p.name for p in (tmp_path / "j.h5.partial").glob("shard-*.shard")) == [
+        f"shard-{i:06d}.shard" for i in range(3)
+    ]
     monkeypatch.setattr(gi._AheadAssembler, "send_sample", real)
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
     assert rep["resumed_shards"] == 3
@@ -587,7 +674,9 @@ def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pyt
     assert not list(tmp_path.glob("j.h5.tmp-*"))
 
 
-def test_resume_with_a_hole_stores_the_shards_in_order(jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resume_with_a_hole_stores_the_shards_in_order(
+    jac, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Committed shards before, between and after the ones read again (as a killed 2-worker run
     leaves them): the fed assembler stores them from their files in shard order."""
     import shutil
@@ -625,8 +714,17 @@ def test_assembler_process_gives_up_when_its_driver_is_gone(tmp_path: Path) -> N
     (tmp_path / "work").mkdir()
     for parent, stdin in ((1, subprocess.PIPE), (None, subprocess.PIPE)):
         tmp = tmp_path / "s.h5.tmp-1"
-        cmd = [sys.executable, "-m", "gkdata._assembler", str(tmp), str(tmp_path / "work"), "3", "jacquard", "gzip",
-               str(parent if parent is not None else __import__("os").getpid())]
+        cmd = [
+            sys.executable,
+            "-m",
+            "gkdata._assembler",
+            str(tmp),
+            str(tmp_path / "work"),
+            "3",
+            "jacquard",
+            "gzip",
+            str(parent if parent is not None else __import__("os").getpid()),
+        ]
         p = subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         if parent is None:
             p.stdin.close()  # the driver's end of the pipe goes away before any finish message

@@ -27,13 +27,19 @@ def _tree_digest(root: Path) -> str:
 
 
 def _same_grasps(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
-    return a.shape == b.shape and np.allclose(a[:, :4], b[:, :4], atol=tol) and bool((angle_diff(a[:, 4], b[:, 4]) < 1e-4).all())
+    return (
+        a.shape == b.shape
+        and np.allclose(a[:, :4], b[:, :4], atol=tol)
+        and bool((angle_diff(a[:, 4], b[:, 4]) < 1e-4).all())
+    )
 
 
 @pytest.fixture(scope="module")
 def jac(tmp_path_factory):
     root = tmp_path_factory.mktemp("synj")
-    m = synth_dataset(SynthOptions("jacquard", 24, str(root / "src"), seed=3, size=256, defect_fraction=0.5), keep=True)
+    m = synth_dataset(
+        SynthOptions("jacquard", 24, str(root / "src"), seed=3, size=256, defect_fraction=0.5), keep=True
+    )
     ingest(IngestOptions("jacquard", str(root / "src"), str(root / "j.h5")))
     return root, m
 
@@ -42,7 +48,11 @@ def jac(tmp_path_factory):
 def cor(tmp_path_factory):
     root = tmp_path_factory.mktemp("sync")
     m = synth_dataset(SynthOptions("cornell", 6, str(root / "src"), seed=4), keep=True)
-    ingest(IngestOptions("cornell", str(root / "src"), str(root / "c.h5"), object_map=str(root / "src" / "object_map.txt")))
+    ingest(
+        IngestOptions(
+            "cornell", str(root / "src"), str(root / "c.h5"), object_map=str(root / "src" / "object_map.txt")
+        )
+    )
     return root, m
 
 
@@ -51,7 +61,9 @@ def test_jacquard_round_trip_equals_generator_truth(jac) -> None:
     s = gkdata.open_store(root / "j.h5")
     truth = {t.key: t for t in m["truth"]}
     assert sorted(s.keys) == sorted(truth) and len(s) == 24
-    assert s.ingest_report["problems"] == sum(1 for t in truth.values() if len(t.grasps) == 0)  # only 'no_grasps'
+    assert s.ingest_report["problems"] == sum(
+        1 for t in truth.values() if len(t.grasps) == 0
+    )  # only 'no_grasps'
     for key, t in truth.items():
         smp = s[key]
         assert smp.object_id == t.object_id
@@ -85,7 +97,7 @@ def test_deterministic_for_a_seed(tmp_path: Path) -> None:
         a = synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}a"), seed=9, size=128))
         b = synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}b"), seed=9, size=128))
         assert a == b and _tree_digest(tmp_path / f"{fmt}a") == _tree_digest(tmp_path / f"{fmt}b")
-        c = synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}c"), seed=10, size=128))
+        synth_dataset(SynthOptions(fmt, 2, str(tmp_path / f"{fmt}c"), seed=10, size=128))
         assert _tree_digest(tmp_path / f"{fmt}a") != _tree_digest(tmp_path / f"{fmt}c")
 
 
@@ -102,7 +114,9 @@ def test_real_quirks_are_reproduced(jac, cor) -> None:
     assert all(len(i) in (31, 32) for i in ids)
     croot, cm = cor
     texts = [p.read_bytes() for p in (croot / "src").rglob("*cpos.txt")]
-    assert all(b"\r\n" in x for x in texts) and any(b"\n" in x.replace(b"\r\n", b"") for x in texts)  # mixed endings
+    assert all(b"\r\n" in x for x in texts) and any(
+        b"\n" in x.replace(b"\r\n", b"") for x in texts
+    )  # mixed endings
     assert any(i["empty_cneg"] for i in cm["images"]) or all(len(x) > 0 for x in texts)
     pcd = next((croot / "src").rglob("pcd????.txt")).read_text().splitlines()
     assert pcd[2] == "FIELDS x y z rgb index" and pcd[10] == "DATA ascii"
@@ -139,7 +153,10 @@ def test_defects_recorded_and_shaped(jac) -> None:
 
 
 def test_synth_cli(tmp_path: Path) -> None:
-    r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s"), "--size", "128", "--json"])
+    r = CliRunner().invoke(
+        cli,
+        ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s"), "--size", "128", "--json"],
+    )
     assert r.exit_code == 0, r.output
     summary = json.loads(r.stdout)
     man = json.loads((tmp_path / "s" / "manifest.json").read_text())
@@ -147,12 +164,16 @@ def test_synth_cli(tmp_path: Path) -> None:
     r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "s")])
     assert r.exit_code == 3 and "not empty" in r.stderr
     (tmp_path / "file").write_text("x")  # a folder that cannot be made: a clear error, not a traceback
-    r = CliRunner().invoke(cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "file" / "s")])
+    r = CliRunner().invoke(
+        cli, ["synth", "--format", "jacquard", "-n", "4", "-o", str(tmp_path / "file" / "s")]
+    )
     assert r.exit_code == 3 and r.stderr.startswith("gkdata: error: ") and "file" in r.stderr, r.output
 
 
 @pytest.mark.parametrize("existing", [False, True])
-def test_a_failed_run_leaves_no_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool) -> None:
+def test_a_failed_run_leaves_no_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool
+) -> None:
     """A write that fails on the 4th image (a full disk, raised in a writer thread) fails the run
     and leaves no tree: a new folder never appears (its hidden .partial sibling is removed), a
     given empty folder is empty again. A run that succeeds leaves no sibling, and its folder has
@@ -186,7 +207,9 @@ def test_a_failed_run_leaves_no_files(tmp_path: Path, monkeypatch: pytest.Monkey
 
 
 @pytest.mark.parametrize("existing", [False, True])
-def test_an_interrupted_run_leaves_no_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool) -> None:
+def test_an_interrupted_run_leaves_no_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool
+) -> None:
     """Ctrl-C (KeyboardInterrupt) after some files are written: they are removed, and the
     interrupt goes on to the caller."""
     import gkdata.synth as S
@@ -211,19 +234,27 @@ def test_workers_write_the_same_files(tmp_path: Path) -> None:
     """Each image draws from its own generator: 2 processes write byte-identical trees."""
     for fmt, n in (("jacquard", 7), ("cornell", 3)):
         a = synth_dataset(SynthOptions(fmt, n, str(tmp_path / f"{fmt}1"), seed=5, size=128, views=2))
-        b = synth_dataset(SynthOptions(fmt, n, str(tmp_path / f"{fmt}2"), seed=5, size=128, views=2), workers=2)
+        b = synth_dataset(
+            SynthOptions(fmt, n, str(tmp_path / f"{fmt}2"), seed=5, size=128, views=2), workers=2
+        )
         assert a == b
         assert _tree_digest(tmp_path / f"{fmt}1") == _tree_digest(tmp_path / f"{fmt}2")
     with pytest.raises(ValueError, match="workers"):
         synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "w0")), workers=0)
-    for bad, match in (({"views": 0}, "--views"), ({"size": 32}, "--size"), ({"defect_fraction": 1.5}, "--defects"),
-                       ({"max_opening": 0.0}, "max_opening")):
+    for bad, match in (
+        ({"views": 0}, "--views"),
+        ({"size": 32}, "--size"),
+        ({"defect_fraction": 1.5}, "--defects"),
+        ({"max_opening": 0.0}, "max_opening"),
+    ):
         with pytest.raises(ValueError, match=match):
             synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "bad"), **bad))
     assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
-def test_files_written_by_the_writer_thread_and_failures_surface(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_files_written_by_the_writer_thread_and_failures_surface(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """One process: the files of the last images are written by threads while the next image is
     generated; the files are those that writing each image at once gives (the 2-process path), and a failed
     write (a full disk) stops the run with its error, before any manifest is written."""
@@ -261,7 +292,9 @@ def test_uncompressed_files_ingest_to_the_same_truth(tmp_path: Path) -> None:
     """--compression none changes the encoding, never the content: same truth, same store arrays."""
     opts = dict(seed=6, size=192, views=2)
     ma = synth_dataset(SynthOptions("jacquard", 4, str(tmp_path / "a"), **opts), keep=True)
-    mb = synth_dataset(SynthOptions("jacquard", 4, str(tmp_path / "b"), compression="none", **opts), keep=True)
+    mb = synth_dataset(
+        SynthOptions("jacquard", 4, str(tmp_path / "b"), compression="none", **opts), keep=True
+    )
     for p, q in zip(sorted((tmp_path / "a").rglob("*.tiff")), sorted((tmp_path / "b").rglob("*.tiff"))):
         assert p.read_bytes()[:2] == b"II" and q.stat().st_size > p.stat().st_size  # LZW vs raw
     ingest(IngestOptions("jacquard", str(tmp_path / "b"), str(tmp_path / "b.h5")))
@@ -269,7 +302,11 @@ def test_uncompressed_files_ingest_to_the_same_truth(tmp_path: Path) -> None:
     for ta, tb in zip(ma["truth"], mb["truth"]):
         assert ta.key == tb.key and np.array_equal(ta.rgb, tb.rgb) and np.array_equal(ta.depth, tb.depth)
         smp = s[tb.key]
-        assert np.array_equal(smp.rgb, ta.rgb) and np.array_equal(smp.mask, ta.mask) and np.array_equal(smp.depth, ta.depth)
+        assert (
+            np.array_equal(smp.rgb, ta.rgb)
+            and np.array_equal(smp.mask, ta.mask)
+            and np.array_equal(smp.depth, ta.depth)
+        )
         assert np.array_equal(smp.stereo_depth, ta.stereo_depth, equal_nan=True)
     with pytest.raises(ValueError, match="compression"):
         synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "c"), compression="zip"))
@@ -352,9 +389,13 @@ def test_synthetic_depth_follows_the_camera(jac, cor) -> None:
         model = jacquard_depth(np.zeros(t.depth.shape, np.float32))
         table, obj = t.mask == 0, t.mask > 0
         assert np.array_equal(t.depth[table], model[table]), t.key
-        assert ((model[obj] - t.depth[obj]) > 0.01).all() and ((model[obj] - t.depth[obj]) < 0.13).all(), t.key
+        assert ((model[obj] - t.depth[obj]) > 0.01).all() and ((model[obj] - t.depth[obj]) < 0.13).all(), (
+            t.key
+        )
     _, model = cornell_points(np.zeros((480, 640), np.float32))
-    assert model[460, 320] == pytest.approx(0.786, abs=0.003) and model[150, 320] == pytest.approx(1.358, abs=0.003)  # real pcd0100
+    assert model[460, 320] == pytest.approx(0.786, abs=0.003) and model[150, 320] == pytest.approx(
+        1.358, abs=0.003
+    )  # real pcd0100
     _, c = cor
     for t in c["truth"]:
         table = (t.mask == 0) & np.isfinite(t.depth)
@@ -363,7 +404,9 @@ def test_synthetic_depth_follows_the_camera(jac, cor) -> None:
         assert (t.depth[obj] < model[obj] - 0.005).all(), t.key
 
 
-@pytest.mark.parametrize("h, w", [(203, 257), (200, 256)])  # not multiples of 4, and multiples (the 4 x 4 block path)
+@pytest.mark.parametrize(
+    "h, w", [(203, 257), (200, 256)]
+)  # not multiples of 4, and multiples (the 4 x 4 block path)
 def test_stereo_depth_holes_and_levels_replayed(h: int, w: int) -> None:
     """_stereo_depth against its definition, replaying its random draws: levels floor(K / d + noise)
     with the noise constant on 4 x 4 px patches, -1 holes = the 5 x 5 dilation of the seed pixels
@@ -388,7 +431,9 @@ def test_stereo_depth_holes_and_levels_replayed(h: int, w: int) -> None:
         seeds = np.zeros(h * w, np.uint8)
         idx = r.integers(0, h * w, int(r.poisson(STEREO_HOLE_SEEDS_TABLE * h * w)))
         near = np.zeros((h, w), bool)
-        near[50 - 2:120 + 2, 60 - 2:200 + 2] = True  # the mask and a 2 px ring (a 5 x 5 dilation at 257 px)
+        near[50 - 2 : 120 + 2, 60 - 2 : 200 + 2] = (
+            True  # the mask and a 2 px ring (a 5 x 5 dilation at 257 px)
+        )
         cover = r.uniform(*STEREO_HOLES_NEAR)
         n = int(r.poisson(-np.log(1 - cover) / 25 * near.sum()))
         idx = np.concatenate([idx, np.flatnonzero(near)[r.integers(0, near.sum(), n)]])
@@ -414,9 +459,21 @@ def test_near_pixels_are_a_full_image_dilation() -> None:
     for t in range(40):
         h, w = int(rng.integers(40, 300)), int(rng.integers(40, 300))
         mask = np.zeros((h, w), np.uint8)
-        cx, cy = [(0, 0), (w - 1, h - 1), (int(rng.integers(w)), 0), (0, int(rng.integers(h)))][t % 4] if t < 8 else \
-            (int(rng.integers(w)), int(rng.integers(h)))
-        cv2.ellipse(mask, (cx, cy), (int(rng.integers(2, 40)), int(rng.integers(2, 40))), float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        cx, cy = (
+            [(0, 0), (w - 1, h - 1), (int(rng.integers(w)), 0), (0, int(rng.integers(h)))][t % 4]
+            if t < 8
+            else (int(rng.integers(w)), int(rng.integers(h)))
+        )
+        cv2.ellipse(
+            mask,
+            (cx, cy),
+            (int(rng.integers(2, 40)), int(rng.integers(2, 40))),
+            float(rng.uniform(0, 180)),
+            0,
+            360,
+            1,
+            -1,
+        )
         mask[rng.random((h, w)) < 0.001] = 1  # stray pixels anywhere: the box is the whole mask's
         ring = int(rng.choice([3, 5, 7, 15]))
         want = np.flatnonzero(cv2.dilate(mask, np.ones((ring, ring), np.uint8)).reshape(-1))
@@ -437,11 +494,13 @@ def test_grasp_window_test_is_its_definition() -> None:
             on[:] = False
             a, b = np.sort(rng.integers(0, s, (2, 40)), axis=0)
             for i in range(40):
-                on[i, a[i]:b[i]] = True
+                on[i, a[i] : b[i]] = True
             on |= rng.random(on.shape) < 0.02
         left = np.cumprod(on[:, mid::-1], axis=1).sum(axis=1)
         right = np.cumprod(on[:, mid:], axis=1).sum(axis=1)
-        assert np.array_equal(_run_length(on[:, mid::-1]), left) and np.array_equal(_run_length(on[:, mid:]), right)
+        assert np.array_equal(_run_length(on[:, mid::-1]), left) and np.array_equal(
+            _run_length(on[:, mid:]), right
+        )
         dl, dr = (left - 0.5) * 0.5, (right - 0.5) * 0.5
         clearance, jaw = (2.0, 4.0) if t % 5 == 0 else (rng.uniform(0, 8), rng.uniform(0, 15))
         shift, reach = (dr - dl) / 2 / 0.5, ((dl + dr) / 2 + clearance + jaw) / 0.5
@@ -491,8 +550,8 @@ def _tiff_tags(path: Path) -> dict[int, int]:
     e = "<" if b[:2] == b"II" else ">"
     off = struct.unpack(e + "I", b[4:8])[0]
     tags = {}
-    for i in range(struct.unpack(e + "H", b[off:off + 2])[0]):
-        entry = b[off + 2 + 12 * i:off + 14 + 12 * i]
+    for i in range(struct.unpack(e + "H", b[off : off + 2])[0]):
+        entry = b[off + 2 + 12 * i : off + 14 + 12 * i]
         tag, typ, count = struct.unpack(e + "HHI", entry[:8])
         value = struct.unpack(e + ("H" if typ == 3 else "I"), entry[8:10] if typ == 3 else entry[8:12])[0]
         tags[tag] = value if count == 1 else -1
@@ -507,11 +566,11 @@ def _png_row_filters(path: Path) -> set[int]:
     b = path.read_bytes()
     i, idat = 8, b""
     while i < len(b):
-        n, kind = struct.unpack(">I", b[i:i + 4])[0], b[i + 4:i + 8]
+        n, kind = struct.unpack(">I", b[i : i + 4])[0], b[i + 4 : i + 8]
         if kind == b"IHDR":
-            w, h, depth, colour = struct.unpack(">IIBB", b[i + 8:i + 18])
+            w, h, depth, colour = struct.unpack(">IIBB", b[i + 8 : i + 18])
         elif kind == b"IDAT":
-            idat += b[i + 8:i + 8 + n]
+            idat += b[i + 8 : i + 8 + n]
         i += 12 + n
     assert depth == 8
     stride = w * {0: 1, 2: 3, 4: 2, 6: 4}[colour] + 1
@@ -536,9 +595,11 @@ REAL_ENCODING = {"tiff": {(5, 1, 3)}, "cornell_png_filters": {1}, "jacquard_png_
 
 
 def test_real_files_are_encoded_as_recorded(samples: Path) -> None:
-    real = _encoding(sorted((samples / "jacquard").rglob("*_depth.tiff")),
-                     sorted((samples / "cornell").rglob("*r.png")),
-                     sorted((samples / "jacquard").rglob("*.png")))
+    real = _encoding(
+        sorted((samples / "jacquard").rglob("*_depth.tiff")),
+        sorted((samples / "cornell").rglob("*r.png")),
+        sorted((samples / "jacquard").rglob("*.png")),
+    )
     assert real == REAL_ENCODING
 
 
@@ -548,9 +609,11 @@ def test_files_are_encoded_like_the_real_ones(jac, cor) -> None:
     backgrounds) and the real Jacquard PNGs' adaptive row filters: a loader timed on synthetic files
     decodes what it would decode on real ones."""
     (jroot, _), (croot, _) = jac, cor
-    synthetic = _encoding(sorted((jroot / "src").rglob("*_depth.tiff")),
-                          sorted((croot / "src").rglob("*r.png")),
-                          sorted((jroot / "src").rglob("*_RGB.png")))
+    synthetic = _encoding(
+        sorted((jroot / "src").rglob("*_depth.tiff")),
+        sorted((croot / "src").rglob("*r.png")),
+        sorted((jroot / "src").rglob("*_RGB.png")),
+    )
     assert synthetic == REAL_ENCODING
 
 
@@ -607,16 +670,24 @@ REAL_BOARD = ((217, 239), (203, 225), (201, 226))
 def _board_median(png: Path) -> np.ndarray:
     import cv2
 
-    return np.median(cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)[200:460, 60:520].reshape(-1, 3), axis=0)
+    return np.median(
+        cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)[200:460, 60:520].reshape(-1, 3), axis=0
+    )
 
 
 def _check_tables(jacquard_rgbs: list[Path], cornell_pngs: list[Path]) -> None:
     for p in jacquard_rgbs:
         mean, light, grain = _floor_stats(p)
         lo, hi = REAL_FLOOR["mean"]
-        assert lo < mean[1] < hi and REAL_FLOOR["blue_below"][0] < mean[1] - mean[2] < REAL_FLOOR["blue_below"][1], (p, mean)
+        assert (
+            lo < mean[1] < hi
+            and REAL_FLOOR["blue_below"][0] < mean[1] - mean[2] < REAL_FLOOR["blue_below"][1]
+        ), (p, mean)
         assert abs(mean[0] - mean[1]) < 0.3, (p, mean)  # achromatic
-        assert REAL_FLOOR["light"][0] < light < REAL_FLOOR["light"][1] and REAL_FLOOR["grain"][0] < grain < REAL_FLOOR["grain"][1], (p, light, grain)
+        assert (
+            REAL_FLOOR["light"][0] < light < REAL_FLOOR["light"][1]
+            and REAL_FLOOR["grain"][0] < grain < REAL_FLOOR["grain"][1]
+        ), (p, light, grain)
     for p in cornell_pngs:
         m = _board_median(p)
         assert all(lo <= v <= hi for v, (lo, hi) in zip(m, REAL_BOARD)), (p, m)
@@ -641,12 +712,20 @@ def test_synthetic_tables_look_like_the_real_ones(jac, cor) -> None:
     jroot, _ = jac
     croot, _ = cor
     _check_tables(sorted((jroot / "src").rglob("*_RGB.png"))[:8], sorted((croot / "src").rglob("*r.png")))
-    mapping = dict(line.split() for line in (croot / "src" / "backgroundMapping.txt").read_text().splitlines())
-    backgrounds = {p.name: cv2.imread(str(p)).astype(np.float32) for p in (croot / "src" / "backgrounds").glob("*.png")}
+    mapping = dict(
+        line.split() for line in (croot / "src" / "backgroundMapping.txt").read_text().splitlines()
+    )
+    backgrounds = {
+        p.name: cv2.imread(str(p)).astype(np.float32) for p in (croot / "src" / "backgrounds").glob("*.png")
+    }
     assert len(backgrounds) == 2 and set(mapping.values()) == set(backgrounds)
     for frame in sorted((croot / "src").glob("0*/pcd*r.png")):
         im = cv2.imread(str(frame)).astype(np.float32)
-        far = max(float(np.median(np.abs(im - b)[20:120, 20:620])) for name, b in backgrounds.items() if name != mapping[frame.name])
+        far = max(
+            float(np.median(np.abs(im - b)[20:120, 20:620]))
+            for name, b in backgrounds.items()
+            if name != mapping[frame.name]
+        )
         near = float(np.median(np.abs(im - backgrounds[mapping[frame.name]])[20:120, 20:620]))
         assert near <= 3.0 and far > near, (frame, near, far)
 
@@ -693,13 +772,22 @@ def test_real_stereo_holes_are_as_recorded(samples: Path) -> None:
 
     files = sorted((samples / "jacquard").rglob("*_stereo_depth.tiff"))
     assert len(files) == 10
-    _check_holes([_hole_places(cv2.imread(str(f), cv2.IMREAD_UNCHANGED),
-                               cv2.imread(str(f).replace("_stereo_depth.tiff", "_mask.png"), cv2.IMREAD_GRAYSCALE)) for f in files])
+    _check_holes(
+        [
+            _hole_places(
+                cv2.imread(str(f), cv2.IMREAD_UNCHANGED),
+                cv2.imread(str(f).replace("_stereo_depth.tiff", "_mask.png"), cv2.IMREAD_GRAYSCALE),
+            )
+            for f in files
+        ]
+    )
 
 
 @pytest.mark.parametrize("size", [256, 1024])
 def test_synthetic_stereo_holes_are_placed_like_the_real_ones(tmp_path: Path, size: int) -> None:
     """Without the real samples: the generated holes hold REAL_STEREO_HOLES (they were 1 % of every
     pixel alike: 10x the real open-table rate, and on the object only as often as anywhere)."""
-    m = synth_dataset(SynthOptions("jacquard", 10, str(tmp_path / "src"), seed=12, size=size, views=5), keep=True)
+    m = synth_dataset(
+        SynthOptions("jacquard", 10, str(tmp_path / "src"), seed=12, size=size, views=5), keep=True
+    )
     _check_holes([_hole_places(t.stereo_depth, t.mask) for t in m["truth"]])

@@ -13,12 +13,15 @@ from gknet.pick.tracking import DynamicSelector, grasp_distance, select_static
 
 
 def test_static_takes_the_best_candidate_whose_keypoints_are_in_view() -> None:
-    g = np.array([
-        [10.0, 50.0, 30.0, 10.0, 0.0],  # best score, but lm = (-5, 50) is outside the image
-        [50.0, 4.0, 20.0, 10.0, 0.0],  # inside, 4 px from the top border
-        [50.0, 50.0, 20.0, 10.0, 0.3],  # well inside
-        [50.0, 50.0, 20.0, 10.0, 0.0],  # as good as the previous one, later in the input
-    ], np.float32)
+    g = np.array(
+        [
+            [10.0, 50.0, 30.0, 10.0, 0.0],  # best score, but lm = (-5, 50) is outside the image
+            [50.0, 4.0, 20.0, 10.0, 0.0],  # inside, 4 px from the top border
+            [50.0, 50.0, 20.0, 10.0, 0.3],  # well inside
+            [50.0, 50.0, 20.0, 10.0, 0.0],  # as good as the previous one, later in the input
+        ],
+        np.float32,
+    )
     s = np.array([0.9, 0.8, 0.7, 0.7])
     assert select_static(g, s, (100, 100)) == 1
     assert select_static(g, s, (100, 100), margin=5) == 2  # ties keep the input order
@@ -38,7 +41,9 @@ def _rot(p: np.ndarray, phi: float) -> np.ndarray:
     return np.array([c * p[0] - s * p[1], s * p[0] + c * p[1]])
 
 
-def moving_object_frames(seed: int = 0, occluded: range = range(17, 21)) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[np.ndarray]]:
+def moving_object_frames(
+    seed: int = 0, occluded: range = range(17, 21)
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[np.ndarray]]:
     """30 frames: an object translating (100, 120) -> (200, 120) and turning 0 -> 25 deg (positive:
     clockwise on screen). Its two grasps (A near its centre, B at its far end, across) are detected
     with 1 px / 1 deg noise and scores that reorder them every frame; a static object elsewhere
@@ -66,8 +71,17 @@ def moving_object_frames(seed: int = 0, occluded: range = range(17, 21)) -> tupl
             rows.append(np.array([300.0, 320.0, 30.0, 12.0, 0.4]) + np.r_[rng.normal(0, 1.0, 2), 0, 0, 0])
             scores.append(rng.uniform(0.6, 0.98))
         for _ in range(10):
-            rows.append(np.array([rng.uniform(0, 400), rng.uniform(250, 400), rng.uniform(15, 40), 12.0,
-                                  rng.uniform(-math.pi / 2, math.pi / 2)]))
+            rows.append(
+                np.array(
+                    [
+                        rng.uniform(0, 400),
+                        rng.uniform(250, 400),
+                        rng.uniform(15, 40),
+                        12.0,
+                        rng.uniform(-math.pi / 2, math.pi / 2),
+                    ]
+                )
+            )
             scores.append(rng.uniform(0.0, 0.55))
         perm = rng.permutation(len(rows))
         frames.append((np.asarray(rows, np.float32)[perm], np.asarray(scores)[perm]))

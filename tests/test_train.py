@@ -18,8 +18,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from cli.gknet_cli import cli
 import gkdata
+from cli.gknet_cli import cli
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
@@ -39,8 +39,19 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def tiny(store: Path, out: Path, **kw: Any) -> TrainConfig:
-    base = dict(store=str(store), out=str(out), arch="dla34-tiny", input_size=64, batch_size=2, lr=1e-3, seed=3,
-                epochs=2, train_split="all", val_split="all", lr_steps=[1])
+    base = dict(
+        store=str(store),
+        out=str(out),
+        arch="dla34-tiny",
+        input_size=64,
+        batch_size=2,
+        lr=1e-3,
+        seed=3,
+        epochs=2,
+        train_split="all",
+        val_split="all",
+        lr_steps=[1],
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -71,7 +82,9 @@ def test_train_writes_checkpoints_logs_and_summary(store: Path, tmp_path: Path) 
     steps = rows(out / "steps.csv")
     assert [int(r["step"]) for r in steps] == list(range(1, 11))
     assert all(np.isfinite(float(r["total"])) for r in steps)
-    assert float(steps[0]["lr"]) == pytest.approx(1e-3) and float(steps[-1]["lr"]) == pytest.approx(1e-4)  # lr step after epoch 1
+    assert float(steps[0]["lr"]) == pytest.approx(1e-3) and float(steps[-1]["lr"]) == pytest.approx(
+        1e-4
+    )  # lr step after epoch 1
     ep = rows(out / "epochs.csv")
     assert [int(r["epoch"]) for r in ep] == [1, 2] and all(0 <= float(r["val_top1"]) <= 1 for r in ep)
     ck = load_checkpoint(out / "last.pt")
@@ -100,7 +113,9 @@ def test_stop_and_resume_equals_uninterrupted(store: Path, tmp_path: Path) -> No
     torch.manual_seed(0)
     train(tiny(store, tmp_path / "a", augment=True), say=quiet, progress=False)
     torch.manual_seed(0)
-    train(tiny(store, tmp_path / "b", augment=True), say=quiet, progress=False, stop_after_steps=3)  # mid epoch 1
+    train(
+        tiny(store, tmp_path / "b", augment=True), say=quiet, progress=False, stop_after_steps=3
+    )  # mid epoch 1
     assert load_checkpoint(tmp_path / "b" / "last.pt")["batch_in_epoch"] == 3
     torch.manual_seed(123)  # the resumed run must not depend on the caller's RNG
     s = train(tiny(store, tmp_path / "b", augment=True), resume=True, say=quiet, progress=False)
@@ -116,14 +131,40 @@ def test_stop_and_resume_equals_uninterrupted(store: Path, tmp_path: Path) -> No
 
 @pytest.mark.slow
 def test_kill_9_and_resume_equals_uninterrupted(store: Path, tmp_path: Path) -> None:
-    base = [sys.executable, "-m", "cli.gknet_cli", "train", "--store", str(store), *TINY, "--epochs", "2",
-            "--lr-steps", "1", "--save-every", "1", "--config"]
+    base = [
+        sys.executable,
+        "-m",
+        "cli.gknet_cli",
+        "train",
+        "--store",
+        str(store),
+        *TINY,
+        "--epochs",
+        "2",
+        "--lr-steps",
+        "1",
+        "--save-every",
+        "1",
+        "--config",
+    ]
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"train_split": "all", "val_split": "all"}))
-    ref = subprocess.run([*base, str(cfg), "--out", str(tmp_path / "ref")], env=env1(), cwd=REPO, capture_output=True, text=True)
+    ref = subprocess.run(
+        [*base, str(cfg), "--out", str(tmp_path / "ref")],
+        env=env1(),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert ref.returncode == 0, ref.stderr
-    proc = subprocess.Popen([*base, str(cfg), "--out", str(tmp_path / "k")], env=env1(), cwd=REPO,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [*base, str(cfg), "--out", str(tmp_path / "k")],
+        env=env1(),
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     steps = tmp_path / "k" / "steps.csv"
     t0 = time.monotonic()
     while not (steps.exists() and len(steps.read_text().splitlines()) >= 5):  # header + 4 steps
@@ -134,17 +175,24 @@ def test_kill_9_and_resume_equals_uninterrupted(store: Path, tmp_path: Path) -> 
     assert proc.returncode == -signal.SIGKILL
     killed_at = load_checkpoint(tmp_path / "k" / "last.pt")["step"]
     assert 3 <= killed_at < 10
-    res = subprocess.run([*base, str(cfg), "--out", str(tmp_path / "k"), "--resume"], env=env1(), cwd=REPO,
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [*base, str(cfg), "--out", str(tmp_path / "k"), "--resume"],
+        env=env1(),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
-    assert f"resuming at epoch" in res.stdout
+    assert "resuming at epoch" in res.stdout
     a, b = state(tmp_path / "ref" / "last.pt"), state(tmp_path / "k" / "last.pt")
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
     assert [r["step"] for r in rows(steps)] == [str(i) for i in range(1, 11)]
 
 
-def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(
+    store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import gknet.losses as losses
 
     real = losses.gknet_loss
@@ -158,15 +206,25 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(store: Path, tmp_path
         return total, parts
 
     monkeypatch.setattr(losses, "gknet_loss", flaky)
-    with pytest.raises(TrainingError, match=r"non-finite loss at epoch 1, step 4 .*holds the last good state \(step 3\)"):
+    with pytest.raises(
+        TrainingError, match=r"non-finite loss at epoch 1, step 4 .*holds the last good state \(step 3\)"
+    ):
         train(tiny(store, tmp_path / "n", save_every=1), say=quiet, progress=False)
     ck = load_checkpoint(tmp_path / "n" / "last.pt")
-    assert ck["step"] == 3 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+    assert ck["step"] == 3 and all(
+        torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point()
+    )
 
 
 def test_checkpoint_versions_and_torn_files(tmp_path: Path) -> None:
     p = tmp_path / "c.pt"
-    good = {"model": {"w": torch.ones(2)}, "arch": {"arch": "x"}, "normalization": {"mean": [0.5, 0.5, 0.5], "std": [0.2, 0.2, 0.2]}, "input_size": 64, "num_classes": 36}
+    good = {
+        "model": {"w": torch.ones(2)},
+        "arch": {"arch": "x"},
+        "normalization": {"mean": [0.5, 0.5, 0.5], "std": [0.2, 0.2, 0.2]},
+        "input_size": 64,
+        "num_classes": 36,
+    }
     save_checkpoint(p, good)
     assert not (tmp_path / "c.pt.tmp").exists()
     assert torch.equal(load_checkpoint(p)["model"]["w"], torch.ones(2))
@@ -193,8 +251,23 @@ def trained(store: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_eval_cli_reports_both_columns_speed_and_jsonl(store: Path, trained: Path, tmp_path: Path) -> None:
     jl = tmp_path / "e.jsonl"
-    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--store", str(store), "--split", "all",
-                                   "--per-sample", str(jl), "--speed-runs", "3", "--json"])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "eval",
+            "--checkpoint",
+            str(trained),
+            "--store",
+            str(store),
+            "--split",
+            "all",
+            "--per-sample",
+            str(jl),
+            "--speed-runs",
+            "3",
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     rep = json.loads(res.stdout)
     assert rep["samples"] == 10 and rep["split"] == "all"
@@ -218,8 +291,22 @@ def test_predict_json_matches_schema_and_the_recording(store: Path, trained: Pat
     rgb = sorted(src.glob("*/*_RGB.png"))[0]
     depth = Path(str(rgb).replace("_RGB.png", "_perfect_depth.tiff"))
     rrd = tmp_path / "p.rrd"
-    res = CliRunner().invoke(cli, ["predict", "--checkpoint", str(trained), str(rgb), "--depth", str(depth), "--top", "3",
-                                   "--save", str(rrd), "--json"])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "predict",
+            "--checkpoint",
+            str(trained),
+            str(rgb),
+            "--depth",
+            str(depth),
+            "--top",
+            "3",
+            "--save",
+            str(rrd),
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     assert validate(doc, load_schema("prediction")) == []
@@ -244,9 +331,30 @@ def test_predict_errors_name_the_file(trained: Path, tmp_path: Path) -> None:
 def test_two_process_gloo_training_splits_the_data_and_rank0_writes(store: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"train_split": "all", "val_split": "all", "lr_steps": [5]}))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "cli.gknet_cli", "train", "--store", str(store), *TINY, "--epochs", "1", "--device", "cpu",
-           "--config", str(cfg), "--out", str(tmp_path / "ddp"), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29517",
+        "-m",
+        "cli.gknet_cli",
+        "train",
+        "--store",
+        str(store),
+        *TINY,
+        "--epochs",
+        "1",
+        "--device",
+        "cpu",
+        "--config",
+        str(cfg),
+        "--out",
+        str(tmp_path / "ddp"),
+        "--json",
+    ]
     res = subprocess.run(cmd, env=env1(), cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
@@ -256,7 +364,9 @@ def test_two_process_gloo_training_splits_the_data_and_rank0_writes(store: Path,
     assert summary["steps"] == 3
     assert [int(r["step"]) for r in rows(tmp_path / "ddp" / "steps.csv")] == [1, 2, 3]  # rank 0 alone wrote
     ck = load_checkpoint(tmp_path / "ddp" / "last.pt")
-    assert not any(k.startswith("module.") for k in ck["model"])  # the plain model's weights, not DDP's wrapper
+    assert not any(
+        k.startswith("module.") for k in ck["model"]
+    )  # the plain model's weights, not DDP's wrapper
     assert len(list((tmp_path / "ddp").glob("metrics-*.rrd"))) == 1
 
 
@@ -267,16 +377,33 @@ def test_overfit_the_real_jacquard_samples(samples: Path, tmp_path: Path) -> Non
     store = tmp_path / "real.h5"
     ingest(IngestOptions("jacquard", str(samples / "jacquard"), str(store)))
     out = tmp_path / "of"
-    s = train(TrainConfig(store=str(store), out=str(out), arch="dla34-tiny", input_size=256, batch_size=2, lr=1e-3,
-                          epochs=70, lr_steps=[60], augment=False, train_split="all", val_split="all", val_every=10),
-              say=quiet, progress=False)
+    s = train(
+        TrainConfig(
+            store=str(store),
+            out=str(out),
+            arch="dla34-tiny",
+            input_size=256,
+            batch_size=2,
+            lr=1e-3,
+            epochs=70,
+            lr_steps=[60],
+            augment=False,
+            train_split="all",
+            val_split="all",
+            val_every=10,
+        ),
+        say=quiet,
+        progress=False,
+    )
     assert s["train_samples"] == 10
     from gknet.data import GraspDataset, Normalization
     from gknet.evaluate import evaluate_model
     from gknet.predict import _params, load_model
 
     model, ck = load_model(out / "best.pt")  # chosen on val = the same 10 images (an overfit check)
-    ds = GraspDataset(store, input_size=256, num_classes=36, norm=Normalization.from_dict(ck["normalization"]))
+    ds = GraspDataset(
+        store, input_size=256, num_classes=36, norm=Normalization.from_dict(ck["normalization"])
+    )
     ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
     assert ev["samples"] == 10 and ev["top1_accuracy"] >= 0.95, ev["per_sample"]
 
@@ -305,12 +432,34 @@ def test_kfold_splits_are_disjoint_and_cover(tmp_path: Path) -> None:
 def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
     from gknet.train import fold_keys
 
-    cfg = tiny(store, tmp_path / "kf", epochs=1, folds=3, fold=1, fold_mode="object", train_split="train", val_split="val")
+    cfg = tiny(
+        store,
+        tmp_path / "kf",
+        epochs=1,
+        folds=3,
+        fold=1,
+        fold_mode="object",
+        train_split="train",
+        val_split="val",
+    )
     parts = {p: fold_keys(cfg, p) for p in ("train", "val", "test")}
     s = train(cfg, say=quiet, progress=False, stop_after_steps=1)
     assert s["train_samples"] == len(parts["train"]) and s["val_samples"] == len(parts["val"])
-    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(tmp_path / "kf" / "last.pt"), "--store", str(store),
-                                   "--split", "test", "--speed-runs", "0", "--json"])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "eval",
+            "--checkpoint",
+            str(tmp_path / "kf" / "last.pt"),
+            "--store",
+            str(store),
+            "--split",
+            "test",
+            "--speed-runs",
+            "0",
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     rep = json.loads(res.stdout)
     assert rep["split"].startswith("test (fold 1 of 3, object-wise)")
@@ -318,28 +467,37 @@ def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
 
 
 def test_amp_bf16_on_cpu_trains_with_finite_losses(store: Path, tmp_path: Path) -> None:
-    s = train(tiny(store, tmp_path / "amp", epochs=1, amp=True), say=quiet, progress=False, stop_after_steps=2)
+    s = train(
+        tiny(store, tmp_path / "amp", epochs=1, amp=True), say=quiet, progress=False, stop_after_steps=2
+    )
     assert s["steps"] == 2
     totals = [float(r["total"]) for r in rows(tmp_path / "amp" / "steps.csv")]
     assert len(totals) == 2 and all(np.isfinite(totals))
     ck = load_checkpoint(tmp_path / "amp" / "last.pt")
-    assert ck["config"]["amp"] is True and all(v.dtype != torch.bfloat16 for v in ck["model"].values())  # fp32 weights
+    assert ck["config"]["amp"] is True and all(
+        v.dtype != torch.bfloat16 for v in ck["model"].values()
+    )  # fp32 weights
 
 
-@pytest.mark.parametrize("setting, message", [
-    ({"epochs": "3"}, "'epochs' must be int, got str '3'"),
-    ({"lr_steps": [1, 2.5]}, "'lr_steps' must be list[int]"),
-    ({"augment": 1}, "'augment' must be bool"),
-    ({"val_every": 0}, "val_every must be >= 1, got 0"),
-    ({"seed": -1}, "seed must be >= 0"),
-    ({"aug_scale": [1.2]}, "aug_scale must be [low, high]"),
-    ({"aug_flip": 1.5}, "aug_flip in [0, 1]"),
-    ({"arch": "dla35"}, "unknown arch 'dla35'"),
-    ({"radius": "wide"}, "radius must be"),
-    ({"depth_array": "ir"}, "depth_array must be depth or stereo_depth"),
-    ({"no_such": 1}, "unknown setting 'no_such'"),
-])
-def test_bad_config_values_exit_2_before_anything_is_written(store: Path, tmp_path: Path, setting: dict, message: str) -> None:
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ({"epochs": "3"}, "'epochs' must be int, got str '3'"),
+        ({"lr_steps": [1, 2.5]}, "'lr_steps' must be list[int]"),
+        ({"augment": 1}, "'augment' must be bool"),
+        ({"val_every": 0}, "val_every must be >= 1, got 0"),
+        ({"seed": -1}, "seed must be >= 0"),
+        ({"aug_scale": [1.2]}, "aug_scale must be [low, high]"),
+        ({"aug_flip": 1.5}, "aug_flip in [0, 1]"),
+        ({"arch": "dla35"}, "unknown arch 'dla35'"),
+        ({"radius": "wide"}, "radius must be"),
+        ({"depth_array": "ir"}, "depth_array must be depth or stereo_depth"),
+        ({"no_such": 1}, "unknown setting 'no_such'"),
+    ],
+)
+def test_bad_config_values_exit_2_before_anything_is_written(
+    store: Path, tmp_path: Path, setting: dict, message: str
+) -> None:
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps(setting))
     out = tmp_path / "run"
@@ -362,9 +520,13 @@ def test_unusable_inputs_exit_3_and_leave_no_run(tmp_path: Path) -> None:
     (tmp_path / "c.json").write_text(json.dumps({"train_split": empty}))
     bad = tmp_path / "x.h5"
     bad.write_text("not a store")
-    cases = [(["--store", str(bad)], f"{bad}: not a readable HDF5 file"),
-             (["--store", str(tmp_path / "one.h5"), "--config", str(tmp_path / "c.json")],
-              f"split {empty!r} holds no samples")]
+    cases = [
+        (["--store", str(bad)], f"{bad}: not a readable HDF5 file"),
+        (
+            ["--store", str(tmp_path / "one.h5"), "--config", str(tmp_path / "c.json")],
+            f"split {empty!r} holds no samples",
+        ),
+    ]
     for n, (args, message) in enumerate(cases):
         out = tmp_path / f"run{n}"
         res = CliRunner().invoke(cli, ["train", *args, *TINY, "--epochs", "1", "--out", str(out)])
@@ -379,6 +541,8 @@ def test_cuda_without_cuda_is_a_usage_error(store: Path, tmp_path: Path) -> None
 
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
-    res = CliRunner().invoke(cli, ["train", "--store", str(store), *TINY, "--device", "cuda", "--out", str(tmp_path / "r")])
+    res = CliRunner().invoke(
+        cli, ["train", "--store", str(store), *TINY, "--device", "cuda", "--out", str(tmp_path / "r")]
+    )
     assert res.exit_code == 2 and "torch sees no CUDA device" in res.output, res.output
     assert not (tmp_path / "r").exists()

@@ -189,7 +189,10 @@ def test_grasp_strips_are_closed_rectangles_from_corners(tmp_path: Path) -> None
     s = make_sample()
     rows = save(s, tmp_path)
     paths = viz.layout_paths(STORE, s.key)
-    for name, grasps, cid in (("grasps", s.grasps, viz.CLASS_GRASP), ("neg_grasps", s.neg_grasps, viz.CLASS_NEG_GRASP)):
+    for name, grasps, cid in (
+        ("grasps", s.grasps, viz.CLASS_GRASP),
+        ("neg_grasps", s.neg_grasps, viz.CLASS_NEG_GRASP),
+    ):
         strips = np.asarray(rows[paths[name]]["LineStrips2D:strips"], dtype=np.float32)
         assert strips.shape == (len(grasps), 5, 2), name
         np.testing.assert_array_equal(strips[:, :4], grasps_to_corners(grasps))
@@ -252,8 +255,16 @@ def test_info_panel_text(tmp_path: Path) -> None:
     info = rows[viz.layout_paths(STORE, s.key)["info"]]
     assert info["TextDocument:media_type"] == ["text/markdown"]
     text = info["TextDocument:text"][0]
-    for needle in ("`0_abc`", "source: `jacquard`", "object id: `abc`", "grasps: 2", "negative grasps: 1",
-                   "image size: 64 x 48", "problems (1)", "0_abc_grasps.txt:3: duplicate_line"):
+    for needle in (
+        "`0_abc`",
+        "source: `jacquard`",
+        "object id: `abc`",
+        "grasps: 2",
+        "negative grasps: 1",
+        "image size: 64 x 48",
+        "problems (1)",
+        "0_abc_grasps.txt:3: duplicate_line",
+    ):
         assert needle in text, needle
 
 
@@ -320,7 +331,7 @@ def test_spawn_mode_streams_the_layout_to_the_viewer(tmp_path: Path, monkeypatch
 class _FakeViewer:
     """Stands in for the ``rerun --serve-web`` process: Ctrl-C arrives during the first wait()."""
 
-    instances: list["_FakeViewer"] = []
+    instances: list[_FakeViewer] = []
 
     def __init__(self, cmd: list[str], **kwargs: Any) -> None:
         self.cmd = cmd
@@ -348,11 +359,14 @@ class _FakeViewer:
 
 def test_web_mode_passes_127_0_0_1_everywhere(monkeypatch: pytest.MonkeyPatch) -> None:
     sinks: list[dict[str, Any]] = []
+    uris: list[str] = []
     real_sink = rr.GrpcServerSink
 
     def spy_sink(*args: Any, **kwargs: Any) -> Any:
         sinks.append(kwargs)
-        return real_sink(*args, **kwargs)
+        sink = real_sink(*args, **kwargs)
+        uris.append(str(sink.uri))
+        return sink
 
     _FakeViewer.instances = []
     monkeypatch.setattr(rr, "GrpcServerSink", spy_sink)
@@ -364,7 +378,8 @@ def test_web_mode_passes_127_0_0_1_everywhere(monkeypatch: pytest.MonkeyPatch) -
     (proc,) = _FakeViewer.instances
     args = proc.cmd[1:]
     assert args[:5] == ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web)]
-    assert args[5] == f"rerun+http://127.0.0.1:{grpc}/proxy"
+    # the viewer is pointed at the sink's own URI (its path is rerun's: /proxy up to 0.46, /relay from 0.47)
+    assert args[5] == uris[0] and args[5].startswith(f"rerun+http://127.0.0.1:{grpc}/")
     assert proc.terminated  # Ctrl-C stops the viewer process
     if Path("/proc/net/tcp").exists():  # the real gRPC sink listened on loopback only
         assert proc.grpc_listeners == [LOOPBACK_V4]
@@ -383,7 +398,9 @@ def test_web_mode_refuses_a_taken_port(monkeypatch: pytest.MonkeyPatch) -> None:
             viz.show_sample(make_sample(), store_name=STORE, mode="web", web_port=port, grpc_port=free_port())
 
 
-@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc/net/tcp to see bound addresses")
+@pytest.mark.skipif(
+    not Path("/proc/net/tcp").exists(), reason="needs Linux /proc/net/tcp to see bound addresses"
+)
 def test_web_mode_real_servers_listen_on_loopback_only_and_stop_on_ctrl_c(tmp_path: Path) -> None:
     web, grpc = free_port(), free_port()
     script = textwrap.dedent(
@@ -392,7 +409,7 @@ def test_web_mode_real_servers_listen_on_loopback_only_and_stop_on_ctrl_c(tmp_pa
         # as in a terminal: a run started in the background by a non-interactive shell (nohup,
         # `cmd &`) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        sys.path.insert(0, {str(REPO / 'tests')!r})
+        sys.path.insert(0, {str(REPO / "tests")!r})
         from test_viz import make_sample
         from gkdata import viz
         viz.show_sample(make_sample(), store_name="web", mode="web", web_port={web}, grpc_port={grpc})
@@ -402,8 +419,13 @@ def test_web_mode_real_servers_listen_on_loopback_only_and_stop_on_ctrl_c(tmp_pa
     log = tmp_path / "web.log"
     with log.open("w") as fh:
         # own session: SIGINT reaches only this child, which must stop its viewer by itself
-        child = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=fh, stderr=subprocess.STDOUT,
-                                 start_new_session=True)
+        child = subprocess.Popen(
+            [sys.executable, "-c", script],
+            cwd=REPO,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not (listeners(web) and listeners(grpc)):
@@ -421,7 +443,10 @@ def test_web_mode_real_servers_listen_on_loopback_only_and_stop_on_ctrl_c(tmp_pa
             raise AssertionError(f"still running 30 s after SIGINT; its output:\n{log.read_text()}") from None
         assert rc == 0, log.read_text()
         assert "returned" in log.read_text()
-        assert "http://127.0.0.1:%d/?url=rerun%%2Bhttp%%3A%%2F%%2F127.0.0.1%%3A%d" % (web, grpc) in log.read_text()
+        assert (
+            "http://127.0.0.1:%d/?url=rerun%%2Bhttp%%3A%%2F%%2F127.0.0.1%%3A%d" % (web, grpc)
+            in log.read_text()
+        )
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and listeners(web):
             time.sleep(0.1)
@@ -454,4 +479,7 @@ def test_real_jacquard_sample_saves_one_strip_per_grasp(samples: Path, tmp_path:
     assert len(lm) == len(s.grasps) and np.all(lm[:, 0] <= rm[:, 0])
     assert sample_entities(rows) == {p for n, p in paths.items() if n != "neg_grasps"} | {STORE}
     h, w = s.rgb.shape[:2]
-    assert (rows[paths["rgb"]]["Image:format"][0]["width"], rows[paths["rgb"]]["Image:format"][0]["height"]) == (w, h)
+    assert (
+        rows[paths["rgb"]]["Image:format"][0]["width"],
+        rows[paths["rgb"]]["Image:format"][0]["height"],
+    ) == (w, h)

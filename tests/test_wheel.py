@@ -34,15 +34,23 @@ main()
 @pytest.mark.slow
 def test_the_wheel_installs_and_validates(tmp_path: Path) -> None:
     dist = tmp_path / "dist"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(REPO)],
-                   check=True, capture_output=True, cwd=tmp_path)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(REPO)],
+        check=True,
+        capture_output=True,
+        cwd=tmp_path,
+    )
     wheel = next(dist.glob("*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     shipped = sorted(n.rsplit("/", 1)[1] for n in names if n.startswith("gkdata/schema_files/"))
     assert shipped == sorted(p.name for p in (REPO / "schemas").glob("*.schema.json"))
     target = tmp_path / "installed"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
-                   check=True, capture_output=True, cwd=tmp_path)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        check=True,
+        capture_output=True,
+        cwd=tmp_path,
+    )
     write_jacquard(tmp_path / "src", 2, 2, size=64, seed=4)
     store = tmp_path / "s.h5"
     ingest(IngestOptions(fmt="jacquard", src=str(tmp_path / "src"), out=str(store)))
@@ -52,11 +60,15 @@ def test_the_wheel_installs_and_validates(tmp_path: Path) -> None:
     def run(module: str, argv: list[str]) -> subprocess.CompletedProcess[str]:
         code = _RUN.format(target=str(target), site=site, argv=argv, module=module)
         # -S: no site-packages processing, so the editable install's finder never sees the imports
-        return subprocess.run([sys.executable, "-S", "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env)
+        return subprocess.run(
+            [sys.executable, "-S", "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env
+        )
 
     res = run("gkdata_cli", ["gkdata", "validate", str(store), "--json"])
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["valid"] is True
-    res = run("gknet_cli", ["gknet", "eval", "--oracle", "--store", str(store), "--input-size", "64", "--json"])
+    res = run(
+        "gknet_cli", ["gknet", "eval", "--oracle", "--store", str(store), "--input-size", "64", "--json"]
+    )
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["top1_accuracy"] > 0.5

@@ -85,11 +85,11 @@ class _Inflater:
         self._spacing = spacing
         self._block = max(4096, min(_BLOCK, spacing // 2))  # output blocks fine enough for the spacing
         # (decompressed offset, compressed offset, inflater state or None for a fresh gzip member)
-        self._checkpoints: list[tuple[int, int, "zlib._Decompress | None"]] = [(0, 0, None)]
+        self._checkpoints: list[tuple[int, int, zlib._Decompress | None]] = [(0, 0, None)]
         self._frontier = 0  # furthest decompressed offset reached so far
         self._restore(self._checkpoints[0])
 
-    def _restore(self, cp: tuple[int, int, "zlib._Decompress | None"]) -> None:
+    def _restore(self, cp: tuple[int, int, zlib._Decompress | None]) -> None:
         dec, comp, state = cp
         self._f.seek(comp)
         self._d = state.copy() if state is not None else zlib.decompressobj(16 + zlib.MAX_WBITS)
@@ -198,7 +198,7 @@ class TarIndex:
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     @classmethod
-    def build(cls, path: str) -> "TarIndex":
+    def build(cls, path: str) -> TarIndex:
         """List ``path`` (raises OSError / tarfile.TarError when it is not a readable tar at all)."""
         with open(path, "rb") as f:
             compressed = f.read(2) == _GZIP_MAGIC
@@ -235,30 +235,55 @@ class TarIndex:
                 self._add(info)
                 tf.members.clear()  # keep memory flat: the index has what it needs
         except (tarfile.TarError, OSError, EOFError, zlib.error) as exc:
-            self.problems.append(("unreadable_archive", f"tar archive is damaged after {listed} members ({exc}); "
-                                  "the members listed before the damage are used", None))
+            self.problems.append(
+                (
+                    "unreadable_archive",
+                    f"tar archive is damaged after {listed} members ({exc}); "
+                    "the members listed before the damage are used",
+                    None,
+                )
+            )
 
     def _add(self, info: tarfile.TarInfo) -> None:
         name = info.name
         if info.isdir():
             return
         if _unsafe(name):
-            self.problems.append(("unsafe_member", "tar member name is absolute or climbs out of the archive; refused", name))
+            self.problems.append(
+                ("unsafe_member", "tar member name is absolute or climbs out of the archive; refused", name)
+            )
             return
-        kind = ("symbolic link" if info.issym() else "hard link" if info.islnk() else
-                "device or FIFO" if (info.ischr() or info.isblk() or info.isfifo()) else None)
+        kind = (
+            "symbolic link"
+            if info.issym()
+            else "hard link"
+            if info.islnk()
+            else "device or FIFO"
+            if (info.ischr() or info.isblk() or info.isfifo())
+            else None
+        )
         if kind is not None:
-            self.problems.append(("unsafe_member", f"tar member is a {kind}, not a regular file; refused", name))
+            self.problems.append(
+                ("unsafe_member", f"tar member is a {kind}, not a regular file; refused", name)
+            )
             return
         if not info.isreg():
-            self.problems.append(("unsupported_member", f"tar member of type {info.type!r} is not a regular file; refused", name))
+            self.problems.append(
+                (
+                    "unsupported_member",
+                    f"tar member of type {info.type!r} is not a regular file; refused",
+                    name,
+                )
+            )
             return
         if info.issparse():
             self.problems.append(("unsupported_member", "tar member is a sparse file; refused", name))
             return
         norm = posixpath.normpath(name.replace("\\", "/"))
         if norm in self.members:
-            self.problems.append(("duplicate_member", "tar member appears again; the first copy is used", norm))
+            self.problems.append(
+                ("duplicate_member", "tar member appears again; the first copy is used", norm)
+            )
             return
         self.members[norm] = (info.offset_data, info.size)
 
@@ -300,18 +325,20 @@ class _MemberFile:
             return b""
         data = self._index.read_at(self._offset + self._pos, n)
         if len(data) < n:
-            raise OSError(f"tar member {self.name} is truncated: {self._pos + len(data)} of {self._size} bytes")
+            raise OSError(
+                f"tar member {self.name} is truncated: {self._pos + len(data)} of {self._size} bytes"
+            )
         self._pos += n
         return data
 
-    def __enter__(self) -> "_MemberFile":
+    def __enter__(self) -> _MemberFile:
         return self
 
     def __exit__(self, *exc: object) -> None:
         return None
 
 
-_CACHE: "OrderedDict[tuple, TarIndex]" = OrderedDict()
+_CACHE: OrderedDict[tuple, TarIndex] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 
 

@@ -64,10 +64,11 @@ def parse_decimal(token: str) -> float:
     raise ValueError(f"{token!r} is not a plain decimal number")
 
 
-def beyond_float32(values: "np.ndarray | list[float]") -> bool:
+def beyond_float32(values: np.ndarray | list[float]) -> bool:
     """True when a finite value is too large in magnitude to be stored as float32 (it would be inf)."""
     a = np.abs(np.asarray(values, np.float64))
     return bool((np.isfinite(a) & (a > FLOAT32_MAX)).any())
+
 
 ZIP_SEP = "!"
 
@@ -161,18 +162,25 @@ class SourceTree:
         try:
             idx = tar_index(self._zip_path(archive))
         except (tarfile.TarError, OSError, EOFError, zlib.error, ValueError) as exc:
-            self.problems.append(Problem("unreadable_archive", archive, f"cannot open tar archive: {exc}", "error"))
+            self.problems.append(
+                Problem("unreadable_archive", archive, f"cannot open tar archive: {exc}", "error")
+            )
             return
         for kind, message, value in idx.problems:
-            self.problems.append(Problem(kind, archive, message, "error" if kind != "duplicate_member" else "warning",
-                                         value=value))
+            self.problems.append(
+                Problem(
+                    kind, archive, message, "error" if kind != "duplicate_member" else "warning", value=value
+                )
+            )
         out.extend(f"{archive}{ZIP_SEP}{name}" for name in idx.members)
 
     def _is_tar(self, archive: str) -> bool:
         """Whether the archive ``archive`` (a tree path) is read as a tar: by its name inside a
         folder (as zips are), by its content when the root is the archive itself."""
         if self.root.is_file():
-            return not zipfile.is_zipfile(self.root) and (is_tar_name(self.root.name) or is_tar_file(self.root))
+            return not zipfile.is_zipfile(self.root) and (
+                is_tar_name(self.root.name) or is_tar_file(self.root)
+            )
         return is_tar_name(archive)
 
     def paths(self) -> list[str]:
@@ -212,7 +220,9 @@ class SourceTree:
         if ZIP_SEP in path and not (self.root / path).exists():
             archive, member = path.split(ZIP_SEP, 1)
             if self._is_tar(archive):
-                return read_capped(open_member(self._zip_path(archive), member), cap, what=_what(path), name=path)
+                return read_capped(
+                    open_member(self._zip_path(archive), member), cap, what=_what(path), name=path
+                )
             with self._zip(archive).open(member) as f:
                 return read_capped(f, cap, what=_what(path), name=path)
         return read_capped(self.root / path, cap, what=_what(path), name=path)
@@ -238,7 +248,13 @@ def size_cap(path: str) -> int:
 
 
 def _what(path: str) -> str:
-    return "text file" if path.lower().endswith(".txt") else "point cloud" if path.lower().endswith(".pcd") else "file"
+    return (
+        "text file"
+        if path.lower().endswith(".txt")
+        else "point cloud"
+        if path.lower().endswith(".pcd")
+        else "file"
+    )
 
 
 def read_source(tree: SourceTree, path: str, key: str) -> bytes:
@@ -391,8 +407,9 @@ def _imdecode_quietly(buf: np.ndarray) -> tuple[np.ndarray | None, str, str]:
     return img, error, said
 
 
-def decode_image(data: bytes, *, file: str, key: str | None, mode: str,
-                 problems: list[Problem] | None = None) -> np.ndarray:
+def decode_image(
+    data: bytes, *, file: str, key: str | None, mode: str, problems: list[Problem] | None = None
+) -> np.ndarray:
     """Decode PNG or TIFF bytes; raise SampleError with a Problem on any failure.
 
     ``mode``: ``"rgb"`` -> (H, W, 3) uint8 in RGB order; ``"gray"`` -> (H, W) uint8 (the maximum
@@ -426,7 +443,9 @@ def decode_image(data: bytes, *, file: str, key: str | None, mode: str,
     if said:
         detail += f"; the decoder said: {said}"
     if img is None:
-        raise SampleError(Problem("unreadable_image", file, f"cannot decode image: {detail}", "error", key=key))
+        raise SampleError(
+            Problem("unreadable_image", file, f"cannot decode image: {detail}", "error", key=key)
+        )
     if size is not None and (img.shape[1], img.shape[0]) != size:
         raise SampleError(
             Problem(
@@ -439,11 +458,20 @@ def decode_image(data: bytes, *, file: str, key: str | None, mode: str,
             )
         )
     if said and problems is not None:
-        problems.append(Problem("decoder_warning", file, f"decoded, with a warning: {said}", "warning", key=key))
+        problems.append(
+            Problem("decoder_warning", file, f"decoded, with a warning: {said}", "warning", key=key)
+        )
     if mode == "rgb":
         if img.dtype != np.uint8:
             raise SampleError(
-                Problem("bad_image_type", file, f"expected 8-bit colour, got {img.dtype}", "error", value=str(img.dtype), key=key)
+                Problem(
+                    "bad_image_type",
+                    file,
+                    f"expected 8-bit colour, got {img.dtype}",
+                    "error",
+                    value=str(img.dtype),
+                    key=key,
+                )
             )
         if img.ndim == 2:
             img = np.repeat(img[:, :, None], 3, axis=2)
@@ -461,7 +489,13 @@ def decode_image(data: bytes, *, file: str, key: str | None, mode: str,
     if mode == "float":
         if img.ndim == 3:
             raise SampleError(
-                Problem("bad_image_type", file, f"expected a single-channel depth image, got {img.shape[2]} channels", "error", key=key)
+                Problem(
+                    "bad_image_type",
+                    file,
+                    f"expected a single-channel depth image, got {img.shape[2]} channels",
+                    "error",
+                    key=key,
+                )
             )
         return img.astype(np.float32, copy=False)
     raise ValueError(f"unknown mode {mode!r}")

@@ -28,8 +28,8 @@ from gkdata.readers.common import (
     SampleRef,
     SourceTree,
     basename,
-    decode_image,
     beyond_float32,
+    decode_image,
     decode_text,
     file_record,
     parse_decimal,
@@ -42,7 +42,13 @@ __all__ = ["CornellReader", "parse_rectangles", "parse_object_map", "parse_backg
 
 _FRAME = re.compile(r"^pcd(\d{4})(r\.png|cpos\.txt|cneg\.txt|\.txt|d\.tiff)$")
 _BACKGROUND = re.compile(r"^pcdb(\d{4})r\.png$")
-_ROLE = {"r.png": "rgb", "cpos.txt": "grasps", "cneg.txt": "neg_grasps", ".txt": "pcd", "d.tiff": "depth_tiff"}
+_ROLE = {
+    "r.png": "rgb",
+    "cpos.txt": "grasps",
+    "cneg.txt": "neg_grasps",
+    ".txt": "pcd",
+    "d.tiff": "depth_tiff",
+}
 
 
 def parse_rectangles(
@@ -65,8 +71,14 @@ def parse_rectangles(
         rect_no = start // 4 + 1
         if len(group) < 4:
             problems.append(
-                Problem("incomplete_rectangle", file, f"rectangle {rect_no} has {len(group)} of 4 corner lines; dropped",
-                        line=group[0][0], value=group[0][1][:80], key=key)
+                Problem(
+                    "incomplete_rectangle",
+                    file,
+                    f"rectangle {rect_no} has {len(group)} of 4 corner lines; dropped",
+                    line=group[0][0],
+                    value=group[0][1][:80],
+                    key=key,
+                )
             )
             continue
         pts = np.empty((4, 2), np.float64)
@@ -78,15 +90,34 @@ def parse_rectangles(
                     raise ValueError
                 pts[j] = (parse_decimal(parts[0]), parse_decimal(parts[1]))
             except ValueError:
-                bad = Problem("malformed_line", file, f"corner of rectangle {rect_no} is not two plain decimal numbers 'x y'; "
-                              "rectangle dropped", line=lineno, value=s[:80], key=key)
+                bad = Problem(
+                    "malformed_line",
+                    file,
+                    f"corner of rectangle {rect_no} is not two plain decimal numbers 'x y'; "
+                    "rectangle dropped",
+                    line=lineno,
+                    value=s[:80],
+                    key=key,
+                )
                 break
             if not np.isfinite(pts[j]).all() and bad is None:
-                bad = Problem("nan_corner", file, f"rectangle {rect_no} has a non-finite corner; dropped",
-                              line=lineno, value=s[:80], key=key)
+                bad = Problem(
+                    "nan_corner",
+                    file,
+                    f"rectangle {rect_no} has a non-finite corner; dropped",
+                    line=lineno,
+                    value=s[:80],
+                    key=key,
+                )
             elif beyond_float32(pts[j]) and bad is None:
-                bad = Problem("out_of_range", file, f"rectangle {rect_no} has a corner too large for float32; dropped",
-                              line=lineno, value=s[:80], key=key)
+                bad = Problem(
+                    "out_of_range",
+                    file,
+                    f"rectangle {rect_no} has a corner too large for float32; dropped",
+                    line=lineno,
+                    value=s[:80],
+                    key=key,
+                )
         if bad is not None:
             problems.append(bad)
             continue
@@ -98,14 +129,30 @@ def parse_rectangles(
     huge = ~np.isfinite(grasps).all(axis=1)  # corners that fit float32 but whose sides do not
     if huge.any():
         for i in np.flatnonzero(huge):
-            problems.append(Problem("out_of_range", file, "rectangle's size is too large for float32; dropped",
-                                    line=first_lines[i], value=str(corners[i].tolist())[:80], key=key))
+            problems.append(
+                Problem(
+                    "out_of_range",
+                    file,
+                    "rectangle's size is too large for float32; dropped",
+                    line=first_lines[i],
+                    value=str(corners[i].tolist())[:80],
+                    key=key,
+                )
+            )
         grasps, first_lines = grasps[~huge], [n for n, h in zip(first_lines, huge) if not h]
     small = (grasps[:, 2] < min_size) | (grasps[:, 3] < min_size)
     if small.any():
         for i in np.flatnonzero(small):
-            problems.append(Problem("degenerate_rectangle", file, "rectangle has a side of zero length; dropped",
-                                    line=first_lines[i], value=str(grasps[i].round(3).tolist()), key=key))
+            problems.append(
+                Problem(
+                    "degenerate_rectangle",
+                    file,
+                    "rectangle has a side of zero length; dropped",
+                    line=first_lines[i],
+                    value=str(grasps[i].round(3).tolist()),
+                    key=key,
+                )
+            )
         grasps = grasps[~small]
     return grasps.astype(np.float32), problems
 
@@ -137,12 +184,27 @@ def parse_object_map(text: str, *, file: str) -> tuple[dict[str, str], list[Prob
         if img is None or len(parts) < 2:
             if not out and i == 0:
                 continue  # header
-            problems.append(Problem("malformed_line", file, "object map line is not '<image> <object>'", line=i + 1, value=s[:80]))
+            problems.append(
+                Problem(
+                    "malformed_line",
+                    file,
+                    "object map line is not '<image> <object>'",
+                    line=i + 1,
+                    value=s[:80],
+                )
+            )
             continue
         k = f"pcd{img:04d}"
         if k in out and out[k] != parts[1]:
-            problems.append(Problem("duplicate_key", file, f"{k} mapped to {out[k]!r} and again to {parts[1]!r}; first kept",
-                                    line=i + 1, value=s[:80]))
+            problems.append(
+                Problem(
+                    "duplicate_key",
+                    file,
+                    f"{k} mapped to {out[k]!r} and again to {parts[1]!r}; first kept",
+                    line=i + 1,
+                    value=s[:80],
+                )
+            )
             continue
         out.setdefault(k, parts[1])
     return out, problems
@@ -160,8 +222,15 @@ def parse_background_mapping(text: str, *, file: str) -> tuple[dict[str, str], l
         bg = [p for p in parts if re.match(r"(?i)^pcdb\d{4}", p)]
         img = [p for p in parts if re.match(r"(?i)^pcd\d{4}", p)]
         if len(bg) != 1 or len(img) != 1:
-            problems.append(Problem("malformed_line", file, "background mapping line is not '<image> <background>'",
-                                    line=i + 1, value=s[:80]))
+            problems.append(
+                Problem(
+                    "malformed_line",
+                    file,
+                    "background mapping line is not '<image> <background>'",
+                    line=i + 1,
+                    value=s[:80],
+                )
+            )
             continue
         out[f"pcd{int(img[0][3:7]):04d}"] = f"pcdb{int(bg[0][4:8]):04d}"
     return out, problems
@@ -201,7 +270,15 @@ class CornellReader:
                 role = _ROLE[m.group(2)]
                 entry = frames.setdefault(key, {})
                 if role in entry:
-                    dups.append(Problem("duplicate_key", path, f"{key} appears twice ({entry[role]} is used)", "error", key=key))
+                    dups.append(
+                        Problem(
+                            "duplicate_key",
+                            path,
+                            f"{key} appears twice ({entry[role]} is used)",
+                            "error",
+                            key=key,
+                        )
+                    )
                     continue
                 entry[role] = path
                 continue
@@ -223,8 +300,12 @@ class CornellReader:
             from pathlib import Path
 
             p = Path(self.object_map_path)
-            text = decode_text(read_capped(p, TEXT_CAPS["object_map"], what="object map"), file=str(p), key=None,
-                               problems=problems)
+            text = decode_text(
+                read_capped(p, TEXT_CAPS["object_map"], what="object map"),
+                file=str(p),
+                key=None,
+                problems=problems,
+            )
             self.object_map, probs = parse_object_map(text, file=str(p))
             problems.extend(probs)
             source, map_files = "object map", [str(p)]
@@ -236,11 +317,22 @@ class CornellReader:
         missing = [k for k in sorted(frames) if k not in self.object_map] if source else sorted(frames)
         if source:
             for k in missing:
-                problems.append(Problem("missing_object_id", map_files[0], f"{k} is not in the {source}; it has no object id "
-                                        "(object-wise splits place it by its key)", key=k))
-        self.object_ids = {"source": source, "files": map_files,
-                           "objects": len({self.object_map[k] for k in frames if k in self.object_map}),
-                           "frames": len(frames) - len(missing), "missing": len(missing)}
+                problems.append(
+                    Problem(
+                        "missing_object_id",
+                        map_files[0],
+                        f"{k} is not in the {source}; it has no object id "
+                        "(object-wise splits place it by its key)",
+                        key=k,
+                    )
+                )
+        self.object_ids = {
+            "source": source,
+            "files": map_files,
+            "objects": len({self.object_map[k] for k in frames if k in self.object_map}),
+            "frames": len(frames) - len(missing),
+            "missing": len(missing),
+        }
         refs = []
         for key in sorted(frames):
             extra = {}
@@ -262,14 +354,31 @@ class CornellReader:
                 problems.append(Problem("too_large", path, f"{exc}; its object ids are not used", "error"))
                 continue
             except Exception as exc:  # OSError, archive errors
-                problems.append(Problem("unreadable_file", path, f"cannot read z.txt: {exc}; its object ids are not used", "error"))
+                problems.append(
+                    Problem(
+                        "unreadable_file",
+                        path,
+                        f"cannot read z.txt: {exc}; its object ids are not used",
+                        "error",
+                    )
+                )
                 continue
-            mapping, probs = parse_object_map(decode_text(data, file=path, key=None, problems=problems), file=path)
+            mapping, probs = parse_object_map(
+                decode_text(data, file=path, key=None, problems=problems), file=path
+            )
             problems.extend(probs)
             for k, obj in mapping.items():
                 if k in out and out[k] != obj:
-                    problems.append(Problem("duplicate_key", path, f"{k} mapped to {obj!r} here and to {out[k]!r} by an "
-                                            "earlier z.txt; the first kept", value=obj, key=k))
+                    problems.append(
+                        Problem(
+                            "duplicate_key",
+                            path,
+                            f"{k} mapped to {obj!r} here and to {out[k]!r} by an "
+                            "earlier z.txt; the first kept",
+                            value=obj,
+                            key=k,
+                        )
+                    )
                     continue
                 out.setdefault(k, obj)
         return out
@@ -289,15 +398,39 @@ class CornellReader:
         records = []
         if "rgb" not in files:
             anyfile = next(iter(files.values()))
-            raise SampleError(Problem("missing_file", anyfile, f"{key}: no {key}r.png beside it; frame skipped", "error", key=key))
+            raise SampleError(
+                Problem(
+                    "missing_file",
+                    anyfile,
+                    f"{key}: no {key}r.png beside it; frame skipped",
+                    "error",
+                    key=key,
+                )
+            )
         if "grasps" not in files:
-            raise SampleError(Problem("missing_file", files["rgb"], f"{key}: no {key}cpos.txt beside it; frame skipped", "error", key=key))
+            raise SampleError(
+                Problem(
+                    "missing_file",
+                    files["rgb"],
+                    f"{key}: no {key}cpos.txt beside it; frame skipped",
+                    "error",
+                    key=key,
+                )
+            )
         data = self._read(files["rgb"], key)
         records.append(file_record("rgb", files["rgb"], data))
         rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb", problems=problems)
         if rgb.shape[:2] != CORNELL_SHAPE:
-            raise SampleError(Problem("wrong_size", files["rgb"], f"Cornell images are 640x480, this one is {rgb.shape[1]}x{rgb.shape[0]}",
-                                      "error", value=f"{rgb.shape[1]}x{rgb.shape[0]}", key=key))
+            raise SampleError(
+                Problem(
+                    "wrong_size",
+                    files["rgb"],
+                    f"Cornell images are 640x480, this one is {rgb.shape[1]}x{rgb.shape[0]}",
+                    "error",
+                    value=f"{rgb.shape[1]}x{rgb.shape[0]}",
+                    key=key,
+                )
+            )
         data = self._read(files["grasps"], key)
         records.append(file_record("grasps", files["grasps"], data))
         text = decode_text(data, file=files["grasps"], key=key, problems=problems)
@@ -311,7 +444,9 @@ class CornellReader:
             problems.extend(probs)
         else:
             neg = np.zeros((0, 5), np.float32)
-            problems.append(Problem("missing_file", files["rgb"], f"no {key}cneg.txt; no negative grasps", key=key))
+            problems.append(
+                Problem("missing_file", files["rgb"], f"no {key}cneg.txt; no negative grasps", key=key)
+            )
         depth = None
         if "pcd" in files:
             data = self._read(files["pcd"], key)
@@ -323,11 +458,26 @@ class CornellReader:
             records.append(file_record("depth_tiff", files["depth_tiff"], data))
             depth = decode_image(data, file=files["depth_tiff"], key=key, mode="float", problems=problems)
             if depth.shape != CORNELL_SHAPE:
-                raise SampleError(Problem("wrong_size", files["depth_tiff"], f"depth is {depth.shape[1]}x{depth.shape[0]}, the image 640x480",
-                                          "error", value=f"{depth.shape[1]}x{depth.shape[0]}", key=key))
+                raise SampleError(
+                    Problem(
+                        "wrong_size",
+                        files["depth_tiff"],
+                        f"depth is {depth.shape[1]}x{depth.shape[0]}, the image 640x480",
+                        "error",
+                        value=f"{depth.shape[1]}x{depth.shape[0]}",
+                        key=key,
+                    )
+                )
             depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
         else:
-            problems.append(Problem("missing_file", files["rgb"], f"no {key}.txt point cloud or {key}d.tiff; no depth", key=key))
+            problems.append(
+                Problem(
+                    "missing_file",
+                    files["rgb"],
+                    f"no {key}.txt point cloud or {key}d.tiff; no depth",
+                    key=key,
+                )
+            )
         return Sample(
             key=key,
             source=self.source,

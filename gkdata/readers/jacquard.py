@@ -21,8 +21,8 @@ from gkdata.readers.common import (
     SampleRef,
     SourceTree,
     basename,
-    decode_image,
     beyond_float32,
+    decode_image,
     decode_text,
     dirname,
     file_record,
@@ -33,9 +33,13 @@ from gkdata.sample import Problem, Sample
 
 __all__ = ["JacquardReader", "parse_jacquard_grasps"]
 
-_FILE = re.compile(r"^(\d+)_([0-9A-Za-z]+)_(RGB\.png|mask\.png|perfect_depth\.tiff|stereo_depth\.tiff|grasps\.txt)$")
+_FILE = re.compile(
+    r"^(\d+)_([0-9A-Za-z]+)_(RGB\.png|mask\.png|perfect_depth\.tiff|stereo_depth\.tiff|grasps\.txt)$"
+)
 #: a file named like a Jacquard file whose object id is not the dataset's letters and digits
-_NEAR_FILE = re.compile(r"^(\d+)_(.+)_(RGB\.png|mask\.png|perfect_depth\.tiff|stereo_depth\.tiff|grasps\.txt)$")
+_NEAR_FILE = re.compile(
+    r"^(\d+)_(.+)_(RGB\.png|mask\.png|perfect_depth\.tiff|stereo_depth\.tiff|grasps\.txt)$"
+)
 _ROLE = {
     "RGB.png": "rgb",
     "mask.png": "mask",
@@ -45,7 +49,9 @@ _ROLE = {
 }
 
 
-def parse_jacquard_grasps(text: str, *, file: str, key: str | None = None) -> tuple[np.ndarray, list[Problem]]:
+def parse_jacquard_grasps(
+    text: str, *, file: str, key: str | None = None
+) -> tuple[np.ndarray, list[Problem]]:
     """Grasps (N, 5) float32 from a Jacquard ``_grasps.txt`` text, and the problems found.
 
     A line that is not five numbers separated by ``;``, has a non-finite value, or a
@@ -64,22 +70,52 @@ def parse_jacquard_grasps(text: str, *, file: str, key: str | None = None) -> tu
             x, y, t, o, j = (parse_decimal(p) for p in parts)
         except ValueError as exc:
             msg = str(exc) if "expected" in str(exc) else "a field is not a plain decimal number"
-            problems.append(Problem("malformed_line", file, f"{msg}; line dropped", line=i + 1, value=s[:80], key=key))
+            problems.append(
+                Problem("malformed_line", file, f"{msg}; line dropped", line=i + 1, value=s[:80], key=key)
+            )
             continue
         if not np.isfinite([x, y, t, o, j]).all():
-            problems.append(Problem("non_finite", file, "non-finite value; line dropped", line=i + 1, value=s[:80], key=key))
+            problems.append(
+                Problem(
+                    "non_finite", file, "non-finite value; line dropped", line=i + 1, value=s[:80], key=key
+                )
+            )
             continue
         if beyond_float32([x, y, t, o, j]):
-            problems.append(Problem("out_of_range", file, "a value is too large for float32 (it would be stored as inf); "
-                                    "line dropped", line=i + 1, value=s[:80], key=key))
+            problems.append(
+                Problem(
+                    "out_of_range",
+                    file,
+                    "a value is too large for float32 (it would be stored as inf); line dropped",
+                    line=i + 1,
+                    value=s[:80],
+                    key=key,
+                )
+            )
             continue
         if o <= 0 or j <= 0:
-            problems.append(Problem("degenerate_rectangle", file, "opening or jaw size is not positive; line dropped",
-                                    line=i + 1, value=s[:80], key=key))
+            problems.append(
+                Problem(
+                    "degenerate_rectangle",
+                    file,
+                    "opening or jaw size is not positive; line dropped",
+                    line=i + 1,
+                    value=s[:80],
+                    key=key,
+                )
+            )
             continue
         if np.float32(o) == 0 or np.float32(j) == 0:
-            problems.append(Problem("out_of_range", file, "opening or jaw size is 0 in float32 (too small to store); "
-                                    "line dropped", line=i + 1, value=s[:80], key=key))
+            problems.append(
+                Problem(
+                    "out_of_range",
+                    file,
+                    "opening or jaw size is 0 in float32 (too small to store); line dropped",
+                    line=i + 1,
+                    value=s[:80],
+                    key=key,
+                )
+            )
             continue
         rows.append((x, y, o, j, t))
     if not rows:
@@ -109,22 +145,44 @@ class JacquardReader:
             if not m:
                 near = _NEAR_FILE.match(basename(path))
                 if near:
-                    problems.append(Problem("bad_object_id", path, f"object id {near.group(2)!r} is not letters and digits "
-                                            "(Jacquard's ids are); file skipped", "error", value=near.group(2)))
+                    problems.append(
+                        Problem(
+                            "bad_object_id",
+                            path,
+                            f"object id {near.group(2)!r} is not letters and digits "
+                            "(Jacquard's ids are); file skipped",
+                            "error",
+                            value=near.group(2),
+                        )
+                    )
                 continue
             n, obj, suffix = m.groups()
             key = f"{n}_{obj}"
             role = _ROLE[suffix]
             entry = found.setdefault(key, {})
             if role in entry:
-                problems.append(Problem("duplicate_key", path, f"{key} {role} appears twice ({entry[role]} is used); copy skipped",
-                                        "error", key=key))
+                problems.append(
+                    Problem(
+                        "duplicate_key",
+                        path,
+                        f"{key} {role} appears twice ({entry[role]} is used); copy skipped",
+                        "error",
+                        key=key,
+                    )
+                )
                 continue
             entry[role] = path
             ids[key] = obj
             folder = basename(dirname(path)) if dirname(path) else ""
             if folder and folder != obj:
-                problems.append(Problem("folder_mismatch", path, f"file names object {obj} but lies in folder {folder}", key=key))
+                problems.append(
+                    Problem(
+                        "folder_mismatch",
+                        path,
+                        f"file names object {obj} but lies in folder {folder}",
+                        key=key,
+                    )
+                )
         problems[:0] = self.tree.problems
         refs = [SampleRef(k, found[k], {"object_id": ids[k]}) for k in sorted(found)]
         return refs, problems
@@ -138,7 +196,11 @@ class JacquardReader:
             if role not in files:
                 anyfile = next(iter(files.values()))
                 suffix = {"rgb": "RGB.png", "grasps": "grasps.txt"}[role]
-                raise SampleError(Problem("missing_file", anyfile, f"{key}: no {key}_{suffix}; image skipped", "error", key=key))
+                raise SampleError(
+                    Problem(
+                        "missing_file", anyfile, f"{key}: no {key}_{suffix}; image skipped", "error", key=key
+                    )
+                )
         data = self._read(files["rgb"], key)
         records.append(file_record("rgb", files["rgb"], data))
         rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb", problems=problems)
@@ -146,14 +208,29 @@ class JacquardReader:
 
         def companion(role: str, mode: str) -> np.ndarray | None:
             if role not in files:
-                problems.append(Problem("missing_file", files["rgb"], f"{key}: no {role.replace('_', ' ')} file; left empty", key=key))
+                problems.append(
+                    Problem(
+                        "missing_file",
+                        files["rgb"],
+                        f"{key}: no {role.replace('_', ' ')} file; left empty",
+                        key=key,
+                    )
+                )
                 return None
             raw = self._read(files[role], key)
             records.append(file_record(role, files[role], raw))
             img = decode_image(raw, file=files[role], key=key, mode=mode, problems=problems)
             if img.shape[:2] != shape:
-                raise SampleError(Problem("wrong_size", files[role], f"{img.shape[1]}x{img.shape[0]}, but the RGB image is {shape[1]}x{shape[0]}",
-                                          "error", value=f"{img.shape[1]}x{img.shape[0]}", key=key))
+                raise SampleError(
+                    Problem(
+                        "wrong_size",
+                        files[role],
+                        f"{img.shape[1]}x{img.shape[0]}, but the RGB image is {shape[1]}x{shape[0]}",
+                        "error",
+                        value=f"{img.shape[1]}x{img.shape[0]}",
+                        key=key,
+                    )
+                )
             return img
 
         mask = companion("mask", "gray")
@@ -161,7 +238,7 @@ class JacquardReader:
             mask = (mask > 0).astype(np.uint8)
         depth = companion("depth", "float")
         stereo = companion("stereo_depth", "float")
-        for name, d in (("depth", depth), ("stereo_depth", stereo)):
+        for d in (depth, stereo):
             if d is not None:
                 d[~(np.isfinite(d) & (d > 0))] = np.nan
         data = self._read(files["grasps"], key)

@@ -57,14 +57,39 @@ def parse_pcd_depth(
     missing = [f for f in _REQUIRED if f not in fields]
     if missing:
         raise SampleError(
-            Problem("bad_pcd_header", file, f"FIELDS lacks {', '.join(missing)}", "error", value=" ".join(fields), key=key)
+            Problem(
+                "bad_pcd_header",
+                file,
+                f"FIELDS lacks {', '.join(missing)}",
+                "error",
+                value=" ".join(fields),
+                key=key,
+            )
         )
     kind = (header.get("DATA") or ["?"])[0].lower()
     if kind != "ascii":
-        raise SampleError(Problem("bad_pcd_header", file, "only 'DATA ascii' point clouds are supported", "error", value=kind, key=key))
+        raise SampleError(
+            Problem(
+                "bad_pcd_header",
+                file,
+                "only 'DATA ascii' point clouds are supported",
+                "error",
+                value=kind,
+                key=key,
+            )
+        )
     counts = header.get("COUNT")
     if counts and any(c != "1" for c in counts):
-        raise SampleError(Problem("bad_pcd_header", file, "fields with COUNT > 1 are not supported", "error", value=" ".join(counts), key=key))
+        raise SampleError(
+            Problem(
+                "bad_pcd_header",
+                file,
+                "fields with COUNT > 1 are not supported",
+                "error",
+                value=" ".join(counts),
+                key=key,
+            )
+        )
     nf = len(fields)
     cols = [fields.index(f) for f in _REQUIRED]
     body = lines[start:]
@@ -81,17 +106,36 @@ def parse_pcd_depth(
         rows = np.flatnonzero(~valid_idx)
         for r in rows[:20]:
             problems.append(
-                Problem("bad_pcd_row", file, f"point index outside the {w}x{h} image or not an integer", "warning",
-                        line=_line_of(body, int(r), first_line), value=str(index[r]), key=key)
+                Problem(
+                    "bad_pcd_row",
+                    file,
+                    f"point index outside the {w}x{h} image or not an integer",
+                    "warning",
+                    line=_line_of(body, int(r), first_line),
+                    value=str(index[r]),
+                    key=key,
+                )
             )
         if len(rows) > 20:
-            problems.append(Problem("bad_pcd_row", file, f"{len(rows) - 20} more rows with a bad index", "warning", key=key))
+            problems.append(
+                Problem(
+                    "bad_pcd_row", file, f"{len(rows) - 20} more rows with a bad index", "warning", key=key
+                )
+            )
     finite = np.isfinite(xyz).all(axis=1) & valid_idx
     with np.errstate(over="ignore", invalid="ignore"):
         rng = np.linalg.norm(xyz[finite], axis=1) / 1000.0
     absurd = ~(rng < MAX_RANGE_M)
     if absurd.any():
-        problems.append(Problem("bad_pcd_row", file, f"{int(absurd.sum())} points farther than {MAX_RANGE_M:g} m skipped", "warning", key=key))
+        problems.append(
+            Problem(
+                "bad_pcd_row",
+                file,
+                f"{int(absurd.sum())} points farther than {MAX_RANGE_M:g} m skipped",
+                "warning",
+                key=key,
+            )
+        )
     depth = np.full(h * w, np.nan, np.float32)
     idx = index[finite].astype(np.int64)
     depth[idx[~absurd]] = rng[~absurd].astype(np.float32)
@@ -124,7 +168,9 @@ def _fast_rows(body: list[str], nf: int) -> np.ndarray | None:
     return arr
 
 
-def _slow_rows(body: list[str], nf: int, first_line: int, file: str, key: str | None) -> tuple[np.ndarray, list[Problem]]:
+def _slow_rows(
+    body: list[str], nf: int, first_line: int, file: str, key: str | None
+) -> tuple[np.ndarray, list[Problem]]:
     rows: list[list[float]] = []
     problems: list[Problem] = []
     bad = 0
@@ -140,9 +186,20 @@ def _slow_rows(body: list[str], nf: int, first_line: int, file: str, key: str | 
         except ValueError as exc:
             bad += 1
             if bad <= 20:
-                problems.append(Problem("bad_pcd_row", file, f"malformed point row skipped: {exc}", "warning",
-                                        line=first_line + i, value=s[:80], key=key))
+                problems.append(
+                    Problem(
+                        "bad_pcd_row",
+                        file,
+                        f"malformed point row skipped: {exc}",
+                        "warning",
+                        line=first_line + i,
+                        value=s[:80],
+                        key=key,
+                    )
+                )
     if bad > 20:
-        problems.append(Problem("bad_pcd_row", file, f"{bad - 20} more malformed rows skipped", "warning", key=key))
+        problems.append(
+            Problem("bad_pcd_row", file, f"{bad - 20} more malformed rows skipped", "warning", key=key)
+        )
     arr = np.array(rows, dtype=np.float64).reshape(-1, nf)
     return arr, problems

@@ -32,13 +32,18 @@ class AlexNet(nn.Module):
         c = [scaled(v, width) for v in (64, 192, 384, 256, 256)]
         pad1, pool_pad = (2, 0) if release_padding else (5, 1)
         self.features = nn.Sequential(
-            nn.Conv2d(in_channels, c[0], 11, stride=4, padding=pad1), nn.ReLU(inplace=True),
+            nn.Conv2d(in_channels, c[0], 11, stride=4, padding=pad1),
+            nn.ReLU(inplace=True),
             nn.MaxPool2d(3, stride=2, padding=pool_pad),
-            nn.Conv2d(c[0], c[1], 5, padding=2), nn.ReLU(inplace=True),
+            nn.Conv2d(c[0], c[1], 5, padding=2),
+            nn.ReLU(inplace=True),
             nn.MaxPool2d(3, stride=2, padding=pool_pad),
-            nn.Conv2d(c[1], c[2], 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(c[2], c[3], 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(c[3], c[4], 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(c[1], c[2], 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c[2], c[3], 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c[3], c[4], 3, padding=1),
+            nn.ReLU(inplace=True),
             nn.MaxPool2d(3, stride=2, padding=pool_pad),
         )
         self.out_channels = c[4]
@@ -60,14 +65,22 @@ class AlexNetGKNet(DeconvGKNet):
 
     input_minimum = 64
 
-    def __init__(self, heads: Mapping[str, int], *, width: float = 1.0, head_conv: int = 64,
-                 non_local: bool = True, in_channels: int = 3) -> None:
+    def __init__(
+        self,
+        heads: Mapping[str, int],
+        *,
+        width: float = 1.0,
+        head_conv: int = 64,
+        non_local: bool = True,
+        in_channels: int = 3,
+    ) -> None:
         super().__init__()
         trunk = AlexNet(width=width, in_channels=in_channels, release_padding=True)
         self.features = trunk.features
         self.imagenet_classifier_params = trunk.imagenet_classifier_params
-        self._add_neck_and_heads(heads, trunk.out_channels, scaled(256, width), head_conv, non_local=non_local,
-                                 first_padding=0)
+        self._add_neck_and_heads(
+            heads, trunk.out_channels, scaled(256, width), head_conv, non_local=non_local, first_padding=0
+        )
 
     def backbone_modules(self) -> list[nn.Module]:
         return [self.features]

@@ -81,12 +81,16 @@ def select_implementation(requested: str = "torch") -> str:
     it imports, else "torch".
     """
     if requested not in IMPLEMENTATIONS:
-        raise ValueError(f"deformable convolution implementation must be one of {IMPLEMENTATIONS}, got {requested!r}")
+        raise ValueError(
+            f"deformable convolution implementation must be one of {IMPLEMENTATIONS}, got {requested!r}"
+        )
     if requested == "torch":
         return "torch"
     available = _torchvision_deform_conv2d() is not None
     if requested == "torchvision" and not available:
-        raise RuntimeError("implementation 'torchvision' asked for, but torchvision.ops.deform_conv2d does not import")
+        raise RuntimeError(
+            "implementation 'torchvision' asked for, but torchvision.ops.deform_conv2d does not import"
+        )
     return "torchvision" if available else "torch"
 
 
@@ -104,8 +108,9 @@ def _autocast_dtype(device_type: str) -> torch.dtype | None:
         return torch.get_autocast_cpu_dtype() if device_type == "cpu" else torch.get_autocast_gpu_dtype()
 
 
-def _sampling_plan(offset: Tensor, mask: Tensor, *, in_size: tuple[int, int], kernel: tuple[int, int],
-                   padding: int) -> tuple[Tensor, Tensor]:
+def _sampling_plan(
+    offset: Tensor, mask: Tensor, *, in_size: tuple[int, int], kernel: tuple[int, int], padding: int
+) -> tuple[Tensor, Tensor]:
     """Corner indices and weights of every sample.
 
     offset (B, 2K, Ho, Wo), mask (B, K, Ho, Wo) -> index (B * Ho * Wo, K, 4) int32 (int64 for
@@ -126,8 +131,12 @@ def _sampling_plan(offset: Tensor, mask: Tensor, *, in_size: tuple[int, int], ke
     dy, dx = dy_dx[..., 0], dy_dx[..., 1]
     mask = mask.permute(0, 2, 3, 1).contiguous()
     tap = torch.arange(taps, device=device)
-    rows = (torch.arange(out_h, device=device, dtype=dtype) - padding).view(out_h, 1, 1) + (tap // kw).to(dtype)
-    cols = (torch.arange(out_w, device=device, dtype=dtype) - padding).view(1, out_w, 1) + (tap % kw).to(dtype)
+    rows = (torch.arange(out_h, device=device, dtype=dtype) - padding).view(out_h, 1, 1) + (tap // kw).to(
+        dtype
+    )
+    cols = (torch.arange(out_w, device=device, dtype=dtype) - padding).view(1, out_w, 1) + (tap % kw).to(
+        dtype
+    )
     py = rows + dy
     px = cols + dx
     y0 = py.detach().floor()
@@ -146,14 +155,17 @@ def _sampling_plan(offset: Tensor, mask: Tensor, *, in_size: tuple[int, int], ke
     index_dtype = torch.int32 if pixels < 2**31 else torch.int64
     top_left = (y0 + 1).clamp_(0, in_h).to(index_dtype) * padded_w + (x0 + 1).clamp_(0, in_w).to(index_dtype)
     if batch > 1:
-        top_left += (torch.arange(batch, device=device, dtype=index_dtype) * (pixels // batch)).view(batch, 1, 1, 1)
+        top_left += (torch.arange(batch, device=device, dtype=index_dtype) * (pixels // batch)).view(
+            batch, 1, 1, 1
+        )
     corners = torch.tensor([0, 1, padded_w, padded_w + 1], device=device, dtype=index_dtype)
     index = top_left.unsqueeze(-1) + corners
     return index.reshape(-1, taps, 4), weight.reshape(-1, taps, 4)
 
 
-def _columns_then_weight(table: Tensor, index: Tensor, sample_weight: Tensor, weight: Tensor,
-                         bias: Tensor | None) -> Tensor:
+def _columns_then_weight(
+    table: Tensor, index: Tensor, sample_weight: Tensor, weight: Tensor, bias: Tensor | None
+) -> Tensor:
     """Inference form: sampled columns (pixels, K * C) x weight (K * C, O), chunked over pixels.
 
     table (B * (H + 2) * (W + 2), C); index / sample_weight (P, K, 4) -> (P, O).
@@ -169,8 +181,12 @@ def _columns_then_weight(table: Tensor, index: Tensor, sample_weight: Tensor, we
     for start in range(0, pixels, chunk):
         stop = min(start + chunk, pixels)
         with torch.autocast(table.device.type, enabled=False):
-            columns = F.embedding_bag(flat_index[start * taps:stop * taps], table, mode="sum",
-                                      per_sample_weights=flat_weight[start * taps:stop * taps])
+            columns = F.embedding_bag(
+                flat_index[start * taps : stop * taps],
+                table,
+                mode="sum",
+                per_sample_weights=flat_weight[start * taps : stop * taps],
+            )
         columns = columns.view(stop - start, taps * channels)
         if out is None:
             out = (columns[:1] @ matrix).new_empty(pixels, out_channels)  # the dtype autocast gives
@@ -182,8 +198,9 @@ def _columns_then_weight(table: Tensor, index: Tensor, sample_weight: Tensor, we
     return out if bias is None else out.add_(bias.to(out.dtype))
 
 
-def _weight_then_sampling(table: Tensor, index: Tensor, sample_weight: Tensor, weight: Tensor,
-                          bias: Tensor | None) -> Tensor:
+def _weight_then_sampling(
+    table: Tensor, index: Tensor, sample_weight: Tensor, weight: Tensor, bias: Tensor | None
+) -> Tensor:
     """Training form: Y = table @ weight (B * (H + 2) * (W + 2), K * O), then one bag of 4K rows of Y
     per pixel.
 
@@ -195,14 +212,26 @@ def _weight_then_sampling(table: Tensor, index: Tensor, sample_weight: Tensor, w
     projected = (table @ matrix).view(-1, out_channels)  # row (pixel, k)
     tap = torch.arange(taps, device=index.device).view(1, taps, 1)
     with torch.autocast(table.device.type, enabled=False):
-        out = F.embedding_bag((index.long() * taps + tap).view(pixels, taps * 4), projected.to(sample_weight.dtype),
-                              mode="sum", per_sample_weights=sample_weight.view(pixels, taps * 4))
+        out = F.embedding_bag(
+            (index.long() * taps + tap).view(pixels, taps * 4),
+            projected.to(sample_weight.dtype),
+            mode="sum",
+            per_sample_weights=sample_weight.view(pixels, taps * 4),
+        )
     out = out.to(projected.dtype)
     return out if bias is None else out + bias.to(out.dtype)
 
 
-def deform_conv2d(input: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, bias: Tensor | None = None, *,
-                  padding: int = 1, implementation: str = "torch") -> Tensor:
+def deform_conv2d(
+    input: Tensor,
+    offset: Tensor,
+    mask: Tensor,
+    weight: Tensor,
+    bias: Tensor | None = None,
+    *,
+    padding: int = 1,
+    implementation: str = "torch",
+) -> Tensor:
     """Modulated deformable convolution, stride 1, dilation 1, one deformable group (see the module
     docstring for the exact formula and the border rule).
 
@@ -222,17 +251,23 @@ def deform_conv2d(input: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, b
         copies, about a third of the time at 64 channels, 128 x 128 on a CPU).
     """
     if input.dim() != 4 or weight.dim() != 4:
-        raise ValueError(f"input must be (B, C, H, W) and weight (O, C, kh, kw), got {tuple(input.shape)} and {tuple(weight.shape)}")
+        raise ValueError(
+            f"input must be (B, C, H, W) and weight (O, C, kh, kw), got {tuple(input.shape)} and {tuple(weight.shape)}"
+        )
     batch, channels, in_h, in_w = input.shape
     out_channels, weight_channels, kh, kw = weight.shape
     if weight_channels != channels:
         raise ValueError(f"weight has {weight_channels} input channels, the input {channels}")
     out_h, out_w = in_h + 2 * padding - kh + 1, in_w + 2 * padding - kw + 1
     if out_h < 1 or out_w < 1:
-        raise ValueError(f"a {kh} x {kw} kernel with padding {padding} leaves no output for a {in_h} x {in_w} input")
+        raise ValueError(
+            f"a {kh} x {kw} kernel with padding {padding} leaves no output for a {in_h} x {in_w} input"
+        )
     taps = kh * kw
     if tuple(offset.shape) != (batch, 2 * taps, out_h, out_w):
-        raise ValueError(f"offset must be {(batch, 2 * taps, out_h, out_w)} (dy, dx of each of {taps} taps), got {tuple(offset.shape)}")
+        raise ValueError(
+            f"offset must be {(batch, 2 * taps, out_h, out_w)} (dy, dx of each of {taps} taps), got {tuple(offset.shape)}"
+        )
     if tuple(mask.shape) != (batch, taps, out_h, out_w):
         raise ValueError(f"mask must be {(batch, taps, out_h, out_w)}, got {tuple(mask.shape)}")
     if bias is not None and tuple(bias.shape) != (out_channels,):
@@ -246,8 +281,9 @@ def deform_conv2d(input: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, b
     amp_dtype = _autocast_dtype(input.device.type)
     dtype = torch.float32 if amp_dtype is not None else input.dtype
     with torch.autocast(input.device.type, enabled=False):
-        index, sample_weight = _sampling_plan(offset.to(dtype), mask.to(dtype), in_size=(in_h, in_w),
-                                              kernel=(kh, kw), padding=padding)
+        index, sample_weight = _sampling_plan(
+            offset.to(dtype), mask.to(dtype), in_size=(in_h, in_w), kernel=(kh, kw), padding=padding
+        )
     # channels-last rows with a zero border (a view of a permuted tensor would gather strided rows);
     # only the border is zeroed: a fresh buffer's first touch is its cost
     table = input.new_empty((batch, in_h + 2, in_w + 2, channels), dtype=dtype)
@@ -258,7 +294,8 @@ def deform_conv2d(input: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, b
     if amp_dtype is None:
         weight = weight.to(dtype)
     needs_grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in (input, offset, mask, weight, bias))
+        t is not None and t.requires_grad for t in (input, offset, mask, weight, bias)
+    )
     evaluate = _weight_then_sampling if needs_grad else _columns_then_weight
     out = evaluate(table, index, sample_weight, weight, bias)
     out = out.view(batch, out_h, out_w, out_channels).permute(0, 3, 1, 2)  # channels_last strides
@@ -289,17 +326,33 @@ class DCN(nn.Module):
     group); the arguments are kept for the release's call signature and anything else is refused.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int] = 3,
-                 stride: int | tuple[int, int] = 1, padding: int | tuple[int, int] = 1,
-                 dilation: int | tuple[int, int] = 1, deformable_groups: int = 1, *,
-                 implementation: str = "torch") -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | tuple[int, int] = 3,
+        stride: int | tuple[int, int] = 1,
+        padding: int | tuple[int, int] = 1,
+        dilation: int | tuple[int, int] = 1,
+        deformable_groups: int = 1,
+        *,
+        implementation: str = "torch",
+    ) -> None:
         super().__init__()
-        for name, value, wanted in (("kernel_size", kernel_size, (3, 3)), ("stride", stride, (1, 1)),
-                                    ("padding", padding, (1, 1)), ("dilation", dilation, (1, 1))):
+        for name, value, wanted in (
+            ("kernel_size", kernel_size, (3, 3)),
+            ("stride", stride, (1, 1)),
+            ("padding", padding, (1, 1)),
+            ("dilation", dilation, (1, 1)),
+        ):
             if _pair(value) != wanted:
-                raise ValueError(f"DCN supports only {name}={wanted[0]} (the GKNet release's setting), got {value!r}")
+                raise ValueError(
+                    f"DCN supports only {name}={wanted[0]} (the GKNet release's setting), got {value!r}"
+                )
         if deformable_groups != 1:
-            raise ValueError(f"DCN supports only deformable_groups=1 (the GKNet release's setting), got {deformable_groups!r}")
+            raise ValueError(
+                f"DCN supports only deformable_groups=1 (the GKNet release's setting), got {deformable_groups!r}"
+            )
         select_implementation(implementation)  # refuses an unknown name now rather than at forward
         self.in_channels = in_channels
         self.out_channels = out_channels
@@ -329,7 +382,9 @@ class DCN(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         offset, mask = self.offset_and_mask(x)
-        return deform_conv2d(x, offset, mask, self.weight, self.bias, padding=1, implementation=self.implementation)
+        return deform_conv2d(
+            x, offset, mask, self.weight, self.bias, padding=1, implementation=self.implementation
+        )
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel_size=3, padding=1, implementation={self.implementation!r}"

@@ -36,7 +36,16 @@ from gknet.models.heads import ReleaseHeads
 from gknet.models.layers import INPUT_MULTIPLE, bilinear_upsampler, bn, check_input, init_convs, scaled
 from gknet.models.nonlocal_block import ReleaseNonLocalBlock
 
-__all__ = ["DLA", "DLANeck", "DLAUp", "IDAUp", "AggregationConv", "DeformAggregation", "DLASegGKNet", "dla34_channels"]
+__all__ = [
+    "DLA",
+    "DLANeck",
+    "DLAUp",
+    "IDAUp",
+    "AggregationConv",
+    "DeformAggregation",
+    "DLASegGKNet",
+    "dla34_channels",
+]
 
 #: DLA-34's levels and channels.
 DLA34_LEVELS = (1, 1, 1, 2, 2, 1)
@@ -89,8 +98,17 @@ class Tree(nn.Module):
     ``level_root``) the downsampled input of the stage.
     """
 
-    def __init__(self, levels: int, in_channels: int, out_channels: int, stride: int = 1, *,
-                 level_root: bool = False, root_dim: int = 0, residual_root: bool = False) -> None:
+    def __init__(
+        self,
+        levels: int,
+        in_channels: int,
+        out_channels: int,
+        stride: int = 1,
+        *,
+        level_root: bool = False,
+        root_dim: int = 0,
+        residual_root: bool = False,
+    ) -> None:
         super().__init__()
         if root_dim == 0:
             root_dim = 2 * out_channels
@@ -104,12 +122,21 @@ class Tree(nn.Module):
             self.root = Root(root_dim, out_channels, residual=residual_root)
         else:
             self.tree1 = Tree(levels - 1, in_channels, out_channels, stride, residual_root=residual_root)
-            self.tree2 = Tree(levels - 1, out_channels, out_channels, 1, root_dim=root_dim + out_channels,
-                              residual_root=residual_root)
+            self.tree2 = Tree(
+                levels - 1,
+                out_channels,
+                out_channels,
+                1,
+                root_dim=root_dim + out_channels,
+                residual_root=residual_root,
+            )
         self.downsample = nn.MaxPool2d(stride, stride=stride) if stride > 1 else None
         # the residual projection is only consumed by a block (levels == 1); see module docstring
-        self.project = (nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride=1, bias=False), bn(out_channels))
-                        if in_channels != out_channels and levels == 1 else None)
+        self.project = (
+            nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride=1, bias=False), bn(out_channels))
+            if in_channels != out_channels and levels == 1
+            else None
+        )
 
     def forward(self, x: torch.Tensor, children: list[torch.Tensor] | None = None) -> torch.Tensor:
         children = [] if children is None else children
@@ -129,9 +156,18 @@ class Tree(nn.Module):
 def _conv_level(in_channels: int, out_channels: int, convs: int, stride: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(convs):
-        layers += [nn.Conv2d(in_channels if i == 0 else out_channels, out_channels, 3,
-                             stride=stride if i == 0 else 1, padding=1, bias=False),
-                   bn(out_channels), nn.ReLU(inplace=True)]
+        layers += [
+            nn.Conv2d(
+                in_channels if i == 0 else out_channels,
+                out_channels,
+                3,
+                stride=stride if i == 0 else 1,
+                padding=1,
+                bias=False,
+            ),
+            bn(out_channels),
+            nn.ReLU(inplace=True),
+        ]
     return nn.Sequential(*layers)
 
 
@@ -143,17 +179,23 @@ class DLA(nn.Module):
     load by name.
     """
 
-    def __init__(self, levels: Sequence[int] = (1, 1, 1, 2, 2, 1),
-                 channels: Sequence[int] = (16, 32, 64, 128, 256, 512), *,
-                 in_channels: int = 3, residual_root: bool = False) -> None:
+    def __init__(
+        self,
+        levels: Sequence[int] = (1, 1, 1, 2, 2, 1),
+        channels: Sequence[int] = (16, 32, 64, 128, 256, 512),
+        *,
+        in_channels: int = 3,
+        residual_root: bool = False,
+    ) -> None:
         super().__init__()
         if len(levels) != 6 or len(channels) != 6:
             raise ValueError("DLA takes 6 levels and 6 channel counts")
         c = list(channels)
         self.channels = c
         self.strides = [1, 2, 4, 8, 16, 32]
-        self.base_layer = nn.Sequential(nn.Conv2d(in_channels, c[0], 7, stride=1, padding=3, bias=False),
-                                        bn(c[0]), nn.ReLU(inplace=True))
+        self.base_layer = nn.Sequential(
+            nn.Conv2d(in_channels, c[0], 7, stride=1, padding=3, bias=False), bn(c[0]), nn.ReLU(inplace=True)
+        )
         self.level0 = _conv_level(c[0], c[0], levels[0], 1)
         self.level1 = _conv_level(c[0], c[1], levels[1], 2)
         self.level2 = Tree(levels[2], c[1], c[2], 2, level_root=False, residual_root=residual_root)
@@ -199,7 +241,9 @@ class DeformAggregation(nn.Module):
         from gknet.models.dcn import DCN
 
         self.actf = nn.Sequential(bn(out_channels), nn.ReLU(inplace=True))
-        self.conv = DCN(in_channels, out_channels, kernel_size=3, stride=1, padding=1, dilation=1, deformable_groups=1)
+        self.conv = DCN(
+            in_channels, out_channels, kernel_size=3, stride=1, padding=1, dilation=1, deformable_groups=1
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.actf(self.conv(x))
@@ -217,8 +261,14 @@ class IDAUp(nn.Module):
     builds the ``proj_i`` and ``node_i`` convolutions (plain or deformable).
     """
 
-    def __init__(self, out_channels: int, channels: Sequence[int], up_factors: Sequence[int], *,
-                 node: NodeFactory = AggregationConv) -> None:
+    def __init__(
+        self,
+        out_channels: int,
+        channels: Sequence[int],
+        up_factors: Sequence[int],
+        *,
+        node: NodeFactory = AggregationConv,
+    ) -> None:
         super().__init__()
         for i in range(1, len(channels)):
             f = int(up_factors[i])
@@ -237,8 +287,14 @@ class DLAUp(nn.Module):
     """DLA-up: IDA steps from the deepest level towards ``first_level``; returns the aggregated map
     of each step, finest first (strides 4, 8, 16, 32 for first_level 2)."""
 
-    def __init__(self, first_level: int, channels: Sequence[int], scales: Sequence[int], *,
-                 node: NodeFactory = AggregationConv) -> None:
+    def __init__(
+        self,
+        first_level: int,
+        channels: Sequence[int],
+        scales: Sequence[int],
+        *,
+        node: NodeFactory = AggregationConv,
+    ) -> None:
         super().__init__()
         self.first_level = first_level
         chans = list(channels)
@@ -247,8 +303,8 @@ class DLAUp(nn.Module):
         for i in range(len(chans) - 1):
             j = len(chans) - i - 2
             setattr(self, f"ida_{i}", IDAUp(chans[j], in_ch[j:], [s // sc[j] for s in sc[j:]], node=node))
-            sc[j + 1:] = [sc[j]] * (len(sc) - j - 1)
-            in_ch[j + 1:] = [chans[j]] * (len(in_ch) - j - 1)
+            sc[j + 1 :] = [sc[j]] * (len(sc) - j - 1)
+            in_ch[j + 1 :] = [chans[j]] * (len(in_ch) - j - 1)
 
     def forward(self, layers: list[torch.Tensor]) -> list[torch.Tensor]:
         layers = list(layers)
@@ -263,15 +319,27 @@ class DLAUp(nn.Module):
 class DLANeck(nn.Module):
     """CenterNet's DLASeg neck: DLA-up, then IDA-up of the stride 4 / 8 / 16 results -> stride 4."""
 
-    def __init__(self, channels: Sequence[int], *, first_level: int = 2, last_level: int = 5,
-                 node: NodeFactory = AggregationConv) -> None:
+    def __init__(
+        self,
+        channels: Sequence[int],
+        *,
+        first_level: int = 2,
+        last_level: int = 5,
+        node: NodeFactory = AggregationConv,
+    ) -> None:
         super().__init__()
         c = list(channels)
         self.first_level, self.last_level = first_level, last_level
-        self.dla_up = DLAUp(first_level, c[first_level:], [2**i for i in range(len(c) - first_level)], node=node)
+        self.dla_up = DLAUp(
+            first_level, c[first_level:], [2**i for i in range(len(c) - first_level)], node=node
+        )
         self.out_channels = c[first_level]
-        self.ida_up = IDAUp(self.out_channels, c[first_level:last_level],
-                            [2**i for i in range(last_level - first_level)], node=node)
+        self.ida_up = IDAUp(
+            self.out_channels,
+            c[first_level:last_level],
+            [2**i for i in range(last_level - first_level)],
+            node=node,
+        )
         init_convs(self)  # leaves the bilinear ConvTranspose2d untouched
 
     def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
@@ -299,8 +367,15 @@ class DLASegGKNet(ReleaseHeads, nn.Module):
 
     input_multiple = INPUT_MULTIPLE
 
-    def __init__(self, heads: Mapping[str, int], *, width: float = 1.0, head_conv: int = 256,
-                 non_local: bool = True, in_channels: int = 3) -> None:
+    def __init__(
+        self,
+        heads: Mapping[str, int],
+        *,
+        width: float = 1.0,
+        head_conv: int = 256,
+        non_local: bool = True,
+        in_channels: int = 3,
+    ) -> None:
         super().__init__()
         c = dla34_channels(width)
         self.base = DLA(DLA34_LEVELS, c, in_channels=in_channels)
@@ -314,8 +389,12 @@ class DLASegGKNet(ReleaseHeads, nn.Module):
 
     def part_modules(self) -> dict[str, list[nn.Module]]:
         """Modules by part, for :func:`gknet.models.registry.parameter_breakdown`."""
-        return {"base": [self.base], "neck": [self.dla_up, self.ida_up], "non_local": [self.non_local],
-                "heads": list(self.heads.values())}
+        return {
+            "base": [self.base],
+            "neck": [self.dla_up, self.ida_up],
+            "non_local": [self.non_local],
+            "heads": list(self.heads.values()),
+        }
 
     @property
     def imagenet_classifier_params(self) -> int:

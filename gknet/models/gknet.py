@@ -37,8 +37,15 @@ class GKNet(nn.Module):
 
     input_multiple = INPUT_MULTIPLE
 
-    def __init__(self, base: nn.Module, neck: nn.Module, heads: Mapping[str, int], *, head_conv: int,
-                 non_local: bool = True) -> None:
+    def __init__(
+        self,
+        base: nn.Module,
+        neck: nn.Module,
+        heads: Mapping[str, int],
+        *,
+        head_conv: int,
+        non_local: bool = True,
+    ) -> None:
         super().__init__()
         self.base = base
         self.neck = neck
@@ -50,7 +57,12 @@ class GKNet(nn.Module):
 
     def part_modules(self) -> dict[str, list[nn.Module]]:
         """Modules by part, for :func:`gknet.models.registry.parameter_breakdown`."""
-        return {"base": [self.base], "neck": [self.neck], "non_local": [self.non_local], "heads": [self.heads]}
+        return {
+            "base": [self.base],
+            "neck": [self.neck],
+            "non_local": [self.non_local],
+            "heads": [self.heads],
+        }
 
     @property
     def imagenet_classifier_params(self) -> int:

@@ -19,8 +19,15 @@ from collections.abc import Mapping
 import torch
 import torch.nn as nn
 
-__all__ = ["HEATMAP_HEADS", "VALIDATION_HEADS", "HEATMAP_BIAS", "gknet_heads", "make_head", "init_head_biases",
-           "ReleaseHeads"]
+__all__ = [
+    "HEATMAP_HEADS",
+    "VALIDATION_HEADS",
+    "HEATMAP_BIAS",
+    "gknet_heads",
+    "make_head",
+    "init_head_biases",
+    "ReleaseHeads",
+]
 
 #: Heads that are heatmaps (focal loss, bias prior).
 HEATMAP_HEADS = ("lm", "rm", "ct")
@@ -35,7 +42,15 @@ def gknet_heads(num_classes: int, *, ct_offset: bool = False) -> dict[str, int]:
     centre offset every release network has (trained, never read by the decoder)."""
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
-    heads = {"lm": num_classes, "rm": num_classes, "lm_tag": 1, "rm_tag": 1, "lm_reg": 2, "rm_reg": 2, "ct": 1}
+    heads = {
+        "lm": num_classes,
+        "rm": num_classes,
+        "lm_tag": 1,
+        "rm_tag": 1,
+        "lm_reg": 2,
+        "rm_reg": 2,
+        "ct": 1,
+    }
     if ct_offset:
         heads["ct_reg"] = 2
     return heads
@@ -49,8 +64,11 @@ def init_head_biases(name: str, last: nn.Conv2d) -> None:
 
 def make_head(in_channels: int, head_conv: int, out_channels: int, *, name: str) -> nn.Sequential:
     """3x3 conv + ReLU + 1x1 conv; keys ``0.weight``, ``0.bias``, ``2.weight``, ``2.bias``."""
-    head = nn.Sequential(nn.Conv2d(in_channels, head_conv, 3, padding=1, bias=True), nn.ReLU(inplace=True),
-                         nn.Conv2d(head_conv, out_channels, 1, bias=True))
+    head = nn.Sequential(
+        nn.Conv2d(in_channels, head_conv, 3, padding=1, bias=True),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(head_conv, out_channels, 1, bias=True),
+    )
     with torch.no_grad():
         head[0].bias.zero_()
     init_head_biases(name, head[2])

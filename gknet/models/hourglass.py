@@ -51,9 +51,13 @@ HOURGLASS_INPUT_MULTIPLE = 128
 class Convolution(nn.Module):
     """k x k conv + BN + ReLU (``with_bn=False``: conv with bias + ReLU); names ``conv``, ``bn``."""
 
-    def __init__(self, k: int, in_channels: int, out_channels: int, stride: int = 1, *, with_bn: bool = True) -> None:
+    def __init__(
+        self, k: int, in_channels: int, out_channels: int, stride: int = 1, *, with_bn: bool = True
+    ) -> None:
         super().__init__()
-        self.conv = nn.Conv2d(in_channels, out_channels, k, stride=stride, padding=(k - 1) // 2, bias=not with_bn)
+        self.conv = nn.Conv2d(
+            in_channels, out_channels, k, stride=stride, padding=(k - 1) // 2, bias=not with_bn
+        )
         self.bn: nn.Module = nn.BatchNorm2d(out_channels) if with_bn else nn.Identity()
         self.relu = nn.ReLU(inplace=True)
 
@@ -71,9 +75,14 @@ class Residual(nn.Module):
         self.relu1 = nn.ReLU(inplace=True)
         self.conv2 = nn.Conv2d(out_channels, out_channels, 3, padding=1, bias=False)
         self.bn2 = nn.BatchNorm2d(out_channels)
-        self.skip: nn.Module = (nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False),
-                                              nn.BatchNorm2d(out_channels))
-                                if stride != 1 or in_channels != out_channels else nn.Identity())
+        self.skip: nn.Module = (
+            nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False),
+                nn.BatchNorm2d(out_channels),
+            )
+            if stride != 1 or in_channels != out_channels
+            else nn.Identity()
+        )
         self.relu = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -81,14 +90,19 @@ class Residual(nn.Module):
         return self.relu(y + self.skip(x))
 
 
-def _blocks(in_channels: int, out_channels: int, count: int, *, stride: int = 1, out_last: bool = False) -> nn.Sequential:
+def _blocks(
+    in_channels: int, out_channels: int, count: int, *, stride: int = 1, out_last: bool = False
+) -> nn.Sequential:
     """``count`` residual blocks; the channel change (and stride) on the first block, or with
     ``out_last`` on the last one (CornerNet's ``make_layer_revr``)."""
     if out_last:
-        layers = [Residual(in_channels, in_channels) for _ in range(count - 1)] + [Residual(in_channels, out_channels)]
+        layers = [Residual(in_channels, in_channels) for _ in range(count - 1)] + [
+            Residual(in_channels, out_channels)
+        ]
     else:
-        layers = [Residual(in_channels, out_channels, stride)] + [Residual(out_channels, out_channels)
-                                                                   for _ in range(count - 1)]
+        layers = [Residual(in_channels, out_channels, stride)] + [
+            Residual(out_channels, out_channels) for _ in range(count - 1)
+        ]
     return nn.Sequential(*layers)
 
 
@@ -100,8 +114,9 @@ class HourglassModule(nn.Module):
         cur, nxt = dims[0], dims[1]
         self.up1 = _blocks(cur, cur, blocks[0])
         self.low1 = _blocks(cur, nxt, blocks[0], stride=2)
-        self.low2: nn.Module = (HourglassModule(levels - 1, dims[1:], blocks[1:]) if levels > 1
-                                else _blocks(nxt, nxt, blocks[1]))
+        self.low2: nn.Module = (
+            HourglassModule(levels - 1, dims[1:], blocks[1:]) if levels > 1 else _blocks(nxt, nxt, blocks[1])
+        )
         self.low3 = _blocks(nxt, cur, blocks[0], out_last=True)
         self.up2 = nn.Upsample(scale_factor=2)  # nearest
 
@@ -110,7 +125,9 @@ class HourglassModule(nn.Module):
 
 
 def _kp_head(in_channels: int, mid_channels: int, out_channels: int, *, name: str) -> nn.Sequential:
-    head = nn.Sequential(Convolution(3, in_channels, mid_channels, with_bn=False), nn.Conv2d(mid_channels, out_channels, 1))
+    head = nn.Sequential(
+        Convolution(3, in_channels, mid_channels, with_bn=False), nn.Conv2d(mid_channels, out_channels, 1)
+    )
     init_head_biases(name, head[1])
     return head
 
@@ -120,8 +137,15 @@ class HourglassGKNet(nn.Module):
 
     input_multiple = HOURGLASS_INPUT_MULTIPLE
 
-    def __init__(self, heads: Mapping[str, int], *, stacks: int = 2, width: float = 1.0, non_local: bool = True,
-                 in_channels: int = 3) -> None:
+    def __init__(
+        self,
+        heads: Mapping[str, int],
+        *,
+        stacks: int = 2,
+        width: float = 1.0,
+        non_local: bool = True,
+        in_channels: int = 3,
+    ) -> None:
         super().__init__()
         if stacks < 1:
             raise ValueError(f"an hourglass needs at least one stack, got {stacks}")
@@ -130,18 +154,30 @@ class HourglassGKNet(nn.Module):
         self.stacks = stacks
         self.head_names = tuple(heads)
         self.feature_channels = cnv
-        self.pre = nn.Sequential(Convolution(7, in_channels, scaled(128, width), stride=2),
-                                 Residual(scaled(128, width), cur, stride=2))
+        self.pre = nn.Sequential(
+            Convolution(7, in_channels, scaled(128, width), stride=2),
+            Residual(scaled(128, width), cur, stride=2),
+        )
         self.kps = nn.ModuleList([HourglassModule(5, dims, HOURGLASS_BLOCKS) for _ in range(stacks)])
         self.cnvs = nn.ModuleList([Convolution(3, cur, cnv) for _ in range(stacks)])
         self.inters = nn.ModuleList([Residual(cur, cur) for _ in range(stacks - 1)])
-        self.inters_ = nn.ModuleList([nn.Sequential(nn.Conv2d(cur, cur, 1, bias=False), nn.BatchNorm2d(cur))
-                                      for _ in range(stacks - 1)])
-        self.cnvs_ = nn.ModuleList([nn.Sequential(nn.Conv2d(cnv, cur, 1, bias=False), nn.BatchNorm2d(cur))
-                                    for _ in range(stacks - 1)])
+        self.inters_ = nn.ModuleList(
+            [
+                nn.Sequential(nn.Conv2d(cur, cur, 1, bias=False), nn.BatchNorm2d(cur))
+                for _ in range(stacks - 1)
+            ]
+        )
+        self.cnvs_ = nn.ModuleList(
+            [
+                nn.Sequential(nn.Conv2d(cnv, cur, 1, bias=False), nn.BatchNorm2d(cur))
+                for _ in range(stacks - 1)
+            ]
+        )
         self.non_local: nn.Module = ReleaseNonLocalBlock(cnv) if non_local else nn.Identity()
         for name, channels in heads.items():
-            self.add_module(name, nn.ModuleList([_kp_head(cnv, cur, channels, name=name) for _ in range(stacks)]))
+            self.add_module(
+                name, nn.ModuleList([_kp_head(cnv, cur, channels, name=name) for _ in range(stacks)])
+            )
         self.relu = nn.ReLU(inplace=True)
 
     @property
@@ -152,8 +188,12 @@ class HourglassGKNet(nn.Module):
     def part_modules(self) -> dict[str, list[nn.Module]]:
         """Modules by part, for :func:`gknet.models.registry.parameter_breakdown` (no neck: the
         hourglass ends at stride 4)."""
-        return {"base": [self.pre, self.kps, self.cnvs, self.inters, self.inters_, self.cnvs_], "neck": [],
-                "non_local": [self.non_local], "heads": [getattr(self, n) for n in self.head_names]}
+        return {
+            "base": [self.pre, self.kps, self.cnvs, self.inters, self.inters_, self.cnvs_],
+            "neck": [],
+            "non_local": [self.non_local],
+            "heads": [getattr(self, n) for n in self.head_names],
+        }
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor] | list[dict[str, torch.Tensor]]:
         check_input(x, self.input_multiple)
@@ -165,7 +205,12 @@ class HourglassGKNet(nn.Module):
             last = s == self.stacks - 1
             if last or all_stacks:  # an earlier stack's heads only matter to the training loss
                 coupled = self.non_local(cnv) if last else cnv
-                outs.append({n: getattr(self, n)[s](cnv if n in VALIDATION_HEADS else coupled) for n in self.head_names})
+                outs.append(
+                    {
+                        n: getattr(self, n)[s](cnv if n in VALIDATION_HEADS else coupled)
+                        for n in self.head_names
+                    }
+                )
             if not last:
                 inter = self.inters[s](self.relu(self.inters_[s](inter) + self.cnvs_[s](cnv)))
         return outs if all_stacks else outs[-1]

@@ -6,8 +6,17 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["STRIDE", "INPUT_MULTIPLE", "fc_classifier_params", "scaled", "bn", "init_convs", "bilinear_kernel", "bilinear_upsampler",
-           "check_input"]
+__all__ = [
+    "STRIDE",
+    "INPUT_MULTIPLE",
+    "fc_classifier_params",
+    "scaled",
+    "bn",
+    "init_convs",
+    "bilinear_kernel",
+    "bilinear_upsampler",
+    "check_input",
+]
 
 #: Output stride of every architecture.
 STRIDE = 4
@@ -61,8 +70,16 @@ def bilinear_upsampler(channels: int, factor: int, *, grouped: bool) -> nn.ConvT
     grouped: one filter per channel (CenterNet's IDA-up); otherwise a full (C -> C) layer whose
     diagonal is bilinear and off-diagonal zero (the plain ResNet neck, made an exact upsampler).
     """
-    up = nn.ConvTranspose2d(channels, channels, 2 * factor, stride=factor, padding=factor // 2,
-                            output_padding=0, groups=channels if grouped else 1, bias=False)
+    up = nn.ConvTranspose2d(
+        channels,
+        channels,
+        2 * factor,
+        stride=factor,
+        padding=factor // 2,
+        output_padding=0,
+        groups=channels if grouped else 1,
+        bias=False,
+    )
     k = bilinear_kernel(2 * factor)
     with torch.no_grad():
         if grouped:
@@ -83,5 +100,8 @@ def check_input(x: torch.Tensor, multiple: int, *, minimum: int | None = None) -
     low = max(multiple, minimum or 0)
     if h % multiple or w % multiple or h < low or w < low:
         near = f"{max(low, round(h / multiple) * multiple)}x{max(low, round(w / multiple) * multiple)}"
-        raise ValueError(f"input height and width must be positive multiples of {multiple}"
-                         + (f" and at least {low}" if low > multiple else "") + f", got {h}x{w} (e.g. {near})")
+        raise ValueError(
+            f"input height and width must be positive multiples of {multiple}"
+            + (f" and at least {low}" if low > multiple else "")
+            + f", got {h}x{w} (e.g. {near})"
+        )

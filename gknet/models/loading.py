@@ -21,8 +21,15 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-__all__ = ["KEY_MAPS", "LoadReport", "PartialInitError", "load_init_weights", "RELEASE_KEY_MAPS", "RELEASE_DROPPED_KEYS",
-           "map_release_state_dict"]
+__all__ = [
+    "KEY_MAPS",
+    "LoadReport",
+    "PartialInitError",
+    "load_init_weights",
+    "RELEASE_KEY_MAPS",
+    "RELEASE_DROPPED_KEYS",
+    "map_release_state_dict",
+]
 
 #: Key maps: ordered (regex, replacement) pairs applied to each checkpoint key with re.sub.
 KEY_MAPS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -56,8 +63,10 @@ class LoadReport:
     missing: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        return (f"{self.path}: loaded {len(self.loaded)} tensors, skipped {len(self.skipped)}, "
-                f"{len(self.missing)} model tensors left at their initial values")
+        return (
+            f"{self.path}: loaded {len(self.loaded)} tensors, skipped {len(self.skipped)}, "
+            f"{len(self.missing)} model tensors left at their initial values"
+        )
 
     def __str__(self) -> str:
         return self.summary()
@@ -79,7 +88,9 @@ def _state_dict_of(obj: object, path: str) -> Mapping[str, object]:
             if isinstance(inner, Mapping):
                 return inner
         return obj
-    raise ValueError(f"{path}: expected a state dict (or a dict holding 'state_dict'), got {type(obj).__name__}")
+    raise ValueError(
+        f"{path}: expected a state dict (or a dict holding 'state_dict'), got {type(obj).__name__}"
+    )
 
 
 #: Why a checkpoint key has no counterpart here, by pattern (for the report).
@@ -90,9 +101,14 @@ _KNOWN_ABSENT = (
 )
 
 
-def load_init_weights(model: nn.Module, path: str | Path, *,
-                      key_map: str | Sequence[tuple[str, str]] | None = None, class_shift: int = 0,
-                      partial: bool = True) -> LoadReport:
+def load_init_weights(
+    model: nn.Module,
+    path: str | Path,
+    *,
+    key_map: str | Sequence[tuple[str, str]] | None = None,
+    class_shift: int = 0,
+    partial: bool = True,
+) -> LoadReport:
     """Initialise ``model`` from a local checkpoint, tensor by tensor; never downloads.
 
     The file is read with ``torch.load(weights_only=True)``; a dict holding ``state_dict`` (CenterNet
@@ -130,10 +146,16 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
     try:
         raw = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # a random file, a torn file, a pickle with code (weights_only refuses it)
-        raise ValueError(f"{p}: not a torch weights file that loads without running code ({type(exc).__name__})") from None
+        raise ValueError(
+            f"{p}: not a torch weights file that loads without running code ({type(exc).__name__})"
+        ) from None
     ckpt = _state_dict_of(raw, p)
     for key, value in ckpt.items():
-        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        if (
+            isinstance(value, torch.Tensor)
+            and value.is_floating_point()
+            and not bool(torch.isfinite(value).all())
+        ):
             raise ValueError(f"{p}: tensor {key!r} holds NaN or infinite values; refusing to start from it")
     target = model.state_dict()
     report = LoadReport(path=p)
@@ -149,8 +171,9 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
             why = next((w for pat, w in _KNOWN_ABSENT if re.search(pat, name)), None)
             report.skipped[str(key)] = f"no model tensor named {name!r}" + (f": {why}" if why else "")
         elif tuple(value.shape) != tuple(target[name].shape):
-            report.skipped[str(key)] = (f"shape {tuple(value.shape)} in the file, {tuple(target[name].shape)} "
-                                        f"in the model ({name})")
+            report.skipped[str(key)] = (
+                f"shape {tuple(value.shape)} in the file, {tuple(target[name].shape)} in the model ({name})"
+            )
         elif name in new:
             report.skipped[str(key)] = f"maps to {name!r}, already loaded from {source[name]!r}"
         else:
@@ -161,11 +184,17 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
     report.loaded = sorted(new)
     report.missing = sorted(k for k in target if k not in new)
     if not partial and (report.missing or report.skipped):
-        first = (f"model tensor {report.missing[0]!r} is not in the file" if report.missing else
-                 f"file tensor {next(iter(report.skipped))!r} is not used ({next(iter(report.skipped.values()))})")
-        raise PartialInitError(f"{p}: a partial init ({len(report.missing)} model tensors left at their initial values, "
-                               f"{len(report.skipped)} file tensors not used; first: {first}); pass --init-partial "
-                               "to accept it, or import a release checkpoint with gknet import-official", report)
+        first = (
+            f"model tensor {report.missing[0]!r} is not in the file"
+            if report.missing
+            else f"file tensor {next(iter(report.skipped))!r} is not used ({next(iter(report.skipped.values()))})"
+        )
+        raise PartialInitError(
+            f"{p}: a partial init ({len(report.missing)} model tensors left at their initial values, "
+            f"{len(report.skipped)} file tensors not used; first: {first}); pass --init-partial "
+            "to accept it, or import a release checkpoint with gknet import-official",
+            report,
+        )
     model.load_state_dict(new, strict=False)
     return report
 
@@ -174,9 +203,17 @@ def load_init_weights(model: nn.Module, path: str | Path, *,
 RELEASE_DROPPED_KEYS: dict[str, tuple[tuple[str, str], ...]] = {
     "dla34": (
         (r"^base\.fc\.", "the ImageNet classifier of the release's DLA (never used by its forward)"),
-        (r"^base\.level[34]\.project\.", "projection the release's DLA computes and never uses (not built here)"),
+        (
+            r"^base\.level[34]\.project\.",
+            "projection the release's DLA computes and never uses (not built here)",
+        ),
     ),
-    "resnet18": (), "resnet50": (), "vgg16": (), "alexnet": (), "hg52": (), "hg104": (),
+    "resnet18": (),
+    "resnet50": (),
+    "vgg16": (),
+    "alexnet": (),
+    "hg52": (),
+    "hg104": (),
 }
 
 
@@ -185,7 +222,7 @@ def _release_map(arch: str) -> Callable[[str], str | None]:
 
     def release_key(key: str) -> str | None:
         """Release state-dict key -> ours (None: not built here)."""
-        name = key[len("module."):] if key.startswith("module.") else key
+        name = key[len("module.") :] if key.startswith("module.") else key
         return None if any(re.search(pattern, name) for pattern, _ in dropped) else name
 
     release_key.__name__ = f"release_key_{arch}"
@@ -193,10 +230,14 @@ def _release_map(arch: str) -> Callable[[str], str | None]:
 
 
 #: Per release architecture: release key (``module.`` prefix allowed) -> our key, or None.
-RELEASE_KEY_MAPS: dict[str, Callable[[str], str | None]] = {arch: _release_map(arch) for arch in RELEASE_DROPPED_KEYS}
+RELEASE_KEY_MAPS: dict[str, Callable[[str], str | None]] = {
+    arch: _release_map(arch) for arch in RELEASE_DROPPED_KEYS
+}
 
 
-def map_release_state_dict(arch: str, state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+def map_release_state_dict(
+    arch: str, state: Mapping[str, torch.Tensor]
+) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     """A release state dict in our keys: ``(mapped, dropped)`` with ``dropped`` release key ->
     why it has no counterpart. Raises ValueError for an arch the release does not have."""
     if arch not in RELEASE_KEY_MAPS:
@@ -207,8 +248,11 @@ def map_release_state_dict(arch: str, state: Mapping[str, torch.Tensor]) -> tupl
     for key, value in state.items():
         name = fn(str(key))
         if name is None:
-            dropped[str(key)] = next(why for pattern, why in RELEASE_DROPPED_KEYS[arch]
-                                     if re.search(pattern, str(key).removeprefix("module.")))
+            dropped[str(key)] = next(
+                why
+                for pattern, why in RELEASE_DROPPED_KEYS[arch]
+                if re.search(pattern, str(key).removeprefix("module."))
+            )
         else:
             mapped[name] = value
     return mapped, dropped

@@ -49,8 +49,9 @@ class DeconvNeck(nn.Module):
         return self.layers(features[-1])
 
 
-def release_deconv_layers(in_channels: int, channels: int = 256, *, first_padding: int = 1,
-                          init_std: float | None = None) -> nn.Sequential:
+def release_deconv_layers(
+    in_channels: int, channels: int = 256, *, first_padding: int = 1, init_std: float | None = None
+) -> nn.Sequential:
     """Three (ConvTranspose2d 4x4 stride 2, no bias; BN; ReLU) stages of ``channels`` each.
 
     ``first_padding``: padding of the first deconvolution (1; AlexNet's 0). ``init_std``: draw the
@@ -59,8 +60,9 @@ def release_deconv_layers(in_channels: int, channels: int = 256, *, first_paddin
     layers: list[nn.Module] = []
     c = in_channels
     for i in range(3):
-        up = nn.ConvTranspose2d(c, channels, 4, stride=2, padding=first_padding if i == 0 else 1,
-                                output_padding=0, bias=False)
+        up = nn.ConvTranspose2d(
+            c, channels, 4, stride=2, padding=first_padding if i == 0 else 1, output_padding=0, bias=False
+        )
         if init_std is not None:
             nn.init.normal_(up.weight, std=init_std)
         layers += [up, bn(channels), nn.ReLU(inplace=True)]
@@ -81,10 +83,20 @@ class DeconvGKNet(ReleaseHeads, nn.Module, metaclass=abc.ABCMeta):
     input_multiple = INPUT_MULTIPLE
     input_minimum = INPUT_MULTIPLE
 
-    def _add_neck_and_heads(self, heads: Mapping[str, int], backbone_channels: int, channels: int, head_conv: int, *,
-                            non_local: bool, first_padding: int = 1, init_std: float | None = None) -> None:
-        self.deconv_layers = release_deconv_layers(backbone_channels, channels, first_padding=first_padding,
-                                                   init_std=init_std)
+    def _add_neck_and_heads(
+        self,
+        heads: Mapping[str, int],
+        backbone_channels: int,
+        channels: int,
+        head_conv: int,
+        *,
+        non_local: bool,
+        first_padding: int = 1,
+        init_std: float | None = None,
+    ) -> None:
+        self.deconv_layers = release_deconv_layers(
+            backbone_channels, channels, first_padding=first_padding, init_std=init_std
+        )
         self.feature_channels = channels
         self.non_local: nn.Module = ReleaseNonLocalBlock(channels) if non_local else nn.Identity()
         self._add_heads(heads, channels, head_conv)
@@ -99,8 +111,12 @@ class DeconvGKNet(ReleaseHeads, nn.Module, metaclass=abc.ABCMeta):
 
     def part_modules(self) -> dict[str, list[nn.Module]]:
         """Modules by part, for :func:`gknet.models.registry.parameter_breakdown`."""
-        return {"base": self.backbone_modules(), "neck": [self.deconv_layers], "non_local": [self.non_local],
-                "heads": list(self.heads.values())}
+        return {
+            "base": self.backbone_modules(),
+            "neck": [self.deconv_layers],
+            "non_local": [self.non_local],
+            "heads": list(self.heads.values()),
+        }
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         check_input(x, self.input_multiple, minimum=self.input_minimum)

@@ -75,16 +75,37 @@ from typing import Any
 
 import torch
 
-__all__ = ["RELEASE_DATASETS", "RELEASE_CHANNELS", "RELEASE_DEPTH", "ReleaseImportError", "release_channel",
-           "release_class", "release_angle", "read_release_state_dict", "convert_release_state_dict",
-           "import_release_checkpoint"]
+__all__ = [
+    "RELEASE_DATASETS",
+    "RELEASE_CHANNELS",
+    "RELEASE_DEPTH",
+    "ReleaseImportError",
+    "release_channel",
+    "release_class",
+    "release_angle",
+    "read_release_state_dict",
+    "convert_release_state_dict",
+    "import_release_checkpoint",
+]
 
 #: The release's per-dataset test settings (``jac_coco.py`` / ``cornell.py``, ``opts.py``).
 RELEASE_DATASETS: dict[str, dict[str, Any]] = {
-    "ajd": {"num_classes": 36, "input_size": 512, "height": 20.0, "preset": "ajd",
-            "mean": [0.711156, 0.709059, 0.197465], "std": [0.060364, 0.067899, 0.087001]},
-    "cornell": {"num_classes": 18, "input_size": 256, "height": 23.33, "preset": "cornell",
-                "mean": [0.850092, 0.805317, 0.247344], "std": [0.104114, 0.113242, 0.089067]},
+    "ajd": {
+        "num_classes": 36,
+        "input_size": 512,
+        "height": 20.0,
+        "preset": "ajd",
+        "mean": [0.711156, 0.709059, 0.197465],
+        "std": [0.060364, 0.067899, 0.087001],
+    },
+    "cornell": {
+        "num_classes": 18,
+        "input_size": 256,
+        "height": 23.33,
+        "preset": "cornell",
+        "mean": [0.850092, 0.805317, 0.247344],
+        "std": [0.104114, 0.113242, 0.089067],
+    },
 }
 
 #: What the release's network sees at input indices 0, 1, 2.
@@ -148,10 +169,14 @@ def read_release_state_dict(path: str | os.PathLike[str]) -> tuple[dict[str, tor
     try:
         raw = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # random bytes, a torn file, a pickle with code (weights_only refuses it)
-        raise ReleaseImportError(f"{p}: not a torch weights file that loads without running code "
-                                 f"({type(exc).__name__}); not a release checkpoint") from None
+        raise ReleaseImportError(
+            f"{p}: not a torch weights file that loads without running code "
+            f"({type(exc).__name__}); not a release checkpoint"
+        ) from None
     if not isinstance(raw, Mapping):
-        raise ReleaseImportError(f"{p}: expected a state dict or {{'epoch', 'state_dict'}}, got {type(raw).__name__}")
+        raise ReleaseImportError(
+            f"{p}: expected a state dict or {{'epoch', 'state_dict'}}, got {type(raw).__name__}"
+        )
     if isinstance(raw.get("state_dict"), Mapping):
         state, extra = raw["state_dict"], {k: v for k, v in raw.items() if k != "state_dict"}
     else:
@@ -159,7 +184,9 @@ def read_release_state_dict(path: str | os.PathLike[str]) -> tuple[dict[str, tor
     out: dict[str, torch.Tensor] = {}
     for k, v in state.items():
         if not isinstance(v, torch.Tensor):
-            raise ReleaseImportError(f"{p}: entry {k!r} is not a tensor ({type(v).__name__}); not a release state dict")
+            raise ReleaseImportError(
+                f"{p}: entry {k!r} is not a tensor ({type(v).__name__}); not a release state dict"
+            )
         out[str(k)] = v
     if not out:
         raise ReleaseImportError(f"{p}: holds no tensors")
@@ -175,8 +202,9 @@ def _expected_state(arch: str, num_classes: int) -> dict[str, torch.Tensor]:
     return model.state_dict()
 
 
-def convert_release_state_dict(arch: str, dataset: str, state: Mapping[str, torch.Tensor], *,
-                               source: str = "checkpoint") -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def convert_release_state_dict(
+    arch: str, dataset: str, state: Mapping[str, torch.Tensor], *, source: str = "checkpoint"
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """A release state dict -> ``(ours, report)``: every tensor accounted for, the ``lm`` / ``rm``
     last convolutions' output channels permuted to our classes.
 
@@ -203,25 +231,33 @@ def convert_release_state_dict(arch: str, dataset: str, state: Mapping[str, torc
         name = key_of(key)
         if name is None:
             bare = key.removeprefix("module.")
-            dropped[key] = next(why for pattern, why in RELEASE_DROPPED_KEYS[arch] if re.search(pattern, bare))
+            dropped[key] = next(
+                why for pattern, why in RELEASE_DROPPED_KEYS[arch] if re.search(pattern, bare)
+            )
             continue
         if name not in expected:
-            raise ReleaseImportError(f"{source}: tensor {key!r} has no counterpart in {arch} (an unknown extra tensor: "
-                                     f"not a {dataset} {arch} release checkpoint?)")
+            raise ReleaseImportError(
+                f"{source}: tensor {key!r} has no counterpart in {arch} (an unknown extra tensor: "
+                f"not a {dataset} {arch} release checkpoint?)"
+            )
         if name in ours:
             raise ReleaseImportError(f"{source}: tensors {origin[name]!r} and {key!r} both map to {name!r}")
         want = expected[name]
         if tuple(value.shape) != tuple(want.shape):
-            raise ReleaseImportError(f"{source}: tensor {key!r} has shape {tuple(value.shape)}, {arch} ({dataset}, "
-                                     f"{n} classes) needs {tuple(want.shape)}")
+            raise ReleaseImportError(
+                f"{source}: tensor {key!r} has shape {tuple(value.shape)}, {arch} ({dataset}, "
+                f"{n} classes) needs {tuple(want.shape)}"
+            )
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):
             raise ReleaseImportError(f"{source}: tensor {key!r} holds NaN or infinite values")
         ours[name] = value.detach().to(dtype=want.dtype).clone()
         origin[name] = key
     for name in expected:
         if name not in ours:
-            raise ReleaseImportError(f"{source}: {arch} tensor {name!r} is not in the file ({len(ours)} of "
-                                     f"{len(expected)} set); refusing a partial import")
+            raise ReleaseImportError(
+                f"{source}: {arch} tensor {name!r} is not in the file ({len(ours)} of "
+                f"{len(expected)} set); refusing a partial import"
+            )
     perm = torch.tensor([release_channel(dataset, c) for c in range(n)])
     permuted = sorted(k for k in ours if _LAST_CONV.fullmatch(k) and ours[k].shape[0] == n)
     for k in permuted:
@@ -229,9 +265,14 @@ def convert_release_state_dict(arch: str, dataset: str, state: Mapping[str, torc
     return ours, {"tensors": len(ours), "dropped": dropped, "permuted": permuted}
 
 
-def import_release_checkpoint(path: str | os.PathLike[str], *, arch: str, dataset: str,
-                              out: str | os.PathLike[str],
-                              depth_range: tuple[float, float] | None = None) -> dict[str, Any]:
+def import_release_checkpoint(
+    path: str | os.PathLike[str],
+    *,
+    arch: str,
+    dataset: str,
+    out: str | os.PathLike[str],
+    depth_range: tuple[float, float] | None = None,
+) -> dict[str, Any]:
     """Read a release ``.pth``, convert it (:func:`convert_release_state_dict`) and write a gknet
     checkpoint to ``out`` (atomically; nothing is written when anything is refused).
 
@@ -252,8 +293,13 @@ def import_release_checkpoint(path: str | os.PathLike[str], *, arch: str, datase
         if not (math.isfinite(near) and math.isfinite(far) and near < far):
             raise ValueError(f"depth range must be near < far metres, got {depth_range}")
         depth["fixed_range"] = [near, far]
-    preprocess = {"channels": RELEASE_CHANNELS, "antialias": False, "depth_border": 0, "depth": depth,
-                  "letterbox": "centre, scale = longer side, INTER_LINEAR, zero border (release base_detector)"}
+    preprocess = {
+        "channels": RELEASE_CHANNELS,
+        "antialias": False,
+        "depth_border": 0,
+        "depth": depth,
+        "letterbox": "centre, scale = longer side, INTER_LINEAR, zero border (release base_detector)",
+    }
     epoch = extra.get("epoch")
     epoch = int(epoch) if isinstance(epoch, int) and not isinstance(epoch, bool) else None
     n = int(spec["num_classes"])
@@ -261,16 +307,44 @@ def import_release_checkpoint(path: str | os.PathLike[str], *, arch: str, datase
     payload = {
         "model": ours,
         "arch": {"arch": arch, "num_classes": n, "width": None, "non_local": True},
-        "config": {"arch": arch, "preset": spec["preset"], "num_classes": n, "input_size": spec["input_size"],
-                   "imported_from": str(path)},
-        "normalization": norm, "input_size": int(spec["input_size"]), "num_classes": n, "stride": 4,
-        "preset": spec["preset"], "height": float(spec["height"]), "epoch": epoch if epoch is not None else 0,
-        "step": 0, "preprocess": preprocess,
-        "origin": {"release": "ivalab/GraspKpNet", "file": os.path.basename(os.fspath(path)), "arch": arch,
-                   "dataset": dataset, "epoch": epoch, "dropped": sorted(rep["dropped"])},
+        "config": {
+            "arch": arch,
+            "preset": spec["preset"],
+            "num_classes": n,
+            "input_size": spec["input_size"],
+            "imported_from": str(path),
+        },
+        "normalization": norm,
+        "input_size": int(spec["input_size"]),
+        "num_classes": n,
+        "stride": 4,
+        "preset": spec["preset"],
+        "height": float(spec["height"]),
+        "epoch": epoch if epoch is not None else 0,
+        "step": 0,
+        "preprocess": preprocess,
+        "origin": {
+            "release": "ivalab/GraspKpNet",
+            "file": os.path.basename(os.fspath(path)),
+            "arch": arch,
+            "dataset": dataset,
+            "epoch": epoch,
+            "dropped": sorted(rep["dropped"]),
+        },
     }
     save_checkpoint(out, payload)
-    return {"input": str(path), "output": str(out), "arch": arch, "dataset": dataset, "epoch": epoch,
-            "tensors": rep["tensors"], "dropped": rep["dropped"], "permuted": rep["permuted"],
-            "class_map": [release_class(dataset, j) for j in range(n)], "input_size": int(spec["input_size"]),
-            "height": float(spec["height"]), "normalization": norm, "preprocess": preprocess}
+    return {
+        "input": str(path),
+        "output": str(out),
+        "arch": arch,
+        "dataset": dataset,
+        "epoch": epoch,
+        "tensors": rep["tensors"],
+        "dropped": rep["dropped"],
+        "permuted": rep["permuted"],
+        "class_map": [release_class(dataset, j) for j in range(n)],
+        "input_size": int(spec["input_size"]),
+        "height": float(spec["height"]),
+        "normalization": norm,
+        "preprocess": preprocess,
+    }

@@ -76,8 +76,14 @@ def _shortcut(in_channels: int, out_channels: int, stride: int) -> nn.Sequential
 class ResNet(nn.Module):
     """ResNet feature extractor (torchvision module names); ``forward`` -> [stride-32 map]."""
 
-    def __init__(self, block: type[ResidualBlock] | type[Bottleneck], layers: Sequence[int], *,
-                 width: float = 1.0, in_channels: int = 3) -> None:
+    def __init__(
+        self,
+        block: type[ResidualBlock] | type[Bottleneck],
+        layers: Sequence[int],
+        *,
+        width: float = 1.0,
+        in_channels: int = 3,
+    ) -> None:
         super().__init__()
         c0 = scaled(64, width)
         self.conv1 = nn.Conv2d(in_channels, c0, 7, stride=2, padding=3, bias=False)
@@ -110,18 +116,30 @@ class ResNetGKNet(DeconvGKNet):
     deconvolutions (N(0, 0.001) at init, as the release), the non-local block, heads 256 ->
     ``head_conv`` (64) -> out."""
 
-    def __init__(self, depth: int, heads: Mapping[str, int], *, width: float = 1.0, head_conv: int = 64,
-                 non_local: bool = True, in_channels: int = 3) -> None:
+    def __init__(
+        self,
+        depth: int,
+        heads: Mapping[str, int],
+        *,
+        width: float = 1.0,
+        head_conv: int = 64,
+        non_local: bool = True,
+        in_channels: int = 3,
+    ) -> None:
         super().__init__()
         if depth not in RESNET_LAYERS:
             raise ValueError(f"ResNet depth must be one of {sorted(RESNET_LAYERS)}, got {depth}")
         block = ResidualBlock if depth < 50 else Bottleneck
         trunk = ResNet(block, RESNET_LAYERS[depth], width=width, in_channels=in_channels)
-        for name, module in trunk.named_children():  # conv1, bn1, maxpool, layer1..4 at the top, as the release
+        for (
+            name,
+            module,
+        ) in trunk.named_children():  # conv1, bn1, maxpool, layer1..4 at the top, as the release
             self.add_module(name, module)
         self.imagenet_classifier_params = trunk.imagenet_classifier_params
-        self._add_neck_and_heads(heads, trunk.out_channels, scaled(256, width), head_conv, non_local=non_local,
-                                 init_std=0.001)
+        self._add_neck_and_heads(
+            heads, trunk.out_channels, scaled(256, width), head_conv, non_local=non_local, init_std=0.001
+        )
 
     def backbone_modules(self) -> list[nn.Module]:
         return [self.conv1, self.bn1, self.layer1, self.layer2, self.layer3, self.layer4]

@@ -54,13 +54,22 @@ class VGGGKNet(DeconvGKNet):
     """The release's VGG-16 GKNet: ``features`` (stride 32, 512 channels), three 256-channel 4x4
     deconvolutions, the non-local block, heads 256 -> ``head_conv`` (64) -> out."""
 
-    def __init__(self, heads: Mapping[str, int], *, width: float = 1.0, head_conv: int = 64,
-                 non_local: bool = True, in_channels: int = 3) -> None:
+    def __init__(
+        self,
+        heads: Mapping[str, int],
+        *,
+        width: float = 1.0,
+        head_conv: int = 64,
+        non_local: bool = True,
+        in_channels: int = 3,
+    ) -> None:
         super().__init__()
         trunk = VGG16(width=width, in_channels=in_channels)
         self.features = trunk.features
         self.imagenet_classifier_params = trunk.imagenet_classifier_params
-        self._add_neck_and_heads(heads, trunk.out_channels, scaled(256, width), head_conv, non_local=non_local)
+        self._add_neck_and_heads(
+            heads, trunk.out_channels, scaled(256, width), head_conv, non_local=non_local
+        )
 
     def backbone_modules(self) -> list[nn.Module]:
         return [self.features]

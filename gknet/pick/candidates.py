@@ -26,7 +26,9 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def read_candidates(path: str | Path, image_size: tuple[int, int] | None = None) -> tuple[list[list[float]], list[float] | None]:
+def read_candidates(
+    path: str | Path, image_size: tuple[int, int] | None = None
+) -> tuple[list[list[float]], list[float] | None]:
     """Grasps (and scores, when given) from a ``--candidates`` file (schemas/candidates.schema.json).
 
     Accepted: a JSON list of ``[cx, cy, w, h, theta]`` (pixels, radians, CONVENTIONS.md); or an
@@ -49,7 +51,9 @@ def read_candidates(path: str | Path, image_size: tuple[int, int] | None = None)
     except json.JSONDecodeError as exc:
         raise CandidatesError(f"{p}: not JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     except RecursionError:
-        raise CandidatesError(f"{p}: JSON nested too deeply (a candidates file is a list of 5-number lists)") from None
+        raise CandidatesError(
+            f"{p}: JSON nested too deeply (a candidates file is a list of 5-number lists)"
+        ) from None
     scores = None
     if isinstance(doc, dict):
         if "grasps" not in doc:
@@ -59,23 +63,31 @@ def read_candidates(path: str | Path, image_size: tuple[int, int] | None = None)
             raise CandidatesError(f"{p}: format_version {ver!r} is newer than this gknet reads (1.x)")
         size = doc.get("image_size")
         if image_size is not None and size is not None and list(size) != list(image_size):
-            raise CandidatesError(f"{p}: image_size {size} differs from the depth image's {list(image_size)} (width, height)")
+            raise CandidatesError(
+                f"{p}: image_size {size} differs from the depth image's {list(image_size)} (width, height)"
+            )
         grasps, scores = doc["grasps"], doc.get("scores")
     elif isinstance(doc, list):
         grasps = doc
     else:
-        raise CandidatesError(f"{p}: expected a list of grasps or an object with 'grasps', got {type(doc).__name__}")
+        raise CandidatesError(
+            f"{p}: expected a list of grasps or an object with 'grasps', got {type(doc).__name__}"
+        )
     if not isinstance(grasps, list):
         raise CandidatesError(f"{p}: 'grasps' must be a list, got {str(grasps)[:60]!r}")
     for i, g in enumerate(grasps):
         if not (isinstance(g, list) and len(g) == 5 and all(_is_number(x) for x in g)):
-            raise CandidatesError(f"{p}: grasps[{i}]: expected 5 finite numbers [cx, cy, w, h, theta], got {json.dumps(g)[:80]}")
+            raise CandidatesError(
+                f"{p}: grasps[{i}]: expected 5 finite numbers [cx, cy, w, h, theta], got {json.dumps(g)[:80]}"
+            )
         if g[2] <= 0 or g[3] < 0:
             raise CandidatesError(f"{p}: grasps[{i}]: need w > 0 and h >= 0, got w={g[2]}, h={g[3]}")
     if scores is not None:
         if not isinstance(scores, list) or len(scores) != len(grasps):
             n = len(scores) if isinstance(scores, list) else type(scores).__name__
-            raise CandidatesError(f"{p}: 'scores' must be a list of one number per grasp ({len(grasps)}), got {n}")
+            raise CandidatesError(
+                f"{p}: 'scores' must be a list of one number per grasp ({len(grasps)}), got {n}"
+            )
         for i, s in enumerate(scores):
             if not _is_number(s):
                 raise CandidatesError(f"{p}: scores[{i}]: expected a finite number, got {json.dumps(s)[:40]}")

@@ -43,8 +43,14 @@ def _num(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _candidates(checkpoint: str | None, candidates_path: str | None, rgb: np.ndarray | None, depth: np.ndarray,
-                top: int, device: Any) -> tuple[list[list[float]], list[float] | None, list[int]]:
+def _candidates(
+    checkpoint: str | None,
+    candidates_path: str | None,
+    rgb: np.ndarray | None,
+    depth: np.ndarray,
+    top: int,
+    device: Any,
+) -> tuple[list[list[float]], list[float] | None, list[int]]:
     """(grasps, network scores or None, index of each in the network's / the file's order)."""
     h, w = depth.shape
     if checkpoint is not None:
@@ -69,10 +75,19 @@ def _candidates(checkpoint: str | None, candidates_path: str | None, rgb: np.nda
     return [grasps[i] for i in index], None if scores is None else [scores[i] for i in index], index
 
 
-def choose_grasp(*, depth_path: str, checkpoint: str | None = None, candidates_path: str | None = None,
-                 rgb_path: str | None = None, table_depth: float | None = None, support_model: str = "inverse_depth",
-                 gripper_path: str | None = None, weights: ScoreWeights | None = None, top: int = 100,
-                 device: Any = "cpu") -> Pick:
+def choose_grasp(
+    *,
+    depth_path: str,
+    checkpoint: str | None = None,
+    candidates_path: str | None = None,
+    rgb_path: str | None = None,
+    table_depth: float | None = None,
+    support_model: str = "inverse_depth",
+    gripper_path: str | None = None,
+    weights: ScoreWeights | None = None,
+    top: int = 100,
+    device: Any = "cpu",
+) -> Pick:
     """Score and rank candidate grasps on a depth image and choose the one to execute.
 
     Args:
@@ -117,24 +132,48 @@ def choose_grasp(*, depth_path: str, checkpoint: str | None = None, candidates_p
     sc = score_grasps(depth, grasps, gripper, support=support, weights=w8)
     rows = []
     for rank, i in enumerate(sc.ranking.tolist(), start=1):
-        rows.append({"rank": rank, "index": int(file_index[i]), "grasp": [float(x) for x in grasps[i]],
-                     "network_score": None if net_scores is None else float(net_scores[i]),
-                     "s_c": _num(sc.collision[i]), "s_o": _num(sc.occupancy[i]), "s_h": _num(sc.height[i]),
-                     "s_g": _num(sc.total[i]), "valid": bool(sc.valid[i]), "reason": sc.reason[i] or None,
-                     "centre_depth": _num(sc.centre_depth[i]), "support_depth": _num(sc.support_depth[i])})
+        rows.append(
+            {
+                "rank": rank,
+                "index": int(file_index[i]),
+                "grasp": [float(x) for x in grasps[i]],
+                "network_score": None if net_scores is None else float(net_scores[i]),
+                "s_c": _num(sc.collision[i]),
+                "s_o": _num(sc.occupancy[i]),
+                "s_h": _num(sc.height[i]),
+                "s_g": _num(sc.total[i]),
+                "valid": bool(sc.valid[i]),
+                "reason": sc.reason[i] or None,
+                "centre_depth": _num(sc.centre_depth[i]),
+                "support_depth": _num(sc.support_depth[i]),
+            }
+        )
     best = sc.best
     chosen = None
     if best is not None:
         left, right, inner = sc.regions(best)
-        chosen = {**rows[0], "fingers": {"left": left[0].tolist(), "right": right[0].tolist(), "interior": inner[0].tolist(),
-                                         "finger_width_px": float(sc.finger_width_px[best]),
-                                         "finger_depth_px": float(sc.finger_depth_px[best])}}
+        chosen = {
+            **rows[0],
+            "fingers": {
+                "left": left[0].tolist(),
+                "right": right[0].tolist(),
+                "interior": inner[0].tolist(),
+                "finger_width_px": float(sc.finger_width_px[best]),
+                "finger_depth_px": float(sc.finger_depth_px[best]),
+            },
+        }
     doc: dict[str, Any] = {
-        "format": PICK_FORMAT, "format_version": PICK_FORMAT_VERSION,
+        "format": PICK_FORMAT,
+        "format_version": PICK_FORMAT_VERSION,
         "source": {"checkpoint": checkpoint, "candidates": candidates_path},
-        "rgb": rgb_path, "depth": depth_path, "image_size": [int(w), int(h)], "gripper": gripper.as_dict(),
-        "support": support_doc, "weights": {"collision": w8.collision, "occupancy": w8.occupancy, "height": w8.height},
-        "candidates": rows, "valid": int(sc.valid.sum()),
+        "rgb": rgb_path,
+        "depth": depth_path,
+        "image_size": [int(w), int(h)],
+        "gripper": gripper.as_dict(),
+        "support": support_doc,
+        "weights": {"collision": w8.collision, "occupancy": w8.occupancy, "height": w8.height},
+        "candidates": rows,
+        "valid": int(sc.valid.sum()),
         "rejected": {r: int(sum(1 for x in sc.reason if x == r)) for r in sorted(set(sc.reason) - {""})},
         "chosen": chosen,
         "seconds": round(time.perf_counter() - t0, 4),

@@ -37,7 +37,10 @@ GRIPPER_KEYS: dict[str, tuple[str, str]] = {
     "finger_width_m": ("finger extent along the opening axis, metres", "0.01"),
     "finger_depth_m": ("finger (jaw) extent along the jaw axis, metres", "each grasp's h"),
     "max_opening_m": ("largest opening w, metres", "0.085"),
-    "fx": ("focal length in pixels: metres -> pixels at each grasp's depth (needed with the _m keys)", "none"),
+    "fx": (
+        "focal length in pixels: metres -> pixels at each grasp's depth (needed with the _m keys)",
+        "none",
+    ),
 }
 #: the metre keys' defaults
 METRE_DEFAULTS = {"finger_width": 0.01, "max_opening": 0.085}
@@ -73,7 +76,9 @@ def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[
         return {}
     if not isinstance(root, yaml.MappingNode):
         line = root.start_mark.line
-        raise GripperFileError(f"{source}:{line + 1}: expected 'key: number', got {text.splitlines()[line].strip()!r}")
+        raise GripperFileError(
+            f"{source}:{line + 1}: expected 'key: number', got {text.splitlines()[line].strip()!r}"
+        )
     out: dict[str, tuple[float, int]] = {}
     for key_node, value_node in root.value:
         no = key_node.start_mark.line + 1
@@ -82,11 +87,21 @@ def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[
         if key not in GRIPPER_KEYS:
             raise GripperFileError(f"{where}: unknown key {key!r}; known keys: {', '.join(GRIPPER_KEYS)}")
         if key in out:
-            raise GripperFileError(f"{where}: {key} given twice (first on line {out[key][1]}), value {_raw(text, value_node)!r}")
-        if isinstance(value_node, yaml.ScalarNode) and value_node.tag.endswith(":null") and not value_node.style:
+            raise GripperFileError(
+                f"{where}: {key} given twice (first on line {out[key][1]}), value {_raw(text, value_node)!r}"
+            )
+        if (
+            isinstance(value_node, yaml.ScalarNode)
+            and value_node.tag.endswith(":null")
+            and not value_node.style
+        ):
             raise GripperFileError(f"{where}: {key} has no value")
         raw = _raw(text, value_node)
-        if not (isinstance(value_node, yaml.ScalarNode) and not value_node.style and _NUMBER.fullmatch(value_node.value)):
+        if not (
+            isinstance(value_node, yaml.ScalarNode)
+            and not value_node.style
+            and _NUMBER.fullmatch(value_node.value)
+        ):
             raise GripperFileError(f"{where}: {key} must be a plain number, got {raw!r}")
         v = float(value_node.value)
         if not math.isfinite(v) or v <= 0:
@@ -122,18 +137,28 @@ def read_gripper(path: str | Path) -> GripperModel:
     m = sorted((line, k) for k, (_, line) in kv.items() if k.endswith("_m"))
     if px and m:
         line, key = max(px[0], m[0])
-        raise GripperFileError(f"{p}:{line}: {key} mixes units with {min(px[0], m[0])[1]} (line {min(px[0], m[0])[0]}); "
-                               "give all lengths in _px or all in _m")
+        raise GripperFileError(
+            f"{p}:{line}: {key} mixes units with {min(px[0], m[0])[1]} (line {min(px[0], m[0])[0]}); "
+            "give all lengths in _px or all in _m"
+        )
     if px and "fx" in kv:
-        raise GripperFileError(f"{p}:{kv['fx'][1]}: fx = {kv['fx'][0]:g} is only used with lengths in metres (_m keys)")
+        raise GripperFileError(
+            f"{p}:{kv['fx'][1]}: fx = {kv['fx'][0]:g} is only used with lengths in metres (_m keys)"
+        )
     if m and "fx" not in kv:
-        raise GripperFileError(f"{p}:{m[0][0]}: {m[0][1]} is in metres; fx (focal length, pixels) is needed to convert it")
+        raise GripperFileError(
+            f"{p}:{m[0][0]}: {m[0][1]} is in metres; fx (focal length, pixels) is needed to convert it"
+        )
     if m or "fx" in kv:  # metres (fx alone: the metre defaults)
-        return GripperModel(finger_width=kv.get("finger_width_m", (METRE_DEFAULTS["finger_width"], 0))[0],
-                            finger_depth=kv["finger_depth_m"][0] if "finger_depth_m" in kv else None,
-                            max_opening=kv.get("max_opening_m", (METRE_DEFAULTS["max_opening"], 0))[0],
-                            fx=kv["fx"][0])
+        return GripperModel(
+            finger_width=kv.get("finger_width_m", (METRE_DEFAULTS["finger_width"], 0))[0],
+            finger_depth=kv["finger_depth_m"][0] if "finger_depth_m" in kv else None,
+            max_opening=kv.get("max_opening_m", (METRE_DEFAULTS["max_opening"], 0))[0],
+            fx=kv["fx"][0],
+        )
     d = GripperModel()
-    return GripperModel(finger_width=kv.get("finger_width_px", (d.finger_width, 0))[0],
-                        finger_depth=kv["finger_depth_px"][0] if "finger_depth_px" in kv else None,
-                        max_opening=kv.get("max_opening_px", (d.max_opening, 0))[0])
+    return GripperModel(
+        finger_width=kv.get("finger_width_px", (d.finger_width, 0))[0],
+        finger_depth=kv["finger_depth_px"][0] if "finger_depth_px" in kv else None,
+        max_opening=kv.get("max_opening_px", (d.max_opening, 0))[0],
+    )

@@ -16,21 +16,33 @@ from gknet.pick.scoring import SUPPORT_TOLERANCE, support_depth_at
 __all__ = ["REGION_CLASSES", "save_pick_recording"]
 
 #: region classes of ``pick/chosen/regions``: id -> (label, RGBA)
-REGION_CLASSES = {1: ("finger free", (0, 200, 0, 160)), 2: ("finger collision", (255, 0, 0, 190)),
-                  3: ("interior occupied", (0, 160, 255, 150)), 4: ("interior empty", (255, 255, 255, 70))}
+REGION_CLASSES = {
+    1: ("finger free", (0, 200, 0, 160)),
+    2: ("finger collision", (255, 0, 0, 190)),
+    3: ("interior occupied", (0, 160, 255, 150)),
+    4: ("interior empty", (255, 255, 255, 70)),
+}
 
 
 def _colour_map(values: np.ndarray) -> np.ndarray:
     """(H, W) floats in [0, 1], NaN transparent -> (H, W, 4) uint8 (OpenCV viridis)."""
 
     ok = np.isfinite(values)
-    lut = cv2.applyColorMap(np.clip(np.nan_to_num(values) * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+    lut = cv2.applyColorMap(
+        np.clip(np.nan_to_num(values) * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS
+    )
     rgba = np.dstack([lut[..., ::-1], np.where(ok, 200, 0).astype(np.uint8)])
     return np.ascontiguousarray(rgba)
 
 
-def save_pick_recording(path: str | os.PathLike[str], rgb: np.ndarray | None, depth: np.ndarray, support: Any, sc: Any,
-                        net_scores: list[float] | None) -> None:
+def save_pick_recording(
+    path: str | os.PathLike[str],
+    rgb: np.ndarray | None,
+    depth: np.ndarray,
+    support: Any,
+    sc: Any,
+    net_scores: list[float] | None,
+) -> None:
     """Write the rerun recording of a pick to ``path`` (the CLI writes it to a temporary sibling and
     renames it). ``support``, ``sc``: the support and :class:`~gknet.pick.scoring.GraspScores` of
     :func:`gknet.pick.choose.choose_grasp`. Entity layout::
@@ -54,11 +66,18 @@ def save_pick_recording(path: str | os.PathLike[str], rgb: np.ndarray | None, de
     h, w = depth.shape
     rec = rr.RecordingStream("gknet-pick", recording_id=f"pick/{Path(path).name}")
     rec.save(str(path))
-    rec.log("pick", rr.AnnotationContext([rr.AnnotationInfo(id=k, label=lab, color=col) for k, (lab, col) in REGION_CLASSES.items()]),
-            static=True)
+    rec.log(
+        "pick",
+        rr.AnnotationContext(
+            [rr.AnnotationInfo(id=k, label=lab, color=col) for k, (lab, col) in REGION_CLASSES.items()]
+        ),
+        static=True,
+    )
     if rgb is not None:
         rec.log("pick/rgb", rr.Image(rgb, color_model="RGB"), static=True)
-    rec.log("pick/depth", rr.DepthImage(np.nan_to_num(depth, nan=0.0).astype(np.float32), meter=1.0), static=True)
+    rec.log(
+        "pick/depth", rr.DepthImage(np.nan_to_num(depth, nan=0.0).astype(np.float32), meter=1.0), static=True
+    )
     yy, xx = np.mgrid[0:h, 0:w]
     sup = support_depth_at(support, xx, yy, (h, w)).astype(np.float32)
     rec.log("pick/support", rr.DepthImage(sup, meter=1.0), static=True)
@@ -70,31 +89,76 @@ def save_pick_recording(path: str | os.PathLike[str], rgb: np.ndarray | None, de
         strips = np.concatenate([c, c[:, :1]], axis=1)
         wsum = max(sc.weights.collision + sc.weights.occupancy + sc.weights.height, 1e-12)
         norm = np.nan_to_num(sc.total / wsum)
-        colours = [(int(255 * (1 - v)), int(255 * v), 60) if ok else (128, 128, 128) for v, ok in zip(norm, sc.valid)]
-        labels = [f"{rank_of[i]}: {sc.total[i]:.2f}" if sc.valid[i] else f"{rank_of[i]}: {sc.reason[i]}" for i in range(len(g))]
-        rec.log("pick/candidates", rr.LineStrips2D(strips, colors=colours, labels=labels, draw_order=10.0), static=True)
-        rec.log("pick/candidates/centres", rr.Points2D(g[:, :2], colors=colours, radii=rr.Radius.ui_points(3.0), draw_order=11.0),
-                static=True)
+        colours = [
+            (int(255 * (1 - v)), int(255 * v), 60) if ok else (128, 128, 128) for v, ok in zip(norm, sc.valid)
+        ]
+        labels = [
+            f"{rank_of[i]}: {sc.total[i]:.2f}" if sc.valid[i] else f"{rank_of[i]}: {sc.reason[i]}"
+            for i in range(len(g))
+        ]
+        rec.log(
+            "pick/candidates",
+            rr.LineStrips2D(strips, colors=colours, labels=labels, draw_order=10.0),
+            static=True,
+        )
+        rec.log(
+            "pick/candidates/centres",
+            rr.Points2D(g[:, :2], colors=colours, radii=rr.Radius.ui_points(3.0), draw_order=11.0),
+            static=True,
+        )
         # per-candidate score maps, painted on the interior rectangles, worst first so the best end on top
         _, _, inner = sc.regions()
         order = [i for i in sc.ranking[::-1].tolist() if sc.valid[i]]
-        for name, vals in (("s_c", sc.collision), ("s_o", sc.occupancy), ("s_h", sc.height), ("s_g", sc.total / wsum)):
+        for name, vals in (
+            ("s_c", sc.collision),
+            ("s_o", sc.occupancy),
+            ("s_h", sc.height),
+            ("s_g", sc.total / wsum),
+        ):
             img = np.full((h, w), np.nan, np.float32)
             for i in order:
-                cv2.fillPoly(img, [np.round(inner[i] * 16).astype(np.int32)], float(vals[i]), lineType=cv2.LINE_8, shift=4)
-            rec.log(f"pick/scores/{name}", rr.Image(_colour_map(img), color_model="RGBA", draw_order=2.0), static=True)
+                cv2.fillPoly(
+                    img,
+                    [np.round(inner[i] * 16).astype(np.int32)],
+                    float(vals[i]),
+                    lineType=cv2.LINE_8,
+                    shift=4,
+                )
+            rec.log(
+                f"pick/scores/{name}",
+                rr.Image(_colour_map(img), color_model="RGBA", draw_order=2.0),
+                static=True,
+            )
     best = sc.best
     if best is not None:
         cb = grasps_to_corners(g[best : best + 1])
-        rec.log("pick/chosen", rr.LineStrips2D(np.concatenate([cb, cb[:, :1]], 1), colors=(255, 220, 0),
-                                               labels=[f"chosen: s_g {sc.total[best]:.3f}"], radii=rr.Radius.ui_points(2.0),
-                                               draw_order=20.0), static=True)
+        rec.log(
+            "pick/chosen",
+            rr.LineStrips2D(
+                np.concatenate([cb, cb[:, :1]], 1),
+                colors=(255, 220, 0),
+                labels=[f"chosen: s_g {sc.total[best]:.3f}"],
+                radii=rr.Radius.ui_points(2.0),
+                draw_order=20.0,
+            ),
+            static=True,
+        )
         left, right, inner1 = sc.regions(best)
         fingers = np.concatenate([left, right])
-        rec.log("pick/chosen/fingers", rr.LineStrips2D(np.concatenate([fingers, fingers[:, :1]], 1), colors=(255, 0, 0),
-                                                       draw_order=21.0), static=True)
-        rec.log("pick/chosen/interior", rr.LineStrips2D(np.concatenate([inner1, inner1[:, :1]], 1), colors=(0, 160, 255),
-                                                        draw_order=21.0), static=True)
+        rec.log(
+            "pick/chosen/fingers",
+            rr.LineStrips2D(
+                np.concatenate([fingers, fingers[:, :1]], 1), colors=(255, 0, 0), draw_order=21.0
+            ),
+            static=True,
+        )
+        rec.log(
+            "pick/chosen/interior",
+            rr.LineStrips2D(
+                np.concatenate([inner1, inner1[:, :1]], 1), colors=(0, 160, 255), draw_order=21.0
+            ),
+            static=True,
+        )
         seg = np.zeros((h, w), np.uint8)
         fmask = np.zeros((h, w), np.uint8)
         for poly in fingers:
@@ -109,10 +173,12 @@ def save_pick_recording(path: str | os.PathLike[str], rgb: np.ndarray | None, de
         seg[(fmask > 0) & free] = 1
         seg[(fmask > 0) & ~free] = 2
         rec.log("pick/chosen/regions", rr.SegmentationImage(seg, draw_order=5.0), static=True)
-    info = [f"# gknet pick", f"- candidates: {len(g)}, valid: {int(sc.valid.sum())}"]
+    info = ["# gknet pick", f"- candidates: {len(g)}, valid: {int(sc.valid.sum())}"]
     if best is not None:
-        info.append(f"- chosen: rank 1, s_g {sc.total[best]:.3f} = s_c {sc.collision[best]:.3f} + s_o {sc.occupancy[best]:.3f} "
-                    f"+ s_h {sc.height[best]:.3f}" + (f", network score {net_scores[best]:.3f}" if net_scores else ""))
+        info.append(
+            f"- chosen: rank 1, s_g {sc.total[best]:.3f} = s_c {sc.collision[best]:.3f} + s_o {sc.occupancy[best]:.3f} "
+            f"+ s_h {sc.height[best]:.3f}" + (f", network score {net_scores[best]:.3f}" if net_scores else "")
+        )
     rec.log("pick/info", rr.TextDocument("\n".join(info), media_type=rr.MediaType.MARKDOWN), static=True)
     rec.flush()
     rec.disconnect()

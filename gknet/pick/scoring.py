@@ -74,7 +74,6 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Union
 
 import numpy as np
 import numpy.typing as npt
@@ -99,7 +98,13 @@ __all__ = [
 SUPPORT_TOLERANCE = 0.004
 
 #: Reasons a candidate is rejected, in the order they are tested (the first that applies is given).
-REASONS = ("not_finite", "outside_image", "no_depth_at_centre", "no_support_at_centre", "opening_exceeds_gripper")
+REASONS = (
+    "not_finite",
+    "outside_image",
+    "no_depth_at_centre",
+    "no_support_at_centre",
+    "opening_exceeds_gripper",
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -135,7 +140,12 @@ class GripperModel:
             v = getattr(self, name)
             if v is None and name in ("finger_depth", "fx"):
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v) or v <= 0:
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float, np.floating, np.integer))
+                or not math.isfinite(v)
+                or v <= 0
+            ):
                 raise ValueError(f"GripperModel: {name} must be a finite number > 0; got {v!r}")
 
     @property
@@ -143,7 +153,9 @@ class GripperModel:
         """``"m"`` when ``fx`` is given, else ``"px"``."""
         return "px" if self.fx is None else "m"
 
-    def in_pixels(self, centre_depth: npt.ArrayLike, jaw: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def in_pixels(
+        self, centre_depth: npt.ArrayLike, jaw: npt.ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(finger_width, finger_depth, max_opening)`` in pixels per grasp, each ``(N,)`` float64.
 
         Args:
@@ -158,8 +170,13 @@ class GripperModel:
         return fw, fd, self.max_opening * scale
 
     def as_dict(self) -> dict[str, float | str | None]:
-        return {"finger_width": float(self.finger_width), "finger_depth": None if self.finger_depth is None else float(self.finger_depth),
-                "max_opening": float(self.max_opening), "fx": None if self.fx is None else float(self.fx), "unit": self.unit}
+        return {
+            "finger_width": float(self.finger_width),
+            "finger_depth": None if self.finger_depth is None else float(self.finger_depth),
+            "max_opening": float(self.max_opening),
+            "fx": None if self.fx is None else float(self.fx),
+            "unit": self.unit,
+        }
 
 
 #: the support plane's forms: ``inverse_depth`` (1 / d = a x + b y + c: exact for any plane seen
@@ -192,7 +209,9 @@ class SupportPlane:
 
     def __post_init__(self) -> None:
         if self.model not in SUPPORT_MODELS:
-            raise ValueError(f"support plane model must be one of {', '.join(SUPPORT_MODELS)}; got {self.model!r}")
+            raise ValueError(
+                f"support plane model must be one of {', '.join(SUPPORT_MODELS)}; got {self.model!r}"
+            )
 
     def depth_at(self, x: npt.ArrayLike, y: npt.ArrayLike) -> np.ndarray:
         """Support depth (metres, float64) at pixel coordinates ``x``, ``y`` (broadcast)."""
@@ -209,16 +228,29 @@ class SupportPlane:
 
     def as_dict(self) -> dict[str, float | str | None]:
         """JSON-able; a NaN residual (no inliers) is None."""
-        return {"model": self.model, "a": float(self.a), "b": float(self.b), "c": float(self.c),
-                "inlier_share": float(self.inlier_share),
-                "residual": float(self.residual) if math.isfinite(self.residual) else None}
+        return {
+            "model": self.model,
+            "a": float(self.a),
+            "b": float(self.b),
+            "c": float(self.c),
+            "inlier_share": float(self.inlier_share),
+            "residual": float(self.residual) if math.isfinite(self.residual) else None,
+        }
 
 
-Support = Union[SupportPlane, float, np.ndarray]
+Support = SupportPlane | float | np.ndarray
 
 
-def fit_support_plane(depth: npt.ArrayLike, *, threshold: float = 0.004, iterations: int = 256, max_points: int = 5000,
-                      refine: int = 3, seed: int = 0, model: str = "inverse_depth") -> SupportPlane:
+def fit_support_plane(
+    depth: npt.ArrayLike,
+    *,
+    threshold: float = 0.004,
+    iterations: int = 256,
+    max_points: int = 5000,
+    refine: int = 3,
+    seed: int = 0,
+    model: str = "inverse_depth",
+) -> SupportPlane:
     """Fit the support plane to a depth image, robustly (RANSAC): ``1 / d = a x + b y + c`` with
     the default ``model="inverse_depth"`` (exact for a table seen by a pinhole camera, tilted or
     not), or ``d = a x + b y + c`` with ``model="depth"`` (see :class:`SupportPlane`).
@@ -245,10 +277,14 @@ def fit_support_plane(depth: npt.ArrayLike, *, threshold: float = 0.004, iterati
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W); got shape {d.shape}")
     if model not in SUPPORT_MODELS:
-        raise ValueError(f"fit_support_plane: model must be one of {', '.join(SUPPORT_MODELS)}; got {model!r}")
+        raise ValueError(
+            f"fit_support_plane: model must be one of {', '.join(SUPPORT_MODELS)}; got {model!r}"
+        )
     if not (threshold > 0 and iterations >= 1 and max_points >= 3 and refine >= 0):
-        raise ValueError(f"fit_support_plane: threshold > 0, iterations >= 1, max_points >= 3, refine >= 0 "
-                         f"(got {threshold}, {iterations}, {max_points}, {refine})")
+        raise ValueError(
+            f"fit_support_plane: threshold > 0, iterations >= 1, max_points >= 3, refine >= 0 "
+            f"(got {threshold}, {iterations}, {max_points}, {refine})"
+        )
     h, w = d.shape
     inverse = model == "inverse_depth"
     with np.errstate(invalid="ignore"):
@@ -270,7 +306,11 @@ def fit_support_plane(depth: npt.ArrayLike, *, threshold: float = 0.004, iterati
     sx, sy = max(w - 1, 1), max(h - 1, 1)
     X = np.stack([xs / sx, ys / sy, np.ones(len(xs))], 1)
     rng = np.random.default_rng(seed)
-    sub = rng.choice(len(xs), size=min(max_points, len(xs)), replace=False) if len(xs) > max_points else np.arange(len(xs))
+    sub = (
+        rng.choice(len(xs), size=min(max_points, len(xs)), replace=False)
+        if len(xs) > max_points
+        else np.arange(len(xs))
+    )
     Xs, ts, vs = X[sub], target[sub], vals[sub]
     tri = rng.integers(0, len(sub), size=(iterations, 3))
     A = Xs[tri]  # (I, 3, 3)
@@ -305,8 +345,14 @@ def fit_support_plane(depth: npt.ArrayLike, *, threshold: float = 0.004, iterati
         p = lstsq(inl)
         inl = error(X @ p, vals) < threshold
     res = error(X @ p, vals)
-    return SupportPlane(a=float(p[0] / sx), b=float(p[1] / sy), c=float(p[2]), inlier_share=float(inl.mean()),
-                        residual=float(np.median(res[inl])) if inl.any() else float("nan"), model=model)
+    return SupportPlane(
+        a=float(p[0] / sx),
+        b=float(p[1] / sy),
+        c=float(p[2]),
+        inlier_share=float(inl.mean()),
+        residual=float(np.median(res[inl])) if inl.any() else float("nan"),
+        model=model,
+    )
 
 
 def support_depth_at(support: Support, x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -347,8 +393,9 @@ def _region_rects(g: np.ndarray, fw: np.ndarray, fd: np.ndarray) -> tuple[np.nda
     return left, right, inner
 
 
-def gripper_regions(grasps: npt.ArrayLike, finger_width: npt.ArrayLike, finger_depth: npt.ArrayLike | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gripper_regions(
+    grasps: npt.ArrayLike, finger_width: npt.ArrayLike, finger_depth: npt.ArrayLike | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corners of the left finger, right finger and interior rectangles of each grasp.
 
     Args:
@@ -400,7 +447,9 @@ def _centre_depth(depth: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarr
     miss = np.isnan(d0)
     if miss.any():
         o = np.array([-1.0, 0.0, 1.0])
-        patch = _lookup(depth, cx[miss][:, None] + np.tile(o, 3)[None, :], cy[miss][:, None] + np.repeat(o, 3)[None, :])
+        patch = _lookup(
+            depth, cx[miss][:, None] + np.tile(o, 3)[None, :], cy[miss][:, None] + np.repeat(o, 3)[None, :]
+        )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN patches give NaN, as they should
             d0[miss] = np.nanmedian(patch, axis=1)
@@ -468,10 +517,18 @@ class GraspScores:
         return gripper_regions(self.grasps[idx], self.finger_width_px[idx], self.finger_depth_px[idx])
 
 
-def score_grasps(depth: npt.ArrayLike, grasps: npt.ArrayLike, gripper: GripperModel | None = None, *,
-                 support: Support | None = None, weights: ScoreWeights | None = None, collision_margin: float = 0.0,
-                 support_tolerance: float = SUPPORT_TOLERANCE, finger_samples: tuple[int, int] = (4, 12),
-                 interior_samples: tuple[int, int] = (16, 12)) -> GraspScores:
+def score_grasps(
+    depth: npt.ArrayLike,
+    grasps: npt.ArrayLike,
+    gripper: GripperModel | None = None,
+    *,
+    support: Support | None = None,
+    weights: ScoreWeights | None = None,
+    collision_margin: float = 0.0,
+    support_tolerance: float = SUPPORT_TOLERANCE,
+    finger_samples: tuple[int, int] = (4, 12),
+    interior_samples: tuple[int, int] = (16, 12),
+) -> GraspScores:
     """Collision, occupancy and height scores of candidate grasps, and their ranking (module docstring).
 
     Args:
@@ -513,8 +570,12 @@ def score_grasps(depth: npt.ArrayLike, grasps: npt.ArrayLike, gripper: GripperMo
     d_c = np.where(inside, _centre_depth(d, cx, cy), np.nan)
     d_s = support_depth_at(support, cx, cy, (h, w))
     has_depth = np.isfinite(d_c)
-    exec_depth = np.where(has_depth, d_c, d_s)  # where the gripper would be; only sizes the drawing if invalid
-    fw, fd, max_open = gripper.in_pixels(np.where(np.isfinite(exec_depth) & (exec_depth > 0), exec_depth, np.nan), gs[:, 3])
+    exec_depth = np.where(
+        has_depth, d_c, d_s
+    )  # where the gripper would be; only sizes the drawing if invalid
+    fw, fd, max_open = gripper.in_pixels(
+        np.where(np.isfinite(exec_depth) & (exec_depth > 0), exec_depth, np.nan), gs[:, 3]
+    )
     fw, fd = np.nan_to_num(fw), np.nan_to_num(fd)
     too_wide = gs[:, 2] > max_open
 
@@ -538,12 +599,30 @@ def score_grasps(depth: npt.ArrayLike, grasps: npt.ArrayLike, gripper: GripperMo
 
     reason = np.full(n, "", dtype=object)
     no_support = ~(np.isfinite(d_s) & (d_s > 0))
-    for cond, why in ((too_wide, REASONS[4]), (no_support, REASONS[3]), (~has_depth, REASONS[2]), (~inside, REASONS[1]),
-                      (~finite, REASONS[0])):
+    for cond, why in (
+        (too_wide, REASONS[4]),
+        (no_support, REASONS[3]),
+        (~has_depth, REASONS[2]),
+        (~inside, REASONS[1]),
+        (~finite, REASONS[0]),
+    ):
         reason[cond] = why  # later assignments win: the first reason of REASONS that applies
     valid = reason == ""
     key = np.where(valid & np.isfinite(total), total, -np.inf)
     ranking = np.lexsort((np.arange(n), -key, ~valid)).astype(np.int64)
-    return GraspScores(grasps=g32, collision=s_c, occupancy=s_o, height=s_h, total=total, valid=valid,
-                       reason=tuple(str(r) for r in reason), ranking=ranking, centre_depth=d_c, support_depth=d_s,
-                       finger_width_px=fw, finger_depth_px=fd, max_opening_px=max_open, weights=weights)
+    return GraspScores(
+        grasps=g32,
+        collision=s_c,
+        occupancy=s_o,
+        height=s_h,
+        total=total,
+        valid=valid,
+        reason=tuple(str(r) for r in reason),
+        ranking=ranking,
+        centre_depth=d_c,
+        support_depth=d_s,
+        finger_width_px=fw,
+        finger_depth_px=fd,
+        max_opening_px=max_open,
+        weights=weights,
+    )

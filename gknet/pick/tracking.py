@@ -51,7 +51,9 @@ def best_first(grasps: npt.ArrayLike, scores: npt.ArrayLike | None = None) -> tu
     return g, np.lexsort((np.arange(len(g)), -key)).astype(np.int64)
 
 
-def grasp_distance(grasps: npt.ArrayLike, target: npt.ArrayLike, angle_weight: float | None = None) -> np.ndarray:
+def grasp_distance(
+    grasps: npt.ArrayLike, target: npt.ArrayLike, angle_weight: float | None = None
+) -> np.ndarray:
     """``(N,)`` float64 distances (pixels) of grasps to one target grasp (module docstring).
 
     Args:
@@ -67,7 +69,9 @@ def grasp_distance(grasps: npt.ArrayLike, target: npt.ArrayLike, angle_weight: f
     return np.hypot(dc, lam * da)
 
 
-def select_static(grasps: npt.ArrayLike, scores: npt.ArrayLike | None, image_size: tuple[int, int], margin: float = 0.0) -> int | None:
+def select_static(
+    grasps: npt.ArrayLike, scores: npt.ArrayLike | None, image_size: tuple[int, int], margin: float = 0.0
+) -> int | None:
     """Index of the highest-scoring candidate whose ``lm`` and ``rm`` keypoints both lie inside the
     image, at least ``margin`` pixels from its border; None when no candidate does.
 
@@ -87,7 +91,12 @@ def select_static(grasps: npt.ArrayLike, scores: npt.ArrayLike | None, image_siz
     lm, rm, _ = grasps_to_keypoints(g)
 
     def ok(p: np.ndarray) -> np.ndarray:
-        return (p[:, 0] >= margin) & (p[:, 0] <= width - 1 - margin) & (p[:, 1] >= margin) & (p[:, 1] <= height - 1 - margin)
+        return (
+            (p[:, 0] >= margin)
+            & (p[:, 0] <= width - 1 - margin)
+            & (p[:, 1] >= margin)
+            & (p[:, 1] <= height - 1 - margin)
+        )
 
     inside = ok(lm) & ok(rm) & np.isfinite(g).all(axis=1)
     hits = order[inside[order]]
