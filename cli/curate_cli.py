@@ -4,7 +4,7 @@ The commands are click command objects, registered on the ``gkdata`` group by
 ``cli.add_command`` for each of :data:`COMMANDS`. Until then (and for tests that run a real
 process) :func:`main` runs them as a group of their own::
 
-    python -c "from cli.curate_cli import main; main()" review STORE --viewer save --rrd r.rrd
+    python -c "from gkcli.curate_cli import main; main()" review STORE --viewer save --rrd r.rrd
 
 Exit codes as ``gkdata``: 0 success; 1 data failed a check (``review --apply`` with bad lines);
 2 usage error; 3 an input or output could not be used (unreadable store or journal, somebody else
@@ -20,7 +20,7 @@ from typing import Any, NoReturn
 
 import click
 
-from cli.common import guard_folder, guard_outputs
+from .common import guard_folder, guard_outputs
 
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 

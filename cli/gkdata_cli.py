@@ -14,7 +14,7 @@ from typing import Any
 
 import click
 
-from cli.common import dumps, guard_folder, guard_outputs
+from .common import dumps, guard_folder, guard_outputs
 
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 
@@ -904,7 +904,7 @@ def show(
         click.echo(f"wrote {save} (open it with: rerun {save})")
 
 
-from cli.curate_cli import COMMANDS as _CURATE_COMMANDS  # noqa: E402  (build-ajd, review)
+from .curate_cli import COMMANDS as _CURATE_COMMANDS  # noqa: E402  (build-ajd, review)
 
 for _command in _CURATE_COMMANDS:
     cli.add_command(_command)

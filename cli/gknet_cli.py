@@ -12,8 +12,8 @@ import sys
 
 import click
 
-from cli.common import dumps as _dumps
-from cli.common import guard_folder, guard_outputs
+from .common import dumps as _dumps
+from .common import guard_folder, guard_outputs
 
 EXIT_OK, EXIT_USAGE, EXIT_IO, EXIT_TRAIN = 0, 2, 3, 4
 
@@ -820,7 +820,7 @@ def archs_cmd(as_json: bool) -> None:
         )
 
 
-from cli.pick_cli import COMMANDS as _PICK_COMMANDS  # noqa: E402  (pick)
+from .pick_cli import COMMANDS as _PICK_COMMANDS  # noqa: E402  (pick)
 
 for _command in _PICK_COMMANDS:
     cli.add_command(_command)

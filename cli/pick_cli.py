@@ -20,8 +20,8 @@ from typing import Any, NoReturn
 
 import click
 
-from cli.common import dumps as _dumps
-from cli.common import guard_folder, guard_outputs
+from .common import dumps as _dumps
+from .common import guard_folder, guard_outputs
 from gknet.pick.gripper import GRIPPER_KEYS
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3

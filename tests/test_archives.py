@@ -237,7 +237,7 @@ def test_real_samples_from_tgz_equal_the_folder(samples: Path, tmp_path: Path) -
 
 
 def test_z_txt_gives_object_ids_and_object_map_overrides(tmp_path: Path) -> None:
-    from cli.gkdata_cli import cli
+    from gkcli.gkdata_cli import cli
 
     src = tmp_path / "src"
     write_cornell(src, 4, seed=2, pcd=False)

@@ -10,7 +10,7 @@ from pathlib import Path
 from click.testing import CliRunner
 from factories import write_cornell, write_jacquard
 
-from cli.gkdata_cli import cli
+from gkcli.gkdata_cli import cli
 from gkdata.schemas import load_schema, validate
 
 

@@ -14,7 +14,7 @@ import shapely
 from click.testing import CliRunner
 from factories import write_jacquard
 
-from cli.curate_cli import build_ajd
+from gkcli.curate_cli import build_ajd
 from gkdata import curate
 from gkdata.curate import (
     CurationParams,

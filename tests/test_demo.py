@@ -9,7 +9,7 @@ import pytest
 import rerun as rr
 from click.testing import CliRunner
 
-from cli.gkdata_cli import cli
+from gkcli.gkdata_cli import cli
 from gkdata.curate import CurationParams, decide, ratios_for_store
 from gkdata.journal import journal_path, read_journal
 from gkdata.store import open_store, read_derived, validate_store

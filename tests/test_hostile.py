@@ -21,10 +21,10 @@ import torch
 from click.testing import CliRunner
 from factories import write_cornell, write_jacquard
 
-from cli.curate_cli import build_ajd, review
-from cli.gkdata_cli import cli as gkdata
-from cli.gknet_cli import cli as gknet
-from cli.pick_cli import pick
+from gkcli.curate_cli import build_ajd, review
+from gkcli.gkdata_cli import cli as gkdata
+from gkcli.gknet_cli import cli as gknet
+from gkcli.pick_cli import pick
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.outputs import OutputConflictError, atomic_write, check_outputs, dumps, read_capped
 from gkdata.readers.common import parse_decimal

@@ -15,7 +15,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from cli.gknet_cli import cli
+from gkcli.gknet_cli import cli
 from gknet.checkpoint import load_checkpoint
 from gknet.decode import PRESETS, decode
 from gknet.models import build_model

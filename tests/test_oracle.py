@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from factories import write_jacquard
 
 import gkdata
-from cli.gknet_cli import cli
+from gkcli.gknet_cli import cli
 from gkdata.geometry import affine_grasps, invert_affine, letterbox_matrix
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.splits import split_of

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.pick_cli import pick
+from gkcli.pick_cli import pick
 from gkdata.schemas import load_schema, validate
 from gknet.pick.gripper import GRIPPER_KEYS, GripperFileError, parse_gripper_text, read_gripper
 

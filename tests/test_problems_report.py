@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 from factories import write_cornell
 
-from cli.gkdata_cli import PROBLEMS_SHOWN, cli
+from gkcli.gkdata_cli import PROBLEMS_SHOWN, cli
 from gkdata.readers.common import SampleError, decode_image
 from gkdata.schemas import load_schema, validate
 
@@ -237,7 +237,7 @@ def test_ingest_subprocess_keeps_the_terminal_clean(tmp_path: Path) -> None:
             [
                 sys.executable,
                 "-m",
-                "cli.gkdata_cli",
+                "gkcli.gkdata_cli",
                 "ingest",
                 "cornell",
                 str(src),

@@ -212,7 +212,7 @@ def test_parameter_counts_of_the_release_archs() -> None:
 
 
 def test_archs_command_json() -> None:
-    from cli.gknet_cli import cli
+    from gkcli.gknet_cli import cli
 
     res = CliRunner().invoke(cli, ["archs", "--json"])
     assert res.exit_code == 0, res.output

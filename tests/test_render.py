@@ -199,7 +199,7 @@ def test_render_gt_writes_compact_targets_into_the_store(tmp_path) -> None:
     from test_store_ingest import _store_content
 
     import gkdata
-    from cli.gkdata_cli import cli
+    from gkcli.gkdata_cli import cli
     from gkdata.geometry import affine_grasps, letterbox_matrix
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.render import targets_from_compact
@@ -254,7 +254,7 @@ def test_show_gt_overlays_rendered_targets(tmp_path) -> None:
     from factories import write_jacquard
     from rerun.chunk import RrdReader
 
-    from cli.gkdata_cli import cli
+    from gkcli.gkdata_cli import cli
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.viz import gt_overlay
 

@@ -19,7 +19,7 @@ import rerun as rr
 from click.testing import CliRunner
 from factories import write_jacquard
 
-from cli.gkdata_cli import cli
+from gkcli.gkdata_cli import cli
 from gkdata import curate
 from gkdata.curate import (
     CurationParams,
@@ -479,7 +479,7 @@ def test_kill_a_review_process_and_resume(store: Path, tmp_path: Path) -> None:
     cmd = [
         sys.executable,
         "-m",
-        "cli.gkdata_cli",
+        "gkcli.gkdata_cli",
         "review",
         str(store),
         "--viewer",

@@ -353,7 +353,7 @@ def test_train_summary_matches_the_schema(run: Path, tmp_path: Path) -> None:
 
 
 def test_eval_per_sample_lines_match_the_schema(run: Path, tmp_path: Path) -> None:
-    from cli.gknet_cli import cli
+    from gkcli.gknet_cli import cli
 
     jl = tmp_path / "e.jsonl"
     store = run.parent / "j.h5"

@@ -14,8 +14,8 @@ import pytest
 from click.testing import CliRunner
 from factories import write_jacquard
 
-from cli.gkdata_cli import cli as gkdata_cli
-from cli.gknet_cli import cli as gknet_cli
+from gkcli.gkdata_cli import cli as gkdata_cli
+from gkcli.gknet_cli import cli as gknet_cli
 from gkdata.ingest import IngestOptions, ingest
 
 

@@ -24,7 +24,7 @@ def _cmd(src: Path, out: Path, *extra: str) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "cli.gkdata_cli",
+        "gkcli.gkdata_cli",
         "ingest",
         "jacquard",
         str(src),

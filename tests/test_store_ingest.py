@@ -306,7 +306,7 @@ def test_gkdata_imports_without_torch() -> None:
         "        if name == 'torch' or name.startswith('torch.'):\n"
         "            raise ImportError('torch is blocked')\n"
         "sys.meta_path.insert(0, Block())\n"
-        "import gkdata, gkdata.store, gkdata.ingest, gkdata.readers, gkdata.geometry, gkdata.viz, gkdata.schemas, cli.gkdata_cli\n"
+        "import gkdata, gkdata.store, gkdata.ingest, gkdata.readers, gkdata.geometry, gkdata.viz, gkdata.schemas, gkcli.gkdata_cli\n"
         "print('torch' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 import gkdata
-from cli.gkdata_cli import cli
+from gkcli.gkdata_cli import cli
 from gkdata.geometry import angle_diff, grasps_to_keypoints
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.synth import DEFECTS, SynthOptions, synth_dataset

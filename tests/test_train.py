@@ -19,7 +19,7 @@ import torch
 from click.testing import CliRunner
 
 import gkdata
-from cli.gknet_cli import cli
+from gkcli.gknet_cli import cli
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
@@ -134,7 +134,7 @@ def test_kill_9_and_resume_equals_uninterrupted(store: Path, tmp_path: Path) -> 
     base = [
         sys.executable,
         "-m",
-        "cli.gknet_cli",
+        "gkcli.gknet_cli",
         "train",
         "--store",
         str(store),
@@ -340,7 +340,7 @@ def test_two_process_gloo_training_splits_the_data_and_rank0_writes(store: Path,
         "--master_port",
         "29517",
         "-m",
-        "cli.gknet_cli",
+        "gkcli.gknet_cli",
         "train",
         "--store",
         str(store),

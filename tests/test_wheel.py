@@ -26,7 +26,7 @@ import gkdata, gknet
 assert gkdata.__file__.startswith({target!r}), gkdata.__file__
 assert gknet.__file__.startswith({target!r}), gknet.__file__
 sys.argv = {argv!r}
-from cli.{module} import main
+from gkcli.{module} import main
 main()
 """
 
