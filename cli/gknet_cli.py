@@ -239,15 +239,12 @@ def _sample_rows(rep: dict) -> list[tuple[str, str]]:
 
 
 def _device(name: str) -> torch.device:  # noqa: F821
-    import torch
+    from gknet.device import DeviceError, resolve_device
 
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        _fail("--device cuda asked for, but torch sees no CUDA device", EXIT_USAGE)
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        _fail(f"--device must be auto, cpu or cuda (value {name!r})", EXIT_USAGE)
-    return torch.device(name)
+    try:
+        return resolve_device(name)
+    except DeviceError as exc:
+        _fail(str(exc), EXIT_USAGE)
 
 
 def _eval_checkpoint(
@@ -267,9 +264,7 @@ def _eval_checkpoint(
     from gkdata.outputs import atomic_write, dumps
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
-    from gknet.data import GraspDataset, Normalization, transform_options
-    from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model, time_inference
+    from gknet.checkpoint_eval import evaluate_checkpoint
 
     out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
     guard_outputs(
@@ -279,50 +274,20 @@ def _eval_checkpoint(
         stores=[store_path],
     )
     guard_folder("gknet", "--per-sample", out)
-    dev = _device(device_name)
+    _device(device_name)  # a bad --device is a usage error, before any work
     try:
-        model, ck = load_model(checkpoint, dev)
-        cfg = ck.get("config", {})
-        keys = None
-        if cfg.get("folds") and split in ("train", "val", "test"):  # the checkpoint's k-fold split
-            from gknet.train import fold_keys
-
-            keys, split_arg = fold_keys({**cfg, "store": store_path}, split), None
-            split = f"{split} (fold {cfg['fold']} of {cfg['folds']}, {cfg['fold_mode']}-wise)"
-        else:
-            split_arg = None if split == "all" else split
-        ds = GraspDataset(
+        rep = evaluate_checkpoint(
+            checkpoint,
             store_path,
-            keys,
-            split=split_arg,
-            input_size=int(ck["input_size"]),
-            num_classes=int(ck["num_classes"]),
-            norm=Normalization.from_dict(ck["normalization"]),
-            max_grasps=int(cfg.get("max_grasps") or 128),
-            depth_array=str(cfg.get("depth_array", "depth")),
-            image_wise_split=bool(cfg.get("image_wise_split"))
-            if split_mode is None
-            else split_mode == "image",
-            **transform_options(ck.get("preprocess")),
+            split,
+            height=height,
+            device=device_name,
+            speed_runs=speed_runs,
+            split_mode=split_mode,
         )
     except (CheckpointError, StoreError, ValueError, KeyError) as exc:
         _fail(str(exc).strip("'\""), EXIT_IO)
-    h = float(ck["height"]) if height is None else float(height)
-    rep = evaluate_model(model, ds, params=_params(ck, True), height=h, device=dev)
-    rep.update(
-        {
-            "mode": "checkpoint",
-            "checkpoint": checkpoint,
-            "store": store_path,
-            "split": split,
-            "arch": ck["arch"],
-            "epoch": ck.get("epoch"),
-            "height_source": "given" if height is not None else "checkpoint (mean h of its training split)",
-        }
-    )
-    if speed_runs:
-        xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
-        rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
+    h, split = rep["height"], rep["split"]
     try:
         atomic_write(out, "".join(dumps(row) + "\n" for row in rep["per_sample"]))
     except OSError as exc:
