@@ -1,3 +1,5 @@
+# Longer than 600 lines because the vectorised renderer, its loop reference (what the tests check it
+# against), the compact store form and the store pass are one contract that changes together.
 """Keypoint ground truth for GKNet: grasps -> heatmaps, offsets and indices (numpy only).
 
 Follows ``../shared/CONVENTIONS.md`` ("Keypoint ground truth") and the paper's "Network loss
