@@ -1,12 +1,13 @@
-"""What every command of ``gkdata`` and ``gknet`` shares: one error line and its exit code, and the
-check that no output overwrites an input (:func:`gkdata.outputs.check_outputs`)."""
+"""What every command of ``gkdata`` and ``gknet`` shares: one error line and its exit code, the
+check that no output overwrites an input (:func:`gkdata.outputs.check_outputs`), strict JSON on
+stdout, opening a store, and the progress bar of long work."""
 
 from __future__ import annotations
 
 import os
 import sys
 from collections.abc import Iterable
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import click
 
@@ -55,3 +56,75 @@ def guard_folder(prog: str, option: str, path: PathArg) -> None:
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         fail(prog, f"{option} {path}: folder {parent} does not exist", EXIT_IO)
+
+
+def print_json(obj: object) -> None:
+    """Print ``obj`` as strict, indented JSON on stdout."""
+    click.echo(dumps(obj, indent=2))
+
+
+def open_store_or_exit(prog: str, path: str) -> Any:
+    """The store at ``path`` (:func:`gkdata.store.open_store`), or exit 3 naming what is wrong."""
+    from gkdata.store import StoreError, open_store
+
+    try:
+        return open_store(path)
+    except StoreError as exc:
+        fail(prog, str(exc), EXIT_IO)
+
+
+def with_progress(fn: Any, *, quiet: bool) -> Any:
+    """Run ``fn(progress)`` with a rich progress bar on stderr fed by ``progress(stage, done, total)``
+    (off when ``quiet`` or stderr is not a terminal); returns what ``fn`` returns."""
+    from rich.console import Console
+
+    # the bar writes to its own copy of fd 2: while an image decodes, fd 2 itself points at the file that
+    # catches what OpenCV / libpng print (gkdata.readers.common.decode_image)
+    try:
+        err = os.fdopen(os.dup(sys.stderr.fileno()), "w", buffering=1)
+    except (OSError, ValueError, AttributeError):  # no real stderr (CliRunner, a closed fd 2)
+        err = sys.stderr
+    console = Console(file=err)
+    disable = quiet or not console.is_terminal
+    try:
+        return _run_with_bar(fn, console, disable)
+    finally:
+        if err is not sys.stderr:
+            err.close()
+
+
+def _run_with_bar(fn: Any, console: Any, disable: bool) -> Any:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=disable,
+    ) as bar:
+        tasks: dict[str, Any] = {}
+
+        def cb(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(
+                    {
+                        "read": "reading",
+                        "assemble": "assembling",
+                        "render": "rendering",
+                        "synth": "generating",
+                    }.get(stage, stage),
+                    total=total,
+                )
+            bar.update(tasks[stage], completed=done, total=total)
+
+        return fn(cb)
