@@ -189,20 +189,12 @@ def show(
 
     overlay = None
     if gt:
-        from gkdata.render import targets_from_compact
-        from gkdata.store import read_derived
+        from gkdata.render import stored_targets
 
-        derived = read_derived(s, "targets")
-        if derived is None:
-            _fail(f"{store}: no rendered ground truth; run 'gkdata render-gt {store}' first", EXIT_IO)
-        arrays, attrs = derived
-        keys = list(arrays["keys"])
-        if sample.key not in keys:
-            _fail(
-                f"{store}: the ground truth is stale (no targets for {sample.key}); run render-gt again",
-                EXIT_IO,
-            )
-        overlay = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
+        try:
+            overlay = stored_targets(s, sample.key)
+        except LookupError as exc:
+            _fail(str(exc).strip('"'), EXIT_IO)
     if not (save or web or spawn):
         save = f"{s.path.stem}-{sample.key}.rrd"
         guard_outputs("gkdata", [("the recording", save)], [("the store", store)], stores=[store])

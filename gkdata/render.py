@@ -624,4 +624,26 @@ def targets_from_compact(arrays: dict[str, np.ndarray], attrs: dict[str, Any], k
     )
 
 
-__all__ += ["render_store", "targets_from_compact", "COMPACT_FIELDS"]
+__all__ += ["render_store", "targets_from_compact", "COMPACT_FIELDS", "stored_targets"]
+
+
+def stored_targets(store: Any, key: str) -> tuple[Targets, np.ndarray]:
+    """The ground truth ``gkdata render-gt`` stored for sample ``key``, and the 2x3 affine that maps
+    the sample's image to the network input it was rendered on (what ``gkdata show --gt`` overlays).
+
+    Raises LookupError naming the store and what to run when nothing was rendered, or when the
+    rendering is stale (it has no targets for ``key``)."""
+    from gkdata.store import read_derived
+
+    derived = read_derived(store, "targets")
+    if derived is None:
+        raise LookupError(
+            f"{store.path}: no rendered ground truth; run 'gkdata render-gt {store.path}' first"
+        )
+    arrays, attrs = derived
+    keys = list(arrays["keys"])
+    if key not in keys:
+        raise LookupError(
+            f"{store.path}: the ground truth is stale (no targets for {key}); run render-gt again"
+        )
+    return targets_from_compact(arrays, attrs, key), arrays["matrix"][keys.index(key)]

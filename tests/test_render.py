@@ -315,3 +315,26 @@ def test_duplicates_and_collisions_on_the_real_jacquard_samples(samples, tmp_pat
     )
     assert m["collision_drop_rate"] == pytest.approx(5 / 268)
     assert arrays["duplicate_keypoints"].sum() == 673 and arrays["dropped_collision"].sum() == 5
+
+
+def test_stored_targets_reads_what_render_gt_stored_and_names_what_is_missing(tmp_path) -> None:
+    from factories import write_jacquard
+
+    from gkdata.ingest import IngestOptions, ingest
+    from gkdata.render import render_store, stored_targets
+    from gkdata.store import open_store, write_derived
+
+    write_jacquard(tmp_path / "src", 1, 2, size=128, seed=53)
+    path = tmp_path / "j.h5"
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(path)))
+    store = open_store(path)
+    with pytest.raises(LookupError, match="render-gt"):
+        stored_targets(store, store.keys[0])
+    arrays, attrs = render_store(store, RenderSettings((64, 64), 18, 4))
+    write_derived(path, "targets", arrays, attrs)
+    store = open_store(path)
+    t, m = stored_targets(store, store.keys[1])
+    np.testing.assert_allclose(m, [[0.5, 0, 0], [0, 0.5, 0]])  # 128 px letterboxed to 64
+    assert t.kept.any() and t.lm.shape == (18, 16, 16) and len(t.classes) == int(t.kept.sum())
+    with pytest.raises(LookupError, match="stale"):
+        stored_targets(store, "no-such-key")
