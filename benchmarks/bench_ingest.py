@@ -196,7 +196,7 @@ def main() -> None:
         codecs = ["gzip", "gzip-4", "gzip-9", "png"]
     root = samples_root()
     work = Path(tempfile.mkdtemp(prefix="gkbench-"))
-    from gkdata import deflate
+    from gkdata.store import deflate
 
     results: dict = {"machine": machine(), "deflate_backend": deflate.BACKEND, "throughput": [], "codecs": []}
     try:

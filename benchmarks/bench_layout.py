@@ -25,9 +25,9 @@ import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_ingest import replicate_jacquard, samples_root  # noqa: E402
 
-from gkdata import deflate  # noqa: E402
 from gkdata.ingest import IngestOptions, ingest  # noqa: E402
-from gkdata.store import _read_array, open_store  # noqa: E402
+from gkdata.store import deflate, open_store  # noqa: E402
+from gkdata.store.direct import _read_array  # noqa: E402
 
 ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
 

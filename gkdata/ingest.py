@@ -1,12 +1,17 @@
 """Ingest a dataset tree into a store: discover -> read -> shards -> store.
 
+Longer than 600 lines because its three ways of running a job (samples fed to the assembler
+process, shards written in this process, worker processes) share one job's state (options, shards,
+resume lock, report) and are one protocol with :mod:`gkdata.store.assembler`. It sits beside
+:mod:`gkdata.readers`, not inside :mod:`gkdata.store`, so that the store never imports a reader.
+
 Crash safety: samples are written in fixed shards (``shard_size`` samples in discovery order) to
-``<out>.partial/shard-NNNNNN.shard`` (flat files of compressed chunks, :mod:`gkdata.shard`); a
+``<out>.partial/shard-NNNNNN.shard`` (flat files of compressed chunks, :mod:`gkdata.store.shard`); a
 shard is renamed into place only when complete and fsync'd. Who writes what:
 
 - jobs of ASSEMBLE_AHEAD_SHARDS shards or more, one reading process (``workers=1``): this process
   only reads and decodes; it hands every sample (image arrays through shared memory) to a second
-  process (``python -m gkdata._assembler``), which compresses it, appends it to its shard, stores
+  process (``python -m gkdata.store.assembler``), which compresses it, appends it to its shard, stores
   it in ``<out>.tmp-<pid>`` and commits each shard this process closes. Measured: the reading
   slowed by 13 % when a thread of the same process compressed beside it, by 4 % when another
   process did (a GIL shared with the compressing and h5py-calling thread; BENCHMARKS.md);
@@ -38,7 +43,7 @@ from typing import Any
 
 from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
-from gkdata.shard import SUFFIX, ShardError, verify_shard
+from gkdata.store.shard import SUFFIX, ShardError, verify_shard
 
 __all__ = [
     "IngestOptions",
@@ -50,7 +55,7 @@ __all__ = [
     "problem_records",
 ]
 
-JOB_VERSION = 2  # 2: flat shard files (gkdata.shard) instead of HDF5 shards
+JOB_VERSION = 2  # 2: flat shard files (gkdata.store.shard) instead of HDF5 shards
 #: problem kinds that mean one rectangle / grasp line was dropped
 DROP_KINDS = (
     "nan_corner",
@@ -159,7 +164,7 @@ def _init_worker(queue: Any) -> None:
 
 
 class _Committer:
-    """Publishes finished shards (fsync + rename, :meth:`gkdata.shard.ShardWriter.publish`) in a
+    """Publishes finished shards (fsync + rename, :meth:`gkdata.store.shard.ShardWriter.publish`) in a
     thread of its own, so that the reading of the next shard goes on during the fsync (measured:
     the fsyncs of 300 Cornell frames took 0.14-0.33 s of the reading thread). Used by the
     in-process path; :meth:`drain` waits for every publish and re-raises the first failure."""
@@ -202,7 +207,7 @@ def _run_shard(
     (the assembler process, which writes and commits the shard) when given; else this process
     writes the shard and commits it (with ``committer``: hands the fsync and rename to it and
     returns before they are done)."""
-    from gkdata.shard import ShardWriter
+    from gkdata.store.shard import ShardWriter
 
     reader = make_reader(opts.fmt, opts.src, object_map=None)
     writer = (
@@ -217,41 +222,9 @@ def _run_shard(
     writing: Future[None] | None = None
     try:
         for ref in refs:
-            try:
-                sample = reader.read(ref)
-                sample.object_id = ref.extra.get("object_id", sample.object_id)
-                sample.background = ref.extra.get("background", sample.background)
-            except SampleError as exc:
-                results.append(
-                    {
-                        "key": ref.key,
-                        "status": "skipped",
-                        "problems": [exc.problem.to_dict()],
-                        "bytes_in": 0,
-                        "grasps": 0,
-                        "neg_grasps": 0,
-                    }
-                )
-            except Exception as exc:  # a reader bug must not sink a run of thousands: record it, go on
-                first = next(iter(ref.files.values()))
-                problem = Problem(
-                    "internal_error",
-                    first,
-                    f"unexpected {type(exc).__name__} while reading: {exc} (please report this)",
-                    "error",
-                    key=ref.key,
-                )
-                results.append(
-                    {
-                        "key": ref.key,
-                        "status": "skipped",
-                        "problems": [problem.to_dict()],
-                        "bytes_in": 0,
-                        "grasps": 0,
-                        "neg_grasps": 0,
-                    }
-                )
-            else:
+            sample, result = _read_sample(reader, ref)
+            results.append(result)
+            if sample is not None:
                 if opts.strict and sample.problems:
                     raise StrictError(sample.problems[0])
                 if sink is not None:
@@ -261,16 +234,6 @@ def _run_shard(
                     if writing is not None:
                         writing.result()
                     writing = pool.submit(writer.write, sample)
-                results.append(
-                    {
-                        "key": sample.key,
-                        "status": "ok",
-                        "problems": [p.to_dict() for p in sample.problems],
-                        "bytes_in": sum(f.bytes for f in sample.files),
-                        "grasps": 0 if sample.grasps is None else int(len(sample.grasps)),
-                        "neg_grasps": 0 if sample.neg_grasps is None else int(len(sample.neg_grasps)),
-                    }
-                )
             if opts.strict and results[-1]["status"] != "ok":
                 raise StrictError(Problem.from_dict(results[-1]["problems"][0]))
             if tick is not None:
@@ -297,6 +260,42 @@ def _run_shard(
     return {"index": index, "results": results}
 
 
+def _result(key: str, status: str, problems: list[dict[str, Any]], sample: Any = None) -> dict[str, Any]:
+    """One sample's entry in its shard's results (``sample``: the sample read, for an ok one)."""
+    ok = sample is not None
+    return {
+        "key": key,
+        "status": status,
+        "problems": problems,
+        "bytes_in": sum(f.bytes for f in sample.files) if ok else 0,
+        "grasps": 0 if not ok or sample.grasps is None else int(len(sample.grasps)),
+        "neg_grasps": 0 if not ok or sample.neg_grasps is None else int(len(sample.neg_grasps)),
+    }
+
+
+def _read_sample(reader: Any, ref: SampleRef) -> tuple[Any, dict[str, Any]]:
+    """(sample, its result), or (None, a skipped result) when it cannot be read: a SampleError's
+    problem, or an unexpected error recorded as an ``internal_error`` problem (a reader bug must
+    not sink a run of thousands)."""
+    try:
+        sample = reader.read(ref)
+        sample.object_id = ref.extra.get("object_id", sample.object_id)
+        sample.background = ref.extra.get("background", sample.background)
+    except SampleError as exc:
+        return None, _result(ref.key, "skipped", [exc.problem.to_dict()])
+    except Exception as exc:
+        first = next(iter(ref.files.values()))
+        problem = Problem(
+            "internal_error",
+            first,
+            f"unexpected {type(exc).__name__} while reading: {exc} (please report this)",
+            "error",
+            key=ref.key,
+        )
+        return None, _result(ref.key, "skipped", [problem.to_dict()])
+    return sample, _result(sample.key, "ok", [p.to_dict() for p in sample.problems], sample)
+
+
 # -- the store assembled ahead, in a second process -------------------------------------------
 
 #: jobs of at least this many shards assemble the store in a second process while shards are
@@ -313,7 +312,7 @@ FEED_SLOTS = 3
 
 
 class _AheadAssembler:
-    """Driver side of the assembler process (``python -m gkdata._assembler``, an interpreter of
+    """Driver side of the assembler process (``python -m gkdata.store.assembler``, an interpreter of
     its own: no main-module re-import, so scripts need no ``__main__`` guard for it). It builds
     ``<out>.tmp-<pid>`` in shard order while the shards are still being read; at :meth:`finish`
     it gets the report, writes the index, fsyncs and exits; the driver renames.
@@ -337,7 +336,7 @@ class _AheadAssembler:
         argv = [
             sys.executable,
             "-m",
-            "gkdata._assembler",
+            "gkdata.store.assembler",
             str(self.tmp),
             str(work),
             str(n_shards),
@@ -399,7 +398,8 @@ class _AheadAssembler:
 
         import numpy as np
 
-        from gkdata.shard import GRASP_ARRAYS, record_attrs, sample_arrays
+        from gkdata.store.format import GRASP_ARRAYS
+        from gkdata.store.shard import record_attrs, sample_arrays
 
         arrays = sample_arrays(sample)
         specs: list[tuple] = []
@@ -566,6 +566,41 @@ def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, boo
     return work, False, lock
 
 
+def _check_options(opts: IngestOptions) -> None:
+    """IngestError for a worker count, shard size or codec that cannot run."""
+    from gkdata.store import CODECS, StoreError, check_codec
+
+    if opts.workers < 1:
+        raise IngestError(f"--workers must be at least 1, got {opts.workers}")
+    if opts.shard_size < 1:
+        raise IngestError(f"shard size must be at least 1, got {opts.shard_size}")
+    if opts.codec not in CODECS:
+        raise IngestError(f"unknown codec {opts.codec!r}; expected one of {', '.join(CODECS)}")
+    try:
+        check_codec(opts.codec)
+    except StoreError as exc:
+        raise IngestError(str(exc)) from None
+
+
+def _clean_job(work: Path, out: Path, shard_paths: list[Path]) -> list[str]:
+    """Remove what a killed run left half-written (shard and store temporaries; we hold the job's
+    lock) and every committed shard whose bytes changed since it was written; returns why each
+    of those was removed (the report's ``damaged_shards``)."""
+    for p in work.glob(f"shard-*{SUFFIX}.tmp-*"):
+        p.unlink(missing_ok=True)
+    for p in out.parent.glob(out.name + ".tmp-*"):
+        p.unlink(missing_ok=True)  # an assembler's file of a killed run
+    damaged = []
+    for p in shard_paths:
+        if p.exists():
+            try:
+                verify_shard(p)  # a committed shard is trusted only if its bytes are those written
+            except ShardError as exc:
+                damaged.append(str(exc))
+                p.unlink()
+    return damaged
+
+
 def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
     """Run an ingest; returns the report (schemas/ingest-report.schema.json).
 
@@ -575,20 +610,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     from gkdata.store import open_store
 
     t0 = time.perf_counter()
-    if opts.workers < 1:
-        raise IngestError(f"--workers must be at least 1, got {opts.workers}")
-    if opts.shard_size < 1:
-        raise IngestError(f"shard size must be at least 1, got {opts.shard_size}")
-    import numpy as np
-
-    from gkdata.store import CODECS, StoreError, _filter_kwargs
-
-    if opts.codec not in CODECS:
-        raise IngestError(f"unknown codec {opts.codec!r}; expected one of {', '.join(CODECS)}")
-    try:
-        _filter_kwargs(opts.codec, np.dtype(np.uint8))
-    except StoreError as exc:
-        raise IngestError(str(exc)) from None
+    _check_options(opts)
     try:
         reader = make_reader(opts.fmt, opts.src, object_map=opts.object_map)
         refs, discovery_problems = reader.discover()
@@ -615,18 +637,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     shards = [refs[i : i + opts.shard_size] for i in range(0, len(refs), opts.shard_size)]
     shard_paths = [work / f"shard-{i:06d}{SUFFIX}" for i in range(len(shards))]
-    for p in work.glob(f"shard-*{SUFFIX}.tmp-*"):
-        p.unlink(missing_ok=True)
-    for p in out.parent.glob(out.name + ".tmp-*"):
-        p.unlink(missing_ok=True)  # an assembler's file of a killed run (we hold the job's lock)
-    damaged = []
-    for p in shard_paths:
-        if p.exists():
-            try:
-                verify_shard(p)  # a committed shard is trusted only if its bytes are those written
-            except ShardError as exc:
-                damaged.append(str(exc))
-                p.unlink()
+    damaged = _clean_job(work, out, shard_paths)
     done = {i for i, p in enumerate(shard_paths) if p.exists()}
     pending = [i for i in range(len(shards)) if i not in done]
     total = len(refs)
@@ -691,35 +702,65 @@ def _finish_job(
     t0: float,
 ) -> dict[str, Any]:
     """Read the pending shards, then assemble (or let ``ahead`` finish) and rename the store."""
-    from gkdata.shard import read_shard_results
-    from gkdata.store import _fsync_path, merge_shards
+    from gkdata.store.shard import read_shard_results
 
-    ran: dict[int, list[dict[str, Any]]] = {}  # shard -> per-sample results, for the shards read now
     try:
-        if ahead is not None and ahead.feed:
-            for i in pending:
-                ran[i] = _run_shard(opts, i, shards[i], str(work), tick, sink=ahead)["results"]
-        elif opts.workers == 1 or len(pending) <= 1:
-            committer = _Committer()
-            try:
-                for i in pending:
-                    ran[i] = _run_shard(opts, i, shards[i], str(work), tick, committer)["results"]
-                committer.drain()
-            finally:
-                committer.close()
-        else:
-            ran = _run_parallel(opts, shards, pending, work, tick)
+        ran = _read_pending(opts, shards, pending, work, tick, ahead)
     except StrictError:
         if ahead is not None:
             ahead.close()
         shutil.rmtree(work, ignore_errors=True)
         raise
-
     results: list[dict[str, Any]] = []
     for i, p in enumerate(shard_paths):
         results.extend(ran[i] if i in ran else read_shard_results(p))
     problems = list(discovery_problems) + [Problem.from_dict(d) for r in results for d in r["problems"]]
     ok = [r for r in results if r["status"] == "ok"]
+    backgrounds = _read_backgrounds(opts, reader, problems)
+    report = _report(opts, reader, out, total, ok, problems, len(backgrounds), len(done) if resumed else 0)
+    _assemble(opts, out, shard_paths, report, problems, backgrounds, len(ok), progress, ahead)
+    trash = work.with_name(f"{work.name}.done-{os.getpid()}")
+    os.replace(work, trash)  # one atomic step: a later --resume never sees a half-deleted job
+    shutil.rmtree(trash, ignore_errors=True)
+    if lock is not None:
+        lock.close()
+    report["bytes_out"] = out.stat().st_size
+    report["seconds"] = round(time.perf_counter() - t0, 3)
+    report["problem_list"] = problem_records(
+        problems, {r["key"] for r in ok}
+    )  # not in the store's copy of the report
+    return report
+
+
+def _read_pending(
+    opts: IngestOptions,
+    shards: list[list[SampleRef]],
+    pending: list[int],
+    work: Path,
+    tick: Callable[[], None],
+    ahead: _AheadAssembler | None,
+) -> dict[int, list[dict[str, Any]]]:
+    """Read the pending shards (fed to ``ahead``, in this process, or in worker processes);
+    returns each one's per-sample results."""
+    ran: dict[int, list[dict[str, Any]]] = {}
+    if ahead is not None and ahead.feed:
+        for i in pending:
+            ran[i] = _run_shard(opts, i, shards[i], str(work), tick, sink=ahead)["results"]
+    elif opts.workers == 1 or len(pending) <= 1:
+        committer = _Committer()
+        try:
+            for i in pending:
+                ran[i] = _run_shard(opts, i, shards[i], str(work), tick, committer)["results"]
+            committer.drain()
+        finally:
+            committer.close()
+    else:
+        ran = _run_parallel(opts, shards, pending, work, tick)
+    return ran
+
+
+def _read_backgrounds(opts: IngestOptions, reader: Any, problems: list[Problem]) -> list[tuple[str, Any]]:
+    """Cornell's background frames (a frame that cannot be read becomes one of ``problems``)."""
     backgrounds = []
     if opts.fmt == "cornell":
         for name, path in reader.background_refs():
@@ -727,6 +768,20 @@ def _finish_job(
                 backgrounds.append((name, reader.read_background(path)))
             except SampleError as exc:
                 problems.append(exc.problem)
+    return backgrounds
+
+
+def _report(
+    opts: IngestOptions,
+    reader: Any,
+    out: Path,
+    total: int,
+    ok: list[dict[str, Any]],
+    problems: list[Problem],
+    backgrounds: int,
+    resumed_shards: int,
+) -> dict[str, Any]:
+    """The ingest report as the store records it (bytes_out and seconds are filled in at the end)."""
     kinds = Counter(p.kind for p in problems)
     report: dict[str, Any] = {
         "format": opts.fmt,
@@ -740,55 +795,63 @@ def _finish_job(
         "grasps": sum(r["grasps"] for r in ok),
         "neg_grasps": sum(r["neg_grasps"] for r in ok),
         "dropped_grasps": sum(kinds[k] for k in DROP_KINDS),
-        "backgrounds": len(backgrounds),
+        "backgrounds": backgrounds,
         "problems": len(problems),
         "errors": sum(1 for p in problems if p.severity == "error"),
         "warnings": sum(1 for p in problems if p.severity == "warning"),
         "problems_by_kind": dict(sorted(kinds.items())),
         "bytes_in": sum(r["bytes_in"] for r in ok),
         "bytes_out": 0,
-        "resumed_shards": len(done) if resumed else 0,
+        "resumed_shards": resumed_shards,
         "seconds": 0.0,
         "finished": _now(),
     }
     if getattr(reader, "object_ids", None) is not None:  # Cornell: z.txt, the --object-map, or none
         report["object_ids"] = reader.object_ids
+    return report
+
+
+def _assemble(
+    opts: IngestOptions,
+    out: Path,
+    shard_paths: list[Path],
+    report: dict[str, Any],
+    problems: list[Problem],
+    backgrounds: list[tuple[str, Any]],
+    n_ok: int,
+    progress: Callable[[str, int, int], None] | None,
+    ahead: _AheadAssembler | None,
+) -> None:
+    """The store at ``out``: ``ahead`` finishes its file and we rename it, or the shards are
+    merged here (:func:`gkdata.store.merge_shards`)."""
+    from gkdata.store import merge_shards
+    from gkdata.store.shard import fsync_path
+
+    if ahead is not None:
+        ahead.finish(
+            report, problems, backgrounds, lambda n: progress("assemble", n, n_ok) if progress else None
+        )
+        os.replace(ahead.tmp, out)  # fsync'd by the assembler
+        fsync_path(out.parent)
+        return
     assembled = 0
 
     def on_sample() -> None:
         nonlocal assembled
         assembled += 1
         if progress:
-            progress("assemble", assembled, len(ok))
+            progress("assemble", assembled, n_ok)
 
-    if ahead is not None:
-        ahead.finish(
-            report, problems, backgrounds, lambda n: progress("assemble", n, len(ok)) if progress else None
-        )
-        os.replace(ahead.tmp, out)  # fsync'd by the assembler
-        _fsync_path(out.parent)
-    else:
-        merge_shards(
-            shard_paths,
-            out,
-            source=opts.fmt,
-            codec=opts.codec,
-            report=report,
-            problems=problems,
-            backgrounds=backgrounds,
-            on_sample=on_sample,
-        )
-    trash = work.with_name(f"{work.name}.done-{os.getpid()}")
-    os.replace(work, trash)  # one atomic step: a later --resume never sees a half-deleted job
-    shutil.rmtree(trash, ignore_errors=True)
-    if lock is not None:
-        lock.close()
-    report["bytes_out"] = out.stat().st_size
-    report["seconds"] = round(time.perf_counter() - t0, 3)
-    report["problem_list"] = problem_records(
-        problems, {r["key"] for r in ok}
-    )  # not in the store's copy of the report
-    return report
+    merge_shards(
+        shard_paths,
+        out,
+        source=opts.fmt,
+        codec=opts.codec,
+        report=report,
+        problems=problems,
+        backgrounds=backgrounds,
+        on_sample=on_sample,
+    )
 
 
 def _run_parallel(

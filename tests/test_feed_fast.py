@@ -18,10 +18,9 @@ import numpy as np
 import pytest
 import torch
 
-from gkdata import deflate
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.render import RenderSettings, render_targets, render_targets_loop
-from gkdata.store import ARRAYS, open_store
+from gkdata.store import ARRAYS, deflate, open_store
 from gkdata.synth import SynthOptions, synth_dataset
 from gknet.data import (
     AugmentOptions,

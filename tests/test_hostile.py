@@ -567,7 +567,7 @@ def test_a_full_disk_is_one_error_line_and_the_store_stays(
         assert res.exit_code == 3 and "No space left" in res.stderr, res.output
     assert _digest(store) == before and not list(tmp_path.glob("*.tmp"))
     write_jacquard(tmp_path / "src", 1, 2, size=64, seed=12)
-    from gkdata import shard
+    from gkdata.store import shard
 
     monkeypatch.setattr(shard.ShardWriter, "publish", lambda self: full())
     res = _run(gkdata, ["ingest", "jacquard", tmp_path / "src", "-o", tmp_path / "n.h5"])

@@ -203,7 +203,7 @@ def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkey
     import threading
 
     import gkdata.ingest as gi
-    from gkdata.shard import ShardWriter
+    from gkdata.store.shard import ShardWriter
 
     monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", 10**9)
     src, _ = jac
@@ -316,7 +316,7 @@ def test_gkdata_imports_without_torch() -> None:
 def test_fast_deflate_path_is_standard_hdf5(jac, tmp_path: Path, monkeypatch) -> None:
     """Chunks written by our shuffle + deflate path decode with HDF5's own filters, and the
     zlib fallback (no isal) writes stores with the same content."""
-    from gkdata import deflate
+    from gkdata.store import deflate
 
     src, truth = jac
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "fast.h5")))
@@ -333,7 +333,7 @@ def test_fast_deflate_path_is_standard_hdf5(jac, tmp_path: Path, monkeypatch) ->
 
 
 def test_shuffle_round_trip() -> None:
-    from gkdata.deflate import shuffle, unshuffle
+    from gkdata.store.deflate import shuffle, unshuffle
 
     a = np.arange(24, dtype=np.float32).reshape(4, 6) * 1.5
     b = shuffle(a)
@@ -359,7 +359,7 @@ def test_codecs_round_trip(jac, tmp_path: Path, codec: str) -> None:
     c = _store_content(tmp_path / f"{codec}-fed.h5")
     c.pop("report")
     assert c == b and _layout(tmp_path / f"{codec}-fed.h5") == _layout(tmp_path / f"{codec}.h5")
-    from gkdata.shard import prepare_array
+    from gkdata.store.shard import prepare_array
 
     depth = gkdata.open_store(tmp_path / "ref.h5")[0].depth
     prepared = prepare_array("depth", depth, codec)  # what a shard holds: compressed, as the store
@@ -511,7 +511,7 @@ def test_store_assembled_ahead_equals_the_merge_at_the_end(
     import os
 
     import gkdata.ingest as gi
-    import gkdata.shard as gs
+    import gkdata.store.shard as gs
     from gkdata.synth import SynthOptions, synth_dataset
 
     src = tmp_path / "cor"
@@ -717,7 +717,7 @@ def test_assembler_process_gives_up_when_its_driver_is_gone(tmp_path: Path) -> N
         cmd = [
             sys.executable,
             "-m",
-            "gkdata._assembler",
+            "gkdata.store.assembler",
             str(tmp),
             str(tmp_path / "work"),
             "3",

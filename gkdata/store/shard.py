@@ -3,14 +3,15 @@
 No h5py here. A sample is turned into a *record* (:func:`prepare_sample`): its group attributes and
 its arrays, each already in the bytes the store will hold (a deflate chunk of HDF5's standard
 shuffle + deflate pipeline, made with ISA-L; PNG bytes; or, for the opt-in plugin codecs, the
-chunk HDF5's own filter wrote, in memory, through gkdata.store). :func:`gkdata.store._put_record` turns a record into a store group; every sample the
+chunk HDF5's own filter wrote, in memory, through :mod:`gkdata.store.codecs`).
+:func:`gkdata.store.writing._put_record` turns a record into a store group; every sample the
 store holds goes through the two, whether it comes from an ingest or from
 :class:`gkdata.store.StoreBuilder`.
 
 The ingest's reading process writes records to flat shard files (:class:`ShardWriter`) and never
 calls h5py: h5py holds the GIL through each call (measured: ~2 ms per Cornell frame), which slowed
 the reading thread's file reads 3x when the shards were HDF5 files (BENCHMARKS.md). The store's
-assembler (``python -m gkdata._assembler``, or :func:`gkdata.store.merge_shards`) reads them back
+assembler (``python -m gkdata.store.assembler``, or :func:`gkdata.store.merge_shards`) reads them back
 (:func:`read_shard`) and does all the HDF5 writing.
 
 Shard file (little-endian; internal to an ingest, in ``STORE.partial/``, never a published format)::
@@ -40,8 +41,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from gkdata import deflate
 from gkdata.sample import Sample
+from gkdata.store import deflate
+from gkdata.store.format import GRASP_ARRAYS, IMAGE_ARRAYS
 
 __all__ = [
     "SUFFIX",
@@ -67,9 +69,6 @@ END = b"GKSHEND2"
 _TRAILER = struct.Struct("<QQI8s")
 _CRC_AT = 16  # the CRC's offset inside the trailer: the CRC covers everything before it
 _LEN = struct.Struct("<Q")
-
-IMAGE_ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
-GRASP_ARRAYS = ("grasps", "neg_grasps")
 
 
 class ShardError(Exception):
@@ -138,8 +137,9 @@ def prepare_array(name: str, arr: np.ndarray, codec: str) -> Array:
         data = deflate.shuffle(arr) if shuffle else arr.tobytes()
         return Array(name, "chunk", arr.dtype.str, shape, deflate.compress(data, level), level, shuffle)
     if level is None and arr.size:
-        # a plugin codec (lz4, zstd): HDF5 itself runs the filter, in memory (gkdata.store owns h5py)
-        from gkdata.store import _filter_chunk
+        # a plugin codec (lz4, zstd): HDF5 itself runs the filter, in memory (imported here: the
+        # reading process of an ingest never loads h5py for the deflate codecs)
+        from gkdata.store.codecs import _filter_chunk
 
         data, mask = _filter_chunk(arr, codec)
         return Array(name, "filtered", arr.dtype.str, shape, data, mask=mask)

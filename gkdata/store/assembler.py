@@ -1,8 +1,8 @@
 """The store assembler process of ``gkdata ingest`` (started by gkdata.ingest, not by users).
 
-    python -m gkdata._assembler TMP WORK N_SHARDS SOURCE CODEC PARENT_PID [FEED]
+    python -m gkdata.store.assembler TMP WORK N_SHARDS SOURCE CODEC PARENT_PID [FEED]
 
-Builds the store file TMP from the job's shards ``WORK/shard-<i>.shard`` (gkdata.shard), in shard
+Builds the store file TMP from the job's shards ``WORK/shard-<i>.shard`` (gkdata.store.shard), in shard
 order i = 0 .. N_SHARDS - 1, while the driver is still reading: the store's writing runs beside
 the reading instead of after it. We never rename TMP: the driver does.
 
@@ -46,8 +46,8 @@ def main(argv: list[str]) -> int:
     # Ctrl-C reaches the whole process group: the driver decides when we stop (it closes our
     # stdin: we commit the shards handed over whole; or it kills us)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from gkdata.shard import SUFFIX
-    from gkdata.store import ShardAssembler
+    from gkdata.store.shard import SUFFIX
+    from gkdata.store.writing import ShardAssembler
 
     shards = [work / f"shard-{i:06d}{SUFFIX}" for i in range(n)]
     asm = ShardAssembler(tmp, source=source, codec=codec)
@@ -138,7 +138,7 @@ def _commit(writer: Any, asm: Any) -> None:
 def _fed(asm: Any, shards: list[Path], codec: str, feed: str) -> int:
     import numpy as np
 
-    from gkdata.shard import Record, ShardWriter, prepare_arrays
+    from gkdata.store.shard import Record, ShardWriter, prepare_arrays
 
     slots = _Slots([int(x) for x in feed[len("memfd:") :].split(",")]) if feed.startswith("memfd:") else None
     stdin, out = sys.stdin.buffer, sys.stdout

@@ -1,0 +1,126 @@
+"""What a store file holds and whether it is sound: :func:`describe_store` (its layout as a JSON
+document) and :func:`validate_store` (that document against ``store.schema.json``, then every
+sample decoded and checked)."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import h5py
+import numpy as np
+
+from gkdata.store.format import ARRAYS, GRASP_ARRAYS, IMAGE_ARRAYS, StoreError
+from gkdata.store.reading import Store
+
+
+def describe_store(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A JSON-like description of the file's layout (groups, datasets with dtype and shape,
+    attributes), the document that :func:`validate_store` checks against the schema."""
+
+    def attrs_of(obj: h5py.HLObject) -> dict[str, Any]:
+        def plain(v: Any) -> Any:
+            if isinstance(v, np.ndarray):
+                v = v.tolist()
+            elif isinstance(v, np.generic):
+                v = v.item()
+            if isinstance(v, bytes):
+                return v.decode(errors="replace")
+            if isinstance(v, list):
+                return [plain(x) for x in v]
+            return v
+
+        return {k: plain(v) for k, v in obj.attrs.items()}
+
+    def ds_of(ds: h5py.Dataset) -> dict[str, Any]:
+        dt = ds.dtype
+        kind = "string" if h5py.check_string_dtype(dt) is not None else dt.str.lstrip("<>|=")
+        return {"dtype": kind, "shape": list(ds.shape), "attrs": attrs_of(ds)}
+
+    def group_of(g: h5py.Group) -> dict[str, Any]:
+        d: dict[str, Any] = {"attrs": attrs_of(g), "groups": {}, "datasets": {}}
+        for name, obj in g.items():
+            if isinstance(obj, h5py.Group):
+                d["groups"][name] = group_of(obj)
+            else:
+                d["datasets"][name] = ds_of(obj)
+        return d
+
+    try:
+        with h5py.File(path, "r") as h:
+            return group_of(h)
+    except Exception as exc:  # any error of h5py's on a damaged file (it even hands out None objects)
+        raise StoreError(f"{path}: not a readable HDF5 file ({type(exc).__name__}: {exc})") from None
+
+
+def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> list[str]:
+    """Errors found in a store file (empty list: valid).
+
+    Checks the layout against ``schemas/store.schema.json`` and, with ``check_data``, what a
+    schema cannot say: the index matches the sample groups, every array of every sample decodes
+    (each chunk is inflated: a damaged chunk is named by sample and array), image arrays of one
+    sample agree in size, grasp arrays are finite with positive sizes and normalised angles, and
+    the JSON attributes parse. Raises StoreError only when the file is no HDF5 file at all.
+    """
+    from gkdata.schemas import load_schema, validate
+
+    doc = describe_store(path)
+    errors = [f"{path}: {e}" for e in validate(doc, load_schema("store"))]
+    if not check_data or any("/groups/index" in e or "/groups/samples:" in e for e in errors):
+        return errors
+    try:
+        store = Store(path)
+        keys = store.keys
+    except StoreError as exc:
+        return errors + [str(exc)]
+    try:
+        h = store.h5
+        groups = set(h["samples"].keys())
+        if len(set(keys)) != len(keys):
+            errors.append(f"{path}: /index/keys holds duplicate keys")
+        if set(keys) != groups:
+            errors.append(
+                f"{path}: /index/keys and /samples disagree ({len(set(keys) ^ groups)} keys differ)"
+            )
+        for key in keys:
+            if key in groups:
+                errors.extend(_sample_errors(store, key, f"{path}: /samples/{key}"))
+    finally:
+        store.close()
+    return errors
+
+
+def _sample_errors(store: Store, key: str, where: str) -> list[str]:
+    """What :func:`validate_store` finds wrong with one sample (every array decoded)."""
+    errors: list[str] = []
+    try:
+        g = store.group(key)
+        arrays = store.read(key, ARRAYS)
+    except StoreError as exc:
+        return [str(exc)]
+    shapes = {
+        name: tuple(a.shape[:2]) for name, a in arrays.items() if name in IMAGE_ARRAYS and a is not None
+    }
+    if len(set(shapes.values())) > 1:
+        errors.append(f"{where}: image arrays differ in size {shapes}")
+    for name in GRASP_ARRAYS:
+        arr = arrays[name]
+        if arr is None:
+            continue
+        if arr.ndim != 2 or arr.shape[1] != 5:
+            errors.append(f"{where}/{name}: shape {arr.shape}, expected (N, 5)")
+        elif not np.isfinite(arr).all():
+            errors.append(f"{where}/{name}: non-finite values")
+        elif len(arr) and (
+            (arr[:, 2:4] <= 0).any()
+            or (arr[:, 4] < -np.pi / 2 - 1e-6).any()
+            or (arr[:, 4] >= np.pi / 2 + 1e-6).any()
+        ):
+            errors.append(f"{where}/{name}: sizes must be positive and theta in [-pi/2, pi/2)")
+    for attr in ("files", "problems"):
+        try:
+            json.loads(g.attrs[attr])
+        except (KeyError, TypeError, ValueError, OSError) as exc:
+            errors.append(f"{where}: attribute {attr!r} is not JSON ({exc})")
+    return errors
