@@ -74,7 +74,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gkdata.geometry import normalize_angle  # noqa: E402
-from gkdata.synth import OBJECT_KINDS, _draw_shape, _floor_view, _sample_grasps, jacquard_depth  # noqa: E402
+from gkdata.synth import OBJECT_KINDS, jacquard_depth  # noqa: E402
+from gkdata.synth.grasps import _sample_grasps  # noqa: E402
+from gkdata.synth.scenes import _floor_view  # noqa: E402
+from gkdata.synth.shapes import _draw_shape  # noqa: E402
 from gknet.pick.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
 
 SIZE = 320
@@ -264,7 +267,7 @@ def stand_in_candidates(
 def train_checkpoint(root: Path, images: int, epochs: int, say: Any = None) -> dict[str, Any]:
     """synth (Jacquard format, 256 px, single objects) -> ingest -> AJD -> gknet.train (dla34-tiny,
     input 128); returns {"checkpoint": best.pt, "seconds", "val_top1", ...}."""
-    from gkdata.curate import CurationParams, build_ajd
+    from gkdata.curation import CurationParams, build_ajd
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.synth import SynthOptions, synth_dataset
     from gknet.train import TrainConfig, train

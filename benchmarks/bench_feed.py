@@ -3,7 +3,7 @@ loader that re-reads and re-decodes the source files for every sample.
 
 Data: a synthetic Jacquard tree (``gkdata.synth``, 1024 x 1024 px like the real dataset, ``--images``
 images) ingested into a Jacquard store, and an AJD-like store made from it by
-``gkdata.curate.build_ajd`` (every image kept, letterboxed to 512 px as the paper's AJD); with
+``gkdata.curation.build_ajd`` (every image kept, letterboxed to 512 px as the paper's AJD); with
 ``--data real``, the 10 real Jacquard samples of ``../shared/data`` (or $GKDATA_SAMPLES)
 hard-linked under new object ids instead.
 
@@ -68,12 +68,12 @@ from gknet.data import (  # noqa: E402
     EpochSampler,
     GraspDataset,
     GraspTransform,
-    _read_arrays,
     collate,
     make_loader,
     sample_rng,
     set_epoch,
 )
+from gknet.data.dataset import _read_arrays  # noqa: E402
 
 INPUT = 512
 CLASSES = 36
@@ -110,11 +110,11 @@ def make_real(root: Path, images: int) -> Path:
 def make_ajd(jacquard: Path, out: Path) -> str:
     """The AJD-like store: build_ajd keeping every image (thresholds 0), 512 px."""
     try:
-        from gkdata.curate import CurationParams, build_ajd
+        from gkdata.curation import CurationParams, build_ajd
     except ImportError:  # pragma: no cover - curate not there: resize here, same rule
         return make_ajd_fallback(jacquard, out)
     build_ajd(jacquard, out, CurationParams(keep_above=0.0, drop_below=0.0, size=INPUT, pending="include"))
-    return "gkdata.curate.build_ajd (all images kept, 512 px)"
+    return "gkdata.curation.build_ajd (all images kept, 512 px)"
 
 
 def make_ajd_fallback(jacquard: Path, out: Path) -> str:
@@ -194,7 +194,7 @@ class SourceFileBatchDataset(SourceFileDataset):
     what the batch path saves."""
 
     def __getitems__(self, items: list[tuple[int, int]]) -> list[dict[str, Any]]:
-        from gknet.data import _batch_buffers, _BatchExample
+        from gknet.data.batch import _batch_buffers, _BatchExample
 
         bufs = _batch_buffers(len(items), self.transform)
         out = []
@@ -259,7 +259,9 @@ def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float
     the input and heatmaps written into their slots)."""
     from gkdata.geometry import affine_grasps
     from gkdata.render import pad_targets, render_targets
-    from gknet.data import _batch_buffers, _BatchExample, _rgd_scratch, _warp
+    from gknet.data.batch import _batch_buffers, _BatchExample
+    from gknet.data.rgd import _rgd_scratch
+    from gknet.data.warp import _warp
 
     tf = ds.transform
     sc = tf._scratch

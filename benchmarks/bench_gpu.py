@@ -167,7 +167,7 @@ def arch_rows(device: torch.device, runs: int, sizes: list[int], archs: list[str
 
 
 def train_row(device: torch.device, images: int, size: int, batch: int) -> dict:
-    from gkdata.curate import CurationParams, build_ajd
+    from gkdata.curation import CurationParams, build_ajd
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.synth import SynthOptions, synth_dataset
     from gknet.train import TrainConfig, train

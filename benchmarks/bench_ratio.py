@@ -1,8 +1,8 @@
 """Union-to-mask ratio benchmark: our per-rectangle rasterised coverage ratio
-(``gkdata.curate.coverage_ratio``: each rectangle filled on its own with ``cv2.fillConvexPoly`` at
+(``gkdata.curation.coverage_ratio``: each rectangle filled on its own with ``cv2.fillConvexPoly`` at
 1/16 px, OR-ed, counted against the mask in the object's bounding box) against the shapely route
 (``unary_union`` of the rectangles intersected with the mask's pixel boxes:
-``gkdata.curate.coverage_ratio_exact``), on the same images.
+``gkdata.curation.coverage_ratio_exact``), on the same images.
 
 Images: the real Jacquard samples of ``../shared/data`` (or ``$GKDATA_SAMPLES``) when present, and
 synthetic Jacquard images made by ``gkdata.synth`` at 1024 px (Jacquard's size; about 70 grasps
@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from gkdata.curate import coverage_ratio, coverage_ratio_exact  # noqa: E402
+from gkdata.curation import coverage_ratio, coverage_ratio_exact  # noqa: E402
 
 
 def real_images() -> list[tuple[np.ndarray, np.ndarray]]:

@@ -55,7 +55,7 @@ def run(opts: SynthOptions, workers: int, repeat: int) -> tuple[float, int]:
 
 def encoder_floor(base: Path, n: int, size: int, compression: str) -> float:
     """Seconds per image to write the files of ``n`` generated images again, nothing else."""
-    from gkdata import synth
+    from gkdata.synth import files as synth
 
     src = base / f"floor-src-{compression}"
     m = synth_dataset(
@@ -81,7 +81,8 @@ def encoder_floor(base: Path, n: int, size: int, compression: str) -> float:
 
 def pcd_formatting(frames: int) -> tuple[float, float, int]:
     """(format_rows s/frame, %-formatting s/frame, rows/frame) on Cornell-sized point clouds."""
-    from gkdata.synth import _pcd_points, cornell_points
+    from gkdata.synth.cameras import cornell_points
+    from gkdata.synth.cornell import _pcd_points
 
     rng = np.random.default_rng(0)
     z, depth = cornell_points(rng.uniform(0.0, 0.05, (480, 640)).astype(np.float32))

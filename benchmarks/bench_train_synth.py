@@ -42,7 +42,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
-    from gkdata.curate import CurationParams, build_ajd
+    from gkdata.curation import CurationParams, build_ajd
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.synth import SynthOptions, synth_dataset
     from gknet.data import GraspDataset, Normalization

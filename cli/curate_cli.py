@@ -1,4 +1,4 @@
-"""``gkdata build-ajd`` and ``gkdata review``: curation of Jacquard into the AJD (gkdata.curate).
+"""``gkdata build-ajd`` and ``gkdata review``: curation of Jacquard into the AJD (gkdata.curation).
 
 The commands are click command objects, registered on the ``gkdata`` group by
 ``cli.add_command`` for each of :data:`COMMANDS`. Until then (and for tests that run a real
@@ -13,9 +13,7 @@ reviewing the store, an output that is not an AJD store).
 
 from __future__ import annotations
 
-import csv
 import sys
-from pathlib import Path
 from typing import Any, NoReturn
 
 import click
@@ -26,20 +24,6 @@ EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 
 __all__ = ["build_ajd", "review", "COMMANDS", "main"]
 
-_REASON_MENU = ("one_sided", "implausible", "sparse", "orientation_dependent")
-_ACTIONS = {
-    "k": "keep",
-    "keep": "keep",
-    "r": "reject",
-    "reject": "reject",
-    "s": "skip",
-    "skip": "skip",
-    "u": "undo",
-    "undo": "undo",
-    "q": "quit",
-    "quit": "quit",
-}
-
 
 def _fail(message: str, code: int) -> NoReturn:
     click.echo(f"gkdata: error: {message}", err=True)
@@ -47,7 +31,7 @@ def _fail(message: str, code: int) -> NoReturn:
 
 
 def _print_json(obj: Any) -> None:
-    from gkdata.curate import report_json
+    from gkdata.curation import report_json
 
     click.echo(report_json(obj))
 
@@ -207,8 +191,8 @@ def build_ajd(
     --drop-below, pending between; reviewers' decisions (gkdata review, in
     JACQUARD_STORE.review.jsonl) override the rules. Images without a mask or grasps are dropped.
     """
-    from gkdata.curate import CurationError, CurationParams, decisions_csv
-    from gkdata.curate import build_ajd as run_build
+    from gkdata.curation import CurationError, CurationParams, decisions_csv
+    from gkdata.curation import build_ajd as run_build
     from gkdata.outputs import atomic_write
     from gkdata.store import StoreError
 
@@ -247,125 +231,44 @@ def build_ajd(
 # --------------------------------------------------------------------------------------------
 
 
-def _default_reviewer() -> str:
-    import getpass
+def _prompt_action() -> str:
+    from gkdata.curation import parse_action
 
+    while True:
+        raw = click.prompt("[k]eep, [r]eject, [s]kip, [u]ndo, [q]uit", default="", show_default=False)
+        action = parse_action(raw)
+        if action is not None:
+            return action
+        click.echo(f"  {raw!r}? type k, r, s, u or q")
+
+
+def _prompt_reason() -> str:
+    from gkdata.curation import REASONS, parse_reason
+
+    menu = ", ".join(f"{i + 1} {r}" for i, r in enumerate(REASONS))
+    while True:
+        raw = click.prompt(f"  reason ({menu}, or free text)", default="", show_default=False)
+        reason = parse_reason(raw)
+        if reason:
+            return reason
+        click.echo("  a reject needs a reason")
+
+
+def _ask(d: Any, position: int, total: int) -> tuple[str, str | None]:
+    """The reviewer's answer at the prompt; end of input (Ctrl-D) quits."""
     try:
-        return getpass.getuser()
-    except Exception:
-        return "reviewer"
+        action = _prompt_action()
+        return action, (_prompt_reason() if action == "reject" else None)
+    except click.Abort:
+        click.echo("")
+        return "quit", None
 
 
-def _decisions(
-    store: str, order: str, keep_above: float, drop_below: float
-) -> tuple[list[Any], list[Any], Any]:
-    """(all decisions, review queue, journal state) for the rule band drop_below .. keep_above."""
-    from gkdata.curate import CurationError, CurationParams, decide, ratios_for_store, review_queue
-    from gkdata.journal import JournalError, journal_path, read_journal
-    from gkdata.store import StoreError
-
-    try:
-        params = CurationParams(keep_above=keep_above, drop_below=drop_below)
-    except ValueError as exc:
-        _fail(str(exc), EXIT_USAGE)
-    try:
-        table, _ = ratios_for_store(store)
-        state = read_journal(journal_path(store))
-    except (StoreError, JournalError, CurationError) as exc:
-        _fail(str(exc), EXIT_IO)
-    except OSError as exc:  # a full disk while caching the ratios: the store is left as it was
-        _fail(f"{store}: could not cache the ratios ({exc.strerror or exc})", EXIT_IO)
-    decisions = decide(table, params, state.effective)
-    return decisions, review_queue(decisions, order=order), state
+def _say(line: str, err: bool) -> None:
+    click.echo(line, err=err)
 
 
-def _parse_reason(text: str) -> str:
-    t = text.strip()
-    if t.isdigit() and 1 <= int(t) <= len(_REASON_MENU):
-        return _REASON_MENU[int(t) - 1]
-    return t
-
-
-def _apply_csv(store: str, path: str, reviewer: str, known: set[str]) -> tuple[int, list[str]]:
-    """Record the decisions of a CSV ``key,decision,reason,reviewer``; returns (recorded, bad lines)."""
-    from gkdata.journal import JournalWriter, check_reviewer
-    from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
-
-    try:
-        text = read_capped(path, TEXT_CAPS["csv"], what="CSV file").decode("utf-8-sig")
-    except (OSError, UnicodeDecodeError, InputTooLargeError) as exc:
-        _fail(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
-    rows = list(csv.reader(text.splitlines()))
-    if not rows or [c.strip() for c in rows[0]] != ["key", "decision", "reason", "reviewer"]:
-        got = ",".join(rows[0]) if rows else "an empty file"
-        _fail(f"{path}:1: expected the header key,decision,reason,reviewer; got {got!r}", EXIT_USAGE)
-    good: list[tuple[str, str, str | None, str]] = []
-    bad: list[str] = []
-    lines: dict[str, list[int]] = {}
-    for n, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        where = f"{path}:{n}"
-        if len(row) != 4:
-            bad.append(
-                f"{where}: expected 4 columns key,decision,reason,reviewer; got {len(row)} (value {','.join(row)!r})"
-            )
-            continue
-        key, decision, reason, who = (c.strip() for c in row)
-        if key not in known:
-            bad.append(f"{where}: no sample {key!r} in {store}")
-            continue
-        if decision not in ("keep", "reject"):
-            bad.append(f"{where}: decision must be keep or reject (value {decision!r})")
-            continue
-        if decision == "reject" and not reason:
-            bad.append(f"{where}: a reject needs a reason: {', '.join(_REASON_MENU)} or free text")
-            continue
-        try:
-            who = check_reviewer(who or reviewer)
-        except ValueError as exc:
-            bad.append(f"{where}: {exc}")
-            continue
-        good.append((key, decision, reason or None, who))
-        lines.setdefault(key, []).append(n)
-    repeated = {k: ns for k, ns in lines.items() if len(ns) > 1}
-    for k, ns in repeated.items():  # which row was meant is not ours to guess: none of them is recorded
-        bad.append(
-            f"{path}:{ns[0]}: sample {k!r} has {len(ns)} rows (lines {', '.join(map(str, ns))}); none recorded"
-        )
-    good = [g for g in good if g[0] not in repeated]
-    from gkdata.journal import JournalError
-
-    try:
-        with JournalWriter(store, reviewer=reviewer) as w:
-            for key, decision, reason, who in good:
-                w.record(key, decision, reason=reason, reviewer=who)
-    except JournalError as exc:
-        _fail(str(exc), EXIT_IO)
-    except OSError as exc:  # a full disk: the decisions recorded before it stay, fsync'd; the rest are not
-        _fail(f"{store}: could not record the decisions in its journal ({exc.strerror or exc})", EXIT_IO)
-    return len(good), bad
-
-
-def _list_queue(queue: list[Any], as_json: bool, store: str) -> None:
-    if as_json:
-        _print_json(
-            {
-                "store": store,
-                "pending": len(queue),
-                "queue": [
-                    {
-                        "position": i + 1,
-                        "key": d.key,
-                        "ratio": d.ratio,
-                        "grasps": d.grasps,
-                        "skipped": d.reviewed == "skip",
-                    }
-                    for i, d in enumerate(queue)
-                ],
-            }
-        )
-        return
+def _print_queue(queue: list[Any], store: str) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -377,25 +280,6 @@ def _list_queue(queue: list[Any], as_json: bool, store: str) -> None:
             str(i + 1), d.key, f"{d.ratio:.3f}", str(d.grasps), "skipped" if d.reviewed == "skip" else "new"
         )
     Console().print(t)
-
-
-def _prompt_action() -> str:
-    while True:
-        raw = click.prompt("[k]eep, [r]eject, [s]kip, [u]ndo, [q]uit", default="", show_default=False)
-        action = _ACTIONS.get(raw.strip().lower())
-        if action is not None:
-            return action
-        click.echo(f"  {raw!r}? type k, r, s, u or q")
-
-
-def _prompt_reason() -> str:
-    menu = ", ".join(f"{i + 1} {r}" for i, r in enumerate(_REASON_MENU))
-    while True:
-        raw = click.prompt(f"  reason ({menu}, or free text)", default="", show_default=False)
-        reason = _parse_reason(raw)
-        if reason:
-            return reason
-        click.echo("  a reject needs a reason")
 
 
 @click.command("review")
@@ -448,7 +332,7 @@ def _prompt_reason() -> str:
 )
 @click.option(
     "--apply",
-    "apply_csv",
+    "apply_csv_path",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     help="Record the decisions of a CSV (header key,decision,reason,reviewer; decision keep or reject) "
@@ -467,7 +351,7 @@ def review(
     reviewer: str | None,
     keep_above: float,
     drop_below: float,
-    apply_csv: str | None,
+    apply_csv_path: str | None,
     list_queue: bool,
     as_json: bool,
 ) -> None:
@@ -479,143 +363,82 @@ def review(
     written to JACQUARD_STORE.review.jsonl at once (fsync'd), so a later review continues where
     this one stopped, and 'gkdata build-ajd' applies them. One reviewer at a time per store.
     """
-    from gkdata.journal import JournalError, JournalWriter, check_reviewer
+    from gkdata.curation import CurationError, ReviewUsageError, check_reviewer, default_reviewer, load_review
 
-    if apply_csv and list_queue:
+    if apply_csv_path and list_queue:
         _fail("give --apply or --list, not both", EXIT_USAGE)
     guard_outputs(
         "gkdata",
         [("--rrd", rrd if viewer == "save" else None)],
-        [("the store", jacquard_store), ("the --apply file", apply_csv)],
+        [("the store", jacquard_store), ("the --apply file", apply_csv_path)],
         stores=[jacquard_store],
     )
     try:
-        name = check_reviewer(reviewer if reviewer is not None else _default_reviewer())
+        name = check_reviewer(reviewer if reviewer is not None else default_reviewer())
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
-    decisions, queue, state = _decisions(jacquard_store, order, keep_above, drop_below)
+    try:
+        decisions, queue, state = load_review(jacquard_store, order, keep_above, drop_below)
+    except ReviewUsageError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    except CurationError as exc:
+        _fail(str(exc), EXIT_IO)
     if state.truncated:
         click.echo(f"gkdata: warning: {state.truncated}", err=True)
     if list_queue:
-        _list_queue(queue, as_json, jacquard_store)
-        return
-    if apply_csv:
-        recorded, bad = _apply_csv(jacquard_store, apply_csv, name, {d.key for d in decisions})
-        for line in bad:
-            click.echo(f"gkdata: {line}", err=True)
-        if as_json:
-            _print_json({"store": jacquard_store, "csv": apply_csv, "recorded": recorded, "bad_lines": bad})
-        else:
-            click.echo(
-                f"{apply_csv}: {recorded} decisions recorded"
-                + (f", {len(bad)} bad lines skipped" if bad else "")
-            )
-        sys.exit(EXIT_CHECK if bad else EXIT_OK)
-
-    if not queue:
+        _review_list(jacquard_store, queue, as_json)
+    elif apply_csv_path:
+        _review_apply(jacquard_store, apply_csv_path, name, {d.key for d in decisions}, as_json)
+    elif not queue:
         click.echo(f"{jacquard_store}: nothing pending review")
-        return
+    else:
+        _review_session(
+            jacquard_store, queue, name, viewer=viewer, rrd=rrd, web_port=web_port, grpc_port=grpc_port
+        )
+
+
+def _review_list(store: str, queue: list[Any], as_json: bool) -> None:
+    from gkdata.curation import queue_listing
+
+    if as_json:
+        _print_json(queue_listing(queue, store))
+    else:
+        _print_queue(queue, store)
+
+
+def _review_apply(store: str, csv_path: str, name: str, known: set[str], as_json: bool) -> None:
+    from gkdata.curation import CurationError, ReviewUsageError, apply_csv
+
     try:
-        writer = JournalWriter(jacquard_store, reviewer=name)
+        recorded, bad = apply_csv(store, csv_path, name, known)
+    except ReviewUsageError as exc:
+        _fail(str(exc), EXIT_USAGE)
+    except CurationError as exc:
+        _fail(str(exc), EXIT_IO)
+    for line in bad:
+        click.echo(f"gkdata: {line}", err=True)
+    if as_json:
+        _print_json({"store": store, "csv": csv_path, "recorded": recorded, "bad_lines": bad})
+    else:
+        click.echo(
+            f"{csv_path}: {recorded} decisions recorded" + (f", {len(bad)} bad lines skipped" if bad else "")
+        )
+    sys.exit(EXIT_CHECK if bad else EXIT_OK)
+
+
+def _review_session(store: str, queue: list[Any], name: str, **viewer: Any) -> None:
+    from gkdata.curation import CurationError, JournalError, JournalWriter, run_review
+
+    try:
+        writer = JournalWriter(store, reviewer=name)
     except JournalError as exc:
         _fail(str(exc), EXIT_IO)
     try:
-        _review_loop(
-            jacquard_store, writer, queue, viewer=viewer, rrd=rrd, web_port=web_port, grpc_port=grpc_port
-        )
+        run_review(store, writer, queue, ask=_ask, say=_say, **viewer)
+    except CurationError as exc:
+        _fail(str(exc), EXIT_IO)
     finally:
         writer.close()
-
-
-def _review_loop(
-    store_path: str,
-    writer: Any,
-    queue: list[Any],
-    *,
-    viewer: str,
-    rrd: str | None,
-    web_port: int,
-    grpc_port: int,
-) -> None:
-    from gkdata.curate import log_review_item, open_review_viewer
-    from gkdata.store import StoreError, open_store
-
-    try:
-        store = open_store(store_path)
-    except StoreError as exc:
-        _fail(str(exc), EXIT_IO)
-    if viewer == "save" and rrd is None:
-        rrd = f"{store_path}.review.rrd"
-    try:
-        v = open_review_viewer(
-            viewer,
-            path=rrd,
-            web_port=web_port,
-            grpc_port=grpc_port,
-            recording_id=f"review/{Path(store_path).name}",
-        )
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        _fail(f"cannot start the viewer: {exc}", EXIT_IO)
-    if v.url:
-        click.echo(f"rerun web viewer (this machine only): {v.url}", err=True)
-    total = len(queue)
-    by_key = {d.key: d for d in queue}
-    todo = [d.key for d in queue]  # what is left, in order
-    decided = undone = 0
-    pos = 0
-    try:
-        while pos < len(todo):
-            key = todo[pos]
-            d = by_key[key]
-            log_review_item(v.rec, store[key], d, position=pos + 1, total=total)
-            v.rec.flush()
-            ratio = "none" if d.ratio is None else f"{d.ratio:.3f}"
-            click.echo(f"[{pos + 1} of {total}] {key}  ratio {ratio}  {d.grasps} grasps")
-            try:
-                action = _prompt_action()
-                reason = _prompt_reason() if action == "reject" else None
-            except click.Abort:
-                click.echo("")
-                action, reason = "quit", None
-            if action == "quit":
-                break
-            if action == "undo":
-                history = writer.state.history.get(writer.reviewer, [])
-                if not history:
-                    click.echo("  nothing to undo")
-                    continue
-                last = history[-1]
-                writer.record(last, "undo")
-                undone += 1
-                if last in by_key:
-                    idx = todo.index(last)
-                    if idx < pos:
-                        todo.pop(idx)
-                        pos -= 1
-                        todo.insert(pos, last)
-                    else:
-                        todo.insert(pos, todo.pop(idx))
-                else:
-                    click.echo(
-                        f"  {last} was decided in an earlier session; it is pending again for the next review"
-                    )
-                click.echo(f"  undone: {last}")
-                continue
-            writer.record(key, action, reason=reason)
-            decided += 1
-            pos += 1
-        left = len(todo) - pos
-        click.echo(
-            f"{decided} decisions"
-            + (f" and {undone} undos" if undone else "")
-            + f" recorded in {writer.path}; "
-            f"{left} of {total} left" + ("; run review again to continue" if left else "")
-        )
-    finally:
-        v.close()
-        store.close()
-        if v.path is not None:
-            click.echo(f"wrote {v.path} (open it with: rerun {v.path})", err=True)
 
 
 COMMANDS = [build_ajd, review]

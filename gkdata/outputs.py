@@ -72,7 +72,7 @@ PathLike = str | os.PathLike[str]
 
 def store_companions(store: PathLike) -> list[Path]:
     """The files that belong to a store besides itself: its review journal and lock
-    (:mod:`gkdata.journal`), the ``.tmp`` of an atomic rewrite, the ``.partial`` folder of an
+    (:mod:`gkdata.curation.journal`), the ``.tmp`` of an atomic rewrite, the ``.partial`` folder of an
     interrupted ingest."""
     p = Path(store)
     return [p.with_name(p.name + suffix) for suffix in (".review.jsonl", ".review.lock", ".tmp", ".partial")]

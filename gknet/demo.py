@@ -52,35 +52,30 @@ class DemoOptions:
     train_batch: int = 8
 
 
-def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run every step; returns the summary (also written to ``<out>/summary.json``)."""
-    from gkdata.ingest import IngestOptions, ingest
-    from gkdata.render import RenderSettings, render_store
-    from gkdata.store import open_store, write_derived
+def _synth(
+    opts: DemoOptions, out: Path, say: Callable[[str], None], n: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Step 1: synthetic images in ``out/synth``; (the manifest, the step's record)."""
     from gkdata.synth import SynthOptions, synth_dataset
-    from gknet.evaluate import evaluate_oracle
-
-    out = Path(opts.out)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: exists and is not empty (choose another --out or remove it)")
-    out.mkdir(parents=True, exist_ok=True)
-    steps: dict[str, Any] = {}
-    t0 = time.perf_counter()
-    N = 7 if opts.train_epochs > 0 else 5
 
     t = time.perf_counter()
     manifest = synth_dataset(
         SynthOptions(opts.fmt, opts.n, str(out / "synth"), seed=opts.seed, size=opts.size, views=opts.views)
     )
     defects = sum(1 for i in manifest["images"] if i["defect"])
-    steps["synth"] = {
+    say(
+        f"[1/{n}] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)"
+    )
+    return manifest, {
         "images": len(manifest["images"]),
         "defects": defects,
         "seconds": round(time.perf_counter() - t, 2),
     }
-    say(
-        f"[1/{N}] synth: {len(manifest['images'])} {opts.fmt} images written to {out / 'synth'} ({defects} with planted defects)"
-    )
+
+
+def _ingest(opts: DemoOptions, out: Path, say: Callable[[str], None], n: int) -> tuple[Path, dict[str, Any]]:
+    """Step 2: the synthetic tree ingested into ``out/<format>.h5``; (its path, the step's record)."""
+    from gkdata.ingest import IngestOptions, ingest
 
     t = time.perf_counter()
     store_path = out / f"{opts.fmt}.h5"
@@ -93,56 +88,100 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
             object_map=str(omap) if opts.fmt == "cornell" else None,
         )
     )
-    steps["ingest"] = {k: rep[k] for k in ("samples", "skipped", "grasps", "dropped_grasps", "problems")}
-    steps["ingest"]["seconds"] = round(time.perf_counter() - t, 2)
+    step = {k: rep[k] for k in ("samples", "skipped", "grasps", "dropped_grasps", "problems")}
+    step["seconds"] = round(time.perf_counter() - t, 2)
     say(
-        f"[2/{N}] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
+        f"[2/{n}] ingest: {rep['samples']} samples, {rep['grasps']} grasps, {rep['dropped_grasps']} rectangles dropped "
         f"and reported, into {store_path}"
     )
+    return store_path, step
 
-    eval_path = store_path
+
+def _filter(
+    opts: DemoOptions,
+    store_path: Path,
+    out: Path,
+    manifest: dict[str, Any],
+    say: Callable[[str], None],
+    n: int,
+) -> tuple[Path, dict[str, Any]]:
+    """Step 3: the AJD built from a Jacquard store (skipped for Cornell); (the store evaluated
+    from here on, the step's record)."""
     t = time.perf_counter()
+    eval_path = store_path
     if opts.fmt == "jacquard":
-        eval_path, steps["build_ajd"] = _build_ajd(store_path, out, manifest, opts.size)
-        b = steps["build_ajd"]
+        eval_path, step = _build_ajd(store_path, out, manifest, opts.size)
         say(
-            f"[3/{N}] build-ajd: kept {b['kept']}, dropped {b['dropped']} (rules: {b['rule_pending']} pending, answered "
-            f"from the manifest); filter vs planted defects: precision {b['precision']:.2f}, recall {b['recall']:.2f}"
+            f"[3/{n}] build-ajd: kept {step['kept']}, dropped {step['dropped']} (rules: {step['rule_pending']} pending, "
+            f"answered from the manifest); filter vs planted defects: precision {step['precision']:.2f}, "
+            f"recall {step['recall']:.2f}"
         )
     else:
-        steps["build_ajd"] = {"skipped": "the AJD filter applies to Jacquard"}
-        say(f"[3/{N}] build-ajd: skipped (the AJD filter applies to Jacquard)")
-    steps["build_ajd"]["seconds"] = round(time.perf_counter() - t, 2)
+        step = {"skipped": "the AJD filter applies to Jacquard"}
+        say(f"[3/{n}] build-ajd: skipped (the AJD filter applies to Jacquard)")
+    step["seconds"] = round(time.perf_counter() - t, 2)
+    return eval_path, step
+
+
+def _render_gt(
+    eval_path: Path, preset: str, gt_size: int, say: Callable[[str], None], n: int
+) -> dict[str, Any]:
+    """Step 4: the ground-truth targets at the network's input size, stored as a derived array."""
+    from gkdata.render import RenderSettings, render_store
+    from gkdata.store import open_store, write_derived
 
     t = time.perf_counter()
-    preset = "cornell" if opts.fmt == "cornell" else "ajd"
-    gt_size = opts.train_input  # the ground truth and its ceiling at the size the network sees
     settings = RenderSettings((gt_size, gt_size), 18 if preset == "cornell" else 36, 4)
     store = open_store(eval_path)
     arrays, attrs = render_store(store, settings)
     store.close()
     write_derived(eval_path, "targets", arrays, attrs)
-    steps["render_gt"] = dict(attrs["summary"], seconds=round(time.perf_counter() - t, 2))
     rs = attrs["summary"]
     say(
-        f"[4/{N}] render-gt: {rs['kept']} of {rs['distinct_grasps']} distinct grasps kept after the collision-free mapping "
+        f"[4/{n}] render-gt: {rs['kept']} of {rs['distinct_grasps']} distinct grasps kept after the collision-free mapping "
         f"({100 * rs['collision_drop_rate']:.1f} % lost to collisions; {rs['duplicate_keypoints']} of {rs['grasps']} grasps "
         "repeat another's keypoints)"
     )
+    return dict(rs, seconds=round(time.perf_counter() - t, 2))
+
+
+def _eval_oracle(
+    eval_path: Path, preset: str, gt_size: int, say: Callable[[str], None], n: int
+) -> dict[str, Any]:
+    """Step 5: the oracle's accuracy (the ceiling the ground truth allows)."""
+    from gkdata.store import open_store
+    from gknet.evaluate import evaluate_oracle
 
     t = time.perf_counter()
     ev = evaluate_oracle(open_store(eval_path), preset=preset, input_size=gt_size)
-    steps["eval_oracle"] = {k: ev[k] for k in ("samples", "top1_accuracy", "top5_accuracy", "height")}
-    steps["eval_oracle"]["input_size"] = gt_size
-    steps["eval_oracle"]["seconds"] = round(time.perf_counter() - t, 2)
+    step = {k: ev[k] for k in ("samples", "top1_accuracy", "top5_accuracy", "height")}
+    step["input_size"] = gt_size
+    step["seconds"] = round(time.perf_counter() - t, 2)
     say(
-        f"[5/{N}] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
+        f"[5/{n}] gknet eval --oracle: top-1 {100 * ev['top1_accuracy']:.1f} %, any-of-top-5 {100 * ev['top5_accuracy']:.1f} % "
         f"on {ev['samples']} images at the network's input size {gt_size} px (the ceiling the ground truth allows)"
     )
+    return step
 
+
+def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run every step; returns the summary (also written to ``<out>/summary.json``)."""
+    out = Path(opts.out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: exists and is not empty (choose another --out or remove it)")
+    out.mkdir(parents=True, exist_ok=True)
+    steps: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    N = 7 if opts.train_epochs > 0 else 5
+    manifest, steps["synth"] = _synth(opts, out, say, N)
+    store_path, steps["ingest"] = _ingest(opts, out, say, N)
+    eval_path, steps["build_ajd"] = _filter(opts, store_path, out, manifest, say, N)
+    preset = "cornell" if opts.fmt == "cornell" else "ajd"
+    gt_size = opts.train_input  # the ground truth and its ceiling at the size the network sees
+    steps["render_gt"] = _render_gt(eval_path, preset, gt_size, say, N)
+    steps["eval_oracle"] = _eval_oracle(eval_path, preset, gt_size, say, N)
     if opts.train_epochs > 0:
         steps["train"], steps["eval"] = _train_and_eval(eval_path, out, opts, preset, say, N)
-
     rrd = out / "demo.rrd"
     _save_recording(eval_path, rrd)
     verdict, sentence = headline(steps, opts)
@@ -160,18 +199,15 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     return summary
 
 
-def _train_and_eval(
-    store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None], n_steps: int
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A short GKNet training (``opts.train_arch``, small input) and its evaluation on held-out
-    objects (the test split; val when test is empty)."""
+def _demo_train(
+    store_path: Path, out: Path, opts: DemoOptions, image_wise: bool, say: Callable[[str], None], n_steps: int
+) -> tuple[dict[str, Any], set[Any]]:
+    """Step 6: a short GKNet training (``opts.train_arch``, small input); (its record, the
+    training split's objects)."""
     from gkdata.store import open_store
-    from gknet.data import GraspDataset, Normalization, split_keys
-    from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model
+    from gknet.data import split_keys
     from gknet.train import TrainConfig, train
 
-    image_wise = preset == "cornell"
     t = time.perf_counter()
     cfg = TrainConfig(
         store=str(store_path),
@@ -189,7 +225,10 @@ def _train_and_eval(
     )
     s = train(cfg, say=lambda m: None, progress=False)
     store = open_store(store_path)
-    train_objects = {store.object_id(k) for k in split_keys(store, "train", image_wise=image_wise)}
+    try:
+        train_objects = {store.object_id(k) for k in split_keys(store, "train", image_wise=image_wise)}
+    finally:
+        store.close()
     tr = {
         "arch": opts.train_arch,
         "epochs": s["epochs"],
@@ -212,10 +251,17 @@ def _train_and_eval(
         f"[6/{n_steps}] gknet train: {opts.train_arch}, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} "
         f"images of {len(train_objects)} objects, {best} -> {out / 'run' / 'best.pt'}"
     )
-    t = time.perf_counter()
-    model, ck = load_model(out / "run" / "best.pt")
-    ds = None
-    for split in ("test", "val"):  # with very few objects the test split can be empty
+    return tr, train_objects
+
+
+def _heldout(
+    store_path: Path, opts: DemoOptions, ck: dict[str, Any], image_wise: bool
+) -> tuple[Any, str | None]:
+    """The held-out dataset (the test split; val when test is empty) and its split's name, or
+    (None, None) when both are empty (very few objects)."""
+    from gknet.data import GraspDataset, Normalization
+
+    for split in ("test", "val"):
         try:
             ds = GraspDataset(
                 store_path,
@@ -225,24 +271,47 @@ def _train_and_eval(
                 norm=Normalization.from_dict(ck["normalization"]),
                 image_wise_split=image_wise,
             )
-            break
         except ValueError:
             continue
+        return ds, split
+    return None, None
+
+
+#: the evaluation record of a demo whose held-out splits are empty
+_NO_HELDOUT = {
+    "split": None,
+    "samples": 0,
+    "objects": 0,
+    "unseen_objects": 0,
+    "top1_accuracy": None,
+    "top5_accuracy": None,
+    "top1_accuracy_no_filter": None,
+    "seconds": 0.0,
+}
+
+
+def _train_and_eval(
+    store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None], n_steps: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Steps 6 and 7: a short GKNet training and its evaluation on held-out objects (the test
+    split; val when test is empty)."""
+    from gkdata.store import open_store
+    from gknet.evaluate import evaluate_model
+    from gknet.predict import _params, load_model
+
+    image_wise = preset == "cornell"
+    tr, train_objects = _demo_train(store_path, out, opts, image_wise, say, n_steps)
+    t = time.perf_counter()
+    model, ck = load_model(out / "run" / "best.pt")
+    ds, split = _heldout(store_path, opts, ck, image_wise)
     if ds is None:
-        store.close()
         say(f"[7/{n_steps}] gknet eval: skipped: no held-out objects (too few images; use a larger -n)")
-        return tr, {
-            "split": None,
-            "samples": 0,
-            "objects": 0,
-            "unseen_objects": 0,
-            "top1_accuracy": None,
-            "top5_accuracy": None,
-            "top1_accuracy_no_filter": None,
-            "seconds": 0.0,
-        }
-    objects = {store.object_id(k) for k in ds.keys}
-    store.close()
+        return tr, dict(_NO_HELDOUT)
+    store = open_store(store_path)
+    try:
+        objects = {store.object_id(k) for k in ds.keys}
+    finally:
+        store.close()
     ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
     e = {
         "split": split,
@@ -328,8 +397,14 @@ def _build_ajd(
 ) -> tuple[Path, dict[str, Any]]:
     """Rule decisions, then the pending queue answered from the manifest (a defect -> reject with
     its kind as the reason, a clean image -> keep), then the AJD store."""
-    from gkdata.curate import CurationParams, build_ajd, decide, ratios_for_store, review_queue
-    from gkdata.journal import JournalWriter
+    from gkdata.curation import (
+        CurationParams,
+        JournalWriter,
+        build_ajd,
+        decide,
+        ratios_for_store,
+        review_queue,
+    )
 
     ajd = out / "ajd.h5"
     params = CurationParams(size=size)

@@ -1,4 +1,4 @@
-"""gkdata.curate and ``gkdata build-ajd``: the coverage ratio, rule decisions, the AJD store."""
+"""gkdata.curation and ``gkdata build-ajd``: the coverage ratio, rule decisions, the AJD store."""
 
 from __future__ import annotations
 
@@ -15,9 +15,11 @@ from click.testing import CliRunner
 from factories import write_jacquard
 
 from gkcli.curate_cli import build_ajd
-from gkdata import curate
-from gkdata.curate import (
+from gkdata import curation as curate
+from gkdata.curation import (
     CurationParams,
+    JournalEntry,
+    JournalWriter,
     RatioTable,
     coverage_ratio,
     coverage_ratio_exact,
@@ -29,9 +31,10 @@ from gkdata.curate import (
     sample_ratio,
     warp_depth,
 )
+from gkdata.curation import ajd as ajd_module
+from gkdata.curation import ratio as ratio_module
 from gkdata.geometry import affine_grasps, grasps_to_corners, letterbox_matrix
 from gkdata.ingest import IngestOptions, ingest
-from gkdata.journal import JournalEntry, JournalWriter
 from gkdata.sample import Sample
 from gkdata.schemas import load_schema, validate
 from gkdata.store import StoreBuilder, open_store, read_derived, write_derived
@@ -462,8 +465,8 @@ def test_ratio_cache_reused_and_recomputed(store: Path, monkeypatch: pytest.Monk
     table, cached = ratios_for_store(store)
     assert not cached
     calls = []
-    real = curate.compute_ratios
-    monkeypatch.setattr(curate, "compute_ratios", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = ratio_module.compute_ratios
+    monkeypatch.setattr(ratio_module, "compute_ratios", lambda *a, **k: calls.append(1) or real(*a, **k))
     table2, cached2 = ratios_for_store(store)
     assert cached2 and not calls and table2.keys == table.keys
     np.testing.assert_array_equal(table2.ratio, table.ratio)
@@ -507,8 +510,8 @@ def test_idempotent_and_incremental(store: Path, tmp_path: Path, monkeypatch: py
     with JournalWriter(store, reviewer="ana") as w:
         w.record(new_key, "keep")
     resized: list[str] = []
-    real = curate.resize_sample
-    monkeypatch.setattr(curate, "resize_sample", lambda s, size: resized.append(s.key) or real(s, size))
+    real = ajd_module.resize_sample
+    monkeypatch.setattr(ajd_module, "resize_sample", lambda s, size: resized.append(s.key) or real(s, size))
     code, stdout, _ = _run(args)
     rep = json.loads(stdout)
     assert code == 0 and rep["written"] and resized == [new_key]

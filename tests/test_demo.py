@@ -10,8 +10,7 @@ import rerun as rr
 from click.testing import CliRunner
 
 from gkcli.gkdata_cli import cli
-from gkdata.curate import CurationParams, decide, ratios_for_store
-from gkdata.journal import journal_path, read_journal
+from gkdata.curation import CurationParams, decide, journal_path, ratios_for_store, read_journal
 from gkdata.store import open_store, read_derived, validate_store
 from gknet.demo import LEARNED_TOP1, DemoOptions, headline
 

@@ -20,24 +20,22 @@ from click.testing import CliRunner
 from factories import write_jacquard
 
 from gkcli.gkdata_cli import cli
-from gkdata import curate
-from gkdata.curate import (
+from gkdata import curation as curate
+from gkdata.curation import (
     CurationParams,
-    coverage_ratio,
-    decide,
-    grasp_union_mask,
-    ratios_for_store,
-    review_queue,
-)
-from gkdata.ingest import IngestOptions, ingest
-from gkdata.journal import (
     JournalError,
     JournalLockedError,
     JournalWriter,
+    coverage_ratio,
+    decide,
+    grasp_union_mask,
     journal_path,
     lock_path,
+    ratios_for_store,
     read_journal,
+    review_queue,
 )
+from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.store import open_store
 

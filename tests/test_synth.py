@@ -178,7 +178,7 @@ def test_a_failed_run_leaves_no_files(
     and leaves no tree: a new folder never appears (its hidden .partial sibling is removed), a
     given empty folder is empty again. A run that succeeds leaves no sibling, and its folder has
     a plain mkdir's permissions."""
-    import gkdata.synth as S
+    import gkdata.synth.files as S
 
     out = tmp_path / "ds"
     if existing:
@@ -212,7 +212,7 @@ def test_an_interrupted_run_leaves_no_files(
 ) -> None:
     """Ctrl-C (KeyboardInterrupt) after some files are written: they are removed, and the
     interrupt goes on to the caller."""
-    import gkdata.synth as S
+    import gkdata.synth.dataset as S
 
     out = tmp_path / "ds"
     if existing:
@@ -260,7 +260,7 @@ def test_files_written_by_the_writer_thread_and_failures_surface(
     write (a full disk) stops the run with its error, before any manifest is written."""
     import threading
 
-    import gkdata.synth as gs
+    import gkdata.synth.files as gs
 
     real, seen = gs._write_png, set()
 
@@ -414,7 +414,7 @@ def test_stereo_depth_holes_and_levels_replayed(h: int, w: int) -> None:
     then the 4.2 m outliers."""
     import cv2
 
-    from gkdata.synth import STEREO_HOLE_SEEDS_TABLE, STEREO_HOLES_NEAR, STEREO_STEP, _stereo_depth
+    from gkdata.synth.cameras import STEREO_HOLE_SEEDS_TABLE, STEREO_HOLES_NEAR, STEREO_STEP, _stereo_depth
 
     depth = np.full((h, w), 1.3, np.float32)
     depth[50:120, 60:200] = np.linspace(1.1, 1.2, 140, dtype=np.float32)[None, :]
@@ -453,7 +453,7 @@ def test_near_pixels_are_a_full_image_dilation() -> None:
     of the whole image, for objects inside the image and touching each of its edges."""
     import cv2
 
-    from gkdata.synth import _near_pixels
+    from gkdata.synth.cameras import _near_pixels
 
     rng = np.random.default_rng(3)
     for t in range(40):
@@ -483,7 +483,7 @@ def test_near_pixels_are_a_full_image_dilation() -> None:
 def test_grasp_window_test_is_its_definition() -> None:
     """_sample_grasps' run lengths and 'another part of the object within the opening' test (by
     the window's ends and prefix sums) give what testing every sample of the (m, S) grid gives."""
-    from gkdata.synth import _any_on_outside, _run_length
+    from gkdata.synth.grasps import _any_on_outside, _run_length
 
     rng = np.random.default_rng(5)
     for t in range(600):

@@ -1,0 +1,49 @@
+"""Encoding of the image files (PNG, depth TIFF) as the real datasets encode them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+# "format" writes what the real files hold (their headers read with tests/test_synth.py's checks):
+# - Jacquard PNGs: libpng's adaptive row filters, as the real files have them. Writing without
+#   filters is ~3x faster on these scenes, but the files then also decode ~1.5x faster than real
+#   ones, which flatters any loader that re-decodes them (bench_feed's GG-CNN-style baseline went
+#   from 45 to 70 samples/s): so only "none" (stored) skips them. The real files are deflated at
+#   a high zlib level (header FLEVEL 3); level 1 gives the same pixels and filter choice, files
+#   ~1.8x bigger, 3x faster to write (5.2 against 15.4 ms for a 512 px image at level 9).
+# - Cornell PNGs: the Sub filter on every row, at the fastest level, as every real Cornell frame
+#   and background.
+# - Jacquard depth TIFFs: LZW without a predictor, as the real files (OpenCV's default for float
+#   LZW is the floating-point predictor: other bytes, and 1.3x the time to write).
+# "none" writes stored PNGs and uncompressed TIFFs (any reader takes both).
+_PNG_PARAMS = {
+    "format": [cv2.IMWRITE_PNG_COMPRESSION, 1],
+    "none": [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
+}
+_CORNELL_PNG_PARAMS = {
+    "format": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
+    "none": _PNG_PARAMS["none"],
+}
+_TIFF_PARAMS = {
+    "format": [
+        cv2.IMWRITE_TIFF_COMPRESSION,
+        cv2.IMWRITE_TIFF_COMPRESSION_LZW,
+        cv2.IMWRITE_TIFF_PREDICTOR,
+        cv2.IMWRITE_TIFF_PREDICTOR_NONE,
+    ],
+    "none": [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_NONE],
+}
+
+
+def _write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:
+    arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
+    if not cv2.imwrite(str(path), arr, (_CORNELL_PNG_PARAMS if cornell else _PNG_PARAMS)[compression]):
+        raise OSError(f"{path}: could not write PNG")
+
+
+def _write_tiff(path: Path, depth: np.ndarray, compression: str = "format") -> None:
+    if not cv2.imwrite(str(path), np.ascontiguousarray(depth, np.float32), _TIFF_PARAMS[compression]):
+        raise OSError(f"{path}: could not write TIFF")
