@@ -44,6 +44,84 @@ def mean_height(store: Any, keys: list[str]) -> float:
     return float(np.concatenate(hs).mean())
 
 
+def _oracle_keys(store: Any, split: str, height: float | None) -> tuple[list[str], float, str]:
+    """The keys of ``split`` (object-wise, :func:`gkdata.splits.split_of`; ``all``: every key), the
+    evaluation height (given, else the mean h of the train split, else of the evaluated samples)
+    and where that height comes from."""
+    objects = {k: store.object_id(k) for k in store.keys}
+    splits = {k: split_of(k, None if o is None else str(o)) for k, o in objects.items()}
+    keys = list(store.keys) if split == "all" else [k for k in store.keys if splits[k] == split]
+    if not keys:
+        raise ValueError(f"split {split!r} of {store.path} holds no samples")
+    if height is not None:
+        return keys, height, "given"
+    train = [k for k in store.keys if splits[k] == "train"]
+    if train:
+        return keys, mean_height(store, train), "mean h of the train split"
+    return keys, mean_height(store, keys), "mean h of the evaluated samples (the train split is empty)"
+
+
+def _read_samples(store: Any, keys: list[str], unusable: list[dict[str, str]]) -> list[Any]:
+    """The readable samples of ``keys`` with rgb and grasps; the others appended to ``unusable``
+    (each selected image once: one that cannot be read is listed, never replaced)."""
+    batch = []
+    for k in keys:
+        try:
+            s = store[k]
+        except StoreError as exc:
+            unusable.append({"key": k, "reason": f"StoreError: {exc}"})
+            continue
+        if s.rgb is None or s.grasps is None:
+            unusable.append(
+                {"key": k, "reason": f"the sample has no {'rgb' if s.rgb is None else 'grasps'} array"}
+            )
+        else:
+            batch.append(s)
+    return batch
+
+
+def _oracle_batch(
+    batch: list[Any], settings: RenderSettings, params: Any, height: float, totals: dict[str, int]
+) -> list[dict[str, Any]]:
+    """Ground truth of ``batch`` -> network-shaped outputs -> decoder -> metric: one row per sample;
+    the grasp counts added to ``totals``."""
+    size = settings.input_size
+    mats, targets = [], []
+    for s in batch:
+        hgt, wid = s.rgb.shape[:2]
+        m = letterbox_matrix((wid, hgt), size)
+        t = render_targets(affine_grasps(s.grasps, m), settings)
+        mats.append(m)
+        targets.append(t)
+        totals["grasps"] += len(s.grasps)
+        totals["kept"] += t.num_kept
+        totals["dropped_collision"] += t.dropped_collision
+        totals["duplicate_keypoints"] += t.duplicate_keypoints
+        totals["dropped_outside"] += t.dropped_outside
+    with torch.no_grad():
+        out = decode(oracle_outputs(targets), params, h=float(height) * float(mats[0][0, 0]))
+    rows = []
+    for i, s in enumerate(batch):
+        valid = out.valid[i].numpy()
+        pred_in = out.grasps[i].numpy()[valid]
+        pred = (
+            affine_grasps(pred_in, invert_affine(mats[i])) if len(pred_in) else np.zeros((0, 5), np.float32)
+        )
+        top1 = bool(len(pred)) and grasp_correct(pred[0], s.grasps, h=height)
+        top5 = any(grasp_correct(p, s.grasps, h=height) for p in pred[:5])
+        rows.append(
+            {
+                "key": s.key,
+                "grasps": len(s.grasps),
+                "kept": targets[i].num_kept,
+                "predictions": int(valid.sum()),
+                "top1": top1,
+                "top5": top5,
+            }
+        )
+    return rows
+
+
 def evaluate_oracle(
     store: Any,
     *,
@@ -70,82 +148,23 @@ def evaluate_oracle(
     params = replace(PRESETS[preset], orientation_filter=orientation_filter)
     size = input_size or DEFAULT_INPUT[preset]
     settings = RenderSettings((size, size), params.num_classes, params.stride, radius)
-    objects = {k: store.object_id(k) for k in store.keys}
-    splits = {k: split_of(k, None if o is None else str(o)) for k, o in objects.items()}
-    keys = list(store.keys) if split == "all" else [k for k in store.keys if splits[k] == split]
-    if not keys:
-        raise ValueError(f"split {split!r} of {store.path} holds no samples")
-    h_source = "given"
-    if height is None:
-        train = [k for k in store.keys if splits[k] == "train"]
-        if train:
-            height, h_source = mean_height(store, train), "mean h of the train split"
-        else:
-            height, h_source = (
-                mean_height(store, keys),
-                "mean h of the evaluated samples (the train split is empty)",
-            )
+    keys, height, h_source = _oracle_keys(store, split, height)
     rows: list[dict[str, Any]] = []
     totals = {"grasps": 0, "kept": 0, "dropped_collision": 0, "duplicate_keypoints": 0, "dropped_outside": 0}
     unusable: list[dict[str, str]] = []
     for start in range(0, len(keys), batch_size):
-        batch = []
-        for k in keys[start : start + batch_size]:
-            try:  # each selected image once: one that cannot be read is listed, never replaced
-                s = store[k]
-            except StoreError as exc:
-                unusable.append({"key": k, "reason": f"StoreError: {exc}"})
-                continue
-            if s.rgb is None or s.grasps is None:
-                unusable.append(
-                    {"key": k, "reason": f"the sample has no {'rgb' if s.rgb is None else 'grasps'} array"}
-                )
-            else:
-                batch.append(s)
-        if not batch:
-            continue
-        mats, targets = [], []
-        for s in batch:
-            hgt, wid = s.rgb.shape[:2]
-            m = letterbox_matrix((wid, hgt), (size, size))
-            t = render_targets(affine_grasps(s.grasps, m), settings)
-            mats.append(m)
-            targets.append(t)
-            totals["grasps"] += len(s.grasps)
-            totals["kept"] += t.num_kept
-            totals["dropped_collision"] += t.dropped_collision
-            totals["duplicate_keypoints"] += t.duplicate_keypoints
-            totals["dropped_outside"] += t.dropped_outside
-        with torch.no_grad():
-            out = decode(oracle_outputs(targets), params, h=float(height) * float(mats[0][0, 0]))
-        for i, s in enumerate(batch):
-            valid = out.valid[i].numpy()
-            pred_in = out.grasps[i].numpy()[valid]
-            pred = (
-                affine_grasps(pred_in, invert_affine(mats[i]))
-                if len(pred_in)
-                else np.zeros((0, 5), np.float32)
-            )
-            top1 = bool(len(pred)) and grasp_correct(pred[0], s.grasps, h=height)
-            top5 = any(grasp_correct(p, s.grasps, h=height) for p in pred[:5])
-            rows.append(
-                {
-                    "key": s.key,
-                    "grasps": len(s.grasps),
-                    "kept": targets[i].num_kept,
-                    "predictions": int(valid.sum()),
-                    "top1": top1,
-                    "top5": top5,
-                }
-            )
-        if progress:
-            progress(len(rows) + len(unusable), len(keys))
+        batch = _read_samples(store, keys[start : start + batch_size], unusable)
+        if batch:
+            rows += _oracle_batch(batch, settings, params, height, totals)
+            if progress:
+                progress(len(rows) + len(unusable), len(keys))
     n = len(rows)
     if not n:
         raise StoreError(
             f"{store.path}: none of the {len(keys)} samples of split {split!r} can be evaluated; "
             f"first: {unusable[0]['key']}: {unusable[0]['reason']}"
         )
+    distinct = totals["kept"] + totals["dropped_collision"]
     return {
         "mode": "oracle",
         "store": str(store.path),
@@ -161,10 +180,9 @@ def evaluate_oracle(
         "kept_grasps": totals["kept"],
         "dropped_collision": totals["dropped_collision"],
         "duplicate_keypoints": totals["duplicate_keypoints"],
-        "distinct_grasps": totals["kept"] + totals["dropped_collision"],
+        "distinct_grasps": distinct,
         "dropped_outside": totals["dropped_outside"],
-        "collision_drop_rate": totals["dropped_collision"]
-        / max(1, totals["kept"] + totals["dropped_collision"]),
+        "collision_drop_rate": totals["dropped_collision"] / max(1, distinct),
         "render": settings.to_dict(),
         "decode": {**asdict(params), "preset": preset},
         "failures": [r["key"] for r in rows if not r["top1"]],
@@ -191,6 +209,67 @@ def _unusable_errors() -> tuple[type[BaseException], ...]:
 
 
 _UNUSABLE = _unusable_errors()
+
+
+def _load_items(dataset: Any, indices: range, unusable: list[dict[str, str]]) -> list[dict[str, Any]]:
+    """The examples of ``indices`` (each selected image once: one that cannot be read is listed in
+    ``unusable``, never replaced by another)."""
+    items = []
+    for i in indices:
+        try:
+            items.append(dataset.load(i))
+        except _UNUSABLE as exc:
+            unusable.append({"key": str(dataset.keys[i]), "reason": f"{type(exc).__name__}: {exc}"})
+    return items
+
+
+def _decode_both(
+    model: torch.nn.Module,
+    items: list[dict[str, Any]],
+    params: Any,
+    height: float,
+    device: torch.device,
+    amp_dtype: torch.dtype | None,
+) -> dict[str, Any]:
+    """The network on the items' inputs, decoded with (``filter``) and without (``no_filter``)
+    the orientation filter."""
+    x = torch.stack([it["input"] for it in items]).to(device)
+    with torch.no_grad():
+        if amp_dtype is not None:
+            with torch.autocast(device.type, dtype=amp_dtype):
+                out = model(x)
+        else:
+            out = model(x)
+        out = {k: v.float() for k, v in out.items()}
+        scale = float(items[0]["matrix"][0, 0])
+        return {
+            "filter": decode(out, replace(params, orientation_filter=True), h=height * scale),
+            "no_filter": decode(out, replace(params, orientation_filter=False), h=height * scale),
+        }
+
+
+def _score_item(
+    it: dict[str, Any], i: int, gts: np.ndarray, dec: dict[str, Any], height: float, keep_predictions: int
+) -> dict[str, Any]:
+    """The row of batch item ``i``: top-1 / top-5 and prediction counts with and without the
+    filter, the best score, and (``keep_predictions``) the best grasps in store pixels."""
+    inv = invert_affine(it["matrix"].numpy())
+    row: dict[str, Any] = {"key": it["key"], "grasps": int(len(gts))}
+    for name, d in dec.items():
+        valid = d.valid[i].cpu().numpy()
+        pin = d.grasps[i].cpu().numpy()[valid]
+        pred = affine_grasps(pin, inv) if len(pin) else np.zeros((0, 5), np.float32)
+        t1, t5 = score_predictions(pred, gts, height)
+        suffix = "" if name == "filter" else "_no_filter"
+        row[f"top1{suffix}"], row[f"top5{suffix}"] = t1, t5
+        row[f"predictions{suffix}"] = int(valid.sum())
+        if name == "filter":
+            row["score"] = float(d.scores[i, 0]) if valid.any() else None
+            if keep_predictions:
+                pk = pred[:keep_predictions].copy()
+                pk[:, 3] = height
+                row["best"] = [[round(float(v), 3) for v in g] for g in pk]
+    return row
 
 
 def evaluate_model(
@@ -227,53 +306,18 @@ def evaluate_model(
     was_training = model.training
     model.eval()
     store = open_store(dataset.store_path)
-    p_on = replace(params, orientation_filter=True)
-    p_off = replace(params, orientation_filter=False)
     rows: list[dict[str, Any]] = []
     unusable: list[dict[str, str]] = []
     try:
         n = len(dataset)
         for start in range(0, n, batch_size):
-            items = []
-            for i in range(start, min(n, start + batch_size)):
-                try:  # each selected image once: one that cannot be read is listed, never replaced by another
-                    items.append(dataset.load(i))
-                except _UNUSABLE as exc:
-                    unusable.append({"key": str(dataset.keys[i]), "reason": f"{type(exc).__name__}: {exc}"})
+            items = _load_items(dataset, range(start, min(n, start + batch_size)), unusable)
             if not items:
                 continue
-            x = torch.stack([it["input"] for it in items]).to(device)
-            with torch.no_grad():
-                if amp_dtype is not None:
-                    with torch.autocast(device.type, dtype=amp_dtype):
-                        out = model(x)
-                else:
-                    out = model(x)
-                out = {k: v.float() for k, v in out.items()}
-                scale = float(items[0]["matrix"][0, 0])
-                dec = {
-                    "filter": decode(out, p_on, h=height * scale),
-                    "no_filter": decode(out, p_off, h=height * scale),
-                }
+            dec = _decode_both(model, items, params, height, device, amp_dtype)
             for i, it in enumerate(items):
                 gts = store.group(it["key"])["grasps"][()]
-                inv = invert_affine(it["matrix"].numpy())
-                row: dict[str, Any] = {"key": it["key"], "grasps": int(len(gts))}
-                for name, d in dec.items():
-                    valid = d.valid[i].cpu().numpy()
-                    pin = d.grasps[i].cpu().numpy()[valid]
-                    pred = affine_grasps(pin, inv) if len(pin) else np.zeros((0, 5), np.float32)
-                    t1, t5 = score_predictions(pred, gts, height)
-                    suffix = "" if name == "filter" else "_no_filter"
-                    row[f"top1{suffix}"], row[f"top5{suffix}"] = t1, t5
-                    row[f"predictions{suffix}"] = int(valid.sum())
-                    if name == "filter":
-                        row["score"] = float(d.scores[i, 0]) if valid.any() else None
-                        if keep_predictions:
-                            pk = pred[:keep_predictions].copy()
-                            pk[:, 3] = height
-                            row["best"] = [[round(float(v), 3) for v in g] for g in pk]
-                rows.append(row)
+                rows.append(_score_item(it, i, gts, dec, height, keep_predictions))
             if progress:
                 progress(len(rows) + len(unusable), n)
     finally:

@@ -132,33 +132,68 @@ def load_init_weights(
         FileNotFoundError: no such file.
     """
     p = str(path)
-    if re.match(r"^[a-z][a-z0-9+.-]*://", p, re.IGNORECASE):
-        raise ValueError(f"load_init_weights reads local files only (no downloads): {p}")
-    if not Path(p).is_file():
-        raise FileNotFoundError(f"no checkpoint file at {p}")
+    _check_local(p)
     if isinstance(key_map, str) and key_map not in KEY_MAPS:
         raise ValueError(f"unknown key map {key_map!r}; choose one of {', '.join(KEY_MAPS)}")
+    ckpt = read_weights(p)
     if key_map is None:
         from gknet.models.gknet import GKNet
 
         key_map = "gknet" if isinstance(model, GKNet) else "release"
     rules = KEY_MAPS[key_map] if isinstance(key_map, str) else tuple(key_map)
+    new, report = _match(ckpt, model.state_dict(), rules, class_shift, p)
+    if not partial and (report.missing or report.skipped):
+        _refuse_partial(report, p)
+    model.load_state_dict(new, strict=False)
+    return report
+
+
+def _check_local(path: str) -> None:
+    if re.match(r"^[a-z][a-z0-9+.-]*://", path, re.IGNORECASE):
+        raise ValueError(f"load_init_weights reads local files only (no downloads): {path}")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no checkpoint file at {path}")
+
+
+def read_weights(path: str) -> Mapping[str, object]:
+    """The state dict of a local weights file (``torch.load(weights_only=True)``; a dict holding
+    ``state_dict`` or ``model`` unwrapped), every floating tensor checked finite.
+
+    Raises:
+        ValueError: ``path`` is a URL, the file is not a torch weights file that loads without
+            running code, holds no state dict, or a tensor holds NaN / inf.
+        FileNotFoundError: no such file.
+    """
+    _check_local(path)
     try:
-        raw = torch.load(p, map_location="cpu", weights_only=True)
+        raw = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a random file, a torn file, a pickle with code (weights_only refuses it)
         raise ValueError(
-            f"{p}: not a torch weights file that loads without running code ({type(exc).__name__})"
+            f"{path}: not a torch weights file that loads without running code ({type(exc).__name__})"
         ) from None
-    ckpt = _state_dict_of(raw, p)
+    ckpt = _state_dict_of(raw, path)
     for key, value in ckpt.items():
         if (
             isinstance(value, torch.Tensor)
             and value.is_floating_point()
             and not bool(torch.isfinite(value).all())
         ):
-            raise ValueError(f"{p}: tensor {key!r} holds NaN or infinite values; refusing to start from it")
-    target = model.state_dict()
-    report = LoadReport(path=p)
+            raise ValueError(
+                f"{path}: tensor {key!r} holds NaN or infinite values; refusing to start from it"
+            )
+    return ckpt
+
+
+def _match(
+    ckpt: Mapping[str, object],
+    target: Mapping[str, torch.Tensor],
+    rules: Sequence[tuple[str, str]],
+    class_shift: int,
+    path: str,
+) -> tuple[dict[str, torch.Tensor], LoadReport]:
+    """The tensors of ``ckpt`` that land in ``target`` (keys mapped by ``rules``, same shape, the
+    first file key for each model key), cast to the model's dtypes, and the report."""
+    report = LoadReport(path=path)
     new: dict[str, torch.Tensor] = {}
     source: dict[str, str] = {}
     for key, value in ckpt.items():
@@ -183,20 +218,21 @@ def load_init_weights(
             source[name] = str(key)
     report.loaded = sorted(new)
     report.missing = sorted(k for k in target if k not in new)
-    if not partial and (report.missing or report.skipped):
-        first = (
-            f"model tensor {report.missing[0]!r} is not in the file"
-            if report.missing
-            else f"file tensor {next(iter(report.skipped))!r} is not used ({next(iter(report.skipped.values()))})"
-        )
-        raise PartialInitError(
-            f"{p}: a partial init ({len(report.missing)} model tensors left at their initial values, "
-            f"{len(report.skipped)} file tensors not used; first: {first}); pass --init-partial "
-            "to accept it, or import a release checkpoint with gknet import-official",
-            report,
-        )
-    model.load_state_dict(new, strict=False)
-    return report
+    return new, report
+
+
+def _refuse_partial(report: LoadReport, path: str) -> None:
+    first = (
+        f"model tensor {report.missing[0]!r} is not in the file"
+        if report.missing
+        else f"file tensor {next(iter(report.skipped))!r} is not used ({next(iter(report.skipped.values()))})"
+    )
+    raise PartialInitError(
+        f"{path}: a partial init ({len(report.missing)} model tensors left at their initial values, "
+        f"{len(report.skipped)} file tensors not used; first: {first}); pass --init-partial "
+        "to accept it, or import a release checkpoint with gknet import-official",
+        report,
+    )
 
 
 #: Release tensors with no counterpart here, per architecture: (regex, why).

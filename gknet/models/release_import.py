@@ -265,46 +265,38 @@ def convert_release_state_dict(
     return ours, {"tensors": len(ours), "dropped": dropped, "permuted": permuted}
 
 
-def import_release_checkpoint(
-    path: str | os.PathLike[str],
-    *,
-    arch: str,
-    dataset: str,
-    out: str | os.PathLike[str],
-    depth_range: tuple[float, float] | None = None,
-) -> dict[str, Any]:
-    """Read a release ``.pth``, convert it (:func:`convert_release_state_dict`) and write a gknet
-    checkpoint to ``out`` (atomically; nothing is written when anything is refused).
-
-    ``depth_range``: ``(near, far)`` metres for a fixed depth scaling instead of the per-image
-    min-max of :data:`RELEASE_DEPTH`.
-
-    Returns the report: ``{"input", "output", "arch", "dataset", "epoch", "tensors", "dropped",
-    "permuted", "class_map", "input_size", "height", "normalization", "preprocess"}``.
-    """
-    from gknet.checkpoint import save_checkpoint
-
-    spec = _check_dataset(dataset)
-    state, extra = read_release_state_dict(path)
-    ours, rep = convert_release_state_dict(arch, dataset, state, source=str(path))
+def _release_preprocess(depth_range: tuple[float, float] | None) -> dict[str, Any]:
+    """The checkpoint's ``preprocess`` for the release's input pipeline (:data:`RELEASE_DEPTH`, or
+    a fixed ``(near, far)`` depth range in metres)."""
     depth = dict(RELEASE_DEPTH)
     if depth_range is not None:
         near, far = (float(x) for x in depth_range)
         if not (math.isfinite(near) and math.isfinite(far) and near < far):
             raise ValueError(f"depth range must be near < far metres, got {depth_range}")
         depth["fixed_range"] = [near, far]
-    preprocess = {
+    return {
         "channels": RELEASE_CHANNELS,
         "antialias": False,
         "depth_border": 0,
         "depth": depth,
         "letterbox": "centre, scale = longer side, INTER_LINEAR, zero border (release base_detector)",
     }
-    epoch = extra.get("epoch")
-    epoch = int(epoch) if isinstance(epoch, int) and not isinstance(epoch, bool) else None
+
+
+def _release_payload(
+    ours: dict[str, Any],
+    rep: dict[str, Any],
+    arch: str,
+    dataset: str,
+    spec: dict[str, Any],
+    path: str | os.PathLike[str],
+    epoch: int | None,
+    norm: dict[str, list[float]],
+    preprocess: dict[str, Any],
+) -> dict[str, Any]:
+    """The gknet checkpoint of a converted release state dict (:mod:`gknet.checkpoint`)."""
     n = int(spec["num_classes"])
-    norm = {"mean": list(spec["mean"]), "std": list(spec["std"])}
-    payload = {
+    return {
         "model": ours,
         "arch": {"arch": arch, "num_classes": n, "width": None, "non_local": True},
         "config": {
@@ -332,6 +324,36 @@ def import_release_checkpoint(
             "dropped": sorted(rep["dropped"]),
         },
     }
+
+
+def import_release_checkpoint(
+    path: str | os.PathLike[str],
+    *,
+    arch: str,
+    dataset: str,
+    out: str | os.PathLike[str],
+    depth_range: tuple[float, float] | None = None,
+) -> dict[str, Any]:
+    """Read a release ``.pth``, convert it (:func:`convert_release_state_dict`) and write a gknet
+    checkpoint to ``out`` (atomically; nothing is written when anything is refused).
+
+    ``depth_range``: ``(near, far)`` metres for a fixed depth scaling instead of the per-image
+    min-max of :data:`RELEASE_DEPTH`.
+
+    Returns the report: ``{"input", "output", "arch", "dataset", "epoch", "tensors", "dropped",
+    "permuted", "class_map", "input_size", "height", "normalization", "preprocess"}``.
+    """
+    from gknet.checkpoint import save_checkpoint
+
+    spec = _check_dataset(dataset)
+    state, extra = read_release_state_dict(path)
+    ours, rep = convert_release_state_dict(arch, dataset, state, source=str(path))
+    preprocess = _release_preprocess(depth_range)
+    epoch = extra.get("epoch")
+    epoch = int(epoch) if isinstance(epoch, int) and not isinstance(epoch, bool) else None
+    n = int(spec["num_classes"])
+    norm = {"mean": list(spec["mean"]), "std": list(spec["std"])}
+    payload = _release_payload(ours, rep, arch, dataset, spec, path, epoch, norm, preprocess)
     save_checkpoint(out, payload)
     return {
         "input": str(path),

@@ -1,0 +1,210 @@
+"""The configuration of a training run: :class:`TrainConfig` (every setting, checked), the presets'
+defaults, config files (:func:`load_config`) and the k-fold keys a config asks for (:func:`fold_keys`).
+
+:mod:`gknet.training.run` runs a configuration; nothing here touches a model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+__all__ = ["TrainConfig", "TrainingError", "PRESET_DEFAULTS", "load_config", "fold_keys"]
+
+
+class TrainingError(Exception):
+    """Training cannot go on (NaN loss, incompatible resume, unusable store or output folder)."""
+
+
+PRESET_DEFAULTS = {
+    "cornell": {"num_classes": 18, "input_size": 256, "max_grasps": 32},
+    "ajd": {"num_classes": 36, "input_size": 512, "max_grasps": 128},
+}
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (``gknet train --help`` explains each).
+
+    ``preset`` (cornell / ajd) comes from the store's source when not given, and sets the default
+    ``num_classes``, ``input_size`` and ``max_grasps``; decoder thresholds for validation are the
+    preset's (:data:`gknet.decode.PRESETS`).
+    """
+
+    store: str = ""
+    out: str = "runs/gknet"
+    arch: str = "dla34"
+    width: float | None = None
+    non_local: bool = True
+    preset: str | None = None
+    num_classes: int | None = None
+    input_size: int | None = None
+    max_grasps: int | None = None
+    radius: str = "corrected"
+    epochs: int = 30
+    lr: float = 1.25e-4
+    lr_steps: list[int] = field(default_factory=lambda: [20, 25])
+    batch_size: int = 8
+    device: str = "auto"
+    amp: bool = False
+    workers: int = 0
+    seed: int = 0
+    augment: bool = True
+    aug_scale: list[float] = field(default_factory=lambda: [0.6, 1.3])
+    aug_shift: float = 0.25
+    aug_rotate: float = 0.0
+    aug_flip: float = 0.0
+    init: str | None = None
+    init_partial: bool = False
+    save_every: int = 0
+    val_every: int = 1
+    val_batch_size: int = 4
+    depth_array: str = "depth"
+    train_split: str = "train"
+    val_split: str = "val"
+    image_wise_split: bool = False
+    folds: int = 0
+    fold: int = 0
+    fold_mode: str = "image"
+
+    def resolved(self, source: str) -> TrainConfig:
+        """A copy with the preset and its defaults filled in from the store's ``source``."""
+        preset = self.preset or ("cornell" if source == "cornell" else "ajd")
+        if preset not in PRESET_DEFAULTS:
+            raise ValueError(f"preset must be cornell or ajd, got {preset!r}")
+        d = PRESET_DEFAULTS[preset]
+        return replace(
+            self,
+            preset=preset,
+            num_classes=self.num_classes or d["num_classes"],
+            input_size=self.input_size or d["input_size"],
+            max_grasps=self.max_grasps or d["max_grasps"],
+        )
+
+    def check(self) -> None:
+        if not self.store:
+            raise ValueError("a store is needed (--store)")
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or not math.isfinite(self.lr):
+            raise ValueError(
+                f"epochs and batch size must be >= 1 and lr > 0 (got {self.epochs}, {self.batch_size}, {self.lr})"
+            )
+        if self.input_size is not None and self.input_size % 32:
+            raise ValueError(f"input size must be a multiple of 32, got {self.input_size}")
+        if any(s < 1 for s in self.lr_steps) or sorted(self.lr_steps) != list(self.lr_steps):
+            raise ValueError(f"lr steps must be increasing epochs >= 1, got {self.lr_steps}")
+        for name in ("train_split", "val_split"):
+            if getattr(self, name) not in ("train", "val", "test", "all"):
+                raise ValueError(f"{name} must be train, val, test or all, got {getattr(self, name)!r}")
+        if self.folds and (
+            self.folds < 2 or not 0 <= self.fold < self.folds or self.fold_mode not in ("image", "object")
+        ):
+            raise ValueError(
+                f"k-fold needs folds >= 2, 0 <= fold < folds and fold_mode image or object "
+                f"(got {self.folds}, {self.fold}, {self.fold_mode!r})"
+            )
+        if self.val_split == "test":
+            raise ValueError(
+                "val_split 'test' would select checkpoints on the test split; use val (or all for overfit checks)"
+            )
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        for name, low in (
+            ("val_every", 1),
+            ("val_batch_size", 1),
+            ("save_every", 0),
+            ("workers", 0),
+            ("seed", 0),
+        ):
+            if getattr(self, name) < low:
+                raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
+        if len(self.aug_scale) != 2 or not 0 < self.aug_scale[0] <= self.aug_scale[1]:
+            raise ValueError(f"aug_scale must be [low, high] with 0 < low <= high, got {self.aug_scale}")
+        if not (self.aug_shift >= 0 and 0 <= self.aug_flip <= 1 and self.aug_rotate >= 0):
+            raise ValueError(
+                f"aug_shift and aug_rotate must be >= 0 and aug_flip in [0, 1] "
+                f"(got {self.aug_shift}, {self.aug_rotate}, {self.aug_flip})"
+            )
+        if self.depth_array not in ("depth", "stereo_depth"):
+            raise ValueError(f"depth_array must be depth or stereo_depth, got {self.depth_array!r}")
+        from gkdata.render import RenderSettings
+        from gknet.models import ARCHS
+
+        if self.arch not in ARCHS:
+            raise ValueError(f"unknown arch {self.arch!r}; known: {', '.join(ARCHS)}")
+        RenderSettings((32, 32), 1, 4, self.radius)  # raises ValueError naming a bad radius rule
+
+
+# the types a config file may give each TrainConfig field (ints are accepted where floats are)
+_FIELD_TYPES: dict[str, tuple[type, ...]] = {
+    "str": (str,),
+    "int": (int,),
+    "float": (int, float),
+    "bool": (bool,),
+    "float | None": (int, float, type(None)),
+    "int | None": (int, type(None)),
+    "str | None": (str, type(None)),
+    "list[int]": (list,),
+    "list[float]": (list,),
+}
+
+
+def _check_types(data: dict[str, Any], where: str) -> None:
+    for f in fields(TrainConfig):
+        if f.name not in data:
+            continue
+        v = data[f.name]
+        want = _FIELD_TYPES[str(f.type)]
+        ok = isinstance(v, want) and not (isinstance(v, bool) and bool not in want)
+        if ok and str(f.type).startswith("list["):
+            elem = (int,) if f.type == "list[int]" else (int, float)
+            ok = all(isinstance(x, elem) and not isinstance(x, bool) for x in v)
+        if not ok:
+            raise ValueError(f"{where}: setting {f.name!r} must be {f.type}, got {type(v).__name__} {v!r}")
+
+
+def fold_keys(cfg: TrainConfig | dict[str, Any], part: str) -> list[str]:
+    """The keys of ``part`` (train / val / test) of the k-fold split a config asks for
+    (:func:`gkdata.splits.kfold_split`; Cornell's image-wise or object-wise protocol)."""
+    from gkdata.splits import kfold_keys
+    from gkdata.store import open_store
+
+    c = asdict(cfg) if isinstance(cfg, TrainConfig) else cfg
+    s = open_store(c["store"])
+    try:
+        objs = [(k, s.object_id(k)) for k in s.keys]
+    finally:
+        s.close()
+    objs = [(k, None if o is None else str(o)) for k, o in objs]
+    return kfold_keys(objs, int(c["folds"]), int(c["fold"]), object_wise=c["fold_mode"] == "object")[part]
+
+
+def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A config file (JSON, or TOML by its ``.toml`` suffix) -> a dict of :class:`TrainConfig` fields.
+
+    Raises ValueError naming the file and the unknown key or bad value."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read the config ({exc.strerror or exc})") from None
+    try:
+        if p.suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+    except Exception as exc:
+        raise ValueError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'} ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: the config must be an object of settings")
+    names = {f.name for f in fields(TrainConfig)}
+    for k in data:
+        if k not in names:
+            raise ValueError(f"{p}: unknown setting {k!r}; known: {', '.join(sorted(names))}")
+    _check_types(data, str(p))
+    return data
