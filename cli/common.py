@@ -128,3 +128,13 @@ def _run_with_bar(fn: Any, console: Any, disable: bool) -> Any:
             bar.update(tasks[stage], completed=done, total=total)
 
         return fn(cb)
+
+
+def device_or_exit(prog: str, name: str) -> Any:
+    """The torch device ``--device NAME`` asks for (:func:`gknet.device.resolve_device`), or exit 2."""
+    from gknet.device import DeviceError, resolve_device
+
+    try:
+        return resolve_device(name)
+    except DeviceError as exc:
+        fail(prog, str(exc), EXIT_USAGE)

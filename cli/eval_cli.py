@@ -1,0 +1,307 @@
+"""``gknet eval``: a checkpoint (:func:`gknet.checkpoint_eval.evaluate_checkpoint`) or the oracle
+(:func:`gknet.evaluate.evaluate_oracle`) scored by the rectangle metric on a store split."""
+
+from __future__ import annotations
+
+from typing import Any, NoReturn
+
+import click
+
+from .common import EXIT_IO, EXIT_USAGE, device_or_exit, fail, guard_folder, guard_outputs
+from .common import dumps as _dumps
+
+
+def _fail(message: str, code: int) -> NoReturn:
+    fail("gknet", message, code)
+
+
+def _device(name: str) -> Any:
+    return device_or_exit("gknet", name)
+
+
+@click.command("eval")
+@click.option(
+    "--checkpoint",
+    "checkpoint",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Checkpoint to evaluate (gknet train's best.pt / last.pt).",
+)
+@click.option(
+    "--oracle",
+    is_flag=True,
+    help="Evaluate the ground truth itself through the real decoder and metric "
+    "instead of a checkpoint: the ceiling the representation allows.",
+)
+@click.option(
+    "--store",
+    "store_path",
+    required=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Store to evaluate (gkdata ingest / build-ajd output).",
+)
+@click.option(
+    "--split",
+    default=None,
+    type=click.Choice(["all", "train", "val", "test"]),
+    help="Samples to evaluate: object-wise hash split (image-wise without object ids), or all. "
+    "Default: test with --checkpoint, all with --oracle.",
+)
+@click.option(
+    "--preset",
+    default=None,
+    type=click.Choice(["cornell", "ajd"]),
+    help="Decoder thresholds and class count from the paper (--oracle only: a checkpoint carries its own). "
+    "Default: cornell for Cornell stores, else ajd.",
+)
+@click.option(
+    "--input-size",
+    default=None,
+    type=click.IntRange(16, 4096),
+    help="Square network input size; images are letterboxed to it (--oracle only: a checkpoint carries its own). "
+    "Default: 256 cornell, 512 ajd.",
+)
+@click.option(
+    "--height",
+    default=None,
+    type=float,
+    help="Fixed height h of predicted rectangles, store pixels. Default: mean h of the train split.",
+)
+@click.option(
+    "--radius",
+    default="corrected",
+    show_default=True,
+    help="Gaussian radius of the ground truth: corrected, legacy or fixed:N (--oracle only).",
+)
+@click.option(
+    "--no-orientation-filter",
+    is_flag=True,
+    help="Switch the orientation filter off (the paper's ablation; --oracle only: --checkpoint reports "
+    "top-1 with and without it).",
+)
+@click.option(
+    "--device",
+    default="auto",
+    show_default=True,
+    help="auto (CUDA when available), cpu or cuda (--checkpoint).",
+)
+@click.option(
+    "--per-sample",
+    "per_sample",
+    default=None,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="Write per-sample results as JSON lines (--checkpoint; default: CHECKPOINT_DIR/eval-SPLIT.jsonl).",
+)
+@click.option(
+    "--speed-runs",
+    default=20,
+    show_default=True,
+    type=click.IntRange(0, 10000),
+    help="Batch-1 forward + decode runs timed after 3 warm-up runs (--checkpoint; 0 = no timing).",
+)
+@click.option(
+    "--split-mode",
+    default=None,
+    type=click.Choice(["object", "image"]),
+    help="--checkpoint: draw the split by object or by image (for a store without object ids).  "
+    "[default: the checkpoint's training split mode]",
+)
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print the report as one JSON object (per-sample rows included)."
+)
+def eval_cmd(
+    checkpoint: str | None,
+    oracle: bool,
+    store_path: str,
+    split: str | None,
+    preset: str | None,
+    input_size: int | None,
+    height: float | None,
+    radius: str,
+    no_orientation_filter: bool,
+    device: str,
+    per_sample: str | None,
+    speed_runs: int,
+    split_mode: str | None,
+    as_json: bool,
+) -> None:
+    """Rectangle-metric accuracy (top-1 and any-of-top-5) of a checkpoint, or of the oracle, on a store split.
+
+    With --checkpoint: both of the paper's accuracy columns (with and without the orientation
+    filter), the speed of forward + decode at batch 1 on the device (named), and per-sample
+    results as JSON lines. The fixed prediction height is the checkpoint's (mean h of its training
+    split) unless --height is given.
+    """
+    if (checkpoint is None) == (not oracle):
+        _fail("give either --checkpoint CKPT or --oracle", EXIT_USAGE)
+    if checkpoint is not None:
+        _eval_checkpoint(
+            checkpoint,
+            store_path,
+            split or "test",
+            height,
+            device,
+            per_sample,
+            speed_runs,
+            as_json,
+            split_mode=split_mode,
+        )
+        return
+    split = split or "all"
+    from gkdata.store import StoreError, open_store
+    from gknet.evaluate import evaluate_oracle
+
+    try:
+        store = open_store(store_path)
+        rep = evaluate_oracle(
+            store,
+            split=split,
+            preset=preset,
+            input_size=input_size,
+            height=height,
+            radius=radius,
+            orientation_filter=not no_orientation_filter,
+        )
+    except StoreError as exc:
+        _fail(str(exc), EXIT_IO)
+    except ValueError as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        click.echo(_dumps(rep, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"oracle evaluation of {store_path} ({split})", show_header=False)
+    for a, b in [
+        *_sample_rows(rep),
+        ("top-1 accuracy", f"{100 * rep['top1_accuracy']:.2f} %"),
+        ("any-of-top-5 accuracy", f"{100 * rep['top5_accuracy']:.2f} %"),
+        ("grasps / kept", f"{rep['grasps']} / {rep['kept_grasps']}"),
+        (
+            "repeating another's keypoints",
+            f"{rep['duplicate_keypoints']} (jaw-size variants: not collisions)",
+        ),
+        ("distinct grasps", str(rep["distinct_grasps"])),
+        (
+            "dropped by collisions",
+            f"{rep['dropped_collision']} ({100 * rep['collision_drop_rate']:.1f} % of distinct grasps)",
+        ),
+        ("dropped outside the map", str(rep["dropped_outside"])),
+        ("fixed height h", f"{rep['height']:.2f} px ({rep['height_source']})"),
+        (
+            "preset, classes, input",
+            f"{rep['decode']['preset']}, {rep['decode']['num_classes']}, {rep['render']['input_size'][0]} px",
+        ),
+        (
+            "failures",
+            ", ".join(rep["failures"][:10]) + (" ..." if len(rep["failures"]) > 10 else "") or "none",
+        ),
+        ("time", f"{rep['seconds']:.1f} s"),
+    ]:
+        t.add_row(a, b)
+    Console().print(t)
+
+
+def _sample_rows(rep: dict) -> list[tuple[str, str]]:
+    """Table rows that say how many images the accuracies are over, and which could not be evaluated."""
+    unusable = rep["unusable"]
+    if not unusable:
+        return [("samples", str(rep["samples"]))]
+    names = ", ".join(u["key"] for u in unusable[:10]) + (
+        f" ... and {len(unusable) - 10} more" if len(unusable) > 10 else ""
+    )
+    return [
+        (
+            "samples",
+            f"{rep['samples']} of the {rep['selected']} selected: the accuracies below are over these {rep['samples']}",
+        ),
+        (
+            "could not be evaluated",
+            f"{len(unusable)}, left out of the accuracies: {names} (first reason: {unusable[0]['reason']})",
+        ),
+    ]
+
+
+def _eval_checkpoint(
+    checkpoint: str,
+    store_path: str,
+    split: str,
+    height: float | None,
+    device_name: str,
+    per_sample: str | None,
+    speed_runs: int,
+    as_json: bool,
+    *,
+    split_mode: str | None = None,
+) -> None:
+    from pathlib import Path
+
+    from gkdata.outputs import atomic_write, dumps
+    from gkdata.store import StoreError
+    from gknet.checkpoint import CheckpointError
+    from gknet.checkpoint_eval import evaluate_checkpoint
+
+    out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
+    guard_outputs(
+        "gknet",
+        [("--per-sample", out)],
+        [("the checkpoint", checkpoint), ("the store", store_path)],
+        stores=[store_path],
+    )
+    guard_folder("gknet", "--per-sample", out)
+    _device(device_name)  # a bad --device is a usage error, before any work
+    try:
+        rep = evaluate_checkpoint(
+            checkpoint,
+            store_path,
+            split,
+            height=height,
+            device=device_name,
+            speed_runs=speed_runs,
+            split_mode=split_mode,
+        )
+    except (CheckpointError, StoreError, ValueError, KeyError) as exc:
+        _fail(str(exc).strip("'\""), EXIT_IO)
+    h, split = rep["height"], rep["split"]
+    try:
+        atomic_write(out, "".join(dumps(row) + "\n" for row in rep["per_sample"]))
+    except OSError as exc:
+        _fail(f"{out}: could not write the per-sample results: {exc}", EXIT_IO)
+    rep["per_sample_file"] = str(out)
+    if as_json:
+        click.echo(dumps(rep, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{checkpoint} on {store_path} ({split})", show_header=False)
+    rows = [
+        *_sample_rows(rep),
+        (
+            "top-1 accuracy",
+            f"{100 * rep['top1_accuracy']:.2f} % (without the orientation filter "
+            f"{100 * rep['top1_accuracy_no_filter']:.2f} %)",
+        ),
+        (
+            "any-of-top-5 accuracy",
+            f"{100 * rep['top5_accuracy']:.2f} % (without the filter {100 * rep['top5_accuracy_no_filter']:.2f} %)",
+        ),
+        ("fixed height h", f"{h:.2f} px ({rep['height_source']})"),
+    ]
+    if "speed" in rep:
+        sp = rep["speed"]
+        rows.append(
+            (
+                "speed, batch 1",
+                f"{sp['total_ms']:.1f} ms = {sp['fps']:.1f} fps (forward {sp['forward_ms']:.1f} ms, "
+                f"decode {sp['decode_ms']:.1f} ms) at {sp['input_size']} px on {sp['device']}",
+            )
+        )
+    rows.append(("per-sample results", str(out)))
+    for a, b in rows:
+        t.add_row(a, b)
+    Console().print(t)
+
+
+COMMANDS = [eval_cmd]
