@@ -14,6 +14,7 @@ from __future__ import annotations
 import click
 
 from .curate_cli import COMMANDS as _CURATE
+from .export_cli import export_dataset
 from .ingest_cli import COMMANDS as _INGEST
 from .ingest_cli import PROBLEMS_SHOWN  # noqa: F401  (re-exported: the ingest table's row count)
 from .synth_cli import COMMANDS as _SYNTH
@@ -36,6 +37,7 @@ def cli() -> None:
 
 for _command in (*_INGEST, *_SYNTH, *_VIEW, *_CURATE):
     cli.add_command(_command)
+cli.add_command(export_dataset)
 
 
 def main() -> None:

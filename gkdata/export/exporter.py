@@ -1,0 +1,73 @@
+"""The export itself: the format's writer over the chosen samples, into a staged folder that is
+renamed into place when complete (:func:`export`)."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import time
+from collections.abc import Callable
+from typing import Any
+
+from gkdata.export.writer import (
+    REPORT_FILE,
+    ExportOptions,
+    FormatWriter,
+    _check_options,
+    _publish,
+    _report,
+    _write_all,
+    select_keys,
+)
+
+__all__ = ["export"]
+
+
+def _make_writer(fmt: str, size: int | None) -> FormatWriter:
+    if fmt == "jacquard":
+        from gkdata.export.jacquard import JacquardWriter
+
+        return JacquardWriter()
+    if fmt == "cornell":
+        from gkdata.export.cornell import CornellWriter
+
+        return CornellWriter(size)
+    from gkdata.export.gknet_coco import GknetCocoWriter
+
+    return GknetCocoWriter()
+
+
+def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """Write the samples of a store as a dataset folder another program reads (see the package
+    docstring for the formats); returns the report (``schemas/export-report.schema.json``), which
+    is also written as ``DIR/gkdata-export.json``.
+
+    The folder is written into a hidden sibling (``.DIR.partial-PID-XXXX``) and renamed to ``DIR``
+    when complete: a failed or interrupted export leaves no folder that looks whole. Raises
+    ExportError (and the StoreError of an unreadable store)."""
+    from gkdata.outputs import dumps
+    from gkdata.store import open_store
+
+    t0 = time.perf_counter()
+    out = _check_options(opts)
+    store = open_store(opts.store)
+    try:
+        chosen = select_keys(store, opts)
+        writer = _make_writer(opts.fmt, opts.size)
+        for key, obj, split in chosen:
+            writer.check(key, obj, split)
+        stage = out.parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+        stage.mkdir()
+        try:
+            files = _write_all(writer, store, chosen, stage, opts, progress)
+            files += writer.finish(stage, store)
+            report = _report(opts, store, chosen, stage, files, writer, time.perf_counter() - t0)
+            (stage / REPORT_FILE).write_text(dumps(report, indent=1) + "\n")
+            _publish(stage, out)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+    finally:
+        store.close()
+    return report
