@@ -138,3 +138,14 @@ def device_or_exit(prog: str, name: str) -> Any:
         return resolve_device(name)
     except DeviceError as exc:
         fail(prog, str(exc), EXIT_USAGE)
+
+
+def print_rows(title: str, rows: list[tuple[str, str]]) -> None:
+    """Print ``(label, value)`` rows as a two-column rich table under ``title``."""
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title, show_header=False)
+    for label, value in rows:
+        t.add_row(label, value)
+    Console().print(t)

@@ -7,7 +7,7 @@ from typing import Any, NoReturn
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, device_or_exit, fail, guard_folder, guard_outputs
+from .common import EXIT_IO, EXIT_USAGE, device_or_exit, fail, guard_folder, guard_outputs, print_rows
 from .common import dumps as _dumps
 
 
@@ -169,38 +169,39 @@ def eval_cmd(
     if as_json:
         click.echo(_dumps(rep, indent=2))
         return
-    from rich.console import Console
-    from rich.table import Table
+    _print_oracle(rep, f"oracle evaluation of {store_path} ({split})")
 
-    t = Table(title=f"oracle evaluation of {store_path} ({split})", show_header=False)
-    for a, b in [
-        *_sample_rows(rep),
-        ("top-1 accuracy", f"{100 * rep['top1_accuracy']:.2f} %"),
-        ("any-of-top-5 accuracy", f"{100 * rep['top5_accuracy']:.2f} %"),
-        ("grasps / kept", f"{rep['grasps']} / {rep['kept_grasps']}"),
-        (
-            "repeating another's keypoints",
-            f"{rep['duplicate_keypoints']} (jaw-size variants: not collisions)",
-        ),
-        ("distinct grasps", str(rep["distinct_grasps"])),
-        (
-            "dropped by collisions",
-            f"{rep['dropped_collision']} ({100 * rep['collision_drop_rate']:.1f} % of distinct grasps)",
-        ),
-        ("dropped outside the map", str(rep["dropped_outside"])),
-        ("fixed height h", f"{rep['height']:.2f} px ({rep['height_source']})"),
-        (
-            "preset, classes, input",
-            f"{rep['decode']['preset']}, {rep['decode']['num_classes']}, {rep['render']['input_size'][0]} px",
-        ),
-        (
-            "failures",
-            ", ".join(rep["failures"][:10]) + (" ..." if len(rep["failures"]) > 10 else "") or "none",
-        ),
-        ("time", f"{rep['seconds']:.1f} s"),
-    ]:
-        t.add_row(a, b)
-    Console().print(t)
+
+def _print_oracle(rep: dict, title: str) -> None:
+    print_rows(
+        title,
+        [
+            *_sample_rows(rep),
+            ("top-1 accuracy", f"{100 * rep['top1_accuracy']:.2f} %"),
+            ("any-of-top-5 accuracy", f"{100 * rep['top5_accuracy']:.2f} %"),
+            ("grasps / kept", f"{rep['grasps']} / {rep['kept_grasps']}"),
+            (
+                "repeating another's keypoints",
+                f"{rep['duplicate_keypoints']} (jaw-size variants: not collisions)",
+            ),
+            ("distinct grasps", str(rep["distinct_grasps"])),
+            (
+                "dropped by collisions",
+                f"{rep['dropped_collision']} ({100 * rep['collision_drop_rate']:.1f} % of distinct grasps)",
+            ),
+            ("dropped outside the map", str(rep["dropped_outside"])),
+            ("fixed height h", f"{rep['height']:.2f} px ({rep['height_source']})"),
+            (
+                "preset, classes, input",
+                f"{rep['decode']['preset']}, {rep['decode']['num_classes']}, {rep['render']['input_size'][0]} px",
+            ),
+            (
+                "failures",
+                ", ".join(rep["failures"][:10]) + (" ..." if len(rep["failures"]) > 10 else "") or "none",
+            ),
+            ("time", f"{rep['seconds']:.1f} s"),
+        ],
+    )
 
 
 def _sample_rows(rep: dict) -> list[tuple[str, str]]:
@@ -272,10 +273,6 @@ def _eval_checkpoint(
     if as_json:
         click.echo(dumps(rep, indent=2))
         return
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=f"{checkpoint} on {store_path} ({split})", show_header=False)
     rows = [
         *_sample_rows(rep),
         (
@@ -299,9 +296,7 @@ def _eval_checkpoint(
             )
         )
     rows.append(("per-sample results", str(out)))
-    for a, b in rows:
-        t.add_row(a, b)
-    Console().print(t)
+    print_rows(f"{checkpoint} on {store_path} ({split})", rows)
 
 
 COMMANDS = [eval_cmd]

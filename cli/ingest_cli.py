@@ -17,6 +17,7 @@ from .common import (
     fail,
     open_store_or_exit,
     print_json,
+    print_rows,
     with_progress,
 )
 
@@ -201,10 +202,6 @@ def _skipped(rows: list[dict[str, Any]]) -> int:
 
 
 def _print_ingest_table(r: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=f"ingest {r['format']} -> {r['output']}", show_header=False)
     rows = [
         ("samples ingested", f"{r['samples']} of {r['found']} found"),
         ("samples skipped", str(r["skipped"])),
@@ -238,9 +235,7 @@ def _print_ingest_table(r: dict[str, Any]) -> None:
         rows.append(("damaged shards redone", f"{len(r['damaged_shards'])}: {r['damaged_shards'][0]}"))
     if r.get("note"):
         rows.append(("note", r["note"]))
-    for a, b in rows:
-        t.add_row(a, b)
-    Console().print(t)
+    print_rows(f"ingest {r['format']} -> {r['output']}", rows)
 
 
 def _human_bytes(n: float) -> str:
@@ -287,12 +282,8 @@ def info(store: str, list_problems: bool, kinds: tuple[str, ...], as_json: bool)
     if as_json:
         print_json(d)
         return
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=d["path"], show_header=False)
     gps = d["grasps_per_sample"]
-    for a, b in [
+    rows = [
         ("source", d["source"]),
         ("format version", d["format_version"]),
         ("codec", d["codec"]),
@@ -306,9 +297,8 @@ def info(store: str, list_problems: bool, kinds: tuple[str, ...], as_json: bool)
         *[(f"  {k}", str(v)) for k, v in d["problems_by_kind"].items()],
         ("size", _human_bytes(d["bytes"])),
         ("created", d["created"]),
-    ]:
-        t.add_row(a, b)
-    Console().print(t)
+    ]
+    print_rows(d["path"], rows)
 
 
 def _info_problems(store: str, kinds: tuple[str, ...], as_json: bool) -> None:

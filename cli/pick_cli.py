@@ -20,9 +20,10 @@ from typing import Any, NoReturn
 
 import click
 
+from gknet.pick.gripper import GRIPPER_KEYS
+
 from .common import dumps as _dumps
 from .common import guard_folder, guard_outputs
-from gknet.pick.gripper import GRIPPER_KEYS
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
 
@@ -35,15 +36,12 @@ def _fail(message: str, code: int) -> NoReturn:
 
 
 def _torch_device(name: str) -> Any:
-    import torch
+    from gknet.device import DeviceError, resolve_device
 
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        _fail(f"--device must be auto, cpu or cuda (value {name!r})", EXIT_USAGE)
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        _fail("--device cuda asked for, but torch sees no CUDA device", EXIT_USAGE)
-    return torch.device(name)
+    try:
+        return resolve_device(name)
+    except DeviceError as exc:
+        _fail(str(exc), EXIT_USAGE)
 
 
 def _weights(text: str) -> ScoreWeights:  # noqa: F821
@@ -87,12 +85,19 @@ Candidates: --checkpoint runs GKNet on --rgb and --depth and scores its --top be
 """
     + "\n".join(f"  {k:<16} {m} ({d})" for k, (m, d) in GRIPPER_KEYS.items())
     + """
-Give all lengths in _px, or all in _m with fx. Without --gripper: 10 px fingers of the grasp's h,
-200 px maximum opening.
+Give all lengths in _px, or all in _m with fx (with --camera, fx defaults to the camera's). Without
+--gripper: 10 px fingers of the grasp's h, 200 px maximum opening.
+
+\b
+--camera FILE (a ROS camera_info YAML, or JSON / YAML {fx, fy, cx, cy[, dist]}) adds each valid
+candidate's and the chosen grasp's 6-DoF pose to --json ("pose": frame, position, rotation,
+quaternion (x, y, z, w), opening_m, jaw_m), in the robot base frame with --extrinsics
+(T_base_camera). The pose's position is the top surface between the fingers (plus --depth-offset
+along the approach); its z axis the approach (--approach), x the closing axis from lm to rm.
 
 \b
 Exit codes: 0 success (chosen is null when no candidate is valid); 2 usage error (options, the
-gripper file); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
+gripper file, the camera / extrinsics files); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
 depth for the support plane).
 """
 )
@@ -154,6 +159,36 @@ depth for the support plane).
 )
 @click.option("--weights", default="1,1,1", show_default=True, help="Weights of s_c, s_o, s_h in s_g.")
 @click.option(
+    "--camera",
+    "camera_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="Camera intrinsics of the depth image (ROS camera_info YAML, or {fx, fy, cx, cy[, dist]} JSON / YAML): "
+    "adds 6-DoF poses in metres. Default: no poses.",
+)
+@click.option(
+    "--extrinsics",
+    "extrinsics_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    help="T_base_camera (4x4, or translation + quaternion; YAML or JSON): poses in the robot base frame. "
+    "Default: the camera frame.",
+)
+@click.option(
+    "--approach",
+    default="camera",
+    show_default=True,
+    type=click.Choice(["camera", "table"]),
+    help="Approach axis of the poses: the camera's optical axis, or against the support plane's normal.",
+)
+@click.option(
+    "--depth-offset",
+    default=0.0,
+    show_default=True,
+    type=float,
+    help="Metres added along the approach to the top surface between the fingers (positive = deeper).",
+)
+@click.option(
     "--top",
     default=100,
     show_default=True,
@@ -193,6 +228,10 @@ def pick(
     support_model: str,
     gripper_path: str | None,
     weights: str,
+    camera_path: str | None,
+    extrinsics_path: str | None,
+    approach: str,
+    depth_offset: float,
     top: int,
     device: str,
     show_rows: int,
@@ -203,6 +242,8 @@ def pick(
         _fail("give either --checkpoint CKPT or --candidates FILE.json", EXIT_USAGE)
     if checkpoint is not None and rgb_path is None:
         _fail("--checkpoint needs --rgb (the network's input)", EXIT_USAGE)
+    if camera_path is None and extrinsics_path is not None:
+        _fail("--extrinsics needs --camera", EXIT_USAGE)
     w8 = _weights(weights)
     guard_outputs(
         "gknet",
@@ -213,9 +254,12 @@ def pick(
             ("the depth", depth_path),
             ("the candidates file", candidates_path),
             ("the gripper file", gripper_path),
+            ("the camera file", camera_path),
+            ("the extrinsics file", extrinsics_path),
         ],
     )
     guard_folder("gknet", "--save", save)
+    from gkdata.camera import CameraFileError
     from gknet.pick.choose import PickInputError, choose_grasp
     from gknet.pick.gripper import GripperFileError
 
@@ -231,8 +275,12 @@ def pick(
             weights=w8,
             top=top,
             device=_torch_device(device) if checkpoint is not None else "cpu",
+            camera_path=camera_path,
+            extrinsics_path=extrinsics_path,
+            approach=approach,
+            depth_offset=depth_offset,
         )
-    except GripperFileError as exc:
+    except (GripperFileError, CameraFileError) as exc:
         _fail(str(exc), EXIT_USAGE)
     except PickInputError as exc:
         _fail(str(exc), EXIT_IO)
@@ -243,9 +291,7 @@ def pick(
 
         try:
             with atomic_path(save) as tmp:
-                save_pick_recording(
-                    tmp, result.rgb, result.depth, result.support, result.scores, result.network_scores
-                )
+                save_pick_recording(tmp, result)
         except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
             _fail(f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
         doc["recording"] = save

@@ -217,6 +217,20 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
         print_json(summary)
         return
     from rich.console import Console
+
+    t = _demo_table(summary, fmt, n)
+    console = Console()
+    console.print(t)
+    click.echo(f"open the recording with: rerun {summary['recording']}")
+    console.print(
+        summary["headline"],
+        style="bold green" if summary["verdict"] == "learned" else "bold",
+        highlight=False,
+    )
+
+
+def _demo_table(summary: dict[str, Any], fmt: str, n: int) -> Any:
+    """The demo's summary table: one row per step, what it did and how long it took."""
     from rich.table import Table
 
     t = Table(title=f"gkdata demo ({fmt}, {n} images) in {summary['seconds']:.0f} s")
@@ -278,14 +292,7 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
                 f"top-5 {100 * ev['top5_accuracy']:.1f} %",
                 f"{ev['seconds']}",
             )
-    console = Console()
-    console.print(t)
-    click.echo(f"open the recording with: rerun {summary['recording']}")
-    console.print(
-        summary["headline"],
-        style="bold green" if summary["verdict"] == "learned" else "bold",
-        highlight=False,
-    )
+    return t
 
 
 COMMANDS = [synth, demo]

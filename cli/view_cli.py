@@ -14,6 +14,7 @@ from .common import (
     guard_outputs,
     open_store_or_exit,
     print_json,
+    print_rows,
     with_progress,
 )
 
@@ -95,12 +96,8 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     if as_json:
         print_json(summary)
         return
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=f"render-gt {store}", show_header=False)
     kp = summary["kept_per_image"]
-    for a, b in [
+    rows = [
         ("samples", str(summary["samples"])),
         ("grasps / kept", f"{summary['grasps']} / {summary['kept']}"),
         (
@@ -116,9 +113,8 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
         ("kept per image", f"min {kp['min']}, mean {kp['mean']:.1f}, max {kp['max']}"),
         ("settings", f"{classes} classes, stride {stride}, input {input_size}, radius {radius}"),
         ("time", f"{summary['seconds']:.1f} s"),
-    ]:
-        t.add_row(a, b)
-    Console().print(t)
+    ]
+    print_rows(f"render-gt {store}", rows)
 
 
 @click.command()
