@@ -11,15 +11,21 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 import torch
 
+if TYPE_CHECKING:
+    from gknet.pick.pose import GraspPoses, PoseSetup
+
 __all__ = [
+    "Prediction",
+    "predict_image",
+    "save_prediction_recording",
     "load_model",
     "read_image",
     "read_depth",
@@ -30,6 +36,8 @@ __all__ = [
 ]
 
 PREDICTION_FORMAT = "gknet-prediction"
+#: 1.1: with a camera, ``poses`` (one per grasp, or null) and ``pose_setup``
+PREDICTION_FORMAT_VERSION = "1.1"
 
 
 def load_model(
@@ -217,3 +225,111 @@ def time_inference(
         "decode_share": round(d_ / (f + d_), 4),
         "input_size": int(ck["input_size"]),
     }
+
+
+@dataclass
+class Prediction:
+    """What :func:`predict_image` returns: ``doc`` (``schemas/prediction.schema.json``), the images
+    it read, and with a camera the poses (camera frame, for drawing) and the setup."""
+
+    doc: dict[str, Any]
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    camera_poses: GraspPoses | None = None
+    setup: PoseSetup | None = None
+
+
+def predict_image(
+    checkpoint: str,
+    image: str,
+    *,
+    depth_path: str | None = None,
+    top: int = 5,
+    orientation_filter: bool = True,
+    device: str | torch.device = "cpu",
+    camera_path: str | None = None,
+    extrinsics_path: str | None = None,
+    approach: str = "camera",
+    depth_offset: float = 0.0,
+) -> Prediction:
+    """``gknet predict`` as one call: a checkpoint's grasps for an image file (:func:`predict`),
+    and with ``camera_path`` (needs ``depth_path``) each grasp's 6-DoF pose
+    (:func:`gknet.pick.pose.grasp_poses`; in the base frame with ``extrinsics_path``).
+
+    Raises:
+        CameraFileError: the camera or extrinsics file (a usage error, as the gripper file);
+        CheckpointError, ValueError: the checkpoint, the image, the depth (naming the file).
+    """
+    from gknet.pick.pose import read_pose_setup
+
+    if camera_path is not None and depth_path is None:
+        raise ValueError("poses (a camera file) need the depth image (--depth)")
+    setup = (
+        read_pose_setup(camera_path, extrinsics_path, approach=approach, depth_offset=depth_offset)
+        if camera_path
+        else None
+    )
+    model, ck = load_model(checkpoint, device)
+    rgb = read_image(image)
+    depth = read_depth(depth_path, rgb.shape[:2]) if depth_path else None
+    if setup is not None:
+        setup.check_image(rgb.shape[:2], f"{image}")
+    res = predict(model, ck, rgb, depth, top=top, orientation_filter=orientation_filter, device=device)
+    doc: dict[str, Any] = {
+        "format": PREDICTION_FORMAT,
+        "format_version": PREDICTION_FORMAT_VERSION,
+        "image": image,
+        "depth": depth_path,
+        "checkpoint": checkpoint,
+        "image_size": [int(rgb.shape[1]), int(rgb.shape[0])],
+        **res,
+    }
+    cam_poses = None
+    if setup is not None and depth is not None:
+        cam_poses, poses = setup.poses(np.asarray(res["grasps"], np.float32).reshape(-1, 5), depth)
+        doc["poses"] = [poses.as_dict(i) for i in range(len(poses))]
+        doc["pose_setup"] = setup.as_dict()
+    return Prediction(doc, rgb, depth, cam_poses, setup)
+
+
+def save_prediction_recording(path: str | os.PathLike[str], pred: Prediction) -> None:
+    """The rerun recording of ``gknet predict --save`` (written to ``path``; the CLI writes a
+    temporary sibling and renames it). Entities: ``predict/rgb``, ``predict/depth``,
+    ``predict/grasps`` (labels ``rank: score``), ``predict/keypoints/{lm,rm}``; with a camera the
+    3-D scene of :mod:`gknet.pick.scene3d` under ``predict/scene``, the gripper at the best grasp
+    that has a pose."""
+    import rerun as rr
+
+    from gkdata.geometry import grasps_to_corners
+
+    res = pred.doc
+    rec = rr.RecordingStream("gknet-predict", recording_id=f"predict/{Path(path).name}")
+    rec.save(str(path))
+    rec.log("predict/rgb", rr.Image(pred.rgb, color_model="RGB"), static=True)
+    if pred.depth is not None:
+        rec.log("predict/depth", rr.DepthImage(np.nan_to_num(pred.depth, nan=0.0), meter=1.0), static=True)
+    g = np.asarray(res["grasps"], np.float32).reshape(-1, 5)
+    c = grasps_to_corners(g)
+    rec.log(
+        "predict/grasps",
+        rr.LineStrips2D(
+            np.concatenate([c, c[:, :1]], axis=1),
+            labels=[f"{i + 1}: {s:.2f}" for i, s in enumerate(res["scores"])],
+            colors=[(255, 220, 0)] * len(g),
+        ),
+        static=True,
+    )
+    for name, colour in (("lm", (255, 0, 0)), ("rm", (0, 0, 255))):
+        rec.log(
+            f"predict/keypoints/{name}",
+            rr.Points2D(np.asarray(res[name]).reshape(-1, 2), colors=colour, radii=3.0),
+            static=True,
+        )
+    if pred.setup is not None and pred.depth is not None and pred.camera_poses is not None:
+        from gknet.pick.scene3d import log_scene_3d
+
+        best = next((i for i in range(len(pred.camera_poses)) if pred.camera_poses.valid[i]), None)
+        pose = None if best is None else pred.camera_poses.as_dict(best)
+        log_scene_3d(rec, "predict", pred.setup.camera, pred.depth, pred.rgb, pose)
+    rec.flush()
+    rec.disconnect()

@@ -12,12 +12,15 @@ import numpy as np
 
 from gknet.pick.candidates import CandidatesError, depth_shape, read_candidates
 from gknet.pick.gripper import read_gripper
+from gknet.pick.pose import GraspPoses, PoseSetup, read_pose_setup
 from gknet.pick.scoring import GraspScores, GripperModel, ScoreWeights, fit_support_plane, score_grasps
 
 __all__ = ["PICK_FORMAT", "PICK_FORMAT_VERSION", "PickInputError", "Pick", "choose_grasp"]
 
 PICK_FORMAT = "gknet-pick"
-PICK_FORMAT_VERSION = "1.1"  # 1.1: the plane support says its model
+PICK_FORMAT_VERSION = (
+    "1.2"  # 1.1: the plane support says its model; 1.2: poses with a camera (pose, pose_setup)
+)
 
 
 class PickInputError(ValueError):
@@ -27,8 +30,9 @@ class PickInputError(ValueError):
 
 @dataclass
 class Pick:
-    """The result of :func:`choose_grasp`: ``doc`` (the pick document, ``schemas/pick.schema.json``
-    without ``seconds``) and what a recording shows (:func:`gknet.pick.recording.save_pick_recording`)."""
+    """The result of :func:`choose_grasp`: ``doc`` (the pick document, ``schemas/pick.schema.json``)
+    and what a recording shows (:func:`gknet.pick.recording.save_pick_recording`); with a camera
+    the candidates' poses in the camera frame (for drawing) and the setup."""
 
     doc: dict[str, Any]
     rgb: np.ndarray | None
@@ -36,6 +40,8 @@ class Pick:
     support: Any
     scores: GraspScores
     network_scores: list[float] | None
+    camera_poses: GraspPoses | None = None
+    setup: PoseSetup | None = None
 
 
 def _num(x: Any) -> float | None:
@@ -75,6 +81,82 @@ def _candidates(
     return [grasps[i] for i in index], None if scores is None else [scores[i] for i in index], index
 
 
+def _support(
+    depth: np.ndarray, depth_path: str, table_depth: float | None, model: str
+) -> tuple[Any, dict[str, Any]]:
+    """The support (a table depth or a fitted plane) and its document."""
+    if table_depth is not None:
+        return float(table_depth), {"kind": "table", "depth": float(table_depth)}
+    try:
+        plane = fit_support_plane(depth, model=model)
+    except ValueError as exc:
+        raise PickInputError(f"{depth_path}: {exc}") from None
+    return plane, {"kind": "plane", **plane.as_dict()}
+
+
+def _rows(
+    sc: GraspScores,
+    grasps: np.ndarray,
+    net_scores: list[float] | None,
+    file_index: list[int],
+    poses: GraspPoses | None,
+) -> list[dict[str, Any]]:
+    """The ranked candidate rows of the pick document (with ``pose`` when there are poses)."""
+    rows = []
+    for rank, i in enumerate(sc.ranking.tolist(), start=1):
+        row = {
+            "rank": rank,
+            "index": int(file_index[i]),
+            "grasp": [float(x) for x in grasps[i]],
+            "network_score": None if net_scores is None else float(net_scores[i]),
+            "s_c": _num(sc.collision[i]),
+            "s_o": _num(sc.occupancy[i]),
+            "s_h": _num(sc.height[i]),
+            "s_g": _num(sc.total[i]),
+            "valid": bool(sc.valid[i]),
+            "reason": sc.reason[i] or None,
+            "centre_depth": _num(sc.centre_depth[i]),
+            "support_depth": _num(sc.support_depth[i]),
+        }
+        if poses is not None:
+            row["pose"] = poses.as_dict(i) if sc.valid[i] else None
+        rows.append(row)
+    return rows
+
+
+def _chosen(sc: GraspScores, first_row: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The chosen grasp's document (the rank-1 row with its finger rectangles), or None."""
+    best = sc.best
+    if best is None or first_row is None:
+        return None
+    left, right, inner = sc.regions(best)
+    return {
+        **first_row,
+        "fingers": {
+            "left": left[0].tolist(),
+            "right": right[0].tolist(),
+            "interior": inner[0].tolist(),
+            "finger_width_px": float(sc.finger_width_px[best]),
+            "finger_depth_px": float(sc.finger_depth_px[best]),
+        },
+    }
+
+
+def _read_inputs(
+    rgb_path: str | None, depth_path: str, setup: PoseSetup | None
+) -> tuple[np.ndarray | None, np.ndarray]:
+    from gknet.predict import read_depth, read_image
+
+    try:
+        rgb = read_image(rgb_path) if rgb_path else None
+        depth = read_depth(depth_path, rgb.shape[:2] if rgb is not None else depth_shape(depth_path))
+        if setup is not None:
+            setup.check_image(depth.shape, depth_path)
+    except ValueError as exc:
+        raise PickInputError(str(exc)) from None
+    return rgb, depth
+
+
 def choose_grasp(
     *,
     depth_path: str,
@@ -87,6 +169,10 @@ def choose_grasp(
     weights: ScoreWeights | None = None,
     top: int = 100,
     device: Any = "cpu",
+    camera_path: str | None = None,
+    extrinsics_path: str | None = None,
+    approach: str = "camera",
+    depth_offset: float = 0.0,
 ) -> Pick:
     """Score and rank candidate grasps on a depth image and choose the one to execute.
 
@@ -96,11 +182,16 @@ def choose_grasp(
         candidates_path: a candidates file (:mod:`gknet.pick.candidates`), its first ``top`` (by score when it has scores).
         table_depth: the support is a table at this depth (metres); None fits a plane to the depth
             (``support_model``, :func:`gknet.pick.scoring.fit_support_plane`).
-        gripper_path: a gripper file (:mod:`gknet.pick.gripper`); None: the default gripper.
+        gripper_path: a gripper file (:mod:`gknet.pick.gripper`); None: the default gripper. With
+            a camera, lengths in metres need no ``fx`` (the camera's is used).
         weights: of the three scores in s_g (default 1, 1, 1).
+        camera_path, extrinsics_path, approach, depth_offset: with a camera file, every valid
+            candidate's 6-DoF pose (:func:`gknet.pick.pose.grasp_poses`; in the base frame with
+            extrinsics).
 
     Raises:
-        GripperFileError: the gripper file (a usage error); PickInputError: any other input.
+        GripperFileError, CameraFileError: the gripper / camera files (usage errors);
+        PickInputError: any other input.
     """
     t0 = time.perf_counter()
     if (checkpoint is None) == (candidates_path is None):
@@ -108,60 +199,29 @@ def choose_grasp(
     if checkpoint is not None and rgb_path is None:
         raise ValueError("a checkpoint needs the rgb image (the network's input)")
     w8 = weights or ScoreWeights()
-    gripper = read_gripper(gripper_path) if gripper_path else GripperModel()
-    from gknet.predict import read_depth, read_image
-
-    try:
-        rgb = read_image(rgb_path) if rgb_path else None
-        depth = read_depth(depth_path, rgb.shape[:2] if rgb is not None else depth_shape(depth_path))
-    except ValueError as exc:
-        raise PickInputError(str(exc)) from None
+    setup = (
+        read_pose_setup(camera_path, extrinsics_path, approach=approach, depth_offset=depth_offset)
+        if camera_path
+        else None
+    )
+    fx = None if setup is None else setup.camera.fx
+    gripper = read_gripper(gripper_path, camera_fx=fx) if gripper_path else GripperModel()
+    rgb, depth = _read_inputs(rgb_path, depth_path, setup)
     h, w = depth.shape
     grasps_l, net_scores, file_index = _candidates(checkpoint, candidates_path, rgb, depth, top, device)
     with np.errstate(over="ignore"):  # a width beyond float32 is inf: scored as not finite
         grasps = np.asarray(grasps_l, np.float32).reshape(-1, 5)
-    if table_depth is not None:
-        support: Any = float(table_depth)
-        support_doc: dict[str, Any] = {"kind": "table", "depth": float(table_depth)}
-    else:
+    support, support_doc = _support(depth, depth_path, table_depth, support_model)
+    sc = score_grasps(depth, grasps, gripper, support=support, weights=w8)
+    cam_poses = poses = None
+    if setup is not None:
+        # the pick's plane was fitted on the raw pixels: right for the table normal unless the lens distorts
+        pose_support = support if table_depth is not None or not setup.camera.distorted else None
         try:
-            support = fit_support_plane(depth, model=support_model)
+            cam_poses, poses = setup.poses(grasps, depth, pose_support)
         except ValueError as exc:
             raise PickInputError(f"{depth_path}: {exc}") from None
-        support_doc = {"kind": "plane", **support.as_dict()}
-    sc = score_grasps(depth, grasps, gripper, support=support, weights=w8)
-    rows = []
-    for rank, i in enumerate(sc.ranking.tolist(), start=1):
-        rows.append(
-            {
-                "rank": rank,
-                "index": int(file_index[i]),
-                "grasp": [float(x) for x in grasps[i]],
-                "network_score": None if net_scores is None else float(net_scores[i]),
-                "s_c": _num(sc.collision[i]),
-                "s_o": _num(sc.occupancy[i]),
-                "s_h": _num(sc.height[i]),
-                "s_g": _num(sc.total[i]),
-                "valid": bool(sc.valid[i]),
-                "reason": sc.reason[i] or None,
-                "centre_depth": _num(sc.centre_depth[i]),
-                "support_depth": _num(sc.support_depth[i]),
-            }
-        )
-    best = sc.best
-    chosen = None
-    if best is not None:
-        left, right, inner = sc.regions(best)
-        chosen = {
-            **rows[0],
-            "fingers": {
-                "left": left[0].tolist(),
-                "right": right[0].tolist(),
-                "interior": inner[0].tolist(),
-                "finger_width_px": float(sc.finger_width_px[best]),
-                "finger_depth_px": float(sc.finger_depth_px[best]),
-            },
-        }
+    rows = _rows(sc, grasps, net_scores, file_index, poses)
     doc: dict[str, Any] = {
         "format": PICK_FORMAT,
         "format_version": PICK_FORMAT_VERSION,
@@ -175,7 +235,9 @@ def choose_grasp(
         "candidates": rows,
         "valid": int(sc.valid.sum()),
         "rejected": {r: int(sum(1 for x in sc.reason if x == r)) for r in sorted(set(sc.reason) - {""})},
-        "chosen": chosen,
-        "seconds": round(time.perf_counter() - t0, 4),
+        "chosen": _chosen(sc, rows[0] if rows else None),
     }
-    return Pick(doc, rgb, depth, support, sc, net_scores)
+    if setup is not None:
+        doc["pose_setup"] = setup.as_dict()
+    doc["seconds"] = round(time.perf_counter() - t0, 4)
+    return Pick(doc, rgb, depth, support, sc, net_scores, cam_poses, setup)

@@ -110,11 +110,13 @@ def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[
     return out
 
 
-def read_gripper(path: str | Path) -> GripperModel:
+def read_gripper(path: str | Path, *, camera_fx: float | None = None) -> GripperModel:
     """A :class:`gknet.pick.scoring.GripperModel` from a ``--gripper`` file (keys :data:`GRIPPER_KEYS`).
 
     Either all given lengths end in ``_px`` (pixels; ``fx`` not allowed) or all in ``_m``
-    (metres; ``fx`` required); lengths not given take the defaults of their unit.
+    (metres; ``fx`` required, unless ``camera_fx`` is given: the focal length of the camera file
+    of ``--camera``, used when the file has no ``fx``); lengths not given take the defaults of
+    their unit.
 
     Raises:
         GripperFileError: unreadable file (or over 1 MB), not a gripper (:func:`parse_gripper_text`),
@@ -146,9 +148,12 @@ def read_gripper(path: str | Path) -> GripperModel:
             f"{p}:{kv['fx'][1]}: fx = {kv['fx'][0]:g} is only used with lengths in metres (_m keys)"
         )
     if m and "fx" not in kv:
-        raise GripperFileError(
-            f"{p}:{m[0][0]}: {m[0][1]} is in metres; fx (focal length, pixels) is needed to convert it"
-        )
+        if camera_fx is None:
+            raise GripperFileError(
+                f"{p}:{m[0][0]}: {m[0][1]} is in metres; fx (focal length, pixels) or a camera file (--camera) "
+                "is needed to convert it"
+            )
+        kv["fx"] = (float(camera_fx), 0)
     if m or "fx" in kv:  # metres (fx alone: the metre defaults)
         return GripperModel(
             finger_width=kv.get("finger_width_m", (METRE_DEFAULTS["finger_width"], 0))[0],

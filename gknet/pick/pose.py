@@ -43,7 +43,7 @@ without lens distortion: position, opening and closing axis to within a fraction
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -53,7 +53,16 @@ from gkdata.camera import Camera, check_transform, matrix_to_quaternion
 from gkdata.geometry import as_grasps
 from gknet.pick.scoring import SupportPlane, _grid, _lookup, fit_support_plane, support_depth_at
 
-__all__ = ["APPROACHES", "POSE_REASONS", "GraspPoses", "grasp_poses", "project_poses", "support_normal"]
+__all__ = [
+    "APPROACHES",
+    "POSE_REASONS",
+    "GraspPoses",
+    "PoseSetup",
+    "grasp_poses",
+    "project_poses",
+    "read_pose_setup",
+    "support_normal",
+]
 
 #: approach modes of :func:`grasp_poses`
 APPROACHES = ("camera", "table")
@@ -81,6 +90,19 @@ class GraspPoses:
     def __len__(self) -> int:
         return len(self.valid)
 
+    def in_base(self, extrinsics: npt.ArrayLike) -> GraspPoses:
+        """These camera-frame poses in the robot base frame (``T_base_camera`` 4x4)."""
+        if self.frame != "camera":
+            raise ValueError("in_base: the poses are not in the camera frame")
+        t = check_transform(extrinsics)
+        rot = t[:3, :3] @ self.rotation
+        quat = np.full_like(self.quaternion, np.nan)
+        if self.valid.any():
+            quat[self.valid] = matrix_to_quaternion(rot[self.valid])
+        return replace(
+            self, position=self.position @ t[:3, :3].T + t[:3, 3], rotation=rot, quaternion=quat, frame="base"
+        )
+
     def as_dict(self, i: int) -> dict[str, Any] | None:
         """Pose ``i`` as the pick / prediction JSON writes it, or None when it has none."""
         if not self.valid[i]:
@@ -93,6 +115,80 @@ class GraspPoses:
             "opening_m": float(self.opening_m[i]),
             "jaw_m": float(self.jaw_m[i]),
         }
+
+
+@dataclass(frozen=True)
+class PoseSetup:
+    """What turns pixel grasps into poses: the camera, ``T_base_camera`` (or None), the approach
+    mode and the depth offset (metres along the approach), as :func:`grasp_poses` takes them."""
+
+    camera: Camera
+    extrinsics: np.ndarray | None = None
+    approach: str = "camera"
+    depth_offset: float = 0.0
+    camera_path: str | None = None
+    extrinsics_path: str | None = None
+
+    def check_image(self, shape: tuple[int, int], what: str) -> None:
+        """Refuse (ValueError naming both) a depth image whose size is not the camera's."""
+        cam = self.camera
+        if (
+            cam.width is not None
+            and cam.height is not None
+            and (cam.width, cam.height) != (shape[1], shape[0])
+        ):
+            raise ValueError(
+                f"{what} is {shape[1]}x{shape[0]}, the camera {self.camera_path or cam.source} is {cam.width}x{cam.height}"
+            )
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able, for the pick / prediction documents."""
+        return {
+            "camera": {**self.camera.as_dict(), "source": self.camera_path or self.camera.source},
+            "extrinsics": self.extrinsics_path,
+            "approach": self.approach,
+            "depth_offset": float(self.depth_offset),
+        }
+
+    def poses(
+        self, grasps: npt.ArrayLike, depth: npt.ArrayLike, support: Any = None
+    ) -> tuple[GraspPoses, GraspPoses]:
+        """:func:`grasp_poses` with this setup (``support`` as there): ``(camera-frame poses, the
+        poses to report)``, the second in the base frame when the setup has extrinsics."""
+        cam = grasp_poses(
+            grasps,
+            depth,
+            self.camera,
+            approach=self.approach,
+            support=support,
+            depth_offset=self.depth_offset,
+        )
+        return cam, cam if self.extrinsics is None else cam.in_base(self.extrinsics)
+
+
+def read_pose_setup(
+    camera_path: str,
+    extrinsics_path: str | None = None,
+    *,
+    approach: str = "camera",
+    depth_offset: float = 0.0,
+) -> PoseSetup:
+    """A :class:`PoseSetup` from a camera file and an optional extrinsics file
+    (:func:`gkdata.camera.read_camera`, :func:`gkdata.camera.read_extrinsics`).
+
+    Raises:
+        CameraFileError: a file that cannot be used (naming file, field and value);
+        ValueError: an unknown approach or a non-finite offset.
+    """
+    from gkdata.camera import read_camera, read_extrinsics
+
+    if approach not in APPROACHES:
+        raise ValueError(f"approach must be one of {', '.join(APPROACHES)}; got {approach!r}")
+    if not np.isfinite(depth_offset):
+        raise ValueError(f"depth offset must be a finite number of metres, got {depth_offset!r}")
+    cam = read_camera(camera_path)
+    t = read_extrinsics(extrinsics_path) if extrinsics_path else None
+    return PoseSetup(cam, t, approach, float(depth_offset), str(camera_path), extrinsics_path)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -271,16 +367,11 @@ def grasp_poses(
         pos[i], rot[i], opening[i], jaw[i] = r
         reason.append("")
     valid = np.array([r == "" for r in reason], bool)
-    frame = "camera"
-    if extrinsics is not None:
-        t = check_transform(extrinsics)
-        pos = pos @ t[:3, :3].T + t[:3, 3]
-        rot = t[:3, :3] @ rot
-        frame = "base"
     quat = np.full((n, 4), np.nan)
     if valid.any():
         quat[valid] = matrix_to_quaternion(rot[valid])
-    return GraspPoses(pos, rot, quat, opening, jaw, valid, tuple(reason), frame, approach)
+    poses = GraspPoses(pos, rot, quat, opening, jaw, valid, tuple(reason), "camera", approach)
+    return poses if extrinsics is None else poses.in_base(extrinsics)
 
 
 def project_poses(poses: GraspPoses, camera: Camera, extrinsics: npt.ArrayLike | None = None) -> np.ndarray:

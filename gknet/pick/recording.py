@@ -35,17 +35,10 @@ def _colour_map(values: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(rgba)
 
 
-def save_pick_recording(
-    path: str | os.PathLike[str],
-    rgb: np.ndarray | None,
-    depth: np.ndarray,
-    support: Any,
-    sc: Any,
-    net_scores: list[float] | None,
-) -> None:
-    """Write the rerun recording of a pick to ``path`` (the CLI writes it to a temporary sibling and
-    renames it). ``support``, ``sc``: the support and :class:`~gknet.pick.scoring.GraspScores` of
-    :func:`gknet.pick.choose.choose_grasp`. Entity layout::
+def save_pick_recording(path: str | os.PathLike[str], result: Any) -> None:
+    """Write the rerun recording of a pick (the :class:`~gknet.pick.choose.Pick` of
+    :func:`gknet.pick.choose.choose_grasp`) to ``path`` (the CLI writes it to a temporary sibling and
+    renames it). Entity layout::
 
         pick                      AnnotationContext (static): classes of pick/chosen/regions
         pick/rgb                  Image (with --rgb)
@@ -60,8 +53,18 @@ def save_pick_recording(
         pick/scores/{s_c,s_o,s_h,s_g}  Image RGBA: each valid candidate's score painted on its interior rectangle
                                   (viridis, s_g divided by the sum of the weights), better candidates on top
         pick/info                 TextDocument (markdown)
+        pick/scene/...            with a camera: the 3-D point cloud and the gripper at the chosen
+                                  grasp's pose (:mod:`gknet.pick.scene3d`)
     """
     import rerun as rr
+
+    rgb, depth, support, sc, net_scores = (
+        result.rgb,
+        result.depth,
+        result.support,
+        result.scores,
+        result.network_scores,
+    )
 
     h, w = depth.shape
     rec = rr.RecordingStream("gknet-pick", recording_id=f"pick/{Path(path).name}")
@@ -180,5 +183,10 @@ def save_pick_recording(
             f"+ s_h {sc.height[best]:.3f}" + (f", network score {net_scores[best]:.3f}" if net_scores else "")
         )
     rec.log("pick/info", rr.TextDocument("\n".join(info), media_type=rr.MediaType.MARKDOWN), static=True)
+    if result.setup is not None and result.camera_poses is not None:
+        from gknet.pick.scene3d import log_scene_3d
+
+        pose = None if best is None else result.camera_poses.as_dict(best)
+        log_scene_3d(rec, "pick", result.setup.camera, depth, rgb, pose)
     rec.flush()
     rec.disconnect()

@@ -1,0 +1,215 @@
+"""A trained GKNet as one file that runs where gknet is not installed (``gknet export``).
+
+The file holds the network *and* the grasp decoder (:func:`gknet.decode.decode`, the checkpoint's
+preset and class count) as one module: a normalised input ``x`` ``(B, 3, S, S)`` float32 (the
+letterboxed RG-D image whitened with the checkpoint's mean / std, exactly what
+:func:`gknet.predict.predict` feeds the network) -> ``(grasps, scores)``: ``grasps`` ``(B, K, 5)``
+``(cx, cy, w, h, theta)`` with ``cx, cy, w`` in input pixels, ``h`` the checkpoint's fixed grasp
+height (the value ``gknet predict`` gives every grasp), ``theta`` radians in ``[-pi/2, pi/2)``;
+``scores`` ``(B, K)``; best first, ``K = 100``, rows without a grasp NaN. The batch size is free;
+``S`` is fixed at export (``input_size``).
+
+Two formats, both loadable with ``torch`` alone:
+
+* ``torchscript`` (default; ``torch.jit.load``): traced. Measured on torch 2.13 CPU
+  (``benchmarks/bench_deploy.py``): it runs as fast as the in-package model, loads from C++
+  (libtorch, e.g. a ROS node) and from older and newer torch releases alike;
+* ``export`` (``torch.export`` ``.pt2``; ``torch.export.load(path).module()``): the format torch
+  develops now, with shape guards (a wrong input size is refused with a clear error), but
+  several times slower to write and, on the CPU, run through Python's FX interpreter.
+
+Either way the traced / exported module is checked against the in-package model on a random
+input before the file is written (equal outputs, NaN rows in the same places).
+
+The preprocessing constants travel inside the file, as the extra file ``gknet.json``
+(``schemas/deployed-model.schema.json``): input size, channel order, mean / std, the depth
+scaling rule, the letterbox, the fixed height, the decoder's parameters, the source checkpoint.
+Read them with ``torch.jit.load(path, _extra_files=d)`` / ``torch.export.load(path,
+extra_files=d)`` where ``d = {"gknet.json": ""}`` (``examples/deploy_loop.py`` does the whole
+capture -> predict -> pose loop that way, importing neither gkdata nor gknet).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gknet.decode import DecodeParams, decode
+
+__all__ = [
+    "DEPLOY_FORMAT",
+    "DEPLOY_FORMAT_VERSION",
+    "METHODS",
+    "META_NAME",
+    "DeployedGKNet",
+    "deploy_metadata",
+    "export_model",
+    "load_deployed",
+]
+
+DEPLOY_FORMAT = "gknet-deployed-model"
+DEPLOY_FORMAT_VERSION = "1.0"
+#: the file formats ``export_model`` writes
+METHODS = ("torchscript", "export")
+#: the name of the metadata inside the file
+META_NAME = "gknet.json"
+
+
+class DeployedGKNet(torch.nn.Module):
+    """Network + decoder: ``forward(x (B, 3, S, S)) -> (grasps (B, K, 5), scores (B, K))`` (module docstring)."""
+
+    def __init__(self, model: torch.nn.Module, params: DecodeParams, height: float) -> None:
+        super().__init__()
+        self.model = model
+        self.params = params
+        self.height = float(height)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        d = decode(self.model(x), self.params, h=self.height)
+        return d.grasps, d.scores
+
+
+def deploy_metadata(
+    ck: dict[str, Any], params: DecodeParams, input_size: int, method: str, checkpoint: str
+) -> dict[str, Any]:
+    """The ``gknet.json`` stored in a deployed model (``schemas/deployed-model.schema.json``)."""
+    from gknet.data import DepthOptions, transform_options
+
+    opts = transform_options(ck.get("preprocess"))
+    depth = opts.get("depth", DepthOptions())
+    border = opts.get("depth_border")
+    return {
+        "format": DEPLOY_FORMAT,
+        "format_version": DEPLOY_FORMAT_VERSION,
+        "method": method,
+        "torch": torch.__version__,
+        "checkpoint": str(checkpoint),
+        "arch": ck["arch"],
+        "input_size": int(input_size),
+        "channels": str(opts.get("channels", "RGD")),
+        "mean": [float(v) for v in ck["normalization"]["mean"]],
+        "std": [float(v) for v in ck["normalization"]["std"]],
+        "depth": {
+            "fixed_range": None if depth.fixed_range is None else [float(v) for v in depth.fixed_range],
+            "clip": float(depth.clip),
+            "fill": int(depth.fill),
+            "sample_pixels": int(depth.sample_pixels),
+        },
+        "depth_border": int(depth.fill if border is None else border),
+        "antialias": bool(opts.get("antialias", True)),
+        "height": float(ck["height"]),
+        "decode": asdict(params),
+        "outputs": {
+            "grasps": "(B, K, 5) cx, cy, w in input pixels, h the fixed height (image pixels), theta radians; NaN rows: no grasp",
+            "scores": "(B, K) (s_lm + s_rm + 0.5 s_ct) / 2.5, best first",
+        },
+    }
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Max |a - b| over the finite entries; inf when the NaN patterns differ."""
+    if not torch.equal(torch.isnan(a), torch.isnan(b)):
+        return float("inf")
+    return float((torch.nan_to_num(a) - torch.nan_to_num(b)).abs().max()) if a.numel() else 0.0
+
+
+def _build(module: DeployedGKNet, method: str, size: int) -> Any:
+    """Trace at batch 1 (the robot's case; :func:`export_model` then checks batches 1 and 3), or
+    export with a free batch dimension (an example batch of 2: torch.export specialises size 1)."""
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the tracer's notes on Python ints it keeps constant
+        if method == "torchscript":
+            return torch.jit.trace(module, (torch.randn(1, 3, size, size, generator=gen),), check_trace=False)
+        batch = torch.export.Dim("batch", min=1, max=1024)
+        example = torch.randn(2, 3, size, size, generator=gen)
+        return torch.export.export(module, (example,), dynamic_shapes=({0: batch},))
+
+
+def _save(built: Any, method: str, path: Path, meta: dict[str, Any]) -> None:
+    text = json.dumps(meta, indent=1)
+    if method == "torchscript":
+        torch.jit.save(built, str(path), _extra_files={META_NAME: text})
+    else:
+        torch.export.save(built, str(path), extra_files={META_NAME: text})
+
+
+def load_deployed(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
+    """``(module, metadata)`` of a file :func:`export_model` wrote, either format (what a program
+    without gknet does with ``torch.jit.load`` / ``torch.export.load``)."""
+    extra = {META_NAME: ""}
+    try:
+        module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    except RuntimeError:
+        module = torch.export.load(str(path), extra_files=extra).module()
+    return module, json.loads(extra[META_NAME])
+
+
+def export_model(
+    checkpoint: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    input_size: int | None = None,
+    method: str = "torchscript",
+) -> dict[str, Any]:
+    """Write a checkpoint's network and decoder as one file (module docstring).
+
+    Args:
+        checkpoint: a gknet checkpoint (``gknet train``, ``gknet import-official``).
+        out: the file to write (atomically: nothing half-written on a crash).
+        input_size: the square input side ``S`` (a multiple of 32); None: the checkpoint's.
+        method: ``torchscript`` or ``export``.
+
+    Returns:
+        A report: ``out``, ``method``, ``input_size``, ``seconds``, ``max_abs_diff`` (the written
+        file's outputs against the in-package model on random batches of 1 and 3), ``bytes``, ``metadata``.
+
+    Raises:
+        CheckpointError: the checkpoint; ValueError: the method or the input size; RuntimeError:
+            the written file does not reproduce the in-package model.
+    """
+    from gkdata.outputs import atomic_path
+    from gknet.predict import _params, load_model
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    t0 = time.perf_counter()
+    model, ck = load_model(checkpoint, "cpu")
+    size = int(ck["input_size"] if input_size is None else input_size)
+    if size < 32 or size % 32:
+        raise ValueError(f"input size must be a multiple of 32 (>= 32), got {size}")
+    params = _params(ck, True)
+    module = DeployedGKNet(model, params, float(ck["height"])).eval()
+    built = _build(module, method, size)
+    meta = deploy_metadata(ck, params, size, method, str(checkpoint))
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        _save(built, method, Path(tmp), meta)
+        loaded, meta_back = load_deployed(tmp)
+        gen = torch.Generator().manual_seed(1)
+        diff = 0.0
+        for batch in (1, 3):
+            x = torch.randn(batch, 3, size, size, generator=gen)
+            with torch.no_grad():
+                ref, got = module(x), loaded(x)
+            diff = max(diff, *(_same(a, b) for a, b in zip(ref, got)))
+        if not diff <= 1e-4 or meta_back != meta:
+            raise RuntimeError(
+                f"{out}: the {method} file does not reproduce the model (max |diff| {diff:.3g})"
+            )
+    return {
+        "out": str(out),
+        "method": method,
+        "input_size": size,
+        "seconds": round(time.perf_counter() - t0, 2),
+        "max_abs_diff": diff,
+        "bytes": out.stat().st_size,
+        "metadata": meta,
+    }
