@@ -3,20 +3,17 @@
 
 from __future__ import annotations
 
-from typing import Any, NoReturn
+from functools import partial
 
 import click
 
 from .common import EXIT_IO, EXIT_USAGE, device_or_exit, fail, guard_folder, guard_outputs, print_rows
 from .common import dumps as _dumps
 
-
-def _fail(message: str, code: int) -> NoReturn:
-    fail("gknet", message, code)
+_fail = partial(fail, "gknet")  # _fail(message, exit_code): the one error line, then exit
 
 
-def _device(name: str) -> Any:
-    return device_or_exit("gknet", name)
+_device = partial(device_or_exit, "gknet")
 
 
 @click.command("eval")

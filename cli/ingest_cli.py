@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import shlex
 import sys
-from typing import Any, NoReturn
+from functools import partial
+from typing import Any
 
 import click
 
@@ -21,13 +22,10 @@ from .common import (
     with_progress,
 )
 
-
-def _fail(message: str, code: int) -> NoReturn:
-    fail("gkdata", message, code)
+_fail = partial(fail, "gkdata")  # _fail(message, exit_code): the one error line, then exit
 
 
-def _open_store(path: str) -> Any:
-    return open_store_or_exit("gkdata", path)
+_open_store = partial(open_store_or_exit, "gkdata")
 
 
 @click.command()

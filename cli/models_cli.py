@@ -4,20 +4,14 @@
 from __future__ import annotations
 
 import json
-from typing import Any, NoReturn
+from functools import partial
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, device_or_exit, fail, guard_folder, guard_outputs
+from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs
 from .common import dumps as _dumps
 
-
-def _fail(message: str, code: int) -> NoReturn:
-    fail("gknet", message, code)
-
-
-def _device(name: str) -> Any:
-    return device_or_exit("gknet", name)
+_fail = partial(fail, "gknet")  # _fail(message, exit_code): the one error line, then exit
 
 
 @click.command("import-official")

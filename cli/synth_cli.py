@@ -4,25 +4,19 @@ main job on one."""
 from __future__ import annotations
 
 import os
-from typing import Any, NoReturn
+from functools import partial
+from typing import Any
 
 import click
 
 from .common import (
     EXIT_IO,
     fail,
-    open_store_or_exit,
     print_json,
     with_progress,
 )
 
-
-def _fail(message: str, code: int) -> NoReturn:
-    fail("gkdata", message, code)
-
-
-def _open_store(path: str) -> Any:
-    return open_store_or_exit("gkdata", path)
+_fail = partial(fail, "gkdata")  # _fail(message, exit_code): the one error line, then exit
 
 
 @click.command()

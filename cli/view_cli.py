@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, NoReturn
+from functools import partial
 
 import click
 
@@ -18,13 +18,10 @@ from .common import (
     with_progress,
 )
 
-
-def _fail(message: str, code: int) -> NoReturn:
-    fail("gkdata", message, code)
+_fail = partial(fail, "gkdata")  # _fail(message, exit_code): the one error line, then exit
 
 
-def _open_store(path: str) -> Any:
-    return open_store_or_exit("gkdata", path)
+_open_store = partial(open_store_or_exit, "gkdata")
 
 
 @click.command("render-gt")
