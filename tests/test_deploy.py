@@ -209,3 +209,37 @@ def test_torch_export_format_loads_and_matches(scene: dict[str, Path], tmp_path:
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["shape"] == [2, 100, 5] and out["meta"] == "export"
+
+
+def test_predict_with_camera_saves_the_3d_scene_and_refuses_without_depth(
+    scene: dict[str, Path], tmp_path: Path
+) -> None:
+    import rerun as rr
+
+    rrd = tmp_path / "p.rrd"
+    base = ["predict", "--checkpoint", str(scene["ck"]), str(scene["rgb"]), "--device", "cpu"]
+    res = CliRunner().invoke(cli, base + ["--camera", str(scene["camera"])])
+    assert res.exit_code == 2 and "--camera needs --depth" in res.output
+    bad = tmp_path / "cam.json"
+    bad.write_text('{"fx": 100, "fy": 100, "cx": 50, "cy": 40, "dist": [0.1]}')
+    res = CliRunner().invoke(cli, base + ["--depth", str(scene["depth"]), "--camera", str(bad)])
+    assert res.exit_code == 2 and f"{bad}: dist must be a list of 4 or 5 or 8 numbers" in res.output
+    res = CliRunner().invoke(
+        cli,
+        base
+        + [
+            "--depth",
+            str(scene["depth"]),
+            "--camera",
+            str(scene["camera"]),
+            "--approach",
+            "table",
+            "--top",
+            "100",
+            "--save",
+            str(rrd),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    ents = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream()}
+    assert {"/predict/rgb", "/predict/grasps", "/predict/scene/points", "/predict/scene/gripper"} <= ents

@@ -448,3 +448,102 @@ def test_bench_binpick_rgb_follows_the_depth_z_order_and_tiles_cover() -> None:
         for ox, oy in b.tile_origins(b.SIZE, tiles, tile):
             cover[oy : oy + tile, ox : ox + tile] = True
         assert cover.all()
+
+
+def write_camera(folder: Path, fx: float = 200.0) -> Path:
+    p = folder / "camera.yaml"  # a ROS calibration file, as camera_calibration writes it
+    p.write_text(
+        "image_width: 160\nimage_height: 120\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+        f"  data: [{fx}, 0, 79.5, 0, {fx}, 59.5, 0, 0, 1]\ndistortion_model: plumb_bob\n"
+        "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0, 0, 0, 0, 0]\n"
+    )
+    return p
+
+
+def test_pick_with_a_camera_adds_poses_to_valid_candidates(files: dict[str, Path], tmp_path: Path) -> None:
+    cam = write_camera(tmp_path)
+    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--camera", cam, "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert validate(doc, load_schema("pick")) == [] and doc["format_version"] == "1.2"
+    assert doc["pose_setup"]["approach"] == "camera" and doc["pose_setup"]["camera"]["fx"] == 200.0
+    for row in doc["candidates"]:
+        assert (row["pose"] is not None) == row["valid"]
+    chosen = doc["chosen"]
+    pose = chosen["pose"]
+    assert pose == next(r["pose"] for r in doc["candidates"] if r["rank"] == 1) and pose["frame"] == "camera"
+    # the chosen grasp (index 1) stands on A's top at 0.95 m: level, so the pinhole formula holds
+    g = chosen["grasp"]
+    assert chosen["index"] == 1
+    assert pose["position"] == pytest.approx(
+        [(g[0] - 79.5) * 0.95 / 200, (g[1] - 59.5) * 0.95 / 200, 0.95], abs=1e-6
+    )
+    assert pose["opening_m"] == pytest.approx(g[2] * 0.95 / 200, rel=1e-6)
+    rot = np.array(pose["rotation"])
+    assert np.allclose(rot[:, 2], [0, 0, 1]) and np.allclose(
+        rot[:, 0], [math.cos(g[4]), math.sin(g[4]), 0], atol=1e-6
+    )
+
+
+def test_pick_with_camera_takes_metre_gripper_without_fx_and_extrinsics(
+    files: dict[str, Path], tmp_path: Path
+) -> None:
+    cam = write_camera(tmp_path)
+    grip = tmp_path / "m.yaml"
+    grip.write_text("finger_width_m: 0.01\nmax_opening_m: 0.1\n")
+    ext = tmp_path / "ext.json"
+    ext.write_text(
+        json.dumps({"translation": [0.1, 0.2, 1.0], "rotation": [1, 0, 0, 0]})
+    )  # half turn about x
+    res = run(
+        ["--candidates", files["pred"], "--depth", files["depth"], "--camera", cam, "--gripper", grip]
+        + ["--extrinsics", ext, "--approach", "table", "--json"]
+    )
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert validate(doc, load_schema("pick")) == []
+    assert doc["gripper"]["fx"] == 200.0 and doc["gripper"]["unit"] == "m"
+    # 0.1 m at 0.95 m under fx 200 is 21 px: every 30 px candidate is too wide
+    assert doc["rejected"].get("opening_exceeds_gripper") == 4 and doc["chosen"] is None
+    big = tmp_path / "big.yaml"
+    big.write_text("max_opening_m: 0.2\n")
+    res = run(
+        ["--candidates", files["pred"], "--depth", files["depth"], "--camera", cam, "--gripper", big]
+        + ["--extrinsics", ext, "--approach", "table", "--json"]
+    )
+    doc = json.loads(res.stdout)
+    pose = doc["chosen"]["pose"]
+    assert pose["frame"] == "base" and doc["pose_setup"]["extrinsics"] == str(ext)
+    # the table faces the camera: approach = camera z, which the half turn about x maps to -z
+    assert np.allclose(np.array(pose["rotation"])[:, 2], [0, 0, -1], atol=1e-6)
+    assert pose["position"][2] == pytest.approx(1.0 - 0.95, abs=1e-6)
+
+
+def test_pick_camera_errors(files: dict[str, Path], tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("fx: 200\nfy: 200\ncx: 80\n")
+    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--camera", bad])
+    assert res.exit_code == 2 and f"{bad}: cy is missing" in res.output
+    small = write_camera(tmp_path)
+    small.write_text(small.read_text().replace("image_width: 160", "image_width: 640"))
+    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--camera", small])
+    assert res.exit_code == 3 and "the camera" in res.output and "640x120" in res.output
+    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--extrinsics", bad])
+    assert res.exit_code == 2 and "--extrinsics needs --camera" in res.output
+    grip = tmp_path / "m.yaml"
+    grip.write_text("finger_width_m: 0.01\n")
+    res = run(["--candidates", files["pred"], "--depth", files["depth"], "--gripper", grip])
+    assert res.exit_code == 2 and "or a camera file (--camera)" in res.output
+
+
+def test_pick_recording_with_a_camera_has_the_3d_scene(files: dict[str, Path], tmp_path: Path) -> None:
+    import rerun as rr
+
+    rrd = tmp_path / "p.rrd"
+    cam = write_camera(tmp_path)
+    res = run(
+        ["--candidates", files["pred"], "--depth", files["depth"], "--camera", cam, "--save", rrd, "--json"]
+    )
+    assert res.exit_code == 0, res.output
+    ents = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream()}
+    assert {"/pick/scene/points", "/pick/scene/gripper", "/pick/scene/gripper/axes", "/pick/chosen"} <= ents
