@@ -1,9 +1,7 @@
 """Ingest a dataset tree into a store: discover -> read -> shards -> store.
 
-Longer than 600 lines because its three ways of running a job (samples fed to the assembler
-process, shards written in this process, worker processes) share one job's state (options, shards,
-resume lock, report) and are one protocol with :mod:`gkdata.store.assembler`. It sits beside
-:mod:`gkdata.readers`, not inside :mod:`gkdata.store`, so that the store never imports a reader.
+The pipeline step between :mod:`gkdata.readers` and :mod:`gkdata.store`: it sits beside the
+readers, not inside the store package, so that the store never imports a reader.
 
 Crash safety: samples are written in fixed shards (``shard_size`` samples in discovery order) to
 ``<out>.partial/shard-NNNNNN.shard`` (flat files of compressed chunks, :mod:`gkdata.store.shard`); a
@@ -23,277 +21,59 @@ shard is renamed into place only when complete and fsync'd. Who writes what:
 The store file is renamed to ``<out>`` at the very end. After a crash (``kill -9`` included)
 ``resume=True`` keeps every committed shard, redoes the rest and assembles the same content an
 uninterrupted run writes. ``out`` never holds a half-written file.
+
+The package: this module is the driver (:func:`ingest`, the job folder and its resume, the
+assembler process fed or polled, the report); the steps it calls are looked up here by name, so
+that a test can swap one (``_run_shard``, ``_AheadAssembler``, ``FEED_SLOTS``)::
+
+    options     IngestOptions, the job record a resume must match, IngestError / StrictError,
+                the report's problem records
+    job         the job folder: its lock, the job record a resume must match, the output check,
+                what a killed run left
+    worker      one shard read (and written and committed without the assembler process)
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import multiprocessing as mp
 import os
 import shutil
 import time
 from collections import Counter
-from collections.abc import Callable, Container, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
-from dataclasses import asdict, dataclass
-from datetime import datetime, timezone
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
+from gkdata.ingest.job import check_output, clean_job, prepare_output
+from gkdata.ingest.options import (
+    DROP_KINDS,
+    JOB_VERSION,
+    IngestError,
+    IngestOptions,
+    StrictError,
+    _now,
+    options_dict,
+    problem_action,
+    problem_records,
+)
+from gkdata.ingest.worker import _Committer, _init_worker, _run_shard
 from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
-from gkdata.store.shard import SUFFIX, ShardError, verify_shard
+from gkdata.store.shard import SUFFIX
 
 __all__ = [
     "IngestOptions",
     "IngestError",
     "StrictError",
     "ingest",
+    "check_output",
+    "options_dict",
     "DROP_KINDS",
+    "JOB_VERSION",
     "problem_action",
     "problem_records",
 ]
-
-JOB_VERSION = 2  # 2: flat shard files (gkdata.store.shard) instead of HDF5 shards
-#: problem kinds that mean one rectangle / grasp line was dropped
-DROP_KINDS = (
-    "nan_corner",
-    "malformed_line",
-    "incomplete_rectangle",
-    "degenerate_rectangle",
-    "non_finite",
-    "out_of_range",
-)
-
-
-def problem_action(p: Problem, ingested: Container[str]) -> str:
-    """What ingest did about one problem, in a few words: ``sample skipped`` (an error on a
-    sample that is not in the store), ``file not used`` (an error that left the sample, or no
-    sample, in: a duplicate copy, an unreadable z.txt or archive, a refused member),
-    ``grasp dropped`` (a rectangle / grasp line, :data:`DROP_KINDS`; ``line ignored`` in an
-    object or background map), ``read as Latin-1``
-    (non-UTF-8 text), or ``sample kept`` (a warning: the sample is in the store without the faulty
-    part, e.g. no negative grasps, no depth, no object id)."""
-    if p.severity == "error":
-        return "sample skipped" if p.key is not None and p.key not in ingested else "file not used"
-    if p.kind in DROP_KINDS:
-        return (
-            "grasp dropped" if p.key is not None else "line ignored"
-        )  # key None: an object / background map line
-    if p.kind == "non_utf8":
-        return "read as Latin-1"
-    return "sample kept"
-
-
-def problem_records(problems: Sequence[Problem], ingested: Container[str]) -> list[dict[str, Any]]:
-    """Every problem as a record of schemas/ingest-report.schema.json ``$defs/problem`` with its
-    ``action`` (:func:`problem_action`; ``ingested``: the keys in the store), the skipped samples
-    first, then by file and line."""
-    rows = [dict(p.to_dict(), action=problem_action(p, ingested)) for p in problems]
-    rows.sort(key=lambda r: (r["action"] != "sample skipped", r["file"], r["line"] or 0))
-    return rows
-
-
-class IngestError(Exception):
-    """An ingest that cannot start or go on (bad source, existing output, mismatched resume)."""
-
-
-class StrictError(IngestError):
-    """A problem was found and ``strict`` was set; nothing was written at the output path."""
-
-    def __init__(self, problem: Problem):
-        super().__init__(f"--strict: {problem}")
-        self.problem = problem
-
-
-@dataclass(frozen=True)
-class IngestOptions:
-    """What to ingest and how.
-
-    Args:
-        fmt: ``cornell`` or ``jacquard``.
-        src: dataset root: a folder, a zip file, or a folder of zip files.
-        out: store path to write.
-        workers: worker processes reading and writing samples (1: in this process).
-        resume: continue an interrupted ingest of the same job.
-        strict: any problem is fatal.
-        overwrite: replace an existing store at ``out``.
-        codec: store codec (see gkdata.store).
-        object_map: Cornell object map file (image -> object id).
-        shard_size: samples per shard (the unit of resumable work).
-    """
-
-    fmt: str
-    src: str
-    out: str
-    workers: int = 1
-    resume: bool = False
-    strict: bool = False
-    overwrite: bool = False
-    codec: str = "gzip"
-    object_map: str | None = None
-    shard_size: int = 32
-
-    def job(self, keys: list[str]) -> dict[str, Any]:
-        """What must match for a resume to continue a previous run."""
-        return {
-            "job_version": JOB_VERSION,
-            "format": self.fmt,
-            "src": str(Path(self.src).resolve()),
-            "codec": self.codec,
-            "object_map": None if self.object_map is None else str(Path(self.object_map).resolve()),
-            "shard_size": self.shard_size,
-            "samples": len(keys),
-            "keys_sha256": hashlib.sha256("\n".join(keys).encode()).hexdigest(),
-        }
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-# -- worker side -----------------------------------------------------------------------------
-
-_progress_queue: Any = None
-
-
-def _init_worker(queue: Any) -> None:
-    global _progress_queue
-    _progress_queue = queue
-
-
-class _Committer:
-    """Publishes finished shards (fsync + rename, :meth:`gkdata.store.shard.ShardWriter.publish`) in a
-    thread of its own, so that the reading of the next shard goes on during the fsync (measured:
-    the fsyncs of 300 Cornell frames took 0.14-0.33 s of the reading thread). Used by the
-    in-process path; :meth:`drain` waits for every publish and re-raises the first failure."""
-
-    def __init__(self) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gkdata-commit")
-        self._pending: list[Future[None]] = []
-
-    def submit(self, writer: Any) -> None:
-        """Queue ``writer``'s publish; first re-raise the failure of an earlier one (a full disk
-        stops the ingest at the next shard, not after reading everything)."""
-        done = [f for f in self._pending if f.done()]
-        self._pending = [f for f in self._pending if not f.done()]
-        for f in done:
-            f.result()
-        self._pending.append(self._pool.submit(writer.publish))
-
-    def drain(self) -> None:
-        try:
-            for f in self._pending:
-                f.result()
-        finally:
-            self._pending.clear()
-
-    def close(self) -> None:
-        """Let what was submitted finish (a shard that was read whole is kept), then stop."""
-        self._pool.shutdown(wait=True)
-
-
-def _run_shard(
-    opts: IngestOptions,
-    index: int,
-    refs: list[SampleRef],
-    workdir: str,
-    tick: Callable[[], None] | None = None,
-    committer: _Committer | None = None,
-    sink: _AheadAssembler | None = None,
-) -> dict[str, Any]:
-    """Read ``refs`` as shard ``index``; returns the shard's summary. The samples go to ``sink``
-    (the assembler process, which writes and commits the shard) when given; else this process
-    writes the shard and commits it (with ``committer``: hands the fsync and rename to it and
-    returns before they are done)."""
-    from gkdata.store.shard import ShardWriter
-
-    reader = make_reader(opts.fmt, opts.src, object_map=None)
-    writer = (
-        None
-        if sink is not None
-        else ShardWriter(Path(workdir) / f"shard-{index:06d}{SUFFIX}", codec=opts.codec)
-    )
-    results: list[dict[str, Any]] = []
-    # one writer thread: sample i is compressed and written while sample i+1 is read and decoded
-    # (OpenCV, hashlib and ISA-L release the GIL); at most two samples are in memory
-    pool = ThreadPoolExecutor(max_workers=1)
-    writing: Future[None] | None = None
-    try:
-        for ref in refs:
-            sample, result = _read_sample(reader, ref)
-            results.append(result)
-            if sample is not None:
-                if opts.strict and sample.problems:
-                    raise StrictError(sample.problems[0])
-                if sink is not None:
-                    sink.send_sample(index, sample)
-                else:
-                    assert writer is not None
-                    if writing is not None:
-                        writing.result()
-                    writing = pool.submit(writer.write, sample)
-            if opts.strict and results[-1]["status"] != "ok":
-                raise StrictError(Problem.from_dict(results[-1]["problems"][0]))
-            if tick is not None:
-                tick()
-            elif _progress_queue is not None:
-                _progress_queue.put(1)
-        if writing is not None:
-            writing.result()
-        if sink is not None:
-            sink.close_shard(index, results)
-        elif committer is None:
-            writer.commit(results)
-        else:
-            writer.close(results)
-            committer.submit(writer)
-    except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)
-        if writer is not None:
-            writer.abort()
-        raise
-    finally:
-        pool.shutdown(wait=True)
-        reader.tree.close()
-    return {"index": index, "results": results}
-
-
-def _result(key: str, status: str, problems: list[dict[str, Any]], sample: Any = None) -> dict[str, Any]:
-    """One sample's entry in its shard's results (``sample``: the sample read, for an ok one)."""
-    ok = sample is not None
-    return {
-        "key": key,
-        "status": status,
-        "problems": problems,
-        "bytes_in": sum(f.bytes for f in sample.files) if ok else 0,
-        "grasps": 0 if not ok or sample.grasps is None else int(len(sample.grasps)),
-        "neg_grasps": 0 if not ok or sample.neg_grasps is None else int(len(sample.neg_grasps)),
-    }
-
-
-def _read_sample(reader: Any, ref: SampleRef) -> tuple[Any, dict[str, Any]]:
-    """(sample, its result), or (None, a skipped result) when it cannot be read: a SampleError's
-    problem, or an unexpected error recorded as an ``internal_error`` problem (a reader bug must
-    not sink a run of thousands)."""
-    try:
-        sample = reader.read(ref)
-        sample.object_id = ref.extra.get("object_id", sample.object_id)
-        sample.background = ref.extra.get("background", sample.background)
-    except SampleError as exc:
-        return None, _result(ref.key, "skipped", [exc.problem.to_dict()])
-    except Exception as exc:
-        first = next(iter(ref.files.values()))
-        problem = Problem(
-            "internal_error",
-            first,
-            f"unexpected {type(exc).__name__} while reading: {exc} (please report this)",
-            "error",
-            key=ref.key,
-        )
-        return None, _result(ref.key, "skipped", [problem.to_dict()])
-    return sample, _result(sample.key, "ok", [p.to_dict() for p in sample.problems], sample)
 
 
 # -- the store assembled ahead, in a second process -------------------------------------------
@@ -495,77 +275,6 @@ class _AheadAssembler:
 # -- driver ----------------------------------------------------------------------------------
 
 
-def _lock(work: Path) -> Any:
-    """Hold an exclusive lock on the job folder for this process's life (released even by kill -9)."""
-    try:
-        import fcntl
-    except ImportError:  # Windows: no advisory locks; concurrent ingests to one output are not detected
-        return None
-    fh = open(work / "lock", "a")
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise IngestError(f"{work}: another gkdata ingest is writing this output right now") from None
-    return fh
-
-
-def check_output(opts: IngestOptions) -> None:
-    """Refuse (:class:`~gkdata.outputs.OutputConflictError`) an output that is the source, the object
-    map, a file inside the source folder, or an existing path that is not a regular file."""
-    from gkdata.outputs import OutputConflictError, check_outputs, check_replaceable
-
-    check_outputs([("-o", opts.out)], [("the source", opts.src), ("the object map", opts.object_map)])
-    src = os.path.realpath(opts.src)
-    if (
-        os.path.isdir(src)
-        and os.path.realpath(opts.out).startswith(src.rstrip(os.sep) + os.sep)
-        and os.path.lexists(opts.out)
-    ):
-        raise OutputConflictError(
-            f"-o {opts.out} is a file inside the source folder {opts.src}; it would be overwritten"
-        )
-    check_replaceable(opts.out)
-
-
-def _prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool, Any]:
-    out = Path(opts.out)
-    work = out.with_name(out.name + ".partial")
-    if not out.parent.exists():
-        raise IngestError(f"{out.parent}: output folder does not exist")
-    if out.exists() and not opts.overwrite and not opts.resume:
-        raise IngestError(f"{out}: already exists (use --overwrite to replace it)")
-    job_file = work / "job.json"
-    for trash in out.parent.glob(out.name + ".partial.done-*"):
-        shutil.rmtree(trash, ignore_errors=True)  # left by a kill while cleaning up a finished run
-    if work.exists() and not job_file.exists() and not any(work.glob("shard-*" + SUFFIX)):
-        shutil.rmtree(work)  # killed before the job was recorded: nothing to keep
-    if work.exists():
-        lock = _lock(work)
-        if not opts.resume:
-            raise IngestError(
-                f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder"
-            )
-        try:
-            old = json.loads(job_file.read_text())
-        except (OSError, ValueError):
-            old = None
-        if old != job:
-            diff = [k for k in job if old is None or old.get(k) != job[k]]
-            raise IngestError(
-                f"{work}: holds a different ingest job (differs in {', '.join(diff)}); remove it to start again"
-            )
-        return work, True, lock
-    if out.exists() and opts.resume and not opts.overwrite:
-        return work, False, None  # finished before: caller reports
-    work.mkdir()
-    lock = _lock(work)
-    tmp = job_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(job, indent=1))
-    os.replace(tmp, job_file)
-    return work, False, lock
-
-
 def _check_options(opts: IngestOptions) -> None:
     """IngestError for a worker count, shard size or codec that cannot run."""
     from gkdata.store import CODECS, StoreError, check_codec
@@ -580,25 +289,6 @@ def _check_options(opts: IngestOptions) -> None:
         check_codec(opts.codec)
     except StoreError as exc:
         raise IngestError(str(exc)) from None
-
-
-def _clean_job(work: Path, out: Path, shard_paths: list[Path]) -> list[str]:
-    """Remove what a killed run left half-written (shard and store temporaries; we hold the job's
-    lock) and every committed shard whose bytes changed since it was written; returns why each
-    of those was removed (the report's ``damaged_shards``)."""
-    for p in work.glob(f"shard-*{SUFFIX}.tmp-*"):
-        p.unlink(missing_ok=True)
-    for p in out.parent.glob(out.name + ".tmp-*"):
-        p.unlink(missing_ok=True)  # an assembler's file of a killed run
-    damaged = []
-    for p in shard_paths:
-        if p.exists():
-            try:
-                verify_shard(p)  # a committed shard is trusted only if its bytes are those written
-            except ShardError as exc:
-                damaged.append(str(exc))
-                p.unlink()
-    return damaged
 
 
 def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
@@ -623,7 +313,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     keys = [r.key for r in refs]
     job = opts.job(keys)
     check_output(opts)
-    work, resumed, lock = _prepare_output(opts, job)
+    work, resumed, lock = prepare_output(opts, job)
     out = Path(opts.out)
     if opts.resume and out.exists() and not work.exists():
         done_store = open_store(out)
@@ -637,7 +327,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     shards = [refs[i : i + opts.shard_size] for i in range(0, len(refs), opts.shard_size)]
     shard_paths = [work / f"shard-{i:06d}{SUFFIX}" for i in range(len(shards))]
-    damaged = _clean_job(work, out, shard_paths)
+    damaged = clean_job(work, out, shard_paths)
     done = {i for i, p in enumerate(shard_paths) if p.exists()}
     pending = [i for i in range(len(shards)) if i not in done]
     total = len(refs)
@@ -887,7 +577,3 @@ def _run_parallel(
             queue.get_nowait()
             tick()
     return ran
-
-
-def options_dict(opts: IngestOptions) -> dict[str, Any]:
-    return asdict(opts)
