@@ -90,6 +90,14 @@ _device = partial(device_or_exit, "gknet")
     help="Write per-sample results as JSON lines (--checkpoint; default: CHECKPOINT_DIR/eval-SPLIT.jsonl).",
 )
 @click.option(
+    "--summary",
+    "summary",
+    default=None,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="Write the report without its per-sample rows as JSON, what gknet report reads (--checkpoint; "
+    "default: CHECKPOINT_DIR/eval-SPLIT.json; schemas/eval-summary.schema.json).",
+)
+@click.option(
     "--speed-runs",
     default=20,
     show_default=True,
@@ -118,6 +126,7 @@ def eval_cmd(
     no_orientation_filter: bool,
     device: str,
     per_sample: str | None,
+    summary: str | None,
     speed_runs: int,
     split_mode: str | None,
     as_json: bool,
@@ -142,6 +151,7 @@ def eval_cmd(
             speed_runs,
             as_json,
             split_mode=split_mode,
+            summary=summary,
         )
         return
     split = split or "all"
@@ -232,22 +242,25 @@ def _eval_checkpoint(
     as_json: bool,
     *,
     split_mode: str | None = None,
+    summary: str | None = None,
 ) -> None:
     from pathlib import Path
 
     from gkdata.outputs import atomic_write, dumps
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
-    from gknet.checkpoint_eval import evaluate_checkpoint
+    from gknet.checkpoint_eval import evaluate_checkpoint, summary_of
 
     out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
+    summary_out = Path(summary) if summary else Path(checkpoint).parent / f"eval-{split}.json"
     guard_outputs(
         "gknet",
-        [("--per-sample", out)],
+        [("--per-sample", out), ("--summary", summary_out)],
         [("the checkpoint", checkpoint), ("the store", store_path)],
         stores=[store_path],
     )
     guard_folder("gknet", "--per-sample", out)
+    guard_folder("gknet", "--summary", summary_out)
     _device(device_name)  # a bad --device is a usage error, before any work
     try:
         rep = evaluate_checkpoint(
@@ -267,6 +280,11 @@ def _eval_checkpoint(
     except OSError as exc:
         _fail(f"{out}: could not write the per-sample results: {exc}", EXIT_IO)
     rep["per_sample_file"] = str(out)
+    rep["summary_file"] = str(summary_out)
+    try:
+        atomic_write(summary_out, dumps(summary_of(rep), indent=2) + "\n")
+    except OSError as exc:
+        _fail(f"{summary_out}: could not write the summary: {exc}", EXIT_IO)
     if as_json:
         click.echo(dumps(rep, indent=2))
         return
@@ -293,6 +311,7 @@ def _eval_checkpoint(
             )
         )
     rows.append(("per-sample results", str(out)))
+    rows.append(("summary", str(summary_out)))
     print_rows(f"{checkpoint} on {store_path} ({split})", rows)
 
 

@@ -47,6 +47,13 @@ def _device(name: str) -> Any:
     help="Training store: an AJD store (gkdata build-ajd) or a Cornell store. Splits are object-wise.",
 )
 @click.option(
+    "--recipe",
+    default=None,
+    help="A training protocol: paper-cornell or paper-ajd (the paper's schedule, batch, optimiser, input size, "
+    "classes and the release's augmentation; `gknet/recipes/*.json`) or a recipe .json file. --config and the "
+    "options given here override it; config.json records the recipe and each override.  [default: none]",
+)
+@click.option(
     "--config",
     "config_path",
     default=None,
@@ -64,10 +71,14 @@ def _device(name: str) -> Any:
 @click.option(
     "--width", default=None, type=float, help="Channel multiplier of the backbone (default: the arch's)."
 )
-@click.option("--epochs", default=None, type=click.IntRange(1, 100000), help="Epochs.  [default: 30]")
+@click.option(
+    "--epochs", default=None, type=click.IntRange(1, 100000), help="Epochs.  [default: 20 Cornell, 30 AJD]"
+)
 @click.option("--lr", default=None, type=float, help="Adam learning rate.  [default: 1.25e-4]")
 @click.option(
-    "--lr-steps", default=None, help="Epochs after which the lr drops 10x, comma-separated.  [default: 20,25]"
+    "--lr-steps",
+    default=None,
+    help="Epochs after which the lr drops 10x, comma-separated.  [default: 10,15 Cornell; 20,25 AJD]",
 )
 @click.option(
     "--batch-size", default=None, type=click.IntRange(1, 4096), help="Batch size (per process).  [default: 8]"
@@ -150,6 +161,7 @@ def _device(name: str) -> Any:
 @click.option("--json", "as_json", is_flag=True, help="Print the final summary as one JSON object.")
 def train_cmd(
     store_path: str,
+    recipe: str | None,
     config_path: str | None,
     arch: str | None,
     width: float | None,
@@ -184,11 +196,12 @@ def train_cmd(
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
     from gknet.train import TrainConfig, TrainingError, load_config, train
+    from gknet.training.recipes import compose_settings
 
-    settings: dict = {}
+    file_settings: dict = {}
     if config_path:
         try:
-            settings.update(load_config(config_path))
+            file_settings.update(load_config(config_path))
         except ValueError as exc:
             _fail(str(exc), EXIT_USAGE)
     given = {
@@ -210,16 +223,19 @@ def train_cmd(
         "fold": fold,
         "fold_mode": fold_mode,
     }
-    settings.update({k: v for k, v in given.items() if v is not None})
     if lr_steps is not None:
         try:
-            settings["lr_steps"] = [int(x) for x in lr_steps.split(",") if x.strip()]
+            given["lr_steps"] = [int(x) for x in lr_steps.split(",") if x.strip()]
         except ValueError:
             _fail(f"--lr-steps must be comma-separated epochs (value {lr_steps!r})", EXIT_USAGE)
     if no_augment:
-        settings["augment"] = False
+        given["augment"] = False
     if split_mode is not None:
-        settings["image_wise_split"] = split_mode == "image"
+        given["image_wise_split"] = split_mode == "image"
+    try:
+        settings = compose_settings(recipe=recipe, config_file=file_settings, command_line=given)
+    except ValueError as exc:  # an unknown or invalid recipe
+        _fail(str(exc), EXIT_USAGE)
     settings["store"] = store_path
     known = {f.name for f in fields(TrainConfig)}
     try:
@@ -264,8 +280,16 @@ from .eval_cli import COMMANDS as _EVAL_COMMANDS  # noqa: E402  (eval)
 from .models_cli import COMMANDS as _MODEL_COMMANDS  # noqa: E402  (import-official, archs)
 from .pick_cli import COMMANDS as _PICK_COMMANDS  # noqa: E402  (pick)
 from .predict_cli import COMMANDS as _PREDICT_COMMANDS  # noqa: E402  (predict)
+from .report_cli import COMMANDS as _REPORT_COMMANDS  # noqa: E402  (report)
 
-for _command in (*_EVAL_COMMANDS, *_MODEL_COMMANDS, *_PICK_COMMANDS, *_PREDICT_COMMANDS, *_DEPLOY_COMMANDS):
+for _command in (
+    *_EVAL_COMMANDS,
+    *_MODEL_COMMANDS,
+    *_PICK_COMMANDS,
+    *_PREDICT_COMMANDS,
+    *_DEPLOY_COMMANDS,
+    *_REPORT_COMMANDS,
+):
     cli.add_command(_command)
 
 

@@ -11,7 +11,10 @@ from typing import Any
 
 from gknet.device import resolve_device
 
-__all__ = ["evaluate_checkpoint"]
+__all__ = ["evaluate_checkpoint", "summary_of", "SUMMARY_FORMAT"]
+
+#: the ``eval-SPLIT.json`` summary (``schemas/eval-summary.schema.json``)
+SUMMARY_FORMAT = {"format": "gknet-eval-summary", "format_version": "1.0"}
 
 
 def evaluate_checkpoint(
@@ -75,3 +78,9 @@ def evaluate_checkpoint(
         xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
         rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
     return rep
+
+
+def summary_of(rep: dict[str, Any]) -> dict[str, Any]:
+    """The evaluation report without its per-sample rows (they go to the JSON-lines file), tagged with
+    its format: what ``gknet eval --checkpoint`` writes as ``eval-SPLIT.json`` and ``gknet report`` reads."""
+    return {**SUMMARY_FORMAT, **{k: v for k, v in rep.items() if k != "per_sample"}}
