@@ -14,11 +14,11 @@ from gkdata.export.writer import (
     REPORT_FILE,
     ExportOptions,
     FormatWriter,
-    _check_options,
-    _publish,
-    _report,
-    _write_all,
+    check_options,
+    make_report,
+    publish,
     select_keys,
+    write_all,
 )
 
 __all__ = ["export"]
@@ -50,7 +50,7 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
     from gkdata.store import open_store
 
     t0 = time.perf_counter()
-    out = _check_options(opts)
+    out = check_options(opts)
     store = open_store(opts.store)
     try:
         chosen = select_keys(store, opts)
@@ -60,11 +60,11 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
         stage = out.parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
         stage.mkdir()
         try:
-            files = _write_all(writer, store, chosen, stage, opts, progress)
+            files = write_all(writer, store, chosen, stage, opts, progress)
             files += writer.finish(stage, store)
-            report = _report(opts, store, chosen, stage, files, writer, time.perf_counter() - t0)
+            report = make_report(opts, store, chosen, stage, files, writer, time.perf_counter() - t0)
             (stage / REPORT_FILE).write_text(dumps(report, indent=1) + "\n")
-            _publish(stage, out)
+            publish(stage, out)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             raise

@@ -28,33 +28,45 @@ from gkdata.export.writer import ExportError, float_text
 from gkdata.geometry import normalize_angle
 from gkdata.sample import Sample
 
-__all__ = ["JacquardWriter", "grasps_text", "degrees_text"]
+__all__ = ["JacquardWriter", "grasps_text", "degrees_texts"]
 
 _KEY = re.compile(r"^(\d+)_([0-9A-Za-z]+)$")
 
 
-def degrees_text(theta: np.float32) -> str:
-    """The shortest plain decimal of degrees that the reader turns back into ``theta`` exactly
-    (float32 radians, folded as :func:`gkdata.readers.jacquard.parse_jacquard_grasps` folds them):
-    ``-52.5`` for a grasp read from ``-52.5``."""
-    theta = np.float32(theta)
-    deg = float(np.degrees(np.float64(theta)))
+def degrees_texts(theta: np.ndarray) -> list[str]:
+    """For each angle (float32 radians), the shortest decimal of its degrees that the reader turns
+    back into that angle exactly (radians in float64, cast to float32, folded, as
+    :func:`gkdata.readers.jacquard.parse_jacquard_grasps` does): ``-52.5`` for a grasp read from
+    ``-52.5``."""
+    theta = np.asarray(theta, np.float32).reshape(-1)
+    deg = np.degrees(theta.astype(np.float64))
+    out = [""] * len(theta)
+    todo = np.arange(len(theta))
     for digits in range(1, 18):
-        text = np.format_float_positional(deg, precision=digits, unique=False, fractional=False, trim="-")
-        back = normalize_angle(np.array([np.radians(float(text))], np.float64).astype(np.float32))[0]
-        if back == theta:
-            return text
-    return repr(deg)  # pragma: no cover - 17 significant digits always read back
+        if not len(todo):
+            break
+        texts = [
+            np.format_float_positional(d, precision=digits, unique=False, fractional=False, trim="-")
+            for d in deg[todo]
+        ]
+        back = normalize_angle(np.radians(np.asarray(texts, np.float64)).astype(np.float32))
+        hit = back == theta[todo]
+        for i, t in zip(todo[hit], np.asarray(texts, object)[hit]):
+            out[i] = t
+        todo = todo[~hit]
+    for i in todo:  # pragma: no cover - 17 significant digits always read back
+        out[i] = repr(float(deg[i]))
+    return out
 
 
 def grasps_text(grasps: np.ndarray) -> str:
     """The ``_grasps.txt`` text of (N, 5) grasps ``(cx, cy, w, h, theta)``, CRLF line endings."""
-    lines = []
-    for cx, cy, w, h, theta in np.asarray(grasps, np.float32).reshape(-1, 5):
-        lines.append(
-            f"{float_text(cx)};{float_text(cy)};{degrees_text(theta)};{float_text(w)};{float_text(h)}\r\n"
-        )
-    return "".join(lines)
+    g = np.asarray(grasps, np.float32).reshape(-1, 5)
+    degrees = degrees_texts(g[:, 4])
+    return "".join(
+        f"{float_text(cx)};{float_text(cy)};{d};{float_text(w)};{float_text(h)}\r\n"
+        for (cx, cy, w, h, _), d in zip(g, degrees)
+    )
 
 
 def _depth_file(depth: np.ndarray) -> np.ndarray:

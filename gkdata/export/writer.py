@@ -28,9 +28,13 @@ __all__ = [
     "ExportError",
     "ExportOptions",
     "FormatWriter",
+    "check_options",
     "float_text",
+    "make_report",
+    "publish",
     "safe_name",
     "select_keys",
+    "write_all",
 ]
 
 FORMATS = ("jacquard", "cornell", "gknet-coco")
@@ -131,7 +135,7 @@ def select_keys(store: Any, opts: ExportOptions) -> list[tuple[str, str | None, 
     return chosen
 
 
-def _check_options(opts: ExportOptions) -> Path:
+def check_options(opts: ExportOptions) -> Path:
     if opts.fmt not in FORMATS:
         raise ExportError(f"unknown export format {opts.fmt!r}; expected one of {', '.join(FORMATS)}")
     if opts.split is not None and opts.split not in SPLITS:
@@ -172,7 +176,7 @@ def _samples(store: Any, chosen: list[tuple[str, str | None, str]], size: int | 
         yield sample
 
 
-def _write_all(
+def write_all(
     writer: FormatWriter,
     store: Any,
     chosen: list[tuple[str, str | None, str]],
@@ -204,7 +208,7 @@ def _write_all(
     return files
 
 
-def _publish(stage: Path, out: Path) -> None:
+def publish(stage: Path, out: Path) -> None:
     """``stage`` becomes ``out`` in one rename (an earlier export there is moved aside first and
     removed after)."""
     old = None
@@ -216,7 +220,7 @@ def _publish(stage: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _report(
+def make_report(
     opts: ExportOptions,
     store: Any,
     chosen: list[tuple[str, str | None, str]],
