@@ -41,8 +41,8 @@ __all__ = ["export_cmd", "COMMANDS"]
     default="torchscript",
     show_default=True,
     type=click.Choice(["torchscript", "export"]),
-    help="torchscript: load with torch.jit.load (also from C++ libtorch); export: a torch.export .pt2, load "
-    "with torch.export.load(path).module().",
+    help="torchscript: load with torch.jit.load (also from C++ libtorch); export: a torch.export file (-o must "
+    "end in .pt2), load with torch.export.load(path).module().",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the report (with the stored metadata) as JSON.")
 def export_cmd(checkpoint: str, out: str, input_size: int | None, method: str, as_json: bool) -> None:
@@ -59,6 +59,8 @@ def export_cmd(checkpoint: str, out: str, input_size: int | None, method: str, a
 
     if input_size is not None and input_size % 32:
         fail("gknet", f"--input-size must be a multiple of 32 (value {input_size})", EXIT_USAGE)
+    if method == "export" and not out.endswith(".pt2"):
+        fail("gknet", f"-o {out}: with --format export the file name must end in .pt2", EXIT_USAGE)
     guard_outputs("gknet", [("-o", out)], [("the checkpoint", checkpoint)])
     guard_folder("gknet", "-o", out)
     try:

@@ -286,14 +286,7 @@ def pick(
         _fail(str(exc), EXIT_IO)
     doc = result.doc
     if save:
-        from gkdata.outputs import atomic_path
-        from gknet.pick.recording import save_pick_recording
-
-        try:
-            with atomic_path(save) as tmp:
-                save_pick_recording(tmp, result)
-        except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
-            _fail(f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
+        _save(save, result)
         doc["recording"] = save
     if as_json:
         click.echo(_dumps(doc, indent=2))
@@ -301,6 +294,17 @@ def pick(
     _print(doc, show_rows)
     if save:
         click.echo(f"wrote {save} (open it with: rerun {save})")
+
+
+def _save(save: str, result: Any) -> None:
+    from gkdata.outputs import atomic_path
+    from gknet.pick.recording import save_pick_recording
+
+    try:
+        with atomic_path(save) as tmp:
+            save_pick_recording(tmp, result)
+    except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
+        _fail(f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
 
 
 def _print(doc: dict[str, Any], show_rows: int) -> None:

@@ -148,18 +148,7 @@ def predict_cmd(
         fail("gknet", str(exc), EXIT_IO)
     doc = pred.doc
     if save:
-        from gkdata.outputs import atomic_path
-        from gknet.predict import save_prediction_recording
-
-        try:
-            with atomic_path(save) as tmp:
-                save_prediction_recording(tmp, pred)
-        except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
-            fail(
-                "gknet",
-                f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})",
-                EXIT_IO,
-            )
+        _save(save, pred)
         doc["recording"] = save
     if as_json:
         click.echo(_dumps(doc, indent=2))
@@ -167,6 +156,19 @@ def predict_cmd(
     _print(doc, image)
     if save:
         click.echo(f"wrote {save} (open it with: rerun {save})")
+
+
+def _save(save: str, pred: Any) -> None:
+    from gkdata.outputs import atomic_path
+    from gknet.predict import save_prediction_recording
+
+    try:
+        with atomic_path(save) as tmp:
+            save_prediction_recording(tmp, pred)
+    except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
+        fail(
+            "gknet", f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO
+        )
 
 
 def _print(doc: dict[str, Any], image: str) -> None:

@@ -6,8 +6,8 @@ letterboxed RG-D image whitened with the checkpoint's mean / std, exactly what
 :func:`gknet.predict.predict` feeds the network) -> ``(grasps, scores)``: ``grasps`` ``(B, K, 5)``
 ``(cx, cy, w, h, theta)`` with ``cx, cy, w`` in input pixels, ``h`` the checkpoint's fixed grasp
 height (the value ``gknet predict`` gives every grasp), ``theta`` radians in ``[-pi/2, pi/2)``;
-``scores`` ``(B, K)``; best first, ``K = 100``, rows without a grasp NaN. The batch size is free;
-``S`` is fixed at export (``input_size``).
+``scores`` ``(B, K)``; best first, ``K = 100``, rows without a grasp NaN. ``S`` is fixed at export
+(``input_size``); the batch size is free up to the metadata's ``max_batch``.
 
 Two formats, both loadable with ``torch`` alone:
 
@@ -120,17 +120,41 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((torch.nan_to_num(a) - torch.nan_to_num(b)).abs().max()) if a.numel() else 0.0
 
 
-def _build(module: DeployedGKNet, method: str, size: int) -> Any:
-    """Trace at batch 1 (the robot's case; :func:`export_model` then checks batches 1 and 3), or
-    export with a free batch dimension (an example batch of 2: torch.export specialises size 1)."""
+#: the batch sizes an exported file takes (1 to this); a network whose code branches on the batch
+#: size (the deformable convolution) may be exported for batch 1 only (``max_batch`` in its metadata)
+MAX_BATCH = 32
+
+
+def _build(module: DeployedGKNet, method: str, size: int) -> tuple[Any, int]:
+    """``(traced or exported module, the largest batch it takes)``.
+
+    TorchScript: traced at batch 1 (the robot's case); a trace replays the Python branches taken
+    at batch 1, so a network whose code branches on the batch (the deformable convolution does)
+    gives wrong results at other batch sizes: a batch of 3 is compared with the in-package model,
+    and the file is marked batch 1 only when it differs. torch.export: a free batch dimension up
+    to :data:`MAX_BATCH` (from an example batch of 2: torch.export specialises size 1), or batch 1
+    where the code specialises the batch."""
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the tracer's notes on Python ints it keeps constant
         if method == "torchscript":
-            return torch.jit.trace(module, (torch.randn(1, 3, size, size, generator=gen),), check_trace=False)
-        batch = torch.export.Dim("batch", min=1, max=1024)
+            traced = torch.jit.trace(
+                module, (torch.randn(1, 3, size, size, generator=gen),), check_trace=False
+            )
+            x = torch.randn(3, 3, size, size, generator=gen)
+            try:
+                same = max(_same(a, b) for a, b in zip(module(x), traced(x))) <= 1e-4
+            except RuntimeError:
+                same = False
+            return traced, MAX_BATCH if same else 1
+        batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
         example = torch.randn(2, 3, size, size, generator=gen)
-        return torch.export.export(module, (example,), dynamic_shapes=({0: batch},))
+        try:
+            return torch.export.export(module, (example,), dynamic_shapes=({0: batch},)), MAX_BATCH
+        except Exception as exc:  # noqa: BLE001 - torch raises UserError (constraint violation) here
+            if "Constraints violated" not in str(exc):
+                raise
+        return torch.export.export(module, (example[:1],)), 1
 
 
 def _save(built: Any, method: str, path: Path, meta: dict[str, Any]) -> None:
@@ -180,6 +204,8 @@ def export_model(
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    if method == "export" and not str(out).endswith(".pt2"):
+        raise ValueError(f"{out}: a torch.export file's name must end in .pt2 (torch.export.load expects it)")
     t0 = time.perf_counter()
     model, ck = load_model(checkpoint, "cpu")
     size = int(ck["input_size"] if input_size is None else input_size)
@@ -187,15 +213,17 @@ def export_model(
         raise ValueError(f"input size must be a multiple of 32 (>= 32), got {size}")
     params = _params(ck, True)
     module = DeployedGKNet(model, params, float(ck["height"])).eval()
-    built = _build(module, method, size)
+    built, max_batch = _build(module, method, size)
     meta = deploy_metadata(ck, params, size, method, str(checkpoint))
+    meta["max_batch"] = max_batch
     out = Path(out)
-    with atomic_path(out) as tmp:
+    # torch.export wants a name ending in .pt2, the temporary sibling too
+    with atomic_path(out, suffix=".tmp.pt2" if method == "export" else ".tmp") as tmp:
         _save(built, method, Path(tmp), meta)
         loaded, meta_back = load_deployed(tmp)
         gen = torch.Generator().manual_seed(1)
         diff = 0.0
-        for batch in (1, 3):
+        for batch in (1, min(3, max_batch)):
             x = torch.randn(batch, 3, size, size, generator=gen)
             with torch.no_grad():
                 ref, got = module(x), loaded(x)

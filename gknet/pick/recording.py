@@ -58,15 +58,7 @@ def save_pick_recording(path: str | os.PathLike[str], result: Any) -> None:
     """
     import rerun as rr
 
-    rgb, depth, support, sc, net_scores = (
-        result.rgb,
-        result.depth,
-        result.support,
-        result.scores,
-        result.network_scores,
-    )
-
-    h, w = depth.shape
+    depth, sc = result.depth, result.scores
     rec = rr.RecordingStream("gknet-pick", recording_id=f"pick/{Path(path).name}")
     rec.save(str(path))
     rec.log(
@@ -76,6 +68,28 @@ def save_pick_recording(path: str | os.PathLike[str], result: Any) -> None:
         ),
         static=True,
     )
+    sup = _log_images(rec, result.rgb, depth, result.support)
+    if len(sc.grasps):
+        _log_candidates(rec, sc)
+        _log_score_maps(rec, sc, depth.shape)
+    best = sc.best
+    if best is not None:
+        _log_chosen(rec, sc, best, depth, sup)
+    _log_info(rec, sc, best, result.network_scores)
+    if result.setup is not None and result.camera_poses is not None:
+        from gknet.pick.scene3d import log_scene_3d
+
+        pose = None if best is None else result.camera_poses.as_dict(best)
+        log_scene_3d(rec, "pick", result.setup.camera, depth, result.rgb, pose)
+    rec.flush()
+    rec.disconnect()
+
+
+def _log_images(rec: Any, rgb: np.ndarray | None, depth: np.ndarray, support: Any) -> np.ndarray:
+    """pick/rgb, pick/depth, pick/support; returns the support depth map (H, W) float32."""
+    import rerun as rr
+
+    h, w = depth.shape
     if rgb is not None:
         rec.log("pick/rgb", rr.Image(rgb, color_model="RGB"), static=True)
     rec.log(
@@ -84,109 +98,118 @@ def save_pick_recording(path: str | os.PathLike[str], result: Any) -> None:
     yy, xx = np.mgrid[0:h, 0:w]
     sup = support_depth_at(support, xx, yy, (h, w)).astype(np.float32)
     rec.log("pick/support", rr.DepthImage(sup, meter=1.0), static=True)
+    return sup
+
+
+def _weight_sum(sc: Any) -> float:
+    return max(sc.weights.collision + sc.weights.occupancy + sc.weights.height, 1e-12)
+
+
+def _log_candidates(rec: Any, sc: Any) -> None:
+    """pick/candidates (rectangles labelled "rank: s_g" or the reason) and their centres."""
+    import rerun as rr
+
     g = sc.grasps
     rank_of = np.empty(len(g), np.int64)
     rank_of[sc.ranking] = np.arange(1, len(g) + 1)
-    if len(g):
-        c = grasps_to_corners(g)
-        strips = np.concatenate([c, c[:, :1]], axis=1)
-        wsum = max(sc.weights.collision + sc.weights.occupancy + sc.weights.height, 1e-12)
-        norm = np.nan_to_num(sc.total / wsum)
-        colours = [
-            (int(255 * (1 - v)), int(255 * v), 60) if ok else (128, 128, 128) for v, ok in zip(norm, sc.valid)
-        ]
-        labels = [
-            f"{rank_of[i]}: {sc.total[i]:.2f}" if sc.valid[i] else f"{rank_of[i]}: {sc.reason[i]}"
-            for i in range(len(g))
-        ]
-        rec.log(
-            "pick/candidates",
-            rr.LineStrips2D(strips, colors=colours, labels=labels, draw_order=10.0),
-            static=True,
-        )
-        rec.log(
-            "pick/candidates/centres",
-            rr.Points2D(g[:, :2], colors=colours, radii=rr.Radius.ui_points(3.0), draw_order=11.0),
-            static=True,
-        )
-        # per-candidate score maps, painted on the interior rectangles, worst first so the best end on top
-        _, _, inner = sc.regions()
-        order = [i for i in sc.ranking[::-1].tolist() if sc.valid[i]]
-        for name, vals in (
-            ("s_c", sc.collision),
-            ("s_o", sc.occupancy),
-            ("s_h", sc.height),
-            ("s_g", sc.total / wsum),
-        ):
-            img = np.full((h, w), np.nan, np.float32)
-            for i in order:
-                cv2.fillPoly(
-                    img,
-                    [np.round(inner[i] * 16).astype(np.int32)],
-                    float(vals[i]),
-                    lineType=cv2.LINE_8,
-                    shift=4,
-                )
-            rec.log(
-                f"pick/scores/{name}",
-                rr.Image(_colour_map(img), color_model="RGBA", draw_order=2.0),
-                static=True,
+    c = grasps_to_corners(g)
+    strips = np.concatenate([c, c[:, :1]], axis=1)
+    norm = np.nan_to_num(sc.total / _weight_sum(sc))
+    colours = [
+        (int(255 * (1 - v)), int(255 * v), 60) if ok else (128, 128, 128) for v, ok in zip(norm, sc.valid)
+    ]
+    labels = [
+        f"{rank_of[i]}: {sc.total[i]:.2f}" if sc.valid[i] else f"{rank_of[i]}: {sc.reason[i]}"
+        for i in range(len(g))
+    ]
+    rec.log(
+        "pick/candidates",
+        rr.LineStrips2D(strips, colors=colours, labels=labels, draw_order=10.0),
+        static=True,
+    )
+    rec.log(
+        "pick/candidates/centres",
+        rr.Points2D(g[:, :2], colors=colours, radii=rr.Radius.ui_points(3.0), draw_order=11.0),
+        static=True,
+    )
+
+
+def _log_score_maps(rec: Any, sc: Any, shape: tuple[int, int]) -> None:
+    """pick/scores/{s_c,s_o,s_h,s_g}: each valid candidate's score painted on its interior
+    rectangle, worst first so that the best end on top."""
+    import rerun as rr
+
+    h, w = shape
+    _, _, inner = sc.regions()
+    order = [i for i in sc.ranking[::-1].tolist() if sc.valid[i]]
+    for name, vals in (
+        ("s_c", sc.collision),
+        ("s_o", sc.occupancy),
+        ("s_h", sc.height),
+        ("s_g", sc.total / _weight_sum(sc)),
+    ):
+        img = np.full((h, w), np.nan, np.float32)
+        for i in order:
+            cv2.fillPoly(
+                img, [np.round(inner[i] * 16).astype(np.int32)], float(vals[i]), lineType=cv2.LINE_8, shift=4
             )
-    best = sc.best
-    if best is not None:
-        cb = grasps_to_corners(g[best : best + 1])
         rec.log(
-            "pick/chosen",
-            rr.LineStrips2D(
-                np.concatenate([cb, cb[:, :1]], 1),
-                colors=(255, 220, 0),
-                labels=[f"chosen: s_g {sc.total[best]:.3f}"],
-                radii=rr.Radius.ui_points(2.0),
-                draw_order=20.0,
-            ),
-            static=True,
+            f"pick/scores/{name}", rr.Image(_colour_map(img), color_model="RGBA", draw_order=2.0), static=True
         )
-        left, right, inner1 = sc.regions(best)
-        fingers = np.concatenate([left, right])
-        rec.log(
-            "pick/chosen/fingers",
-            rr.LineStrips2D(
-                np.concatenate([fingers, fingers[:, :1]], 1), colors=(255, 0, 0), draw_order=21.0
-            ),
-            static=True,
-        )
-        rec.log(
-            "pick/chosen/interior",
-            rr.LineStrips2D(
-                np.concatenate([inner1, inner1[:, :1]], 1), colors=(0, 160, 255), draw_order=21.0
-            ),
-            static=True,
-        )
-        seg = np.zeros((h, w), np.uint8)
-        fmask = np.zeros((h, w), np.uint8)
-        for poly in fingers:
-            cv2.fillPoly(fmask, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-        imask = np.zeros((h, w), np.uint8)
-        cv2.fillPoly(imask, [np.round(inner1[0] * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-        with np.errstate(invalid="ignore"):
-            free = depth > sc.centre_depth[best]
-            above = depth < sup - SUPPORT_TOLERANCE
-        seg[(imask > 0) & above] = 3
-        seg[(imask > 0) & ~above] = 4
-        seg[(fmask > 0) & free] = 1
-        seg[(fmask > 0) & ~free] = 2
-        rec.log("pick/chosen/regions", rr.SegmentationImage(seg, draw_order=5.0), static=True)
-    info = ["# gknet pick", f"- candidates: {len(g)}, valid: {int(sc.valid.sum())}"]
+
+
+def _log_chosen(rec: Any, sc: Any, best: int, depth: np.ndarray, sup: np.ndarray) -> None:
+    """pick/chosen, its fingers, its interior and the segmentation of their pixels."""
+    import rerun as rr
+
+    cb = grasps_to_corners(sc.grasps[best : best + 1])
+    rec.log(
+        "pick/chosen",
+        rr.LineStrips2D(
+            np.concatenate([cb, cb[:, :1]], 1),
+            colors=(255, 220, 0),
+            labels=[f"chosen: s_g {sc.total[best]:.3f}"],
+            radii=rr.Radius.ui_points(2.0),
+            draw_order=20.0,
+        ),
+        static=True,
+    )
+    left, right, inner1 = sc.regions(best)
+    fingers = np.concatenate([left, right])
+    rec.log(
+        "pick/chosen/fingers",
+        rr.LineStrips2D(np.concatenate([fingers, fingers[:, :1]], 1), colors=(255, 0, 0), draw_order=21.0),
+        static=True,
+    )
+    rec.log(
+        "pick/chosen/interior",
+        rr.LineStrips2D(np.concatenate([inner1, inner1[:, :1]], 1), colors=(0, 160, 255), draw_order=21.0),
+        static=True,
+    )
+    h, w = depth.shape
+    seg = np.zeros((h, w), np.uint8)
+    fmask = np.zeros((h, w), np.uint8)
+    for poly in fingers:
+        cv2.fillPoly(fmask, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    imask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(imask, [np.round(inner1[0] * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    with np.errstate(invalid="ignore"):
+        free = depth > sc.centre_depth[best]
+        above = depth < sup - SUPPORT_TOLERANCE
+    seg[(imask > 0) & above] = 3
+    seg[(imask > 0) & ~above] = 4
+    seg[(fmask > 0) & free] = 1
+    seg[(fmask > 0) & ~free] = 2
+    rec.log("pick/chosen/regions", rr.SegmentationImage(seg, draw_order=5.0), static=True)
+
+
+def _log_info(rec: Any, sc: Any, best: int | None, net_scores: list[float] | None) -> None:
+    import rerun as rr
+
+    info = ["# gknet pick", f"- candidates: {len(sc.grasps)}, valid: {int(sc.valid.sum())}"]
     if best is not None:
         info.append(
             f"- chosen: rank 1, s_g {sc.total[best]:.3f} = s_c {sc.collision[best]:.3f} + s_o {sc.occupancy[best]:.3f} "
             f"+ s_h {sc.height[best]:.3f}" + (f", network score {net_scores[best]:.3f}" if net_scores else "")
         )
     rec.log("pick/info", rr.TextDocument("\n".join(info), media_type=rr.MediaType.MARKDOWN), static=True)
-    if result.setup is not None and result.camera_poses is not None:
-        from gknet.pick.scene3d import log_scene_3d
-
-        pose = None if best is None else result.camera_poses.as_dict(best)
-        log_scene_3d(rec, "pick", result.setup.camera, depth, rgb, pose)
-    rec.flush()
-    rec.disconnect()

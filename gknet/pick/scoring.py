@@ -79,6 +79,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gkdata.geometry import as_grasps, grasps_to_corners
+from gknet.pick.support import SUPPORT_MODELS, Support, SupportPlane, fit_support_plane, support_depth_at
 
 __all__ = [
     "GripperModel",
@@ -177,204 +178,6 @@ class GripperModel:
             "fx": None if self.fx is None else float(self.fx),
             "unit": self.unit,
         }
-
-
-#: the support plane's forms: ``inverse_depth`` (1 / d = a x + b y + c: exact for any plane seen
-#: by a pinhole camera, whose z depth is the reciprocal of an affine function of the pixel) and
-#: ``depth`` (d = a x + b y + c: exact only for a plane facing the camera)
-SUPPORT_MODELS = ("inverse_depth", "depth")
-
-
-@dataclass(frozen=True)
-class SupportPlane:
-    """The support surface as a plane in depth-image space, ``x``, ``y`` pixels:
-    ``1 / d_S(x, y) = a x + b y + c`` (``model="inverse_depth"``, 1/metres) or ``d_S(x, y) = a x + b
-    y + c`` (``model="depth"``, metres). A 3D plane seen by a pinhole camera has an inverse z
-    depth that is affine in the pixel, so ``inverse_depth`` is exact for a tilted table; ``depth``
-    is its first-order approximation (under the real Jacquard camera, the table 1.57 m away at the
-    top row and 1.43 m at the bottom, the best such plane is off by up to 2.3 mm on the real
-    samples, where ``inverse_depth`` is within 0.08 mm: tests/test_scoring.py). Where
-    ``a x + b y + c <= 0`` an inverse-depth plane has no depth (the horizon and beyond): NaN.
-
-    ``inlier_share``: share of the valid depth pixels within the fit's threshold (1 for a given
-    plane); ``residual``: median absolute depth residual of those inliers, metres.
-    """
-
-    a: float
-    b: float
-    c: float
-    inlier_share: float = 1.0
-    residual: float = 0.0
-    model: str = "depth"
-
-    def __post_init__(self) -> None:
-        if self.model not in SUPPORT_MODELS:
-            raise ValueError(
-                f"support plane model must be one of {', '.join(SUPPORT_MODELS)}; got {self.model!r}"
-            )
-
-    def depth_at(self, x: npt.ArrayLike, y: npt.ArrayLike) -> np.ndarray:
-        """Support depth (metres, float64) at pixel coordinates ``x``, ``y`` (broadcast)."""
-        v = self.a * np.asarray(x, np.float64) + self.b * np.asarray(y, np.float64) + self.c
-        if self.model == "depth":
-            return v
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(v > 0, 1.0 / v, np.nan)
-
-    def depth_map(self, shape: tuple[int, int]) -> np.ndarray:
-        """``(H, W)`` float32 support depth over an image of ``shape = (H, W)``."""
-        yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
-        return self.depth_at(xx, yy).astype(np.float32)
-
-    def as_dict(self) -> dict[str, float | str | None]:
-        """JSON-able; a NaN residual (no inliers) is None."""
-        return {
-            "model": self.model,
-            "a": float(self.a),
-            "b": float(self.b),
-            "c": float(self.c),
-            "inlier_share": float(self.inlier_share),
-            "residual": float(self.residual) if math.isfinite(self.residual) else None,
-        }
-
-
-Support = SupportPlane | float | np.ndarray
-
-
-def fit_support_plane(
-    depth: npt.ArrayLike,
-    *,
-    threshold: float = 0.004,
-    iterations: int = 256,
-    max_points: int = 5000,
-    refine: int = 3,
-    seed: int = 0,
-    model: str = "inverse_depth",
-) -> SupportPlane:
-    """Fit the support plane to a depth image, robustly (RANSAC): ``1 / d = a x + b y + c`` with
-    the default ``model="inverse_depth"`` (exact for a table seen by a pinhole camera, tilted or
-    not), or ``d = a x + b y + c`` with ``model="depth"`` (see :class:`SupportPlane`).
-
-    ``iterations`` three-point hypotheses are drawn (all at once, from a ``numpy.random.Generator``
-    seeded with ``seed``: the result is deterministic) on at most ``max_points`` valid pixels; the
-    one with most pixels within ``threshold`` metres of depth wins (first on ties); it is then
-    refined ``refine`` times by least squares on its inliers among *all* valid pixels (in inverse
-    depth weighted by d^2, so that the residuals minimised are the depth errors, to first order).
-    Objects standing on the table, NaN pixels and outliers do not move it, as long as the table is
-    the largest visible plane (the paper's view of a table or bin floor).
-
-    Args:
-        depth: ``(H, W)`` metres, NaN invalid (and, for ``inverse_depth``, depths <= 0).
-        threshold: inlier distance, metres (a few times the sensor noise).
-
-    Returns:
-        The plane, with its inlier share and median inlier residual (metres of depth).
-
-    Raises:
-        ValueError: not a 2-D array, an unknown model, or fewer than 3 valid pixels.
-    """
-    d = np.asarray(depth, np.float64)
-    if d.ndim != 2:
-        raise ValueError(f"depth must be (H, W); got shape {d.shape}")
-    if model not in SUPPORT_MODELS:
-        raise ValueError(
-            f"fit_support_plane: model must be one of {', '.join(SUPPORT_MODELS)}; got {model!r}"
-        )
-    if not (threshold > 0 and iterations >= 1 and max_points >= 3 and refine >= 0):
-        raise ValueError(
-            f"fit_support_plane: threshold > 0, iterations >= 1, max_points >= 3, refine >= 0 "
-            f"(got {threshold}, {iterations}, {max_points}, {refine})"
-        )
-    h, w = d.shape
-    inverse = model == "inverse_depth"
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(d) & (d > 0) if inverse else np.isfinite(d)
-    ys, xs = np.nonzero(ok)
-    if len(xs) < 3:
-        raise ValueError(f"fit_support_plane: {len(xs)} valid depth pixels, need at least 3")
-    vals = d[ys, xs]
-    target = 1.0 / vals if inverse else vals  # what the plane is affine in
-
-    def error(pred: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """|depth error| (metres) of plane values ``pred`` at pixels of depth ``v`` (broadcast)."""
-        if not inverse:
-            return np.abs(pred - v)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(pred > 0, np.abs(1.0 / pred - v), np.inf)
-
-    # normalised coordinates keep the 3x3 and least-squares systems well conditioned
-    sx, sy = max(w - 1, 1), max(h - 1, 1)
-    X = np.stack([xs / sx, ys / sy, np.ones(len(xs))], 1)
-    rng = np.random.default_rng(seed)
-    sub = (
-        rng.choice(len(xs), size=min(max_points, len(xs)), replace=False)
-        if len(xs) > max_points
-        else np.arange(len(xs))
-    )
-    Xs, ts, vs = X[sub], target[sub], vals[sub]
-    tri = rng.integers(0, len(sub), size=(iterations, 3))
-    A = Xs[tri]  # (I, 3, 3)
-    det = np.linalg.det(A)
-    good = np.abs(det) > 1e-12
-    params = np.zeros((iterations, 3))
-    if good.any():
-        params[good] = np.linalg.solve(A[good], ts[tri[good]][..., None])[..., 0]
-    counts = np.full(iterations, -1, np.int64)
-    for lo in range(0, iterations, 64):  # (64, M) residuals at a time
-        hi = min(lo + 64, iterations)
-        pred = Xs @ params[lo:hi].T  # (M, k)
-        if inverse:  # |1 / pred - v| < threshold, pred > 0, without the divisions
-            within = np.abs(1.0 - pred * vs[:, None]) < threshold * pred
-        else:
-            within = np.abs(pred - vs[:, None]) < threshold
-        counts[lo:hi] = np.where(good[lo:hi], within.sum(axis=0), -1)
-    # least squares on a subset; in inverse depth each row weighted by d^2 (d(1/d) = -dd / d^2)
-    wt = vals * vals if inverse else np.ones_like(vals)
-
-    def lstsq(sel: np.ndarray) -> np.ndarray:
-        return np.linalg.lstsq(X[sel] * wt[sel, None], target[sel] * wt[sel], rcond=None)[0]
-
-    if counts.max() < 3:  # degenerate (e.g. all valid pixels on a line): plain least squares
-        p = lstsq(np.ones(len(vals), bool))
-    else:
-        p = params[int(np.argmax(counts))]
-    inl = error(X @ p, vals) < threshold
-    for _ in range(refine):
-        if inl.sum() < 3:
-            break
-        p = lstsq(inl)
-        inl = error(X @ p, vals) < threshold
-    res = error(X @ p, vals)
-    return SupportPlane(
-        a=float(p[0] / sx),
-        b=float(p[1] / sy),
-        c=float(p[2]),
-        inlier_share=float(inl.mean()),
-        residual=float(np.median(res[inl])) if inl.any() else float("nan"),
-        model=model,
-    )
-
-
-def support_depth_at(support: Support, x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Support depth (float64 metres) at pixel coordinates ``x``, ``y`` (any equal shapes).
-
-    ``support``: a :class:`SupportPlane`; a number (a level table at that depth); or an ``(H, W)``
-    support depth map (looked up at the nearest pixel, clipped to the image).
-    """
-    x = np.asarray(x, np.float64)
-    y = np.asarray(y, np.float64)
-    if isinstance(support, SupportPlane):
-        return support.depth_at(x, y)
-    if isinstance(support, np.ndarray) and support.ndim == 2:
-        if support.shape != tuple(shape):
-            raise ValueError(f"support depth map is {support.shape}, the depth image {tuple(shape)}")
-        ix = np.clip(np.rint(np.nan_to_num(x)), 0, shape[1] - 1).astype(np.intp)
-        iy = np.clip(np.rint(np.nan_to_num(y)), 0, shape[0] - 1).astype(np.intp)
-        return support[iy, ix].astype(np.float64)
-    v = float(support)  # type: ignore[arg-type]
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"table depth must be a finite number of metres > 0; got {support!r}")
-    return np.full(np.broadcast(x, y).shape, v)
 
 
 # --------------------------------------------------------------------------------------------
@@ -517,6 +320,54 @@ class GraspScores:
         return gripper_regions(self.grasps[idx], self.finger_width_px[idx], self.finger_depth_px[idx])
 
 
+def _region_scores(
+    d: np.ndarray,
+    gs: np.ndarray,
+    fw: np.ndarray,
+    fd: np.ndarray,
+    d_c: np.ndarray,
+    d_s: np.ndarray,
+    support: Support,
+    collision_margin: float,
+    support_tolerance: float,
+    finger_samples: tuple[int, int],
+    interior_samples: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(s_c, s_o, s_h)`` of grasps ``gs`` (N, 5) from their sampled finger and interior points
+    (module docstring), before the invalid ones are masked."""
+    h, w = d.shape
+    n = len(gs)
+    left, right, inner = _region_rects(gs, fw, fd)
+    fx_l, fy_l = _grid(left, *finger_samples)
+    fx_r, fy_r = _grid(right, *finger_samples)
+    fxs, fys = np.concatenate([fx_l, fx_r], 1), np.concatenate([fy_l, fy_r], 1)  # (N, Pf)
+    ix, iy = _grid(inner, *interior_samples)  # (N, Pi)
+    with np.errstate(invalid="ignore"):
+        free = _lookup(d, fxs, fys) > (d_c[:, None] + collision_margin)  # NaN compares False: not free
+        s_c = free.mean(axis=1) if n else np.zeros(0)
+        occupied = _lookup(d, ix, iy) < (support_depth_at(support, ix, iy, (h, w)) - support_tolerance)
+        s_o = occupied.mean(axis=1) if n else np.zeros(0)
+        s_h = np.abs(d_c - d_s) / np.abs(d_s)
+    return s_c, s_o, s_h
+
+
+def _reasons(
+    finite: np.ndarray, inside: np.ndarray, has_depth: np.ndarray, d_s: np.ndarray, too_wide: np.ndarray
+) -> np.ndarray:
+    """(N,) object array: ``""`` or the first of :data:`REASONS` that applies."""
+    reason = np.full(len(finite), "", dtype=object)
+    no_support = ~(np.isfinite(d_s) & (d_s > 0))
+    for cond, why in (
+        (too_wide, REASONS[4]),
+        (no_support, REASONS[3]),
+        (~has_depth, REASONS[2]),
+        (~inside, REASONS[1]),
+        (~finite, REASONS[0]),
+    ):
+        reason[cond] = why  # later assignments win: the first reason of REASONS that applies
+    return reason
+
+
 def score_grasps(
     depth: npt.ArrayLike,
     grasps: npt.ArrayLike,
@@ -579,34 +430,24 @@ def score_grasps(
     fw, fd = np.nan_to_num(fw), np.nan_to_num(fd)
     too_wide = gs[:, 2] > max_open
 
-    left, right, inner = _region_rects(gs, fw, fd)
-    fx_l, fy_l = _grid(left, *finger_samples)
-    fx_r, fy_r = _grid(right, *finger_samples)
-    fxs, fys = np.concatenate([fx_l, fx_r], 1), np.concatenate([fy_l, fy_r], 1)  # (N, Pf)
-    ix, iy = _grid(inner, *interior_samples)  # (N, Pi)
-
-    with np.errstate(invalid="ignore"):
-        d_f = _lookup(d, fxs, fys)
-        free = d_f > (d_c[:, None] + collision_margin)  # NaN compares False: not free
-        s_c = free.mean(axis=1) if n else np.zeros(0)
-        d_i = _lookup(d, ix, iy)
-        occupied = d_i < (support_depth_at(support, ix, iy, (h, w)) - support_tolerance)
-        s_o = occupied.mean(axis=1) if n else np.zeros(0)
-        s_h = np.abs(d_c - d_s) / np.abs(d_s)
+    s_c, s_o, s_h = _region_scores(
+        d,
+        gs,
+        fw,
+        fd,
+        d_c,
+        d_s,
+        support,
+        collision_margin,
+        support_tolerance,
+        finger_samples,
+        interior_samples,
+    )
     s_c = np.where(has_depth, s_c, np.nan)
     s_o = np.where(inside, s_o, np.nan)
     total = weights.collision * s_c + weights.occupancy * s_o + weights.height * s_h
 
-    reason = np.full(n, "", dtype=object)
-    no_support = ~(np.isfinite(d_s) & (d_s > 0))
-    for cond, why in (
-        (too_wide, REASONS[4]),
-        (no_support, REASONS[3]),
-        (~has_depth, REASONS[2]),
-        (~inside, REASONS[1]),
-        (~finite, REASONS[0]),
-    ):
-        reason[cond] = why  # later assignments win: the first reason of REASONS that applies
+    reason = _reasons(finite, inside, has_depth, d_s, too_wide)
     valid = reason == ""
     key = np.where(valid & np.isfinite(total), total, -np.inf)
     ranking = np.lexsort((np.arange(n), -key, ~valid)).astype(np.int64)
