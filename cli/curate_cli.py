@@ -339,8 +339,27 @@ def _print_queue(queue: list[Any], store: str) -> None:
     "without any UI. Bad lines are reported with their line number and skipped (exit 1); a key on two rows "
     "records neither. At most 64 MB.",
 )
+@click.option(
+    "--overlap",
+    default=0.0,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Share of the images shown to two reviewers (for --stats' agreement): chosen per image from "
+    "its key alone, so every reviewer must be given the same value.",
+)
 @click.option("--list", "list_queue", is_flag=True, help="Print the pending queue and exit.")
-@click.option("--json", "as_json", is_flag=True, help="With --list or --apply: print JSON.")
+@click.option(
+    "--stats",
+    is_flag=True,
+    help="Print the team's numbers and exit: per reviewer decided / kept / rejected and images per "
+    "minute, agreement on the images two reviewers saw (raw and Cohen's kappa), the conflicting images.",
+)
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="With --list, --apply or --stats: print JSON (--stats: schemas/review-stats.schema.json).",
+)
 def review(
     jacquard_store: str,
     viewer: str,
@@ -352,7 +371,9 @@ def review(
     keep_above: float,
     drop_below: float,
     apply_csv_path: str | None,
+    overlap: float,
     list_queue: bool,
+    stats: bool,
     as_json: bool,
 ) -> None:
     """Review the images whose ratio is between the thresholds (0.2 .. 0.8 by default), one at a time.
@@ -361,12 +382,22 @@ def review(
     the object, a text panel) under review/<key>/; then type keep, reject (and a reason: one_sided,
     implausible, sparse, orientation_dependent or free text), skip, undo or quit. Every decision is
     written to JACQUARD_STORE.review.jsonl at once (fsync'd), so a later review continues where
-    this one stopped, and 'gkdata build-ajd' applies them. One reviewer at a time per store.
+    this one stopped, and 'gkdata build-ajd' applies them.
+
+    A team reviews one store at once: each runs 'gkdata review STORE --reviewer NAME' (one
+    process per name; a second one with the same name is refused). Each is shown the next image
+    nobody else holds; the claim lapses when its holder quits or dies (even kill -9), and the image
+    goes back to the queue. Conflicts: the majority of the reviewers' votes decides; a tie (one
+    keep, one reject) is held out of the AJD as pending, and shown to a further reviewer, whose
+    vote settles it. build-ajd records who decided each image.
     """
     from gkdata.curation import CurationError, ReviewUsageError, check_reviewer, default_reviewer, load_review
 
-    if apply_csv_path and list_queue:
-        _fail("give --apply or --list, not both", EXIT_USAGE)
+    if sum(map(bool, (apply_csv_path, list_queue, stats))) > 1:
+        _fail("give one of --apply, --list and --stats", EXIT_USAGE)
+    if stats:
+        _review_stats(jacquard_store, as_json)
+        return
     guard_outputs(
         "gkdata",
         [("--rrd", rrd if viewer == "save" else None)],
@@ -378,7 +409,14 @@ def review(
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
     try:
-        decisions, queue, state = load_review(jacquard_store, order, keep_above, drop_below)
+        decisions, queue, state = load_review(
+            jacquard_store,
+            order,
+            keep_above,
+            drop_below,
+            reviewer=name if (reviewer is not None or overlap or not list_queue) else None,
+            overlap=overlap,
+        )
     except ReviewUsageError as exc:
         _fail(str(exc), EXIT_USAGE)
     except CurationError as exc:
@@ -393,8 +431,68 @@ def review(
         click.echo(f"{jacquard_store}: nothing pending review")
     else:
         _review_session(
-            jacquard_store, queue, name, viewer=viewer, rrd=rrd, web_port=web_port, grpc_port=grpc_port
+            jacquard_store,
+            queue,
+            name,
+            viewer=viewer,
+            rrd=rrd,
+            web_port=web_port,
+            grpc_port=grpc_port,
+            overlap=overlap,
         )
+
+
+def _review_stats(store: str, as_json: bool) -> None:
+    from gkdata.curation import JournalError, review_stats
+
+    try:
+        s = review_stats(store)
+    except JournalError as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        _print_json(s)
+    else:
+        _print_stats(s)
+
+
+def _share(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _print_stats(s: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    t = Table(title=f"review of {s['store']} ({s['entries']} journal lines)")
+    for col in ("reviewer", "decided", "kept", "rejected", "skipped", "undone", "images / min"):
+        t.add_column(col)
+    for r in s["reviewers"]:
+        rate = "-" if r["images_per_minute"] is None else f"{r['images_per_minute']:.1f}"
+        t.add_row(
+            r["reviewer"], *(str(r[k]) for k in ("decided", "kept", "rejected", "skipped", "undone")), rate
+        )
+    console.print(t)
+    o = s["overlap"]
+    console.print(
+        f"overlap: {o['images']} images seen by two or more; agreement {_share(o['agreement'])}, "
+        f"Cohen's kappa {_share(o['kappa'])}",
+        markup=False,
+        highlight=False,
+    )
+    for pr in o["pairs"]:
+        console.print(
+            f"  {pr['reviewers'][0]} / {pr['reviewers'][1]}: {pr['images']} images, agreement "
+            f"{_share(pr['agreement'])}, kappa {_share(pr['kappa'])}",
+            markup=False,
+            highlight=False,
+        )
+    console.print(f"conflicts: {len(s['conflicts'])} ({s['open_conflicts']} open)", markup=False)
+    for c in s["conflicts"]:
+        votes = ", ".join(f"{k} {v}" for k, v in c["votes"].items())
+        state = f"settled: {c['decision']}" if c["settled"] else "open: pending until a further vote"
+        console.print(f"  {c['key']}: {votes} ({state})", markup=False, highlight=False)
+    console.print(f"rule: {s['rule']}", markup=False, highlight=False)
 
 
 def _review_list(store: str, queue: list[Any], as_json: bool) -> None:

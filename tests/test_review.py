@@ -432,10 +432,15 @@ def test_list_json_is_the_queue(store: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def test_second_reviewer_is_refused(store: Path, tmp_path: Path) -> None:
-    with JournalWriter(store, reviewer="ana"):
-        with pytest.raises(JournalLockedError, match="being reviewed by 'ana'"):
-            JournalWriter(store, reviewer="bo")
+def test_same_reviewer_twice_is_refused_others_review_beside(store: Path, tmp_path: Path) -> None:
+    """Two processes under one reviewer name are refused (the second names the first's pid and
+    host); another name reviews the same store at the same time, into the same journal."""
+    first = queue_keys(store)[0]
+    with JournalWriter(store, reviewer="ana") as ana:
+        with pytest.raises(
+            JournalLockedError, match=f"being reviewed by 'ana' already \\(pid {os.getpid()} on "
+        ):
+            JournalWriter(store, reviewer="ana")
         res = invoke(
             [
                 "review",
@@ -445,22 +450,27 @@ def test_second_reviewer_is_refused(store: Path, tmp_path: Path) -> None:
                 "--rrd",
                 str(tmp_path / "a.rrd"),
                 "--reviewer",
-                "bo",
+                "ana",
                 *ALL_PENDING,
             ],
             input="k\n",
         )
         assert (
             res.exit_code == 3
-            and "being reviewed by 'ana'" in res.output
-            and "one reviewer at a time" in res.output
+            and "being reviewed by 'ana' already" in res.output
+            and "one process per reviewer name" in res.output
         )
         res = invoke(["review", str(store), "--apply", str(tmp_path / "none.csv")])
         assert res.exit_code == 2  # a missing CSV is a usage error before any lock
-    # released: a second reviewer may start now
-    first = queue_keys(store)[0]
-    with JournalWriter(store, reviewer="bo") as w:
-        w.record(first, "keep")
+        with JournalWriter(store, reviewer="bo") as bo:  # beside ana
+            bo.record(first, "keep")
+        ana.record(first, "reject", reason="sparse")
+        assert [(e.reviewer, e.decision) for e in ana.state.entries] == [("bo", "keep"), ("ana", "reject")]
+    st = read_journal(journal_path(store))
+    assert [(e.reviewer, e.decision, e.line) for e in st.entries] == [("bo", "keep", 2), ("ana", "reject", 3)]
+    # released: ana may start again
+    with JournalWriter(store, reviewer="ana") as w:
+        w.record(first, "undo")
     assert read_journal(journal_path(store)).effective[first].reviewer == "bo"
 
 
@@ -505,7 +515,7 @@ def test_kill_a_review_process_and_resume(store: Path, tmp_path: Path) -> None:
         )
         # while it runs, nobody else may review
         with pytest.raises(JournalLockedError, match="'ana'"):
-            JournalWriter(store, reviewer="bo")
+            JournalWriter(store, reviewer="ana")
         proc.stdin.write(b"r\n")  # a decision being typed: reason not yet given
         proc.stdin.flush()
         time.sleep(0.3)

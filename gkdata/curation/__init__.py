@@ -15,7 +15,9 @@ The modules, in the order the work flows (each imports only those above it)::
     resize     one letterbox affine for image, depths, mask and grasps (the AJD's square size)
     ajd        build_ajd: the AJD store written incrementally, never half-written; its report
     viewer     the review's pictures in rerun (file, native or web viewer)
-    review     a review session: queue, typed answers, a CSV of decisions, undo
+    claims     which reviewer holds which image (a flock per image; lapses when the holder dies)
+    review     a review session: the reviewer's queue, claims, typed answers, a CSV, undo
+    team       --stats: per reviewer numbers, agreement (raw, Cohen's kappa), conflicts
 
 Dependencies: numpy, OpenCV and shapely; rerun inside the functions that log to it.
 """
@@ -23,6 +25,7 @@ Dependencies: numpy, OpenCV and shapely; rerun inside the functions that log to 
 from __future__ import annotations
 
 from .ajd import REPORT_FORMAT, REPORT_VERSION, build_ajd, decisions_csv, report_json
+from .claims import in_overlap, try_claim
 from .decisions import (
     PENDING_MODES,
     RULE_DECISIONS,
@@ -49,6 +52,8 @@ from .journal import (
     lock_path,
     read_journal,
     replay,
+    reviewer_lock_path,
+    settle,
     utc_now,
 )
 from .ratio import (
@@ -70,12 +75,16 @@ from .review import (
     apply_csv,
     default_reviewer,
     load_review,
+    needs_vote,
     parse_action,
     parse_reason,
     queue_listing,
     read_decisions_csv,
+    reviewer_queue,
     run_review,
+    votes_needed,
 )
+from .team import CONFLICT_RULE, cohen_kappa, review_stats, stats_of
 from .viewer import ReviewViewer, log_review_context, log_review_item, open_review_viewer, review_paths
 
 __all__ = [
@@ -145,4 +154,17 @@ __all__ = [
     "apply_csv",
     "queue_listing",
     "run_review",
+    "reviewer_queue",
+    "needs_vote",
+    "votes_needed",
+    # claims
+    "try_claim",
+    "in_overlap",
+    # team
+    "CONFLICT_RULE",
+    "cohen_kappa",
+    "review_stats",
+    "stats_of",
+    "settle",
+    "reviewer_lock_path",
 ]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import time
 from collections import Counter
@@ -23,7 +24,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from gkdata.store import Store
 
 REPORT_FORMAT = "gkdata-ajd-report"
-REPORT_VERSION = "1.0"
+REPORT_VERSION = "1.1"
 
 
 def _sample_attr(store: Store, key: str, name: str) -> str | None:
@@ -78,6 +79,7 @@ def _report(
         "in_output": len(selected),
         "dropped_by_reason": dict(sorted(by_reason.items())),
         "decided_by": dict(sorted(Counter(d.origin for d in decisions).items())),
+        "conflicts": sum(d.decision == "pending" and d.reason == "conflict" for d in decisions),
         "ratio_histogram": ratio_histogram([d.ratio for d in decisions if d.ratio is not None]),
         "grasps": {
             "total": total,
@@ -186,6 +188,7 @@ def _build_ajd(
         )
         if not up_to_date:
             derived_attrs = {
+                "votes": _votes_json(decisions, jstate),
                 "params": asdict(params),
                 "build": build,
                 "source": src_path.name,
@@ -238,6 +241,16 @@ def _plan(
     )
     unchanged = sum(1 for d in selected if reuse[d.key] and old_extra.get(d.key) == _extra_of(d))
     return reuse, up_to_date, unchanged
+
+
+def _votes_json(decisions: Sequence[Decision], jstate: JournalState) -> list[str]:
+    """Per image (in ``decisions``' order) the reviewers' votes in force as JSON text,
+    ``{"ana": "keep", "bo": "reject"}`` (``{}`` without votes): who decided, kept in the AJD store."""
+    out = []
+    for d in decisions:
+        v = jstate.votes.get(d.key, {})
+        out.append(json.dumps({r: e.decision for r, e in v.items() if e.decision in ("keep", "reject")}))
+    return out
 
 
 def _journal_summary(jstate: JournalState, keys: set[str]) -> dict[str, Any]:
@@ -330,12 +343,14 @@ def _write_ajd(
     ``/derived/curation``; the report."""
     from gkdata.store import StoreBuilder
 
+    votes = derived_attrs.pop("votes")
     curation_arrays = {
         "keys": np.asarray([d.key for d in decisions], dtype=object),
         "ratio": np.asarray([np.nan if d.ratio is None else d.ratio for d in decisions], np.float64),
         "grasps": np.asarray([d.grasps for d in decisions], np.int64),
         "decision": np.asarray([d.decision for d in decisions], dtype=object),
         "origin": np.asarray([d.origin for d in decisions], dtype=object),
+        "votes": np.asarray(votes, dtype=object),
     }
     with StoreBuilder(
         out_path, source="ajd", codec=str(store.h5.attrs.get("codec", "gzip")), creator="gkdata build-ajd"

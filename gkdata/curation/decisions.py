@@ -4,6 +4,11 @@
 ``pending`` otherwise (the thresholds themselves are pending). A reviewer's ``keep`` or ``reject``
 in the journal overrides the rule (origin: the reviewer's name); ``skip`` leaves the rule decision
 in force. Images without a ratio cannot be kept by a reviewer.
+
+Several reviewers (:func:`gkdata.curation.journal.settle`): their keeps and rejects are votes and
+the majority decides (origin: the winning voters, ``"ana,cy"``). A tie is a conflict: the image
+is ``pending`` (reason ``conflict``, origin the tied reviewers), whatever the rule says, until a
+further reviewer's vote settles it; ``build-ajd --pending include`` puts such images in the AJD.
 """
 
 from __future__ import annotations
@@ -72,7 +77,8 @@ class Decision:
         rule: what the ratio rules alone decide.
         reason: why it was dropped: a :data:`DROP_REASONS` entry, ``ratio_below`` (rule), or the
             reviewer's reason; None otherwise (a reviewer's keep may carry a note).
-        reviewed: the journal's effective decision for the key (``keep``, ``reject``, ``skip``) or None.
+        reviewed: the journal's effective decision for the key (``keep``, ``reject``, ``skip``,
+            ``conflict``) or None.
     """
 
     key: str
@@ -123,6 +129,8 @@ def decide(
             out.append(Decision(key, r, n, "keep", e.reviewer, rule, e.reason, reviewed))
         elif e is not None and e.decision == "reject":
             out.append(Decision(key, r, n, "drop", e.reviewer, rule, e.reason, reviewed))
+        elif e is not None and e.decision == "conflict":  # tied reviewers: held out until settled
+            out.append(Decision(key, r, n, "pending", e.reviewer, rule, "conflict", reviewed))
         else:
             out.append(
                 Decision(key, r, n, rule, "rule", rule, "ratio_below" if rule == "drop" else None, reviewed)

@@ -18,28 +18,37 @@ failure kinds (:data:`REASONS`: ``one_sided``, ``implausible``, ``sparse``,
 ``orientation_dependent``) or free text; it is required for ``reject`` and ``null`` otherwise
 allowed. ``time`` is UTC, ISO 8601 with a ``Z``.
 
-Append-only and crash-safe: each decision is written with one ``write`` on an ``O_APPEND`` file
-descriptor and ``fsync``'d before :meth:`JournalWriter.record` returns, so a kill at any moment
-loses at most the decision being typed. A truncated last line (a kill in the middle of a write)
-is ignored on reading and reported in :attr:`JournalState.truncated`; the next writer cuts it off
-before appending. A malformed line anywhere else is an error naming the file and line.
+Append-only and crash-safe, with several writers at once: each decision is written with one
+``write`` on an ``O_APPEND`` file descriptor and ``fsync``'d before :meth:`JournalWriter.record`
+returns, under an exclusive ``flock`` on ``<store>.review.lock`` held only for that append (so
+several reviewers' processes append whole lines, one at a time). A kill at any moment loses at
+most the decision being typed. A truncated last line (a kill in the middle of a write) is ignored
+on reading and reported in :attr:`JournalState.truncated`; the next writer cuts it off, under the
+same lock, before appending. A malformed line anywhere else is an error naming the file and line.
 
-One writer at a time: :class:`JournalWriter` takes an exclusive ``flock`` on the lock file and
-refuses, naming the reviewer and process that hold it, when somebody else is reviewing the store.
+One process per reviewer name: :class:`JournalWriter` takes an exclusive ``flock`` on
+``<store>.review.claims/reviewer-<name>.lock`` and refuses, naming the process and host that hold
+it, a second process with the same name; different names review at the same time (each image is
+claimed by one of them at a time: :mod:`gkdata.curation.claims`).
 
-Effective decisions (:func:`replay`): per key, the last decision wins, whoever made it; an
-``undo`` by reviewer R removes R's most recent not yet undone decision on that key (so the
-decision before it, possibly another reviewer's, is in force again).
+Decision in force per key (:func:`replay`, :func:`settle`): per reviewer, that reviewer's last
+decision on the key (an ``undo`` by reviewer R removes R's most recent not yet undone decision on
+that key). The reviewers' keeps and rejects are votes; the majority settles the key, and the
+settled entry names the reviewers who voted for it (``"ana,cy"``). A tie (one keep, one reject)
+is a *conflict*: it settles nothing (the key stays pending, held out of the AJD by default) until
+a further reviewer's vote breaks it. A skip is no vote: it is in force only while nobody voted.
+With one reviewer this is that reviewer's last decision, as before.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import fcntl
 import json
 import os
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +65,9 @@ __all__ = [
     "JournalWriter",
     "journal_path",
     "lock_path",
+    "reviewer_lock_path",
+    "host_name",
+    "settle",
     "read_journal",
     "replay",
     "check_reviewer",
@@ -138,10 +150,12 @@ class JournalState:
         path: the journal file.
         header: the header object (None for a missing or empty file).
         entries: every decision line in file order (undo lines included).
-        effective: ``key -> entry`` in force (keep, reject or skip) after replaying undos.
+        effective: ``key -> entry`` in force after replaying undos (:func:`settle`: keep,
+            reject, skip, or a synthetic ``conflict`` entry naming the tied reviewers).
         history: ``reviewer -> keys`` of that reviewer's decisions still in force-able order
             (most recent last): what the reviewer's next ``undo`` takes back, from the end.
         truncated: a description of an ignored truncated last line, or None.
+        votes: ``key -> reviewer -> entry``: each reviewer's decision in force on the key.
     """
 
     path: Path
@@ -151,6 +165,12 @@ class JournalState:
     history: dict[str, list[str]] = field(default_factory=dict)
     truncated: str | None = None
     valid_bytes: int = 0
+    votes: dict[str, dict[str, JournalEntry]] = field(default_factory=dict)
+
+    def replay(self) -> None:
+        """Recompute :attr:`effective`, :attr:`history` and :attr:`votes` from :attr:`entries`."""
+        self.votes, self.history = _per_reviewer(self.entries)
+        self.effective = {k: e for k, v in self.votes.items() if (e := settle(v)) is not None}
 
 
 def _check_store_name(header: dict[str, Any], path: Path, where: str) -> None:
@@ -199,35 +219,68 @@ def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
     return JournalEntry(obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line)
 
 
-def replay(entries: Iterable[JournalEntry]) -> tuple[dict[str, JournalEntry], dict[str, list[str]]]:
-    """Effective decision per key and per-reviewer undo history from decision lines in order.
-
-    Per key a stack of decisions; keep/reject/skip push, ``undo`` by reviewer R removes R's most
-    recent decision on that key from the stack (an undo with nothing to take back is ignored).
-    The effective decision is the top of the stack.
-
-    Returns:
-        ``(effective, history)``: ``key -> JournalEntry`` and ``reviewer -> [key, ...]`` (keys of
-        that reviewer's decisions still on a stack, oldest first).
-    """
-    stacks: dict[str, list[JournalEntry]] = {}
+def _per_reviewer(
+    entries: Iterable[JournalEntry],
+) -> tuple[dict[str, dict[str, JournalEntry]], dict[str, list[str]]]:
+    """``(votes, history)``: per key and reviewer the decision in force (the top of that reviewer's
+    stack of decisions on the key; ``undo`` pops it), and per reviewer the keys of their decisions
+    still on a stack, oldest first (what their next undo takes back, from the end)."""
+    stacks: dict[str, dict[str, list[JournalEntry]]] = {}
     history: dict[str, list[str]] = {}
     for e in entries:
-        stack = stacks.setdefault(e.key, [])
+        stack = stacks.setdefault(e.key, {}).setdefault(e.reviewer, [])
         if e.decision == "undo":
-            for i in range(len(stack) - 1, -1, -1):
-                if stack[i].reviewer == e.reviewer:
-                    del stack[i]
-                    keys = history.get(e.reviewer, [])
-                    for j in range(len(keys) - 1, -1, -1):
-                        if keys[j] == e.key:
-                            del keys[j]
-                            break
-                    break
+            if stack:
+                stack.pop()
+                keys = history.get(e.reviewer, [])
+                for j in range(len(keys) - 1, -1, -1):
+                    if keys[j] == e.key:
+                        del keys[j]
+                        break
         else:
             stack.append(e)
             history.setdefault(e.reviewer, []).append(e.key)
-    effective = {k: s[-1] for k, s in stacks.items() if s}
+    votes = {k: {r: s[-1] for r, s in by.items() if s} for k, by in stacks.items()}
+    return {k: v for k, v in votes.items() if v}, history
+
+
+def settle(decisions: dict[str, JournalEntry]) -> JournalEntry | None:
+    """The entry in force for one key from each reviewer's decision on it (``reviewer -> entry``).
+
+    The keeps and rejects are votes: the majority wins, and the entry returned carries the winning
+    decision, the winning voters' names joined by ``,`` in the order they voted, and the last
+    winning vote's time, reason and line. A tie is a ``conflict`` entry (decision ``conflict``,
+    every voter named, no reason). Without votes: the latest skip, or None.
+    """
+    ordered = sorted(decisions.values(), key=lambda e: e.line)
+    votes = [e for e in ordered if e.decision in ("keep", "reject")]
+    if not votes:
+        skips = [e for e in ordered if e.decision == "skip"]
+        return skips[-1] if skips else None
+    keeps = sum(e.decision == "keep" for e in votes)
+    rejects = len(votes) - keeps
+    if keeps == rejects:
+        last = votes[-1]
+        return JournalEntry(
+            last.key, "conflict", ",".join(e.reviewer for e in votes), last.time, None, last.line
+        )
+    won = [e for e in votes if e.decision == ("keep" if keeps > rejects else "reject")]
+    last = won[-1]
+    return JournalEntry(
+        last.key, last.decision, ",".join(e.reviewer for e in won), last.time, last.reason, last.line
+    )
+
+
+def replay(entries: Iterable[JournalEntry]) -> tuple[dict[str, JournalEntry], dict[str, list[str]]]:
+    """Entry in force per key (:func:`settle` over each reviewer's last decision) and
+    per-reviewer undo history from decision lines in order.
+
+    Returns:
+        ``(effective, history)``: ``key -> JournalEntry`` and ``reviewer -> [key, ...]`` (keys of
+        that reviewer's decisions still in force, oldest first).
+    """
+    votes, history = _per_reviewer(entries)
+    effective = {k: e for k, v in votes.items() if (e := settle(v)) is not None}
     return effective, history
 
 
@@ -246,8 +299,19 @@ def read_journal(path: str | os.PathLike[str]) -> JournalState:
         return state
     except OSError as exc:
         raise JournalError(f"{path}: cannot read the review journal ({exc.strerror or exc})") from None
+    _parse_into(state, data, 0)
+    return state
+
+
+def _parse_into(state: JournalState, data: bytes, offset: int) -> int:
+    """Parse the complete lines of ``data`` (the journal's bytes from ``offset`` on, which is
+    ``state.valid_bytes``) into ``state`` and replay it; returns the number of new entries. A last
+    line without its newline, or that does not parse, is left (``state.truncated``)."""
+    path = state.path
     pos = 0
-    lineno = 0
+    lineno = (0 if state.header is None else 1) + len(state.entries)
+    new = 0
+    state.truncated = None
     while pos < len(data):
         end = data.find(b"\n", pos)
         lineno += 1
@@ -269,24 +333,41 @@ def read_journal(path: str | os.PathLike[str]) -> JournalState:
             _check_store_name(state.header, path, where)
         else:
             state.entries.append(_parse_entry(obj, where, lineno))
+            new += 1
         pos = end + 1
-        state.valid_bytes = pos
+        state.valid_bytes = offset + pos
     if state.header is None and state.entries:
         raise JournalError(f"{path}: no header line")
-    state.effective, state.history = replay(state.entries)
-    return state
+    state.replay()
+    return new
+
+
+def reviewer_lock_path(store_path: str | os.PathLike[str], reviewer: str) -> Path:
+    """``<store>.review.claims/reviewer-<name>.lock``: held by the one process reviewing as ``name``."""
+    p = Path(store_path)
+    return p.with_name(p.name + ".review.claims") / f"reviewer-{reviewer}.lock"
+
+
+def host_name() -> str:
+    """This machine's name (in lock files, so a refusal says where the holder runs)."""
+    import socket
+
+    return socket.gethostname()
 
 
 class JournalWriter:
-    """Exclusive, append-only writer of a store's journal (a context manager).
+    """Append-only writer of a store's journal for one reviewer (a context manager); several
+    writers with different reviewer names may append to one journal at once.
 
-    Opening takes an exclusive non-blocking ``flock`` on ``<store>.review.lock`` (raising
-    :class:`JournalLockedError`, with who holds it, when taken), cuts a truncated last line off,
-    and writes the header when the journal is new. :meth:`record` appends one decision, fsync'd.
+    Opening takes an exclusive non-blocking ``flock`` on :func:`reviewer_lock_path` (raising
+    :class:`JournalLockedError`, with the process and host that hold it, when another process
+    reviews under the same name); then, under the journal's append lock, cuts a truncated last
+    line off and writes the header when the journal is new. :meth:`record` appends one decision
+    under the append lock, fsync'd, after reading what other writers appended (:meth:`refresh`).
 
     Args:
         store_path: the store being reviewed; the journal is :func:`journal_path` of it.
-        reviewer: who holds the lock (shown to a second reviewer who is refused).
+        reviewer: the name this process reviews as (shown to a second process with that name).
     """
 
     def __init__(self, store_path: str | os.PathLike[str], *, reviewer: str):
@@ -294,36 +375,39 @@ class JournalWriter:
         self.path = journal_path(store_path)
         self.reviewer = check_reviewer(reviewer)
         self._fd: int | None = None
-        self._lock_fd: int | None = self._acquire_lock(lock_path(store_path), self.store_path)
+        self._append_fd: int | None = None
+        self._lock_fd: int | None = self._acquire_reviewer_lock()
         try:
             self._write_lock_info()
-            self.state = read_journal(self.path)
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-            if self.state.truncated is not None:
-                os.ftruncate(self._fd, self.state.valid_bytes)
-                os.fsync(self._fd)
-            if self.state.header is None:
-                if self.state.valid_bytes == 0:
-                    os.ftruncate(self._fd, 0)
-                header = {
-                    "format": JOURNAL_FORMAT,
-                    "format_version": JOURNAL_VERSION,
-                    "store": self.store_path.name,
-                    "created": utc_now(),
-                }
-                self._append(header)
-                self.state.header = header
-            self._lines = self._count_lines()
+            self._append_fd = self._open_lock_file(lock_path(store_path))
+            self._fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+            self.state = JournalState(self.path)
+            with self._appending():
+                if self.state.header is None:
+                    header = {
+                        "format": JOURNAL_FORMAT,
+                        "format_version": JOURNAL_VERSION,
+                        "store": self.store_path.name,
+                        "created": utc_now(),
+                    }
+                    self._append(header)
+                    self.state.header = header
+                    self.state.valid_bytes = os.fstat(self._fd).st_size
         except BaseException:
             self._release()
             raise
 
     @staticmethod
-    def _acquire_lock(path: Path, store: Path) -> int:
+    def _open_lock_file(path: Path) -> int:
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            path.parent.mkdir(exist_ok=True)
+            return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
             raise JournalError(f"{path}: cannot open the review lock file ({exc.strerror or exc})") from None
+
+    def _acquire_reviewer_lock(self) -> int:
+        path = reviewer_lock_path(self.store_path, self.reviewer)
+        fd = self._open_lock_file(path)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -334,22 +418,45 @@ class JournalWriter:
             who = ""
             try:
                 info = json.loads(holder)
-                who = f" by {info.get('reviewer')!r} (pid {info.get('pid')}, since {info.get('since')})"
+                who = f" (pid {info.get('pid')} on {info.get('host')}, since {info.get('since')})"
             except ValueError:
                 pass
             raise JournalLockedError(
-                f"{store}: the store is being reviewed{who}; one reviewer at a time (lock {path})"
+                f"{self.store_path}: the store is being reviewed by {self.reviewer!r} already{who}; "
+                f"one process per reviewer name: give another --reviewer (lock {path})"
             ) from None
         return fd
 
     def _write_lock_info(self) -> None:
         assert self._lock_fd is not None
-        info = json.dumps({"reviewer": self.reviewer, "pid": os.getpid(), "since": utc_now()}).encode()
+        info = {"reviewer": self.reviewer, "pid": os.getpid(), "host": host_name(), "since": utc_now()}
         os.ftruncate(self._lock_fd, 0)
-        os.pwrite(self._lock_fd, info, 0)
+        os.pwrite(self._lock_fd, json.dumps(info).encode(), 0)
 
-    def _count_lines(self) -> int:
-        return 1 + len(self.state.entries)
+    def refresh(self) -> int:
+        """Read what other writers appended since the last look; returns how many new entries."""
+        if self._fd is None:
+            raise JournalError(f"{self.path}: the journal writer is closed")
+        size = os.fstat(self._fd).st_size
+        if size < self.state.valid_bytes:  # cut below what was read: only a foreign rewrite does that
+            raise JournalError(f"{self.path}: the journal shrank while being reviewed; it was rewritten")
+        data = os.pread(self._fd, size - self.state.valid_bytes, self.state.valid_bytes)
+        return _parse_into(self.state, data, self.state.valid_bytes)
+
+    @contextlib.contextmanager
+    def _appending(self) -> Iterator[None]:
+        """The journal's append lock held: caught up with the other writers, a torn last line cut."""
+        assert self._append_fd is not None and self._fd is not None
+        fcntl.flock(self._append_fd, fcntl.LOCK_EX)
+        try:
+            self.refresh()
+            if self.state.truncated is not None:
+                os.ftruncate(self._fd, self.state.valid_bytes)
+                os.fsync(self._fd)
+                self.state.truncated = None
+            yield
+        finally:
+            fcntl.flock(self._append_fd, fcntl.LOCK_UN)
 
     def _append(self, obj: dict[str, Any]) -> None:
         data = (json.dumps(obj, ensure_ascii=False, separators=(", ", ": ")) + "\n").encode("utf-8")
@@ -382,17 +489,21 @@ class JournalWriter:
         reason = reason.strip() if reason else None
         if reason is not None and ("\n" in reason or "\r" in reason):
             raise ValueError("a reason is one line of text")
-        self._lines += 1
-        entry = JournalEntry(key, decision, reviewer, utc_now(), reason, self._lines)
-        self._append(entry.to_json())
-        self.state.entries.append(entry)
-        self.state.effective, self.state.history = replay(self.state.entries)
+        with self._appending():
+            entry = JournalEntry(key, decision, reviewer, utc_now(), reason, 2 + len(self.state.entries))
+            self._append(entry.to_json())
+            self.state.entries.append(entry)
+            self.state.valid_bytes = os.fstat(self._fd).st_size if self._fd is not None else 0
+            self.state.replay()
         return entry
 
     def _release(self) -> None:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+        if self._append_fd is not None:
+            os.close(self._append_fd)
+            self._append_fd = None
         if self._lock_fd is not None:
             try:
                 os.ftruncate(self._lock_fd, 0)

@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import csv
 import os
+import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from .claims import in_overlap, try_claim
 from .decisions import CurationError, CurationParams, Decision, decide, review_queue
 from .journal import (
     REASONS,
@@ -51,6 +53,9 @@ __all__ = [
     "apply_csv",
     "queue_listing",
     "run_review",
+    "reviewer_queue",
+    "needs_vote",
+    "votes_needed",
 ]
 
 #: What a typed answer means (the prompt's letters and words).
@@ -85,10 +90,17 @@ def default_reviewer() -> str:
 
 
 def load_review(
-    store: str | os.PathLike[str], order: str, keep_above: float, drop_below: float
+    store: str | os.PathLike[str],
+    order: str,
+    keep_above: float,
+    drop_below: float,
+    *,
+    reviewer: str | None = None,
+    overlap: float = 0.0,
 ) -> tuple[list[Decision], list[Decision], JournalState]:
     """(all decisions, review queue, journal state) of ``store`` for the rule band
-    ``drop_below .. keep_above``.
+    ``drop_below .. keep_above``. With ``reviewer``, the queue is that reviewer's
+    (:func:`reviewer_queue`: what still needs their vote, ``overlap`` of the images needing two).
 
     Raises:
         ReviewUsageError: thresholds that do not make a band.
@@ -107,8 +119,46 @@ def load_review(
         raise CurationError(str(exc)) from None
     except OSError as exc:  # a full disk while caching the ratios: the store is left as it was
         raise CurationError(f"{store}: could not cache the ratios ({exc.strerror or exc})") from None
+    if not 0.0 <= overlap <= 1.0:
+        raise ReviewUsageError(f"--overlap must be a share within 0..1, got {overlap}")
     decisions = decide(table, params, state.effective)
-    return decisions, review_queue(decisions, order=order), state
+    if reviewer is None:
+        return decisions, review_queue(decisions, order=order), state
+    return decisions, reviewer_queue(decisions, state, reviewer, overlap=overlap, order=order), state
+
+
+def votes_needed(key: str, overlap: float) -> int:
+    """Votes (keeps and rejects of distinct reviewers) an image needs: 2 for the share ``overlap``
+    of the images (:func:`gkdata.curation.claims.in_overlap`), 1 for the rest."""
+    return 2 if in_overlap(key, overlap) else 1
+
+
+def needs_vote(key: str, state: JournalState, reviewer: str, *, overlap: float) -> bool:
+    """Does image ``key`` still need ``reviewer``'s vote? Not when they voted on it; otherwise when
+    it has fewer votes than :func:`votes_needed`, or its votes are tied (a conflict: a further
+    reviewer settles it)."""
+    votes = [e for e in state.votes.get(key, {}).values() if e.decision in ("keep", "reject")]
+    if any(e.reviewer == reviewer for e in votes):
+        return False
+    keeps = sum(e.decision == "keep" for e in votes)
+    return len(votes) < votes_needed(key, overlap) or 2 * keeps == len(votes)
+
+
+def reviewer_queue(
+    decisions: Sequence[Decision],
+    state: JournalState,
+    reviewer: str,
+    *,
+    overlap: float = 0.0,
+    order: str = "ratio",
+) -> list[Decision]:
+    """The images of the rule band (``rule == "pending"``) that still need ``reviewer``'s vote
+    (:func:`needs_vote`), in :func:`~gkdata.curation.decisions.review_queue`'s order (never-seen
+    first, skipped after; by ratio or key). With one reviewer and no overlap it is that queue."""
+    band = [d for d in decisions if d.rule == "pending" and d.ratio is not None]
+    mine = [d for d in band if needs_vote(d.key, state, reviewer, overlap=overlap)]
+    as_pending = [replace(d, decision="pending") for d in mine]
+    return review_queue(as_pending, order=order)
 
 
 def parse_action(text: str) -> str | None:
@@ -263,11 +313,20 @@ def run_review(
     rrd: str | None = None,
     web_port: int = 9090,
     grpc_port: int = 9876,
+    overlap: float = 0.0,
+    poll: float = 0.25,
 ) -> ReviewSummary:
-    """One review session over ``queue``: each image logged to the viewer (:mod:`.viewer`), the
-    answer taken from ``ask`` and recorded through ``writer`` at once (fsync'd), until the queue
-    is done or the answer is ``quit``. ``undo`` takes back the writer's reviewer's last decision
-    (of this session: its image comes back next; of an earlier one: pending again next time).
+    """One review session over ``queue`` (:func:`reviewer_queue`), alone or beside other
+    reviewers' sessions on the same store.
+
+    Each step claims the next image of the queue that still needs this reviewer's vote and that no
+    other session holds (:mod:`gkdata.curation.claims`), checks under the claim (after reading
+    what the others recorded) that it still needs the vote, logs it to the viewer, takes the
+    answer from ``ask`` and records it through ``writer`` (fsync'd) before giving the claim back.
+    When every image left is held by others, it waits (polling every ``poll`` s) until they are
+    decided or given back. ``undo`` takes back the reviewer's last decision (of this session: its
+    image comes next; of an earlier one: pending again next time). Ends when nothing needs this
+    reviewer's vote, on ``quit``, or on Ctrl-C.
 
     Raises:
         CurationError: the store cannot be opened, or the viewer not started.
@@ -296,7 +355,8 @@ def run_review(
     if v.url:
         say(f"rerun web viewer (this machine only): {v.url}", True)
     try:
-        summary = _review_loop(store, writer, queue, v, ask=ask, say=say)
+        session = _Session(store_path, store, writer, queue, v, ask=ask, say=say, overlap=overlap, poll=poll)
+        summary = session.run()
     finally:
         v.close()
         store.close()
@@ -306,65 +366,131 @@ def run_review(
     return summary
 
 
-def _review_loop(
-    store: Any, writer: JournalWriter, queue: Sequence[Decision], v: Any, *, ask: Ask, say: Say
-) -> ReviewSummary:
-    from .viewer import log_review_item
+class _Session:
+    """The state of one review session: the queue in order, the position shown, what this session
+    decided and passed (skipped), the image an undo brought back."""
 
-    total = len(queue)
-    by_key = {d.key: d for d in queue}
-    todo = [d.key for d in queue]  # what is left, in order
-    decided = undone = 0
-    pos = 0
-    while pos < len(todo):
-        key = todo[pos]
-        d = by_key[key]
-        log_review_item(v.rec, store[key], d, position=pos + 1, total=total)
-        v.rec.flush()
+    def __init__(
+        self,
+        store_path: str,
+        store: Any,
+        writer: JournalWriter,
+        queue: Sequence[Decision],
+        v: Any,
+        *,
+        ask: Ask,
+        say: Say,
+        overlap: float,
+        poll: float,
+    ):
+        self.store_path, self.store, self.writer, self.v = store_path, store, writer, v
+        self.ask, self.say, self.overlap, self.poll = ask, say, overlap, poll
+        self.by_key = {d.key: d for d in queue}
+        self.order = [d.key for d in queue]
+        self.total = len(queue)
+        self.pos = 0  # decisions of this session, less the ones undone
+        self.decided = self.undone = 0
+        self.passed: set[str] = set()  # skipped in this session: not shown again in it
+        self.mine: set[str] = set()  # decided (or skipped) in this session and not undone
+        self.again: str | None = None  # the image an undo brought back: shown next
+
+    def _open(self, key: str) -> bool:
+        return key not in self.passed and needs_vote(
+            key, self.writer.state, self.writer.reviewer, overlap=self.overlap
+        )
+
+    def _claim_next(self) -> tuple[Any, bool]:
+        """(a claim on the next image to show, or None; whether any image still needs this vote)."""
+        wanted = [k for k in self.order if self._open(k)]
+        if self.again is not None and self.again in wanted:
+            wanted.remove(self.again)
+            wanted.insert(0, self.again)
+        self.again = None
+        for key in wanted:
+            claim = try_claim(self.store_path, key, self.writer.reviewer)
+            if claim is None:
+                continue
+            self.writer.refresh()  # under the claim: what the others recorded until now
+            if self._open(key):
+                return claim, True
+            claim.release()
+        return None, bool(wanted)
+
+    def run(self) -> ReviewSummary:
+        waiting = False
+        try:
+            while True:
+                self.writer.refresh()
+                claim, more = self._claim_next()
+                if claim is None:
+                    if not more:
+                        break
+                    if not waiting:
+                        self.say(
+                            "  the images left are held by other reviewers: waiting (Ctrl-C stops)", False
+                        )
+                        waiting = True
+                    time.sleep(self.poll)
+                    continue
+                waiting = False
+                try:
+                    if not self._step(claim.key):
+                        break
+                finally:
+                    claim.release()
+        except KeyboardInterrupt:
+            self.say("", False)
+        left = sum(1 for k in self.order if self._open(k))
+        self.say(
+            f"{self.decided} decisions"
+            + (f" and {self.undone} undos" if self.undone else "")
+            + f" recorded in {self.writer.path}; "
+            f"{left} of {self.total} left" + ("; run review again to continue" if left else ""),
+            False,
+        )
+        return ReviewSummary(self.decided, self.undone, left, self.total, self.writer.path)
+
+    def _step(self, key: str) -> bool:
+        """Show the claimed image ``key`` and record the answer; False on quit."""
+        from .viewer import log_review_item
+
+        d = self.by_key[key]
+        log_review_item(self.v.rec, self.store[key], d, position=self.pos + 1, total=self.total)
+        self.v.rec.flush()
         ratio = "none" if d.ratio is None else f"{d.ratio:.3f}"
-        say(f"[{pos + 1} of {total}] {key}  ratio {ratio}  {d.grasps} grasps", False)
-        action, reason = ask(d, pos + 1, total)
+        self.say(f"[{self.pos + 1} of {self.total}] {key}  ratio {ratio}  {d.grasps} grasps", False)
+        action, reason = self.ask(d, self.pos + 1, self.total)
         if action == "quit":
-            break
+            return False
         if action == "undo":
-            back = _undo(writer, todo, pos, by_key, say)
-            if back is not None:
-                undone += 1
-                pos = back
-            continue
-        writer.record(key, action, reason=reason)
-        decided += 1
-        pos += 1
-    left = len(todo) - pos
-    say(
-        f"{decided} decisions" + (f" and {undone} undos" if undone else "") + f" recorded in {writer.path}; "
-        f"{left} of {total} left" + ("; run review again to continue" if left else ""),
-        False,
-    )
-    return ReviewSummary(decided, undone, left, total, writer.path)
+            last = _undo(self.writer, self.by_key, self.say)
+            if last is not None:
+                self.undone += 1
+                if last in self.mine:
+                    self.mine.discard(last)
+                    self.pos -= 1
+                if last in self.by_key:
+                    self.passed.discard(last)
+                    self.again = last
+            return True
+        self.writer.record(key, action, reason=reason)
+        self.decided += 1
+        self.pos += 1
+        self.mine.add(key)
+        if action == "skip":
+            self.passed.add(key)
+        return True
 
 
-def _undo(
-    writer: JournalWriter, todo: list[str], pos: int, by_key: dict[str, Decision], say: Say
-) -> int | None:
-    """Take back the reviewer's last decision; its image (when in this queue) moves to where the
-    session goes on, so it is shown next. Returns the new queue position, None when there is
-    nothing to undo."""
+def _undo(writer: JournalWriter, by_key: dict[str, Decision], say: Say) -> str | None:
+    """Take back the reviewer's last decision; returns its key, None when there is nothing to undo."""
     history = writer.state.history.get(writer.reviewer, [])
     if not history:
         say("  nothing to undo", False)
         return None
     last = history[-1]
     writer.record(last, "undo")
-    if last in by_key:
-        idx = todo.index(last)
-        if idx < pos:
-            todo.pop(idx)
-            pos -= 1
-            todo.insert(pos, last)
-        else:
-            todo.insert(pos, todo.pop(idx))
-    else:
+    if last not in by_key:
         say(f"  {last} was decided in an earlier session; it is pending again for the next review", False)
     say(f"  undone: {last}", False)
-    return pos
+    return last
