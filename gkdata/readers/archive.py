@@ -42,7 +42,15 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["TAR_SUFFIXES", "is_tar_name", "is_tar_file", "TarIndex", "tar_index", "open_member"]
+__all__ = [
+    "TAR_SUFFIXES",
+    "is_tar_name",
+    "is_tar_file",
+    "is_unsafe_member",
+    "TarIndex",
+    "tar_index",
+    "open_member",
+]
 
 TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz")
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -68,7 +76,8 @@ def is_tar_file(path: str | os.PathLike[str]) -> bool:
         return False
 
 
-def _unsafe(name: str) -> bool:
+def is_unsafe_member(name: str) -> bool:
+    """True for an archive member name that is absolute (``/x``, ``\\x``, ``C:x``) or climbs out with ``..``."""
     if name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name):
         return True
     return any(p == ".." for p in re.split(r"[\\/]+", name))
@@ -248,7 +257,7 @@ class TarIndex:
         name = info.name
         if info.isdir():
             return
-        if _unsafe(name):
+        if is_unsafe_member(name):
             self.problems.append(
                 ("unsafe_member", "tar member name is absolute or climbs out of the archive; refused", name)
             )

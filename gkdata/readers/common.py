@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
-from gkdata.readers.archive import is_tar_file, is_tar_name, open_member, tar_index
+from gkdata.readers.archive import is_tar_file, is_tar_name, is_unsafe_member, open_member, tar_index
 from gkdata.sample import Problem, SourceFile
 
 __all__ = [
@@ -90,13 +90,6 @@ class SampleRef:
     extra: dict[str, str] = field(default_factory=dict)
 
 
-def _unsafe_member(name: str) -> bool:
-    if name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name):
-        return True
-    parts = re.split(r"[\\/]+", name)
-    return any(p == ".." for p in parts)
-
-
 class SourceTree:
     """A read-only view of a dataset root: a folder, a zip or tar archive, or a folder holding
     zip and tar archives (``.zip``, ``.tar``, ``.tar.gz``, ``.tgz``).
@@ -145,7 +138,7 @@ class SourceTree:
         for info in infos:
             if info.is_dir():
                 continue
-            if _unsafe_member(info.filename):
+            if is_unsafe_member(info.filename):
                 self.problems.append(
                     Problem(
                         "unsafe_member",
@@ -421,6 +414,24 @@ def decode_image(
     decoder said: PNG input buffer is incomplete"); on a success they become a
     ``decoder_warning`` problem appended to ``problems`` (dropped when it is None).
     """
+    size = _announced_size(data, file=file, key=key)
+    img, said = _decode_as_announced(data, size, file=file, key=key)
+    if said and problems is not None:
+        problems.append(
+            Problem("decoder_warning", file, f"decoded, with a warning: {said}", "warning", key=key)
+        )
+    if mode == "rgb":
+        return _as_rgb(img, file=file, key=key)
+    if mode == "gray":
+        return _as_gray(img)
+    if mode == "float":
+        return _as_float(img, file=file, key=key)
+    raise ValueError(f"unknown mode {mode!r}")
+
+
+def _announced_size(data: bytes, *, file: str, key: str | None) -> tuple[int, int] | None:
+    """The (width, height) the header announces (None if unknown); SampleError for an empty file,
+    a truncated header, or more than MAX_PIXELS pixels."""
     if len(data) == 0:
         raise SampleError(Problem("empty_file", file, "image file is empty", "error", key=key))
     try:
@@ -438,6 +449,14 @@ def decode_image(
                 key=key,
             )
         )
+    return size
+
+
+def _decode_as_announced(
+    data: bytes, size: tuple[int, int] | None, *, file: str, key: str | None
+) -> tuple[np.ndarray, str]:
+    """The decoded image and what the decoders printed; SampleError when nothing decodes or the
+    decoded size is not the header's ``size``."""
     img, error, said = _imdecode_quietly(np.frombuffer(data, np.uint8))
     detail = error or "decoder returned nothing (truncated or not an image)"
     if said:
@@ -457,48 +476,53 @@ def decode_image(
                 key=key,
             )
         )
-    if said and problems is not None:
-        problems.append(
-            Problem("decoder_warning", file, f"decoded, with a warning: {said}", "warning", key=key)
+    return img, said
+
+
+def _as_rgb(img: np.ndarray, *, file: str, key: str | None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from OpenCV's BGR / BGRA / gray 8-bit image."""
+    if img.dtype != np.uint8:
+        raise SampleError(
+            Problem(
+                "bad_image_type",
+                file,
+                f"expected 8-bit colour, got {img.dtype}",
+                "error",
+                value=str(img.dtype),
+                key=key,
+            )
         )
-    if mode == "rgb":
-        if img.dtype != np.uint8:
-            raise SampleError(
-                Problem(
-                    "bad_image_type",
-                    file,
-                    f"expected 8-bit colour, got {img.dtype}",
-                    "error",
-                    value=str(img.dtype),
-                    key=key,
-                )
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    else:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(img)
+
+
+def _as_gray(img: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: the maximum over channels; a non-8-bit image becomes 0 / 255 (nonzero -> 255)."""
+    if img.ndim == 3:
+        img = img.max(axis=2)
+    if img.dtype != np.uint8:
+        img = (img > 0).astype(np.uint8) * 255
+    return np.ascontiguousarray(img)
+
+
+def _as_float(img: np.ndarray, *, file: str, key: str | None) -> np.ndarray:
+    """(H, W) float32 as stored; SampleError for an image with channels."""
+    if img.ndim == 3:
+        raise SampleError(
+            Problem(
+                "bad_image_type",
+                file,
+                f"expected a single-channel depth image, got {img.shape[2]} channels",
+                "error",
+                key=key,
             )
-        if img.ndim == 2:
-            img = np.repeat(img[:, :, None], 3, axis=2)
-        elif img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-        else:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        return np.ascontiguousarray(img)
-    if mode == "gray":
-        if img.ndim == 3:
-            img = img.max(axis=2)
-        if img.dtype != np.uint8:
-            img = (img > 0).astype(np.uint8) * 255
-        return np.ascontiguousarray(img)
-    if mode == "float":
-        if img.ndim == 3:
-            raise SampleError(
-                Problem(
-                    "bad_image_type",
-                    file,
-                    f"expected a single-channel depth image, got {img.shape[2]} channels",
-                    "error",
-                    key=key,
-                )
-            )
-        return img.astype(np.float32, copy=False)
-    raise ValueError(f"unknown mode {mode!r}")
+        )
+    return img.astype(np.float32, copy=False)
 
 
 def decode_text(data: bytes, *, file: str, key: str | None, problems: list[Problem]) -> str:

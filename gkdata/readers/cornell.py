@@ -17,12 +17,14 @@ Quirks handled here and nowhere else: CRLF / mixed line endings and trailing spa
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from gkdata.geometry import corners_to_grasps
 from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+from gkdata.readers.base import DatasetReader, SampleFiles
 from gkdata.readers.common import (
     SampleError,
     SampleRef,
@@ -31,9 +33,7 @@ from gkdata.readers.common import (
     beyond_float32,
     decode_image,
     decode_text,
-    file_record,
     parse_decimal,
-    read_source,
 )
 from gkdata.readers.pcd import CORNELL_SHAPE, parse_pcd_depth
 from gkdata.sample import Problem, Sample
@@ -62,6 +62,42 @@ def parse_rectangles(
     than four lines is dropped too.
     """
     problems: list[Problem] = []
+    corners, first_lines = _corner_groups(text, file=file, key=key, problems=problems)
+    if not corners:
+        return np.zeros((0, 5), np.float32), problems
+    grasps = corners_to_grasps(np.stack(corners).astype(np.float32))
+    huge = ~np.isfinite(grasps).all(axis=1)  # corners that fit float32 but whose sides do not
+    grasps, first_lines = _drop_reported(
+        grasps,
+        first_lines,
+        huge,
+        kind="out_of_range",
+        message="rectangle's size is too large for float32; dropped",
+        shown=lambda i: str(corners[i].tolist())[:80],
+        file=file,
+        key=key,
+        problems=problems,
+    )
+    small = (grasps[:, 2] < min_size) | (grasps[:, 3] < min_size)
+    grasps, _ = _drop_reported(
+        grasps,
+        first_lines,
+        small,
+        kind="degenerate_rectangle",
+        message="rectangle has a side of zero length; dropped",
+        shown=lambda i, g=grasps: str(g[i].round(3).tolist()),
+        file=file,
+        key=key,
+        problems=problems,
+    )
+    return grasps.astype(np.float32), problems
+
+
+def _corner_groups(
+    text: str, *, file: str, key: str | None, problems: list[Problem]
+) -> tuple[list[np.ndarray], list[int]]:
+    """The (4, 2) corners of every well-formed group of four non-blank lines, with the line number
+    of each group's first line; the groups dropped are reported in ``problems``."""
     lines = [(i + 1, ln.strip()) for i, ln in enumerate(text.splitlines())]
     lines = [(n, s) for n, s in lines if s]
     corners: list[np.ndarray] = []
@@ -81,80 +117,80 @@ def parse_rectangles(
                 )
             )
             continue
-        pts = np.empty((4, 2), np.float64)
-        bad: Problem | None = None
-        for j, (lineno, s) in enumerate(group):
-            parts = s.split()
-            try:
-                if len(parts) != 2:
-                    raise ValueError
-                pts[j] = (parse_decimal(parts[0]), parse_decimal(parts[1]))
-            except ValueError:
-                bad = Problem(
-                    "malformed_line",
-                    file,
-                    f"corner of rectangle {rect_no} is not two plain decimal numbers 'x y'; "
-                    "rectangle dropped",
-                    line=lineno,
-                    value=s[:80],
-                    key=key,
-                )
-                break
-            if not np.isfinite(pts[j]).all() and bad is None:
-                bad = Problem(
-                    "nan_corner",
-                    file,
-                    f"rectangle {rect_no} has a non-finite corner; dropped",
-                    line=lineno,
-                    value=s[:80],
-                    key=key,
-                )
-            elif beyond_float32(pts[j]) and bad is None:
-                bad = Problem(
-                    "out_of_range",
-                    file,
-                    f"rectangle {rect_no} has a corner too large for float32; dropped",
-                    line=lineno,
-                    value=s[:80],
-                    key=key,
-                )
+        pts, bad = _group_corners(group, rect_no, file=file, key=key)
         if bad is not None:
             problems.append(bad)
             continue
         corners.append(pts)
         first_lines.append(group[0][0])
-    if not corners:
-        return np.zeros((0, 5), np.float32), problems
-    grasps = corners_to_grasps(np.stack(corners).astype(np.float32))
-    huge = ~np.isfinite(grasps).all(axis=1)  # corners that fit float32 but whose sides do not
-    if huge.any():
-        for i in np.flatnonzero(huge):
-            problems.append(
-                Problem(
-                    "out_of_range",
-                    file,
-                    "rectangle's size is too large for float32; dropped",
-                    line=first_lines[i],
-                    value=str(corners[i].tolist())[:80],
-                    key=key,
-                )
+    return corners, first_lines
+
+
+def _group_corners(
+    group: list[tuple[int, str]], rect_no: int, *, file: str, key: str | None
+) -> tuple[np.ndarray, Problem | None]:
+    """The (4, 2) float64 corners of one group of four ``(line number, text)`` lines, and the
+    problem that drops the rectangle (None when it is kept): a line that is not two numbers wins,
+    else the first non-finite corner or corner too large for float32."""
+    pts = np.empty((4, 2), np.float64)
+    bad: Problem | None = None
+    for j, (lineno, s) in enumerate(group):
+        parts = s.split()
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            pts[j] = (parse_decimal(parts[0]), parse_decimal(parts[1]))
+        except ValueError:
+            return pts, Problem(
+                "malformed_line",
+                file,
+                f"corner of rectangle {rect_no} is not two plain decimal numbers 'x y'; rectangle dropped",
+                line=lineno,
+                value=s[:80],
+                key=key,
             )
-        grasps, first_lines = grasps[~huge], [n for n, h in zip(first_lines, huge) if not h]
-    small = (grasps[:, 2] < min_size) | (grasps[:, 3] < min_size)
-    if small.any():
-        for i in np.flatnonzero(small):
-            problems.append(
-                Problem(
-                    "degenerate_rectangle",
-                    file,
-                    "rectangle has a side of zero length; dropped",
-                    line=first_lines[i],
-                    value=str(grasps[i].round(3).tolist()),
-                    key=key,
-                )
+        if bad is not None:
+            continue
+        if not np.isfinite(pts[j]).all():
+            bad = Problem(
+                "nan_corner",
+                file,
+                f"rectangle {rect_no} has a non-finite corner; dropped",
+                line=lineno,
+                value=s[:80],
+                key=key,
             )
-        grasps = grasps[~small]
-    return grasps.astype(np.float32), problems
+        elif beyond_float32(pts[j]):
+            bad = Problem(
+                "out_of_range",
+                file,
+                f"rectangle {rect_no} has a corner too large for float32; dropped",
+                line=lineno,
+                value=s[:80],
+                key=key,
+            )
+    return pts, bad
+
+
+def _drop_reported(
+    grasps: np.ndarray,
+    first_lines: list[int],
+    drop: np.ndarray,
+    *,
+    kind: str,
+    message: str,
+    shown: Callable[[int], str],
+    file: str,
+    key: str | None,
+    problems: list[Problem],
+) -> tuple[np.ndarray, list[int]]:
+    """``grasps`` and their first lines without the rows ``drop`` marks; each dropped row is
+    reported as ``kind`` at its first line, with the value ``shown(row)``."""
+    if not drop.any():
+        return grasps, first_lines
+    for i in np.flatnonzero(drop):
+        problems.append(Problem(kind, file, message, line=first_lines[i], value=shown(i), key=key))
+    return grasps[~drop], [n for n, d in zip(first_lines, drop) if not d]
 
 
 def _image_id(token: str) -> int | None:
@@ -236,7 +272,7 @@ def parse_background_mapping(text: str, *, file: str) -> tuple[dict[str, str], l
     return out, problems
 
 
-class CornellReader:
+class CornellReader(DatasetReader):
     """Discovers and reads Cornell frames under ``root`` (a folder, a zip, or a folder of zips).
 
     Args:
@@ -258,6 +294,23 @@ class CornellReader:
     def discover(self) -> tuple[list[SampleRef], list[Problem]]:
         """Sample references sorted by key, and the problems found while listing files."""
         problems: list[Problem] = []
+        frames, mapping_files, z_files = self._list_files(problems)
+        self._read_background_mappings(mapping_files, problems)
+        self._find_object_ids(frames, z_files, problems)
+        refs = []
+        for key in sorted(frames):
+            extra = {}
+            if key in self.object_map:
+                extra["object_id"] = self.object_map[key]
+            if key in self.background_map:
+                extra["background"] = self.background_map[key]
+            refs.append(SampleRef(key, frames[key], extra))
+        return refs, problems
+
+    def _list_files(self, problems: list[Problem]) -> tuple[dict[str, dict[str, str]], list[str], list[str]]:
+        """Each frame's files by role (the first of a repeated one kept, the repeat reported), the
+        ``backgroundMapping.txt`` and ``z.txt`` paths; background frames go to :attr:`backgrounds`.
+        The tree's own problems come first in ``problems``, then the repeats."""
         frames: dict[str, dict[str, str]] = {}
         dups: list[Problem] = []
         mapping_files: list[str] = []
@@ -291,14 +344,23 @@ class CornellReader:
                 z_files.append(path)
         problems.extend(self.tree.problems)
         problems.extend(dups)
-        for path in mapping_files:
+        return frames, mapping_files, z_files
+
+    def _read_background_mappings(self, paths: list[str], problems: list[Problem]) -> None:
+        """Every ``backgroundMapping.txt`` into :attr:`background_map` (a later file's line wins)."""
+        for path in paths:
             text = decode_text(self.tree.read_bytes(path), file=path, key=None, problems=problems)
             mapping, probs = parse_background_mapping(text, file=path)
             self.background_map.update(mapping)
             problems.extend(probs)
-        if self.object_map_path is not None:
-            from pathlib import Path
 
+    def _find_object_ids(
+        self, frames: dict[str, dict[str, str]], z_files: list[str], problems: list[Problem]
+    ) -> None:
+        """:attr:`object_map` from the user's object map, else from the tree's ``z.txt`` files;
+        each frame they do not list is a ``missing_object_id`` warning; :attr:`object_ids` says
+        where the ids came from and how many frames have one."""
+        if self.object_map_path is not None:
             p = Path(self.object_map_path)
             text = decode_text(
                 read_capped(p, TEXT_CAPS["object_map"], what="object map"),
@@ -333,15 +395,6 @@ class CornellReader:
             "frames": len(frames) - len(missing),
             "missing": len(missing),
         }
-        refs = []
-        for key in sorted(frames):
-            extra = {}
-            if key in self.object_map:
-                extra["object_id"] = self.object_map[key]
-            if key in self.background_map:
-                extra["background"] = self.background_map[key]
-            refs.append(SampleRef(key, frames[key], extra))
-        return refs, problems
 
     def _read_z_files(self, paths: list[str], problems: list[Problem]) -> dict[str, str]:
         """Image key -> object id from every ``z.txt`` of the tree (sorted paths; an image that a
@@ -393,91 +446,31 @@ class CornellReader:
     def read(self, ref: SampleRef) -> Sample:
         """Read one frame. Raises SampleError when it cannot be ingested; problems that only drop a
         part (a rectangle, a depth row) are in ``sample.problems``."""
-        key, files = ref.key, ref.files
-        problems: list[Problem] = []
-        records = []
-        if "rgb" not in files:
-            anyfile = next(iter(files.values()))
-            raise SampleError(
-                Problem(
-                    "missing_file",
-                    anyfile,
-                    f"{key}: no {key}r.png beside it; frame skipped",
-                    "error",
-                    key=key,
-                )
-            )
-        if "grasps" not in files:
-            raise SampleError(
-                Problem(
-                    "missing_file",
-                    files["rgb"],
-                    f"{key}: no {key}cpos.txt beside it; frame skipped",
-                    "error",
-                    key=key,
-                )
-            )
-        data = self._read(files["rgb"], key)
-        records.append(file_record("rgb", files["rgb"], data))
-        rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb", problems=problems)
+        key = ref.key
+        f = SampleFiles(self.tree, ref)
+        f.require("rgb", f"{key}: no {key}r.png beside it; frame skipped")
+        f.require("grasps", f"{key}: no {key}cpos.txt beside it; frame skipped", at=f.paths["rgb"])
+        rgb = f.image("rgb", "rgb")
         if rgb.shape[:2] != CORNELL_SHAPE:
             raise SampleError(
                 Problem(
                     "wrong_size",
-                    files["rgb"],
+                    f.paths["rgb"],
                     f"Cornell images are 640x480, this one is {rgb.shape[1]}x{rgb.shape[0]}",
                     "error",
                     value=f"{rgb.shape[1]}x{rgb.shape[0]}",
                     key=key,
                 )
             )
-        data = self._read(files["grasps"], key)
-        records.append(file_record("grasps", files["grasps"], data))
-        text = decode_text(data, file=files["grasps"], key=key, problems=problems)
-        grasps, probs = parse_rectangles(text, file=files["grasps"], key=key)
-        problems.extend(probs)
-        if "neg_grasps" in files:
-            data = self._read(files["neg_grasps"], key)
-            records.append(file_record("neg_grasps", files["neg_grasps"], data))
-            text = decode_text(data, file=files["neg_grasps"], key=key, problems=problems)
-            neg, probs = parse_rectangles(text, file=files["neg_grasps"], key=key)
-            problems.extend(probs)
+        grasps = _read_rectangles(f, "grasps")
+        if "neg_grasps" in f.paths:
+            neg = _read_rectangles(f, "neg_grasps")
         else:
             neg = np.zeros((0, 5), np.float32)
-            problems.append(
-                Problem("missing_file", files["rgb"], f"no {key}cneg.txt; no negative grasps", key=key)
+            f.problems.append(
+                Problem("missing_file", f.paths["rgb"], f"no {key}cneg.txt; no negative grasps", key=key)
             )
-        depth = None
-        if "pcd" in files:
-            data = self._read(files["pcd"], key)
-            records.append(file_record("pcd", files["pcd"], data))
-            depth, probs = parse_pcd_depth(data, file=files["pcd"], key=key)
-            problems.extend(probs)
-        elif "depth_tiff" in files:
-            data = self._read(files["depth_tiff"], key)
-            records.append(file_record("depth_tiff", files["depth_tiff"], data))
-            depth = decode_image(data, file=files["depth_tiff"], key=key, mode="float", problems=problems)
-            if depth.shape != CORNELL_SHAPE:
-                raise SampleError(
-                    Problem(
-                        "wrong_size",
-                        files["depth_tiff"],
-                        f"depth is {depth.shape[1]}x{depth.shape[0]}, the image 640x480",
-                        "error",
-                        value=f"{depth.shape[1]}x{depth.shape[0]}",
-                        key=key,
-                    )
-                )
-            depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
-        else:
-            problems.append(
-                Problem(
-                    "missing_file",
-                    files["rgb"],
-                    f"no {key}.txt point cloud or {key}d.tiff; no depth",
-                    key=key,
-                )
-            )
+        depth = _read_depth(f)
         return Sample(
             key=key,
             source=self.source,
@@ -487,14 +480,41 @@ class CornellReader:
             neg_grasps=neg,
             object_id=ref.extra.get("object_id"),
             background=ref.extra.get("background"),
-            files=records,
-            problems=problems,
+            files=f.records,
+            problems=f.problems,
         )
 
-    def _read(self, path: str, key: str) -> bytes:
-        return read_source(self.tree, path, key)
 
-    def __iter__(self) -> Iterator[Sample]:
-        refs, _ = self.discover()
-        for ref in refs:
-            yield self.read(ref)
+def _read_rectangles(f: SampleFiles, role: str) -> np.ndarray:
+    """The grasps of the frame's ``cpos`` / ``cneg`` file (``role``), its problems into ``f``."""
+    grasps, probs = parse_rectangles(f.text(role), file=f.paths[role], key=f.key)
+    f.problems.extend(probs)
+    return grasps
+
+
+def _read_depth(f: SampleFiles) -> np.ndarray | None:
+    """(480, 640) float32 metres (NaN where unknown) from the frame's point cloud, else from its
+    GG-CNN style TIFF (values <= 0 -> NaN), else None with a ``missing_file`` warning."""
+    key = f.key
+    if "pcd" in f.paths:
+        depth, probs = parse_pcd_depth(f.read("pcd"), file=f.paths["pcd"], key=key)
+        f.problems.extend(probs)
+        return depth
+    if "depth_tiff" in f.paths:
+        depth = f.image("depth_tiff", "float")
+        if depth.shape != CORNELL_SHAPE:
+            raise SampleError(
+                Problem(
+                    "wrong_size",
+                    f.paths["depth_tiff"],
+                    f"depth is {depth.shape[1]}x{depth.shape[0]}, the image 640x480",
+                    "error",
+                    value=f"{depth.shape[1]}x{depth.shape[0]}",
+                    key=key,
+                )
+            )
+        return np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
+    f.problems.append(
+        Problem("missing_file", f.paths["rgb"], f"no {key}.txt point cloud or {key}d.tiff; no depth", key=key)
+    )
+    return None

@@ -11,23 +11,19 @@ stored. Depths are float32 metres; the stereo depth's ``-1`` (and any other valu
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
 
 import numpy as np
 
 from gkdata.geometry import normalize_angle
+from gkdata.readers.base import DatasetReader, SampleFiles
 from gkdata.readers.common import (
     SampleError,
     SampleRef,
     SourceTree,
     basename,
     beyond_float32,
-    decode_image,
-    decode_text,
     dirname,
-    file_record,
     parse_decimal,
-    read_source,
 )
 from gkdata.sample import Problem, Sample
 
@@ -70,54 +66,14 @@ def parse_jacquard_grasps(
             x, y, t, o, j = (parse_decimal(p) for p in parts)
         except ValueError as exc:
             msg = str(exc) if "expected" in str(exc) else "a field is not a plain decimal number"
-            problems.append(
-                Problem("malformed_line", file, f"{msg}; line dropped", line=i + 1, value=s[:80], key=key)
-            )
-            continue
-        if not np.isfinite([x, y, t, o, j]).all():
-            problems.append(
-                Problem(
-                    "non_finite", file, "non-finite value; line dropped", line=i + 1, value=s[:80], key=key
-                )
-            )
-            continue
-        if beyond_float32([x, y, t, o, j]):
-            problems.append(
-                Problem(
-                    "out_of_range",
-                    file,
-                    "a value is too large for float32 (it would be stored as inf); line dropped",
-                    line=i + 1,
-                    value=s[:80],
-                    key=key,
-                )
-            )
-            continue
-        if o <= 0 or j <= 0:
-            problems.append(
-                Problem(
-                    "degenerate_rectangle",
-                    file,
-                    "opening or jaw size is not positive; line dropped",
-                    line=i + 1,
-                    value=s[:80],
-                    key=key,
-                )
-            )
-            continue
-        if np.float32(o) == 0 or np.float32(j) == 0:
-            problems.append(
-                Problem(
-                    "out_of_range",
-                    file,
-                    "opening or jaw size is 0 in float32 (too small to store); line dropped",
-                    line=i + 1,
-                    value=s[:80],
-                    key=key,
-                )
-            )
-            continue
-        rows.append((x, y, o, j, t))
+            kind, message = "malformed_line", f"{msg}; line dropped"
+        else:
+            rejected = _rejection(x, y, t, o, j)
+            if rejected is None:
+                rows.append((x, y, o, j, t))
+                continue
+            kind, message = rejected
+        problems.append(Problem(kind, file, message, line=i + 1, value=s[:80], key=key))
     if not rows:
         return np.zeros((0, 5), np.float32), problems
     g = np.asarray(rows, np.float64)
@@ -127,7 +83,21 @@ def parse_jacquard_grasps(
     return g, problems
 
 
-class JacquardReader:
+def _rejection(x: float, y: float, t: float, o: float, j: float) -> tuple[str, str] | None:
+    """(problem kind, message) that drops a parsed grasp line ``x;y;theta;opening;jaw``, or None
+    when it is kept; the first check that fails wins."""
+    if not np.isfinite([x, y, t, o, j]).all():
+        return "non_finite", "non-finite value; line dropped"
+    if beyond_float32([x, y, t, o, j]):
+        return "out_of_range", "a value is too large for float32 (it would be stored as inf); line dropped"
+    if o <= 0 or j <= 0:
+        return "degenerate_rectangle", "opening or jaw size is not positive; line dropped"
+    if np.float32(o) == 0 or np.float32(j) == 0:
+        return "out_of_range", "opening or jaw size is 0 in float32 (too small to store); line dropped"
+    return None
+
+
+class JacquardReader(DatasetReader):
     """Discovers and reads Jacquard images under ``root`` (a folder, a zip, or a folder of zips)."""
 
     source = "jacquard"
@@ -189,65 +159,23 @@ class JacquardReader:
 
     def read(self, ref: SampleRef) -> Sample:
         """Read one image. Raises SampleError when it cannot be ingested."""
-        key, files = ref.key, ref.files
-        problems: list[Problem] = []
-        records = []
-        for role in ("rgb", "grasps"):
-            if role not in files:
-                anyfile = next(iter(files.values()))
-                suffix = {"rgb": "RGB.png", "grasps": "grasps.txt"}[role]
-                raise SampleError(
-                    Problem(
-                        "missing_file", anyfile, f"{key}: no {key}_{suffix}; image skipped", "error", key=key
-                    )
-                )
-        data = self._read(files["rgb"], key)
-        records.append(file_record("rgb", files["rgb"], data))
-        rgb = decode_image(data, file=files["rgb"], key=key, mode="rgb", problems=problems)
-        shape = rgb.shape[:2]
-
-        def companion(role: str, mode: str) -> np.ndarray | None:
-            if role not in files:
-                problems.append(
-                    Problem(
-                        "missing_file",
-                        files["rgb"],
-                        f"{key}: no {role.replace('_', ' ')} file; left empty",
-                        key=key,
-                    )
-                )
-                return None
-            raw = self._read(files[role], key)
-            records.append(file_record(role, files[role], raw))
-            img = decode_image(raw, file=files[role], key=key, mode=mode, problems=problems)
-            if img.shape[:2] != shape:
-                raise SampleError(
-                    Problem(
-                        "wrong_size",
-                        files[role],
-                        f"{img.shape[1]}x{img.shape[0]}, but the RGB image is {shape[1]}x{shape[0]}",
-                        "error",
-                        value=f"{img.shape[1]}x{img.shape[0]}",
-                        key=key,
-                    )
-                )
-            return img
-
-        mask = companion("mask", "gray")
+        key = ref.key
+        f = SampleFiles(self.tree, ref)
+        f.require("rgb", f"{key}: no {key}_RGB.png; image skipped")
+        f.require("grasps", f"{key}: no {key}_grasps.txt; image skipped")
+        rgb = f.image("rgb", "rgb")
+        mask = _companion(f, "mask", "gray", rgb.shape[:2])
         if mask is not None:
             mask = (mask > 0).astype(np.uint8)
-        depth = companion("depth", "float")
-        stereo = companion("stereo_depth", "float")
+        depth = _companion(f, "depth", "float", rgb.shape[:2])
+        stereo = _companion(f, "stereo_depth", "float", rgb.shape[:2])
         for d in (depth, stereo):
             if d is not None:
                 d[~(np.isfinite(d) & (d > 0))] = np.nan
-        data = self._read(files["grasps"], key)
-        records.append(file_record("grasps", files["grasps"], data))
-        text = decode_text(data, file=files["grasps"], key=key, problems=problems)
-        grasps, probs = parse_jacquard_grasps(text, file=files["grasps"], key=key)
-        problems.extend(probs)
+        grasps, probs = parse_jacquard_grasps(f.text("grasps"), file=f.paths["grasps"], key=key)
+        f.problems.extend(probs)
         if len(grasps) == 0:
-            problems.append(Problem("no_grasps", files["grasps"], "no valid grasp in the file", key=key))
+            f.problems.append(Problem("no_grasps", f.paths["grasps"], "no valid grasp in the file", key=key))
         return Sample(
             key=key,
             source=self.source,
@@ -258,14 +186,34 @@ class JacquardReader:
             grasps=grasps,
             neg_grasps=None,
             object_id=ref.extra.get("object_id"),
-            files=records,
-            problems=problems,
+            files=f.records,
+            problems=f.problems,
         )
 
-    def _read(self, path: str, key: str) -> bytes:
-        return read_source(self.tree, path, key)
 
-    def __iter__(self) -> Iterator[Sample]:
-        refs, _ = self.discover()
-        for ref in refs:
-            yield self.read(ref)
+def _companion(f: SampleFiles, role: str, mode: str, shape: tuple[int, ...]) -> np.ndarray | None:
+    """The image's ``role`` file (mask, depth, stereo depth) decoded in ``mode``; None with a
+    ``missing_file`` warning when absent; SampleError when its size is not the RGB image's ``shape``."""
+    if role not in f.paths:
+        f.problems.append(
+            Problem(
+                "missing_file",
+                f.paths["rgb"],
+                f"{f.key}: no {role.replace('_', ' ')} file; left empty",
+                key=f.key,
+            )
+        )
+        return None
+    img = f.image(role, mode)
+    if img.shape[:2] != shape:
+        raise SampleError(
+            Problem(
+                "wrong_size",
+                f.paths[role],
+                f"{img.shape[1]}x{img.shape[0]}, but the RGB image is {shape[1]}x{shape[0]}",
+                "error",
+                value=f"{img.shape[1]}x{img.shape[0]}",
+                key=f.key,
+            )
+        )
+    return img
