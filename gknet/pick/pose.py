@@ -228,13 +228,22 @@ def support_normal(
     ok = np.isfinite(z) & (z > 0)
     if ok.sum() < 3:
         raise ValueError("support_normal: fewer than 3 valid support points")
-    pts = camera.deproject(np.stack([gx[ok], gy[ok]], 1), z[ok])
-    n = np.linalg.svd(pts - pts.mean(0))[2][2]
+    n = _plane_fit(camera.deproject(np.stack([gx[ok], gy[ok]], 1), z[ok]))[1]
     return n if n[2] > 0 else -n
 
 
 def _plane_c(s: SupportPlane, camera: Camera) -> float:
     return s.a * camera.cx + s.b * camera.cy + s.c
+
+
+def _plane_fit(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Least-squares plane of points (M, 3): (centroid, unit normal, whether the points span a
+    plane): the normal is the scatter matrix's eigenvector of the smallest eigenvalue (3x3
+    ``eigh``; an SVD of the points would also build an M x M basis nobody needs)."""
+    centre = points.mean(0)
+    q = points - centre
+    vals, vecs = np.linalg.eigh(q.T @ q)  # ascending
+    return centre, vecs[:, 0], bool(vals[1] > 1e-18 * max(vals[2], 1e-300))
 
 
 def _top_surface(points: np.ndarray, a: np.ndarray, top_band: float) -> tuple[np.ndarray, float] | float:
@@ -246,18 +255,17 @@ def _top_surface(points: np.ndarray, a: np.ndarray, top_band: float) -> tuple[np
     level = float(np.median(top @ a))
     if len(top) < 3:
         return level
-    centre = top.mean(0)
-    sv, vt = np.linalg.svd(top - centre)[1:]
-    if sv[1] < 1e-9 * max(sv[0], 1e-30):  # on a line: no plane
+    centre, n, flat = _plane_fit(top)
+    if not flat:  # on a line: no plane
         return level
-    n = vt[2] if vt[2] @ a > 0 else -vt[2]
+    n = n if n @ a > 0 else -n
     # one refit on the points near the plane: a rim of a side face or of the table is dropped
     res = np.abs((top - centre) @ n)
     near = top[res <= max(0.002, 3.0 * float(np.median(res)))]
     if len(near) >= 3 and len(near) < len(top):
-        centre = near.mean(0)
-        vt2 = np.linalg.svd(near - centre)[2]
-        n = vt2[2] if vt2[2] @ a > 0 else -vt2[2]
+        centre, n2, flat = _plane_fit(near)
+        if flat:
+            n = n2 if n2 @ a > 0 else -n2
     if n @ a < 0.2:  # a wall seen edge-on, not a top: take it as level
         return level
     return n, float(n @ centre)
