@@ -791,3 +791,32 @@ def test_synthetic_stereo_holes_are_placed_like_the_real_ones(tmp_path: Path, si
         SynthOptions("jacquard", 10, str(tmp_path / "src"), seed=12, size=size, views=5), keep=True
     )
     _check_holes([_hole_places(t.stereo_depth, t.mask) for t in m["truth"]])
+
+
+def test_cornell_z_txt_gives_object_ids_and_object_wise_folds(tmp_path: Path) -> None:
+    """gkdata synth --format cornell writes z.txt as the download has it (one line per positive
+    rectangle: image id, object id, description, background id): ingested without --object-map,
+    every frame has the generator's object id, and object-wise folds keep each object's views in
+    one fold."""
+    from gkdata.splits import kfold_of
+
+    m = synth_dataset(SynthOptions("cornell", 9, str(tmp_path / "src"), seed=6, views=3))
+    lines = (tmp_path / "src" / "z.txt").read_text().splitlines()
+    assert len(lines) == sum(max(1, im["grasps"]) for im in m["images"])
+    for im in m["images"]:
+        mine = [ln.split() for ln in lines if ln.startswith(im["key"][3:] + " ")]
+        assert mine and all(
+            f == [im["key"][3:], im["object_id"], im["kind"], im["background"][4:].lstrip("0")] for f in mine
+        )
+    rep = ingest(IngestOptions("cornell", str(tmp_path / "src"), str(tmp_path / "c.h5")))
+    assert rep["object_ids"]["source"] == "z.txt" and rep["object_ids"]["missing"] == 0
+    s = gkdata.open_store(tmp_path / "c.h5")
+    try:
+        got = {k: s[k].object_id for k in s.keys}
+    finally:
+        s.close()
+    assert got == {im["key"]: im["object_id"] for im in m["images"]}
+    folds: dict[str, set[int]] = {}
+    for key, obj in got.items():
+        folds.setdefault(obj, set()).add(kfold_of(key, obj, 3, object_wise=True))
+    assert len(folds) == 3 and all(len(f) == 1 for f in folds.values())

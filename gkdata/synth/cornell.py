@@ -123,7 +123,21 @@ def _background_of(i: int) -> int:
     return i % CORNELL_BACKGROUNDS
 
 
+def _z_text(images: list[dict[str, Any]]) -> str:
+    """The download's ``z.txt``: one line per positive rectangle, ``<image id> <object id>
+    <description> <background id>`` (image ``0100`` for ``pcd0100``; the description is the object
+    kind; the background the number of the frame's ``pcdbNNNN``); a frame without a positive
+    rectangle gets one line, so that every frame has its object id."""
+    lines = []
+    for i, im in enumerate(images):
+        line = f"{im['key'][3:]} {im['object_id']} {im['kind']} {_background_of(i) + 1}\n"
+        lines.append(line * max(1, int(im["grasps"])))
+    return "".join(lines)
+
+
 def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random.Generator) -> None:
+    """The backgrounds, ``backgroundMapping.txt``, ``z.txt`` (object ids, as the download has them)
+    and ``object_map.txt`` (the same ids for ``--object-map``)."""
     bg_dir = out / "backgrounds"
     bg_dir.mkdir(exist_ok=True)
     names = []
@@ -135,5 +149,6 @@ def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.rando
     mapping = "".join(f"{im['key']}r.png {names[_background_of(i)]}\r\n" for i, im in enumerate(images))
     (out / "backgroundMapping.txt").write_text(mapping)
     (out / "object_map.txt").write_text("".join(f"{im['key']} {im['object_id']}\n" for im in images))
+    (out / "z.txt").write_text(_z_text(images))
     for i, im in enumerate(images):
         im["background"] = names[_background_of(i)][:8]
