@@ -190,6 +190,10 @@ def build_ajd(
     JACQUARD_STORE (/derived/curation_ratios). Rules: keep above --keep-above, drop below
     --drop-below, pending between; reviewers' decisions (gkdata review, in
     JACQUARD_STORE.review.jsonl) override the rules. Images without a mask or grasps are dropped.
+    With several reviewers the majority of their votes decides; a tie is pending (held out unless
+    --pending include) until a further reviewer's vote settles it. The AJD store records who
+    decided: each sample's origin (the reviewers whose votes won) and every image's votes in
+    /derived/curation.
     """
     from gkdata.curation import CurationError, CurationParams, decisions_csv
     from gkdata.curation import build_ajd as run_build
@@ -319,7 +323,12 @@ def _print_queue(queue: list[Any], store: str) -> None:
     type=click.Choice(["ratio", "key"]),
     help="Queue order: lowest ratio first, or by key. Skipped images come after the rest.",
 )
-@click.option("--reviewer", default=None, help="Your name in the journal (default: the login name).")
+@click.option(
+    "--reviewer",
+    default=None,
+    help="Your name in the journal (default: the login name). One process per name at a time; "
+    "other names review the same store beside you.",
+)
 @click.option(
     "--keep-above",
     default=0.8,
@@ -387,7 +396,8 @@ def review(
     A team reviews one store at once: each runs 'gkdata review STORE --reviewer NAME' (one
     process per name; a second one with the same name is refused). Each is shown the next image
     nobody else holds; the claim lapses when its holder quits or dies (even kill -9), and the image
-    goes back to the queue. Conflicts: the majority of the reviewers' votes decides; a tie (one
+    goes back to the queue. When all that is left is held by others, the session waits for it
+    (Ctrl-C stops). Conflicts: the majority of the reviewers' votes decides; a tie (one
     keep, one reject) is held out of the AJD as pending, and shown to a further reviewer, whose
     vote settles it. build-ajd records who decided each image.
     """

@@ -345,3 +345,46 @@ def test_build_ajd_applies_the_settled_decision_and_records_who(store: Path, tmp
 
     assert needs_vote(keys[4], st, "dee", overlap=0.0) and not needs_vote(keys[4], st, "ana", overlap=0.0)
     assert not needs_vote(keys[1], st, "dee", overlap=0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the journal with several writers
+# --------------------------------------------------------------------------------------------
+
+_WRITER = """
+import sys
+from gkdata.curation import JournalWriter
+store, name, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+with JournalWriter(store, reviewer=name) as w:
+    for i in range(n):
+        w.record(f"{name}-{i}", "keep" if i % 2 else "reject", reason=None if i % 2 else "sparse")
+"""
+
+
+def test_concurrent_writers_append_whole_lines(store: Path) -> None:
+    """Three processes append 60 decisions each at once: every line whole, each writer's own in
+    order, line numbers as in the file."""
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WRITER, str(store), name, "60"], cwd=REPO)
+        for name in ("ana", "bo", "cy")
+    ]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0, 0]
+    lines = journal_path(store).read_text().splitlines()
+    schema = load_schema("review-journal")
+    assert len(lines) == 1 + 180 and all(validate(json.loads(ln), schema) == [] for ln in lines)
+    st = read_journal(journal_path(store))
+    for name in ("ana", "bo", "cy"):
+        assert [e.key for e in st.entries if e.reviewer == name] == [f"{name}-{i}" for i in range(60)]
+    assert [e.line for e in st.entries] == list(range(2, 182))
+
+
+def test_a_torn_line_of_a_dead_writer_is_cut_by_a_live_one(store: Path) -> None:
+    keys = pending_keys(store)
+    with JournalWriter(store, reviewer="ana") as ana:
+        ana.record(keys[0], "keep")
+        with open(journal_path(store), "ab") as f:  # bo, killed in the middle of its write
+            f.write(b'{"key": "' + keys[1].encode() + b'", "decision": "ke')
+        assert read_journal(journal_path(store)).truncated is not None
+        ana.record(keys[2], "reject", reason="sparse")
+    st = read_journal(journal_path(store))
+    assert st.truncated is None and [(e.key, e.line) for e in st.entries] == [(keys[0], 2), (keys[2], 3)]
