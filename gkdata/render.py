@@ -388,7 +388,12 @@ def _draw_one(heat: np.ndarray, cx: int, cy: int, r: int) -> None:
 
 def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets:
     """The straightforward per-grasp loop (CenterNet-style drawing), same output as
-    :func:`render_targets`; kept as the reference for tests and the benchmark."""
+    :func:`render_targets`; kept as the reference for tests and the benchmark.
+
+    One grasp at a time, in stored order: off the map -> ``dropped_outside``; its key
+    ``(lm pixel, rm pixel, class)`` seen before -> ``duplicate_keypoints``; its lm pixel a kept
+    lm's or its rm pixel a kept rm's -> ``dropped_collision``; else kept: its three peaks drawn
+    one by one (:func:`_draw_one`) and one row of offsets, indices, class, radius appended."""
     g = as_grasps(grasps)
     s = settings
     C, R = s.num_classes, s.stride
@@ -396,7 +401,7 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
     heat_l = np.zeros((C, Ho, Wo), np.float32)
     heat_r = np.zeros((C, Ho, Wo), np.float32)
     heat_c = np.zeros((1, Ho, Wo), np.float32)
-    lo, ro, co, li, ri, ci, cls, rad, gi = [], [], [], [], [], [], [], [], []
+    rows: list[tuple[Any, ...]] = []  # one per kept grasp, the columns of _LOOP_COLUMNS
     used_l: set[int] = set()
     used_r: set[int] = set()
     seen: set[tuple[int, int, int]] = set()
@@ -404,7 +409,7 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
     outside = collide = duplicate = 0
     for i, (cx, cy, w, h, t) in enumerate(g.astype(np.float64)):
         kp = grasps_to_keypoints(g[i : i + 1])
-        pts = [k[0].astype(np.float64) / R for k in kp]
+        pts = [k[0].astype(np.float64) / R for k in kp]  # lm, rm, ct on the output map
         pix = [np.floor(p).astype(np.int64) for p in pts]
         if (
             not all(0 <= p[0] < Wo and 0 <= p[1] < Ho for p in pix)
@@ -424,59 +429,60 @@ def render_targets_loop(grasps: np.ndarray, settings: RenderSettings) -> Targets
         used_l.add(a)
         used_r.add(b)
         kept[i] = True
-        if s.radius == "legacy":
-            r = int(
-                max(
-                    0,
-                    math.floor(
-                        float(
-                            gaussian_radius_legacy(
-                                LEGACY_HEIGHT / R, float(np.linalg.norm(pts[1] - pts[0])), s.min_overlap
-                            )
-                        )
-                    ),
-                )
-            )
-        elif _fixed_radius(s.radius) is not None:
-            r = int(_fixed_radius(s.radius))
-        else:
-            r = int(max(0, math.floor(float(gaussian_radius(h / R, w / R, s.min_overlap)))))
+        r = _loop_radius(s, w, h, pts)
         _draw_one(heat_l[c], int(pix[0][0]), int(pix[0][1]), r)
         _draw_one(heat_r[c], int(pix[1][0]), int(pix[1][1]), r)
         _draw_one(heat_c[0], int(pix[2][0]), int(pix[2][1]), r)
-        lo.append(pts[0] - pix[0])
-        ro.append(pts[1] - pix[1])
-        co.append(pts[2] - pix[2])  # noqa: E702
-        li.append(a)
-        ri.append(b)
-        ci.append(int(pix[2][1] * Wo + pix[2][0]))  # noqa: E702
-        cls.append(c)
-        rad.append(r)
-        gi.append(i)  # noqa: E702
-
-    def arr(x: list, dt: Any, shape: tuple[int, ...]) -> np.ndarray:
-        return np.asarray(x, dt).reshape(shape)
-
-    k = len(gi)
+        ct_index = int(pix[2][1] * Wo + pix[2][0])
+        rows.append((pts[0] - pix[0], pts[1] - pix[1], pts[2] - pix[2], a, b, ct_index, c, r, i))
+    columns = _loop_columns(rows)
     return Targets(
         heat_l,
         heat_r,
         heat_c,
-        arr(lo, np.float32, (k, 2)),
-        arr(ro, np.float32, (k, 2)),
-        arr(co, np.float32, (k, 2)),
-        arr(li, np.int64, (k,)),
-        arr(ri, np.int64, (k,)),
-        arr(ci, np.int64, (k,)),
-        arr(cls, np.int64, (k,)),
-        arr(rad, np.int64, (k,)),
-        arr(gi, np.int64, (k,)),
-        kept,
-        collide,
-        outside,
-        s.to_dict(),
-        duplicate,
+        **columns,
+        kept=kept,
+        dropped_collision=collide,
+        dropped_outside=outside,
+        settings=s.to_dict(),
+        duplicate_keypoints=duplicate,
     )
+
+
+def _loop_radius(s: RenderSettings, w: float, h: float, pts: list[np.ndarray]) -> int:
+    """One kept grasp's Gaussian radius for the loop reference: ``legacy`` from ``|lm - rm|`` on
+    the output map and the fixed height, ``fixed:N`` N, else the corrected radius of (w, h) / R."""
+    R = s.stride
+    if s.radius == "legacy":
+        width = float(np.linalg.norm(pts[1] - pts[0]))
+        return int(max(0, math.floor(float(gaussian_radius_legacy(LEGACY_HEIGHT / R, width, s.min_overlap)))))
+    fixed = _fixed_radius(s.radius)
+    if fixed is not None:
+        return int(fixed)
+    return int(max(0, math.floor(float(gaussian_radius(h / R, w / R, s.min_overlap)))))
+
+
+#: the per-kept-grasp fields of :class:`Targets` the loop reference collects: name, dtype, row shape
+_LOOP_COLUMNS: tuple[tuple[str, Any, tuple[int, ...]], ...] = (
+    ("lm_offset", np.float32, (2,)),
+    ("rm_offset", np.float32, (2,)),
+    ("ct_offset", np.float32, (2,)),
+    ("lm_index", np.int64, ()),
+    ("rm_index", np.int64, ()),
+    ("ct_index", np.int64, ()),
+    ("classes", np.int64, ()),
+    ("radius", np.int64, ()),
+    ("grasp_index", np.int64, ()),
+)
+
+
+def _loop_columns(rows: list[tuple[Any, ...]]) -> dict[str, np.ndarray]:
+    """The loop's kept rows as :class:`Targets` arrays: (K, 2) float32 offsets, (K,) int64 rest."""
+    k = len(rows)
+    cols = list(zip(*rows)) if rows else [()] * len(_LOOP_COLUMNS)
+    return {
+        name: np.asarray(col, dt).reshape((k, *shape)) for (name, dt, shape), col in zip(_LOOP_COLUMNS, cols)
+    }
 
 
 def pad_targets(t: Targets, max_grasps: int) -> dict[str, np.ndarray]:

@@ -46,6 +46,7 @@ import socket
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
@@ -259,8 +260,6 @@ def log_sample(
     Returns:
         The entity paths that were logged, ``name -> path`` (a subset of :func:`layout_paths`).
     """
-    import rerun as rr
-
     paths = layout_paths(store_name, sample.key)
     logged: dict[str, str] = {}
 
@@ -270,6 +269,23 @@ def log_sample(
 
     log_annotation_context(rec, store_name=store_name)
     rec.set_time("sample", sequence=int(index))
+    _log_images(put, sample)
+    grasps = np.zeros((0, 5), np.float32) if sample.grasps is None else sample.grasps
+    _log_grasps(put, grasps, sample.neg_grasps)
+    _log_info(put, sample)
+    if gt is not None and sample.rgb is not None:
+        paths.update(gt_paths(store_name, sample.key))
+        _log_ground_truth(put, sample.rgb.shape[:2], grasps, *gt)
+    return logged
+
+
+#: ``put(name, archetype)``: log ``archetype`` at the sample's entity path ``name``
+_Put = Callable[[str, Any], None]
+
+
+def _log_images(put: _Put, sample: Sample) -> None:
+    """The sample's rgb, depth (metres) and mask (a segmentation image), those it has."""
+    import rerun as rr
 
     if sample.rgb is not None:
         rgb = np.asarray(sample.rgb)
@@ -285,16 +301,21 @@ def log_sample(
         seg = np.where(mask > 0, CLASS_OBJECT, CLASS_BACKGROUND).astype(np.uint8)
         put("mask", rr.SegmentationImage(seg, draw_order=1.0))
 
-    grasps = np.zeros((0, 5), np.float32) if sample.grasps is None else sample.grasps
+
+def _log_grasps(put: _Put, grasps: np.ndarray, neg_grasps: np.ndarray | None) -> None:
+    """The grasp rectangles (always, maybe empty), the negative ones when the sample has them,
+    and the lm / rm / ct keypoints of the grasps."""
+    import rerun as rr
+
     lines = rr.Radius.ui_points(_LINE_RADIUS_UI)
     put(
         "grasps", rr.LineStrips2D(_closed_strips(grasps), class_ids=CLASS_GRASP, radii=lines, draw_order=10.0)
     )
-    if sample.neg_grasps is not None:
+    if neg_grasps is not None:
         put(
             "neg_grasps",
             rr.LineStrips2D(
-                _closed_strips(sample.neg_grasps), class_ids=CLASS_NEG_GRASP, radii=lines, draw_order=9.0
+                _closed_strips(neg_grasps), class_ids=CLASS_NEG_GRASP, radii=lines, draw_order=9.0
             ),
         )
     lm, rm, ct = grasps_to_keypoints(grasps)
@@ -302,20 +323,28 @@ def log_sample(
     for name, pts, cid in (("lm", lm, CLASS_LM), ("rm", rm, CLASS_RM), ("ct", ct, CLASS_CT)):
         put(name, rr.Points2D(pts, class_ids=cid, radii=dots, draw_order=20.0, show_labels=False))
 
+
+def _log_info(put: _Put, sample: Sample) -> None:
+    """The markdown ``info`` panel (:func:`sample_info_markdown`)."""
+    import rerun as rr
+
     put("info", rr.TextDocument(sample_info_markdown(sample), media_type=rr.MediaType.MARKDOWN))
-    if gt is not None and sample.rgb is not None:
-        targets, matrix = gt
-        paths.update(gt_paths(store_name, sample.key))
-        put(
-            "gt_heatmaps",
-            rr.Image(gt_overlay(sample.rgb.shape[:2], targets, matrix), color_model="RGBA", draw_order=5.0),
-        )
-        kept = grasps[targets.grasp_index] if len(grasps) else grasps
-        put(
-            "gt_kept",
-            rr.LineStrips2D(_closed_strips(kept), colors=[255, 255, 255], radii=lines, draw_order=11.0),
-        )
-    return logged
+
+
+def _log_ground_truth(
+    put: _Put, shape: tuple[int, int], grasps: np.ndarray, targets: Any, matrix: np.ndarray
+) -> None:
+    """The rendered ground truth over the (H, W) image: the heatmap overlay (:func:`gt_overlay`)
+    and the grasps the collision-free mapping kept, in white."""
+    import rerun as rr
+
+    put("gt_heatmaps", rr.Image(gt_overlay(shape, targets, matrix), color_model="RGBA", draw_order=5.0))
+    kept = grasps[targets.grasp_index] if len(grasps) else grasps
+    lines = rr.Radius.ui_points(_LINE_RADIUS_UI)
+    put(
+        "gt_kept",
+        rr.LineStrips2D(_closed_strips(kept), colors=[255, 255, 255], radii=lines, draw_order=11.0),
+    )
 
 
 def gt_overlay(shape: tuple[int, int], targets: Any, matrix: np.ndarray) -> np.ndarray:

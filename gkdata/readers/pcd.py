@@ -50,78 +50,19 @@ def parse_pcd_depth(
     pixels, not problems. A bad header raises SampleError.
     """
     problems: list[Problem] = []
-    text = data.decode("latin-1")
-    lines = text.splitlines()
+    lines = data.decode("latin-1").splitlines()
     header, start = _header(lines, file, key)
-    fields = [f.lower() for f in header.get("FIELDS", [])]
-    missing = [f for f in _REQUIRED if f not in fields]
-    if missing:
-        raise SampleError(
-            Problem(
-                "bad_pcd_header",
-                file,
-                f"FIELDS lacks {', '.join(missing)}",
-                "error",
-                value=" ".join(fields),
-                key=key,
-            )
-        )
-    kind = (header.get("DATA") or ["?"])[0].lower()
-    if kind != "ascii":
-        raise SampleError(
-            Problem(
-                "bad_pcd_header",
-                file,
-                "only 'DATA ascii' point clouds are supported",
-                "error",
-                value=kind,
-                key=key,
-            )
-        )
-    counts = header.get("COUNT")
-    if counts and any(c != "1" for c in counts):
-        raise SampleError(
-            Problem(
-                "bad_pcd_header",
-                file,
-                "fields with COUNT > 1 are not supported",
-                "error",
-                value=" ".join(counts),
-                key=key,
-            )
-        )
-    nf = len(fields)
-    cols = [fields.index(f) for f in _REQUIRED]
+    fields = _checked_fields(header, file, key)
     body = lines[start:]
-    arr = _fast_rows(body, nf)
     first_line = start + 1
+    arr = _fast_rows(body, len(fields))
     if arr is None:
-        arr, bad = _slow_rows(body, nf, first_line, file, key)
+        arr, bad = _slow_rows(body, len(fields), first_line, file, key)
         problems.extend(bad)
-    h, w = shape
+    cols = [fields.index(f) for f in _REQUIRED]
     xyz = arr[:, cols[:3]]
     index = arr[:, cols[3]]
-    valid_idx = np.isfinite(index) & (index >= 0) & (index < h * w) & (index == np.floor(index))
-    if not valid_idx.all():
-        rows = np.flatnonzero(~valid_idx)
-        for r in rows[:20]:
-            problems.append(
-                Problem(
-                    "bad_pcd_row",
-                    file,
-                    f"point index outside the {w}x{h} image or not an integer",
-                    "warning",
-                    line=_line_of(body, int(r), first_line),
-                    value=str(index[r]),
-                    key=key,
-                )
-            )
-        if len(rows) > 20:
-            problems.append(
-                Problem(
-                    "bad_pcd_row", file, f"{len(rows) - 20} more rows with a bad index", "warning", key=key
-                )
-            )
+    valid_idx = _valid_index(index, shape, body, first_line, file, key, problems)
     finite = np.isfinite(xyz).all(axis=1) & valid_idx
     with np.errstate(over="ignore", invalid="ignore"):
         rng = np.linalg.norm(xyz[finite], axis=1) / 1000.0
@@ -136,10 +77,66 @@ def parse_pcd_depth(
                 key=key,
             )
         )
+    h, w = shape
     depth = np.full(h * w, np.nan, np.float32)
     idx = index[finite].astype(np.int64)
     depth[idx[~absurd]] = rng[~absurd].astype(np.float32)
     return depth.reshape(h, w), problems
+
+
+def _checked_fields(header: dict[str, list[str]], file: str, key: str | None) -> list[str]:
+    """The FIELDS names (lower case) of a header that has x, y, z and index, ``DATA ascii`` and
+    every COUNT 1; SampleError (``bad_pcd_header``) otherwise."""
+
+    def refuse(message: str, value: str) -> SampleError:
+        return SampleError(Problem("bad_pcd_header", file, message, "error", value=value, key=key))
+
+    fields = [f.lower() for f in header.get("FIELDS", [])]
+    missing = [f for f in _REQUIRED if f not in fields]
+    if missing:
+        raise refuse(f"FIELDS lacks {', '.join(missing)}", " ".join(fields))
+    kind = (header.get("DATA") or ["?"])[0].lower()
+    if kind != "ascii":
+        raise refuse("only 'DATA ascii' point clouds are supported", kind)
+    counts = header.get("COUNT")
+    if counts and any(c != "1" for c in counts):
+        raise refuse("fields with COUNT > 1 are not supported", " ".join(counts))
+    return fields
+
+
+def _valid_index(
+    index: np.ndarray,
+    shape: tuple[int, int],
+    body: list[str],
+    first_line: int,
+    file: str,
+    key: str | None,
+    problems: list[Problem],
+) -> np.ndarray:
+    """Which rows' point index is an integer pixel of the (H, W) image; the first 20 others are
+    reported with their line, the rest counted in one more problem."""
+    h, w = shape
+    valid = np.isfinite(index) & (index >= 0) & (index < h * w) & (index == np.floor(index))
+    if valid.all():
+        return valid
+    rows = np.flatnonzero(~valid)
+    for r in rows[:20]:
+        problems.append(
+            Problem(
+                "bad_pcd_row",
+                file,
+                f"point index outside the {w}x{h} image or not an integer",
+                "warning",
+                line=_line_of(body, int(r), first_line),
+                value=str(index[r]),
+                key=key,
+            )
+        )
+    if len(rows) > 20:
+        problems.append(
+            Problem("bad_pcd_row", file, f"{len(rows) - 20} more rows with a bad index", "warning", key=key)
+        )
+    return valid
 
 
 def _line_of(body: list[str], row: int, first_line: int) -> int:
