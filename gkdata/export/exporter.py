@@ -48,6 +48,7 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
     ExportError (and the StoreError of an unreadable store)."""
     from gkdata.outputs import dumps
     from gkdata.store import open_store
+    from gkdata.store.shard import fsync_path
 
     t0 = time.perf_counter()
     out = check_options(opts)
@@ -61,9 +62,13 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
         stage.mkdir()
         try:
             files = write_all(writer, store, chosen, stage, opts, progress)
-            files += writer.finish(stage, store)
-            report = make_report(opts, store, chosen, stage, files, writer, time.perf_counter() - t0)
+            finished = writer.finish(stage, store)
+            report = make_report(
+                opts, store, chosen, stage, files + finished, writer, time.perf_counter() - t0
+            )
             (stage / REPORT_FILE).write_text(dumps(report, indent=1) + "\n")
+            for path in [*finished, stage / REPORT_FILE]:
+                fsync_path(path)
             publish(stage, out)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)

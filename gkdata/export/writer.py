@@ -194,7 +194,7 @@ def write_all(
             for i, sample in enumerate(_samples(store, chosen, opts.size)):
                 while len(pending) >= 2 * opts.workers:
                     files += pending.pop(0).result()
-                pending.append(pool.submit(writer.write, sample, chosen[i][2], stage))
+                pending.append(pool.submit(_write_synced, writer, sample, chosen[i][2], stage))
                 if progress:
                     progress("export", i + 1 - len(pending), total)
             for f in pending:
@@ -208,14 +208,30 @@ def write_all(
     return files
 
 
+def _write_synced(writer: FormatWriter, sample: Sample, split: str, stage: Path) -> list[Path]:
+    """``writer.write`` then an fsync of every file it wrote (a crash after the rename never
+    leaves an exported file short)."""
+    from gkdata.store.shard import fsync_path
+
+    paths = writer.write(sample, split, stage)
+    for p in paths:
+        fsync_path(p)
+    return paths
+
+
 def publish(stage: Path, out: Path) -> None:
-    """``stage`` becomes ``out`` in one rename (an earlier export there is moved aside first and
-    removed after)."""
+    """``stage`` becomes ``out`` in one rename, after an fsync of its folders (an earlier export
+    there is moved aside first and removed after)."""
+    from gkdata.store.shard import fsync_path
+
+    for folder in [stage, *(p for p in stage.rglob("*") if p.is_dir())]:
+        fsync_path(folder)
     old = None
     if out.exists():
         old = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
         os.rename(out, old)
     os.rename(stage, out)
+    fsync_path(out.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
