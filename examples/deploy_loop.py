@@ -83,9 +83,8 @@ def pose(g, depth, cam):  # level top surface between the fingers, camera approa
 
 def main(model_path, camera_path, *frames):
     meta = {"gknet.json": ""}
-    model = torch.jit.load(
-        model_path, _extra_files=meta
-    )  # a --format export file: torch.export.load(...).module()
+    # a --format export file: model = torch.export.load(model_path, extra_files=meta).module()
+    model = torch.jit.load(model_path, _extra_files=meta)
     meta, cam = json.loads(meta["gknet.json"]), json.load(open(camera_path))
     for rgb_path, depth_path in zip(frames[::2], frames[1::2]):  # the "capture"
         rgb = cv2.cvtColor(cv2.imread(rgb_path), cv2.COLOR_BGR2RGB)
@@ -96,9 +95,8 @@ def main(model_path, camera_path, *frames):
             grasps, scores = model(x)
         ok = torch.isfinite(scores[0])
         g = grasps[0][ok].double().numpy()
-        g = np.stack(
-            [(g[:, 0] - tx) / s, (g[:, 1] - ty) / s, g[:, 2] / s, g[:, 3], g[:, 4]], 1
-        )  # to image pixels
+        # input pixels -> image pixels (h is already the image's, theta keeps under a uniform scale)
+        g = np.stack([(g[:, 0] - tx) / s, (g[:, 1] - ty) / s, g[:, 2] / s, g[:, 3], g[:, 4]], 1)
         out = {
             "grasps": g.tolist(),
             "scores": scores[0][ok].tolist(),

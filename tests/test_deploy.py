@@ -243,3 +243,27 @@ def test_predict_with_camera_saves_the_3d_scene_and_refuses_without_depth(
     assert res.exit_code == 0, res.output
     ents = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream()}
     assert {"/predict/rgb", "/predict/grasps", "/predict/scene/points", "/predict/scene/gripper"} <= ents
+
+
+@pytest.mark.slow
+def test_a_network_that_branches_on_the_batch_is_exported_for_batch_1(tmp_path: Path) -> None:
+    """dla34's deformable convolution offsets its sampling indices per image only when the batch
+    is above 1: a trace at batch 1 replays that branch, so the file is marked max_batch 1, and it
+    equals the in-package model at batch 1."""
+    torch.manual_seed(0)
+    model = build_model("dla34", 36)
+    ck = tmp_path / "dla34.pt"
+    save_checkpoint(
+        ck,
+        {
+            "model": model.state_dict(),
+            "arch": {"arch": "dla34", "num_classes": 36},
+            "normalization": {"mean": [0.5] * 3, "std": [0.25] * 3},
+            "input_size": 64,
+            "num_classes": 36,
+            "height": 20.0,
+            "preset": "ajd",
+        },
+    )
+    rep = export_model(ck, tmp_path / "dla34.ts")
+    assert rep["metadata"]["max_batch"] == 1 and rep["max_abs_diff"] <= 1e-4
