@@ -291,6 +291,22 @@ def _check_options(opts: IngestOptions) -> None:
         raise IngestError(str(exc)) from None
 
 
+def _discover(opts: IngestOptions) -> tuple[Any, list[SampleRef], list[Problem]]:
+    """The reader, its sample references and the problems found while listing the source;
+    IngestError for a source that cannot be listed or holds no sample (StrictError: a problem
+    under ``strict``)."""
+    try:
+        reader = make_reader(opts.fmt, opts.src, object_map=opts.object_map)
+        refs, discovery_problems = reader.discover()
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        raise IngestError(str(exc)) from None
+    if not refs:
+        raise IngestError(f"{opts.src}: no {opts.fmt} samples found")
+    if opts.strict and discovery_problems:
+        raise StrictError(discovery_problems[0])
+    return reader, refs, discovery_problems
+
+
 def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
     """Run an ingest; returns the report (schemas/ingest-report.schema.json).
 
@@ -301,15 +317,7 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
 
     t0 = time.perf_counter()
     _check_options(opts)
-    try:
-        reader = make_reader(opts.fmt, opts.src, object_map=opts.object_map)
-        refs, discovery_problems = reader.discover()
-    except (FileNotFoundError, ValueError, OSError) as exc:
-        raise IngestError(str(exc)) from None
-    if not refs:
-        raise IngestError(f"{opts.src}: no {opts.fmt} samples found")
-    if opts.strict and discovery_problems:
-        raise StrictError(discovery_problems[0])
+    reader, refs, discovery_problems = _discover(opts)
     keys = [r.key for r in refs]
     job = opts.job(keys)
     check_output(opts)
