@@ -167,11 +167,40 @@ class JournalState:
     truncated: str | None = None
     valid_bytes: int = 0
     votes: dict[str, dict[str, JournalEntry]] = field(default_factory=dict)
+    _stacks: dict[str, dict[str, list[JournalEntry]]] = field(default_factory=dict, repr=False)
 
     def replay(self) -> None:
         """Recompute :attr:`effective`, :attr:`history` and :attr:`votes` from :attr:`entries`."""
-        self.votes, self.history = _per_reviewer(self.entries)
-        self.effective = {k: e for k, v in self.votes.items() if (e := settle(v)) is not None}
+        self.effective, self.history, self.votes, self._stacks = {}, {}, {}, {}
+        for e in self.entries:
+            self.apply(e)
+
+    def apply(self, e: JournalEntry) -> None:
+        """Bring :attr:`effective`, :attr:`history` and :attr:`votes` up to date with one more
+        entry (already in :attr:`entries`); the same result as :meth:`replay`, in O(1) for the
+        usual entry (a writer applies each line it reads or writes, not the whole journal again)."""
+        stack = self._stacks.setdefault(e.key, {}).setdefault(e.reviewer, [])
+        if e.decision == "undo":
+            if stack:
+                stack.pop()
+                keys = self.history.get(e.reviewer, [])
+                for j in range(len(keys) - 1, -1, -1):
+                    if keys[j] == e.key:
+                        del keys[j]
+                        break
+        else:
+            stack.append(e)
+            self.history.setdefault(e.reviewer, []).append(e.key)
+        v = {r: s[-1] for r, s in self._stacks[e.key].items() if s}
+        settled = settle(v) if v else None
+        if v:
+            self.votes[e.key] = v
+        else:
+            self.votes.pop(e.key, None)
+        if settled is None:
+            self.effective.pop(e.key, None)
+        else:
+            self.effective[e.key] = settled
 
 
 def _check_store_name(header: dict[str, Any], path: Path, where: str) -> None:
@@ -220,31 +249,6 @@ def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
     return JournalEntry(obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line)
 
 
-def _per_reviewer(
-    entries: Iterable[JournalEntry],
-) -> tuple[dict[str, dict[str, JournalEntry]], dict[str, list[str]]]:
-    """``(votes, history)``: per key and reviewer the decision in force (the top of that reviewer's
-    stack of decisions on the key; ``undo`` pops it), and per reviewer the keys of their decisions
-    still on a stack, oldest first (what their next undo takes back, from the end)."""
-    stacks: dict[str, dict[str, list[JournalEntry]]] = {}
-    history: dict[str, list[str]] = {}
-    for e in entries:
-        stack = stacks.setdefault(e.key, {}).setdefault(e.reviewer, [])
-        if e.decision == "undo":
-            if stack:
-                stack.pop()
-                keys = history.get(e.reviewer, [])
-                for j in range(len(keys) - 1, -1, -1):
-                    if keys[j] == e.key:
-                        del keys[j]
-                        break
-        else:
-            stack.append(e)
-            history.setdefault(e.reviewer, []).append(e.key)
-    votes = {k: {r: s[-1] for r, s in by.items() if s} for k, by in stacks.items()}
-    return {k: v for k, v in votes.items() if v}, history
-
-
 def settle(decisions: dict[str, JournalEntry]) -> JournalEntry | None:
     """The entry in force for one key from each reviewer's decision on it (``reviewer -> entry``).
 
@@ -280,9 +284,10 @@ def replay(entries: Iterable[JournalEntry]) -> tuple[dict[str, JournalEntry], di
         ``(effective, history)``: ``key -> JournalEntry`` and ``reviewer -> [key, ...]`` (keys of
         that reviewer's decisions still in force, oldest first).
     """
-    votes, history = _per_reviewer(entries)
-    effective = {k: e for k, v in votes.items() if (e := settle(v)) is not None}
-    return effective, history
+    state = JournalState(Path())
+    state.entries = list(entries)
+    state.replay()
+    return state.effective, state.history
 
 
 def read_journal(path: str | os.PathLike[str]) -> JournalState:
@@ -333,13 +338,14 @@ def _parse_into(state: JournalState, data: bytes, offset: int) -> int:
             state.header = _check_header(obj, where)
             _check_store_name(state.header, path, where)
         else:
-            state.entries.append(_parse_entry(obj, where, lineno))
+            entry = _parse_entry(obj, where, lineno)
+            state.entries.append(entry)
+            state.apply(entry)
             new += 1
         pos = end + 1
         state.valid_bytes = offset + pos
     if state.header is None and state.entries:
         raise JournalError(f"{path}: no header line")
-    state.replay()
     return new
 
 
@@ -494,8 +500,8 @@ class JournalWriter:
             entry = JournalEntry(key, decision, reviewer, utc_now(), reason, 2 + len(self.state.entries))
             self._append(entry.to_json())
             self.state.entries.append(entry)
+            self.state.apply(entry)
             self.state.valid_bytes = os.fstat(self._fd).st_size if self._fd is not None else 0
-            self.state.replay()
         return entry
 
     def _release(self) -> None:
