@@ -295,6 +295,23 @@ def test_store_handle_works_across_processes(jac, tmp_path: Path) -> None:
     assert got == {k: len(truth.grasps[k]) for k in truth.keys[:3]}
 
 
+def test_the_store_package_loads_h5py_only_when_its_api_is_used() -> None:
+    """The reading process of an ingest imports the shard writer (gkdata.store.shard) and never
+    h5py; the store's names load their module (and h5py) on first use."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import gkdata.store, gkdata.store.shard, gkdata.ingest\n"
+        "print('h5py' in sys.modules)\n"
+        "from gkdata.store import Store\n"
+        "print('h5py' in sys.modules, Store.__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True", "Store"]
+
+
 def test_gkdata_imports_without_torch() -> None:
     import subprocess
     import sys
