@@ -3,9 +3,9 @@
 Where it lives: next to the store it reviews, ``<store>.review.jsonl`` (``jacquard.h5`` ->
 ``jacquard.h5.review.jsonl``), with its append lock ``<store>.review.lock`` and the folder
 ``<store>.review.claims/`` (the reviewers' name locks and the claims on images) beside it
-(:func:`journal_path`, :func:`lock_path`, :func:`reviewer_lock_path`). The journal is a file of its own, never part of the
-HDF5 store, so rewriting the store (``write_derived``) cannot lose a decision and the store can be
-read while somebody reviews it.
+(:func:`journal_path`, :func:`lock_path`, :func:`reviewer_lock_path`). The journal is a file of
+its own, never part of the HDF5 store, so rewriting the store (``write_derived``) cannot lose a
+decision and the store can be read while somebody reviews it.
 
 Format (``schemas/review-journal.schema.json``): JSON lines, UTF-8, ``\\n``-terminated. The first
 line is a header ``{"format": "gkdata-review-journal", "format_version": "1.0", "store": NAME,

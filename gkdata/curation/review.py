@@ -10,8 +10,12 @@ tests and other programs drive it without the command line:
 - :func:`read_decisions_csv` / :func:`apply_csv`: a CSV ``key,decision,reason,reviewer`` checked
   line by line (bad lines reported with their line number) and recorded in the journal;
 - :func:`queue_listing`: the queue as the ``--list --json`` object;
-- :func:`run_review`: one session: each queued image logged to the viewer, the answer asked for
-  through a callback, recorded (fsync'd) at once; ``undo`` takes back the reviewer's last decision.
+- :func:`reviewer_queue`, :func:`needs_vote`: what still needs a given reviewer's vote when several
+  review one store (``--overlap``: a share of the images needs two votes; a tie needs one more);
+- :func:`run_review`: one session: each queued image claimed (:mod:`.claims`: nobody else is
+  shown it meanwhile; the claim lapses with the process), logged to the viewer, the answer asked
+  for through a callback, recorded (fsync'd) at once, the claim given back; ``undo`` takes back
+  the reviewer's last decision.
 
 Errors: :class:`ReviewUsageError` for what the user gave wrong (a CSV without its header, bad
 thresholds: the CLI's exit 2), :class:`~gkdata.curation.decisions.CurationError` for an input or
@@ -152,10 +156,11 @@ def reviewer_queue(
     overlap: float = 0.0,
     order: str = "ratio",
 ) -> list[Decision]:
-    """The images of the rule band (``rule == "pending"``) that still need ``reviewer``'s vote
-    (:func:`needs_vote`), in :func:`~gkdata.curation.decisions.review_queue`'s order (never-seen
-    first, skipped after; by ratio or key). With one reviewer and no overlap it is that queue."""
-    band = [d for d in decisions if d.rule == "pending" and d.ratio is not None]
+    """The images of the rule band (``rule == "pending"``; conflicts anywhere) that still need
+    ``reviewer``'s vote (:func:`needs_vote`), in :func:`~gkdata.curation.decisions.review_queue`'s
+    order (never-seen first, skipped after; by ratio or key). With one reviewer and no overlap it
+    is that queue."""
+    band = [d for d in decisions if d.ratio is not None and (d.rule == "pending" or d.reviewed == "conflict")]
     mine = [d for d in band if needs_vote(d.key, state, reviewer, overlap=overlap)]
     as_pending = [replace(d, decision="pending") for d in mine]
     return review_queue(as_pending, order=order)
