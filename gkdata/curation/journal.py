@@ -253,8 +253,8 @@ def settle(decisions: dict[str, JournalEntry]) -> JournalEntry | None:
     """The entry in force for one key from each reviewer's decision on it (``reviewer -> entry``).
 
     The keeps and rejects are votes: the majority wins, and the entry returned carries the winning
-    decision, the winning voters' names joined by ``,`` in the order they voted, and the last
-    winning vote's time, reason and line. A tie is a ``conflict`` entry (decision ``conflict``,
+    decision, the winning voters' names sorted and joined by ``,`` (one origin per team of voters,
+    whatever order they voted in), and the last winning vote's time, reason and line. A tie is a ``conflict`` entry (decision ``conflict``,
     every voter named, no reason). Without votes: the latest skip, or None.
     """
     ordered = sorted(decisions.values(), key=lambda e: e.line)
@@ -267,12 +267,12 @@ def settle(decisions: dict[str, JournalEntry]) -> JournalEntry | None:
     if keeps == rejects:
         last = votes[-1]
         return JournalEntry(
-            last.key, "conflict", ",".join(e.reviewer for e in votes), last.time, None, last.line
+            last.key, "conflict", ",".join(sorted(e.reviewer for e in votes)), last.time, None, last.line
         )
     won = [e for e in votes if e.decision == ("keep" if keeps > rejects else "reject")]
     last = won[-1]
     return JournalEntry(
-        last.key, last.decision, ",".join(e.reviewer for e in won), last.time, last.reason, last.line
+        last.key, last.decision, ",".join(sorted(e.reviewer for e in won)), last.time, last.reason, last.line
     )
 
 

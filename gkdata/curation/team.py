@@ -7,9 +7,10 @@ and how fast, how well they agree on the images two of them saw, and the images 
   start a new sitting and the first answer of a sitting is untimed; the rate is the timed
   answers over their summed gaps;
 - agreement: over the images with votes (keeps and rejects) of at least two reviewers, the first
-  two votes of each image compared: the raw share that agree, and Cohen's kappa of the first
-  voter against the second (categories keep / reject; chance agreement from the two votes'
-  marginal shares; None when chance agreement is 1). ``pairs``: the same per pair of reviewers
+  two votes of each image compared: the raw share that agree, and Cohen's kappa with rater A the
+  one of the two whose name sorts first (categories keep / reject; chance agreement from the two
+  raters' marginal shares; None when chance agreement is 1). With two reviewers these are their
+  pair's numbers. ``pairs``: the same per pair of reviewers
   over the images both voted on;
 - conflicts: the images whose votes disagree, with the votes, and whether a majority settled them
   (:func:`gkdata.curation.journal.settle`: a tie stays open, held out of the AJD, until a
@@ -114,8 +115,11 @@ def stats_of(state: JournalState, *, store: str, idle_gap: float = 300.0) -> dic
         for k, v in state.votes.items()
     }
     overlapping = {k: v for k, v in votes.items() if len(v) >= 2}
-    first = [v[0].decision for v in overlapping.values()]
-    second = [v[1].decision for v in overlapping.values()]
+    # each image's first two votes, rater A the reviewer whose name sorts first: with two
+    # reviewers the overall numbers are theirs
+    two = [sorted(v[:2], key=lambda e: e.reviewer) for v in overlapping.values()]
+    first = [a.decision for a, _ in two]
+    second = [b.decision for _, b in two]
     overlap = _agreement(first, second)
     pairs = []
     names = sorted({e.reviewer for v in overlapping.values() for e in v})
