@@ -543,8 +543,10 @@ def _review_session(store: str, queue: list[Any], name: str, **viewer: Any) -> N
         _fail(str(exc), EXIT_IO)
     try:
         run_review(store, writer, queue, ask=_ask, say=_say, **viewer)
-    except CurationError as exc:
+    except (CurationError, JournalError) as exc:
         _fail(str(exc), EXIT_IO)
+    except OSError as exc:  # a full disk: the decisions recorded before it stay, fsync'd
+        _fail(f"{store}: could not record a decision in its journal ({exc.strerror or exc})", EXIT_IO)
     finally:
         writer.close()
 

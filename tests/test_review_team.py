@@ -388,3 +388,38 @@ def test_a_torn_line_of_a_dead_writer_is_cut_by_a_live_one(store: Path) -> None:
         ana.record(keys[2], "reject", reason="sparse")
     st = read_journal(journal_path(store))
     assert st.truncated is None and [(e.key, e.line) for e in st.entries] == [(keys[0], 2), (keys[2], 3)]
+
+
+def test_an_unusable_claims_folder_is_a_clear_error(store: Path, tmp_path: Path) -> None:
+    claims_dir(store).write_text("not a folder")
+    res = CliRunner().invoke(
+        cli,
+        [
+            "review",
+            str(store),
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "a.rrd"),
+            "--reviewer",
+            "ana",
+            *ALL_PENDING,
+        ],
+        input="k\n",
+    )
+    assert res.exit_code == 3 and f"{claims_dir(store)}" in res.stderr and "cannot open" in res.stderr
+    assert not journal_path(store).exists() or read_journal(journal_path(store)).entries == []
+
+
+def test_list_with_a_reviewer_and_overlap_is_their_queue(store: Path) -> None:
+    keys = pending_keys(store)
+    with JournalWriter(store, reviewer="bo") as bo:
+        for k in keys:
+            bo.record(k, "keep")
+    res = CliRunner().invoke(cli, ["review", str(store), "--list", "--json", *ALL_PENDING])
+    assert res.exit_code == 0 and json.loads(res.stdout)["pending"] == 0  # bo decided everything
+    res = CliRunner().invoke(
+        cli, ["review", str(store), "--list", "--json", "--reviewer", "ana", "--overlap", "0.5", *ALL_PENDING]
+    )
+    assert res.exit_code == 0
+    assert [q["key"] for q in json.loads(res.stdout)["queue"]] == [k for k in keys if in_overlap(k, 0.5)]
