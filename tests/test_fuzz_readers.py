@@ -30,6 +30,14 @@ FUZZ = settings(
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
+#: the whole-sample fuzzers: fewer examples (each reads a sample from disk), a module fixture
+WHOLE_SAMPLE = settings(
+    derandomize=True,
+    max_examples=600,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 
 _numberish = st.sampled_from(
     [
@@ -230,13 +238,7 @@ def cornell_tree(tmp_path_factory) -> Path:
     return root
 
 
-@settings(
-    derandomize=True,
-    max_examples=600,
-    deadline=None,
-    database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
-)
+@WHOLE_SAMPLE
 @given(st.sampled_from(["pcd0100r.png", "pcd0100cpos.txt", "pcd0100cneg.txt"]), st.binary(max_size=300))
 def test_fuzz_whole_cornell_sample(cornell_tree: Path, name: str, junk: bytes) -> None:
     f = cornell_tree / "01" / name
@@ -264,13 +266,7 @@ def jacquard_tree(tmp_path_factory) -> Path:
     return root
 
 
-@settings(
-    derandomize=True,
-    max_examples=600,
-    deadline=None,
-    database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
-)
+@WHOLE_SAMPLE
 @given(
     st.sampled_from(["RGB.png", "mask.png", "perfect_depth.tiff", "stereo_depth.tiff", "grasps.txt"]),
     st.binary(max_size=300),

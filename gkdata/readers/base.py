@@ -5,6 +5,7 @@ their provenance (:class:`SampleFiles`); the Cornell and Jacquard readers build 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,7 @@ class SampleFiles:
         self.tree = tree
         self.key = ref.key
         self.paths = ref.files
+        self.extra = ref.extra
         self.records: list[SourceFile] = []
         self.problems: list[Problem] = []
 
@@ -61,6 +63,18 @@ class SampleFiles:
     def text(self, role: str) -> str:
         """The ``role`` file as text (:func:`decode_text`)."""
         return decode_text(self.read(role), file=self.paths[role], key=self.key, problems=self.problems)
+
+    def sample(self, source: str, **parts: Any) -> Sample:
+        """The :class:`~gkdata.sample.Sample` read from these files: its key, object id (from the
+        reference), provenance and problems from here, its arrays (and the like) in ``parts``."""
+        return Sample(
+            key=self.key,
+            source=source,
+            object_id=self.extra.get("object_id"),
+            files=self.records,
+            problems=self.problems,
+            **parts,
+        )
 
 
 class DatasetReader:

@@ -471,17 +471,13 @@ class CornellReader(DatasetReader):
                 Problem("missing_file", f.paths["rgb"], f"no {key}cneg.txt; no negative grasps", key=key)
             )
         depth = _read_depth(f)
-        return Sample(
-            key=key,
-            source=self.source,
+        return f.sample(
+            self.source,
             rgb=rgb,
             depth=depth,
             grasps=grasps,
             neg_grasps=neg,
-            object_id=ref.extra.get("object_id"),
             background=ref.extra.get("background"),
-            files=f.records,
-            problems=f.problems,
         )
 
 

@@ -176,18 +176,14 @@ class JacquardReader(DatasetReader):
         f.problems.extend(probs)
         if len(grasps) == 0:
             f.problems.append(Problem("no_grasps", f.paths["grasps"], "no valid grasp in the file", key=key))
-        return Sample(
-            key=key,
-            source=self.source,
+        return f.sample(
+            self.source,
             rgb=rgb,
             depth=depth,
             stereo_depth=stereo,
             mask=mask,
             grasps=grasps,
             neg_grasps=None,
-            object_id=ref.extra.get("object_id"),
-            files=f.records,
-            problems=f.problems,
         )
 
 
