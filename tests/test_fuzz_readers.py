@@ -32,10 +32,8 @@ FUZZ = settings(
 )
 #: the whole-sample fuzzers: fewer examples (each reads a sample from disk), a module fixture
 WHOLE_SAMPLE = settings(
-    derandomize=True,
+    FUZZ,
     max_examples=600,
-    deadline=None,
-    database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 
