@@ -427,18 +427,17 @@ def _serve_web(
 ) -> None:
     """Serve the web viewer and its data on 127.0.0.1 only, blocking until Ctrl-C.
 
-    * Data: ``rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)`` attached with
+    * Data: ``rr.RelayServerSink(bind_ip="127.0.0.1", port=grpc_port)`` (:func:`server_sink`) attached with
       ``rec.set_sinks`` (``rr.serve_grpc`` has no address argument and binds all interfaces).
     * Viewer: the bundled ``rerun`` binary, ``rerun --serve-web --bind 127.0.0.1
       --web-viewer-port PORT <grpc url>``, which hosts only the web viewer's files on
       127.0.0.1 and points it at the gRPC url. ``rr.serve_web_viewer`` is not used: in rerun 0.41
       it has no address argument and listens on 0.0.0.0.
     """
-    import rerun as rr
 
     for port, what in ((grpc_port, "gRPC data port"), (web_port, "web viewer port")):
         _check_port_free(int(port), what)
-    sink = rr.GrpcServerSink(bind_ip=LOCALHOST, port=int(grpc_port))
+    sink = server_sink(bind_ip=LOCALHOST, port=int(grpc_port))
     rec.set_sinks(sink, default_blueprint=blueprint)
     log_sample(rec, sample, store_name=store_name, gt=gt)
     try:
@@ -501,6 +500,21 @@ def _check_port_free(port: int, what: str) -> None:
         ) from exc
     finally:
         probe.close()
+
+
+def server_sink_name() -> str:
+    """The name of rerun's server sink class: ``RelayServerSink`` from rerun 0.47, ``GrpcServerSink``
+    before (0.47 keeps that name as a deprecated alias)."""
+    import rerun as rr
+
+    return "RelayServerSink" if hasattr(rr, "RelayServerSink") else "GrpcServerSink"
+
+
+def server_sink(**kwargs: Any) -> Any:
+    """rerun's server sink (:func:`server_sink_name`) made with ``kwargs``."""
+    import rerun as rr
+
+    return getattr(rr, server_sink_name())(**kwargs)
 
 
 def show_sample(

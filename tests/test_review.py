@@ -334,7 +334,7 @@ def test_web_viewer_binds_loopback_only(monkeypatch: pytest.MonkeyPatch) -> None
 
     sinks: list[dict[str, Any]] = []
     cmds: list[list[str]] = []
-    real_sink = rr.GrpcServerSink
+    real_sink = getattr(rr, viz.server_sink_name())
 
     class FakeProc:
         def __init__(self, cmd: list[str], **kw: Any) -> None:
@@ -347,7 +347,7 @@ def test_web_viewer_binds_loopback_only(monkeypatch: pytest.MonkeyPatch) -> None
         sinks.append(kw)
         return real_sink(*a, **kw)
 
-    monkeypatch.setattr(rr, "GrpcServerSink", spy)
+    monkeypatch.setattr(rr, viz.server_sink_name(), spy)
     monkeypatch.setattr(subprocess, "Popen", FakeProc)
     import socket
 

@@ -360,7 +360,7 @@ class _FakeViewer:
 def test_web_mode_passes_127_0_0_1_everywhere(monkeypatch: pytest.MonkeyPatch) -> None:
     sinks: list[dict[str, Any]] = []
     uris: list[str] = []
-    real_sink = rr.GrpcServerSink
+    real_sink = getattr(rr, viz.server_sink_name())
 
     def spy_sink(*args: Any, **kwargs: Any) -> Any:
         sinks.append(kwargs)
@@ -369,7 +369,7 @@ def test_web_mode_passes_127_0_0_1_everywhere(monkeypatch: pytest.MonkeyPatch) -
         return sink
 
     _FakeViewer.instances = []
-    monkeypatch.setattr(rr, "GrpcServerSink", spy_sink)
+    monkeypatch.setattr(rr, viz.server_sink_name(), spy_sink)
     monkeypatch.setattr(viz.subprocess, "Popen", _FakeViewer)
     web, grpc = free_port(), free_port()
     assert viz.show_sample(make_sample(), store_name=STORE, mode="web", web_port=web, grpc_port=grpc) is None

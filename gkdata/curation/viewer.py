@@ -201,7 +201,7 @@ def open_review_viewer(
 
         viz._check_port_free(int(grpc_port), "gRPC data port")
         viz._check_port_free(int(web_port), "web viewer port")
-        sink = rr.GrpcServerSink(bind_ip=viz.LOCALHOST, port=int(grpc_port))
+        sink = viz.server_sink(bind_ip=viz.LOCALHOST, port=int(grpc_port))
         rec.set_sinks(sink, default_blueprint=blueprint)
         uri = str(sink.uri)
         cmd = [
