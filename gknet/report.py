@@ -154,8 +154,8 @@ def _load_cv(path: Path) -> Result:
             return None
         return float(v) if k == "fps" else _pct(v)
 
-    folds = cv.get("folds")
-    devices = sorted({f.get("device") for f in folds or [] if isinstance(f, dict) and f.get("device")})
+    done = cv.get("fold_results") or []
+    devices = sorted({f["device"] for f in done if isinstance(f, dict) and f.get("device")})
     return Result(
         path=str(path.parent),
         kind="cv",
@@ -164,8 +164,8 @@ def _load_cv(path: Path) -> Result:
         split_mode=str(cv.get("mode") or _split_mode(cfg)),
         metrics={k: pick(mean, k) for k in _METRICS},
         spread={k: pick(std, k) for k in _METRICS},
-        device=", ".join(devices) or cv.get("device"),
-        folds=len(folds) if isinstance(folds, list) else folds,
+        device=cv.get("device") or ", ".join(devices) or None,
+        folds=len(done),
     )
 
 

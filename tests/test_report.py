@@ -158,3 +158,70 @@ def test_report_reads_what_train_and_eval_write(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     rep = json.loads(res.output)
     assert rep["tables"] == [] and rep["unplaced"][0]["path"] == str(out)  # dla34-tiny is no paper network
+
+
+def _cv(root: Path, mode: str, top1s: list[float]) -> Path:
+    import statistics
+
+    out = root / f"cv-{mode}"
+    out.mkdir()
+    folds = [
+        {
+            "fold": i,
+            "run": str(out / f"fold-{i}"),
+            "test_keys": [f"k{i}"],
+            "train_samples": 80,
+            "val_samples": 10,
+            "test_samples": 20,
+            "best_epoch": 20,
+            "top1": t,
+            "top1_no_filter": t - 0.01,
+            "top5": t,
+            "top5_no_filter": t,
+            "fps": 10.0 + i,
+            "device": "test CPU",
+        }
+        for i, t in enumerate(top1s)
+    ]
+
+    def agg(fn: object) -> dict:
+        return {
+            k: fn([f[k] for f in folds]) for k in ("top1", "top1_no_filter", "top5", "top5_no_filter", "fps")
+        }
+
+    cv = {
+        "format": "gknet-cv",
+        "format_version": "1.0",
+        "store": "cornell.h5",
+        "folds": len(folds),
+        "mode": mode,
+        "recipe": "paper-cornell",
+        "overrides": {},
+        "arch": "dla34",
+        "dataset": "cornell",
+        "device": "test CPU",
+        "config": {"arch": "dla34", "preset": "cornell", "num_classes": 18},
+        "finished": True,
+        "fold_results": folds,
+        "mean": agg(statistics.mean),
+        "std": agg(statistics.stdev),
+    }
+    assert validate(cv, load_schema("cv")) == []
+    (out / "cv.json").write_text(json.dumps(cv))
+    return out
+
+
+def test_cross_validations_fill_the_cornell_table_with_mean_and_spread(tmp_path: Path) -> None:
+    img = _cv(tmp_path, "image", [0.96, 0.97, 0.95, 0.98, 0.96])
+    obj = _cv(tmp_path, "object", [0.90, 0.94, 0.92, 0.93, 0.91])
+    run = _run(tmp_path, "dla-obj", "dla34", 18, image_wise=False, top1=0.5, nof=0.5, fps=1.0)
+    got = load_result(img)
+    assert (got.kind, got.folds, got.split_mode) == ("cv", 5, "image")
+    rep = build_report([run, img, obj], "cornell")
+    cells = rep["tables"][0]["rows"][0]["cells"]
+    assert cells["top1_image"]["ours"] == pytest.approx(96.4)
+    assert cells["top1_object"]["ours"] == pytest.approx(92.0)  # the cross-validation, not the single run
+    assert cells["top1_object"]["spread"] == pytest.approx(100 * 0.015811, abs=1e-3)
+    assert cells["top1_object"]["from"] == str(obj)
+    assert cells["top1_object"]["difference"] == pytest.approx(92.0 - 95.7)
+    assert [u["path"] for u in rep["unplaced"]] == [str(run)]
