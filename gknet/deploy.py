@@ -125,28 +125,47 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> float:
 MAX_BATCH = 32
 
 
+class _Maps(torch.nn.Module):
+    """The network's output maps as a tuple (sorted keys), for :func:`_trace_takes_any_batch`."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model(x)
+        return tuple(out[k] for k in sorted(out))
+
+
+def _trace_takes_any_batch(model: torch.nn.Module, x1: torch.Tensor, gen: torch.Generator) -> bool:
+    """Whether the network traced at batch 1 gives the eager network's maps at batch 3. The raw
+    maps are compared, not the decoded grasps: a model with no grasp above the thresholds would
+    make the decoded outputs all NaN, and equal, whatever the trace does."""
+    maps = _Maps(model).eval()
+    traced = torch.jit.trace(maps, (x1,), check_trace=False)
+    x = torch.randn(3, *x1.shape[1:], generator=gen)
+    try:
+        return max(_same(a, b) for a, b in zip(maps(x), traced(x))) <= 1e-4
+    except RuntimeError:  # a shape the trace baked in
+        return False
+
+
 def _build(module: DeployedGKNet, method: str, size: int) -> tuple[Any, int]:
     """``(traced or exported module, the largest batch it takes)``.
 
     TorchScript: traced at batch 1 (the robot's case); a trace replays the Python branches taken
     at batch 1, so a network whose code branches on the batch (the deformable convolution does)
-    gives wrong results at other batch sizes: a batch of 3 is compared with the in-package model,
-    and the file is marked batch 1 only when it differs. torch.export: a free batch dimension up
+    gives wrong results at other batch sizes: the network alone is traced too and its maps at a
+    batch of 3 compared with the eager network's; the file is marked batch 1 when they differ. torch.export: a free batch dimension up
     to :data:`MAX_BATCH` (from an example batch of 2: torch.export specialises size 1), or batch 1
     where the code specialises the batch."""
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the tracer's notes on Python ints it keeps constant
         if method == "torchscript":
-            traced = torch.jit.trace(
-                module, (torch.randn(1, 3, size, size, generator=gen),), check_trace=False
-            )
-            x = torch.randn(3, 3, size, size, generator=gen)
-            try:
-                same = max(_same(a, b) for a, b in zip(module(x), traced(x))) <= 1e-4
-            except RuntimeError:
-                same = False
-            return traced, MAX_BATCH if same else 1
+            x1 = torch.randn(1, 3, size, size, generator=gen)
+            traced = torch.jit.trace(module, (x1,), check_trace=False)
+            return traced, MAX_BATCH if _trace_takes_any_batch(module.model, x1, gen) else 1
         batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
         example = torch.randn(2, 3, size, size, generator=gen)
         try:

@@ -207,7 +207,7 @@ def support_normal(
     :func:`fit_support_plane` to ``depth`` (undistorted first when the camera has distortion).
     An ``inverse_depth`` plane on an undistorted camera's pixels gives the exact normal
     ``(a fx, b fy, a cx + b cy + c)`` (``1 / z = n . (x / z, y / z, 1)``, i.e. ``n . P = 1``);
-    any other support is sampled on a 9 x 9 grid of pixels, deprojected and fitted by SVD.
+    any other support is sampled on a 9 x 9 grid of pixels, deprojected and fitted by least squares.
 
     Raises:
         ValueError: no depth to fit to, or a support with fewer than 3 valid points.
