@@ -72,10 +72,11 @@ PathLike = str | os.PathLike[str]
 
 def store_companions(store: PathLike) -> list[Path]:
     """The files that belong to a store besides itself: its review journal and lock
-    (:mod:`gkdata.curation.journal`), the ``.tmp`` of an atomic rewrite, the ``.partial`` folder of an
-    interrupted ingest."""
+    (:mod:`gkdata.curation.journal`), the reviewers' claims folder (:mod:`gkdata.curation.claims`),
+    the ``.tmp`` of an atomic rewrite, the ``.partial`` folder of an interrupted ingest."""
     p = Path(store)
-    return [p.with_name(p.name + suffix) for suffix in (".review.jsonl", ".review.lock", ".tmp", ".partial")]
+    suffixes = (".review.jsonl", ".review.lock", ".review.claims", ".tmp", ".partial")
+    return [p.with_name(p.name + suffix) for suffix in suffixes]
 
 
 def _identity(path: Path) -> tuple[str, tuple[int, int] | None]:

@@ -95,6 +95,9 @@ def test_outputs_that_are_inputs_are_refused_before_any_work(store: Path, tmp_pa
     os.unlink(tmp_path / "hard.csv")
     res = _run(gkdata, ["show", store, "--save", store])
     assert res.exit_code == 2 and "--save" in res.stderr
+    claims = store.with_name(store.name + ".review.claims")  # the reviewers' claims folder
+    res = _run(gkdata, ["show", store, "--save", claims])
+    assert res.exit_code == 2 and "would be overwritten" in res.stderr and not claims.exists(), res.output
     ck = _checkpoint(tmp_path / "m.pt")
     res = _run(
         gknet, ["eval", "--checkpoint", ck, "--store", store, "--per-sample", store, "--speed-runs", "0"]
