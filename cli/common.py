@@ -122,6 +122,8 @@ def _run_with_bar(fn: Any, console: Any, disable: bool) -> Any:
                         "assemble": "assembling",
                         "render": "rendering",
                         "synth": "generating",
+                        "ratios": "computing ratios",
+                        "build": "writing the AJD store",
                     }.get(stage, stage),
                     total=total,
                 )

@@ -18,7 +18,7 @@ from typing import Any, NoReturn
 
 import click
 
-from .common import guard_folder, guard_outputs
+from .common import guard_folder, guard_outputs, with_progress
 
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 
@@ -34,39 +34,6 @@ def _print_json(obj: Any) -> None:
     from gkdata.curation import report_json
 
     click.echo(report_json(obj))
-
-
-def _progress(fn: Any, *, quiet: bool) -> Any:
-    """Run ``fn(callback)`` under the house progress bars (rich, on stderr, only on a terminal)."""
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    console = Console(stderr=True)
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        disable=quiet or not console.is_terminal,
-    ) as bar:
-        tasks: dict[str, Any] = {}
-
-        def cb(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                label = {"ratios": "computing ratios", "build": "writing the AJD store"}.get(stage, stage)
-                tasks[stage] = bar.add_task(label, total=total)
-            bar.update(tasks[stage], completed=done, total=total)
-
-        return fn(cb)
 
 
 def _histogram_lines(hist: dict[str, list[Any]], width: int = 40) -> list[str]:
@@ -212,7 +179,7 @@ def build_ajd(
     )
     guard_folder("gkdata", "--report", report_csv)
     try:
-        report, decisions = _progress(
+        report, decisions = with_progress(
             lambda cb: run_build(jacquard_store, out, params, progress=cb), quiet=as_json
         )
     except (CurationError, StoreError) as exc:
