@@ -9,8 +9,8 @@ trains on; a split with no sample is not written)::
 
 - Images as its loader reads them (``cv2.imread``, then the whitening of its RG-D statistics):
   3-channel 8-bit PNGs whose red and green are the image's and whose blue is the depth, scaled
-  per image by robust min-max (the 0.5 % and 99.5 % quantiles of the valid depths to 0 .. 255,
-  near dark; invalid pixels and an image without depth 255), as gknet's own RG-D input.
+  per image by gknet's own RG-D rule (:mod:`gkdata.rgd`: robust min-max of the valid depths to
+  0 .. 255, near dark; invalid pixels and an image without depth 255).
 - One COCO annotation per grasp: ``bbox = [x_min, y_min, w, h, angle_deg]``, the rectangle
   around the grasp's centre before its rotation (``w`` the opening, ``h`` the jaw size) and the
   angle in degrees with our sign (the release's loader turns the box by ``+angle`` in image
@@ -39,6 +39,7 @@ import numpy as np
 
 from gkdata.export.writer import REPORT_VERSION, ExportError, safe_name
 from gkdata.geometry import angle_to_class, normalize_angle
+from gkdata.rgd import DepthOptions, depth_to_uint8
 from gkdata.sample import Sample
 
 __all__ = [
@@ -53,7 +54,6 @@ __all__ = [
 
 NUM_CLASSES = 36  #: the release's JAC_COCO_36
 MAX_OBJS = 128  #: annotations per image its loader takes
-_CLIP = 0.005  #: the quantile taken as near (and 1 - it as far)
 
 
 def category_of(theta: np.ndarray) -> np.ndarray:
@@ -63,19 +63,12 @@ def category_of(theta: np.ndarray) -> np.ndarray:
 
 
 def depth_to_blue(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) uint8 blue channel: robust min-max of the valid depths to 0 .. 255 (near dark);
-    invalid pixels, and every pixel of an image without depth, 255."""
+    """(H, W) uint8 blue channel by gknet's RG-D rule (:func:`gkdata.rgd.depth_to_uint8`, default
+    options: robust min-max, near dark); invalid pixels, and every pixel of an image without
+    depth, 255."""
     if depth is None:
         return np.full(shape, 255, np.uint8)
-    d = np.asarray(depth, np.float32)
-    valid = np.isfinite(d)
-    if not valid.any():
-        return np.full(shape, 255, np.uint8)
-    lo, hi = np.quantile(d[valid], [_CLIP, 1 - _CLIP])
-    scale = 255.0 / (hi - lo) if hi > lo else 0.0
-    blue = np.clip(np.round((np.where(valid, d, hi) - lo) * scale), 0, 255).astype(np.uint8)
-    blue[~valid] = 255
-    return blue
+    return depth_to_uint8(np.asarray(depth, np.float32), DepthOptions())
 
 
 def rgd_png_array(sample: Sample) -> np.ndarray:
