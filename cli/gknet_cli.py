@@ -275,6 +275,7 @@ def train_cmd(
         )
 
 
+from .cv_cli import COMMANDS as _CV_COMMANDS  # noqa: E402  (cv)
 from .deploy_cli import COMMANDS as _DEPLOY_COMMANDS  # noqa: E402  (export)
 from .eval_cli import COMMANDS as _EVAL_COMMANDS  # noqa: E402  (eval)
 from .models_cli import COMMANDS as _MODEL_COMMANDS  # noqa: E402  (import-official, archs)
@@ -289,6 +290,7 @@ for _command in (
     *_PREDICT_COMMANDS,
     *_DEPLOY_COMMANDS,
     *_REPORT_COMMANDS,
+    *_CV_COMMANDS,
 ):
     cli.add_command(_command)
 

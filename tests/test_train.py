@@ -482,7 +482,7 @@ def test_amp_bf16_on_cpu_trains_with_finite_losses(store: Path, tmp_path: Path) 
 @pytest.mark.parametrize(
     "setting, message",
     [
-        ({"epochs": "3"}, "'epochs' must be int, got str '3'"),
+        ({"epochs": "3"}, "'epochs' must be int | None (null: the preset's), got str '3'"),
         ({"lr_steps": [1, 2.5]}, "'lr_steps' must be list[int]"),
         ({"augment": 1}, "'augment' must be bool"),
         ({"val_every": 0}, "val_every must be >= 1, got 0"),
@@ -546,3 +546,22 @@ def test_cuda_without_cuda_is_a_usage_error(store: Path, tmp_path: Path) -> None
     )
     assert res.exit_code == 2 and "torch sees no CUDA device" in res.output, res.output
     assert not (tmp_path / "r").exists()
+
+
+def test_the_centre_offset_head_is_trained_with_its_loss(store: Path, tmp_path: Path) -> None:
+    """The release's architectures build ct_reg and the release's trainer puts an L1 term on it
+    (dbmctdet.py: ct_reg_loss): ours logs offset_ct in steps.csv and its weights move."""
+    from gknet.models import build_model
+
+    cfg = tiny(store, tmp_path / "ct", arch="resnet18", epochs=1)
+    train(cfg, say=quiet, progress=False, stop_after_steps=2)
+    steps = rows(tmp_path / "ct" / "steps.csv")
+    assert len(steps) == 2 and all(float(r["offset_ct"]) > 0 for r in steps)
+    torch.manual_seed(cfg.seed)
+    initial = build_model("resnet18", 36).state_dict()
+    trained = state(tmp_path / "ct" / "last.pt")
+    head = [k for k in trained if k.startswith("ct_reg.") and k.endswith("weight")]
+    assert head and all(not torch.equal(trained[k], initial[k]) for k in head)
+    # and the plain networks, which build no ct_reg, log nothing for it
+    train(tiny(store, tmp_path / "plain", epochs=1), say=quiet, progress=False, stop_after_steps=1)
+    assert rows(tmp_path / "plain" / "steps.csv")[0]["offset_ct"] == ""

@@ -29,6 +29,9 @@ Per sample (``GraspDataset[i]``):
 4. **Targets** from the mapped grasps: :func:`gkdata.render.render_targets` then
    :func:`gkdata.render.pad_targets` (first ``max_grasps`` kept grasps, a validity ``mask``).
 5. **Whitening**: ``input = (v / 255 - mean) / std`` per channel (a 256-entry lookup table).
+   With colour augmentation (:mod:`gknet.data.color`, training only) the release's brightness,
+   contrast, saturation and PCA lighting act on ``v / 255`` first, depth included unless
+   ``ColorOptions(depth=False)``.
 
 Batches: a DataLoader fetches a batch through :meth:`GraspDataset.__getitems__`, which allocates
 the batch tensors of the large fields (``input``, ``lm``, ``rm``, ``ct``; in shared memory inside
@@ -54,6 +57,7 @@ The package, in the order a sample flows through it (each module imports only th
     rgd.py            DepthOptions, depth -> uint8 blue channel, rgd_image, per-thread work arrays
     normalization.py  Normalization (mean / std whitening), the paper's statistics
     augment.py        AugmentOptions, sample_rng, augment_matrix (the random affine)
+    color.py          ColorOptions, color_augment (the release's colour augmentation)
     warp.py           compose_affine, the anti-aliased warp of an image by a matrix
     transform.py      GraspTransform (arrays -> one example), transform_options (from a checkpoint)
     batch.py          collate, the batch tensors examples are written into
@@ -65,6 +69,7 @@ Everything callers use is exported here (``from gknet.data import GraspDataset``
 
 from .augment import AugmentOptions, augment_matrix, sample_rng
 from .batch import collate
+from .color import ColorOptions, color_augment
 from .dataset import BadSampleWarning, GraspDataset, SampleError, compute_normalization, split_keys
 from .loading import EpochSampler, make_loader, set_epoch, worker_init
 from .normalization import PAPER_NORMALIZATION, Normalization
@@ -74,6 +79,8 @@ from .warp import compose_affine
 
 __all__ = [
     "AugmentOptions",
+    "ColorOptions",
+    "color_augment",
     "DepthOptions",
     "Normalization",
     "PAPER_NORMALIZATION",

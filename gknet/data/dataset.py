@@ -22,6 +22,7 @@ from gkdata.store import Store, StoreError, open_store
 
 from .augment import AugmentOptions, sample_rng
 from .batch import _batch_buffers, _BatchExample
+from .color import ColorOptions
 from .normalization import Normalization
 from .rgd import DepthOptions
 from .transform import GraspTransform
@@ -98,7 +99,7 @@ class GraspDataset(Dataset):
         keys: restrict to these sample keys (default: all, in store order).
         split: ``train`` / ``val`` / ``test`` (object-wise, :func:`split_keys`) or None (all).
         input_size, num_classes, stride, radius, augment, aug, norm, max_grasps, depth,
-            antialias: see :class:`GraspTransform`.
+            antialias, channels, depth_border, color: see :class:`GraspTransform`.
         seed: augmentation seed; sample ``i`` of epoch ``e`` uses ``default_rng([seed, e, i])``.
         depth_array: which store array is the depth (``depth``; Jacquard also ``stereo_depth``).
         split_fractions: train / val / test fractions of :func:`gkdata.splits.split_of`.
@@ -133,6 +134,7 @@ class GraspDataset(Dataset):
         antialias: bool = True,
         channels: str = "RGD",
         depth_border: int | None = None,
+        color: ColorOptions | None = None,
         split_fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
         image_wise_split: bool = False,
         max_skips: int = 16,
@@ -151,6 +153,7 @@ class GraspDataset(Dataset):
             antialias=antialias,
             channels=channels,
             depth_border=depth_border,
+            color=color,
         )
         if depth_array not in ("depth", "stereo_depth"):
             raise ValueError(f"depth_array must be 'depth' or 'stereo_depth', got {depth_array!r}")

@@ -16,6 +16,7 @@ from gkdata.geometry import affine_grasps, letterbox_matrix
 from gkdata.render import RenderSettings, pad_targets, render_targets
 
 from .augment import AugmentOptions, augment_matrix
+from .color import ColorOptions, color_augment
 from .normalization import Normalization
 from .rgd import DepthOptions, _rgd_scratch, _Scratch, rgd_image
 from .warp import _warp, compose_affine
@@ -75,6 +76,8 @@ class GraspTransform:
             release's networks: its RG-D PNGs read by cv2 in BGR order); whitening is by index.
         depth_border: the depth channel's value in the letterbox padding (None: ``depth.fill``;
             the release pads every channel with 0).
+        color: the release's colour augmentation (:mod:`gknet.data.color`), applied with
+            ``augment`` after the warp, before whitening; None: off.
     """
 
     def __init__(
@@ -92,6 +95,7 @@ class GraspTransform:
         antialias: bool = True,
         channels: str = "RGD",
         depth_border: int | None = None,
+        color: ColorOptions | None = None,
     ):
         if max_grasps < 1:
             raise ValueError(f"max_grasps must be >= 1, got {max_grasps}")
@@ -111,6 +115,7 @@ class GraspTransform:
         self.depth_border = int(depth.fill if depth_border is None else depth_border)
         if not 0 <= self.depth_border <= 255:
             raise ValueError(f"depth_border must be 0-255, got {depth_border}")
+        self.color = color
         self._lut = self.norm.lut()
         self._scratch = _Scratch()
 
@@ -181,6 +186,25 @@ class GraspTransform:
             cv2.LUT(planes[src], self._lut[c].reshape(1, 256), dst=out[c])
         return out
 
+    def whiten_float(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``(S, S, 3)`` float RG-D in [0, 1] (say, colour-augmented) -> ``(3, S, S)`` float32
+        ``(v - mean) / std``, by input index as :meth:`whiten`."""
+        h, w = v.shape[:2]
+        if out is None:
+            out = np.empty((3, h, w), np.float32)
+        for c, src in enumerate(_CHANNEL_ORDERS[self.channels]):
+            np.subtract(v[:, :, src], np.float32(self.norm.mean[c]), out=out[c])
+            out[c] /= np.float32(self.norm.std[c])
+        return out
+
+    def _input(self, img: np.ndarray, rng: np.random.Generator | None, out: np.ndarray | None) -> np.ndarray:
+        """The whitened input of the warped RG-D ``img``, colour-augmented when configured."""
+        if self.augment and self.color is not None and rng is not None:
+            v = img.astype(np.float32)
+            v *= np.float32(1.0 / 255.0)
+            return self.whiten_float(color_augment(v, rng, self.color), out=out)
+        return self.whiten(img, out=out)
+
     def __call__(
         self,
         rgb: np.ndarray,
@@ -211,7 +235,7 @@ class GraspTransform:
         g = affine_grasps(np.asarray(grasps, np.float32).reshape(-1, 5), m)
         if out is None:
             t = render_targets(g, self.settings)
-            x = torch.from_numpy(self.whiten(img))
+            x = torch.from_numpy(self._input(img, rng, None))
             heat = {"lm": torch.from_numpy(t.lm), "rm": torch.from_numpy(t.rm), "ct": torch.from_numpy(t.ct)}
         else:
             bufs = {
@@ -221,7 +245,7 @@ class GraspTransform:
             t = render_targets(
                 g, self.settings, out=tuple(bufs[k].numpy() for k in ("lm", "rm", "ct")), clear=clear
             )
-            self.whiten(img, out=bufs["input"].numpy())
+            self._input(img, rng, bufs["input"].numpy())
             x = bufs["input"]
             heat = {k: bufs[k] for k in ("lm", "rm", "ct")}
         res: dict[str, Any] = {"input": x}

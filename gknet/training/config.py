@@ -16,13 +16,21 @@ from typing import Any
 __all__ = ["TrainConfig", "TrainingError", "PRESET_DEFAULTS", "load_config", "fold_keys"]
 
 
+#: where a setting that overrides a recipe's came from (``TrainConfig.overrides``)
+OVERRIDE_SOURCES = ("command line", "config file")
+
+
 class TrainingError(Exception):
     """Training cannot go on (NaN loss, incompatible resume, unusable store or output folder)."""
 
 
-PRESET_DEFAULTS = {
-    "cornell": {"num_classes": 18, "input_size": 256, "max_grasps": 32},
-    "ajd": {"num_classes": 36, "input_size": 512, "max_grasps": 128},
+#: Per preset, the defaults of the settings left unset (None). Schedules: the paper, "Deep Network
+#: Architecture and Training": Cornell 20 epochs, lr / 10 at epochs 10 and 15; AJD 30 epochs, / 10
+#: at 20 and 25. Sizes and classes: the paper's "Cornell Dataset" / "Jacquard Dataset" sections;
+#: max grasps: the release's (32 Cornell, 128 AJD).
+PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
+    "cornell": {"num_classes": 18, "input_size": 256, "max_grasps": 32, "epochs": 20, "lr_steps": [10, 15]},
+    "ajd": {"num_classes": 36, "input_size": 512, "max_grasps": 128, "epochs": 30, "lr_steps": [20, 25]},
 }
 
 
@@ -31,8 +39,15 @@ class TrainConfig:
     """Everything a training run depends on (``gknet train --help`` explains each).
 
     ``preset`` (cornell / ajd) comes from the store's source when not given, and sets the default
-    ``num_classes``, ``input_size`` and ``max_grasps``; decoder thresholds for validation are the
-    preset's (:data:`gknet.decode.PRESETS`).
+    ``num_classes``, ``input_size``, ``max_grasps``, ``epochs`` and ``lr_steps``
+    (:data:`PRESET_DEFAULTS`); decoder thresholds for validation are the preset's
+    (:data:`gknet.decode.PRESETS`).
+
+    ``init_layout``: the key layout of ``init`` by name (:data:`gknet.models.init_layouts.LAYOUTS`;
+    None: recognised from the file). ``color_aug``: the release's colour augmentation
+    (:class:`gknet.data.ColorOptions`), ``color_aug_depth``: applied to the depth channel too, as
+    the release does. ``recipe``: the recipe the settings started from (:mod:`gknet.training.recipes`),
+    ``overrides``: setting -> ``"command line"`` / ``"config file"`` for each that replaced the recipe's.
     """
 
     store: str = ""
@@ -45,9 +60,9 @@ class TrainConfig:
     input_size: int | None = None
     max_grasps: int | None = None
     radius: str = "corrected"
-    epochs: int = 30
+    epochs: int | None = None
     lr: float = 1.25e-4
-    lr_steps: list[int] = field(default_factory=lambda: [20, 25])
+    lr_steps: list[int] | None = None
     batch_size: int = 8
     device: str = "auto"
     amp: bool = False
@@ -60,6 +75,9 @@ class TrainConfig:
     aug_flip: float = 0.0
     init: str | None = None
     init_partial: bool = False
+    init_layout: str | None = None
+    color_aug: bool = False
+    color_aug_depth: bool = True
     save_every: int = 0
     val_every: int = 1
     val_batch_size: int = 4
@@ -70,6 +88,8 @@ class TrainConfig:
     folds: int = 0
     fold: int = 0
     fold_mode: str = "image"
+    recipe: str | None = None
+    overrides: dict[str, str] = field(default_factory=dict)
 
     def resolved(self, source: str) -> TrainConfig:
         """A copy with the preset and its defaults filled in from the store's ``source``."""
@@ -83,18 +103,26 @@ class TrainConfig:
             num_classes=self.num_classes or d["num_classes"],
             input_size=self.input_size or d["input_size"],
             max_grasps=self.max_grasps or d["max_grasps"],
+            epochs=self.epochs or d["epochs"],
+            lr_steps=list(d["lr_steps"] if self.lr_steps is None else self.lr_steps),
         )
 
     def check(self) -> None:
         if not self.store:
             raise ValueError("a store is needed (--store)")
-        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or not math.isfinite(self.lr):
+        if (
+            (self.epochs is not None and self.epochs < 1)
+            or self.batch_size < 1
+            or self.lr <= 0
+            or not math.isfinite(self.lr)
+        ):
             raise ValueError(
                 f"epochs and batch size must be >= 1 and lr > 0 (got {self.epochs}, {self.batch_size}, {self.lr})"
             )
         if self.input_size is not None and self.input_size % 32:
             raise ValueError(f"input size must be a multiple of 32, got {self.input_size}")
-        if any(s < 1 for s in self.lr_steps) or sorted(self.lr_steps) != list(self.lr_steps):
+        steps = self.lr_steps or []
+        if any(s < 1 for s in steps) or sorted(steps) != list(steps):
             raise ValueError(f"lr steps must be increasing epochs >= 1, got {self.lr_steps}")
         for name in ("train_split", "val_split"):
             if getattr(self, name) not in ("train", "val", "test", "all"):
@@ -136,6 +164,16 @@ class TrainConfig:
         if self.arch not in ARCHS:
             raise ValueError(f"unknown arch {self.arch!r}; known: {', '.join(ARCHS)}")
         RenderSettings((32, 32), 1, 4, self.radius)  # raises ValueError naming a bad radius rule
+        if self.init_layout is not None:
+            from gknet.models.init_layouts import LAYOUTS
+
+            if self.init_layout not in LAYOUTS:
+                raise ValueError(f"unknown init_layout {self.init_layout!r}; known: {', '.join(LAYOUTS)}")
+        bad = {k: v for k, v in self.overrides.items() if v not in OVERRIDE_SOURCES}
+        if bad:
+            raise ValueError(
+                f"overrides must map settings to one of {', '.join(OVERRIDE_SOURCES)}, got {bad}"
+            )
 
 
 # the types a config file may give each TrainConfig field (ints are accepted where floats are)
@@ -149,7 +187,13 @@ _FIELD_TYPES: dict[str, tuple[type, ...]] = {
     "str | None": (str, type(None)),
     "list[int]": (list,),
     "list[float]": (list,),
+    "list[int] | None": (list, type(None)),
+    "dict[str, str]": (dict,),
 }
+
+
+#: settings whose null means the preset's default (:data:`PRESET_DEFAULTS`)
+_PRESET_FIELDS = frozenset({"epochs", "lr_steps", "num_classes", "input_size", "max_grasps"})
 
 
 def _check_types(data: dict[str, Any], where: str) -> None:
@@ -159,11 +203,14 @@ def _check_types(data: dict[str, Any], where: str) -> None:
         v = data[f.name]
         want = _FIELD_TYPES[str(f.type)]
         ok = isinstance(v, want) and not (isinstance(v, bool) and bool not in want)
-        if ok and str(f.type).startswith("list["):
-            elem = (int,) if f.type == "list[int]" else (int, float)
+        if ok and isinstance(v, list):
+            elem = (int,) if str(f.type).startswith("list[int]") else (int, float)
             ok = all(isinstance(x, elem) and not isinstance(x, bool) for x in v)
         if not ok:
-            raise ValueError(f"{where}: setting {f.name!r} must be {f.type}, got {type(v).__name__} {v!r}")
+            hint = " (null: the preset's)" if f.name in _PRESET_FIELDS else ""
+            raise ValueError(
+                f"{where}: setting {f.name!r} must be {f.type}{hint}, got {type(v).__name__} {v!r}"
+            )
 
 
 def fold_keys(cfg: TrainConfig | dict[str, Any], part: str) -> list[str]:

@@ -24,6 +24,7 @@ STEP_FIELDS = [
     "push",
     "offset_lm",
     "offset_rm",
+    "offset_ct",
     "seconds",
 ]
 EPOCH_FIELDS = [

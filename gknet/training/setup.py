@@ -134,7 +134,8 @@ def _check_resume(old: dict[str, Any], new: TrainConfig) -> TrainConfig:
     ``device``, ``save_every`` and ``val_batch_size`` taken from the new command line."""
     merged = TrainConfig(**old)
     for k in ("epochs", "workers", "device", "save_every", "val_batch_size"):
-        setattr(merged, k, getattr(new, k))
+        if getattr(new, k) is not None:  # epochs None: the run's own
+            setattr(merged, k, getattr(new, k))
     return merged
 
 
@@ -190,7 +191,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
     """The train and val datasets (k-fold keys or named splits), the whitening (the checkpoint's
     on resume, else the training images') and the mean grasp height used at validation."""
     from gkdata.store import open_store
-    from gknet.data import AugmentOptions, GraspDataset, Normalization, compute_normalization
+    from gknet.data import AugmentOptions, ColorOptions, GraspDataset, Normalization, compute_normalization
     from gknet.evaluate import mean_height
 
     aug = AugmentOptions(
@@ -234,6 +235,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
         aug=aug,
         norm=norm,
         seed=cfg.seed,
+        color=ColorOptions(depth=cfg.color_aug_depth) if cfg.color_aug else None,
         **common,
     )
     try:
@@ -253,12 +255,41 @@ def _build_model(
     """The network (its initial weights a function of the seed, the same on every rank), with
     ``cfg.init``'s weights loaded unless resuming; the init's record for the summary (or None).
     ``say``: where the init report goes (None: not on this rank)."""
-    from gknet.models import build_model, load_init_weights
+    from gknet.models import build_model
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.arch, cfg.num_classes, width=cfg.width, non_local=cfg.non_local).to(device)
     if not cfg.init or resuming:
         return model, None
+    return model, _load_init(model, cfg, say)
+
+
+def _load_init(model: torch.nn.Module, cfg: TrainConfig, say: Callable[[str], None] | None) -> dict[str, Any]:
+    """``cfg.init`` into ``model``: by its key layout when it has a known one (or ``init_layout``
+    names it; :mod:`gknet.models.init_layouts`), else complete or refused unless ``init_partial``
+    (:func:`gknet.models.load_init_weights`). Returns the summary's ``init`` record."""
+    from gknet.models import ARCHS, load_init_weights
+    from gknet.models.init_layouts import detect_layout, init_from_layout
+    from gknet.models.loading import read_weights
+
+    assert cfg.init is not None
+    state = read_weights(cfg.init)
+    layout = cfg.init_layout or detect_layout(state)
+    if layout is not None:
+        spec = ARCHS[cfg.arch]
+        lrep = init_from_layout(model, state, layout, family=spec.family, release=spec.release, path=cfg.init)
+        if say is not None:
+            for line in lrep.lines():
+                say(line)
+        return {
+            "path": cfg.init,
+            "partial": cfg.init_partial,
+            "layout": layout,
+            "loaded": len(lrep.loaded),
+            "loaded_parts": lrep.loaded_parts(),
+            "missing": lrep.new,
+            "skipped": lrep.unused,
+        }
     rep = load_init_weights(model, cfg.init, partial=cfg.init_partial)
     if say is not None:
         say(f"init weights from {cfg.init}: {rep}")
@@ -268,14 +299,13 @@ def _build_model(
                 "  file tensors not used: "
                 + (", ".join(f"{k} ({why})" for k, why in rep.skipped.items()) or "none")
             )
-    doc = {
+    return {
         "path": cfg.init,
         "partial": cfg.init_partial,
         "loaded": len(rep.loaded),
         "missing": rep.missing,
         "skipped": rep.skipped,
     }
-    return model, doc
 
 
 def _progress_bar(enabled: bool) -> Any:

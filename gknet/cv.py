@@ -1,0 +1,264 @@
+"""``gknet cv``: k-fold cross-validation on a store (the paper's Cornell protocol, after Chu et
+al. 2018: five folds, image-wise or object-wise).
+
+For each fold ``i`` of ``k`` (:func:`gkdata.splits.kfold_keys`): train on the other folds with
+model selection on their hashed validation part (``best.pt`` is the best on it; the test fold is
+never seen in training or selection), then evaluate ``best.pt`` on fold ``i``: top-1 with and
+without the orientation filter, any-of-top-5, and batch-1 frames per second (forward + decode).
+The mean and the sample standard deviation (``ddof = 1``) over the folds close the table.
+
+Files in ``out``::
+
+    fold-I/     the fold's training run (gknet train's files)
+    cv.json     the settings, each finished fold (its test keys, scores, fps, device), mean and std
+                (``schemas/cv.schema.json``; ``gknet report`` reads it), rewritten atomically
+                after every fold
+
+Resumable: a fold listed in ``cv.json`` is not redone; a fold whose run folder holds a ``last.pt``
+(a killed run) resumes from it; the others start. A ``cv.json`` of different settings (store,
+folds, mode, recipe) is refused rather than mixed with.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Any
+
+from gkdata.outputs import atomic_write, dumps
+
+__all__ = ["CVError", "run_cv", "CV_FORMAT", "METRICS", "summarise", "format_cv"]
+
+#: ``cv.json``'s format (``schemas/cv.schema.json``)
+CV_FORMAT = {"format": "gknet-cv", "format_version": "1.0"}
+
+#: the per-fold scores averaged over the folds
+METRICS = ("top1", "top1_no_filter", "top5", "top5_no_filter", "fps")
+
+#: what identifies a cross-validation (a cv.json of other values is another one)
+_IDENTITY = ("store", "folds", "mode", "recipe")
+
+
+class CVError(ValueError):
+    """A cross-validation that cannot run (no object ids for object-wise folds, a folder holding
+    another cross-validation, bad settings)."""
+
+
+def _check_store(store: str, folds: int, mode: str) -> int:
+    """The number of samples; refuses object-wise folds over samples without object ids."""
+    from gkdata.store import open_store
+
+    if folds < 2:
+        raise CVError(f"--folds must be at least 2, got {folds}")
+    if mode not in ("image", "object"):
+        raise CVError(f"--mode must be image or object, got {mode!r}")
+    s = open_store(store)
+    try:
+        keys = list(s.keys)
+        objects = [s.object_id(k) for k in keys]
+        lacking = [k for k, o in zip(keys, objects) if o is None]
+    finally:
+        s.close()
+    if mode == "object" and lacking:
+        raise CVError(
+            f"{store}: {len(lacking)} of {len(keys)} samples have no object id (e.g. {lacking[0]!r}), so "
+            "object-wise folds are impossible; ingest Cornell with its z.txt / an object map, or use --mode image"
+        )
+    if len(keys) < folds:
+        raise CVError(f"{store}: {len(keys)} samples cannot make {folds} folds")
+    from gkdata.splits import kfold_keys
+
+    objs = [(k, None if o is None else str(o)) for k, o in zip(keys, objects)]
+    for fold in range(folds):
+        parts = kfold_keys(objs, folds, fold, object_wise=mode == "object")
+        if not parts["test"] or not parts["train"]:
+            raise CVError(
+                f"{store}: fold {fold} of {folds} {mode}-wise folds has {len(parts['test'])} test and "
+                f"{len(parts['train'])} training samples ({len(keys)} samples"
+                + (f", {len(set(o for _, o in objs))} objects" if mode == "object" else "")
+                + "); use fewer folds or a larger store"
+            )
+    return len(keys)
+
+
+def _fold_config(base: dict[str, Any], store: str, folds: int, fold: int, mode: str, out: Path) -> Any:
+    from gknet.train import TrainConfig
+
+    known = {f.name for f in fields(TrainConfig)}
+    cfg = TrainConfig(**{k: v for k, v in base.items() if k in known})
+    cfg.store, cfg.out = store, str(out / f"fold-{fold}")
+    cfg.folds, cfg.fold, cfg.fold_mode = folds, fold, mode
+    cfg.image_wise_split = mode == "image" or cfg.image_wise_split
+    cfg.check()
+    return cfg
+
+
+def _read_previous(path: Path, identity: dict[str, Any]) -> list[dict[str, Any]]:
+    """The finished folds of an earlier ``cv.json`` of the same cross-validation."""
+    import json
+
+    if not path.exists():
+        return []
+    doc = json.loads(path.read_text())
+    theirs = {k: doc.get(k) for k in _IDENTITY}
+    if theirs != identity:
+        diff = ", ".join(
+            f"{k} {theirs[k]!r} there, {identity[k]!r} asked" for k in _IDENTITY if theirs[k] != identity[k]
+        )
+        raise CVError(f"{path} holds another cross-validation ({diff}); choose another --out")
+    return list(doc.get("fold_results", []))
+
+
+def _train_fold(cfg: Any, say: Callable[[str], None], progress: bool) -> dict[str, Any]:
+    from gknet.train import train
+
+    resume = (Path(cfg.out) / "last.pt").exists()
+    if resume:
+        say(f"fold {cfg.fold}: resuming its run from {Path(cfg.out) / 'last.pt'}")
+    return train(cfg, resume=resume, say=say, progress=progress)
+
+
+def _evaluate_fold(cfg: Any, summary: dict[str, Any], speed_runs: int) -> dict[str, Any]:
+    """The fold's record: its test keys and ``best.pt``'s scores on them."""
+    from gknet.checkpoint_eval import evaluate_checkpoint
+    from gknet.train import fold_keys
+
+    best = Path(cfg.out) / "best.pt"
+    rep = evaluate_checkpoint(str(best), cfg.store, "test", device=cfg.device, speed_runs=speed_runs)
+    test_keys = fold_keys(cfg, "test")
+    speed = rep.get("speed", {})
+    return {
+        "fold": cfg.fold,
+        "run": cfg.out,
+        "test_keys": test_keys,
+        "train_samples": summary["train_samples"],
+        "val_samples": summary["val_samples"],
+        "test_samples": rep["samples"],
+        "best_epoch": summary["best"]["epoch"],
+        "top1": rep["top1_accuracy"],
+        "top1_no_filter": rep["top1_accuracy_no_filter"],
+        "top5": rep["top5_accuracy"],
+        "top5_no_filter": rep["top5_accuracy_no_filter"],
+        "fps": speed.get("fps"),
+        "device": speed.get("device", summary["device"]),
+    }
+
+
+def summarise(fold_results: list[dict[str, Any]]) -> tuple[dict[str, float | None], dict[str, float | None]]:
+    """(mean, standard deviation) of :data:`METRICS` over the folds; the sample standard
+    deviation (ddof 1), None with fewer than two folds (or a metric some fold lacks)."""
+    mean: dict[str, float | None] = {}
+    std: dict[str, float | None] = {}
+    for m in METRICS:
+        vals = [r[m] for r in fold_results if r.get(m) is not None]
+        if not vals or len(vals) != len(fold_results):
+            mean[m] = std[m] = None
+            continue
+        mu = sum(vals) / len(vals)
+        mean[m] = mu
+        std[m] = math.sqrt(sum((v - mu) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else None
+    return mean, std
+
+
+def run_cv(
+    store: str | os.PathLike[str],
+    *,
+    out: str | os.PathLike[str],
+    folds: int = 5,
+    mode: str = "image",
+    recipe: str | None = None,
+    settings: dict[str, Any] | None = None,
+    speed_runs: int = 20,
+    say: Callable[[str], None] = print,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train and evaluate every fold (module docstring); returns ``cv.json``'s document.
+
+    Args:
+        settings: TrainConfig settings over the recipe's (recorded as command-line overrides).
+        speed_runs: batch-1 timings of the fps figure (0: no fps).
+
+    Raises:
+        CVError: bad folds / mode, object-wise folds without object ids, ``out`` holding another
+            cross-validation. TrainingError, CheckpointError, StoreError as training and
+            evaluation raise them.
+    """
+    from gknet.training.recipes import compose_settings
+
+    store, out_dir = os.fspath(store), Path(out)
+    n = _check_store(store, folds, mode)
+    base = compose_settings(recipe=recipe, command_line=dict(settings or {}))
+    identity = {"store": store, "folds": folds, "mode": mode, "recipe": base["recipe"]}
+    path = out_dir / "cv.json"
+    done = {int(r["fold"]): r for r in _read_previous(path, identity)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    say(f"cross-validation: {folds} {mode}-wise folds of {n} samples of {store} into {out_dir}")
+    doc: dict[str, Any] = {}
+    for fold in range(folds):
+        cfg = _fold_config(base, store, folds, fold, mode, out_dir)
+        if fold in done:
+            say(f"fold {fold}: done before (top-1 {100 * done[fold]['top1']:.1f} %), not redone")
+        else:
+            summary = _train_fold(cfg, say, progress)
+            done[fold] = _evaluate_fold(cfg, summary, speed_runs)
+        doc = _document(identity, base, cfg, done, folds)
+        atomic_write(path, dumps(doc, indent=1))
+    return doc
+
+
+def _document(
+    identity: dict[str, Any], base: dict[str, Any], cfg: Any, done: dict[int, dict[str, Any]], folds: int
+) -> dict[str, Any]:
+    """cv.json's document; ``config`` is a fold run's resolved config.json (all folds share it
+    but ``fold``), which ``gknet report`` reads the network and dataset from."""
+    import json
+
+    results = [done[f] for f in sorted(done)]
+    mean, std = summarise(results)
+    run_cfg = json.loads((Path(results[-1]["run"]) / "config.json").read_text()) if results else asdict(cfg)
+    config = {k: v for k, v in run_cfg.items() if k not in ("store", "out", "fold")}
+    devices = sorted({str(r["device"]) for r in results if r.get("device")})
+    return {
+        **CV_FORMAT,
+        **identity,
+        "arch": config.get("arch"),
+        "dataset": config.get("preset"),
+        "device": ", ".join(devices) or None,
+        "overrides": base["overrides"],
+        "config": config,
+        "finished": len(results) == folds,
+        "fold_results": results,
+        "mean": mean,
+        "std": std,
+    }
+
+
+def format_cv(doc: dict[str, Any]) -> str:
+    """``cv.json`` as a text table: one line per fold, then mean +- std (percent, fps)."""
+
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f}"
+
+    lines = [f"{'fold':>4}  {'test':>5}  {'top-1':>6}  {'no filter':>9}  {'top-5':>6}  {'fps':>7}  device"]
+    for r in doc["fold_results"]:
+        fps = "-" if r["fps"] is None else f"{r['fps']:.1f}"
+        lines.append(
+            f"{r['fold']:>4}  {r['test_samples']:>5}  {pct(r['top1']):>6}  {pct(r['top1_no_filter']):>9}  "
+            f"{pct(r['top5']):>6}  {fps:>7}  {r['device']}"
+        )
+    mean, std = doc["mean"], doc["std"]
+
+    def pm(m: str, scale: float) -> str:
+        if mean[m] is None:
+            return "-"
+        s = "" if std[m] is None else f" +- {scale * std[m]:.1f}"
+        return f"{scale * mean[m]:.1f}{s}"
+
+    lines.append(
+        f"mean +- std over {len(doc['fold_results'])} of {doc['folds']} {doc['mode']}-wise folds: top-1 {pm('top1', 100)} %, "
+        f"without the orientation filter {pm('top1_no_filter', 100)} %, top-5 {pm('top5', 100)} %, fps {pm('fps', 1)}"
+    )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,131 @@
+"""Recipes: a training protocol as data, one JSON file per recipe in ``gknet/recipes/`` (shipped
+with the package; schema ``schemas/recipe.schema.json``).
+
+A recipe holds ``settings`` (:class:`gknet.train.TrainConfig` fields), ``sources`` (setting ->
+where its value comes from: a section of the paper or a file of the release) and
+``differences`` (what still differs from the release, and why). :func:`compose_settings` layers
+them: the dataclass defaults, then the recipe, then a ``--config`` file, then the command line;
+the settings that replaced a recipe value are recorded in ``overrides`` (setting -> ``"config
+file"`` / ``"command line"``), and the recipe's name in ``recipe``, so ``config.json`` says how
+the run was set up.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .config import TrainConfig, _check_types
+
+__all__ = ["Recipe", "RECIPES", "load_recipe", "compose_settings", "RecipeError"]
+
+#: the recipes shipped with gknet (files ``gknet/recipes/<name>.json``)
+RECIPES = ("paper-cornell", "paper-ajd")
+
+#: settings a recipe may not hold (they name this run's files, not a protocol)
+_NOT_IN_RECIPES = ("store", "out", "recipe", "overrides")
+
+
+class RecipeError(ValueError):
+    """A recipe that does not exist or does not hold valid settings (the file and field named)."""
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One recipe file: ``settings`` (TrainConfig fields), ``sources`` (setting -> where the value
+    comes from) and ``differences`` from the release."""
+
+    name: str
+    title: str
+    settings: dict[str, Any]
+    sources: dict[str, str] = field(default_factory=dict)
+    differences: list[str] = field(default_factory=list)
+    path: str = ""
+
+
+def _recipe_text(name: str) -> tuple[str, str]:
+    """(text, where) of a shipped recipe by name, or of a recipe file by path."""
+    if name in RECIPES:
+        ref = resources.files("gknet") / "recipes" / f"{name}.json"
+        return ref.read_text(), str(ref)
+    p = Path(name)
+    if p.suffix == ".json" and p.is_file():
+        return p.read_text(), str(p)
+    raise RecipeError(
+        f"unknown recipe {name!r}; the recipes are {', '.join(RECIPES)} (or a recipe .json file)"
+    )
+
+
+def load_recipe(name: str) -> Recipe:
+    """A shipped recipe by name (:data:`RECIPES`) or a recipe file by path, checked against
+    ``schemas/recipe.schema.json`` and every setting against :class:`TrainConfig`'s types.
+
+    Raises:
+        RecipeError: no such recipe, not JSON, not a valid recipe (file and field named).
+    """
+    text, where = _recipe_text(name)
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RecipeError(f"{where}: not valid JSON ({exc})") from None
+    from gkdata.schemas import load_schema, validate
+
+    errors = validate(doc, load_schema("recipe"))
+    if errors:
+        raise RecipeError(f"{where}: not a valid recipe: {errors[0]}")
+    names = {f.name for f in fields(TrainConfig)}
+    settings = doc["settings"]
+    for k in settings:
+        if k not in names or k in _NOT_IN_RECIPES:
+            raise RecipeError(f"{where}: settings.{k}: not a setting a recipe may hold")
+    try:
+        _check_types(settings, where)
+    except ValueError as exc:
+        raise RecipeError(str(exc)) from None
+    return Recipe(
+        name=str(doc["name"]),
+        title=str(doc["title"]),
+        settings=dict(settings),
+        sources=dict(doc.get("sources", {})),
+        differences=list(doc.get("differences", [])),
+        path=where,
+    )
+
+
+def compose_settings(
+    *,
+    recipe: str | None = None,
+    config_file: dict[str, Any] | None = None,
+    command_line: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """TrainConfig keyword arguments: the recipe's settings, then ``config_file``'s, then
+    ``command_line``'s (only the options actually given: None values are left out); with
+    ``recipe`` and ``overrides`` (every setting of the recipe that a later layer replaced, and by
+    which) filled in."""
+    layers: list[tuple[str, dict[str, Any]]] = [
+        ("config file", dict(config_file or {})),
+        ("command line", {k: v for k, v in (command_line or {}).items() if v is not None}),
+    ]
+    settings: dict[str, Any] = {}
+    overrides: dict[str, str] = {}
+    base: dict[str, Any] = {}
+    name = None
+    if recipe is not None:
+        r = load_recipe(recipe)
+        base, name = r.settings, r.name
+        settings.update(base)
+    elif layers[0][1].get("recipe"):  # a config file written by an earlier run names its recipe
+        name = layers[0][1]["recipe"]
+    for source, layer in layers:
+        for k, v in layer.items():
+            if k in ("recipe", "overrides"):
+                continue
+            settings[k] = v
+            if k in base:
+                overrides[k] = source
+    settings["recipe"] = name
+    settings["overrides"] = overrides
+    return settings
