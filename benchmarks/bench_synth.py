@@ -68,10 +68,10 @@ def encoder_floor(base: Path, n: int, size: int, compression: str) -> float:
     t0 = time.perf_counter()
     for t, stereo in imgs:
         p = out / t.key
-        synth._write_png(Path(f"{p}_RGB.png"), t.rgb, compression)
-        synth._write_png(Path(f"{p}_mask.png"), t.mask * 255, compression)
-        synth._write_tiff(Path(f"{p}_perfect_depth.tiff"), t.depth, compression)
-        synth._write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
+        synth.write_png(Path(f"{p}_RGB.png"), t.rgb, compression)
+        synth.write_png(Path(f"{p}_mask.png"), t.mask * 255, compression)
+        synth.write_tiff(Path(f"{p}_perfect_depth.tiff"), t.depth, compression)
+        synth.write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
         Path(f"{p}_grasps.txt").write_bytes(texts[t.key])
     dt = (time.perf_counter() - t0) / len(imgs)
     shutil.rmtree(src)

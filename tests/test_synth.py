@@ -183,7 +183,7 @@ def test_a_failed_run_leaves_no_files(
     out = tmp_path / "ds"
     if existing:
         out.mkdir()
-    real_png, calls = S._write_png, []
+    real_png, calls = S.write_png, []
 
     def full_disk(path: Path, *a: object, **k: object) -> None:
         calls.append(path)
@@ -191,7 +191,7 @@ def test_a_failed_run_leaves_no_files(
             raise OSError(28, "No space left on device", str(path))
         real_png(path, *a, **k)
 
-    monkeypatch.setattr(S, "_write_png", full_disk)
+    monkeypatch.setattr(S, "write_png", full_disk)
     with pytest.raises(OSError, match="No space left"):
         synth_dataset(SynthOptions("jacquard", 6, str(out), size=64, views=2))
     assert len(calls) >= 7 and any(".partial-" in str(p) for p in calls) != existing
@@ -262,16 +262,16 @@ def test_files_written_by_the_writer_thread_and_failures_surface(
 
     import gkdata.synth.files as gs
 
-    real, seen = gs._write_png, set()
+    real, seen = gs.write_png, set()
 
     def spy(*a, **kw):
         seen.add(threading.current_thread().name)
         return real(*a, **kw)
 
-    monkeypatch.setattr(gs, "_write_png", spy)
+    monkeypatch.setattr(gs, "write_png", spy)
     synth_dataset(SynthOptions("jacquard", 5, str(tmp_path / "t"), seed=8, size=96))
     assert all(n.startswith("gkdata-synth-write") for n in seen)
-    monkeypatch.setattr(gs, "_write_png", real)
+    monkeypatch.setattr(gs, "write_png", real)
     synth_dataset(SynthOptions("jacquard", 5, str(tmp_path / "p"), seed=8, size=96), workers=2)
     assert _tree_digest(tmp_path / "t") == _tree_digest(tmp_path / "p")
     calls = []
@@ -282,7 +282,7 @@ def test_files_written_by_the_writer_thread_and_failures_surface(
             raise OSError(28, "No space left on device")
         return real(*a, **kw)
 
-    monkeypatch.setattr(gs, "_write_png", full)
+    monkeypatch.setattr(gs, "write_png", full)
     with pytest.raises(OSError, match="No space left"):
         synth_dataset(SynthOptions("jacquard", 6, str(tmp_path / "f"), seed=8, size=96))
     assert not (tmp_path / "f" / "manifest.json").exists() and len(calls) <= 7

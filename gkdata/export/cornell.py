@@ -66,7 +66,7 @@ class CornellWriter:
             safe_name(object_id, "object id", key)
 
     def write(self, sample: Sample, split: str, out: Path) -> list[Path]:
-        from gkdata.synth.files import _write_png, _write_tiff
+        from gkdata.synth.files import write_png, write_tiff
 
         n = int(_KEY.match(sample.key).group(1))  # type: ignore[union-attr]  (checked before)
         if sample.rgb is None or sample.rgb.shape[:2] != CORNELL_SIZE:
@@ -76,13 +76,13 @@ class CornellWriter:
         folder.mkdir(exist_ok=True)
         stem = folder / sample.key
         written = [Path(f"{stem}r.png"), Path(f"{stem}cpos.txt"), Path(f"{stem}cneg.txt")]
-        _write_png(written[0], sample.rgb, cornell=True)
+        write_png(written[0], sample.rgb, cornell=True)
         written[1].write_bytes(rectangles_text(sample.grasps).encode())
         written[2].write_bytes(rectangles_text(sample.neg_grasps).encode())
         if sample.depth is not None:
             written.append(Path(f"{stem}d.tiff"))
             depth = np.where(np.isfinite(sample.depth), sample.depth, np.float32(0)).astype(np.float32)
-            _write_tiff(written[-1], depth)
+            write_tiff(written[-1], depth)
         n_pos = 0 if sample.grasps is None else len(sample.grasps)
         with self._lock:
             self.stats["grasps"] += n_pos
@@ -92,7 +92,7 @@ class CornellWriter:
 
     def finish(self, out: Path, store: Any) -> list[Path]:
         """z.txt, backgroundMapping.txt and the background frames."""
-        from gkdata.synth.files import _write_png
+        from gkdata.synth.files import write_png
 
         written = []
         frames = sorted(self._frames.items())
@@ -118,5 +118,5 @@ class CornellWriter:
             for name in names:
                 safe_name(name, "background name", name)
                 written.append(out / "backgrounds" / f"{name}r.png")
-                _write_png(written[-1], store.background(name), cornell=True)
+                write_png(written[-1], store.background(name), cornell=True)
         return written

@@ -96,7 +96,7 @@ class JacquardWriter:
             )
 
     def write(self, sample: Sample, split: str, out: Path) -> list[Path]:
-        from gkdata.synth.files import _write_png, _write_tiff
+        from gkdata.synth.files import write_png, write_tiff
 
         obj = _KEY.match(sample.key).group(2)  # type: ignore[union-attr]  (checked before)
         folder = out / obj
@@ -105,14 +105,14 @@ class JacquardWriter:
         written = []
         if sample.rgb is None:
             raise ExportError(f"sample {sample.key!r}: no RGB image to export")
-        _write_png(Path(f"{stem}_RGB.png"), sample.rgb)
+        write_png(Path(f"{stem}_RGB.png"), sample.rgb)
         written.append(Path(f"{stem}_RGB.png"))
         for arr, suffix in ((sample.depth, "perfect_depth"), (sample.stereo_depth, "stereo_depth")):
             if arr is not None:
-                _write_tiff(Path(f"{stem}_{suffix}.tiff"), _depth_file(arr))
+                write_tiff(Path(f"{stem}_{suffix}.tiff"), _depth_file(arr))
                 written.append(Path(f"{stem}_{suffix}.tiff"))
         if sample.mask is not None:
-            _write_png(Path(f"{stem}_mask.png"), np.where(sample.mask > 0, 255, 0).astype(np.uint8))
+            write_png(Path(f"{stem}_mask.png"), np.where(sample.mask > 0, 255, 0).astype(np.uint8))
             written.append(Path(f"{stem}_mask.png"))
         grasps = sample.grasps if sample.grasps is not None else np.zeros((0, 5), np.float32)
         Path(f"{stem}_grasps.txt").write_bytes(grasps_text(grasps).encode())

@@ -105,7 +105,7 @@ def _write_cornell(
     points = _pcd_points(z, d, rng)  # the draws now; the text (~3/4 of a frame's time) in the writer
 
     def write() -> None:
-        files._write_png(folder / f"{key}r.png", rgb, compression, cornell=True)
+        files.write_png(folder / f"{key}r.png", rgb, compression, cornell=True)
         (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
         (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
         (folder / f"{key}.txt").write_bytes(_pcd_format(*points))
@@ -144,7 +144,7 @@ def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.rando
     for b in range(CORNELL_BACKGROUNDS):
         img = _camera_noise(_board(b), np.random.default_rng([b, 8]))
         name = f"pcdb{b + 1:04d}r.png"
-        files._write_png(bg_dir / name, img, cornell=True)
+        files.write_png(bg_dir / name, img, cornell=True)
         names.append(name)
     mapping = "".join(f"{im['key']}r.png {names[_background_of(i)]}\r\n" for i, im in enumerate(images))
     (out / "backgroundMapping.txt").write_text(mapping)

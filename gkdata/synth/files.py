@@ -38,12 +38,12 @@ _TIFF_PARAMS = {
 }
 
 
-def _write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:
+def write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:
     arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
     if not cv2.imwrite(str(path), arr, (_CORNELL_PNG_PARAMS if cornell else _PNG_PARAMS)[compression]):
         raise OSError(f"{path}: could not write PNG")
 
 
-def _write_tiff(path: Path, depth: np.ndarray, compression: str = "format") -> None:
+def write_tiff(path: Path, depth: np.ndarray, compression: str = "format") -> None:
     if not cv2.imwrite(str(path), np.ascontiguousarray(depth, np.float32), _TIFF_PARAMS[compression]):
         raise OSError(f"{path}: could not write TIFF")

@@ -67,10 +67,10 @@ def _write_jacquard(
     mask255 = mask * 255
 
     def write() -> None:
-        files._write_png(Path(f"{p}_RGB.png"), rgb, compression)
-        files._write_png(Path(f"{p}_mask.png"), mask255, compression)
-        files._write_tiff(Path(f"{p}_perfect_depth.tiff"), depth, compression)
-        files._write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
+        files.write_png(Path(f"{p}_RGB.png"), rgb, compression)
+        files.write_png(Path(f"{p}_mask.png"), mask255, compression)
+        files.write_tiff(Path(f"{p}_perfect_depth.tiff"), depth, compression)
+        files.write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
         Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
 
     # stereo_depth holds the file's values here; _one_image turns them into the readers' (holes NaN)
