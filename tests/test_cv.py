@@ -81,6 +81,12 @@ def test_cv_trains_and_evaluates_every_fold_and_resumes(stores: dict[str, Path],
     top1 = [f["top1"] for f in doc["fold_results"]]
     assert doc["mean"]["top1"] == pytest.approx(sum(top1) / 2)
     assert doc["std"]["top1"] == pytest.approx(statistics.stdev(top1))
+    # gknet report reads the cross-validation
+    from gknet.report import load_result
+
+    res = load_result(out)
+    assert (res.kind, res.arch, res.dataset, res.split_mode) == ("cv", "dla34-tiny", "cornell", "object")
+    assert res.metrics["top1"] == pytest.approx(100 * doc["mean"]["top1"])
 
     # run again: nothing is redone
     lines: list[str] = []
