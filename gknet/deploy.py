@@ -11,12 +11,15 @@ height (the value ``gknet predict`` gives every grasp), ``theta`` radians in ``[
 
 Two formats, both loadable with ``torch`` alone:
 
-* ``torchscript`` (default; ``torch.jit.load``): traced. Measured on torch 2.13 CPU
-  (``benchmarks/bench_deploy.py``): it runs as fast as the in-package model, loads from C++
-  (libtorch, e.g. a ROS node) and from older and newer torch releases alike;
+* ``torchscript`` (default; ``torch.jit.load``): traced. Chosen because, measured on torch 2.13
+  CPU (``benchmarks/bench_deploy.py``, 2-core EPYC), it runs faster than the in-package model
+  (0.77x its time at the demo's 128 px, 0.93x for dla34 at 512 px), loads in 0.1 s (5 s for
+  dla34) and loads from C++ too (libtorch, e.g. a ROS node). torch 2.13 marks ``torch.jit.save``
+  / ``load`` deprecated, hence the second format;
 * ``export`` (``torch.export`` ``.pt2``; ``torch.export.load(path).module()``): the format torch
-  develops now, with shape guards (a wrong input size is refused with a clear error), but
-  several times slower to write and, on the CPU, run through Python's FX interpreter.
+  develops now, with shape guards (a wrong input size is refused with a clear error); on the CPU
+  it runs through the FX interpreter (1.05-1.09x the in-package model's time), loads in 2-19 s
+  and takes about twice as long to write.
 
 Either way the traced / exported module is checked against the in-package model on a random
 input before the file is written (equal outputs, NaN rows in the same places).
