@@ -118,6 +118,28 @@ def _device(name: str) -> Any:
     "kept in summary.json.",
 )
 @click.option(
+    "--init-layout",
+    "init_layout",
+    default=None,
+    help="Name the key layout of --init instead of recognising it from its keys: centernet-coco-dla34, "
+    "imagenet-dla34, torchvision-resnet18, torchvision-resnet50, torchvision-vgg16-bn, torchvision-alexnet.  "
+    "[default: recognised]",
+)
+@click.option(
+    "--color-aug/--no-color-aug",
+    "color_aug",
+    default=None,
+    help="The release's colour augmentation (CenterNet's: brightness, contrast, saturation, PCA lighting).  "
+    "[default: the recipe's; off without one]",
+)
+@click.option(
+    "--color-aug-depth/--no-color-aug-depth",
+    "color_aug_depth",
+    default=None,
+    help="Let the colour augmentation change the depth channel too, as the release does (off: depth stays "
+    "exactly as it was).  [default: on]",
+)
+@click.option(
     "--folds",
     default=None,
     type=click.IntRange(0, 100),
@@ -177,6 +199,9 @@ def train_cmd(
     no_augment: bool,
     init: str | None,
     init_partial: bool | None,
+    init_layout: str | None,
+    color_aug: bool | None,
+    color_aug_depth: bool | None,
     split_mode: str | None,
     folds: int | None,
     fold: int | None,
@@ -189,7 +214,7 @@ def train_cmd(
     """Train GKNet (Adam, step lr, the paper's losses) with per-step and per-epoch metrics to CSV and
     rerun, atomic checkpoints (last.pt, and best.pt selected on the val split, never on test).
 
-    Multi-process / multi-GPU: torchrun --nproc_per_node N -m cli.gknet_cli train ...
+    Multi-process / multi-GPU: torchrun --nproc_per_node N -m gkcli.gknet_cli train ...
     """
     from dataclasses import fields
 
@@ -217,6 +242,9 @@ def train_cmd(
         "seed": seed,
         "init": init,
         "init_partial": init_partial,
+        "init_layout": init_layout,
+        "color_aug": color_aug,
+        "color_aug_depth": color_aug_depth,
         "save_every": save_every,
         "out": out,
         "folds": folds,

@@ -114,3 +114,17 @@ def test_gknet_train_recipe_records_the_recipe_and_each_override(tmp_path: Path)
     assert (cfg["lr_steps"], cfg["lr"], cfg["color_aug"], cfg["num_classes"]) == ([10, 15], 1.25e-4, True, 18)
     r = CliRunner().invoke(cli, [*args[:-1], str(tmp_path / "r2"), "--recipe", "nope"])
     assert r.exit_code == 2 and "unknown recipe 'nope'" in r.output
+    # the colour augmentation and the --init layout as options, recorded as command-line overrides
+    out3 = tmp_path / "r3"
+    r = CliRunner().invoke(
+        cli, [*args[:-1], str(out3), *tiny, "--no-color-aug", "--no-color-aug-depth", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((out3 / "config.json").read_text())
+    assert (cfg["color_aug"], cfg["color_aug_depth"]) == (False, False)
+    assert (
+        cfg["overrides"]["color_aug"] == "command line"
+        and cfg["overrides"]["color_aug_depth"] == "command line"
+    )
+    r = CliRunner().invoke(cli, [*args[:-1], str(tmp_path / "r4"), *tiny, "--init-layout", "imagenet-vgg"])
+    assert r.exit_code == 2 and "unknown init_layout 'imagenet-vgg'" in r.output
