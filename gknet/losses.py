@@ -46,6 +46,7 @@ import torch.nn.functional as F
 
 __all__ = ["LossWeights", "focal_loss", "embedding_losses", "offset_loss", "gknet_loss", "stack_targets"]
 
+#: the batch fields the loss reads (the training step moves these to the device)
 TARGET_KEYS = (
     "lm",
     "rm",

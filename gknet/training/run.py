@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 from gkdata.outputs import atomic_write, dumps
+from gknet.losses import TARGET_KEYS  # the batch fields the loss reads
 
 from .config import TrainConfig, TrainingError
 from .logs import EPOCH_FIELDS, STEP_FIELDS, CsvLog, ScalarLog
@@ -34,20 +35,6 @@ from .setup import (
 )
 
 __all__ = ["train", "TARGET_KEYS"]
-
-#: batch fields the loss reads
-TARGET_KEYS = (
-    "lm",
-    "rm",
-    "ct",
-    "lm_offset",
-    "rm_offset",
-    "ct_offset",
-    "lm_index",
-    "rm_index",
-    "ct_index",
-    "mask",
-)
 
 
 class _Run:
