@@ -12,6 +12,7 @@ from typing import Any, NoReturn
 import click
 
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
+EXIT_TRAIN = 4  #: gknet train stopped (a non-finite loss)
 
 PathArg = str | os.PathLike[str] | None
 

@@ -128,3 +128,26 @@ def test_gknet_train_recipe_records_the_recipe_and_each_override(tmp_path: Path)
     )
     r = CliRunner().invoke(cli, [*args[:-1], str(tmp_path / "r4"), *tiny, "--init-layout", "imagenet-vgg"])
     assert r.exit_code == 2 and "unknown init_layout 'imagenet-vgg'" in r.output
+
+
+def test_every_train_option_is_a_train_config_field_or_handled_by_name() -> None:
+    """`gknet train` passes its options on to TrainConfig by name: each must be a field (or one of
+    the few the command turns into fields itself)."""
+    from dataclasses import fields
+
+    from gkcli.train_cli import train_cmd
+    from gknet.train import TrainConfig
+
+    handled = {
+        "store_path",
+        "recipe",
+        "config_path",
+        "lr_steps",
+        "no_augment",
+        "split_mode",
+        "resume",
+        "as_json",
+    }
+    names = {p.name for p in train_cmd.params}
+    assert handled <= names
+    assert names - handled <= {f.name for f in fields(TrainConfig)}

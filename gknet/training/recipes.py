@@ -18,9 +18,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .config import TrainConfig, _check_types
+from .config import TrainConfig, _check_types, load_config
 
-__all__ = ["Recipe", "RECIPES", "load_recipe", "compose_settings", "RecipeError"]
+__all__ = ["Recipe", "RECIPES", "load_recipe", "compose_settings", "build_config", "RecipeError"]
 
 #: the recipes shipped with gknet (files ``gknet/recipes/<name>.json``)
 RECIPES = ("paper-cornell", "paper-ajd")
@@ -129,3 +129,26 @@ def compose_settings(
     settings["recipe"] = name
     settings["overrides"] = overrides
     return settings
+
+
+def build_config(
+    store: str,
+    *,
+    recipe: str | None = None,
+    config_path: str | None = None,
+    command_line: dict[str, Any] | None = None,
+) -> TrainConfig:
+    """The checked :class:`TrainConfig` of a ``gknet train`` (or ``gknet cv``) call: the defaults,
+    then ``recipe``, then the ``config_path`` file, then ``command_line`` (its None values are
+    options not given), on ``store``. Raises ValueError (RecipeError for the recipe) naming the
+    file, the setting and the value that cannot be used."""
+    file_settings = load_config(config_path) if config_path else {}
+    settings = compose_settings(recipe=recipe, config_file=file_settings, command_line=command_line)
+    settings["store"] = store
+    known = {f.name for f in fields(TrainConfig)}
+    try:
+        cfg = TrainConfig(**{k: v for k, v in settings.items() if k in known})
+    except TypeError as exc:
+        raise ValueError(str(exc)) from exc
+    cfg.check()
+    return cfg
