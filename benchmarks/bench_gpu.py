@@ -6,7 +6,19 @@ end-to-end fps (forward + decode) of DLA-34 GKNet (``dla34``: the deformable DLA
 and one epoch's training throughput on a synthetic AJD store. Targets: 1,000 fps at 256 and 500 at 512 (the paper: 41.67 and 23.26 on a
 Titan XP). Prints a Markdown table with the card's name; ``--json`` for the raw numbers.
 
+Training step (issue 18, CUDA only; ``--train-step-archs ''`` skips it, ``--only-train-step`` runs
+nothing else): the trainer's own step (forward, gknet's loss, backward, Adam) of each of
+``--train-step-archs`` at each recipe's input size and batch, as ``benchmarks/bench_train_step.py``
+measures it on the CPU (the same code: recipes, training feed on a tiny synthetic store, 1 warm-up
+then ``--train-step-steps`` timed steps, median), in fp32 (what ``gknet train`` runs by default),
+bf16 autocast (no gradient scaler) and ``gknet train --amp`` (fp16 autocast + GradScaler), with
+cuDNN's autotuner as the trainer leaves it (off); samples per second, peak memory, and the
+estimated wall time of the full recipe (epochs x ceil(training images / batch) x the median step;
+the feed, validation and checkpoints left out) against the goal: a full ``paper-ajd`` run of DLA-34
+under 1 hour on one H100-class GPU.
+
     .venv/bin/python benchmarks/bench_gpu.py [--runs 200] [--compile] [--train-images 256] [--json]
+    .venv/bin/python benchmarks/bench_gpu.py --only-train-step [--train-step-archs dla34,resnet18]
 
 ``--device cpu --sizes 256 --runs 2 --warmup 1 --train-images 0 --archs dla34-tiny`` runs the same code on the CPU (a
 smoke test of the script itself; the numbers mean nothing for the GPU targets).
@@ -202,6 +214,112 @@ def train_row(device: torch.device, images: int, size: int, batch: int) -> dict:
     }
 
 
+#: the training-step section's goal: a full paper-ajd run of DLA-34 under this many seconds
+TRAIN_GOAL_S = 3600.0
+
+
+def train_step_rows(
+    device: torch.device, archs: list[str], sizes: list[int], steps: int, batch: int | None
+) -> list[dict]:
+    """The trainer's step per recipe (by input size), arch and precision (``bench_train_step``'s
+    code), with the full recipe's estimated wall time at the measured batch."""
+    import dataclasses
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_train_step as bts
+
+    from gknet.training.recipes import load_recipe
+
+    prev = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = False  # as gknet train leaves it
+    by_size = bts.recipes_by_size()
+    rows = []
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            for size in sizes:
+                if size not in by_size:
+                    continue
+                name = by_size[size]
+                rs = load_recipe(name).settings
+                b = batch or int(rs["batch_size"])
+                root = Path(d) / name
+                root.mkdir()
+                store = bts.make_store(str(rs["preset"]), root, max(8, 2 * b))
+                cfg0 = bts.recipe_config(name, store, str(root / "run"), archs[0], batch, "cuda")
+                data, batches, _ = bts.feed_batches(cfg0, min(steps + 1, 4))
+                images, how = bts.train_images(str(rs["preset"]), bts.CORNELL_IMAGES, bts.AJD_IMAGES, 5)
+                for arch in archs:
+                    cfg = bts.recipe_config(name, store, str(root / "run"), arch, batch, "cuda")
+                    for label, dtype, amp in (
+                        ("fp32", torch.float32, False),
+                        ("bf16 autocast", torch.bfloat16, False),
+                        ("fp16 + GradScaler (--amp)", None, True),
+                    ):
+                        try:
+                            r = bts.measure_step(
+                                dataclasses.replace(cfg, amp=amp),
+                                data,
+                                batches,
+                                steps,
+                                device,
+                                amp_dtype=dtype,
+                            )
+                        except torch.OutOfMemoryError as exc:
+                            rows.append(
+                                {"recipe": name, "arch": arch, "precision": label, "error": str(exc)[:80]}
+                            )
+                            torch.cuda.empty_cache()
+                            continue
+                        n_steps, secs = bts.full_recipe_s(r["step_s_median"], b, b, cfg.epochs, images)
+                        rows.append(
+                            {
+                                "recipe": name,
+                                "input": size,
+                                "precision": label,
+                                "train_images": images,
+                                "train_images_from": how,
+                                "epochs": cfg.epochs,
+                                "recipe_steps": n_steps,
+                                "recipe_s": secs,
+                                "goal_s": TRAIN_GOAL_S if (name == "paper-ajd" and arch == "dla34") else None,
+                                **r,
+                            }
+                        )
+                        torch.cuda.empty_cache()
+    finally:
+        torch.backends.cudnn.benchmark = prev
+    return rows
+
+
+def print_train_steps(steps: list[dict], n_steps: int) -> None:
+    """The training-step section as Markdown."""
+    print(
+        "\ntraining step (gknet's trainer: forward, loss, backward, Adam; median of "
+        f"{n_steps} after 1 warm-up; cuDNN autotuner off as in gknet train)\n"
+    )
+    print(
+        "| recipe | arch | precision | batch | step ms median (min) | samples/s | peak GiB | full recipe | goal |"
+    )
+    print("|---|---|---|---:|---:|---:|---:|---:|---|")
+    for r in steps:
+        if "error" in r:
+            print(
+                f"| {r['recipe']} | {r['arch']} | {r['precision']} | - | failed: {r['error']} | - | - | - | - |"
+            )
+            continue
+        goal = (
+            "-" if r["goal_s"] is None else ("**under 1 h**" if r["recipe_s"] < r["goal_s"] else "over 1 h")
+        )
+        print(
+            f"| {r['recipe']} | {r['arch']} | {r['precision']} | {r['batch']} | {1e3 * r['step_s_median']:.1f} "
+            f"({1e3 * r['step_s_min']:.1f}) | {r['samples_per_s']:.0f} | {r.get('peak_gib', float('nan')):.1f} | "
+            f"{r['recipe_s'] / 3600:.2f} h ({r['recipe_steps']:,} steps) | {goal} |"
+        )
+    done = {r["recipe"]: r for r in steps if "error" not in r}
+    for rec, r in done.items():
+        print(f"\n{rec}: {r['epochs']} epochs over {r['train_images']:,} images ({r['train_images_from']})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda")
@@ -217,6 +335,23 @@ def main() -> None:
         default=DEFAULT_ARCHS,
         help=f"architectures of the per-arch table (default {DEFAULT_ARCHS}; empty: skip it)",
     )
+    ap.add_argument(
+        "--train-step-archs",
+        default="dla34",
+        help="architectures of the training-step section, CUDA only (default dla34; empty: skip it)",
+    )
+    ap.add_argument(
+        "--train-step-steps", type=int, default=20, help="timed training steps after 1 warm-up (default 20)"
+    )
+    ap.add_argument(
+        "--train-step-batch",
+        type=int,
+        default=None,
+        help="training-step batch (default each recipe's, 8; the estimate is then at this batch)",
+    )
+    ap.add_argument(
+        "--only-train-step", action="store_true", help="run only the training-step section (CUDA only)"
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     global WARMUP
@@ -227,12 +362,25 @@ def main() -> None:
     torch.backends.cudnn.benchmark = True
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     sizes = [int(x) for x in args.sizes.split(",")]
-    rows = inference_rows(device, args.runs, args.compile, sizes)
-    per_arch = arch_rows(device, args.runs, sizes, [a for a in args.archs.split(",") if a])
+    ts_archs = [a for a in args.train_step_archs.split(",") if a]
+    if args.only_train_step and device.type != "cuda":
+        sys.exit(
+            "bench_gpu: the training-step section is CUDA only (benchmarks/bench_train_step.py is the CPU's)"
+        )
+    if args.only_train_step and not ts_archs:
+        sys.exit("bench_gpu: --only-train-step with no --train-step-archs: nothing to run")
+    only = args.only_train_step
+    rows = [] if only else inference_rows(device, args.runs, args.compile, sizes)
+    per_arch = [] if only else arch_rows(device, args.runs, sizes, [a for a in args.archs.split(",") if a])
     tr = (
         train_row(device, args.train_images, 512, 32 if device.type == "cuda" else 2)
-        if args.train_images
+        if args.train_images and not only
         else None
+    )
+    steps = (
+        train_step_rows(device, ts_archs, sizes, args.train_step_steps, args.train_step_batch)
+        if ts_archs and device.type == "cuda"
+        else []
     )
     if args.json:
         print(
@@ -243,14 +391,16 @@ def main() -> None:
                     "inference": rows,
                     "archs": per_arch,
                     "train": tr,
+                    "train_step": steps,
                 },
                 indent=1,
             )
         )
         return
     print(f"device: {name}, torch {torch.__version__}\n")
-    print("| input | dtype | layout | compile | forward ms | forward + decode ms | fps | decode share |")
-    print("|---:|---|---|---|---:|---:|---:|---:|")
+    if rows:
+        print("| input | dtype | layout | compile | forward ms | forward + decode ms | fps | decode share |")
+        print("|---:|---|---|---|---:|---:|---:|---:|")
     for r in rows:
         print(
             f"| {r['input']} | {r['dtype']} | {r['layout']} | {r['compile']} | {r['forward_ms']:.2f} | {r['e2e_ms']:.2f} | "
@@ -269,6 +419,8 @@ def main() -> None:
             f"\ntraining: {tr['images']} images at {tr['input']} px, batch {tr['batch']}: {tr['seconds']:.1f} s for one epoch "
             f"= {tr['samples_per_s']:.0f} samples/s"
         )
+    if steps:
+        print_train_steps(steps, args.train_step_steps)
 
 
 if __name__ == "__main__":
