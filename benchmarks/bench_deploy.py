@@ -55,7 +55,9 @@ def _checkpoint(path: Path, arch: str, size: int) -> None:
     )
 
 
-def bench(name: str, repeats: int, warmup: int, folder: Path) -> dict:
+def bench(
+    name: str, repeats: int, warmup: int, folder: Path, formats: tuple[str, ...] = ("torchscript", "export")
+) -> dict:
     arch, size = CONFIGS[name]
     ck_path = folder / f"{name}.pt"
     _checkpoint(ck_path, arch, size)
@@ -64,6 +66,8 @@ def bench(name: str, repeats: int, warmup: int, folder: Path) -> dict:
     row: dict = {"config": name, "arch": arch, "input_size": size, "formats": {}}
     runners = {"in-package": ours}
     for method, suffix in (("torchscript", ".ts"), ("export", ".pt2")):
+        if method not in formats:
+            continue
         out = folder / f"{name}{suffix}"
         rep = export_model(ck_path, out, method=method)
         t0 = time.perf_counter()
@@ -97,12 +101,16 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--formats", default="torchscript,export", help="the exported formats to time")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     machine = f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}"
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [bench(c, a.repeats, a.warmup, Path(tmp)) for c in a.configs.split(",")]
+        rows = [
+            bench(c, a.repeats, a.warmup, Path(tmp), tuple(a.formats.split(",")))
+            for c in a.configs.split(",")
+        ]
     result = {
         "machine": machine,
         "load_before": round(load0, 2),
@@ -119,10 +127,15 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         f, ms, q = r["formats"], r["ms"], r["ratio_vs_in_package"]
+        cell = {k: f"{ms[k]} ({q[k]})" if k in ms else "-" for k in ("torchscript", "export")}
+        info = {
+            k: f[k] if k in f else {"export_s": "-", "load_s": "-", "mb": "-"}
+            for k in ("torchscript", "export")
+        }
         print(
-            f"| {r['config']} ({r['arch']}) | {r['input_size']} | {ms['in-package']} | {ms['torchscript']} ({q['torchscript']}) "
-            f"| {ms['export']} ({q['export']}) | {f['torchscript']['export_s']} / {f['export']['export_s']} "
-            f"| {f['torchscript']['load_s']} / {f['export']['load_s']} | {f['torchscript']['mb']} |"
+            f"| {r['config']} ({r['arch']}) | {r['input_size']} | {ms['in-package']} | {cell['torchscript']} "
+            f"| {cell['export']} | {info['torchscript']['export_s']} / {info['export']['export_s']} "
+            f"| {info['torchscript']['load_s']} / {info['export']['load_s']} | {info['torchscript']['mb']} |"
         )
 
 
