@@ -12,14 +12,14 @@ height (the value ``gknet predict`` gives every grasp), ``theta`` radians in ``[
 Two formats, both loadable with ``torch`` alone:
 
 * ``torchscript`` (default; ``torch.jit.load``): traced. Chosen because, measured on torch 2.13
-  CPU (``benchmarks/bench_deploy.py``, 2-core EPYC), it runs faster than the in-package model
-  (0.77x its time at the demo's 128 px, 0.93x for dla34 at 512 px), loads in 0.1 s (5 s for
-  dla34) and loads from C++ too (libtorch, e.g. a ROS node). torch 2.13 marks ``torch.jit.save``
-  / ``load`` deprecated, hence the second format;
+  CPU (``benchmarks/bench_deploy.py``, 2-core EPYC under load), it runs at least as fast as the
+  in-package model (0.77x its time at the demo's 128 px; 0.89-1.20x, median 0.93x over three
+  runs, for dla34 at 512 px), loads in 0.1-0.6 s and loads from C++ too (libtorch, e.g. a ROS
+  node). torch 2.13 marks ``torch.jit.save`` / ``load`` deprecated, hence the second format;
 * ``export`` (``torch.export`` ``.pt2``; ``torch.export.load(path).module()``): the format torch
   develops now, with shape guards (a wrong input size is refused with a clear error); on the CPU
-  it runs through the FX interpreter (1.05-1.09x the in-package model's time), loads in 2-19 s
-  and takes about twice as long to write.
+  it runs through the FX interpreter (1.05-1.28x the in-package model's time), loads in 2-21 s
+  and takes two to three times as long to write.
 
 Either way the traced / exported module is checked against the in-package model on a random
 input before the file is written (equal outputs, NaN rows in the same places).
