@@ -114,7 +114,7 @@ def test_the_graph_sees_relative_and_function_level_imports() -> None:
     g = import_graph()
     assert "gkcli.common" in g["gkcli.ingest_cli"]  # from .common import ... (relative)
     assert "gkdata.store" in g["gkdata.viz"] or any(m.startswith("gkdata") for m in g["gkdata.viz"])
-    assert any(m.startswith("gknet") for m in g["gkcli.gknet_cli"])  # function-level imports
+    assert any(m.startswith("gknet") for m in g["gkcli.train_cli"])  # function-level imports
 
 
 def test_no_import_circle_in_the_tree() -> None:

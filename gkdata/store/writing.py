@@ -85,6 +85,22 @@ _fsync_path = shard.fsync_path
 _atomic_file = atomic_path
 
 
+def _new_store_file(path: Path, *, source: str, codec: str, creator: str) -> tuple[Any, Any]:
+    """A new store file at ``path``: (the open h5py file with the root attributes set, its /samples
+    group); ``created`` is stamped when the store is finished."""
+    h = h5py.File(path, "w")
+    a = h.attrs
+    a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = (
+        FORMAT,
+        FORMAT_VERSION,
+        source,
+        codec,
+        creator,
+    )
+    a["created"] = ""
+    return h, h.create_group("samples")
+
+
 class ShardAssembler:
     """Assembles committed shards (:mod:`gkdata.shard`) into a new store file, shard by shard, in
     the order they are given (chunks stored as the shards hold them, no recompression). It writes ``tmp`` and never renames
@@ -94,17 +110,7 @@ class ShardAssembler:
     def __init__(self, tmp: str | os.PathLike[str], *, source: str, codec: str, creator: str = "gkdata"):
         self.tmp = Path(tmp)
         self.keys: list[str] = []
-        self._h = h5py.File(self.tmp, "w")
-        a = self._h.attrs
-        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = (
-            FORMAT,
-            FORMAT_VERSION,
-            source,
-            codec,
-            creator,
-        )
-        a["created"] = ""
-        self._samples = self._h.create_group("samples")
+        self._h, self._samples = _new_store_file(self.tmp, source=source, codec=codec, creator=creator)
         self._codec = codec
         try:
             self._fd: int | None = int(self._h.id.get_vfd_handle()) if hasattr(os, "fdatasync") else None
@@ -265,17 +271,7 @@ class StoreBuilder:
         self.codec = codec
         self._ctx = _atomic_file(self.out)
         self._tmp = self._ctx.__enter__()
-        self._h = h5py.File(self._tmp, "w")
-        a = self._h.attrs
-        a["format"], a["format_version"], a["source"], a["codec"], a["creator"] = (
-            FORMAT,
-            FORMAT_VERSION,
-            source,
-            codec,
-            creator,
-        )
-        a["created"] = ""
-        self._samples = self._h.create_group("samples")
+        self._h, self._samples = _new_store_file(self._tmp, source=source, codec=codec, creator=creator)
         self._keys: list[str] = []
         self._report: dict[str, Any] = {}
         self._problems: list[Problem] = []
