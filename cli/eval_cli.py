@@ -274,7 +274,7 @@ def _eval_checkpoint(
         )
     except (CheckpointError, StoreError, ValueError, KeyError) as exc:
         _fail(str(exc).strip("'\""), EXIT_IO)
-    h, split = rep["height"], rep["split"]
+    split = rep["split"]
     try:
         atomic_write(out, "".join(dumps(row) + "\n" for row in rep["per_sample"]))
     except OSError as exc:
@@ -288,6 +288,11 @@ def _eval_checkpoint(
     if as_json:
         click.echo(dumps(rep, indent=2))
         return
+    _print_checkpoint_report(rep, f"{checkpoint} on {store_path} ({split})")
+
+
+def _print_checkpoint_report(rep: dict, title: str) -> None:
+    """The checkpoint evaluation as a table: samples, both accuracy columns, h, speed, the files."""
     rows = [
         *_sample_rows(rep),
         (
@@ -299,7 +304,7 @@ def _eval_checkpoint(
             "any-of-top-5 accuracy",
             f"{100 * rep['top5_accuracy']:.2f} % (without the filter {100 * rep['top5_accuracy_no_filter']:.2f} %)",
         ),
-        ("fixed height h", f"{h:.2f} px ({rep['height_source']})"),
+        ("fixed height h", f"{rep['height']:.2f} px ({rep['height_source']})"),
     ]
     if "speed" in rep:
         sp = rep["speed"]
@@ -310,9 +315,9 @@ def _eval_checkpoint(
                 f"decode {sp['decode_ms']:.1f} ms) at {sp['input_size']} px on {sp['device']}",
             )
         )
-    rows.append(("per-sample results", str(out)))
-    rows.append(("summary", str(summary_out)))
-    print_rows(f"{checkpoint} on {store_path} ({split})", rows)
+    rows.append(("per-sample results", rep["per_sample_file"]))
+    rows.append(("summary", rep["summary_file"]))
+    print_rows(title, rows)
 
 
 COMMANDS = [eval_cmd]
