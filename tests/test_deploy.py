@@ -38,7 +38,7 @@ sys.meta_path.insert(0, _Block())
 """
 
 
-def tiny_checkpoint(path: Path, size: int = 64) -> Path:
+def tiny_checkpoint(path: Path, size: int = 64, preprocess: dict | None = None) -> Path:
     """A dla34-tiny with random weights whose heads are biased so that the decoder finds grasps."""
     torch.manual_seed(0)
     model = build_model("dla34-tiny", 36)
@@ -58,6 +58,7 @@ def tiny_checkpoint(path: Path, size: int = 64) -> Path:
             "num_classes": 36,
             "height": 18.5,
             "preset": "ajd",
+            **({"preprocess": preprocess} if preprocess else {}),
         },
     )
     return path
@@ -65,18 +66,19 @@ def tiny_checkpoint(path: Path, size: int = 64) -> Path:
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A 120 x 96 RGB image and a level scene: a table at 0.70 m, a box top at 0.65 m (a step,
-    no visible walls), a few invalid pixels; a pinhole camera."""
+    """A 200 x 160 RGB image (3x the input: the letterbox takes its INTER_AREA path) and a level
+    scene: a table at 0.70 m, a box top at 0.65 m (a step, no visible walls), a few invalid
+    pixels; a pinhole camera."""
     root = tmp_path_factory.mktemp("deploy")
     rng = np.random.default_rng(3)
-    rgb = rng.integers(0, 256, (96, 120, 3), dtype=np.uint8)
-    rgb[30:70, 40:90] = (200, 60, 40)
+    rgb = rng.integers(0, 256, (160, 200, 3), dtype=np.uint8)
+    rgb[50:115, 65:150] = (200, 60, 40)
     cv2.imwrite(str(root / "rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    depth = np.full((96, 120), 0.70, np.float32)
-    depth[30:70, 40:90] = 0.65
+    depth = np.full((160, 200), 0.70, np.float32)
+    depth[50:115, 65:150] = 0.65
     depth[0:3, 0:5] = np.nan
     np.save(root / "depth.npy", depth)
-    (root / "camera.json").write_text(json.dumps({"fx": 150.0, "fy": 150.0, "cx": 59.5, "cy": 47.5}))
+    (root / "camera.json").write_text(json.dumps({"fx": 250.0, "fy": 250.0, "cx": 99.5, "cy": 79.5}))
     ck = tiny_checkpoint(root / "tiny.pt")
     return {
         "root": root,
@@ -119,9 +121,25 @@ def test_exported_model_equals_decode_on_the_model_outputs(scene: dict[str, Path
     assert meta["height"] == 18.5 and meta["decode"]["num_classes"] == 36 and meta["channels"] == "RGD"
 
 
+#: an imported release checkpoint's input (gknet import-official): DGR, plain bilinear letterbox
+#: with a zero border, a fixed depth range
+RELEASE_PREPROCESS = {
+    "channels": "DGR",
+    "antialias": False,
+    "depth_border": 0,
+    "depth": {"fixed_range": [0.5, 1.0]},
+}
+
+
+@pytest.mark.parametrize("preprocess", [None, RELEASE_PREPROCESS], ids=["gknet", "release"])
 def test_example_loop_without_gkdata_and_gknet_matches_gknet_predict(
-    scene: dict[str, Path], exported: Path
+    scene: dict[str, Path], exported: Path, preprocess: dict | None, tmp_path: Path
 ) -> None:
+    if preprocess is not None:
+        ck = tiny_checkpoint(tmp_path / "release.pt", preprocess=preprocess)
+        exported = tmp_path / "release.ts"
+        export_model(ck, exported)
+        scene = {**scene, "ck": ck}
     code = BLOCKER + (
         "import runpy, sys\n"
         "try:\n    import gknet\nexcept ImportError:\n    pass\nelse:\n    raise SystemExit('blocker failed')\n"
