@@ -368,6 +368,27 @@ def _reasons(
     return reason
 
 
+def _placement(
+    d: np.ndarray, g: np.ndarray, support: Support, gripper: GripperModel
+) -> tuple[np.ndarray, ...]:
+    """Where each grasp lands: (finite, inside the image, the grasps with non-finite rows zeroed,
+    the centre depth d(p_c) (NaN off the image or without depth), the support depth there, the
+    finger width and depth and the largest opening in pixels at the depth the gripper would be)."""
+    h, w = d.shape
+    finite = np.isfinite(g).all(axis=1)
+    gs = np.where(finite[:, None], g, 0.0)
+    cx, cy = gs[:, 0], gs[:, 1]
+    inside = finite & (cx >= -0.5) & (cx < w - 0.5) & (cy >= -0.5) & (cy < h - 0.5)
+    d_c = np.where(inside, _centre_depth(d, cx, cy), np.nan)
+    d_s = support_depth_at(support, cx, cy, (h, w))
+    # where the gripper would be (the support where the centre has no depth: it only sizes the drawing)
+    exec_depth = np.where(np.isfinite(d_c), d_c, d_s)
+    fw, fd, max_open = gripper.in_pixels(
+        np.where(np.isfinite(exec_depth) & (exec_depth > 0), exec_depth, np.nan), gs[:, 3]
+    )
+    return finite, inside, gs, d_c, d_s, np.nan_to_num(fw), np.nan_to_num(fd), max_open
+
+
 def score_grasps(
     depth: npt.ArrayLike,
     grasps: npt.ArrayLike,
@@ -412,22 +433,8 @@ def score_grasps(
             raise ValueError(f"{name} must be two counts >= 1; got {s!r}")
     if support is None:
         support = fit_support_plane(d)
-    h, w = d.shape
-
-    finite = np.isfinite(g).all(axis=1)
-    gs = np.where(finite[:, None], g, 0.0)
-    cx, cy = gs[:, 0], gs[:, 1]
-    inside = finite & (cx >= -0.5) & (cx < w - 0.5) & (cy >= -0.5) & (cy < h - 0.5)
-    d_c = np.where(inside, _centre_depth(d, cx, cy), np.nan)
-    d_s = support_depth_at(support, cx, cy, (h, w))
+    finite, inside, gs, d_c, d_s, fw, fd, max_open = _placement(d, g, support, gripper)
     has_depth = np.isfinite(d_c)
-    exec_depth = np.where(
-        has_depth, d_c, d_s
-    )  # where the gripper would be; only sizes the drawing if invalid
-    fw, fd, max_open = gripper.in_pixels(
-        np.where(np.isfinite(exec_depth) & (exec_depth > 0), exec_depth, np.nan), gs[:, 3]
-    )
-    fw, fd = np.nan_to_num(fw), np.nan_to_num(fd)
     too_wide = gs[:, 2] > max_open
 
     s_c, s_o, s_h = _region_scores(
