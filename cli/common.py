@@ -152,3 +152,46 @@ def print_rows(title: str, rows: list[tuple[str, str]]) -> None:
     for label, value in rows:
         t.add_row(label, value)
     Console().print(t)
+
+
+def pose_options(fn: Any) -> Any:
+    """The options that turn pixel grasps into 6-DoF poses (``gknet pick`` and ``gknet predict``):
+    --camera, --extrinsics, --approach, --depth-offset (:mod:`gkdata.camera`, :mod:`gknet.pick.pose`)."""
+    for option in reversed(
+        [
+            click.option(
+                "--camera",
+                "camera_path",
+                default=None,
+                type=click.Path(exists=True, dir_okay=False, path_type=str),
+                help="Camera intrinsics of the depth image (a ROS camera_info YAML, or a JSON / YAML "
+                "{fx, fy, cx, cy[, dist]}): adds each grasp's 6-DoF pose in metres (needs --depth). "
+                "Default: no poses.",
+            ),
+            click.option(
+                "--extrinsics",
+                "extrinsics_path",
+                default=None,
+                type=click.Path(exists=True, dir_okay=False, path_type=str),
+                help="T_base_camera (4x4, or translation + quaternion; YAML or JSON): the poses in the robot "
+                "base frame. Default: the camera frame.",
+            ),
+            click.option(
+                "--approach",
+                default="camera",
+                show_default=True,
+                type=click.Choice(["camera", "table"]),
+                help="Approach axis of the poses: the camera's optical axis, or against the normal of the "
+                "support plane fitted to the depth.",
+            ),
+            click.option(
+                "--depth-offset",
+                default=0.0,
+                show_default=True,
+                type=float,
+                help="Metres added along the approach to the top surface between the fingers (positive = deeper).",
+            ),
+        ]
+    ):
+        fn = option(fn)
+    return fn

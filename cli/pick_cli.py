@@ -15,33 +15,23 @@ Exit codes as ``gknet``: 0 success (also when no candidate is valid: ``chosen`` 
 from __future__ import annotations
 
 import math
-import sys
-from typing import Any, NoReturn
+from functools import partial
+from typing import Any
 
 import click
 
 from gknet.pick.gripper import GRIPPER_KEYS
 
+from .common import device_or_exit, fail, guard_folder, guard_outputs, pose_options
 from .common import dumps as _dumps
-from .common import guard_folder, guard_outputs
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
 
 __all__ = ["pick", "COMMANDS", "main"]
 
 
-def _fail(message: str, code: int) -> NoReturn:
-    click.echo(f"gknet: error: {message}", err=True)
-    sys.exit(code)
-
-
-def _torch_device(name: str) -> Any:
-    from gknet.device import DeviceError, resolve_device
-
-    try:
-        return resolve_device(name)
-    except DeviceError as exc:
-        _fail(str(exc), EXIT_USAGE)
+_fail = partial(fail, "gknet")  # _fail(message, exit_code): the one error line, then exit
+_torch_device = partial(device_or_exit, "gknet")
 
 
 def _weights(text: str) -> ScoreWeights:  # noqa: F821
@@ -158,36 +148,7 @@ depth for the support plane).
     help="Gripper model, a YAML file of the keys above (at most 1 MB). Default: 10 px fingers, grasp's h, 200 px opening.",
 )
 @click.option("--weights", default="1,1,1", show_default=True, help="Weights of s_c, s_o, s_h in s_g.")
-@click.option(
-    "--camera",
-    "camera_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="Camera intrinsics of the depth image (ROS camera_info YAML, or {fx, fy, cx, cy[, dist]} JSON / YAML): "
-    "adds 6-DoF poses in metres. Default: no poses.",
-)
-@click.option(
-    "--extrinsics",
-    "extrinsics_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="T_base_camera (4x4, or translation + quaternion; YAML or JSON): poses in the robot base frame. "
-    "Default: the camera frame.",
-)
-@click.option(
-    "--approach",
-    default="camera",
-    show_default=True,
-    type=click.Choice(["camera", "table"]),
-    help="Approach axis of the poses: the camera's optical axis, or against the support plane's normal.",
-)
-@click.option(
-    "--depth-offset",
-    default=0.0,
-    show_default=True,
-    type=float,
-    help="Metres added along the approach to the top surface between the fingers (positive = deeper).",
-)
+@pose_options
 @click.option(
     "--top",
     default=100,

@@ -12,7 +12,7 @@ from typing import Any
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs
+from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs, pose_options
 from .common import dumps as _dumps
 
 __all__ = ["predict_cmd", "COMMANDS"]
@@ -39,37 +39,7 @@ __all__ = ["predict_cmd", "COMMANDS"]
 )
 @click.option("--no-orientation-filter", is_flag=True, help="Switch the orientation filter off.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
-@click.option(
-    "--camera",
-    "camera_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="Camera intrinsics (a ROS camera_info YAML, or JSON / YAML {fx, fy, cx, cy[, dist]}): adds each grasp's "
-    "6-DoF pose in metres to the JSON (needs --depth). Default: no poses.",
-)
-@click.option(
-    "--extrinsics",
-    "extrinsics_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="T_base_camera (4x4, or translation + quaternion; YAML or JSON): the poses in the robot base frame. "
-    "Default: the camera frame.",
-)
-@click.option(
-    "--approach",
-    default="camera",
-    show_default=True,
-    type=click.Choice(["camera", "table"]),
-    help="Approach axis of the poses: the camera's optical axis, or against the normal of the support plane "
-    "fitted to the depth.",
-)
-@click.option(
-    "--depth-offset",
-    default=0.0,
-    show_default=True,
-    type=float,
-    help="Metres added along the approach to the top surface between the fingers (positive = deeper).",
-)
+@pose_options
 @click.option(
     "--save",
     "save",
