@@ -4,6 +4,7 @@ their provenance (:class:`SampleFiles`); the Cornell and Jacquard readers build 
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import Any
 
@@ -77,7 +78,7 @@ class SampleFiles:
         )
 
 
-class DatasetReader:
+class DatasetReader(ABC):
     """What every dataset reader is: a :class:`SourceTree` (``tree``), a ``source`` name,
     ``discover()`` -> (sample references sorted by key, problems found while listing) and
     ``read(ref)`` -> one :class:`~gkdata.sample.Sample` (SampleError when it cannot be ingested).
@@ -86,11 +87,13 @@ class DatasetReader:
     source: str
     tree: SourceTree
 
+    @abstractmethod
     def discover(self) -> tuple[list[SampleRef], list[Problem]]:
-        raise NotImplementedError
+        """The sample references, sorted by key, and the problems found while listing."""
 
+    @abstractmethod
     def read(self, ref: SampleRef) -> Sample:
-        raise NotImplementedError
+        """One sample (SampleError when it cannot be ingested)."""
 
     def __iter__(self) -> Iterator[Sample]:
         refs, _ = self.discover()
