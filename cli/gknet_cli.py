@@ -15,8 +15,11 @@ import click
 def cli() -> None:
     """gknet: train, evaluate and run GKNet, the grasp keypoint network (Xu, Chu and Vela).
 
-    `gknet train` trains on a gkdata store (AJD or Cornell), `gknet eval` scores a checkpoint (or,
-    with --oracle, the ground truth itself) on a split, `gknet predict` runs a checkpoint on an image.
+    train on a gkdata store (AJD or Cornell; --recipe for the paper's protocols), cv (k-fold
+    cross-validation), eval (a checkpoint, or with --oracle the ground truth itself, on a split),
+    report (our results beside the paper's tables), predict (a checkpoint on an image), pick (the grasp
+    to execute, with 6-DoF poses given a camera), export (network + decoder in one file for torch
+    alone), import-official (a GKNet release checkpoint), archs (the networks).
     Exit codes: 0 success; 2 usage error; 3 an input could not be used; 4 training stopped (NaN loss).
     """
 
