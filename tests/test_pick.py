@@ -405,7 +405,7 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
 
     sup = doc["support"]
     assert sup["kind"] == "plane" and sup["inlier_share"] > 0.8
-    assert sup["model"] == "inverse_depth" and doc["format_version"] == "1.1"
+    assert sup["model"] == "inverse_depth" and doc["format_version"] == "1.2"  # 1.2: poses with a camera
     plane = SupportPlane(sup["a"], sup["b"], sup["c"], model=sup["model"]).depth_map(depth.shape)
     table = jacquard_depth(np.zeros(depth.shape, np.float32))  # the synthetic table, tilted as the real one
     # exact up to the depth noise (a plane in depth was off by up to 2.3 mm); nearer at the bottom: 1/d grows
