@@ -195,3 +195,15 @@ def pose_options(fn: Any) -> Any:
     ):
         fn = option(fn)
     return fn
+
+
+def write_recording(prog: str, path: str, write: Any, *args: Any) -> None:
+    """``write(tmp, *args)`` into a temporary sibling of ``path``, renamed when complete; a file or
+    rerun error is one line naming ``path`` and exit 3."""
+    from gkdata.outputs import atomic_path
+
+    try:
+        with atomic_path(path) as tmp:
+            write(tmp, *args)
+    except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
+        fail(prog, f"{path}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)

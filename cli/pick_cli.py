@@ -22,7 +22,7 @@ import click
 
 from gknet.pick.gripper import GRIPPER_KEYS
 
-from .common import device_or_exit, fail, guard_folder, guard_outputs, pose_options
+from .common import device_or_exit, fail, guard_folder, guard_outputs, pose_options, write_recording
 from .common import dumps as _dumps
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
@@ -258,14 +258,9 @@ def pick(
 
 
 def _save(save: str, result: Any) -> None:
-    from gkdata.outputs import atomic_path
     from gknet.pick.recording import save_pick_recording
 
-    try:
-        with atomic_path(save) as tmp:
-            save_pick_recording(tmp, result)
-    except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
-        _fail(f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO)
+    write_recording("gknet", save, save_pick_recording, result)
 
 
 def _print(doc: dict[str, Any], show_rows: int) -> None:

@@ -12,7 +12,7 @@ from typing import Any
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs, pose_options
+from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs, pose_options, write_recording
 from .common import dumps as _dumps
 
 __all__ = ["predict_cmd", "COMMANDS"]
@@ -129,16 +129,9 @@ def predict_cmd(
 
 
 def _save(save: str, pred: Any) -> None:
-    from gkdata.outputs import atomic_path
     from gknet.predict import save_prediction_recording
 
-    try:
-        with atomic_path(save) as tmp:
-            save_prediction_recording(tmp, pred)
-    except (OSError, RuntimeError) as exc:  # rerun reports file errors as RuntimeError
-        fail(
-            "gknet", f"{save}: cannot write the recording ({getattr(exc, 'strerror', None) or exc})", EXIT_IO
-        )
+    write_recording("gknet", save, save_prediction_recording, pred)
 
 
 def _print(doc: dict[str, Any], image: str) -> None:
