@@ -17,8 +17,8 @@ Three rules, one place (the CLI of both packages and the library's writers use t
 * **JSON is strict.** :func:`dumps` writes no ``NaN`` / ``Infinity`` token: a non-finite float
   becomes ``null`` (every schema that holds a float that can be undefined allows ``null``).
 
-Text inputs are read with a size cap (:func:`read_capped`): a 300 MB grasp file of newlines is
-refused after reading ``cap + 1`` bytes, not parsed.
+Inputs are read by :mod:`gkdata.inputs` (a size cap, regular files only, companions never
+through a link).
 """
 
 from __future__ import annotations
@@ -30,41 +30,23 @@ import os
 import stat
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 __all__ = [
     "OutputConflictError",
-    "InputTooLargeError",
-    "TEXT_CAPS",
     "atomic_path",
     "atomic_write",
     "check_outputs",
     "check_replaceable",
     "dumps",
     "finite_or_none",
-    "read_capped",
     "store_companions",
 ]
-
-#: Size caps on text inputs, in bytes: generous for real files (a Jacquard grasp file is < 0.2 MB,
-#: a Cornell PCD ~6 MB, Cornell's z.txt ~0.2 MB), small enough that memory stays bounded.
-TEXT_CAPS = {
-    "grasps": 16 * 2**20,
-    "pcd": 64 * 2**20,
-    "object_map": 16 * 2**20,
-    "csv": 64 * 2**20,
-    "json": 64 * 2**20,
-    "yaml": 1 * 2**20,
-}
 
 
 class OutputConflictError(ValueError):
     """An output path that would overwrite one of the command's inputs (or their companions), or a
     target that is not a regular file. Raised before any work starts."""
-
-
-class InputTooLargeError(ValueError):
-    """A text input over its size cap (:data:`TEXT_CAPS`)."""
 
 
 PathLike = str | os.PathLike[str]
@@ -213,20 +195,3 @@ def dumps(obj: Any, **kwargs: Any) -> str:
     """``json.dumps`` that writes strict JSON: non-finite floats become null
     (:func:`finite_or_none`) and ``allow_nan=False`` guarantees no NaN token slips through."""
     return json.dumps(finite_or_none(obj), allow_nan=False, **kwargs)
-
-
-def read_capped(
-    source: PathLike | IO[bytes], cap: int, *, what: str = "file", name: str | None = None
-) -> bytes:
-    """The bytes of ``source`` (a path or a binary file object), at most ``cap``: a larger input
-    raises :class:`InputTooLargeError` after reading ``cap + 1`` bytes (memory stays bounded)."""
-    if isinstance(source, (str, os.PathLike)):
-        with open(source, "rb") as f:
-            data = f.read(cap + 1)
-        name = name or str(source)
-    else:
-        data = source.read(cap + 1)
-        name = name or str(getattr(source, "name", what))
-    if len(data) > cap:
-        raise InputTooLargeError(f"{name}: {what} larger than the {cap / 2**20:.0f} MB cap; not read")
-    return data

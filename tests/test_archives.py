@@ -17,7 +17,7 @@ from factories import write_cornell, write_jacquard
 
 import gkdata
 from gkdata.ingest import IngestOptions, ingest
-from gkdata.outputs import TEXT_CAPS, InputTooLargeError
+from gkdata.inputs import TEXT_CAPS, InputTooLargeError
 from gkdata.readers import archive
 from gkdata.readers.archive import _Inflater
 from gkdata.readers.common import SourceTree, basename

@@ -26,7 +26,8 @@ from gkcli.gkdata_cli import cli as gkdata
 from gkcli.gknet_cli import cli as gknet
 from gkcli.pick_cli import pick
 from gkdata.ingest import IngestOptions, ingest
-from gkdata.outputs import OutputConflictError, atomic_write, check_outputs, dumps, read_capped
+from gkdata.inputs import read_capped
+from gkdata.outputs import OutputConflictError, atomic_write, check_outputs, dumps
 from gkdata.readers.common import parse_decimal
 from gkdata.readers.jacquard import parse_jacquard_grasps
 from gkdata.store import StoreError, open_store, validate_store
@@ -514,10 +515,10 @@ def test_a_zipped_grasp_file_of_newlines_is_refused_with_bounded_memory(tmp_path
 def test_candidates_and_csv_over_their_caps_are_refused(
     store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from gkdata import outputs
+    from gkdata import inputs
 
-    monkeypatch.setitem(outputs.TEXT_CAPS, "json", 100)
-    monkeypatch.setitem(outputs.TEXT_CAPS, "csv", 100)
+    monkeypatch.setitem(inputs.TEXT_CAPS, "json", 100)
+    monkeypatch.setitem(inputs.TEXT_CAPS, "csv", 100)
     np.save(tmp_path / "d.npy", np.ones((64, 64), np.float32))
     (tmp_path / "c.json").write_text(json.dumps([[32, 32, 20, 8, 0.0]] * 20))
     res = _run(pick, ["--candidates", tmp_path / "c.json", "--depth", tmp_path / "d.npy"])

@@ -55,7 +55,7 @@ def _show(v: Any) -> str:
 
 
 def _load(path: str | Path, what: str) -> Any:
-    from gkdata.outputs import InputTooLargeError, read_capped
+    from gkdata.inputs import InputTooLargeError, read_capped
 
     p = Path(path)
     try:

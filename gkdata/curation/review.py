@@ -197,7 +197,7 @@ def read_decisions_csv(
         CurationError: the file cannot be read (or is over the 64 MB cap).
         ReviewUsageError: its first line is not the header ``key,decision,reason,reviewer``.
     """
-    from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+    from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
 
     try:
         text = read_capped(path, TEXT_CAPS["csv"], what="CSV file").decode("utf-8-sig")

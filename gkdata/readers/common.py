@@ -24,7 +24,7 @@ from typing import IO
 import cv2
 import numpy as np
 
-from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
 from gkdata.readers.archive import is_tar_file, is_tar_name, is_unsafe_member, open_member, tar_index
 from gkdata.sample import Problem, SourceFile
 
@@ -205,7 +205,7 @@ class SourceTree:
 
     def read_bytes(self, path: str, *, cap: int | None = None) -> bytes:
         """The bytes of one file, at most ``cap`` (default :func:`size_cap` of its name); raises
-        OSError (or zipfile errors) when it cannot be read, :class:`~gkdata.outputs.InputTooLargeError`
+        OSError (or zipfile errors) when it cannot be read, :class:`~gkdata.inputs.InputTooLargeError`
         over the cap (after reading at most ``cap + 1`` bytes: memory stays bounded whatever a
         zip member's header claims; a tar member is read through its own index, see
         :mod:`gkdata.readers.archive`)."""
@@ -231,7 +231,7 @@ class SourceTree:
 
 def size_cap(path: str) -> int:
     """The size cap of a source file by its name: text files (grasp lists, mappings) and PCD
-    point clouds get :data:`gkdata.outputs.TEXT_CAPS`, images :data:`IMAGE_CAP`."""
+    point clouds get :data:`gkdata.inputs.TEXT_CAPS`, images :data:`IMAGE_CAP`."""
     name = path.lower()
     if name.endswith(".txt"):
         return TEXT_CAPS["grasps"]

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from gkdata.geometry import corners_to_grasps
-from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
 from gkdata.readers.base import DatasetReader, SampleFiles
 from gkdata.readers.common import (
     SampleError,

@@ -13,7 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from gkdata.outputs import TEXT_CAPS, InputTooLargeError, read_capped
+from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
 
 __all__ = ["CandidatesError", "read_candidates", "depth_shape"]
 

@@ -122,7 +122,7 @@ def read_gripper(path: str | Path, *, camera_fx: float | None = None) -> Gripper
         GripperFileError: unreadable file (or over 1 MB), not a gripper (:func:`parse_gripper_text`),
             or keys that do not fit together.
     """
-    from gkdata.outputs import InputTooLargeError, read_capped
+    from gkdata.inputs import InputTooLargeError, read_capped
     from gknet.pick.scoring import GripperModel
 
     p = Path(path)
