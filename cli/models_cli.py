@@ -50,7 +50,8 @@ def import_official_cmd(
     """Turn a checkpoint of the GKNet release (ivalab/GraspKpNet: model_{dla34,resnet18,resnet50,vgg16,
     alexnet,hg52,hg104}_{ajd,cornell}.pth) into a gknet checkpoint with the release's test-time input
     (size, letterbox, channel order, mean / std) and fixed grasp height. Every tensor must match the
-    network exactly: anything missing, extra or of the wrong shape is refused (exit 3) and nothing is written.
+    network exactly: anything missing, extra, of the wrong shape or of the wrong kind (sparse, complex,
+    integer weights) is refused (exit 3) and nothing is written.
     """
     from gknet.models.release_import import import_release_checkpoint
 

@@ -202,6 +202,29 @@ def _expected_state(arch: str, num_classes: int) -> dict[str, torch.Tensor]:
     return model.state_dict()
 
 
+def _check_tensor_kind(key: str, value: torch.Tensor, want: torch.Tensor, source: str) -> None:
+    """Refuse a tensor whose storage or number kind cannot stand for ``want``: a sparse (or any
+    non-dense) layout, a quantized tensor, a complex one (a cast would drop the imaginary part), or
+    a non-floating tensor where the network holds floating-point weights (and a floating one where
+    it holds integers, e.g. ``num_batches_tracked``). The release's files hold dense float32
+    weights and int64 counters, which pass."""
+    kind = None
+    if value.layout != torch.strided:
+        kind = f"layout {str(value.layout).removeprefix('torch.')}"
+    elif value.is_quantized:
+        kind = f"quantized dtype {str(value.dtype).removeprefix('torch.')}"
+    elif value.is_complex():
+        kind = f"complex dtype {str(value.dtype).removeprefix('torch.')}"
+    elif want.is_floating_point() != value.is_floating_point() or value.dtype == torch.bool:
+        kind = f"dtype {str(value.dtype).removeprefix('torch.')}"
+    if kind is not None:
+        need = "floating-point" if want.is_floating_point() else "integer"
+        raise ReleaseImportError(
+            f"{source}: tensor {key!r} has {kind}; the network needs a dense {need} tensor "
+            f"({str(want.dtype).removeprefix('torch.')}) there"
+        )
+
+
 def convert_release_state_dict(
     arch: str, dataset: str, state: Mapping[str, torch.Tensor], *, source: str = "checkpoint"
 ) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -212,8 +235,9 @@ def convert_release_state_dict(
 
     Raises:
         ReleaseImportError: a tensor of the file that maps to no tensor of the architecture (and is
-            not a documented never-used one), one of the wrong shape, a non-finite one, or a
-            parameter / buffer of the architecture the file leaves unset; the first such key is named
+            not a documented never-used one), one of the wrong shape, a sparse, quantized or
+            complex one, an integer one where the network holds floats (or the reverse), a
+            non-finite one, or a parameter / buffer of the architecture the file leaves unset; the first such key is named
             (the file's keys in its order, then the architecture's).
     """
     from gknet.models.loading import RELEASE_DROPPED_KEYS, RELEASE_KEY_MAPS
@@ -243,6 +267,7 @@ def convert_release_state_dict(
         if name in ours:
             raise ReleaseImportError(f"{source}: tensors {origin[name]!r} and {key!r} both map to {name!r}")
         want = expected[name]
+        _check_tensor_kind(key, value, want, source)
         if tuple(value.shape) != tuple(want.shape):
             raise ReleaseImportError(
                 f"{source}: tensor {key!r} has shape {tuple(value.shape)}, {arch} ({dataset}, "
