@@ -27,9 +27,12 @@ from gkdata.store import StoreError
 from gknet.decode import PRESETS, decode
 from gknet.oracle import oracle_outputs
 
-__all__ = ["evaluate_oracle", "evaluate_model", "mean_height", "score_predictions"]
+__all__ = ["NO_GRASPS", "evaluate_oracle", "evaluate_model", "mean_height", "score_predictions"]
 
 DEFAULT_INPUT = {"cornell": 256, "ajd": 512}
+
+#: the reason an image without ground-truth grasps is left out of the oracle's ceiling
+NO_GRASPS = "no ground-truth grasps"
 
 
 def mean_height(store: Any, keys: list[str]) -> float:
@@ -75,6 +78,8 @@ def _read_samples(store: Any, keys: list[str], unusable: list[dict[str, str]]) -
             unusable.append(
                 {"key": k, "reason": f"the sample has no {'rgb' if s.rgb is None else 'grasps'} array"}
             )
+        elif len(s.grasps) == 0:  # nothing to be right about: not a miss of the representation
+            unusable.append({"key": k, "reason": NO_GRASPS})
         else:
             batch.append(s)
     return batch
@@ -135,6 +140,11 @@ def evaluate_oracle(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Top-1 and any-of-top-5 rectangle accuracy of the oracle over a store split.
+
+    The ceiling is over the images it can judge: an image that cannot be read, or that holds no
+    ground-truth grasp (nothing to be right about), is listed in ``unusable`` with its key and
+    reason (:data:`NO_GRASPS`) and left out of the accuracies, which are over ``samples`` of the
+    ``selected`` images.
 
     The grasp counts are those of :func:`gkdata.render.render_store`: ``grasps`` = ``kept_grasps +
     dropped_collision + duplicate_keypoints + dropped_outside``; grasps that repeat an earlier grasp's
