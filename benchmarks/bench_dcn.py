@@ -1,20 +1,38 @@
-"""DCNv2 benchmark (CPU): :mod:`gknet.models.dcn` against a brute-force reference and against a
-plain convolution of the same shape.
+"""DCNv2 benchmark (CPU): :mod:`gknet.models.dcn` against the obvious plain-torch peer, a
+brute-force reference, and a plain convolution of the same shape.
 
     .venv/bin/python benchmarks/bench_dcn.py [--repeats 5] [--warmup 1] [--threads N] [--json]
 
-1. Against the brute-force reference (written below: Python loops over output pixels and taps, a
-   bilinear sample of the channel vector per tap, differentiable through autograd), at one small
-   shape only (batch 1, 8 -> 8 channels, 8 x 8; the reference is far too slow for DLA-34's shapes,
-   and nothing is extrapolated): forward + backward time of each, and the largest differences of
-   the output and of every gradient (float64).
-2. DLA-34's 16 DCN nodes at a 512 x 512 input, batch 1 (CenterNet's DLA-up and IDA-up as GKNet's
-   release builds them; input channels -> output channels at the feature map's side, and how many
-   nodes have that shape): the ``DCN`` layer (its offset / mask convolution included) against
-   ``nn.Conv2d(C, O, 3, padding=1)``, forward in inference mode (also with a channels_last input,
-   as a network converted with ``.to(memory_format=torch.channels_last)`` passes) and forward +
-   backward (sum of the output), per shape and summed over the 16 nodes. Medians of ``--repeats``
-   after ``--warmup``.
+The routes (all written in this file except ours):
+
+- ours: ``gknet.models.dcn.deform_conv2d`` (a sampling plan gathered with ``embedding_bag``);
+- the grid_sample peer (:func:`grid_sample_dcn`): what one writes in plain torch without thinking
+  hard: every tap's sample points (base grid + offset) in one grid, one ``F.grid_sample``
+  (bilinear, zero padding, ``align_corners=True`` so that integer coordinates are pixel centres),
+  the mask multiplied in, and one matrix product with the weight. Differentiable through autograd;
+- the brute-force reference (:func:`brute_force`): Python loops over output pixels and taps, as the
+  tests' reference, at one small shape only (it is far too slow for DLA-34's shapes);
+- ``nn.Conv2d(C, O, 3, padding=1)``: what a DCN node costs against a plain node.
+
+torchvision's ``deform_conv2d`` is not a route: the torchvision wheels that pip installs beside
+torch 2.13.0+cpu are built for another torch and fail to import (gknet.models.dcn falls back to
+its own code; see ``select_implementation``). Whether it imports here is printed.
+
+1. Small shape (batch 1, 8 -> 8 channels, 8 x 8, float64), forward + backward (sum of squares of
+   the output): ours, the peer and the brute force; largest differences of the output and of every
+   gradient against the brute force.
+2. DLA-34's 16 DCN nodes at a 512 x 512 input, batch 1, float32 (CenterNet's DLA-up and IDA-up as
+   GKNet's release builds them; in channels -> out channels at the feature map's side, and how many
+   nodes have that shape): the ``DCN`` layer (its offset / mask convolution included), the same
+   layer's parameters through the grid_sample peer, and the plain convolution; forward in inference
+   mode (ours also with a channels_last input) and forward + backward (sum of the output). The
+   benchmark asserts that the peer's output and its input / weight / offset-branch gradients are
+   allclose to ours at every shape before timing.
+
+Timing: the routes of a shape are interleaved round by round (``benchtime.interleaved``), after
+``--warmup`` untimed rounds; each route's min / median / max over ``--repeats`` rounds is
+reported, and ratios are taken within the run (median against median; the 16-node totals per
+round, so their spread is the spread of whole-network sums).
 """
 
 from __future__ import annotations
@@ -22,16 +40,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchtime import interleaved, load_average, spread  # noqa: E402
 
 from gkdata.sysinfo import cpu_name  # noqa: E402
 from gknet.models.dcn import DCN, deform_conv2d  # noqa: E402
@@ -48,6 +67,52 @@ NODE_SHAPES = (
     (256, 64, 32, 1, "ida_up proj_2"),
 )
 REFERENCE_SHAPE = (1, 8, 8, 8, 8)  # batch, in channels, out channels, height, width
+ROUTES_FWD = ("conv", "ours", "ours_channels_last", "peer")
+ROUTES_FWDBWD = ("conv", "ours", "peer")
+
+
+def torchvision_status() -> str:
+    """Whether ``torchvision.ops.deform_conv2d`` imports here, in words."""
+    try:
+        from torchvision.ops import deform_conv2d as _tv  # noqa: F401
+    except Exception as exc:  # ImportError, or a wheel built against another torch (RuntimeError, OSError)
+        return f"does not import ({type(exc).__name__}: {str(exc).splitlines()[0][:120] if str(exc) else ''})"
+    return "imports"
+
+
+def grid_sample_dcn(
+    x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
+) -> torch.Tensor:
+    """DCNv2 (3 x 3, stride 1, padding 1, one deformable group) by bilinear sampling of every tap
+    with one ``grid_sample`` and one matrix product.
+
+    x (B, C, H, W); offset (B, 18, H, W), dy of tap k = 3 i + j in channel 2k, dx in 2k + 1, pixels;
+    mask (B, 9, H, W); weight (O, C, 3, 3); bias (O,) or None -> (B, O, H, W). A corner outside the
+    image counts 0 (``padding_mode="zeros"``); ``align_corners=True`` puts pixel centres at the
+    integer coordinates the offsets are measured in.
+    """
+    batch, channels, height, width = x.shape
+    out_channels = weight.shape[0]
+    taps = torch.arange(9, device=x.device)
+    ty = (taps // 3 - 1).to(x.dtype).view(1, 9, 1, 1)
+    tx = (taps % 3 - 1).to(x.dtype).view(1, 9, 1, 1)
+    ys = torch.arange(height, device=x.device, dtype=x.dtype).view(1, 1, height, 1)
+    xs = torch.arange(width, device=x.device, dtype=x.dtype).view(1, 1, 1, width)
+    sy = ys + ty + offset[:, 0::2]  # (B, 9, H, W) sample rows
+    sx = xs + tx + offset[:, 1::2]
+    grid = torch.stack((2 * sx / (width - 1) - 1, 2 * sy / (height - 1) - 1), dim=-1)
+    sampled = F.grid_sample(
+        x, grid.view(batch, 9 * height, width, 2), mode="bilinear", padding_mode="zeros", align_corners=True
+    )  # (B, C, 9 H, W)
+    columns = (
+        sampled.view(batch, channels, 9, height * width) * mask.view(batch, 1, 9, height * width)
+    ).view(batch, channels * 9, height * width)
+    out = (
+        weight.reshape(out_channels, channels * 9) @ columns
+    )  # (B, O, H W); weight (o, c, i, j) -> c * 9 + k
+    if bias is not None:
+        out = out + bias.view(1, out_channels, 1)
+    return out.view(batch, out_channels, height, width)
 
 
 def brute_force(
@@ -83,18 +148,7 @@ def brute_force(
     return torch.stack(rows)
 
 
-def median_ms(fn: Callable[[], object], *, repeats: int, warmup: int) -> tuple[float, float]:
-    """(median, min) wall time of ``fn`` in ms."""
-    times = []
-    for i in range(warmup + repeats):
-        t0 = time.perf_counter()
-        fn()
-        if i >= warmup:
-            times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), min(times)
-
-
-def reference_row(*, repeats: int) -> dict[str, object]:
+def reference_row(*, repeats: int, warmup: int) -> dict[str, object]:
     batch, channels, out_channels, height, width = REFERENCE_SHAPE
     g = torch.Generator().manual_seed(0)
     tensors = [
@@ -111,75 +165,145 @@ def reference_row(*, repeats: int) -> dict[str, object]:
         out.square().sum().backward()
         return out.detach(), [leaf.grad for leaf in leaves]
 
-    ours_out, ours_grads = forward_backward(deform_conv2d)
-    ref_out, ref_grads = forward_backward(brute_force)
-    ours_ms = median_ms(lambda: forward_backward(deform_conv2d), repeats=repeats, warmup=1)
-    ref_ms = median_ms(lambda: forward_backward(brute_force), repeats=max(1, repeats // 2), warmup=0)
     names = ("input", "offset", "mask", "weight", "bias")
-    return {
-        "shape": REFERENCE_SHAPE,
-        "ours_ms": ours_ms[0],
-        "reference_ms": ref_ms[0],
-        "max_diff_output": (ours_out - ref_out).abs().max().item(),
-        "max_diff_grads": {n: (a - b).abs().max().item() for n, a, b in zip(names, ours_grads, ref_grads)},
-    }
+    ref_out, ref_grads = forward_backward(brute_force)
+    diffs = {}
+    for route, fn in (("ours", deform_conv2d), ("peer", grid_sample_dcn)):
+        out, grads = forward_backward(fn)
+        diffs[route] = {
+            "output": (out - ref_out).abs().max().item(),
+            **{n: (a - b).abs().max().item() for n, a, b in zip(names, grads, ref_grads)},
+        }
+    # the brute force takes ~0.5 s a run: fewer rounds of it, interleaved with the others
+    times = interleaved(
+        {
+            "brute_force": lambda: forward_backward(brute_force),
+            "ours": lambda: forward_backward(deform_conv2d),
+            "peer": lambda: forward_backward(grid_sample_dcn),
+        },
+        rounds=max(3, repeats // 2),
+        warmup=warmup,
+    )
+    return {"shape": REFERENCE_SHAPE, "ms": {k: spread(v) for k, v in times.items()}, "max_diff": diffs}
 
 
-def node_row(channels: int, out_channels: int, side: int, *, repeats: int, warmup: int) -> dict[str, float]:
+def check_peer(dcn: DCN, x: torch.Tensor) -> dict[str, float]:
+    """The peer against ours on ``dcn``'s parameters: asserts allclose output and gradients
+    (input, weight, offset branch's weight) of ``out.square().sum()``; returns the largest
+    differences relative to the largest value."""
+
+    def run(fn: Callable[..., torch.Tensor]) -> list[torch.Tensor]:
+        dcn.zero_grad(set_to_none=True)
+        leaf = x.clone().requires_grad_(True)
+        offset, mask = dcn.offset_and_mask(leaf)
+        out = fn(leaf, offset, mask, dcn.weight, dcn.bias)
+        out.square().sum().backward()
+        return [out.detach(), leaf.grad, dcn.weight.grad, dcn.conv_offset_mask.weight.grad]
+
+    ours = run(lambda *a: deform_conv2d(*a, padding=1))
+    peer = run(grid_sample_dcn)
+    rel = {}
+    for name, a, b in zip(("output", "grad_input", "grad_weight", "grad_offset_branch"), ours, peer):
+        scale = a.abs().max().item()
+        rel[name] = (a - b).abs().max().item() / scale
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-4 * scale), (name, rel[name])
+    return rel
+
+
+def node_row(
+    channels: int, out_channels: int, side: int, *, repeats: int, warmup: int
+) -> tuple[dict[str, float], dict[str, list[float]], dict[str, list[float]]]:
     torch.manual_seed(0)
     dcn = DCN(channels, out_channels)
     with torch.no_grad():  # a trained-looking offset branch: offsets of a pixel or so, masks in (0, 1)
         dcn.conv_offset_mask.weight.normal_(0, 1 / math.sqrt(channels * 9))
     conv = nn.Conv2d(channels, out_channels, 3, padding=1)
     x = torch.randn(1, channels, side, side)
+    x_cl = x.contiguous(memory_format=torch.channels_last)  # the input a channels_last network passes
+    agreement = check_peer(dcn, x)
 
-    def inference(layer: nn.Module) -> Callable[[], object]:
+    def peer_layer(inp: torch.Tensor) -> torch.Tensor:
+        offset, mask = dcn.offset_and_mask(inp)
+        return grid_sample_dcn(inp, offset, mask, dcn.weight, dcn.bias)
+
+    def inference(layer: Callable[[torch.Tensor], torch.Tensor], inp: torch.Tensor) -> Callable[[], object]:
         def run() -> object:
             with torch.inference_mode():
-                return layer(x)
+                return layer(inp)
 
         return run
 
-    def training(layer: nn.Module) -> Callable[[], object]:
+    def training(layer: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[], object]:
         leaf = x.clone().requires_grad_(True)
 
         def run() -> None:
-            layer.zero_grad(set_to_none=True)
+            dcn.zero_grad(set_to_none=True)
+            conv.zero_grad(set_to_none=True)
             leaf.grad = None
             layer(leaf).sum().backward()
 
         return run
 
-    row: dict[str, float] = {}
-    for name, layer in (("dcn", dcn), ("conv", conv)):
-        row[f"{name}_fwd_ms"], row[f"{name}_fwd_min_ms"] = median_ms(
-            inference(layer), repeats=repeats, warmup=warmup
-        )
-        row[f"{name}_fwdbwd_ms"], _ = median_ms(training(layer), repeats=repeats, warmup=warmup)
-    x = x.contiguous(memory_format=torch.channels_last)  # the input a channels_last network passes
-    row["dcn_fwd_cl_ms"], _ = median_ms(inference(dcn), repeats=repeats, warmup=warmup)
-    return row
+    fwd = interleaved(
+        {
+            "conv": inference(conv, x),
+            "ours": inference(dcn, x),
+            "ours_channels_last": inference(dcn, x_cl),
+            "peer": inference(peer_layer, x),
+        },
+        rounds=repeats,
+        warmup=warmup,
+    )
+    fwdbwd = interleaved(
+        {"conv": training(conv), "ours": training(dcn), "peer": training(peer_layer)},
+        rounds=repeats,
+        warmup=warmup,
+    )
+    return agreement, fwd, fwdbwd
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (default 5)")
-    ap.add_argument("--warmup", type=int, default=1, help="untimed runs before them (default 1)")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved timed rounds (default 5)")
+    ap.add_argument("--warmup", type=int, default=1, help="untimed rounds before them (default 1)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of Markdown")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    reference = reference_row(repeats=args.repeats)
+    load_before = load_average()
+    reference = reference_row(repeats=args.repeats, warmup=args.warmup)
     nodes = []
+    totals_fwd = {r: [0.0] * args.repeats for r in ROUTES_FWD}
+    totals_fwdbwd = {r: [0.0] * args.repeats for r in ROUTES_FWDBWD}
     for channels, out_channels, side, count, where in NODE_SHAPES:
-        row = node_row(channels, out_channels, side, repeats=args.repeats, warmup=args.warmup)
+        agreement, fwd, fwdbwd = node_row(
+            channels, out_channels, side, repeats=args.repeats, warmup=args.warmup
+        )
+        for totals, times in ((totals_fwd, fwd), (totals_fwdbwd, fwdbwd)):
+            for route, values in times.items():
+                totals[route] = [t + count * v for t, v in zip(totals[route], values)]
         nodes.append(
-            {"in": channels, "out": out_channels, "side": side, "count": count, "where": where, **row}
+            {
+                "in": channels,
+                "out": out_channels,
+                "side": side,
+                "count": count,
+                "where": where,
+                "peer_vs_ours_relative_diff": agreement,
+                "fwd_ms": {k: spread(v) for k, v in fwd.items()},
+                "fwdbwd_ms": {k: spread(v) for k, v in fwdbwd.items()},
+            }
         )
     totals = {
-        key: sum(n["count"] * n[key] for n in nodes)
-        for key in ("dcn_fwd_ms", "conv_fwd_ms", "dcn_fwd_cl_ms", "dcn_fwdbwd_ms", "conv_fwdbwd_ms")
+        "fwd_ms": {k: spread(v) for k, v in totals_fwd.items()},
+        "fwdbwd_ms": {k: spread(v) for k, v in totals_fwdbwd.items()},
+        "fwd_peer_over_ours_per_round": spread(
+            [p / o for p, o in zip(totals_fwd["peer"], totals_fwd["ours"])]
+        ),
+        "fwdbwd_peer_over_ours_per_round": spread(
+            [p / o for p, o in zip(totals_fwdbwd["peer"], totals_fwdbwd["ours"])]
+        ),
     }
     env = {
         "cpu": cpu_name(),
@@ -187,45 +311,69 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "repeats": args.repeats,
         "warmup": args.warmup,
+        "load_average": [round(load_before, 2), round(load_average(), 2)],
+        "torchvision_deform_conv2d": torchvision_status(),
     }
     if args.json:
         print(json.dumps({"env": env, "reference": reference, "nodes": nodes, "totals": totals}, indent=2))
         return
     print(
-        f"{env['cpu']}, torch {env['torch']}, {env['threads']} threads, batch 1, median of {args.repeats} "
-        f"after {args.warmup} warm-up\n"
+        f"{env['cpu']}, torch {env['torch']}, {env['threads']} threads, batch 1; {args.repeats} interleaved rounds "
+        f"after {args.warmup} warm-up; 1-minute load average {env['load_average'][0]} before, "
+        f"{env['load_average'][1]} after"
     )
+    print(f"torchvision.ops.deform_conv2d: {env['torchvision_deform_conv2d']}\n")
+
+    def ms(s: dict[str, float], fmt: str = ".1f") -> str:
+        return f"{s['median']:{fmt}} ({s['min']:{fmt}}-{s['max']:{fmt}})"
+
     b, c, o, h, w = reference["shape"]
-    grads = ", ".join(f"{k} {v:.1e}" for k, v in reference["max_diff_grads"].items())
+    rm = reference["ms"]
     print(
-        f"Against the brute-force reference, float64, {b} x {c} -> {o} channels, {h} x {w} (this shape only):\n"
+        f"Small shape, float64, {b} x {c} -> {o} channels, {h} x {w}, forward + backward, ms median (min-max):\n"
     )
-    print("| forward + backward | ms | ratio |")
-    print("|---|---|---|")
-    print(f"| brute-force reference (loops over pixels and taps) | {reference['reference_ms']:.0f} | 1 |")
     print(
-        f"| gknet.models.dcn.deform_conv2d | {reference['ours_ms']:.2f} | "
-        f"1/{reference['reference_ms'] / reference['ours_ms']:.0f} |"
+        "| route | ms | brute force / route (medians) | largest difference to the brute force (output; gradients) |"
     )
-    print(f"\nLargest differences: output {reference['max_diff_output']:.1e}; gradients {grads}.\n")
-    print("DLA-34's 16 DCN nodes at a 512 input, float32 (DCN includes its offset / mask convolution):\n")
-    print(
-        "| in -> out | side | nodes | where | conv fwd ms | DCN fwd ms (min) | ratio | DCN fwd ms, channels_last in | ratio "
-        "| conv fwd+bwd ms | DCN fwd+bwd ms | ratio |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for n in nodes:
+    print("|---|---|---|---|")
+    print(f"| brute-force reference (loops over pixels and taps) | {ms(rm['brute_force'], '.0f')} | 1 | - |")
+    for route, label in (("peer", "grid_sample peer"), ("ours", "gknet.models.dcn.deform_conv2d")):
+        d = reference["max_diff"][route]
+        grads = ", ".join(f"{k} {v:.1e}" for k, v in d.items() if k != "output")
         print(
-            f"| {n['in']} -> {n['out']} | {n['side']} | {n['count']} | {n['where']} | {n['conv_fwd_ms']:.1f} | "
-            f"{n['dcn_fwd_ms']:.1f} ({n['dcn_fwd_min_ms']:.1f}) | {n['dcn_fwd_ms'] / n['conv_fwd_ms']:.2f} | "
-            f"{n['dcn_fwd_cl_ms']:.1f} | {n['dcn_fwd_cl_ms'] / n['conv_fwd_ms']:.2f} | "
-            f"{n['conv_fwdbwd_ms']:.1f} | {n['dcn_fwdbwd_ms']:.1f} | {n['dcn_fwdbwd_ms'] / n['conv_fwdbwd_ms']:.2f} |"
+            f"| {label} | {ms(rm[route], '.2f')} | {rm['brute_force']['median'] / rm[route]['median']:.0f}x | "
+            f"{d['output']:.1e}; {grads} |"
         )
-    t = totals
     print(
-        f"| all 16 nodes | | 16 | | {t['conv_fwd_ms']:.1f} | {t['dcn_fwd_ms']:.1f} | {t['dcn_fwd_ms'] / t['conv_fwd_ms']:.2f} | "
-        f"{t['dcn_fwd_cl_ms']:.1f} | {t['dcn_fwd_cl_ms'] / t['conv_fwd_ms']:.2f} | {t['conv_fwdbwd_ms']:.1f} | "
-        f"{t['dcn_fwdbwd_ms']:.1f} | {t['dcn_fwdbwd_ms'] / t['conv_fwdbwd_ms']:.2f} |"
+        "\nDLA-34's 16 DCN nodes at a 512 input, float32 (DCN and peer include the offset / mask convolution), "
+        "ms median (min-max):\n"
+    )
+    print(
+        "| in -> out | side | nodes | conv fwd | ours fwd | ours fwd, channels_last in | grid_sample peer fwd | "
+        "peer / ours fwd | conv fwd+bwd | ours fwd+bwd | peer fwd+bwd | peer / ours fwd+bwd | peer vs ours (rel. diff) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for n in nodes:
+        f, fb = n["fwd_ms"], n["fwdbwd_ms"]
+        agree = max(n["peer_vs_ours_relative_diff"].values())
+        print(
+            f"| {n['in']} -> {n['out']} | {n['side']} | {n['count']} | {ms(f['conv'])} | {ms(f['ours'])} | "
+            f"{ms(f['ours_channels_last'])} | {ms(f['peer'])} | {f['peer']['median'] / f['ours']['median']:.2f} | "
+            f"{ms(fb['conv'])} | {ms(fb['ours'])} | {ms(fb['peer'])} | "
+            f"{fb['peer']['median'] / fb['ours']['median']:.2f} | {agree:.1e} |"
+        )
+    f, fb = totals["fwd_ms"], totals["fwdbwd_ms"]
+    print(
+        f"| **all 16 nodes** | | 16 | {ms(f['conv'])} | {ms(f['ours'])} | {ms(f['ours_channels_last'])} | "
+        f"{ms(f['peer'])} | {f['peer']['median'] / f['ours']['median']:.2f} | {ms(fb['conv'])} | {ms(fb['ours'])} | "
+        f"{ms(fb['peer'])} | {fb['peer']['median'] / fb['ours']['median']:.2f} | |"
+    )
+    pf, pfb = totals["fwd_peer_over_ours_per_round"], totals["fwdbwd_peer_over_ours_per_round"]
+    print(
+        f"\nPeer / ours over all 16 nodes, per round: forward {pf['min']:.2f}-{pf['max']:.2f} (median {pf['median']:.2f}), "
+        f"forward + backward {pfb['min']:.2f}-{pfb['max']:.2f} (median {pfb['median']:.2f}); ours / conv forward "
+        f"{f['ours']['median'] / f['conv']['median']:.2f}, forward + backward {fb['ours']['median'] / fb['conv']['median']:.2f} "
+        "(medians)."
     )
 
 

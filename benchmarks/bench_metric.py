@@ -7,21 +7,28 @@ this image's ground truth" (angle difference < 30 degrees and IoU > 0.25).
 Reports the time per decision and how many decisions differ on random pairs, split by why:
 rectangles crossing the image border (the raster route clips them) or rasterisation error.
 
-    .venv/bin/python benchmarks/bench_metric.py [--images 300] [--gts 30]
+Timing: the routes are interleaved round by round (``benchtime.interleaved``: batched, per image,
+rasterised; then the 20,000-pair IoU exact and rasterised), after one warm-up round; min / median /
+max over ``--rounds`` rounds, speed-ups as the ratio of the medians of the same run with the
+spread of the per-round ratios.
+
+    .venv/bin/python benchmarks/bench_metric.py [--images 300] [--gts 30] [--rounds 5] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchtime import interleaved, load_average, round_ratios, spread  # noqa: E402
 
 from gkdata.geometry import angle_diff, grasp_correct, grasps_to_corners, rectangle_iou, top1_accuracy  # noqa: E402
 
@@ -54,6 +61,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", type=int, default=300)
     ap.add_argument("--gts", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved timed rounds (default 5)")
+    ap.add_argument("--json", action="store_true", help="print one JSON document instead of Markdown")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
 
@@ -72,42 +81,93 @@ def main() -> None:
             [rng.normal(0, 8, 2), rng.normal(0, 6, 2), rng.normal(0, 0.3, 1)]
         ).astype(np.float32)
         images.append((pred, gts))
-    top1_accuracy([p[None] for p, _ in images[:10]], [g for _, g in images[:10]])  # warm-up (imports, caches)
-    raster_correct(*images[0])
-    t = time.perf_counter()
-    acc = top1_accuracy([p[None] for p, _ in images], [g for _, g in images])
-    t_batch = (time.perf_counter() - t) / len(images) * 1e3
-    t = time.perf_counter()
+    preds, truths = [p[None] for p, _ in images], [g for _, g in images]
+    acc = top1_accuracy(preds, truths)
     ours = [grasp_correct(p, g) for p, g in images]
-    t_ours = (time.perf_counter() - t) / len(images) * 1e3
     assert abs(acc - np.mean(ours)) < 1e-12
-    t = time.perf_counter()
     raster = [raster_correct(p, g) for p, g in images]
-    t_raster = (time.perf_counter() - t) / len(images) * 1e3
+    load_before = load_average()
+    n = len(images)
+    t_img = interleaved(
+        {
+            "batched": lambda: top1_accuracy(preds, truths),
+            "per_image": lambda: [grasp_correct(p, g) for p, g in images],
+            "raster": lambda: [raster_correct(p, g) for p, g in images],
+        },
+        rounds=args.rounds,
+        warmup=1,
+    )
+    t_img = {k: [t / n for t in v] for k, v in t_img.items()}  # ms per image
     differ = [i for i, (a, b) in enumerate(zip(ours, raster)) if a != b]
     # pairwise: how often does IoU > 0.25 disagree, and why
     pairs_a, pairs_b = rand(20000), rand(20000)
     pairs_b[:, :2] = pairs_a[:, :2] + rng.normal(0, 10, (20000, 2))
-    t = time.perf_counter()
     exact = rectangle_iou(pairs_a, pairs_b)
-    t_pairs_ours = (time.perf_counter() - t) / len(pairs_a) * 1e6
-    t = time.perf_counter()
     rast = np.array([raster_iou(a, b) for a, b in zip(pairs_a, pairs_b)])
-    t_pairs_raster = (time.perf_counter() - t) / len(pairs_a) * 1e6
+    t_pair = interleaved(
+        {
+            "exact": lambda: rectangle_iou(pairs_a, pairs_b),
+            "raster": lambda: [raster_iou(a, b) for a, b in zip(pairs_a, pairs_b)],
+        },
+        rounds=args.rounds,
+        warmup=1,
+    )
+    t_pair = {k: [t / len(pairs_a) * 1e3 for t in v] for k, v in t_pair.items()}  # us per pair
+    load = [round(load_before, 2), round(load_average(), 2)]
     dec_diff = (exact > 0.25) != (rast > 0.25)
     border = np.array([not (inside(a) and inside(b)) for a, b in zip(pairs_a, pairs_b)])
-    print("| what | exact vectorised (ours) | rasterised per pair (GG-CNN style) | speed-up |")
-    print("|---|---|---|---|")
+    table = [
+        (
+            f"top-1 accuracy over {args.images} images, per image ({args.gts} ground truths each; `top1_accuracy`, batched)",
+            "ms",
+            t_img["batched"],
+            t_img["raster"],
+        ),
+        ("one image's decision on its own (`grasp_correct`)", "ms", t_img["per_image"], t_img["raster"]),
+        ("one IoU (20,000 random pairs)", "us", t_pair["exact"], t_pair["raster"]),
+    ]
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "load_average": load,
+                    "rounds": args.rounds,
+                    "rows": [
+                        {
+                            "what": what,
+                            "unit": unit,
+                            "ours": spread(a),
+                            "raster": spread(b),
+                            "speedup_of_medians": spread(b)["median"] / spread(a)["median"],
+                            "speedup_per_round": round_ratios(b, a),
+                        }
+                        for what, unit, a, b in table
+                    ],
+                    "image_decisions_differ": len(differ),
+                    "top1_exact": float(np.mean(ours)),
+                    "top1_raster": float(np.mean(raster)),
+                    "pair_decisions_differ": int(dec_diff.sum()),
+                    "pair_decisions_differ_border": int((dec_diff & border).sum()),
+                },
+                indent=1,
+            )
+        )
+        return
     print(
-        f"| top-1 accuracy over {args.images} images, per image ({args.gts} ground truths each; `top1_accuracy`, batched) "
-        f"| {t_batch:.3f} ms | {t_raster:.3f} ms | {t_raster / t_batch:.1f}x |"
+        f"{args.rounds} interleaved rounds; 1-minute load average {load[0]} before, {load[1]} after; "
+        "median (min-max)\n"
     )
     print(
-        f"| one image's decision on its own (`grasp_correct`) | {t_ours:.3f} ms | {t_raster:.3f} ms | {t_raster / t_ours:.1f}x |"
+        "| what | exact vectorised (ours) | rasterised per pair (GG-CNN style) | speed-up (medians) | per-round speed-up min-max |"
     )
-    print(
-        f"| one IoU (20,000 random pairs) | {t_pairs_ours:.2f} us | {t_pairs_raster:.2f} us | {t_pairs_raster / t_pairs_ours:.1f}x |"
-    )
+    print("|---|---|---|---|---|")
+    for what, unit, a, b in table:
+        sa, sb, rr = spread(a), spread(b), round_ratios(b, a)
+        fmt = ".3f" if unit == "ms" else ".1f"
+        print(
+            f"| {what} | {sa['median']:{fmt}} {unit} ({sa['min']:{fmt}}-{sa['max']:{fmt}}) | {sb['median']:{fmt}} {unit} "
+            f"({sb['min']:{fmt}}-{sb['max']:{fmt}}) | {sb['median'] / sa['median']:.1f}x | {rr['min']:.1f}-{rr['max']:.1f}x |"
+        )
     print()
     print(
         f"image decisions that differ: {len(differ)} of {len(images)} (top-1 accuracy exact {np.mean(ours):.3f}, "
