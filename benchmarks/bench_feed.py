@@ -59,6 +59,7 @@ sys.path.insert(0, str(REPO))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from benchtime import round_ratios, spread  # noqa: E402
 
 from gkdata.geometry import normalize_angle  # noqa: E402
 from gkdata.ingest import IngestOptions, ingest  # noqa: E402
@@ -78,6 +79,9 @@ from gknet.data.dataset import _read_arrays  # noqa: E402
 INPUT = 512
 CLASSES = 36
 AUG = AugmentOptions(scale=(0.6, 1.3), rotation=(-30.0, 30.0), shift=0.25)
+FEED_AJD = "gknet.data, AJD-like store (512 px)"
+FEED_JACQUARD = "gknet.data, Jacquard store (1024 px, letterboxed online)"
+FEED_GGCNN = "GG-CNN-style: source PNG + TIFF + grasps.txt per sample"
 
 
 # --------------------------------------------------------------------------------------------
@@ -395,7 +399,7 @@ def main() -> None:
 
         feeds.append(
             (
-                "gknet.data, AJD-like store (512 px)",
+                FEED_AJD,
                 ds_ajd,
                 lambda i: _read_arrays(store_a, ds_ajd.keys[i], "depth", writeable=False),
                 False,
@@ -406,7 +410,7 @@ def main() -> None:
         )
         feeds.append(
             (
-                "gknet.data, Jacquard store (1024 px, letterboxed online)",
+                FEED_JACQUARD,
                 ds_jac,
                 lambda i: _read_arrays(store_j, ds_jac.keys[i], "depth", writeable=False),
                 False,
@@ -422,7 +426,7 @@ def main() -> None:
         )
         feeds.append(
             (
-                "GG-CNN-style: source PNG + TIFF + grasps.txt per sample",
+                FEED_GGCNN,
                 ds_src,
                 lambda i: SourceFileDataset.read(ds_src.items[i]),
                 False,
@@ -434,6 +438,7 @@ def main() -> None:
         for _, ds, _, _ in feeds:
             run_feed(ds, min(len(ds), 2 * args.batch), args.batch)  # warm-up (page cache, lazy imports)
         best: dict[str, dict[str, float]] = {}
+        per_round: dict[str, list[float]] = {}
         for _ in range(args.rounds):  # interleaved rounds, best of each: robust to other load on the machine
             for name, ds, reader, reopen in feeds:
                 dt = run_feed(ds, args.samples, args.batch, reopen=reopen)
@@ -441,6 +446,7 @@ def main() -> None:
                 b = best.setdefault(name, {"seconds": math.inf, "read_s": math.inf})
                 b["seconds"] = min(b["seconds"], dt)
                 b["read_s"] = min(b["read_s"], read_s)
+                per_round.setdefault(name, []).append(dt / args.samples * 1e3)
         rows = []
         for name, _, _, _ in feeds:
             dt, read_s = best[name]["seconds"], best[name]["read_s"]
@@ -451,10 +457,34 @@ def main() -> None:
                     "seconds": dt,
                     "samples_per_s": args.samples / dt,
                     "ms_per_sample": dt / args.samples * 1e3,
+                    "ms_per_sample_rounds": spread(per_round[name]),
                     "read_ms": read_s * 1e3,
                     "rest_ms": dt / args.samples * 1e3 - read_s * 1e3,
                 }
             )
+        # the headline comparisons, named for what they compare: (name, faster feed, slower feed)
+        comparisons = []
+        for label, fast, slow in (
+            (
+                "like for like: the same 1024 px images, Jacquard store against the source files (both letterboxed "
+                "to 512 per sample)",
+                FEED_JACQUARD,
+                FEED_GGCNN,
+            ),
+            (
+                "design choice: the AJD-like store, letterboxed to 512 px once at build time, against the 1024 px "
+                "source files letterboxed per sample (store + smaller stored images)",
+                FEED_AJD,
+                FEED_GGCNN,
+            ),
+            (
+                "what the smaller stored images alone save: AJD-like store (512 px) against the Jacquard store (1024 px)",
+                FEED_AJD,
+                FEED_JACQUARD,
+            ),
+        ):
+            ratios = round_ratios(per_round[slow], per_round[fast])
+            comparisons.append({"comparison": label, "faster": fast, "slower": slow, **ratios})
         stages = min(
             (stage_breakdown(ds_ajd, args.samples, args.batch) for _ in range(args.rounds)),
             key=lambda d: sum(d.values()),
@@ -499,22 +529,34 @@ def main() -> None:
     )
     print(
         f"Best of {args.rounds} interleaved rounds of {args.samples} samples; load average before timing "
-        f"{load_before[0]:.2f} (other processes on the machine slow every row alike).\n"
+        f"{load_before[0]:.2f}, after {os.getloadavg()[0]:.2f} (other processes on the machine slow every row alike).\n"
     )
     print(
-        "| feed | samples/s per core | ms / sample | of which reading ms | rest ms | vs GG-CNN-style | "
-        "vs GG-CNN-style + batch path | reading vs GG-CNN-style |"
+        "| feed | samples/s per core | ms / sample, best (median, max of rounds) | of which reading ms | rest ms "
+        "| vs GG-CNN-style (1024 px files) | vs GG-CNN-style + batch path | reading vs GG-CNN-style |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
+        sp = r["ms_per_sample_rounds"]
         print(
-            f"| {r['feed']} | {r['samples_per_s']:.1f} | {r['ms_per_sample']:.2f} | {r['read_ms']:.2f} | {r['rest_ms']:.2f} | "
+            f"| {r['feed']} | {r['samples_per_s']:.1f} | {r['ms_per_sample']:.2f} ({sp['median']:.2f}, {sp['max']:.2f}) | "
+            f"{r['read_ms']:.2f} | {r['rest_ms']:.2f} | "
             f"{r['vs_ggcnn']:.2f}x | {r['vs_ggcnn_batch_path']:.2f}x | {r['read_vs_ggcnn']:.2f}x |"
         )
     if loader_row:
         print(
             f"| {loader_row['feed']} (whole machine, not per core) | {loader_row['samples_per_s']:.1f} | "
             f"{loader_row['ms_per_sample']:.2f} | | | | | |"
+        )
+    print(
+        f"\nHeadline comparisons (samples/s ratios of the same run: best round against best round; the median and "
+        f"spread of the {args.rounds} per-round ratios):\n"
+    )
+    print("| comparison | best / best | per-round median (min-max) |")
+    print("|---|---|---|")
+    for c in comparisons:
+        print(
+            f"| {c['comparison']} | {c['best']:.2f}x | {c['median']:.2f}x ({c['min']:.2f}-{c['max']:.2f}) |"
         )
     print(
         f"\nWhere the time goes (gknet.data, AJD-like store; each stage timed on its own, best of {args.rounds}):\n"
@@ -532,7 +574,9 @@ def main() -> None:
                     "args": vars(args),
                     "ajd_store": how,
                     "rows": rows,
+                    "comparisons": comparisons,
                     "load_before": load_before,
+                    "load_after": os.getloadavg(),
                     "loader": loader_row,
                     "stages_ms": stages,
                     "grasps_per_image": float(np.mean(grasps)),
