@@ -142,7 +142,13 @@ def test_maps_peaked_at_a_release_channel_decode_to_the_release_angle(dataset: s
 # -- accounting -------------------------------------------------------------------------------
 
 
-def test_round_trip_both_layouts_and_prefixes_give_the_release_outputs(alexnet_state, tmp_path: Path) -> None:
+def test_round_trip_both_layouts_and_prefixes_rename_keys_and_permute_the_orientation_channels(
+    alexnet_state, tmp_path: Path
+) -> None:
+    """gknet's alexnet saved in the release's layouts and imported gives the same model with the
+    lm / rm channels permuted to our classes. Both sides are gknet's code: what this checks is the
+    key renaming and the channel permutation; the release's own network code is compared in
+    benchmarks/bench_release_parity.py."""
     from gknet.predict import load_model
 
     release = build_model("alexnet", 18).eval()
