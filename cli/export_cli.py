@@ -7,6 +7,8 @@ store, existing output, a full disk).
 
 from __future__ import annotations
 
+import os
+
 import click
 
 from .common import EXIT_IO, EXIT_USAGE, fail, print_json, with_progress
@@ -38,8 +40,8 @@ __all__ = ["export_dataset", "COMMANDS"]
     "keys_file",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="Export only the keys listed in this file (one per line; blank lines and # comments ignored). "
-    "Default: every sample.",
+    help="Export only the keys listed in this file (one per line; blank lines and # comments ignored; "
+    "a text file of at most 64 MB). Default: every sample.",
 )
 @click.option(
     "--split",
@@ -108,9 +110,14 @@ def export_dataset(
     except StoreError as exc:
         fail("gkdata", str(exc), EXIT_IO)
     except OSError as exc:
+        what = (
+            f"{exc.strerror}, writing {os.path.basename(exc.filename)}"
+            if exc.filename and exc.strerror
+            else None
+        )
         fail(
             "gkdata",
-            f"{out}: could not write the export ({exc.strerror or exc}); nothing was left there",
+            f"{out}: could not write the export ({what or exc.strerror or exc}); nothing was left there",
             EXIT_IO,
         )
     if as_json:

@@ -65,6 +65,16 @@ def _assert_same_store(a: Path, b: Path, *, grasp_atol: float = 0.0, angle_atol:
                 assert np.max(angle_diff(u[:, 4], v[:, 4])) <= angle_atol, (k, n)
 
 
+def _written_order(g: np.ndarray) -> np.ndarray:
+    """The grasps as a gknet-coco export lists them, by a brute-force loop: each grasp whose
+    (cx, cy, w, theta) no earlier grasp has, in stored order, then the others in stored order."""
+    first, rest = [], []
+    for i in range(len(g)):
+        repeat = any(np.array_equal(g[j, [0, 1, 2, 4]], g[i, [0, 1, 2, 4]]) for j in range(i))
+        (rest if repeat else first).append(g[i])
+    return np.asarray(first + rest, np.float32).reshape(-1, 5)
+
+
 @pytest.fixture(scope="module")
 def jac_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("jac")
@@ -184,15 +194,16 @@ def test_gknet_coco_layout_and_read_back(jac_store: Path, tmp_path: Path) -> Non
             img[:, :, 1], smp.rgb[:, :, 1]
         )
         assert np.array_equal(img[:, :, 0], depth_to_blue(smp.depth, smp.rgb.shape[:2]))
-        assert item.grasps.shape == smp.grasps.shape
-        assert np.abs(item.grasps[:, :4] - smp.grasps[:, :4]).max() < 1e-4
-        assert np.max(angle_diff(item.grasps[:, 4], smp.grasps[:, 4])) < 1e-6
+        want = _written_order(smp.grasps)
+        assert item.grasps.shape == want.shape
+        assert np.abs(item.grasps[:, :4] - want[:, :4]).max() < 1e-4
+        assert np.max(angle_diff(item.grasps[:, 4], want[:, 4])) < 1e-6
     # the release's loader sees our keypoints: lm, rm of each annotation equal gkdata's
     split = next(sp for sp, n in rep["splits"].items() if n)
     doc = json.loads((out / split / f"instances_grasps_{split}2018_filter.json").read_text())
     first = doc["images"][0]
     anns = [a for a in doc["annotations"] if a["image_id"] == first["id"]]
-    lm, rm, _ = grasps_to_keypoints(s[first["gkdata_key"]].grasps)
+    lm, rm, _ = grasps_to_keypoints(_written_order(s[first["gkdata_key"]].grasps))
     for i, ann in enumerate(anns):
         rlm, rrm = _release_keypoints(ann["bbox"])
         assert np.allclose(rlm, lm[i], atol=1e-3) and np.allclose(rrm, rm[i], atol=1e-3)
@@ -279,9 +290,13 @@ def test_never_half_written_and_overwrite_only_an_export(
     with pytest.raises(ExportError, match="already exists") as exc:
         export(ExportOptions(str(jac_store), str(out), "jacquard"))
     assert exc.value.io
-    (out / "mine.txt").write_text("x")
     export(ExportOptions(str(jac_store), str(out), "jacquard", overwrite=True))
-    assert not (out / "mine.txt").exists() and (out / REPORT_FILE).exists()
+    assert (out / REPORT_FILE).exists()
+    (out / "mine.txt").write_text("x")  # a file the export did not write: never deleted
+    with pytest.raises(ExportError, match="mine.txt was not written by it"):
+        export(ExportOptions(str(jac_store), str(out), "jacquard", overwrite=True))
+    assert (out / "mine.txt").read_text() == "x"
+    (out / "mine.txt").unlink()
     other = tmp_path / "other"
     other.mkdir()
     (other / "keep.txt").write_text("mine")
@@ -348,5 +363,15 @@ def test_real_jacquard_gknet_coco_read_back(samples: Path, tmp_path: Path) -> No
     assert sorted(got) == s.keys and rep["grasps"] == sum(len(s[k].grasps) for k in s.keys)
     for k in s.keys:
         assert got[k].object_id == s.object_id(k)
-        assert np.abs(got[k].grasps[:, :4] - s[k].grasps[:, :4]).max() < 1e-3
-        assert np.max(angle_diff(got[k].grasps[:, 4], s[k].grasps[:, 4])) < 1e-6
+        want = _written_order(s[k].grasps)
+        assert np.abs(got[k].grasps[:, :4] - want[:, :4]).max() < 1e-3
+        assert np.max(angle_diff(got[k].grasps[:, 4], want[:, 4])) < 1e-6
+    # images over the release loader's 128 annotations: the note counts them and the distinct
+    # positions among their first 128 (the issue's real samples: 16 images, 124 of 667 unseen before)
+    over = [k for k in s.keys if len(s[k].grasps) > 128]
+    distinct = [len(np.unique(s[k].grasps[:, [0, 1, 2, 4]], axis=0)) for k in over]
+    if over:
+        note = next(n for n in rep["notes"] if "more than 128 grasps" in n)
+        assert note.startswith(f"{len(over)} images") and (
+            f"{sum(min(d, 128) for d in distinct)} of the {sum(distinct)} distinct positions" in note
+        )

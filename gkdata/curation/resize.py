@@ -12,9 +12,11 @@ import numpy.typing as npt
 from gkdata.geometry import affine_grasps, letterbox_matrix
 from gkdata.sample import Sample
 
-#: Version of the resizing (prefilter, interpolation, NaN rule); part of the AJD build parameters,
-#: so that a change of it re-resizes every sample instead of copying old ones.
-RESIZE_VERSION = 1
+#: Version of the resizing (prefilter, interpolation, NaN rule, border rule); part of the AJD build
+#: parameters, so that a change of it re-resizes every sample instead of copying old ones.
+#: 2: pixels inside the source's extent never blend with the zero padding (an upscale's last row
+#: and column came out at half brightness); downscales give the same pixels as 1.
+RESIZE_VERSION = 2
 
 
 def _scale_of(matrix: np.ndarray) -> float:
@@ -30,22 +32,49 @@ def _prefilter(img: np.ndarray, scale: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
 
 
+def inside_extent(matrix: npt.ArrayLike, src_hw: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """(size[1], size[0]) bool: the output pixels whose centres ``matrix`` maps back inside the
+    source's extent, ``[-0.5, W - 0.5] x [-0.5, H - 0.5]`` (CONVENTIONS: integer coordinates are
+    pixel centres, so a pixel covers +-0.5 around its centre). The rest is padding."""
+    m = np.asarray(matrix, np.float64)
+    inv = np.linalg.inv(np.vstack([m, [0.0, 0.0, 1.0]]))[:2]
+    h, w = int(src_hw[0]), int(src_hw[1])
+    xs = np.arange(int(size[0]), dtype=np.float64)
+    ys = np.arange(int(size[1]), dtype=np.float64)
+    eps = 1e-6
+    if inv[0, 1] == 0 and inv[1, 0] == 0:  # axis-aligned (a letterbox): separable
+        sx = inv[0, 0] * xs + inv[0, 2]
+        sy = inv[1, 1] * ys + inv[1, 2]
+        okx = (sx >= -0.5 - eps) & (sx <= w - 0.5 + eps)
+        oky = (sy >= -0.5 - eps) & (sy <= h - 0.5 + eps)
+        return oky[:, None] & okx[None, :]
+    gx, gy = np.meshgrid(xs, ys)
+    sx = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
+    sy = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
+    return (sx >= -0.5 - eps) & (sx <= w - 0.5 + eps) & (sy >= -0.5 - eps) & (sy <= h - 0.5 + eps)
+
+
+def _warp(img: np.ndarray, m: np.ndarray, size: tuple[int, int], flags: int) -> np.ndarray:
+    """``cv2.warpAffine`` whose samples near the source's edge replicate the edge pixel (a pixel
+    centre inside the extent but past the last centre, ``511.5`` of a 512 px image upscaled 2x,
+    never blends with a zero border), and whose output pixels outside the extent are 0."""
+    out = cv2.warpAffine(img, m, (int(size[0]), int(size[1])), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    out[~inside_extent(m, img.shape[:2], size)] = 0
+    return out
+
+
 def warp_image(img: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int]) -> np.ndarray:
     """An RGB (or single-channel) image through a 2x3 affine ``matrix`` to ``size`` (width, height).
 
     Anti-aliased: a Gaussian prefilter matched to the scale, then ``cv2.warpAffine`` with
-    ``INTER_LINEAR`` (``warpAffine`` has no ``INTER_AREA``); padding is 0. Same dtype as ``img``.
+    ``INTER_LINEAR`` (``warpAffine`` has no ``INTER_AREA``). An output pixel whose centre maps
+    inside the source's extent (:func:`inside_extent`) takes its value from the source alone (the
+    edge replicated for the half pixel past the last centre); the rest is padding, 0. Same dtype
+    as ``img``.
     """
     m = np.asarray(matrix, np.float64)
     src = _prefilter(np.ascontiguousarray(img), _scale_of(m))
-    return cv2.warpAffine(
-        src,
-        m,
-        (int(size[0]), int(size[1])),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0,
-    )
+    return _warp(src, m, size, cv2.INTER_LINEAR)
 
 
 def warp_depth(
@@ -56,7 +85,8 @@ def warp_depth(
     Normalised convolution: the depth with invalid pixels set to 0 and the validity (1 / 0) are
     prefiltered and warped alike; the result is their quotient, so a value is a weighted mean of
     valid depths only (never pulled towards 0), and NaN where less than ``min_valid`` of the
-    pixel's footprint was valid (holes stay holes, one stray NaN does not grow). Padding is NaN.
+    pixel's footprint was valid (holes stay holes, one stray NaN does not grow). Padding (outside
+    the source's extent, :func:`inside_extent`) is NaN; the source's edge is never invalidated by it.
 
     Returns:
         ``(size[1], size[0])`` float32 metres, NaN invalid.
@@ -73,15 +103,9 @@ def warp_depth(
 
 
 def warp_mask(mask: np.ndarray, matrix: npt.ArrayLike, size: tuple[int, int]) -> np.ndarray:
-    """A label mask through ``matrix`` with ``INTER_NEAREST`` (labels never mix); padding 0."""
-    return cv2.warpAffine(
-        np.ascontiguousarray(mask),
-        np.asarray(matrix, np.float64),
-        (int(size[0]), int(size[1])),
-        flags=cv2.INTER_NEAREST,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0,
-    )
+    """A label mask through ``matrix`` with ``INTER_NEAREST`` (labels never mix); the source's
+    edge replicated inside its extent, padding 0 (as :func:`warp_image`)."""
+    return _warp(np.ascontiguousarray(mask), np.asarray(matrix, np.float64), size, cv2.INTER_NEAREST)
 
 
 def resize_sample(sample: Sample, size: int) -> tuple[Sample, np.ndarray]:

@@ -3,8 +3,6 @@ renamed into place when complete (:func:`export`)."""
 
 from __future__ import annotations
 
-import os
-import secrets
 import shutil
 import time
 from collections.abc import Callable
@@ -15,7 +13,9 @@ from gkdata.export.writer import (
     ExportOptions,
     FormatWriter,
     check_options,
+    clear_stale_stages,
     make_report,
+    new_stage,
     publish,
     select_keys,
     write_all,
@@ -43,8 +43,10 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
     docstring for the formats); returns the report (``schemas/export-report.schema.json``), which
     is also written as ``DIR/gkdata-export.json``.
 
-    The folder is written into a hidden sibling (``.DIR.partial-PID-XXXX``) and renamed to ``DIR``
-    when complete: a failed or interrupted export leaves no folder that looks whole. Raises
+    The folder is written into a hidden sibling (``.DIR.partial-HOST-PID-XXXX``) and renamed to
+    ``DIR`` when complete: a failed or interrupted export leaves no folder that looks whole, and
+    the stage of a killed one is removed by the next export to ``DIR`` (a report note says so;
+    :func:`~gkdata.export.writer.clear_stale_stages`). Raises
     ExportError (and the StoreError of an unreadable store)."""
     from gkdata.outputs import dumps
     from gkdata.store import open_store
@@ -58,7 +60,8 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
         writer = _make_writer(opts.fmt, opts.size)
         for key, obj, split in chosen:
             writer.check(key, obj, split)
-        stage = out.parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+        stale = clear_stale_stages(out)
+        stage = new_stage(out)
         stage.mkdir()
         try:
             files = write_all(writer, store, chosen, stage, opts, progress)
@@ -66,6 +69,7 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
             report = make_report(
                 opts, store, chosen, stage, files + finished, writer, time.perf_counter() - t0
             )
+            report["notes"] = stale + report["notes"]
             (stage / REPORT_FILE).write_text(dumps(report, indent=1) + "\n")
             for path in [*finished, stage / REPORT_FILE]:
                 fsync_path(path)

@@ -21,8 +21,12 @@ trains on; a split with no sample is not written)::
   ``width``, ``height`` (pycocotools ignores them): :func:`read_gknet_coco` reads the export
   back, keys and object ids included.
 
-The release's loader takes at most 128 annotations per image (``max_objs``); the report counts
-the images with more.
+The release's loader takes at most 128 annotations per image (``max_objs``) and ignores the rest.
+So an image's annotations are written distinct grasp positions first (the first grasp of each
+``(cx, cy, opening, theta)``, in stored order), then the jaw-size variants that repeat one
+(Jacquard lists them one after another; :func:`distinct_first`): under the cap the loader sees
+as many distinct positions as fit. The report counts the images over the cap and how many of
+their distinct positions fit in it.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ __all__ = [
     "CocoImage",
     "category_of",
     "depth_to_blue",
+    "distinct_first",
     "read_gknet_coco",
     "rgd_png_array",
 ]
@@ -80,11 +85,31 @@ def rgd_png_array(sample: Sample) -> np.ndarray:
     return np.ascontiguousarray(np.dstack([blue, rgb[:, :, 1], rgb[:, :, 0]]))
 
 
+def distinct_first(grasps: np.ndarray) -> tuple[np.ndarray, int]:
+    """The order in which (N, 5) grasps are written, and how many distinct positions they hold: the
+    first grasp of each distinct ``(cx, cy, w, theta)`` (float32, exact) in stored order, then every
+    grasp that repeats one of them with another jaw size ``h``, in stored order.
+
+    Returns:
+        ``(order, distinct)``: (N,) int64 indices into ``grasps``; the number of distinct positions
+        (the first ``distinct`` of ``order``).
+    """
+    g = np.ascontiguousarray(np.asarray(grasps, np.float32).reshape(-1, 5)[:, [0, 1, 2, 4]])
+    seen: set[bytes] = set()
+    first, rest = [], []
+    for i, row in enumerate(g):
+        k = row.tobytes()
+        (rest if k in seen else first).append(i)
+        seen.add(k)
+    return np.asarray(first + rest, np.int64), len(first)
+
+
 def _annotations(grasps: np.ndarray | None) -> list[dict[str, Any]]:
-    """COCO annotations (without ids) of (N, 5) grasps."""
+    """COCO annotations (without ids) of (N, 5) grasps, distinct positions first (:func:`distinct_first`)."""
     if grasps is None or len(grasps) == 0:
         return []
     g = np.asarray(grasps, np.float32).reshape(-1, 5)
+    g = g[distinct_first(g)[0]]
     cats = category_of(g[:, 4])
     out = []
     for (cx, cy, w, h, theta), cat in zip(g.astype(np.float64), cats):
@@ -109,6 +134,8 @@ class GknetCocoWriter:
         self._lock = threading.Lock()
         self._images: dict[str, list[tuple[dict[str, Any], list[dict[str, Any]]]]] = {}
         self._over = 0
+        self._over_distinct = 0  # distinct positions in the images over MAX_OBJS
+        self._over_fit = 0  # of them, those within the first MAX_OBJS annotations
         self._no_depth = 0
 
     def check(self, key: str, object_id: str | None, split: str) -> None:
@@ -117,12 +144,13 @@ class GknetCocoWriter:
     def write(self, sample: Sample, split: str, out: Path) -> list[Path]:
         import cv2
 
+        from gkdata.synth.files import write_encoded
+
         folder = out / split / f"grasps_{split}2018"
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"{sample.key}.png"
         arr = rgd_png_array(sample)
-        if not cv2.imwrite(str(path), arr, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise OSError(f"{path}: could not write PNG")
+        write_encoded(path, ".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         image = {
             "file_name": path.name,
             "width": int(arr.shape[1]),
@@ -134,7 +162,11 @@ class GknetCocoWriter:
         with self._lock:
             self._images.setdefault(split, []).append((image, anns))
             self.stats["grasps"] += len(anns)
-            self._over += len(anns) > MAX_OBJS
+            if len(anns) > MAX_OBJS:
+                distinct = distinct_first(sample.grasps)[1]  # type: ignore[arg-type]  (not None: anns)
+                self._over += 1
+                self._over_distinct += distinct
+                self._over_fit += min(distinct, MAX_OBJS)
             self._no_depth += sample.depth is None
         return [path]
 
@@ -153,7 +185,9 @@ class GknetCocoWriter:
                 written[-1].write_text(text)
         if self._over:
             self.stats["notes"].append(
-                f"{self._over} images have more than {MAX_OBJS} grasps; the release's loader takes the first {MAX_OBJS}"
+                f"{self._over} images have more than {MAX_OBJS} grasps; the release's loader takes the first "
+                f"{MAX_OBJS}: distinct grasp positions are written first (jaw-size variants after), so "
+                f"{self._over_fit} of the {self._over_distinct} distinct positions in those images fit"
             )
         if self._no_depth:
             self.stats["notes"].append(f"{self._no_depth} images have no depth: their blue channel is 255")

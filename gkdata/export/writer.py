@@ -9,6 +9,8 @@ import os
 import re
 import secrets
 import shutil
+import socket
+import stat
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -28,7 +30,10 @@ __all__ = [
     "ExportError",
     "ExportOptions",
     "FormatWriter",
+    "check_earlier_export",
     "check_options",
+    "clear_stale_stages",
+    "new_stage",
     "float_text",
     "make_report",
     "publish",
@@ -38,7 +43,7 @@ __all__ = [
 ]
 
 FORMATS = ("jacquard", "cornell", "gknet-coco")
-REPORT_VERSION = "1.0"
+REPORT_VERSION = "1.1"
 #: the report, also written into the exported folder (it marks a folder --overwrite may replace)
 REPORT_FILE = "gkdata-export.json"
 
@@ -68,7 +73,9 @@ class ExportOptions:
             :func:`gkdata.splits.split_of`, as gknet trains), or None for all.
         size: letterbox every sample to ``size x size`` on the way out (images, depths, mask and
             grasps through one affine, as ``build-ajd --size`` does), or None to keep the store's.
-        overwrite: replace ``out`` when it holds an earlier export (its ``gkdata-export.json``).
+        overwrite: replace ``out`` when it is provably an earlier export: its ``gkdata-export.json``
+            validates and lists every file in it (:func:`check_earlier_export`); anything else
+            is refused and nothing deleted.
         workers: threads that encode and write files while the next sample is read (1-16).
     """
 
@@ -107,10 +114,13 @@ def select_keys(store: Any, opts: ExportOptions) -> list[tuple[str, str | None, 
     wanted: set[str] | None = None
     if opts.keys_file is not None:
         wanted = set()
+        from gkdata.inputs import TEXT_CAPS, InputError, read_text
+
         try:
-            text = Path(opts.keys_file).read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ExportError(f"--keys {opts.keys_file}: cannot be read ({exc})", io=True) from None
+            text = read_text(opts.keys_file, TEXT_CAPS["keys"], what="key file")
+        except InputError as exc:
+            # over the cap, a device, not text: a usage error (exit 2); the OS refusing: io
+            raise ExportError(f"--keys {exc}", io=exc.kind == "unreadable") from None
         for i, raw in enumerate(text.splitlines()):
             key = raw.split("#", 1)[0].strip()
             if not key:
@@ -154,16 +164,137 @@ def check_options(opts: ExportOptions) -> Path:
             raise ExportError(
                 f"-o {out}: already exists (use --overwrite to replace an earlier export)", io=True
             )
-        if not (out / REPORT_FILE).is_file():
-            raise ExportError(
-                f"-o {out}: --overwrite replaces only an earlier export (a folder with {REPORT_FILE}); "
-                "this folder has none and is left as it is",
-                io=True,
-            )
+        check_earlier_export(out)
     store_path = os.path.realpath(opts.store)
     if store_path.startswith(os.path.realpath(out).rstrip(os.sep) + os.sep):
         raise ExportError(f"-o {out}: holds the store {opts.store}; it would be replaced")
     return out
+
+
+def _foreign(out: Path, listed: set[str]) -> str | None:
+    """The first path under ``out`` (walked in sorted order, links never followed) that is not a
+    regular file the report lists nor a folder holding one; None when there is none."""
+    folders = {""}
+    for rel in listed:
+        parts = rel.split("/")
+        folders.update("/".join(parts[:i]) for i in range(1, len(parts)))
+    for root, dirs, names in os.walk(out, followlinks=False):
+        dirs.sort()
+        base = Path(root).relative_to(out).as_posix()
+        base = "" if base == "." else base
+        for name in sorted(names + dirs):
+            rel = f"{base}/{name}" if base else name
+            st = os.lstat(Path(root) / name)
+            if stat.S_ISDIR(st.st_mode):
+                if rel not in folders:
+                    return rel + "/"
+            elif not stat.S_ISREG(st.st_mode) or (rel not in listed and rel != REPORT_FILE):
+                return rel
+    return None
+
+
+def check_earlier_export(out: Path) -> None:
+    """Refuse (ExportError, ``io``) to replace ``out`` unless it is provably an earlier export:
+    its ``gkdata-export.json`` is a regular file that parses and validates against
+    ``schemas/export-report.schema.json``, and every file under ``out`` is one the report lists
+    (``written``) and every folder holds one. The message names the first foreign path; nothing
+    the export did not write is ever deleted."""
+    from gkdata.inputs import TEXT_CAPS, InputError, read_json
+    from gkdata.schemas import load_schema, validate
+
+    report_path = out / REPORT_FILE
+    lead = f"-o {out}: --overwrite replaces only an earlier export, and"
+    if not os.path.lexists(report_path) or os.path.islink(report_path):
+        raise ExportError(
+            f"{lead} this folder has no report {REPORT_FILE} of its own; it is left as it is", io=True
+        )
+    try:
+        doc = read_json(report_path, TEXT_CAPS["json"], what="export report")
+    except InputError as exc:
+        raise ExportError(f"{lead} {exc}; the folder is left as it is", io=True) from None
+    errors = validate(doc, load_schema("export-report"))
+    if errors:
+        raise ExportError(
+            f"{lead} {report_path} is not a gkdata export report ({errors[0]}"
+            + (f"; {len(errors) - 1} more" if len(errors) > 1 else "")
+            + "); the folder is left as it is",
+            io=True,
+        )
+    try:
+        foreign = _foreign(out, set(doc["written"]))
+    except OSError as exc:
+        raise ExportError(
+            f"{lead} it cannot be listed ({exc.strerror or exc}); it is left as it is", io=True
+        ) from None
+    if foreign is not None:
+        raise ExportError(
+            f"{lead} {os.path.join(out, foreign)} was not written by it (its report lists every file it "
+            "wrote); nothing was removed: move it out, or choose another -o",
+            io=True,
+        )
+
+
+def _host() -> str:
+    return re.sub(r"[^0-9A-Za-z_.]", "_", socket.gethostname()) or "host"
+
+
+def new_stage(out: Path) -> Path:
+    """The hidden sibling an export of ``out`` is written into: ``.OUT.partial-HOST-PID-XXXXXXXX``
+    (host and process id, so that a later run can tell a killed export's stage from a live one)."""
+    return out.parent / f".{out.name}.partial-{_host()}-{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: another user's process is alive
+        return True
+    return True
+
+
+def clear_stale_stages(out: Path) -> list[str]:
+    """Remove what a killed export of ``out`` left beside it, and say so (one line each).
+
+    A stage ``.OUT.partial-[HOST-]PID-XXXXXXXX`` whose process no longer runs on this host is
+    removed (a stage without a host, from an older gkdata, counts as this host's); so is an
+    earlier export moved aside for replacement (``.OUT.old-PID-XXXXXXXX``) by a process that died,
+    when it still proves to be an export (:func:`check_earlier_export`). A live process's stage,
+    another host's, or anything else is left alone. Returns the lines to show."""
+    pattern = re.compile(
+        rf"^\.{re.escape(out.name)}\.(?P<what>partial|old)-(?:(?P<host>.+)-)?(?P<pid>\d+)-[0-9a-f]{{8}}$"
+    )
+    lines = []
+    try:
+        names = sorted(os.listdir(out.parent))
+    except OSError:
+        return lines
+    for name in names:
+        m = pattern.match(name)
+        path = out.parent / name
+        if m is None or not path.is_dir() or path.is_symlink():
+            continue
+        pid, host = int(m.group("pid")), m.group("host")
+        if (host is not None and host != _host()) or _alive(pid):
+            continue
+        if m.group("what") == "old":
+            try:
+                check_earlier_export(path)
+            except ExportError:
+                lines.append(
+                    f"left {path} as it is: an earlier export set aside by process {pid}, which died; "
+                    "it holds files the export did not write"
+                )
+                continue
+            what = "the earlier export a killed export (process {pid}) had set aside"
+        else:
+            what = "the unfinished folder of a killed export (process {pid})"
+        shutil.rmtree(path, ignore_errors=True)
+        lines.append(f"removed {path}: {what.format(pid=pid)}")
+    return lines
 
 
 def _samples(store: Any, chosen: list[tuple[str, str | None, str]], size: int | None) -> Iterator[Sample]:
@@ -220,16 +351,23 @@ def _write_synced(writer: FormatWriter, sample: Sample, split: str, stage: Path)
 
 
 def publish(stage: Path, out: Path) -> None:
-    """``stage`` becomes ``out`` in one rename, after an fsync of its folders (an earlier export
-    there is moved aside first and removed after)."""
+    """``stage`` becomes ``out`` in one rename, after an fsync of its folders. An earlier export
+    there is moved aside first, checked again once moved (:func:`check_earlier_export`: a file
+    added to it meanwhile puts it back and raises) and removed after."""
     from gkdata.store.shard import fsync_path
 
     for folder in [stage, *(p for p in stage.rglob("*") if p.is_dir())]:
         fsync_path(folder)
     old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+    if os.path.lexists(out):
+        old = out.parent / f".{out.name}.old-{_host()}-{os.getpid()}-{secrets.token_hex(4)}"
         os.rename(out, old)
+        try:
+            check_earlier_export(old)
+        except ExportError:
+            os.rename(old, out)
+            check_earlier_export(out)  # names the path under out
+            raise
     os.rename(stage, out)
     fsync_path(out.parent)
     if old is not None:
@@ -265,6 +403,7 @@ def make_report(
         "grasps": int(stats.get("grasps", 0)),
         "neg_grasps": int(stats.get("neg_grasps", 0)),
         "files": len(files) + 1,
+        "written": sorted(p.relative_to(stage).as_posix() for p in files),
         "bytes": sum(p.stat().st_size for p in files),
         "seconds": round(seconds, 3),
         "images_per_second": round(len(chosen) / seconds, 2) if seconds > 0 else 0.0,

@@ -38,12 +38,32 @@ _TIFF_PARAMS = {
 }
 
 
+def write_encoded(path: Path, ext: str, arr: np.ndarray, params: list[int]) -> None:
+    """``arr`` encoded by OpenCV as ``ext`` (``.png``, ``.tiff``) in memory, then written to
+    ``path`` by Python: the same bytes ``cv2.imwrite`` writes, but a write that fails (a full disk,
+    a file size limit) raises OSError with the OS's reason and the file's name instead of libpng
+    or libtiff printing ``Write Error`` on the terminal (an encoder writing into memory has no
+    write to fail; OpenCV's own exception text, if it raises, ends our message)."""
+    try:
+        ok, buf = cv2.imencode(ext, arr, params)
+    except cv2.error as exc:
+        said = str(exc).strip().splitlines()[-1] if str(exc).strip() else "encoder error"
+        raise OSError(f"{path}: could not encode the image ({said})") from None
+    if not ok:
+        raise OSError(f"{path}: could not encode the image")
+    try:
+        with open(path, "wb") as f:
+            f.write(buf.data)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+
+
 def write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:
+    """An RGB (H, W, 3) or single-channel (H, W) uint8 image as PNG (:func:`write_encoded`)."""
     arr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
-    if not cv2.imwrite(str(path), arr, (_CORNELL_PNG_PARAMS if cornell else _PNG_PARAMS)[compression]):
-        raise OSError(f"{path}: could not write PNG")
+    write_encoded(path, ".png", arr, (_CORNELL_PNG_PARAMS if cornell else _PNG_PARAMS)[compression])
 
 
 def write_tiff(path: Path, depth: np.ndarray, compression: str = "format") -> None:
-    if not cv2.imwrite(str(path), np.ascontiguousarray(depth, np.float32), _TIFF_PARAMS[compression]):
-        raise OSError(f"{path}: could not write TIFF")
+    """A float32 (H, W) depth in metres as TIFF (:func:`write_encoded`)."""
+    write_encoded(path, ".tiff", np.ascontiguousarray(depth, np.float32), _TIFF_PARAMS[compression])
