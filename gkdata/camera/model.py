@@ -7,6 +7,12 @@ depth ``z`` (the depth image's value: distance along z) deprojects to
 grasp convention (integers are pixel centres), which are OpenCV's.
 
 numpy + OpenCV only (``cv2.undistortPoints``, ``cv2.projectPoints``, ``cv2.initUndistortRectifyMap``).
+
+The model has no skew: OpenCV's ``undistortPoints`` and ``projectPoints`` ignore ``K[0][1]``, so a
+camera file with a skew term is refused (:mod:`gkdata.camera.files`) rather than half used.
+:meth:`Camera.check_over_image` checks, for an image size, that the principal point lies inside the
+image or at most :data:`PRINCIPAL_POINT_MARGIN` of its size outside, and that the distortion can be
+inverted over the whole image (a round trip on a grid within :data:`ROUND_TRIP_TOLERANCE_PX`).
 """
 
 from __future__ import annotations
@@ -18,7 +24,18 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Camera", "check_transform"]
+from gkdata.inputs import excerpt
+
+__all__ = ["Camera", "check_transform", "PRINCIPAL_POINT_MARGIN", "ROUND_TRIP_TOLERANCE_PX"]
+
+#: how far outside the image the principal point may lie, as a share of the image's width / height
+#: (real cameras are within a few per cent of the centre; 10 % leaves room for an off-centre crop)
+PRINCIPAL_POINT_MARGIN = 0.10
+#: the largest pixel error of undistort-then-distort on a grid over the image; a model past it cannot be
+#: inverted there (its iterative undistortion does not converge, or the lens model folds over)
+ROUND_TRIP_TOLERANCE_PX = 0.1
+#: grid points per side of that round trip
+ROUND_TRIP_GRID = 33
 
 
 @dataclass(frozen=True)
@@ -48,11 +65,72 @@ class Camera:
         for name in ("fx", "fy", "cx", "cy"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                raise ValueError(f"{self.source}: {name} must be a finite number, got {v!r}")
+                raise ValueError(f"{self.source}: {name} must be a finite number, got {excerpt(v)}")
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"{self.source}: fx and fy must be > 0, got fx={self.fx!r}, fy={self.fy!r}")
         if self.dist is not None and len(self.dist) not in (4, 5, 8):
             raise ValueError(f"{self.source}: dist must have 4, 5 or 8 coefficients, got {len(self.dist)}")
+        if self.dist is not None and not all(
+            isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in self.dist
+        ):
+            raise ValueError(f"{self.source}: dist must be finite numbers, got {excerpt(self.dist)}")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
+                raise ValueError(
+                    f"{self.source}: {name} must be a whole number of pixels > 0, got {excerpt(v)}"
+                )
+
+    def check_over_image(self, width: int | None = None, height: int | None = None) -> None:
+        """Check the intrinsics over an image of ``width`` x ``height`` pixels (default: the camera's
+        own size; nothing is checked when neither is known).
+
+        * the principal point lies inside the image, or at most :data:`PRINCIPAL_POINT_MARGIN` of
+          its width (height) outside it (pixel centres are integers: the image spans
+          ``[-0.5, width - 0.5]``);
+        * with distortion: pixels on a :data:`ROUND_TRIP_GRID`-square grid over the whole image
+          (corners included) undistorted (:meth:`normalised`) and distorted again (:meth:`project`)
+          come back within :data:`ROUND_TRIP_TOLERANCE_PX`, and the undistorted grid keeps its
+          order (no fold: each row's x and each column's y still increase).
+
+        Raises:
+            ValueError: naming the camera's source, the numbers and the limit.
+        """
+        w = self.width if width is None else width
+        h = self.height if height is None else height
+        if w is None or h is None:
+            return
+        for name, c, size in (("cx", self.cx, w), ("cy", self.cy, h)):
+            lo, hi = -0.5 - PRINCIPAL_POINT_MARGIN * size, size - 0.5 + PRINCIPAL_POINT_MARGIN * size
+            if not lo <= c <= hi:
+                raise ValueError(
+                    f"{self.source}: the principal point {name} = {c:g} is outside the {w}x{h} image by more "
+                    f"than {PRINCIPAL_POINT_MARGIN:.0%} of its size (allowed {lo:g} .. {hi:g})"
+                )
+        if not self.distorted:
+            return
+        n = ROUND_TRIP_GRID
+        gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))
+        grid = np.stack([gx, gy], -1)  # (n, n, 2)
+        und = self.normalised(grid)
+        back = self.project(np.concatenate([und, np.ones((n, n, 1))], -1))
+        err = np.linalg.norm(back - grid, axis=-1)
+        if not np.isfinite(err).all() or float(err.max()) > ROUND_TRIP_TOLERANCE_PX:
+            bad = np.where(np.isfinite(err), err, np.inf)
+            i = np.unravel_index(int(np.argmax(bad)), err.shape)
+            miss = "no finite point" if not np.isfinite(bad[i]) else f"a point {bad[i]:.3g} px off"
+            why = (
+                f"undistorting then distorting pixel ({grid[i][0]:.0f}, {grid[i][1]:.0f}) gives {miss} "
+                f"(limit {ROUND_TRIP_TOLERANCE_PX} px)"
+            )
+        elif not ((np.diff(und[..., 0], axis=1) > 0).all() and (np.diff(und[..., 1], axis=0) > 0).all()):
+            why = "the undistorted pixel grid folds over (neighbouring pixels undistort out of order)"
+        else:
+            return
+        raise ValueError(
+            f"{self.source}: the distortion {excerpt(list(self.dist or ()), 80)} cannot be inverted over "
+            f"the {w}x{h} image: {why}"
+        )
 
     @property
     def K(self) -> np.ndarray:

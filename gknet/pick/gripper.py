@@ -7,12 +7,15 @@ A gripper file is a YAML mapping of the keys in :data:`GRIPPER_KEYS` to plain po
     finger_width_m: 0.012     # along the opening axis
     max_opening_m: 0.085
 
-Any YAML that ``yaml.safe_load`` reads is read (document markers, flow style, comments, CRLF, a
-UTF-8 BOM); what a gripper cannot mean is refused with ``FILE:LINE``, the value and why (the
+The file is read by :func:`gkdata.inputs.read_text` (1 MB cap, ``TEXT_CAPS["yaml"]``; regular files
+and pipes only; a UTF-8 BOM removed), the one reader of camera files too. Any YAML that
+``yaml.safe_load`` reads is read (document markers, flow style, comments, CRLF); what a gripper cannot mean is refused with ``FILE:LINE``, the value and why (the
 lines come from the YAML nodes): not a mapping, an unknown key, a key given twice (which
 ``safe_load`` itself would take silently, the last winning), a value that is not a plain decimal
 number (quoted, a list, ``.inf``, ``yes``), a number that is not finite and positive, and lengths
-in two units.
+in two units. Values in messages are bounded excerpts (:func:`gkdata.inputs.excerpt`); the YAML is
+only composed (nodes, never expanded), so aliases cost nothing, and a file nesting ``[`` / ``{``
+deeper than :data:`gkdata.camera.files.MAX_YAML_NESTING` is refused before it is parsed.
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import yaml
+
+from gkdata.camera.files import MAX_YAML_NESTING, yaml_nesting
+from gkdata.inputs import TEXT_CAPS, InputError, excerpt, read_text
 
 if TYPE_CHECKING:
     from gknet.pick.scoring import GripperModel
@@ -44,18 +50,39 @@ GRIPPER_KEYS: dict[str, tuple[str, str]] = {
 }
 #: the metre keys' defaults
 METRE_DEFAULTS = {"finger_width": 0.01, "max_opening": 0.085}
-#: the cap on a gripper file's size
-MAX_BYTES = 1 << 20
+#: the cap on a gripper file's size (bytes)
+MAX_BYTES = TEXT_CAPS["yaml"]
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 
 
 class GripperFileError(ValueError):
-    """A ``--gripper`` file that cannot describe a gripper; the message names file:line and value."""
+    """A ``--gripper`` file that cannot describe a gripper; the message names file:line and value.
+    ``kind``: the :class:`gkdata.inputs.InputError` kind for a file that cannot be read
+    (``"too_large"``, ``"not_a_file"``, ``"not_text"``, ``"unreadable"``), ``"not_yaml"``, or
+    ``"field"``."""
+
+    kind = "field"
+
+    def __init__(self, message: str, *, kind: str | None = None) -> None:
+        super().__init__(message)
+        if kind is not None:
+            self.kind = kind
 
 
 def _raw(text: str, node: yaml.Node) -> str:
     """The node's text as written in the file (for messages)."""
     return text[node.start_mark.index : node.end_mark.index].strip()
+
+
+def _line(text: str, line: int) -> str:
+    """Line ``line`` (0-based) of ``text``, stripped, found without splitting the whole text."""
+    start = 0
+    for _ in range(line):
+        start = text.find("\n", start) + 1
+        if start == 0:
+            return ""
+    end = text.find("\n", start)
+    return text[start : end if end >= 0 else len(text)].strip()
 
 
 def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[float, int]]:
@@ -64,20 +91,30 @@ def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[
     Raises:
         GripperFileError: naming ``source:line``, the value and why (module docstring).
     """
-    text = text.lstrip("\ufeff")
+    nesting = yaml_nesting(text)
+    if nesting > MAX_YAML_NESTING:
+        raise GripperFileError(
+            f"{source}: nested {nesting} levels deep (more than {MAX_YAML_NESTING}); a gripper file is "
+            "'key: number' lines",
+            kind="not_yaml",
+        )
     try:
         root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except RecursionError:
+        raise GripperFileError(f"{source}: nested too deeply to be a gripper file", kind="not_yaml") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
         line = mark.line + 1 if mark is not None else 1
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise GripperFileError(f"{source}:{line}: not valid YAML ({problem})") from None
+        raise GripperFileError(
+            f"{source}:{line}: not valid YAML ({problem[:200]})", kind="not_yaml"
+        ) from None
     if root is None:
         return {}
     if not isinstance(root, yaml.MappingNode):
         line = root.start_mark.line
         raise GripperFileError(
-            f"{source}:{line + 1}: expected 'key: number', got {text.splitlines()[line].strip()!r}"
+            f"{source}:{line + 1}: expected 'key: number', got {excerpt(_line(text, line))}"
         )
     out: dict[str, tuple[float, int]] = {}
     for key_node, value_node in root.value:
@@ -85,10 +122,12 @@ def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[
         where = f"{source}:{no}"
         key = key_node.value if isinstance(key_node, yaml.ScalarNode) else _raw(text, key_node)
         if key not in GRIPPER_KEYS:
-            raise GripperFileError(f"{where}: unknown key {key!r}; known keys: {', '.join(GRIPPER_KEYS)}")
+            raise GripperFileError(
+                f"{where}: unknown key {excerpt(key)}; known keys: {', '.join(GRIPPER_KEYS)}"
+            )
         if key in out:
             raise GripperFileError(
-                f"{where}: {key} given twice (first on line {out[key][1]}), value {_raw(text, value_node)!r}"
+                f"{where}: {key} given twice (first on line {out[key][1]}), value {excerpt(_raw(text, value_node))}"
             )
         if (
             isinstance(value_node, yaml.ScalarNode)
@@ -102,10 +141,10 @@ def parse_gripper_text(text: str, source: str = "<gripper>") -> dict[str, tuple[
             and not value_node.style
             and _NUMBER.fullmatch(value_node.value)
         ):
-            raise GripperFileError(f"{where}: {key} must be a plain number, got {raw!r}")
+            raise GripperFileError(f"{where}: {key} must be a plain number, got {excerpt(raw)}")
         v = float(value_node.value)
         if not math.isfinite(v) or v <= 0:
-            raise GripperFileError(f"{where}: {key} must be a finite number > 0, got {raw!r}")
+            raise GripperFileError(f"{where}: {key} must be a finite number > 0, got {excerpt(raw)}")
         out[key] = (v, no)
     return out
 
@@ -122,18 +161,13 @@ def read_gripper(path: str | Path, *, camera_fx: float | None = None) -> Gripper
         GripperFileError: unreadable file (or over 1 MB), not a gripper (:func:`parse_gripper_text`),
             or keys that do not fit together.
     """
-    from gkdata.inputs import InputTooLargeError, read_capped
     from gknet.pick.scoring import GripperModel
 
     p = Path(path)
     try:
-        text = read_capped(p, MAX_BYTES, what="gripper file").decode("utf-8")
-    except InputTooLargeError as exc:
-        raise GripperFileError(str(exc)) from None
-    except OSError as exc:
-        raise GripperFileError(f"{p}: cannot read the gripper file ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise GripperFileError(f"{p}: not UTF-8 text (byte {exc.start})") from None
+        text = read_text(p, MAX_BYTES, what="gripper file")
+    except InputError as exc:
+        raise GripperFileError(str(exc), kind=exc.kind) from None
     kv = parse_gripper_text(text, str(p))
     px = sorted((line, k) for k, (_, line) in kv.items() if k.endswith("_px"))
     m = sorted((line, k) for k, (_, line) in kv.items() if k.endswith("_m"))

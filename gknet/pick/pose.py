@@ -130,13 +130,13 @@ class PoseSetup:
     extrinsics_path: str | None = None
 
     def check_image(self, shape: tuple[int, int], what: str) -> None:
-        """Refuse (ValueError naming both) a depth image whose size is not the camera's."""
+        """Refuse (ValueError naming both) a depth image whose size is not the camera's; for a
+        camera file without a size, check the intrinsics over this image instead
+        (:meth:`gkdata.camera.Camera.check_over_image`: principal point, distortion round trip)."""
         cam = self.camera
-        if (
-            cam.width is not None
-            and cam.height is not None
-            and (cam.width, cam.height) != (shape[1], shape[0])
-        ):
+        if cam.width is None or cam.height is None:
+            cam.check_over_image(int(shape[1]), int(shape[0]))
+        elif (cam.width, cam.height) != (shape[1], shape[0]):
             raise ValueError(
                 f"{what} is {shape[1]}x{shape[0]}, the camera {self.camera_path or cam.source} is {cam.width}x{cam.height}"
             )
