@@ -6,9 +6,10 @@ process) :func:`main` runs them as a group of their own::
 
     python -c "from gkcli.curate_cli import main; main()" review STORE --viewer save --rrd r.rrd
 
-Exit codes as ``gkdata``: 0 success; 1 data failed a check (``review --apply`` with bad lines);
-2 usage error; 3 an input or output could not be used (unreadable store or journal, somebody else
-reviewing the store, an output that is not an AJD store).
+Exit codes as ``gkdata``: 0 success; 1 data failed a check (``review --apply`` with bad lines, or
+rows left out because another reviewer held their image); 2 usage error; 3 an input or output
+could not be used (unreadable store or journal, a companion file or folder that is a symbolic link
+or not a regular file, somebody else reviewing the store, an output that is not an AJD store).
 """
 
 from __future__ import annotations
@@ -213,23 +214,35 @@ def _prompt_action() -> str:
         click.echo(f"  {raw!r}? type k, r, s, u or q")
 
 
-def _prompt_reason() -> str:
+def _prompt_reason() -> str | None:
+    """The reject's reason; None (the reject cancelled) for q, an empty answer or Ctrl-D."""
     from gkdata.curation import REASONS, parse_reason
 
     menu = ", ".join(f"{i + 1} {r}" for i, r in enumerate(REASONS))
-    while True:
-        raw = click.prompt(f"  reason ({menu}, or free text)", default="", show_default=False)
-        reason = parse_reason(raw)
-        if reason:
-            return reason
-        click.echo("  a reject needs a reason")
+    try:
+        raw = click.prompt(
+            f"  reason ({menu}, or free text; q or empty: cancel the reject)", default="", show_default=False
+        )
+    except click.Abort:
+        click.echo("")
+        return None
+    if raw.strip().lower() in ("", "q", "quit"):
+        return None
+    return parse_reason(raw)
 
 
 def _ask(d: Any, position: int, total: int) -> tuple[str, str | None]:
-    """The reviewer's answer at the prompt; end of input (Ctrl-D) quits."""
+    """The reviewer's answer at the prompt; end of input (Ctrl-D) at the action prompt quits, at
+    the reason prompt (like q or an empty answer) cancels the reject and asks for the action again."""
     try:
-        action = _prompt_action()
-        return action, (_prompt_reason() if action == "reject" else None)
+        while True:
+            action = _prompt_action()
+            if action != "reject":
+                return action, None
+            reason = _prompt_reason()
+            if reason:
+                return action, reason
+            click.echo("  reject cancelled")
     except click.Abort:
         click.echo("")
         return "quit", None
@@ -313,7 +326,8 @@ def _print_queue(queue: list[Any], store: str) -> None:
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     help="Record the decisions of a CSV (header key,decision,reason,reviewer; decision keep or reject) "
     "without any UI. Bad lines are reported with their line number and skipped (exit 1); a key on two rows "
-    "records neither. At most 64 MB.",
+    "records neither. Refused (exit 3) while a reviewer the CSV names runs a review of the store; a row "
+    "whose image another reviewer is looking at is left out and reported (exit 1). At most 64 MB.",
 )
 @click.option(
     "--overlap",
@@ -442,14 +456,23 @@ def _print_stats(s: dict[str, Any]) -> None:
 
     console = Console()
     t = Table(title=f"review of {s['store']} ({s['entries']} journal lines)")
-    for col in ("reviewer", "decided", "kept", "rejected", "skipped", "undone", "images / min"):
+    for col in ("reviewer", "decided", "kept", "rejected", "skipped", "undone", "from CSV", "images / min"):
         t.add_column(col)
     for r in s["reviewers"]:
         rate = "-" if r["images_per_minute"] is None else f"{r['images_per_minute']:.1f}"
         t.add_row(
-            r["reviewer"], *(str(r[k]) for k in ("decided", "kept", "rejected", "skipped", "undone")), rate
+            r["reviewer"],
+            *(str(r[k]) for k in ("decided", "kept", "rejected", "skipped", "undone", "applied")),
+            rate,
         )
     console.print(t)
+    applied = sum(r["applied"] for r in s["reviewers"])
+    if applied:
+        console.print(
+            f"applied from CSV: {applied} decisions (review --apply); counted in decided, left out of images / min",
+            markup=False,
+            highlight=False,
+        )
     o = s["overlap"]
     console.print(
         f"overlap: {o['images']} images seen by two or more; agreement {_share(o['agreement'])}, "
@@ -485,20 +508,34 @@ def _review_apply(store: str, csv_path: str, name: str, known: set[str], as_json
     from gkdata.curation import CurationError, ReviewUsageError, apply_csv
 
     try:
-        recorded, bad = apply_csv(store, csv_path, name, known)
+        r = apply_csv(store, csv_path, name, known)
     except ReviewUsageError as exc:
         _fail(str(exc), EXIT_USAGE)
     except CurationError as exc:
         _fail(str(exc), EXIT_IO)
-    for line in bad:
+    for line in r.bad + r.held:
         click.echo(f"gkdata: {line}", err=True)
     if as_json:
-        _print_json({"store": store, "csv": csv_path, "recorded": recorded, "bad_lines": bad})
+        _print_json(
+            {
+                "store": store,
+                "csv": csv_path,
+                "recorded": r.recorded,
+                "bad_lines": r.bad,
+                "held_lines": r.held,
+            }
+        )
     else:
         click.echo(
-            f"{csv_path}: {recorded} decisions recorded" + (f", {len(bad)} bad lines skipped" if bad else "")
+            f"{csv_path}: {r.recorded} decisions recorded"
+            + (f", {len(r.bad)} bad lines skipped" if r.bad else "")
+            + (
+                f", {len(r.held)} rows held by another reviewer's session left out (apply again later)"
+                if r.held
+                else ""
+            )
         )
-    sys.exit(EXIT_CHECK if bad else EXIT_OK)
+    sys.exit(EXIT_CHECK if r.bad or r.held else EXIT_OK)
 
 
 def _review_session(store: str, queue: list[Any], name: str, **viewer: Any) -> None:

@@ -256,12 +256,36 @@ def test_bad_answers_are_asked_again(store: Path, tmp_path: Path) -> None:
             "cy",
             *ALL_PENDING,
         ],
-        input="maybe\nr\n\nlooks odd\nq\n",
+        input="maybe\nr\n\nr\nlooks odd\nq\n",
     )
     assert res.exit_code == 0
-    assert "'maybe'? type k, r, s, u or q" in res.output and "a reject needs a reason" in res.output
+    assert "'maybe'? type k, r, s, u or q" in res.output and "reject cancelled" in res.output
     e = read_journal(journal_path(store)).effective[q[0]]
     assert (e.decision, e.reason) == ("reject", "looks odd")
+
+
+@pytest.mark.parametrize(
+    ("answers", "lines"),
+    [
+        # q at the reason prompt: the reject is cancelled, back to the action prompt, k keeps
+        ("r\nq\nk\nq\n", [("keep", None)]),
+        # Q (any case) and 'quit' too; then a real reject with a menu number
+        ("r\nQuit\nr\n2\nq\n", [("reject", "implausible")]),
+        # end of input at the reason prompt: the reject is cancelled and (input over) the session quits
+        ("r\n", []),
+    ],
+)
+def test_q_or_nothing_at_the_reason_prompt_cancels_the_reject(
+    store: Path, tmp_path: Path, answers: str, lines: list[tuple[str, Any]]
+) -> None:
+    q = queue_keys(store)
+    args = ["review", str(store), "--viewer", "save", "--rrd", str(tmp_path / "a.rrd"), *ALL_PENDING]
+    res = invoke([*args, "--reviewer", "cy"], input=answers)
+    assert res.exit_code == 0, res.output
+    assert "q or empty: cancel the reject" in res.output and "reject cancelled" in res.output
+    recorded = [(ln["key"], ln["decision"], ln["reason"]) for ln in journal_lines(store)[1:]]
+    # what was recorded is exactly the answers after the cancel, on the first image; never reason 'q'
+    assert recorded == [(q[0], d, r) for d, r in lines]
 
 
 def test_end_of_input_quits_cleanly(store: Path, tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ store: the kept images letterboxed to a square size through one affine.
 The modules, in the order the work flows (each imports only those above it)::
 
     journal    the reviewers' decisions: append-only, fsync'd JSON lines beside the store
+    writer     a reviewer's process appending to the journal, under its name lock
     ratio      the coverage ratio of an image; the ratios of a store, cached in it
     decisions  CurationParams, the rule decisions, reviewers over rules, the review queue
     resize     one letterbox affine for image, depths, mask and grasps (the AJD's square size)
@@ -46,7 +47,6 @@ from .journal import (
     JournalError,
     JournalLockedError,
     JournalState,
-    JournalWriter,
     check_reviewer,
     journal_path,
     lock_path,
@@ -70,6 +70,7 @@ from .ratio import (
 )
 from .resize import RESIZE_VERSION, resize_sample, warp_depth, warp_image, warp_mask
 from .review import (
+    ApplyResult,
     ReviewSummary,
     ReviewUsageError,
     apply_csv,
@@ -86,6 +87,7 @@ from .review import (
 )
 from .team import CONFLICT_RULE, cohen_kappa, review_stats, stats_of
 from .viewer import ReviewViewer, log_review_context, log_review_item, open_review_viewer, review_paths
+from .writer import JournalWriter, ReviewerLock
 
 __all__ = [
     # ratio
@@ -131,6 +133,7 @@ __all__ = [
     "JournalEntry",
     "JournalState",
     "JournalWriter",
+    "ReviewerLock",
     "journal_path",
     "lock_path",
     "read_journal",
@@ -152,6 +155,7 @@ __all__ = [
     "parse_reason",
     "read_decisions_csv",
     "apply_csv",
+    "ApplyResult",
     "queue_listing",
     "run_review",
     "reviewer_queue",

@@ -18,6 +18,11 @@ claim checks, after locking, that the path still names the file locked (``fstat`
 a lock on a file nobody else sees. The folder therefore holds only the claims held now (and those
 of processes killed while holding one, unlocked, taken over by the next claimer).
 
+The claims folder and every file in it are opened with
+:func:`gkdata.inputs.open_companion` (through :func:`~gkdata.curation.journal.companion_dir` and
+:func:`~gkdata.curation.journal.open_companion_file`): a claim file or folder that is a symbolic
+link is refused with one line naming it, and the link's target is never written.
+
 On NFS, Linux emulates ``flock`` with POSIX locks through the lock manager: claims then work
 across hosts as long as the lock manager runs (``nolock`` mounts would make every claim succeed).
 
@@ -34,9 +39,9 @@ import json
 import os
 from pathlib import Path
 
-from .journal import JournalError, host_name, utc_now
+from .journal import JournalError, companion_dir, host_name, open_companion_file, read_holder, utc_now
 
-__all__ = ["claims_dir", "claim_path", "Claim", "try_claim", "in_overlap", "overlap_share"]
+__all__ = ["claims_dir", "claim_path", "Claim", "try_claim", "claim_holder", "in_overlap", "overlap_share"]
 
 
 def claims_dir(store_path: str | os.PathLike[str]) -> Path:
@@ -89,11 +94,8 @@ def try_claim(store_path: str | os.PathLike[str], key: str, reviewer: str) -> Cl
     """
     path = claim_path(store_path, key)
     for _ in range(16):  # a claim file unlinked under us is retried; 16 races in a row do not happen
-        try:
-            path.parent.mkdir(exist_ok=True)
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise JournalError(f"{path}: cannot open the claim file ({exc.strerror or exc})") from None
+        companion_dir(path.parent)
+        fd = open_companion_file(path, os.O_RDWR | os.O_CREAT, "claim file")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -102,7 +104,7 @@ def try_claim(store_path: str | os.PathLike[str], key: str, reviewer: str) -> Cl
                 return None
             raise JournalError(f"{path}: cannot lock the claim file ({exc.strerror or exc})") from None
         try:
-            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+            same = os.fstat(fd).st_ino == os.lstat(path).st_ino
         except FileNotFoundError:
             same = False
         if not same:  # its holder released it (unlinked) between our open and our lock: again
@@ -116,6 +118,19 @@ def try_claim(store_path: str | os.PathLike[str], key: str, reviewer: str) -> Cl
             pass  # the lock is the claim; the text is for people
         return Claim(path, fd, key)
     raise JournalError(f"{path}: the claim file kept being replaced; is another program removing it?")
+
+
+def claim_holder(store_path: str | os.PathLike[str], key: str) -> str:
+    """`` (REVIEWER, pid P on HOST, since TIME)`` of the session holding image ``key`` as its claim file
+    says, or ``""`` when the file is gone or says nothing readable (never read through a link)."""
+    try:
+        fd = open_companion_file(claim_path(store_path, key), os.O_RDONLY, "claim file")
+    except (FileNotFoundError, JournalError):
+        return ""
+    try:
+        return read_holder(fd, with_name=True)
+    finally:
+        os.close(fd)
 
 
 def overlap_share(key: str) -> float:

@@ -17,7 +17,15 @@ line is a header ``{"format": "gkdata-review-journal", "format_version": "1.0", 
 ``decision`` is ``keep``, ``reject``, ``skip`` or ``undo``. ``reason`` is one of the paper's four
 failure kinds (:data:`REASONS`: ``one_sided``, ``implausible``, ``sparse``,
 ``orientation_dependent``) or free text; it is required for ``reject`` and ``null`` otherwise
-allowed. ``time`` is UTC, ISO 8601 with a ``Z``.
+allowed. ``time`` is UTC, ISO 8601 with a ``Z``. Since format 1.1 a line may carry ``"source":
+"csv"``: the decision was applied from a CSV (``review --apply``), not typed, so its time is no
+reviewer's pace (``--stats`` counts such lines apart). 1.0 readers never see the field on a 1.0
+journal; a 1.1 reader reads 1.0 journals unchanged.
+
+Every companion file (the journal, ``<store>.review.lock``, the claims folder and the files in it)
+is opened with :func:`gkdata.inputs.open_companion`: never through a symbolic link, regular files
+only (a planted link is refused, naming it, and its target is left untouched), and the journal is
+read under the ``journal`` cap of :data:`gkdata.inputs.TEXT_CAPS` (256 MB).
 
 Append-only and crash-safe, with several writers at once: each decision is written with one
 ``write`` on an ``O_APPEND`` file descriptor and ``fsync``'d before :meth:`JournalWriter.record`
@@ -27,7 +35,8 @@ most the decision being typed. A truncated last line (a kill in the middle of a 
 on reading and reported in :attr:`JournalState.truncated`; the next writer cuts it off, under the
 same lock, before appending. A malformed line anywhere else is an error naming the file and line.
 
-One process per reviewer name: :class:`JournalWriter` takes an exclusive ``flock`` on
+One process per reviewer name: :class:`gkdata.curation.writer.JournalWriter` (the writer, in a
+module of its own) takes an exclusive ``flock`` on
 ``<store>.review.claims/reviewer-<name>.lock`` and refuses, naming the process and host that hold
 it, a second process with the same name; different names review at the same time (each image is
 claimed by one of them at a time: :mod:`gkdata.curation.claims`).
@@ -43,16 +52,16 @@ With one reviewer this is that reviewer's last decision, as before.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
-import fcntl
 import json
 import os
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from gkdata.inputs import TEXT_CAPS, InputError, excerpt, open_companion, read_capped
 
 __all__ = [
     "JOURNAL_FORMAT",
@@ -63,26 +72,33 @@ __all__ = [
     "JournalLockedError",
     "JournalEntry",
     "JournalState",
-    "JournalWriter",
     "journal_path",
     "lock_path",
     "reviewer_lock_path",
+    "SOURCES",
+    "companion_dir",
+    "open_companion_file",
+    "read_holder",
     "host_name",
     "settle",
     "read_journal",
+    "parse_lines",
     "replay",
     "check_reviewer",
     "utc_now",
 ]
 
 JOURNAL_FORMAT = "gkdata-review-journal"
-JOURNAL_VERSION = "1.0"
+JOURNAL_VERSION = "1.1"
 
 #: The paper's four failure kinds of Jacquard annotations (section "Jacquard Dataset").
 REASONS = ("one_sided", "implausible", "sparse", "orientation_dependent")
 
 #: What a journal line can record.
 DECISIONS = ("keep", "reject", "skip", "undo")
+
+#: Where a decision line came from, when not typed at the prompt (the line's ``source``).
+SOURCES = ("csv",)
 
 _REVIEWER_RE = re.compile(r"^[A-Za-z0-9_.@+-]{1,64}$")
 
@@ -132,15 +148,19 @@ class JournalEntry:
     time: str
     reason: str | None = None
     line: int = 0
+    source: str | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        obj: dict[str, Any] = {
             "key": self.key,
             "decision": self.decision,
             "reason": self.reason,
             "reviewer": self.reviewer,
             "time": self.time,
         }
+        if self.source is not None:
+            obj["source"] = self.source
+        return obj
 
 
 @dataclass
@@ -212,7 +232,7 @@ def _check_store_name(header: dict[str, Any], path: Path, where: str) -> None:
     expected = path.name[: -len(suffix)]
     if header["store"] != expected:
         raise JournalError(
-            f"{where}: the journal's header names the store {header['store']!r}, not {expected!r}: it was "
+            f"{where}: the journal's header names the store {excerpt(header['store'])}, not {expected!r}: it was "
             f"written for another store. Move it away; or, if you renamed the store, set the header's "
             f'"store" to {expected!r}'
         )
@@ -225,7 +245,7 @@ def _check_header(obj: Any, where: str) -> dict[str, Any]:
         )
     version = str(obj.get("format_version", ""))
     if not re.match(r"^\d+\.\d+$", version):
-        raise JournalError(f"{where}: bad format_version {version!r}")
+        raise JournalError(f"{where}: bad format_version {excerpt(version)}")
     if int(version.split(".")[0]) > int(JOURNAL_VERSION.split(".")[0]):
         raise JournalError(
             f"{where}: journal format {version} is newer than this gkdata reads ({JOURNAL_VERSION}); upgrade gkdata"
@@ -235,18 +255,21 @@ def _check_header(obj: Any, where: str) -> dict[str, Any]:
 
 def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
     if not isinstance(obj, dict):
-        raise JournalError(f"{where}: expected a JSON object, got {str(obj)[:60]!r}")
+        raise JournalError(f"{where}: expected a JSON object, got {excerpt(obj)}")
     for name in ("key", "decision", "reviewer", "time"):
         if not isinstance(obj.get(name), str) or not obj[name]:
-            raise JournalError(f"{where}: missing or empty {name!r} (value {obj.get(name)!r})")
+            raise JournalError(f"{where}: missing or empty {name!r} (value {excerpt(obj.get(name))})")
     if obj["decision"] not in DECISIONS:
         raise JournalError(
-            f"{where}: unknown decision {obj['decision']!r}; expected one of {', '.join(DECISIONS)}"
+            f"{where}: unknown decision {excerpt(obj['decision'])}; expected one of {', '.join(DECISIONS)}"
         )
     reason = obj.get("reason")
     if reason is not None and not isinstance(reason, str):
-        raise JournalError(f"{where}: reason must be a string or null (value {reason!r})")
-    return JournalEntry(obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line)
+        raise JournalError(f"{where}: reason must be a string or null (value {excerpt(reason)})")
+    source = obj.get("source")
+    if source is not None and source not in SOURCES:
+        raise JournalError(f"{where}: unknown source {excerpt(source)}; expected one of {', '.join(SOURCES)}")
+    return JournalEntry(obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line, source)
 
 
 def settle(decisions: dict[str, JournalEntry]) -> JournalEntry | None:
@@ -300,16 +323,80 @@ def read_journal(path: str | os.PathLike[str]) -> JournalState:
     path = Path(path)
     state = JournalState(path)
     try:
-        data = path.read_bytes()
+        fd = open_companion_file(path, os.O_RDONLY, "review journal")
     except FileNotFoundError:
         return state
-    except OSError as exc:
-        raise JournalError(f"{path}: cannot read the review journal ({exc.strerror or exc})") from None
-    _parse_into(state, data, 0)
+    with os.fdopen(fd, "rb") as f:
+        try:
+            data = read_capped(f, TEXT_CAPS["journal"], what="review journal", name=str(path))
+        except InputError as exc:
+            raise JournalError(str(exc)) from None
+        except OSError as exc:
+            raise JournalError(f"{path}: cannot read the review journal ({exc.strerror or exc})") from None
+    parse_lines(state, data, 0)
     return state
 
 
-def _parse_into(state: JournalState, data: bytes, offset: int) -> int:
+def companion_dir(path: Path) -> Path:
+    """The companion folder ``path`` (the claims folder), created if missing; never a link.
+
+    Raises:
+        JournalError: ``path`` is a symbolic link (refused, its target untouched), not a folder,
+            or cannot be created.
+    """
+    if path.is_symlink():
+        raise JournalError(
+            f"{path}: is a symbolic link; a companion folder is never followed through a link (remove the link)"
+        )
+    if path.exists() and not path.is_dir():
+        raise JournalError(f"{path}: is not a folder; cannot open the claim files in it (move it away)")
+    try:
+        path.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise JournalError(f"{path}: cannot open or create the folder ({exc.strerror or exc})") from None
+    if path.is_symlink() or not path.is_dir():  # replaced between the check and mkdir
+        raise JournalError(f"{path}: is not a folder (or became a link); not used")
+    return path
+
+
+def open_companion_file(path: Path, flags: int, what: str) -> int:
+    """:func:`gkdata.inputs.open_companion` of a journal companion, its refusals as JournalError.
+
+    Raises:
+        FileNotFoundError: ``path`` is missing and ``flags`` has no ``O_CREAT``.
+        JournalError: a link, not a regular file (one line naming it), or any other OSError.
+    """
+    try:
+        return open_companion(path, flags)
+    except InputError as exc:
+        raise JournalError(str(exc)) from None
+    except FileNotFoundError:
+        if flags & os.O_CREAT:
+            raise JournalError(f"{path}: cannot create the {what} (its folder is missing)") from None
+        raise
+    except OSError as exc:
+        raise JournalError(f"{path}: cannot open the {what} ({exc.strerror or exc})") from None
+
+
+def read_holder(fd: int, *, with_name: bool = False) -> str:
+    """`` (pid P on HOST, since TIME)`` (``with_name``: `` (REVIEWER, pid P on HOST, since TIME)``)
+    from the JSON a lock or claim file holds, or ``""``: at most :data:`gkdata.inputs.TEXT_CAPS`
+    ``claim`` bytes are read, and each value is shown as a bounded excerpt."""
+    raw = os.pread(fd, TEXT_CAPS["claim"], 0)
+    try:
+        info = json.loads(raw.decode("utf-8", "replace").strip())
+    except (ValueError, RecursionError):
+        return ""
+    if not isinstance(info, dict):
+        return ""
+    name = f"{excerpt(info.get('reviewer'), 66)}, " if with_name else ""
+    return (
+        f" ({name}pid {excerpt(info.get('pid'), 20)} on {excerpt(info.get('host'), 60)}, "
+        f"since {excerpt(info.get('since'), 40)})"
+    )
+
+
+def parse_lines(state: JournalState, data: bytes, offset: int) -> int:
     """Parse the complete lines of ``data`` (the journal's bytes from ``offset`` on, which is
     ``state.valid_bytes``) into ``state`` and replay it; returns the number of new entries. A last
     line without its newline, or that does not parse, is left (``state.truncated``)."""
@@ -360,172 +447,3 @@ def host_name() -> str:
     import socket
 
     return socket.gethostname()
-
-
-class JournalWriter:
-    """Append-only writer of a store's journal for one reviewer (a context manager); several
-    writers with different reviewer names may append to one journal at once.
-
-    Opening takes an exclusive non-blocking ``flock`` on :func:`reviewer_lock_path` (raising
-    :class:`JournalLockedError`, with the process and host that hold it, when another process
-    reviews under the same name); then, under the journal's append lock, cuts a truncated last
-    line off and writes the header when the journal is new. :meth:`record` appends one decision
-    under the append lock, fsync'd, after reading what other writers appended (:meth:`refresh`).
-
-    Args:
-        store_path: the store being reviewed; the journal is :func:`journal_path` of it.
-        reviewer: the name this process reviews as (shown to a second process with that name).
-    """
-
-    def __init__(self, store_path: str | os.PathLike[str], *, reviewer: str):
-        self.store_path = Path(store_path)
-        self.path = journal_path(store_path)
-        self.reviewer = check_reviewer(reviewer)
-        self._fd: int | None = None
-        self._append_fd: int | None = None
-        self._lock_fd: int | None = self._acquire_reviewer_lock()
-        try:
-            self._write_lock_info()
-            self._append_fd = self._open_lock_file(lock_path(store_path))
-            self._fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
-            self.state = JournalState(self.path)
-            with self._appending():
-                if self.state.header is None:
-                    header = {
-                        "format": JOURNAL_FORMAT,
-                        "format_version": JOURNAL_VERSION,
-                        "store": self.store_path.name,
-                        "created": utc_now(),
-                    }
-                    self._append(header)
-                    self.state.header = header
-                    self.state.valid_bytes = os.fstat(self._fd).st_size
-        except BaseException:
-            self._release()
-            raise
-
-    @staticmethod
-    def _open_lock_file(path: Path) -> int:
-        try:
-            path.parent.mkdir(exist_ok=True)
-            return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise JournalError(f"{path}: cannot open the review lock file ({exc.strerror or exc})") from None
-
-    def _acquire_reviewer_lock(self) -> int:
-        path = reviewer_lock_path(self.store_path, self.reviewer)
-        fd = self._open_lock_file(path)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
-            finally:
-                os.close(fd)
-            who = ""
-            try:
-                info = json.loads(holder)
-                who = f" (pid {info.get('pid')} on {info.get('host')}, since {info.get('since')})"
-            except ValueError:
-                pass
-            raise JournalLockedError(
-                f"{self.store_path}: the store is being reviewed by {self.reviewer!r} already{who}; "
-                f"one process per reviewer name: give another --reviewer (lock {path})"
-            ) from None
-        return fd
-
-    def _write_lock_info(self) -> None:
-        assert self._lock_fd is not None
-        info = {"reviewer": self.reviewer, "pid": os.getpid(), "host": host_name(), "since": utc_now()}
-        os.ftruncate(self._lock_fd, 0)
-        os.pwrite(self._lock_fd, json.dumps(info).encode(), 0)
-
-    def refresh(self) -> int:
-        """Read what other writers appended since the last look; returns how many new entries."""
-        if self._fd is None:
-            raise JournalError(f"{self.path}: the journal writer is closed")
-        size = os.fstat(self._fd).st_size
-        if size < self.state.valid_bytes:  # cut below what was read: only a foreign rewrite does that
-            raise JournalError(f"{self.path}: the journal shrank while being reviewed; it was rewritten")
-        data = os.pread(self._fd, size - self.state.valid_bytes, self.state.valid_bytes)
-        return _parse_into(self.state, data, self.state.valid_bytes)
-
-    @contextlib.contextmanager
-    def _appending(self) -> Iterator[None]:
-        """The journal's append lock held: caught up with the other writers, a torn last line cut."""
-        assert self._append_fd is not None and self._fd is not None
-        fcntl.flock(self._append_fd, fcntl.LOCK_EX)
-        try:
-            self.refresh()
-            if self.state.truncated is not None:
-                os.ftruncate(self._fd, self.state.valid_bytes)
-                os.fsync(self._fd)
-                self.state.truncated = None
-            yield
-        finally:
-            fcntl.flock(self._append_fd, fcntl.LOCK_UN)
-
-    def _append(self, obj: dict[str, Any]) -> None:
-        data = (json.dumps(obj, ensure_ascii=False, separators=(", ", ": ")) + "\n").encode("utf-8")
-        if self._fd is None:
-            raise JournalError(f"{self.path}: the journal writer is closed")
-        n = os.write(self._fd, data)
-        if n != len(data):
-            raise JournalError(f"{self.path}: short write ({n} of {len(data)} bytes)")
-        os.fsync(self._fd)
-
-    def record(
-        self, key: str, decision: str, *, reason: str | None = None, reviewer: str | None = None
-    ) -> JournalEntry:
-        """Append one decision (fsync'd before returning) and update :attr:`state`.
-
-        Args:
-            key: the sample key.
-            decision: ``keep``, ``reject``, ``skip`` or ``undo``.
-            reason: required (non-empty) for ``reject``; one of :data:`REASONS` or free text.
-            reviewer: who decided (default: the writer's reviewer).
-
-        Raises:
-            ValueError: unknown decision, reject without a reason, bad reviewer name.
-        """
-        if decision not in DECISIONS:
-            raise ValueError(f"unknown decision {decision!r}; expected one of {', '.join(DECISIONS)}")
-        if decision == "reject" and not (reason and reason.strip()):
-            raise ValueError("a reject needs a reason: " + ", ".join(REASONS) + " or free text")
-        reviewer = check_reviewer(reviewer if reviewer is not None else self.reviewer)
-        reason = reason.strip() if reason else None
-        if reason is not None and ("\n" in reason or "\r" in reason):
-            raise ValueError("a reason is one line of text")
-        with self._appending():
-            entry = JournalEntry(key, decision, reviewer, utc_now(), reason, 2 + len(self.state.entries))
-            self._append(entry.to_json())
-            self.state.entries.append(entry)
-            self.state.apply(entry)
-            self.state.valid_bytes = os.fstat(self._fd).st_size if self._fd is not None else 0
-        return entry
-
-    def _release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-        if self._append_fd is not None:
-            os.close(self._append_fd)
-            self._append_fd = None
-        if self._lock_fd is not None:
-            try:
-                os.ftruncate(self._lock_fd, 0)
-            except OSError:
-                pass
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
-
-    def close(self) -> None:
-        """Release the lock and close the journal."""
-        self._release()
-
-    def __enter__(self) -> JournalWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -8,7 +8,10 @@ tests and other programs drive it without the command line:
 - :func:`parse_action`, :func:`parse_reason`: what a typed answer means (``k``/``keep``, ... and
   a reason's menu number or free text);
 - :func:`read_decisions_csv` / :func:`apply_csv`: a CSV ``key,decision,reason,reviewer`` checked
-  line by line (bad lines reported with their line number) and recorded in the journal;
+  line by line (bad lines reported with their line number) and recorded in the journal under the
+  same locks as a session: the reviewer lock of every name in the CSV (refused while a session of
+  one of them runs) and each image's claim (a row whose image another session holds is left out
+  and reported);
 - :func:`queue_listing`: the queue as the ``--list --json`` object;
 - :func:`reviewer_queue`, :func:`needs_vote`: what still needs a given reviewer's vote when several
   review one store (``--overlap``: a share of the images needs two votes; a tie needs one more);
@@ -32,18 +35,18 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from .claims import in_overlap, try_claim
+from .claims import claim_holder, in_overlap, try_claim
 from .decisions import CurationError, CurationParams, Decision, decide, review_queue
 from .journal import (
     REASONS,
     JournalError,
     JournalState,
-    JournalWriter,
     check_reviewer,
     journal_path,
     read_journal,
 )
 from .ratio import ratios_for_store
+from .writer import JournalWriter
 
 __all__ = [
     "ACTIONS",
@@ -55,6 +58,7 @@ __all__ = [
     "parse_reason",
     "read_decisions_csv",
     "apply_csv",
+    "ApplyResult",
     "queue_listing",
     "run_review",
     "reviewer_queue",
@@ -179,8 +183,8 @@ def parse_reason(text: str) -> str:
     return t
 
 
-#: One CSV decision: (key, decision, reason or None, reviewer).
-CsvDecision = tuple[str, str, "str | None", str]
+#: One CSV decision: (key, decision, reason or None, reviewer, line number in the CSV).
+CsvDecision = tuple[str, str, "str | None", str, int]
 
 
 def read_decisions_csv(
@@ -197,23 +201,26 @@ def read_decisions_csv(
         CurationError: the file cannot be read (or is over the 64 MB cap).
         ReviewUsageError: its first line is not the header ``key,decision,reason,reviewer``.
     """
-    from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
+    from gkdata.inputs import TEXT_CAPS, InputError, excerpt, read_text
 
     try:
-        text = read_capped(path, TEXT_CAPS["csv"], what="CSV file").decode("utf-8-sig")
-    except (OSError, UnicodeDecodeError, InputTooLargeError) as exc:
-        raise CurationError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    rows = list(csv.reader(text.splitlines()))
+        text = read_text(path, TEXT_CAPS["csv"], what="CSV file")
+    except InputError as exc:  # over the cap, a device or folder, not UTF-8, unreadable
+        raise CurationError(str(exc)) from None
+    try:
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as exc:  # a NUL byte, a field over csv's limit
+        raise ReviewUsageError(f"{path}: not a CSV file ({exc})") from None
     if not rows or [c.strip() for c in rows[0]] != CSV_HEADER:
-        got = ",".join(rows[0]) if rows else "an empty file"
-        raise ReviewUsageError(f"{path}:1: expected the header key,decision,reason,reviewer; got {got!r}")
+        got = excerpt(",".join(rows[0])) if rows else "an empty file"
+        raise ReviewUsageError(f"{path}:1: expected the header key,decision,reason,reviewer; got {got}")
     good: list[CsvDecision] = []
     bad: list[str] = []
     lines: dict[str, list[int]] = {}
     for n, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
-        checked = _csv_row(row, f"{path}:{n}", reviewer, known, store)
+        checked = _csv_row(row, f"{path}:{n}", n, reviewer, known, store)
         if isinstance(checked, str):
             bad.append(checked)
             continue
@@ -222,52 +229,82 @@ def read_decisions_csv(
     repeated = {k: ns for k, ns in lines.items() if len(ns) > 1}
     for k, ns in repeated.items():  # which row was meant is not ours to guess: none of them is recorded
         bad.append(
-            f"{path}:{ns[0]}: sample {k!r} has {len(ns)} rows (lines {', '.join(map(str, ns))}); none recorded"
+            f"{path}:{ns[0]}: sample {excerpt(k)} has {len(ns)} rows (lines {', '.join(map(str, ns))}); none recorded"
         )
     return [g for g in good if g[0] not in repeated], bad
 
 
-def _csv_row(row: list[str], where: str, reviewer: str, known: set[str], store: str) -> CsvDecision | str:
-    """One CSV row checked: the decision, or the bad line's message."""
+def _csv_row(
+    row: list[str], where: str, line: int, reviewer: str, known: set[str], store: str
+) -> CsvDecision | str:
+    """One CSV row checked: the decision, or the bad line's message (values as bounded excerpts)."""
+    from gkdata.inputs import excerpt
+
     if len(row) != 4:
-        return f"{where}: expected 4 columns key,decision,reason,reviewer; got {len(row)} (value {','.join(row)!r})"
+        return f"{where}: expected 4 columns key,decision,reason,reviewer; got {len(row)} (value {excerpt(','.join(row))})"
     key, decision, reason, who = (c.strip() for c in row)
     if key not in known:
-        return f"{where}: no sample {key!r} in {store}"
+        return f"{where}: no sample {excerpt(key)} in {store}"
     if decision not in ("keep", "reject"):
-        return f"{where}: decision must be keep or reject (value {decision!r})"
+        return f"{where}: decision must be keep or reject (value {excerpt(decision)})"
     if decision == "reject" and not reason:
         return f"{where}: a reject needs a reason: {', '.join(REASONS)} or free text"
     try:
         who = check_reviewer(who or reviewer)
     except ValueError as exc:
         return f"{where}: {exc}"
-    return key, decision, reason or None, who
+    return key, decision, reason or None, who, line
 
 
-def apply_csv(
-    store: str, path: str | os.PathLike[str], reviewer: str, known: set[str]
-) -> tuple[int, list[str]]:
+@dataclass
+class ApplyResult:
+    """What ``review --apply`` did: decisions recorded, bad lines (``FILE:LINE: why``), and the
+    rows left out because another session held their image (``FILE:LINE: ...``, the holder named)."""
+
+    recorded: int
+    bad: list[str]
+    held: list[str]
+
+
+def apply_csv(store: str, path: str | os.PathLike[str], reviewer: str, known: set[str]) -> ApplyResult:
     """Record the good decisions of the CSV at ``path`` (:func:`read_decisions_csv`) in the
-    journal of ``store``, as ``reviewer``; returns (recorded, bad lines).
+    journal of ``store`` (each line marked ``"source": "csv"``), under the locks an interactive
+    session takes: the reviewer lock of every name the good rows record for (``reviewer`` when
+    none), held for the whole apply, so a running session of one of those names refuses it; and,
+    row by row, the claim on its image: a row whose image another session holds right now is not
+    recorded (:attr:`ApplyResult.held`, the holder named; apply it again later).
 
     Raises:
         CurationError: the file, or the journal, cannot be used (a full disk: the decisions
-            recorded before it stay, fsync'd; the rest are not).
+            recorded before it stay, fsync'd; the rest are not); a reviewer of the CSV is
+            reviewing the store now (kind of :class:`~gkdata.curation.journal.JournalLockedError`,
+            the message names its pid and host; nothing recorded).
         ReviewUsageError: the CSV has no header.
     """
     good, bad = read_decisions_csv(path, reviewer, known, store=store)
+    names = sorted({g[3] for g in good})
+    held: list[str] = []
+    recorded = 0
     try:
-        with JournalWriter(store, reviewer=reviewer) as w:
-            for key, decision, reason, who in good:
-                w.record(key, decision, reason=reason, reviewer=who)
+        with JournalWriter(store, reviewer=names[0] if names else reviewer, also_as=names[1:]) as w:
+            for key, decision, reason, who, n in good:
+                claim = try_claim(store, key, who)
+                if claim is None:
+                    holder = claim_holder(store, key) or " (another review session)"
+                    held.append(
+                        f"{path}:{n}: sample {key!r} is held by{holder} right now; not recorded (apply again later)"
+                    )
+                    continue
+                with claim:
+                    w.record(key, decision, reason=reason, reviewer=who, source="csv")
+                recorded += 1
     except JournalError as exc:
         raise CurationError(str(exc)) from None
     except OSError as exc:
         raise CurationError(
             f"{store}: could not record the decisions in its journal ({exc.strerror or exc})"
         ) from None
-    return len(good), bad
+    return ApplyResult(recorded, bad, held)
 
 
 def queue_listing(queue: Sequence[Decision], store: str) -> dict[str, Any]:
@@ -344,8 +381,14 @@ def run_review(
         store = open_store(store_path)
     except StoreError as exc:
         raise CurationError(str(exc)) from None
-    if viewer == "save" and rrd is None:
+    if viewer == "save" and rrd is None:  # a companion of the store: never written through a link
         rrd = f"{store_path}.review.rrd"
+        if os.path.islink(rrd) or (os.path.lexists(rrd) and not os.path.isfile(rrd)):
+            store.close()
+            raise CurationError(
+                f"{rrd}: is a symbolic link or not a regular file; a companion file is never written "
+                "through a link (remove it, or give --rrd)"
+            )
     try:
         v = open_review_viewer(
             viewer,

@@ -2,10 +2,12 @@
 and how fast, how well they agree on the images two of them saw, and the images they disagree on.
 
 - decided / kept / rejected / skipped: each reviewer's decisions in force (undone ones left out);
-- images per minute: each reviewer's answers (keep, reject, skip) in the journal, in time order;
-  an answer is timed by the gap since the reviewer's previous one, gaps over ``idle_gap`` (5 min)
-  start a new sitting and the first answer of a sitting is untimed; the rate is the timed
-  answers over their summed gaps;
+- images per minute: each reviewer's answers (keep, reject, skip) typed in a session, in time
+  order; an answer is timed by the gap since the reviewer's previous one, gaps over ``idle_gap``
+  (5 min) start a new sitting and the first answer of a sitting is untimed; the rate is the timed
+  answers over their summed gaps. Decisions applied from a CSV (``review --apply``, journal lines
+  with ``"source": "csv"``) are no reviewer's pace: they are counted apart (``applied``) and left
+  out of the rate;
 - agreement: over the images with votes (keeps and rejects) of at least two reviewers, the first
   two votes of each image compared: the raw share that agree, and Cohen's kappa with rater A the
   one of the two whose name sorts first (categories keep / reject; chance agreement from the two
@@ -32,7 +34,7 @@ from .journal import JournalEntry, JournalState, journal_path, read_journal, set
 __all__ = ["STATS_FORMAT", "STATS_VERSION", "CONFLICT_RULE", "cohen_kappa", "review_stats", "stats_of"]
 
 STATS_FORMAT = "gkdata-review-stats"
-STATS_VERSION = "1.0"
+STATS_VERSION = "1.1"
 
 #: How a disagreement is settled (printed by --stats and stated in review --help).
 CONFLICT_RULE = (
@@ -68,7 +70,11 @@ def _time(text: str) -> _dt.datetime | None:
 
 def _rate(entries: Sequence[JournalEntry], idle_gap: float) -> tuple[float, float | None]:
     """(active minutes, answers per minute) of one reviewer's answers, as the module says."""
-    times = sorted(t for e in entries if e.decision in (*_VOTES, "skip") and (t := _time(e.time)) is not None)
+    times = sorted(
+        t
+        for e in entries
+        if e.decision in (*_VOTES, "skip") and e.source is None and (t := _time(e.time)) is not None
+    )
     gaps = [(b - a).total_seconds() for a, b in zip(times, times[1:])]
     timed = [g for g in gaps if g <= idle_gap]
     seconds = sum(timed)
@@ -91,6 +97,7 @@ def _reviewers(state: JournalState, idle_gap: float) -> list[dict[str, Any]]:
                 "rejected": rejected,
                 "skipped": sum(e.decision == "skip" for e in mine),
                 "undone": sum(e.decision == "undo" and e.reviewer == name for e in state.entries),
+                "applied": sum(e.source == "csv" and e.reviewer == name for e in state.entries),
                 "active_minutes": round(minutes, 3),
                 "images_per_minute": None if rate is None else round(rate, 3),
             }
