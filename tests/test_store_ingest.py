@@ -156,12 +156,13 @@ def test_existing_output_and_mismatched_resume(jac, tmp_path: Path) -> None:
     assert rep["codec"] == "gzip-4" and gkdata.open_store(out).h5.attrs["codec"] == "gzip-4"
     (tmp_path / "k.h5.partial").mkdir()
     (tmp_path / "k.h5.partial" / "job.json").write_text("{}")
-    with pytest.raises(IngestError, match="interrupted ingest"):
-        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5")))
     with pytest.raises(IngestError, match="different ingest job"):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5"), resume=True))
     with pytest.raises(IngestError, match="no jacquard samples"):
         ingest(IngestOptions("jacquard", str(tmp_path / "k.h5.partial"), str(tmp_path / "z.h5")))
+    # without --resume, the interrupted ingest's stage (no live holder) is removed and said (issue 25)
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5")))
+    assert "interrupted ingest" in rep["note"] and not (tmp_path / "k.h5.partial").exists()
 
 
 def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None:

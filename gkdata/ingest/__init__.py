@@ -321,7 +321,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
     keys = [r.key for r in refs]
     job = opts.job(keys)
     check_output(opts)
-    work, resumed, lock = prepare_output(opts, job)
+    stale: list[str] = []  # what an interrupted ingest left and this run removed
+    work, resumed, lock = prepare_output(opts, job, notes=stale)
     out = Path(opts.out)
     if opts.resume and out.exists() and not work.exists():
         done_store = open_store(out)
@@ -375,6 +376,8 @@ def ingest(opts: IngestOptions, *, progress: Callable[[str, int, int], None] | N
         )
         if damaged:
             report["damaged_shards"] = damaged
+        if stale:
+            report["note"] = "; ".join(stale)
         return report
     finally:
         if ahead is not None:

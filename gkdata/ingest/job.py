@@ -48,7 +48,13 @@ def check_output(opts: IngestOptions) -> None:
     check_replaceable(opts.out)
 
 
-def prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool, Any]:
+def prepare_output(
+    opts: IngestOptions, job: dict[str, Any], *, notes: list[str] | None = None
+) -> tuple[Path, bool, Any]:
+    """The job folder ``<out>.partial`` to write (made, or resumed with ``opts.resume``), whether
+    it is resumed, and its lock. The stage of an interrupted ingest (its lock free: the process that
+    held it is gone) is removed when not resuming, and a line saying so appended to ``notes``; one
+    that a running ingest holds is left alone (IngestError)."""
     out = Path(opts.out)
     work = out.with_name(out.name + ".partial")
     if not out.parent.exists():
@@ -59,13 +65,28 @@ def prepare_output(opts: IngestOptions, job: dict[str, Any]) -> tuple[Path, bool
     for trash in out.parent.glob(out.name + ".partial.done-*"):
         shutil.rmtree(trash, ignore_errors=True)  # left by a kill while cleaning up a finished run
     if work.exists() and not job_file.exists() and not any(work.glob("shard-*" + SUFFIX)):
+        held = _lock(work)  # a live ingest that has not recorded its job yet holds it: IngestError
+        if held is not None:
+            held.close()
         shutil.rmtree(work)  # killed before the job was recorded: nothing to keep
+        if notes is not None:
+            notes.append(f"removed {work}: the empty stage of an interrupted ingest")
     if work.exists():
         lock = _lock(work)
         if not opts.resume:
-            raise IngestError(
-                f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder"
-            )
+            if lock is None:  # no advisory locks here: a live ingest cannot be told from a dead one
+                raise IngestError(
+                    f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder"
+                )
+            shards = len(list(work.glob("shard-*" + SUFFIX)))
+            lock.close()
+            shutil.rmtree(work)
+            if notes is not None:
+                notes.append(
+                    f"removed {work}: the stage of an interrupted ingest ({shards} committed shards; "
+                    "--resume continues such a stage instead)"
+                )
+            return prepare_output(opts, job, notes=notes)
         try:
             old = json.loads(job_file.read_text())
         except (OSError, ValueError):
