@@ -156,7 +156,8 @@ def print_rows(title: str, rows: list[tuple[str, str]]) -> None:
 
 def pose_options(fn: Any) -> Any:
     """The options that turn pixel grasps into 6-DoF poses (``gknet pick`` and ``gknet predict``):
-    --camera, --extrinsics, --approach, --depth-offset (:mod:`gkdata.camera`, :mod:`gknet.pick.pose`)."""
+    --camera, --extrinsics, --approach, --depth-offset, and the units of the depth file,
+    --depth-scale (:mod:`gkdata.camera`, :mod:`gkdata.camera.depth`, :mod:`gknet.pick.pose`)."""
     for option in reversed(
         [
             click.option(
@@ -190,6 +191,15 @@ def pose_options(fn: Any) -> Any:
                 show_default=True,
                 type=float,
                 help="Metres added along the approach to the top surface between the fingers (positive = deeper).",
+            ),
+            click.option(
+                "--depth-scale",
+                default=None,
+                type=click.FloatRange(min=0, min_open=True),
+                help="Metres per stored unit of the --depth file (0.001: millimetres). Default: integer depth "
+                "(16-bit PNG, uint16 .npy) in millimetres, float depth in metres. A depth whose valid values "
+                "(1st to 99th percentile) fall outside 0.05 to 20 m in these units is refused (exit 2); the "
+                "JSON records the scale used (depth_scale).",
             ),
         ]
     ):

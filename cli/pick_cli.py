@@ -121,7 +121,8 @@ depth for the support plane).
     "depth_path",
     required=True,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="Top-down depth of the scene: float TIFF in metres, 16-bit PNG in mm, or .npy in metres; non-positive "
+    help="Top-down depth of the scene: float TIFF / .npy in metres, 16-bit PNG / integer .npy in mm (see "
+    "--depth-scale); non-positive "
     "values are invalid. Required.",
 )
 @click.option(
@@ -193,6 +194,7 @@ def pick(
     extrinsics_path: str | None,
     approach: str,
     depth_offset: float,
+    depth_scale: float | None,
     top: int,
     device: str,
     show_rows: int,
@@ -220,7 +222,7 @@ def pick(
         ],
     )
     guard_folder("gknet", "--save", save)
-    from gkdata.camera import CameraFileError
+    from gkdata.camera import CameraFileError, DepthScaleError
     from gknet.pick.choose import PickInputError, choose_grasp
     from gknet.pick.gripper import GripperFileError
 
@@ -240,8 +242,9 @@ def pick(
             extrinsics_path=extrinsics_path,
             approach=approach,
             depth_offset=depth_offset,
+            depth_scale=depth_scale,
         )
-    except (GripperFileError, CameraFileError) as exc:
+    except (GripperFileError, CameraFileError, DepthScaleError) as exc:
         _fail(str(exc), EXIT_USAGE)
     except PickInputError as exc:
         _fail(str(exc), EXIT_IO)

@@ -31,7 +31,8 @@ __all__ = ["predict_cmd", "COMMANDS"]
     "depth_path",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="Depth of the image: float TIFF in metres, 16-bit PNG in mm, or .npy in metres. Without it the "
+    help="Depth of the image: float TIFF / .npy in metres, 16-bit PNG / integer .npy in mm (see --depth-scale). "
+    "Without it the "
     "depth channel is blank and the network (trained on RG-D) does worse.",
 )
 @click.option(
@@ -62,6 +63,7 @@ def predict_cmd(
     extrinsics_path: str | None,
     approach: str,
     depth_offset: float,
+    depth_scale: float | None,
     save: str | None,
     as_json: bool,
 ) -> None:
@@ -69,7 +71,7 @@ def predict_cmd(
     checkpoint's evaluation height, score, and the left / right keypoints behind each; with
     --camera and --depth also each grasp's pose (position, rotation, quaternion (x, y, z, w),
     opening and jaw in metres; frames as in the README's "3-D grasp poses")."""
-    from gkdata.camera import CameraFileError
+    from gkdata.camera import CameraFileError, DepthScaleError
     from gknet.checkpoint import CheckpointError
     from gknet.device import DeviceError, resolve_device
     from gknet.predict import predict_image
@@ -111,8 +113,9 @@ def predict_cmd(
             extrinsics_path=extrinsics_path,
             approach=approach,
             depth_offset=depth_offset,
+            depth_scale=depth_scale,
         )
-    except CameraFileError as exc:
+    except (CameraFileError, DepthScaleError) as exc:
         fail("gknet", str(exc), EXIT_USAGE)
     except (CheckpointError, ValueError) as exc:
         fail("gknet", str(exc), EXIT_IO)

@@ -28,7 +28,6 @@ __all__ = [
     "save_prediction_recording",
     "load_model",
     "read_image",
-    "read_depth",
     "predict",
     "device_name",
     "time_inference",
@@ -70,31 +69,6 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     if img is None:
         raise ValueError(f"{path}: not a readable image")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def read_depth(path: str | os.PathLike[str], shape: tuple[int, int]) -> np.ndarray:
-    """A depth file as float32 metres, NaN invalid: a float TIFF / EXR in metres (Jacquard,
-    GG-CNN's Cornell ``d.tiff``), a 16-bit PNG in millimetres, or a ``.npy`` in metres.
-    Non-positive values become NaN. Raises ValueError naming the file, or when its size is not
-    the image's."""
-    p = Path(path)
-    if p.suffix == ".npy":
-        try:
-            d = np.load(p).astype(np.float32)
-        except Exception as exc:
-            raise ValueError(f"{p}: not a readable .npy depth ({exc})") from None
-    else:
-        raw = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise ValueError(f"{p}: not a readable depth image")
-        d = raw.astype(np.float32) / (1000.0 if raw.dtype == np.uint16 else 1.0)
-    if d.ndim != 2:
-        raise ValueError(f"{p}: depth must be one channel, got shape {d.shape}")
-    if d.shape != tuple(shape):
-        raise ValueError(f"{p}: depth is {d.shape[1]}x{d.shape[0]}, the image {shape[1]}x{shape[0]}")
-    d = d.copy()
-    d[~np.isfinite(d) | (d <= 0)] = np.nan
-    return d
 
 
 def _transform(ck: dict[str, Any]) -> Any:
@@ -251,6 +225,7 @@ def predict_image(
     extrinsics_path: str | None = None,
     approach: str = "camera",
     depth_offset: float = 0.0,
+    depth_scale: float | None = None,
 ) -> Prediction:
     """``gknet predict`` as one call: a checkpoint's grasps for an image file (:func:`predict`),
     and with ``camera_path`` (needs ``depth_path``) each grasp's 6-DoF pose
@@ -260,6 +235,7 @@ def predict_image(
         CameraFileError: the camera or extrinsics file (a usage error, as the gripper file);
         CheckpointError, ValueError: the checkpoint, the image, the depth (naming the file).
     """
+    from gkdata.camera.depth import read_depth
     from gknet.pick.pose import read_pose_setup
 
     if camera_path is not None and depth_path is None:
@@ -271,7 +247,8 @@ def predict_image(
     )
     model, ck = load_model(checkpoint, device)
     rgb = read_image(image)
-    depth = read_depth(depth_path, rgb.shape[:2]) if depth_path else None
+    dimg = read_depth(depth_path, rgb.shape[:2], scale=depth_scale) if depth_path else None
+    depth = None if dimg is None else dimg.metres
     if setup is not None:
         setup.check_image(rgb.shape[:2], f"{image}")
     res = predict(model, ck, rgb, depth, top=top, orientation_filter=orientation_filter, device=device)
@@ -280,6 +257,7 @@ def predict_image(
         "format_version": PREDICTION_FORMAT_VERSION,
         "image": image,
         "depth": depth_path,
+        "depth_scale": None if dimg is None else dimg.scale,
         "checkpoint": checkpoint,
         "image_size": [int(rgb.shape[1]), int(rgb.shape[0])],
         **res,

@@ -405,7 +405,7 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
 
     sup = doc["support"]
     assert sup["kind"] == "plane" and sup["inlier_share"] > 0.8
-    assert sup["model"] == "inverse_depth" and doc["format_version"] == "1.2"  # 1.2: poses with a camera
+    assert sup["model"] == "inverse_depth" and doc["format_version"] == "1.3"  # 1.2: poses with a camera
     plane = SupportPlane(sup["a"], sup["b"], sup["c"], model=sup["model"]).depth_map(depth.shape)
     table = jacquard_depth(np.zeros(depth.shape, np.float32))  # the synthetic table, tilted as the real one
     # exact up to the depth noise (a plane in depth was off by up to 2.3 mm); nearer at the bottom: 1/d grows
@@ -465,7 +465,7 @@ def test_pick_with_a_camera_adds_poses_to_valid_candidates(files: dict[str, Path
     res = run(["--candidates", files["pred"], "--depth", files["depth"], "--camera", cam, "--json"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
-    assert validate(doc, load_schema("pick")) == [] and doc["format_version"] == "1.2"
+    assert validate(doc, load_schema("pick")) == [] and doc["format_version"] == "1.3"
     assert doc["pose_setup"]["approach"] == "camera" and doc["pose_setup"]["camera"]["fx"] == 200.0
     for row in doc["candidates"]:
         assert (row["pose"] is not None) == row["valid"]

@@ -10,12 +10,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
-
 from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
 
-__all__ = ["CandidatesError", "read_candidates", "depth_shape"]
+__all__ = ["CandidatesError", "read_candidates"]
 
 
 class CandidatesError(ValueError):
@@ -92,16 +89,3 @@ def read_candidates(
             if not _is_number(s):
                 raise CandidatesError(f"{p}: scores[{i}]: expected a finite number, got {json.dumps(s)[:40]}")
     return [[float(x) for x in g] for g in grasps], None if scores is None else [float(s) for s in scores]
-
-
-def depth_shape(path: str) -> tuple[int, int]:
-    """(H, W) of a depth file, to read it with gknet.predict.read_depth when there is no --rgb."""
-    if path.endswith(".npy"):
-        try:
-            return tuple(np.load(path, mmap_mode="r").shape[:2])  # type: ignore[return-value]
-        except Exception as exc:  # noqa: BLE001 - any numpy failure is an unusable file
-            raise ValueError(f"{path}: not a readable .npy depth ({exc})") from None
-    raw = cv2.imread(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"{path}: not a readable depth image")
-    return tuple(raw.shape[:2])  # type: ignore[return-value]

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from gknet.pick.candidates import CandidatesError, depth_shape, read_candidates
+from gkdata.camera.depth import DepthScaleError, read_depth
+from gknet.pick.candidates import CandidatesError, read_candidates
 from gknet.pick.gripper import read_gripper
 from gknet.pick.pose import GraspPoses, PoseSetup, read_pose_setup
 from gknet.pick.scoring import GraspScores, GripperModel, ScoreWeights, fit_support_plane, score_grasps
@@ -18,9 +19,8 @@ from gknet.pick.scoring import GraspScores, GripperModel, ScoreWeights, fit_supp
 __all__ = ["PICK_FORMAT", "PICK_FORMAT_VERSION", "PickInputError", "Pick", "choose_grasp"]
 
 PICK_FORMAT = "gknet-pick"
-PICK_FORMAT_VERSION = (
-    "1.2"  # 1.1: the plane support says its model; 1.2: poses with a camera (pose, pose_setup)
-)
+#: 1.1: the plane support says its model; 1.2: poses with a camera (pose, pose_setup); 1.3: depth_scale
+PICK_FORMAT_VERSION = "1.3"
 
 
 class PickInputError(ValueError):
@@ -143,18 +143,20 @@ def _chosen(sc: GraspScores, first_row: dict[str, Any] | None) -> dict[str, Any]
 
 
 def _read_inputs(
-    rgb_path: str | None, depth_path: str, setup: PoseSetup | None
-) -> tuple[np.ndarray | None, np.ndarray]:
-    from gknet.predict import read_depth, read_image
+    rgb_path: str | None, depth_path: str, setup: PoseSetup | None, depth_scale: float | None = None
+) -> tuple[np.ndarray | None, np.ndarray, float]:
+    from gknet.predict import read_image
 
     try:
         rgb = read_image(rgb_path) if rgb_path else None
-        depth = read_depth(depth_path, rgb.shape[:2] if rgb is not None else depth_shape(depth_path))
+        dimg = read_depth(depth_path, rgb.shape[:2] if rgb is not None else None, scale=depth_scale)
         if setup is not None:
-            setup.check_image(depth.shape, depth_path)
+            setup.check_image(dimg.metres.shape, depth_path)
+    except DepthScaleError:
+        raise
     except ValueError as exc:
         raise PickInputError(str(exc)) from None
-    return rgb, depth
+    return rgb, dimg.metres, dimg.scale
 
 
 def choose_grasp(
@@ -173,6 +175,7 @@ def choose_grasp(
     extrinsics_path: str | None = None,
     approach: str = "camera",
     depth_offset: float = 0.0,
+    depth_scale: float | None = None,
 ) -> Pick:
     """Score and rank candidate grasps on a depth image and choose the one to execute.
 
@@ -191,6 +194,7 @@ def choose_grasp(
 
     Raises:
         GripperFileError, CameraFileError: the gripper / camera files (usage errors);
+        DepthScaleError: a depth implausible in the units given (``depth_scale``, a usage error);
         PickInputError: any other input.
     """
     t0 = time.perf_counter()
@@ -206,7 +210,7 @@ def choose_grasp(
     )
     fx = None if setup is None else setup.camera.fx
     gripper = read_gripper(gripper_path, camera_fx=fx) if gripper_path else GripperModel()
-    rgb, depth = _read_inputs(rgb_path, depth_path, setup)
+    rgb, depth, used_scale = _read_inputs(rgb_path, depth_path, setup, depth_scale)
     h, w = depth.shape
     grasps_l, net_scores, file_index = _candidates(checkpoint, candidates_path, rgb, depth, top, device)
     with np.errstate(over="ignore"):  # a width beyond float32 is inf: scored as not finite
@@ -228,6 +232,7 @@ def choose_grasp(
         "source": {"checkpoint": checkpoint, "candidates": candidates_path},
         "rgb": rgb_path,
         "depth": depth_path,
+        "depth_scale": used_scale,
         "image_size": [int(w), int(h)],
         "gripper": gripper.as_dict(),
         "support": support_doc,
