@@ -39,7 +39,7 @@ _fail = partial(fail, "gknet")
     "config_path",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="JSON or TOML file of training settings over the recipe's (as gknet train --config).",
+    help="JSON or TOML file of training settings over the recipe's (as gknet train --config; at most 1 MB).",
 )
 @click.option(
     "--arch",

@@ -35,7 +35,8 @@ _device = partial(device_or_exit, "gknet")
     "config_path",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="JSON or TOML file of settings (the names of gknet.train.TrainConfig); options given here override it.",
+    help="JSON or TOML file of settings (the names of gknet.train.TrainConfig; at most 1 MB); options given here "
+    "override it.",
 )
 @click.option(
     "--arch",

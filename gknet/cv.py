@@ -47,8 +47,9 @@ class CVError(ValueError):
     another cross-validation, bad settings)."""
 
 
-def _check_store(store: str, folds: int, mode: str) -> int:
-    """The number of samples; refuses object-wise folds over samples without object ids."""
+def _check_store(store: str, folds: int, mode: str) -> tuple[int, str]:
+    """(the number of samples, the store's source); refuses object-wise folds over samples
+    without object ids."""
     from gkdata.store import open_store
 
     if folds < 2:
@@ -58,6 +59,7 @@ def _check_store(store: str, folds: int, mode: str) -> int:
     s = open_store(store)
     try:
         keys = list(s.keys)
+        source = str(s.source)
         objects = [s.object_id(k) for k in keys]
         lacking = [k for k, o in zip(keys, objects) if o is None]
     finally:
@@ -81,28 +83,54 @@ def _check_store(store: str, folds: int, mode: str) -> int:
                 + (f", {len(set(o for _, o in objs))} objects" if mode == "object" else "")
                 + "); use fewer folds or a larger store"
             )
-    return len(keys)
+    return len(keys), source
 
 
-def _fold_config(base: dict[str, Any], store: str, folds: int, fold: int, mode: str, out: Path) -> Any:
+def _fold_config(
+    base: dict[str, Any],
+    store: str,
+    folds: int,
+    fold: int,
+    mode: str,
+    out: Path,
+    *,
+    source: str,
+    user_steps: bool,
+) -> Any:
+    """The checked config of one fold; CVError for a setting that cannot be used (exit 2), with
+    the bounds that need the store's preset (``num_classes``; ``lr_steps`` inside the epochs when
+    the user gave them, ``user_steps``)."""
     from gknet.train import TrainConfig
+    from gknet.training.config import check_schedule
 
     known = {f.name for f in fields(TrainConfig)}
-    cfg = TrainConfig(**{k: v for k, v in base.items() if k in known})
-    cfg.store, cfg.out = store, str(out / f"fold-{fold}")
-    cfg.folds, cfg.fold, cfg.fold_mode = folds, fold, mode
-    cfg.image_wise_split = mode == "image" or cfg.image_wise_split
-    cfg.check()
+    try:
+        cfg = TrainConfig(**{k: v for k, v in base.items() if k in known})
+        cfg.store, cfg.out = store, str(out / f"fold-{fold}")
+        cfg.folds, cfg.fold, cfg.fold_mode = folds, fold, mode
+        cfg.image_wise_split = mode == "image" or cfg.image_wise_split
+        cfg.check()
+        cfg.resolved(source)
+        if user_steps:
+            check_schedule(cfg, source)
+    except (TypeError, ValueError) as exc:
+        raise CVError(str(exc)) from None
     return cfg
 
 
 def _read_previous(path: Path, identity: dict[str, Any]) -> list[dict[str, Any]]:
     """The finished folds of an earlier ``cv.json`` of the same cross-validation."""
-    import json
+    from gkdata.inputs import read_json
 
     if not path.exists():
         return []
-    doc = json.loads(path.read_text())
+    doc = read_json(path, what="cross-validation file")  # InputError (a ValueError) names the file
+    from gkdata.schemas import load_schema, validate
+
+    errors = validate(doc, load_schema("cv"))
+    if errors:
+        first = errors[0] if len(errors[0]) <= 160 else errors[0][:157] + "..."
+        raise CVError(f"{path}: not a valid cv.json ({first}); repair it or choose another --out")
     theirs = {k: doc.get(k) for k in _IDENTITY}
     if theirs != identity:
         diff = ", ".join(
@@ -189,16 +217,20 @@ def run_cv(
     from gknet.training.recipes import compose_settings
 
     store, out_dir = os.fspath(store), Path(out)
-    n = _check_store(store, folds, mode)
+    n, source = _check_store(store, folds, mode)
     base = compose_settings(recipe=recipe, command_line=dict(settings or {}))
     identity = {"store": store, "folds": folds, "mode": mode, "recipe": base["recipe"]}
+    user_steps = "lr_steps" in (settings or {})
+    _fold_config(
+        base, store, folds, 0, mode, out_dir, source=source, user_steps=user_steps
+    )  # before any work
     path = out_dir / "cv.json"
     done = {int(r["fold"]): r for r in _read_previous(path, identity)}
     out_dir.mkdir(parents=True, exist_ok=True)
     say(f"cross-validation: {folds} {mode}-wise folds of {n} samples of {store} into {out_dir}")
     doc: dict[str, Any] = {}
     for fold in range(folds):
-        cfg = _fold_config(base, store, folds, fold, mode, out_dir)
+        cfg = _fold_config(base, store, folds, fold, mode, out_dir, source=source, user_steps=user_steps)
         if fold in done:
             say(f"fold {fold}: done before (top-1 {100 * done[fold]['top1']:.1f} %), not redone")
         else:

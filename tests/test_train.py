@@ -330,7 +330,7 @@ def test_predict_errors_name_the_file(trained: Path, tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_two_process_gloo_training_splits_the_data_and_rank0_writes(store: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"train_split": "all", "val_split": "all", "lr_steps": [5]}))
+    cfg.write_text(json.dumps({"train_split": "all", "val_split": "all", "lr_steps": [1]}))
     cmd = [
         sys.executable,
         "-m",

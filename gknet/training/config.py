@@ -13,8 +13,21 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TrainConfig", "TrainingError", "PRESET_DEFAULTS", "load_config", "fold_keys"]
+from gkdata.presets import DATASET_PRESETS, preset_name_for_source
 
+__all__ = [
+    "CONFIG_CAP",
+    "TrainConfig",
+    "TrainingError",
+    "PRESET_DEFAULTS",
+    "check_schedule",
+    "load_config",
+    "fold_keys",
+]
+
+
+#: the size cap of a ``--config`` file or a recipe file, bytes (a real one is under 2 KB)
+CONFIG_CAP = 1 * 2**20
 
 #: where a setting that overrides a recipe's came from (``TrainConfig.overrides``)
 OVERRIDE_SOURCES = ("command line", "config file")
@@ -27,10 +40,17 @@ class TrainingError(Exception):
 #: Per preset, the defaults of the settings left unset (None). Schedules: the paper, "Deep Network
 #: Architecture and Training": Cornell 20 epochs, lr / 10 at epochs 10 and 15; AJD 30 epochs, / 10
 #: at 20 and 25. Sizes and classes: the paper's "Cornell Dataset" / "Jacquard Dataset" sections;
-#: max grasps: the release's (32 Cornell, 128 AJD).
+#: max grasps: the release's (32 Cornell, 128 AJD). Classes and input size: gkdata.presets (one table).
 PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
-    "cornell": {"num_classes": 18, "input_size": 256, "max_grasps": 32, "epochs": 20, "lr_steps": [10, 15]},
-    "ajd": {"num_classes": 36, "input_size": 512, "max_grasps": 128, "epochs": 30, "lr_steps": [20, 25]},
+    name: {
+        "num_classes": DATASET_PRESETS[name].num_classes,
+        "input_size": DATASET_PRESETS[name].input_size,
+        **d,
+    }
+    for name, d in {
+        "cornell": {"max_grasps": 32, "epochs": 20, "lr_steps": [10, 15]},
+        "ajd": {"max_grasps": 128, "epochs": 30, "lr_steps": [20, 25]},
+    }.items()
 }
 
 
@@ -93,10 +113,16 @@ class TrainConfig:
 
     def resolved(self, source: str) -> TrainConfig:
         """A copy with the preset and its defaults filled in from the store's ``source``."""
-        preset = self.preset or ("cornell" if source == "cornell" else "ajd")
+        preset = self.preset or preset_name_for_source(source)
         if preset not in PRESET_DEFAULTS:
             raise ValueError(f"preset must be cornell or ajd, got {preset!r}")
         d = PRESET_DEFAULTS[preset]
+        if self.num_classes is not None and self.num_classes != d["num_classes"]:
+            raise ValueError(
+                f"num_classes {self.num_classes} does not fit the {preset} preset (the store's, or the one "
+                f"asked), whose decoder takes {d['num_classes']} orientation classes; give "
+                f"{d['num_classes']} or leave it unset"
+            )
         return replace(
             self,
             preset=preset,
@@ -124,6 +150,17 @@ class TrainConfig:
         steps = self.lr_steps or []
         if any(s < 1 for s in steps) or sorted(steps) != list(steps):
             raise ValueError(f"lr steps must be increasing epochs >= 1, got {self.lr_steps}")
+        if self.preset is not None and self.preset not in PRESET_DEFAULTS:
+            raise ValueError(f"preset must be cornell or ajd, got {self.preset!r}")
+        if self.num_classes is not None:
+            allowed = {p: d["num_classes"] for p, d in PRESET_DEFAULTS.items()}
+            want = [allowed[self.preset]] if self.preset else sorted(set(allowed.values()))
+            if self.num_classes not in want:
+                names = ", ".join(f"{n} ({p})" for p, n in allowed.items())
+                raise ValueError(
+                    f"num_classes must be the preset's orientation class count, {names}: the decoder's "
+                    f"thresholds are the paper's for these; got {self.num_classes}"
+                )
         for name in ("train_split", "val_split"):
             if getattr(self, name) not in ("train", "val", "test", "all"):
                 raise ValueError(f"{name} must be train, val, test or all, got {getattr(self, name)!r}")
@@ -208,8 +245,10 @@ def _check_types(data: dict[str, Any], where: str) -> None:
             ok = all(isinstance(x, elem) and not isinstance(x, bool) for x in v)
         if not ok:
             hint = " (null: the preset's)" if f.name in _PRESET_FIELDS else ""
+            from gkdata.inputs import excerpt
+
             raise ValueError(
-                f"{where}: setting {f.name!r} must be {f.type}{hint}, got {type(v).__name__} {v!r}"
+                f"{where}: setting {f.name!r} must be {f.type}{hint}, got {type(v).__name__} {excerpt(v)}"
             )
 
 
@@ -229,15 +268,35 @@ def fold_keys(cfg: TrainConfig | dict[str, Any], part: str) -> list[str]:
     return kfold_keys(objs, int(c["folds"]), int(c["fold"]), object_wise=c["fold_mode"] == "object")[part]
 
 
+def check_schedule(cfg: TrainConfig, source: str) -> None:
+    """Refuse ``lr_steps`` outside the epochs: every drop must come after an epoch of the run,
+    ``1 <= step <= epochs`` (the epochs given, else the preset's for the store's ``source``).
+
+    Called for lr steps the user gives (``--lr-steps``, a ``--config`` file); a recipe's or the
+    preset's own steps belong to that protocol's epochs.
+
+    Raises:
+        ValueError: naming the steps and the epochs.
+    """
+    r = cfg.resolved(source)
+    epochs = int(r.epochs or 0)
+    outside = [s for s in (cfg.lr_steps or []) if not 1 <= s <= epochs]
+    if outside:
+        raise ValueError(
+            f"lr_steps {cfg.lr_steps} must lie inside the {epochs} epochs (each from 1 to {epochs}); "
+            f"{'step' if len(outside) == 1 else 'steps'} {', '.join(map(str, outside))} would never be reached"
+        )
+
+
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """A config file (JSON, or TOML by its ``.toml`` suffix) -> a dict of :class:`TrainConfig` fields.
+    """A config file (JSON, or TOML by its ``.toml`` suffix) -> a dict of :class:`TrainConfig` fields,
+    read through :func:`gkdata.inputs.read_text` (at most ``CONFIG_CAP`` bytes, a regular file).
 
     Raises ValueError naming the file and the unknown key or bad value."""
+    from gkdata.inputs import read_text
+
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read the config ({exc.strerror or exc})") from None
+    text = read_text(p, CONFIG_CAP, what="config file")  # InputError is a ValueError naming the file
     try:
         if p.suffix == ".toml":
             import tomllib

@@ -18,7 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .config import TrainConfig, _check_types, load_config
+from .config import CONFIG_CAP, TrainConfig, _check_types, check_schedule, load_config
 
 __all__ = ["Recipe", "RECIPES", "load_recipe", "compose_settings", "build_config", "RecipeError"]
 
@@ -52,8 +52,13 @@ def _recipe_text(name: str) -> tuple[str, str]:
         ref = resources.files("gknet") / "recipes" / f"{name}.json"
         return ref.read_text(), str(ref)
     p = Path(name)
-    if p.suffix == ".json" and p.is_file():
-        return p.read_text(), str(p)
+    if p.suffix == ".json" and p.exists():
+        from gkdata.inputs import InputError, read_text
+
+        try:
+            return read_text(p, CONFIG_CAP, what="recipe file"), str(p)
+        except InputError as exc:
+            raise RecipeError(str(exc)) from None
     raise RecipeError(
         f"unknown recipe {name!r}; the recipes are {', '.join(RECIPES)} (or a recipe .json file)"
     )
@@ -71,11 +76,14 @@ def load_recipe(name: str) -> Recipe:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise RecipeError(f"{where}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise RecipeError(f"{where}: the recipe nests too deeply to read") from None
     from gkdata.schemas import load_schema, validate
 
     errors = validate(doc, load_schema("recipe"))
     if errors:
-        raise RecipeError(f"{where}: not a valid recipe: {errors[0]}")
+        first = errors[0] if len(errors[0]) <= 200 else errors[0][:197] + "..."
+        raise RecipeError(f"{where}: not a valid recipe: {first}")
     names = {f.name for f in fields(TrainConfig)}
     settings = doc["settings"]
     for k in settings:
@@ -151,4 +159,23 @@ def build_config(
     except TypeError as exc:
         raise ValueError(str(exc)) from exc
     cfg.check()
+    source = _source_or_none(store)
+    if source is not None:  # the bounds that need the store's preset (an unreadable store: train says so)
+        cfg.resolved(source)  # num_classes must be the preset's
+        if "lr_steps" in file_settings or (command_line or {}).get("lr_steps") is not None:
+            check_schedule(cfg, source)
     return cfg
+
+
+def _source_or_none(store: str) -> str | None:
+    """The store's source (cornell, jacquard...), or None when it cannot be opened."""
+    from gkdata.store import StoreError, open_store
+
+    try:
+        s = open_store(store)
+    except (StoreError, OSError, ValueError):
+        return None
+    try:
+        return str(s.source)
+    finally:
+        s.close()
