@@ -110,6 +110,26 @@ def _open_checked(path: PathLike, *, follow_links: bool) -> int:
     return fd
 
 
+def _read_upto(f: IO[bytes], n: int) -> bytes:
+    """At most ``n`` bytes of ``f``, reserving memory for what is there: ``f.read(n)`` itself reserves
+    ``n`` bytes first (a 256 MB cap cost 256 MB per 1 KB file). A regular file is read at its size
+    (plus one byte, to see it grew); a pipe in 1 MB pieces."""
+    st = os.fstat(f.fileno())
+    if stat.S_ISREG(st.st_mode):
+        data = f.read(min(n, st.st_size + 1))
+        if len(data) < min(n, st.st_size + 1) or len(data) >= n:
+            return data
+        return data + f.read(n - len(data))  # it grew since fstat
+    parts, got = [], 0
+    while got < n:
+        chunk = f.read(min(n - got, 1 << 20))
+        if not chunk:
+            break
+        parts.append(chunk)
+        got += len(chunk)
+    return b"".join(parts)
+
+
 def read_capped(
     source: PathLike | IO[bytes],
     cap: int,
@@ -128,7 +148,7 @@ def read_capped(
     if isinstance(source, (str, os.PathLike)):
         fd = _open_checked(source, follow_links=follow_links)
         with os.fdopen(fd, "rb") as f:
-            data = f.read(cap + 1)
+            data = _read_upto(f, cap + 1)
         name = name or str(source)
     else:
         data = source.read(cap + 1)
