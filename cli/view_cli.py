@@ -28,10 +28,10 @@ _open_store = partial(open_store_or_exit, "gkdata")
 @click.argument("store", type=click.Path(exists=True, dir_okay=False, path_type=str))
 @click.option(
     "--classes",
-    default=36,
-    show_default=True,
+    default=None,
     type=click.IntRange(1, 360),
-    help="Orientation classes C (18 for Cornell, 36 for Jacquard / AJD).",
+    help="Orientation classes C. Default: the store's dataset preset, as gknet eval and train pick it: "
+    "18 for a Cornell store, 36 for Jacquard / AJD.",
 )
 @click.option(
     "--stride",
@@ -42,10 +42,10 @@ _open_store = partial(open_store_or_exit, "gkdata")
 )
 @click.option(
     "--input-size",
-    default=512,
-    show_default=True,
+    default=None,
     type=click.IntRange(16, 4096),
-    help="Square network input; each image is letterboxed to it through one affine (stored per sample).",
+    help="Side of the square network input, pixels; each image is letterboxed to it through one affine "
+    "(stored per sample). Default: the store's dataset preset: 256 for Cornell, 512 for Jacquard / AJD.",
 )
 @click.option(
     "--radius",
@@ -55,7 +55,9 @@ _open_store = partial(open_store_or_exit, "gkdata")
     "pixels), legacy (GKNet's released code: CenterNet's formula, height fixed at 20 px), or fixed:N.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
-def render_gt(store: str, classes: int, stride: int, input_size: int, radius: str, as_json: bool) -> None:
+def render_gt(
+    store: str, classes: int | None, stride: int, input_size: int | None, radius: str, as_json: bool
+) -> None:
     """Render keypoint ground truth for every sample into STORE (/derived/targets).
 
     Collision-free mapping (first grasp in stored order wins, CONVENTIONS.md); a grasp that repeats
@@ -64,14 +66,19 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     kept in compact form (kept grasps' classes, peak indices, offsets, radii) with the settings
     that made them; heatmaps are re-drawn from them on demand. The store is rewritten atomically.
     """
-    from gkdata.render import RenderSettings, render_store
+    from gkdata.presets import preset_name_for_source
+    from gkdata.render import render_store, settings_for_source
     from gkdata.store import StoreError, write_derived
 
-    try:
-        settings = RenderSettings((input_size, input_size), classes, stride, radius)
-    except ValueError as exc:
-        _fail(str(exc), EXIT_USAGE)
     s = _open_store(store)
+    try:
+        settings = settings_for_source(
+            s.source, num_classes=classes, input_size=input_size, stride=stride, radius=radius
+        )
+    except ValueError as exc:
+        s.close()
+        _fail(str(exc), EXIT_USAGE)
+    preset = preset_name_for_source(s.source)
     import time
 
     t0 = time.perf_counter()
@@ -88,7 +95,11 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
     except (OSError, StoreError) as exc:  # a full disk, a read-only folder: the store is left as it was
         _fail(f"{store}: could not write the targets: {exc}", EXIT_IO)
     summary = dict(
-        attrs["summary"], settings=attrs["settings"], seconds=round(time.perf_counter() - t0, 3), store=store
+        attrs["summary"],
+        settings=attrs["settings"],
+        preset=preset,
+        seconds=round(time.perf_counter() - t0, 3),
+        store=store,
     )
     if as_json:
         print_json(summary)
@@ -108,7 +119,12 @@ def render_gt(store: str, classes: int, stride: int, input_size: int, radius: st
         ),
         ("dropped outside the map", str(summary["dropped_outside"])),
         ("kept per image", f"min {kp['min']}, mean {kp['mean']:.1f}, max {kp['max']}"),
-        ("settings", f"{classes} classes, stride {stride}, input {input_size}, radius {radius}"),
+        (
+            "settings",
+            f"{settings.num_classes} classes, stride {settings.stride}, input {settings.input_size[0]}, "
+            f"radius {radius}"
+            + ("" if classes and input_size else f" (unset ones from the {preset} preset)"),
+        ),
         ("time", f"{summary['seconds']:.1f} s"),
     ]
     print_rows(f"render-gt {store}", rows)

@@ -630,7 +630,30 @@ def targets_from_compact(arrays: dict[str, np.ndarray], attrs: dict[str, Any], k
     )
 
 
-__all__ += ["render_store", "targets_from_compact", "COMPACT_FIELDS", "stored_targets"]
+__all__ += ["render_store", "targets_from_compact", "COMPACT_FIELDS", "stored_targets", "settings_for_source"]
+
+
+def settings_for_source(
+    source: str,
+    *,
+    num_classes: int | None = None,
+    input_size: int | None = None,
+    stride: int | None = None,
+    radius: str = "corrected",
+) -> RenderSettings:
+    """:class:`RenderSettings` for a store whose source is ``source``: what is not given comes from
+    its dataset preset (:func:`gkdata.presets.preset_for_source`: Cornell 18 classes, 256 px;
+    Jacquard / AJD 36 classes, 512 px; stride 4), as ``gknet eval --oracle`` and ``gknet train``
+    choose them. ``input_size`` is the side of the square input, pixels.
+
+    Raises:
+        ValueError: settings that do not make a rendering (:class:`RenderSettings`).
+    """
+    from gkdata.presets import preset_for_source
+
+    p = preset_for_source(source)
+    size = input_size or p.input_size
+    return RenderSettings((size, size), num_classes or p.num_classes, stride or p.stride, radius)
 
 
 def stored_targets(store: Any, key: str) -> tuple[Targets, np.ndarray]:

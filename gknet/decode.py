@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from gkdata.presets import DATASET_PRESETS
+
 __all__ = ["DecodeParams", "Decoded", "PRESETS", "decode"]
 
 
@@ -49,9 +51,15 @@ class DecodeParams:
     min_keypoint_score: float = 0.1
 
 
+#: Thresholds per preset; classes and stride from the one dataset table, :data:`gkdata.presets.DATASET_PRESETS`.
 PRESETS: dict[str, DecodeParams] = {
-    "cornell": DecodeParams(num_classes=18, rho_embed=1.0, rho_center=0.05, tau_orient=0.24),
-    "ajd": DecodeParams(num_classes=36, rho_embed=0.65, rho_center=0.15, tau_orient=0.1745),
+    name: DecodeParams(
+        num_classes=DATASET_PRESETS[name].num_classes, stride=DATASET_PRESETS[name].stride, **thresholds
+    )
+    for name, thresholds in {
+        "cornell": {"rho_embed": 1.0, "rho_center": 0.05, "tau_orient": 0.24},
+        "ajd": {"rho_embed": 0.65, "rho_center": 0.15, "tau_orient": 0.1745},
+    }.items()
 }
 
 

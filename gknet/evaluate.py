@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from gkdata.geometry import affine_grasps, grasp_correct, invert_affine, letterbox_matrix
+from gkdata.presets import DATASET_PRESETS, preset_name_for_source
 from gkdata.render import RenderSettings, render_targets
 from gkdata.splits import split_of
 from gkdata.store import StoreError
@@ -29,7 +30,7 @@ from gknet.oracle import oracle_outputs
 
 __all__ = ["NO_GRASPS", "evaluate_oracle", "evaluate_model", "mean_height", "score_predictions"]
 
-DEFAULT_INPUT = {"cornell": 256, "ajd": 512}
+DEFAULT_INPUT = {name: p.input_size for name, p in DATASET_PRESETS.items()}
 
 #: the reason an image without ground-truth grasps is left out of the oracle's ceiling
 NO_GRASPS = "no ground-truth grasps"
@@ -152,7 +153,7 @@ def evaluate_oracle(
     ``collision_drop_rate`` is ``dropped_collision / distinct_grasps``."""
     t0 = time.perf_counter()
     if preset is None:
-        preset = "cornell" if store.source == "cornell" else "ajd"
+        preset = preset_name_for_source(store.source)
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
     params = replace(PRESETS[preset], orientation_filter=orientation_filter)
