@@ -307,3 +307,21 @@ def test_gknet_coco_lists_distinct_positions_first(tmp_path: Path) -> None:
         and "60 of the 60 distinct positions in those images fit" in n
         for n in rep["notes"]
     ), rep["notes"]
+
+
+def test_read_gknet_coco_reads_its_annotations_under_a_cap(store: Path, tmp_path: Path) -> None:
+    from gkdata.export import read_gknet_coco
+
+    out = tmp_path / "C"
+    rep = export(ExportOptions(str(store), str(out), "gknet-coco"))
+    split = next(s for s, n in rep["splits"].items() if n)
+    ann = out / split / f"instances_grasps_{split}2018_filter.json"
+    assert [i.key for i in read_gknet_coco(out)] == [f"0_{OBJ}"]
+    ann.unlink()
+    ann.symlink_to("/dev/zero")
+    with pytest.raises(ExportError, match="is a device or socket, not a regular file"):
+        list(read_gknet_coco(out))
+    ann.unlink()
+    ann.write_text('{"annotations": 5}')
+    with pytest.raises(ExportError, match="not a gknet-coco annotation file"):
+        list(read_gknet_coco(out))

@@ -47,6 +47,8 @@ def inside_extent(matrix: npt.ArrayLike, src_hw: tuple[int, int], size: tuple[in
         sy = inv[1, 1] * ys + inv[1, 2]
         okx = (sx >= -0.5 - eps) & (sx <= w - 0.5 + eps)
         oky = (sy >= -0.5 - eps) & (sy <= h - 0.5 + eps)
+        if okx.all() and oky.all():
+            return np.ones((len(ys), len(xs)), bool)
         return oky[:, None] & okx[None, :]
     gx, gy = np.meshgrid(xs, ys)
     sx = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
@@ -59,7 +61,9 @@ def _warp(img: np.ndarray, m: np.ndarray, size: tuple[int, int], flags: int) -> 
     centre inside the extent but past the last centre, ``511.5`` of a 512 px image upscaled 2x,
     never blends with a zero border), and whose output pixels outside the extent are 0."""
     out = cv2.warpAffine(img, m, (int(size[0]), int(size[1])), flags=flags, borderMode=cv2.BORDER_REPLICATE)
-    out[~inside_extent(m, img.shape[:2], size)] = 0
+    inside = inside_extent(m, img.shape[:2], size)
+    if not inside.all():  # a letterbox's padding (none for a square image scaled to a square)
+        out[~inside] = 0
     return out
 
 

@@ -31,7 +31,6 @@ their distinct positions fit in it.
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 from collections.abc import Iterator
@@ -59,6 +58,9 @@ __all__ = [
 
 NUM_CLASSES = 36  #: the release's JAC_COCO_36
 MAX_OBJS = 128  #: annotations per image its loader takes
+#: the largest annotation file read_gknet_coco reads: the AJD's ~1.1 million grasps are ~170 MB
+#: of COCO JSON in one split, more than the generic JSON cap
+ANNOTATION_CAP = 1 << 30
 
 
 def category_of(theta: np.ndarray) -> np.ndarray:
@@ -238,19 +240,23 @@ def read_gknet_coco(root: str | Path) -> Iterator[CocoImage]:
     """The images of a gknet-coco export (``DIR``), split by split, with their grasps parsed back
     from the ``_filter.json`` annotations (``cx = x_min + w / 2``, ``cy = y_min + h / 2``, theta
     = radians(angle), folded). ExportError naming the file and field for a malformed document."""
+    from gkdata.inputs import InputError, excerpt, read_json
+
     root = Path(root)
     splits = sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
     for split in splits:
         ann_path = root / split / f"instances_grasps_{split}2018_filter.json"
         try:
-            doc = json.loads(ann_path.read_text())
+            doc = read_json(ann_path, ANNOTATION_CAP, what="gknet-coco annotation file")
             by_image: dict[int, list[list[float]]] = {}
             for a in doc["annotations"]:
                 by_image.setdefault(int(a["image_id"]), []).append([float(v) for v in a["bbox"]])
             images = doc["images"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except InputError as exc:  # over the cap, not a file, not JSON: the reader's message
+            raise ExportError(str(exc)) from None
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ExportError(
-                f"{ann_path}: not a gknet-coco annotation file ({type(exc).__name__}: {exc})"
+                f"{ann_path}: not a gknet-coco annotation file ({type(exc).__name__}: {excerpt(str(exc))})"
             ) from None
         for im in images:
             boxes = np.asarray(by_image.get(int(im["id"]), []), np.float64).reshape(-1, 5)
