@@ -446,3 +446,26 @@ def test_numbers_typed_as_text_by_yaml_are_read(tmp_path: Path) -> None:
     assert (cam.fx, cam.fy, cam.cx, cam.width) == (580.0, 581.0, 319.5, 640)
     ext = "translation: [1e-3, 0, 2E-1]\nrotation: [0, 0, 0, 1]\n"
     assert np.allclose(read_extrinsics(write(tmp_path, "t.yaml", ext))[:3, 3], [0.001, 0, 0.2])
+
+
+def test_binned_or_roi_camera_info_and_non_unit_quaternions_are_refused(tmp_path: Path) -> None:
+    """More of the same kind: intrinsics that describe another image than the depth's, and a
+    quaternion typo that normalising would have turned into another rotation (hand: [0, 0, 7.071,
+    0.7071] normalised is a turn of 2 atan(10) = 168.6 deg about z, not the 90 deg meant)."""
+    binned = MESSAGE_YAML.replace("binning_x: 0", "binning_x: 2")
+    with pytest.raises(CameraFileError, match="binning_x = 2: a binned image is not supported"):
+        read_camera(write(tmp_path, "b.yaml", binned))
+    roi = MESSAGE_YAML.replace(
+        "roi: {x_offset: 0, y_offset: 0, height: 0, width: 0",
+        "roi: {x_offset: 8, y_offset: 0, height: 240, width: 320",
+    )
+    with pytest.raises(CameraFileError, match="a region of interest is not supported"):
+        read_camera(write(tmp_path, "r.yaml", roi))
+    typo = "translation: [0, 0, 1]\nrotation: [0, 0, 7.071, 0.7071]\n"
+    with pytest.raises(CameraFileError, match=r"not a unit quaternion \(\|q\| = 7.106"):
+        read_extrinsics(write(tmp_path, "q.yaml", typo))
+    # rounding in a file (4 decimals) is within tf2's tolerance
+    t = read_extrinsics(
+        write(tmp_path, "q2.yaml", "translation: [0, 0, 1]\nrotation: [0, 0, 0.7071, 0.7071]\n")
+    )
+    assert np.allclose(t[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-4)

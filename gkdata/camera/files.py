@@ -22,7 +22,8 @@ Intrinsics, either form (chosen by the keys present):
 Extrinsics ``T_base_camera`` (a camera-frame point ``p`` is at ``T @ [p, 1]`` in the robot base
 frame): a 4x4 list of rows, or a mapping with ``T_base_camera`` (4x4 rows or 16 numbers row-major),
 or a mapping with ``translation`` ``[x, y, z]`` (metres) and ``rotation`` ``[x, y, z, w]`` (a
-quaternion; either may also be a mapping ``{x, y, z[, w]}``, as ROS ``tf`` prints a transform).
+quaternion, unit within :data:`QUATERNION_TOLERANCE` as tf2 requires; either may also be a mapping
+``{x, y, z[, w]}``, as ROS ``tf`` prints a transform).
 
 What is checked, beyond the shapes:
 
@@ -38,6 +39,8 @@ What is checked, beyond the shapes:
   ``|K[0][1]| <= 1e-6 fx`` (OpenCV's undistortion and projection ignore ``K[0][1]``, so a skew
   could not be applied consistently; calibration tools write 0). ``P`` likewise: ``[fx, 0, cx, Tx;
   0, fy, cy, Ty; 0, 0, 1, 0]``.
+* **The image K describes**: a ``CameraInfo`` with ``binning_x`` / ``binning_y`` > 1 or a non-zero
+  ``roi`` is refused (K is then the full sensor's, not the image's).
 * **Over the image** (when the file gives its size): the principal point and the distortion's
   invertibility, :meth:`gkdata.camera.model.Camera.check_over_image` (principal point inside the
   image or at most 10 % of its size outside; undistort-then-distort round trip on a grid within
@@ -63,6 +66,7 @@ __all__ = [
     "BoundedSafeLoader",
     "CameraFileError",
     "MAX_YAML_NESTING",
+    "QUATERNION_TOLERANCE",
     "MAX_YAML_NODES",
     "SKEW_TOLERANCE",
     "read_camera",
@@ -77,6 +81,8 @@ MAX_BYTES = TEXT_CAPS["yaml"]
 #: the most nodes a camera or extrinsics document may hold with its aliases expanded (a ROS
 #: camera_info holds about 60, an extrinsics file about 25)
 MAX_YAML_NODES = 100_000
+#: an extrinsics quaternion must have ``| |q|^2 - 1 |`` within this (tf2's own check)
+QUATERNION_TOLERANCE = 0.01
 #: the deepest nesting of ``[`` / ``{`` a camera or extrinsics file may have (they need 2)
 MAX_YAML_NESTING = 32
 #: ``|K[0][1]|`` up to this share of fx is taken as no skew (float noise: under 0.001 px at the
@@ -308,12 +314,34 @@ def _intrinsic(src: str, field: str, m: list[float]) -> tuple[float, float, floa
     return fx, fy, cx, cy
 
 
+def _no_binning_or_roi(src: str, doc: dict[str, Any]) -> None:
+    """Refuse a CameraInfo whose image is binned or a region of interest: K then describes the
+    full-resolution sensor, not the image the depth comes in (the message's ``binning_x``,
+    ``binning_y`` > 1, ``roi`` with a non-zero size)."""
+    for key in ("binning_x", "binning_y"):
+        v = doc.get(key)
+        if v is not None and _number(src, key, v) not in (0.0, 1.0):
+            raise CameraFileError(
+                f"{src}: {key} = {excerpt(v)}: a binned image is not supported (K is the full-resolution "
+                "sensor's); give the camera_info of the image the depth is in"
+            )
+    roi = doc.get("roi")
+    if isinstance(roi, dict) and any(
+        roi.get(k) not in (None, 0) for k in ("x_offset", "y_offset", "width", "height")
+    ):
+        raise CameraFileError(
+            f"{src}: roi {excerpt(roi)}: a region of interest is not supported (K is the full image's); "
+            "give the camera_info of the image the depth is in"
+        )
+
+
 def _ros_camera(src: str, doc: dict[str, Any]) -> Camera:
     w = _first(doc, "image_width", "width")
     h = _first(doc, "image_height", "height")
     if w is None or h is None:
         raise CameraFileError(f"{src}: a camera_info needs width and height (image_width, image_height)")
     width, height = _size(src, w[0], w[1]), _size(src, h[0], h[1])
+    _no_binning_or_roi(src, doc)
     k = _first(doc, "camera_matrix", "K", "k")
     kv = _numbers(src, k[0], k[1], (9,)) if k is not None else None
     if kv is not None and any(kv):
@@ -414,6 +442,12 @@ def extrinsics_from_doc(doc: Any, source: str = "<extrinsics>") -> np.ndarray:
         q = _vector(source, "rotation", doc["rotation"], "xyzw")
         if not any(q):
             raise CameraFileError(f"{source}: rotation is the zero quaternion")
+        norm2 = sum(c * c for c in q)
+        if abs(norm2 - 1.0) > QUATERNION_TOLERANCE:
+            raise CameraFileError(
+                f"{source}: rotation {excerpt(q)} is not a unit quaternion (|q| = {math.sqrt(norm2):.4g}; "
+                f"|q|^2 must be 1 within {QUATERNION_TOLERANCE:g}, as tf2 requires)"
+            )
         m = np.eye(4)
         m[:3, :3] = quaternion_to_matrix(q)
         m[:3, 3] = t
