@@ -342,7 +342,8 @@ def _print_queue(queue: list[Any], store: str) -> None:
     "--stats",
     is_flag=True,
     help="Print the team's numbers and exit: per reviewer decided / kept / rejected and images per "
-    "minute, agreement on the images two reviewers saw (raw and Cohen's kappa), the conflicting images.",
+    "minute (decisions applied from a CSV are counted apart and are no pace), agreement on the images two "
+    "reviewers saw (raw and Cohen's kappa), the conflicting images.",
 )
 @click.option(
     "--json",
@@ -370,7 +371,8 @@ def review(
 
     Each pending image goes to rerun (RGB, mask, grasp rectangles, covered / uncovered parts of
     the object, a text panel) under review/<key>/; then type keep, reject (and a reason: one_sided,
-    implausible, sparse, orientation_dependent or free text), skip, undo or quit. Every decision is
+    implausible, sparse, orientation_dependent or free text; q or an empty reason cancels the
+    reject), skip, undo or quit. Every decision is
     written to JACQUARD_STORE.review.jsonl at once (fsync'd), so a later review continues where
     this one stopped, and 'gkdata build-ajd' applies them.
 
