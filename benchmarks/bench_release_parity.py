@@ -14,16 +14,19 @@ architecture and dataset:
    ``pose_dla_dcn_nonlocal``, ``large_hourglass_nl``), with the heads of the release's
    ``opts.py`` (``lm``, ``rm``: C channels; ``lm_reg``, ``rm_reg``, ``ct_reg``: 2; ``lm_tag``,
    ``rm_tag``, ``ct``: 1) and its ``head_conv`` (256 for DLA, else 64);
-2. every parameter and buffer is set to seeded random values (batch-norm statistics and affine
-   parameters perturbed, biases non-zero, DCN offset branches non-zero so that the taps move by
-   about a pixel), so nothing passes by being zero or identity;
+2. every parameter and buffer is set to seeded random values (weights N(0, 1 / fan-in); BN affine
+   parameters and biases away from identity and zero; DCN offset branches non-zero so that the
+   taps move by about a pixel; BN statistics measured on random inputs, then perturbed, so that
+   every layer stays alive), so nothing passes by being zero, constant or identity; an output
+   map that is constant over the image stops the benchmark;
 3. its state dict is written as a release checkpoint (``{'epoch', 'state_dict'}``, keys prefixed
    ``module.``, as the released ``.pth`` files) and imported with gknet's import-official path
    (:func:`gknet.models.release_import.import_release_checkpoint`, what ``gknet import-official``
    calls), then loaded with :func:`gknet.predict.load_model`;
 4. both run the same random input in eval mode; every output map is compared, the release's ``lm``
    / ``rm`` channels taken in the order the import maps them to our classes (the hourglasses: the
-   release's last stack, which is what both decode).
+   release's last stack, which is what both decode). As a control, the difference of ``lm`` /
+   ``rm`` without that permutation is reported too (it must be large: the check has teeth).
 
 What cannot be the release's code here, and what stands in for it (printed with the results):
 
@@ -167,25 +170,35 @@ def build_release(arch: str, num_classes: int) -> nn.Module:
         return getattr(mod, builder)(layers, release_heads(num_classes), head_conv)
 
 
-def randomise(model: nn.Module, seed: int) -> None:
-    """Seeded random values in every float parameter and buffer: weights scaled to keep
-    activations bounded, BN statistics and affine parameters away from identity, biases non-zero,
-    DCN offset branches giving offsets of about a pixel."""
+def randomise(model: nn.Module, seed: int, size: int) -> None:
+    """Seeded random values in every float parameter and buffer, chosen so that every layer stays
+    alive (no ReLU network that outputs its biases alone): weights N(0, 1 / fan-in); then the
+    batch-norm statistics measured on two random inputs (train-mode forwards, cumulative average),
+    and perturbed; BN affine parameters and biases away from identity and zero; DCN offset branches
+    giving offsets of about a pixel."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, t in model.state_dict().items():
-            if not t.is_floating_point():
+            if not t.is_floating_point() or name.endswith(("running_mean", "running_var")):
                 continue
-            if name.endswith("running_mean"):
-                t.copy_(torch.randn(t.shape, generator=g) * 0.1)
-            elif name.endswith("running_var"):
-                t.copy_(torch.rand(t.shape, generator=g) + 0.5)
-            elif t.dim() == 1:  # biases, BN weights
+            if t.dim() == 1:  # biases, BN weights
                 base = 1.0 if name.endswith("weight") else 0.0
                 t.copy_(base + torch.randn(t.shape, generator=g) * 0.1)
             else:
-                std = (0.5 if "conv_offset_mask" in name else 1.4) / math.sqrt(max(1, t[0].numel()))
+                std = (0.5 if "conv_offset_mask" in name else 1.0) / math.sqrt(max(1, t[0].numel()))
                 t.copy_(torch.randn(t.shape, generator=g) * std)
+        bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        for m in bns:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average over the calibration forwards
+        model.train()
+        for _ in range(2):
+            model(torch.randn(2, 3, size, size, generator=g))
+        model.eval()
+        for m in bns:
+            m.running_mean.mul_(1 + 0.1 * torch.randn(m.running_mean.shape, generator=g))
+            m.running_var.mul_(1 + 0.1 * torch.rand(m.running_var.shape, generator=g))
+            m.momentum = 0.1
 
 
 def compare(arch: str, dataset: str, size: int, seed: int, tmp: Path) -> dict[str, Any]:
@@ -195,8 +208,7 @@ def compare(arch: str, dataset: str, size: int, seed: int, tmp: Path) -> dict[st
     n = NUM_CLASSES[dataset]
     torch.manual_seed(seed)
     release = build_release(arch, n)
-    randomise(release, seed)
-    release.eval()
+    randomise(release, seed, size)
     pth = tmp / f"model_{arch}_{dataset}.pth"
     torch.save({"epoch": 1, "state_dict": {"module." + k: v for k, v in release.state_dict().items()}}, pth)
     out = tmp / f"{arch}_{dataset}.pt"
@@ -222,7 +234,16 @@ def compare(arch: str, dataset: str, size: int, seed: int, tmp: Path) -> dict[st
             raise SystemExit(
                 f"{arch} {dataset} {k}: shapes differ: ours {tuple(got[k].shape)}, release {tuple(ref.shape)}"
             )
-        heads[k] = {"max_abs_diff": (got[k] - ref).abs().max().item(), "max_abs": ref.abs().max().item()}
+        heads[k] = {
+            "max_abs_diff": (got[k] - ref).abs().max().item(),
+            "max_abs": ref.abs().max().item(),
+            "spatial_std": ref.std(dim=(2, 3)).min().item(),  # a constant map would compare trivially
+        }
+        if not heads[k]["spatial_std"] > 1e-6 * max(heads[k]["max_abs"], 1e-30):
+            raise SystemExit(
+                f"{arch} {dataset} {k}: the release's output map is constant; the comparison would be empty"
+            )
+    unpermuted = max((got[k] - want[k]).abs().max().item() for k in ("lm", "rm"))
     largest = max(h["max_abs"] for h in heads.values())
     worst = max(h["max_abs_diff"] for h in heads.values())
     pth.unlink()
@@ -239,6 +260,7 @@ def compare(arch: str, dataset: str, size: int, seed: int, tmp: Path) -> dict[st
         "max_abs_diff": worst,
         "largest_output": largest,
         "relative": worst / largest if largest else float("nan"),
+        "relative_without_permutation": unpermuted / largest if largest else float("nan"),
         "forward_s": {"release": t_release, "ours": t_ours},
         "dcn": "release DLA code + grid_sample stand-in DCN" if arch == "dla34" else "none in this network",
     }
@@ -308,14 +330,15 @@ def main() -> None:
     print(f"dcn_v2: {env['dcn_v2']}; ImageNet weights: {env['imagenet_weights']}\n")
     print(
         "| arch | dataset | input | tensors imported | dropped | largest abs difference | largest output | "
-        "relative | worst head | DCN in the release network |"
+        "relative | worst head | control: relative without the channel permutation | DCN in the release network |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         worst = max(r["heads"], key=lambda k: r["heads"][k]["max_abs_diff"])
         print(
             f"| {r['arch']} | {r['dataset']} | {r['input']} | {r['tensors_imported']} | {len(r['dropped'])} | "
-            f"{r['max_abs_diff']:.1e} | {r['largest_output']:.3g} | {r['relative']:.1e} | {worst} | {r['dcn']} |"
+            f"{r['max_abs_diff']:.1e} | {r['largest_output']:.3g} | {r['relative']:.1e} | {worst} | "
+            f"{r['relative_without_permutation']:.2f} | {r['dcn']} |"
         )
     print(f"\nAll within the {args.goal:g} goal (relative): {ok}")
     sys.exit(0 if ok else 1)
