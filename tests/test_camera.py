@@ -411,6 +411,7 @@ def test_distortion_that_cannot_be_inverted_is_refused(tmp_path: Path, model: st
     with pytest.raises(CameraFileError) as exc:
         read_camera(write(tmp_path, "d.yaml", text))
     msg = str(exc.value)
+    assert msg.startswith(f"{tmp_path / 'd.yaml'}: distortion_coefficients.data: the distortion "), msg
     assert "cannot be inverted over the 640x480 image" in msg and "limit 0.1 px" in msg, msg
     # the same camera without a size in the file is checked against the depth image (gknet pick / predict)
     from gknet.pick.pose import PoseSetup

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -356,17 +357,23 @@ def _ros_camera(src: str, doc: dict[str, Any]) -> Camera:
         field = f"{p[0]}.data" if isinstance(p[1], dict) else p[0]
         fx, fy, cx, cy = _intrinsic(src, field, pv)
         dist = None
-    return _checked(Camera(fx, fy, cx, cy, width, height, dist, src), field)
+    d = _first(doc, "distortion_coefficients", "D", "d")
+    dist_field = (
+        "distortion_coefficients" if d is None else (f"{d[0]}.data" if isinstance(d[1], dict) else d[0])
+    )
+    return _checked(Camera(fx, fy, cx, cy, width, height, dist, src), field, dist_field)
 
 
-def _checked(cam: Camera, field: str) -> Camera:
-    """``cam`` after :meth:`Camera.check_over_image` (when its size is known), as CameraFileError."""
-    try:
-        cam.check_over_image()
-    except ValueError as exc:
-        src = cam.source
-        msg = str(exc).removeprefix(f"{src}: ")
-        raise CameraFileError(f"{src}: {field}: {msg}") from None
+def _checked(cam: Camera, field: str, dist_field: str) -> Camera:
+    """``cam`` after :meth:`Camera.check_over_image` (when its size is known), as CameraFileError
+    naming ``field`` (the principal point's) or ``dist_field`` (the distortion's): the principal
+    point is checked first, on the camera without distortion."""
+    for f, c in ((field, replace(cam, dist=None)), (dist_field, cam)):
+        try:
+            c.check_over_image()
+        except ValueError as exc:
+            msg = str(exc).removeprefix(f"{cam.source}: ")
+            raise CameraFileError(f"{cam.source}: {f}: {msg}") from None
     return cam
 
 
@@ -403,7 +410,7 @@ def camera_from_dict(doc: Any, source: str = "<camera>") -> Camera:
     cam = Camera(
         vals["fx"], vals["fy"], vals["cx"], vals["cy"], size["width"], size["height"], coeffs, source
     )
-    return _checked(cam, "dist" if cam.distorted else "cx / cy")
+    return _checked(cam, "cx / cy", "dist")
 
 
 def read_camera(path: str | Path) -> Camera:
