@@ -186,6 +186,26 @@ def test_a_journal_that_is_dev_zero_is_refused_at_once(store: Path) -> None:
         read_journal("/dev/zero")
 
 
+@pytest.mark.parametrize("which", ["journal", "reviewer lock"])
+def test_a_fifo_planted_as_a_companion_is_refused_without_waiting(
+    store: Path, tmp_path: Path, which: str
+) -> None:
+    """Nobody writes the FIFO: a reader that opened it blocking would hang for ever."""
+    keys = pending_keys(store)
+    fifo = journal_path(store) if which == "journal" else reviewer_lock_path(store, "ann")
+    fifo.parent.mkdir(exist_ok=True)
+    os.mkfifo(fifo)
+    csv = write_csv(tmp_path / "d.csv", [(keys[0], "keep", "", "ann")])
+    t0 = time.perf_counter()
+    for args in (["--stats"], ["--apply", csv, "--reviewer", "ann"]):
+        if which != "journal" and args[0] == "--stats":
+            continue
+        res = run(["review", store, *args])
+        assert res.exit_code == 3, res.output
+        assert str(fifo) in one_error_line(res) and "not a regular file" in res.stderr
+    assert time.perf_counter() - t0 < 30
+
+
 def test_a_journal_over_its_cap_is_refused(store: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     jp = journal_path(store)
     header = '{"format": "gkdata-review-journal", "format_version": "1.0", "store": "j.h5", "created": "x"}\n'
