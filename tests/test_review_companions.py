@@ -371,3 +371,19 @@ def test_stats_after_a_real_apply_show_no_pace(store: Path, tmp_path: Path) -> N
     s = json.loads(run(["review", store, "--stats", "--json"]).stdout)
     (ann,) = s["reviewers"]
     assert (ann["applied"], ann["decided"], ann["images_per_minute"]) == (len(keys), len(keys), None)
+
+
+def test_an_apply_csv_with_a_huge_field_is_one_short_line(store: Path, tmp_path: Path) -> None:
+    """csv's field limit (131,072 characters) was a traceback; a long unknown key was echoed whole."""
+    over = tmp_path / "over.csv"
+    over.write_text('key,decision,reason,reviewer\n"' + "x" * 200_000 + '",keep,,ann\n')
+    res = run(["review", store, "--apply", over, "--reviewer", "ann"])
+    assert res.exit_code == 2 and "field larger than field limit" in one_error_line(res)
+    long_key = tmp_path / "long.csv"
+    long_key.write_text("key,decision,reason,reviewer\n" + "k" * 100_000 + ",keep,,ann\n")
+    res = run(["review", store, "--apply", long_key, "--reviewer", "ann"])
+    assert res.exit_code == 1, res.output
+    (line,) = res.stderr.strip().splitlines()
+    assert line.startswith(f"gkdata: {long_key}:2: no sample ") and len(line) < 200 + len(
+        str(long_key)
+    ) + len(str(store))
