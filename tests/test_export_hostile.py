@@ -325,3 +325,25 @@ def test_read_gknet_coco_reads_its_annotations_under_a_cap(store: Path, tmp_path
     ann.write_text('{"annotations": 5}')
     with pytest.raises(ExportError, match="not a gknet-coco annotation file"):
         list(read_gknet_coco(out))
+
+
+def test_a_folder_that_appears_while_the_export_runs_is_kept(
+    store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without --overwrite, a folder made at -o meanwhile (by the user, by another export) is never
+    replaced, even when it holds an export."""
+    from gkdata.export import jacquard
+
+    out = tmp_path / "H"
+    real = jacquard.JacquardWriter.write
+
+    def make_out_meanwhile(self, sample, split, where):  # noqa: ANN001
+        out.mkdir(exist_ok=True)
+        (out / "mine.txt").write_text("mine")
+        return real(self, sample, split, where)
+
+    monkeypatch.setattr(jacquard.JacquardWriter, "write", make_out_meanwhile)
+    with pytest.raises(ExportError, match="appeared while the export ran") as exc:
+        export(ExportOptions(str(store), str(out), "jacquard", workers=1))
+    assert exc.value.io and (out / "mine.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["H"]

@@ -73,7 +73,7 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
             (stage / REPORT_FILE).write_text(dumps(report, indent=1) + "\n")
             for path in [*finished, stage / REPORT_FILE]:
                 fsync_path(path)
-            publish(stage, out)
+            publish(stage, out, overwrite=opts.overwrite)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             raise

@@ -350,15 +350,18 @@ def _write_synced(writer: FormatWriter, sample: Sample, split: str, stage: Path)
     return paths
 
 
-def publish(stage: Path, out: Path) -> None:
+def publish(stage: Path, out: Path, *, overwrite: bool = False) -> None:
     """``stage`` becomes ``out`` in one rename, after an fsync of its folders. An earlier export
-    there is moved aside first, checked again once moved (:func:`check_earlier_export`: a file
-    added to it meanwhile puts it back and raises) and removed after."""
+    there (``overwrite``; else ExportError) is moved aside first, checked again once moved
+    (:func:`check_earlier_export`: a file added to it meanwhile puts it back and raises) and
+    removed after."""
     from gkdata.store.shard import fsync_path
 
     for folder in [stage, *(p for p in stage.rglob("*") if p.is_dir())]:
         fsync_path(folder)
     old = None
+    if os.path.lexists(out) and not overwrite:  # appeared while this export ran (another export?)
+        raise ExportError(f"-o {out}: appeared while the export ran; it is left as it is", io=True)
     if os.path.lexists(out):
         old = out.parent / f".{out.name}.old-{_host()}-{os.getpid()}-{secrets.token_hex(4)}"
         os.rename(out, old)
