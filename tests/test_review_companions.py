@@ -387,3 +387,14 @@ def test_an_apply_csv_with_a_huge_field_is_one_short_line(store: Path, tmp_path:
     assert line.startswith(f"gkdata: {long_key}:2: no sample ") and len(line) < 200 + len(
         str(long_key)
     ) + len(str(store))
+
+
+def test_a_journal_line_nesting_too_deeply_is_one_line(store: Path) -> None:
+    """100,000 nested [ on a journal line was a RecursionError traceback."""
+    head = '{"format": "gkdata-review-journal", "format_version": "1.0", "store": "j.h5", "created": "x"}\n'
+    journal_path(store).write_text(head + "[" * 100_000 + "]" * 100_000 + "\n" + head)
+    for args in (["--stats"], ["--list"]):
+        res = run(["review", store, *args])
+        assert res.exit_code == 3, res.output
+        line = one_error_line(res)
+        assert f"{journal_path(store)}:2:" in line and "nests too deeply" in line and len(line) < 400

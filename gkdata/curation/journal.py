@@ -413,6 +413,8 @@ def parse_lines(state: JournalState, data: bytes, offset: int) -> int:
         where = f"{path}:{lineno}"
         try:
             obj = json.loads(raw.decode("utf-8"))
+        except RecursionError:  # 100,000 nested [: no journal line nests
+            raise JournalError(f"{where}: not a journal line (it nests too deeply to read)") from None
         except (UnicodeDecodeError, ValueError) as exc:
             if last:
                 state.truncated = f"{where}: truncated last line ignored ({len(raw)} bytes: {raw[:60]!r})"
