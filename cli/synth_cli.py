@@ -61,6 +61,16 @@ _fail = partial(fail, "gkdata")  # _fail(message, exit_code): the one error line
     "(one_sided, implausible, sparse, orientation_dependent), recorded in manifest.json.",
 )
 @click.option(
+    "--grasp-defects",
+    "grasp_defect_rate",
+    default=0.0,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Jacquard: share of grasp lines planted with a per-grasp defect (moved off the object, turned 90 "
+    "degrees, opening shrunk, degenerate, repeated exactly or nearly, removed), each recorded in manifest.json "
+    "(grasp_defects, missing_grasps) for gkdata check-grasps. 0: none, the files as without the option.",
+)
+@click.option(
     "--compression",
     default="format",
     show_default=True,
@@ -86,6 +96,7 @@ def synth(
     size: int,
     views: int,
     defect_fraction: float,
+    grasp_defect_rate: float,
     compression: str,
     workers: int,
     as_json: bool,
@@ -116,6 +127,7 @@ def synth(
                     views=views,
                     defect_fraction=defect_fraction,
                     compression=compression,
+                    grasp_defect_rate=grasp_defect_rate,
                 ),
                 progress=lambda d, t: cb("synth", d, t),
                 workers=workers,

@@ -59,6 +59,7 @@ __all__ = [
     "describe_store",
     "validate_store",
     "write_derived",
+    "write_derived_groups",
     "read_derived",
     "StoreBuilder",
 ]
@@ -80,6 +81,7 @@ _HOME = {
     "merge_shards": "writing",
     "StoreBuilder": "writing",
     "write_derived": "writing",
+    "write_derived_groups": "writing",
     "describe_store": "validation",
     "validate_store": "validation",
     "check_codec": "codecs",

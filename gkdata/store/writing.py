@@ -215,9 +215,18 @@ def write_derived(
     ``<path>.tmp`` (sample chunks copied as they are, no recompression), the derived group added,
     fsync'd and renamed over ``path``. ``attrs`` values are stored as JSON strings; ``arrays`` as
     datasets (gzip level 1 when larger than 4 KiB). Costs one sequential copy of the file."""
+    write_derived_groups(path, {name: (arrays, attrs)})
+
+
+def write_derived_groups(
+    path: str | os.PathLike[str], groups: dict[str, tuple[dict[str, np.ndarray], dict[str, Any]]]
+) -> None:
+    """:func:`write_derived` for several groups at once, ``{name: (arrays, attrs)}``, in one
+    rewrite of the store (``gkdata check-grasps`` stores one group per rule)."""
     path = Path(path)
+    name = ", ".join(groups)
     try:
-        _rewrite_with_derived(path, name, arrays, attrs)
+        _rewrite_with_derived(path, groups)
     except StoreError:
         raise
     except OutputConflictError as exc:  # a store with several hard links: a rewrite would detach them
@@ -232,7 +241,7 @@ def write_derived(
 
 
 def _rewrite_with_derived(
-    path: Path, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]
+    path: Path, groups: dict[str, tuple[dict[str, np.ndarray], dict[str, Any]]]
 ) -> None:
     with _atomic_file(path) as tmp:
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
@@ -245,9 +254,10 @@ def _rewrite_with_derived(
             der = dst.create_group("derived")
             if "derived" in src:
                 for other in src["derived"]:
-                    if other != name:
+                    if other not in groups:
                         src.copy(src["derived"][other], der, name=other)
-            _derived_group(dst, name, arrays, attrs)
+            for name, (arrays, attrs) in groups.items():
+                _derived_group(dst, name, arrays, attrs)
 
 
 class StoreBuilder:

@@ -18,6 +18,9 @@ few positives and negatives (candidates that fail a test).
 A chosen fraction of Jacquard images is deliberately defective in the paper's four ways (section
 "Jacquard Dataset"): one-sided, implausible, sparse, orientation-dependent. Each is recorded in
 ``manifest.json``, so the AJD filter and the review queue have real work and a known answer.
+With ``grasp_defect_rate`` (``--grasp-defects``) single grasp lines are planted too: moved off
+the object, turned 90 degrees, opening shrunk, degenerate, repeated exactly or nearly, removed;
+each recorded per image (``grasp_defects``, ``missing_grasps``) for ``gkdata check-grasps``.
 
 Everything is deterministic for a seed. This package never imports the readers; the round-trip
 tests do.
@@ -29,7 +32,7 @@ The modules, in the order the work flows (each imports only those above it)::
     grasps     the antipodal grasp sampler on a mask (vectorised over candidates)
     cameras    Jacquard's tilted z depth and quantised stereo depth, Cornell's range and noise
     scenes     the tables (Jacquard floor, Cornell board), shading, one scene (make_scene)
-    defects    the paper's four annotation failures, planted in Jacquard images
+    defects    the paper's four annotation failures, and per-grasp defects, planted in Jacquard images
     text       format_rows: number rows as text by array arithmetic (the PCD files)
     files      PNG / depth TIFF encoding as the real files are encoded
     jacquard   the Jacquard writer: five files per image, grasp lines with jaw-size repeats
@@ -52,6 +55,7 @@ from .cameras import (
 )
 from .cornell import CORNELL_BACKGROUNDS
 from .dataset import WRITE_THREADS, synth_dataset
+from .defects import GRASP_DEFECTS, plant_grasp_defects
 from .options import COMPRESSIONS, DEFECTS, MANIFEST_VERSION, OBJECT_KINDS, SynthImage, SynthOptions
 from .scenes import JACQUARD_LIGHT, make_scene
 from .text import format_rows
@@ -65,6 +69,8 @@ __all__ = [
     "synth_dataset",
     "format_rows",
     "DEFECTS",
+    "GRASP_DEFECTS",
+    "plant_grasp_defects",
     "OBJECT_KINDS",
     "COMPRESSIONS",
     "MANIFEST_VERSION",

@@ -17,9 +17,17 @@ from gkdata.outputs import dumps
 
 from .cameras import _camera_noise, cornell_points, jacquard_depth
 from .cornell import _background_of, _write_cornell, _write_cornell_extras
-from .defects import _defect
+from .defects import _defect, plant_grasp_defects
 from .jacquard import _write_jacquard
-from .options import COMPRESSIONS, DEFECTS, MANIFEST_VERSION, OBJECT_KINDS, SynthImage, SynthOptions
+from .options import (
+    COMPRESSIONS,
+    DEFECTS,
+    MANIFEST_VERSION,
+    MANIFEST_VERSION_GRASP_DEFECTS,
+    OBJECT_KINDS,
+    SynthImage,
+    SynthOptions,
+)
 from .scenes import _board, _floor_view, _object_id, _scene
 
 
@@ -59,6 +67,8 @@ def synth_dataset(
         raise ValueError(f"--size must be within 64..4096 px, got {opts.size}")
     if not 0.0 <= opts.defect_fraction <= 1.0:
         raise ValueError(f"--defects must be a share within 0..1, got {opts.defect_fraction}")
+    if not 0.0 <= opts.grasp_defect_rate <= 1.0:
+        raise ValueError(f"--grasp-defects must be a share within 0..1, got {opts.grasp_defect_rate}")
     if not 0.0 < opts.max_opening <= 1.0:
         raise ValueError(
             f"max_opening must be a share of the image width within (0, 1], got {opts.max_opening}"
@@ -136,15 +146,17 @@ def _synth_tree(
     images = [entry for entry, _ in results]
     if opts.fmt == "cornell":
         _write_cornell_extras(out, images, rng)
+    grasp_defects = opts.fmt == "jacquard" and opts.grasp_defect_rate > 0
     manifest = {
         "format": "gkdata-synth-manifest",
-        "format_version": MANIFEST_VERSION,
+        "format_version": MANIFEST_VERSION_GRASP_DEFECTS if grasp_defects else MANIFEST_VERSION,
         "dataset": opts.fmt,
         "seed": opts.seed,
         "size": [640, 480] if opts.fmt == "cornell" else [opts.size, opts.size],
         "views": opts.views,
         "defect_fraction": opts.defect_fraction if opts.fmt == "jacquard" else 0.0,
         "compression": opts.compression,
+        **({"grasp_defect_rate": opts.grasp_defect_rate} if grasp_defects else {}),
         "images": images,
     }
     tmp = out / "manifest.json.tmp"
@@ -213,7 +225,20 @@ def _one_image(
         depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
         g = _defect(defect, good, mask, srng) if defect else good
-        img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression)
+        plant = None
+        if opts.grasp_defect_rate > 0:  # its own stream: srng's draws, and so the files, unchanged
+
+            def plant(lines: list[str], rows: np.ndarray, key: str) -> tuple[list[str], np.ndarray, dict]:
+                return plant_grasp_defects(
+                    lines,
+                    rows,
+                    mask,
+                    key=key,
+                    rate=opts.grasp_defect_rate,
+                    rng=np.random.default_rng([oseed, view, 2]),
+                )
+
+        img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression, plant)
         img.kind, img.defect = kind, defect
     else:
         rgb, height, mask, good, bad = _scene(

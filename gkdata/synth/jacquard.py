@@ -55,14 +55,19 @@ def _write_jacquard(
     g: np.ndarray,
     rng: np.random.Generator,
     compression: str = "format",
+    plant: Callable[[list[str], np.ndarray, str], tuple[list[str], np.ndarray, dict]] | None = None,
 ) -> tuple[SynthImage, Callable[[], None]]:
     """The image's stereo depth and grasp lines (drawn from ``rng`` now) and the function that
-    writes its five files."""
+    writes its five files. ``plant(lines, grasps, key)``: per-grasp defects planted in the lines
+    (:func:`gkdata.synth.defects.plant_grasp_defects`), its record added to the image's meta."""
     folder = out / obj
     folder.mkdir(exist_ok=True)  # several workers may race to create it: exist_ok
     key = f"{view}_{obj}"
     stereo = _stereo_depth(depth, rng, mask)
     lines, truth = _jacquard_lines(g, rng)
+    record: dict = {}
+    if plant is not None:
+        lines, truth, record = plant(lines, truth, key)
     p = folder / key
     mask255 = mask * 255
 
@@ -85,5 +90,5 @@ def _write_jacquard(
         truth,
         np.zeros((0, 5), np.float32),
         stereo_depth=stereo,
-        meta={"lines": len(lines)},
+        meta={"lines": len(lines), **record},
     ), write

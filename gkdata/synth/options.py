@@ -10,6 +10,9 @@ import numpy as np
 DEFECTS = ("one_sided", "implausible", "sparse", "orientation_dependent")
 OBJECT_KINDS = ("box", "cylinder", "l_shape", "t_shape", "mug", "tool")
 MANIFEST_VERSION = "1.0"
+#: the manifest's version when per-grasp defects are planted (1.1 adds grasp_defect_rate and the
+#: images' grasp_defects / missing_grasps; without them a manifest stays 1.0, byte for byte)
+MANIFEST_VERSION_GRASP_DEFECTS = "1.1"
 
 #: How the files are encoded (:mod:`gkdata.synth.files`).
 COMPRESSIONS = ("format", "none")
@@ -31,6 +34,9 @@ class SynthOptions:
         compression: ``format`` writes PNGs deflated and depth TIFFs LZW-compressed, as the real
             files are; ``none`` writes stored PNGs and uncompressed TIFFs (valid files of the same
             formats, the readers take them unchanged; Jacquard: ~7x the disk, under half the time to write).
+        grasp_defect_rate: Jacquard share of grasp lines planted with a per-grasp defect
+            (:func:`gkdata.synth.defects.plant_grasp_defects`); 0 plants none and leaves every
+            file and the manifest as they were without the option.
     """
 
     fmt: str
@@ -42,6 +48,7 @@ class SynthOptions:
     defect_fraction: float = 0.3
     max_opening: float = 0.2
     compression: str = "format"
+    grasp_defect_rate: float = 0.0
 
 
 @dataclass
