@@ -36,7 +36,12 @@ __all__ = ["predict_cmd", "COMMANDS"]
     "depth channel is blank and the network (trained on RG-D) does worse.",
 )
 @click.option(
-    "--top", default=5, show_default=True, type=click.IntRange(1, 100), help="Grasps to report, best first."
+    "--top",
+    default=5,
+    show_default=True,
+    type=click.IntRange(1, 100),
+    help="Distinct grasps to report, best first (a grasp whose lm and rm keypoints fall in the same 4 px "
+    "heatmap cells as a better one's is the same grasp, left out).",
 )
 @click.option("--no-orientation-filter", is_flag=True, help="Switch the orientation filter off.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
@@ -67,8 +72,11 @@ def predict_cmd(
     save: str | None,
     as_json: bool,
 ) -> None:
-    """Grasps for IMAGE from a checkpoint, in the image's pixels: (cx, cy, w, h, theta) with h the
-    checkpoint's evaluation height, score, and the left / right keypoints behind each; with
+    """Grasps for IMAGE from a checkpoint, in the image's pixels: (cx, cy, w, h, theta), score, and
+    the left / right keypoints behind each. The network predicts no jaw size: h is the checkpoint's
+    fixed one (the training split's mean h in network-input pixels) scaled to the image as w is.
+    Distinct: of grasps whose left and right keypoints fall in the same heatmap cells (4 x 4 input
+    pixels; one pair decoded under several orientation classes) only the best-scored is listed. With
     --camera and --depth also each grasp's pose (position, rotation, quaternion (x, y, z, w),
     opening and jaw in metres; frames as in the README's "3-D grasp poses")."""
     from gkdata.camera import CameraFileError, DepthScaleError
@@ -138,16 +146,20 @@ def _save(save: str, pred: Any) -> None:
 
 
 def _print(doc: dict[str, Any], image: str) -> None:
+    """The grasps as a table that reads at 80 columns (--json has every value in full)."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
     poses = doc.get("poses")
-    t = Table(title=f"{image}: {len(doc['grasps'])} grasps ({doc['seconds'] * 1e3:.0f} ms)")
-    cols = ["#", "cx", "cy", "w", "h", "theta (deg)", "score"]
+    con = Console()
+    con.print(f"{image}: {len(doc['grasps'])} grasps ({doc['seconds'] * 1e3:.0f} ms)", highlight=False)
+    t = Table(box=box.SIMPLE_HEAD, padding=(0, 1), collapse_padding=True, show_edge=False, pad_edge=False)
+    cols = ["#", "cx", "cy", "w", "h", "deg", "score"]
     if poses is not None:
-        cols += [f"x, y, z (m, {doc['pose_setup']['extrinsics'] and 'base' or 'camera'})", "opening (mm)"]
+        cols += [f"x, y, z (m, {doc['pose_setup']['extrinsics'] and 'base' or 'camera'})", "open mm"]
     for c in cols:
-        t.add_column(c, justify="right")
+        t.add_column(c, justify="right", overflow="fold")
     for i, (g, sc) in enumerate(zip(doc["grasps"], doc["scores"])):
         row = [
             str(i + 1),
@@ -166,7 +178,8 @@ def _print(doc: dict[str, Any], image: str) -> None:
                 else [", ".join(f"{v:.3f}" for v in p["position"]), f"{1e3 * p['opening_m']:.1f}"]
             )
         t.add_row(*row)
-    Console().print(t)
+    con.print(t)
+    con.print("(cx, cy, w, h: image pixels; deg: theta in degrees, clockwise on screen)", highlight=False)
 
 
 COMMANDS = [predict_cmd]

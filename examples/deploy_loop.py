@@ -50,6 +50,13 @@ def preprocess(rgb, depth, m):  # RG-D image -> normalised (1, 3, S, S) tensor; 
     return torch.from_numpy(x)[None], s, (S - s * w) / 2, (S - s * h) / 2
 
 
+def distinct(g, stride=4):  # indices of the first grasp of each (lm cell, rm cell) pair, best first
+    u = np.stack([np.cos(g[:, 4]), np.sin(g[:, 4])], 1) * g[:, 2:3] / 2
+    cells = np.floor(np.concatenate([g[:, :2] - u, g[:, :2] + u], 1) / stride).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return np.sort(first)
+
+
 def pose(g, depth, cam):  # level top surface between the fingers, camera approach
     c, u = np.array(g[:2]), np.array([math.cos(g[4]), math.sin(g[4])])
     v = np.array([-u[1], u[0]])
@@ -95,11 +102,13 @@ def main(model_path, camera_path, *frames):
             grasps, scores = model(x)
         ok = torch.isfinite(scores[0])
         g = grasps[0][ok].double().numpy()
-        # input pixels -> image pixels (h is already the image's, theta keeps under a uniform scale)
-        g = np.stack([(g[:, 0] - tx) / s, (g[:, 1] - ty) / s, g[:, 2] / s, g[:, 3], g[:, 4]], 1)
+        keep = distinct(g)  # one grasp per (lm cell, rm cell) pair, the best-scored, as gknet predict
+        g = g[keep]
+        # input pixels -> image pixels (theta keeps under a uniform scale)
+        g = np.stack([(g[:, 0] - tx) / s, (g[:, 1] - ty) / s, g[:, 2] / s, g[:, 3] / s, g[:, 4]], 1)
         out = {
             "grasps": g.tolist(),
-            "scores": scores[0][ok].tolist(),
+            "scores": scores[0][ok][torch.from_numpy(keep)].tolist(),
             "poses": [pose(r, depth, cam) for r in g],
         }
         print(json.dumps(out))

@@ -13,6 +13,8 @@ A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts (noth
     config            the resolved training configuration (JSON-able dict)
     normalization     {"mean": [3], "std": [3]}: RG-D whitening computed on the training split
     input_size, num_classes, stride, preset, height   what evaluation and prediction need
+    input_height      (optional) the mean h in network-input pixels, the jaw size predictions get
+                      (:func:`gknet.predict.input_height`; ``height`` is in the store's pixels)
     epoch, step       epochs finished, optimizer steps taken
     optimizer, scheduler   their state_dicts (absent in a weights-only export)
     rng               {"torch": ByteTensor, "cuda": [ByteTensor...]}: the global RNG states

@@ -4,8 +4,9 @@ The file holds the network *and* the grasp decoder (:func:`gknet.decode.decode`,
 preset and class count) as one module: a normalised input ``x`` ``(B, 3, S, S)`` float32 (the
 letterboxed RG-D image whitened with the checkpoint's mean / std, exactly what
 :func:`gknet.predict.predict` feeds the network) -> ``(grasps, scores)``: ``grasps`` ``(B, K, 5)``
-``(cx, cy, w, h, theta)`` with ``cx, cy, w`` in input pixels, ``h`` the checkpoint's fixed grasp
-height (the value ``gknet predict`` gives every grasp), ``theta`` radians in ``[-pi/2, pi/2)``;
+``(cx, cy, w, h, theta)`` in input pixels, ``h`` the checkpoint's fixed jaw size
+(:func:`gknet.predict.input_height`, scaled to the exported input size; divided by the letterbox
+scale, as ``w``, it is what ``gknet predict`` reports), ``theta`` radians in ``[-pi/2, pi/2)``;
 ``scores`` ``(B, K)``; best first, ``K = 100``, rows without a grasp NaN. ``S`` is fixed at export
 (``input_size``); the batch size is free up to the metadata's ``max_batch``.
 
@@ -107,13 +108,20 @@ def deploy_metadata(
         },
         "depth_border": int(depth.fill if border is None else border),
         "antialias": bool(opts.get("antialias", True)),
-        "height": float(ck["height"]),
+        "height": _input_height(ck, input_size),
         "decode": asdict(params),
         "outputs": {
-            "grasps": "(B, K, 5) cx, cy, w in input pixels, h the fixed height (image pixels), theta radians; NaN rows: no grasp",
+            "grasps": "(B, K, 5) cx, cy, w, h in input pixels (h the fixed jaw size), theta radians; NaN rows: no grasp",
             "scores": "(B, K) (s_lm + s_rm + 0.5 s_ct) / 2.5, best first",
         },
     }
+
+
+def _input_height(ck: dict[str, Any], input_size: int) -> float:
+    """The fixed jaw size in pixels of an input of ``input_size`` (the checkpoint's is in pixels of its own)."""
+    from gknet.predict import input_height
+
+    return input_height(ck) * float(input_size) / float(ck["input_size"])
 
 
 def _same(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -234,7 +242,7 @@ def export_model(
     if size < 32 or size % 32:
         raise ValueError(f"input size must be a multiple of 32 (>= 32), got {size}")
     params = _params(ck, True)
-    module = DeployedGKNet(model, params, float(ck["height"])).eval()
+    module = DeployedGKNet(model, params, _input_height(ck, size)).eval()
     built, max_batch = _build(module, method, size)
     meta = deploy_metadata(ck, params, size, method, str(checkpoint))
     meta["max_batch"] = max_batch

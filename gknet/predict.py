@@ -3,8 +3,17 @@
 The input goes through exactly the evaluation pipeline of training (RG-D, letterbox to the
 checkpoint's input size, the checkpoint's normalisation; an imported release checkpoint's
 ``preprocess``: its channel order, depth scaling and plain bilinear letterbox); the decoded grasps are mapped back to
-the image's pixels through the inverse of the letterbox, in the grasp layout of CONVENTIONS.md,
-with ``h`` the checkpoint's evaluation height (mean h of its training split).
+the image's pixels through the inverse of the letterbox, in the grasp layout of CONVENTIONS.md.
+
+Every value comes back in the image's pixels, ``h`` too: the network predicts no jaw size, so ``h``
+is the checkpoint's fixed jaw size in network-input pixels (:func:`input_height`: the training
+split's mean h after its letterbox) mapped back by the same letterbox scale as ``w``, i.e.
+``h = input_height / s`` with ``s = input_size / max(image width, height)``.
+
+Distinct grasps: the decoder can pair the same two keypoint pixels once per orientation class
+(the classes' scores differ, the decoded grasp, whose angle comes from the keypoints, does not).
+:func:`distinct_grasps` keeps the best-scored grasp of each (lm cell, rm cell) pair on the
+stride-4 heatmap, so ``--top`` lists distinct grasps.
 """
 
 from __future__ import annotations
@@ -29,14 +38,18 @@ __all__ = [
     "load_model",
     "read_image",
     "predict",
+    "distinct_grasps",
+    "input_height",
+    "mean_input_height",
     "device_name",
     "time_inference",
     "PREDICTION_FORMAT",
 ]
 
 PREDICTION_FORMAT = "gknet-prediction"
-#: 1.1: with a camera, ``poses`` (one per grasp, or null) and ``pose_setup``
-PREDICTION_FORMAT_VERSION = "1.1"
+#: 1.1: with a camera, ``poses`` (one per grasp, or null) and ``pose_setup``; 1.2: ``h`` in image
+#: pixels (``input_height`` / ``letterbox_scale``), duplicates of one keypoint pair removed, ``depth_scale``
+PREDICTION_FORMAT_VERSION = "1.2"
 
 
 def load_model(
@@ -83,6 +96,67 @@ def _transform(ck: dict[str, Any]) -> Any:
     )
 
 
+def mean_input_height(store: Any, keys: list[str], input_size: int) -> float:
+    """Mean grasp jaw size h over ``keys`` in network-input pixels: each sample's h (store pixels)
+    times its image's letterbox scale ``input_size / max(width, height)`` (what training records as
+    a checkpoint's ``input_height``). Reads the grasps and the stored image shape, no pixels.
+    Raises ValueError when ``keys`` hold no grasps."""
+    hs = []
+    for k in keys:
+        g = store.read(k, "grasps")["grasps"]
+        if g is None or not len(g):
+            continue
+        grp = store.group(k)
+        if "rgb" in grp:
+            shape = tuple(int(x) for x in grp["rgb"].attrs.get("shape", grp["rgb"].shape))
+        else:  # a depth-only sample
+            shape = tuple(int(x) for x in grp["depth"].attrs.get("shape", grp["depth"].shape))
+        hs.append(g[:, 3].astype(np.float64) * (float(input_size) / max(shape[0], shape[1])))
+    if not hs:
+        raise ValueError("no grasps to take the mean height from")
+    return float(np.concatenate(hs).mean())
+
+
+def input_height(ck: dict[str, Any]) -> float:
+    """The fixed jaw size ``h`` of a checkpoint's grasps in network-input pixels (CONVENTIONS.md:
+    the network predicts no jaw size; the metric fixes it at the training split's mean h).
+
+    ``ck["input_height"]`` where training recorded it (:func:`mean_input_height`); else
+    ``ck["height"]``: an imported release checkpoint gives it in input pixels (20.0 AJD, 23.33
+    Cornell); an older trained checkpoint gives it in its store's pixels, the same value when the
+    store's images are the input size (the demo's 128 px store at 128 px input)."""
+    v = ck.get("input_height")
+    return float(ck["height"] if v is None else v)
+
+
+def distinct_grasps(grasps: np.ndarray, *, stride: int = 4) -> np.ndarray:
+    """Indices of the first grasp of each distinct keypoint pair, in their order (best first).
+
+    Rule: two decoded grasps are one grasp when their left-middle keypoints
+    ``lm = c - w/2 (cos theta, sin theta)`` fall in the same heatmap cell ``floor(lm / stride)`` and
+    their right-middle keypoints ``rm = c + w/2 (cos theta, sin theta)`` in the same
+    ``floor(rm / stride)`` (CONVENTIONS.md), whatever their orientation classes: the decoder pairs
+    the same two peaks under several classes, with different scores, into one rectangle. The
+    first (best-scored) of each is kept, with its score.
+
+    Args:
+        grasps: (N, 5) ``(cx, cy, w, h, theta)`` in network-input pixels, best first.
+        stride: the output stride R.
+    Returns:
+        (M,) int64 indices into the N grasps, increasing.
+    """
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    half = np.stack([np.cos(g[:, 4]), np.sin(g[:, 4])], 1) * (g[:, 2:3] / 2)
+    cells = np.floor(np.concatenate([g[:, :2] - half, g[:, :2] + half], 1) / float(stride)).astype(np.int64)
+    seen: set[tuple[int, ...]] = set()
+    keep = []
+    for i, c in enumerate(map(tuple, cells.tolist())):
+        if c not in seen:
+            seen.add(c)
+            keep.append(i)
+    return np.asarray(keep, np.int64)
+
+
 def _params(ck: dict[str, Any], orientation_filter: bool) -> Any:
     from gknet.decode import PRESETS
 
@@ -100,8 +174,14 @@ def predict(
     orientation_filter: bool = True,
     device: str | torch.device = "cpu",
 ) -> dict[str, Any]:
-    """Grasps for one image, best first: ``{"grasps": [[cx, cy, w, h, theta]...], "scores",
-    "lm", "rm", "classes", "input_size", "height", "seconds"}`` in the image's pixels.
+    """Distinct grasps for one image, best first: ``{"grasps": [[cx, cy, w, h, theta]...],
+    "scores", "lm", "rm", "classes", "input_size", "height", "input_height", "letterbox_scale",
+    "seconds"}``, every position and length in the image's pixels.
+
+    ``h`` is :func:`input_height` divided by ``letterbox_scale`` (input pixels per image pixel),
+    as ``w`` is mapped; ``height`` is the checkpoint's recorded value as it stands. Duplicates
+    (one keypoint pair decoded under several classes) are removed by :func:`distinct_grasps`
+    before the ``top`` best are taken.
 
     Without depth the blue channel is the fill value (the network was trained with depth: expect
     worse grasps; ``gknet predict`` says so)."""
@@ -115,31 +195,33 @@ def predict(
         depth = np.full((h, w), np.nan, np.float32)
     m = tf.matrix((w, h), None)
     x = torch.from_numpy(tf.whiten(tf.rgd_input(rgb, depth, m)))[None].to(device)
-    height = float(ck["height"])
+    h_in = input_height(ck)
+    params = _params(ck, orientation_filter)
     with torch.no_grad():
         out = model(x)
-        d = decode(
-            {k: v.float() for k, v in out.items()}, _params(ck, orientation_filter), h=height * float(m[0, 0])
-        )
+        d = decode({k: v.float() for k, v in out.items()}, params, h=h_in)
     valid = d.valid[0].cpu().numpy()
-    n = min(int(top), int(valid.sum()))
+    lm_in = d.lm[0].cpu().numpy()[valid].astype(np.float64)
+    rm_in = d.rm[0].cpu().numpy()[valid].astype(np.float64)
+    g_in = d.grasps[0].cpu().numpy()[valid]
+    keep = distinct_grasps(g_in, stride=params.stride)[: int(top)]
     inv = invert_affine(m)
-    g = d.grasps[0].cpu().numpy()[valid][:n]
-    grasps = affine_grasps(g, inv) if n else np.zeros((0, 5), np.float32)
-    grasps[:, 3] = height if n else grasps[:, 3]
+    g = g_in[keep]
+    grasps = affine_grasps(g, inv) if len(keep) else np.zeros((0, 5), np.float32)
 
-    def pts(p: torch.Tensor) -> np.ndarray:
-        q = p[0].cpu().numpy()[valid][:n].astype(np.float64)
-        return q @ inv[:, :2].T + inv[:, 2] if n else np.zeros((0, 2))
+    def back(p: np.ndarray) -> np.ndarray:
+        return p[keep] @ inv[:, :2].T + inv[:, 2] if len(keep) else np.zeros((0, 2))
 
     return {
         "grasps": grasps.tolist(),
-        "scores": d.scores[0].cpu().numpy()[valid][:n].tolist(),
-        "lm": pts(d.lm).tolist(),
-        "rm": pts(d.rm).tolist(),
-        "classes": d.classes[0].cpu().numpy()[valid][:n].tolist(),
+        "scores": d.scores[0].cpu().numpy()[valid][keep].tolist(),
+        "lm": back(lm_in).tolist(),
+        "rm": back(rm_in).tolist(),
+        "classes": d.classes[0].cpu().numpy()[valid][keep].tolist(),
         "input_size": int(ck["input_size"]),
-        "height": height,
+        "height": float(ck["height"]),
+        "input_height": h_in,
+        "letterbox_scale": float(m[0, 0]),
         "orientation_filter": orientation_filter,
         "seconds": round(time.perf_counter() - t0, 4),
     }

@@ -206,7 +206,8 @@ def test_export_at_another_input_size(scene: dict[str, Path], tmp_path: Path) ->
     model, ck = load_model(scene["ck"])
     x = torch.randn(1, 3, 96, 96, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
-        ref = DeployedGKNet(model, _params(ck, True), ck["height"])(x)
+        ref = DeployedGKNet(model, _params(ck, True), 18.5 * 96 / 64)(x)  # the jaw size at 96 px
+        assert meta["height"] == pytest.approx(18.5 * 1.5)
         got = deployed(x)
     assert all(torch.allclose(torch.nan_to_num(a), torch.nan_to_num(b), atol=1e-5) for a, b in zip(ref, got))
 

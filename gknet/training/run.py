@@ -135,6 +135,7 @@ class _Run:
             "stride": 4,
             "preset": cfg.preset,
             "height": self.data.height,
+            "input_height": self.data.input_height,
             "epoch": epoch,
             "step": self.step,
             "batch_in_epoch": batch_in_epoch,

@@ -185,6 +185,7 @@ class _Data:
     val: Any | None  # GraspDataset, None without a val split
     norm: Any  # Normalization
     height: float
+    input_height: float | None = None  # the mean h in network-input pixels (gknet.predict.input_height)
 
 
 def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
@@ -193,6 +194,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
     from gkdata.store import open_store
     from gknet.data import AugmentOptions, ColorOptions, GraspDataset, Normalization, compute_normalization
     from gknet.evaluate import mean_height
+    from gknet.predict import mean_input_height
 
     aug = AugmentOptions(
         scale=(float(cfg.aug_scale[0]), float(cfg.aug_scale[1])),
@@ -218,6 +220,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
     if ck is not None:
         norm = Normalization.from_dict(ck["normalization"])
         height = float(ck["height"])
+        input_h = ck.get("input_height")
     else:
         norm = Normalization.coerce(
             compute_normalization(
@@ -226,6 +229,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
         )
         s = open_store(cfg.store)
         height = mean_height(s, probe.keys)
+        input_h = mean_input_height(s, probe.keys, cfg.input_size)
         s.close()
     train_ds = GraspDataset(
         cfg.store,
@@ -246,7 +250,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
         )
     except ValueError:
         val_ds = None  # an empty val split: no model selection possible, last == best
-    return _Data(train_ds, val_ds, norm, height)
+    return _Data(train_ds, val_ds, norm, height, input_h)
 
 
 def _build_model(
