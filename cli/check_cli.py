@@ -31,7 +31,8 @@ def _rules_help() -> str:
     lines = [f"{r.name}: score = {r.score}; flagged when {r.flags}: {r.reason}." for r in RULES.values()]
     lines.append(
         f"Object: Jacquard's mask; Cornell: more than {d.object_height * 1000:.0f} mm nearer the camera than "
-        "the table surface fitted in the depth (frames without depth skip the three object rules)."
+        f"the table surface fitted in the depth, or a colour more than {d.colour_distance:.0f} (CIE Lab) from "
+        "the table's (flat objects such as glasses and cables are invisible in the depth)."
     )
     return "\n\n".join(lines)
 

@@ -2,10 +2,10 @@
 grasps of an image.
 
 Every rule gives each grasp a *score* and flags it against a stated threshold. The object is a
-boolean map of the image (:func:`object_map`): Jacquard's mask, or for Cornell (no masks) the
-pixels standing more than ``object_height`` above the support plane fitted in the depth
-(:func:`fit_table_surface`); an image without either is not checked by the three object rules
-(score NaN, never flagged). Points are looked up at their nearest pixel; a point outside the
+map of the image (:func:`object_map`): Jacquard's mask, or for Cornell (no masks) the pixels
+standing more than ``object_height`` above the table surface fitted in the depth
+(:func:`fit_table_surface`) or differing in colour from the table; an image without any is not
+checked by the three object rules (score NaN, never flagged). Points are looked up at their nearest pixel; a point outside the
 image is off the object. With ``c`` the centre, ``u = (cos theta, sin theta)`` the closing axis,
 ``v`` the jaw axis, ``w`` the opening and ``h`` the jaw size (CONVENTIONS.md):
 
@@ -140,6 +140,8 @@ class CheckSettings:
             relative opening difference.
         object_height: Cornell: metres above the support plane that make a pixel the object's.
         plane_threshold: Cornell: the support plane fit's inlier distance, metres.
+        colour_distance: Cornell: CIE Lab distance (0..255 scale of OpenCV's 8-bit Lab) from the
+            table's colour that makes a pixel the object's.
     """
 
     off_min: float = 0.1
@@ -156,6 +158,7 @@ class CheckSettings:
     dup_opening: float = 0.1
     object_height: float = 0.005
     plane_threshold: float = 0.005
+    colour_distance: float = 40.0
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -230,21 +233,46 @@ def fit_table_surface(
 
 
 def object_map(
-    mask: np.ndarray | None, depth: np.ndarray | None, settings: CheckSettings
+    mask: np.ndarray | None,
+    depth: np.ndarray | None,
+    settings: CheckSettings,
+    rgb: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, str]:
     """The object as an (H, W) map (nonzero: the object; the mask's uint8 itself, or bool), and
-    where it came from: ``"mask"`` (mask > 0),
-    ``"depth"`` (more than ``object_height`` metres nearer the camera than the support surface
-    fitted in ``depth``, :func:`fit_table_surface`: Cornell), or ``"none"`` (neither; the map is
-    None)."""
+    where it came from:
+
+    * ``"mask"``: Jacquard's mask (> 0);
+    * ``"depth"`` / ``"depth+colour"``: Cornell: more than ``object_height`` metres nearer the
+      camera than the table surface fitted in ``depth`` (:func:`fit_table_surface`), or, with
+      ``rgb``, a colour more than ``colour_distance`` from the table's (CIE Lab, the median over
+      the pixels within 3 mm of the surface): the depth alone does not see flat objects (glasses,
+      cables: 0-5 mm above the table in the real frames);
+    * ``"colour"``: no depth: the colour rule alone, the table's colour the frame's median (the
+      white board fills most of a Cornell frame);
+    * ``"none"``: neither (the map is None).
+    """
     if mask is not None:
         return np.asarray(mask), "mask"  # uint8 as stored: compared where it is looked up
+    above = table_px = None
     if depth is not None:
         table = fit_table_surface(depth, threshold=settings.plane_threshold)
         if table is not None:
+            d = np.asarray(depth)
+            surface = table.depth_map(d.shape)
             with np.errstate(invalid="ignore"):
-                return np.asarray(depth) < table.depth_map(depth.shape) - settings.object_height, "depth"
-    return None, "none"
+                above = d < surface - settings.object_height
+                table_px = np.abs(d - surface) < 0.003
+    if rgb is None:
+        return (above, "depth") if above is not None else (None, "none")
+    import cv2
+
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32)
+    pick = table_px if table_px is not None and table_px.sum() > 100 else np.ones(lab.shape[:2], bool)
+    ref = np.median(lab[pick], axis=0)
+    coloured = np.linalg.norm(lab - ref, axis=2) > settings.colour_distance
+    if above is None:
+        return coloured, "colour"
+    return above | coloured, "depth+colour"
 
 
 # --------------------------------------------------------------------------------------------

@@ -113,6 +113,14 @@ def test_table_surface_and_object_from_depth() -> None:
     box = np.zeros((h, w), bool)
     box[40:70, 60:90] = True
     assert (obj == box).mean() > 0.99
+    # a flat dark object (no height) on a white table: seen by its colour only
+    rgb = np.full((h, w, 3), 230, np.uint8)
+    rgb[10:20, 10:40] = (30, 30, 40)
+    obj2, source2 = object_map(None, depth, S, rgb)
+    assert source2 == "depth+colour" and obj2[10:20, 10:40].all() and obj2[box].all()
+    assert obj2.sum() == box.sum() + 300
+    obj3, source3 = object_map(None, None, S, rgb)
+    assert source3 == "colour" and obj3.sum() == 300
 
 
 def test_grasp_ids_name_content_not_position() -> None:
@@ -209,7 +217,26 @@ def test_cli_stores_findings_and_prints_schema_valid_json(planted, tmp_path: Pat
     r = CliRunner().invoke(cli, ["check-grasps", str(store), "--json"])
     assert r.exit_code == 0, r.output
     doc = json.loads(r.output)
-    assert validate(doc, load_schema("grasp-checks")) == []
+    schema = load_schema("grasp-checks")
+    assert validate(doc, schema) == []
+    hit = next(i for i in doc["images"] if i["findings"])
+    for path, value in (
+        (("totals",), None),
+        (("rules", 0, "name"), "smudged"),
+        (("settings", "dup_distance"), "3"),
+    ):
+        bad = json.loads(json.dumps(doc))
+        node = bad
+        for p in path[:-1]:
+            node = node[p]
+        if value is None:
+            del node[path[-1]]
+        else:
+            node[path[-1]] = value
+        assert validate(bad, schema) != [], path
+    bad = json.loads(json.dumps(doc))
+    next(i for i in bad["images"] if i["key"] == hit["key"])["findings"][0]["id"] = "not-an-id"
+    assert validate(bad, schema) != []
     assert validate_store(str(store)) == []  # the rewritten file is still a valid store
     with h5py.File(store) as h:
         assert {f"grasp_check_{n}" for n in RULE_NAMES} | {"grasp_ids"} <= set(h["derived"])
@@ -257,7 +284,8 @@ def test_real_samples(samples: Path, tmp_path: Path) -> None:
     cj = check_store(open_store(tmp_path / "j.h5"), S)
     cc = check_store(open_store(tmp_path / "c.h5"), S)
     assert len(cj.ids) == 941 and set(cj.objects) == {"mask"}
-    assert cc.objects.count("depth") == 6 and cc.objects.count("none") == 9  # depth TIFFs for 6 frames
+    # depth TIFFs for 6 frames: depth and colour there, colour alone in the other 9
+    assert cc.objects.count("depth+colour") == 6 and cc.objects.count("colour") == 9
     # no real grasp is degenerate or a near duplicate of another (jaw-size variants are not)
     for c in (cj, cc):
         assert not c.flags["degenerate"].any() and not c.flags["near_duplicate"].any()

@@ -91,8 +91,9 @@ def check_store(
     progress: Callable[[int, int], None] | None = None,
 ) -> GraspChecks:
     """Run ``rules`` on every image of ``store`` (a :class:`gkdata.store.Store`). Reads each
-    sample's grasps and its mask, or its depth when it has no mask (Cornell); the image size
-    comes from those, or the rgb array's stored shape."""
+    sample's grasps and its mask; the image size
+    comes from those, or the rgb array's stored shape. A sample without a mask (Cornell) has its
+    depth and rgb read for the object map (:func:`gkdata.grasp_checks.object_map`)."""
     for r in rules:
         if r not in RULES:
             raise ValueError(f"unknown rule {r!r}; expected some of {', '.join(RULE_NAMES)}")
@@ -109,15 +110,18 @@ def check_store(
         d = store.read(key, ("mask", "grasps") if need_object else ("grasps",), writeable=False)
         grasps = d["grasps"] if d["grasps"] is not None else np.zeros((0, 5), np.float32)
         mask = d.get("mask")
-        depth = store.read(key, "depth")["depth"] if need_object and mask is None else None
+        depth = rgb = None
+        if need_object and mask is None:  # Cornell: the table's surface and colour
+            more = store.read(key, ("depth", "rgb"), writeable=False)
+            depth, rgb = more["depth"], more["rgb"]
         if mask is not None:
             shape = mask.shape[:2]
-        elif depth is not None:
-            shape = depth.shape[:2]
+        elif rgb is not None:
+            shape = rgb.shape[:2]
         else:
-            rgb = store.group(key)["rgb"]
-            shape = tuple(int(x) for x in rgb.attrs.get("shape", rgb.shape))[:2]
-        obj, source = object_map(mask, depth, settings) if need_object else (None, "none")
+            arr = store.group(key)["rgb"]
+            shape = tuple(int(x) for x in arr.attrs.get("shape", arr.shape))[:2]
+        obj, source = object_map(mask, depth, settings, rgb) if need_object else (None, "none")
         res = check_grasps(grasps, obj, shape, settings, rules)
         for r in rules:
             parts[r].append(res[r][0])
