@@ -470,3 +470,32 @@ def test_binned_or_roi_camera_info_and_non_unit_quaternions_are_refused(tmp_path
         write(tmp_path, "q2.yaml", "translation: [0, 0, 1]\nrotation: [0, 0, 0.7071, 0.7071]\n")
     )
     assert np.allclose(t[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-4)
+
+
+def test_extrinsics_and_gripper_lengths_in_millimetres_are_refused(tmp_path: Path) -> None:
+    """Units again: a translation of [500, -200, 1100] (mm) read as metres puts the camera 1.2 km
+    from the base (hand: sqrt(500^2 + 200^2 + 1100^2) = 1224.7); a gripper opening of 85 (mm) as
+    metres would take every grasp."""
+    from gknet.pick.gripper import GripperFileError, read_gripper
+
+    for text, field in (
+        ("translation: [500, -200, 1100]\nrotation: [0, 0, 0, 1]\n", "translation"),
+        ("[[1, 0, 0, 500], [0, 1, 0, -200], [0, 0, 1, 1100], [0, 0, 0, 1]]", "the matrix"),
+    ):
+        with pytest.raises(CameraFileError) as exc:
+            read_extrinsics(write(tmp_path, "mm.yaml", text))
+        msg = str(exc.value)
+        assert f"{field}: the camera is 1225 m from the robot base" in msg and "millimetres" in msg, msg
+    # 19.9 m away is still accepted (the bound is 20 m, stated)
+    assert (
+        read_extrinsics(write(tmp_path, "far.yaml", "translation: [0, 0, 19.9]\nrotation: [0, 0, 0, 1]\n"))[
+            2, 3
+        ]
+        == 19.9
+    )
+    g = write(tmp_path, "g.yaml", "fx: 600\nfinger_width_m: 0.01\nmax_opening_m: 85\n")
+    with pytest.raises(
+        GripperFileError, match=r"g.yaml:3: max_opening_m = 85 m: more than 1 m is no gripper"
+    ):
+        read_gripper(g)
+    assert read_gripper(write(tmp_path, "g2.yaml", "fx: 600\nmax_opening_m: 0.14\n")).max_opening == 0.14

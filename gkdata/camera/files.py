@@ -22,7 +22,8 @@ Intrinsics, either form (chosen by the keys present):
 Extrinsics ``T_base_camera`` (a camera-frame point ``p`` is at ``T @ [p, 1]`` in the robot base
 frame): a 4x4 list of rows, or a mapping with ``T_base_camera`` (4x4 rows or 16 numbers row-major),
 or a mapping with ``translation`` ``[x, y, z]`` (metres) and ``rotation`` ``[x, y, z, w]`` (a
-quaternion, unit within :data:`QUATERNION_TOLERANCE` as tf2 requires; either may also be a mapping
+quaternion, unit within :data:`QUATERNION_TOLERANCE` as tf2 requires; the camera within
+:data:`MAX_CAMERA_DISTANCE_M` of the base, so a translation in millimetres is refused; either may also be a mapping
 ``{x, y, z[, w]}``, as ROS ``tf`` prints a transform).
 
 What is checked, beyond the shapes:
@@ -66,6 +67,7 @@ from gkdata.inputs import TEXT_CAPS, InputError, excerpt, read_text
 __all__ = [
     "BoundedSafeLoader",
     "CameraFileError",
+    "MAX_CAMERA_DISTANCE_M",
     "MAX_YAML_NESTING",
     "QUATERNION_TOLERANCE",
     "MAX_YAML_NODES",
@@ -82,6 +84,9 @@ MAX_BYTES = TEXT_CAPS["yaml"]
 #: the most nodes a camera or extrinsics document may hold with its aliases expanded (a ROS
 #: camera_info holds about 60, an extrinsics file about 25)
 MAX_YAML_NODES = 100_000
+#: the farthest a camera may be from the robot base, metres (the depth's own bound,
+#: :data:`gkdata.camera.depth.PLAUSIBLE_RANGE_M`): past it a translation is taken to be in mm
+MAX_CAMERA_DISTANCE_M = 20.0
 #: an extrinsics quaternion must have ``| |q|^2 - 1 |`` within this (tf2's own check)
 QUATERNION_TOLERANCE = 0.01
 #: the deepest nesting of ``[`` / ``{`` a camera or extrinsics file may have (they need 2)
@@ -458,7 +463,7 @@ def extrinsics_from_doc(doc: Any, source: str = "<extrinsics>") -> np.ndarray:
         m = np.eye(4)
         m[:3, :3] = quaternion_to_matrix(q)
         m[:3, 3] = t
-        return m
+        return _near_base(source, "translation", m)
     elif isinstance(doc, list):
         m = doc
     else:
@@ -470,9 +475,23 @@ def extrinsics_from_doc(doc: Any, source: str = "<extrinsics>") -> np.ndarray:
     else:
         rows = np.reshape(_numbers(source, field, m, (16,)), (4, 4)).tolist()
     try:
-        return check_transform(rows, f"{source}: {field}")
+        t = check_transform(rows, f"{source}: {field}")
     except ValueError as exc:
         raise CameraFileError(str(exc)) from None
+    return _near_base(source, field, t)
+
+
+def _near_base(source: str, field: str, t: np.ndarray) -> np.ndarray:
+    """``t`` unless its translation puts the camera more than :data:`MAX_CAMERA_DISTANCE_M` from the
+    robot base (a translation in millimetres read as metres)."""
+    dist = float(np.linalg.norm(t[:3, 3]))
+    if dist > MAX_CAMERA_DISTANCE_M:
+        raise CameraFileError(
+            f"{source}: {field}: the camera is {dist:.4g} m from the robot base (translation "
+            f"{excerpt([round(float(x), 6) for x in t[:3, 3]])}); more than {MAX_CAMERA_DISTANCE_M:g} m is "
+            "not a table-top setup: is the translation in millimetres? (it must be metres)"
+        )
+    return t
 
 
 def read_extrinsics(path: str | Path) -> np.ndarray:

@@ -12,8 +12,8 @@ and pipes only; a UTF-8 BOM removed), the one reader of camera files too. Any YA
 ``yaml.safe_load`` reads is read (document markers, flow style, comments, CRLF); what a gripper cannot mean is refused with ``FILE:LINE``, the value and why (the
 lines come from the YAML nodes): not a mapping, an unknown key, a key given twice (which
 ``safe_load`` itself would take silently, the last winning), a value that is not a plain decimal
-number (quoted, a list, ``.inf``, ``yes``), a number that is not finite and positive, and lengths
-in two units. Values in messages are bounded excerpts (:func:`gkdata.inputs.excerpt`); the YAML is
+number (quoted, a list, ``.inf``, ``yes``), a number that is not finite and positive, lengths
+in two units, and a length in metres over :data:`MAX_METRES` (millimetres written as metres). Values in messages are bounded excerpts (:func:`gkdata.inputs.excerpt`); the YAML is
 only composed (nodes, never expanded), so aliases cost nothing, and a file nesting ``[`` / ``{``
 deeper than :data:`gkdata.camera.files.MAX_YAML_NESTING` is refused before it is parsed.
 """
@@ -50,6 +50,9 @@ GRIPPER_KEYS: dict[str, tuple[str, str]] = {
 }
 #: the metre keys' defaults
 METRE_DEFAULTS = {"finger_width": 0.01, "max_opening": 0.085}
+#: the largest length in metres a gripper key may give (a Robotiq 2F-140 opens 0.14 m): past it the
+#: value is taken to be in millimetres and refused
+MAX_METRES = 1.0
 #: the cap on a gripper file's size (bytes)
 MAX_BYTES = TEXT_CAPS["yaml"]
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
@@ -177,6 +180,12 @@ def read_gripper(path: str | Path, *, camera_fx: float | None = None) -> Gripper
             f"{p}:{line}: {key} mixes units with {min(px[0], m[0])[1]} (line {min(px[0], m[0])[0]}); "
             "give all lengths in _px or all in _m"
         )
+    for key in (k for _, k in m):
+        if kv[key][0] > MAX_METRES:
+            raise GripperFileError(
+                f"{p}:{kv[key][1]}: {key} = {kv[key][0]:g} m: more than {MAX_METRES:g} m is no gripper "
+                "(millimetres? the _m keys are metres)"
+            )
     if px and "fx" in kv:
         raise GripperFileError(
             f"{p}:{kv['fx'][1]}: fx = {kv['fx'][0]:g} is only used with lengths in metres (_m keys)"
