@@ -166,7 +166,7 @@ def pose_options(fn: Any) -> Any:
                 default=None,
                 type=click.Path(exists=True, dir_okay=False, path_type=str),
                 help="Camera intrinsics of the depth image (a ROS camera_info YAML, or a JSON / YAML "
-                "{fx, fy, cx, cy[, dist]}): adds each grasp's 6-DoF pose in metres (needs --depth). "
+                "{fx, fy, cx, cy[, dist]}; at most 1 MB): adds each grasp's 6-DoF pose in metres (needs --depth). "
                 "Default: no poses.",
             ),
             click.option(
@@ -175,7 +175,7 @@ def pose_options(fn: Any) -> Any:
                 default=None,
                 type=click.Path(exists=True, dir_okay=False, path_type=str),
                 help="T_base_camera (4x4, or translation + quaternion; YAML or JSON): the poses in the robot "
-                "base frame. Default: the camera frame.",
+                "base frame (at most 1 MB; the camera within 20 m of the base). Default: the camera frame.",
             ),
             click.option(
                 "--approach",

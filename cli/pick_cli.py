@@ -123,7 +123,7 @@ depth for the support plane).
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     help="Top-down depth of the scene: float TIFF / .npy in metres, 16-bit PNG / integer .npy in mm (see "
     "--depth-scale); non-positive "
-    "values are invalid. Required.",
+    "values are invalid; at most 256 MB. Required.",
 )
 @click.option(
     "--table-depth",

@@ -33,7 +33,7 @@ __all__ = ["predict_cmd", "COMMANDS"]
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     help="Depth of the image: float TIFF / .npy in metres, 16-bit PNG / integer .npy in mm (see --depth-scale). "
     "Without it the "
-    "depth channel is blank and the network (trained on RG-D) does worse.",
+    "depth channel is blank and the network (trained on RG-D) does worse. At most 256 MB.",
 )
 @click.option(
     "--top",
