@@ -114,11 +114,11 @@ def test_folders_without_results_are_named(tmp_path: Path) -> None:
         load_result(tmp_path / "empty")
     (tmp_path / "noeval").mkdir()
     (tmp_path / "noeval" / "config.json").write_text(json.dumps({"arch": "dla34", "num_classes": 18}))
-    with pytest.raises(ReportError, match="gknet eval --checkpoint"):
+    with pytest.raises(ReportError, match=r"not evaluated yet: it holds no checkpoint \(best.pt / last.pt\)"):
         load_result(tmp_path / "noeval")
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "config.json").write_text("{")
-    with pytest.raises(ReportError, match=r"config.json:1: not JSON"):
+    with pytest.raises(ReportError, match=r"config.json:1:2: the run config is not valid JSON"):
         load_result(tmp_path / "bad")
     with pytest.raises(ReportError, match="unknown table"):
         build_report([], "table-9")
