@@ -144,14 +144,21 @@ def device_or_exit(prog: str, name: str) -> Any:
 
 
 def print_rows(title: str, rows: list[tuple[str, str]]) -> None:
-    """Print ``(label, value)`` rows as a two-column rich table under ``title``."""
+    """Print ``(label, value)`` rows as a two-column table under ``title`` that reads in the
+    terminal's width (80 columns in a pipe): no borders, a value too long for its line wraps
+    (a long word folds) instead of being cut."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=title, show_header=False)
+    con = Console()
+    con.print(title, highlight=False, overflow="fold")
+    t = Table(show_header=False, box=box.SIMPLE, show_edge=False, pad_edge=False, padding=(0, 1))
+    t.add_column(overflow="fold", max_width=max(12, con.width // 3))
+    t.add_column(overflow="fold")
     for label, value in rows:
         t.add_row(label, value)
-    Console().print(t)
+    con.print(t)
 
 
 def pose_options(fn: Any) -> Any:

@@ -64,7 +64,8 @@ across the jaw axis by the finger depth. Rejected candidates (reason shown): not
 outside_image, no_depth_at_centre, no_support_at_centre, opening_exceeds_gripper.
 
 \b
-Candidates: --checkpoint runs GKNet on --rgb and --depth and scores its --top best grasps;
+Candidates: --checkpoint runs GKNet on --rgb and --depth and scores its --top best distinct grasps
+(as gknet predict: of grasps whose lm and rm fall in the same 4 px heatmap cells, the best-scored);
 --candidates FILE.json takes grasps from any detector instead (schemas/candidates.schema.json):
   [[cx, cy, w, h, theta], ...]                      pixels, radians, best first
   {"grasps": [[...], ...], "scores": [s, ...]}     optional scores (higher better) order them
@@ -267,6 +268,9 @@ def _save(save: str, result: Any) -> None:
 
 
 def _print(doc: dict[str, Any], show_rows: int) -> None:
+    """The ranked list in two tables that read at 80 columns (valid candidates with their scores;
+    rejected ones with the reason), the support and the chosen grasp; --json has every value."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
@@ -274,15 +278,24 @@ def _print(doc: dict[str, Any], show_rows: int) -> None:
         return "-" if x is None else format(x, fmt)
 
     rows = doc["candidates"] if show_rows == 0 else doc["candidates"][:show_rows]
-    t = Table(
-        title=f"{doc['depth']}: {len(doc['candidates'])} candidates, {doc['valid']} valid"
-        + (f" (showing {len(rows)})" if len(rows) < len(doc["candidates"]) else "")
+    con = Console()
+    con.print(
+        f"{doc['depth']}: {len(doc['candidates'])} candidates, {doc['valid']} valid"
+        + (f" (showing {len(rows)})" if len(rows) < len(doc["candidates"]) else ""),
+        highlight=False,
     )
-    for c in ("rank", "#", "cx", "cy", "w", "theta (deg)", "network", "s_c", "s_o", "s_h", "s_g", "rejected"):
-        t.add_column(c, justify="left" if c == "rejected" else "right")
-    for r in rows:
+
+    def table(cols: list[str]) -> Any:
+        t = Table(box=box.SIMPLE_HEAD, padding=(0, 1), collapse_padding=True, show_edge=False, pad_edge=False)
+        for c in cols:
+            t.add_column(c, justify="left" if c == "rejected because" else "right", overflow="fold")
+        return t
+
+    where = ["rank", "#", "cx", "cy", "w", "deg", "net"]
+
+    def place(r: dict[str, Any]) -> list[str]:
         g = r["grasp"]
-        t.add_row(
+        return [
             str(r["rank"]),
             str(r["index"]),
             f"{g[0]:.1f}",
@@ -290,14 +303,21 @@ def _print(doc: dict[str, Any], show_rows: int) -> None:
             f"{g[2]:.1f}",
             f"{math.degrees(g[4]):.1f}",
             f(r["network_score"]),
-            f(r["s_c"]),
-            f(r["s_o"]),
-            f(r["s_h"]),
-            f(r["s_g"]),
-            r["reason"] or "",
-        )
-    con = Console()
-    con.print(t)
+        ]
+
+    valid = [r for r in rows if r["valid"]]
+    rejected = [r for r in rows if not r["valid"]]
+    if valid:
+        t = table(where + ["s_c", "s_o", "s_h", "s_g"])
+        for r in valid:
+            t.add_row(*place(r), f(r["s_c"]), f(r["s_o"]), f(r["s_h"]), f(r["s_g"]))
+        con.print(t)
+    if rejected:
+        t = table(where + ["rejected because"])
+        for r in rejected:
+            t.add_row(*place(r), r["reason"] or "")
+        con.print(t)
+    con.print("(cx, cy, w: pixels; deg: theta in degrees; net: the network's score)", highlight=False)
     s = doc["support"]
     sup = (
         f"table at {s['depth']:.4f} m"
