@@ -52,10 +52,11 @@ def _histogram_lines(hist: dict[str, list[Any]], width: int = 40) -> list[str]:
 def _print_build_report(r: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     g = r["grasps"]
     pi = g["per_image_in_output"]
-    t = Table(title=f"build-ajd {r['source']} -> {r['output']}", show_header=False)
+    t = Table(title=Text(f"build-ajd {r['source']} -> {r['output']}"), show_header=False)
     rows = [
         ("images", str(r["samples"])),
         ("kept", str(r["kept"])),
@@ -82,7 +83,7 @@ def _print_build_report(r: dict[str, Any]) -> None:
     if r["journal"]["truncated"]:
         rows.append(("journal", r["journal"]["truncated"]))
     for a, b in rows:
-        t.add_row(a, b)
+        t.add_row(Text(a), Text(b))  # paths and reasons as text, never as rich markup
     console = Console()
     console.print(t)
     console.print("ratio histogram (images with a ratio):", markup=False)
@@ -216,19 +217,25 @@ def _prompt_action() -> str:
 
 def _prompt_reason() -> str | None:
     """The reject's reason; None (the reject cancelled) for q, an empty answer or Ctrl-D."""
-    from gkdata.curation import REASONS, parse_reason
+    from gkdata.curation import MAX_REASON, REASONS, check_text, parse_reason
 
     menu = ", ".join(f"{i + 1} {r}" for i, r in enumerate(REASONS))
-    try:
-        raw = click.prompt(
-            f"  reason ({menu}, or free text; q or empty: cancel the reject)", default="", show_default=False
-        )
-    except click.Abort:
-        click.echo("")
-        return None
-    if raw.strip().lower() in ("", "q", "quit"):
-        return None
-    return parse_reason(raw)
+    while True:
+        try:
+            raw = click.prompt(
+                f"  reason ({menu}, or free text; q or empty: cancel the reject)",
+                default="",
+                show_default=False,
+            )
+        except click.Abort:
+            click.echo("")
+            return None
+        if raw.strip().lower() in ("", "q", "quit"):
+            return None
+        try:  # an arrow key's escape sequence, a pasted tab
+            return check_text(parse_reason(raw), "reason", MAX_REASON)
+        except ValueError as exc:
+            click.echo(f"  {exc}")
 
 
 def _ask(d: Any, position: int, total: int) -> tuple[str, str | None]:
@@ -255,13 +262,18 @@ def _say(line: str, err: bool) -> None:
 def _print_queue(queue: list[Any], store: str) -> None:
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
-    t = Table(title=f"pending review: {store} ({len(queue)})")
+    t = Table(title=Text(f"pending review: {store} ({len(queue)})"))
     for col in ("#", "key", "ratio", "grasps", "status"):
         t.add_column(col)
     for i, d in enumerate(queue):
         t.add_row(
-            str(i + 1), d.key, f"{d.ratio:.3f}", str(d.grasps), "skipped" if d.reviewed == "skip" else "new"
+            str(i + 1),
+            Text(d.key),
+            f"{d.ratio:.3f}",
+            str(d.grasps),
+            "skipped" if d.reviewed == "skip" else "new",
         )
     Console().print(t)
 
@@ -455,9 +467,10 @@ def _share(x: float | None) -> str:
 def _print_stats(s: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     console = Console()
-    t = Table(title=f"review of {s['store']} ({s['entries']} journal lines)")
+    t = Table(title=Text(f"review of {s['store']} ({s['entries']} journal lines)"))
     for col in ("reviewer", "decided", "kept", "rejected", "skipped", "undone", "from CSV", "images / min"):
         t.add_column(col)
     for r in s["reviewers"]:

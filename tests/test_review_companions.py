@@ -398,3 +398,75 @@ def test_a_journal_line_nesting_too_deeply_is_one_line(store: Path) -> None:
         assert res.exit_code == 3, res.output
         line = one_error_line(res)
         assert f"{journal_path(store)}:2:" in line and "nests too deeply" in line and len(line) < 400
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("reviewer", "[/]", "is not usable"),  # rich markup: the --stats table was a MarkupError traceback
+        ("reviewer", "bo\x1b[31m", "is not usable"),
+        ("key", "k\x1b]0;owned\x07", "control characters"),  # a terminal escape in a key
+        ("reason", "sparse\x1b[2J", "control characters"),
+        ("key", "k" * 600, "over the 512-character limit"),
+    ],
+)
+def test_a_journal_line_with_unprintable_or_unusable_text_is_refused(
+    store: Path, field: str, value: str, message: str
+) -> None:
+    head = {"format": "gkdata-review-journal", "format_version": "1.1", "store": "j.h5", "created": "x"}
+    row = {
+        "key": "k",
+        "decision": "reject",
+        "reason": "sparse",
+        "reviewer": "ann",
+        "time": "2025-01-01T00:00:00Z",
+    }
+    row[field] = value
+    journal_path(store).write_text(json.dumps(head) + "\n" + json.dumps(row) + "\n" + json.dumps(head) + "\n")
+    # the schema says the same of the reviewer (its pattern); keys and reasons: see journal.check_text
+    if field == "reviewer":
+        assert validate(row, load_schema("review-journal")) != []
+    res = run(["review", store, "--stats"])
+    assert res.exit_code == 3, res.output
+    line = one_error_line(res)
+    assert f"{journal_path(store)}:2:" in line and message in line and "\x1b" not in line
+
+
+def test_unprintable_reasons_never_reach_the_journal(store: Path, tmp_path: Path) -> None:
+    keys = pending_keys(store)
+    csv = write_csv(
+        tmp_path / "d.csv", [(keys[0], "reject", "sparse\x1b[2J", "ann"), (keys[1], "keep", "", "ann")]
+    )
+    res = run(["review", store, "--apply", csv])
+    assert res.exit_code == 1 and f"{csv}:2: reason " in res.stderr and "control characters" in res.stderr
+    assert [e.key for e in read_journal(journal_path(store)).entries] == [keys[1]]
+    # at the prompt: an arrow key's escape sequence as the reason is asked again, not recorded
+    args = [
+        "review",
+        store,
+        "--viewer",
+        "save",
+        "--rrd",
+        tmp_path / "a.rrd",
+        "--reviewer",
+        "cy",
+        *ALL_PENDING,
+    ]
+    res = run(args, input="r\n\x1b[A\n3\nq\n")
+    assert res.exit_code == 0, res.output
+    assert "control characters" in res.output
+    cy = [(e.decision, e.reason) for e in read_journal(journal_path(store)).entries if e.reviewer == "cy"]
+    assert cy == [("reject", "sparse")]
+
+
+def test_a_store_name_that_looks_like_rich_markup_is_printed_as_it_is(
+    store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A file name with rich markup ("[bold]") lost it in the --stats / --list titles."""
+    name = "x[bold]y.h5"
+    shutil.copy(store, tmp_path / name)
+    monkeypatch.chdir(tmp_path)
+    for args in (["--stats"], ["--list", *ALL_PENDING]):
+        res = run(["review", name, *args])
+        assert res.exit_code == 0, res.output
+        assert name in res.output

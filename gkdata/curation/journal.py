@@ -85,6 +85,9 @@ __all__ = [
     "parse_lines",
     "replay",
     "check_reviewer",
+    "check_text",
+    "MAX_KEY",
+    "MAX_REASON",
     "utc_now",
 ]
 
@@ -132,10 +135,27 @@ def check_reviewer(name: str) -> str:
     """``name`` if it is a usable reviewer name: 1-64 of ``A-Z a-z 0-9 _ . @ + -`` and not
     ``rule`` (reserved for the ratio rules in reports); ValueError otherwise."""
     if not isinstance(name, str) or not _REVIEWER_RE.match(name):
-        raise ValueError(f"reviewer name {name!r} is not usable: use 1-64 letters, digits or _ . @ + -")
+        raise ValueError(
+            f"reviewer name {excerpt(name)} is not usable: use 1-64 letters, digits or _ . @ + -"
+        )
     if name == "rule":
         raise ValueError("reviewer name 'rule' is reserved (it marks decisions made by the ratio rules)")
     return name
+
+
+#: The longest sample key and reason text a journal line holds (characters).
+MAX_KEY, MAX_REASON = 512, 1000
+
+
+def check_text(value: str, what: str, limit: int) -> str:
+    """``value`` if it is one line of printable text of at most ``limit`` characters (no control
+    characters: a terminal escape in a journal would reach the screen of whoever runs --stats);
+    ValueError naming ``what`` otherwise."""
+    if not value.isprintable():
+        raise ValueError(f"{what} {excerpt(value)} holds control characters; use printable text on one line")
+    if len(value) > limit:
+        raise ValueError(f"{what} of {len(value)} characters is over the {limit}-character limit")
+    return value
 
 
 @dataclass(frozen=True)
@@ -269,6 +289,13 @@ def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
     source = obj.get("source")
     if source is not None and source not in SOURCES:
         raise JournalError(f"{where}: unknown source {excerpt(source)}; expected one of {', '.join(SOURCES)}")
+    try:
+        check_reviewer(obj["reviewer"])
+        check_text(obj["key"], "key", MAX_KEY)
+        if reason is not None:
+            check_text(reason, "reason", MAX_REASON)
+    except ValueError as exc:
+        raise JournalError(f"{where}: {exc}") from None
     return JournalEntry(obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line, source)
 
 

@@ -38,10 +38,12 @@ from typing import Any
 from .claims import claim_holder, in_overlap, try_claim
 from .decisions import CurationError, CurationParams, Decision, decide, review_queue
 from .journal import (
+    MAX_REASON,
     REASONS,
     JournalError,
     JournalState,
     check_reviewer,
+    check_text,
     journal_path,
     read_journal,
 )
@@ -251,6 +253,8 @@ def _csv_row(
         return f"{where}: a reject needs a reason: {', '.join(REASONS)} or free text"
     try:
         who = check_reviewer(who or reviewer)
+        if reason:
+            check_text(reason, "reason", MAX_REASON)
     except ValueError as exc:
         return f"{where}: {exc}"
     return key, decision, reason or None, who, line

@@ -27,6 +27,8 @@ from .journal import (
     DECISIONS,
     JOURNAL_FORMAT,
     JOURNAL_VERSION,
+    MAX_KEY,
+    MAX_REASON,
     REASONS,
     SOURCES,
     JournalEntry,
@@ -34,6 +36,7 @@ from .journal import (
     JournalLockedError,
     JournalState,
     check_reviewer,
+    check_text,
     companion_dir,
     host_name,
     journal_path,
@@ -220,9 +223,8 @@ class JournalWriter:
             )
         if source is not None and source not in SOURCES:
             raise ValueError(f"unknown source {source!r}; expected one of {', '.join(SOURCES)}")
-        reason = reason.strip() if reason else None
-        if reason is not None and ("\n" in reason or "\r" in reason):
-            raise ValueError("a reason is one line of text")
+        reason = check_text(reason.strip(), "reason", MAX_REASON) if reason else None
+        check_text(key, "key", MAX_KEY)
         with self._appending():
             entry = JournalEntry(
                 key, decision, reviewer, utc_now(), reason, 2 + len(self.state.entries), source
