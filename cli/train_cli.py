@@ -21,7 +21,9 @@ _device = partial(device_or_exit, "gknet")
     "store_path",
     required=True,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="Training store: an AJD store (gkdata build-ajd) or a Cornell store. Splits are object-wise.",
+    help="Training store: an AJD store (gkdata build-ajd) or a Cornell store. The train / val / test split is "
+    "object-wise (by object id) unless --split-mode image; a store without object ids (Cornell ingested "
+    "without z.txt or an object map) needs --split-mode image.",
 )
 @click.option(
     "--recipe",
@@ -52,7 +54,13 @@ _device = partial(device_or_exit, "gknet")
 @click.option(
     "--epochs", default=None, type=click.IntRange(1, 100000), help="Epochs.  [default: 20 Cornell, 30 AJD]"
 )
-@click.option("--lr", default=None, type=float, help="Adam learning rate.  [default: 1.25e-4]")
+@click.option(
+    "--lr",
+    default=None,
+    type=float,
+    help="Adam learning rate (1.25e-4, the paper's, assumes starting weights from --init; 1e-3 trains from "
+    "scratch).  [default: 1.25e-4]",
+)
 @click.option(
     "--lr-steps",
     default=None,
@@ -178,7 +186,7 @@ def train_cmd(
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
     from gknet.train import TrainingError, train
-    from gknet.training.recipes import build_config
+    from gknet.training.recipes import build_config, scratch_note
 
     # the other options are TrainConfig fields by name (None: not given, the recipe / config / default wins)
     given = dict(settings)
@@ -197,6 +205,9 @@ def train_cmd(
         _fail(str(exc), EXIT_USAGE)
     if cfg.device.startswith("cuda"):
         _device(cfg.device)  # no CUDA: a usage error, as in eval / predict / pick
+    note = scratch_note(cfg)
+    if note and not resume:
+        click.echo(note, err=True)
     try:
         summary = train(
             cfg, resume=resume, say=(lambda m: click.echo(m, err=True)) if as_json else click.echo

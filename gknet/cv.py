@@ -221,9 +221,13 @@ def run_cv(
     base = compose_settings(recipe=recipe, command_line=dict(settings or {}))
     identity = {"store": store, "folds": folds, "mode": mode, "recipe": base["recipe"]}
     user_steps = "lr_steps" in (settings or {})
-    _fold_config(
-        base, store, folds, 0, mode, out_dir, source=source, user_steps=user_steps
-    )  # before any work
+    # the settings checked before any work; a recipe's lr without starting weights said once
+    first = _fold_config(base, store, folds, 0, mode, out_dir, source=source, user_steps=user_steps)
+    from gknet.training.recipes import scratch_note
+
+    note = scratch_note(first)
+    if note:
+        say(note)
     path = out_dir / "cv.json"
     done = {int(r["fold"]): r for r in _read_previous(path, identity)}
     out_dir.mkdir(parents=True, exist_ok=True)

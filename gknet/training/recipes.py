@@ -20,7 +20,16 @@ from typing import Any
 
 from .config import CONFIG_CAP, TrainConfig, _check_types, check_schedule, load_config
 
-__all__ = ["Recipe", "RECIPES", "load_recipe", "compose_settings", "build_config", "RecipeError"]
+__all__ = [
+    "Recipe",
+    "RECIPES",
+    "SCRATCH_LR",
+    "load_recipe",
+    "compose_settings",
+    "build_config",
+    "scratch_note",
+    "RecipeError",
+]
 
 #: the recipes shipped with gknet (files ``gknet/recipes/<name>.json``)
 RECIPES = ("paper-cornell", "paper-ajd")
@@ -137,6 +146,34 @@ def compose_settings(
     settings["recipe"] = name
     settings["overrides"] = overrides
     return settings
+
+
+#: the Adam learning rate our from-scratch runs train at (``benchmarks/bench_train_synth.py``;
+#: the demo's short run uses 3e-3): 1.25e-4, the paper's, fine-tunes from starting weights
+SCRATCH_LR = 1e-3
+
+
+def scratch_note(cfg: TrainConfig) -> str | None:
+    """One line for a run that takes a recipe's learning rate without starting weights (no
+    ``init``): the paper's lr assumes them; None otherwise (another lr given, or ``--init``)."""
+    if cfg.recipe is None or cfg.init is not None or "lr" in cfg.overrides:
+        return None
+    try:
+        recipe_lr = load_recipe(cfg.recipe).settings.get("lr")
+    except RecipeError:
+        return None
+    if recipe_lr is None or cfg.lr != recipe_lr:
+        return None
+    return (
+        f"note: recipe {cfg.recipe}'s lr {_sci(cfg.lr)} is the paper's for starting weights (ImageNet / "
+        f"CenterNet COCO, given with --init); without them, --lr {_sci(SCRATCH_LR)} trains from scratch"
+    )
+
+
+def _sci(x: float) -> str:
+    """``x`` as the paper writes a learning rate: 1.25e-4, 1e-3."""
+    mantissa, exponent = f"{x:e}".split("e")
+    return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
 
 
 def build_config(
