@@ -143,6 +143,40 @@ def baseline_store(store, s: CheckSettings, keys: list[str]) -> dict[str, list[n
     return out
 
 
+#: which way a rule's score goes for a bad grasp: -1 low is bad, +1 high is bad
+_BAD_SIDE = {"off_object": -1, "jaw_on_object": 1, "cannot_close": 1, "degenerate": -1, "near_duplicate": -1}
+
+
+def score_margins(manifest: dict, c) -> dict[str, dict[str, float]]:  # noqa: ANN001
+    """How far apart the clean grasps and each rule's planted targets score: the clean grasps'
+    1st / 99th percentile on the bad side and the targets' worst-placed score (their
+    least defective one), beside the threshold (cannot_close: its upper side, the shrunk
+    openings)."""
+    from gkdata.curation.grasp_checks_store import PLANTED_KIND_RULES
+
+    kind_of = {(i["key"], d["id"]): d["kind"] for i in manifest["images"] for d in i.get("grasp_defects", [])}
+    key_of = np.repeat(np.arange(len(c.keys)), np.diff(c.offsets))
+    kinds = [kind_of.get((c.keys[k], gid)) for k, gid in zip(key_of.tolist(), c.ids)]
+    clean = np.array([k is None for k in kinds])
+    out = {}
+    for r in c.rules:
+        target = np.array([k is not None and PLANTED_KIND_RULES[k] == r for k in kinds])
+        sc = c.scores[r].astype(np.float64)
+        side = _BAD_SIDE[r]
+        cs, ts = sc[clean & np.isfinite(sc)], sc[target & np.isfinite(sc)]
+        if side > 0:
+            out[r] = {
+                "clean_p99": float(np.percentile(cs, 99)) if len(cs) else None,
+                "target_least": float(ts.min()) if len(ts) else None,
+            }
+        else:
+            out[r] = {
+                "clean_p1": float(np.percentile(cs, 1)) if len(cs) else None,
+                "target_least": float(ts.max()) if len(ts) else None,
+            }
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", type=int, default=150)
@@ -181,6 +215,7 @@ def main() -> None:
         for i in m["images"]:
             for d in i["grasp_defects"]:
                 kinds[d["kind"]] = kinds.get(d["kind"], 0) + 1
+        margins = score_margins(m, c)
         # agreement with the shapely baseline on the baseline's images
         bkeys = store.keys[: args.baseline_images]
         base = baseline_store(store, s, bkeys)
@@ -222,6 +257,7 @@ def main() -> None:
             "thinned_lines": sum(i["thinned_lines"] for i in m["images"]),
             "precision_recall": pr,
             "agreement_with_shapely": agree,
+            "score_margins": margins,
             "images_per_second": {"vectorised": ours, "shapely": theirs, "ratio": ours / theirs},
             "images_per_second_wall": {"vectorised": ours_wall, "shapely": theirs_wall},
             "ms_per_round": {k: spread(v) for k, v in times.items()},
@@ -243,6 +279,12 @@ def main() -> None:
         p = "-" if v["precision"] is None else f"{v['precision']:.3f}"
         rc = "-" if v["recall"] is None else f"{v['recall']:.3f}"
         print(f"| {r} | {v['planted']} | {v['found']} | {v['flagged']} | {p} | {rc} | {agree[r]:.3f} |")
+    print("\n| rule | clean grasps (1st / 99th percentile, bad side) | least defective target |")
+    print("|---|---:|---:|")
+    for r, v in margins.items():
+        clean_v = v.get("clean_p99", v.get("clean_p1"))
+        fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+        print(f"| {r} | {fmt(clean_v)} | {fmt(v['target_least'])} |")
     ips = doc["images_per_second"]
     print(
         f"\nspeed, one core (CPU time): vectorised {ips['vectorised']:.0f} images/s, shapely per grasp "

@@ -246,6 +246,12 @@ def test_cli_stores_findings_and_prints_schema_valid_json(planted, tmp_path: Pat
     assert flagged == next(x["flagged"] for x in doc["rules"] if x["name"] == "near_duplicate") > 0
     n_find = sum(len(i["findings"]) for i in doc["images"])
     assert n_find == doc["totals"]["flagged_grasps"] > 0
+    # the terminal tables: every rule, the images with findings, in 80 columns
+    r = CliRunner().invoke(cli, ["check-grasps", str(store)])
+    assert r.exit_code == 0, r.output
+    assert max(len(line) for line in r.output.splitlines()) <= 80
+    assert all(name in r.output for name in RULE_NAMES)
+    assert f"images with findings: {sum(bool(i['findings']) for i in doc['images'])} of 60" in r.output
     # one rule again: the others' groups stay as they were; --strict exits 1 on findings
     r = CliRunner().invoke(cli, ["check-grasps", str(store), "--rule", "degenerate", "--strict"])
     assert r.exit_code == 1, r.output
