@@ -155,11 +155,13 @@ def test_the_journal_its_lock_and_the_claims_folder_are_never_followed(
     assert sorted(p.name for p in target.parent.iterdir()) == before  # nothing created through it
 
 
-def test_the_default_recording_is_not_written_through_a_link(store: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("given", [False, True])
+def test_the_recording_is_not_written_through_a_link(store: Path, tmp_path: Path, given: bool) -> None:
     target = precious(tmp_path)
-    link = store.with_name(store.name + ".review.rrd")
+    link = tmp_path / "mine.rrd" if given else store.with_name(store.name + ".review.rrd")
     link.symlink_to(target)
-    res = run(["review", store, "--viewer", "save", "--reviewer", "cy", *ALL_PENDING], input="q\n")
+    rrd = ["--rrd", link] if given else []
+    res = run(["review", store, "--viewer", "save", *rrd, "--reviewer", "cy", *ALL_PENDING], input="q\n")
     assert res.exit_code == 3 and str(link) in one_error_line(res)
     assert target.read_bytes() == PRECIOUS
 

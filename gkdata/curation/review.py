@@ -385,14 +385,19 @@ def run_review(
         store = open_store(store_path)
     except StoreError as exc:
         raise CurationError(str(exc)) from None
-    if viewer == "save" and rrd is None:  # a companion of the store: never written through a link
+    if viewer == "save" and rrd is None:
         rrd = f"{store_path}.review.rrd"
-        if os.path.islink(rrd) or (os.path.lexists(rrd) and not os.path.isfile(rrd)):
-            store.close()
-            raise CurationError(
-                f"{rrd}: is a symbolic link or not a regular file; a companion file is never written "
-                "through a link (remove it, or give --rrd)"
-            )
+    # the recording is written as it goes (rerun writes the path itself): never through a link
+    if (
+        viewer == "save"
+        and rrd is not None
+        and (os.path.islink(rrd) or (os.path.lexists(rrd) and not os.path.isfile(rrd)))
+    ):
+        store.close()
+        raise CurationError(
+            f"{rrd}: is a symbolic link or not a regular file; the review's recording is never written "
+            "through a link (remove it, or give another --rrd)"
+        )
     try:
         v = open_review_viewer(
             viewer,
