@@ -347,3 +347,25 @@ def test_a_folder_that_appears_while_the_export_runs_is_kept(
         export(ExportOptions(str(store), str(out), "jacquard", workers=1))
     assert exc.value.io and (out / "mine.txt").read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["H"]
+
+
+def test_overwrite_refuses_a_folder_it_cannot_list(
+    store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A subfolder that cannot be listed (no read permission; simulated, the tests may run as root)
+    cannot be proven to hold only the export: refused, nothing removed."""
+    out = tmp_path / "H"
+    export(ExportOptions(str(store), str(out), "jacquard"))
+    before = _tree(out)
+    real = os.scandir
+
+    def no_read(path):  # noqa: ANN001, ANN202
+        if Path(path) == out / OBJ:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+
+    monkeypatch.setattr(os, "scandir", no_read)
+    with pytest.raises(ExportError, match="cannot be listed \\(Permission denied\\)"):
+        export(ExportOptions(str(store), str(out), "jacquard", overwrite=True))
+    monkeypatch.undo()
+    assert _tree(out) == before

@@ -178,7 +178,11 @@ def _foreign(out: Path, listed: set[str]) -> str | None:
     for rel in listed:
         parts = rel.split("/")
         folders.update("/".join(parts[:i]) for i in range(1, len(parts)))
-    for root, dirs, names in os.walk(out, followlinks=False):
+
+    def unlistable(exc: OSError) -> None:
+        raise exc  # a folder that cannot be listed cannot be proven to hold only the export
+
+    for root, dirs, names in os.walk(out, onerror=unlistable, followlinks=False):
         dirs.sort()
         base = Path(root).relative_to(out).as_posix()
         base = "" if base == "." else base
@@ -293,7 +297,10 @@ def clear_stale_stages(out: Path) -> list[str]:
         else:
             what = "the unfinished folder of a killed export (process {pid})"
         shutil.rmtree(path, ignore_errors=True)
-        lines.append(f"removed {path}: {what.format(pid=pid)}")
+        if os.path.lexists(path):
+            lines.append(f"could not remove {path}: {what.format(pid=pid)} (remove it yourself)")
+        else:
+            lines.append(f"removed {path}: {what.format(pid=pid)}")
     return lines
 
 
