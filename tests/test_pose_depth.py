@@ -249,3 +249,21 @@ def test_predict_records_the_depth_scale_and_refuses_wrong_units(tmp_path: Path)
     assert zs and all(0.92 - 1e-6 <= z <= 1.0 + 1e-6 for z in zs)  # the scene's 920 to 1000 mm
     res = CliRunner().invoke(cli, base + ["--depth", str(f["mm_float"]), "--json"])
     assert res.exit_code == 2 and "depths from 920 to 1000 m" in res.stderr, res.output
+
+
+def test_a_camera_without_size_is_checked_over_the_depth_image(tmp_path: Path) -> None:
+    """A simple camera file without width / height is checked against the depth's 160 x 120: a barrel
+    distortion k1 = -5 folds the image over (hand: at the corner r^2 = (79.5/200)^2 + (59.5/200)^2 = 0.25,
+    1 + k1 r^2 = -0.25 < 0), and a principal point at x = 400 lies 2.5 widths outside; exit 2."""
+    f = write_inputs(tmp_path)
+    for extra, fragment in (
+        ({"dist": [-5, 0, 0, 0, 0]}, "cannot be inverted over the 160x120 image"),
+        ({"cx": 400.0}, "principal point cx = 400 is outside the 160x120 image"),
+    ):
+        cam = tmp_path / "simple.json"
+        cam.write_text(json.dumps({"fx": FX, "fy": FX, "cx": CX, "cy": CY, **extra}))
+        res = run(["--candidates", f["c"], "--depth", f["mm"], "--camera", cam, "--json"])
+        assert res.exit_code == 2 and fragment in res.stderr and "mm.npy is 160x120" in res.stderr, res.output
+    cam.write_text(json.dumps({"fx": FX, "fy": FX, "cx": CX, "cy": CY, "dist": [-0.1, 0, 0, 0, 0]}))
+    res = run(["--candidates", f["c"], "--depth", f["mm"], "--camera", cam, "--json"])
+    assert res.exit_code == 0, res.output

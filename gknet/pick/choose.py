@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from gkdata.camera import CameraFileError
 from gkdata.camera.depth import DepthScaleError, read_depth
 from gknet.pick.candidates import CandidatesError, read_candidates
 from gknet.pick.gripper import read_gripper
@@ -152,7 +153,7 @@ def _read_inputs(
         dimg = read_depth(depth_path, rgb.shape[:2] if rgb is not None else None, scale=depth_scale)
         if setup is not None:
             setup.check_image(dimg.metres.shape, depth_path)
-    except DepthScaleError:
+    except (DepthScaleError, CameraFileError):  # usage errors (exit 2), not an unusable input
         raise
     except ValueError as exc:
         raise PickInputError(str(exc)) from None

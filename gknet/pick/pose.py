@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gkdata.camera import Camera, check_transform, matrix_to_quaternion
+from gkdata.camera import Camera, CameraFileError, check_transform, matrix_to_quaternion
 from gkdata.geometry import as_grasps
 from gknet.pick.scoring import SupportPlane, _grid, _lookup, fit_support_plane, support_depth_at
 
@@ -132,10 +132,14 @@ class PoseSetup:
     def check_image(self, shape: tuple[int, int], what: str) -> None:
         """Refuse (ValueError naming both) a depth image whose size is not the camera's; for a
         camera file without a size, check the intrinsics over this image instead
-        (:meth:`gkdata.camera.Camera.check_over_image`: principal point, distortion round trip)."""
+        (:meth:`gkdata.camera.Camera.check_over_image`: principal point, distortion round trip;
+        CameraFileError, a usage error as the file's other checks)."""
         cam = self.camera
         if cam.width is None or cam.height is None:
-            cam.check_over_image(int(shape[1]), int(shape[0]))
+            try:
+                cam.check_over_image(int(shape[1]), int(shape[0]))
+            except ValueError as exc:
+                raise CameraFileError(f"{exc} ({what} is {shape[1]}x{shape[0]})") from None
         elif (cam.width, cam.height) != (shape[1], shape[0]):
             raise ValueError(
                 f"{what} is {shape[1]}x{shape[0]}, the camera {self.camera_path or cam.source} is {cam.width}x{cam.height}"
