@@ -88,7 +88,7 @@ along the approach); its z axis the approach (--approach), x the closing axis fr
 
 \b
 Exit codes: 0 success (chosen is null when no candidate is valid); 2 usage error (options, the
-gripper file, the camera / extrinsics files); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
+gripper file, the camera / extrinsics files, a depth implausible in its units); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
 depth for the support plane).
 """
 )
