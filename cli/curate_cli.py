@@ -460,6 +460,11 @@ def _review_stats(store: str, as_json: bool) -> None:
         _print_stats(s)
 
 
+def _count(n: int, noun: str) -> str:
+    """``1 decision``, ``2 decisions``."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def _share(x: float | None) -> str:
     return "-" if x is None else f"{x:.3f}"
 
@@ -470,7 +475,7 @@ def _print_stats(s: dict[str, Any]) -> None:
     from rich.text import Text
 
     console = Console()
-    t = Table(title=Text(f"review of {s['store']} ({s['entries']} journal lines)"))
+    t = Table(title=Text(f"review of {s['store']} ({_count(s['entries'], 'journal line')})"))
     for col in ("reviewer", "decided", "kept", "rejected", "skipped", "undone", "from CSV", "images / min"):
         t.add_column(col)
     for r in s["reviewers"]:
@@ -484,20 +489,20 @@ def _print_stats(s: dict[str, Any]) -> None:
     applied = sum(r["applied"] for r in s["reviewers"])
     if applied:
         console.print(
-            f"applied from CSV: {applied} decisions (review --apply); counted in decided, left out of images / min",
+            f"applied from CSV: {_count(applied, 'decision')} (review --apply); counted in decided, left out of images / min",
             markup=False,
             highlight=False,
         )
     o = s["overlap"]
     console.print(
-        f"overlap: {o['images']} images seen by two or more; agreement {_share(o['agreement'])}, "
+        f"overlap: {_count(o['images'], 'image')} seen by two or more; agreement {_share(o['agreement'])}, "
         f"Cohen's kappa {_share(o['kappa'])}",
         markup=False,
         highlight=False,
     )
     for pr in o["pairs"]:
         console.print(
-            f"  {pr['reviewers'][0]} / {pr['reviewers'][1]}: {pr['images']} images, agreement "
+            f"  {pr['reviewers'][0]} / {pr['reviewers'][1]}: {_count(pr['images'], 'image')}, agreement "
             f"{_share(pr['agreement'])}, kappa {_share(pr['kappa'])}",
             markup=False,
             highlight=False,
@@ -542,10 +547,10 @@ def _review_apply(store: str, csv_path: str, name: str, known: set[str], as_json
         )
     else:
         click.echo(
-            f"{csv_path}: {r.recorded} decisions recorded"
-            + (f", {len(r.bad)} bad lines skipped" if r.bad else "")
+            f"{csv_path}: {_count(r.recorded, 'decision')} recorded"
+            + (f", {_count(len(r.bad), 'bad line')} skipped" if r.bad else "")
             + (
-                f", {len(r.held)} rows held by another reviewer's session left out (apply again later)"
+                f", {_count(len(r.held), 'row')} held by another reviewer's session left out (apply again later)"
                 if r.held
                 else ""
             )

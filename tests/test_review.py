@@ -112,7 +112,7 @@ def test_prompt_keep_reject_undo_skip_quit_then_resume(store: Path, tmp_path: Pa
         and f"[3 of 8] {q[2]}" in res.output
     )
     assert f"[4 of 8] {q[3]}" in res.output and f"undone: {q[1]}" in res.output
-    assert "4 decisions and 1 undos recorded" in res.output and "5 of 8 left" in res.output
+    assert "4 decisions and 1 undo recorded" in res.output and "5 of 8 left" in res.output
 
     lines = journal_lines(store)
     schema = load_schema("review-journal")
@@ -303,7 +303,7 @@ def test_end_of_input_quits_cleanly(store: Path, tmp_path: Path) -> None:
         ],
         input="k\n",
     )
-    assert res.exit_code == 0 and "1 decisions recorded" in res.output and "7 of 8 left" in res.output
+    assert res.exit_code == 0 and "1 decision recorded" in res.output and "7 of 8 left" in res.output
 
 
 def test_nothing_pending(store: Path) -> None:

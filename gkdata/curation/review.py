@@ -499,8 +499,8 @@ class _Session:
             self.say("", False)
         left = sum(1 for k in self.order if self._open(k))
         self.say(
-            f"{self.decided} decisions"
-            + (f" and {self.undone} undos" if self.undone else "")
+            _count(self.decided, "decision")
+            + (f" and {_count(self.undone, 'undo')}" if self.undone else "")
             + f" recorded in {self.writer.path}; "
             f"{left} of {self.total} left" + ("; run review again to continue" if left else ""),
             False,
@@ -537,6 +537,11 @@ class _Session:
         if action == "skip":
             self.passed.add(key)
         return True
+
+
+def _count(n: int, noun: str) -> str:
+    """``1 decision``, ``2 decisions``."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _undo(writer: JournalWriter, by_key: dict[str, Decision], say: Say) -> str | None:
