@@ -472,3 +472,12 @@ def test_a_store_name_that_looks_like_rich_markup_is_printed_as_it_is(
         res = run(["review", name, *args])
         assert res.exit_code == 0, res.output
         assert name in res.output
+
+
+def test_build_ajd_refuses_a_journal_that_is_a_link(store: Path, tmp_path: Path) -> None:
+    """build-ajd reads the same journal: a link there is refused as review refuses it, nothing built."""
+    target = precious(tmp_path)
+    journal_path(store).symlink_to(target)
+    res = run(["build-ajd", store, "-o", tmp_path / "ajd.h5"])
+    assert res.exit_code == 3 and str(journal_path(store)) in one_error_line(res)
+    assert target.read_bytes() == PRECIOUS and not (tmp_path / "ajd.h5").exists()
