@@ -14,12 +14,18 @@ import pytest
 from click.testing import CliRunner
 
 from gkcli.gkdata_cli import cli
-from gkdata.curation.grasp_checks_store import PLANTED_KIND_RULES, check_store, measure_planted
+from gkdata.curation.grasp_checks_store import (
+    PLANTED_KIND_RULES,
+    check_store,
+    measure_planted,
+    read_grasp_checks,
+    write_grasp_checks,
+)
 from gkdata.grasp_checks import RULE_NAMES, CheckSettings, check_grasps, fit_table_surface, object_map
 from gkdata.grasp_ids import grasp_ids
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
-from gkdata.store import open_store, read_derived, validate_store
+from gkdata.store import StoreError, open_store, read_derived, validate_store
 from gkdata.synth import GRASP_DEFECTS, SynthOptions, synth_dataset
 
 S = CheckSettings()
@@ -246,6 +252,13 @@ def test_cli_stores_findings_and_prints_schema_valid_json(planted, tmp_path: Pat
     assert flagged == next(x["flagged"] for x in doc["rules"] if x["name"] == "near_duplicate") > 0
     n_find = sum(len(i["findings"]) for i in doc["images"])
     assert n_find == doc["totals"]["flagged_grasps"] > 0
+    # read back: the same findings, and the same ids the checker names
+    back = read_grasp_checks(open_store(store))
+    fresh = check_store(open_store(store), S)
+    assert back is not None and back.ids == fresh.ids and back.keys == fresh.keys
+    for name in RULE_NAMES:
+        assert np.array_equal(back.flags[name], fresh.flags[name])
+        assert np.array_equal(back.scores[name], fresh.scores[name], equal_nan=True)
     # the terminal tables: every rule, the images with findings, in 80 columns
     r = CliRunner().invoke(cli, ["check-grasps", str(store)])
     assert r.exit_code == 0, r.output
@@ -298,3 +311,17 @@ def test_real_samples(samples: Path, tmp_path: Path) -> None:
     # ids survive a re-ingest
     ingest(IngestOptions("jacquard", str(samples / "jacquard"), str(tmp_path / "j2.h5")))
     assert check_store(open_store(tmp_path / "j2.h5"), S, ("degenerate",)).ids == cj.ids
+
+
+def test_a_failed_write_leaves_the_store_as_it_was(planted, tmp_path: Path) -> None:
+    root, _ = planted
+    store = tmp_path / "s.h5"
+    store.write_bytes((root / "p.h5").read_bytes())
+    before = store.read_bytes()
+    c = check_store(open_store(store), S, ("degenerate",))
+    # a value HDF5 cannot hold (a NUL in a string), met once the samples are copied to the new file
+    c.ids[-1] = "bad\x00id"
+    with pytest.raises(StoreError):
+        write_grasp_checks(store, c)
+    assert store.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
+    assert read_grasp_checks(open_store(store)) is None

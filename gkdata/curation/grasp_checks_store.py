@@ -35,6 +35,7 @@ __all__ = [
     "GraspChecks",
     "check_store",
     "write_grasp_checks",
+    "read_grasp_checks",
     "checks_json",
     "measure_planted",
     "PLANTED_KIND_RULES",
@@ -181,6 +182,47 @@ def write_grasp_checks(path: Any, c: GraspChecks) -> None:
             },
         )
     write_derived_groups(path, groups)
+
+
+def read_grasp_checks(store: Any) -> GraspChecks | None:
+    """The findings stored in ``store`` (a :class:`gkdata.store.Store`) by
+    :func:`write_grasp_checks`, every rule whose group is there and was computed on the store's
+    current grasps (its ``ids_digest`` matches ``/derived/grasp_ids``, whose keys are the
+    store's); None when nothing was stored or the ids are stale (the store's samples changed:
+    run check-grasps again). ``objects`` are not stored (``""`` each); ``settings`` are those of
+    the first rule read."""
+    from gkdata.store import read_derived
+
+    got = read_derived(store, "grasp_ids")
+    if got is None:
+        return None
+    arrays, _ = got
+    keys = [str(k) for k in arrays["keys"]]
+    if keys != list(store.keys):
+        return None
+    ids = [str(i) for i in arrays["ids"]]
+    digest = hashlib.sha1("\n".join(ids).encode()).hexdigest()
+    scores, flags, settings = {}, {}, None
+    for r in RULE_NAMES:
+        part = read_derived(store, f"grasp_check_{r}")
+        if part is None or part[1].get("ids_digest") != digest:
+            continue
+        scores[r] = np.asarray(part[0]["score"], np.float32)
+        flags[r] = np.asarray(part[0]["flag"], bool)
+        settings = settings or CheckSettings(**part[1]["settings"])
+    if not scores:
+        return None
+    return GraspChecks(
+        keys=keys,
+        offsets=np.asarray(arrays["offsets"], np.int64),
+        ids=ids,
+        objects=[""] * len(keys),
+        scores=scores,
+        flags=flags,
+        settings=settings or CheckSettings(),
+        store=str(getattr(store, "path", "")),
+        rules=tuple(scores),
+    )
 
 
 def _num(v: float) -> float | None:
