@@ -151,12 +151,20 @@ def synth(
         "defects": dict(Counter(i["defect"] for i in imgs if i["defect"])),
         "seconds": round(time.perf_counter() - t0, 3),
     }
+    if "grasp_defect_rate" in manifest:  # per-grasp defects planted (--grasp-defects)
+        summary["grasp_defects"] = dict(Counter(d["kind"] for i in imgs for d in i["grasp_defects"]))
+        summary["missing_grasps"] = sum(len(i["missing_grasps"]) for i in imgs)
     if as_json:
         print_json(summary)
     else:
         click.echo(
             f"wrote {summary['images']} {fmt} images of {summary['objects']} objects ({summary['grasps']} grasp lines) "
             f"to {out} in {summary['seconds']:.1f} s; defects planted: {summary['defects'] or 'none'}"
+            + (
+                f"; per-grasp defects: {summary['grasp_defects']}, {summary['missing_grasps']} grasps removed"
+                if "grasp_defects" in summary
+                else ""
+            )
         )
 
 

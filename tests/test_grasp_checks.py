@@ -325,3 +325,29 @@ def test_a_failed_write_leaves_the_store_as_it_was(planted, tmp_path: Path) -> N
         write_grasp_checks(store, c)
     assert store.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
     assert read_grasp_checks(open_store(store)) is None
+
+
+def test_synth_command_plants_and_counts_grasp_defects(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    args = [
+        "synth",
+        "--format",
+        "jacquard",
+        "-n",
+        "3",
+        "--size",
+        "192",
+        "-o",
+        str(out),
+        "--compression",
+        "none",
+    ]
+    r = CliRunner().invoke(cli, [*args, "--grasp-defects", "0.3", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    m = json.loads((out / "manifest.json").read_text())
+    planted = [d["kind"] for i in m["images"] for d in i["grasp_defects"]]
+    assert sum(summary["grasp_defects"].values()) == len(planted) > 0
+    assert summary["missing_grasps"] == sum(len(i["missing_grasps"]) for i in m["images"])
+    r = CliRunner().invoke(cli, [*args[:-4], "-o", str(tmp_path / "e"), "--json"])
+    assert r.exit_code == 0 and "grasp_defects" not in json.loads(r.output)
