@@ -1,6 +1,7 @@
 """What a killed ingest leaves (issue 25, point 11): the next run of the same command removes the stale
-``<out>.partial`` stage (its lock is free: the process that held it is gone) and says so; a stage a
-running ingest holds is left alone."""
+``<out>.partial`` stage of another job (its lock is free: the process that held it is gone) and says
+so (a stage of the same job is continued: tests/test_store_ingest.py); a stage a running ingest holds
+is left alone."""
 
 from __future__ import annotations
 
@@ -40,7 +41,12 @@ def test_the_next_ingest_removes_a_killed_ingests_stage(src: Path, tmp_path: Pat
     r = CliRunner().invoke(cli, ["ingest", "jacquard", str(src), "-o", str(out)])
     assert r.exit_code == 0, r.output
     said = "".join(r.output.split())  # the table may wrap the line
-    assert "".join(f"removed {work}: the stage of an interrupted ingest (1 committed shards;".split()) in said
+    assert (
+        "".join(
+            f"removed {work}: the stage of an interrupted ingest of another job (1 committed shards)".split()
+        )
+        in said
+    )
     assert not work.exists() and validate_store(out) == [] and len(open_store(out).keys) == 2
     # a stage that an ingest killed before it recorded its job: removed, said too
     out2 = tmp_path / "t.h5"

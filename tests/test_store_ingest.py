@@ -197,6 +197,32 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
     assert again["note"].startswith("already complete")
 
 
+def test_the_same_job_without_resume_continues_the_stage(jac, tmp_path: Path, monkeypatch) -> None:
+    """An interrupted ingest run again without --resume: its stage recorded the same job, so its
+    committed shards are kept (nothing is lost) and the note says it was continued."""
+    src, _ = jac
+    ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
+    import gkdata.ingest as ing
+
+    real = ing._run_shard
+    calls = []
+
+    def crash_on_third(opts, index, refs, workdir, tick=None, committer=None, sink=None):
+        calls.append(index)
+        if len(calls) == 3:
+            raise KeyboardInterrupt("simulated crash")
+        return real(opts, index, refs, workdir, tick, committer, sink)
+
+    monkeypatch.setattr(ing, "_run_shard", crash_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
+    monkeypatch.setattr(ing, "_run_shard", real)
+    rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
+    assert rep["resumed_shards"] == 2
+    assert "continued" in rep["note"] and "2 committed shards" in rep["note"]
+    assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
+
+
 def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkeypatch) -> None:
     """In-process ingest (jobs too small for the assembler process): each shard's fsync + rename
     runs in the commit thread while the next shard is read; every shard is published before the

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from gkdata.ingest.options import IngestError, IngestOptions
+from gkdata.inputs import TEXT_CAPS, InputError, read_text
 from gkdata.store.shard import SUFFIX, ShardError, verify_shard
 
 __all__ = ["check_output", "prepare_output", "clean_job"]
@@ -48,13 +49,23 @@ def check_output(opts: IngestOptions) -> None:
     check_replaceable(opts.out)
 
 
+def _recorded_job(job_file: Path) -> Any:
+    """The job a stage recorded (None when its record is missing or unreadable)."""
+    try:
+        return json.loads(read_text(job_file, TEXT_CAPS["json"], what="ingest job record"))
+    except (InputError, ValueError):
+        return None
+
+
 def prepare_output(
     opts: IngestOptions, job: dict[str, Any], *, notes: list[str] | None = None
 ) -> tuple[Path, bool, Any]:
     """The job folder ``<out>.partial`` to write (made, or resumed with ``opts.resume``), whether
     it is resumed, and its lock. The stage of an interrupted ingest (its lock free: the process that
-    held it is gone) is removed when not resuming, and a line saying so appended to ``notes``; one
-    that a running ingest holds is left alone (IngestError)."""
+    held it is gone) is continued when it recorded the same job, and removed when it recorded
+    another (nothing is lost: a different job's shards are of no use to this one); either way a
+    line saying so is appended to ``notes``. One that a running ingest holds is left alone
+    (IngestError)."""
     out = Path(opts.out)
     work = out.with_name(out.name + ".partial")
     if not out.parent.exists():
@@ -79,18 +90,22 @@ def prepare_output(
                     f"{work}: an interrupted ingest is here; use --resume to continue it, or remove the folder"
                 )
             shards = len(list(work.glob("shard-*" + SUFFIX)))
+            if _recorded_job(job_file) == job:  # the same job: continue it, nothing is lost
+                if notes is not None:
+                    notes.append(
+                        f"continued {work}: the stage of an interrupted ingest of the same job "
+                        f"({shards} committed shards)"
+                    )
+                return work, True, lock
             lock.close()
             shutil.rmtree(work)
             if notes is not None:
                 notes.append(
-                    f"removed {work}: the stage of an interrupted ingest ({shards} committed shards; "
-                    "--resume continues such a stage instead)"
+                    f"removed {work}: the stage of an interrupted ingest of another job ({shards} committed "
+                    "shards)"
                 )
             return prepare_output(opts, job, notes=notes)
-        try:
-            old = json.loads(job_file.read_text())
-        except (OSError, ValueError):
-            old = None
+        old = _recorded_job(job_file)
         if old != job:
             diff = [k for k in job if old is None or old.get(k) != job[k]]
             raise IngestError(
