@@ -250,11 +250,13 @@ def _document(
 ) -> dict[str, Any]:
     """cv.json's document; ``config`` is a fold run's resolved config.json (all folds share it
     but ``fold``), which ``gknet report`` reads the network and dataset from."""
-    import json
+    from gkdata.inputs import read_json
 
     results = [done[f] for f in sorted(done)]
     mean, std = summarise(results)
-    run_cfg = json.loads((Path(results[-1]["run"]) / "config.json").read_text()) if results else asdict(cfg)
+    run_cfg = (
+        read_json(Path(results[-1]["run"]) / "config.json", what="run config") if results else asdict(cfg)
+    )
     config = {k: v for k, v in run_cfg.items() if k not in ("store", "out", "fold")}
     devices = sorted({str(r["device"]) for r in results if r.get("device")})
     return {
