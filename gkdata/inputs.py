@@ -18,7 +18,7 @@ camera, extrinsics and gripper files, recipes, configs, cv.json, eval summaries)
   without building its whole ``repr`` (a YAML alias bomb expands to gigabytes when printed).
 
 Every error here is an :class:`InputError` with a ``kind`` (``"too_large"``, ``"not_a_file"``,
-``"not_text"``, ``"link"``, ``"unreadable"``) and a message that names the file.
+``"not_text"``, ``"link"``, ``"hard_link"``, ``"unreadable"``) and a message that names the file.
 """
 
 from __future__ import annotations
@@ -205,11 +205,13 @@ def read_json(path: PathLike, cap: int = TEXT_CAPS["json"], *, what: str = "JSON
 
 def open_companion(path: PathLike, flags: int, mode: int = 0o644) -> int:
     """``os.open(path, flags | O_NOFOLLOW, mode)`` for a file we create or write beside a store (a
-    lock, a claim), refusing a symbolic link (never truncated nor written through) and anything
-    but a regular file. Returns the fd; the caller closes it.
+    lock, a claim), refusing a symbolic link (never truncated nor written through), anything
+    but a regular file, and, when opened for writing, a file with several hard links. Returns the
+    fd; the caller closes it.
 
     Raises:
-        NotAFileError: ``path`` is a link (kind ``"link"``), a device, a folder or a FIFO.
+        NotAFileError: ``path`` is a link (kind ``"link"``), a device, a folder or a FIFO, or
+            a hard-linked file opened for writing (kind ``"hard_link"``).
         OSError: as :func:`os.open`.
     """
     nofollow = getattr(os, "O_NOFOLLOW", 0)
@@ -229,7 +231,14 @@ def open_companion(path: PathLike, flags: int, mode: int = 0o644) -> int:
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise NotAFileError(f"{path}: is not a regular file; refusing to write it")
+            raise NotAFileError(f"{path}: is not a regular file; refusing to open it")
+        writes = flags & (os.O_WRONLY | os.O_RDWR)
+        if writes and st.st_nlink > 1:  # writing would change the file under its other names too
+            raise NotAFileError(
+                f"{path}: has {st.st_nlink} hard links; a companion file is never written through "
+                "another name (remove the extra links)",
+                kind="hard_link",
+            )
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
         if trunc:

@@ -105,6 +105,24 @@ def test_a_reviewer_lock_that_is_a_link_is_refused_and_its_target_kept(store: Pa
     assert read_journal(journal_path(store)).entries == []  # nothing recorded
 
 
+def test_a_reviewer_lock_that_is_a_hard_link_is_refused_and_its_other_name_kept(
+    store: Path, tmp_path: Path
+) -> None:
+    """A hard link is no symlink, but writing through it changes the user's file all the same."""
+    keys = pending_keys(store)
+    target = precious(tmp_path)
+    lock = reviewer_lock_path(store, "ann")
+    lock.parent.mkdir()
+    os.link(target, lock)
+    csv = write_csv(tmp_path / "d.csv", [(keys[0], "keep", "", "ann")])
+    res = run(["review", store, "--apply", csv, "--reviewer", "ann"])
+    assert res.exit_code == 3, res.output
+    line = one_error_line(res)
+    assert str(lock) in line and "hard links" in line
+    assert target.read_bytes() == PRECIOUS
+    assert read_journal(journal_path(store)).entries == []
+
+
 def test_a_claim_that_is_a_link_is_refused_and_its_target_kept(store: Path, tmp_path: Path) -> None:
     """The finding: an interactive review wrote the claim's JSON through a .claim link."""
     keys = pending_keys(store)
