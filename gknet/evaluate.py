@@ -307,9 +307,10 @@ def evaluate_model(
     Returns:
         ``{"samples", "selected", "unusable", "top1_accuracy", "top5_accuracy", "top1_accuracy_no_filter",
         "top5_accuracy_no_filter", "per_sample": [...]}``. Every selected image is evaluated once:
-        one that cannot be read (no depth, a corrupt chunk) is listed in ``unusable`` (key and
-        reason) and left out of the denominator: the accuracies are over ``samples`` images, of
-        the ``selected``.
+        one that cannot be read (no depth, a corrupt chunk) or holds no ground-truth grasp
+        (:data:`NO_GRASPS`: nothing to be right about, as for the oracle) is listed in
+        ``unusable`` (key and reason) and left out of the denominator: the accuracies are over
+        ``samples`` images, of the ``selected``.
     """
     from gkdata.store import open_store
 
@@ -328,6 +329,9 @@ def evaluate_model(
             dec = _decode_both(model, items, params, height, device, amp_dtype)
             for i, it in enumerate(items):
                 gts = store.group(it["key"])["grasps"][()]
+                if len(gts) == 0:  # nothing to be right about: left out, as the oracle's ceiling does
+                    unusable.append({"key": str(it["key"]), "reason": NO_GRASPS})
+                    continue
                 rows.append(_score_item(it, i, gts, dec, height, keep_predictions))
             if progress:
                 progress(len(rows) + len(unusable), n)

@@ -45,3 +45,25 @@ def test_images_without_grasps_are_left_out_of_the_ceiling_with_the_reason(tmp_p
     text = " ".join(r.output.split())
     assert "4 of the 6 selected" in text and "no ground-truth grasps" in text
     assert all(k in text for k in empty)
+
+
+def test_a_checkpoint_evaluation_leaves_them_out_too(tmp_path: Path) -> None:
+    """The model's accuracy is over the same images as the ceiling: the empty ones are listed, not
+    counted as misses (an untrained network; what matters is which images are counted)."""
+    import torch
+
+    from gknet.data import GraspDataset
+    from gknet.decode import PRESETS
+    from gknet.evaluate import evaluate_model
+    from gknet.models import build_model
+
+    store, empty, total = _store_with_empty_images(tmp_path)
+    torch.manual_seed(0)
+    model = build_model("dla34-tiny", 36)
+    ds = GraspDataset(str(store), input_size=64, num_classes=36)
+    rep = evaluate_model(model, ds, params=PRESETS["ajd"], height=20.0)
+    assert (rep["selected"], rep["samples"]) == (total, total - len(empty))
+    assert sorted(u["key"] for u in rep["unusable"]) == empty
+    assert {u["reason"] for u in rep["unusable"]} == {NO_GRASPS}
+    assert {r["key"] for r in rep["per_sample"]}.isdisjoint(empty)
+    assert rep["top1_accuracy"] == sum(r["top1"] for r in rep["per_sample"]) / rep["samples"]
