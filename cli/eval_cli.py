@@ -213,21 +213,26 @@ def _print_oracle(rep: dict, title: str) -> None:
 
 def _sample_rows(rep: dict) -> list[tuple[str, str]]:
     """Table rows that say how many images the accuracies are over, and which could not be evaluated."""
+    from gknet.evaluate import NO_GRASPS  # loaded already: the evaluation ran
+
     unusable = rep["unusable"]
     if not unusable:
         return [("samples", str(rep["samples"]))]
-    names = ", ".join(u["key"] for u in unusable[:10]) + (
-        f" ... and {len(unusable) - 10} more" if len(unusable) > 10 else ""
-    )
+    by_reason: dict[str, list[str]] = {}
+    for u in unusable:
+        by_reason.setdefault(u["reason"], []).append(u["key"])
+    parts = []
+    for reason, keys in list(by_reason.items())[:3]:
+        names = ", ".join(keys[:10]) + (f" ... and {len(keys) - 10} more" if len(keys) > 10 else "")
+        parts.append(f"{len(keys)} with {reason}: {names}" if reason == NO_GRASPS else f"{names} ({reason})")
+    if len(by_reason) > 3:
+        parts.append(f"{sum(len(k) for k in list(by_reason.values())[3:])} more for other reasons")
     return [
         (
             "samples",
             f"{rep['samples']} of the {rep['selected']} selected: the accuracies below are over these {rep['samples']}",
         ),
-        (
-            "could not be evaluated",
-            f"{len(unusable)}, left out of the accuracies: {names} (first reason: {unusable[0]['reason']})",
-        ),
+        ("could not be evaluated", f"{len(unusable)}, left out of the accuracies: " + "; ".join(parts)),
     ]
 
 
