@@ -108,6 +108,8 @@ def _check_schema(doc: Any, schema: str, path: Path) -> None:
     the field (a JSON pointer) and what is wrong."""
     from gkdata.schemas import load_schema, validate
 
+    if not isinstance(doc, dict):
+        raise ReportError(f"{path}: /: a {schema} file is a JSON object, this one is a {type(doc).__name__}")
     errors = validate(doc, load_schema(schema))
     if errors:
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
