@@ -211,10 +211,14 @@ def synth(
 def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool) -> None:
     """Run the whole pipeline on a generated dataset and show that GKNet learns: synth, ingest,
     build-ajd (the review queue answered from the generator's manifest), render-gt, gknet eval
-    --oracle, gknet train, and gknet eval of its best checkpoint on objects it never saw; then a
-    summary table, OUT/demo.rrd to open with `rerun OUT/demo.rrd`, and one sentence saying what the
-    model reached. With the defaults: top-1 91-96 % on 39-59 images of unseen objects, in 85-92 s
-    on 2 CPU cores (five seeds, BENCHMARKS.md)."""
+    --oracle, gknet train (a line per epoch: loss, val top-1), and gknet eval of its best
+    checkpoint on objects it never saw; then a summary table, OUT/demo.png (training curves, test
+    images with the model's grasps: hits green, misses red), OUT/demo.rrd (the same for rerun),
+    the run's wall and CPU time and load, and one sentence saying what the model reached.
+
+    With the defaults: top-1 91-96 % on 39-59 images of unseen objects (five seeds,
+    BENCHMARKS.md) for 155-190 CPU seconds; the wall time follows the machine's load: 85-92 s on 2
+    cores at a load of 1.4-1.7, 267-277 s at 3-5, 721 s at 14-16. The demo prints its own."""
     # torch's OpenMP threads sleep instead of spinning while they wait: on a shared 2-core machine a
     # spinning pool made a training step up to 30x slower; idle, passive waiting costs ~25 % (BENCHMARKS.md)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -224,6 +228,7 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
         summary = run_demo(
             DemoOptions(out=out, fmt=fmt, n=n, seed=seed, train_epochs=train_epochs),
             say=(lambda m: None) if as_json else click.echo,
+            progress=not as_json,
         )
     except FileExistsError as exc:
         _fail(str(exc), EXIT_IO)
@@ -232,15 +237,32 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
         return
     from rich.console import Console
 
+    from gknet.demo import timing_line
+
     t = _demo_table(summary, fmt, n)
     console = Console()
     console.print(t)
-    click.echo(f"open the recording with: rerun {summary['recording']}")
+    click.echo(timing_line(summary["timing"]))
+    click.echo(f"see the run: {summary['picture']} (any image viewer)")
+    click.echo(f"or open the recording with: {_rerun_command()} {summary['recording']}")
     console.print(
         summary["headline"],
         style="bold green" if summary["verdict"] == "learned" else "bold",
         highlight=False,
     )
+
+
+def _rerun_command() -> str:
+    """The rerun viewer of this Python: the ``rerun`` script beside the interpreter (a venv's
+    bin/), else ``python -m rerun``, so the hint runs without an activated venv."""
+    import shlex
+    import sys
+    from pathlib import Path
+
+    script = Path(sys.executable).parent / "rerun"
+    if script.is_file() and os.access(script, os.X_OK):
+        return shlex.quote(str(script))
+    return f"{shlex.quote(sys.executable)} -m rerun"
 
 
 def _demo_table(summary: dict[str, Any], fmt: str, n: int) -> Any:
@@ -266,15 +288,16 @@ def _demo_table(summary: dict[str, Any], fmt: str, n: int) -> Any:
     t.add_row(
         "build-ajd",
         b.get("skipped")
-        or f"kept {b['kept']}, dropped {b['dropped']}; precision {b['precision']:.2f}, "
-        f"recall {b['recall']:.2f} vs the planted defects",
+        or f"kept {b['kept']}, dropped {b['dropped']}; the rules vs the planted defects: precision "
+        f"{b['precision']:.2f} (flagged images that are defective), recall {b['recall']:.2f} (defects flagged)",
         f"{b['seconds']}",
     )
     r = st["render_gt"]
     t.add_row(
         "render-gt",
-        f"{r['kept']} of {r['distinct_grasps']} distinct grasps kept ({100 * r['collision_drop_rate']:.1f} % "
-        f"collisions; {r['duplicate_keypoints']} of {r['grasps']} repeat another's keypoints)",
+        f"{r['kept']} of {r['distinct_grasps']} distinct grasps kept ({100 * r['collision_drop_rate']:.1f} % lost "
+        f"to collisions: a keypoint pixel of the {summary['options']['train_input'] // 4} px map already used; "
+        f"{r['duplicate_keypoints']} of {r['grasps']} repeat another's keypoints)",
         f"{r['seconds']}",
     )
     e = st["eval_oracle"]

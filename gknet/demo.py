@@ -1,14 +1,20 @@
-"""`gkdata demo`: the whole pipeline on a generated dataset, and a GKNet that works, in under two
-minutes on 2 cores.
+"""`gkdata demo`: the whole pipeline on a generated dataset, and a GKNet that works, for 155-190
+CPU seconds (85-92 s of wall time on 2 cores at a load of 1.4-1.7; README.md has the figures under
+load).
 
 synth -> ingest -> build-ajd (the review queue answered from the manifest, as a reviewer would)
--> render-gt -> gknet eval --oracle -> gknet train -> gknet eval on the test split's objects,
-never seen in training -> a summary, its one-sentence verdict (:func:`headline`) and an .rrd to
-open in rerun. Every step reports what it did; the summary's numbers are checked by the test suite.
+-> render-gt -> gknet eval --oracle -> gknet train (one line per epoch) -> gknet eval on the test
+split's objects, never seen in training -> a summary, its one-sentence verdict (:func:`headline`),
+``demo.rrd`` (the test images with the model's grasps beside the annotations, the training curves:
+:mod:`gknet.demo_view`) and ``demo.png`` (the same, to look at without a viewer). Every step reports
+what it did, the run its wall and CPU time and the machine's load (``timing``); the summary's
+numbers are checked by the test suite.
 """
 
 from __future__ import annotations
 
+import os
+import resource
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,8 +30,8 @@ __all__ = ["DemoOptions", "run_demo"]
 class DemoOptions:
     """What the demo generates and how it trains.
 
-    The defaults are the measured recipe that gets a working model in under two minutes on 2 CPU
-    cores (BENCHMARKS.md, "gkdata demo"): 600 Jacquard images of 128 px, 2 views per object (300
+    The defaults are the measured recipe that gets a working model for 155-190 CPU seconds, 85-92 s
+    of wall time on 2 lightly loaded CPU cores (BENCHMARKS.md, "gkdata demo"): 600 Jacquard images of 128 px, 2 views per object (300
     objects; the AJD keeps ~465 images, ~370 to train on), dla34-tiny at 128 px, Adam at 3e-3 for
     5 epochs then 3e-4 for 2, batch 8: top-1 ~90 % on the test split's unseen objects.
 
@@ -113,8 +119,9 @@ def _filter(
         eval_path, step = _build_ajd(store_path, out, manifest, opts.size)
         say(
             f"[3/{n}] build-ajd: kept {step['kept']}, dropped {step['dropped']} (rules: {step['rule_pending']} pending, "
-            f"answered from the manifest); filter vs planted defects: precision {step['precision']:.2f}, "
-            f"recall {step['recall']:.2f}"
+            f"answered from the manifest); the rules vs the planted defects: precision {step['precision']:.2f} "
+            f"(share of the images they did not keep outright that carry a defect), recall {step['recall']:.2f} "
+            "(share of the defects they caught; the review catches the rest it is shown)"
         )
     else:
         step = {"skipped": "the AJD filter applies to Jacquard"}
@@ -137,9 +144,11 @@ def _render_gt(
     store.close()
     write_derived(eval_path, "targets", arrays, attrs)
     rs = attrs["summary"]
+    side = gt_size // 4
     say(
         f"[4/{n}] render-gt: {rs['kept']} of {rs['distinct_grasps']} distinct grasps kept after the collision-free mapping "
-        f"({100 * rs['collision_drop_rate']:.1f} % lost to collisions; {rs['duplicate_keypoints']} of {rs['grasps']} grasps "
+        f"({100 * rs['collision_drop_rate']:.1f} % lost to collisions: on the {side} x {side} output map a grasp whose "
+        f"lm or rm pixel a kept grasp already uses is left out; {rs['duplicate_keypoints']} of {rs['grasps']} grasps "
         "repeat another's keypoints)"
     )
     return dict(rs, seconds=round(time.perf_counter() - t, 2))
@@ -164,12 +173,18 @@ def _eval_oracle(
     return step
 
 
-def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run every step; returns the summary (also written to ``<out>/summary.json``)."""
+def run_demo(
+    opts: DemoOptions, *, say: Callable[[str], None] = print, progress: bool = False
+) -> dict[str, Any]:
+    """Run every step; returns the summary (also written to ``<out>/summary.json``).
+
+    ``say`` gets one line per step and one per training epoch; ``progress`` shows training's
+    rich progress bar on a terminal (stderr)."""
     out = Path(opts.out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty (choose another --out or remove it)")
     out.mkdir(parents=True, exist_ok=True)
+    clock = _Clock()
     steps: dict[str, Any] = {}
     t0 = time.perf_counter()
     N = 7 if opts.train_epochs > 0 else 5
@@ -180,27 +195,85 @@ def run_demo(opts: DemoOptions, *, say: Callable[[str], None] = print) -> dict[s
     gt_size = opts.train_input  # the ground truth and its ceiling at the size the network sees
     steps["render_gt"] = _render_gt(eval_path, preset, gt_size, say, N)
     steps["eval_oracle"] = _eval_oracle(eval_path, preset, gt_size, say, N)
+    per_sample: list[dict[str, Any]] = []
     if opts.train_epochs > 0:
-        steps["train"], steps["eval"] = _train_and_eval(eval_path, out, opts, preset, say, N)
-    rrd = out / "demo.rrd"
-    _save_recording(eval_path, rrd)
+        steps["train"], steps["eval"], per_sample = _train_and_eval(
+            eval_path, out, opts, preset, say, N, progress=progress
+        )
     verdict, sentence = headline(steps, opts)
+    rrd, png = out / "demo.rrd", out / "demo.png"
+    _save_views(eval_path, out, rrd, png, per_sample, sentence)
     summary = {
         "out": str(out),
         "format": opts.fmt,
         "options": _options(opts),
         "steps": steps,
         "recording": str(rrd),
+        "picture": str(png),
         "verdict": verdict,
         "headline": sentence,
         "seconds": round(time.perf_counter() - t0, 2),
+        "timing": clock.read(),
     }
     atomic_write(out / "summary.json", dumps(summary, indent=1))
     return summary
 
 
+class _Clock:
+    """Wall and CPU time since it was made (this process's threads and its finished child
+    processes, e.g. data-loader workers) and the load average at the start and now."""
+
+    def __init__(self) -> None:
+        self.wall, self.cpu, self.children = time.perf_counter(), time.process_time(), self._children()
+        self.load = _load()
+
+    @staticmethod
+    def _children() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    def read(self) -> dict[str, Any]:
+        wall = time.perf_counter() - self.wall
+        cpu = time.process_time() - self.cpu + self._children() - self.children
+        return {
+            "wall_seconds": round(wall, 2),
+            "cpu_seconds": round(cpu, 2),
+            "cores_busy": round(cpu / wall, 2) if wall > 0 else 0.0,
+            "cpus": os.cpu_count() or 1,
+            "load_start": self.load,
+            "load_end": _load(),
+        }
+
+
+def _load() -> list[float]:
+    """The 1, 5 and 15 minute load averages (runnable processes; [] where the OS has none)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def timing_line(t: dict[str, Any]) -> str:
+    """The demo's last line before its verdict: wall and CPU seconds and the load they ran at."""
+    load = (
+        f"; load average {t['load_start'][0]:.1f} at the start, {t['load_end'][0]:.1f} at the end"
+        if t["load_start"] and t["load_end"]
+        else ""
+    )
+    return (
+        f"time: {t['wall_seconds']:.0f} s wall, {t['cpu_seconds']:.0f} s CPU ({t['cores_busy']:.1f} of "
+        f"{t['cpus']} cores busy){load} (1-minute averages: a load above {t['cpus']} means other work shared the cores)"
+    )
+
+
 def _demo_train(
-    store_path: Path, out: Path, opts: DemoOptions, image_wise: bool, say: Callable[[str], None], n_steps: int
+    store_path: Path,
+    out: Path,
+    opts: DemoOptions,
+    image_wise: bool,
+    say: Callable[[str], None],
+    n_steps: int,
+    progress: bool = False,
 ) -> tuple[dict[str, Any], set[Any]]:
     """Step 6: a short GKNet training (``opts.train_arch``, small input); (its record, the
     training split's objects)."""
@@ -223,7 +296,16 @@ def _demo_train(
         aug_shift=0.1,
         image_wise_split=image_wise,
     )
-    s = train(cfg, say=lambda m: None, progress=False)
+    say(
+        f"[6/{n_steps}] gknet train: {opts.train_arch} at {opts.train_input} px for {opts.train_epochs} epochs, "
+        "one line per epoch (loss; top-1 on the val split, its own objects):"
+    )
+
+    def epoch_line(m: str) -> None:  # train's own lines: only the epoch lines, indented
+        if m.startswith("epoch "):
+            say(f"      {m}")
+
+    s = train(cfg, say=epoch_line, progress=progress)
     store = open_store(store_path)
     try:
         train_objects = {store.object_id(k) for k in split_keys(store, "train", image_wise=image_wise)}
@@ -248,8 +330,8 @@ def _demo_train(
         else f"best val top-1 {100 * s['best']['value']:.1f} % at epoch {s['best']['epoch']}"
     )
     say(
-        f"[6/{n_steps}] gknet train: {opts.train_arch}, {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} "
-        f"images of {len(train_objects)} objects, {best} -> {out / 'run' / 'best.pt'}"
+        f"      trained {s['epochs']} epochs ({s['steps']} steps) on {s['train_samples']} images of "
+        f"{len(train_objects)} objects in {tr['seconds']:.0f} s, {best} -> {out / 'run' / 'best.pt'}"
     )
     return tr, train_objects
 
@@ -291,28 +373,36 @@ _NO_HELDOUT = {
 
 
 def _train_and_eval(
-    store_path: Path, out: Path, opts: DemoOptions, preset: str, say: Callable[[str], None], n_steps: int
-) -> tuple[dict[str, Any], dict[str, Any]]:
+    store_path: Path,
+    out: Path,
+    opts: DemoOptions,
+    preset: str,
+    say: Callable[[str], None],
+    n_steps: int,
+    *,
+    progress: bool = False,
+) -> tuple[dict[str, Any], dict[str, Any], list[dict[str, Any]]]:
     """Steps 6 and 7: a short GKNet training and its evaluation on held-out objects (the test
-    split; val when test is empty)."""
+    split; val when test is empty); (train record, eval record, the evaluation's per-image rows
+    with each image's best grasp)."""
     from gkdata.store import open_store
     from gknet.evaluate import evaluate_model
     from gknet.predict import _params, load_model
 
     image_wise = preset == "cornell"
-    tr, train_objects = _demo_train(store_path, out, opts, image_wise, say, n_steps)
+    tr, train_objects = _demo_train(store_path, out, opts, image_wise, say, n_steps, progress)
     t = time.perf_counter()
     model, ck = load_model(out / "run" / "best.pt")
     ds, split = _heldout(store_path, opts, ck, image_wise)
     if ds is None:
         say(f"[7/{n_steps}] gknet eval: skipped: no held-out objects (too few images; use a larger -n)")
-        return tr, dict(_NO_HELDOUT)
+        return tr, dict(_NO_HELDOUT), []
     store = open_store(store_path)
     try:
         objects = {store.object_id(k) for k in ds.keys}
     finally:
         store.close()
-    ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
+    ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]), keep_predictions=1)
     e = {
         "split": split,
         "samples": ev["samples"],
@@ -333,7 +423,7 @@ def _train_and_eval(
         f"{100 * e['top1_accuracy_no_filter']:.1f} %), top-5 {100 * e['top5_accuracy']:.1f} % on the {ev['samples']} "
         f"{split} images ({unseen})"
     )
-    return tr, e
+    return tr, e, ev["per_sample"]
 
 
 #: top-1 on held-out objects from which the demo says GKNet learned the task
@@ -444,16 +534,39 @@ def _build_ajd(
     }
 
 
-def _save_recording(store_path: Path, rrd: Path) -> None:
-    """The first sample of the evaluated store, with its ground truth, as an .rrd."""
+def _save_views(
+    store_path: Path, out: Path, rrd: Path, png: Path, per_sample: list[dict[str, Any]], title: str
+) -> None:
+    """demo.rrd (the first sample of the evaluated store with its ground truth, the test images
+    with the model's grasps, the training curves: :mod:`gknet.demo_view`) and demo.png."""
+    import cv2
+    import rerun as rr
+
     from gkdata import viz
     from gkdata.render import targets_from_compact
     from gkdata.store import open_store, read_derived
+    from gknet.demo_view import draw_demo_png, heldout_views, log_demo, read_curves
 
+    curves = read_curves(out / "run") if (out / "run" / "epochs.csv").is_file() else None
     s = open_store(store_path)
-    sample = s[0]
-    arrays, attrs = read_derived(s, "targets")
-    keys = list(arrays["keys"])
-    gt = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
+    try:
+        sample = s[0]
+        arrays, attrs = read_derived(s, "targets")
+        keys = list(arrays["keys"])
+        gt = (targets_from_compact(arrays, attrs, sample.key), arrays["matrix"][keys.index(sample.key)])
+        views = heldout_views(s, per_sample)
+    finally:
+        s.close()
     with atomic_path(rrd) as tmp:  # written whole or not at all
-        viz.show_sample(sample, store_name=store_path.stem, mode="save", path=str(tmp), gt=gt)
+        rec = rr.RecordingStream("gkdata-demo", recording_id=f"demo/{out.name}")
+        rec.save(str(tmp))
+        try:
+            viz.log_sample(rec, sample, store_name=store_path.stem, gt=gt)
+            log_demo(rec, views, curves)
+            rec.flush()
+        finally:
+            rec.disconnect()
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(draw_demo_png(views, curves, title), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError(f"{png}: the picture could not be encoded")
+    atomic_write(png, buf.tobytes())

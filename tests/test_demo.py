@@ -5,27 +5,37 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import rerun as rr
 from click.testing import CliRunner
 
 from gkcli.gkdata_cli import cli
 from gkdata.curation import CurationParams, decide, journal_path, ratios_for_store, read_journal
+from gkdata.schemas import load_schema, validate
 from gkdata.store import open_store, read_derived, validate_store
 from gknet.demo import LEARNED_TOP1, DemoOptions, headline
+from gknet.demo_view import PNG_WIDTH
+
+_TEXT: dict[str, str] = {}  # the demo fixture's terminal output
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """The demo as a user runs it (text output, an 80-column terminal); its summary.json."""
     out = tmp_path_factory.mktemp("demo") / "run"
-    res = CliRunner().invoke(cli, ["demo", "--out", str(out), "-n", "30", "--train-epochs", "3", "--json"])
+    res = CliRunner().invoke(
+        cli, ["demo", "--out", str(out), "-n", "30", "--train-epochs", "3"], env={"COLUMNS": "80"}
+    )
     assert res.exit_code == 0, res.output
-    return out, json.loads(res.stdout)
+    _TEXT["out"] = res.output
+    return out, json.loads((out / "summary.json").read_text())
 
 
 def test_summary_is_written_and_matches(demo: tuple[Path, dict]) -> None:
     out, summary = demo
-    assert json.loads((out / "summary.json").read_text()) == summary
+    assert validate(summary, load_schema("demo-summary")) == []
     assert summary["format"] == "jacquard" and set(summary["steps"]) >= {
         "synth",
         "ingest",
@@ -238,14 +248,128 @@ def test_headline_words_for_each_outcome() -> None:
     )
 
 
-def test_text_output_ends_with_the_headline(tmp_path: Path) -> None:
+def test_text_output_ends_with_the_headline_and_json_is_the_summary(
+    demo: tuple[Path, dict], tmp_path: Path
+) -> None:
+    _, summary = demo
+    assert " ".join(_TEXT["out"].split()).endswith(summary["headline"])  # rich wraps it at 80 columns
     res = CliRunner().invoke(
-        cli, ["demo", "--out", str(tmp_path / "d"), "-n", "8", "--train-epochs", "0"], env={"COLUMNS": "300"}
+        cli, ["demo", "--out", str(tmp_path / "d"), "-n", "8", "--train-epochs", "0", "--json"]
     )
     assert res.exit_code == 0, res.output
-    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
-    assert summary["verdict"] == "not_trained" and "train" not in summary["steps"]
-    assert res.output.rstrip().splitlines()[-1] == summary["headline"]
+    untrained = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert json.loads(res.stdout) == untrained
+    assert untrained["verdict"] == "not_trained" and "train" not in untrained["steps"]
+    assert validate(untrained, load_schema("demo-summary")) == []
+    # no training: the picture says so, and the recording has no curves
+    paths = {c.entity_path for c in rr.chunk.RrdReader(untrained["recording"]).stream()}
+    assert not any(p.startswith("/demo/") for p in paths)
+    assert cv2.imread(untrained["picture"]).shape[1] == PNG_WIDTH
+
+
+def _epochs_csv(out: Path) -> list[dict[str, str]]:
+    import csv
+
+    with open(out / "run" / "epochs.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_training_prints_a_line_per_epoch_with_loss_and_val_top1(demo: tuple[Path, dict]) -> None:
+    """No silent gap through training: one line per epoch, the numbers of the run's epochs.csv."""
+    import re
+
+    out, _ = demo
+    lines = [ln for ln in _TEXT["out"].splitlines() if re.match(r"^\s+epoch \d+/3: ", ln)]
+    rows = _epochs_csv(out)
+    assert len(lines) == len(rows) == 3
+    for ln, row in zip(lines, rows):
+        m = re.search(r"epoch (\d+)/3: loss ([0-9.]+), val top-1 ([0-9.]+) %", ln)
+        assert m is not None, ln
+        assert int(m[1]) == int(row["epoch"])
+        assert float(m[2]) == pytest.approx(float(row["train_loss"]), abs=1e-4)
+        assert float(m[3]) == pytest.approx(100 * float(row["val_top1"]), abs=0.05)
+    start = _TEXT["out"].index("[6/7] gknet train")
+    assert start < _TEXT["out"].index(lines[0]) < _TEXT["out"].index("[7/7] gknet eval")
+
+
+def test_recording_has_the_test_predictions_and_the_training_curves(demo: tuple[Path, dict]) -> None:
+    out, summary = demo
+    ev = summary["steps"]["eval"]
+    rows: dict[str, int] = {}
+    curves: dict[str, list[float]] = {}
+    for ch in rr.chunk.RrdReader(summary["recording"]).stream():
+        rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.num_rows
+        if ch.entity_path.startswith("/demo/train/"):
+            rb = ch.to_record_batch()
+            col = next(n for n in rb.schema.names if n.startswith("Scalars"))
+            curves.setdefault(ch.entity_path, []).extend(v[0] for v in rb.column(col).to_pylist())
+    for part in ("rgb", "annotations", "prediction", "key"):  # one row per test image
+        assert rows[f"/demo/test/{part}"] == ev["samples"] > 0
+    csv_rows = _epochs_csv(out)
+    assert curves["/demo/train/loss"] == pytest.approx([float(r["train_loss"]) for r in csv_rows], rel=1e-5)
+    assert curves["/demo/train/val_top1"] == pytest.approx(
+        [100 * float(r["val_top1"]) for r in csv_rows], abs=1e-4
+    )
+
+
+def test_picture_shows_the_curves_and_the_test_images(demo: tuple[Path, dict]) -> None:
+
+    out, summary = demo
+    assert summary["picture"] == str(out / "demo.png")
+    img = cv2.cvtColor(cv2.imread(summary["picture"]), cv2.COLOR_BGR2RGB)
+    ev = summary["steps"]["eval"]
+    shown = min(12, ev["samples"])
+    # width fixed; room for the curves (240 px) and a row of 160 px thumbnails per 6 images
+    assert img.shape[1] == PNG_WIDTH and img.shape[0] >= 240 + 160 * -(-shown // 6)
+    hits = round(ev["top1_accuracy"] * ev["samples"])
+
+    def has(rgb: tuple[int, int, int]) -> bool:
+        return bool((np.abs(img.astype(int) - rgb).sum(axis=2) < 30).any())
+
+    assert has((225, 30, 30)) == (hits < ev["samples"])  # a red miss drawn iff there is a miss
+    assert has((30, 170, 30)) == (hits > 0)  # a green hit iff there is a hit
+    assert has((230, 120, 0))  # the loss curve
+    assert img.std() > 20  # not a blank page
+
+
+def test_timing_is_reported_with_cpu_seconds_and_load(demo: tuple[Path, dict]) -> None:
+    import os
+
+    _, summary = demo
+    t = summary["timing"]
+    assert 0 < t["cpu_seconds"] and 0 < t["wall_seconds"] <= summary["seconds"] + 1.0
+    assert t["cores_busy"] == pytest.approx(t["cpu_seconds"] / t["wall_seconds"], abs=0.01)
+    assert t["cpu_seconds"] <= t["wall_seconds"] * t["cpus"] * 1.05 + 1 and t["cpus"] == os.cpu_count()
+    assert len(t["load_start"]) == len(t["load_end"]) == 3
+    flat = " ".join(_TEXT["out"].split())
+    assert f"time: {t['wall_seconds']:.0f} s wall, {t['cpu_seconds']:.0f} s CPU" in flat
+    assert f"load average {t['load_start'][0]:.1f} at the start" in flat
+
+
+def test_hints_run_and_the_default_folder_is_ignored(demo: tuple[Path, dict]) -> None:
+    import os
+    import shlex
+
+    _, summary = demo
+    line = next(ln for ln in _TEXT["out"].splitlines() if ln.startswith("or open the recording with: "))
+    cmd = shlex.split(line.removeprefix("or open the recording with: "))
+    assert cmd[-1] == summary["recording"]
+    exe = Path(cmd[0])
+    assert exe.is_absolute() and exe.is_file() and os.access(exe, os.X_OK)
+    assert cmd[1:3] == ["-m", "rerun"] if exe.name.startswith("python") else exe.name == "rerun"
+    assert f"see the run: {summary['picture']}" in _TEXT["out"]
+    ignore = (Path(__file__).resolve().parent.parent / ".gitignore").read_text().split()
+    assert DemoOptions().out in {p.strip("/") for p in ignore}
+
+
+def test_printed_numbers_say_what_they_mean(demo: tuple[Path, dict]) -> None:
+    flat = " ".join(_TEXT["out"].split())
+    assert (
+        "lost to collisions: on the 32 x 32 output map a grasp whose lm or rm pixel a kept grasp already uses"
+        in flat
+    )
+    assert "(share of the images they did not keep outright that carry a defect)" in flat
+    assert "(share of the defects they caught" in flat
 
 
 @pytest.mark.slow
