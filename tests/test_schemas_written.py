@@ -375,7 +375,14 @@ def test_eval_per_sample_lines_match_the_schema(run: Path, tmp_path: Path) -> No
     )
     assert res.exit_code == 0, res.output
     lines = [json.loads(x) for x in jl.read_text().splitlines()]
-    assert len(lines) == 4
+    from gkdata.store import open_store
+
+    s = open_store(store)  # an image without ground-truth grasps is left out (listed in the summary)
+    try:
+        judged = [k for k in s.keys if len(s.read(k, "grasps")["grasps"])]
+    finally:
+        s.close()
+    assert len(s.keys) == 4 and [r["key"] for r in lines] == judged
     for row in lines:
         assert_valid(row, "eval-row")
     row = lines[0]
