@@ -107,10 +107,10 @@ def mean_input_height(store: Any, keys: list[str], input_size: int) -> float:
         if g is None or not len(g):
             continue
         grp = store.group(k)
-        if "rgb" in grp:
-            shape = tuple(int(x) for x in grp["rgb"].attrs.get("shape", grp["rgb"].shape))
-        else:  # a depth-only sample
-            shape = tuple(int(x) for x in grp["depth"].attrs.get("shape", grp["depth"].shape))
+        name = next((n for n in ("rgb", "depth") if n in grp), None)  # a depth-only sample: its depth
+        if name is None:
+            continue
+        shape = tuple(int(x) for x in grp[name].attrs.get("shape", grp[name].shape))
         hs.append(g[:, 3].astype(np.float64) * (float(input_size) / max(shape[0], shape[1])))
     if not hs:
         raise ValueError("no grasps to take the mean height from")
