@@ -179,6 +179,9 @@ def test_train_and_eval_numbers(demo: tuple[Path, dict]) -> None:
     assert not set(ds.keys) & set(train_keys)  # evaluated on objects never trained on
     s = open_store(ajd)
     train_objects, objects = {s.object_id(k) for k in train_keys}, {s.object_id(k) for k in ds.keys}
+    # the jaw size predictions get: the train split's mean h, times its letterbox scale (input / image side)
+    hs = np.concatenate([s[k].grasps[:, 3] * (size / max(s[k].rgb.shape[:2])) for k in train_keys])
+    assert ck["input_height"] == pytest.approx(float(hs.mean()), rel=1e-5)
     s.close()
     assert tr["train_objects"] == len(train_objects) and ev["objects"] == len(objects) > 0
     assert (
