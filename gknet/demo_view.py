@@ -7,8 +7,8 @@ Entities (rerun, beside the first sample's ``/{store}/{key}/...`` of :func:`gkda
 
 * ``demo/test/rgb``, ``demo/test/annotations`` (every ground-truth rectangle, blue),
   ``demo/test/prediction`` (the model's top-1, green when it is correct by the rectangle metric,
-  red when not; labelled ``hit 0.87`` / ``miss 0.42`` with its score), one test image per step of
-  the ``test_image`` timeline;
+  red when not; labelled ``hit 0.87`` / ``miss 0.42`` with its score), ``demo/test/key`` (a text
+  line: the sample key and the result), one test image per step of the ``test_image`` timeline;
 * ``demo/train/loss`` and ``demo/train/val_top1`` (percent): scalars on the ``epoch`` timeline.
 
 Coordinates are the store's pixels (CONVENTIONS.md); a prediction's ``h`` is the evaluation's
