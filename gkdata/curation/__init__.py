@@ -9,6 +9,7 @@ store: the kept images letterboxed to a square size through one affine.
 
 The modules, in the order the work flows (each imports only those above it)::
 
+    grasp_votes  per-grasp votes of the journal (format 1.2): how they settle a grasp
     journal    the reviewers' decisions: append-only, fsync'd JSON lines beside the store
     writer     a reviewer's process appending to the journal, under its name lock
     ratio      the coverage ratio of an image; the ratios of a store, cached in it
@@ -19,6 +20,7 @@ The modules, in the order the work flows (each imports only those above it)::
     claims     which reviewer holds which image (a flock per image; lapses when the holder dies)
     review     a review session: the reviewer's queue, claims, typed answers, a CSV, undo
     team       --stats: per reviewer numbers, agreement (raw, Cohen's kappa), conflicts
+    grasp_review  review --grasps: the images with findings or suggestions, per-grasp CSV, edits
 
 Dependencies: numpy, OpenCV and shapely; rerun inside the functions that log to it.
 """

@@ -22,6 +22,26 @@ allowed. ``time`` is UTC, ISO 8601 with a ``Z``. Since format 1.1 a line may car
 reviewer's pace (``--stats`` counts such lines apart). 1.0 readers never see the field on a 1.0
 journal; a 1.1 reader reads 1.0 journals unchanged.
 
+Since format 1.2 a line may decide on one grasp of the image (the per-grasp review)::
+
+    {"key": "0_1a9f...", "decision": "grasp_drop", "grasp": "3f2a9c01b7e4", "reason": "off_object",
+     "reviewer": "ana", "time": "..."}
+
+``grasp`` is the grasp's content id (:mod:`gkdata.grasp_ids`: it survives re-ingest and
+reordering); ``decision`` is one of :data:`GRASP_DECISIONS`: ``grasp_keep``, ``grasp_drop`` (a
+reason required: a rule's name or free text), ``grasp_add`` (a model's suggestion accepted as a
+new annotation: the line carries ``"suggestion": {"values": [cx, cy, w, h, theta], "score": S,
+"checkpoint": {"sha256": ..., "name": ...}}`` and ``grasp`` is the content id of those values),
+``grasp_skip`` or ``grasp_undo`` (takes back the reviewer's most recent decision on that grasp).
+Their words differ from the image's on purpose: a 1.1 reader refuses such a line (unknown
+decision, naming the line) instead of reading a grasp's keep as the image's. A 1.2 reader reads
+1.0 and 1.1 journals unchanged.
+
+Votes per grasp, as per image: each reviewer's last decision on ``(key, grasp)``; ``grasp_keep``
+and ``grasp_add`` vote for the grasp, ``grasp_drop`` against it (for a suggestion: it is not
+added); the majority settles it, a tie is a conflict (pending), a skip is no vote
+(:func:`settle_grasp`).
+
 Every companion file (the journal, ``<store>.review.lock``, the claims folder and the files in it)
 is opened with :func:`gkdata.inputs.open_companion`: never through a symbolic link, regular files
 only (a planted link is refused, naming it, and its target is left untouched), and the journal is
@@ -63,11 +83,16 @@ from typing import Any
 
 from gkdata.inputs import TEXT_CAPS, InputError, excerpt, open_companion, read_capped
 
+from .grasp_votes import GRASP_DECISIONS, GraspTarget, check_grasp_id, check_suggestion, settle_grasp
+
 __all__ = [
     "JOURNAL_FORMAT",
     "JOURNAL_VERSION",
     "REASONS",
     "DECISIONS",
+    "GRASP_DECISIONS",
+    "GraspTarget",
+    "settle_grasp",
     "JournalError",
     "JournalLockedError",
     "JournalEntry",
@@ -92,12 +117,12 @@ __all__ = [
 ]
 
 JOURNAL_FORMAT = "gkdata-review-journal"
-JOURNAL_VERSION = "1.1"
+JOURNAL_VERSION = "1.2"
 
 #: The paper's four failure kinds of Jacquard annotations (section "Jacquard Dataset").
 REASONS = ("one_sided", "implausible", "sparse", "orientation_dependent")
 
-#: What a journal line can record.
+#: What a journal line can record about an image.
 DECISIONS = ("keep", "reject", "skip", "undo")
 
 #: Where a decision line came from, when not typed at the prompt (the line's ``source``).
@@ -169,15 +194,18 @@ class JournalEntry:
     reason: str | None = None
     line: int = 0
     source: str | None = None
+    #: the grasp's content id (a per-grasp line, format 1.2), None for an image's line
+    grasp: str | None = None
+    #: a ``grasp_add``'s suggestion: ``{"values": [5 floats], "score": float, "checkpoint": {...}}``
+    suggestion: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        obj: dict[str, Any] = {
-            "key": self.key,
-            "decision": self.decision,
-            "reason": self.reason,
-            "reviewer": self.reviewer,
-            "time": self.time,
-        }
+        obj: dict[str, Any] = {"key": self.key, "decision": self.decision}
+        if self.grasp is not None:
+            obj["grasp"] = self.grasp
+        obj.update(reason=self.reason, reviewer=self.reviewer, time=self.time)
+        if self.suggestion is not None:
+            obj["suggestion"] = self.suggestion
         if self.source is not None:
             obj["source"] = self.source
         return obj
@@ -197,6 +225,11 @@ class JournalState:
             (most recent last): what the reviewer's next ``undo`` takes back, from the end.
         truncated: a description of an ignored truncated last line, or None.
         votes: ``key -> reviewer -> entry``: each reviewer's decision in force on the key.
+        grasp_votes / grasp_effective: the same per grasp, ``(key, grasp id) -> ...``
+            (:func:`settle_grasp`; a ``conflict`` entry for a tie).
+        recent: ``reviewer -> [(key, grasp id or None), ...]``: that reviewer's decisions in
+            force, image and grasp ones together, most recent last (what a per-grasp session's
+            ``undo`` takes back).
     """
 
     path: Path
@@ -207,22 +240,64 @@ class JournalState:
     truncated: str | None = None
     valid_bytes: int = 0
     votes: dict[str, dict[str, JournalEntry]] = field(default_factory=dict)
+    grasp_votes: dict[GraspTarget, dict[str, JournalEntry]] = field(default_factory=dict)
+    grasp_effective: dict[GraspTarget, JournalEntry] = field(default_factory=dict)
+    recent: dict[str, list[tuple[str, str | None]]] = field(default_factory=dict)
     _stacks: dict[str, dict[str, list[JournalEntry]]] = field(default_factory=dict, repr=False)
+    _grasp_stacks: dict[GraspTarget, dict[str, list[JournalEntry]]] = field(default_factory=dict, repr=False)
 
     def replay(self) -> None:
         """Recompute :attr:`effective`, :attr:`history` and :attr:`votes` from :attr:`entries`."""
         self.effective, self.history, self.votes, self._stacks = {}, {}, {}, {}
+        self.grasp_votes, self.grasp_effective, self.recent, self._grasp_stacks = {}, {}, {}, {}
         for e in self.entries:
             self.apply(e)
+
+    def _recent(self, e: JournalEntry, undo: bool) -> None:
+        mine = self.recent.setdefault(e.reviewer, [])
+        target = (e.key, e.grasp)
+        if not undo:
+            mine.append(target)
+            return
+        for j in range(len(mine) - 1, -1, -1):
+            if mine[j] == target:
+                del mine[j]
+                break
+
+    def _apply_grasp(self, e: JournalEntry) -> None:
+        assert e.grasp is not None
+        t = (e.key, e.grasp)
+        stack = self._grasp_stacks.setdefault(t, {}).setdefault(e.reviewer, [])
+        if e.decision == "grasp_undo":
+            if stack:
+                stack.pop()
+                self._recent(e, True)
+        else:
+            stack.append(e)
+            self._recent(e, False)
+        v = {r: s[-1] for r, s in self._grasp_stacks[t].items() if s}
+        settled = settle_grasp(v) if v else None
+        if v:
+            self.grasp_votes[t] = v
+        else:
+            self.grasp_votes.pop(t, None)
+        if settled is None:
+            self.grasp_effective.pop(t, None)
+        else:
+            self.grasp_effective[t] = settled
 
     def apply(self, e: JournalEntry) -> None:
         """Bring :attr:`effective`, :attr:`history` and :attr:`votes` up to date with one more
         entry (already in :attr:`entries`); the same result as :meth:`replay`, in O(1) for the
         usual entry (a writer applies each line it reads or writes, not the whole journal again)."""
+        if e.grasp is not None:
+            self._apply_grasp(e)
+            return
         stack = self._stacks.setdefault(e.key, {}).setdefault(e.reviewer, [])
         if e.decision == "undo":
             if stack:
                 stack.pop()
+                self._recent(e, True)
                 keys = self.history.get(e.reviewer, [])
                 for j in range(len(keys) - 1, -1, -1):
                     if keys[j] == e.key:
@@ -231,6 +306,7 @@ class JournalState:
         else:
             stack.append(e)
             self.history.setdefault(e.reviewer, []).append(e.key)
+            self._recent(e, False)
         v = {r: s[-1] for r, s in self._stacks[e.key].items() if s}
         settled = settle(v) if v else None
         if v:
@@ -279,10 +355,15 @@ def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
     for name in ("key", "decision", "reviewer", "time"):
         if not isinstance(obj.get(name), str) or not obj[name]:
             raise JournalError(f"{where}: missing or empty {name!r} (value {excerpt(obj.get(name))})")
-    if obj["decision"] not in DECISIONS:
+    grasp = obj.get("grasp")
+    allowed = DECISIONS if grasp is None else GRASP_DECISIONS
+    if obj["decision"] not in allowed:
         raise JournalError(
-            f"{where}: unknown decision {excerpt(obj['decision'])}; expected one of {', '.join(DECISIONS)}"
+            f"{where}: unknown decision {excerpt(obj['decision'])}"
+            + (" for an image" if grasp is None else " for a grasp")
+            + f"; expected one of {', '.join(allowed)}"
         )
+    suggestion = _parse_grasp_fields(obj, grasp, where)
     reason = obj.get("reason")
     if reason is not None and not isinstance(reason, str):
         raise JournalError(f"{where}: reason must be a string or null (value {excerpt(reason)})")
@@ -296,7 +377,32 @@ def _parse_entry(obj: Any, where: str, line: int) -> JournalEntry:
             check_text(reason, "reason", MAX_REASON)
     except ValueError as exc:
         raise JournalError(f"{where}: {exc}") from None
-    return JournalEntry(obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line, source)
+    return JournalEntry(
+        obj["key"], obj["decision"], obj["reviewer"], obj["time"], reason, line, source, grasp, suggestion
+    )
+
+
+def _parse_grasp_fields(obj: dict[str, Any], grasp: Any, where: str) -> dict[str, Any] | None:
+    """A per-grasp line's ``grasp`` id and ``suggestion`` checked; the suggestion (None without)."""
+    suggestion = obj.get("suggestion")
+    if grasp is None:
+        if suggestion is not None:
+            raise JournalError(f"{where}: a suggestion on a line without a grasp")
+        return None
+    try:
+        check_grasp_id(grasp)
+    except ValueError as exc:
+        raise JournalError(f"{where}: {exc}") from None
+    if obj["decision"] == "grasp_drop" and not (isinstance(obj.get("reason"), str) and obj["reason"].strip()):
+        raise JournalError(f"{where}: a grasp_drop needs a reason")
+    if (obj["decision"] == "grasp_add") != (suggestion is not None):
+        raise JournalError(f"{where}: a grasp_add, and only a grasp_add, carries a suggestion")
+    if suggestion is None:
+        return None
+    try:
+        return check_suggestion(suggestion)
+    except ValueError as exc:
+        raise JournalError(f"{where}: {exc}") from None
 
 
 def settle(decisions: dict[str, JournalEntry]) -> JournalEntry | None:

@@ -17,6 +17,11 @@ and how fast, how well they agree on the images two of them saw, and the images 
 - conflicts: the images whose votes disagree, with the votes, and whether a majority settled them
   (:func:`gkdata.curation.journal.settle`: a tie stays open, held out of the AJD, until a
   further reviewer votes).
+- grasps (since stats 1.2, the per-grasp review): per reviewer the grasps kept, dropped, added
+  (suggestions accepted) and skipped, the undos, the rows applied from a CSV; agreement per grasp
+  over the grasps with votes of at least two reviewers (first two votes; categories *stays*:
+  ``grasp_keep`` or ``grasp_add``, and *goes*: ``grasp_drop``), raw and Cohen's kappa, and per pair;
+  the grasps whose votes disagree, and whether a majority settled them.
 
 The object is ``schemas/review-stats.schema.json``.
 """
@@ -31,10 +36,18 @@ from typing import Any
 
 from .journal import JournalEntry, JournalState, journal_path, read_journal, settle
 
-__all__ = ["STATS_FORMAT", "STATS_VERSION", "CONFLICT_RULE", "cohen_kappa", "review_stats", "stats_of"]
+__all__ = [
+    "STATS_FORMAT",
+    "STATS_VERSION",
+    "CONFLICT_RULE",
+    "cohen_kappa",
+    "review_stats",
+    "stats_of",
+    "grasp_stats",
+]
 
 STATS_FORMAT = "gkdata-review-stats"
-STATS_VERSION = "1.1"
+STATS_VERSION = "1.2"
 
 #: How a disagreement is settled (printed by --stats and stated in review --help).
 CONFLICT_RULE = (
@@ -162,6 +175,79 @@ def stats_of(state: JournalState, *, store: str, idle_gap: float = 300.0) -> dic
         "entries": len(state.entries),
         "rule": CONFLICT_RULE,
         "reviewers": _reviewers(state, idle_gap),
+        "overlap": overlap,
+        "conflicts": conflicts,
+        "open_conflicts": sum(not c["settled"] for c in conflicts),
+        "grasps": grasp_stats(state),
+    }
+
+
+_GRASP_VOTE_SIDE = {"grasp_keep": "stays", "grasp_add": "stays", "grasp_drop": "goes"}
+
+
+def grasp_stats(state: JournalState) -> dict[str, Any]:
+    """The per-grasp part of :func:`stats_of` (module docstring)."""
+    rows = []
+    for name in sorted({e.reviewer for e in state.entries if e.grasp is not None}):
+        mine = [v[name] for v in state.grasp_votes.values() if name in v]
+        rows.append(
+            {
+                "reviewer": name,
+                **{
+                    k: sum(e.decision == d for e in mine)
+                    for k, d in (
+                        ("kept", "grasp_keep"),
+                        ("dropped", "grasp_drop"),
+                        ("added", "grasp_add"),
+                        ("skipped", "grasp_skip"),
+                    )
+                },
+                "undone": sum(e.decision == "grasp_undo" and e.reviewer == name for e in state.entries),
+                "applied": sum(
+                    e.grasp is not None and e.source == "csv" and e.reviewer == name for e in state.entries
+                ),
+            }
+        )
+    votes = {
+        t: sorted((e for e in v.values() if e.decision in _GRASP_VOTE_SIDE), key=lambda e: e.line)
+        for t, v in state.grasp_votes.items()
+    }
+    overlapping = {t: v for t, v in votes.items() if len(v) >= 2}
+    two = [sorted(v[:2], key=lambda e: e.reviewer) for v in overlapping.values()]
+    overlap = _agreement(
+        [_GRASP_VOTE_SIDE[a.decision] for a, _ in two], [_GRASP_VOTE_SIDE[b.decision] for _, b in two]
+    )
+    overlap["grasps"] = overlap.pop("images")
+    pairs = []
+    names = sorted({e.reviewer for v in overlapping.values() for e in v})
+    for x, y in itertools.combinations(names, 2):
+        both = [
+            (d[x], d[y])
+            for v in overlapping.values()
+            if x in (d := {e.reviewer: _GRASP_VOTE_SIDE[e.decision] for e in v}) and y in d
+        ]
+        if both:
+            agree = _agreement([p[0] for p in both], [p[1] for p in both])
+            agree["grasps"] = agree.pop("images")
+            pairs.append({"reviewers": [x, y], **agree})
+    overlap["pairs"] = pairs
+    conflicts = []
+    for (key, gid), v in sorted(overlapping.items()):
+        if len({_GRASP_VOTE_SIDE[e.decision] for e in v}) < 2:
+            continue
+        settled = state.grasp_effective.get((key, gid))
+        open_ = settled is None or settled.decision == "conflict"
+        conflicts.append(
+            {
+                "key": key,
+                "grasp_id": gid,
+                "votes": {e.reviewer: e.decision for e in v},
+                "settled": not open_,
+                "decision": None if open_ or settled is None else settled.decision,
+            }
+        )
+    return {
+        "reviewers": rows,
         "overlap": overlap,
         "conflicts": conflicts,
         "open_conflicts": sum(not c["settled"] for c in conflicts),

@@ -23,8 +23,10 @@ from typing import Any
 
 from gkdata.inputs import TEXT_CAPS
 
+from .grasp_votes import check_grasp_id, check_suggestion
 from .journal import (
     DECISIONS,
+    GRASP_DECISIONS,
     JOURNAL_FORMAT,
     JOURNAL_VERSION,
     MAX_KEY,
@@ -196,25 +198,42 @@ class JournalWriter:
         reason: str | None = None,
         reviewer: str | None = None,
         source: str | None = None,
+        grasp: str | None = None,
+        suggestion: dict[str, Any] | None = None,
     ) -> JournalEntry:
         """Append one decision (fsync'd before returning) and update :attr:`state`.
 
         Args:
             key: the sample key.
-            decision: ``keep``, ``reject``, ``skip`` or ``undo``.
-            reason: required (non-empty) for ``reject``; one of :data:`REASONS` or free text.
+            decision: ``keep``, ``reject``, ``skip`` or ``undo`` (an image); with ``grasp``, one
+                of :data:`~gkdata.curation.journal.GRASP_DECISIONS`.
+            reason: required (non-empty) for ``reject`` and ``grasp_drop``; one of
+                :data:`REASONS` (a rule's name for a grasp) or free text.
             reviewer: who decided (default: the writer's reviewer; another name must be one the
                 writer holds the lock of: ``reviewer`` or ``also_as``).
             source: ``csv`` for a decision applied from a CSV (:data:`SOURCES`), None when typed.
+            grasp: the content id of the grasp decided on (:mod:`gkdata.grasp_ids`), None for
+                the image.
+            suggestion: a ``grasp_add``'s suggestion (``values``, ``score``, ``checkpoint``).
 
         Raises:
-            ValueError: unknown decision or source, reject without a reason, bad reviewer name,
-                or a reviewer whose lock this writer does not hold.
+            ValueError: unknown decision or source, reject or drop without a reason, an add
+                without its suggestion, bad reviewer name, or a reviewer whose lock this writer
+                does not hold.
         """
-        if decision not in DECISIONS:
-            raise ValueError(f"unknown decision {decision!r}; expected one of {', '.join(DECISIONS)}")
-        if decision == "reject" and not (reason and reason.strip()):
-            raise ValueError("a reject needs a reason: " + ", ".join(REASONS) + " or free text")
+        allowed = DECISIONS if grasp is None else GRASP_DECISIONS
+        if decision not in allowed:
+            raise ValueError(f"unknown decision {decision!r}; expected one of {', '.join(allowed)}")
+        if decision in ("reject", "grasp_drop") and not (reason and reason.strip()):
+            raise ValueError(
+                f"a {decision} needs a reason: " + ", ".join(REASONS) + ", a rule's name or free text"
+            )
+        if (decision == "grasp_add") != (suggestion is not None):
+            raise ValueError("a grasp_add, and only a grasp_add, carries the suggestion it accepts")
+        if suggestion is not None:
+            suggestion = check_suggestion(suggestion)
+        if grasp is not None:
+            check_grasp_id(grasp)
         reviewer = check_reviewer(reviewer if reviewer is not None else self.reviewer)
         if reviewer not in {lock.reviewer for lock in self._locks}:
             raise ValueError(
@@ -227,7 +246,15 @@ class JournalWriter:
         check_text(key, "key", MAX_KEY)
         with self._appending():
             entry = JournalEntry(
-                key, decision, reviewer, utc_now(), reason, 2 + len(self.state.entries), source
+                key,
+                decision,
+                reviewer,
+                utc_now(),
+                reason,
+                2 + len(self.state.entries),
+                source,
+                grasp,
+                suggestion,
             )
             self._append(entry.to_json())
             self.state.entries.append(entry)

@@ -1,0 +1,275 @@
+"""The per-grasp review in the journal (format 1.2): grasp lines, their votes (majority, tie
+pending, undo, skip), a 1.1 journal written before them still read, the queue of images with
+findings in its stated order, --stats' agreement per grasp, and the per-grasp CSV."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from factories import write_jacquard
+
+from gkdata.curation import JournalError, JournalWriter, journal_path, read_journal, stats_of
+from gkdata.curation.grasp_checks_store import check_store, write_grasp_checks
+from gkdata.curation.grasp_review import (
+    GraspReviewUsageError,
+    apply_grasp_csv,
+    grasp_edits,
+    grasp_queue,
+    load_grasp_review,
+    needs_grasp_vote,
+)
+from gkdata.grasp_checks import CheckSettings
+from gkdata.grasp_ids import grasp_ids
+from gkdata.ingest import IngestOptions, ingest
+from gkdata.schemas import load_schema, validate
+from gkdata.store import open_store
+
+FIXTURES = Path(__file__).parent / "fixtures"
+GOOD = ["48;48;0;50;10", "48;40;0;50;12"]  # across the object (cols 32..63), fingers off it
+OFF = "10;85;0;20;8"  # in the background's corner: off_object and cannot_close
+EDGE = "85;10;90;20;8"  # vertical opening from y = 0 to 20 at the top edge: also degenerate
+CKPT = {"sha256": "ab" * 32, "name": "demo.pt"}
+SUGG = {"values": [48.0, 60.0, 50.0, 10.0, 0.0], "score": 0.9, "checkpoint": CKPT}
+
+
+def _grasp_file(root: Path, key: str) -> Path:
+    return next(root.rglob(f"{key}_grasps.txt"))
+
+
+@pytest.fixture(scope="module")
+def gen_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four images of a 96 px object (mask rows 24..71, cols 32..63): 0_A with two good grasps,
+    the off-object one and the edge one; 1_A with the good ones and the off-object one; the
+    object B's two images with the good ones only. Findings stored by check-grasps."""
+    root = tmp_path_factory.mktemp("gr")
+    write_jacquard(root / "src", 2, 2, size=96, seed=3, smooth=True)
+    objs = sorted({p.name.split("_")[1] for p in (root / "src").rglob("*_grasps.txt")})
+    a = objs[0]
+    for f in (root / "src").rglob("*_grasps.txt"):
+        lines = list(GOOD)
+        if f.name.split("_")[1] == a:
+            lines.append(OFF)
+            if f.name.startswith("0_"):
+                lines.append(EDGE)
+        f.write_text("\n".join(lines) + "\n")
+    ingest(IngestOptions("jacquard", str(root / "src"), str(root / "j.h5")))
+    write_grasp_checks(root / "j.h5", check_store(open_store(root / "j.h5"), CheckSettings()))
+    return root / "j.h5"
+
+
+@pytest.fixture()
+def store(gen_store: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "j.h5"
+    shutil.copy(gen_store, dst)
+    return dst
+
+
+def ids_of(store: Path, key: str) -> list[str]:
+    with open_store(store) as s:
+        return grasp_ids(key, s.read(key, "grasps")["grasps"])
+
+
+def keys_of(store: Path) -> list[str]:
+    with open_store(store) as s:
+        return list(s.keys)
+
+
+def test_a_journal_of_format_1_1_is_read_as_it_was_and_can_be_appended_to(tmp_path: Path) -> None:
+    # written by gkdata before the per-grasp lines (format 1.1), copied verbatim
+    j = tmp_path / "j.h5.review.jsonl"
+    shutil.copy(FIXTURES / "review-journal-1.1.jsonl", j)
+    st = read_journal(j)
+    assert st.header["format_version"] == "1.1"
+    got = {k: (e.decision, e.reviewer, e.reason) for k, e in st.effective.items()}
+    # by hand from the fixture's lines: ana keeps 0, ana and bo reject 1, ana skips 2, bo's keep of 3
+    # undone, 4 rejected from a CSV
+    assert got == {
+        "0_aaa": ("keep", "ana", None),
+        "1_bbb": ("reject", "ana,bo", "implausible"),
+        "2_ccc": ("skip", "ana", None),
+        "4_eee": ("reject", "ana", "free text reason"),
+    }
+    assert st.grasp_votes == {} and st.grasp_effective == {}
+    assert [e.source for e in st.entries].count("csv") == 1
+    (tmp_path / "j.h5").write_bytes(b"")
+    with JournalWriter(tmp_path / "j.h5", reviewer="cy") as w:
+        w.record("0_aaa", "grasp_drop", grasp="0123456789ab", reason="off_object")
+    st2 = read_journal(j)
+    assert {k: e.decision for k, e in st2.effective.items()} == {k: v[0] for k, v in got.items()}
+    assert st2.grasp_effective[("0_aaa", "0123456789ab")].decision == "grasp_drop"
+    schema = load_schema("review-journal")
+    for line in j.read_text().splitlines():
+        assert validate(json.loads(line), schema) == []
+
+
+def test_grasp_votes_settle_by_majority_a_tie_stays_pending_undo_and_skip(tmp_path: Path) -> None:
+    s = tmp_path / "s.h5"
+    s.write_bytes(b"")
+    g1, g2, g3 = "aaaaaaaaaaaa", "bbbbbbbbbbbb", "cccccccccccc~2"
+    with JournalWriter(s, reviewer="ana", also_as=["bo", "cy"]) as w:
+        w.record("k", "grasp_drop", grasp=g1, reason="off_object")
+        w.record("k", "grasp_keep", grasp=g1, reviewer="bo")  # 1 : 1 -> conflict
+        w.record("k", "grasp_skip", grasp=g2)
+        w.record("k", "grasp_add", grasp=g3, suggestion=SUGG, reviewer="bo")
+        w.record("k", "keep")  # the image's own vote stays apart
+    st = read_journal(journal_path(s))
+    e1 = st.grasp_effective[("k", g1)]
+    assert (e1.decision, e1.reviewer) == ("conflict", "ana,bo")
+    assert st.grasp_effective[("k", g2)].decision == "grasp_skip"
+    add = st.grasp_effective[("k", g3)]
+    assert add.decision == "grasp_add" and add.suggestion["values"] == SUGG["values"]
+    assert st.effective["k"].decision == "keep" and st.votes["k"].keys() == {"ana"}
+    with JournalWriter(s, reviewer="cy") as w:
+        w.record("k", "grasp_drop", grasp=g1, reason="my own words")  # 2 : 1 -> dropped
+    st = read_journal(journal_path(s))
+    e1 = st.grasp_effective[("k", g1)]
+    assert (e1.decision, e1.reviewer, e1.reason) == ("grasp_drop", "ana,cy", "my own words")
+    with JournalWriter(s, reviewer="cy") as w:
+        w.record("k", "grasp_undo", grasp=g1)  # back to the tie
+    st = read_journal(journal_path(s))
+    assert st.grasp_effective[("k", g1)].decision == "conflict"
+    assert st.recent["cy"] == []
+    # what each reviewer's next undo takes back, image and grasp decisions in one order
+    assert st.recent["ana"] == [("k", g1), ("k", g2), ("k", None)]
+    edits = grasp_edits(st)
+    assert list(edits) == ["k"] and edits["k"].drops == {} and [e.grasp for e in edits["k"].adds] == [g3]
+
+
+@pytest.mark.parametrize(
+    "line, what",
+    [
+        ({"decision": "grasp_drop", "grasp": "aaaaaaaaaaaa", "reason": None}, "needs a reason"),
+        ({"decision": "grasp_keep", "grasp": "nothex"}, "not a grasp content id"),
+        ({"decision": "grasp_add", "grasp": "aaaaaaaaaaaa"}, "carries a suggestion"),
+        ({"decision": "drop"}, "unknown decision 'drop' for an image"),
+        ({"decision": "keep", "grasp": "aaaaaaaaaaaa"}, "unknown decision 'keep' for a grasp"),
+        (
+            {
+                "decision": "grasp_add",
+                "grasp": "aaaaaaaaaaaa",
+                "suggestion": {**SUGG, "values": [1, 2, 0, 4, 5]},
+            },
+            "w > 0",
+        ),
+    ],
+)
+def test_a_bad_grasp_line_is_one_error_naming_file_and_line(tmp_path: Path, line: dict, what: str) -> None:
+    j = tmp_path / "s.h5.review.jsonl"
+    head = {
+        "format": "gkdata-review-journal",
+        "format_version": "1.2",
+        "store": "s.h5",
+        "created": "2026-01-01T00:00:00Z",
+    }
+    obj = {"key": "k", "reason": None, "reviewer": "ana", "time": "2026-01-01T00:00:01Z", **line}
+    j.write_text(json.dumps(head) + "\n" + json.dumps(obj) + "\n" + json.dumps(obj | {"key": "z"}) + "\n")
+    with pytest.raises(JournalError) as ei:
+        read_journal(j)
+    assert f"{j}:2:" in str(ei.value) and what in str(ei.value)
+
+
+def test_the_queue_holds_the_images_with_findings_most_flagged_first(store: Path) -> None:
+    keys = keys_of(store)
+    r = load_grasp_review(store)
+    # by hand: the image with OFF and EDGE (2 flagged), then the one with OFF (1); B's have none
+    a0, a1 = [k for k in keys if k.startswith("0_")][0], [k for k in keys if k.startswith("1_")][0]
+    q = grasp_queue(r, "ana")
+    assert [im.key for im in q] == [a0, a1]
+    assert [im.flagged for im in q] == [2, 1]
+    ids = ids_of(store, a0)
+    assert [t.grasp for t in q[0].items] == ids[2:4]  # stored order: GOOD, GOOD, OFF, EDGE
+    assert set(q[0].items[0].findings) == {"off_object", "cannot_close"}
+    assert "degenerate" in q[0].items[1].findings
+    only = grasp_queue(load_grasp_review(store, rules=["degenerate"]), "ana")
+    assert [im.key for im in only] == [a0] and [t.grasp for t in only[0].items] == [ids[3]]
+
+
+def test_votes_needed_per_grasp_follow_the_overlap_and_skipped_images_come_last(store: Path) -> None:
+    r = load_grasp_review(store)
+    q = grasp_queue(r, "ana")
+    a0, a1 = q[0].key, q[1].key
+    with JournalWriter(store, reviewer="ana") as w:
+        for t in q[0].items:
+            w.record(a0, "grasp_skip", grasp=t.grasp)
+        w.record(a1, "grasp_drop", grasp=q[1].items[0].grasp, reason="off_object")
+    r = load_grasp_review(store)
+    assert [im.key for im in grasp_queue(r, "ana")] == [a0]  # a1 voted; a0 only skipped
+    assert [im.key for im in grasp_queue(r, "bo")] == [a0]  # one vote needed without overlap
+    assert [im.key for im in grasp_queue(r, "bo", overlap=1.0)] == [a0, a1]  # two with it
+    assert not needs_grasp_vote(q[1].items[0], r.state, "ana", overlap=1.0)
+    with JournalWriter(store, reviewer="ana") as w:  # rejecting the whole image ends its grasps for ana
+        w.record(a0, "reject", reason="implausible")
+    assert grasp_queue(load_grasp_review(store), "ana") == []
+
+
+def test_stats_agreement_per_grasp_by_hand(tmp_path: Path) -> None:
+    s = tmp_path / "s.h5"
+    s.write_bytes(b"")
+    ids = [f"{i:012x}" for i in range(4)]
+    # ana / bo over four grasps: goes/goes, stays/stays, goes/stays, stays/stays (bo adds the last)
+    ana = ["grasp_drop", "grasp_keep", "grasp_drop", "grasp_keep"]
+    bo = ["grasp_drop", "grasp_keep", "grasp_keep", "grasp_add"]
+    with JournalWriter(s, reviewer="ana", also_as=["bo"]) as w:
+        for gid, a, b in zip(ids, ana, bo):
+            for who, d in (("ana", a), ("bo", b)):
+                w.record(
+                    "k",
+                    d,
+                    grasp=gid,
+                    reviewer=who,
+                    reason="r" if d == "grasp_drop" else None,
+                    suggestion=SUGG if d == "grasp_add" else None,
+                )
+    out = stats_of(read_journal(journal_path(s)), store=str(s))
+    g = out["grasps"]
+    # observed 3/4; ana goes 2/4, bo goes 1/4: chance = 0.5 * 0.25 + 0.5 * 0.75 = 0.5; kappa 0.5
+    assert g["overlap"]["grasps"] == 4 and g["overlap"]["agreeing"] == 3
+    assert g["overlap"]["agreement"] == pytest.approx(0.75)
+    assert g["overlap"]["kappa"] == pytest.approx(0.5)
+    assert g["open_conflicts"] == 1 and g["conflicts"][0]["grasp_id"] == ids[2]
+    rows = {r["reviewer"]: r for r in g["reviewers"]}
+    assert (rows["bo"]["kept"], rows["bo"]["dropped"], rows["bo"]["added"]) == (2, 1, 1)
+    assert validate(out, load_schema("review-stats")) == []
+
+
+def test_apply_a_per_grasp_csv_records_each_good_row_and_names_the_bad(store: Path, tmp_path: Path) -> None:
+    r = load_grasp_review(store)
+    a0 = grasp_queue(r, "ana")[0].key
+    ids = ids_of(store, a0)
+    csv = tmp_path / "g.csv"
+    csv.write_text(
+        "key,grasp_id,decision,reason,reviewer\n"
+        f"{a0},{ids[2]},drop,off_object,ana\n"
+        f"{a0},{ids[0]},keep,,bo\n"
+        f"{a0},{ids[3]},drop,,ana\n"  # a drop without a reason
+        f"{a0},ffffffffffff,keep,,ana\n"  # no such grasp
+        f"{a0},{ids[1]},add,,ana\n"  # an annotation cannot be added
+    )
+    res = apply_grasp_csv(str(store), csv, "ana")
+    assert res.recorded == 2 and res.held == []
+    assert [b.split(": ")[0] for b in res.bad] == [f"{csv}:4", f"{csv}:5", f"{csv}:6"]
+    st = read_journal(journal_path(store))
+    assert st.grasp_effective[(a0, ids[2])].decision == "grasp_drop"
+    assert st.grasp_effective[(a0, ids[0])].reviewer == "bo"
+    assert all(e.source == "csv" for e in st.entries)
+    assert grasp_edits(st)[a0].drops.keys() == {ids[2]}
+
+
+def test_without_stored_findings_the_review_says_what_to_run(tmp_path: Path) -> None:
+    write_jacquard(tmp_path / "src", 1, 1, size=64, seed=1, smooth=True)
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(tmp_path / "n.h5")))
+    with pytest.raises(GraspReviewUsageError, match="check-grasps"):
+        load_grasp_review(tmp_path / "n.h5")
+
+
+def test_grasp_ids_in_the_queue_survive_reordering_of_the_file(store: Path, tmp_path: Path) -> None:
+    # the content id, not the position: the same grasps in another order keep their ids
+    key = grasp_queue(load_grasp_review(store), "ana")[0].key
+    with open_store(store) as s:
+        g = s.read(key, "grasps")["grasps"]
+    order = np.array([3, 1, 2, 0])
+    assert [grasp_ids(key, g[order])[i] for i in np.argsort(order)] == grasp_ids(key, g)
