@@ -19,9 +19,14 @@ extracting anything:
   (``zlib.Decompress.copy()``, ~40 KB each) every ``max(2 MiB, compressed size / 512)`` bytes of
   tar data. A member read then starts from the nearest checkpoint at or before it, so it
   decompresses at most one spacing plus the member, in any order; reads that go forward continue
-  from where the previous read stopped. Memory: about 40 KB per checkpoint (at most ~512 x the
-  compression ratio checkpoints per archive, e.g. ~20 MB for a 10 GB Jacquard-like archive). The
-  gzip CRC is verified once, during the listing pass.
+  from where the previous read stopped. Memory is bounded whatever the inflated size: at most
+  :data:`MAX_CHECKPOINTS` (512) checkpoints are kept; when a stream outgrows them (a highly
+  compressible member, such as gigabytes of zeros in a few megabytes), every other checkpoint is
+  dropped and the spacing doubles. A checkpoint is taken where a 16 KiB piece of compressed input
+  is used up, so that it holds zlib's state only (a copy of the inflater keeps its unconsumed
+  input): about 20 MB at most per archive. A member read costs at most one spacing of
+  decompression (for an archive that outgrew the checkpoints, its inflated size / 256). The gzip
+  CRC is verified once, during the listing pass.
 * Indexes live per process (the two most recently used archives), keyed by path, size,
   modification time and process id, so every reader in a process (one per ingest shard) shares
   one listing pass, and each worker process makes its own (one sequential decompression per worker).
@@ -50,6 +55,7 @@ __all__ = [
     "TarIndex",
     "tar_index",
     "open_member",
+    "MAX_CHECKPOINTS",
 ]
 
 TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz")
@@ -57,6 +63,9 @@ _GZIP_MAGIC = b"\x1f\x8b"
 _CHUNK = 1 << 18  # compressed bytes read at a time
 _BLOCK = 1 << 20  # most decompressed bytes produced by one inflate call (bounds memory on zip bombs)
 _CACHE_SIZE = 2
+_FEED = 1 << 14  # compressed bytes given to the inflater per call (bounds what a checkpoint holds)
+#: the most inflater checkpoints one gzip stream keeps (beyond: every other dropped, spacing doubled)
+MAX_CHECKPOINTS = 512
 
 
 def is_tar_name(name: str) -> bool:
@@ -87,11 +96,16 @@ class _Inflater:
     """A read-only, seekable view of the decompressed bytes of a gzip file (one or more gzip
     members, zero padding between them tolerated), with inflater checkpoints recorded every
     ``spacing`` bytes the first time the data is decompressed. ``seek`` backwards (or far forward)
-    restarts from the nearest checkpoint at or before the target."""
+    restarts from the nearest checkpoint at or before the target. At most ``max_checkpoints`` are
+    kept: beyond, every other one is dropped and the spacing doubles (memory stays bounded
+    whatever the inflated size; a read then decompresses at most the doubled spacing)."""
 
-    def __init__(self, path: str, spacing: int):
+    def __init__(self, path: str, spacing: int, max_checkpoints: int = MAX_CHECKPOINTS):
+        if max_checkpoints < 2:
+            raise ValueError(f"max_checkpoints must be at least 2, got {max_checkpoints}")
         self._f = open(path, "rb")  # noqa: SIM115 - closed by close()
         self._spacing = spacing
+        self._max_checkpoints = max_checkpoints
         self._block = max(4096, min(_BLOCK, spacing // 2))  # output blocks fine enough for the spacing
         # (decompressed offset, compressed offset, inflater state or None for a fresh gzip member)
         self._checkpoints: list[tuple[int, int, zlib._Decompress | None]] = [(0, 0, None)]
@@ -103,43 +117,56 @@ class _Inflater:
         self._f.seek(comp)
         self._d = state.copy() if state is not None else zlib.decompressobj(16 + zlib.MAX_WBITS)
         self._fresh = state is None  # at the start of a gzip member (zero padding allowed)
-        self._tail = b""  # compressed input not yet given to the inflater
+        self._pending = b""  # compressed bytes read from the file
+        self._used = 0  # how many of them the inflater has consumed
+        self._piece_end = 0  # end of the piece of _pending being fed (see _more)
         self._dec = dec  # decompressed offset of the inflater's next output byte
         self._buf = b""  # decompressed bytes not yet consumed
         self._off = 0  # how much of _buf is consumed
         self._eof = False
 
     def _comp_pos(self) -> int:
-        return self._f.tell() - len(self._tail)
+        return self._f.tell() - (len(self._pending) - self._used)
 
     def _more(self) -> bytes:
         """The next block of decompressed bytes (b"" at the end of the file)."""
         while not self._eof:
-            data = self._tail or self._f.read(_CHUNK)
-            self._tail = b""
+            if self._used >= len(self._pending):
+                self._pending, self._used, self._piece_end = self._f.read(_CHUNK), 0, 0
+            data = self._pending
             if self._fresh:
-                stripped = data.lstrip(b"\x00")
-                if not stripped:
+                self._used = len(data) - len(data[self._used :].lstrip(b"\x00"))
+                if self._used >= len(data):
                     if not data:
                         self._eof = True
                         return b""
                     continue  # zero padding after a gzip member
-                data, self._fresh = stripped, False
+                self._fresh = False
             if not data:
                 raise EOFError("the gzip stream ends before its end-of-stream marker (truncated archive)")
-            out = self._d.decompress(data, self._block)
+            # the input in pieces of _FEED bytes, each fed until consumed: a copy of the inflater
+            # keeps its unconsumed input, so checkpoints are taken where a piece ends (none left)
+            if self._used >= self._piece_end:
+                self._piece_end = min(len(data), self._used + _FEED)
+            piece = memoryview(data)[self._used : self._piece_end]
+            out = self._d.decompress(piece, self._block)
             if self._d.eof:  # this gzip member is complete; what follows may be another member
-                self._tail = self._d.unused_data
+                self._used += len(piece) - len(self._d.unused_data)
                 self._d = zlib.decompressobj(16 + zlib.MAX_WBITS)
                 self._fresh = True
             else:
-                self._tail = self._d.unconsumed_tail
+                self._used += len(piece) - len(self._d.unconsumed_tail)
             self._dec += len(out)
             if self._dec > self._frontier:
                 self._frontier = self._dec
-                if self._dec >= self._checkpoints[-1][0] + self._spacing:
+                if self._dec >= self._checkpoints[-1][0] + self._spacing and (
+                    self._fresh or not self._d.unconsumed_tail
+                ):
                     state = None if self._fresh else self._d.copy()
                     self._checkpoints.append((self._dec, self._comp_pos(), state))
+                    if len(self._checkpoints) > self._max_checkpoints:
+                        self._checkpoints = self._checkpoints[::2]  # keeps the start (index 0)
+                        self._spacing *= 2
             if out:
                 return out
         return b""
