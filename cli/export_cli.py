@@ -29,11 +29,13 @@ __all__ = ["export_dataset", "COMMANDS"]
     "--format",
     "fmt",
     required=True,
-    type=click.Choice(["jacquard", "cornell", "gknet-coco"]),
+    type=click.Choice(["jacquard", "cornell", "gknet-coco", "gknet-cornell"]),
     help="jacquard: DIR/<object>/<n>_<object>_{RGB.png, perfect_depth.tiff, stereo_depth.tiff, mask.png, "
     "grasps.txt} (GG-CNN / GR-ConvNet read it); cornell: DIR/<NN>/pcdNNNN{r.png, cpos.txt, cneg.txt, d.tiff} "
     "+ z.txt, backgroundMapping.txt, backgrounds/; gknet-coco: the GKNet release's "
-    "<split>/grasps_<split>2018/*.png + instances_grasps_<split>2018_filter.json.",
+    "<split>/grasps_<split>2018/*.png + instances_grasps_<split>2018_filter.json; gknet-cornell: the GKNet "
+    "release's Cornell/rgd_5_5_5_corner_p_full/data/{Images/*.png, Annotations/*.txt, ImageSets/{train,val,test}.txt} "
+    "(its --dataset_dir is OUT).",
 )
 @click.option(
     "--keys",
@@ -70,7 +72,8 @@ __all__ = ["export_dataset", "COMMANDS"]
     "--json",
     "as_json",
     is_flag=True,
-    help="Print the report as one JSON object (schemas/export-report.schema.json).",
+    help="Print the report as one JSON object (schemas/export-report.schema.json), with 'written' as the "
+    "number of files: the list of every file written is in OUT/gkdata-export.json.",
 )
 def export_dataset(
     store: str,
@@ -90,7 +93,7 @@ def export_dataset(
     OUT/gkdata-export.json. To train GG-CNN or GR-ConvNet on an AJD: --format jacquard --size 1024
     (their Jacquard loaders scale grasps by output_size / 1024 and glob OUT/*/*_grasps.txt).
     """
-    from gkdata.export import ExportError, ExportOptions, export
+    from gkdata.export import ExportError, ExportOptions, export, printed_report
     from gkdata.store import StoreError
 
     opts = ExportOptions(
@@ -121,7 +124,7 @@ def export_dataset(
             EXIT_IO,
         )
     if as_json:
-        print_json(report)
+        print_json(printed_report(report))
     else:
         click.echo(
             f"exported {report['samples']} samples ({report['grasps']} grasps) as {fmt} to {report['output']} "

@@ -33,6 +33,10 @@ def _make_writer(fmt: str, size: int | None) -> FormatWriter:
         from gkdata.export.cornell import CornellWriter
 
         return CornellWriter(size)
+    if fmt == "gknet-cornell":
+        from gkdata.export.gknet_cornell import GknetCornellWriter
+
+        return GknetCornellWriter()
     from gkdata.export.gknet_coco import GknetCocoWriter
 
     return GknetCocoWriter()

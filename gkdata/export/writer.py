@@ -35,6 +35,7 @@ __all__ = [
     "clear_stale_stages",
     "new_stage",
     "float_text",
+    "printed_report",
     "make_report",
     "publish",
     "safe_name",
@@ -42,7 +43,7 @@ __all__ = [
     "write_all",
 ]
 
-FORMATS = ("jacquard", "cornell", "gknet-coco")
+FORMATS = ("jacquard", "cornell", "gknet-coco", "gknet-cornell")
 REPORT_VERSION = "1.1"
 #: the report, also written into the exported folder (it marks a folder --overwrite may replace)
 REPORT_FILE = "gkdata-export.json"
@@ -66,7 +67,7 @@ class ExportOptions:
     Args:
         store: the store file to export.
         out: the folder to write (must not exist unless ``overwrite``).
-        fmt: ``jacquard``, ``cornell`` or ``gknet-coco``.
+        fmt: ``jacquard``, ``cornell``, ``gknet-coco`` or ``gknet-cornell``.
         keys_file: a text file of sample keys to export (one per line; blank lines and ``#``
             comments ignored), or None for every sample.
         split: only the samples of this object-wise split (``train``, ``val``, ``test``; by
@@ -222,6 +223,12 @@ def check_earlier_export(out: Path) -> None:
             f"{lead} {report_path} is not a gkdata export report ({errors[0]}"
             + (f"; {len(errors) - 1} more" if len(errors) > 1 else "")
             + "); the folder is left as it is",
+            io=True,
+        )
+    if not isinstance(doc["written"], list):
+        raise ExportError(
+            f"{lead} {report_path} counts its files instead of listing them (what `gkdata export --json` "
+            "prints, not the report an export writes); the folder is left as it is",
             io=True,
         )
     try:
@@ -420,6 +427,13 @@ def make_report(
         "notes": list(stats.get("notes", [])),
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
+
+
+def printed_report(report: dict[str, Any]) -> dict[str, Any]:
+    """The report as ``gkdata export --json`` prints it: ``written`` (every file, ~16 MB of names
+    for the full Jacquard) replaced by its length; everything else as is. Both validate against
+    ``schemas/export-report.schema.json``; the full list stays in ``DIR/gkdata-export.json``."""
+    return {**report, "written": len(report["written"])}
 
 
 _SAFE_NAME = re.compile(r"^[0-9A-Za-z][0-9A-Za-z_.-]*$")
