@@ -279,6 +279,7 @@ def info(store: str, list_problems: bool, kinds: tuple[str, ...], as_json: bool)
         _fail(str(exc).strip("'\""), EXIT_IO)
     if as_json:
         print_json(d)
+        _fail_damaged(store, d["damaged"])
         return
     gps = d["grasps_per_sample"]
     rows = [
@@ -296,7 +297,18 @@ def info(store: str, list_problems: bool, kinds: tuple[str, ...], as_json: bool)
         ("size", _human_bytes(d["bytes"])),
         ("created", d["created"]),
     ]
+    if d["damaged"]:
+        n = len(d["damaged"])
+        rows.append(("damaged metadata", f"{n} path{'s' if n > 1 else ''}, not counted above"))
     print_rows(d["path"], rows)
+    _fail_damaged(store, d["damaged"])
+
+
+def _fail_damaged(store: str, damaged: list[str]) -> None:
+    """One error line naming the first damaged path of a store (exit 3); nothing when none."""
+    if damaged:
+        more = f" (and {len(damaged) - 1} more: gkdata validate lists them)" if len(damaged) > 1 else ""
+        _fail(f"{store}: damaged metadata: {damaged[0]}{more}", EXIT_IO)
 
 
 def _info_problems(store: str, kinds: tuple[str, ...], as_json: bool) -> None:

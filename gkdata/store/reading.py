@@ -357,25 +357,48 @@ class Store:
 
     def summary(self) -> dict[str, Any]:
         """What ``gkdata info`` shows: samples, objects, grasps, image sizes, problems, size on disk.
-        Raises StoreError, naming the sample, for a damaged store."""
-        rep = self.ingest_report
+
+        Damaged metadata inside the store (a sample's group or array a link to nothing, an object
+        or attribute h5py cannot read) does not stop it: what can be read is counted, and
+        ``damaged`` lists one line per damaged path (``/samples/K/grasps: a link to '/x', which
+        does not exist``), in the words of ``gkdata validate``; empty for a sound store. Raises
+        StoreError only for a store whose header or index cannot be read."""
+        damaged: list[str] = []
+        samples = self.h5["samples"]
         n_grasps, sizes, objects = [], set(), set()
         for k in self.keys:
-            g = self.group(k)
             try:
-                n_grasps.append(int(g["grasps"].shape[0]) if "grasps" in g else 0)
-                if "rgb" in g:
-                    rgb = g["rgb"]
-                    sizes.add(tuple(int(x) for x in rgb.attrs.get("shape", rgb.shape))[:2])
+                g = self.group(k)
+            except StoreError:
+                damaged.append(f"/samples/{k}: {damage_of(samples, k)}")
+                continue
+            for name in ("grasps", "rgb"):
+                try:
+                    if g.get(name, getlink=True) is None:  # the sample has no such array
+                        continue
+                    ds = g[name]
+                    if name == "grasps":
+                        n_grasps.append(int(ds.shape[0]))
+                    else:
+                        sizes.add(tuple(int(x) for x in ds.attrs.get("shape", ds.shape))[:2])
+                except Exception as exc:  # h5py raises many kinds on damaged metadata
+                    damaged.append(f"/samples/{k}/{name}: {damage_of(g, name, exc)}")
+            try:
                 if (o := self.object_id(k)) is not None:
                     objects.add(o)
-            except StoreError:
-                raise
-            except Exception as exc:
-                raise StoreError(
-                    f"{self.path}: sample {k!r} cannot be read ({type(exc).__name__}: {exc}); "
-                    "the file is damaged"
-                ) from None
+            except StoreError as exc:
+                damaged.append(f"/samples/{k}: {str(exc).split(': ', 1)[-1]}")
+
+        def readable(what: str, get: Any, default: Any) -> Any:
+            try:
+                return get()
+            except Exception as exc:  # StoreError naming the path, or h5py's own
+                damaged.append(f"{what}: cannot be read ({_why(exc)})")
+                return default
+
+        rep = readable("/ingest", lambda: self.ingest_report, {})
+        problems = readable("/ingest/problems", lambda: self.problems, [])
+        backgrounds = readable("/backgrounds", lambda: self.background_names, [])
         a = self.h5.attrs
         return {
             "path": str(self.path),
@@ -392,13 +415,14 @@ class Store:
                 "max": int(max(n_grasps, default=0)),
             },
             "image_sizes": [{"height": int(h), "width": int(w)} for h, w in sorted(sizes)],
-            "backgrounds": len(self.background_names),
-            "problems": len(self.problems),
+            "backgrounds": len(backgrounds),
+            "problems": len(problems),
             "problems_by_kind": rep.get("problems_by_kind", {}),
             "bytes": self.path.stat().st_size,
             "ingest": {
                 k: rep.get(k) for k in ("source_path", "found", "skipped", "dropped_grasps", "finished")
             },
+            "damaged": damaged,
         }
 
     def close(self) -> None:
@@ -414,6 +438,37 @@ class Store:
 
     def __repr__(self) -> str:
         return f"Store({str(self.path)!r}, source={self.source!r}, samples={len(self)})"
+
+
+def _why(exc: BaseException) -> str:
+    from gkdata.inputs import excerpt
+
+    text = str(exc).strip() or "no message"
+    return f"{type(exc).__name__}: {text if len(text) <= 200 else excerpt(text, 200)}"
+
+
+def damage_of(parent: h5py.Group, name: str, exc: BaseException | None = None) -> str:
+    """Why ``parent[name]`` cannot be opened, as ``gkdata validate`` says it: a link to nothing
+    (soft or external), an entry that is missing, or the error h5py raised (``exc``, or the
+    one opening it raises now)."""
+    try:
+        target = parent.get(name)
+    except Exception as e:  # h5py raises many kinds on damaged metadata
+        target, exc = None, exc or e
+    if target is None:
+        try:
+            link = parent.get(name, getlink=True)
+        except Exception as e:
+            link, exc = None, exc or e
+        if isinstance(link, h5py.SoftLink):
+            return f"a link to {link.path!r}, which does not exist"
+        if isinstance(link, h5py.ExternalLink):
+            return f"a link to {link.path!r} in the file {link.filename!r}, which cannot be opened"
+        if link is None and exc is None:
+            return "missing"
+    return (
+        f"cannot be read ({_why(exc)})" if exc is not None else "an entry that points to no readable object"
+    )
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:
