@@ -349,6 +349,25 @@ def _print_queue(queue: list[Any], store: str) -> None:
     help="Share of the images shown to two reviewers (for --stats' agreement): chosen per image from "
     "its key alone, so every reviewer must be given the same value.",
 )
+@click.option(
+    "--grasps",
+    is_flag=True,
+    help="Review single grasps: the images with findings of 'gkdata check-grasps' (or, with --suggestions, "
+    "model suggestions), most flagged grasps first, then most annotations no suggestion supports, then most "
+    "suggestions, then by key. Per grasp: keep, drop (a reason: a rule's name or free text), add (accept a "
+    "suggestion), skip, undo; r rejects the whole image. --apply then reads key,grasp_id,decision,reason,reviewer.",
+)
+@click.option(
+    "--rule",
+    "rules",
+    multiple=True,
+    help="With --grasps: only these rules' findings (repeatable; default all).",
+)
+@click.option(
+    "--suggestions",
+    is_flag=True,
+    help="With --grasps: also the model's suggestions stored by 'gknet suggest'.",
+)
 @click.option("--list", "list_queue", is_flag=True, help="Print the pending queue and exit.")
 @click.option(
     "--stats",
@@ -378,6 +397,9 @@ def review(
     list_queue: bool,
     stats: bool,
     as_json: bool,
+    grasps: bool = False,
+    rules: tuple[str, ...] = (),
+    suggestions: bool = False,
 ) -> None:
     """Review the images whose ratio is between the thresholds (0.2 .. 0.8 by default), one at a time.
 
@@ -413,6 +435,17 @@ def review(
         name = check_reviewer(reviewer if reviewer is not None else default_reviewer())
     except ValueError as exc:
         _fail(str(exc), EXIT_USAGE)
+    if (rules or suggestions) and not grasps:
+        _fail("--rule and --suggestions go with --grasps", EXIT_USAGE)
+    if grasps:
+        from .grasp_review_cli import review_grasps
+
+        view = {"viewer": viewer, "rrd": rrd, "web_port": web_port, "grpc_port": grpc_port}
+        opts = {"list_queue": list_queue, "apply_csv_path": apply_csv_path, "as_json": as_json}
+        review_grasps(
+            jacquard_store, name=name, rules=rules, suggestions=suggestions, overlap=overlap, **opts, **view
+        )
+        return
     try:
         decisions, queue, state = load_review(
             jacquard_store,
@@ -457,62 +490,14 @@ def _review_stats(store: str, as_json: bool) -> None:
     if as_json:
         _print_json(s)
     else:
-        _print_stats(s)
+        from .grasp_review_cli import print_stats
+
+        print_stats(s)
 
 
 def _count(n: int, noun: str) -> str:
     """``1 decision``, ``2 decisions``."""
     return f"{n} {noun}" + ("" if n == 1 else "s")
-
-
-def _share(x: float | None) -> str:
-    return "-" if x is None else f"{x:.3f}"
-
-
-def _print_stats(s: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-    from rich.text import Text
-
-    console = Console()
-    t = Table(title=Text(f"review of {s['store']} ({_count(s['entries'], 'journal line')})"))
-    for col in ("reviewer", "decided", "kept", "rejected", "skipped", "undone", "from CSV", "images / min"):
-        t.add_column(col)
-    for r in s["reviewers"]:
-        rate = "-" if r["images_per_minute"] is None else f"{r['images_per_minute']:.1f}"
-        t.add_row(
-            r["reviewer"],
-            *(str(r[k]) for k in ("decided", "kept", "rejected", "skipped", "undone", "applied")),
-            rate,
-        )
-    console.print(t)
-    applied = sum(r["applied"] for r in s["reviewers"])
-    if applied:
-        console.print(
-            f"applied from CSV: {_count(applied, 'decision')} (review --apply); counted in decided, left out of images / min",
-            markup=False,
-            highlight=False,
-        )
-    o = s["overlap"]
-    console.print(
-        f"overlap: {_count(o['images'], 'image')} seen by two or more; agreement {_share(o['agreement'])}, "
-        f"Cohen's kappa {_share(o['kappa'])}",
-        markup=False,
-        highlight=False,
-    )
-    for pr in o["pairs"]:
-        console.print(
-            f"  {pr['reviewers'][0]} / {pr['reviewers'][1]}: {_count(pr['images'], 'image')}, agreement "
-            f"{_share(pr['agreement'])}, kappa {_share(pr['kappa'])}",
-            markup=False,
-            highlight=False,
-        )
-    console.print(f"conflicts: {len(s['conflicts'])} ({s['open_conflicts']} open)", markup=False)
-    for c in s["conflicts"]:
-        votes = ", ".join(f"{k} {v}" for k, v in c["votes"].items())
-        state = f"settled: {c['decision']}" if c["settled"] else "open: pending until a further vote"
-        console.print(f"  {c['key']}: {votes} ({state})", markup=False, highlight=False)
-    console.print(f"rule: {s['rule']}", markup=False, highlight=False)
 
 
 def _review_list(store: str, queue: list[Any], as_json: bool) -> None:

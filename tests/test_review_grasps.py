@@ -5,14 +5,20 @@ findings in its stated order, --stats' agreement per grasp, and the per-grasp CS
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from factories import write_jacquard
 
-from gkdata.curation import JournalError, JournalWriter, journal_path, read_journal, stats_of
+from gkdata.curation import JournalError, JournalWriter, journal_path, read_journal, stats_of, try_claim
 from gkdata.curation.grasp_checks_store import check_store, write_grasp_checks
 from gkdata.curation.grasp_review import (
     GraspReviewUsageError,
@@ -21,6 +27,7 @@ from gkdata.curation.grasp_review import (
     grasp_queue,
     load_grasp_review,
     needs_grasp_vote,
+    open_items,
 )
 from gkdata.grasp_checks import CheckSettings
 from gkdata.grasp_ids import grasp_ids
@@ -29,6 +36,7 @@ from gkdata.schemas import load_schema, validate
 from gkdata.store import open_store
 
 FIXTURES = Path(__file__).parent / "fixtures"
+REPO = Path(__file__).resolve().parents[1]
 GOOD = ["48;48;0;50;10", "48;40;0;50;12"]  # across the object (cols 32..63), fingers off it
 OFF = "10;85;0;20;8"  # in the background's corner: off_object and cannot_close
 EDGE = "85;10;90;20;8"  # vertical opening from y = 0 to 20 at the top edge: also degenerate
@@ -273,3 +281,150 @@ def test_grasp_ids_in_the_queue_survive_reordering_of_the_file(store: Path, tmp_
         g = s.read(key, "grasps")["grasps"]
     order = np.array([3, 1, 2, 0])
     assert [grasp_ids(key, g[order])[i] for i in np.argsort(order)] == grasp_ids(key, g)
+
+
+# --------------------------------------------------------------------------------------------
+# the command: gkdata review STORE --grasps
+# --------------------------------------------------------------------------------------------
+
+
+def _cli(args: list[str], input: str = "") -> Any:
+    from click.testing import CliRunner
+
+    from gkcli.gkdata_cli import cli
+
+    return CliRunner().invoke(cli, args, input=input, catch_exceptions=False)
+
+
+def test_the_interactive_loop_records_drop_undo_keep_skip_and_an_image_reject(
+    store: Path, tmp_path: Path
+) -> None:
+    q = grasp_queue(load_grasp_review(store), "ana")
+    a0, a1 = q[0].key, q[1].key
+    off0, edge0 = (t.grasp for t in q[0].items)
+    # a0's OFF: drop (menu 1: its first finding, off_object); EDGE: undo (takes back that drop);
+    # OFF again: keep; EDGE: skip; a1's OFF: x (not an answer), then reject the image
+    answers = "d\n1\nu\nk\ns\nx\nr\nsparse\n"
+    rrd = tmp_path / "g.rrd"
+    res = _cli(
+        ["review", str(store), "--grasps", "--viewer", "save", "--rrd", str(rrd), "--reviewer", "ana"],
+        answers,
+    )
+    assert res.exit_code == 0, res.output
+    st = read_journal(journal_path(store))
+    lines = [(e.key, e.decision, e.grasp, e.reason) for e in st.entries]
+    assert lines == [
+        (a0, "grasp_drop", off0, "off_object"),
+        (a0, "grasp_undo", off0, None),
+        (a0, "grasp_keep", off0, None),
+        (a0, "grasp_skip", edge0, None),
+        (a1, "reject", None, "sparse"),
+    ]
+    assert st.grasp_effective[(a0, off0)].decision == "grasp_keep"
+    assert "type one of the letters" in res.output
+    assert rrd.stat().st_size > 0
+    # a rerun: only the skipped grasp is left for ana
+    left = grasp_queue(load_grasp_review(store), "ana")
+    assert [
+        (im.key, [t.grasp for t in open_items(im, read_journal(journal_path(store)), "ana", overlap=0.0)])
+        for im in left
+    ] == [(a0, [edge0])]
+
+
+def test_list_json_and_the_usage_errors(store: Path, tmp_path: Path) -> None:
+    res = _cli(["review", str(store), "--grasps", "--list", "--json"])
+    assert res.exit_code == 0
+    doc = json.loads(res.output)
+    assert [r["flagged"] for r in doc["queue"]] == [2, 1] and "most flagged" in doc["order"]
+    res = _cli(["review", str(store), "--rule", "off_object"])
+    assert res.exit_code == 2 and "go with --grasps" in res.output
+    res = _cli(["review", str(store), "--grasps", "--rule", "nonsense", "--list"])
+    assert res.exit_code == 2 and "nonsense" in res.output
+
+
+def test_apply_csv_from_the_command_and_stats(store: Path, tmp_path: Path) -> None:
+    a0 = grasp_queue(load_grasp_review(store), "ana")[0].key
+    ids = ids_of(store, a0)
+    csv = tmp_path / "g.csv"
+    csv.write_text(
+        f"key,grasp_id,decision,reason,reviewer\n{a0},{ids[2]},drop,off_object,ana\n{a0},{ids[2]},keep,,bo\n"
+        f"{a0},{ids[3]},drop,degenerate,bo\nnokey,{ids[3]},drop,x,bo\n"
+    )
+    res = _cli(["review", str(store), "--grasps", "--apply", str(csv)])
+    assert res.exit_code == 1  # the bad line
+    assert f"{csv}:5: no sample" in res.output and "3 grasp decisions recorded" in res.output
+    res = _cli(["review", str(store), "--stats", "--json"])
+    g = json.loads(res.output)["grasps"]
+    assert g["open_conflicts"] == 1 and g["conflicts"][0]["grasp_id"] == ids[2]
+    res = _cli(["review", str(store), "--stats"])
+    assert "grasp conflicts: 1 (1 open)" in res.output
+
+
+def _grasp_reviewer(store: Path, tmp_path: Path, name: str) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "gkcli.gkdata_cli", "review", str(store), "--grasps", "--viewer", "save"]
+    cmd += ["--rrd", str(tmp_path / f"{name}.rrd"), "--reviewer", name]
+    return subprocess.Popen(
+        cmd,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=REPO,
+        start_new_session=True,
+    )
+
+
+def _wait_for(cond: Any, timeout: float = 60.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out")
+        time.sleep(0.05)
+
+
+def test_a_reviewer_killed_while_holding_an_image_loses_nothing(store: Path, tmp_path: Path) -> None:
+    """cy decides the first grasp of the first image and is killed (SIGKILL) while asked about the
+    second; the drop it recorded stays, the image goes back to the queue at once, and ana, run
+    after, is asked only about what cy left: the second grasp of that image and the other image."""
+    q = grasp_queue(load_grasp_review(store), "cy")
+    a0, a1 = q[0].key, q[1].key
+    first, second = (t.grasp for t in q[0].items)
+    p = _grasp_reviewer(store, tmp_path, "cy")
+    try:
+        assert p.stdin is not None
+        p.stdin.write(b"d\n1\n")
+        p.stdin.flush()
+        _wait_for(lambda: len(read_journal(journal_path(store)).entries) == 1)
+        assert try_claim(store, a0, "someone") is None  # cy holds a0 while asked about its second grasp
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    claim = try_claim(store, a0, "someone")  # the claim lapsed with cy
+    assert claim is not None
+    claim.release()
+    st = read_journal(journal_path(store))
+    assert [(e.key, e.decision, e.grasp, e.reviewer) for e in st.entries] == [(a0, "grasp_drop", first, "cy")]
+    # ana: one vote per grasp is enough; cy's drop settled the first
+    res = _cli(
+        [
+            "review",
+            str(store),
+            "--grasps",
+            "--viewer",
+            "save",
+            "--rrd",
+            str(tmp_path / "a.rrd"),
+            "--reviewer",
+            "ana",
+        ],
+        "k\nk\n",
+    )
+    assert res.exit_code == 0, res.output
+    st = read_journal(journal_path(store))
+    assert [(e.key, e.grasp, e.reviewer) for e in st.entries[1:]] == [
+        (a0, second, "ana"),
+        (a1, q[1].items[0].grasp, "ana"),
+    ]
+    assert grasp_queue(load_grasp_review(store), "ana") == []

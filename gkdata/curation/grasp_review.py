@@ -426,7 +426,8 @@ def read_grasp_csv(
     """The good rows of a per-grasp CSV ``key,grasp_id,decision,reason,reviewer`` and its bad
     lines (``FILE:LINE: why``). ``decision``: ``keep`` or ``drop`` for an annotation, ``add`` or
     ``drop`` for a stored suggestion (``known``); ``drop`` needs a reason; an empty reviewer is
-    ``reviewer``; a grasp on several rows records none of them.
+    ``reviewer``; a grasp on several rows of one reviewer records none of them (rows of several
+    reviewers on one grasp are their votes).
 
     Raises:
         CurationError: the file cannot be read. GraspReviewUsageError: no header.
@@ -446,7 +447,7 @@ def read_grasp_csv(
         raise GraspReviewUsageError(f"{path}:1: expected the header {','.join(GRASP_CSV_HEADER)}; got {got}")
     good: list[GraspCsvRow] = []
     bad: list[str] = []
-    lines: dict[tuple[str, str], list[int]] = {}
+    lines: dict[tuple[str, str, str], list[int]] = {}
     for n, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -482,14 +483,14 @@ def read_grasp_csv(
         if decision == "add":
             sugg = {"values": list(item.values), "score": item.score, "checkpoint": dict(checkpoint or {})}
         good.append((key, gid, f"grasp_{decision}", reason or None, who, sugg, n))
-        lines.setdefault((key, gid), []).append(n)
+        lines.setdefault((key, gid, who), []).append(n)
     repeated = {t: ns for t, ns in lines.items() if len(ns) > 1}
-    for (key, gid), ns in repeated.items():
+    for (key, gid, who), ns in repeated.items():
         bad.append(
-            f"{path}:{ns[0]}: grasp {gid} of {excerpt(key)} has {len(ns)} rows (lines "
+            f"{path}:{ns[0]}: grasp {gid} of {excerpt(key)} has {len(ns)} rows for {who} (lines "
             f"{', '.join(map(str, ns))}); none recorded"
         )
-    return [g for g in good if (g[0], g[1]) not in repeated], bad
+    return [g for g in good if (g[0], g[1], g[4]) not in repeated], bad
 
 
 @dataclass
