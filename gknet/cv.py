@@ -295,8 +295,10 @@ def format_cv(doc: dict[str, Any]) -> str:
         s = "" if std[m] is None else f" +- {scale * std[m]:.1f}"
         return f"{scale * mean[m]:.1f}{s}"
 
+    # under 80 columns a line (a terminal's width, a pipe's): the mean on lines of its own
     lines.append(
-        f"mean +- std over {len(doc['fold_results'])} of {doc['folds']} {doc['mode']}-wise folds: top-1 {pm('top1', 100)} %, "
-        f"without the orientation filter {pm('top1_no_filter', 100)} %, top-5 {pm('top5', 100)} %, fps {pm('fps', 1)}"
+        f"mean +- std over {len(doc['fold_results'])} of {doc['folds']} {doc['mode']}-wise folds: top-1 {pm('top1', 100)} %,"
     )
+    lines.append(f"  without the orientation filter {pm('top1_no_filter', 100)} %,")
+    lines.append(f"  top-5 {pm('top5', 100)} %, fps {pm('fps', 1)}")
     return "\n".join(lines) + "\n"
