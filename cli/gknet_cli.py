@@ -19,7 +19,8 @@ def cli() -> None:
     cross-validation), eval (a checkpoint, or with --oracle the ground truth itself, on a split),
     report (our results beside the paper's tables), predict (a checkpoint on an image), pick (the grasp
     to execute, with 6-DoF poses given a camera), export (network + decoder in one file for torch
-    alone), import-official (a GKNet release checkpoint), archs (the networks).
+    alone), import-official (a GKNet release checkpoint), archs (the networks), suggest (a
+    checkpoint's grasps for every image of a store, matched against its annotations).
     Exit codes: 0 success; 2 usage error; 3 an input could not be used; 4 training stopped (NaN loss).
     """
 
@@ -31,6 +32,7 @@ from .models_cli import COMMANDS as _MODEL_COMMANDS  # noqa: E402  (import-offic
 from .pick_cli import COMMANDS as _PICK_COMMANDS  # noqa: E402  (pick)
 from .predict_cli import COMMANDS as _PREDICT_COMMANDS  # noqa: E402  (predict)
 from .report_cli import COMMANDS as _REPORT_COMMANDS  # noqa: E402  (report)
+from .suggest_cli import COMMANDS as _SUGGEST_COMMANDS  # noqa: E402  (suggest)
 from .train_cli import COMMANDS as _TRAIN_COMMANDS  # noqa: E402  (train)
 
 for _command in (
@@ -42,6 +44,7 @@ for _command in (
     *_DEPLOY_COMMANDS,
     *_REPORT_COMMANDS,
     *_CV_COMMANDS,
+    *_SUGGEST_COMMANDS,
 ):
     cli.add_command(_command)
 

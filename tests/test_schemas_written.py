@@ -17,7 +17,15 @@ from click.testing import CliRunner
 from gkdata.schemas import SCHEMA_DIR, load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
 
-NEW_SCHEMAS = ("synth-manifest", "demo-summary", "train-config", "train-summary", "eval-row", "grasp-checks")
+NEW_SCHEMAS = (
+    "synth-manifest",
+    "demo-summary",
+    "train-config",
+    "train-summary",
+    "eval-row",
+    "grasp-checks",
+    "suggestions",
+)
 DROP = object()  # broken(): remove the key instead of setting it
 
 
