@@ -131,8 +131,9 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((torch.nan_to_num(a) - torch.nan_to_num(b)).abs().max()) if a.numel() else 0.0
 
 
-#: the batch sizes an exported file takes (1 to this); a network whose code branches on the batch
-#: size (the deformable convolution) may be exported for batch 1 only (``max_batch`` in its metadata)
+#: the batch sizes an exported file takes (1 to this). Every network here computes each image of a
+#: batch independently of the batch size (dla34's deformable convolution included); a network whose
+#: trace does not reproduce another batch size would be exported for batch 1 only (``max_batch``)
 MAX_BATCH = 32
 
 
@@ -165,11 +166,14 @@ def _build(module: DeployedGKNet, method: str, size: int) -> tuple[Any, int]:
     """``(traced or exported module, the largest batch it takes)``.
 
     TorchScript: traced at batch 1 (the robot's case); a trace replays the Python branches taken
-    at batch 1, so a network whose code branches on the batch (the deformable convolution does)
-    gives wrong results at other batch sizes: the network alone is traced too and its maps at a
-    batch of 3 compared with the eager network's; the file is marked batch 1 when they differ. torch.export: a free batch dimension up
-    to :data:`MAX_BATCH` (from an example batch of 2: torch.export specialises size 1), or batch 1
-    where the code specialises the batch."""
+    at batch 1, so a network whose code branched on the batch would give wrong results at other
+    batch sizes: the network alone is traced too and its maps at a batch of 3 compared with the
+    eager network's; the file is marked batch 1 when they differ (a safeguard: no network here
+    branches on the batch). torch.export: a free batch dimension up to :data:`MAX_BATCH` (from an
+    example batch of 2: torch.export specialises size 1), or batch 1 where the code specialises the
+    batch. The parameters are frozen (``requires_grad`` False) before tracing: the file is for
+    inference, and runs the same with or without ``torch.no_grad()``."""
+    module.requires_grad_(False)
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the tracer's notes on Python ints it keeps constant

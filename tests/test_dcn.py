@@ -413,3 +413,70 @@ def test_dcn_module_under_cpu_autocast():
         got = layer(x)
     assert got.dtype == torch.bfloat16
     assert (got.float() - expected.detach()).abs().max() <= 3e-2 * expected.abs().max()
+
+
+def test_a_batch_equals_its_images_one_by_one(evaluation):
+    """Every image of a batch is computed on its own: a batch of 4 equals the four images run one
+    at a time, and the brute force (chunks of 64 bytes, in the inference form, cross image edges)."""
+    x, offset, mask, weight, bias = random_case(14, batch=4)
+    got = evaluation(x, offset, mask, weight, bias)
+    one_by_one = torch.cat(
+        [evaluation(x[i : i + 1], offset[i : i + 1], mask[i : i + 1], weight, bias) for i in range(4)]
+    )
+    torch.testing.assert_close(got, one_by_one, rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        got, deform_conv2d_reference(x, offset, mask, weight, bias), rtol=1e-10, atol=1e-10
+    )
+
+
+def _offset_layer(seed: int) -> DCN:
+    """A DCN whose offset branch is not zero (so offsets reach fractional, outside-the-image samples)."""
+    torch.manual_seed(seed)
+    layer = DCN(3, 4).double()
+    with torch.no_grad():
+        layer.conv_offset_mask.weight.normal_(0, 0.5)
+        layer.conv_offset_mask.bias.normal_(0, 0.5)
+    return layer
+
+
+def _module_reference(layer: DCN, x: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        offset, mask = layer.offset_and_mask(x)
+    return deform_conv2d_reference(x, offset, mask, layer.weight, layer.bias)
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning", "ignore::DeprecationWarning")
+@pytest.mark.parametrize("traced_with_grad", [False, True], ids=["traced-no-grad", "traced-grad"])
+def test_a_trace_at_batch_1_runs_any_batch_with_and_without_no_grad(traced_with_grad, monkeypatch):
+    """What gknet export does (torch.jit.trace at batch 1), then a batch of 4 called as users call
+    it, inside and outside torch.no_grad(): the brute force's values, and gradients where enabled."""
+    monkeypatch.setattr(dcn_module, "_CPU_CHUNK_BYTES", 64)  # several chunks per image
+    layer = _offset_layer(15)
+    x = torch.randn(4, 3, 5, 6, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
+    expected = _module_reference(layer, x)
+    with torch.set_grad_enabled(traced_with_grad):
+        traced = torch.jit.trace(layer, (x[:1],), check_trace=False)
+    with torch.no_grad():
+        quiet = traced(x)
+    loud = traced(x)  # gradients enabled: the parameters require grad
+    torch.testing.assert_close(quiet, expected, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(loud.detach(), expected, rtol=1e-10, atol=1e-10)
+    loud.sum().backward()
+    eager = layer(x)
+    grads = torch.autograd.grad(eager.sum(), [layer.weight, layer.conv_offset_mask.weight])
+    torch.testing.assert_close(layer.weight.grad, grads[0], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(layer.conv_offset_mask.weight.grad, grads[1], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_torch_export_with_a_free_batch_dimension():
+    """torch.export with a dynamic batch (as gknet export --method export) accepts it without
+    specialising, and batches of 1 and 4 give the brute force's values."""
+    layer = _offset_layer(17).eval()
+    x = torch.randn(4, 3, 5, 6, generator=torch.Generator().manual_seed(18), dtype=torch.float64)
+    with torch.no_grad():
+        exported = torch.export.export(
+            layer, (x[:2],), dynamic_shapes=({0: torch.export.Dim("batch", min=1, max=32)},)
+        ).module()
+        for got in (exported(x), torch.cat([exported(x[i : i + 1]) for i in range(4)])):
+            torch.testing.assert_close(got, _module_reference(layer, x), rtol=1e-10, atol=1e-10)

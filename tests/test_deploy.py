@@ -264,18 +264,52 @@ def test_predict_with_camera_saves_the_3d_scene_and_refuses_without_depth(
     assert {"/predict/rgb", "/predict/grasps", "/predict/scene/points", "/predict/scene/gripper"} <= ents
 
 
+def _batch_against_single_images(deployed, x: torch.Tensor) -> None:
+    """A batch called inside and outside torch.no_grad() equals its images run one at a time."""
+    with torch.no_grad():
+        singles = [deployed(x[i : i + 1]) for i in range(len(x))]
+        quiet = deployed(x)
+    loud = deployed(x)  # as a user calls it, without no_grad
+    for grasps, scores in (quiet, loud):
+        assert not grasps.requires_grad and grasps.shape == (len(x), 100, 5)
+        for i, (g1, s1) in enumerate(singles):
+            assert torch.equal(torch.isnan(scores[i]), torch.isnan(s1[0]))
+            assert torch.allclose(torch.nan_to_num(grasps[i]), torch.nan_to_num(g1[0]), atol=1e-4)
+            assert torch.allclose(torch.nan_to_num(scores[i]), torch.nan_to_num(s1[0]), atol=1e-6)
+    assert all(torch.isfinite(s1[0]).sum() >= 3 for _, s1 in singles)  # grasps to compare
+
+
+def test_exported_model_takes_a_batch_of_4_with_and_without_no_grad(exported: Path) -> None:
+    deployed, meta = load_deployed(exported)
+    assert meta["max_batch"] == 32
+    _batch_against_single_images(
+        deployed, torch.randn(4, 3, 64, 64, generator=torch.Generator().manual_seed(8))
+    )
+
+
 @pytest.mark.slow
-def test_a_network_that_branches_on_the_batch_is_exported_for_batch_1(tmp_path: Path) -> None:
-    """dla34's deformable convolution offsets its sampling indices per image only when the batch
-    is above 1: a trace at batch 1 replays that branch, so the file is marked max_batch 1, and it
-    equals the in-package model at batch 1."""
+def test_dla34_with_deformable_convolutions_exports_for_any_batch(tmp_path: Path) -> None:
+    """dla34's 16 deformable convolutions compute each image of a batch on its own: the file traced
+    at batch 1 takes up to 32 images, a batch of 4 equals four batch-1 runs (and the in-package
+    model), inside and outside torch.no_grad()."""
     torch.manual_seed(0)
     model = build_model("dla34", 36)
+    sd = model.state_dict()
+    for name, tensor in sd.items():  # heads biased as in tiny_checkpoint, so that grasps decode
+        if name.endswith("ct.2.bias"):
+            tensor.fill_(3.0)
+        elif name.endswith(("lm.2.bias", "rm.2.bias")):
+            tensor.fill_(-4.0)
+            tensor[18] = 1.0
+        elif name.endswith(("lm_tag.2.weight", "rm_tag.2.weight")):
+            tensor.zero_()
+        elif "conv_offset_mask" in name:  # non-zero offsets: the samples move off the grid
+            tensor.copy_(torch.randn_like(tensor) * 0.05)
     ck = tmp_path / "dla34.pt"
     save_checkpoint(
         ck,
         {
-            "model": model.state_dict(),
+            "model": sd,
             "arch": {"arch": "dla34", "num_classes": 36},
             "normalization": {"mean": [0.5] * 3, "std": [0.25] * 3},
             "input_size": 64,
@@ -285,4 +319,13 @@ def test_a_network_that_branches_on_the_batch_is_exported_for_batch_1(tmp_path: 
         },
     )
     rep = export_model(ck, tmp_path / "dla34.ts")
-    assert rep["metadata"]["max_batch"] == 1 and rep["max_abs_diff"] <= 1e-4
+    assert rep["metadata"]["max_batch"] == 32 and rep["max_abs_diff"] <= 1e-4
+    deployed, _ = load_deployed(tmp_path / "dla34.ts")
+    x = torch.randn(4, 3, 64, 64, generator=torch.Generator().manual_seed(9))
+    _batch_against_single_images(deployed, x)
+    model, ck_dict = load_model(ck)
+    with torch.no_grad():
+        ref = decode(model(x), _params(ck_dict, True), h=20.0)
+        _, scores = deployed(x)
+    assert torch.equal(torch.isnan(scores), ~ref.valid)
+    assert torch.allclose(torch.nan_to_num(scores), torch.nan_to_num(ref.scores), atol=1e-5)

@@ -151,51 +151,49 @@ def _sampling_plan(
     weight = torch.stack((low_y * low_x, low_y * lx, high_y * low_x, high_y * lx), -1)
     # int32 indices halve the plan's memory traffic; embedding_bag takes either
     padded_w = in_w + 2
-    pixels = batch * (in_h + 2) * padded_w
-    index_dtype = torch.int32 if pixels < 2**31 else torch.int64
+    per_image = (in_h + 2) * padded_w
+    index_dtype = torch.int32 if batch * per_image < 2**31 else torch.int64
     top_left = (y0 + 1).clamp_(0, in_h).to(index_dtype) * padded_w + (x0 + 1).clamp_(0, in_w).to(index_dtype)
-    if batch > 1:
-        top_left += (torch.arange(batch, device=device, dtype=index_dtype) * (pixels // batch)).view(
-            batch, 1, 1, 1
-        )
+    # image b's rows start at b * per_image; added at every batch size (no branch on the batch, so a
+    # trace or an export at one batch size computes the same function at any other)
+    first_row = torch.arange(batch, device=device, dtype=index_dtype).view(-1, 1, 1, 1) * per_image
     corners = torch.tensor([0, 1, padded_w, padded_w + 1], device=device, dtype=index_dtype)
-    index = top_left.unsqueeze(-1) + corners
+    index = (top_left + first_row).unsqueeze(-1) + corners
     return index.reshape(-1, taps, 4), weight.reshape(-1, taps, 4)
 
 
 def _columns_then_weight(
-    table: Tensor, index: Tensor, sample_weight: Tensor, weight: Tensor, bias: Tensor | None
+    table: Tensor, index: Tensor, sample_weight: Tensor, weight: Tensor, bias: Tensor | None, *, batch: int
 ) -> Tensor:
     """Inference form: sampled columns (pixels, K * C) x weight (K * C, O), chunked over pixels.
 
-    table (B * (H + 2) * (W + 2), C); index / sample_weight (P, K, 4) -> (P, O).
+    table (B * (H + 2) * (W + 2), C); index / sample_weight (B * Ho * Wo, K, 4) -> (B * Ho * Wo, O).
+    The chunks split each image's pixels, every chunk holds that range of every image: the number of
+    chunks depends on the image size only, never on the batch (a trace or an export replays this loop
+    at any batch size). No ``out=`` products: the form stays callable, and traceable, with gradients
+    enabled.
     """
     pixels, taps, _ = index.shape
     out_channels, channels = weight.shape[:2]
+    per_image = pixels // batch
     matrix = weight.permute(2, 3, 1, 0).reshape(taps * channels, out_channels)  # row k * C + c
     budget = _CPU_CHUNK_BYTES if table.device.type == "cpu" else _DEVICE_CHUNK_BYTES
     chunk = max(16, budget // (taps * channels * table.element_size()))
-    flat_index = index.view(-1, 4)
-    flat_weight = sample_weight.view(-1, 4)
-    out: Tensor | None = None
-    for start in range(0, pixels, chunk):
-        stop = min(start + chunk, pixels)
+    index = index.view(-1, per_image, taps, 4)
+    sample_weight = sample_weight.view(-1, per_image, taps, 4)
+    parts: list[Tensor] = []
+    for start in range(0, per_image, chunk):
+        stop = min(start + chunk, per_image)
         with torch.autocast(table.device.type, enabled=False):
             columns = F.embedding_bag(
-                flat_index[start * taps : stop * taps],
+                index[:, start:stop].reshape(-1, 4),
                 table,
                 mode="sum",
-                per_sample_weights=flat_weight[start * taps : stop * taps],
+                per_sample_weights=sample_weight[:, start:stop].reshape(-1, 4),
             )
-        columns = columns.view(stop - start, taps * channels)
-        if out is None:
-            out = (columns[:1] @ matrix).new_empty(pixels, out_channels)  # the dtype autocast gives
-        if out.dtype == columns.dtype == matrix.dtype:
-            torch.mm(columns, matrix, out=out[start:stop])
-        else:
-            out[start:stop] = columns @ matrix
-    assert out is not None
-    return out if bias is None else out.add_(bias.to(out.dtype))
+        parts.append(columns.view(-1, stop - start, taps * channels) @ matrix)  # (B, n, O), autocast's dtype
+    out = (parts[0] if len(parts) == 1 else torch.cat(parts, 1)).view(-1, out_channels)
+    return out if bias is None else out + bias.to(out.dtype)
 
 
 def _weight_then_sampling(
@@ -213,10 +211,10 @@ def _weight_then_sampling(
     tap = torch.arange(taps, device=index.device).view(1, taps, 1)
     with torch.autocast(table.device.type, enabled=False):
         out = F.embedding_bag(
-            (index.long() * taps + tap).view(pixels, taps * 4),
+            (index.long() * taps + tap).view(-1, taps * 4),
             projected.to(sample_weight.dtype),
             mode="sum",
-            per_sample_weights=sample_weight.view(pixels, taps * 4),
+            per_sample_weights=sample_weight.view(-1, taps * 4),
         )
     out = out.to(projected.dtype)
     return out if bias is None else out + bias.to(out.dtype)
@@ -296,9 +294,11 @@ def deform_conv2d(
     needs_grad = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (input, offset, mask, weight, bias)
     )
-    evaluate = _weight_then_sampling if needs_grad else _columns_then_weight
-    out = evaluate(table, index, sample_weight, weight, bias)
-    out = out.view(batch, out_h, out_w, out_channels).permute(0, 3, 1, 2)  # channels_last strides
+    if needs_grad:
+        out = _weight_then_sampling(table, index, sample_weight, weight, bias)
+    else:
+        out = _columns_then_weight(table, index, sample_weight, weight, bias, batch=batch)
+    out = out.view(-1, out_h, out_w, out_channels).permute(0, 3, 1, 2)  # channels_last strides
     return out if _is_channels_last(input) else out.contiguous()
 
 
