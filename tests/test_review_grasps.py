@@ -428,3 +428,95 @@ def test_a_reviewer_killed_while_holding_an_image_loses_nothing(store: Path, tmp
         (a1, q[1].items[0].grasp, "ana"),
     ]
     assert grasp_queue(load_grasp_review(store), "ana") == []
+
+
+# --------------------------------------------------------------------------------------------
+# build-ajd applies the settled decisions; export writes the curated grasps
+# --------------------------------------------------------------------------------------------
+
+
+def _build(store: Path, out: Path) -> dict:
+    res = _cli(
+        [
+            "build-ajd",
+            str(store),
+            "-o",
+            str(out),
+            "--keep-above",
+            "0",
+            "--drop-below",
+            "0",
+            "--size",
+            "96",
+            "--json",
+        ]
+    )
+    assert res.exit_code == 0, res.output
+    return json.loads(res.output)
+
+
+def test_build_ajd_drops_and_adds_grasps_and_records_every_origin(
+    gen_store: Path, store: Path, tmp_path: Path
+) -> None:
+    from gkdata.store import read_derived
+
+    keys = keys_of(store)
+    a0, a1 = [k for k in keys if k.startswith("0_")][0], [k for k in keys if k.startswith("1_")][0]
+    with open_store(store) as s:
+        src = {k: s.read(k, "grasps")["grasps"] for k in keys}
+    # the source files as written: their path under the dataset root
+    files = {
+        k: _grasp_file(gen_store.parent / "src", k).relative_to(gen_store.parent / "src").as_posix()
+        for k in keys
+    }
+    ids0 = grasp_ids(a0, src[a0])
+    add_id = grasp_ids(a1, np.asarray([SUGG["values"]], np.float32))[0]
+    with JournalWriter(store, reviewer="ana", also_as=["bo"]) as w:
+        w.record(a0, "grasp_drop", grasp=ids0[2], reason="off_object")  # OFF, line 3 of a0's file
+        w.record(a0, "grasp_drop", grasp=ids0[3], reason="degenerate")  # EDGE: ana drops, bo keeps: a tie
+        w.record(a0, "grasp_keep", grasp=ids0[3], reviewer="bo")
+        w.record(a1, "grasp_add", grasp=add_id, suggestion=SUGG)
+    out = tmp_path / "ajd.h5"
+    rep = _build(store, out)
+    assert validate(rep, load_schema("ajd-report")) == []
+    label = "demo.pt (sha256 abababababab)"
+    assert rep["grasp_edits"] == {
+        "images": 2,
+        "dropped": 1,
+        "added": 1,
+        "dropped_by_reason": {"off_object": 1},
+        "added_by_reason": {f"suggestion of {label}": 1},
+        "drops_not_found": 0,
+    }
+    with open_store(out) as ajd:
+        got = {k: ajd.read(k, "grasps")["grasps"] for k in ajd.keys}
+        arrays, attrs = read_derived(ajd, "grasp_origins")
+    # 96 px in, 96 px out: the letterbox is the identity, the grasps are the source's
+    np.testing.assert_allclose(got[a0], src[a0][[0, 1, 3]], atol=1e-4)
+    np.testing.assert_allclose(got[a1], np.concatenate([src[a1], [SUGG["values"]]]), atol=1e-4)
+    origin = dict(zip([str(k) for k in arrays["keys"]], np.split(arrays["origin"], arrays["offsets"][1:-1])))
+    assert [str(o) for o in origin[a0]] == [f"{files[a0]}:1", f"{files[a0]}:2", f"{files[a0]}:4"]
+    assert [str(o) for o in origin[a1]] == [
+        f"{files[a1]}:1",
+        f"{files[a1]}:2",
+        f"{files[a1]}:3",
+        f"added by ana from {label}'s suggestion",
+    ]
+    assert int(arrays["added"].sum()) == 1 and attrs["version"] == 1
+    # the same again: nothing to write; an undo of the drop re-derives a0 (resized, not copied)
+    assert _build(store, out)["written"] is False
+    with JournalWriter(store, reviewer="ana") as w:
+        w.record(a0, "grasp_undo", grasp=ids0[3])  # takes back ana's drop of EDGE: bo's keep settles it
+        w.record(a0, "grasp_undo", grasp=ids0[2])
+    rep = _build(store, out)
+    assert rep["written"] is True and rep["resized"] == 1 and rep["grasp_edits"]["dropped"] == 0
+    with open_store(out) as ajd:
+        np.testing.assert_allclose(ajd.read(a0, "grasps")["grasps"], src[a0], atol=1e-4)
+    # gkdata export writes the AJD's (curated) grasps: a1's grasps file has the added line
+    exp = tmp_path / "exp"
+    res = _cli(["export", str(out), "--format", "jacquard", "-o", str(exp)])
+    assert res.exit_code == 0, res.output
+    lines = _grasp_file(exp, a1).read_text().split()
+    assert len(lines) == 4 and [float(v) for v in lines[3].split(";")] == pytest.approx(
+        [48.0, 60.0, 0.0, 50.0, 10.0]
+    )

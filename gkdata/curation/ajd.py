@@ -1,4 +1,10 @@
-"""Writing the AJD store: the kept images resized, incrementally and never half-written; its report."""
+"""Writing the AJD store: the kept images resized, incrementally and never half-written; its report.
+
+The settled per-grasp decisions of the journal (``review --grasps``) are applied to each image
+written (:mod:`gkdata.curation.grasp_apply`: drops and additions); every grasp of the AJD carries
+its origin in ``/derived/grasp_origins``; the report counts the grasps dropped and added by
+reason (``grasp_edits``). The ratios (and so the rule decisions) are the source's, before edits.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +22,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .decisions import CurationError, CurationParams, Decision, decide, ratio_histogram
+from .grasp_apply import AppliedGrasps, EditCounts, apply_grasp_edits, edits_digest
+from .grasp_review import grasp_edits
 from .journal import JournalError, JournalState, journal_path, read_journal, utc_now
 from .ratio import RATIO_PARAMS, Progress, RatioTable, ratios_for_store
 from .resize import RESIZE_VERSION, resize_sample
@@ -24,7 +32,10 @@ if TYPE_CHECKING:  # pragma: no cover
     from gkdata.store import Store
 
 REPORT_FORMAT = "gkdata-ajd-report"
-REPORT_VERSION = "1.1"
+REPORT_VERSION = "1.2"
+
+#: version of /derived/grasp_origins (recorded in /derived/curation attrs)
+GRASP_ORIGINS_VERSION = 1
 
 
 def _sample_attr(store: Store, key: str, name: str) -> str | None:
@@ -33,8 +44,12 @@ def _sample_attr(store: Store, key: str, name: str) -> str | None:
     return str(a[name]) if name in a else None
 
 
-def _extra_of(d: Decision) -> dict[str, Any]:
-    return {"ratio": d.ratio, "decision": d.decision, "origin": d.origin, "reason": d.reason}
+def _extra_of(d: Decision, digest: str | None = None) -> dict[str, Any]:
+    """A sample's ``extra``: its decision, and the digest of the grasp edits applied to it."""
+    extra = {"ratio": d.ratio, "decision": d.decision, "origin": d.origin, "reason": d.reason}
+    if digest is not None:
+        extra["grasp_edits"] = digest
+    return extra
 
 
 def decisions_csv(decisions: Sequence[Decision]) -> str:
@@ -58,6 +73,8 @@ def _report(
     cached: bool,
     ratio_seconds: float,
     journal: dict[str, Any],
+    applied: Mapping[str, AppliedGrasps],
+    edit_counts: EditCounts,
 ) -> dict[str, Any]:
     counts = Counter(d.decision for d in decisions)
     by_reason: Counter[str] = Counter()
@@ -65,7 +82,7 @@ def _report(
         if d.decision == "drop":
             by_reason["reviewer" if d.origin != "rule" else (d.reason or "ratio_below")] += 1
     total = int(sum(d.grasps for d in decisions))
-    g_out = [d.grasps for d in selected]
+    g_out = [len(applied[d.key].grasps) for d in selected]
     return {
         "format": REPORT_FORMAT,
         "format_version": REPORT_VERSION,
@@ -98,6 +115,7 @@ def _report(
         },
         "ratios": {"cached": cached, "seconds": round(ratio_seconds, 4)},
         "journal": journal,
+        "grasp_edits": edit_counts.to_json(),
     }
 
 
@@ -163,11 +181,25 @@ def _build_ajd(
     ]
     build = {"size": params.size, "resize_version": RESIZE_VERSION, "ratio_params": RATIO_PARAMS}
     journal = _journal_summary(jstate, set(table.keys))
+    edits = grasp_edits(jstate)
     store = open_store(src_path)
     existing: Store | None = None
     try:
+        counts = EditCounts()
+        applied = {
+            d.key: apply_grasp_edits(
+                d.key,
+                store.read(d.key, "grasps", writeable=False)["grasps"],
+                edits.get(d.key),
+                files_attr=_sample_attr(store, d.key, "files"),
+                problems_attr=_sample_attr(store, d.key, "problems"),
+                counts=counts,
+            )
+            for d in selected
+        }
+        extras = {d.key: _extra_of(d, edits_digest(edits.get(d.key))) for d in selected}
         existing, derived = _existing_ajd(out_path, build)
-        reuse, up_to_date, unchanged = _plan(store, existing, derived, selected, params)
+        reuse, up_to_date, unchanged = _plan(store, existing, derived, selected, params, extras)
         report = _report(
             decisions,
             selected,
@@ -177,6 +209,8 @@ def _build_ajd(
             cached=cached,
             ratio_seconds=t_ratio,
             journal=journal,
+            applied=applied,
+            edit_counts=counts,
         )
         report.update(
             resized=0 if up_to_date else sum(not r for r in reuse.values()),
@@ -193,6 +227,7 @@ def _build_ajd(
                 "build": build,
                 "source": src_path.name,
                 "journal_entries": len(jstate.entries),
+                "grasp_origins_version": GRASP_ORIGINS_VERSION,
             }
             _write_ajd(
                 out_path,
@@ -206,6 +241,8 @@ def _build_ajd(
                 report,
                 progress,
                 t0,
+                applied,
+                extras,
             )
         return report, decisions
     finally:
@@ -220,26 +257,29 @@ def _plan(
     derived: tuple[dict[str, np.ndarray], dict[str, Any]] | None,
     selected: Sequence[Decision],
     params: CurationParams,
+    extras: Mapping[str, dict[str, Any]],
 ) -> tuple[dict[str, bool], bool, int]:
     """``(reuse, up_to_date, unchanged)``: per selected key, may its sample be copied from
-    ``existing`` (the same source files); is ``existing`` already exactly what this build would
-    write; how many reusable samples keep their ``extra`` too."""
+    ``existing`` (the same source files and the same grasp edits); is ``existing`` already
+    exactly what this build would write; how many reusable samples keep their ``extra`` too."""
     old_extra = {k: existing.extra(k) for k in existing.keys} if existing is not None else {}
     reuse = {
         d.key: existing is not None
         and d.key in old_extra
         and _sample_attr(existing, d.key, "files") == _sample_attr(store, d.key, "files")
+        and (old_extra[d.key] or {}).get("grasp_edits") == extras[d.key].get("grasp_edits")
         for d in selected
     }
     up_to_date = (
         existing is not None
         and list(existing.keys) == [d.key for d in selected]
         and all(reuse.values())
-        and all(old_extra[d.key] == _extra_of(d) for d in selected)
+        and all(old_extra[d.key] == extras[d.key] for d in selected)
         and derived is not None
         and derived[1].get("params") == asdict(params)
+        and derived[1].get("grasp_origins_version") == GRASP_ORIGINS_VERSION
     )
-    unchanged = sum(1 for d in selected if reuse[d.key] and old_extra.get(d.key) == _extra_of(d))
+    unchanged = sum(1 for d in selected if reuse[d.key] and old_extra.get(d.key) == extras[d.key])
     return reuse, up_to_date, unchanged
 
 
@@ -337,10 +377,13 @@ def _write_ajd(
     report: dict[str, Any],
     progress: Progress | None,
     t0: float,
+    applied: Mapping[str, AppliedGrasps],
+    extras: Mapping[str, dict[str, Any]],
 ) -> None:
     """Write the AJD store (StoreBuilder: never half-written): the reusable samples copied from
-    ``existing``, the others resized from ``store``; the decisions of every image as
-    ``/derived/curation``; the report."""
+    ``existing``, the others resized from ``store`` with their grasps edited (``applied``); the
+    decisions of every image as ``/derived/curation``, every grasp's origin as
+    ``/derived/grasp_origins``; the report."""
     from gkdata.store import StoreBuilder
 
     votes = derived_attrs.pop("votes")
@@ -358,16 +401,30 @@ def _write_ajd(
         for i, d in enumerate(selected):
             if reuse[d.key]:
                 assert existing is not None
-                b.copy_sample(existing, d.key, extra=_extra_of(d))
+                b.copy_sample(existing, d.key, extra=extras[d.key])
             else:
+                sample = store[d.key]
+                sample.grasps = applied[d.key].grasps
                 try:
-                    resized, _ = resize_sample(store[d.key], derived_attrs["params"]["size"])
+                    resized, _ = resize_sample(sample, derived_attrs["params"]["size"])
                 except ValueError as exc:  # a sample the store lost its image of
                     raise CurationError(f"{src_path}: {exc}; the store is damaged") from None
-                b.add_sample(resized, extra=_extra_of(d))
+                b.add_sample(resized, extra=extras[d.key])
             if progress is not None:
                 progress("build", i + 1, len(selected))
         b.set_derived("curation", curation_arrays, derived_attrs)
+        got = [applied[d.key] for d in selected]
+        b.set_derived(
+            "grasp_origins",
+            {
+                "keys": np.asarray([d.key for d in selected], dtype=object),
+                "offsets": np.cumsum([0] + [len(a.grasps) for a in got]).astype(np.int64),
+                "origin": np.asarray([o for a in got for o in a.origins], dtype=object),
+                "grasp_id": np.asarray([i for a in got for i in a.ids], dtype=object),
+                "added": np.asarray([x for a in got for x in a.added], bool),
+            },
+            {"version": GRASP_ORIGINS_VERSION},
+        )
         report["seconds"] = round(time.perf_counter() - t0, 4)
         b.set_report(report)
 
