@@ -520,3 +520,59 @@ def test_build_ajd_drops_and_adds_grasps_and_records_every_origin(
     assert len(lines) == 4 and [float(v) for v in lines[3].split(";")] == pytest.approx(
         [48.0, 60.0, 0.0, 50.0, 10.0]
     )
+
+
+# --------------------------------------------------------------------------------------------
+# with the model's suggestions (gknet suggest's store, read without torch)
+# --------------------------------------------------------------------------------------------
+
+
+def _store_suggestions(store: Path, extra_key: str) -> dict:
+    """Every image's predictions: its own annotations (each supported, IoU 1) at score 0.6, and
+    for ``extra_key`` one more grasp no annotation covers (SUGG: rows 55..65 against 43..53 and
+    34..46), score 0.9: a missing-label candidate."""
+    from gkdata.curation.suggestions import collect, match_image, write_suggestions
+
+    ck = {"sha256": "cd" * 32, "path": "/runs/x/model.pt", "arch": "tiny"}
+    ims = []
+    with open_store(store) as s:
+        for k in s.keys:
+            g = s.read(k, "grasps")["grasps"]
+            preds = np.concatenate([g, [SUGG["values"]]]) if k == extra_key else g
+            scores = np.asarray([0.6] * len(g) + ([0.9] if k == extra_key else []), np.float32)
+            ims.append(match_image(k, g, preds.astype(np.float32), scores))
+    settings = {"iou": 0.2, "top": 10, "min_score": 0.5, "angle_deg": 30.0}
+    write_suggestions(store, collect(ims, checkpoint=ck, settings=settings, store=str(store)))
+    return ck
+
+
+def test_suggestions_join_the_queue_and_an_accepted_one_is_added_with_the_checkpoint(
+    store: Path, tmp_path: Path
+) -> None:
+    keys = keys_of(store)
+    a0, a1 = [k for k in keys if k.startswith("0_")][0], [k for k in keys if k.startswith("1_")][0]
+    ck = _store_suggestions(store, a1)
+    r = load_grasp_review(store, rules=["degenerate"], suggestions=True)
+    q = grasp_queue(r, "ana")
+    # by hand: a0 has EDGE (degenerate), a1 only the candidate: flagged first, then suggestions
+    assert [(im.key, im.flagged, im.candidates, im.unsupported) for im in q] == [(a0, 1, 0, 0), (a1, 0, 1, 0)]
+    sugg_item = q[1].items[0]
+    assert sugg_item.kind == "suggestion" and sugg_item.values == pytest.approx(tuple(SUGG["values"]))
+    assert sugg_item.grasp == grasp_ids(a1, np.asarray([SUGG["values"]], np.float32))[0]
+    args = ["review", str(store), "--grasps", "--rule", "degenerate", "--suggestions", "--viewer", "save"]
+    res = _cli([*args, "--rrd", str(tmp_path / "s.rrd"), "--reviewer", "ana"], "k\nk\na\n")
+    # 'k' on a suggestion accepts it too; the third answer is never asked for
+    assert res.exit_code == 0, res.output
+    st = read_journal(journal_path(store))
+    add = [e for e in st.entries if e.decision == "grasp_add"]
+    assert len(add) == 1 and add[0].key == a1 and add[0].grasp == sugg_item.grasp
+    assert add[0].suggestion == {
+        "values": pytest.approx(SUGG["values"]),
+        "score": pytest.approx(0.9),
+        "checkpoint": {"sha256": ck["sha256"], "name": "model.pt"},
+    }
+    rep = _build(store, tmp_path / "ajd.h5")
+    assert rep["grasp_edits"]["added_by_reason"] == {"suggestion of model.pt (sha256 cdcdcdcdcdcd)": 1}
+    # without stored suggestions, --suggestions says what to run
+    res = _cli(["review", str(tmp_path / "ajd.h5"), "--grasps", "--suggestions", "--list"])
+    assert res.exit_code == 2 and "gknet suggest" in res.output
