@@ -12,7 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["SUPPORT_MODELS", "Support", "SupportPlane", "fit_support_plane", "support_depth_at"]
+__all__ = ["FIT_POINTS", "SUPPORT_MODELS", "Support", "SupportPlane", "fit_support_plane", "support_depth_at"]
+
+#: the most pixels :func:`fit_support_plane` fits on by default (a regular grid over larger images)
+FIT_POINTS = 20_000
 
 
 #: the support plane's forms: ``inverse_depth`` (1 / d = a x + b y + c: exact for any plane seen
@@ -86,39 +89,55 @@ def fit_support_plane(
     refine: int = 3,
     seed: int = 0,
     model: str = "inverse_depth",
+    fit_points: int = FIT_POINTS,
 ) -> SupportPlane:
     """Fit the support plane to a depth image, robustly (RANSAC): ``1 / d = a x + b y + c`` with
     the default ``model="inverse_depth"`` (exact for a table seen by a pinhole camera, tilted or
     not), or ``d = a x + b y + c`` with ``model="depth"`` (see :class:`SupportPlane`).
 
+    The fit sees the pixels of a regular grid of at most ``fit_points`` pixels: every ``s``-th row
+    and column from the first, ``s = ceil(sqrt(H W / fit_points))`` (``s = 1``, every pixel, for an
+    image of up to ``fit_points`` pixels; at 1024 x 1024, ``s = 8``: 16,384 pixels, ~15 ms instead
+    of ~1 s over every pixel, with the same plane to the noise: ``benchmarks/bench_support.py``).
     ``iterations`` three-point hypotheses are drawn (all at once, from a ``numpy.random.Generator``
-    seeded with ``seed``: the result is deterministic) on at most ``max_points`` valid pixels; the
-    one with most pixels within ``threshold`` metres of depth wins (first on ties); it is then
-    refined ``refine`` times by least squares on its inliers among *all* valid pixels (in inverse
-    depth weighted by d^2, so that the residuals minimised are the depth errors, to first order).
+    seeded with ``seed``: the result is deterministic) on at most ``max_points`` of the grid's
+    valid pixels; the one with most pixels within ``threshold`` metres of depth wins (first on
+    ties); it is then refined ``refine`` times by least squares on its inliers among all the grid's
+    valid pixels (in inverse depth weighted by d^2, so that the residuals minimised are the depth
+    errors, to first order).
     Objects standing on the table, NaN pixels and outliers do not move it, as long as the table is
     the largest visible plane (the paper's view of a table or bin floor).
 
     Args:
         depth: ``(H, W)`` metres, NaN invalid (and, for ``inverse_depth``, depths <= 0).
         threshold: inlier distance, metres (a few times the sensor noise).
+        fit_points: the most pixels the fit looks at (the grid above; ``H * W``: every pixel).
 
     Returns:
-        The plane, with its inlier share and median inlier residual (metres of depth).
+        The plane, with its inlier share and median inlier residual (metres of depth), both over
+        the grid's valid pixels.
 
     Raises:
-        ValueError: not a 2-D array, an unknown model, or fewer than 3 valid pixels.
+        ValueError: not a 2-D array, an unknown model, or fewer than 3 valid pixels (the grid
+            falls back to every pixel when it holds fewer than 3).
     """
-    d = np.asarray(depth, np.float64)
-    _check_fit_args(d, model, threshold, iterations, max_points, refine)
+    full = np.asarray(depth)
+    _check_fit_args(full, model, threshold, iterations, max_points, refine, fit_points)
+    h, w = full.shape
     inverse = model == "inverse_depth"
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(d) & (d > 0) if inverse else np.isfinite(d)
-    ys, xs = np.nonzero(ok)
+    step = max(1, math.ceil(math.sqrt(h * w / fit_points)))
+    while True:
+        d = np.asarray(full[::step, ::step], np.float64)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(d) & (d > 0) if inverse else np.isfinite(d)
+        ys, xs = np.nonzero(ok)
+        if len(xs) >= 3 or step == 1:
+            break
+        step = 1  # a sparse depth with valid pixels off the grid: every pixel
     if len(xs) < 3:
         raise ValueError(f"fit_support_plane: {len(xs)} valid depth pixels, need at least 3")
     vals = d[ys, xs]
-    h, w = d.shape
+    ys, xs = ys * step, xs * step  # image pixels
     # normalised coordinates keep the 3x3 and least-squares systems well conditioned
     sx, sy = max(w - 1, 1), max(h - 1, 1)
     X = np.stack([xs / sx, ys / sy, np.ones(len(xs))], 1)
@@ -137,10 +156,18 @@ def fit_support_plane(
 
 
 def _check_fit_args(
-    d: np.ndarray, model: str, threshold: float, iterations: int, max_points: int, refine: int
+    d: np.ndarray,
+    model: str,
+    threshold: float,
+    iterations: int,
+    max_points: int,
+    refine: int,
+    fit_points: int,
 ) -> None:
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W); got shape {d.shape}")
+    if isinstance(fit_points, bool) or not isinstance(fit_points, int | np.integer) or fit_points < 3:
+        raise ValueError(f"fit_support_plane: fit_points must be an integer >= 3, got {fit_points!r}")
     if model not in SUPPORT_MODELS:
         raise ValueError(
             f"fit_support_plane: model must be one of {', '.join(SUPPORT_MODELS)}; got {model!r}"
@@ -161,13 +188,17 @@ def _depth_error(pred: np.ndarray, v: np.ndarray, inverse: bool) -> np.ndarray:
 
 
 def _lstsq(X: np.ndarray, target: np.ndarray, vals: np.ndarray, inverse: bool, sel: np.ndarray) -> np.ndarray:
-    """Least squares on the rows ``sel``; in inverse depth each row weighted by d^2 (d(1/d) = -dd / d^2)."""
+    """Least squares on the rows ``sel``; in inverse depth each row weighted by d^2 (d(1/d) = -dd / d^2).
+    Solved through the 3 x 3 normal equations (the coordinates are normalised to [0, 1], so they are
+    well conditioned; their minimum-norm solution is the rows' own when the rows are degenerate, e.g.
+    all on one line): a twentieth of the time of an SVD of the rows."""
     wt = (
         vals[sel] * vals[sel]
         if inverse
         else np.ones(int(np.count_nonzero(sel)) if sel.dtype == bool else len(sel))
     )
-    return np.linalg.lstsq(X[sel] * wt[:, None], target[sel] * wt, rcond=None)[0]
+    rows = X[sel] * wt[:, None]
+    return np.linalg.lstsq(rows.T @ rows, rows.T @ (target[sel] * wt), rcond=None)[0]
 
 
 def _ransac(
