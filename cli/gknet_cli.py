@@ -12,7 +12,8 @@ import click
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(package_name="gkdata-gknet", prog_name="gknet")
-def cli() -> None:
+@click.pass_context
+def cli(ctx: click.Context) -> None:
     """gknet: train, evaluate and run GKNet, the grasp keypoint network (Xu, Chu and Vela).
 
     train on a gkdata store (AJD or Cornell; --recipe for the paper's protocols), cv (k-fold
@@ -23,6 +24,16 @@ def cli() -> None:
     checkpoint's grasps for every image of a store, matched against its annotations).
     Exit codes: 0 success; 2 usage error; 3 an input could not be used; 4 training stopped (NaN loss).
     """
+    from gknet.bad_samples import collect_bad_samples  # torch-free
+
+    log = ctx.with_resource(collect_bad_samples())  # samples skipped as bad: one line at the end
+
+    def summary() -> None:
+        line = log.summary()
+        if line is not None:
+            click.echo(f"gknet: warning: {line}", err=True)
+
+    ctx.call_on_close(summary)
 
 
 from .cv_cli import COMMANDS as _CV_COMMANDS  # noqa: E402  (cv)

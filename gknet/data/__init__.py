@@ -48,8 +48,10 @@ see epoch changes too; plain integer indexing uses :meth:`GraspDataset.set_epoch
 
 Bad samples (unreadable arrays, no depth, sizes that disagree) do not stop an epoch: the sample
 is replaced by the next index (``i + 1``, ``i + 2``... with RNG ``[seed, e, i, attempt]``), a
-:class:`BadSampleWarning` names the key and the error, and ``dataset.bad_samples`` (per process)
-counts them. After ``max_skips`` consecutive failures a :class:`SampleError` is raised: a broken
+:class:`BadSampleWarning` (:mod:`gknet.bad_samples`) names the key and the error the first time
+that key fails in a process, and ``dataset.bad_samples`` (per process) counts them;
+:func:`gknet.bad_samples.collect_bad_samples` gathers the warnings into one summary line (what the
+``gknet`` commands print). After ``max_skips`` consecutive failures a :class:`SampleError` is raised: a broken
 store fails loudly instead of silently training on nothing.
 
 The package, in the order a sample flows through it (each module imports only those above it)::
@@ -67,10 +69,12 @@ The package, in the order a sample flows through it (each module imports only th
 Everything callers use is exported here (``from gknet.data import GraspDataset``).
 """
 
+from gknet.bad_samples import BadSampleWarning
+
 from .augment import AugmentOptions, augment_matrix, sample_rng
 from .batch import collate
 from .color import ColorOptions, color_augment
-from .dataset import BadSampleWarning, GraspDataset, SampleError, compute_normalization, split_keys
+from .dataset import GraspDataset, SampleError, compute_normalization, split_keys
 from .loading import EpochSampler, make_loader, set_epoch, worker_init
 from .normalization import PAPER_NORMALIZATION, Normalization
 from .rgd import DepthOptions, depth_to_uint8, rgd_image

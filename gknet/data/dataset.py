@@ -19,6 +19,7 @@ from gkdata.geometry import letterbox_matrix
 from gkdata.render import RenderSettings
 from gkdata.splits import DEFAULT_FRACTIONS, SPLITS, split_of
 from gkdata.store import Store, StoreError, open_store
+from gknet.bad_samples import BadSampleWarning
 
 from .augment import AugmentOptions, sample_rng
 from .batch import _batch_buffers, _BatchExample
@@ -28,15 +29,11 @@ from .rgd import DepthOptions
 from .transform import GraspTransform
 from .warp import _mat3
 
-__all__ = ["SampleError", "BadSampleWarning", "GraspDataset", "split_keys", "compute_normalization"]
+__all__ = ["SampleError", "GraspDataset", "split_keys", "compute_normalization"]
 
 
 class SampleError(Exception):
     """A store sample that cannot be turned into a training example (key and reason in the text)."""
-
-
-class BadSampleWarning(UserWarning):
-    """A sample was skipped and replaced by the next one."""
 
 
 def _object_ids(store: Store, keys: Sequence[str]) -> dict[str, str | None]:
@@ -277,11 +274,17 @@ class GraspDataset(Dataset):
             except (SampleError, StoreError, OSError, KeyError, ValueError, cv2.error) as exc:
                 last = exc
                 key = self.keys[j]
-                self.bad_samples[key] = f"{type(exc).__name__}: {exc}"
+                if key in self.bad_samples:
+                    continue  # warned the first time (gknet.bad_samples gathers them into one line)
+                reason = f"{type(exc).__name__}: {exc}"
+                self.bad_samples[key] = reason
                 warnings.warn(
-                    f"skipping bad sample {key!r} ({type(exc).__name__}: {exc}); using the next index "
-                    f"({len(self.bad_samples)} bad so far in this process)",
-                    BadSampleWarning,
+                    BadSampleWarning(
+                        f"skipping bad sample {key!r} ({reason}); using the next index "
+                        f"({len(self.bad_samples)} bad so far in this process)",
+                        key,
+                        reason,
+                    ),
                     stacklevel=3,
                 )
         raise SampleError(
@@ -333,9 +336,9 @@ def compute_normalization(
         for key in ks:
             rgb, dep, _ = _read_arrays(store, key, depth_array)
             if rgb is None or dep is None or dep.shape != rgb.shape[:2]:
+                reason = "normalization statistics: no rgb or depth, or sizes differ"
                 warnings.warn(
-                    f"normalization: skipping sample {key!r} (no rgb or depth, or sizes differ)",
-                    BadSampleWarning,
+                    BadSampleWarning(f"normalization: skipping sample {key!r} ({reason})", key, reason),
                     stacklevel=2,
                 )
                 continue
