@@ -37,19 +37,16 @@ _open_store = partial(open_store_or_exit, "gkdata")
     "out",
     required=True,
     type=click.Path(dir_okay=False, path_type=str),
-    help="Store file to write (HDF5). Written as OUT.tmp (one-shard jobs) or OUT.tmp-PID and renamed when "
-    "complete; OUT.partial/ holds the committed shards until then.",
+    help="Store file to write (HDF5). It appears only when complete; an interrupted ingest keeps its "
+    "finished part in OUT.partial/ for --resume.",
 )
 @click.option(
     "--workers",
     default=1,
     show_default=True,
     type=click.IntRange(1, 256),
-    help="Processes that read and decode samples. 1: this process reads and decodes, and a second "
-    "process compresses, writes the shards and builds the store beside it (jobs of one shard, --shard-size samples or fewer: a "
-    "thread writes, the store is built at the end). N > 1: N worker processes read, decode, compress and write "
-    "shards; a second process builds the store. On 2 cores 1 is the faster choice unless decoding dominates "
-    "(Cornell PCD point clouds: ~1.8x with 2); see BENCHMARKS.md.",
+    help="Processes that read and decode samples; the store is the same for any number. On 2 cores 1 is "
+    "the fastest unless decoding dominates (Cornell point clouds: ~1.8x faster with 2); see BENCHMARKS.md.",
 )
 @click.option(
     "--resume",
@@ -69,9 +66,9 @@ _open_store = partial(open_store_or_exit, "gkdata")
     default="gzip",
     show_default=True,
     type=click.Choice(["gzip", "gzip-4", "gzip-9", "png", "lz4", "zstd"]),
-    help="Store compression. gzip = deflate level 1 (+shuffle on floats), readable by plain h5py; "
-    "lz4 / zstd need the hdf5plugin package to write and read ('.[codecs]' extra); png keeps "
-    "RGB/mask as PNG bytes (needs OpenCV to read). See BENCHMARKS.md.",
+    help="Store compression. gzip: readable by plain h5py; gzip-4 / gzip-9: smaller, slower to write; "
+    "lz4 / zstd: faster reads, need the hdf5plugin package to write and read ('.[codecs]' extra); png: "
+    "RGB and masks as PNG images (needs OpenCV to read). Sizes and speeds: BENCHMARKS.md.",
 )
 @click.option(
     "--object-map",
@@ -86,7 +83,7 @@ _open_store = partial(open_store_or_exit, "gkdata")
     default=32,
     show_default=True,
     type=click.IntRange(1, 100000),
-    help="Samples per shard, the unit of work that a crash can lose and --resume redoes.",
+    help="Samples per shard: the most work an interruption can lose (--resume redoes it).",
 )
 @click.option(
     "--json", "as_json", is_flag=True, help="Print the report as one JSON object instead of a table."
@@ -108,11 +105,9 @@ def ingest(
 
     SRC is the dataset folder as downloaded, a zip or tar archive of it (.zip, .tar, .tar.gz,
     .tgz), or a folder of such archives (Jacquard's parts are read straight from the zips).
-    Nothing is extracted. A .tar.gz / .tgz is decompressed once in full to index it (about the time
-    gunzip takes, and at most ~40 KB of memory per 2 MB of tar data), then read in any order: on
-    the real Jacquard samples ingest from a .tgz took 1.1x the time from the folder, a .tar 1.0x
-    (BENCHMARKS.md). Archive members that are symbolic or hard links, devices, or named outside
-    the archive are refused and reported. Cornell object ids come from the download's z.txt when SRC
+    Nothing is extracted, and no disk space beyond the store is used; a .tar.gz costs about one
+    gunzip of it more than the folder would. Archive members that are symbolic or hard links,
+    devices, or named outside the archive are refused and reported. Cornell object ids come from the download's z.txt when SRC
     holds one. Bad samples are skipped and every problem is recorded with its file, line and
     value; the summary counts them by kind. Source files are read under size caps (text files 16 MB,
     PCD point clouds 64 MB, images 256 MB; real ones are far smaller): a larger one skips its sample
@@ -172,7 +167,7 @@ def _print_problems(
     from rich.table import Table
 
     t = Table(
-        title=title or f"{_skipped(rows)} samples skipped; {len(rows)} problems",
+        title=title or f"{_count(_skipped(rows), 'sample')} skipped; {_count(len(rows), 'problem')}",
         title_justify="left",
         box=box.SIMPLE_HEAD,
     )
@@ -195,6 +190,11 @@ def _print_problems(
         click.echo(f"... and {len(rows) - len(shown)} more: gkdata info {shlex.quote(store)} --problems")
 
 
+def _count(n: int, noun: str) -> str:
+    """``1 error``, ``2 errors``, ``0 errors``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _skipped(rows: list[dict[str, Any]]) -> int:
     return len({r["key"] for r in rows if r["action"] == "sample skipped"})
 
@@ -206,7 +206,7 @@ def _print_ingest_table(r: dict[str, Any]) -> None:
         ("positive grasps", str(r["grasps"])),
         ("negative grasps", str(r["neg_grasps"])),
         ("dropped rectangles / lines", str(r["dropped_grasps"])),
-        ("problems", f"{r['problems']} ({r['errors']} errors, {r['warnings']} warnings)"),
+        ("problems", f"{r['problems']} ({_count(r['errors'], 'error')}, {_count(r['warnings'], 'warning')})"),
     ]
     rows += [(f"  {k}", str(v)) for k, v in r["problems_by_kind"].items()]
     if r.get("backgrounds"):
@@ -339,7 +339,7 @@ def _info_problems(store: str, kinds: tuple[str, ...], as_json: bool) -> None:
         rows,
         limit=None,
         store=store,
-        title=f"{store}: {len(rows)} problems{of_kind}; {_skipped(rows)} samples skipped",
+        title=f"{store}: {_count(len(rows), 'problem')}{of_kind}; {_count(_skipped(rows), 'sample')} skipped",
     )
 
 
@@ -359,7 +359,7 @@ def validate(store: str, as_json: bool) -> None:
     else:
         for e in errors:
             click.echo(e)
-        click.echo(f"{store}: {'valid' if not errors else f'INVALID ({len(errors)} errors)'}")
+        click.echo(f"{store}: valid" if not errors else f"{store}: INVALID ({_count(len(errors), 'error')})")
     sys.exit(EXIT_CHECK if errors else EXIT_OK)
 
 

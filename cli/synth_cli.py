@@ -83,9 +83,8 @@ _fail = partial(fail, "gkdata")  # _fail(message, exit_code): the one error line
     default=1,
     show_default=True,
     type=click.IntRange(1, 256),
-    help="Processes generating images; the files are the same for any number. 1 already encodes and writes "
-    "files on 2 threads beside the generator; more processes each start an interpreter (0.3-0.4 s): on 2 cores "
-    "they gain ~10 % for Cornell and nothing for Jacquard (BENCHMARKS.md).",
+    help="Processes generating images; the files are the same for any number. On 2 cores more than 1 gains "
+    "~10 % for Cornell and nothing for Jacquard (BENCHMARKS.md).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object.")
 def synth(
@@ -107,8 +106,8 @@ def synth(
     through the real datasets' cameras (tilted tables), with depth, mask and shading consistent
     with each other and analytic antipodal grasps. Every quirk of the real files is reproduced
     (CRLF, corner winding, NaN rectangles, empty cneg, PCD point clouds, stereo holes, jaw-size
-    repeats, 31-character object ids). A new -o folder appears only when complete (it is written
-    as a hidden .NAME.partial-* sibling and renamed); a failed or interrupted run leaves no files.
+    repeats, 31-character object ids). The -o folder appears only when complete: a failed or
+    interrupted run leaves no files.
     """
     import time
 
@@ -158,14 +157,26 @@ def synth(
         print_json(summary)
     else:
         click.echo(
-            f"wrote {summary['images']} {fmt} images of {summary['objects']} objects ({summary['grasps']} grasp lines) "
-            f"to {out} in {summary['seconds']:.1f} s; defects planted: {summary['defects'] or 'none'}"
+            f"wrote {_count(summary['images'], f'{fmt} image')} of {_count(summary['objects'], 'object')} "
+            f"({_count(summary['grasps'], 'grasp line')}) to {out} in {summary['seconds']:.1f} s; "
+            f"defects planted: {_kinds(summary['defects'])}"
             + (
-                f"; per-grasp defects: {summary['grasp_defects']}, {summary['missing_grasps']} grasps removed"
+                f"; per-grasp defects: {_kinds(summary['grasp_defects'])}, "
+                f"{_count(summary['missing_grasps'], 'grasp')} removed"
                 if "grasp_defects" in summary
                 else ""
             )
         )
+
+
+def _count(n: int, noun: str) -> str:
+    """``1 image``, ``2 images``, ``0 images``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _kinds(counts: dict[str, int]) -> str:
+    """``one_sided 3, sparse 1`` (most first), or ``none``."""
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))) or "none"
 
 
 @click.command()
