@@ -154,11 +154,14 @@ def review_grasps(
         if as_json:
             _print_json(listing)
             return
-        click.echo(f"grasps to review in {store}: {len(queue)} images ({listing['order']})")
+        import textwrap
+
+        click.echo(f"grasps to review in {store}: {len(queue)} images")
+        click.echo(textwrap.fill(f"order: {listing['order']}", 78, subsequent_indent="  "))
         for row in listing["queue"]:
             click.echo(
-                f"  {row['position']:4d}  {row['key']}  {row['flagged']} flagged, {row['unsupported']} unsupported, "
-                f"{row['suggestions']} suggestions"
+                f"{row['position']:4d}  {row['key']}  {row['flagged']} flagged, {row['unsupported']} unsupported, "
+                f"{row['suggestions']} suggested"
             )
         return
     if not queue:

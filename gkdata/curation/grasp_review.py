@@ -461,7 +461,14 @@ def read_grasp_csv(
             bad.append(f"{where}: no sample {excerpt(key)} in the store")
             continue
         if item is None:
-            bad.append(f"{where}: sample {excerpt(key)} has no grasp or stored suggestion {excerpt(gid)}")
+            hint = (
+                ""
+                if checkpoint is not None or decision != "add"
+                else " (an add names a stored suggestion: give --suggestions)"
+            )
+            bad.append(
+                f"{where}: sample {excerpt(key)} has no grasp or stored suggestion {excerpt(gid)}{hint}"
+            )
             continue
         allowed = ("keep", "drop") if item.kind == "annotation" else ("add", "drop")
         if decision not in allowed:

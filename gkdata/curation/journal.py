@@ -35,7 +35,8 @@ new annotation: the line carries ``"suggestion": {"values": [cx, cy, w, h, theta
 ``grasp_skip`` or ``grasp_undo`` (takes back the reviewer's most recent decision on that grasp).
 Their words differ from the image's on purpose: a 1.1 reader refuses such a line (unknown
 decision, naming the line) instead of reading a grasp's keep as the image's. A 1.2 reader reads
-1.0 and 1.1 journals unchanged.
+1.0 and 1.1 journals unchanged; a writer appending to an older journal keeps its header (the
+journal is append-only), so the header names the version a journal was created with.
 
 Votes per grasp, as per image: each reviewer's last decision on ``(key, grasp)``; ``grasp_keep``
 and ``grasp_add`` vote for the grasp, ``grasp_drop`` against it (for a suggestion: it is not
