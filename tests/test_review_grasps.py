@@ -571,6 +571,8 @@ def test_suggestions_join_the_queue_and_an_accepted_one_is_added_with_the_checkp
         "score": pytest.approx(0.9),
         "checkpoint": {"sha256": ck["sha256"], "name": "model.pt"},
     }
+    schema = load_schema("review-journal")
+    assert all(validate(json.loads(x), schema) == [] for x in journal_path(store).read_text().splitlines())
     rep = _build(store, tmp_path / "ajd.h5")
     assert rep["grasp_edits"]["added_by_reason"] == {"suggestion of model.pt (sha256 cdcdcdcdcdcd)": 1}
     # without stored suggestions, --suggestions says what to run
