@@ -8,10 +8,12 @@ with Python's source excerpt; :func:`collect_bad_samples` gathers them instead, 
 prints one summary line (:meth:`BadSampleLog.summary`: the count, the keys, the first reason) when
 it ends. ``gknet`` installs it around every command.
 
-DataLoader worker processes (``--workers N``) forked inside the context write their warnings as
-one plain line each (a worker cannot add to the parent's log); with the default of 0 workers
-every bad sample is in the summary. No torch here, so that the CLI can install it before it
-imports torch.
+With ``--workers N`` the samples are read in DataLoader worker processes, which cannot add to the
+parent's log: a worker shows Python's usual warning, once per bad key per worker (gknet's
+training loader starts its workers with ``forkserver``, so they do not inherit the hook; a
+``fork``-ed process inside the context prints one plain line instead). With the default of 0
+workers every bad sample is in the summary. No torch here, so that the CLI can install it before
+it imports torch.
 """
 
 from __future__ import annotations
