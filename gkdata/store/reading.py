@@ -364,7 +364,12 @@ class Store:
         does not exist``), in the words of ``gkdata validate``; empty for a sound store. Raises
         StoreError only for a store whose header or index cannot be read."""
         damaged: list[str] = []
-        samples = self.h5["samples"]
+        try:
+            samples = self.h5["samples"]
+        except Exception as exc:  # checked at open; damaged since, or its header unreadable
+            raise StoreError(
+                f"{self.path}: /samples cannot be read ({_why(exc)}); the file is damaged"
+            ) from None
         n_grasps, sizes, objects = [], set(), set()
         for k in self.keys:
             try:
