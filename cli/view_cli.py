@@ -54,9 +54,23 @@ _open_store = partial(open_store_or_exit, "gkdata")
     help="Gaussian radius: corrected (CornerNet's fixed formula, min overlap 0.7, on the rectangle in heatmap "
     "pixels), legacy (GKNet's released code: CenterNet's formula, height fixed at 20 px), or fixed:N.",
 )
+@click.option(
+    "--representation",
+    default="lmrm",
+    show_default=True,
+    type=click.Choice(["lmrm", "tlbr", "tlbrori", "tlblbr", "lere"]),
+    help="Keypoint representation (paper Table eodgr): lmrm (GKNet's, into /derived/targets), or tlbr, "
+    "tlbrori, tlblbr, lere (each into /derived/targets_<name>; lere needs object masks).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 def render_gt(
-    store: str, classes: int | None, stride: int, input_size: int | None, radius: str, as_json: bool
+    store: str,
+    classes: int | None,
+    stride: int,
+    input_size: int | None,
+    radius: str,
+    as_json: bool,
+    representation: str = "lmrm",
 ) -> None:
     """Render keypoint ground truth for every sample into STORE (/derived/targets).
 
@@ -82,6 +96,9 @@ def render_gt(
     import time
 
     t0 = time.perf_counter()
+    if representation != "lmrm":
+        _render_representation(s, store, representation, settings, preset, as_json)
+        return
     try:
         arrays, attrs = with_progress(
             lambda cb: render_store(s, settings, progress=lambda d, n: cb("render", d, n)), quiet=as_json
@@ -126,6 +143,49 @@ def render_gt(
             + ("" if classes and input_size else f" (unset ones from the {preset} preset)"),
         ),
         ("time", f"{summary['seconds']:.1f} s"),
+    ]
+    print_rows(f"render-gt {store}", rows)
+
+
+def _render_representation(s, store: str, name: str, settings, preset: str, as_json: bool) -> None:
+    """render-gt for a representation other than LmRm: /derived/targets_<name>."""
+    from gkdata.representations import MaskRequiredError
+    from gkdata.representations.stored import derived_name, render_store_representation
+    from gkdata.store import StoreError, write_derived
+
+    try:
+        arrays, attrs = with_progress(
+            lambda cb: render_store_representation(
+                s, name, settings, progress=lambda d, n: cb("render", d, n)
+            ),
+            quiet=as_json,
+        )
+    except MaskRequiredError as exc:  # the paper's N/A
+        _fail(str(exc), EXIT_USAGE)
+    except (StoreError, KeyError) as exc:
+        _fail(str(exc).strip("'\""), EXIT_IO)
+    finally:
+        s.close()
+    try:
+        write_derived(store, derived_name(name), arrays, attrs)
+    except (OSError, StoreError) as exc:
+        _fail(f"{store}: could not write the targets: {exc}", EXIT_IO)
+    summary = dict(
+        attrs["summary"], representation=name, settings=attrs["settings"], preset=preset, store=store
+    )
+    if as_json:
+        print_json(summary)
+        return
+    rows = [
+        ("representation", f"{name} -> /derived/{derived_name(name)}"),
+        ("samples", str(summary["samples"])),
+        ("grasps / kept", f"{summary['grasps']} / {summary['kept']}"),
+        ("repeating another's keypoints", str(summary["duplicate"])),
+        (
+            "dropped by collisions",
+            f"{summary['collision']} ({100 * summary['collision_drop_rate']:.1f} % of distinct grasps)",
+        ),
+        ("dropped outside the map / no edge", f"{summary['outside']} / {summary['no_edge']}"),
     ]
     print_rows(f"render-gt {store}", rows)
 

@@ -279,3 +279,60 @@ def test_lere_on_real_cornell_is_not_available(real) -> None:
     assert len(smp) == 15 and all(s.mask is None for s in smp)
     with pytest.raises(MaskRequiredError):
         representation_ceiling(smp, "lere", preset="cornell")
+
+
+# --- gkdata render-gt --representation -------------------------------------------------------------
+
+
+def test_render_gt_representation_writes_its_own_derived_group(tmp_path: Path) -> None:
+    import json
+
+    from click.testing import CliRunner
+    from factories import write_jacquard
+
+    from gkcli.gkdata_cli import cli
+    from gkdata.geometry import affine_grasps
+    from gkdata.store import read_derived, validate_store
+
+    write_jacquard(tmp_path / "src", 2, 2, size=200, seed=51)
+    store = tmp_path / "j.h5"
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(store)))
+    runner = CliRunner()
+    assert runner.invoke(cli, ["render-gt", str(store), "--input-size", "128"]).exit_code == 0
+    r = runner.invoke(
+        cli, ["render-gt", str(store), "--input-size", "128", "--representation", "tlblbr", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    s = gkdata.open_store(store)
+    arrays, attrs = read_derived(s, "targets_tlblbr")
+    assert read_derived(s, "targets") is not None  # LmRm's group is still there
+    n = sum(len(s[k].grasps) for k in s.keys)
+    c = summary
+    assert c["grasps"] == n == c["kept"] + c["duplicate"] + c["collision"] + c["outside"] + c["no_edge"]
+    assert attrs["keypoints"] == ["tl", "bl", "br"] and len(arrays["grasp_index"]) == c["kept"] > 0
+    # the stored keypoints rebuild the letterboxed annotations (pixel + offset, times the stride)
+    rep, W = get_representation("tlblbr"), 128 // 4
+    for i, k in enumerate(arrays["keys"]):
+        a, b = arrays["offsets"][i], arrays["offsets"][i + 1]
+        y, x = np.divmod(arrays["pixel_index"][a:b], W)
+        pts = (np.stack([x, y], -1) + arrays["keypoint_offset"][a:b]) * 4.0
+        g, ok = rep.rebuild(pts, arrays["classes"][a:b], {}, num_classes=36, h=1.0)
+        want = affine_grasps(s[str(k)].grasps, arrays["matrix"][i])[arrays["grasp_index"][a:b]]
+        assert ok.all() and np.allclose(g[:, :4], want[:, :4], atol=1e-3)
+    validate_store(store)
+
+
+def test_render_gt_lere_on_a_store_without_masks_is_one_line_exit_2(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+    from factories import write_cornell
+
+    from gkcli.gkdata_cli import cli
+
+    write_cornell(tmp_path / "src", 2)
+    store = tmp_path / "c.h5"
+    ingest(IngestOptions("cornell", str(tmp_path / "src"), str(store)))
+    r = CliRunner().invoke(cli, ["render-gt", str(store), "--representation", "lere"])
+    assert r.exit_code == 2, r.output
+    assert len(r.stderr.strip().splitlines()) == 1 and "mask" in r.stderr and "N/A" in r.stderr
+    assert "Traceback" not in r.output
