@@ -41,6 +41,11 @@ Under autocast the sampling runs in float32 and the matrix product follows autoc
 the autocast dtype, as a convolution's would). :func:`select_implementation` names the evaluation:
 this module's ("torch", the default), or ``torchvision.ops.deform_conv2d`` where it imports (the
 same function; never required).
+
+Every image of a batch is computed on its own, by the same operations at every batch size (no
+Python branch or loop count depends on the batch): a ``torch.jit.trace`` or ``torch.export`` at
+one batch size computes the same function at any other, and the traced form runs with gradients
+enabled as well as under ``torch.no_grad()`` (``gknet export``: batches of 1 to 32).
 """
 
 from __future__ import annotations
