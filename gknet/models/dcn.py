@@ -196,9 +196,10 @@ def _columns_then_weight(
                 mode="sum",
                 per_sample_weights=sample_weight[:, start:stop].reshape(-1, 4),
             )
-        parts.append(columns.view(-1, stop - start, taps * channels) @ matrix)  # (B, n, O), autocast's dtype
+        product = columns.view(-1, taps * channels) @ matrix  # (B * n, O) in autocast's dtype
+        parts.append(product.view(-1, stop - start, out_channels))
     out = (parts[0] if len(parts) == 1 else torch.cat(parts, 1)).view(-1, out_channels)
-    return out if bias is None else out + bias.to(out.dtype)
+    return out if bias is None else out.add_(bias.to(out.dtype))
 
 
 def _weight_then_sampling(
