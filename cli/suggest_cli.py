@@ -65,7 +65,10 @@ def _print(doc: dict[str, Any]) -> None:
         click.echo(f"\nimages to review ({n}; unmatched first, then most candidates):")
         click.echo("\n".join(lines))
     out = [
-        ("images", f"{tot['images']} ({tot['bad_samples']} bad samples skipped)"),
+        (
+            "images",
+            f"{tot['images']} ({tot['bad_samples']} bad sample{'' if tot['bad_samples'] == 1 else 's'} skipped)",
+        ),
         (
             "unmatched",
             f"{tot['images_unmatched']} images where no prediction matches any annotation "

@@ -19,6 +19,7 @@ from click.testing import CliRunner
 
 from gkcli.gknet_cli import cli
 from gkdata.curation.suggestions import (
+    DEFAULT_MIN_SCORE,
     ImageSuggestions,
     Suggestions,
     best_ious,
@@ -277,8 +278,8 @@ def test_terminal_summary_fits_80_columns_and_names_the_bad_sample(tiny: dict, r
     lines = res.stdout.splitlines()
     assert all(len(ln) <= 80 for ln in lines), max(lines, key=len)
     text = res.stdout
-    assert "1 bad samples skipped" in text and "2_obj2" in text and "no 'depth'" in text
-    assert "scored 0.5 or more" in text  # the candidates' threshold is stated
+    assert "1 bad sample skipped" in text and "2_obj2" in text and "no 'depth'" in text
+    assert f"scored {DEFAULT_MIN_SCORE:g} or more" in text  # the candidates' threshold is stated
 
 
 def test_a_read_after_the_grasps_changed_is_stale(tiny: dict, ran: dict, tmp_path: Path) -> None:

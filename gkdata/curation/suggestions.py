@@ -66,10 +66,13 @@ SUGGESTIONS_FORMAT_VERSION = "1.0"
 SUGGESTIONS_GROUP = "suggestions"
 #: Jacquard V2's match threshold (a prediction supports an annotation above this IoU)
 DEFAULT_IOU = 0.2
-#: ranking score from which an unmatched prediction is a missing-label candidate
-DEFAULT_MIN_SCORE = 0.5
-#: predictions kept per image
-DEFAULT_TOP = 10
+#: ranking score from which an unmatched prediction is a missing-label candidate: the decoder's
+#: score (s_lm + s_rm + 0.5 s_ct) / 2.5 of a demo-trained model lies in 0.12..0.46, its best grasp's
+#: median at 0.35 (benchmarks/bench_suggest.py); 0.3 keeps about a third of its predictions
+DEFAULT_MIN_SCORE = 0.3
+#: predictions kept per image (a demo-trained model gives ~16 distinct grasps per 128 px image;
+#: the share of removed grasps recovered grows up to K = 20: bench_suggest)
+DEFAULT_TOP = 20
 #: the metric's angle bound, radians (CONVENTIONS.md: 30 degrees)
 ANGLE_THRESHOLD = math.pi / 6
 
