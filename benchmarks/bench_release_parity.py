@@ -295,7 +295,14 @@ def main() -> None:
             size = args.hourglass_size if arch.startswith("hg") else args.size
             for dataset in args.datasets:
                 rows.append(compare(arch, dataset, size, args.seed, Path(d)))
-                print(f"{arch} {dataset}: relative {rows[-1]['relative']:.1e}", file=sys.stderr, flush=True)
+                r = rows[-1]
+                print(  # progress, one line a row (the table comes at the end)
+                    f"{arch} {dataset} {size} px: largest abs difference {r['max_abs_diff']:.1e}, relative "
+                    f"{r['relative']:.1e}, without the permutation {r['relative_without_permutation']:.2f}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+
     commit = args.release_commit
     try:
         commit = (
