@@ -5,7 +5,8 @@ oracle maps -> the representation's decoder -> CONVENTIONS' rectangle metric.
 Sets: the real samples (10 Jacquard images as an AJD at the AJD preset, 512 px, 36 classes; 15
 Cornell frames at the Cornell preset, 256 px, 18 classes; ingested as tests/conftest.py does) and
 ``--synthetic`` synthetic Jacquard scenes of 128 px (``gkdata synth``'s scenes, the demo's size) at
-the demo's input (128 px, 36 classes, AJD thresholds) and at the AJD preset (512 px). TlBlBr is also
+the demo's input (128 px, 36 classes, AJD thresholds), and the first ``--synthetic-512`` of them at
+the AJD preset (512 px). Each row is also written to stderr as JSON as soon as it is measured. TlBlBr is also
 measured grouped by geometry alone (``tlblbr/geom``: embeddings 0): its grouping ambiguity.
 
     .venv/bin/python benchmarks/bench_representations.py [--synthetic 1000] [--samples DIR] [--json]
@@ -44,6 +45,7 @@ def rows_for(label: str, samples: list, **kw: object) -> list[dict]:
         pass
     for r in rows:
         r["set"] = label
+        print(json.dumps(r), file=sys.stderr, flush=True)  # progress, one row at a time
     return rows
 
 
@@ -75,6 +77,12 @@ def print_table(rows: list[dict]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--synthetic", type=int, default=1000, help="synthetic images (0: none)")
+    ap.add_argument(
+        "--synthetic-512",
+        type=int,
+        default=200,
+        help="of those, how many also at the AJD preset's 512 px input",
+    )
     ap.add_argument("--samples", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     ap.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")
     a = ap.parse_args()
@@ -92,7 +100,9 @@ def main() -> None:
     if a.synthetic:
         synth = synthetic_samples(a.synthetic, size=128)
         rows += rows_for(f"synth {len(synth)} @128", synth, preset="ajd", input_size=128)
-        rows += rows_for(f"synth {len(synth)} @512", synth, preset="ajd", input_size=512)
+        big = synth[: a.synthetic_512]
+        if big:
+            rows += rows_for(f"synth {len(big)} @512", big, preset="ajd", input_size=512)
     if a.json:
         print(json.dumps(rows, indent=1))
     else:

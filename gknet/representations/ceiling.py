@@ -20,8 +20,9 @@ kept grasp: CONVENTIONS' collision-free mapping), ``no_edge`` (LeRe: the closing
 mask), ``top_k`` (more kept grasps than the decoder's ``k`` peaks), ``grouping`` (on the map, but no
 decoded group is exactly its keypoints: with the oracle's embeddings this never happens; grouping by
 geometry alone, it is TlBlBr's grouping ambiguity), ``quantisation`` (it repeats the keypoint pixels and class of an earlier kept grasp -- a
-duplicate -- and that grasp's rectangle is not correct against it: the stride-``R`` pixel cannot
-tell the two apart), ``angle_class`` (TlBr: the class-centre slope),
+duplicate -- and that grasp's rectangle is not correct against it, while its own exact keypoints
+would be: the stride-``R`` pixel cannot tell the two apart; a duplicate its own keypoints would not
+give back either is lost to the representation's rebuild loss), ``angle_class`` (TlBr: the class-centre slope),
 ``angle_offset`` (TlBrOri), ``fixed_jaw`` (LmRm, whose rebuild is exact but for ``h``: correct
 with the annotation's ``h``, not with the fixed one), ``opening`` (LeRe: what the edge points do not
 give -- the opening, taken as the minimum opening plus the mean margin, the centre along the line,
@@ -219,7 +220,7 @@ def representation_ceiling(
     fates = dict.fromkeys(FATES, 0)
     kept = kept_ok = top1 = 0
     false_groups = 0
-    for g, e, d, h in zip(g_in, encs, decs, h_in):
+    for g, e, d, h, smp, m in zip(g_in, encs, decs, h_in, samples, mats):
         own = _own(d, e)
         beyond = _beyond_top_k(e, params.k)
         # a kept grasp whose own keypoints rebuild no valid rectangle (TlBr: no rectangle of the
@@ -253,11 +254,21 @@ def representation_ceiling(
                 with_h = preds.copy()
                 with_h[:, 3] = g[live, 3]
                 own_h = grasps_correct(with_h, gts)
+            # a failing duplicate: would its own exact keypoints have given it back? then the pixel
+            # merged it into the earlier grasp (quantisation); else the rebuild cannot (its loss)
+            dups = [i for n, i in enumerate(live.tolist()) if not ok[n] and e.reasons[i] == "duplicate"]
+            self_ok = dict.fromkeys(dups, False)
+            if dups:
+                pts, _, ex = rep.keypoint_points(g[dups], params.num_classes, mask=smp.mask, mask_matrix=m)
+                cls = e.classes[[kept_at[int(e.representative[i])] for i in dups]]
+                rg, valid = rep.rebuild(pts, cls, ex, num_classes=params.num_classes, h=h)
+                good = grasps_correct(rg, [g[i : i + 1] for i in dups], h=h_metric) & valid
+                self_ok = dict(zip(dups, good.tolist()))
             for n, i in enumerate(live.tolist()):
                 if ok[n]:
                     fate[i] = "recovered"
-                elif e.reasons[i] == "duplicate":  # its keypoint pixels are an earlier grasp's
-                    fate[i] = "quantisation"
+                elif i in self_ok:
+                    fate[i] = "quantisation" if self_ok[i] else rep.rebuild_loss
                 else:
                     fate[i] = "fixed_jaw" if own_h[n] else rep.rebuild_loss
         for f in fate.tolist():
