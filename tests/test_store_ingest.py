@@ -169,9 +169,9 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
     """A crash after some shards: resume redoes only the rest and gives the same content."""
     src, _ = jac
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
-    import gkdata.ingest as ing
+    import gkdata.ingest.driver as ing
 
-    real = ing._run_shard
+    real = ing.run_shard
     calls = []
 
     def crash_on_third(opts, index, refs, workdir, tick=None, committer=None, sink=None):
@@ -180,7 +180,7 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
             raise KeyboardInterrupt("simulated crash")
         return real(opts, index, refs, workdir, tick, committer, sink)
 
-    monkeypatch.setattr(ing, "_run_shard", crash_on_third)
+    monkeypatch.setattr(ing, "run_shard", crash_on_third)
     opts = IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2)
     with pytest.raises(KeyboardInterrupt):
         ingest(opts)
@@ -189,7 +189,7 @@ def test_resume_keeps_committed_shards(jac, tmp_path: Path, monkeypatch) -> None
         "shard-000000.shard",
         "shard-000001.shard",
     ]
-    monkeypatch.setattr(ing, "_run_shard", real)
+    monkeypatch.setattr(ing, "run_shard", real)
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
     assert rep["resumed_shards"] == 2
     assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")
@@ -202,9 +202,9 @@ def test_the_same_job_without_resume_continues_the_stage(jac, tmp_path: Path, mo
     committed shards are kept (nothing is lost) and the note says it was continued."""
     src, _ = jac
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
-    import gkdata.ingest as ing
+    import gkdata.ingest.driver as ing
 
-    real = ing._run_shard
+    real = ing.run_shard
     calls = []
 
     def crash_on_third(opts, index, refs, workdir, tick=None, committer=None, sink=None):
@@ -213,10 +213,10 @@ def test_the_same_job_without_resume_continues_the_stage(jac, tmp_path: Path, mo
             raise KeyboardInterrupt("simulated crash")
         return real(opts, index, refs, workdir, tick, committer, sink)
 
-    monkeypatch.setattr(ing, "_run_shard", crash_on_third)
+    monkeypatch.setattr(ing, "run_shard", crash_on_third)
     with pytest.raises(KeyboardInterrupt):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
-    monkeypatch.setattr(ing, "_run_shard", real)
+    monkeypatch.setattr(ing, "run_shard", real)
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
     assert rep["resumed_shards"] == 2
     assert "continued" in rep["note"] and "2 committed shards" in rep["note"]
@@ -229,7 +229,7 @@ def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkey
     store is assembled; a failing publish fails the ingest and leaves no store."""
     import threading
 
-    import gkdata.ingest as gi
+    import gkdata.ingest.driver as gi
     from gkdata.store.shard import ShardWriter
 
     monkeypatch.setattr(gi, "ASSEMBLE_AHEAD_SHARDS", 10**9)
@@ -253,9 +253,9 @@ def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkey
 
     import time
 
-    import gkdata.ingest as ing
+    import gkdata.ingest.driver as ing
 
-    real_run, calls = ing._run_shard, []
+    real_run, calls = ing.run_shard, []
 
     def slow_run(*a, **kw):  # give the commit thread time to fail before the next shard ends
         calls.append(a[1])
@@ -263,7 +263,7 @@ def test_shards_are_published_off_the_reading_thread(jac, tmp_path: Path, monkey
         return real_run(*a, **kw)
 
     monkeypatch.setattr(ShardWriter, "publish", broken)
-    monkeypatch.setattr(ing, "_run_shard", slow_run)
+    monkeypatch.setattr(ing, "run_shard", slow_run)
     with pytest.raises(OSError, match="No space left"):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5"), shard_size=2))
     assert not (tmp_path / "k.h5").exists()
@@ -554,7 +554,7 @@ def test_store_assembled_ahead_equals_the_merge_at_the_end(
     compresses nor opens an HDF5 file."""
     import os
 
-    import gkdata.ingest as gi
+    import gkdata.ingest.driver as gi
     import gkdata.store.shard as gs
     from gkdata.synth import SynthOptions, synth_dataset
 
@@ -596,7 +596,7 @@ def test_store_assembled_ahead_equals_the_merge_at_the_end(
 def test_fed_samples_of_growing_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Images of different sizes through one shared-memory slot: it grows when a sample needs
     more than it held so far, and the store equals the in-process merge."""
-    import gkdata.ingest as gi
+    import gkdata.ingest.driver as gi
 
     src = tmp_path / "jac"
     write_jacquard(src, 2, 2, size=48, seed=3)
@@ -616,7 +616,7 @@ def test_fed_slot_grows_within_a_sample(tmp_path: Path, monkeypatch: pytest.Monk
     """One slot: a small sample (RGB only), then one whose RGB still fits the old slot but whose
     depth does not (Cornell frames with and without depth): both sides remap, the store holds
     the arrays sent."""
-    import gkdata.ingest as gi
+    import gkdata.ingest.driver as gi
     from gkdata.sample import Sample
 
     monkeypatch.setattr(gi, "FEED_SLOTS", 1)
@@ -661,7 +661,7 @@ def test_fed_assembler_error_is_reported(tmp_path: Path) -> None:
     """The assembler cannot write a shard (here its file name is taken by a folder; a full disk
     takes the same path): it exits 1, and the driver raises an IngestError that names the error;
     nothing is left at the store's temporary path."""
-    import gkdata.ingest as gi
+    import gkdata.ingest.driver as gi
     from gkdata.sample import Sample
 
     work = tmp_path / "work"
@@ -685,7 +685,7 @@ def test_fed_assembler_killed_then_resumed(jac, tmp_path: Path, monkeypatch: pyt
     import signal
     import time
 
-    import gkdata.ingest as gi
+    import gkdata.ingest.driver as gi
 
     src, _ = jac
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
@@ -727,22 +727,22 @@ def test_resume_with_a_hole_stores_the_shards_in_order(
 
     src, _ = jac
     ingest(IngestOptions("jacquard", str(src), str(tmp_path / "ref.h5"), shard_size=2))
-    import gkdata.ingest as ing
+    import gkdata.ingest.driver as ing
 
-    real = ing._run_shard
+    real = ing.run_shard
 
     def crash_on_fifth(opts, index, refs, workdir, tick=None, committer=None, sink=None):
         if index == 4:
             raise KeyboardInterrupt("simulated crash")
         return real(opts, index, refs, workdir, tick, committer, sink)
 
-    monkeypatch.setattr(ing, "_run_shard", crash_on_fifth)
+    monkeypatch.setattr(ing, "run_shard", crash_on_fifth)
     with pytest.raises(KeyboardInterrupt):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2))
     work = tmp_path / "j.h5.partial"
     assert sorted(p.name for p in work.glob("shard-*")) == [f"shard-{i:06d}.shard" for i in range(4)]
     (work / "shard-000001.shard").unlink()
-    monkeypatch.setattr(ing, "_run_shard", real)
+    monkeypatch.setattr(ing, "run_shard", real)
     rep = ingest(IngestOptions("jacquard", str(src), str(tmp_path / "j.h5"), shard_size=2, resume=True))
     assert rep["resumed_shards"] == 3 and rep["samples"] == 9
     assert _store_content(tmp_path / "j.h5") == _store_content(tmp_path / "ref.h5")

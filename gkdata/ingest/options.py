@@ -21,6 +21,7 @@ __all__ = [
     "options_dict",
     "problem_action",
     "problem_records",
+    "now_utc",
 ]
 
 JOB_VERSION = 2  # 2: flat shard files (gkdata.store.shard) instead of HDF5 shards
@@ -117,7 +118,8 @@ class IngestOptions:
         }
 
 
-def _now() -> str:
+def now_utc() -> str:
+    """The current UTC time as ISO 8601 to the second (``2026-12-22T15:30:00+00:00``)."""
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 

@@ -13,15 +13,18 @@ from gkdata.readers import SampleError, SampleRef, make_reader
 from gkdata.sample import Problem
 from gkdata.store.shard import SUFFIX
 
+__all__ = ["ShardCommitter", "init_worker", "run_shard"]
+
 _progress_queue: Any = None
 
 
-def _init_worker(queue: Any) -> None:
+def init_worker(queue: Any) -> None:
+    """A worker process's start: remember the queue its progress ticks go to."""
     global _progress_queue
     _progress_queue = queue
 
 
-class _Committer:
+class ShardCommitter:
     """Publishes finished shards (fsync + rename, :meth:`gkdata.store.shard.ShardWriter.publish`) in a
     thread of its own, so that the reading of the next shard goes on during the fsync (measured:
     the fsyncs of 300 Cornell frames took 0.14-0.33 s of the reading thread). Used by the
@@ -52,17 +55,17 @@ class _Committer:
         self._pool.shutdown(wait=True)
 
 
-def _run_shard(
+def run_shard(
     opts: IngestOptions,
     index: int,
     refs: list[SampleRef],
     workdir: str,
     tick: Callable[[], None] | None = None,
-    committer: _Committer | None = None,
+    committer: ShardCommitter | None = None,
     sink: Any = None,
 ) -> dict[str, Any]:
     """Read ``refs`` as shard ``index``; returns the shard's summary. The samples go to ``sink``
-    (the assembler process, :class:`gkdata.ingest._AheadAssembler`, which writes and commits the
+    (the assembler process, the driver's ``_AheadAssembler``, which writes and commits the
     shard) when given; else this process
     writes the shard and commits it (with ``committer``: hands the fsync and rename to it and
     returns before they are done)."""
