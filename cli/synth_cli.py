@@ -11,6 +11,7 @@ import click
 
 from .common import (
     EXIT_IO,
+    EXIT_USAGE,
     fail,
     print_json,
     with_progress,
@@ -218,8 +219,34 @@ def _kinds(counts: dict[str, int]) -> str:
     help="Epochs of GKNet training (dla34-tiny at 128 px, Adam 3e-3, 10x lower for the last 2) and its "
     "evaluation on the test split's objects, never seen in training; 0 skips both.",
 )
+@click.option(
+    "--curation",
+    is_flag=True,
+    help="The per-grasp curation loop instead (Jacquard): synth --grasp-defects, train, check-grasps and "
+    "suggest, the per-grasp queue answered from the manifest (review --grasps --apply, reviewer 'manifest'), "
+    "build-ajd again, train again from the same start; top-1 on the clean test labels before and after. "
+    "Its own defaults: 400 images, 6 epochs, --out gkdata-demo-curation.",
+)
+@click.option(
+    "--grasp-defects",
+    "grasp_defects",
+    default=0.5,
+    show_default=True,
+    type=click.FloatRange(0.0, 1.0),
+    help="With --curation: share of grasp lines planted with a per-grasp defect (0.5: ~23 % of the "
+    "annotations wrong, ~13 % repeated, ~9 % of the grasps removed).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
-def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool) -> None:
+def demo(
+    out: str,
+    fmt: str,
+    n: int,
+    seed: int,
+    train_epochs: int,
+    curation: bool,
+    grasp_defects: float,
+    as_json: bool,
+) -> None:
     """Run the whole pipeline on a generated dataset and show that GKNet learns: synth, ingest,
     build-ajd (the review queue answered from the generator's manifest), render-gt, gknet eval
     --oracle, gknet train (a line per epoch: loss, val top-1), and gknet eval of its best
@@ -233,6 +260,9 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
     # torch's OpenMP threads sleep instead of spinning while they wait: on a shared 2-core machine a
     # spinning pool made a training step up to 30x slower; idle, passive waiting costs ~25 % (BENCHMARKS.md)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if curation:
+        _curation_demo(out, fmt, n, seed, train_epochs, grasp_defects, as_json)
+        return
     from gknet.demo import DemoOptions, run_demo
 
     try:
@@ -260,6 +290,40 @@ def demo(out: str, fmt: str, n: int, seed: int, train_epochs: int, as_json: bool
         summary["headline"],
         style="bold green" if summary["verdict"] == "learned" else "bold",
         highlight=False,
+    )
+
+
+def _curation_demo(
+    out: str, fmt: str, n: int, seed: int, train_epochs: int, rate: float, as_json: bool
+) -> None:
+    """``gkdata demo --curation``: -n, --train-epochs and --out keep the loop's own defaults unless given."""
+    from click.core import ParameterSource
+
+    from gknet.demo_curation import CurationDemoOptions, run_curation_demo
+
+    ctx = click.get_current_context()
+    if fmt != "jacquard":
+        _fail("--curation runs on Jacquard (the per-grasp defects are planted there)", EXIT_USAGE)
+    given = {
+        k: v
+        for k, v in (("out", out), ("n", n), ("train_epochs", train_epochs))
+        if ctx.get_parameter_source(k) != ParameterSource.DEFAULT
+    }
+    try:
+        summary = run_curation_demo(
+            CurationDemoOptions(seed=seed, grasp_defect_rate=rate, **given),
+            say=(lambda m: None) if as_json else click.echo,
+            progress=not as_json,
+        )
+    except FileExistsError as exc:
+        _fail(str(exc), EXIT_IO)
+    if as_json:
+        print_json(summary)
+        return
+    b, a = summary["runs"]["before"], summary["runs"]["after"]
+    click.echo(
+        f"curation: top-1 on the clean test labels {100 * b['top1_clean']:.1f} % -> {100 * a['top1_clean']:.1f} % "
+        f"({100 * summary['gain_top1']:+.1f} points, the same start); summary: {summary['out']}/summary.json"
     )
 
 

@@ -23,7 +23,7 @@ from typing import Any
 
 from gkdata.outputs import atomic_path, atomic_write, dumps
 
-__all__ = ["DemoOptions", "run_demo"]
+__all__ = ["Clock", "DemoOptions", "build_ajd_answered", "run_demo", "train_config"]
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ def _filter(
     t = time.perf_counter()
     eval_path = store_path
     if opts.fmt == "jacquard":
-        eval_path, step = _build_ajd(store_path, out, manifest, opts.size)
+        eval_path, step = build_ajd_answered(store_path, out, manifest, opts.size)
         say(
             f"[3/{n}] build-ajd: kept {step['kept']}, dropped {step['dropped']} (rules: {step['rule_pending']} pending, "
             f"answered from the manifest); the rules vs the planted defects: precision {step['precision']:.2f} "
@@ -184,7 +184,7 @@ def run_demo(
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty (choose another --out or remove it)")
     out.mkdir(parents=True, exist_ok=True)
-    clock = _Clock()
+    clock = Clock()
     steps: dict[str, Any] = {}
     t0 = time.perf_counter()
     N = 7 if opts.train_epochs > 0 else 5
@@ -219,7 +219,7 @@ def run_demo(
     return summary
 
 
-class _Clock:
+class Clock:
     """Wall and CPU time since it was made (this process's threads and its finished child
     processes, e.g. data-loader workers) and the load average at the start and now."""
 
@@ -266,6 +266,29 @@ def timing_line(t: dict[str, Any]) -> str:
     )
 
 
+def train_config(opts: DemoOptions, store_path: Path, run_dir: Path, *, image_wise: bool = False) -> Any:
+    """The demo's training recipe (a :class:`gknet.training.TrainConfig`) on ``store_path`` into
+    ``run_dir``: ``opts``' arch, input, epochs, lr (10x lower for the last ``train_lr_drop``
+    epochs), batch and seed (the seed fixes the initial weights and the batch order), scale
+    0.8-1.2 and 10 % shift augmentation."""
+    from gknet.training.config import TrainConfig
+
+    return TrainConfig(
+        store=str(store_path),
+        out=str(run_dir),
+        arch=opts.train_arch,
+        input_size=opts.train_input,
+        epochs=opts.train_epochs,
+        lr=opts.train_lr,
+        lr_steps=[max(1, opts.train_epochs - opts.train_lr_drop)],
+        batch_size=opts.train_batch,
+        seed=opts.seed,
+        aug_scale=[0.8, 1.2],
+        aug_shift=0.1,
+        image_wise_split=image_wise,
+    )
+
+
 def _demo_train(
     store_path: Path,
     out: Path,
@@ -279,23 +302,10 @@ def _demo_train(
     training split's objects)."""
     from gkdata.store import open_store
     from gknet.data import split_keys
-    from gknet.train import TrainConfig, train
+    from gknet.training.run import train
 
     t = time.perf_counter()
-    cfg = TrainConfig(
-        store=str(store_path),
-        out=str(out / "run"),
-        arch=opts.train_arch,
-        input_size=opts.train_input,
-        epochs=opts.train_epochs,
-        lr=opts.train_lr,
-        lr_steps=[max(1, opts.train_epochs - opts.train_lr_drop)],
-        batch_size=opts.train_batch,
-        seed=opts.seed,
-        aug_scale=[0.8, 1.2],
-        aug_shift=0.1,
-        image_wise_split=image_wise,
-    )
+    cfg = train_config(opts, store_path, out / "run", image_wise=image_wise)
     say(
         f"[6/{n_steps}] gknet train: {opts.train_arch} at {opts.train_input} px for {opts.train_epochs} epochs, "
         "one line per epoch (loss; top-1 on the val split, its own objects):"
@@ -482,7 +492,7 @@ def _options(opts: DemoOptions) -> dict[str, Any]:
     }
 
 
-def _build_ajd(
+def build_ajd_answered(
     store_path: Path, out: Path, manifest: dict[str, Any], size: int
 ) -> tuple[Path, dict[str, Any]]:
     """Rule decisions, then the pending queue answered from the manifest (a defect -> reject with
