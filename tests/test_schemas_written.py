@@ -25,6 +25,7 @@ NEW_SCHEMAS = (
     "eval-row",
     "grasp-checks",
     "suggestions",
+    "demo-curation-summary",
 )
 DROP = object()  # broken(): remove the key instead of setting it
 
