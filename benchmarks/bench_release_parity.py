@@ -1,7 +1,8 @@
 """Release parity: the GKNet release's own network code against gknet, through ``import-official``.
 
     .venv/bin/python benchmarks/bench_release_parity.py --release-src DIR [--archs ...] [--datasets ajd cornell]
-        [--size 256] [--hourglass-size 128] [--release-commit SHA] [--seed 0] [--json]
+        [--size 256] [--hourglass-size 128] [--dcn-stand-in grid_sample|gknet] [--release-commit SHA]
+        [--seed 0] [--json]
 
 Exit status 0 when every difference is within ``--goal`` (relative to the largest output), 1 if not.
 
@@ -37,7 +38,9 @@ What cannot be the release's code here, and what stands in for it (printed with 
   ``sigmoid``), computed by ``bench_dcn.grid_sample_dcn`` (bilinear sampling of every tap with
   ``grid_sample``, written independently of gknet's DCN). So the ``dla34`` rows compare the release's
   DLA code + that stand-in against gknet's DLA + gknet's DCN; the other six architectures contain no
-  DCN (alexnet_nl and vggnet_nl import it but build none);
+  DCN (alexnet_nl and vggnet_nl import it but build none). ``--dcn-stand-in gknet`` computes the
+  stand-in layer with gknet's ``deform_conv2d`` instead, so that the dla34 rows compare the DLA
+  code alone;
 * ImageNet weights (the release's builders download them): ``torch.utils.model_zoo.load_url`` is
   replaced, in this process, by a function returning no weights (for DLA only the 1000-way ``fc``
   bias, so that its classifier is built as the release builds it); step 2 then overwrites every
@@ -110,9 +113,14 @@ class StandInDCN(nn.Module):
         nn.init.zeros_(self.conv_offset_mask.weight)
         nn.init.zeros_(self.conv_offset_mask.bias)
 
+    #: the function computing the deformable convolution: ``grid_sample_dcn`` (default) or, with
+    #: ``--dcn-stand-in gknet``, gknet's own (to separate the DLA code from the DCN's numerics)
+    evaluate = staticmethod(grid_sample_dcn)
+    evaluate_name = "grid_sample"
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         o1, o2, m = torch.chunk(self.conv_offset_mask(x), 3, dim=1)
-        return grid_sample_dcn(x, torch.cat((o1, o2), dim=1), torch.sigmoid(m), self.weight, self.bias)
+        return self.evaluate(x, torch.cat((o1, o2), dim=1), torch.sigmoid(m), self.weight, self.bias)
 
 
 def load_release_networks(src: Path) -> str:
@@ -262,7 +270,9 @@ def compare(arch: str, dataset: str, size: int, seed: int, tmp: Path) -> dict[st
         "relative": worst / largest if largest else float("nan"),
         "relative_without_permutation": unpermuted / largest if largest else float("nan"),
         "forward_s": {"release": t_release, "ours": t_ours},
-        "dcn": "release DLA code + grid_sample stand-in DCN" if arch == "dla34" else "none in this network",
+        "dcn": f"release DLA code + {StandInDCN.evaluate_name} stand-in DCN"
+        if arch == "dla34"
+        else "none in this network",
     }
 
 
@@ -280,6 +290,13 @@ def main() -> None:
         default=None,
         help="the checkout's commit, recorded (default: git rev-parse in DIR)",
     )
+    ap.add_argument(
+        "--dcn-stand-in",
+        choices=("grid_sample", "gknet"),
+        default="grid_sample",
+        help="what computes the release's DCN: the benchmark's grid_sample DCN (default) or gknet's own "
+        "(then the dla34 rows compare the DLA code alone)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
         "--goal", type=float, default=1e-4, help="largest difference allowed, relative (default 1e-4)"
@@ -288,6 +305,11 @@ def main() -> None:
     args = ap.parse_args()
     src = args.release_src.resolve()
     load_release_networks(src)
+    if args.dcn_stand_in == "gknet":
+        from gknet.models.dcn import deform_conv2d
+
+        StandInDCN.evaluate = staticmethod(lambda x, o, m, w, b: deform_conv2d(x, o, m, w, b, padding=1))
+        StandInDCN.evaluate_name = "gknet"
     load_before = load_average()
     rows = []
     with tempfile.TemporaryDirectory(prefix="release_parity_") as d:
@@ -323,7 +345,11 @@ def main() -> None:
         "release_src": str(src),
         "release_commit": commit,
         "load_average": [round(load_before, 2), round(load_average(), 2)],
-        "dcn_v2": "stand-in: grid_sample DCN (bench_dcn.grid_sample_dcn), this process only",
+        "dcn_v2": (
+            "stand-in: grid_sample DCN (bench_dcn.grid_sample_dcn), this process only"
+            if args.dcn_stand_in == "grid_sample"
+            else "stand-in: gknet.models.dcn.deform_conv2d in the extension's DCN layer, this process only"
+        ),
         "imagenet_weights": "none (model_zoo.load_url replaced in this process; every tensor randomised)",
     }
     ok = all(r["relative"] <= args.goal for r in rows)
