@@ -336,3 +336,21 @@ def test_render_gt_lere_on_a_store_without_masks_is_one_line_exit_2(tmp_path: Pa
     assert r.exit_code == 2, r.output
     assert len(r.stderr.strip().splitlines()) == 1 and "mask" in r.stderr and "N/A" in r.stderr
     assert "Traceback" not in r.output
+
+
+def test_numpy_lmrm_decoder_agrees_with_gknet_decode_on_oracle_maps(synth) -> None:
+    # two implementations of one grouping (the numpy one has no centre check: on oracle maps the
+    # centre check rejects no true pair): the same set of (lm, rm) pairs out of the same targets
+    s, p = RenderSettings((128, 128), 36, 4), PRESETS["ajd"]
+    rep = LmRm(tau_orient=p.tau_orient)
+    for smp in synth[:8]:
+        enc = rep.encode(smp.grasps, s)
+        mine = rep.decode(rep.oracle_maps(enc), num_classes=36, stride=4, h=4.0, rho_embed=p.rho_embed)
+        with torch.no_grad():
+            out = decode(oracle_outputs([enc.targets]), p, h=4.0)
+        theirs = lmrm_torch.decoded_to_keypoints(out, 0, enc)
+        assert len(mine.grasps) == len(theirs.grasps) == enc.num_kept
+        assert sorted(map(tuple, mine.pixels.tolist())) == sorted(map(tuple, theirs.pixels.tolist()))
+        a = mine.grasps[np.lexsort(mine.pixels.T)]
+        b = theirs.grasps[np.lexsort(theirs.pixels.T)]
+        assert np.allclose(a, b, atol=1e-3)
