@@ -311,7 +311,9 @@ class Representation:
         reasons[kept] = "kept"
         reasons[dup] = "duplicate"
         reasons[~inside] = "outside"
-        reasons[finite & ~usable] = "no_edge"
+        cpix = np.floor(np.where(finite[:, None], g[:, 0:2], -1.0) / R)
+        centre_on = (cpix[:, 0] >= 0) & (cpix[:, 0] < Wo) & (cpix[:, 1] >= 0) & (cpix[:, 1] < Ho)
+        reasons[finite & ~usable & centre_on] = "no_edge"  # off the map is outside, edges or not
         idx = np.flatnonzero(kept)
         return Encoded(
             representation=self.name,
