@@ -354,3 +354,62 @@ def test_numpy_lmrm_decoder_agrees_with_gknet_decode_on_oracle_maps(synth) -> No
         a = mine.grasps[np.lexsort(mine.pixels.T)]
         b = theirs.grasps[np.lexsort(theirs.pixels.T)]
         assert np.allclose(a, b, atol=1e-3)
+
+
+# --- heads and loss terms -------------------------------------------------------------------------
+
+
+def test_heads_of_lmrm_are_gknets_heads() -> None:
+    from gknet.models.heads import gknet_heads
+    from gknet.representations.losses import representation_heads
+
+    assert representation_heads("lmrm", 36) == gknet_heads(36)
+    assert set(representation_heads("tlblbr", 18)) == {
+        f"{k}{s}" for k in ("tl", "bl", "br") for s in ("", "_reg", "_tag")
+    }
+
+
+def test_p_keypoint_embedding_losses_are_gknets_for_two() -> None:
+    from gknet.losses import embedding_losses
+    from gknet.representations.losses import embedding_losses_p
+
+    g = torch.Generator().manual_seed(0)
+    lt, rt = torch.randn(3, 1, 8, 8, generator=g), torch.randn(3, 1, 8, 8, generator=g)
+    li, ri = torch.randint(0, 64, (3, 5), generator=g), torch.randint(0, 64, (3, 5), generator=g)
+    mask = torch.tensor([[1, 1, 1, 0, 0], [1, 0, 0, 0, 0], [0, 0, 0, 0, 0]], dtype=torch.bool)
+    want = embedding_losses(lt, rt, li, ri, mask)
+    got = embedding_losses_p([lt, rt], [li, ri], mask)
+    assert torch.allclose(got[0], want[0]) and torch.allclose(got[1], want[1])
+
+
+def test_representation_loss_vanishes_but_for_the_focal_terms_at_its_own_targets(synth) -> None:
+    from gkdata.representations.targets import representation_targets
+    from gknet.representations.losses import representation_loss
+
+    rep = get_representation("tlbrori")
+    s = RenderSettings((128, 128), 36, 4)
+    encs = [rep.encode(smp.grasps, s) for smp in synth[:2]]
+    ts = [representation_targets(rep, e, smp.grasps, 16) for e, smp in zip(encs, synth[:2])]
+    for e, t in zip(encs, ts):  # one peak of exactly 1 per kept grasp and keypoint (pixels are unique)
+        assert all(int((t[k] == 1).sum()) == e.num_kept for k in ("tl", "br"))
+    tgt = {k: torch.from_numpy(np.stack([t[k] for t in ts])) for k in ts[0]}
+    out: dict[str, torch.Tensor] = {}
+    for k in ("tl", "br"):
+        p = tgt[k].clamp(1e-4, 1 - 1e-4)
+        out[k] = torch.log(p / (1 - p))
+        out[f"{k}_reg"] = torch.zeros(2, 2, 32, 32)
+        out[f"{k}_tag"] = torch.zeros(2, 1, 32, 32)
+        out[f"{k}_ori"] = torch.zeros(2, 1, 32, 32)
+        for b in range(2):
+            m = tgt["mask"][b]
+            y, x = np.divmod(tgt[f"{k}_index"][b][m].numpy(), 32)
+            out[f"{k}_reg"][b, :, y, x] = tgt[f"{k}_offset"][b][m].T
+            out[f"{k}_tag"][b, 0, y, x] = 10.0 * torch.arange(1, int(m.sum()) + 1, dtype=torch.float32)
+            out[f"{k}_ori"][b, 0, y, x] = tgt[f"{k}_ori"][b][m]
+    total, parts = representation_loss(rep, out, tgt)
+    for k in ("off_tl", "off_br", "ori_tl", "ori_br", "pull", "push"):
+        assert parts[k] == pytest.approx(0.0, abs=1e-6), k
+    zero = {k: torch.zeros_like(v, requires_grad=True) for k, v in out.items()}
+    worse, _ = representation_loss(rep, zero, tgt)
+    worse.backward()
+    assert float(worse.detach()) > float(total) and all(torch.isfinite(v.grad).all() for v in zero.values())

@@ -9,6 +9,8 @@ what each encodes, its ground truth, its decoder and its rebuild rule, behind on
     tlbrori  TlBrOri: TlBr plus a regressed orientation offset averaged over the two corners
     tlblbr   TlBlBr: three corners grouped as triplets
     lere     LeRe: edge points on the object's boundary (needs masks)
+    targets  training targets (Gaussian heatmaps, padded keypoint arrays) of any of them
+    stored   a whole store's ground truth of one representation (gkdata render-gt --representation)
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The representations of :mod:`gkdata.representations` on the torch side: LmRm through today's
-decoder (:mod:`gknet.representations.lmrm`) and the oracle ceiling of every representation
-(:mod:`gknet.representations.ceiling`)."""
+code (:mod:`gknet.representations.lmrm`), every representation's heads and loss terms
+(:mod:`gknet.representations.losses`) and its oracle ceiling (:mod:`gknet.representations.ceiling`)."""
 
 from __future__ import annotations
 
