@@ -20,14 +20,26 @@ _fail = partial(fail, "gknet")
     help="The store to cross-validate (Cornell: the paper's protocol).",
 )
 @click.option(
-    "--folds", default=5, show_default=True, type=click.IntRange(2, 100), help="k: the number of folds."
+    "--folds",
+    default=None,
+    type=click.IntRange(2, 100),
+    help="k: the number of folds.  [default: 5; a --split-file's own count]",
 )
 @click.option(
     "--mode",
-    default="image",
-    show_default=True,
+    default=None,
     type=click.Choice(["image", "object"]),
-    help="Image-wise folds, or object-wise (every image of an object in one fold; needs object ids).",
+    help="Image-wise folds, or object-wise (every image of an object in one fold; needs object ids).  "
+    "[default: image; a --split-file's folds are object-wise only when they are]",
+)
+@click.option(
+    "--split-file",
+    "split_file",
+    default=None,
+    type=click.Path(path_type=str),  # a folder or device: gkdata.inputs says so in one line
+    help='The folds as given: JSON {"folds": [[keys], [keys], ...]}, fold I\'s test keys the I-th list, its '
+    "training keys the others (val a hashed 10 % of them). Keys must be the store's, each in one fold; at most "
+    "64 MB; schemas/split-file.schema.json. cv.json records its path and sha256, config.json its lists.",
 )
 @click.option(
     "--recipe",
@@ -90,8 +102,9 @@ _fail = partial(fail, "gknet")
 @click.option("--json", "as_json", is_flag=True, help="Print cv.json's document instead of the table.")
 def cv_cmd(
     store_path: str,
-    folds: int,
-    mode: str,
+    folds: int | None,
+    mode: str | None,
+    split_file: str | None,
     recipe: str | None,
     config_path: str | None,
     arch: str | None,
@@ -128,6 +141,7 @@ def cv_cmd(
             folds=folds,
             mode=mode,
             recipe=recipe,
+            split_file=split_file,
             settings=settings,
             speed_runs=speed_runs,
             say=say,

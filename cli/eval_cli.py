@@ -87,7 +87,27 @@ _device = partial(device_or_exit, "gknet")
     "per_sample",
     default=None,
     type=click.Path(dir_okay=False, path_type=str),
-    help="Write per-sample results as JSON lines (--checkpoint; default: CHECKPOINT_DIR/eval-SPLIT.jsonl).",
+    help="Write per-sample results as JSON lines (schemas/eval-row.schema.json): with --checkpoint each image's "
+    "hits and its --top-k grasps (cx, cy, w, h, theta; store pixels) with their scores, default "
+    "CHECKPOINT_DIR/eval-SPLIT.jsonl; with --oracle only when given.",
+)
+@click.option(
+    "--top-k",
+    "top_k",
+    default=5,
+    show_default=True,
+    type=click.IntRange(0, 100),
+    help="Grasps per image written to --per-sample, best first, with and without the orientation filter "
+    "(--checkpoint; 0: none).",
+)
+@click.option(
+    "--split-file",
+    "split_file",
+    default=None,
+    type=click.Path(path_type=str),  # a folder or device: gkdata.inputs says so in one line
+    help="Evaluate the --split part of a split file (as gknet train --split-file: train / val / test lists, a "
+    "fold file: the checkpoint's fold, or one key a line: test) instead of the checkpoint's split "
+    "(--checkpoint; a checkpoint trained with a split file uses its own unless this is given).",
 )
 @click.option(
     "--summary",
@@ -112,7 +132,10 @@ _device = partial(device_or_exit, "gknet")
     "[default: the checkpoint's training split mode]",
 )
 @click.option(
-    "--json", "as_json", is_flag=True, help="Print the report as one JSON object (per-sample rows included)."
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the summary as one JSON object (the per-sample rows go to --per-sample only).",
 )
 def eval_cmd(
     checkpoint: str | None,
@@ -126,6 +149,8 @@ def eval_cmd(
     no_orientation_filter: bool,
     device: str,
     per_sample: str | None,
+    top_k: int,
+    split_file: str | None,
     summary: str | None,
     speed_runs: int,
     split_mode: str | None,
@@ -152,9 +177,20 @@ def eval_cmd(
             as_json,
             split_mode=split_mode,
             summary=summary,
+            top_k=top_k,
+            split_file=split_file,
         )
         return
+    if split_file is not None:
+        _fail(
+            "--split-file goes with --checkpoint (the oracle's split is the store's hashed one)", EXIT_USAGE
+        )
     split = split or "all"
+    if per_sample is not None:
+        guard_outputs(
+            "gknet", [("--per-sample", per_sample)], [("the store", store_path)], stores=[store_path]
+        )
+        guard_folder("gknet", "--per-sample", per_sample)
     from gkdata.store import StoreError, open_store
     from gknet.evaluate import evaluate_oracle
 
@@ -173,8 +209,16 @@ def eval_cmd(
         _fail(str(exc), EXIT_IO)
     except ValueError as exc:
         _fail(str(exc), EXIT_IO)
+    if per_sample is not None:
+        from gkdata.outputs import atomic_write
+
+        try:
+            atomic_write(per_sample, "".join(_dumps(row) + "\n" for row in rep["per_sample"]))
+        except OSError as exc:
+            _fail(f"{per_sample}: could not write the per-sample results: {exc}", EXIT_IO)
+        rep["per_sample_file"] = per_sample
     if as_json:
-        click.echo(_dumps(rep, indent=2))
+        click.echo(_dumps({k: v for k, v in rep.items() if k != "per_sample"}, indent=2))
         return
     _print_oracle(rep, f"oracle evaluation of {store_path} ({split})")
 
@@ -248,10 +292,13 @@ def _eval_checkpoint(
     *,
     split_mode: str | None = None,
     summary: str | None = None,
+    top_k: int = 5,
+    split_file: str | None = None,
 ) -> None:
     from pathlib import Path
 
     from gkdata.outputs import atomic_write, dumps
+    from gkdata.splits import SplitFileError
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
     from gknet.checkpoint_eval import evaluate_checkpoint, summary_of
@@ -276,7 +323,11 @@ def _eval_checkpoint(
             device=device_name,
             speed_runs=speed_runs,
             split_mode=split_mode,
+            split_file=split_file,
+            top_k=top_k,
         )
+    except SplitFileError as exc:  # a split file that cannot be used: a usage error
+        _fail(str(exc), EXIT_USAGE)
     except (CheckpointError, StoreError, ValueError, KeyError) as exc:
         _fail(str(exc).strip("'\""), EXIT_IO)
     split = rep["split"]
@@ -291,7 +342,7 @@ def _eval_checkpoint(
     except OSError as exc:
         _fail(f"{summary_out}: could not write the summary: {exc}", EXIT_IO)
     if as_json:
-        click.echo(dumps(rep, indent=2))
+        click.echo(dumps(summary_of(rep), indent=2))
         return
     _print_checkpoint_report(rep, f"{checkpoint} on {store_path} ({split})")
 

@@ -149,6 +149,16 @@ _device = partial(device_or_exit, "gknet")
     help="Image-wise or object-wise folds (object-wise needs object ids: an object map for Cornell).  [default: image]",
 )
 @click.option(
+    "--split-file",
+    "split_file",
+    default=None,
+    type=click.Path(path_type=str),  # a folder or device: gkdata.inputs says so in one line
+    help='The split as given: JSON {"train": [keys], "val": [...], "test": [...]} (a part left out: train = '
+    'the keys in no other part; val, test = none), JSON {"folds": [[keys], ...]} (train on the others of '
+    "--fold, val a hashed 10 % of them), or one key a line (the test keys; train = the rest). Keys must be the "
+    "store's, each in one part; at most 64 MB; schemas/split-file.schema.json. Recorded in config.json.",
+)
+@click.option(
     "--save-every",
     default=None,
     type=click.IntRange(0, 10**9),
@@ -174,6 +184,7 @@ def train_cmd(
     lr_steps: str | None,
     no_augment: bool,
     split_mode: str | None,
+    split_file: str | None,
     resume: bool,
     as_json: bool,
     **settings: Any,
@@ -200,9 +211,13 @@ def train_cmd(
     if split_mode is not None:
         given["image_wise_split"] = split_mode == "image"
     try:
-        cfg = build_config(store_path, recipe=recipe, config_path=config_path, command_line=given)
-    except ValueError as exc:  # an unknown recipe, a bad config file entry or option value
+        cfg = build_config(
+            store_path, recipe=recipe, config_path=config_path, command_line=given, split_file=split_file
+        )
+    except ValueError as exc:  # an unknown recipe, a bad config file entry, option value or split file
         _fail(str(exc), EXIT_USAGE)
+    except StoreError as exc:
+        _fail(str(exc), EXIT_IO)
     if cfg.device.startswith("cuda"):
         _device(cfg.device)  # no CUDA: a usage error, as in eval / predict / pick
     note = scratch_note(cfg)
@@ -220,7 +235,7 @@ def train_cmd(
     ) as exc:  # the store, a split, a checkpoint, the disk
         _fail(str(exc), EXIT_IO)
     except TrainingError as exc:
-        _fail(str(exc), EXIT_TRAIN if "non-finite" in str(exc) else EXIT_IO)
+        _fail(str(exc), EXIT_TRAIN if exc.kind == "non_finite" else EXIT_IO)
     if int(os.environ.get("RANK", "0")) != 0:
         return  # under torchrun rank 0 reports; the other ranks' summaries know no validation
     _print_summary(summary, as_json)

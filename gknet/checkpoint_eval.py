@@ -26,14 +26,19 @@ def evaluate_checkpoint(
     device: str = "auto",
     speed_runs: int = 0,
     split_mode: str | None = None,
+    split_file: str | None = None,
+    top_k: int = 0,
 ) -> dict[str, Any]:
     """The evaluation report of ``checkpoint`` on ``split`` of ``store_path``.
 
     ``split``: train | val | test | all; a checkpoint trained on one fold of a k-fold split is
-    evaluated on that fold's part. ``height``: the metric's fixed prediction height (default: the
-    checkpoint's, the mean h of its training split). ``split_mode``: object | image, overriding the
-    checkpoint's. Raises CheckpointError, StoreError, DeviceError, ValueError or KeyError for a
-    checkpoint or store that cannot be used.
+    evaluated on that fold's part, one trained on a split file on that file's part.
+    ``split_file``: a split file (:mod:`gkdata.splits`) whose part ``split`` is evaluated, over the
+    checkpoint's (a fold file: the checkpoint's fold). ``height``: the metric's fixed prediction
+    height (default: the checkpoint's, the mean h of its training split). ``split_mode``: object |
+    image, overriding the checkpoint's. ``top_k``: each row's best ``top_k`` grasps and scores
+    (:func:`gknet.evaluate.evaluate_model`). Raises CheckpointError, StoreError, DeviceError,
+    SplitFileError, ValueError or KeyError for a checkpoint, store or split file that cannot be used.
     """
     from gknet.data import GraspDataset, Normalization, transform_options
     from gknet.evaluate import evaluate_model
@@ -43,7 +48,10 @@ def evaluate_checkpoint(
     model, ck = load_model(checkpoint, dev)
     cfg = ck.get("config", {})
     keys, split_arg, split_name = None, (None if split == "all" else split), split
-    if cfg.get("folds") and split in ("train", "val", "test"):  # the checkpoint's k-fold split
+    rec = _split_record(split_file, cfg, store_path)
+    if rec is not None and split in ("train", "val", "test"):  # a split file's part, exactly
+        keys, split_arg, split_name = _split_file_keys(rec, cfg, split)
+    elif cfg.get("folds") and split in ("train", "val", "test"):  # the checkpoint's k-fold split
         from gknet.train import fold_keys
 
         keys, split_arg = fold_keys({**cfg, "store": store_path}, split), None
@@ -62,7 +70,7 @@ def evaluate_checkpoint(
         **transform_options(ck.get("preprocess")),
     )
     h = float(ck["height"]) if height is None else float(height)
-    rep = evaluate_model(model, ds, params=_params(ck, True), height=h, device=dev)
+    rep = evaluate_model(model, ds, params=_params(ck, True), height=h, device=dev, top_k=top_k)
     rep.update(
         {
             "mode": "checkpoint",
@@ -74,10 +82,57 @@ def evaluate_checkpoint(
             "height_source": "given" if height is not None else "checkpoint (mean h of its training split)",
         }
     )
+    if rec is not None:
+        rep["split_file"] = {"path": rec["path"], "sha256": rec["sha256"]}
     if speed_runs:
         xs = [ds[i]["input"] for i in range(min(len(ds), speed_runs))]
         rep["speed"] = time_inference(model, ck, xs * max(1, speed_runs // max(1, len(xs))), device=dev)
     return rep
+
+
+def _split_record(split_file: str | None, cfg: dict[str, Any], store_path: str) -> dict[str, Any] | None:
+    """The split file's record (given, else the checkpoint's) with the store's keys and object ids
+    (``"store_objects"``), its keys checked on the store; None without one."""
+    from gkdata.splits import check_split_record, read_split_file
+    from gkdata.store import open_store
+
+    if split_file is None and not cfg.get("split_file"):
+        return None
+    s = open_store(store_path)
+    try:
+        objs = [(k, None if s.object_id(k) is None else str(s.object_id(k))) for k in s.keys]
+    finally:
+        s.close()
+    keys = [k for k, _ in objs]
+    if split_file is not None:
+        rec = read_split_file(split_file, keys, store_path)
+    else:
+        rec = dict(cfg["split_file"])
+        check_split_record(rec, keys, store_path)
+    return {**rec, "store_objects": objs}
+
+
+def _split_file_keys(rec: dict[str, Any], cfg: dict[str, Any], split: str) -> tuple[list[str], None, str]:
+    """(the keys of part ``split``, no hashed split, the split's name) of a split record; a fold
+    file's test part is the checkpoint's fold."""
+    from gkdata.splits import SplitFileError, describe_split, split_file_parts
+
+    fold = None
+    if rec["form"] == "folds":
+        n = len(rec["folds"])
+        if int(cfg.get("folds") or 0) != n:
+            raise SplitFileError(
+                f"{rec['path']}: a fold file of {n} folds, but the checkpoint was not trained on one of {n} "
+                f"folds (its folds: {cfg.get('folds') or 0}), so which fold is its test part is unknown",
+                kind="form",
+            )
+        fold = int(cfg["fold"])
+    parts = split_file_parts(
+        rec, rec["store_objects"], fold=fold, object_wise=cfg.get("fold_mode") == "object"
+    )
+    if not parts[split]:
+        raise SplitFileError(f"{rec['path']}: its {split} part holds no keys", kind="empty")
+    return parts[split], None, f"{split} ({describe_split(rec, parts, fold)})"
 
 
 def summary_of(rep: dict[str, Any]) -> dict[str, Any]:

@@ -14,6 +14,12 @@ Files in ``out``::
                 (``schemas/cv.schema.json``; ``gknet report`` reads it), rewritten atomically
                 after every fold
 
+Folds as given: ``split_file`` (``gknet cv --split-file FILE``), a fold file
+``{"folds": [[keys], ...]}`` (:mod:`gkdata.splits`): fold ``i``'s test keys are the file's ``i``-th
+list, its training keys the other lists' (a hashed 10 % of them its validation part). The folds
+are called object-wise only when they are (every key with an object id, no object in two folds,
+some object with several images), whether drawn from hashes or given: ``folds_kind``.
+
 Resumable: a fold listed in ``cv.json`` is not redone; a fold whose run folder holds a ``last.pt``
 (a killed run) resumes from it; the others start. A ``cv.json`` of different settings (store,
 folds, mode, recipe) is refused rather than mixed with.
@@ -25,6 +31,7 @@ import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +40,13 @@ from gkdata.outputs import atomic_write, dumps
 __all__ = ["CVError", "run_cv", "CV_FORMAT", "METRICS", "summarise", "format_cv"]
 
 #: ``cv.json``'s format (``schemas/cv.schema.json``)
-CV_FORMAT = {"format": "gknet-cv", "format_version": "1.0"}
+CV_FORMAT = {"format": "gknet-cv", "format_version": "1.1"}
 
 #: the per-fold scores averaged over the folds
 METRICS = ("top1", "top1_no_filter", "top5", "top5_no_filter", "fps")
 
 #: what identifies a cross-validation (a cv.json of other values is another one)
-_IDENTITY = ("store", "folds", "mode", "recipe")
+_IDENTITY = ("store", "folds", "mode", "recipe", "split_file")
 
 
 class CVError(ValueError):
@@ -47,9 +54,10 @@ class CVError(ValueError):
     another cross-validation, bad settings)."""
 
 
-def _check_store(store: str, folds: int, mode: str) -> tuple[int, str]:
-    """(the number of samples, the store's source); refuses object-wise folds over samples
-    without object ids."""
+def _check_store(store: str, folds: int, mode: str) -> tuple[int, str, str]:
+    """(the number of samples, the store's source, the folds' kind: image or object); refuses
+    object-wise folds over samples without object ids."""
+    from gkdata.splits import split_kind
     from gkdata.store import open_store
 
     if folds < 2:
@@ -74,8 +82,10 @@ def _check_store(store: str, folds: int, mode: str) -> tuple[int, str]:
     from gkdata.splits import kfold_keys
 
     objs = [(k, None if o is None else str(o)) for k, o in zip(keys, objects)]
+    tests = []
     for fold in range(folds):
         parts = kfold_keys(objs, folds, fold, object_wise=mode == "object")
+        tests.append(parts["test"])
         if not parts["test"] or not parts["train"]:
             raise CVError(
                 f"{store}: fold {fold} of {folds} {mode}-wise folds has {len(parts['test'])} test and "
@@ -83,7 +93,54 @@ def _check_store(store: str, folds: int, mode: str) -> tuple[int, str]:
                 + (f", {len(set(o for _, o in objs))} objects" if mode == "object" else "")
                 + "); use fewer folds or a larger store"
             )
-    return len(keys), source
+    return len(keys), source, split_kind(tests, dict(objs)) if mode == "object" else "image"
+
+
+def _store_source(store: str) -> str:
+    from gkdata.store import open_store
+
+    s = open_store(store)
+    try:
+        return str(s.source)
+    finally:
+        s.close()
+
+
+def _read_fold_file(
+    path: str, store: str, folds: int | None, mode: str | None
+) -> tuple[dict[str, Any], int, str, str, int]:
+    """(the fold file's record, its fold count, the mode, the folds' kind, the store's sample
+    count); CVError (exit 2) for a file that is not a fold file of this store or does not fit
+    ``folds`` / ``mode``."""
+    from gkdata.splits import SplitFileError, read_split_file, split_kind
+    from gkdata.store import open_store
+
+    s = open_store(store)
+    try:
+        keys = list(s.keys)
+        objects = {k: (None if s.object_id(k) is None else str(s.object_id(k))) for k in keys}
+    finally:
+        s.close()
+    try:
+        rec = read_split_file(path, keys, store)
+    except SplitFileError as exc:
+        raise CVError(str(exc)) from None
+    if rec["form"] != "folds":
+        raise CVError(
+            f'{path}: gknet cv needs a fold file, {{"folds": [[keys], ...]}}; this one gives '
+            + ("train / val / test parts" if rec["form"] == "parts" else "a key list")
+            + " (gknet train / eval take those)"
+        )
+    n = len(rec["folds"])
+    if folds is not None and folds != n:
+        raise CVError(f"{path}: holds {n} folds, --folds {folds} asked; leave --folds out or give {n}")
+    kind = split_kind(rec["folds"], objects)
+    if mode == "object" and kind == "image":
+        raise CVError(
+            f"{path}: its folds are not object-wise (an object in two folds, a key without an object id, or one "
+            "image per object); leave --mode out"
+        )
+    return rec, n, mode or kind, kind, len(keys)
 
 
 def _fold_config(
@@ -96,6 +153,7 @@ def _fold_config(
     *,
     source: str,
     user_steps: bool,
+    split_file: dict[str, Any] | None = None,
 ) -> Any:
     """The checked config of one fold; CVError for a setting that cannot be used (exit 2), with
     the bounds that need the store's preset (``num_classes``; ``lr_steps`` inside the epochs when
@@ -109,6 +167,7 @@ def _fold_config(
         cfg.store, cfg.out = store, str(out / f"fold-{fold}")
         cfg.folds, cfg.fold, cfg.fold_mode = folds, fold, mode
         cfg.image_wise_split = mode == "image" or cfg.image_wise_split
+        cfg.split_file = split_file
         cfg.check()
         cfg.resolved(source)
         if user_steps:
@@ -195,9 +254,10 @@ def run_cv(
     store: str | os.PathLike[str],
     *,
     out: str | os.PathLike[str],
-    folds: int = 5,
-    mode: str = "image",
+    folds: int | None = None,
+    mode: str | None = None,
     recipe: str | None = None,
+    split_file: str | None = None,
     settings: dict[str, Any] | None = None,
     speed_runs: int = 20,
     say: Callable[[str], None] = print,
@@ -206,6 +266,9 @@ def run_cv(
     """Train and evaluate every fold (module docstring); returns ``cv.json``'s document.
 
     Args:
+        folds: k (default 5; a fold file's own count, which must match when given).
+        mode: image or object (default image; a fold file's: object only when its folds are).
+        split_file: a fold file giving the folds (module docstring).
         settings: TrainConfig settings over the recipe's (recorded as command-line overrides).
         speed_runs: batch-1 timings of the fps figure (0: no fps).
 
@@ -217,12 +280,20 @@ def run_cv(
     from gknet.training.recipes import compose_settings
 
     store, out_dir = os.fspath(store), Path(out)
-    n, source = _check_store(store, folds, mode)
+    rec = None
+    if split_file is not None:
+        rec, folds, mode, kind, n = _read_fold_file(split_file, store, folds, mode)
+        source = _store_source(store)
+    else:
+        folds, mode = folds or 5, mode or "image"
+        n, source, kind = _check_store(store, folds, mode)
     base = compose_settings(recipe=recipe, command_line=dict(settings or {}))
-    identity = {"store": store, "folds": folds, "mode": mode, "recipe": base["recipe"]}
+    given = None if rec is None else {"path": rec["path"], "sha256": rec["sha256"]}
+    identity = {"store": store, "folds": folds, "mode": mode, "recipe": base["recipe"], "split_file": given}
     user_steps = "lr_steps" in (settings or {})
+    fold_cfg = partial(_fold_config, source=source, user_steps=user_steps, split_file=rec)
     # the settings checked before any work; a recipe's lr without starting weights said once
-    first = _fold_config(base, store, folds, 0, mode, out_dir, source=source, user_steps=user_steps)
+    first = fold_cfg(base, store, folds, 0, mode, out_dir)
     from gknet.training.recipes import scratch_note
 
     note = scratch_note(first)
@@ -231,22 +302,36 @@ def run_cv(
     path = out_dir / "cv.json"
     done = {int(r["fold"]): r for r in _read_previous(path, identity)}
     out_dir.mkdir(parents=True, exist_ok=True)
-    say(f"cross-validation: {folds} {mode}-wise folds of {n} samples of {store} into {out_dir}")
+    why = " (every object has one image)" if mode == "object" and kind == "image" else ""
+    say(f"cross-validation: {folds} {kind}-wise folds{why} of {n} samples of {store} into {out_dir}")
+    if rec is not None:
+        named = sum(len(f) for f in rec["folds"])
+        say(
+            f"split: {rec['path']} ({folds} folds of "
+            + " / ".join(str(len(f)) for f in rec["folds"])
+            + " test keys"
+            + (f"; {n - named} store keys in no fold, not used)" if n > named else ")")
+        )
     doc: dict[str, Any] = {}
     for fold in range(folds):
-        cfg = _fold_config(base, store, folds, fold, mode, out_dir, source=source, user_steps=user_steps)
+        cfg = fold_cfg(base, store, folds, fold, mode, out_dir)
         if fold in done:
             say(f"fold {fold}: done before (top-1 {100 * done[fold]['top1']:.1f} %), not redone")
         else:
             summary = _train_fold(cfg, say, progress)
             done[fold] = _evaluate_fold(cfg, summary, speed_runs)
-        doc = _document(identity, base, cfg, done, folds)
+        doc = _document(identity, base, cfg, done, folds, kind)
         atomic_write(path, dumps(doc, indent=1))
     return doc
 
 
 def _document(
-    identity: dict[str, Any], base: dict[str, Any], cfg: Any, done: dict[int, dict[str, Any]], folds: int
+    identity: dict[str, Any],
+    base: dict[str, Any],
+    cfg: Any,
+    done: dict[int, dict[str, Any]],
+    folds: int,
+    kind: str,
 ) -> dict[str, Any]:
     """cv.json's document; ``config`` is a fold run's resolved config.json (all folds share it
     but ``fold``), which ``gknet report`` reads the network and dataset from."""
@@ -262,6 +347,7 @@ def _document(
     return {
         **CV_FORMAT,
         **identity,
+        "folds_kind": kind,
         "arch": config.get("arch"),
         "dataset": config.get("preset"),
         "device": ", ".join(devices) or None,
@@ -297,7 +383,8 @@ def format_cv(doc: dict[str, Any]) -> str:
 
     # under 80 columns a line (a terminal's width, a pipe's): the mean on lines of its own
     lines.append(
-        f"mean +- std over {len(doc['fold_results'])} of {doc['folds']} {doc['mode']}-wise folds: top-1 {pm('top1', 100)} %,"
+        f"mean +- std over {len(doc['fold_results'])} of {doc['folds']} {doc.get('folds_kind', doc['mode'])}-wise folds: "
+        f"top-1 {pm('top1', 100)} %,"
     )
     lines.append(f"  without the orientation filter {pm('top1_no_filter', 100)} %,")
     lines.append(f"  top-5 {pm('top5', 100)} %, fps {pm('fps', 1)}")

@@ -260,10 +260,17 @@ def _decode_both(
 
 
 def _score_item(
-    it: dict[str, Any], i: int, gts: np.ndarray, dec: dict[str, Any], height: float, keep_predictions: int
+    it: dict[str, Any],
+    i: int,
+    gts: np.ndarray,
+    dec: dict[str, Any],
+    height: float,
+    keep_predictions: int,
+    top_k: int = 0,
 ) -> dict[str, Any]:
     """The row of batch item ``i``: top-1 / top-5 and prediction counts with and without the
-    filter, the best score, and (``keep_predictions``) the best grasps in store pixels."""
+    filter, the best score, (``keep_predictions``) the best grasps in store pixels rounded, and
+    (``top_k``) the best ``top_k`` grasps with their scores, exactly as scored."""
     inv = invert_affine(it["matrix"].numpy())
     row: dict[str, Any] = {"key": it["key"], "grasps": int(len(gts))}
     for name, d in dec.items():
@@ -274,6 +281,11 @@ def _score_item(
         suffix = "" if name == "filter" else "_no_filter"
         row[f"top1{suffix}"], row[f"top5{suffix}"] = t1, t5
         row[f"predictions{suffix}"] = int(valid.sum())
+        if top_k:
+            # (cx, cy, w, h, theta) in store pixels (CONVENTIONS.md), h the evaluation height as
+            # the decoder set it; float32 values written exactly, so the metric on them is the row's
+            row[f"top_grasps{suffix}"] = [[float(v) for v in g] for g in pred[:top_k]]
+            row[f"top_scores{suffix}"] = [float(v) for v in d.scores[i].cpu().numpy()[valid][:top_k]]
         if name == "filter":
             row["score"] = float(d.scores[i, 0]) if valid.any() else None
             if keep_predictions:
@@ -294,6 +306,7 @@ def evaluate_model(
     amp_dtype: torch.dtype | None = None,
     progress: Callable[[int, int], None] | None = None,
     keep_predictions: int = 0,
+    top_k: int = 0,
 ) -> dict[str, Any]:
     """Top-1 / any-of-top-5 accuracy of ``model`` over ``dataset`` (a non-augmented
     :class:`gknet.data.GraspDataset`), with and without the orientation filter.
@@ -303,6 +316,10 @@ def evaluate_model(
             ``orientation_filter`` is ignored, both settings are scored.
         height: the evaluation height in store pixels (``mean_height`` of the train split).
         keep_predictions: also return the best ``keep_predictions`` grasps (store pixels) per sample.
+        top_k: also return, per sample, the best ``top_k`` grasps with the filter and without it
+            (``top_grasps`` (k, 5) in CONVENTIONS.md's format, store pixels, ``h`` the evaluation
+            height; ``top_scores`` (k,); ``..._no_filter``), best first
+            (``schemas/eval-row.schema.json``).
 
     Returns:
         ``{"samples", "selected", "unusable", "top1_accuracy", "top5_accuracy", "top1_accuracy_no_filter",
@@ -332,7 +349,7 @@ def evaluate_model(
                 if len(gts) == 0:  # nothing to be right about: left out, as the oracle's ceiling does
                     unusable.append({"key": str(it["key"]), "reason": NO_GRASPS})
                     continue
-                rows.append(_score_item(it, i, gts, dec, height, keep_predictions))
+                rows.append(_score_item(it, i, gts, dec, height, keep_predictions, top_k))
             if progress:
                 progress(len(rows) + len(unusable), n)
     finally:

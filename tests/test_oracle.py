@@ -74,11 +74,15 @@ def test_splits_are_object_wise_and_stable() -> None:
 def test_gknet_eval_oracle_cli(tmp_path: Path) -> None:
     write_jacquard(tmp_path / "src", 3, 2, size=256, seed=41)
     ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(tmp_path / "j.h5")))
-    r = CliRunner().invoke(cli, ["eval", "--oracle", "--store", str(tmp_path / "j.h5"), "--json"])
+    jl = tmp_path / "rows.jsonl"
+    r = CliRunner().invoke(
+        cli, ["eval", "--oracle", "--store", str(tmp_path / "j.h5"), "--per-sample", str(jl), "--json"]
+    )
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
-    assert rep["samples"] == 6 and len(rep["per_sample"]) == 6
-    assert rep["top1_accuracy"] == sum(x["top1"] for x in rep["per_sample"]) / 6
+    rows = [json.loads(x) for x in jl.read_text().splitlines()]
+    assert rep["samples"] == 6 and len(rows) == 6 and "per_sample" not in rep  # --json: the summary
+    assert rep["top1_accuracy"] == sum(x["top1"] for x in rows) / 6
     r = CliRunner().invoke(cli, ["eval", "--store", str(tmp_path / "j.h5")])
     assert r.exit_code == 2 and "--oracle" in r.stderr
     r = CliRunner().invoke(cli, ["eval", "--oracle", "--store", str(tmp_path / "j.h5"), "--radius", "bogus"])

@@ -28,13 +28,16 @@ def _store_with_empty_images(tmp_path: Path) -> tuple[Path, list[str], int]:
 def test_images_without_grasps_are_left_out_of_the_ceiling_with_the_reason(tmp_path: Path) -> None:
     store, empty, total = _store_with_empty_images(tmp_path)
     assert len(empty) == 2 and total == 6
-    r = CliRunner().invoke(cli, ["eval", "--oracle", "--store", str(store), "--json"])
+    jl = tmp_path / "rows.jsonl"
+    r = CliRunner().invoke(
+        cli, ["eval", "--oracle", "--store", str(store), "--per-sample", str(jl), "--json"]
+    )
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
     assert rep["selected"] == 6 and rep["samples"] == 4
     assert sorted(u["key"] for u in rep["unusable"]) == empty
     assert {u["reason"] for u in rep["unusable"]} == {NO_GRASPS} == {"no ground-truth grasps"}
-    rows = rep["per_sample"]
+    rows = [json.loads(x) for x in jl.read_text().splitlines()]
     assert {x["key"] for x in rows}.isdisjoint(empty) and len(rows) == 4
     # the accuracy is over the 4 images with grasps, and none of the empty ones is a failure
     assert rep["top1_accuracy"] == sum(x["top1"] for x in rows) / 4

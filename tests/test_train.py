@@ -208,8 +208,9 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(
     monkeypatch.setattr(losses, "gknet_loss", flaky)
     with pytest.raises(
         TrainingError, match=r"non-finite loss at epoch 1, step 4 .*holds the last good state \(step 3\)"
-    ):
+    ) as caught:
         train(tiny(store, tmp_path / "n", save_every=1), say=quiet, progress=False)
+    assert caught.value.kind == "non_finite"  # what the CLI decides its exit 4 on
     ck = load_checkpoint(tmp_path / "n" / "last.pt")
     assert ck["step"] == 3 and all(
         torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point()
@@ -272,7 +273,14 @@ def test_eval_cli_reports_both_columns_speed_and_jsonl(store: Path, trained: Pat
     rep = json.loads(res.stdout)
     assert rep["samples"] == 10 and rep["split"] == "all"
     lines = [json.loads(x) for x in jl.read_text().splitlines()]
-    assert len(lines) == 10 and {x["key"] for x in lines} == {r["key"] for r in rep["per_sample"]}
+    assert "per_sample" not in rep  # --json prints the summary; the rows are the --per-sample file's
+    from gkdata.store import open_store
+
+    s = open_store(store)  # the rows are every sample's, in store order
+    try:
+        assert len(lines) == 10 and [x["key"] for x in lines] == list(s.keys)
+    finally:
+        s.close()
     assert rep["top1_accuracy"] == pytest.approx(sum(x["top1"] for x in lines) / 10)
     assert rep["top1_accuracy_no_filter"] == pytest.approx(sum(x["top1_no_filter"] for x in lines) / 10)
     assert all(x["top5"] or not x["top1"] for x in lines)  # top-1 correct implies top-5 correct
@@ -445,6 +453,7 @@ def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
     parts = {p: fold_keys(cfg, p) for p in ("train", "val", "test")}
     s = train(cfg, say=quiet, progress=False, stop_after_steps=1)
     assert s["train_samples"] == len(parts["train"]) and s["val_samples"] == len(parts["val"])
+    jl = tmp_path / "kf.jsonl"
     res = CliRunner().invoke(
         cli,
         [
@@ -457,13 +466,16 @@ def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
             "test",
             "--speed-runs",
             "0",
+            "--per-sample",
+            str(jl),
             "--json",
         ],
     )
     assert res.exit_code == 0, res.output
     rep = json.loads(res.stdout)
     assert rep["split"].startswith("test (fold 1 of 3, object-wise)")
-    assert sorted(r["key"] for r in rep["per_sample"]) == sorted(parts["test"])
+    rows = [json.loads(x) for x in jl.read_text().splitlines()]
+    assert sorted(r["key"] for r in rows) == sorted(parts["test"])
 
 
 def test_amp_bf16_on_cpu_trains_with_finite_losses(store: Path, tmp_path: Path) -> None:

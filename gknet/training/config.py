@@ -23,6 +23,8 @@ __all__ = [
     "check_schedule",
     "load_config",
     "fold_keys",
+    "split_file_settings",
+    "split_line",
 ]
 
 
@@ -34,7 +36,14 @@ OVERRIDE_SOURCES = ("command line", "config file")
 
 
 class TrainingError(Exception):
-    """Training cannot go on (NaN loss, incompatible resume, unusable store or output folder)."""
+    """Training cannot go on (NaN loss, incompatible resume, unusable store or output folder).
+
+    ``kind`` says which, for a caller that decides on it: ``"non_finite"`` (the loss became NaN or
+    inf; the last good state is kept), else ``"stopped"``."""
+
+    def __init__(self, message: str, *, kind: str = "stopped") -> None:
+        super().__init__(message)
+        self.kind = kind
 
 
 #: Per preset, the defaults of the settings left unset (None). Schedules: the paper, "Deep Network
@@ -68,6 +77,9 @@ class TrainConfig:
     (:class:`gknet.data.ColorOptions`), ``color_aug_depth``: applied to the depth channel too, as
     the release does. ``recipe``: the recipe the settings started from (:mod:`gknet.training.recipes`),
     ``overrides``: setting -> ``"command line"`` / ``"config file"`` for each that replaced the recipe's.
+    ``split_file``: a split given in a file (:func:`gkdata.splits.read_split_file`'s record: path,
+    sha256, form and lists); its parts replace ``train_split`` / ``val_split`` (and, for a fold
+    file, the hashed folds: ``folds`` is its fold count, ``fold`` the one held out).
     """
 
     store: str = ""
@@ -110,6 +122,7 @@ class TrainConfig:
     fold_mode: str = "image"
     recipe: str | None = None
     overrides: dict[str, str] = field(default_factory=dict)
+    split_file: dict[str, Any] | None = None
 
     def resolved(self, source: str) -> TrainConfig:
         """A copy with the preset and its defaults filled in from the store's ``source``."""
@@ -206,6 +219,8 @@ class TrainConfig:
 
             if self.init_layout not in LAYOUTS:
                 raise ValueError(f"unknown init_layout {self.init_layout!r}; known: {', '.join(LAYOUTS)}")
+        if self.split_file is not None:
+            _check_split_record(self.split_file, self.folds, self.fold)
         bad = {k: v for k, v in self.overrides.items() if v not in OVERRIDE_SOURCES}
         if bad:
             raise ValueError(
@@ -226,6 +241,7 @@ _FIELD_TYPES: dict[str, tuple[type, ...]] = {
     "list[float]": (list,),
     "list[int] | None": (list, type(None)),
     "dict[str, str]": (dict,),
+    "dict[str, Any] | None": (dict, type(None)),
 }
 
 
@@ -252,20 +268,142 @@ def _check_types(data: dict[str, Any], where: str) -> None:
             )
 
 
-def fold_keys(cfg: TrainConfig | dict[str, Any], part: str) -> list[str]:
-    """The keys of ``part`` (train / val / test) of the k-fold split a config asks for
-    (:func:`gkdata.splits.kfold_split`; Cornell's image-wise or object-wise protocol)."""
-    from gkdata.splits import kfold_keys
+def _check_split_record(rec: Any, folds: int, fold: int) -> None:
+    """The shape of a ``split_file`` record (a config file may carry one from an earlier run)."""
+    from gkdata.splits import SPLIT_FILE_FORMS
+
+    lists = (
+        [rec.get(p) for p in ("train", "val", "test")] + list(rec.get("folds") or [])
+        if isinstance(rec, dict)
+        else [0]
+    )
+    ok = (
+        isinstance(rec, dict)
+        and rec.get("form") in SPLIT_FILE_FORMS
+        and isinstance(rec.get("path"), str)
+        and isinstance(rec.get("sha256"), str)
+        and all(x is None or (isinstance(x, list) and all(isinstance(k, str) for k in x)) for x in lists)
+        and (rec.get("form") != "folds" or isinstance(rec.get("folds"), list))
+    )
+    if not ok:
+        raise ValueError(
+            "split_file must be a split file's record (path, sha256, form, train / val / test or folds); "
+            "give the file with --split-file"
+        )
+    n = len(rec["folds"]) if rec["form"] == "folds" else 0
+    if folds != n or (n and not 0 <= fold < n):
+        raise ValueError(
+            f"split file {rec['path']}: "
+            + (
+                f"holds {n} folds, so folds must be {n} and fold 0 .. {n - 1} (got {folds}, {fold})"
+                if n
+                else f"gives train / val / test parts, not folds; --folds must not be given (got {folds})"
+            )
+        )
+
+
+def _keys_and_objects(store: str) -> list[tuple[str, str | None]]:
     from gkdata.store import open_store
 
-    c = asdict(cfg) if isinstance(cfg, TrainConfig) else cfg
-    s = open_store(c["store"])
+    s = open_store(store)
     try:
         objs = [(k, s.object_id(k)) for k in s.keys]
     finally:
         s.close()
-    objs = [(k, None if o is None else str(o)) for k, o in objs]
+    return [(k, None if o is None else str(o)) for k, o in objs]
+
+
+def _split_file_parts(c: dict[str, Any], objs: list[tuple[str, str | None]]) -> dict[str, list[str]]:
+    from gkdata.splits import split_file_parts
+
+    rec = c["split_file"]
+    return split_file_parts(
+        rec,
+        objs,
+        fold=int(c["fold"]) if rec["form"] == "folds" else None,
+        object_wise=c["fold_mode"] == "object",
+    )
+
+
+def fold_keys(cfg: TrainConfig | dict[str, Any], part: str) -> list[str]:
+    """The keys of ``part`` (train / val / test) of the split a config asks for: its split file's
+    (:func:`gkdata.splits.split_file_parts`), else its k-fold split's
+    (:func:`gkdata.splits.kfold_split`; Cornell's image-wise or object-wise protocol)."""
+    from gkdata.splits import kfold_keys
+
+    c = asdict(cfg) if isinstance(cfg, TrainConfig) else cfg
+    objs = _keys_and_objects(c["store"])
+    if c.get("split_file"):
+        return _split_file_parts(c, objs)[part]
     return kfold_keys(objs, int(c["folds"]), int(c["fold"]), object_wise=c["fold_mode"] == "object")[part]
+
+
+def split_file_settings(path: str, store: str, given: dict[str, Any]) -> dict[str, Any]:
+    """The settings a ``--split-file`` sets on ``store``: ``split_file`` (the checked record), and
+    ``folds`` / ``fold`` (a fold file), ``image_wise_split`` and ``fold_mode`` as the file's parts
+    are (:func:`gkdata.splits.split_kind`: object-wise only when they are). ``given``: the other
+    settings (``folds``, ``fold``, ``fold_mode``, ``image_wise_split`` as asked).
+
+    Raises:
+        SplitFileError (a ValueError): the file cannot be used on the store, or does not fit the
+            folds / mode asked.
+    """
+    from gkdata.splits import SplitFileError, read_split_file, split_file_parts, split_kind
+
+    objs = _keys_and_objects(store)
+    rec = read_split_file(path, [k for k, _ in objs], store)
+    objects = dict(objs)
+    out: dict[str, Any] = {"split_file": rec}
+    if rec["form"] == "folds":
+        n = len(rec["folds"])
+        if given.get("folds") not in (None, 0, n):
+            raise SplitFileError(f"{path}: holds {n} folds, --folds {given['folds']} asked", kind="form")
+        fold = int(given.get("fold") or 0)
+        if not 0 <= fold < n:
+            raise SplitFileError(
+                f"{path}: holds {n} folds; --fold must be 0 .. {n - 1}, got {fold}", kind="form"
+            )
+        out.update(folds=n, fold=fold)
+        kind = split_kind(rec["folds"], objects)
+        want = given.get("fold_mode")
+    else:
+        if given.get("folds"):
+            raise SplitFileError(
+                f"{path}: gives train / val / test parts, not folds; leave --folds out", kind="form"
+            )
+        out.update(folds=0, fold=0)
+        p = split_file_parts(rec, objs)
+        if not p["train"]:
+            raise SplitFileError(f"{path}: leaves no key to train on", kind="empty")
+        kind = split_kind([p["train"], p["val"], p["test"]], objects)
+        want = (
+            None
+            if given.get("image_wise_split") is None
+            else ("image" if given["image_wise_split"] else "object")
+        )
+    if want == "object" and kind == "image":
+        raise SplitFileError(
+            f"{path}: its parts are not object-wise (an object in two parts, a key without an object id, or "
+            "one image per object); leave the object mode out",
+            kind="form",
+        )
+    out.update(image_wise_split=kind == "image", fold_mode=kind)
+    return out
+
+
+def split_line(cfg: TrainConfig | dict[str, Any]) -> str | None:
+    """``split: FILE (train 80 / val 9 / test 10)`` for a config with a split file (image- or
+    object-wise as the parts are), else None."""
+    from gkdata.splits import describe_split
+
+    c = asdict(cfg) if isinstance(cfg, TrainConfig) else cfg
+    rec = c.get("split_file")
+    if not rec:
+        return None
+    parts = _split_file_parts(c, _keys_and_objects(c["store"]))
+    fold = int(c["fold"]) if rec["form"] == "folds" else None
+    kind = "image-wise" if c.get("image_wise_split") else "object-wise"
+    return f"{describe_split(rec, parts, fold)}, {kind}"
 
 
 def check_schedule(cfg: TrainConfig, source: str) -> None:

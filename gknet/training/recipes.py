@@ -18,7 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .config import CONFIG_CAP, TrainConfig, _check_types, check_schedule, load_config
+from .config import CONFIG_CAP, TrainConfig, _check_types, check_schedule, load_config, split_file_settings
 
 __all__ = [
     "Recipe",
@@ -182,14 +182,25 @@ def build_config(
     recipe: str | None = None,
     config_path: str | None = None,
     command_line: dict[str, Any] | None = None,
+    split_file: str | None = None,
 ) -> TrainConfig:
     """The checked :class:`TrainConfig` of a ``gknet train`` (or ``gknet cv``) call: the defaults,
     then ``recipe``, then the ``config_path`` file, then ``command_line`` (its None values are
-    options not given), on ``store``. Raises ValueError (RecipeError for the recipe) naming the
-    file, the setting and the value that cannot be used."""
+    options not given), on ``store``; ``split_file``: the split given in that file
+    (:func:`gknet.training.config.split_file_settings`, checked against the store). Raises
+    ValueError (RecipeError for the recipe, SplitFileError for the split file) naming the file,
+    the setting and the value that cannot be used."""
     file_settings = load_config(config_path) if config_path else {}
     settings = compose_settings(recipe=recipe, config_file=file_settings, command_line=command_line)
     settings["store"] = store
+    if split_file is not None:
+        settings.update(split_file_settings(split_file, store, settings))
+    elif settings.get("split_file"):  # a config file of an earlier run: its record, checked on this store
+        from gkdata.splits import check_split_record
+
+        keys = _store_keys_or_none(store)
+        if keys is not None:
+            check_split_record(settings["split_file"], keys, store)
     known = {f.name for f in fields(TrainConfig)}
     try:
         cfg = TrainConfig(**{k: v for k, v in settings.items() if k in known})
@@ -202,6 +213,20 @@ def build_config(
         if "lr_steps" in file_settings or (command_line or {}).get("lr_steps") is not None:
             check_schedule(cfg, source)
     return cfg
+
+
+def _store_keys_or_none(store: str) -> list[str] | None:
+    """The store's keys, or None when it cannot be opened (train says why)."""
+    from gkdata.store import StoreError, open_store
+
+    try:
+        s = open_store(store)
+    except (StoreError, OSError, ValueError):
+        return None
+    try:
+        return list(s.keys)
+    finally:
+        s.close()
 
 
 def _source_or_none(store: str) -> str | None:

@@ -183,7 +183,8 @@ class _Run:
             bad = ", ".join(f"{k} {v:.4g}" for k, v in parts.items())
             raise TrainingError(
                 f"non-finite loss at epoch {self.epoch + 1}, step {self.step + 1} ({bad}); stopped. "
-                f"{self.last_path} holds the last good state (step {self.step}); lower --lr or check the data"
+                f"{self.last_path} holds the last good state (step {self.step}); lower --lr or check the data",
+                kind="non_finite",
             )
         self.opt.zero_grad(set_to_none=True)
         if self.scaler is not None:
@@ -389,6 +390,10 @@ def train(
         atomic_write(run.out / "config.json", dumps(asdict(cfg), indent=1))
     loader = _loader(data.train, cfg, d)
     run.open_logs(resumed=ck is not None)
+    if d.main and cfg.split_file:
+        from .config import split_line
+
+        say(split_line(cfg) or "")
     try:
         with _progress_bar(progress and d.main) as bar:
             while run.epoch < cfg.epochs and not run.stopped:

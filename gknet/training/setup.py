@@ -189,7 +189,7 @@ class _Data:
 
 
 def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
-    """The train and val datasets (k-fold keys or named splits), the whitening (the checkpoint's
+    """The train and val datasets (a split file's keys, k-fold keys or named splits), the whitening (the checkpoint's
     on resume, else the training images') and the mean grasp height used at validation."""
     from gkdata.store import open_store
     from gknet.data import AugmentOptions, ColorOptions, GraspDataset, Normalization, compute_normalization
@@ -213,7 +213,7 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
     train_split = None if cfg.train_split == "all" else cfg.train_split
     val_split = None if cfg.val_split == "all" else cfg.val_split
     train_keys = val_keys = None
-    if cfg.folds:
+    if cfg.folds or cfg.split_file:  # the k-fold split's, or the split file's, keys exactly
         train_keys, val_keys = fold_keys(cfg, "train"), fold_keys(cfg, "val")
         train_split = val_split = None
     probe = GraspDataset(cfg.store, train_keys, split=train_split, **common)
