@@ -26,7 +26,7 @@ candidates (GKNet's top-100 in the paper's Algorithm "Bin Picking Experiment").
 
 ``--detector gknet`` (or ``both``: the same scenes, both tables) takes the candidates and their
 network scores from a REAL trained GKNet instead: ``--checkpoint`` or, by default, one trained here
-(gkdata.synth Jacquard format, 600 single-object images at 256 px -> ingest -> AJD -> gknet.train,
+(gkdata.synth Jacquard format, 600 single-object images at 256 px -> ingest -> AJD -> gknet.training,
 dla34-tiny, input 128, 14 epochs; a few minutes on a CPU). The scenes then get an RGB image
 consistent with the depth (render_rgb: gkdata.synth's shading -- its grey Jacquard floor, one colour
 per object lit by the height map's slope, soft shadows -- composited in the depth's z-order). The
@@ -75,10 +75,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gkdata.geometry import normalize_angle  # noqa: E402
 from gkdata.synth import OBJECT_KINDS, jacquard_depth  # noqa: E402
-from gkdata.synth.grasps import _sample_grasps  # noqa: E402
-from gkdata.synth.scenes import _floor_view  # noqa: E402
-from gkdata.synth.shapes import _draw_shape  # noqa: E402
-from gknet.pick.scoring import GripperModel, fit_support_plane, gripper_regions, score_grasps  # noqa: E402
+from gkdata.synth.grasps import sample_grasps  # noqa: E402
+from gkdata.synth.scenes import floor_view  # noqa: E402
+from gkdata.synth.shapes import draw_shape  # noqa: E402
+from gknet.pick.scoring import GripperModel, gripper_regions, score_grasps  # noqa: E402
+from gknet.pick.support import fit_support_plane  # noqa: E402
 
 SIZE = 320
 FINGER_W, FINGER_D, MAX_OPEN = 6.0, 12.0, 80.0
@@ -104,7 +105,7 @@ def make_bin_scene(n_objects: int, rng: np.random.Generator) -> dict[str, Any]:
         kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         scale = SIZE * rng.uniform(0.07, 0.11)
         tile = int(math.ceil(3.4 * scale))
-        mask_t, height_t = _draw_shape(kind, tile, tile, rng, scale)
+        mask_t, height_t = draw_shape(kind, tile, tile, rng, scale)
         if centres and rng.random() < 0.35:  # beside or onto an earlier object
             px, py = centres[int(rng.integers(len(centres)))]
             a, r = rng.uniform(-math.pi, math.pi), scale * rng.uniform(0.4, 1.6)
@@ -161,7 +162,7 @@ def render_rgb(sc: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
     objects rest on earlier ones, so they are on top)."""
     height, labels = sc["height"].astype(np.float32), sc["labels"]
     h, w = labels.shape
-    img = _floor_view(0, w, rng)[:h].astype(np.float32)
+    img = floor_view(0, w, rng)[:h].astype(np.float32)
     soft = cv2.GaussianBlur(height, (0, 0), 1.2)
     gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
@@ -195,7 +196,7 @@ def stand_in_candidates(
             continue
         ys, xs = np.nonzero(m)
         cents[k] = (xs.mean(), ys.mean(), m)
-        good, _ = _sample_grasps(m, rng, count=8, max_opening=MAX_OPEN, jaw=FINGER_D, clearance=3.0)
+        good, _ = sample_grasps(m, rng, count=8, max_opening=MAX_OPEN, jaw=FINGER_D, clearance=3.0)
         if len(good):
             rows.append(good)
             score.append(rng.uniform(0.45, 0.95, len(good)))
@@ -265,12 +266,12 @@ def stand_in_candidates(
 
 
 def train_checkpoint(root: Path, images: int, epochs: int, say: Any = None) -> dict[str, Any]:
-    """synth (Jacquard format, 256 px, single objects) -> ingest -> AJD -> gknet.train (dla34-tiny,
+    """synth (Jacquard format, 256 px, single objects) -> ingest -> AJD -> gknet.training (dla34-tiny,
     input 128); returns {"checkpoint": best.pt, "seconds", "val_top1", ...}."""
     from gkdata.curation import CurationParams, build_ajd
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.synth import SynthOptions, synth_dataset
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     say = say or (lambda m: print(m, file=sys.stderr))
     root.mkdir(parents=True, exist_ok=True)
@@ -521,7 +522,7 @@ def run_config(
     n_objects: int, scenes: int, seed: int, detector: Any = None, support_model: str = "inverse_depth"
 ) -> dict[str, Any]:
     """detector: None (the stand-in) or a callable (scene, rgb) -> (grasps, network scores, kinds);
-    support_model: the fitted support plane's form (gknet.pick.scoring.SUPPORT_MODELS)."""
+    support_model: the fitted support plane's form (gknet.pick.support.SUPPORT_MODELS)."""
     strategies = (
         "network top-1",
         "s_g top-1 (paper)",
@@ -737,7 +738,7 @@ def main() -> None:
         "--support-model",
         choices=("inverse_depth", "depth"),
         default="inverse_depth",
-        help="form of the fitted support plane (gknet.pick.scoring.fit_support_plane; default inverse_depth, exact for "
+        help="form of the fitted support plane (gknet.pick.support.fit_support_plane; default inverse_depth, exact for "
         "these tables; depth: the first-order form)",
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of Markdown")

@@ -33,7 +33,7 @@ from gkdata.sysinfo import cpu_name  # noqa: E402
 from gknet.checkpoint import save_checkpoint  # noqa: E402
 from gknet.deploy import DeployedGKNet, export_model, load_deployed  # noqa: E402
 from gknet.models import build_model  # noqa: E402
-from gknet.predict import _params, load_model  # noqa: E402
+from gknet.predict import decode_params, load_model  # noqa: E402
 
 CONFIGS = {"demo": ("dla34-tiny", 128), "dla34-512": ("dla34", 512)}
 
@@ -62,7 +62,7 @@ def bench(
     ck_path = folder / f"{name}.pt"
     _checkpoint(ck_path, arch, size)
     model, ck = load_model(ck_path)
-    ours = DeployedGKNet(model, _params(ck, True), ck["height"]).eval()
+    ours = DeployedGKNet(model, decode_params(ck, True), ck["height"]).eval()
     row: dict = {"config": name, "arch": arch, "input_size": size, "formats": {}}
     runners = {"in-package": ours}
     for method, suffix in (("torchscript", ".ts"), ("export", ".pt2")):

@@ -198,9 +198,9 @@ class SourceFileBatchDataset(SourceFileDataset):
     what the batch path saves."""
 
     def __getitems__(self, items: list[tuple[int, int]]) -> list[dict[str, Any]]:
-        from gknet.data.batch import _batch_buffers, _BatchExample
+        from gknet.data.batch import BatchExample, new_batch_buffers
 
-        bufs = _batch_buffers(len(items), self.transform)
+        bufs = new_batch_buffers(len(items), self.transform)
         out = []
         for j, (epoch, i) in enumerate(items):
             rgb, depth, g = self.read(self.items[i])
@@ -214,7 +214,7 @@ class SourceFileBatchDataset(SourceFileDataset):
             )
             ex["key"] = Path(self.items[i]).name
             ex["index"] = i
-            out.append(_BatchExample(ex, bufs, j))
+            out.append(BatchExample(ex, bufs, j))
         return out
 
 
@@ -263,9 +263,9 @@ def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float
     the input and heatmaps written into their slots)."""
     from gkdata.geometry import affine_grasps
     from gkdata.render import pad_targets, render_targets
-    from gknet.data.batch import _batch_buffers, _BatchExample
-    from gknet.data.rgd import _rgd_scratch
-    from gknet.data.warp import _warp
+    from gknet.data.batch import BatchExample, new_batch_buffers
+    from gknet.data.rgd import rgd_into_scratch
+    from gknet.data.warp import warp_image
 
     tf = ds.transform
     sc = tf._scratch
@@ -290,15 +290,15 @@ def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float
         j = c % batch
         if j == 0:
             t0 = time.perf_counter()
-            bufs = _batch_buffers(min(batch, count - c), tf)
+            bufs = new_batch_buffers(min(batch, count - c), tf)
             t["batch tensors (allocate, zero heatmaps)"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         rgb, depth, g = _read_arrays(store, ds.keys[i], "depth", writeable=False)
         t1 = time.perf_counter()
-        rgd = _rgd_scratch(rgb, depth, tf.depth, sc)
+        rgd = rgd_into_scratch(rgb, depth, tf.depth, sc)
         t2 = time.perf_counter()
         m = tf.matrix((rgb.shape[1], rgb.shape[0]), sample_rng(0, 0, i))
-        img = _warp(rgd, m, (tf.input_size, tf.input_size), (0, 0, tf.depth.fill), tf.antialias, sc)
+        img = warp_image(rgd, m, (tf.input_size, tf.input_size), (0, 0, tf.depth.fill), tf.antialias, sc)
         t3 = time.perf_counter()
         heat = tuple(bufs[k][j].numpy() for k in ("lm", "rm", "ct"))
         targets = pad_targets(
@@ -313,7 +313,7 @@ def stage_breakdown(ds: GraspDataset, count: int, batch: int) -> dict[str, float
             "input": bufs["input"][j],
             **{k: (bufs[k][j] if k in bufs else torch.from_numpy(v)) for k, v in targets.items()},
         }
-        examples.append(_BatchExample(ex, bufs, j))
+        examples.append(BatchExample(ex, bufs, j))
         if len(examples) == len(bufs["input"]):
             t6 = time.perf_counter()
             collate(examples)

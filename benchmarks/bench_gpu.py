@@ -182,7 +182,7 @@ def train_row(device: torch.device, images: int, size: int, batch: int) -> dict:
     from gkdata.curation import CurationParams, build_ajd
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.synth import SynthOptions, synth_dataset
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     with tempfile.TemporaryDirectory() as d:
         synth_dataset(SynthOptions("jacquard", images, f"{d}/src", seed=1, size=1024))

@@ -27,7 +27,7 @@ from bench_ingest import replicate_jacquard, samples_root  # noqa: E402
 
 from gkdata.ingest import IngestOptions, ingest  # noqa: E402
 from gkdata.store import deflate, open_store  # noqa: E402
-from gkdata.store.direct import _read_array  # noqa: E402
+from gkdata.store.direct import read_array  # noqa: E402
 
 ARRAYS = ("rgb", "depth", "stereo_depth", "mask")
 
@@ -102,7 +102,7 @@ def main() -> None:
                         h = h5py.File(columnar, "r")
                     if label == "groups":
                         g = store.h5["samples"][store.keys[i]]
-                        [_read_array(g[a]) for a in ARRAYS]
+                        [read_array(g[a]) for a in ARRAYS]
                         g["grasps"][()]
                     else:
                         read_columnar(h, i)

@@ -45,7 +45,7 @@ from gkdata.synth import SynthOptions, synth_dataset  # noqa: E402
 def train_like_demo(store: Path, out: Path, *, seed: int, epochs: int) -> Path:
     """A checkpoint trained on ``store`` with the demo's recipe (gknet.demo.DemoOptions)."""
     from gknet.demo import DemoOptions
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     d = DemoOptions()
     cfg = TrainConfig(

@@ -3,11 +3,11 @@ estimated wall time of each full recipe on this machine (issue 18, point 6).
 
 The step is the trainer's own (:meth:`gknet.training.run._Run.train_step`: forward, the paper's loss
 as :func:`gknet.losses.gknet_loss` computes it, backward, Adam step), on the run state the trainer
-builds (:func:`gknet.training.setup._build_model`, ``_Run``'s Adam and schedule), from the settings of
+builds (:func:`gknet.training.setup.build_run_model`, ``_Run``'s Adam and schedule), from the settings of
 the recipes (``gknet/recipes/paper-cornell.json``, ``paper-ajd.json`` read through
 :func:`gknet.training.recipes.compose_settings`: input size, classes, max grasps, augmentation, batch),
 with only the store, the architecture and, for a quick run, the batch replaced. The batches are the
-training feed's (:func:`gknet.training.setup._datasets` and ``_loader``: augmentation, colour
+training feed's (:func:`gknet.training.setup.build_datasets` and ``make_loader``: augmentation, colour
 augmentation, targets, ``collate``) on a tiny synthetic store (``gkdata.synth`` -> ``gkdata.ingest``;
 for the AJD recipe also ``gkdata.curation.build_ajd`` at its 512 px), so every tensor has the shape
 and the grasp count of a real run. One warm-up step, then ``--steps`` timed steps (median and
@@ -120,7 +120,7 @@ def recipe_config(recipe: str, store: str, out: str, arch: str, batch: int | Non
     in-process feed and (when given) the batch replaced; resolved against the store."""
     from gknet.training.config import TrainConfig
     from gknet.training.recipes import compose_settings
-    from gknet.training.setup import _store_source
+    from gknet.training.setup import store_source_of
 
     settings = compose_settings(
         recipe=recipe,
@@ -137,16 +137,16 @@ def recipe_config(recipe: str, store: str, out: str, arch: str, batch: int | Non
     )
     cfg = TrainConfig(**settings)
     cfg.check()
-    return cfg.resolved(_store_source(store))
+    return cfg.resolved(store_source_of(store))
 
 
 def feed_batches(cfg: Any, n: int) -> tuple[Any, list[dict[str, Any]], list[float]]:
     """The run's datasets and ``n`` batches from its train loader (cycled over epochs), with the
     seconds each batch took to make."""
-    from gknet.training.setup import _datasets, _Dist, _loader
+    from gknet.training.setup import DistContext, build_datasets, make_loader
 
-    data = _datasets(cfg, None)
-    loader = _loader(data.train, cfg, _Dist())
+    data = build_datasets(cfg, None)
+    loader = make_loader(data.train, cfg, DistContext())
     batches: list[dict[str, Any]] = []
     secs: list[float] = []
     epoch = 0
@@ -288,10 +288,10 @@ def measure_step(
     that step's outputs and targets."""
     from gknet.models import count_parameters
     from gknet.training.run import TARGET_KEYS, _Run
-    from gknet.training.setup import _build_model, _Dist
+    from gknet.training.setup import DistContext, build_run_model
 
-    model, _ = _build_model(cfg, device, False, None)
-    run = _Run(cfg, data, model, device, _Dist(), None, say=lambda m: None)
+    model, _ = build_run_model(cfg, device, False, None)
+    run = _Run(cfg, data, model, device, DistContext(), None, say=lambda m: None)
     if amp_dtype is not None:
         run.amp_dtype = None if amp_dtype == torch.float32 else amp_dtype
         run.scaler = None

@@ -2,7 +2,7 @@
 top-1 on held-out objects within 15 minutes?
 
 synth (Jacquard format, ``--images`` images at ``--size`` px) -> ingest -> build-ajd (rules only;
-pending images excluded) -> ``gknet.train`` with a small configuration, validating every epoch on
+pending images excluded) -> ``gknet.training`` with a small configuration, validating every epoch on
 the val objects -> the best-on-val checkpoint evaluated once on the test objects (never used for
 selection). Prints the learning curve (elapsed time, loss, val top-1) and the final test numbers
 as Markdown; ``--json`` for the raw numbers.
@@ -47,8 +47,8 @@ def main() -> None:
     from gkdata.synth import SynthOptions, synth_dataset
     from gknet.data import GraspDataset, Normalization
     from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model
-    from gknet.train import TrainConfig, train
+    from gknet.predict import decode_params, load_model
+    from gknet.training import TrainConfig, train
 
     tmp = tempfile.TemporaryDirectory()
     root = Path(args.out or tmp.name)
@@ -103,7 +103,7 @@ def main() -> None:
         num_classes=36,
         norm=Normalization.from_dict(ck["normalization"]),
     )
-    ev = evaluate_model(model, test, params=_params(ck, True), height=float(ck["height"]))
+    ev = evaluate_model(model, test, params=decode_params(ck, True), height=float(ck["height"]))
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {__import__('torch').__version__}"
     res = {
         "machine": machine,

@@ -1,10 +1,7 @@
 """``gkdata build-ajd`` and ``gkdata review``: curation of Jacquard into the AJD (gkdata.curation).
 
 The commands are click command objects, registered on the ``gkdata`` group by
-``cli.add_command`` for each of :data:`COMMANDS`. Until then (and for tests that run a real
-process) :func:`main` runs them as a group of their own::
-
-    python -c "from gkcli.curate_cli import main; main()" review STORE --viewer save --rrd r.rrd
+``cli.add_command`` for each of :data:`COMMANDS`.
 
 Exit codes as ``gkdata``: 0 success; 1 data failed a check (``review --apply`` with bad lines, or
 rows left out because another reviewer held their image); 2 usage error; 3 an input or output
@@ -23,7 +20,7 @@ from .common import guard_folder, guard_outputs, with_progress
 
 EXIT_OK, EXIT_CHECK, EXIT_USAGE, EXIT_IO = 0, 1, 2, 3
 
-__all__ = ["build_ajd", "review", "COMMANDS", "main"]
+__all__ = ["build_ajd", "review", "COMMANDS"]
 
 
 def _fail(message: str, code: int) -> NoReturn:
@@ -561,21 +558,3 @@ def _review_session(store: str, queue: list[Any], name: str, **viewer: Any) -> N
 
 
 COMMANDS = [build_ajd, review]
-
-
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
-def _group() -> None:
-    """Curation commands of gkdata (build-ajd, review), runnable on their own."""
-
-
-for _c in COMMANDS:
-    _group.add_command(_c)
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Run ``build-ajd`` / ``review`` as a group of their own (``gkdata`` registers them itself)."""
-    _group(args=argv, prog_name="gkdata")
-
-
-if __name__ == "__main__":
-    main()

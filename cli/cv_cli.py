@@ -124,7 +124,7 @@ def cv_cmd(
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
     from gknet.cv import CVError, format_cv, run_cv
-    from gknet.train import TrainingError, load_config
+    from gknet.training import TrainingError, load_config
 
     try:
         settings = load_config(config_path) if config_path else {}

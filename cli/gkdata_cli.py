@@ -17,7 +17,6 @@ from .check_cli import COMMANDS as _CHECK
 from .curate_cli import COMMANDS as _CURATE
 from .export_cli import export_dataset
 from .ingest_cli import COMMANDS as _INGEST
-from .ingest_cli import PROBLEMS_SHOWN  # noqa: F401  (re-exported: the ingest table's row count)
 from .synth_cli import COMMANDS as _SYNTH
 from .view_cli import COMMANDS as _VIEW
 

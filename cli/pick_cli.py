@@ -2,10 +2,9 @@
 
 Parses the options, calls :func:`gknet.pick.choose.choose_grasp`, writes the recording
 (:func:`gknet.pick.recording.save_pick_recording`) and prints. The command is a click command object,
-registered on the ``gknet`` group by ``cli.add_command`` for each of :data:`COMMANDS`. Until then it
-runs on its own::
+registered on the ``gknet`` group by ``cli.add_command`` for each of :data:`COMMANDS`::
 
-    python -m cli.pick_cli --candidates c.json --depth d.npy --json
+    gknet pick --candidates c.json --depth d.npy --json
 
 Exit codes as ``gknet``: 0 success (also when no candidate is valid: ``chosen`` is then null);
 2 usage error (options, the --gripper file, an output over an input); 3 an input could not be used
@@ -27,7 +26,7 @@ from .common import dumps as _dumps
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
 
-__all__ = ["pick", "COMMANDS", "main"]
+__all__ = ["pick", "COMMANDS"]
 
 
 _fail = partial(fail, "gknet")  # _fail(message, exit_code): the one error line, then exit
@@ -343,12 +342,3 @@ def _print(doc: dict[str, Any], show_rows: int) -> None:
 
 
 COMMANDS = [pick]
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Run ``pick`` on its own (``gknet`` registers it itself)."""
-    pick(args=argv, prog_name="gknet pick")
-
-
-if __name__ == "__main__":
-    main()

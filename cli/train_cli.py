@@ -1,4 +1,4 @@
-"""``gknet train``: GKNet trained on a store (:func:`gknet.train.train`), its settings layered by
+"""``gknet train``: GKNet trained on a store (:func:`gknet.training.train`), its settings layered by
 :func:`gknet.training.recipes.build_config` (defaults, recipe, config file, command line)."""
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ _device = partial(device_or_exit, "gknet")
     "config_path",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="JSON or TOML file of settings (the names of gknet.train.TrainConfig; at most 1 MB); options given here "
+    help="JSON or TOML file of settings (the names of gknet.training.TrainConfig; at most 1 MB); options given here "
     "override it.",
 )
 @click.option(
@@ -196,7 +196,7 @@ def train_cmd(
     """
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
-    from gknet.train import TrainingError, train
+    from gknet.training import TrainingError, train
     from gknet.training.recipes import build_config, scratch_note
 
     # the other options are TrainConfig fields by name (None: not given, the recipe / config / default wins)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["DepthOptions", "depth_to_uint8", "rgd_image"]
+__all__ = ["DepthOptions", "depth_to_uint8", "rgd_image", "check_rgbd", "depth_u8"]
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ def _depth_range(d: np.ndarray, opts: DepthOptions, all_finite: bool = False) ->
     return float(low[k1]), hi
 
 
-def _depth_u8(
+def depth_u8(
     d: np.ndarray, opts: DepthOptions, out: np.ndarray | None = None, tmp: np.ndarray | None = None
 ) -> np.ndarray:
     """:func:`depth_to_uint8` of a float32 (H, W) map into ``out`` (uint8, or new), with ``tmp``
@@ -113,10 +113,11 @@ def depth_to_uint8(depth: np.ndarray, opts: DepthOptions = DepthOptions()) -> np
     d = np.asarray(depth, np.float32)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {d.shape}")
-    return _depth_u8(d, opts)
+    return depth_u8(d, opts)
 
 
-def _check_rgbd(rgb: np.ndarray, depth: np.ndarray) -> None:
+def check_rgbd(rgb: np.ndarray, depth: np.ndarray) -> None:
+    """ValueError unless ``rgb`` is (H, W, 3) uint8 and ``depth`` (H, W) of the same size."""
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
     if depth.shape != rgb.shape[:2]:
@@ -126,7 +127,7 @@ def _check_rgbd(rgb: np.ndarray, depth: np.ndarray) -> None:
 def rgd_image(rgb: np.ndarray, depth: np.ndarray, opts: DepthOptions = DepthOptions()) -> np.ndarray:
     """``(H, W, 3)`` uint8 RG-D at source resolution: R and G of ``rgb``, scaled depth as blue."""
     rgb = np.asarray(rgb)
-    _check_rgbd(rgb, depth)
+    check_rgbd(rgb, depth)
     out = rgb.copy()
     out[:, :, 2] = depth_to_uint8(depth, opts)
     return out

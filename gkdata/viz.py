@@ -77,6 +77,8 @@ __all__ = [
     "log_sample",
     "show_sample",
     "sample_info_markdown",
+    "check_port_free",
+    "rerun_executable",
 ]
 
 #: Modes of :func:`show_sample`.
@@ -396,7 +398,7 @@ def _blueprint(paths: dict[str, str]) -> Any:
     )
 
 
-def _rerun_executable() -> str:
+def rerun_executable() -> str:
     """Path of the rerun viewer binary shipped with rerun-sdk (``$RERUN_CLI_PATH`` wins)."""
     env = os.environ.get("RERUN_CLI_PATH")
     if env:
@@ -436,7 +438,7 @@ def _serve_web(
     """
 
     for port, what in ((grpc_port, "gRPC data port"), (web_port, "web viewer port")):
-        _check_port_free(int(port), what)
+        check_port_free(int(port), what)
     sink = server_sink(bind_ip=LOCALHOST, port=int(grpc_port))
     rec.set_sinks(sink, default_blueprint=blueprint)
     log_sample(rec, sample, store_name=store_name, gt=gt)
@@ -447,7 +449,7 @@ def _serve_web(
         raise RuntimeError(f"could not serve the data on {LOCALHOST}:{grpc_port}: {exc}") from exc
     uri = str(sink.uri)
     cmd = [
-        _rerun_executable(),
+        rerun_executable(),
         "--serve-web",
         "--bind",
         LOCALHOST,
@@ -488,7 +490,7 @@ def _serve_web(
         raise RuntimeError(f"the rerun web viewer on {LOCALHOST}:{web_port} {how}")
 
 
-def _check_port_free(port: int, what: str) -> None:
+def check_port_free(port: int, what: str) -> None:
     """Raise RuntimeError when nothing can listen on ``127.0.0.1:port`` (already taken, say)."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     try:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +75,16 @@ def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Pa
     return path
 
 
+def _torchscript_archive(path: Path) -> bool:
+    """Whether ``path`` is a TorchScript archive (a zip holding ``constants.pkl``), which
+    ``torch.load(weights_only=True)`` refuses: its code would have to run to load it."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(Path(n).name == "constants.pkl" for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def load_checkpoint(
     path: str | os.PathLike[str], *, map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
@@ -89,7 +100,7 @@ def load_checkpoint(
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torn file, pickle refused by weights_only, not a torch file
-        if isinstance(exc, pickle.UnpicklingError) or "weights_only" in str(exc):
+        if isinstance(exc, pickle.UnpicklingError) or _torchscript_archive(path):
             # torch's message advises weights_only=False, i.e. running the file's code: never do that
             raise CheckpointError(
                 f"{path}: not a torch weights file that loads without running code "

@@ -42,7 +42,7 @@ def evaluate_checkpoint(
     """
     from gknet.data import GraspDataset, Normalization, transform_options
     from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model, time_inference
+    from gknet.predict import decode_params, load_model, time_inference
 
     dev = resolve_device(device)
     model, ck = load_model(checkpoint, dev)
@@ -52,7 +52,7 @@ def evaluate_checkpoint(
     if rec is not None and split in ("train", "val", "test"):  # a split file's part, exactly
         keys, split_arg, split_name = _split_file_keys(rec, cfg, split)
     elif cfg.get("folds") and split in ("train", "val", "test"):  # the checkpoint's k-fold split
-        from gknet.train import fold_keys
+        from gknet.training import fold_keys
 
         keys, split_arg = fold_keys({**cfg, "store": store_path}, split), None
         split_name = f"{split} (fold {cfg['fold']} of {cfg['folds']}, {cfg['fold_mode']}-wise)"
@@ -70,7 +70,7 @@ def evaluate_checkpoint(
         **transform_options(ck.get("preprocess")),
     )
     h = float(ck["height"]) if height is None else float(height)
-    rep = evaluate_model(model, ds, params=_params(ck, True), height=h, device=dev, top_k=top_k)
+    rep = evaluate_model(model, ds, params=decode_params(ck, True), height=h, device=dev, top_k=top_k)
     rep.update(
         {
             "mode": "checkpoint",

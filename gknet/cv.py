@@ -158,7 +158,7 @@ def _fold_config(
     """The checked config of one fold; CVError for a setting that cannot be used (exit 2), with
     the bounds that need the store's preset (``num_classes``; ``lr_steps`` inside the epochs when
     the user gave them, ``user_steps``)."""
-    from gknet.train import TrainConfig
+    from gknet.training import TrainConfig
     from gknet.training.config import check_schedule
 
     known = {f.name for f in fields(TrainConfig)}
@@ -200,7 +200,7 @@ def _read_previous(path: Path, identity: dict[str, Any]) -> list[dict[str, Any]]
 
 
 def _train_fold(cfg: Any, say: Callable[[str], None], progress: bool) -> dict[str, Any]:
-    from gknet.train import train
+    from gknet.training import train
 
     resume = (Path(cfg.out) / "last.pt").exists()
     if resume:
@@ -211,7 +211,7 @@ def _train_fold(cfg: Any, say: Callable[[str], None], progress: bool) -> dict[st
 def _evaluate_fold(cfg: Any, summary: dict[str, Any], speed_runs: int) -> dict[str, Any]:
     """The fold's record: its test keys and ``best.pt``'s scores on them."""
     from gknet.checkpoint_eval import evaluate_checkpoint
-    from gknet.train import fold_keys
+    from gknet.training import fold_keys
 
     best = Path(cfg.out) / "best.pt"
     rep = evaluate_checkpoint(str(best), cfg.store, "test", device=cfg.device, speed_runs=speed_runs)

@@ -397,7 +397,7 @@ def _train_and_eval(
     with each image's best grasp)."""
     from gkdata.store import open_store
     from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model
+    from gknet.predict import decode_params, load_model
 
     image_wise = preset == "cornell"
     tr, train_objects = _demo_train(store_path, out, opts, image_wise, say, n_steps, progress)
@@ -412,7 +412,9 @@ def _train_and_eval(
         objects = {store.object_id(k) for k in ds.keys}
     finally:
         store.close()
-    ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]), keep_predictions=1)
+    ev = evaluate_model(
+        model, ds, params=decode_params(ck, True), height=float(ck["height"]), keep_predictions=1
+    )
     e = {
         "split": split,
         "samples": ev["samples"],

@@ -186,7 +186,8 @@ def _build(module: DeployedGKNet, method: str, size: int) -> tuple[Any, int]:
         try:
             return torch.export.export(module, (example,), dynamic_shapes=({0: batch},)), MAX_BATCH
         except Exception as exc:  # noqa: BLE001 - torch raises UserError (constraint violation) here
-            if "Constraints violated" not in str(exc):
+            # decided on the error's kind, not its text (torch's UserErrorType.CONSTRAINT_VIOLATION)
+            if getattr(getattr(exc, "error_type", None), "name", None) != "CONSTRAINT_VIOLATION":
                 raise
         return torch.export.export(module, (example[:1],)), 1
 
@@ -234,7 +235,7 @@ def export_model(
             the written file does not reproduce the in-package model.
     """
     from gkdata.outputs import atomic_path
-    from gknet.predict import _params, load_model
+    from gknet.predict import decode_params, load_model
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -245,7 +246,7 @@ def export_model(
     size = int(ck["input_size"] if input_size is None else input_size)
     if size < 32 or size % 32:
         raise ValueError(f"input size must be a multiple of 32 (>= 32), got {size}")
-    params = _params(ck, True)
+    params = decode_params(ck, True)
     module = DeployedGKNet(model, params, _input_height(ck, size)).eval()
     built, max_batch = _build(module, method, size)
     meta = deploy_metadata(ck, params, size, method, str(checkpoint))

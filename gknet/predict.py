@@ -44,6 +44,7 @@ __all__ = [
     "device_name",
     "time_inference",
     "PREDICTION_FORMAT",
+    "decode_params",
 ]
 
 PREDICTION_FORMAT = "gknet-prediction"
@@ -157,7 +158,9 @@ def distinct_grasps(grasps: np.ndarray, *, stride: int = 4) -> np.ndarray:
     return np.asarray(keep, np.int64)
 
 
-def _params(ck: dict[str, Any], orientation_filter: bool) -> Any:
+def decode_params(ck: dict[str, Any], orientation_filter: bool) -> Any:
+    """The decoder settings (:class:`gknet.decode.DecodeParams` of the checkpoint's preset) for
+    checkpoint ``ck``: its class count, the orientation filter on or off."""
     from gknet.decode import PRESETS
 
     preset = str(ck.get("preset") or "ajd")
@@ -196,7 +199,7 @@ def predict(
     m = tf.matrix((w, h), None)
     x = torch.from_numpy(tf.whiten(tf.rgd_input(rgb, depth, m)))[None].to(device)
     h_in = input_height(ck)
-    params = _params(ck, orientation_filter)
+    params = decode_params(ck, orientation_filter)
     with torch.no_grad():
         out = model(x)
         d = decode({k: v.float() for k, v in out.items()}, params, h=h_in)
@@ -249,7 +252,7 @@ def time_inference(
     median milliseconds of forward, decode and both, and frames per second."""
     from gknet.decode import decode
 
-    params = _params(ck, orientation_filter)
+    params = decode_params(ck, orientation_filter)
     fwd, dec = [], []
 
     def sync() -> None:

@@ -17,7 +17,7 @@ from gkdata.schemas import load_schema, validate
 from gkdata.store import open_store
 from gkdata.synth import SynthOptions, synth_dataset
 from gknet.cv import CVError, run_cv
-from gknet.train import fold_keys
+from gknet.training import fold_keys
 
 TINY = {"arch": "dla34-tiny", "input_size": 64, "epochs": 1, "batch_size": 2, "device": "cpu", "lr": 1e-3}
 

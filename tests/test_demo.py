@@ -148,7 +148,7 @@ def test_train_and_eval_numbers(demo: tuple[Path, dict]) -> None:
     from gknet.checkpoint import load_checkpoint
     from gknet.data import GraspDataset, Normalization
     from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model
+    from gknet.predict import decode_params, load_model
 
     out, summary = demo
     o = summary["options"]
@@ -187,7 +187,7 @@ def test_train_and_eval_numbers(demo: tuple[Path, dict]) -> None:
     assert (
         ev["unseen_objects"] == len(objects - train_objects) == len(objects)
     )  # object-wise: none of them seen
-    again = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
+    again = evaluate_model(model, ds, params=decode_params(ck, True), height=float(ck["height"]))
     assert ev["samples"] == again["samples"] == len(ds)
     assert ev["top1_accuracy"] == again["top1_accuracy"] and ev["top5_accuracy"] == again["top5_accuracy"]
 

@@ -22,7 +22,7 @@ from gknet.checkpoint import save_checkpoint
 from gknet.decode import decode
 from gknet.deploy import DeployedGKNet, export_model, load_deployed
 from gknet.models import build_model
-from gknet.predict import _params, _transform, load_model
+from gknet.predict import _transform, decode_params, load_model
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "deploy_loop.py"
@@ -103,7 +103,7 @@ def test_exported_model_equals_decode_on_the_model_outputs(scene: dict[str, Path
     deployed, meta = load_deployed(exported)
     assert validate(meta, load_schema("deployed-model")) == []
     model, ck = load_model(scene["ck"])
-    params = _params(ck, True)
+    params = decode_params(ck, True)
     gen = torch.Generator().manual_seed(5)
     for batch in (1, 2):
         x = torch.randn(batch, 3, 64, 64, generator=gen)
@@ -206,7 +206,7 @@ def test_export_at_another_input_size(scene: dict[str, Path], tmp_path: Path) ->
     model, ck = load_model(scene["ck"])
     x = torch.randn(1, 3, 96, 96, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
-        ref = DeployedGKNet(model, _params(ck, True), 18.5 * 96 / 64)(x)  # the jaw size at 96 px
+        ref = DeployedGKNet(model, decode_params(ck, True), 18.5 * 96 / 64)(x)  # the jaw size at 96 px
         assert meta["height"] == pytest.approx(18.5 * 1.5)
         got = deployed(x)
     assert all(torch.allclose(torch.nan_to_num(a), torch.nan_to_num(b), atol=1e-5) for a, b in zip(ref, got))
@@ -325,7 +325,7 @@ def test_dla34_with_deformable_convolutions_exports_for_any_batch(tmp_path: Path
     _batch_against_single_images(deployed, x)
     model, ck_dict = load_model(ck)
     with torch.no_grad():
-        ref = decode(model(x), _params(ck_dict, True), h=20.0)
+        ref = decode(model(x), decode_params(ck_dict, True), h=20.0)
         _, scores = deployed(x)
     assert torch.equal(torch.isnan(scores), ~ref.valid)
     assert torch.allclose(torch.nan_to_num(scores), torch.nan_to_num(ref.scores), atol=1e-5)

@@ -273,9 +273,9 @@ def test_a_layout_into_another_family_or_a_truncated_file_is_refused_untouched()
 
 
 def test_train_init_by_layout_reports_parts_and_records_them(tmp_path: Path) -> None:
-    """gknet.train with an ImageNet ResNet-18 file: recognised without --init-partial, the
+    """gknet.training with an ImageNet ResNet-18 file: recognised without --init-partial, the
     report names the parts, summary.json records layout and counts."""
-    from gknet.train import TrainConfig
+    from gknet.training import TrainConfig
     from gknet.training.setup import _load_init
 
     path = tmp_path / "resnet18-imagenet.pth"

@@ -1,5 +1,6 @@
 """The shape of the house, checked: no import circle, no oversized module without a stated reason,
-every package folder installed, and gkdata free of torch (by its imports, not only at run time).
+every package folder installed, gkdata free of torch (by its imports, not only at run time), and
+no module taking another module's private names (:func:`private_uses` states the rule).
 
 The import graph is read from the source with ``ast`` (every ``import`` and ``from ... import``,
 at module level and inside functions alike: a circle through a function-level import is still a
@@ -167,3 +168,110 @@ def test_cli_modules_stay_thin() -> None:
         text = path.read_text()
         assert "import h5py" not in text and "h5py.File" not in text, path
         assert "torch.tensor(" not in text and "torch.from_numpy(" not in text, path
+
+
+def _is_private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _from_target(name: str, path: Path, node: ast.ImportFrom) -> str:
+    """The module a ``from ... import`` names, relative imports resolved, ``cli`` read as ``gkcli``."""
+    if node.level:
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        base = package.split(".")
+        base = base[: len(base) - (node.level - 1)] if node.level > 1 else base
+        mod = ".".join(base + ([node.module] if node.module else []))
+    else:
+        mod = node.module or ""
+    return "gkcli" + mod[3:] if mod.split(".")[0] == "cli" else mod
+
+
+def private_uses() -> list[str]:
+    """Every use of another module's private name in gkdata / gknet / gkcli, as ``file:line module.name``.
+
+    The rule (STYLE.md 12, "seams are public or absent"): a name that starts with one underscore
+    (dunders excepted) belongs to the module that defines it. Another module of ours may not take
+    it, neither by ``from X import _name`` (relative imports included) nor by ``X._name`` through a
+    name bound to module ``X`` (``import a.b as X``, ``from a import b``); nor may it import a
+    private module (``from a import _mod``). A name shared between modules is public in the module
+    that owns it, or moves to where it is used. A module's use of its own privates is its business,
+    and tests/ (which may reach into a module to swap a step) are not checked.
+    """
+    known = modules()
+    found: list[str] = []
+    for name, path in sorted(known.items()):
+        tree = ast.parse(path.read_text(), str(path))
+        where = str(path.relative_to(REPO))
+        bound: dict[str, str] = {}  # local name -> module of ours it stands for
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                mod = _from_target(name, path, node)
+                if mod not in known or mod == name:
+                    continue
+                if any(_is_private(part) for part in mod.split(".")):
+                    found.append(f"{where}:{node.lineno} {mod}")
+                for a in node.names:
+                    if f"{mod}.{a.name}" in known:
+                        bound[a.asname or a.name] = f"{mod}.{a.name}"
+                    if _is_private(a.name):
+                        found.append(f"{where}:{node.lineno} {mod}.{a.name}")
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    mod = "gkcli" + a.name[3:] if a.name.split(".")[0] == "cli" else a.name
+                    if mod in known:
+                        bound[a.asname or mod.split(".")[0]] = mod if a.asname else mod.split(".")[0]
+                    if any(_is_private(part) for part in mod.split(".")):
+                        found.append(f"{where}:{node.lineno} {mod}")
+        for node in ast.walk(tree):
+            if not (isinstance(node, ast.Attribute) and _is_private(node.attr)):
+                continue
+            chain, v = [], node.value
+            while isinstance(v, ast.Attribute):
+                chain.append(v.attr)
+                v = v.value
+            if isinstance(v, ast.Name) and v.id in bound:
+                mod = ".".join([bound[v.id], *reversed(chain)])
+                if mod in known and mod != name:
+                    found.append(f"{where}:{node.lineno} {mod}.{node.attr}")
+    return found
+
+
+def test_the_private_name_finder_finds_planted_uses(tmp_path: Path, monkeypatch) -> None:
+    """A planted tree: every form the rule forbids is found once, the allowed forms not at all."""
+    pkg = tmp_path / "gkdata"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "own.py").write_text("_x = 1\n\ndef _f():\n    return _x\n\n__version__ = '1'\n")
+    (pkg / "sub" / "_hidden.py").write_text("y = 2\n")
+    (pkg / "user.py").write_text(
+        "from gkdata.own import _f, __version__\n"  # 1: _f (a dunder is fine)
+        "from .own import _x as x\n"  # 2: relative
+        "import gkdata.own as own\n"
+        "from gkdata import own as o2\n"
+        "from gkdata.sub._hidden import y\n"  # 3: a private module
+        "def g():\n"
+        "    return own._x + o2._f() + gkdata.own._x\n"  # 4, 5: through bound names; gkdata unbound
+        "import gkdata.own\n"
+        "z = gkdata.own._f\n"  # 6
+    )
+    monkeypatch.setitem(ROOTS, "gkdata", pkg)
+    monkeypatch.delitem(ROOTS, "gknet")
+    monkeypatch.delitem(ROOTS, "gkcli")
+    monkeypatch.setitem(globals(), "REPO", tmp_path)
+    got = sorted(private_uses())
+    assert got == sorted(
+        [
+            "gkdata/user.py:1 gkdata.own._f",
+            "gkdata/user.py:2 gkdata.own._x",
+            "gkdata/user.py:5 gkdata.sub._hidden",
+            "gkdata/user.py:7 gkdata.own._x",
+            "gkdata/user.py:7 gkdata.own._f",
+            "gkdata/user.py:7 gkdata.own._x",
+            "gkdata/user.py:9 gkdata.own._f",
+        ]
+    )
+
+
+def test_no_module_takes_another_modules_private_names() -> None:
+    assert private_uses() == []

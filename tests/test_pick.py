@@ -355,7 +355,7 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
 
     from gkdata.ingest import IngestOptions, ingest
     from gkdata.synth import SynthOptions, synth_dataset
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     synth_dataset(SynthOptions("jacquard", 2, str(tmp_path / "src"), seed=2, size=96, views=2))
     ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(tmp_path / "j.h5")))
@@ -401,7 +401,7 @@ def test_pick_runs_a_checkpoint(tmp_path: Path) -> None:
     assert len(doc["candidates"]) <= 7 and all(c["network_score"] is not None for c in doc["candidates"])
     assert (doc["chosen"] is None) == (doc["valid"] == 0)
     from gkdata.synth import jacquard_depth
-    from gknet.pick.scoring import SupportPlane
+    from gknet.pick.support import SupportPlane
 
     sup = doc["support"]
     assert sup["kind"] == "plane" and sup["inlier_share"] > 0.8

@@ -14,7 +14,7 @@ import pytest
 
 from gkdata.camera import Camera, matrix_to_quaternion, quaternion_to_matrix
 from gknet.pick.pose import grasp_poses, project_poses, support_normal
-from gknet.pick.scoring import fit_support_plane
+from gknet.pick.support import fit_support_plane
 
 W, H = 640, 480
 PINHOLE = Camera(580.0, 585.0, 318.5, 241.0, W, H, None, "test")

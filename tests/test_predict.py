@@ -112,9 +112,9 @@ def test_one_grasp_decoded_under_three_classes_is_listed_once_with_its_best_scor
     assert res["grasps"][1] == pytest.approx([24.0, 8.0, 24.0, 5.0, 0.0], abs=1e-4)
     # without the rule the decoder itself lists A three times (the duplicates the rule removes)
     from gknet.decode import decode
-    from gknet.predict import _params
+    from gknet.predict import decode_params
 
-    d = decode(HandMaps(PEAKS)(torch.zeros(1)), _params(_ck(), True), h=5.0)
+    d = decode(HandMaps(PEAKS)(torch.zeros(1)), decode_params(_ck(), True), h=5.0)
     assert int(d.valid.sum()) == 4
 
 

@@ -16,7 +16,8 @@ import pytest
 from click.testing import CliRunner
 from factories import write_cornell
 
-from gkcli.gkdata_cli import PROBLEMS_SHOWN, cli
+from gkcli.gkdata_cli import cli
+from gkcli.ingest_cli import PROBLEMS_SHOWN
 from gkdata.readers.common import SampleError, decode_image
 from gkdata.schemas import load_schema, validate
 

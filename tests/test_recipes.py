@@ -13,7 +13,7 @@ from gkcli.gknet_cli import cli
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
-from gknet.train import PRESET_DEFAULTS, TrainConfig
+from gknet.training import PRESET_DEFAULTS, TrainConfig
 from gknet.training.recipes import RECIPES, RecipeError, compose_settings, load_recipe
 
 
@@ -136,7 +136,7 @@ def test_every_train_option_is_a_train_config_field_or_handled_by_name() -> None
     from dataclasses import fields
 
     from gkcli.train_cli import train_cmd
-    from gknet.train import TrainConfig
+    from gknet.training import TrainConfig
 
     handled = {
         "store_path",

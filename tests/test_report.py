@@ -17,7 +17,7 @@ from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
 from gknet.report import ReportError, build_report, load_result, paper_tables
-from gknet.train import TrainConfig, train
+from gknet.training import TrainConfig, train
 
 
 def _run(

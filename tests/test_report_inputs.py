@@ -264,7 +264,7 @@ def test_a_result_that_fits_no_paper_row_is_shown_in_your_runs(tmp_path: Path, m
 def test_the_hint_on_a_run_of_a_small_store_works_and_its_number_is_shown(
     tmp_path: Path, monkeypatch
 ) -> None:
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     monkeypatch.chdir(tmp_path)
     tmp_path = Path(".")

@@ -281,7 +281,7 @@ def run(synth: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Path
     """One epoch of the smallest training (tests/test_train.py's tiny configuration) on the 4
     synthetic Jacquard images, validated on the same images."""
     from gkdata.ingest import IngestOptions, ingest
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     root = tmp_path_factory.mktemp("run")
     ingest(IngestOptions("jacquard", str(synth["root"] / "j"), str(root / "j.h5")))
@@ -306,7 +306,7 @@ def run(synth: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Path
 
 
 def test_train_config_matches_the_schema(run: Path) -> None:
-    from gknet.train import TrainConfig
+    from gknet.training import TrainConfig
 
     cfg = read(run / "config.json")
     assert_valid(cfg, "train-config")
@@ -350,7 +350,7 @@ def test_train_summary_matches_the_schema(run: Path, tmp_path: Path) -> None:
         ("train_samples", 0),
     )
     # a run stopped before its first epoch ended: no epoch metrics yet
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     cfg = read(run / "config.json")
     cfg.update(out=str(tmp_path / "stopped"), epochs=2)

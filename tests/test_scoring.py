@@ -20,11 +20,10 @@ from gknet.pick.scoring import (
     REASONS,
     GripperModel,
     ScoreWeights,
-    SupportPlane,
-    fit_support_plane,
     gripper_regions,
     score_grasps,
 )
+from gknet.pick.support import SupportPlane, fit_support_plane
 
 TABLE = 1.0
 

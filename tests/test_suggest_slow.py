@@ -54,7 +54,7 @@ def _brute_recovered(manifest: dict, back: object, k: int, iou: float) -> tuple[
 def _train_like_demo(store: Path, out: Path, *, seed: int, epochs: int) -> Path:
     """The demo's recipe (gknet.demo.DemoOptions: arch, input, lr and its drop, batch, augmentation)."""
     from gknet.demo import DemoOptions
-    from gknet.train import TrainConfig, train
+    from gknet.training import TrainConfig, train
 
     d = DemoOptions()
     cfg = TrainConfig(

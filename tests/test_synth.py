@@ -408,13 +408,13 @@ def test_synthetic_depth_follows_the_camera(jac, cor) -> None:
     "h, w", [(203, 257), (200, 256)]
 )  # not multiples of 4, and multiples (the 4 x 4 block path)
 def test_stereo_depth_holes_and_levels_replayed(h: int, w: int) -> None:
-    """_stereo_depth against its definition, replaying its random draws: levels floor(K / d + noise)
+    """stereo_depth against its definition, replaying its random draws: levels floor(K / d + noise)
     with the noise constant on 4 x 4 px patches, -1 holes = the 5 x 5 dilation of the seed pixels
     (seeds anywhere, then seeds on the object and its ring; seeds on the image border included),
     then the 4.2 m outliers."""
     import cv2
 
-    from gkdata.synth.cameras import STEREO_HOLE_SEEDS_TABLE, STEREO_HOLES_NEAR, STEREO_STEP, _stereo_depth
+    from gkdata.synth.cameras import STEREO_HOLE_SEEDS_TABLE, STEREO_HOLES_NEAR, STEREO_STEP, stereo_depth
 
     depth = np.full((h, w), 1.3, np.float32)
     depth[50:120, 60:200] = np.linspace(1.1, 1.2, 140, dtype=np.float32)[None, :]
@@ -422,7 +422,7 @@ def test_stereo_depth_holes_and_levels_replayed(h: int, w: int) -> None:
     mask = np.zeros((h, w), np.uint8)
     mask[50:120, 60:200] = 1
     for seed in range(12):
-        out = _stereo_depth(depth, np.random.default_rng(seed), mask)
+        out = stereo_depth(depth, np.random.default_rng(seed), mask)
         r = np.random.default_rng(seed)
         noise = r.random(((h + 3) // 4, (w + 3) // 4), dtype=np.float32) * 2 - 0.5
         noise = np.repeat(np.repeat(noise, 4, 0), 4, 1)[:h, :w]
@@ -481,7 +481,7 @@ def test_near_pixels_are_a_full_image_dilation() -> None:
 
 
 def test_grasp_window_test_is_its_definition() -> None:
-    """_sample_grasps' run lengths and 'another part of the object within the opening' test (by
+    """sample_grasps' run lengths and 'another part of the object within the opening' test (by
     the window's ends and prefix sums) give what testing every sample of the (m, S) grid gives."""
     from gkdata.synth.grasps import _any_on_outside, _run_length
 

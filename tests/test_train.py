@@ -24,7 +24,7 @@ from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
 from gknet.checkpoint import CHECKPOINT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
-from gknet.train import TrainConfig, TrainingError, train
+from gknet.training import TrainConfig, TrainingError, train
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--arch", "dla34-tiny", "--input-size", "64", "--batch-size", "2", "--lr", "1e-3", "--seed", "3"]
@@ -406,13 +406,13 @@ def test_overfit_the_real_jacquard_samples(samples: Path, tmp_path: Path) -> Non
     assert s["train_samples"] == 10
     from gknet.data import GraspDataset, Normalization
     from gknet.evaluate import evaluate_model
-    from gknet.predict import _params, load_model
+    from gknet.predict import decode_params, load_model
 
     model, ck = load_model(out / "best.pt")  # chosen on val = the same 10 images (an overfit check)
     ds = GraspDataset(
         store, input_size=256, num_classes=36, norm=Normalization.from_dict(ck["normalization"])
     )
-    ev = evaluate_model(model, ds, params=_params(ck, True), height=float(ck["height"]))
+    ev = evaluate_model(model, ds, params=decode_params(ck, True), height=float(ck["height"]))
     assert ev["samples"] == 10 and ev["top1_accuracy"] >= 0.95, ev["per_sample"]
 
 
@@ -438,7 +438,7 @@ def test_kfold_splits_are_disjoint_and_cover(tmp_path: Path) -> None:
 
 
 def test_train_and_eval_on_a_fold(store: Path, tmp_path: Path) -> None:
-    from gknet.train import fold_keys
+    from gknet.training import fold_keys
 
     cfg = tiny(
         store,

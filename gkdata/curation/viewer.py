@@ -199,13 +199,13 @@ def open_review_viewer(
     elif mode == "web":
         from gkdata import viz
 
-        viz._check_port_free(int(grpc_port), "gRPC data port")
-        viz._check_port_free(int(web_port), "web viewer port")
+        viz.check_port_free(int(grpc_port), "gRPC data port")
+        viz.check_port_free(int(web_port), "web viewer port")
         sink = viz.server_sink(bind_ip=viz.LOCALHOST, port=int(grpc_port))
         rec.set_sinks(sink, default_blueprint=blueprint)
         uri = str(sink.uri)
         cmd = [
-            viz._rerun_executable(),
+            viz.rerun_executable(),
             "--serve-web",
             "--bind",
             viz.LOCALHOST,

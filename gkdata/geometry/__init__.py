@@ -33,7 +33,7 @@ The package, by job::
     metric      grasps_to_polygons, rectangle_iou, the rectangle metric (grasp_correct, grasps_correct,
                 topk_accuracy, top1_accuracy)
     affine      letterbox_matrix, affine_grasps, invert_affine
-    _common     the private helpers they share (checked arrays, angle dtypes, float64 corners)
+    checks      what they share: checked real arrays, the angle dtype rules, folding, the metric's defaults
 """
 
 from __future__ import annotations

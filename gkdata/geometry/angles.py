@@ -8,14 +8,14 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from gkdata.geometry._common import (
-    _HALF_PI,
-    _angle_dtype,
-    _cast_angle,
-    _check_num_classes,
-    _real_array,
-    _scalar_or_array,
-    _wrap64,
+from gkdata.geometry.checks import (
+    HALF_PI,
+    angle_dtype,
+    cast_angle,
+    check_num_classes,
+    real_array,
+    scalar_or_array,
+    wrap64,
 )
 
 
@@ -33,13 +33,13 @@ def normalize_angle(theta: npt.ArrayLike) -> np.ndarray | np.generic:
 
     Example: ``normalize_angle(pi/2) == -pi/2`` and ``normalize_angle(3*pi/4) == -pi/4``.
     """
-    t = _real_array(theta, "theta")
-    dtype = _angle_dtype(t.dtype)
+    t = real_array(theta, "theta")
+    dtype = angle_dtype(t.dtype)
     td = t.astype(dtype)
-    hi = dtype.type(_HALF_PI)
+    hi = dtype.type(HALF_PI)
     inside = (td >= -hi) & (td < hi)
-    folded = _cast_angle(_wrap64(t.astype(np.float64)), dtype)
-    return _scalar_or_array(np.where(inside, td, folded).astype(dtype))
+    folded = cast_angle(wrap64(t.astype(np.float64)), dtype)
+    return scalar_or_array(np.where(inside, td, folded).astype(dtype))
 
 
 def angle_diff(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray | np.generic:
@@ -52,16 +52,16 @@ def angle_diff(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray | np.generic:
         The broadcast shape, values in ``[0, pi/2]`` radians; float32 if both inputs are float32,
         float64 otherwise; a numpy scalar for scalar inputs. Example: 89 deg vs -89 deg -> 2 deg.
     """
-    a_arr = _real_array(a, "a")
-    b_arr = _real_array(b, "b")
+    a_arr = real_array(a, "a")
+    b_arr = real_array(b, "b")
     try:
         np.broadcast_shapes(a_arr.shape, b_arr.shape)
     except ValueError as exc:
         raise ValueError(f"angle_diff: shapes {a_arr.shape} and {b_arr.shape} do not broadcast") from exc
-    dtype = _angle_dtype(a_arr.dtype, b_arr.dtype)
+    dtype = angle_dtype(a_arr.dtype, b_arr.dtype)
     with np.errstate(invalid="ignore"):
-        d = np.abs(np.mod(a_arr.astype(np.float64) - b_arr.astype(np.float64) + _HALF_PI, math.pi) - _HALF_PI)
-    return _scalar_or_array(d.astype(dtype))
+        d = np.abs(np.mod(a_arr.astype(np.float64) - b_arr.astype(np.float64) + HALF_PI, math.pi) - HALF_PI)
+    return scalar_or_array(d.astype(dtype))
 
 
 def angle_to_class(theta: npt.ArrayLike, num_classes: int) -> np.ndarray | np.generic:
@@ -79,12 +79,12 @@ def angle_to_class(theta: npt.ArrayLike, num_classes: int) -> np.ndarray | np.ge
     Returns:
         int64 classes in ``[0, C)``, same shape as ``theta`` (a numpy scalar for scalar input).
     """
-    c = _check_num_classes(num_classes)
-    t = _real_array(theta, "theta").astype(np.float64)
+    c = check_num_classes(num_classes)
+    t = real_array(theta, "theta").astype(np.float64)
     if not np.all(np.isfinite(t)):
         raise ValueError("angle_to_class: theta must be finite; got a NaN or infinite angle")
-    k = np.round((t + _HALF_PI) * c / math.pi).astype(np.int64)
-    return _scalar_or_array(np.mod(k, c))
+    k = np.round((t + HALF_PI) * c / math.pi).astype(np.int64)
+    return scalar_or_array(np.mod(k, c))
 
 
 def class_to_angle(c: npt.ArrayLike, num_classes: int) -> np.ndarray | np.generic:
@@ -98,13 +98,13 @@ def class_to_angle(c: npt.ArrayLike, num_classes: int) -> np.ndarray | np.generi
         float64 radians in ``[-pi/2, pi/2)``, same shape (a numpy scalar for scalar input);
         ``class_to_angle(0, C) == -pi/2``.
     """
-    n = _check_num_classes(num_classes)
-    arr = _real_array(c, "c")
+    n = check_num_classes(num_classes)
+    arr = real_array(c, "c")
     if arr.dtype.kind == "f":
         if not np.all(np.isfinite(arr) & (arr == np.round(arr))):
             raise ValueError(f"class_to_angle: classes must be integers; got {arr!r}")
     if np.any((arr < 0) | (arr >= n)):
         bad = arr[(arr < 0) | (arr >= n)]
         raise ValueError(f"class_to_angle: classes must lie in [0, {n}); got {bad.ravel()[:5].tolist()}")
-    out = arr.astype(np.float64) * math.pi / n - _HALF_PI
-    return _scalar_or_array(out)
+    out = arr.astype(np.float64) * math.pi / n - HALF_PI
+    return scalar_or_array(out)

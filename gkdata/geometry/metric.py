@@ -9,15 +9,15 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 
-from gkdata.geometry._common import (
-    _ANGLE_THRESHOLD,
-    _IOU_THRESHOLD,
-    _check_positive,
-    _real_array,
-    _scalar_or_array,
-)
 from gkdata.geometry.angles import angle_diff
-from gkdata.geometry.rectangles import _corners64, _grasp_corners64, as_grasps
+from gkdata.geometry.checks import (
+    ANGLE_THRESHOLD,
+    IOU_THRESHOLD,
+    check_positive,
+    real_array,
+    scalar_or_array,
+)
+from gkdata.geometry.rectangles import as_grasps, corners64, grasp_corners64
 
 
 def grasps_to_polygons(g: npt.ArrayLike) -> np.ndarray:
@@ -37,11 +37,11 @@ def grasps_to_polygons(g: npt.ArrayLike) -> np.ndarray:
         raise ValueError("grasps_to_polygons: grasps must be finite")
     if g32.shape[0] == 0:
         return np.empty(0, dtype=object)
-    return shapely.polygons(_grasp_corners64(g32))
+    return shapely.polygons(grasp_corners64(g32))
 
 
 def _rectangles64(x: npt.ArrayLike, name: str) -> np.ndarray:
-    arr = _real_array(x, name)
+    arr = real_array(x, name)
     if arr.ndim == 0 or arr.shape[-1] != 5:
         raise ValueError(
             f"{name} must have shape (..., 5) with columns (cx, cy, w, h, theta); got shape {arr.shape}"
@@ -57,7 +57,7 @@ def _polygons_nd(r: np.ndarray) -> np.ndarray:
     if r.size == 0:
         return np.empty(r.shape[:-1], dtype=object)
     t = r[..., 4]
-    corners = _corners64(r[..., 0], r[..., 1], r[..., 2], r[..., 3], np.cos(t), np.sin(t))
+    corners = corners64(r[..., 0], r[..., 1], r[..., 2], r[..., 3], np.cos(t), np.sin(t))
     return np.asarray(shapely.polygons(corners), dtype=object).reshape(r.shape[:-1])
 
 
@@ -90,7 +90,7 @@ def rectangle_iou(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray | np.floatin
     nonzero_b = np.abs(rb[..., 2] * rb[..., 3]) > 0
     mask = np.broadcast_to(nonzero_a, shape) & np.broadcast_to(nonzero_b, shape)
     if not mask.any():
-        return _scalar_or_array(iou)
+        return scalar_or_array(iou)
     pa = _polygons_nd(ra)
     pb = _polygons_nd(rb)
     area_a = np.broadcast_to(shapely.area(pa), shape)[mask]
@@ -101,7 +101,7 @@ def rectangle_iou(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray | np.floatin
     union = area_a + area_b - inter
     ratio = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
     iou[mask] = np.clip(ratio, 0.0, 1.0)
-    return _scalar_or_array(iou)
+    return scalar_or_array(iou)
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,8 +114,8 @@ def grasp_correct(
     gts: npt.ArrayLike,
     *,
     h: float | None = None,
-    iou_threshold: float = _IOU_THRESHOLD,
-    angle_threshold: float = _ANGLE_THRESHOLD,
+    iou_threshold: float = IOU_THRESHOLD,
+    angle_threshold: float = ANGLE_THRESHOLD,
 ) -> bool:
     """Rectangle metric for one prediction: is some ground truth close in angle and overlap?
 
@@ -131,7 +131,7 @@ def grasp_correct(
         iou_threshold: IoU bound, default 0.25.
         angle_threshold: angle bound in radians, default ``pi/6`` (30 degrees).
     """
-    p = _real_array(pred, "pred").astype(np.float64)
+    p = real_array(pred, "pred").astype(np.float64)
     if p.shape != (5,):
         raise ValueError(f"pred must have shape (5,) (one grasp cx, cy, w, h, theta); got shape {p.shape}")
     g = as_grasps(gts, name="gts")
@@ -139,7 +139,7 @@ def grasp_correct(
         return False
     if h is not None:
         p = p.copy()
-        p[3] = _check_positive(h, "h")
+        p[3] = check_positive(h, "h")
     g64 = g.astype(np.float64)
     close = np.asarray(angle_diff(p[4], g64[:, 4])) < angle_threshold
     # exact shortcuts that never change the answer: rectangles whose circumscribed circles are
@@ -162,8 +162,8 @@ def topk_accuracy(
     *,
     k: int = 5,
     h: float | None = None,
-    iou_threshold: float = _IOU_THRESHOLD,
-    angle_threshold: float = _ANGLE_THRESHOLD,
+    iou_threshold: float = IOU_THRESHOLD,
+    angle_threshold: float = ANGLE_THRESHOLD,
 ) -> float:
     """Share of images where any of the first ``k`` predictions is correct (:func:`grasp_correct`).
 
@@ -190,7 +190,7 @@ def topk_accuracy(
     if len(preds_list) == 0:
         raise ValueError("accuracy of zero images is undefined; preds_list is empty")
     if h is not None:
-        h = _check_positive(h, "h")
+        h = check_positive(h, "h")
     preds = [as_grasps(p, name=f"preds_list[{i}]")[:k] for i, p in enumerate(preds_list)]
     gts = [as_grasps(g, name=f"gts_list[{i}]") for i, g in enumerate(gts_list)]
     image = np.concatenate([np.full(len(p), i) for i, p in enumerate(preds)]).astype(np.int64)
@@ -208,8 +208,8 @@ def grasps_correct(
     gts_list: Sequence[npt.ArrayLike],
     *,
     h: float | None = None,
-    iou_threshold: float = _IOU_THRESHOLD,
-    angle_threshold: float = _ANGLE_THRESHOLD,
+    iou_threshold: float = IOU_THRESHOLD,
+    angle_threshold: float = ANGLE_THRESHOLD,
 ) -> np.ndarray:
     """:func:`grasp_correct` for many predictions at once: ``preds`` (P, 5), ``gts_list`` one
     (M_i, 5) array per prediction; returns (P,) bool. All candidate pairs of all predictions go
@@ -219,7 +219,7 @@ def grasps_correct(
     if len(gts_list) != len(p):
         raise ValueError(f"need one ground-truth array per prediction; got {len(p)} and {len(gts_list)}")
     if h is not None:
-        p[:, 3] = _check_positive(h, "h")
+        p[:, 3] = check_positive(h, "h")
     out = np.zeros(len(p), bool)
     if len(p) == 0:
         return out
@@ -247,8 +247,8 @@ def top1_accuracy(
     gts_list: Sequence[npt.ArrayLike],
     *,
     h: float | None = None,
-    iou_threshold: float = _IOU_THRESHOLD,
-    angle_threshold: float = _ANGLE_THRESHOLD,
+    iou_threshold: float = IOU_THRESHOLD,
+    angle_threshold: float = ANGLE_THRESHOLD,
 ) -> float:
     """Share of images whose first (best) prediction is correct; the paper's accuracy.
 

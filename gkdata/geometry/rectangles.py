@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from gkdata.geometry._common import (
-    _cast_angle,
-    _real_array,
-    _wrap64,
-)
 from gkdata.geometry.angles import normalize_angle
+from gkdata.geometry.checks import (
+    cast_angle,
+    real_array,
+    wrap64,
+)
 
 
 def _unit_vectors(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -24,7 +24,7 @@ def _unit_vectors(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.maximum(np.cos(t), 0.0), np.sin(t)
 
 
-def _corners64(
+def corners64(
     cx: np.ndarray, cy: np.ndarray, w: np.ndarray, h: np.ndarray, ux: np.ndarray, uy: np.ndarray
 ) -> np.ndarray:
     """(..., 4, 2) float64 corners p0..p3 from columns of shape (...) and the unit vector ``u``."""
@@ -62,7 +62,7 @@ def as_grasps(x: npt.ArrayLike, *, name: str = "grasps") -> np.ndarray:
     Raises:
         ValueError: ``x`` is not numeric or not of shape ``(N, 5)``.
     """
-    arr = _grasp_shape(_real_array(x, name), name)
+    arr = _grasp_shape(real_array(x, name), name)
     return np.asarray(arr, dtype=np.float32)
 
 
@@ -75,7 +75,7 @@ def validate_grasps(g: npt.ArrayLike, *, name: str = "grasps") -> None:
     Raises:
         ValueError: with the shape received, or the first offending row (0-based) and its values.
     """
-    arr = _grasp_shape(_real_array(g, name), name)
+    arr = _grasp_shape(real_array(g, name), name)
     finite = np.isfinite(arr).all(axis=1)
     if not finite.all():
         bad = np.flatnonzero(~finite)
@@ -110,14 +110,14 @@ def grasps_to_corners(g: npt.ArrayLike) -> np.ndarray:
         edge ``p1 -> p2`` is ``h v``. Example: ``(10, 20, 4, 2, 0)`` ->
         ``(8, 19), (12, 19), (12, 21), (8, 21)``.
     """
-    return _grasp_corners64(as_grasps(g)).astype(np.float32)
+    return grasp_corners64(as_grasps(g)).astype(np.float32)
 
 
-def _grasp_corners64(g32: np.ndarray) -> np.ndarray:
+def grasp_corners64(g32: np.ndarray) -> np.ndarray:
     """(N, 4, 2) float64 corners of a float32 ``(N, 5)`` grasp array (normalised theta)."""
     g64 = g32.astype(np.float64)
     ux, uy = _unit_vectors(g32[:, 4])
-    return _corners64(g64[:, 0], g64[:, 1], g64[:, 2], g64[:, 3], ux, uy)
+    return corners64(g64[:, 0], g64[:, 1], g64[:, 2], g64[:, 3], ux, uy)
 
 
 def corners_to_grasps(c: npt.ArrayLike) -> np.ndarray:
@@ -136,7 +136,7 @@ def corners_to_grasps(c: npt.ArrayLike) -> np.ndarray:
     Returns:
         ``(N, 5)`` float32 grasps. A zero-length opening edge gives ``theta = 0``.
     """
-    arr = _real_array(c, "corners")
+    arr = real_array(c, "corners")
     if arr.size == 0 and (arr.ndim <= 1 or arr.shape[1:] == (4, 2)):
         return np.zeros((0, 5), dtype=np.float32)
     if arr.ndim != 3 or arr.shape[1:] != (4, 2):
@@ -147,7 +147,7 @@ def corners_to_grasps(c: npt.ArrayLike) -> np.ndarray:
     e12 = p[:, 2] - p[:, 1]
     w = np.hypot(e01[:, 0], e01[:, 1])
     h = np.hypot(e12[:, 0], e12[:, 1])
-    theta = _cast_angle(_wrap64(np.arctan2(e01[:, 1], e01[:, 0])), np.dtype(np.float32))
+    theta = cast_angle(wrap64(np.arctan2(e01[:, 1], e01[:, 0])), np.dtype(np.float32))
     out = np.empty((arr.shape[0], 5), dtype=np.float32)
     out[:, 0:2] = centre
     out[:, 2] = w
@@ -191,8 +191,8 @@ def keypoints_to_grasps(lm: npt.ArrayLike, rm: npt.ArrayLike, h: npt.ArrayLike) 
     Returns:
         ``(N, 5)`` float32 grasps.
     """
-    lm_arr = _real_array(lm, "lm")
-    rm_arr = _real_array(rm, "rm")
+    lm_arr = real_array(lm, "lm")
+    rm_arr = real_array(rm, "rm")
     if lm_arr.size == 0 and lm_arr.ndim <= 1:
         lm_arr = lm_arr.reshape(0, 2)
     if rm_arr.size == 0 and rm_arr.ndim <= 1:
@@ -203,7 +203,7 @@ def keypoints_to_grasps(lm: npt.ArrayLike, rm: npt.ArrayLike, h: npt.ArrayLike) 
     if lm_arr.shape != rm_arr.shape:
         raise ValueError(f"lm and rm must have the same shape (N, 2); got {lm_arr.shape} and {rm_arr.shape}")
     n = lm_arr.shape[0]
-    h_arr = _real_array(h, "h").astype(np.float64)
+    h_arr = real_array(h, "h").astype(np.float64)
     if h_arr.ndim == 0:
         h_arr = np.full(n, float(h_arr))
     elif h_arr.shape != (n,):
@@ -215,5 +215,5 @@ def keypoints_to_grasps(lm: npt.ArrayLike, rm: npt.ArrayLike, h: npt.ArrayLike) 
     out[:, 0:2] = 0.5 * (p + q)
     out[:, 2] = np.hypot(d[:, 0], d[:, 1])
     out[:, 3] = h_arr
-    out[:, 4] = _cast_angle(_wrap64(np.arctan2(d[:, 1], d[:, 0])), np.dtype(np.float32))
+    out[:, 4] = cast_angle(wrap64(np.arctan2(d[:, 1], d[:, 0])), np.dtype(np.float32))
     return out

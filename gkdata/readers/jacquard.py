@@ -59,17 +59,13 @@ def parse_jacquard_grasps(
         s = raw.strip()
         if not s:
             continue
-        parts = s.split(";")
-        try:
-            if len(parts) != 5:
-                raise ValueError(f"expected 5 fields 'x;y;theta;opening;jaw', found {len(parts)}")
-            x, y, t, o, j = (parse_decimal(p) for p in parts)
-        except ValueError as exc:
-            msg = str(exc) if "expected" in str(exc) else "a field is not a plain decimal number"
-            kind, message = "malformed_line", f"{msg}; line dropped"
+        values = _fields(s.split(";"))
+        if isinstance(values, str):
+            kind, message = "malformed_line", f"{values}; line dropped"
         else:
-            rejected = _rejection(x, y, t, o, j)
+            rejected = _rejection(*values)
             if rejected is None:
+                x, y, t, o, j = values
                 rows.append((x, y, o, j, t))
                 continue
             kind, message = rejected
@@ -81,6 +77,18 @@ def parse_jacquard_grasps(
     g = g.astype(np.float32)
     g[:, 4] = normalize_angle(g[:, 4])  # folded in float32, so the float32 value lies in range
     return g, problems
+
+
+def _fields(parts: list[str]) -> tuple[float, float, float, float, float] | str:
+    """The five numbers ``x;y;theta;opening;jaw`` of a grasp line split at ``;``, or why the line
+    is not five plain decimals (the problem message, without "line dropped")."""
+    if len(parts) != 5:
+        return f"expected 5 fields 'x;y;theta;opening;jaw', found {len(parts)}"
+    try:
+        x, y, t, o, j = (parse_decimal(p) for p in parts)
+    except ValueError:
+        return "a field is not a plain decimal number"
+    return x, y, t, o, j
 
 
 def _rejection(x: float, y: float, t: float, o: float, j: float) -> tuple[str, str] | None:

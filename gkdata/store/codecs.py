@@ -1,5 +1,5 @@
 """The HDF5 side of each store codec: the filter arguments of h5py, the opt-in plugin codecs
-(hdf5plugin), PNG-encoded arrays, and :func:`_filter_chunk`, which runs a plugin codec's filter
+(hdf5plugin), PNG-encoded arrays, and :func:`filter_chunk`, which runs a plugin codec's filter
 in memory so that a shard carries the chunk HDF5 will store. The deflate codecs' chunks are made
 by hand (:mod:`gkdata.store.deflate`, through :func:`gkdata.store.shard.prepare_array`)."""
 
@@ -17,7 +17,7 @@ from gkdata.store.format import CODECS, PLUGIN_CODECS, StoreError
 _FILTER_NAMES = itertools.count()
 
 
-def _hdf5plugin(why: str) -> Any:
+def require_hdf5plugin(why: str) -> Any:
     """The hdf5plugin module (importing it registers the Blosc filter with HDF5), or a StoreError:
     ``why`` and how to install it."""
     try:
@@ -27,14 +27,14 @@ def _hdf5plugin(why: str) -> Any:
     return hdf5plugin
 
 
-def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
+def filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
     floaty = dtype.itemsize > 1
     if codec in ("gzip", "png"):
         return {"compression": "gzip", "compression_opts": 1, "shuffle": floaty}
     if codec.startswith("gzip-"):
         return {"compression": "gzip", "compression_opts": int(codec[5:]), "shuffle": floaty}
     if codec in PLUGIN_CODECS:
-        hdf5plugin = _hdf5plugin(f"codec {codec!r} needs the hdf5plugin package")
+        hdf5plugin = require_hdf5plugin(f"codec {codec!r} needs the hdf5plugin package")
         if codec == "lz4":
             return dict(
                 hdf5plugin.Blosc(
@@ -53,7 +53,7 @@ def _filter_kwargs(codec: str, dtype: np.dtype) -> dict[str, Any]:
     raise StoreError(f"unknown codec {codec!r}; expected one of {', '.join(CODECS)}")
 
 
-def _decode_png(buf: np.ndarray) -> np.ndarray:
+def decode_png(buf: np.ndarray) -> np.ndarray:
     import cv2
 
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
@@ -63,7 +63,7 @@ def _decode_png(buf: np.ndarray) -> np.ndarray:
 _FILTER_FILE: list[Any] = []  # [in-memory h5py.File, datasets made in it]
 
 
-def _filter_chunk(arr: np.ndarray, codec: str) -> tuple[bytes, int]:
+def filter_chunk(arr: np.ndarray, codec: str) -> tuple[bytes, int]:
     """``arr`` as one chunk through ``codec``'s HDF5 filters (the plugin codecs): the bytes and
     filter mask that HDF5 stores, made in an in-memory file (renewed every 256 arrays)."""
     if not _FILTER_FILE or _FILTER_FILE[1] >= 256:
@@ -73,7 +73,7 @@ def _filter_chunk(arr: np.ndarray, codec: str) -> tuple[bytes, int]:
         _FILTER_FILE[:] = [h5py.File(name, "w", driver="core", backing_store=False), 0]
     h, n = _FILTER_FILE
     _FILTER_FILE[1] = n + 1
-    ds = h.create_dataset(f"a{n}", data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
+    ds = h.create_dataset(f"a{n}", data=arr, chunks=arr.shape, **filter_kwargs(codec, arr.dtype))
     mask, data = ds.id.read_direct_chunk((0,) * arr.ndim)
     del h[f"a{n}"]
     return bytes(data), int(mask)
@@ -82,4 +82,4 @@ def _filter_chunk(arr: np.ndarray, codec: str) -> tuple[bytes, int]:
 def check_codec(codec: str) -> None:
     """Raise :class:`StoreError` for a codec this gkdata cannot write (unknown, or a plugin codec
     without hdf5plugin installed), naming it and what to do."""
-    _filter_kwargs(codec, np.dtype(np.uint8))
+    filter_kwargs(codec, np.dtype(np.uint8))

@@ -1,7 +1,7 @@
 """Reads that bypass HDF5's filter pipeline: a single-chunk deflate array (what the store writes)
-is inflated with ISA-L into a buffer of the known size (:func:`_read_id`), and once an array's
-place in the file is known (:class:`_Locations`) it is one ``pread`` plus the inflate, without
-HDF5's object lookups (:func:`_read_loc`). :class:`gkdata.store.Store` uses both."""
+is inflated with ISA-L into a buffer of the known size (:func:`read_id`), and once an array's
+place in the file is known (:class:`ArrayLocations`) it is one ``pread`` plus the inflate, without
+HDF5's object lookups (:func:`read_at_loc`). :class:`gkdata.store.Store` uses both."""
 
 from __future__ import annotations
 
@@ -13,17 +13,17 @@ import h5py
 import numpy as np
 
 from gkdata.store import deflate
-from gkdata.store.codecs import _decode_png
+from gkdata.store.codecs import decode_png
 from gkdata.store.format import ARRAYS, StoreError
 
-#: filter pipelines decoded by hand (value: byte shuffle first), see _read_id
+#: filter pipelines decoded by hand (value: byte shuffle first), see read_id
 _DEFLATE_PIPELINES = {
     (h5py.h5z.FILTER_DEFLATE,): False,
     (h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE): True,
 }
 
 
-def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
+def read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
     """One stored array, decoded, from its low-level id (h5py's high-level properties cost more
     than decoding a small array). Single-chunk deflate datasets, byte-shuffled or not (what this
     module writes), are inflated here, not by HDF5's filter pipeline: ISA-L, an output buffer of
@@ -33,7 +33,7 @@ def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
     if h5py.h5a.exists(did, b"encoding"):
         ds = h5py.Dataset(did)
         if ds.attrs["encoding"] == "png":
-            return _decode_png(ds[()])
+            return decode_png(ds[()])
         return ds[()]
     shape = did.shape
     dtype = did.dtype
@@ -65,12 +65,12 @@ def _read_id(did: h5py.h5d.DatasetID, *, writeable: bool = True) -> np.ndarray:
     return h5py.Dataset(did)[()]
 
 
-def _read_array(ds: h5py.Dataset, *, writeable: bool = True) -> np.ndarray:
-    """One stored array, decoded (see :func:`_read_id`)."""
-    return _read_id(ds.id, writeable=writeable)
+def read_array(ds: h5py.Dataset, *, writeable: bool = True) -> np.ndarray:
+    """One stored array, decoded (see :func:`read_id`)."""
+    return read_id(ds.id, writeable=writeable)
 
 
-class _Loc(NamedTuple):
+class ArrayLoc(NamedTuple):
     """Where one array's bytes lie in the file and how they are coded (see :meth:`Store.read`)."""
 
     offset: int
@@ -80,8 +80,8 @@ class _Loc(NamedTuple):
     coding: int  # 0: raw (contiguous, unfiltered), 1: deflate, 2: byte shuffle + deflate
 
 
-def _location(did: h5py.h5d.DatasetID) -> _Loc | None:
-    """The :class:`_Loc` of a dataset whose bytes can be read without HDF5 (what this module
+def array_loc(did: h5py.h5d.DatasetID) -> ArrayLoc | None:
+    """The :class:`ArrayLoc` of a dataset whose bytes can be read without HDF5 (what this module
     writes: one unfiltered contiguous block, or one deflate chunk, byte-shuffled or not, with no
     filter skipped), None for anything else (PNG-encoded arrays, other codecs, empty arrays, an
     h5py without chunk queries)."""
@@ -91,7 +91,7 @@ def _location(did: h5py.h5d.DatasetID) -> _Loc | None:
         return None
 
 
-def _location_of(did: h5py.h5d.DatasetID) -> _Loc | None:
+def _location_of(did: h5py.h5d.DatasetID) -> ArrayLoc | None:
     if h5py.h5a.exists(did, b"encoding"):
         return None
     shape = did.shape
@@ -107,18 +107,18 @@ def _location_of(did: h5py.h5d.DatasetID) -> _Loc | None:
         info = did.get_chunk_info(0)
         if info.filter_mask != 0 or info.byte_offset is None:
             return None
-        return _Loc(int(info.byte_offset), int(info.size), shape, dtype, 2 if shuffled else 1)
+        return ArrayLoc(int(info.byte_offset), int(info.size), shape, dtype, 2 if shuffled else 1)
     if layout == h5py.h5d.CONTIGUOUS and plist.get_nfilters() == 0:
         offset = did.get_offset()
         nbytes = math.prod(shape) * dtype.itemsize
         if offset is None or did.get_storage_size() != nbytes:
             return None
-        return _Loc(int(offset), nbytes, shape, dtype, 0)
+        return ArrayLoc(int(offset), nbytes, shape, dtype, 0)
     return None
 
 
-def _read_loc(fd: int, loc: _Loc, writeable: bool) -> np.ndarray:
-    """The array at ``loc``: one ``pread`` and the decoding :func:`_read_id` would do."""
+def read_at_loc(fd: int, loc: ArrayLoc, writeable: bool) -> np.ndarray:
+    """The array at ``loc``: one ``pread`` and the decoding :func:`read_id` would do."""
     data = os.pread(fd, loc.size, loc.offset)
     if len(data) != loc.size:
         raise StoreError(f"short read: {len(data)} of {loc.size} bytes at offset {loc.offset}")
@@ -135,11 +135,11 @@ def _read_loc(fd: int, loc: _Loc, writeable: bool) -> np.ndarray:
     return arr.copy() if writeable else arr
 
 
-_SLOT = {name: j for j, name in enumerate(ARRAYS)}
-_UNKNOWN, _ABSENT, _VIA_HDF5 = -1, -2, -3  # table states other than a byte offset
+ARRAY_SLOT = {name: j for j, name in enumerate(ARRAYS)}
+LOC_UNKNOWN, LOC_ABSENT, LOC_VIA_HDF5 = -1, -2, -3  # table states other than a byte offset
 
 
-class _Locations:
+class ArrayLocations:
     """Where each array of each sample lies in the file, learnt on its first read, so that later
     reads skip HDF5's object lookups (~0.1 ms per array, a third of a 512 px AJD sample's read).
     One int64 (offset, size) pair per sample and array (~100 bytes per sample) and a code into a
@@ -147,19 +147,19 @@ class _Locations:
     array, -3 = read through HDF5 every time (PNG-encoded, other codecs)."""
 
     def __init__(self, n: int):
-        self.table = np.full((n, len(ARRAYS), 2), _UNKNOWN, np.int64)
+        self.table = np.full((n, len(ARRAYS), 2), LOC_UNKNOWN, np.int64)
         self.kind = np.zeros((n, len(ARRAYS)), np.int32)
         self.types: list[tuple[tuple[int, ...], np.dtype, int]] = []
         self._codes: dict[tuple[tuple[int, ...], str, int], int] = {}
 
-    def get(self, i: int, j: int) -> _Loc | int:
+    def get(self, i: int, j: int) -> ArrayLoc | int:
         offset, size = self.table[i, j].tolist()
         if offset < 0:
             return offset
         shape, dtype, coding = self.types[self.kind[i, j]]
-        return _Loc(offset, size, shape, dtype, coding)
+        return ArrayLoc(offset, size, shape, dtype, coding)
 
-    def set(self, i: int, j: int, loc: _Loc | int) -> None:
+    def set(self, i: int, j: int, loc: ArrayLoc | int) -> None:
         if isinstance(loc, int):
             self.table[i, j] = (loc, 0)
             return

@@ -14,6 +14,7 @@ __all__ = [
     "GRASP_ARRAYS",
     "ARRAYS",
     "StoreError",
+    "attr_text",
 ]
 
 FORMAT = "gkdata-store"
@@ -31,7 +32,7 @@ class StoreError(Exception):
     __module__ = "gkdata.store"  # its public home (tracebacks and messages name gkdata.store.StoreError)
 
 
-def _text(v: Any) -> str:
+def attr_text(v: Any) -> str:
     """An HDF5 attribute as str (h5py gives bytes or numpy scalars for some writers)."""
     if isinstance(v, bytes):
         return v.decode(errors="replace")

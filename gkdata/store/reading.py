@@ -15,20 +15,20 @@ import h5py
 import numpy as np
 
 from gkdata.sample import Problem, Sample, SourceFile
-from gkdata.store.codecs import _hdf5plugin
+from gkdata.store.codecs import require_hdf5plugin
 from gkdata.store.direct import (
-    _ABSENT,
-    _SLOT,
-    _UNKNOWN,
-    _VIA_HDF5,
-    _Loc,
-    _location,
-    _Locations,
-    _read_array,
-    _read_id,
-    _read_loc,
+    ARRAY_SLOT,
+    LOC_ABSENT,
+    LOC_UNKNOWN,
+    LOC_VIA_HDF5,
+    ArrayLoc,
+    ArrayLocations,
+    array_loc,
+    read_array,
+    read_at_loc,
+    read_id,
 )
-from gkdata.store.format import ARRAYS, FORMAT, FORMAT_VERSION, PLUGIN_CODECS, StoreError, _text
+from gkdata.store.format import ARRAYS, FORMAT, FORMAT_VERSION, PLUGIN_CODECS, StoreError, attr_text
 
 
 @dataclass
@@ -38,7 +38,7 @@ class _Handle:
     #: the file descriptor of h5py's (sec2) driver, for reads that bypass HDF5; None otherwise
     fd: int | None = None
     #: where the arrays read so far lie in the file, filled by Store.read
-    locations: _Locations | None = None
+    locations: ArrayLocations | None = None
 
 
 class Store:
@@ -96,7 +96,7 @@ class Store:
             codec = str(f.attrs.get("codec", "gzip"))
             if codec in PLUGIN_CODECS:
                 try:
-                    _hdf5plugin(
+                    require_hdf5plugin(
                         f"{self.path}: its arrays are compressed with the {codec!r} codec, which needs "
                         "the hdf5plugin package to read"
                     )
@@ -117,11 +117,11 @@ class Store:
                 f"{self.path}: the store's root cannot be read ({type(exc).__name__}: {exc}); "
                 "the file is damaged"
             ) from None
-        if _text(attrs.get("format")) != FORMAT:
+        if attr_text(attrs.get("format")) != FORMAT:
             raise StoreError(
-                f"{self.path}: not a gkdata store (root attribute format={_text(attrs.get('format'))!r})"
+                f"{self.path}: not a gkdata store (root attribute format={attr_text(attrs.get('format'))!r})"
             )
-        version = _text(attrs.get("format_version", "0"))
+        version = attr_text(attrs.get("format_version", "0"))
         if not re.fullmatch(r"\d+\.\d+", version):
             raise StoreError(
                 f"{self.path}: root attribute format_version={version!r} is not MAJOR.MINOR; the file is damaged"
@@ -255,17 +255,17 @@ class Store:
         assert handle is not None and self._index is not None
         fd = handle.fd
         if handle.locations is None:
-            handle.locations = _Locations(len(self.keys))
+            handle.locations = ArrayLocations(len(self.keys))
         locs, i = handle.locations, self._index[key]
         out: dict[str, np.ndarray | None] = {}
         gid = None
         for name in names:
-            j = _SLOT[name]
+            j = ARRAY_SLOT[name]
             loc = locs.get(i, j)
-            if isinstance(loc, _Loc) and fd is not None:  # seen before: one pread, no HDF5 call
-                out[name] = _read_loc(fd, loc, writeable)
+            if isinstance(loc, ArrayLoc) and fd is not None:  # seen before: one pread, no HDF5 call
+                out[name] = read_at_loc(fd, loc, writeable)
                 continue
-            if loc == _ABSENT:
+            if loc == LOC_ABSENT:
                 out[name] = None
                 continue
             if gid is None:
@@ -279,17 +279,17 @@ class Store:
             try:
                 did = h5py.h5d.open(gid, name.encode())
             except KeyError:  # the sample has no such array
-                locs.set(i, j, _ABSENT)
+                locs.set(i, j, LOC_ABSENT)
                 out[name] = None
                 continue
             try:
-                found = _location(did) if fd is not None and loc == _UNKNOWN else None
+                found = array_loc(did) if fd is not None and loc == LOC_UNKNOWN else None
                 if found is None:
-                    locs.set(i, j, _VIA_HDF5)
-                    out[name] = _read_id(did, writeable=writeable)
+                    locs.set(i, j, LOC_VIA_HDF5)
+                    out[name] = read_id(did, writeable=writeable)
                 else:
                     locs.set(i, j, found)
-                    out[name] = _read_loc(fd, found, writeable)  # type: ignore[arg-type]
+                    out[name] = read_at_loc(fd, found, writeable)  # type: ignore[arg-type]
             except Exception as exc:  # a damaged chunk: the codec's own error (IsalError, zlib, OSError...)
                 raise StoreError(
                     f"{self.path}: sample {key!r}, array {name!r} cannot be decoded "
@@ -301,7 +301,7 @@ class Store:
         """The sample's object id (None when it has none); StoreError for damaged metadata."""
         try:
             a = self.group(item).attrs
-            return _text(a["object_id"]) if "object_id" in a else None
+            return attr_text(a["object_id"]) if "object_id" in a else None
         except StoreError:
             raise
         except Exception as exc:
@@ -322,7 +322,7 @@ class Store:
 
     def background(self, name: str) -> np.ndarray:
         """The background frame ``name`` (Cornell), (H, W, 3) uint8."""
-        return _read_array(self.h5["backgrounds"][name]["rgb"])
+        return read_array(self.h5["backgrounds"][name]["rgb"])
 
     @property
     def background_names(self) -> list[str]:
@@ -409,8 +409,8 @@ class Store:
             "path": str(self.path),
             "format_version": self.format_version,
             "source": self.source,
-            "codec": _text(a.get("codec", "")),
-            "created": _text(a.get("created", "")),
+            "codec": attr_text(a.get("codec", "")),
+            "created": attr_text(a.get("created", "")),
             "samples": len(self),
             "objects": len(objects),
             "grasps": int(sum(n_grasps)),

@@ -139,9 +139,9 @@ def prepare_array(name: str, arr: np.ndarray, codec: str) -> Array:
     if level is None and arr.size:
         # a plugin codec (lz4, zstd): HDF5 itself runs the filter, in memory (imported here: the
         # reading process of an ingest never loads h5py for the deflate codecs)
-        from gkdata.store.codecs import _filter_chunk
+        from gkdata.store.codecs import filter_chunk
 
-        data, mask = _filter_chunk(arr, codec)
+        data, mask = filter_chunk(arr, codec)
         return Array(name, "filtered", arr.dtype.str, shape, data, mask=mask)
     return Array(name, "raw", arr.dtype.str, shape, arr.tobytes())
 

@@ -18,7 +18,7 @@ import numpy as np
 from gkdata.outputs import OutputConflictError, atomic_path
 from gkdata.sample import Problem, Sample
 from gkdata.store import shard
-from gkdata.store.codecs import _filter_kwargs
+from gkdata.store.codecs import filter_kwargs
 from gkdata.store.format import FORMAT, FORMAT_VERSION, StoreError
 
 if TYPE_CHECKING:
@@ -52,12 +52,12 @@ def _put_array(group: h5py.Group, a: shard.Array, codec: str) -> None:
             shape=a.shape,
             dtype=np.dtype(a.dtype),
             chunks=a.shape,
-            **_filter_kwargs(codec, np.dtype(a.dtype)),
+            **filter_kwargs(codec, np.dtype(a.dtype)),
         )
         ds.id.write_direct_chunk((0,) * len(a.shape), a.data, a.mask)
     elif a.kind == "raw":
         arr = a.array()
-        group.create_dataset(a.name, data=arr, chunks=arr.shape, **_filter_kwargs(codec, arr.dtype))
+        group.create_dataset(a.name, data=arr, chunks=arr.shape, **filter_kwargs(codec, arr.dtype))
     elif a.kind == "plain":
         group.create_dataset(a.name, data=a.array())
     else:
@@ -277,7 +277,7 @@ class StoreBuilder:
         self, out: str | os.PathLike[str], *, source: str, codec: str = "gzip", creator: str = "gkdata"
     ):
         self.out = Path(out)
-        _filter_kwargs(codec, np.dtype(np.uint8))
+        filter_kwargs(codec, np.dtype(np.uint8))
         self.codec = codec
         self._ctx = _atomic_file(self.out)
         self._tmp = self._ctx.__enter__()

@@ -18,7 +18,7 @@ _ROT = np.array([[0.0, -1.0, 0.0], [-0.6, 0.0, -0.8], [0.8, 0.0, -0.6]])  # a ro
 CAMERA_NOISE_RGB = (1.6, 2.0, 3.2)  #: sigma of the added white noise per channel, grey levels
 
 
-def _camera_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def camera_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """``rgb`` with the sensor noise of the real Cornell frames (a new uint8 array)."""
     noisy = rng.standard_normal(rgb.shape, dtype=np.float32)
     noisy *= np.asarray(CAMERA_NOISE_RGB, np.float32)
@@ -67,7 +67,7 @@ def jacquard_depth(height: np.ndarray) -> np.ndarray:
 _CORNELL_RAYS: dict[str, np.ndarray] = {}
 
 
-def _cornell_rays() -> dict[str, np.ndarray]:
+def cornell_rays() -> dict[str, np.ndarray]:
     """CORNELL_CAMERA's per-pixel constants, computed once: the rays (H W, 3) with z = 1 in the
     PCD frame's axes (rotated by _ROT), 1 / (n . ray), |ray|^2 and ray . base (H, W), float64."""
     if not _CORNELL_RAYS:
@@ -93,7 +93,7 @@ def cornell_points(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(camera z (H, W) float64 metres, range from the robot base (H, W) float32 metres) of a
     640 x 480 Cornell height map under CORNELL_CAMERA: the point of pixel (u, v) is z times its
     ray ((u - 320) / f, (v - 240) / f, 1), on the table plane lifted by the height."""
-    k = _cornell_rays()
+    k = cornell_rays()
     if height.shape != k["rr"].shape:
         raise ValueError(f"cornell height maps are 480 x 640, got {height.shape}")
     z = (CORNELL_CAMERA["distance"] - height.astype(np.float64)) * k["inv_ndr"]
@@ -137,7 +137,7 @@ def _near_pixels(mask: np.ndarray, ring: int) -> np.ndarray:
     return (yy + y0) * w + (xx + x0)
 
 
-def _stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray | None = None) -> np.ndarray:
+def stereo_depth(depth: np.ndarray, rng: np.random.Generator, mask: np.ndarray | None = None) -> np.ndarray:
     """Stereo depth as the real files have it: inverse depth quantised in STEREO_STEP levels with
     +-1 level of noise in 4 x 4 px patches (unbiased: floor(x + U(-0.5, 1.5))), -1 holes (5 x 5
     blobs: a few on the open table, and on the object ``mask`` and a ring around it a share drawn

@@ -11,9 +11,9 @@ import numpy as np
 from gkdata.geometry import grasps_to_corners
 
 from . import files
-from .cameras import _camera_noise, _cornell_rays
+from .cameras import camera_noise, cornell_rays
 from .options import SynthImage
-from .scenes import _board
+from .scenes import board_image
 from .text import format_rows
 
 
@@ -55,7 +55,7 @@ def _pcd_points(
     rotated by _ROT, so their Euclidean range, which readers take as depth, is the range from
     the base."""
     idx = np.flatnonzero(np.isfinite(depth_m.reshape(-1)))
-    k = _cornell_rays()
+    k = cornell_rays()
     pts = k["ray_pcd"][idx] * z.reshape(-1)[idx, None]
     pts -= k["base_pcd"]
     pts *= 1000.0
@@ -77,7 +77,7 @@ def _pcd_format(pts: np.ndarray, rgbf: np.ndarray, idx: np.ndarray) -> bytes:
     return head.encode() + body
 
 
-def _write_cornell(
+def write_cornell(
     out: Path,
     num: int,
     obj: str,
@@ -118,7 +118,7 @@ def _write_cornell(
 CORNELL_BACKGROUNDS = 2
 
 
-def _background_of(i: int) -> int:
+def background_of(i: int) -> int:
     """The background frame of Cornell image ``i``: its board is the frame's table."""
     return i % CORNELL_BACKGROUNDS
 
@@ -130,25 +130,25 @@ def _z_text(images: list[dict[str, Any]]) -> str:
     rectangle gets one line, so that every frame has its object id."""
     lines = []
     for i, im in enumerate(images):
-        line = f"{im['key'][3:]} {im['object_id']} {im['kind']} {_background_of(i) + 1}\n"
+        line = f"{im['key'][3:]} {im['object_id']} {im['kind']} {background_of(i) + 1}\n"
         lines.append(line * max(1, int(im["grasps"])))
     return "".join(lines)
 
 
-def _write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random.Generator) -> None:
+def write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random.Generator) -> None:
     """The backgrounds, ``backgroundMapping.txt``, ``z.txt`` (object ids, as the download has them)
     and ``object_map.txt`` (the same ids for ``--object-map``)."""
     bg_dir = out / "backgrounds"
     bg_dir.mkdir(exist_ok=True)
     names = []
     for b in range(CORNELL_BACKGROUNDS):
-        img = _camera_noise(_board(b), np.random.default_rng([b, 8]))
+        img = camera_noise(board_image(b), np.random.default_rng([b, 8]))
         name = f"pcdb{b + 1:04d}r.png"
         files.write_png(bg_dir / name, img, cornell=True)
         names.append(name)
-    mapping = "".join(f"{im['key']}r.png {names[_background_of(i)]}\r\n" for i, im in enumerate(images))
+    mapping = "".join(f"{im['key']}r.png {names[background_of(i)]}\r\n" for i, im in enumerate(images))
     (out / "backgroundMapping.txt").write_text(mapping)
     (out / "object_map.txt").write_text("".join(f"{im['key']} {im['object_id']}\n" for im in images))
     (out / "z.txt").write_text(_z_text(images))
     for i, im in enumerate(images):
-        im["background"] = names[_background_of(i)][:8]
+        im["background"] = names[background_of(i)][:8]

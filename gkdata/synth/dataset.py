@@ -15,10 +15,10 @@ import numpy as np
 
 from gkdata.outputs import dumps
 
-from .cameras import _camera_noise, cornell_points, jacquard_depth
-from .cornell import _background_of, _write_cornell, _write_cornell_extras
-from .defects import _defect, plant_grasp_defects
-from .jacquard import _write_jacquard
+from .cameras import camera_noise, cornell_points, jacquard_depth
+from .cornell import background_of, write_cornell, write_cornell_extras
+from .defects import apply_defect, plant_grasp_defects
+from .jacquard import write_jacquard
 from .options import (
     COMPRESSIONS,
     DEFECTS,
@@ -28,7 +28,7 @@ from .options import (
     SynthImage,
     SynthOptions,
 )
-from .scenes import _board, _floor_view, _object_id, _scene
+from .scenes import board_image, floor_view, new_object_id, scene_on_table
 
 
 def synth_dataset(
@@ -119,7 +119,7 @@ def _synth_tree(
             if o < len(OBJECT_KINDS)
             else OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         )
-        objects.append((kind, _object_id(rng, short=rng.random() < 0.1), int(rng.integers(0, 2**31))))
+        objects.append((kind, new_object_id(rng, short=rng.random() < 0.1), int(rng.integers(0, 2**31))))
     jobs = [(opts, i, *objects[i // opts.views], keep) for i in range(opts.n)]
     results: list[tuple[dict[str, Any], SynthImage | None]] = []
     if workers == 1 or opts.n < 2:
@@ -145,7 +145,7 @@ def _synth_tree(
                     progress(len(results), opts.n)
     images = [entry for entry, _ in results]
     if opts.fmt == "cornell":
-        _write_cornell_extras(out, images, rng)
+        write_cornell_extras(out, images, rng)
     grasp_defects = opts.fmt == "jacquard" and opts.grasp_defect_rate > 0
     manifest = {
         "format": "gkdata-synth-manifest",
@@ -214,17 +214,17 @@ def _one_image(
     srng = np.random.default_rng([oseed, view])
     if opts.fmt == "jacquard":
         size = (opts.size, opts.size)
-        rgb, height, mask, good, bad = _scene(
+        rgb, height, mask, good, bad = scene_on_table(
             kind,
             size=size,
             rng=srng,
-            table=_floor_view(opts.seed, opts.size, srng),
+            table=floor_view(opts.seed, opts.size, srng),
             grasp_count=40,
             max_opening=opts.max_opening,
         )
         depth = jacquard_depth(height)
         defect = DEFECTS[int(srng.integers(len(DEFECTS)))] if srng.random() < opts.defect_fraction else None
-        g = _defect(defect, good, mask, srng) if defect else good
+        g = apply_defect(defect, good, mask, srng) if defect else good
         plant = None
         if opts.grasp_defect_rate > 0:  # its own stream: srng's draws, and so the files, unchanged
 
@@ -238,22 +238,20 @@ def _one_image(
                     rng=np.random.default_rng([oseed, view, 2]),
                 )
 
-        img, write = _write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression, plant)
+        img, write = write_jacquard(out, obj, view, rgb, depth, mask, g, srng, opts.compression, plant)
         img.kind, img.defect = kind, defect
     else:
-        rgb, height, mask, good, bad = _scene(
+        rgb, height, mask, good, bad = scene_on_table(
             kind,
             size=(640, 480),
             rng=srng,
-            table=_board(_background_of(i)).copy(),
+            table=board_image(background_of(i)).copy(),
             grasp_count=6,
             max_opening=opts.max_opening * 1.6,
         )
-        rgb = _camera_noise(
-            rgb, np.random.default_rng([oseed, view, 1])
-        )  # own stream: srng's draws unchanged
+        rgb = camera_noise(rgb, np.random.default_rng([oseed, view, 1]))  # own stream: srng's draws unchanged
         z, depth = cornell_points(height)
-        img, write = _write_cornell(
+        img, write = write_cornell(
             out, 100 + i, obj, rgb, z, depth, mask, good[:6], bad[:4], srng, opts.compression
         )
         img.kind = kind

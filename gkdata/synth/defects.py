@@ -1,5 +1,5 @@
 """Planted annotation defects with known truth: the paper's four image-level failures, in a share
-of the Jacquard images (``_defect``), and single wrong, repeated or missing grasps
+of the Jacquard images (``apply_defect``), and single wrong, repeated or missing grasps
 (:func:`plant_grasp_defects`, ``gkdata synth --grasp-defects``)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 from gkdata.geometry import normalize_angle
 
 
-def _defect(kind: str, g: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def apply_defect(kind: str, g: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Apply one of the paper's four annotation failures to grasps ``g``."""
     if len(g) == 0:
         return g

@@ -65,7 +65,7 @@ def _jaw_samples(jaw: float) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def _sample_grasps(
+def sample_grasps(
     mask: np.ndarray,
     rng: np.random.Generator,
     *,

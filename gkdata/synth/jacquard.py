@@ -11,7 +11,7 @@ import numpy as np
 from gkdata.geometry import normalize_angle
 
 from . import files
-from .cameras import _stereo_depth
+from .cameras import stereo_depth
 from .options import SynthImage
 
 
@@ -45,7 +45,7 @@ def _jacquard_lines(g: np.ndarray, rng: np.random.Generator) -> tuple[list[str],
     return lines, out
 
 
-def _write_jacquard(
+def write_jacquard(
     out: Path,
     obj: str,
     view: int,
@@ -63,7 +63,7 @@ def _write_jacquard(
     folder = out / obj
     folder.mkdir(exist_ok=True)  # several workers may race to create it: exist_ok
     key = f"{view}_{obj}"
-    stereo = _stereo_depth(depth, rng, mask)
+    stereo = stereo_depth(depth, rng, mask)
     lines, truth = _jacquard_lines(g, rng)
     record: dict = {}
     if plant is not None:

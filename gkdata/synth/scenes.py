@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 
 from .cameras import cornell_points, jacquard_depth
-from .grasps import _sample_grasps
-from .shapes import _draw_shape
+from .grasps import sample_grasps
+from .shapes import draw_shape
 
 # - Jacquard: the same grey concrete floor in every real image, RGB ~(183.5, 183.5, 183.0),
 #   achromatic, under the same light: a sigma-24 px blur of a 1024 px image is a smooth field,
@@ -68,7 +68,7 @@ def _light(size: int) -> np.ndarray:
     return _LIGHTS[size]
 
 
-def _floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
+def floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """A (size, size, 3) uint8 RGB view of the dataset's floor at an offset drawn from ``rng``,
     under the fixed light."""
     y, x = rng.integers(0, size // 2 + 1, 2)
@@ -78,7 +78,7 @@ def _floor_view(seed: int, size: int, rng: np.random.Generator) -> np.ndarray:
     return cv2.merge([grey, grey, blue])
 
 
-def _board(b: int) -> np.ndarray:
+def board_image(b: int) -> np.ndarray:
     """Cornell background ``b``'s white board, (480, 640, 3) uint8 without camera noise."""
     if b not in _BOARDS:
         rng = np.random.default_rng([b, 7])
@@ -134,7 +134,7 @@ def _shade(mask: np.ndarray, height: np.ndarray, rng: np.random.Generator, table
 # measures these constants on them and skips without them).
 
 
-def _scene(
+def scene_on_table(
     kind: str,
     *,
     size: tuple[int, int],
@@ -148,10 +148,10 @@ def _scene(
     on in place (a fresh array: the cached Cornell boards are passed as copies)."""
     w, h = size
     scale = min(w, h) * rng.uniform(0.12, 0.2)
-    mask, height = _draw_shape(kind, h, w, rng, scale)
+    mask, height = draw_shape(kind, h, w, rng, scale)
     rgb = _shade(mask, height, rng, table)
     jaw = max(4.0, min(w, h) * 0.02)
-    good, bad = _sample_grasps(
+    good, bad = sample_grasps(
         mask, rng, count=grasp_count, max_opening=max_opening * w, jaw=jaw, clearance=max(2.0, 0.006 * w)
     )
     return rgb, height, mask, good, bad
@@ -174,20 +174,20 @@ def make_scene(
     if camera == "jacquard":
         if size[0] != size[1]:
             raise ValueError(f"jacquard scenes are square, got size {size}")
-        table = _floor_view(0, size[0], rng)
+        table = floor_view(0, size[0], rng)
     elif camera == "cornell":
         if tuple(size) != (640, 480):
             raise ValueError(f"cornell scenes are 640 x 480, got size {size}")
-        table = _board(0).copy()  # the cached board stays clean
+        table = board_image(0).copy()  # the cached board stays clean
     else:
         raise ValueError(f"camera must be jacquard or cornell, got {camera!r}")
-    rgb, height, mask, good, bad = _scene(
+    rgb, height, mask, good, bad = scene_on_table(
         kind, size=size, rng=rng, table=table, grasp_count=grasp_count, max_opening=max_opening
     )
     depth = jacquard_depth(height) if camera == "jacquard" else cornell_points(height)[1]
     return rgb, depth, mask, good, bad
 
 
-def _object_id(rng: np.random.Generator, short: bool) -> str:
+def new_object_id(rng: np.random.Generator, short: bool) -> str:
     h = "".join(f"{b:02x}" for b in rng.integers(0, 256, 16))
     return h[:31] if short else h

@@ -121,7 +121,7 @@ _DRAWERS: dict[str, Callable[[np.ndarray, np.ndarray, np.random.Generator, Pose,
 }
 
 
-def _draw_shape(
+def draw_shape(
     kind: str, h: int, w: int, rng: np.random.Generator, scale: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """(mask uint8 0/1, height map float32 metres) of one object at a random pose."""

@@ -14,7 +14,7 @@ from torch.utils.data import default_collate, get_worker_info
 
 from .transform import GraspTransform
 
-__all__ = ["BATCH_FIELDS", "VARIABLE_FIELDS", "collate"]
+__all__ = ["BATCH_FIELDS", "VARIABLE_FIELDS", "collate", "new_batch_buffers", "BatchExample"]
 
 
 #: fields whose size varies per sample: always kept as lists by :func:`collate`
@@ -50,7 +50,7 @@ def _batch_tensor(shape: tuple[int, ...], zero: bool) -> torch.Tensor:
     return torch.from_numpy(np.zeros(shape, np.float32) if zero else np.empty(shape, np.float32))
 
 
-def _batch_buffers(n: int, tf: GraspTransform) -> dict[str, torch.Tensor]:
+def new_batch_buffers(n: int, tf: GraspTransform) -> dict[str, torch.Tensor]:
     """Batch tensors for ``n`` examples of ``tf``: ``input`` (uninitialised: fully written) and
     the zeroed heatmaps."""
     s = tf.input_size
@@ -58,7 +58,7 @@ def _batch_buffers(n: int, tf: GraspTransform) -> dict[str, torch.Tensor]:
     return {k: _batch_tensor((n, *shapes[k]), zero=k != "input") for k in BATCH_FIELDS}
 
 
-class _BatchExample(dict):
+class BatchExample(dict):
     """An example from :meth:`GraspDataset.__getitems__`: an ordinary dict whose
     :data:`BATCH_FIELDS` are slot ``slot`` of the batch tensors ``batch_buffers``."""
 

@@ -22,12 +22,12 @@ from gkdata.store import Store, StoreError, open_store
 from gknet.bad_samples import BadSampleWarning
 
 from .augment import AugmentOptions, sample_rng
-from .batch import _batch_buffers, _BatchExample
+from .batch import BatchExample, new_batch_buffers
 from .color import ColorOptions
 from .normalization import Normalization
 from .rgd import DepthOptions
 from .transform import GraspTransform
-from .warp import _mat3
+from .warp import mat3
 
 __all__ = ["SampleError", "GraspDataset", "split_keys", "compute_normalization"]
 
@@ -247,9 +247,9 @@ class GraspDataset(Dataset):
         are written straight into slots of batch tensors, which :func:`collate` then hands out
         without stacking (a copy of ~8 MB per 512 px example saved). Inside a DataLoader worker
         those tensors live in shared memory, as ``default_collate`` allocates its batches."""
-        bufs = _batch_buffers(len(items), self.transform)
+        bufs = new_batch_buffers(len(items), self.transform)
         return [
-            _BatchExample(self._fetch(item, {k: v[j] for k, v in bufs.items()}), bufs, j)
+            BatchExample(self._fetch(item, {k: v[j] for k, v in bufs.items()}), bufs, j)
             for j, item in enumerate(items)
         ]
 
@@ -345,7 +345,7 @@ def compute_normalization(
             h, w = rgb.shape[:2]
             m = letterbox_matrix((w, h), (S, S))
             img = tf.rgd_input(rgb, dep, m)
-            inv = np.linalg.inv(_mat3(m))[:2]
+            inv = np.linalg.inv(mat3(m))[:2]
             sx = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
             sy = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
             inside = (sx >= -0.5) & (sx <= w - 0.5) & (sy >= -0.5) & (sy <= h - 0.5)

@@ -1,6 +1,6 @@
 """RG-D for the training feed: the rule itself is :mod:`gkdata.rgd` (:class:`DepthOptions`,
 :func:`depth_to_uint8`, :func:`rgd_image`, re-exported here); this module adds the per-thread work
-arrays (``_Scratch``) the transform's images live in, and RG-D into them.
+arrays (``FeedScratch``) the transform's images live in, and RG-D into them.
 """
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ from typing import Any
 
 import numpy as np
 
-from gkdata.rgd import DepthOptions, _check_rgbd, _depth_u8, depth_to_uint8, rgd_image
+from gkdata.rgd import DepthOptions, check_rgbd, depth_to_uint8, depth_u8, rgd_image
 
-__all__ = ["DepthOptions", "depth_to_uint8", "rgd_image"]
+__all__ = ["DepthOptions", "depth_to_uint8", "rgd_image", "rgd_into_scratch", "FeedScratch"]
 
 
-class _Scratch(threading.local):
+class FeedScratch(threading.local):
     """Work arrays of one thread, reused from sample to sample and never handed out: the
     intermediate images of the transform (fresh multi-megabyte arrays cost page faults on every
     sample, which on some machines take longer than the arithmetic done in them)."""
@@ -30,12 +30,14 @@ class _Scratch(threading.local):
         return a
 
 
-def _rgd_scratch(rgb: np.ndarray, depth: np.ndarray, opts: DepthOptions, scratch: _Scratch) -> np.ndarray:
+def rgd_into_scratch(
+    rgb: np.ndarray, depth: np.ndarray, opts: DepthOptions, scratch: FeedScratch
+) -> np.ndarray:
     """:func:`rgd_image` into this thread's work arrays (valid until the next call)."""
     rgb = np.asarray(rgb)
-    _check_rgbd(rgb, depth)
+    check_rgbd(rgb, depth)
     d = np.asarray(depth, np.float32)
-    blue = _depth_u8(d, opts, scratch.get("blue", d.shape), scratch.get("depth_max", d.shape, np.float32))
+    blue = depth_u8(d, opts, scratch.get("blue", d.shape), scratch.get("depth_max", d.shape, np.float32))
     out = scratch.get("rgd", rgb.shape)
     np.copyto(out, rgb)
     out[:, :, 2] = blue

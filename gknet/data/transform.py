@@ -18,8 +18,8 @@ from gkdata.render import RenderSettings, pad_targets, render_targets
 from .augment import AugmentOptions, augment_matrix
 from .color import ColorOptions, color_augment
 from .normalization import Normalization
-from .rgd import DepthOptions, _rgd_scratch, _Scratch, rgd_image
-from .warp import _warp, compose_affine
+from .rgd import DepthOptions, FeedScratch, rgd_image, rgd_into_scratch
+from .warp import compose_affine, warp_image
 
 __all__ = ["GraspTransform", "transform_options"]
 
@@ -71,7 +71,7 @@ class GraspTransform:
         norm: whitening (:meth:`Normalization.coerce`).
         max_grasps: slots of the padded per-grasp targets (128 AJD, 32 Cornell in GKNet).
         depth: depth scaling.
-        antialias: prefilter downscales (see :func:`_warp`).
+        antialias: prefilter downscales (see :func:`warp_image`).
         channels: what input indices 0, 1, 2 hold: ``"RGD"`` (gknet's) or ``"DGR"`` (the GKNet
             release's networks: its RG-D PNGs read by cv2 in BGR order); whitening is by index.
         depth_border: the depth channel's value in the letterbox padding (None: ``depth.fill``;
@@ -117,7 +117,7 @@ class GraspTransform:
             raise ValueError(f"depth_border must be 0-255, got {depth_border}")
         self.color = color
         self._lut = self.norm.lut()
-        self._scratch = _Scratch()
+        self._scratch = FeedScratch()
 
     # -- pickling (DataLoader workers): the per-thread work arrays stay behind --
     def __getstate__(self) -> dict[str, Any]:
@@ -127,7 +127,7 @@ class GraspTransform:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._scratch = _Scratch()
+        self._scratch = FeedScratch()
 
     @property
     def heatmap_shapes(self) -> dict[str, tuple[int, int, int]]:
@@ -149,7 +149,7 @@ class GraspTransform:
     def rgd_input(self, rgb: np.ndarray, depth: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         """``(S, S, 3)`` uint8 RG-D network input before whitening."""
         fill = self.depth_border
-        return _warp(
+        return warp_image(
             rgd_image(rgb, depth, self.depth),
             matrix,
             (self.input_size, self.input_size),
@@ -161,8 +161,8 @@ class GraspTransform:
         """:meth:`rgd_input` in this thread's work arrays (valid until the next call)."""
         sc = self._scratch
         fill = self.depth_border
-        return _warp(
-            _rgd_scratch(rgb, depth, self.depth, sc),
+        return warp_image(
+            rgd_into_scratch(rgb, depth, self.depth, sc),
             matrix,
             (self.input_size, self.input_size),
             (0, 0, fill),

@@ -1,5 +1,5 @@
 """Affine matrices and the anti-aliased ``cv2.warpAffine`` that maps an RG-D image by one of them
-(the package docstring, step 3): :func:`compose_affine` and ``_warp``.
+(the package docstring, step 3): :func:`compose_affine` and ``warp_image``.
 """
 
 from __future__ import annotations
@@ -9,27 +9,28 @@ import math
 import cv2
 import numpy as np
 
-from .rgd import _Scratch
+from .rgd import FeedScratch
 
-__all__ = ["compose_affine"]
+__all__ = ["compose_affine", "mat3", "warp_image"]
 
 
-def _mat3(m: np.ndarray) -> np.ndarray:
+def mat3(m: np.ndarray) -> np.ndarray:
+    """A 2x3 affine matrix as its 3x3 homogeneous form (float64, last row ``0 0 1``)."""
     return np.vstack([np.asarray(m, np.float64), [0.0, 0.0, 1.0]])
 
 
 def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     """The 2x3 affine ``outer o inner`` (apply ``inner`` first)."""
-    return (_mat3(outer) @ _mat3(inner))[:2]
+    return (mat3(outer) @ mat3(inner))[:2]
 
 
-def _warp(
+def warp_image(
     img: np.ndarray,
     matrix: np.ndarray,
     size: tuple[int, int],
     border: tuple[int, int, int],
     antialias: bool,
-    scratch: _Scratch | None = None,
+    scratch: FeedScratch | None = None,
 ) -> np.ndarray:
     """``cv2.warpAffine`` of a uint8 image by ``matrix`` (source -> output pixels), anti-aliased
     for downscales: an integer ``INTER_AREA`` reduction by ``k = floor(1 / s)`` (its own pixel

@@ -15,7 +15,8 @@ from gkdata.camera.depth import DepthScaleError, read_depth
 from gknet.pick.candidates import CandidatesError, read_candidates
 from gknet.pick.gripper import read_gripper
 from gknet.pick.pose import GraspPoses, PoseSetup, read_pose_setup
-from gknet.pick.scoring import GraspScores, GripperModel, ScoreWeights, fit_support_plane, score_grasps
+from gknet.pick.scoring import GraspScores, GripperModel, ScoreWeights, score_grasps
+from gknet.pick.support import fit_support_plane
 
 __all__ = ["PICK_FORMAT", "PICK_FORMAT_VERSION", "PickInputError", "Pick", "choose_grasp"]
 
@@ -185,7 +186,7 @@ def choose_grasp(
         checkpoint, rgb_path: GKNet proposes its ``top`` best grasps on the RG-D image; or
         candidates_path: a candidates file (:mod:`gknet.pick.candidates`), its first ``top`` (by score when it has scores).
         table_depth: the support is a table at this depth (metres); None fits a plane to the depth
-            (``support_model``, :func:`gknet.pick.scoring.fit_support_plane`).
+            (``support_model``, :func:`gknet.pick.support.fit_support_plane`).
         gripper_path: a gripper file (:mod:`gknet.pick.gripper`); None: the default gripper. With
             a camera, lengths in metres need no ``fx`` (the camera's is used).
         weights: of the three scores in s_g (default 1, 1, 1).

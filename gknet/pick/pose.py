@@ -17,7 +17,7 @@ pixels:
 
 1. approach axis ``a``: ``camera``: the optical axis ``(0, 0, 1)``; ``table``: the support plane's
    normal pointing away from the camera (into the table), the plane fitted by
-   :func:`gknet.pick.scoring.fit_support_plane` (on the undistorted depth when the camera has
+   :func:`gknet.pick.support.fit_support_plane` (on the undistorted depth when the camera has
    distortion; or a plane / table depth the caller already has, see :func:`support_normal`);
 2. the region between the fingers (the grasp's own ``w x h`` rectangle) is sampled on a grid;
    its valid depths are deprojected to 3-D points;
@@ -51,7 +51,8 @@ import numpy.typing as npt
 
 from gkdata.camera import Camera, CameraFileError, check_transform, matrix_to_quaternion
 from gkdata.geometry import as_grasps
-from gknet.pick.scoring import SupportPlane, _grid, _lookup, fit_support_plane, support_depth_at
+from gknet.pick.scoring import depth_at_points, rect_grid_points
+from gknet.pick.support import SupportPlane, fit_support_plane, support_depth_at
 
 __all__ = [
     "APPROACHES",
@@ -300,10 +301,10 @@ def _pose_of(
         return POSE_REASONS[0]
     if not (-0.5 <= g[0] < w_img - 0.5 and -0.5 <= g[1] < h_img - 0.5):
         return POSE_REASONS[1]
-    xs, ys = _grid(g[None].astype(np.float64), *samples)
+    xs, ys = rect_grid_points(g[None].astype(np.float64), *samples)
     xs = np.concatenate([xs[0], [g[0]]])
     ys = np.concatenate([ys[0], [g[1]]])
-    d = _lookup(depth, xs, ys)
+    d = depth_at_points(depth, xs, ys)
     ok = np.isfinite(d) & (d > 0)
     if not ok.any():
         return POSE_REASONS[2]

@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 
 from gkdata.geometry import grasps_to_corners
-from gknet.pick.scoring import SUPPORT_TOLERANCE, support_depth_at
+from gknet.pick.scoring import SUPPORT_TOLERANCE
+from gknet.pick.support import support_depth_at
 
 __all__ = ["REGION_CLASSES", "save_pick_recording"]
 

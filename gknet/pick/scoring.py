@@ -79,20 +79,18 @@ import numpy as np
 import numpy.typing as npt
 
 from gkdata.geometry import as_grasps, grasps_to_corners
-from gknet.pick.support import SUPPORT_MODELS, Support, SupportPlane, fit_support_plane, support_depth_at
+from gknet.pick.support import Support, fit_support_plane, support_depth_at
 
 __all__ = [
     "GripperModel",
-    "SupportPlane",
     "ScoreWeights",
     "GraspScores",
     "REASONS",
     "SUPPORT_TOLERANCE",
-    "SUPPORT_MODELS",
-    "fit_support_plane",
-    "support_depth_at",
     "gripper_regions",
     "score_grasps",
+    "rect_grid_points",
+    "depth_at_points",
 ]
 
 #: Default margin (metres) by which an interior point must be above the support to count as occupied.
@@ -218,8 +216,9 @@ def gripper_regions(
     return tuple(grasps_to_corners(r) for r in _region_rects(g, fw, fd))  # type: ignore[return-value]
 
 
-def _grid(rects: np.ndarray, nu: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    """Cell-centre grid points of rectangles (N, 5): x, y each (N, nu * nv) float64."""
+def rect_grid_points(rects: np.ndarray, nu: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cell-centre grid points of rectangles ``(N, 5)`` (nu cells along the opening, nv along the
+    jaws): x, y in pixels, each ``(N, nu * nv)`` float64."""
     fu = (np.arange(nu) + 0.5) / nu - 0.5  # fractions of the extent, in (-1/2, 1/2)
     fv = (np.arange(nv) + 0.5) / nv - 0.5
     su = (rects[:, 2:3] * fu[None, :])[:, :, None]  # (N, nu, 1)
@@ -232,8 +231,9 @@ def _grid(rects: np.ndarray, nu: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
     return x.reshape(n, nu * nv), y.reshape(n, nu * nv)
 
 
-def _lookup(depth: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Nearest-pixel depth at points (any shape); NaN outside the image or for NaN coordinates."""
+def depth_at_points(depth: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Nearest-pixel depth of ``depth`` ``(H, W)`` at the points ``x``, ``y`` (pixels, any one shape);
+    NaN outside the image or for NaN coordinates."""
     h, w = depth.shape
     with np.errstate(invalid="ignore"):
         ix = np.rint(x)
@@ -246,11 +246,11 @@ def _lookup(depth: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def _centre_depth(depth: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     """Nearest pixel's depth; NaN there -> median of the valid 3x3 neighbours; NaN if none."""
-    d0 = _lookup(depth, cx, cy)
+    d0 = depth_at_points(depth, cx, cy)
     miss = np.isnan(d0)
     if miss.any():
         o = np.array([-1.0, 0.0, 1.0])
-        patch = _lookup(
+        patch = depth_at_points(
             depth, cx[miss][:, None] + np.tile(o, 3)[None, :], cy[miss][:, None] + np.repeat(o, 3)[None, :]
         )
         with warnings.catch_warnings():
@@ -338,14 +338,16 @@ def _region_scores(
     h, w = d.shape
     n = len(gs)
     left, right, inner = _region_rects(gs, fw, fd)
-    fx_l, fy_l = _grid(left, *finger_samples)
-    fx_r, fy_r = _grid(right, *finger_samples)
+    fx_l, fy_l = rect_grid_points(left, *finger_samples)
+    fx_r, fy_r = rect_grid_points(right, *finger_samples)
     fxs, fys = np.concatenate([fx_l, fx_r], 1), np.concatenate([fy_l, fy_r], 1)  # (N, Pf)
-    ix, iy = _grid(inner, *interior_samples)  # (N, Pi)
+    ix, iy = rect_grid_points(inner, *interior_samples)  # (N, Pi)
     with np.errstate(invalid="ignore"):
-        free = _lookup(d, fxs, fys) > (d_c[:, None] + collision_margin)  # NaN compares False: not free
+        # NaN compares False: not free
+        free = depth_at_points(d, fxs, fys) > (d_c[:, None] + collision_margin)
         s_c = free.mean(axis=1) if n else np.zeros(0)
-        occupied = _lookup(d, ix, iy) < (support_depth_at(support, ix, iy, (h, w)) - support_tolerance)
+        under = support_depth_at(support, ix, iy, (h, w))  # (N, Pi) the support below each point
+        occupied = depth_at_points(d, ix, iy) < (under - support_tolerance)
         s_o = occupied.mean(axis=1) if n else np.zeros(0)
         s_h = np.abs(d_c - d_s) / np.abs(d_s)
     return s_c, s_o, s_h

@@ -25,6 +25,7 @@ __all__ = [
     "fold_keys",
     "split_file_settings",
     "split_line",
+    "check_types",
 ]
 
 
@@ -249,7 +250,9 @@ _FIELD_TYPES: dict[str, tuple[type, ...]] = {
 _PRESET_FIELDS = frozenset({"epochs", "lr_steps", "num_classes", "input_size", "max_grasps"})
 
 
-def _check_types(data: dict[str, Any], where: str) -> None:
+def check_types(data: dict[str, Any], where: str) -> None:
+    """ValueError naming ``where`` and the setting when a value of ``data`` (TrainConfig field
+    names, as a config or recipe file holds them) has the wrong type for its field."""
     for f in fields(TrainConfig):
         if f.name not in data:
             continue
@@ -450,5 +453,5 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     for k in data:
         if k not in names:
             raise ValueError(f"{p}: unknown setting {k!r}; known: {', '.join(sorted(names))}")
-    _check_types(data, str(p))
+    check_types(data, str(p))
     return data

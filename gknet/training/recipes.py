@@ -1,7 +1,7 @@
 """Recipes: a training protocol as data, one JSON file per recipe in ``gknet/recipes/`` (shipped
 with the package; schema ``schemas/recipe.schema.json``).
 
-A recipe holds ``settings`` (:class:`gknet.train.TrainConfig` fields), ``sources`` (setting ->
+A recipe holds ``settings`` (:class:`gknet.training.TrainConfig` fields), ``sources`` (setting ->
 where its value comes from: a section of the paper or a file of the release) and
 ``differences`` (what still differs from the release, and why). :func:`compose_settings` layers
 them: the dataclass defaults, then the recipe, then a ``--config`` file, then the command line;
@@ -18,7 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .config import CONFIG_CAP, TrainConfig, _check_types, check_schedule, load_config, split_file_settings
+from .config import CONFIG_CAP, TrainConfig, check_schedule, check_types, load_config, split_file_settings
 
 __all__ = [
     "Recipe",
@@ -99,7 +99,7 @@ def load_recipe(name: str) -> Recipe:
         if k not in names or k in _NOT_IN_RECIPES:
             raise RecipeError(f"{where}: settings.{k}: not a setting a recipe may hold")
     try:
-        _check_types(settings, where)
+        check_types(settings, where)
     except ValueError as exc:
         raise RecipeError(str(exc)) from None
     return Recipe(

@@ -1,6 +1,6 @@
 """One training run: :class:`_Run` holds its state (model, optimizer, scheduler, counters, best,
 logs) and its steps; :func:`train` strings the steps together (the behaviour is documented in
-:mod:`gknet.train`)."""
+:mod:`gknet.training`)."""
 
 from __future__ import annotations
 
@@ -19,19 +19,19 @@ from gknet.losses import TARGET_KEYS  # the batch fields the loss reads
 from .config import TrainConfig, TrainingError
 from .logs import EPOCH_FIELDS, STEP_FIELDS, CsvLog, ScalarLog
 from .setup import (
-    _build_model,
-    _Data,
-    _datasets,
-    _device,
-    _device_kind,
-    _Dist,
-    _init_distributed,
-    _loader,
-    _open_or_resume,
-    _progress_bar,
-    _rng_state,
-    _set_rng_state,
-    _store_source,
+    DistContext,
+    RunData,
+    build_datasets,
+    build_run_model,
+    device_kind_of,
+    init_distributed,
+    make_loader,
+    make_progress_bar,
+    open_or_resume,
+    restore_rng,
+    rng_snapshot,
+    store_source_of,
+    train_device,
 )
 
 __all__ = ["train", "TARGET_KEYS"]
@@ -45,10 +45,10 @@ class _Run:
     def __init__(
         self,
         cfg: TrainConfig,
-        data: _Data,
+        data: RunData,
         model: torch.nn.Module,
         device: torch.device,
-        d: _Dist,
+        d: DistContext,
         ck: dict[str, Any] | None,
         say: Callable[[str], None],
     ):
@@ -93,7 +93,7 @@ class _Run:
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
-        _set_rng_state(ck["rng"])
+        restore_rng(ck["rng"])
         self.epoch, self.step = int(ck["epoch"]), int(ck["step"])
         self.batch_in_epoch = int(ck.get("batch_in_epoch", 0))
         self.best = dict(ck.get("best", self.best))
@@ -141,7 +141,7 @@ class _Run:
             "batch_in_epoch": batch_in_epoch,
             "optimizer": self.opt.state_dict(),
             "scheduler": self.sched.state_dict(),
-            "rng": _rng_state(),
+            "rng": rng_snapshot(),
             "metrics": metrics,
             "best": self.best,
             "parameters": self.n_params,
@@ -376,26 +376,26 @@ def train(
             output folder holding another run.
     """
     t_start = time.perf_counter()
-    cfg, ck = _open_or_resume(cfg, resume)
+    cfg, ck = open_or_resume(cfg, resume)
     cfg.check()
-    d = _init_distributed(_device_kind(cfg))
-    device = _device(cfg, d)
-    cfg = cfg.resolved(_store_source(cfg.store))
+    d = init_distributed(device_kind_of(cfg))
+    device = train_device(cfg, d)
+    cfg = cfg.resolved(store_source_of(cfg.store))
     assert cfg.num_classes and cfg.input_size and cfg.max_grasps and cfg.preset
-    data = _datasets(cfg, ck)
-    model, init_doc = _build_model(cfg, device, ck is not None, say if d.main else None)
+    data = build_datasets(cfg, ck)
+    model, init_doc = build_run_model(cfg, device, ck is not None, say if d.main else None)
     run = _Run(cfg, data, model, device, d, ck, say)
     if d.main:
         run.out.mkdir(parents=True, exist_ok=True)
         atomic_write(run.out / "config.json", dumps(asdict(cfg), indent=1))
-    loader = _loader(data.train, cfg, d)
+    loader = make_loader(data.train, cfg, d)
     run.open_logs(resumed=ck is not None)
     if d.main and cfg.split_file:
         from .config import split_line
 
         say(split_line(cfg) or "")
     try:
-        with _progress_bar(progress and d.main) as bar:
+        with make_progress_bar(progress and d.main) as bar:
             while run.epoch < cfg.epochs and not run.stopped:
                 t_epoch = time.perf_counter()
                 losses = run.epoch_pass(loader, bar, stop_after_steps)

@@ -21,7 +21,7 @@ from .config import TrainConfig, TrainingError, fold_keys
 
 
 @dataclass
-class _Dist:
+class DistContext:
     rank: int = 0
     world: int = 1
     local_rank: int = 0
@@ -31,18 +31,18 @@ class _Dist:
         return self.rank == 0
 
 
-def _init_distributed(device_kind: str) -> _Dist:
+def init_distributed(device_kind: str) -> DistContext:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return _Dist()
+        return DistContext()
     import torch.distributed as dist
 
     if not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
-    return _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+    return DistContext(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def _device(cfg: TrainConfig, d: _Dist) -> torch.device:
+def train_device(cfg: TrainConfig, d: DistContext) -> torch.device:
     if cfg.device == "auto":
         kind = "cuda" if torch.cuda.is_available() else "cpu"
     else:
@@ -78,7 +78,7 @@ class _Skip(torch.utils.data.Sampler):
                 yield x
 
 
-def _loader(ds: Any, cfg: TrainConfig, d: _Dist) -> torch.utils.data.DataLoader:
+def make_loader(ds: Any, cfg: TrainConfig, d: DistContext) -> torch.utils.data.DataLoader:
     from gknet.data import EpochSampler, collate, worker_init
 
     sampler = _Skip(
@@ -116,14 +116,14 @@ def _loader(ds: Any, cfg: TrainConfig, d: _Dist) -> torch.utils.data.DataLoader:
     )
 
 
-def _rng_state() -> dict[str, Any]:
+def rng_snapshot() -> dict[str, Any]:
     st: dict[str, Any] = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         st["cuda"] = torch.cuda.get_rng_state_all()
     return st
 
 
-def _set_rng_state(st: dict[str, Any]) -> None:
+def restore_rng(st: dict[str, Any]) -> None:
     torch.set_rng_state(st["torch"])
     if "cuda" in st and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(st["cuda"])
@@ -144,7 +144,7 @@ def _check_resume(old: dict[str, Any], new: TrainConfig) -> TrainConfig:
 # --------------------------------------------------------------------------------------------
 
 
-def _open_or_resume(cfg: TrainConfig, resume: bool) -> tuple[TrainConfig, dict[str, Any] | None]:
+def open_or_resume(cfg: TrainConfig, resume: bool) -> tuple[TrainConfig, dict[str, Any] | None]:
     """The run's config and, on resume, the checkpoint it continues (``out/last.pt``); refuses an
     output folder that already holds a run unless resuming."""
     from gknet.checkpoint import load_checkpoint
@@ -162,12 +162,12 @@ def _open_or_resume(cfg: TrainConfig, resume: bool) -> tuple[TrainConfig, dict[s
     return cfg, None
 
 
-def _device_kind(cfg: TrainConfig) -> str:
+def device_kind_of(cfg: TrainConfig) -> str:
     wants_cuda = cfg.device.startswith("cuda") or (cfg.device == "auto" and torch.cuda.is_available())
     return "cuda" if wants_cuda else "cpu"
 
 
-def _store_source(path: str) -> str:
+def store_source_of(path: str) -> str:
     from gkdata.store import open_store
 
     store = open_store(path)
@@ -178,7 +178,7 @@ def _store_source(path: str) -> str:
 
 
 @dataclass
-class _Data:
+class RunData:
     """The datasets of a run and what the checkpoints record about the input."""
 
     train: Any  # GraspDataset
@@ -188,7 +188,7 @@ class _Data:
     input_height: float | None = None  # the mean h in network-input pixels (gknet.predict.input_height)
 
 
-def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
+def build_datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> RunData:
     """The train and val datasets (a split file's keys, k-fold keys or named splits), the whitening (the checkpoint's
     on resume, else the training images') and the mean grasp height used at validation."""
     from gkdata.store import open_store
@@ -250,10 +250,10 @@ def _datasets(cfg: TrainConfig, ck: dict[str, Any] | None) -> _Data:
         )
     except ValueError:
         val_ds = None  # an empty val split: no model selection possible, last == best
-    return _Data(train_ds, val_ds, norm, height, input_h)
+    return RunData(train_ds, val_ds, norm, height, input_h)
 
 
-def _build_model(
+def build_run_model(
     cfg: TrainConfig, device: torch.device, resuming: bool, say: Callable[[str], None] | None
 ) -> tuple[torch.nn.Module, dict[str, Any] | None]:
     """The network (its initial weights a function of the seed, the same on every rank), with
@@ -312,7 +312,7 @@ def _load_init(model: torch.nn.Module, cfg: TrainConfig, say: Callable[[str], No
     }
 
 
-def _progress_bar(enabled: bool) -> Any:
+def make_progress_bar(enabled: bool) -> Any:
     """A rich progress bar on stderr (epoch, batches, times, loss), disabled off a terminal."""
     from rich.console import Console
     from rich.progress import (

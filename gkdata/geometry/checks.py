@@ -1,5 +1,6 @@
-"""Private helpers shared by the geometry modules: checked real arrays, the angle dtype rules
-at the float32 boundary (see the package docstring), unit vectors and corners in float64."""
+"""What the geometry modules share: checked real arrays, the angle dtype rules at the float32
+boundary (see the package docstring), the fold into ``[-pi/2, pi/2)`` in float64, and the
+rectangle metric's default thresholds. Internal to :mod:`gkdata.geometry` (not re-exported)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,24 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-_HALF_PI = math.pi / 2.0
+__all__ = [
+    "HALF_PI",
+    "IOU_THRESHOLD",
+    "ANGLE_THRESHOLD",
+    "real_array",
+    "angle_dtype",
+    "scalar_or_array",
+    "wrap64",
+    "cast_angle",
+    "check_num_classes",
+    "check_positive",
+]
+
+HALF_PI = math.pi / 2.0
 
 #: Default thresholds of the rectangle metric (CONVENTIONS "The rectangle metric").
-_IOU_THRESHOLD = 0.25
-_ANGLE_THRESHOLD = math.pi / 6.0
+IOU_THRESHOLD = 0.25
+ANGLE_THRESHOLD = math.pi / 6.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -20,7 +34,7 @@ _ANGLE_THRESHOLD = math.pi / 6.0
 # --------------------------------------------------------------------------------------------
 
 
-def _real_array(x: npt.ArrayLike, name: str) -> np.ndarray:
+def real_array(x: npt.ArrayLike, name: str) -> np.ndarray:
     """``np.asarray(x)``, refusing anything that is not real numbers (ints, unsigned or floats)."""
     try:
         arr = np.asarray(x)
@@ -33,37 +47,38 @@ def _real_array(x: npt.ArrayLike, name: str) -> np.ndarray:
     return arr
 
 
-def _angle_dtype(*dtypes: np.dtype) -> np.dtype:
+def angle_dtype(*dtypes: np.dtype) -> np.dtype:
     """float32 when the inputs combine to float32, float64 otherwise (ints, float64, float16...)."""
     if np.result_type(*dtypes) == np.float32:
         return np.dtype(np.float32)
     return np.dtype(np.float64)
 
 
-def _scalar_or_array(arr: np.ndarray) -> np.ndarray | np.generic:
+def scalar_or_array(arr: np.ndarray) -> np.ndarray | np.generic:
     """A numpy scalar for a 0-d result (as numpy's ufuncs do), the array otherwise."""
     return arr[()] if arr.ndim == 0 else arr
 
 
-def _wrap64(theta: np.ndarray) -> np.ndarray:
+def wrap64(theta: np.ndarray) -> np.ndarray:
     """float64 angles folded into ``[-pi/2, pi/2)`` by ``(theta + pi/2) mod pi - pi/2``.
 
     ``np.mod`` can return exactly ``pi`` for a tiny negative argument; that case is wrapped too.
     Non-finite angles give NaN (silently).
     """
     with np.errstate(invalid="ignore"):
-        out = np.mod(theta + _HALF_PI, math.pi) - _HALF_PI
-    return np.where(out >= _HALF_PI, out - math.pi, out)
+        out = np.mod(theta + HALF_PI, math.pi) - HALF_PI
+    return np.where(out >= HALF_PI, out - math.pi, out)
 
 
-def _cast_angle(theta64: np.ndarray, dtype: np.dtype) -> np.ndarray:
+def cast_angle(theta64: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """Cast folded float64 angles to ``dtype``; one rounded up onto ``+pi/2`` becomes ``-pi/2``."""
     out = np.asarray(theta64).astype(dtype)
-    hi = dtype.type(_HALF_PI)
+    hi = dtype.type(HALF_PI)
     return np.where(out >= hi, -hi, out).astype(dtype)
 
 
-def _check_num_classes(num_classes: int) -> int:
+def check_num_classes(num_classes: int) -> int:
+    """``num_classes`` as an int; ValueError unless it is a positive integer (bool refused)."""
     if isinstance(num_classes, bool) or not isinstance(num_classes, (int, np.integer)):
         raise ValueError(f"num_classes must be a positive integer; got {num_classes!r}")
     if num_classes < 1:
@@ -71,7 +86,8 @@ def _check_num_classes(num_classes: int) -> int:
     return int(num_classes)
 
 
-def _check_positive(value: float, name: str) -> float:
+def check_positive(value: float, name: str) -> float:
+    """``value`` as a float; ValueError naming ``name`` unless it is finite and > 0."""
     v = float(value)
     if not math.isfinite(v) or v <= 0.0:
         raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
