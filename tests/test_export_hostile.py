@@ -22,6 +22,7 @@ from click.testing import CliRunner
 
 from gkcli.gkdata_cli import cli
 from gkdata.export import REPORT_FILE, ExportError, ExportOptions, export
+from gkdata.export.writer import STAGE_MARK
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.inputs import TEXT_CAPS
 
@@ -172,10 +173,20 @@ def test_the_next_export_removes_a_killed_exports_stage(store: Path, tmp_path: P
     out = tmp_path / "E"
     host = socket.gethostname()
     dead = _dead_pid()
-    stale = [tmp_path / f".E.partial-{host}-{dead}-0badc0de", tmp_path / f".E.partial-{dead}-deadbeef"]
-    for s in stale:
+    stale = [tmp_path / f".E.partial-{host}-{dead}-0badc0de", tmp_path / f".E.partial-{host}-{dead}-0badc0df"]
+    for s in stale:  # what a killed export leaves: its mark, half its files
         (s / OBJ).mkdir(parents=True)
+        (s / STAGE_MARK).write_bytes(b"")
         (s / OBJ / "half.png").write_bytes(b"\x89PNG")
+    # named like stages of a dead process but not provably ours: a user's folder, an older
+    # gkdata's stage (no host, no mark), one whose mark is a link: all left with a note
+    users = tmp_path / f".E.partial-{host}-{dead}-00000001"
+    hostless = tmp_path / f".E.partial-{dead}-deadbeef"
+    linked = tmp_path / f".E.partial-{host}-{dead}-00000002"
+    for s in (users, hostless, linked):
+        (s / "docs").mkdir(parents=True)
+        (s / "docs" / "a").write_text("mine")
+    (linked / STAGE_MARK).symlink_to(tmp_path / "nowhere")
     live_proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         live = tmp_path / f".E.partial-{host}-{live_proc.pid}-0123abcd"
@@ -187,9 +198,15 @@ def test_the_next_export_removes_a_killed_exports_stage(store: Path, tmp_path: P
         assert r.exit_code == 0, r.output
         notes = [ln for ln in r.output.splitlines() if ln.startswith("note: removed")]
         assert len(notes) == 2 and all(f"killed export (process {dead})" in n for n in notes)
+        left = [ln for ln in r.output.splitlines() if ln.startswith("note: left")]
+        assert sorted(ln.split()[2] for ln in left) == sorted(str(p) for p in (users, hostless, linked))
+        assert all("not provably one" in ln for ln in left)
         assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-            ["E", live.name, elsewhere.name, other_dir.name]
+            ["E", live.name, elsewhere.name, other_dir.name, users.name, hostless.name, linked.name]
         )
+        for s in (users, hostless, linked):
+            assert (s / "docs" / "a").read_text() == "mine"
+        assert not (out / STAGE_MARK).exists()  # removed before publishing
     finally:
         live_proc.kill()
         live_proc.wait()
@@ -263,6 +280,41 @@ def test_upscaled_export_keeps_its_edges(tmp_path: Path) -> None:
         assert depth[-1, -1] == np.float32(1.5) and np.all(depth == np.float32(1.5)), name
     mask = cv2.imread(f"{stem}_mask.png", cv2.IMREAD_UNCHANGED)
     assert np.all(mask == 255)
+
+
+@pytest.mark.parametrize("factor", [2, 3, 4, 8])
+def test_upscaled_export_by_any_factor_keeps_its_edges(tmp_path: Path, factor: int) -> None:
+    """A constant 32 px image exported at 2x, 3x, 4x, 8x: every pixel of the written files (last
+    floor((factor - 1) / 2) rows and columns included: they were black and depth -1 from 3x on) is
+    the constant, every depth pixel valid, the mask whole."""
+    _jacquard_folder(tmp_path / "src", 32, ["16;16;0;10;5"], value=180, depth=1.5)
+    ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(tmp_path / "s.h5")))
+    size = 32 * factor
+    export(ExportOptions(str(tmp_path / "s.h5"), str(tmp_path / "E"), "jacquard", size=size))
+    stem = tmp_path / "E" / OBJ / f"0_{OBJ}"
+    rgb = cv2.imread(f"{stem}_RGB.png", cv2.IMREAD_UNCHANGED)
+    assert rgb.shape == (size, size, 3)
+    assert rgb[size // 4 : -size // 4, size // 4 : -size // 4].min() == 180  # the interior
+    for edge in (rgb[-1], rgb[:, -1], rgb[0], rgb[:, 0]):
+        assert edge.min() == 180 and edge.max() == 180
+    for name in ("perfect_depth", "stereo_depth"):
+        depth = cv2.imread(f"{stem}_{name}.tiff", cv2.IMREAD_UNCHANGED)
+        assert depth.shape == (size, size) and np.all(depth == np.float32(1.5)), name
+    assert np.all(cv2.imread(f"{stem}_mask.png", cv2.IMREAD_UNCHANGED) == 255)
+
+
+def test_letterbox_padding_of_a_3x_upscale() -> None:
+    from gkdata.curation.resize import warp_depth, warp_image
+    from gkdata.geometry import letterbox_matrix
+
+    # 48x32 upscaled 3x into 144x144 (hand count): offset (144 - 96) / 2 = 24, so the letterbox's
+    # block is rows 24 .. 119 (96 rows); a row y' shows the image when (y' - 24) / 3 lies in the
+    # source's pixel area [-0.5, 31.5] (rows 23 .. 118) or the block: rows 23 .. 119.
+    m = letterbox_matrix((48, 32), (144, 144))
+    img = warp_image(np.full((32, 48), 200, np.uint8), m, (144, 144))
+    assert np.all(img[23:120] == 200) and img[:23].max() == 0 and img[120:].max() == 0
+    d = warp_depth(np.full((32, 48), 2.0, np.float32), m, (144, 144))
+    assert np.all(d[23:120] == 2.0) and np.isnan(d[:23]).all() and np.isnan(d[120:]).all()
 
 
 def test_letterbox_padding_stays_zero_outside_the_image(tmp_path: Path) -> None:

@@ -16,7 +16,9 @@ from gkdata.sample import Sample
 #: parameters, so that a change of it re-resizes every sample instead of copying old ones.
 #: 2: pixels inside the source's extent never blend with the zero padding (an upscale's last row
 #: and column came out at half brightness); downscales give the same pixels as 1.
-RESIZE_VERSION = 2
+#: 3: an upscale by more than 2x keeps its last floor((s-1)/2) rows and columns (they were padding,
+#: black, depth invalid); downscales and 2x give the same pixels as 2.
+RESIZE_VERSION = 3
 
 
 def _scale_of(matrix: np.ndarray) -> float:
@@ -33,27 +35,36 @@ def _prefilter(img: np.ndarray, scale: float) -> np.ndarray:
 
 
 def inside_extent(matrix: npt.ArrayLike, src_hw: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
-    """(size[1], size[0]) bool: the output pixels whose centres ``matrix`` maps back inside the
-    source's extent, ``[-0.5, W - 0.5] x [-0.5, H - 0.5]`` (CONVENTIONS: integer coordinates are
-    pixel centres, so a pixel covers +-0.5 around its centre). The rest is padding."""
+    """(size[1], size[0]) bool: the output pixels that show the source image; the rest is padding.
+
+    An output pixel shows the source when its centre maps back (through ``matrix``) into
+    ``[-0.5, W - 1/s] x [-0.5, H - 1/s]`` or the source's pixel area ``[-0.5, W - 0.5] x
+    [-0.5, H - 0.5]`` (CONVENTIONS: integer coordinates are pixel centres, a pixel covers +-0.5
+    around its centre), ``s`` the matrix's scale. The first is the letterbox's content block:
+    :func:`gkdata.geometry.letterbox_matrix` maps ``x' = s x + t``, so an image of W pixels covers
+    the ``s W`` output pixels from ``t`` on, the last of which maps back to ``W - 1/s``: past
+    ``W - 0.5`` once ``s > 2`` (a 3x upscale's last row maps to 127.67 of 128), and that row is
+    image (the edge pixel), not padding. For ``s <= 2`` the two agree up to the pixel area."""
     m = np.asarray(matrix, np.float64)
     inv = np.linalg.inv(np.vstack([m, [0.0, 0.0, 1.0]]))[:2]
     h, w = int(src_hw[0]), int(src_hw[1])
+    scale = _scale_of(m)
+    hi_x, hi_y = max(w - 0.5, w - 1.0 / scale), max(h - 0.5, h - 1.0 / scale)
     xs = np.arange(int(size[0]), dtype=np.float64)
     ys = np.arange(int(size[1]), dtype=np.float64)
     eps = 1e-6
     if inv[0, 1] == 0 and inv[1, 0] == 0:  # axis-aligned (a letterbox): separable
         sx = inv[0, 0] * xs + inv[0, 2]
         sy = inv[1, 1] * ys + inv[1, 2]
-        okx = (sx >= -0.5 - eps) & (sx <= w - 0.5 + eps)
-        oky = (sy >= -0.5 - eps) & (sy <= h - 0.5 + eps)
+        okx = (sx >= -0.5 - eps) & (sx <= hi_x + eps)
+        oky = (sy >= -0.5 - eps) & (sy <= hi_y + eps)
         if okx.all() and oky.all():
             return np.ones((len(ys), len(xs)), bool)
         return oky[:, None] & okx[None, :]
     gx, gy = np.meshgrid(xs, ys)
     sx = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
     sy = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
-    return (sx >= -0.5 - eps) & (sx <= w - 0.5 + eps) & (sy >= -0.5 - eps) & (sy <= h - 0.5 + eps)
+    return (sx >= -0.5 - eps) & (sx <= hi_x + eps) & (sy >= -0.5 - eps) & (sy <= hi_y + eps)
 
 
 def _warp(img: np.ndarray, m: np.ndarray, size: tuple[int, int], flags: int) -> np.ndarray:

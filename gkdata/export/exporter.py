@@ -10,6 +10,7 @@ from typing import Any
 
 from gkdata.export.writer import (
     REPORT_FILE,
+    STAGE_MARK,
     ExportOptions,
     FormatWriter,
     check_options,
@@ -66,7 +67,6 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
             writer.check(key, obj, split)
         stale = clear_stale_stages(out)
         stage = new_stage(out)
-        stage.mkdir()
         try:
             files = write_all(writer, store, chosen, stage, opts, progress)
             finished = writer.finish(stage, store)
@@ -77,6 +77,7 @@ def export(opts: ExportOptions, *, progress: Callable[[str, int, int], None] | N
             (stage / REPORT_FILE).write_text(dumps(report, indent=1) + "\n")
             for path in [*finished, stage / REPORT_FILE]:
                 fsync_path(path)
+            (stage / STAGE_MARK).unlink()  # a kill from here on leaves a stage no export removes
             publish(stage, out, overwrite=opts.overwrite)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)

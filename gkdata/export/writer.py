@@ -34,6 +34,7 @@ __all__ = [
     "check_options",
     "clear_stale_stages",
     "new_stage",
+    "STAGE_MARK",
     "float_text",
     "printed_report",
     "make_report",
@@ -249,10 +250,32 @@ def _host() -> str:
     return re.sub(r"[^0-9A-Za-z_.]", "_", socket.gethostname()) or "host"
 
 
+#: the empty file an export puts in its stage first (and removes just before publishing it): a
+#: folder named like a stage is removed by a later export only when this proves it is one
+STAGE_MARK = ".gkdata-export-stage"
+
+
 def new_stage(out: Path) -> Path:
     """The hidden sibling an export of ``out`` is written into: ``.OUT.partial-HOST-PID-XXXXXXXX``
-    (host and process id, so that a later run can tell a killed export's stage from a live one)."""
-    return out.parent / f".{out.name}.partial-{_host()}-{os.getpid()}-{secrets.token_hex(4)}"
+    (host and process id, so that a later run can tell a killed export's stage from a live one),
+    made here (exclusively, with :data:`STAGE_MARK` in it)."""
+    from gkdata.inputs import open_companion
+
+    stage = out.parent / f".{out.name}.partial-{_host()}-{os.getpid()}-{secrets.token_hex(4)}"
+    stage.mkdir()
+    os.close(open_companion(stage / STAGE_MARK, os.O_WRONLY | os.O_CREAT | os.O_EXCL))
+    return stage
+
+
+def _marked_stage(path: Path) -> bool:
+    """Whether ``path`` is a real folder holding our empty :data:`STAGE_MARK` (a regular file)."""
+    try:
+        if not stat.S_ISDIR(os.lstat(path).st_mode):
+            return False
+        st = os.lstat(path / STAGE_MARK)
+    except OSError:
+        return False
+    return stat.S_ISREG(st.st_mode) and st.st_size == 0
 
 
 def _alive(pid: int) -> bool:
@@ -270,8 +293,9 @@ def _alive(pid: int) -> bool:
 def clear_stale_stages(out: Path) -> list[str]:
     """Remove what a killed export of ``out`` left beside it, and say so (one line each).
 
-    A stage ``.OUT.partial-[HOST-]PID-XXXXXXXX`` whose process no longer runs on this host is
-    removed (a stage without a host, from an older gkdata, counts as this host's); so is an
+    A stage ``.OUT.partial-HOST-PID-XXXXXXXX`` whose process no longer runs on this host is
+    removed when it proves to be a stage (a real folder holding :data:`STAGE_MARK`; a folder of a
+    user's, or an older gkdata's stage without a host, is left with a line saying so); so is an
     earlier export moved aside for replacement (``.OUT.old-PID-XXXXXXXX``) by a process that died,
     when it still proves to be an export (:func:`check_earlier_export`). A live process's stage,
     another host's, or anything else is left alone. Returns the lines to show."""
@@ -302,6 +326,12 @@ def clear_stale_stages(out: Path) -> list[str]:
                 continue
             what = "the earlier export a killed export (process {pid}) had set aside"
         else:
+            if host is None or not _marked_stage(path):
+                lines.append(
+                    f"left {path} as it is: named like a killed export's stage but not provably one "
+                    f"(no {STAGE_MARK} in it)"
+                )
+                continue
             what = "the unfinished folder of a killed export (process {pid})"
         shutil.rmtree(path, ignore_errors=True)
         if os.path.lexists(path):
