@@ -11,6 +11,8 @@ Three rules, one place (the CLI of both packages and the library's writers use t
   write; on success it is fsync'd and renamed over the target (the folder fsync'd too), on any
   failure removed. A symlinked target is written at its real path (the link keeps pointing at
   the new data); a replaced file keeps its mode and, where the process may set it, its owner.
+  The temporary sibling gets a fresh random name, created exclusively: a file or symlink
+  planted beside the target is never written through.
   Only regular files are ever replaced: a device, a folder or a FIFO at the target is refused
   (:class:`OutputConflictError`), ``--overwrite`` included. A file with several hard links is
   refused too: a rename would detach it from its other names.
@@ -27,6 +29,7 @@ import contextlib
 import json
 import math
 import os
+import secrets
 import stat
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -139,20 +142,51 @@ def _fsync_path(path: PathLike) -> None:
         os.close(fd)
 
 
+#: how many fresh names :func:`atomic_path` tries before giving up (each is 8 random bytes: a clash
+#: means someone is planting files at a rate we cannot win against)
+_TMP_TRIES = 16
+
+
+def _create_tmp(target: Path, suffix: str) -> Path:
+    """A new, empty regular file beside ``target`` named ``.NAME.PID-RANDOM<suffix>``, created
+    exclusively (``O_CREAT | O_EXCL | O_NOFOLLOW``): a file or symlink planted at any name is never
+    opened, let alone written through. Its mode is 0o666 less the umask, like any new file."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(_TMP_TRIES):
+        tmp = target.with_name(f".{target.name}.{os.getpid()}-{secrets.token_hex(8)}{suffix}")
+        try:
+            fd = os.open(tmp, flags, 0o666)
+        except FileExistsError:
+            continue
+        os.close(fd)
+        return tmp
+    raise OutputConflictError(  # pragma: no cover - 16 clashes of 64 random bits
+        f"{target}: no fresh temporary name beside it after {_TMP_TRIES} tries; "
+        "something keeps creating files in its folder"
+    )
+
+
 @contextlib.contextmanager
 def atomic_path(path: PathLike, *, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary sibling of ``path`` to write; then fsync it, give it the mode (and owner)
     of the file it replaces, rename it over ``path`` and fsync the folder. On any failure the
     temporary file is removed and ``path`` is untouched. A symlink at ``path`` is followed: the
     real file is replaced and the link stays. Raises :class:`OutputConflictError` when ``path``
-    is not a regular file (see :func:`check_replaceable`)."""
+    is not a regular file (see :func:`check_replaceable`).
+
+    The temporary sibling is ``.NAME.PID-RANDOM<suffix>`` (``suffix`` ends the name, for writers
+    that insist on an extension), created empty and exclusively before it is yielded, so a file or
+    a symlink planted at a guessable name (``NAME.tmp``, say) is never written through. Writers
+    open the yielded path for writing and truncate it (``open(tmp, "wb")``, ``h5py.File(tmp, "w")``,
+    ``torch.save``, rerun's ``save``); one that removes it and writes nothing leaves ``path``
+    untouched."""
     check_replaceable(path)
     target = Path(os.path.realpath(path))
-    tmp = target.with_name(f"{target.name}{suffix}")
     try:
         old = os.stat(target)
     except FileNotFoundError:
         old = None
+    tmp = _create_tmp(target, suffix)
     try:
         yield tmp
         if tmp.exists():

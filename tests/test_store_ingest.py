@@ -155,7 +155,7 @@ def test_existing_output_and_mismatched_resume(jac, tmp_path: Path) -> None:
     rep = ingest(IngestOptions("jacquard", str(src), str(out), overwrite=True, codec="gzip-4"))
     assert rep["codec"] == "gzip-4" and gkdata.open_store(out).h5.attrs["codec"] == "gzip-4"
     (tmp_path / "k.h5.partial").mkdir()
-    (tmp_path / "k.h5.partial" / "job.json").write_text("{}")
+    (tmp_path / "k.h5.partial" / "job.json").write_text('{"job_version": 1, "keys_sha256": "another job"}')
     with pytest.raises(IngestError, match="different ingest job"):
         ingest(IngestOptions("jacquard", str(src), str(tmp_path / "k.h5"), resume=True))
     with pytest.raises(IngestError, match="no jacquard samples"):

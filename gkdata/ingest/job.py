@@ -5,30 +5,80 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import stat
 from pathlib import Path
 from typing import Any
 
 from gkdata.ingest.options import IngestError, IngestOptions
-from gkdata.inputs import TEXT_CAPS, InputError, read_text
+from gkdata.inputs import TEXT_CAPS, InputError, open_companion, read_text
+from gkdata.outputs import atomic_write
 from gkdata.store.shard import SUFFIX, ShardError, verify_shard
 
-__all__ = ["check_output", "prepare_output", "clean_job"]
+__all__ = ["check_output", "prepare_output", "clean_job", "foreign_entry"]
 
 
 def _lock(work: Path) -> Any:
-    """Hold an exclusive lock on the job folder for this process's life (released even by kill -9)."""
+    """Hold an exclusive lock on the job folder for this process's life (released even by kill -9).
+    The lock file is opened with :func:`gkdata.inputs.open_companion`: a planted link is refused."""
     try:
         import fcntl
     except ImportError:  # Windows: no advisory locks; concurrent ingests to one output are not detected
         return None
-    fh = open(work / "lock", "a")
+    try:
+        fd = open_companion(work / "lock", os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    except InputError as exc:
+        raise IngestError(f"{exc}; the ingest stage {work} is not ours: nothing was removed") from None
+    fh = os.fdopen(fd, "a")
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         fh.close()
         raise IngestError(f"{work}: another gkdata ingest is writing this output right now") from None
     return fh
+
+
+#: the names an ingest writes in its stage: the job record (and its temporaries), the lock, the
+#: committed shards and theirs (``.tmp-PID``), the assembler's log
+_STAGE_NAMES = re.compile(
+    r"job\.json|job\.tmp|\.job\.json\.\d+-[0-9a-f]+\.tmp|lock|shard-\d+\.shard(\.tmp-\d+)?|assembler-\d+\.log"
+)
+
+
+def _is_job_record(doc: Any) -> bool:
+    """Whether ``doc`` (a parsed job.json) is the record of an ingest job (:meth:`IngestOptions.job`)."""
+    return isinstance(doc, dict) and isinstance(doc.get("job_version"), int) and "keys_sha256" in doc
+
+
+def foreign_entry(work: Path) -> str | None:
+    """Why the folder ``work`` is not provably an ingest's stage (the first path that is not ours),
+    or None when it is: a real folder (not a link), holding only regular files with our names
+    (:data:`_STAGE_NAMES`), its ``job.json`` (if any) an ingest's job record."""
+    try:
+        st = os.lstat(work)
+    except FileNotFoundError:
+        return None
+    if stat.S_ISLNK(st.st_mode):
+        return f"{work} is a symbolic link"
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{work} is not a folder"
+    for entry in sorted(os.scandir(work), key=lambda e: e.name):
+        if not _STAGE_NAMES.fullmatch(entry.name) or not entry.is_file(follow_symlinks=False):
+            return f"{entry.path} is not a file an ingest writes"
+        if entry.name == "job.json" and not _is_job_record(_recorded_job(Path(entry.path))):
+            return f"{entry.path} is not an ingest's job record"
+    return None
+
+
+def _refuse_foreign(work: Path) -> None:
+    """Raise IngestError (exit 3) when ``work`` is not provably our stage; nothing is removed."""
+    why = foreign_entry(work)
+    if why is not None:
+        raise IngestError(
+            f"{work}: is in the way of the ingest's stage and is not one ({why}); nothing was removed: "
+            "move it away or choose another -o"
+        )
 
 
 def check_output(opts: IngestOptions) -> None:
@@ -65,7 +115,9 @@ def prepare_output(
     held it is gone) is continued when it recorded the same job, and removed when it recorded
     another (nothing is lost: a different job's shards are of no use to this one); either way a
     line saying so is appended to ``notes``. One that a running ingest holds is left alone
-    (IngestError)."""
+    (IngestError). A folder (or link) at ``<out>.partial`` that is not provably an ingest's stage
+    (:func:`foreign_entry`: a user's file in it, a link, a job.json that is no job record) is
+    never removed nor written into: IngestError naming the first foreign path (exit 3)."""
     out = Path(opts.out)
     work = out.with_name(out.name + ".partial")
     if not out.parent.exists():
@@ -74,7 +126,12 @@ def prepare_output(
         raise IngestError(f"{out}: already exists (use --overwrite to replace it)")
     job_file = work / "job.json"
     for trash in out.parent.glob(out.name + ".partial.done-*"):
-        shutil.rmtree(trash, ignore_errors=True)  # left by a kill while cleaning up a finished run
+        if (
+            re.fullmatch(re.escape(out.name) + r"\.partial\.done-\d+", trash.name)
+            and foreign_entry(trash) is None
+        ):
+            shutil.rmtree(trash, ignore_errors=True)  # left by a kill while cleaning up a finished run
+    _refuse_foreign(work)  # a user's folder (or a link) named like the stage: never removed nor written into
     if work.exists() and not job_file.exists() and not any(work.glob("shard-*" + SUFFIX)):
         held = _lock(work)  # a live ingest that has not recorded its job yet holds it: IngestError
         if held is not None:
@@ -116,9 +173,7 @@ def prepare_output(
         return work, False, None  # finished before: caller reports
     work.mkdir()
     lock = _lock(work)
-    tmp = job_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(job, indent=1))
-    os.replace(tmp, job_file)
+    atomic_write(job_file, json.dumps(job, indent=1))
     return work, False, lock
 
 
@@ -129,7 +184,8 @@ def clean_job(work: Path, out: Path, shard_paths: list[Path]) -> list[str]:
     for p in work.glob(f"shard-*{SUFFIX}.tmp-*"):
         p.unlink(missing_ok=True)
     for p in out.parent.glob(out.name + ".tmp-*"):
-        p.unlink(missing_ok=True)  # an assembler's file of a killed run
+        if re.fullmatch(re.escape(out.name) + r"\.tmp-\d+", p.name) and p.is_file() and not p.is_symlink():
+            p.unlink(missing_ok=True)  # an assembler's file of a killed run
     damaged = []
     for p in shard_paths:
         if p.exists():
