@@ -10,7 +10,17 @@ import click
 
 from gkdata.grasp_checks import RULE_NAMES, RULES, CheckSettings
 
-from .common import EXIT_CHECK, EXIT_IO, fail, open_store_or_exit, print_json, print_rows, with_progress
+from .common import (
+    EXIT_CHECK,
+    EXIT_IO,
+    count,
+    fail,
+    open_store_or_exit,
+    print_json,
+    print_rows,
+    with_progress,
+)
+from .tables import fits, format_table, output_width, wrap
 
 _fail = partial(fail, "gkdata")
 
@@ -58,26 +68,15 @@ def _print(doc: dict[str, Any], store: str) -> None:
     con.print(t)
     hit = [im for im in doc["images"] if im["findings"]]
     names = [r["name"] for r in doc["rules"]]
-    t = Table(
-        title=f"images with findings: {len(hit)} of {len(doc['images'])}",
-        box=box.SIMPLE_HEAD,
-        title_justify="left",
-        padding=(0, 1),
-    )
-    t.add_column("image", overflow="ellipsis", max_width=22, no_wrap=True)
-    t.add_column("object")
-    t.add_column("grasps", justify="right")
-    for n in names:
-        t.add_column(_SHORT[n], justify="right")
-    for im in hit[:IMAGES_SHOWN]:
-        t.add_row(im["key"], im["object"], str(im["grasps"]), *(str(im["flagged"][n]) for n in names))
-    con.print(t)
+    click.echo(f"images with findings: {len(hit)} of {len(doc['images'])}")
+    for line in image_lines(hit[:IMAGES_SHOWN], names, output_width()):
+        click.echo(line)
     tot = doc["totals"]
     rows = [
         ("grasps flagged", f"{tot['flagged_grasps']} of {tot['grasps']} (by any rule)"),
         (
             "speed",
-            f"{tot['images']} images in {tot['seconds']:.2f} s ({tot['images_per_second'] or 0:.0f} images/s)",
+            f"{count(tot['images'], 'image')} in {tot['seconds']:.2f} s ({tot['images_per_second'] or 0:.0f} images/s)",
         ),
         ("stored", "/derived/grasp_ids and /derived/grasp_check_<rule> in the store"),
     ]
@@ -86,6 +85,25 @@ def _print(doc: dict[str, Any], store: str) -> None:
             0, ("not shown", f"{len(hit) - IMAGES_SHOWN} more images with findings (--json lists all)")
         )
     print_rows("", rows)
+
+
+def image_lines(images: list[dict[str, Any]], names: list[str], width: int) -> list[str]:
+    """The per-image table (key, object, grasps, flagged per rule), every key whole: side by side
+    when it fits ``width``, else numbered rows with the keys listed whole below the table."""
+    heads = [_SHORT[n] for n in names]
+    counts = [[im["object"], str(im["grasps"]), *(str(im["flagged"][n]) for n in names)] for im in images]
+    table = format_table(["image", "object", "grasps", *heads], [[im["key"], *c] for im, c in zip(images, counts)],
+                         align="ll" + "r" * (len(heads) + 1), indent=1)  # fmt: skip
+    if fits(table, width) or not images:
+        return table
+    table = format_table(["#", "object", "grasps", *heads], [[str(i), *c] for i, c in enumerate(counts, 1)],
+                         align="rl" + "r" * (len(heads) + 1), indent=1)  # fmt: skip
+    keys = [
+        ln
+        for i, im in enumerate(images, 1)
+        for ln in wrap(f"{i:>3}  {im['key']}", width, indent=1, hanging=5)
+    ]
+    return [*table, "", " image keys (#: key):", *keys]
 
 
 @click.command("check-grasps", help=None)

@@ -17,6 +17,23 @@ EXIT_TRAIN = 4  #: gknet train stopped (a non-finite loss)
 PathArg = str | os.PathLike[str] | None
 
 
+def count(n: int, noun: str, plural: str | None = None) -> str:
+    """``n`` and ``noun`` agreeing: ``count(1, "sample")`` is ``1 sample``, ``count(0, "sample")``
+    ``0 samples``; ``plural`` for nouns whose plural is not ``noun + "s"``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {plural or noun + 's'}"
+
+
+def echo_wrapped(text: str, *, hanging: int = 6) -> None:
+    """Echo ``text`` wrapped at spaces to the output width (:func:`gkcli.tables.output_width`: 80
+    in a pipe), each line's continuation ``hanging`` spaces in (past a ``[3/7] `` step number);
+    words (paths, numbers) stay whole."""
+    from .tables import output_width, wrap
+
+    for line in text.splitlines() or [""]:
+        for part in wrap(line, output_width(), hanging=hanging):
+            click.echo(part)
+
+
 def dumps(obj: object, **kwargs: object) -> str:
     """Strict JSON for what a command prints (no NaN / Infinity tokens: :func:`gkdata.outputs.dumps`)."""
     from gkdata.outputs import dumps as strict_dumps

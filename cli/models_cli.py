@@ -8,8 +8,9 @@ from functools import partial
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs
+from .common import EXIT_IO, EXIT_USAGE, count, fail, guard_folder, guard_outputs
 from .common import dumps as _dumps
+from .tables import fits, format_table, output_width, wrap
 
 _fail = partial(fail, "gknet")  # _fail(message, exit_code): the one error line, then exit
 
@@ -73,7 +74,7 @@ def import_official_cmd(
         return
     dropped = f", {len(rep['dropped'])} never-used release tensors dropped" if rep["dropped"] else ""
     click.echo(
-        f"{out}: {arch} ({dataset}, epoch {rep['epoch']}), {rep['tensors']} tensors{dropped}; "
+        f"{out}: {arch} ({dataset}, epoch {rep['epoch']}), {count(rep['tensors'], 'tensor')}{dropped}; "
         f"orientation channels mapped (release channel j -> class {'(j + 1) mod 36' if dataset == 'ajd' else '17 - j'}); "
         f"input {rep['input_size']} px, channels {rep['preprocess']['channels']}, height {rep['height']} px"
     )
@@ -94,15 +95,35 @@ def archs_cmd(as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(rows, indent=1))
         return
-    click.echo(
-        f"{'arch':<15} {'release':<7} {'total AJD':>12} {'total Cornell':>14} {'backbone':>12} {'paper':>7}  description"
-    )
+    for line in arch_lines(rows, output_width()):
+        click.echo(line)
+
+
+def arch_lines(rows: list[dict], width: int) -> list[str]:
+    """``gknet archs``' text: a table of the counts (every number whole), then each network's
+    description wrapped to ``width``; one ``name: value`` line per count when the table is wider."""
+    headers = ["arch", "release", "total AJD", "total Cornell", "backbone", "paper"]
+    cells = [
+        [
+            r["arch"],
+            "yes" if r["release"] else "no",
+            f"{r['total_ajd']:,}",
+            f"{r['total_cornell']:,}",
+            f"{r['backbone']:,}",
+            f"{r['paper_backbone'] / 1e6:.2f}M" if r["paper_backbone"] else "-",
+        ]
+        for r in rows
+    ]
+    table = format_table(headers, cells, align="llrrrr")
+    if not fits(table, width):
+        table = [f"{row[0]}: " + ", ".join(f"{h} {c}" for h, c in zip(headers[1:], row[1:])) for row in cells]
+        table = [ln for t in table for ln in wrap(t, width)]
+    name_w = max(len(r["arch"]) for r in rows) + 2
+    described = []
     for r in rows:
-        paper = f"{r['paper_backbone'] / 1e6:.2f}M" if r["paper_backbone"] else "-"
-        click.echo(
-            f"{r['arch']:<15} {'yes' if r['release'] else 'no':<7} {r['total_ajd']:>12,} {r['total_cornell']:>14,} "
-            f"{r['backbone']:>12,} {paper:>7}  {r['description']}"
-        )
+        text = wrap(r["arch"].ljust(name_w) + r["description"], width, hanging=name_w)
+        described.extend(text)
+    return [*table, "", *described]
 
 
 COMMANDS = [import_official_cmd, archs_cmd]

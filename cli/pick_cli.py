@@ -14,6 +14,7 @@ Exit codes as ``gknet``: 0 success (also when no candidate is valid: ``chosen`` 
 from __future__ import annotations
 
 import math
+import textwrap
 from functools import partial
 from typing import Any
 
@@ -21,7 +22,7 @@ import click
 
 from gknet.pick.gripper import GRIPPER_KEYS
 
-from .common import device_or_exit, fail, guard_folder, guard_outputs, pose_options, write_recording
+from .common import count, device_or_exit, fail, guard_folder, guard_outputs, pose_options, write_recording
 from .common import dumps as _dumps
 
 EXIT_OK, EXIT_USAGE, EXIT_IO = 0, 2, 3
@@ -53,48 +54,68 @@ _HELP = (
 bin-picking score of the GKNet paper, rank them and show the chosen one.
 
 \b
-Scores, each in [0, 1] (gknet/pick/scoring.py has the exact definitions):
-  s_c collision: share of the two finger rectangles' pixels deeper than the grasp centre (free below the fingertips)
-  s_o occupancy: share of the pixels between the fingers above the support surface
-  s_h height:    |d(centre) - d_support(centre)| / d_support(centre), higher for objects standing higher
-  s_g = s_c + s_o + s_h (weighted by --weights); the chosen grasp is the valid one with the largest s_g.
+Scores, each in [0, 1]:
+  s_c collision: share of the two finger rectangles' pixels deeper than the
+                 grasp centre (free below the fingertips)
+  s_o occupancy: share of the pixels between the fingers above the support
+                 surface
+  s_h height:    |d(centre) - d_support(centre)| / d_support(centre), higher
+                 for objects standing higher
+  s_g = s_c + s_o + s_h (weighted by --weights); the chosen grasp is the
+  valid one with the largest s_g.
+
 The fingers sit beyond the opening: from lm (rm) outward along the opening axis by the finger width,
 across the jaw axis by the finger depth. Rejected candidates (reason shown): not_finite,
 outside_image, no_depth_at_centre, no_support_at_centre, opening_exceeds_gripper.
 
-\b
 Candidates: --checkpoint runs GKNet on --rgb and --depth and scores its --top best distinct grasps
 (as gknet predict: of grasps whose lm and rm fall in the same 4 px heatmap cells, the best-scored);
---candidates FILE.json takes grasps from any detector instead (schemas/candidates.schema.json):
-  [[cx, cy, w, h, theta], ...]                      pixels, radians, best first
-  {"grasps": [[...], ...], "scores": [s, ...]}     optional scores (higher better) order them
-`gknet predict --json` output is accepted as it is (other keys are ignored).
+--candidates FILE.json takes grasps from any detector instead (schemas/candidates.schema.json), as
+one of:
 
 \b
---gripper FILE.yaml: YAML, 'key: number' for these keys (default); at most 1 MB:
+  [[cx, cy, w, h, theta], ...]   pixels, radians, best first
+  {"grasps": [[...], ...], "scores": [s, ...]}
+                                 optional scores (higher better) order them
+
+`gknet predict --json` output is accepted as it is (other keys are ignored).
+
+--gripper FILE.yaml: YAML, 'key: number' for these keys (default in brackets); at most 1 MB:
+
+\b
 """
-    + "\n".join(f"  {k:<16} {m} ({d})" for k, (m, d) in GRIPPER_KEYS.items())
+    + "\n".join(
+        "\n".join(
+            textwrap.wrap(
+                f"{k:<16} {m} ({d})",
+                74,
+                initial_indent="  ",
+                subsequent_indent=" " * 19,
+                break_long_words=False,
+            )
+        )
+        for k, (m, d) in GRIPPER_KEYS.items()
+    )
     + """
+
 Give all lengths in _px, or all in _m with fx (with --camera, fx defaults to the camera's). Without
 --gripper: 10 px fingers of the grasp's h, 200 px maximum opening.
 
-\b
 --camera FILE (a ROS camera_info YAML, or JSON / YAML {fx, fy, cx, cy[, dist]}) adds each valid
 candidate's and the chosen grasp's 6-DoF pose to --json ("pose": frame, position, rotation,
 quaternion (x, y, z, w), opening_m, jaw_m), in the robot base frame with --extrinsics
 (T_base_camera). The pose's position is the top surface between the fingers (plus --depth-offset
 along the approach); its z axis the approach (--approach), x the closing axis from lm to rm.
 
-\b
 Exit codes: 0 success (chosen is null when no candidate is valid); 2 usage error (options, the
-gripper file, the camera / extrinsics files, a depth implausible in its units); 3 an input could not be used (checkpoint, image, depth, candidates file, no valid
-depth for the support plane).
+gripper file, the camera / extrinsics files, a depth implausible in its units); 3 an input could
+not be used (checkpoint, image, depth, candidates file, no valid depth for the support plane).
 """
 )
 
 
 @click.command(
-    "pick", help=_HELP, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110}
+    "pick", help=_HELP, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100}
 )
 @click.option(
     "--checkpoint",
@@ -279,7 +300,7 @@ def _print(doc: dict[str, Any], show_rows: int) -> None:
     rows = doc["candidates"] if show_rows == 0 else doc["candidates"][:show_rows]
     con = Console()
     con.print(
-        f"{doc['depth']}: {len(doc['candidates'])} candidates, {doc['valid']} valid"
+        f"{doc['depth']}: {count(len(doc['candidates']), 'candidate')}, {doc['valid']} valid"
         + (f" (showing {len(rows)})" if len(rows) < len(doc["candidates"]) else ""),
         highlight=False,
     )

@@ -12,6 +12,7 @@ import click
 from .common import (
     EXIT_IO,
     EXIT_USAGE,
+    echo_wrapped,
     fail,
     print_json,
     with_progress,
@@ -268,7 +269,7 @@ def demo(
     try:
         summary = run_demo(
             DemoOptions(out=out, fmt=fmt, n=n, seed=seed, train_epochs=train_epochs),
-            say=(lambda m: None) if as_json else click.echo,
+            say=(lambda m: None) if as_json else echo_wrapped,
             progress=not as_json,
         )
     except FileExistsError as exc:
@@ -283,7 +284,7 @@ def demo(
     t = _demo_table(summary, fmt, n)
     console = Console()
     console.print(t)
-    click.echo(timing_line(summary["timing"]))
+    echo_wrapped(timing_line(summary["timing"]))
     click.echo(f"see the run: {summary['picture']} (any image viewer)")
     click.echo(f"or open the recording with: {_rerun_command()} {summary['recording']}")
     console.print(
@@ -312,7 +313,7 @@ def _curation_demo(
     try:
         summary = run_curation_demo(
             CurationDemoOptions(seed=seed, grasp_defect_rate=rate, **given),
-            say=(lambda m: None) if as_json else click.echo,
+            say=(lambda m: None) if as_json else echo_wrapped,
             progress=not as_json,
         )
     except FileExistsError as exc:

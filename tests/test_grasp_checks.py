@@ -265,6 +265,8 @@ def test_cli_stores_findings_and_prints_schema_valid_json(planted, tmp_path: Pat
     assert max(len(line) for line in r.output.splitlines()) <= 80
     assert all(name in r.output for name in RULE_NAMES)
     assert f"images with findings: {sum(bool(i['findings']) for i in doc['images'])} of 60" in r.output
+    shown = [i["key"] for i in doc["images"] if i["findings"]][:20]  # IMAGES_SHOWN, each key whole
+    assert shown and set(shown) <= set(r.output.split())
     # one rule again: the others' groups stay as they were; --strict exits 1 on findings
     r = CliRunner().invoke(cli, ["check-grasps", str(store), "--rule", "degenerate", "--strict"])
     assert r.exit_code == 1, r.output
