@@ -97,7 +97,7 @@ def _print_build_report(r: dict[str, Any]) -> None:
     required=True,
     type=click.Path(dir_okay=False, path_type=str),
     help="AJD store to write (HDF5). An existing AJD store there is brought up to date: unchanged "
-    "samples are copied, only new ones resized. Written as OUT.tmp and renamed when complete.",
+    "samples are copied, only new ones resized. OUT changes only when the new store is complete: an interrupted run leaves it as it was.",
 )
 @click.option(
     "--keep-above",
@@ -404,7 +404,7 @@ def review(
     the object, a text panel) under review/<key>/; then type keep, reject (and a reason: one_sided,
     implausible, sparse, orientation_dependent or free text; q or an empty reason cancels the
     reject), skip, undo or quit. Every decision is
-    written to JACQUARD_STORE.review.jsonl at once (fsync'd), so a later review continues where
+    written to JACQUARD_STORE.review.jsonl at once (kept even if the machine stops), so a later review continues where
     this one stopped, and 'gkdata build-ajd' applies them.
 
     A team reviews one store at once: each runs 'gkdata review STORE --reviewer NAME' (one

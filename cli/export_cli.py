@@ -11,7 +11,7 @@ import os
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, fail, print_json, with_progress
+from .common import EXIT_IO, EXIT_USAGE, count, fail, print_json, with_progress
 
 __all__ = ["export_dataset", "COMMANDS"]
 
@@ -23,7 +23,7 @@ __all__ = ["export_dataset", "COMMANDS"]
     "--out",
     required=True,
     type=click.Path(path_type=str),
-    help="Folder to write (must not exist; its parent must). Written as a hidden sibling, renamed when complete.",
+    help="Folder to write (must not exist; its parent must). OUT appears only when complete: an interrupted export leaves nothing there.",
 )
 @click.option(
     "--format",
@@ -49,7 +49,7 @@ __all__ = ["export_dataset", "COMMANDS"]
     "--split",
     default=None,
     type=click.Choice(["train", "val", "test"]),
-    help="Export only this object-wise split (the split gknet trains on, gkdata.splits). Default: all splits.",
+    help="Export only this object-wise split (the same split gknet train uses). Default: all splits.",
 )
 @click.option(
     "--size",
@@ -63,7 +63,7 @@ __all__ = ["export_dataset", "COMMANDS"]
     default=2,
     show_default=True,
     type=click.IntRange(1, 16),
-    help="Threads that encode and write files while the next sample is read.",
+    help="Samples encoded and written at once (more: faster on many cores); the files are the same for any number.",
 )
 @click.option(
     "--overwrite", is_flag=True, help="Replace OUT when it holds an earlier export (default: refuse)."
@@ -127,7 +127,7 @@ def export_dataset(
         print_json(printed_report(report))
     else:
         click.echo(
-            f"exported {report['samples']} samples ({report['grasps']} grasps) as {fmt} to {report['output']} "
+            f"exported {count(report['samples'], 'sample')} ({count(report['grasps'], 'grasp')}) as {fmt} to {report['output']} "
             f"in {report['seconds']:.1f} s ({report['images_per_second']:.1f} images/s)"
         )
         for note in report["notes"]:

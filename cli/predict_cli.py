@@ -12,7 +12,16 @@ from typing import Any
 
 import click
 
-from .common import EXIT_IO, EXIT_USAGE, fail, guard_folder, guard_outputs, pose_options, write_recording
+from .common import (
+    EXIT_IO,
+    EXIT_USAGE,
+    count,
+    fail,
+    guard_folder,
+    guard_outputs,
+    pose_options,
+    write_recording,
+)
 from .common import dumps as _dumps
 
 __all__ = ["predict_cmd", "COMMANDS"]
@@ -153,7 +162,9 @@ def _print(doc: dict[str, Any], image: str) -> None:
 
     poses = doc.get("poses")
     con = Console()
-    con.print(f"{image}: {len(doc['grasps'])} grasps ({doc['seconds'] * 1e3:.0f} ms)", highlight=False)
+    con.print(
+        f"{image}: {count(len(doc['grasps']), 'grasp')} ({doc['seconds'] * 1e3:.0f} ms)", highlight=False
+    )
     t = Table(box=box.SIMPLE_HEAD, padding=(0, 1), collapse_padding=True, show_edge=False, pad_edge=False)
     cols = ["#", "cx", "cy", "w", "h", "deg", "score"]
     if poses is not None:

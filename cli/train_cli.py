@@ -37,7 +37,7 @@ _device = partial(device_or_exit, "gknet")
     "config_path",
     default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=str),
-    help="JSON or TOML file of settings (the names of gknet.training.TrainConfig; at most 1 MB); options given here "
+    help="JSON or TOML file of settings (the keys of a run's config.json, e.g. epochs, lr, batch_size; at most 1 MB); options given here "
     "override it.",
 )
 @click.option(

@@ -237,7 +237,7 @@ def show(
     """Show one sample in rerun: RGB, depth, mask, grasp rectangles and lm / rm / ct keypoints.
 
     Exactly one of --save, --web or --spawn; default --save STORE-KEY.rrd when none is given.
-    A recording is written as FILE.tmp and renamed when complete.
+    A recording file appears only when complete: an interrupted run leaves none.
     """
     from gkdata.store import StoreError
 
