@@ -190,3 +190,55 @@ def test_our_empty_stage_and_a_finished_runs_trash_are_still_removed(src: Path, 
     assert rep["note"] == f"removed {work}: the empty stage of an interrupted ingest"
     assert not work.exists() and not done.exists() and (users / "a").read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5", "s.h5.partial.done-mine", "src"]
+
+
+# -- N7: a garbage ingest report, a string where an image was ---------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sound(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("damage")
+    write_jacquard(root / "src", 1, 2, size=32, seed=5)
+    ingest(IngestOptions("jacquard", str(root / "src"), str(root / "s.h5")))
+    return root / "s.h5"
+
+
+def _damaged(sound: Path, tmp_path: Path, how: str) -> tuple[Path, str]:
+    import shutil
+
+    bad = tmp_path / f"{how}.h5"
+    shutil.copy(sound, bad)
+    with h5py.File(bad, "r+") as h:
+        key = sorted(h["samples"].keys())[0]
+        if how == "report":
+            h["ingest"].attrs["report"] = "{not json"
+        else:
+            del h[f"samples/{key}/rgb"]
+            h[f"samples/{key}/rgb"] = "not an image"
+    return bad, key
+
+
+@pytest.mark.parametrize("how", ["report", "rgb"])
+def test_validate_and_info_name_the_damage_in_one_line(sound: Path, tmp_path: Path, how: str) -> None:
+    bad, key = _damaged(sound, tmp_path, how)
+    runner = CliRunner()
+    r = runner.invoke(cli, ["validate", str(bad)])
+    assert r.exit_code == 1 and "Traceback" not in r.output, r.output
+    assert isinstance(r.exception, SystemExit), r.exception  # the exit, not an escaped error
+    assert f"{bad}: INVALID" in r.output
+    if how == "report":
+        named = [ln for ln in r.output.splitlines() if "/ingest report cannot be read (JSONDecodeError" in ln]
+    else:
+        named = [ln for ln in r.output.splitlines() if f"/samples/{key}/rgb: is a string dataset" in ln]
+    assert len(named) == 1, r.output
+    r = runner.invoke(cli, ["info", str(bad)], env={"COLUMNS": "200"})
+    assert r.exit_code == 3 and isinstance(r.exception, SystemExit) and "Traceback" not in r.output
+    err = r.stderr.strip()
+    assert err.count("\n") == 0 and err.startswith(f"gkdata: error: {bad}: damaged metadata: ")
+    if how == "report":
+        assert "/ingest: cannot be read" in err and "JSONDecodeError" in err
+    else:
+        assert f"/samples/{key}/rgb: a string dataset of shape (), not an image" in err
+    # the sound store: valid, info exit 0
+    assert runner.invoke(cli, ["validate", str(sound)]).exit_code == 0
+    assert runner.invoke(cli, ["info", str(sound)]).exit_code == 0

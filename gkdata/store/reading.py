@@ -385,7 +385,14 @@ class Store:
                     if name == "grasps":
                         n_grasps.append(int(ds.shape[0]))
                     else:
-                        sizes.add(tuple(int(x) for x in ds.attrs.get("shape", ds.shape))[:2])
+                        size = tuple(int(x) for x in ds.attrs.get("shape", ds.shape))[:2]
+                        if len(size) != 2 or ds.dtype.kind not in "biuf":  # a string, say: no image
+                            kind = "string" if h5py.check_string_dtype(ds.dtype) else str(ds.dtype)
+                            damaged.append(
+                                f"/samples/{k}/rgb: a {kind} dataset of shape {size}, not an image"
+                            )
+                            continue
+                        sizes.add(size)
                 except Exception as exc:  # h5py raises many kinds on damaged metadata
                     damaged.append(f"/samples/{k}/{name}: {damage_of(g, name, exc)}")
             try:

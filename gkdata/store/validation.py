@@ -124,7 +124,8 @@ def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> 
     schema cannot say: the index matches the sample groups, every array of every sample decodes
     (each chunk is inflated: a damaged chunk is named by sample and array), image arrays of one
     sample agree in size, grasp arrays are finite with positive sizes and normalised angles, and
-    the JSON attributes parse. Damaged metadata (a link to nothing, an object header or attribute
+    the JSON attributes parse (the samples' and the ingest report's; the ingest's problem list),
+    every array holds numbers (not a string dataset). Damaged metadata (a link to nothing, an object header or attribute
     h5py cannot read) is one error per damaged path, named. Raises StoreError only when the file
     is no HDF5 file at all.
     """
@@ -140,6 +141,11 @@ def validate_store(path: str | os.PathLike[str], *, check_data: bool = True) -> 
         keys = store.keys
     except StoreError as exc:
         return errors + [str(exc)]
+    for what in ("ingest_report", "problems"):  # the JSON records of /ingest (a garbage report, say)
+        try:
+            getattr(store, what)
+        except StoreError as exc:
+            errors.append(str(exc))
     try:
         h = store.h5
         groups = set(h["samples"].keys())
@@ -165,9 +171,24 @@ def _sample_errors(store: Store, key: str, where: str) -> list[str]:
         arrays = store.read(key, ARRAYS)
     except StoreError as exc:
         return [str(exc)]
+    for name in list(arrays):
+        a = arrays[name]
+        if a is not None and (not isinstance(a, np.ndarray) or a.dtype.kind not in "biuf" or a.ndim < 1):
+            if isinstance(a, np.ndarray):
+                kind = f"a {a.dtype} array of shape {a.shape}"
+            else:
+                kind = "a string dataset" if isinstance(a, (bytes, str)) else f"a {type(a).__name__}"
+            errors.append(f"{where}/{name}: is {kind}, not an array of numbers")
+            arrays[name] = None  # the checks below are about arrays of numbers
     shapes = {
-        name: tuple(a.shape[:2]) for name, a in arrays.items() if name in IMAGE_ARRAYS and a is not None
+        name: tuple(a.shape[:2])
+        for name, a in arrays.items()
+        if name in IMAGE_ARRAYS and a is not None and a.ndim >= 2
     }
+    for name in IMAGE_ARRAYS:
+        a = arrays.get(name)
+        if a is not None and a.ndim < 2:
+            errors.append(f"{where}/{name}: shape {a.shape}, not an image (H, W[, C])")
     if len(set(shapes.values())) > 1:
         errors.append(f"{where}: image arrays differ in size {shapes}")
     for name in GRASP_ARRAYS:
