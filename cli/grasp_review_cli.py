@@ -156,7 +156,7 @@ def review_grasps(
             return
         import textwrap
 
-        click.echo(f"grasps to review in {store}: {len(queue)} images")
+        click.echo(f"grasps to review in {store}: {_count(len(queue), 'image')}")
         click.echo(textwrap.fill(f"order: {listing['order']}", 78, subsequent_indent="  "))
         for row in listing["queue"]:
             click.echo(
@@ -202,7 +202,7 @@ def print_grasp_stats(g: dict[str, Any]) -> None:
     )
     for pr in o["pairs"]:
         click.echo(
-            f"    {pr['reviewers'][0]} / {pr['reviewers'][1]}: {pr['grasps']} grasps, agreement "
+            f"    {pr['reviewers'][0]} / {pr['reviewers'][1]}: {_count(pr['grasps'], 'grasp')}, agreement "
             f"{share(pr['agreement'])}, kappa {share(pr['kappa'])}"
         )
     click.echo(f"  grasp conflicts: {len(g['conflicts'])} ({g['open_conflicts']} open)")

@@ -216,8 +216,8 @@ def _print_ingest_table(r: dict[str, Any]) -> None:
         rows.append(
             (
                 "object ids",
-                f"from {o['source']}: {o['objects']} objects"
-                + (f"; {o['missing']} frames not in it" if o["missing"] else "")
+                f"from {o['source']}: {_count(o['objects'], 'object')}"
+                + (f"; {_count(o['missing'], 'frame')} not in it" if o["missing"] else "")
                 if o["source"]
                 else "none (no z.txt in SRC, no --object-map): splits are image-wise",
             )

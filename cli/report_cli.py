@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from .common import EXIT_IO, fail, print_json
+from .common import EXIT_IO, count, fail, print_json
 
 _fail = partial(fail, "gknet")  # _fail(message, exit_code): the one error line, then exit
 
@@ -74,7 +74,7 @@ def _your_run_lines(u: dict[str, Any], width: int) -> list[str]:
 
     fps = "-" if m.get("fps") is None else _num(m["fps"], sd.get("fps"))
     where = f" on {u['device']}" if u.get("device") and m.get("fps") is not None else ""
-    images = f", {u['samples']} images" if u.get("samples") is not None else ""
+    images = f", {count(u['samples'], 'image')}" if u.get("samples") is not None else ""
     folds = f" (mean ± std over {u['folds']} folds)" if u.get("kind") == "cv" else ""
     lines = wrap(u["path"], width, indent=2)
     lines += wrap(f"{u['arch']} on {u['dataset']}, {u['split_mode']}-wise split{folds}", width, indent=4)

@@ -10,7 +10,7 @@ import click
 
 from gkdata.curation.suggestions import DEFAULT_IOU, DEFAULT_MIN_SCORE, DEFAULT_TOP
 
-from .common import EXIT_IO, EXIT_USAGE, device_or_exit, fail, print_json, print_rows, with_progress
+from .common import EXIT_IO, EXIT_USAGE, count, device_or_exit, fail, print_json, print_rows, with_progress
 from .tables import fits, format_table, output_width, wrap
 
 __all__ = ["suggest_cmd", "COMMANDS"]
@@ -71,7 +71,7 @@ def _print(doc: dict[str, Any]) -> None:
         ),
         (
             "unmatched",
-            f"{tot['images_unmatched']} images where no prediction matches any annotation "
+            f"{count(tot['images_unmatched'], 'image')} where no prediction matches any annotation "
             f"({tot['images_unmatched_without_annotations']} without annotations)",
         ),
         (
@@ -81,7 +81,7 @@ def _print(doc: dict[str, Any]) -> None:
         (
             "candidates",
             f"{tot['missing_label_candidates']} predictions scored {ms:g} or more that no annotation "
-            f"matches (missing labels?), in {tot['images_with_candidates']} images",
+            f"matches (missing labels?), in {count(tot['images_with_candidates'], 'image')}",
         ),
         (
             "speed",
