@@ -242,3 +242,16 @@ def test_validate_and_info_name_the_damage_in_one_line(sound: Path, tmp_path: Pa
     # the sound store: valid, info exit 0
     assert runner.invoke(cli, ["validate", str(sound)]).exit_code == 0
     assert runner.invoke(cli, ["info", str(sound)]).exit_code == 0
+
+
+def test_ingest_never_assembles_through_a_link_at_its_temporary_store(tmp_path: Path) -> None:
+    """The assembler's ``OUT.tmp-PID`` (a guessable name) planted as a link: refused, the link's
+    target untouched, no store written."""
+    write_jacquard(tmp_path / "src", 2, 2, size=32, seed=3)
+    victim = tmp_path / "victim"
+    victim.write_bytes(b"the user's own file")
+    out = tmp_path / "s.h5"
+    out.with_name(f"{out.name}.tmp-{os.getpid()}").symlink_to(victim)
+    with pytest.raises(IngestError, match="not a file an ingest writes"):
+        ingest(IngestOptions("jacquard", str(tmp_path / "src"), str(out), shard_size=1))
+    assert victim.read_bytes() == b"the user's own file" and not out.exists()

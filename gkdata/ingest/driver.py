@@ -30,6 +30,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import shutil
+import stat
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -69,6 +70,25 @@ ASSEMBLE_AHEAD_SHARDS = 2
 FEED_SLOTS = 3
 
 
+def _claim_tmp(path: Path) -> Path:
+    """``path`` created empty and exclusively (``O_EXCL | O_NOFOLLOW``) for the assembler to write:
+    a link planted at this guessable name is refused (IngestError), never written through; a
+    regular file of ours left by a killed run with the same pid is replaced."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(2):
+        try:
+            os.close(os.open(path, flags, 0o644))
+            return path
+        except FileExistsError:
+            st = os.lstat(path)
+            if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:
+                raise IngestError(
+                    f"{path}: is not a file an ingest writes (a link or a device); remove it"
+                ) from None
+            path.unlink()
+    raise IngestError(f"{path}: could not be created")  # pragma: no cover - a race lost twice
+
+
 class _AheadAssembler:
     """Driver side of the assembler process (``python -m gkdata.store.assembler``, an interpreter of
     its own: no main-module re-import, so scripts need no ``__main__`` guard for it). It builds
@@ -85,7 +105,7 @@ class _AheadAssembler:
         import subprocess
         import sys
 
-        self.tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+        self.tmp = _claim_tmp(out.with_name(f"{out.name}.tmp-{os.getpid()}"))
         self._log = work / f"assembler-{os.getpid()}.log"  # a file, not a pipe nobody reads until the end
         self._fds: list[int] = []
         self._maps: list[Any] = []
