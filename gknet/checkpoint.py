@@ -22,7 +22,7 @@ A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts (noth
     preprocess        (format 1.2, optional) how the input is built when it is not gknet's own:
                       {"channels": "RGD" | "DGR" (what input indices 0, 1, 2 hold), "antialias": bool,
                       "depth_border": 0-255 (the depth channel's letterbox padding),
-                      "depth": {"fixed_range", "clip", "fill"} (gknet.data.DepthOptions)};
+                      "depth": {"fixed_range", "clip", "fill"} (gkdata.rgd.DepthOptions)};
                       absent: gknet's (RGD, anti-aliased, padding 255, per-image robust depth range)
     origin            (format 1.2, optional) where imported weights came from (``gknet import-official``)
 
@@ -58,21 +58,100 @@ CHECKPOINT_VERSION = "1.2"
 
 
 class CheckpointError(Exception):
-    """A checkpoint that cannot be read or used (missing, torn, foreign, or from a newer gknet)."""
+    """A checkpoint that cannot be read or used (missing, torn, foreign, or from a newer gknet);
+    ``kind`` says which: ``"unreadable"`` (the default), ``"not_a_file"`` (a device, a folder),
+    ``"write"`` (:func:`save_checkpoint` could not write it: a full disk, a size limit)."""
+
+    kind = "unreadable"
+
+    def __init__(self, message: str, *, kind: str | None = None) -> None:
+        super().__init__(message)
+        if kind is not None:
+            self.kind = kind
 
 
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
     """Write ``payload`` (with format and version added) atomically to ``path``
-    (:func:`gkdata.outputs.atomic_path`: ``PATH.tmp``, fsync, rename, folder fsync)."""
+    (:func:`gkdata.outputs.atomic_path`: ``PATH.tmp``, fsync, rename, folder fsync).
+
+    Raises:
+        CheckpointError: kind ``"write"``, naming ``path`` and the OS's reason, when the file cannot
+            be written (a full disk, a file size limit, a read-only folder); nothing is left
+            half-written (the previous ``path``, if any, is untouched, the temporary file removed).
+    """
     from gkdata.outputs import atomic_path
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **payload}
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            torch.save(data, f)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                torch.save(data, f)
+    except OSError as exc:
+        raise CheckpointError(
+            f"{path}: cannot write the checkpoint ({_os_reason(exc)})", kind="write"
+        ) from None
+    except (
+        RuntimeError
+    ) as exc:  # torch's zip writer: "[enforce fail at inline_container.cc] ... file write failed"
+        cause = exc.__context__ if isinstance(exc.__context__, OSError) else None
+        reason = (
+            _os_reason(cause) if cause is not None else "the write failed: " + str(exc).splitlines()[0][:160]
+        )
+        raise CheckpointError(f"{path}: cannot write the checkpoint ({reason})", kind="write") from None
     return path
+
+
+def _os_reason(exc: OSError) -> str:
+    """The OS's words for ``exc`` (``No space left on device``), without the file name it may carry."""
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
+#: how a file torch.load reads begins: a zip archive (torch.save since 1.6) or a pickle (protocol 2+)
+_ZIP_MAGIC, _PICKLE_MAGIC = b"PK\x03\x04", b"\x80"
+
+
+def _check_is_torch_file(path: Path) -> None:
+    """Refuse, naming what it really is, a ``path`` that is no torch file: absent, a broken link,
+    a folder, a device / FIFO / socket (``/dev/zero``), or a regular file that begins neither as a
+    zip archive nor as a pickle (a zero-filled file, an image, text)."""
+    link = f" (a link to {os.readlink(path)})" if path.is_symlink() else ""
+    if not path.exists():
+        raise CheckpointError(
+            f"{path}: is a link to {os.readlink(path)}, which does not exist"
+            if link
+            else f"{path}: no such checkpoint file",
+            kind="not_a_file",
+        )
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a folder{link}, not a checkpoint file", kind="not_a_file")
+    if not path.is_file():
+        raise CheckpointError(
+            f"{path}: is a device, FIFO or socket{link}, not a checkpoint file; not read", kind="not_a_file"
+        )
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read the checkpoint ({exc.strerror or exc})") from None
+    if not (head.startswith(_ZIP_MAGIC) or head.startswith(_PICKLE_MAGIC)):
+        shown = " ".join(f"{b:02x}" for b in head) or "nothing (an empty file)"
+        raise CheckpointError(
+            f"{path}: not a torch checkpoint (a zip archive or a pickle); its first bytes are {shown}"
+            + (" (zero-filled?)" if head and not head.strip(b"\0") else "")
+        )
+
+
+def _first_sentence(text: str, limit: int = 200) -> str:
+    """The first line's first sentence of a library's message, at most ``limit`` characters, cut
+    at a word (torch's messages run on for lines, and a cut mid-word reads as a typo)."""
+    line = (text.strip().splitlines() or [""])[0]
+    end = line.find(". ")
+    line = line if end < 0 else line[: end + 1]
+    if len(line) > limit:
+        line = line[:limit].rsplit(" ", 1)[0] + " ..."
+    return line
 
 
 def _torchscript_archive(path: Path) -> bool:
@@ -95,8 +174,7 @@ def load_checkpoint(
             format version than this gknet reads.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
+    _check_is_torch_file(path)
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torn file, pickle refused by weights_only, not a torch file
@@ -107,7 +185,7 @@ def load_checkpoint(
                 f"({type(exc).__name__}); not a gknet checkpoint"
             ) from None
         raise CheckpointError(
-            f"{path}: cannot read the checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+            f"{path}: cannot read the checkpoint ({type(exc).__name__}: {_first_sentence(str(exc))})"
         ) from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a gknet checkpoint (no format {CHECKPOINT_FORMAT!r})")

@@ -106,9 +106,9 @@ def write_cornell(
 
     def write() -> None:
         files.write_png(folder / f"{key}r.png", rgb, compression, cornell=True)
-        (folder / f"{key}cpos.txt").write_bytes(pos_text.encode())
-        (folder / f"{key}cneg.txt").write_bytes(neg_text.encode())
-        (folder / f"{key}.txt").write_bytes(_pcd_format(*points))
+        files.write_bytes(folder / f"{key}cpos.txt", pos_text.encode())
+        files.write_bytes(folder / f"{key}cneg.txt", neg_text.encode())
+        files.write_bytes(folder / f"{key}.txt", _pcd_format(*points))
 
     return SynthImage(
         key, obj, "", rgb, d, mask, pos, neg, meta={"nan_rectangle": nan_rect, "empty_cneg": empty_neg}
@@ -147,8 +147,10 @@ def write_cornell_extras(out: Path, images: list[dict[str, Any]], rng: np.random
         files.write_png(bg_dir / name, img, cornell=True)
         names.append(name)
     mapping = "".join(f"{im['key']}r.png {names[background_of(i)]}\r\n" for i, im in enumerate(images))
-    (out / "backgroundMapping.txt").write_text(mapping)
-    (out / "object_map.txt").write_text("".join(f"{im['key']} {im['object_id']}\n" for im in images))
-    (out / "z.txt").write_text(_z_text(images))
+    files.write_bytes(out / "backgroundMapping.txt", mapping.encode())
+    files.write_bytes(
+        out / "object_map.txt", "".join(f"{im['key']} {im['object_id']}\n" for im in images).encode()
+    )
+    files.write_bytes(out / "z.txt", _z_text(images).encode())
     for i, im in enumerate(images):
         im["background"] = names[background_of(i)][:8]

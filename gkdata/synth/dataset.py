@@ -18,6 +18,7 @@ from gkdata.outputs import dumps
 from .cameras import camera_noise, cornell_points, jacquard_depth
 from .cornell import background_of, write_cornell, write_cornell_extras
 from .defects import apply_defect, plant_grasp_defects
+from .files import SynthWriteError, write_bytes
 from .jacquard import write_jacquard
 from .options import (
     COMPRESSIONS,
@@ -83,26 +84,45 @@ def synth_dataset(
         # failed or interrupted run empties it again
         try:
             return _synth_tree(opts, progress, keep, workers)
-        except BaseException:
+        except BaseException as exc:
             for child in list(out.iterdir()):
                 if child.is_dir() and not child.is_symlink():
                     shutil.rmtree(child, ignore_errors=True)
                 else:
                     child.unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                raise _as_output(exc, out, out) from None
             raise
     # a new folder: the tree is written into a hidden sibling and renamed to ``out`` once
     # complete, so a failed or interrupted run leaves no tree that looks whole (a killed one
     # leaves the sibling, named as partial)
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = out.parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
-    stage.mkdir()  # the permissions of a plain mkdir (tempfile.mkdtemp's would be 0700)
     try:
+        stage.mkdir()  # the permissions of a plain mkdir (tempfile.mkdtemp's would be 0700)
         manifest = _synth_tree(replace(opts, out=str(stage)), progress, keep, workers)
         os.rename(stage, out)
+    except OSError as exc:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise _as_output(exc, stage, out) from None
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
     return manifest
+
+
+def _as_output(exc: OSError, stage: Path, out: Path) -> OSError:
+    """A write failure inside the hidden ``stage`` sibling, told as one of ``out``'s files
+    (:class:`SynthWriteError` naming ``out/...`` and the OS's reason); other errors unchanged."""
+    if isinstance(exc, SynthWriteError):
+        where, reason = exc.path, exc.reason
+    elif exc.filename is not None and exc.strerror:
+        where, reason = str(exc.filename), exc.strerror
+    else:
+        return exc
+    if where == str(stage) or where.startswith(str(stage) + os.sep):
+        where = str(out) + where[len(str(stage)) :]
+    return SynthWriteError(where, reason)
 
 
 def _synth_tree(
@@ -160,7 +180,7 @@ def _synth_tree(
         "images": images,
     }
     tmp = out / "manifest.json.tmp"
-    tmp.write_text(dumps(manifest, indent=1))
+    write_bytes(tmp, dumps(manifest, indent=1).encode())
     os.replace(tmp, out / "manifest.json")
     if keep:
         manifest["truth"] = [img for _, img in results]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -38,6 +39,33 @@ _TIFF_PARAMS = {
 }
 
 
+class SynthWriteError(OSError):
+    """A file of the synthetic tree that could not be written (a full disk, a file size limit, a
+    read-only folder), as :func:`gkdata.synth.synth_dataset` reports it: ``path`` is the file as
+    the user named the output (never the hidden ``.NAME.partial-...`` sibling it was being written
+    into), ``reason`` the OS's words. (The writers here raise plain OSError with errno, reason and
+    filename: the exporters word their own message from those.)"""
+
+    kind = "write"
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        super().__init__(f"{path}: cannot write the file ({reason})")
+        self.path, self.reason = str(path), reason
+
+    def __reduce__(self) -> tuple[Any, ...]:  # rebuilt from (path, reason) in the parent of a worker
+        return (type(self), (self.path, self.reason))
+
+
+def write_bytes(path: Path, data: bytes | memoryview) -> None:
+    """``data`` written to ``path``; a failed open or write raises OSError with the OS's errno and
+    reason and ``path`` as its filename (a write that runs out of space names no file by itself)."""
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+
+
 def write_encoded(path: Path, ext: str, arr: np.ndarray, params: list[int]) -> None:
     """``arr`` encoded by OpenCV as ``ext`` (``.png``, ``.tiff``) in memory, then written to
     ``path`` by Python: the same bytes ``cv2.imwrite`` writes, but a write that fails (a full disk,
@@ -51,11 +79,7 @@ def write_encoded(path: Path, ext: str, arr: np.ndarray, params: list[int]) -> N
         raise OSError(f"{path}: could not encode the image ({said})") from None
     if not ok:
         raise OSError(f"{path}: could not encode the image")
-    try:
-        with open(path, "wb") as f:
-            f.write(buf.data)
-    except OSError as exc:
-        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    write_bytes(path, buf.data)
 
 
 def write_png(path: Path, img: np.ndarray, compression: str = "format", *, cornell: bool = False) -> None:

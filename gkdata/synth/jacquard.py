@@ -76,7 +76,7 @@ def write_jacquard(
         files.write_png(Path(f"{p}_mask.png"), mask255, compression)
         files.write_tiff(Path(f"{p}_perfect_depth.tiff"), depth, compression)
         files.write_tiff(Path(f"{p}_stereo_depth.tiff"), stereo, compression)
-        Path(f"{p}_grasps.txt").write_bytes(("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
+        files.write_bytes(Path(f"{p}_grasps.txt"), ("\r\n".join(lines) + ("\r\n" if lines else "")).encode())
 
     # stereo_depth holds the file's values here; _one_image turns them into the readers' (holes NaN)
     # only for the images it keeps
