@@ -102,7 +102,7 @@ _DECIMAL = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 class CameraFileError(ValueError):
     """A camera or extrinsics file that cannot be used; the message names file, field and value.
     ``kind``: ``"unreadable"`` (and the other kinds of :class:`gkdata.inputs.InputError`),
-    ``"not_yaml"``, ``"too_complex"`` (aliases expanding past :data:`MAX_YAML_NODES`, a
+    ``"not_yaml"``, ``"duplicate_key"`` (a key given twice, at any level), ``"too_complex"`` (aliases expanding past :data:`MAX_YAML_NODES`, a
     self-reference, too deep), or ``"field"`` (a field that cannot be used)."""
 
     kind = "field"
@@ -189,6 +189,14 @@ def _expanded_nodes(root: yaml.Node, limit: int) -> int:
     return size[id(root)]
 
 
+class _DuplicateKey(yaml.YAMLError):
+    """Raised by :class:`BoundedSafeLoader` for a mapping that gives a key twice."""
+
+    def __init__(self, key: Any, line: int, first: int) -> None:
+        super().__init__(f"key {key!r} given twice")
+        self.key, self.line, self.first = key, line, first
+
+
 class BoundedSafeLoader(yaml.SafeLoader):
     """``yaml.SafeLoader`` that refuses, before constructing it, a document whose aliases expand
     past :data:`MAX_YAML_NODES` nodes or that contains itself (``&a [*a]``): the expanded size is
@@ -201,9 +209,29 @@ class BoundedSafeLoader(yaml.SafeLoader):
         _expanded_nodes(node, self.max_nodes)
         return super().construct_document(node)
 
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> Any:
+        """A mapping, refused (:class:`_DuplicateKey`) when it gives a key twice, at any level,
+        in YAML or JSON form (PyYAML keeps the last silently: ``fx: 1000 ... fx: 5`` would be a
+        focal length of 5 px). A ``<<`` merge may still be overridden, as YAML intends."""
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge" or not isinstance(key_node, yaml.ScalarNode):
+                    continue
+                key = self.construct_object(key_node)
+                line = key_node.start_mark.line + 1
+                try:
+                    if key in seen:
+                        raise _DuplicateKey(key, line, seen[key])
+                    seen[key] = line
+                except TypeError:  # an unhashable key: PyYAML's own error follows
+                    continue
+        return super().construct_mapping(node, deep=deep)
+
 
 def _load(path: str | Path, what: str) -> Any:
     p = Path(path)
+    a_what = ("an " if what[:1] in "aeiou" else "a ") + what  # "an extrinsics file"
     try:
         text = read_text(p, MAX_BYTES, what=what)
     except InputError as exc:
@@ -211,17 +239,23 @@ def _load(path: str | Path, what: str) -> Any:
     nesting = yaml_nesting(text)
     if nesting > MAX_YAML_NESTING:
         raise CameraFileError(
-            f"{p}: nested {nesting} levels deep (more than {MAX_YAML_NESTING}); a {what} holds plain numbers",
+            f"{p}: nested {nesting} levels deep (more than {MAX_YAML_NESTING}); {a_what} holds plain numbers",
             kind="too_complex",
         )
     try:  # all documents: `rostopic echo` ends a message with a document marker '---'
         docs = [d for d in yaml.load_all(text, Loader=BoundedSafeLoader) if d is not None]
     except _TooComplex as exc:
         raise CameraFileError(
-            f"{p}: refused: {exc}; a {what} holds plain numbers", kind="too_complex"
+            f"{p}: refused: {exc}; {a_what} holds plain numbers", kind="too_complex"
+        ) from None
+    except _DuplicateKey as exc:
+        raise CameraFileError(
+            f"{p}:{exc.line}: key {excerpt(exc.key)} given twice (first on line {exc.first}); "
+            f"{a_what} gives each key once",
+            kind="duplicate_key",
         ) from None
     except RecursionError:
-        raise CameraFileError(f"{p}: nested too deeply to read as a {what}", kind="too_complex") from None
+        raise CameraFileError(f"{p}: nested too deeply to read as {a_what}", kind="too_complex") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f":{mark.line + 1}" if mark is not None else ""
@@ -230,7 +264,7 @@ def _load(path: str | Path, what: str) -> Any:
             f"{p}{where}: not valid YAML / JSON ({problem[:200]})", kind="not_yaml"
         ) from None
     if len(docs) > 1:
-        raise CameraFileError(f"{p}: {len(docs)} YAML documents; a {what} holds one")
+        raise CameraFileError(f"{p}: {len(docs)} YAML documents; {a_what} holds one")
     return docs[0] if docs else None
 
 
