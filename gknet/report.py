@@ -30,17 +30,18 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from gkdata.inputs import excerpt
+from gknet.report_inputs import ReportError, link_note, read_result_json, refuse_constant
 
 __all__ = [
     "CV_TOLERANCE",
     "Result",
-    "ReportError",
     "TABLES",
     "build_report",
     "eval_hint",
@@ -54,10 +55,6 @@ __all__ = [
 TABLES = ("backbone-cornell", "backbone-ajd", "cornell", "ajd")
 
 _METRICS = ("top1", "top1_no_filter", "top5", "fps")
-
-
-class ReportError(ValueError):
-    """A folder that holds no result we can read (the folder and what is missing named)."""
 
 
 @dataclass
@@ -90,19 +87,6 @@ def _bounded(text: str, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _read_json(path: Path, what: str) -> Any:
-    """The JSON document of ``path`` read by :func:`gkdata.inputs.read_json` (capped, a regular
-    file, too-deep nesting refused); every failure a :class:`ReportError` naming the file."""
-    from gkdata.inputs import InputError, read_json
-
-    try:
-        return read_json(path, what=what)
-    except InputError as exc:
-        raise ReportError(str(exc)) from None
-    except OSError as exc:
-        raise ReportError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
-
-
 def _check_schema(doc: Any, schema: str, path: Path) -> None:
     """Refuse ``doc`` unless it conforms to ``schemas/<schema>.schema.json``: the first error names
     the field (a JSON pointer) and what is wrong."""
@@ -125,7 +109,7 @@ def _read_config(path: Path) -> dict[str, Any]:
     the preset's / off, except ``arch``, which must be there)."""
     from gkdata.schemas import load_schema, validate
 
-    cfg = _read_json(path, "run config")
+    cfg = read_result_json(path, "run config")
     if not isinstance(cfg, dict):
         raise ReportError(f"{path}: the run config must be a JSON object, got {type(cfg).__name__}")
     props = load_schema("train-config")["properties"]
@@ -211,6 +195,28 @@ def _dataset(cfg: dict[str, Any], where: Path) -> str:
     )
 
 
+def _cv_dataset(cv: dict[str, Any], path: Path) -> str:
+    """A cross-validation's dataset: its ``dataset``, which must agree with what its config says
+    (the ``preset``, else the ``num_classes``: 18 Cornell, 36 the AJD) when the config says it."""
+    cfg = cv["config"] if isinstance(cv.get("config"), dict) else {}
+    said = cv.get("dataset")
+    if not said:
+        return _dataset(cfg, path)
+    preset, classes = cfg.get("preset"), cfg.get("num_classes")
+    if preset in ("cornell", "ajd") and preset != said:
+        raise ReportError(f"{path}: /dataset: {excerpt(said)} but its config's preset is {excerpt(preset)}")
+    if (
+        preset not in ("cornell", "ajd")
+        and classes in (18, 36)
+        and said != ("cornell" if classes == 18 else "ajd")
+    ):
+        raise ReportError(
+            f"{path}: /dataset: {excerpt(said)} but its config's num_classes is {classes} "
+            f"({'Cornell' if classes == 18 else 'the AJD'})"
+        )
+    return str(said)
+
+
 def _split_mode(cfg: dict[str, Any]) -> str:
     if cfg.get("folds"):
         return str(cfg.get("fold_mode") or "image")
@@ -228,7 +234,7 @@ def is_test_split(split: str | None) -> bool:
 
 
 def _from_summary(run: Path, cfg: dict[str, Any], path: Path) -> Result:
-    rep = _read_json(path, "evaluation summary")
+    rep = read_result_json(path, "evaluation summary")
     _check_schema(rep, "eval-summary", path)
     _check_summary(rep, path)
     speed = rep.get("speed") or {}
@@ -263,9 +269,11 @@ def _from_rows(run: Path, cfg: dict[str, Any], rows_file: Path) -> Result:
     for n, line in enumerate(text.splitlines(), 1):
         if line.strip():
             try:
-                row = json.loads(line)
+                row = json.loads(line, parse_constant=refuse_constant)
             except (json.JSONDecodeError, RecursionError):
                 raise ReportError(f"{rows_file}:{n}: not a JSON row") from None
+            except ValueError as exc:  # NaN / Infinity
+                raise ReportError(f"{rows_file}:{n}: {exc}") from None
             if not isinstance(row, dict) or not all(isinstance(row.get(k), bool) for k in _ROW_FLAGS):
                 raise ReportError(f"{rows_file}:{n}: a row needs true / false {', '.join(_ROW_FLAGS)}")
             rows.append(row)
@@ -362,7 +370,7 @@ def _split_counts(cfg: dict[str, Any], store: str) -> dict[str, int] | None:
 
 
 def _load_cv(path: Path) -> Result:
-    cv = _read_json(path, "cross-validation file")
+    cv = read_result_json(path, "cross-validation file")
     _check_schema(cv, "cv", path)
     _check_cv(cv, path)
     cfg = cv["config"]
@@ -383,7 +391,7 @@ def _load_cv(path: Path) -> Result:
         path=str(path.parent),
         kind="cv",
         arch=arch,
-        dataset=str(cv["dataset"] or _dataset(cfg, path)),
+        dataset=_cv_dataset(cv, path),
         split_mode=str(cv["mode"]),
         metrics={k: pick(mean, k) for k in _METRICS},
         spread={k: pick(std, k) for k in _METRICS},
@@ -400,17 +408,23 @@ def load_results(path: str | Path) -> list[Result]:
     training run folder (one result per ``eval-*.json`` in it, the test evaluation first) or one
     ``eval-*.json`` file of a run."""
     p = Path(path)
-    if p.is_file() and p.name == "cv.json":
+    # a cv.json / eval-*.json that is no regular file (a link to /dev/zero, a folder, a broken
+    # link) is still read: the reader's error says what it is
+    if os.path.lexists(p) and not p.is_dir() and p.name == "cv.json":
         return [_load_cv(p)]
-    if p.is_file() and p.name.startswith("eval-") and p.suffix == ".json":
+    if os.path.lexists(p) and not p.is_dir() and p.name.startswith("eval-") and p.suffix == ".json":
         if not (p.parent / "config.json").is_file():
             raise ReportError(f"{p}: no config.json beside it (a run folder of gknet train holds both)")
         return _load_run(p.parent, only=p)
+    if not os.path.lexists(p):
+        raise ReportError(f"{p}: no such file or folder")
     if not p.is_dir():
-        raise ReportError(f"{p}: not a run folder, a cross-validation folder, cv.json or eval-*.json")
-    if (p / "cv.json").is_file():
+        raise ReportError(
+            f"{p}: not a run folder, a cross-validation folder, cv.json or eval-*.json{link_note(p)}"
+        )
+    if os.path.lexists(p / "cv.json"):
         return [_load_cv(p / "cv.json")]
-    if (p / "config.json").is_file():
+    if os.path.lexists(p / "config.json"):
         return _load_run(p)
     raise ReportError(f"{p}: holds neither cv.json (gknet cv) nor config.json (gknet train)")
 
