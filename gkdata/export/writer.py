@@ -160,7 +160,11 @@ def check_options(opts: ExportOptions) -> Path:
     if not out.parent.is_dir():
         raise ExportError(f"-o {out}: folder {out.parent} does not exist", io=True)
     if os.path.lexists(out):
-        if not out.is_dir() or out.is_symlink():
+        if out.is_symlink():
+            raise ExportError(
+                f"-o {out}: is a symbolic link (to {os.readlink(out)}); give the folder itself", io=True
+            )
+        if not out.is_dir():
             raise ExportError(f"-o {out}: exists and is not a folder", io=True)
         if not opts.overwrite:
             raise ExportError(

@@ -69,6 +69,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -165,9 +166,20 @@ def read_release_state_dict(path: str | os.PathLike[str]) -> tuple[dict[str, tor
     """
     p = Path(path)
     if not p.is_file():
-        raise ReleaseImportError(f"{p}: no such file")
+        link = f" (a link to {os.readlink(p)})" if p.is_symlink() else ""
+        raise ReleaseImportError(
+            f"{p}: no such file{link}"
+            if not p.exists()
+            else f"{p}: is a folder{link}, not a release checkpoint"
+            if p.is_dir()
+            else f"{p}: is a device, FIFO or socket{link}, not a release checkpoint; not read"
+        )
     try:
-        raw = torch.load(p, map_location="cpu", weights_only=True)
+        # torch's own warnings (TypedStorage deprecated, quantized tensors deprecated) are no
+        # concern of the user's: a quantized or odd tensor is refused below in one line of ours
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            raw = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # random bytes, a torn file, a pickle with code (weights_only refuses it)
         raise ReleaseImportError(
             f"{p}: not a torch weights file that loads without running code "

@@ -10,7 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from gkdata.inputs import TEXT_CAPS, InputTooLargeError, read_capped
+from gkdata.inputs import TEXT_CAPS, InputError, read_capped
 
 __all__ = ["CandidatesError", "read_candidates"]
 
@@ -41,7 +41,7 @@ def read_candidates(
         doc = json.loads(read_capped(p, TEXT_CAPS["json"], what="candidates file").decode("utf-8"))
     except OSError as exc:
         raise CandidatesError(f"{p}: cannot read the candidates file ({exc.strerror or exc})") from None
-    except InputTooLargeError as exc:
+    except InputError as exc:  # over the cap, a device, a folder, a socket
         raise CandidatesError(str(exc)) from None
     except UnicodeDecodeError as exc:
         raise CandidatesError(f"{p}: not UTF-8 text (byte {exc.start})") from None
