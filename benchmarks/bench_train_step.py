@@ -286,8 +286,9 @@ def measure_step(
     (GPU benchmark): autocast in that dtype without a gradient scaler, in place of the trainer's
     own choice. Returns the times, the loss parts of the last step and, with ``keep_outputs``,
     that step's outputs and targets."""
+    from gknet.losses import TARGET_KEYS
     from gknet.models import count_parameters
-    from gknet.training.run import TARGET_KEYS, _Run
+    from gknet.training.run import _Run
     from gknet.training.setup import DistContext, build_run_model
 
     model, _ = build_run_model(cfg, device, False, None)

@@ -132,7 +132,8 @@ def report_cmd(dirs: tuple[str, ...], table: str | None, as_json: bool) -> None:
     Tables fit the terminal (COLUMNS; 80 in a pipe), nothing cut; --json holds every value. A
     damaged file (not valid against its schema, a mean that is not its folds') exits 3 naming it.
     """
-    from gknet.report import ReportError, build_report
+    from gknet.report import build_report
+    from gknet.report_inputs import ReportError
 
     try:
         rep = build_report(list(dirs), table)

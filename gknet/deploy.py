@@ -84,7 +84,8 @@ def deploy_metadata(
     ck: dict[str, Any], params: DecodeParams, input_size: int, method: str, checkpoint: str
 ) -> dict[str, Any]:
     """The ``gknet.json`` stored in a deployed model (``schemas/deployed-model.schema.json``)."""
-    from gknet.data import DepthOptions, transform_options
+    from gkdata.rgd import DepthOptions
+    from gknet.data import transform_options
 
     opts = transform_options(ck.get("preprocess"))
     depth = opts.get("depth", DepthOptions())

@@ -13,6 +13,7 @@ import torch
 
 from gkdata.geometry import affine_grasps, grasps_to_keypoints, letterbox_matrix
 from gkdata.ingest import IngestOptions, ingest
+from gkdata.rgd import DepthOptions, depth_to_uint8
 from gkdata.sample import Sample
 from gkdata.splits import split_of
 from gkdata.store import StoreBuilder, open_store
@@ -20,7 +21,6 @@ from gkdata.synth import SynthOptions, synth_dataset
 from gknet.data import (
     AugmentOptions,
     BadSampleWarning,
-    DepthOptions,
     EpochSampler,
     GraspDataset,
     Normalization,
@@ -28,7 +28,6 @@ from gknet.data import (
     augment_matrix,
     collate,
     compute_normalization,
-    depth_to_uint8,
     make_loader,
     set_epoch,
 )

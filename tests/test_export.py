@@ -216,7 +216,7 @@ def test_depth_to_blue_scales_near_dark_and_invalid_white() -> None:
     assert blue[0, 0] == 255 and blue[0, 1] == 0 and blue[-1, -1] == 255
     assert np.all(np.diff(blue[5].astype(int)) >= 0)  # monotone: farther is brighter
     assert np.all(depth_to_blue(None, (4, 5)) == 255)
-    from gknet.data import depth_to_uint8  # the training feed's RG-D: the one rule, gkdata.rgd
+    from gkdata.rgd import depth_to_uint8  # the training feed's RG-D: the one rule
 
     assert np.array_equal(blue, depth_to_uint8(d))
 

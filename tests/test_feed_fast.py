@@ -20,17 +20,15 @@ import torch
 
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.render import RenderSettings, render_targets, render_targets_loop
+from gkdata.rgd import DepthOptions, depth_to_uint8, rgd_image
 from gkdata.store import ARRAYS, deflate, open_store
 from gkdata.synth import SynthOptions, synth_dataset
 from gknet.data import (
     AugmentOptions,
     BadSampleWarning,
-    DepthOptions,
     GraspDataset,
     GraspTransform,
     collate,
-    depth_to_uint8,
-    rgd_image,
     sample_rng,
 )
 

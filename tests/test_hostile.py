@@ -357,8 +357,8 @@ def test_validate_names_a_corrupt_chunk_and_readers_raise_the_store_error(
 
 
 def test_resume_redoes_a_shard_whose_bytes_changed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from gkdata.ingest import driver as ingest_module
     from gkdata import store as store_module
+    from gkdata.ingest import driver as ingest_module
 
     write_jacquard(tmp_path / "src", 2, 3, size=64, seed=6)
     out = tmp_path / "s.h5"

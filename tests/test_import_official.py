@@ -251,7 +251,8 @@ def test_imported_transform_builds_the_release_input_tensor(tmp_path: Path) -> N
     """gknet's transform with an imported checkpoint's preprocess = the release's pre_process on an
     RG-D array in its channel order: [depth, G, R], warpAffine INTER_LINEAR zero border, index-wise
     (v / 255 - mean) / std."""
-    from gknet.data import DepthOptions, GraspTransform, depth_to_uint8, transform_options
+    from gkdata.rgd import DepthOptions, depth_to_uint8
+    from gknet.data import GraspTransform, transform_options
     from gknet.models.release_import import RELEASE_DEPTH
 
     rng = np.random.default_rng(3)

@@ -16,7 +16,8 @@ from gkcli.gknet_cli import cli
 from gkdata.ingest import IngestOptions, ingest
 from gkdata.schemas import load_schema, validate
 from gkdata.synth import SynthOptions, synth_dataset
-from gknet.report import ReportError, build_report, load_result, paper_tables
+from gknet.report import build_report, load_result, paper_tables
+from gknet.report_inputs import ReportError
 from gknet.training import TrainConfig, train
 
 

@@ -23,10 +23,9 @@ from typing import Any
 
 from gkdata.inputs import TEXT_CAPS
 
-from .grasp_votes import check_grasp_id, check_suggestion
+from .grasp_votes import GRASP_DECISIONS, check_grasp_id, check_suggestion
 from .journal import (
     DECISIONS,
-    GRASP_DECISIONS,
     JOURNAL_FORMAT,
     JOURNAL_VERSION,
     MAX_KEY,
@@ -206,7 +205,7 @@ class JournalWriter:
         Args:
             key: the sample key.
             decision: ``keep``, ``reject``, ``skip`` or ``undo`` (an image); with ``grasp``, one
-                of :data:`~gkdata.curation.journal.GRASP_DECISIONS`.
+                of :data:`~gkdata.curation.grasp_votes.GRASP_DECISIONS`.
             reason: required (non-empty) for ``reject`` and ``grasp_drop``; one of
                 :data:`REASONS` (a rule's name for a grasp) or free text.
             reviewer: who decided (default: the writer's reviewer; another name must be one the

@@ -56,7 +56,7 @@ store fails loudly instead of silently training on nothing.
 
 The package, in the order a sample flows through it (each module imports only those above it)::
 
-    rgd.py            DepthOptions, depth -> uint8 blue channel, rgd_image, per-thread work arrays
+    rgd.py            gkdata.rgd's RG-D rule into per-thread work arrays (DepthOptions is gkdata.rgd's)
     normalization.py  Normalization (mean / std whitening), the paper's statistics
     augment.py        AugmentOptions, sample_rng, augment_matrix (the random affine)
     color.py          ColorOptions, color_augment (the release's colour augmentation)
@@ -77,7 +77,6 @@ from .color import ColorOptions, color_augment
 from .dataset import GraspDataset, SampleError, compute_normalization, split_keys
 from .loading import EpochSampler, make_loader, set_epoch, worker_init
 from .normalization import PAPER_NORMALIZATION, Normalization
-from .rgd import DepthOptions, depth_to_uint8, rgd_image
 from .transform import GraspTransform, transform_options
 from .warp import compose_affine
 
@@ -85,7 +84,6 @@ __all__ = [
     "AugmentOptions",
     "ColorOptions",
     "color_augment",
-    "DepthOptions",
     "Normalization",
     "PAPER_NORMALIZATION",
     "SampleError",
@@ -93,8 +91,6 @@ __all__ = [
     "GraspTransform",
     "GraspDataset",
     "EpochSampler",
-    "depth_to_uint8",
-    "rgd_image",
     "transform_options",
     "augment_matrix",
     "compose_affine",

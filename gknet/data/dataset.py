@@ -17,6 +17,7 @@ from torch.utils.data import Dataset
 
 from gkdata.geometry import letterbox_matrix
 from gkdata.render import RenderSettings
+from gkdata.rgd import DepthOptions
 from gkdata.splits import DEFAULT_FRACTIONS, SPLITS, split_of
 from gkdata.store import Store, StoreError, open_store
 from gknet.bad_samples import BadSampleWarning
@@ -25,7 +26,6 @@ from .augment import AugmentOptions, sample_rng
 from .batch import BatchExample, new_batch_buffers
 from .color import ColorOptions
 from .normalization import Normalization
-from .rgd import DepthOptions
 from .transform import GraspTransform
 from .warp import mat3
 

@@ -1,5 +1,5 @@
 """RG-D for the training feed: the rule itself is :mod:`gkdata.rgd` (:class:`DepthOptions`,
-:func:`depth_to_uint8`, :func:`rgd_image`, re-exported here); this module adds the per-thread work
+:func:`depth_to_uint8`, :func:`rgd_image`: import them from there); this module adds the per-thread work
 arrays (``FeedScratch``) the transform's images live in, and RG-D into them.
 """
 
@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from gkdata.rgd import DepthOptions, check_rgbd, depth_to_uint8, depth_u8, rgd_image
+from gkdata.rgd import DepthOptions, check_rgbd, depth_u8
 
-__all__ = ["DepthOptions", "depth_to_uint8", "rgd_image", "rgd_into_scratch", "FeedScratch"]
+__all__ = ["rgd_into_scratch", "FeedScratch"]
 
 
 class FeedScratch(threading.local):

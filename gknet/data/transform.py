@@ -14,11 +14,12 @@ import torch
 
 from gkdata.geometry import affine_grasps, letterbox_matrix
 from gkdata.render import RenderSettings, pad_targets, render_targets
+from gkdata.rgd import DepthOptions, rgd_image
 
 from .augment import AugmentOptions, augment_matrix
 from .color import ColorOptions, color_augment
 from .normalization import Normalization
-from .rgd import DepthOptions, FeedScratch, rgd_image, rgd_into_scratch
+from .rgd import FeedScratch, rgd_into_scratch
 from .warp import compose_affine, warp_image
 
 __all__ = ["GraspTransform", "transform_options"]

@@ -34,7 +34,7 @@ from .setup import (
     train_device,
 )
 
-__all__ = ["train", "TARGET_KEYS"]
+__all__ = ["train"]
 
 
 class _Run:
