@@ -398,3 +398,17 @@ def test_import_official_shows_no_torch_warning_for_a_quantized_tensor(tmp_path:
     assert state["w"].is_quantized  # read as it is; the import refuses it in one line of ours
     with pytest.raises(ReleaseImportError, match="no such file"):
         read_release_state_dict(tmp_path / "absent.pth")
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/zero"), reason="needs /dev/zero")
+def test_init_weights_from_a_device_say_it_is_a_device(tmp_path: Path) -> None:
+    from gknet.models.loading import read_weights
+
+    with pytest.raises(FileNotFoundError) as e:
+        read_weights("/dev/zero")
+    assert str(e.value) == "/dev/zero: is a device, FIFO or socket, not a checkpoint file"
+    with pytest.raises(FileNotFoundError) as e:
+        read_weights(str(tmp_path))
+    assert str(e.value) == f"{tmp_path}: is a folder, not a checkpoint file"
+    with pytest.raises(FileNotFoundError, match="no checkpoint file at"):
+        read_weights(str(tmp_path / "absent.pt"))

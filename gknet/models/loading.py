@@ -152,7 +152,12 @@ def _check_local(path: str) -> None:
     if re.match(r"^[a-z][a-z0-9+.-]*://", path, re.IGNORECASE):
         raise ValueError(f"load_init_weights reads local files only (no downloads): {path}")
     if not Path(path).is_file():
-        raise FileNotFoundError(f"no checkpoint file at {path}")
+        what = (
+            "a folder" if Path(path).is_dir() else "a device, FIFO or socket" if Path(path).exists() else None
+        )
+        raise FileNotFoundError(
+            f"no checkpoint file at {path}" if what is None else f"{path}: is {what}, not a checkpoint file"
+        )
 
 
 def read_weights(path: str) -> Mapping[str, object]:
