@@ -29,7 +29,9 @@ def _stale_stage(out: Path) -> Path:
     """The stage a kill -9 leaves: a job record, a committed shard, the lock file (no holder)."""
     work = out.with_name(out.name + ".partial")
     work.mkdir()
-    (work / "job.json").write_text(json.dumps({"job_version": 1, "format": "a killed run's", "keys_sha256": "0"}))
+    (work / "job.json").write_text(
+        json.dumps({"job_version": 1, "format": "a killed run's", "keys_sha256": "0"})
+    )
     (work / "shard-000000.shard").write_bytes(b"half a shard")
     (work / "lock").write_text("")
     return work
