@@ -226,7 +226,7 @@ def _kinds(counts: dict[str, int]) -> str:
     help="The per-grasp curation loop instead (Jacquard): synth --grasp-defects, train, check-grasps and "
     "suggest, the per-grasp queue answered from the manifest (review --grasps --apply, reviewer 'manifest'), "
     "build-ajd again, train again from the same start; top-1 on the clean test labels before and after. "
-    "Its own defaults: 300 images, 6 epochs, --out gkdata-demo-curation (224-227 CPU seconds).",
+    "Its own defaults: 300 images, 6 epochs, --out gkdata-demo-curation (191-227 CPU seconds).",
 )
 @click.option(
     "--grasp-defects",

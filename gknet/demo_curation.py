@@ -47,8 +47,8 @@ STEPS = 9
 @dataclass(frozen=True)
 class CurationDemoOptions:
     """What the curation demo generates and how it trains (the demo's recipe, shorter: two
-    trainings must fit). The defaults: 224-227 CPU seconds for the whole loop (two seeds, measured
-    at a load of 14 falling to 7 on 2 cores: 1013-1015 s of wall time there), ~290 AJD images,
+    trainings must fit). The defaults: 191-227 CPU seconds for the whole loop (three seeds, measured
+    at loads of 4-14 on 2 cores: 391-1015 s of wall time there), ~290 AJD images,
     ~235 to train on, 6 epochs each (4 at 3e-3, 2 at 3e-4), ~30 test images of ~16 unseen objects.
 
     Args:
