@@ -283,7 +283,7 @@ def test_z_txt_gives_object_ids_and_object_map_overrides(tmp_path: Path) -> None
     # the table says where the ids came from
     res = CliRunner().invoke(cli, ["ingest", "cornell", str(src), "-o", str(tmp_path / "t.h5")])
     assert res.exit_code == 0, res.output
-    assert "from z.txt: 2 objects; 1 frames not in it" in " ".join(res.output.split())
+    assert "from z.txt: 2 objects; 1 frame not in it" in " ".join(res.output.split())
     # without z.txt: none, and no warning per frame
     (src / "z.txt").unlink()
     rep = ingest(IngestOptions("cornell", str(src), str(tmp_path / "n.h5")))
