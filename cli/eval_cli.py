@@ -297,11 +297,11 @@ def _eval_checkpoint(
 ) -> None:
     from pathlib import Path
 
-    from gkdata.outputs import atomic_write, dumps
+    from gkdata.outputs import dumps
     from gkdata.splits import SplitFileError
     from gkdata.store import StoreError
     from gknet.checkpoint import CheckpointError
-    from gknet.checkpoint_eval import evaluate_checkpoint, summary_of
+    from gknet.checkpoint_eval import evaluate_checkpoint, write_eval_files
 
     out = Path(per_sample) if per_sample else Path(checkpoint).parent / f"eval-{split}.jsonl"
     summary_out = Path(summary) if summary else Path(checkpoint).parent / f"eval-{split}.json"
@@ -332,17 +332,11 @@ def _eval_checkpoint(
         _fail(str(exc).strip("'\""), EXIT_IO)
     split = rep["split"]
     try:
-        atomic_write(out, "".join(dumps(row) + "\n" for row in rep["per_sample"]))
+        summary_doc = write_eval_files(rep, out, summary_out)
     except OSError as exc:
-        _fail(f"{out}: could not write the per-sample results: {exc}", EXIT_IO)
-    rep["per_sample_file"] = str(out)
-    rep["summary_file"] = str(summary_out)
-    try:
-        atomic_write(summary_out, dumps(summary_of(rep), indent=2) + "\n")
-    except OSError as exc:
-        _fail(f"{summary_out}: could not write the summary: {exc}", EXIT_IO)
+        _fail(str(exc), EXIT_IO)
     if as_json:
-        click.echo(dumps(summary_of(rep), indent=2))
+        click.echo(dumps(summary_doc, indent=2))
         return
     _print_checkpoint_report(rep, f"{checkpoint} on {store_path} ({split})")
 

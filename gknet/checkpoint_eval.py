@@ -7,11 +7,12 @@ the asked split, runs :func:`gknet.evaluate.evaluate_model` and, if asked, times
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from gknet.device import resolve_device
 
-__all__ = ["evaluate_checkpoint", "summary_of", "SUMMARY_FORMAT"]
+__all__ = ["evaluate_checkpoint", "summary_of", "write_eval_files", "SUMMARY_FORMAT"]
 
 #: the ``eval-SPLIT.json`` summary (``schemas/eval-summary.schema.json``)
 SUMMARY_FORMAT = {"format": "gknet-eval-summary", "format_version": "1.0"}
@@ -139,3 +140,24 @@ def summary_of(rep: dict[str, Any]) -> dict[str, Any]:
     """The evaluation report without its per-sample rows (they go to the JSON-lines file), tagged with
     its format: what ``gknet eval --checkpoint`` writes as ``eval-SPLIT.json`` and ``gknet report`` reads."""
     return {**SUMMARY_FORMAT, **{k: v for k, v in rep.items() if k != "per_sample"}}
+
+
+def write_eval_files(rep: dict[str, Any], per_sample: str | Path, summary: str | Path) -> dict[str, Any]:
+    """Write an evaluation report as ``gknet eval --checkpoint`` does: its per-sample rows as JSON
+    lines at ``per_sample`` (``schemas/eval-row.schema.json``), then its summary at ``summary``
+    (:func:`summary_of`, what ``gknet report`` reads), each atomically. Sets ``per_sample_file``
+    and ``summary_file`` in ``rep``; returns the summary. Raises OSError naming the file."""
+    from gkdata.outputs import atomic_write, dumps
+
+    try:
+        atomic_write(per_sample, "".join(dumps(row) + "\n" for row in rep["per_sample"]))
+    except OSError as exc:
+        raise OSError(f"{per_sample}: could not write the per-sample results: {exc}") from exc
+    rep["per_sample_file"] = str(per_sample)
+    rep["summary_file"] = str(summary)
+    out = summary_of(rep)
+    try:
+        atomic_write(summary, dumps(out, indent=2) + "\n")
+    except OSError as exc:
+        raise OSError(f"{summary}: could not write the summary: {exc}") from exc
+    return out

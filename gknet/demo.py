@@ -415,6 +415,7 @@ def _train_and_eval(
     ev = evaluate_model(
         model, ds, params=decode_params(ck, True), height=float(ck["height"]), keep_predictions=1
     )
+    _write_eval(ev, out / "run" / "best.pt", store_path, split, ck)
     e = {
         "split": split,
         "samples": ev["samples"],
@@ -436,6 +437,16 @@ def _train_and_eval(
         f"{split} images ({unseen})"
     )
     return tr, e, ev["per_sample"]
+
+
+def _write_eval(ev: dict[str, Any], ckpt: Path, store_path: str, split: str, ck: dict[str, Any]) -> None:
+    """The held-out evaluation beside the checkpoint as ``gknet eval --checkpoint`` writes it, so
+    that ``gknet report`` reads the demo's run as it is."""
+    from gknet.checkpoint_eval import write_eval_files
+
+    how = {"mode": "checkpoint", "checkpoint": str(ckpt), "store": str(store_path), "split": split}
+    rep = {**ev, **how, "arch": ck["arch"], "epoch": ck.get("epoch"), "height_source": "checkpoint"}
+    write_eval_files(rep, ckpt.parent / f"eval-{split}.jsonl", ckpt.parent / f"eval-{split}.json")
 
 
 #: top-1 on held-out objects from which the demo says GKNet learned the task

@@ -412,3 +412,22 @@ def test_cli_defaults_are_the_measured_recipe() -> None:
         d.out,
         d.fmt,
     )
+
+
+def test_report_reads_the_demos_run_as_it_is(demo: tuple[Path, dict]) -> None:
+    """The demo writes its held-out evaluation as `gknet eval --checkpoint` does, so `gknet report`
+    shows the user's own number without a second evaluation (issue 29 point 11)."""
+    from gkcli.gknet_cli import cli as gknet
+
+    out, summary = demo
+    ev = summary["steps"]["eval"]
+    written = json.loads((out / "run" / f"eval-{ev['split']}.json").read_text())
+    assert validate(written, load_schema("eval-summary")) == []
+    assert written["top1_accuracy"] == ev["top1_accuracy"] and written["samples"] == ev["samples"]
+    rows = (out / "run" / f"eval-{ev['split']}.jsonl").read_text().splitlines()
+    assert len(rows) == ev["samples"] and sum(json.loads(r)["top1"] for r in rows) == round(
+        ev["top1_accuracy"] * ev["samples"]
+    )
+    res = CliRunner().invoke(gknet, ["report", str(out / "run"), "--json"])
+    assert res.exit_code == 0, res.output
+    assert f"{ev['top1_accuracy']}" in res.output or f"{100 * ev['top1_accuracy']:.1f}" in res.output
