@@ -201,7 +201,7 @@ def run_grasp_review(
     from gkdata.store import StoreError, open_store
 
     from .grasp_votes import checkpoint_identity
-    from .viewer import open_review_viewer
+    from .viewer import start_review_viewer
 
     if viewer == "save" and rrd is None:
         rrd = f"{store_path}.review.rrd"
@@ -213,19 +213,15 @@ def run_grasp_review(
         store = open_store(store_path)
     except StoreError as exc:
         raise CurationError(str(exc)) from None
-    try:
-        v = open_review_viewer(
-            viewer,
-            path=rrd,
-            web_port=web_port,
-            grpc_port=grpc_port,
-            recording_id=f"review-grasps/{Path(store_path).name}",
-        )
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        store.close()
-        raise CurationError(f"cannot start the viewer: {exc}") from None
-    if v.url:
-        say(f"rerun web viewer (this machine only): {v.url}", True)
+    v = start_review_viewer(
+        store,
+        viewer,
+        path=rrd,
+        web_port=web_port,
+        grpc_port=grpc_port,
+        recording_id=f"review-grasps/{Path(store_path).name}",
+        say=say,
+    )
     ck = checkpoint_identity(review.checkpoint) if review.checkpoint is not None else {}
     try:
         s = _GraspSession(store_path, store, writer, review, queue, v, ask, say, overlap, poll, ck)

@@ -379,7 +379,7 @@ def run_review(
     """
     from gkdata.store import StoreError, open_store
 
-    from .viewer import open_review_viewer
+    from .viewer import start_review_viewer
 
     try:
         store = open_store(store_path)
@@ -398,19 +398,15 @@ def run_review(
             f"{rrd}: is a symbolic link or not a regular file; the review's recording is never written "
             "through a link (remove it, or give another --rrd)"
         )
-    try:
-        v = open_review_viewer(
-            viewer,
-            path=rrd,
-            web_port=web_port,
-            grpc_port=grpc_port,
-            recording_id=f"review/{Path(store_path).name}",
-        )
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        store.close()
-        raise CurationError(f"cannot start the viewer: {exc}") from None
-    if v.url:
-        say(f"rerun web viewer (this machine only): {v.url}", True)
+    v = start_review_viewer(
+        store,
+        viewer,
+        path=rrd,
+        web_port=web_port,
+        grpc_port=grpc_port,
+        recording_id=f"review/{Path(store_path).name}",
+        say=say,
+    )
     try:
         session = _Session(store_path, store, writer, queue, v, ask=ask, say=say, overlap=overlap, poll=poll)
         summary = session.run()

@@ -13,7 +13,7 @@ import numpy as np
 from gkdata.geometry import as_grasps, grasps_to_corners
 from gkdata.sample import Sample
 
-from .decisions import Decision
+from .decisions import CurationError, Decision
 from .ratio import grasp_union_mask
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -222,3 +222,28 @@ def open_review_viewer(
         raise ValueError(f"unknown review viewer {mode!r}; expected save, spawn or web")
     log_review_context(rec)
     return viewer
+
+
+def start_review_viewer(
+    store: Any,
+    mode: str,
+    *,
+    path: str | os.PathLike[str] | None,
+    web_port: int,
+    grpc_port: int,
+    recording_id: str,
+    say: Any,
+) -> ReviewViewer:
+    """:func:`open_review_viewer` for a session over the open ``store``: a viewer that cannot start
+    closes the store and raises :class:`CurationError`; a web viewer's address is said
+    (``say(line, err=True)``)."""
+    try:
+        v = open_review_viewer(
+            mode, path=path, web_port=web_port, grpc_port=grpc_port, recording_id=recording_id
+        )
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        store.close()
+        raise CurationError(f"cannot start the viewer: {exc}") from None
+    if v.url:
+        say(f"rerun web viewer (this machine only): {v.url}", True)
+    return v
