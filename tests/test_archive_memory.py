@@ -160,7 +160,15 @@ with open_member(sys.argv[1], "before.txt") as f:
     before = f.read()
 with open_member(sys.argv[1], "zeros.bin") as f:
     zeros = f.read(1 << 20)
-print(json.dumps({"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "ok": after == b"world"
+def peak_kb():
+    # VmHWM: this process's own peak (ru_maxrss survives execve on Linux: it would count the
+    # forked copy of a large parent, such as a pytest that has imported the whole suite)
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({"maxrss_kb": peak_kb(), "ok": after == b"world"
     and before == b"hello" and zeros == bytes(1 << 20), "checkpoints": len(idx._inflater._checkpoints),
     "members": sorted(idx.members)}))
 """
