@@ -36,6 +36,7 @@ the closing line meets no object pixel).
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -204,7 +205,7 @@ def _nms3(heat: np.ndarray) -> np.ndarray:
     return np.where(m == heat, heat, 0)
 
 
-class Representation:
+class Representation(ABC):
     """Base of the five representations (module docstring). Subclasses set the class attributes
     and implement :meth:`keypoint_points` and :meth:`rebuild`; :meth:`group_ok` adds constraints."""
 
@@ -236,13 +237,14 @@ class Representation:
         return out
 
     # --- geometry (subclasses) ---------------------------------------------------------------
+    @abstractmethod
     def keypoint_points(
         self, grasps: np.ndarray, num_classes: int, *, mask: np.ndarray | None = None, mask_matrix: Any = None
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """(points (N, P, 2) float64 input pixels, NaN where undefined; usable (N,) bool (False:
         ``no_edge``); extras name -> (N, P) float64) of grasps (N, 5) in input pixels."""
-        raise NotImplementedError
 
+    @abstractmethod
     def rebuild(
         self,
         points: np.ndarray,
@@ -253,7 +255,6 @@ class Representation:
         h: float,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Grasps (K, 5) float32 and valid (K,) bool from points (K, P, 2) input pixels."""
-        raise NotImplementedError
 
     def group_ok(
         self, points: np.ndarray, classes: np.ndarray, extras: dict[str, np.ndarray], *, num_classes: int
