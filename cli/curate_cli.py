@@ -515,28 +515,9 @@ def _review_apply(store: str, csv_path: str, name: str, known: set[str], as_json
         _fail(str(exc), EXIT_USAGE)
     except CurationError as exc:
         _fail(str(exc), EXIT_IO)
-    for line in r.bad + r.held:
-        click.echo(f"gkdata: {line}", err=True)
-    if as_json:
-        _print_json(
-            {
-                "store": store,
-                "csv": csv_path,
-                "recorded": r.recorded,
-                "bad_lines": r.bad,
-                "held_lines": r.held,
-            }
-        )
-    else:
-        click.echo(
-            f"{csv_path}: {_count(r.recorded, 'decision')} recorded"
-            + (f", {_count(len(r.bad), 'bad line')} skipped" if r.bad else "")
-            + (
-                f", {_count(len(r.held), 'row')} held by another reviewer's session left out (apply again later)"
-                if r.held
-                else ""
-            )
-        )
+    from .grasp_review_cli import print_apply_result
+
+    print_apply_result(store, csv_path, r, as_json, decision="decision", held="row")
     sys.exit(EXIT_CHECK if r.bad or r.held else EXIT_OK)
 
 

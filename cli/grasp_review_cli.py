@@ -117,28 +117,7 @@ def review_grasps(
             _fail(str(exc), EXIT_USAGE)
         except CurationError as exc:
             _fail(str(exc), EXIT_IO)
-        for line in r.bad + r.held:
-            click.echo(f"gkdata: {line}", err=True)
-        if as_json:
-            _print_json(
-                {
-                    "store": store,
-                    "csv": apply_csv_path,
-                    "recorded": r.recorded,
-                    "bad_lines": r.bad,
-                    "held_lines": r.held,
-                }
-            )
-        else:
-            click.echo(
-                f"{apply_csv_path}: {r.recorded} grasp decision{'s' if r.recorded != 1 else ''} recorded"
-                + (f", {len(r.bad)} bad line{'s' if len(r.bad) != 1 else ''} skipped" if r.bad else "")
-                + (
-                    f", {len(r.held)} held by another reviewer's session left out (apply again later)"
-                    if r.held
-                    else ""
-                )
-            )
+        print_apply_result(store, apply_csv_path, r, as_json, decision="grasp decision")
         sys.exit(EXIT_CHECK if r.bad or r.held else EXIT_OK)
     try:
         review = load_grasp_review(store, rules=rules, suggestions=suggestions)
@@ -268,3 +247,30 @@ def print_stats(s: dict[str, Any]) -> None:
     console.print(f"rule: {s['rule']}", markup=False, highlight=False)
     if s.get("grasps"):
         print_grasp_stats(s["grasps"])
+
+
+def print_apply_result(
+    store: str, csv_path: str, r: Any, as_json: bool, *, decision: str, held: str | None = None
+) -> None:
+    """What ``review --apply`` (per image or per grasp) prints: each bad or held line on stderr,
+    then the counts (``--json``: the store, the CSV, ``recorded``, ``bad_lines``, ``held_lines``).
+    ``decision`` names what was recorded; ``held``, when given, what was held."""
+    for line in r.bad + r.held:
+        click.echo(f"gkdata: {line}", err=True)
+    if as_json:
+        _print_json(
+            {
+                "store": store,
+                "csv": csv_path,
+                "recorded": r.recorded,
+                "bad_lines": r.bad,
+                "held_lines": r.held,
+            }
+        )
+        return
+    n_held = _count(len(r.held), held) if held else str(len(r.held))
+    click.echo(
+        f"{csv_path}: {_count(r.recorded, decision)} recorded"
+        + (f", {_count(len(r.bad), 'bad line')} skipped" if r.bad else "")
+        + (f", {n_held} held by another reviewer's session left out (apply again later)" if r.held else "")
+    )
